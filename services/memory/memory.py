@@ -1,0 +1,632 @@
+"""Translation-invariant visual memory (paper Sec. 3), fast and exact.
+
+The memory ``M`` holds ``n`` cubes of shape ``(c, h, w)``.  Each equation of the paper is
+computed in exactly one place below, marked with its number:
+
+* eq. (1)  write:  ``M_i <- (1 - w_i) M_i + w_i x``                     -> ``_apply_writes``
+* eq. (2)  write weights: ``w = softmax(gamma_w tan(pi/2 D(x, M)))``    -> ``sharpen``
+* eq. (3)  cosine similarity ``D_i`` of flattened cubes                  -> ``_correlate`` (zero shift)
+* eq. (4)  reading ``f = sum_i r_i M_i^(x,y)``                           -> ``_recall``
+* eq. (5)  reading weights ``r = softmax(gamma_r tan(pi/2 S(x, M)))``    -> ``sharpen``
+* eq. (6)  ``S_i`` = max over circular shifts of the cosine, by FFT     -> ``_correlate``
+* eq. (7)  the best shift ``(x, y) = argmax`` of the cross-correlation   -> ``_correlate``
+* eq. (9)  ablation "w/o tangent": ``w = softmax(gamma D)``              -> ``sharpen(tangent=False)``
+* Sec. 4.3 interestingness: 1 - channel-averaged cosine of ``x`` and ``f`` -> ``interest_score``
+
+How it is fast without changing the maths
+------------------------------------------
+The state is never stored in the pixel domain.  Each cube is kept as its 2-D real FFT,
+*packed*: of the ``h x (w//2+1)`` complex ``rfft2`` entries only the independent ones are
+kept (self-conjugate entries as one real, the others as real and imaginary part), scaled so
+that the packing is an orthonormal real transform.  A cube therefore takes exactly
+``c*h*w`` numbers, the same as the plain state, and inner products are preserved
+(Parseval).  Because the transform is linear and orthonormal:
+
+* eq. (1) is applied to the packed spectrum with the same weights (writing is linear), so a
+  read never re-transforms the memory;
+* the cross-correlation of eq. (6) for all cubes and all shifts is, per frequency, a product
+  of the ``(n, 2c)`` block of the spectrum with a ``(2c, 2)`` matrix built from ``x``: one
+  batched matrix product (``bmm``) that streams the state once at memory bandwidth, followed
+  by a tiny inverse FFT of ``n`` correlation maps;
+* the cosine ``D`` of eq. (3) is the zero-shift value of that same correlation, so the online
+  step (read, then write on the same state) computes the correlation once;
+* the squared norms ``||M_i||^2`` are updated in closed form from ``D``'s numerator:
+  ``||(1-w)M + w x||^2 = (1-w)^2 ||M||^2 + 2w(1-w) <M, x> + w^2 ||x||^2``;
+* a shift is a phase in the Fourier domain, so eq. (4)'s translated sum is another batched
+  product over the cubes whose weight matters, followed by one inverse FFT of ``c`` maps;
+* several keys written in turn (eq. (1) applied sequentially) compose into
+  ``M_i <- a_i M_i + sum_j B_ij x_j``; the weights of each later key are computed exactly
+  from the earlier ones because ``<x_j, M_i>`` after a write is
+  ``(1-w_i) <x_j, M_i> + w_i <x_j, x_k>``.  A batch of writes is one pass over the state.
+
+Sparsity, with a stated bound
+-----------------------------
+The sum of eq. (4) skips cubes with ``r_i < read_eps / n``, so the reading weight left out
+is below ``read_eps`` in total (default 1e-6).  Eq. (1) skips cubes whose total write weight
+over the batch is below ``write_eps`` (default 1e-7): such a cube would change by less than
+``write_eps * |x - M_i|`` elementwise, which is below float32 rounding of ``M_i``.  When more
+than a quarter of the cubes are active the dense path is used (in-place, one pass).
+
+Batched steps (several cameras, one memory): every key in a batch *reads* the state as it
+was before the batch (cameras in one batch do not see each other's writes when reading);
+the *writes* are then applied in batch order, each key's weights computed against the state
+after the earlier keys' writes, exactly as if written one after another.
+
+Example::
+
+    >>> import torch
+    >>> from services.memory import VisualMemory
+    >>> mem = VisualMemory(100, 8, 6, 6, seed=0)
+    >>> x = torch.rand(8, 6, 6)
+    >>> first = mem.online_step(x)          # read, score, then write
+    >>> again = mem.online_step(x)          # seen before: less interesting
+    >>> again < first
+    True
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+TAN_SCALE = 3.14159 / 2  # slightly below pi/2, so that tan() stays finite at similarity 1
+_EPS = 1e-12
+FORMAT_VERSION = 1
+
+
+class MemoryError_(ValueError):
+    """Invalid input to the memory (wrong shape, non-finite values, corrupt file)."""
+
+
+def sharpen(similarity: torch.Tensor, rate: float, tangent: bool = True) -> torch.Tensor:
+    """Softmax weights over the last dim: eq. (2) / eq. (5), or eq. (9) with tangent=False."""
+    s = similarity.clamp(-1.0, 1.0)  # rounding may push a cosine past 1, where tan() flips
+    logits = rate * torch.tan(TAN_SCALE * s) if tangent else rate * s
+    return torch.softmax(logits, dim=-1)
+
+
+def interest_score(x: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    """Sec. 4.3: 1 - mean over channels of the cosine (over h*w positions) of x and f.
+
+    x, f: (..., c, h, w) -> (...,).  A channel that is zero everywhere counts as cosine 0,
+    as in torch's ``cosine_similarity``.
+    """
+    xs, fs = x.flatten(-2), f.flatten(-2)
+    cos = torch.nn.functional.cosine_similarity(xs, fs, dim=-1, eps=1e-8)
+    return 1.0 - cos.mean(-1)
+
+
+def novelty_map(x: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    """Per-position novelty: 1 - cosine over channels of x[:, u, v] and f[:, u, v] -> (h, w)."""
+    return 1.0 - torch.nn.functional.cosine_similarity(x, f, dim=-3, eps=1e-8)
+
+
+def check_features(x: torch.Tensor, shape: tuple[int, int, int], what: str = "features") -> torch.Tensor:
+    """Return x as a (B, c, h, w) batch, or raise MemoryError_ naming what is wrong."""
+    if not isinstance(x, torch.Tensor):
+        raise MemoryError_(f"{what}: expected a torch.Tensor, got {type(x).__name__}")
+    if not (x.is_floating_point()):
+        raise MemoryError_(f"{what}: expected floating point values, got dtype {x.dtype}")
+    if x.dim() == 3:
+        x = x.unsqueeze(0)
+    if x.dim() != 4 or tuple(x.shape[1:]) != tuple(shape):
+        raise MemoryError_(f"{what}: shape {tuple(x.shape)} does not match the memory cube {tuple(shape)} "
+                           "(expected (c, h, w) or (batch, c, h, w))")
+    if x.shape[0] == 0:
+        raise MemoryError_(f"{what}: empty batch")
+    if not bool(torch.isfinite(x).all()):
+        raise MemoryError_(f"{what}: contains NaN or infinite values")
+    return x
+
+
+class SpectralPacking:
+    """Orthonormal real packing of ``rfft2`` for real (h, w) maps: exactly h*w reals."""
+
+    def __init__(self, h: int, w: int, device: torch.device | str = "cpu") -> None:
+        self.h, self.w, self.w2 = h, w, w // 2 + 1
+        self.size = h * w
+        real, pair, conj_dst, conj_src = [], [], [], []
+        for u in range(h):
+            for v in range(self.w2):
+                pu, pv = (-u) % h, (-v) % w
+                flat = u * self.w2 + v
+                if (pu, pv) == (u, v):
+                    real.append(flat)
+                elif pv != v:  # partner lies outside the half grid: this entry stands for two
+                    pair.append(flat)
+                elif u < pu:  # partner in the half grid (v == 0 or v == w/2): keep the lower u
+                    pair.append(flat)
+                else:
+                    conj_dst.append(flat)
+                    conj_src.append(pu * self.w2 + pv)
+        dev = torch.device(device)
+        self.real = torch.tensor(real, dtype=torch.long, device=dev)
+        self.pair = torch.tensor(pair, dtype=torch.long, device=dev)
+        self.conj_dst = torch.tensor(conj_dst, dtype=torch.long, device=dev)
+        self.conj_src = torch.tensor(conj_src, dtype=torch.long, device=dev)
+        self.nreal, self.npair = len(real), len(pair)
+        assert self.nreal + 2 * self.npair == self.size
+        uu = torch.tensor([i // self.w2 for i in pair], dtype=torch.float64)
+        vv = torch.tensor([i % self.w2 for i in pair], dtype=torch.float64)
+        self.pair_freq = torch.stack([uu / h, vv / w], 1).to(dev)  # cycles per cell, (npair, 2)
+        ur = torch.tensor([i // self.w2 for i in real], dtype=torch.float64)
+        vr = torch.tensor([i % self.w2 for i in real], dtype=torch.float64)
+        self.real_freq = torch.stack([ur / h, vr / w], 1).to(dev)
+        self._s_real = 1.0 / math.sqrt(self.size)
+        self._s_pair = math.sqrt(2.0 / self.size)
+
+    def pack(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(..., h, w) real -> (reals (..., nreal), pairs (..., npair, 2))."""
+        spec = torch.fft.rfft2(x.to(torch.float64) if x.dtype == torch.float64 else x.float()).flatten(-2)
+        reals = spec[..., self.real].real * self._s_real
+        p = spec[..., self.pair]
+        pairs = torch.stack([p.real, p.imag], -1) * self._s_pair
+        return reals, pairs
+
+    def unpack(self, reals: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
+        """Inverse of ``pack``: (..., nreal), (..., npair, 2) -> (..., h, w) real."""
+        lead = reals.shape[:-1]
+        cdtype = torch.complex128 if reals.dtype == torch.float64 else torch.complex64
+        spec = torch.zeros(*lead, self.h * self.w2, dtype=cdtype, device=reals.device)
+        spec[..., self.real] = (reals / self._s_real).to(cdtype)
+        spec[..., self.pair] = torch.complex(pairs[..., 0], pairs[..., 1]).to(cdtype) / self._s_pair
+        self.fill_conjugates(spec)
+        return torch.fft.irfft2(spec.unflatten(-1, (self.h, self.w2)), s=(self.h, self.w))
+
+    def fill_conjugates(self, spec: torch.Tensor) -> None:
+        """Complete a flattened half-grid spectrum of a real map by Hermitian symmetry."""
+        if len(self.conj_dst):
+            spec[..., self.conj_dst] = spec[..., self.conj_src].conj()
+
+
+@dataclass
+class ReadResult:
+    """A memory reading (eq. 4) with what led to it.
+
+    features: (c, h, w) the reading f; similarity: (n,) S of eq. (6); weights: (n,) r of
+    eq. (5); shifts: (n, 2) integer (dy, dx) such that ``torch.roll(M_i, (dy, dx), (-2, -1))``
+    lines up with x.  Batched reads carry a leading batch dimension on each.
+    """
+
+    features: torch.Tensor
+    similarity: torch.Tensor
+    weights: torch.Tensor
+    shifts: torch.Tensor
+
+    def __getitem__(self, b: int) -> ReadResult:
+        return ReadResult(self.features[b], self.similarity[b], self.weights[b], self.shifts[b])
+
+
+@dataclass
+class StepResult:
+    """Outcome of a batched online or learn step."""
+
+    scores: torch.Tensor  # (B,) interestingness of each key (Sec. 4.3)
+    reading: ReadResult  # batched reading
+    write_weights: torch.Tensor  # (B, n) eq. (2) weights of each key, in write order
+
+
+@dataclass
+class _Correlation:
+    best: torch.Tensor  # (B, n) max over shifts of <x, shifted M_i>
+    shift: torch.Tensor  # (B, n) flat index s of the best shift: corr[s] = sum_u x[u] M[u + s]
+    dots: torch.Tensor  # (B, n) zero-shift inner products <x, M_i>
+
+
+class VisualMemory:
+    """The 4-D visual memory M (n x c x h x w) of the paper, Sec. 3.
+
+    Args:
+        n, c, h, w: number of cubes and the shape of each cube.
+        read_rate, write_rate: gamma_r and gamma_w of eqs. (5) and (2), settable at run time.
+        seed: seed of the initial state, normal(0.05, 0.027) clamped at 0 (authors' code).
+        translation: False reads by plain cosine (no shift), the paper's ablation.
+        tangent: False writes with softmax(gamma_w D), eq. (9), the paper's ablation.
+        device, dtype: where and how the state is held (float16/bfloat16 halve its size).
+        read_eps, write_eps: sparsity bounds, see the module docstring.
+    """
+
+    def __init__(self, n: int, c: int, h: int, w: int, read_rate: float = 5.0, write_rate: float = 5.0,
+                 seed: int = 0, translation: bool = True, tangent: bool = True,
+                 device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
+                 read_eps: float = 1e-6, write_eps: float = 1e-7, backbone: str = "",
+                 pending_capacity: int = 16) -> None:
+        if min(n, c, h, w) < 1:
+            raise MemoryError_(f"memory shape must be positive, got n={n} c={c} h={h} w={w}")
+        self.n, self.c, self.h, self.w = int(n), int(c), int(h), int(w)
+        self.read_rate = read_rate
+        self.write_rate = write_rate
+        self.translation, self.tangent = translation, tangent
+        self.device, self.dtype = torch.device(device), dtype
+        self.read_eps, self.write_eps = read_eps, write_eps
+        self.backbone = backbone
+        self.seed = seed
+        self.pack = SpectralPacking(self.h, self.w, self.device)
+        self._acc = torch.float64 if dtype == torch.float64 else torch.float32  # accumulation dtype
+        self._out = self._acc  # dtype of what the API returns
+        self.pending_capacity = max(1, int(pending_capacity))
+        self._inverse = self._inverse_matrix()
+        self.writes = 0
+        self.last_write_time: float | None = None
+        g = torch.Generator().manual_seed(seed)
+        init = torch.normal(0.05, 0.027, (self.n, self.c, self.h, self.w), generator=g).clamp_(min=0)
+        self.state = init
+
+    def _inverse_matrix(self) -> torch.Tensor:
+        """(nreal + 2 npair, h*w): packed correlation spectrum -> correlation at every shift s."""
+        sy = torch.arange(self.h, dtype=torch.float64).repeat_interleave(self.w)
+        sx = torch.arange(self.w, dtype=torch.float64).repeat(self.h)
+        def angles(freq: torch.Tensor) -> torch.Tensor:
+            return 2 * math.pi * (freq[:, 0:1].cpu() * sy[None] + freq[:, 1:2].cpu() * sx[None])
+        tr, tp = angles(self.pack.real_freq), angles(self.pack.pair_freq)
+        return torch.cat([torch.cos(tr), torch.cos(tp), -torch.sin(tp)], 0).to(self.device)
+
+    # ------------------------------------------------------------------ settings & state
+    @property
+    def read_rate(self) -> float:
+        return self._read_rate
+
+    @read_rate.setter
+    def read_rate(self, value: float) -> None:
+        self._read_rate = _positive_rate("read_rate", value)
+
+    @property
+    def write_rate(self) -> float:
+        return self._write_rate
+
+    @write_rate.setter
+    def write_rate(self, value: float) -> None:
+        self._write_rate = _positive_rate("write_rate", value)
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        return (self.n, self.c, self.h, self.w)
+
+    @property
+    def state(self) -> torch.Tensor:
+        """The memory as an (n, c, h, w) tensor in the pixel domain (a new tensor)."""
+        self._flush()
+        reals = self._reals.permute(1, 2, 0).to(self._acc)  # (n, c, nreal)
+        pairs = self._pairs.view(self.pack.npair, self.n, 2, self.c).permute(1, 3, 0, 2).to(self._acc)
+        return self.pack.unpack(reals, pairs).to(self._out)
+
+    @state.setter
+    def state(self, value: torch.Tensor) -> None:
+        if not isinstance(value, torch.Tensor) or tuple(value.shape) != self.shape:
+            got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+            raise MemoryError_(f"state: expected shape {self.shape}, got {got}")
+        if not bool(torch.isfinite(value).all()):
+            raise MemoryError_("state: contains NaN or infinite values")
+        value = value.to(self.device, self._acc)
+        reals, pairs = self.pack.pack(value)  # (n, c, nreal), (n, c, npair, 2)
+        self._reals = reals.permute(2, 0, 1).contiguous().to(self.dtype)  # (nreal, n, c)
+        self._pairs = pairs.permute(2, 0, 3, 1).reshape(self.pack.npair, self.n, 2 * self.c)
+        self._pairs = self._pairs.contiguous().to(self.dtype)  # (npair, n, 2c) = [Re | Im]
+        self._sqnorm = value.flatten(1).to(torch.float64).pow(2).sum(1)  # ||M_i||_F^2
+        self.usage = torch.zeros(self.n, dtype=torch.float64, device=self.device)
+        self._init_pending(self.pending_capacity)
+
+    def _init_pending(self, capacity: int) -> None:
+        """Pending keys: M_i = a_i U_i + sum_j coef_ij K_j, folded into U every few writes."""
+        f64 = dict(dtype=torch.float64, device=self.device)
+        self._a = torch.ones(self.n, **f64)
+        self._coef = torch.zeros(self.n, capacity, **f64)
+        self._kp = torch.zeros(self.pack.npair, capacity, 2 * self.c, dtype=self.dtype, device=self.device)
+        self._kr = torch.zeros(self.pack.nreal, capacity, self.c, dtype=self.dtype, device=self.device)
+        self._k = 0
+
+    def cubes_in_use(self, threshold: float = 0.5) -> int:
+        """Cubes that received at least ``threshold`` of a key in total write weight."""
+        return int((self.usage >= threshold).sum())
+
+    def nbytes(self) -> int:
+        """Bytes held by the state (spectrum, pending keys and their coefficients)."""
+        t = (self._pairs, self._reals, self._kp, self._kr, self._coef, self._a, self._sqnorm)
+        return sum(x.element_size() * x.numel() for x in t)
+
+    # ------------------------------------------------------------------ core equations
+    def _pack_keys(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, c, h, w) -> packed reals (nreal, B, c) and pairs (npair, B, 2c)."""
+        reals, pairs = self.pack.pack(x.to(self.device, self._acc))  # (B,c,nreal), (B,c,npair,2)
+        xr = reals.permute(2, 0, 1).contiguous()
+        xp = pairs.permute(2, 0, 3, 1).reshape(self.pack.npair, x.shape[0], 2 * self.c).contiguous()
+        return xr.to(self._acc), xp.to(self._acc)
+
+    def _products(self, xr: torch.Tensor, xp: torch.Tensor, conj: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-frequency products of every cube with every key: the one pass over the state.
+
+        Returns (npair, n, 2B) pairs [Re | Im] of sum_c conj(X) M_i (or Re only, ``conj`` False,
+        as (npair, n, B)) and (nreal, n, B) for the self-conjugate frequencies.
+        """
+        c = self.c
+        alpha, beta = xp[..., :c], xp[..., c:]
+        cols = torch.cat([xp, torch.cat([-beta, alpha], -1)], 1) if conj else xp  # Re: a.P+b.Q, Im: a.Q-b.P
+        cols_t = cols.transpose(1, 2).to(self.dtype).contiguous()
+        xr_t = xr.transpose(1, 2).to(self.dtype).contiguous()
+        prod = torch.bmm(self._pairs, cols_t).to(self._acc)  # (npair, n, 2B)
+        real = torch.bmm(self._reals, xr_t).to(self._acc)  # (nreal, n, B)
+        if self._k:  # the pending keys, weighted by their coefficients
+            k, coef = self._k, self._coef[:, :self._k].to(self._acc)
+            prod = prod * self._a.to(self._acc)[None, :, None]
+            prod += torch.matmul(coef, torch.bmm(self._kp[:, :k], cols_t).to(self._acc))
+            real = real * self._a.to(self._acc)[None, :, None]
+            real += torch.matmul(coef, torch.bmm(self._kr[:, :k], xr_t).to(self._acc))
+        return prod, real
+
+    def _correlate(self, xr: torch.Tensor, xp: torch.Tensor) -> _Correlation:
+        """Eqs. (3), (6), (7): circular cross-correlation of every key with every cube, by FFT."""
+        B = xr.shape[1]
+        if not self.translation:  # plain cosine: only the zero shift (sum over frequencies)
+            prod, real = self._products(xr, xp, conj=False)
+            dots = prod.sum(0).T + real.sum(0).T
+            return _Correlation(dots, torch.zeros_like(dots, dtype=torch.long), dots)
+        prod, real = self._products(xr, xp, conj=True)
+        # inverse FFT of the n correlation spectra as one small real matrix product:
+        # corr[s] = sum_real v cos(t_ks) + sum_pair (Re cos(t_ks) - Im sin(t_ks))
+        coeffs = torch.cat([real, prod[..., :B], prod[..., B:]], 0)  # (nreal + 2 npair, n, B)
+        corr = torch.matmul(coeffs.permute(2, 1, 0), self._inverse.to(self._acc))  # (B, n, h*w)
+        best, shift = corr.max(-1)  # eq. (7): location of the maximum response
+        return _Correlation(best, shift, corr[..., 0])
+
+    def _cosines(self, numerators: torch.Tensor, xx: torch.Tensor) -> torch.Tensor:
+        """Divide inner products (B, n) by ||x|| ||M_i|| (eqs. 3 and 6)."""
+        denom = (xx.clamp_min(0).sqrt()[:, None] * self._sqnorm.sqrt()[None, :]).clamp_min(_EPS)
+        return (numerators.to(torch.float64) / denom).to(self._acc)
+
+    def _phase_sum(self, za: torch.Tensor, zb: torch.Tensor, zr: torch.Tensor, pairs: torch.Tensor,
+                   reals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """sum_i z_i * M_i per frequency, z complex (za + j zb) on pairs, real zr elsewhere."""
+        B, c = za.shape[1], self.c
+        g = torch.bmm(torch.cat([za, zb], 1).to(self.dtype), pairs).to(self._acc)  # (npair, 2B, 2c)
+        ga, gb = g[:, :B], g[:, B:]
+        fp = torch.stack([ga[..., :c] - gb[..., c:], ga[..., c:] + gb[..., :c]], -1)  # (npair, B, c, 2)
+        fr = torch.bmm(zr.to(self.dtype), reals).to(self._acc)  # (nreal, B, c)
+        return fp, fr
+
+    def _recall(self, r: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        """Eq. (4): f = sum_i r_i M_i translated by its best shift, as phases on the spectrum."""
+        idx = (r >= self.read_eps / self.n).any(0).nonzero().squeeze(1)
+        dense = idx.numel() > self.n // 4
+        if not dense:
+            r, shift = r[:, idx], shift[:, idx]
+        sy, sx = (shift // self.w).to(torch.float64), (shift % self.w).to(torch.float64)
+        # aligned M_i[u] = M_i[u + s]: its FFT is exp(+2 pi j k.s / N) * M_i_hat(k)
+        fq, fqr = self.pack.pair_freq, self.pack.real_freq
+        theta = 2 * math.pi * (fq[:, None, None, 0] * sy + fq[:, None, None, 1] * sx)  # (npair, B, m)
+        cos_r = torch.cos(2 * math.pi * (fqr[:, None, None, 0] * sy + fqr[:, None, None, 1] * sx))  # +-1
+        r64 = r.to(torch.float64)
+        za, zb, zr = r64 * torch.cos(theta), r64 * torch.sin(theta), r64 * cos_r  # r_i exp(j theta_ik)
+        a = self._a if dense else self._a[idx]
+        pairs = self._pairs if dense else self._pairs.index_select(1, idx)
+        reals = self._reals if dense else self._reals.index_select(1, idx)
+        fp, fr = self._phase_sum(za * a, zb * a, zr * a, pairs, reals)
+        if self._k:  # pending keys j: coefficient sum_i r_i coef_ij exp(j theta_ik)
+            coef = self._coef[:, :self._k] if dense else self._coef[idx, :self._k]
+            kp, kr = self._phase_sum(za @ coef, zb @ coef, zr @ coef, self._kp[:, :self._k], self._kr[:, :self._k])
+            fp, fr = fp + kp, fr + kr
+        f = self.pack.unpack(fr.permute(1, 2, 0), fp.permute(1, 2, 0, 3))
+        return f.to(self._out)
+
+    def _read(self, x: torch.Tensor, xr: torch.Tensor, xp: torch.Tensor, xx: torch.Tensor
+              ) -> tuple[ReadResult, _Correlation]:
+        corr = self._correlate(xr, xp)
+        s = self._cosines(corr.best, xx)  # eq. (6)
+        r = sharpen(s, self.read_rate)  # eq. (5)
+        f = self._recall(r, corr.shift)  # eq. (4)
+        shift = corr.shift
+        shifts = torch.stack([(-(shift // self.w)) % self.h, (-(shift % self.w)) % self.w], -1)
+        return ReadResult(f, s.to(self._out), r.to(self._out), shifts), corr
+
+    def _apply_writes(self, xr: torch.Tensor, xp: torch.Tensor, dots: torch.Tensor, gram: torch.Tensor
+                      ) -> torch.Tensor:
+        """Eq. (1) for each key in turn, composed exactly; returns the (B, n) weights of eq. (2).
+
+        The keys join the pending set with their coefficients; nothing of the state is touched
+        until the pending set is full and is folded in (``_flush``), sparsely where it can be.
+        """
+        B = dots.shape[0]
+        dots = dots.to(torch.float64).clone()
+        gram = gram.to(torch.float64)
+        a = torch.ones(self.n, dtype=torch.float64, device=self.device)
+        coef = torch.zeros(self.n, B, dtype=torch.float64, device=self.device)
+        sq = self._sqnorm
+        weights = []
+        for k in range(B):
+            denom = (gram[k, k].clamp_min(0).sqrt() * sq.sqrt()).clamp_min(_EPS)
+            w = sharpen(dots[k] / denom, self.write_rate, self.tangent)  # eqs. (2)/(3), or (9)
+            weights.append(w)
+            sq = (1 - w) ** 2 * sq + 2 * w * (1 - w) * dots[k] + w ** 2 * gram[k, k]  # ||M_i||^2 after eq. (1)
+            dots[k + 1:] = (1 - w) * dots[k + 1:] + w * gram[k + 1:, k:k + 1]
+            a *= 1 - w
+            coef *= (1 - w)[:, None]
+            coef[:, k] += w
+        if self._k + B > self._coef.shape[1]:
+            self._flush()
+            if B > self._coef.shape[1]:
+                self._init_pending(B)
+        k0 = self._k
+        self._a *= a
+        self._coef[:, :k0] *= a[:, None]
+        self._coef[:, k0:k0 + B] = coef
+        self._kp[:, k0:k0 + B] = xp.to(self.dtype)
+        self._kr[:, k0:k0 + B] = xr.to(self.dtype)
+        self._k += B
+        self._sqnorm = sq
+        self.usage += 1 - a
+        self.writes += B
+        self.last_write_time = time.time()
+        return torch.stack(weights).to(self._out)
+
+    def _flush(self) -> None:
+        """Fold the pending keys into the spectrum: U_i <- a_i U_i + sum_j coef_ij K_j."""
+        if not self._k:
+            return
+        k, a, coef = self._k, self._a, self._coef[:, :self._k]
+        changed = ((1 - a) >= self.write_eps) | (coef >= self.write_eps).any(1)
+        idx = changed.nonzero().squeeze(1)
+        if idx.numel() > self.n // 4:  # dense, in place: one pass over the state
+            for u, kk in ((self._pairs, self._kp), (self._reals, self._kr)):
+                u.mul_(a.to(self.dtype)[None, :, None])
+                u.baddbmm_(coef.to(self.dtype).expand(u.shape[0], -1, -1), kk[:, :k])
+        elif idx.numel():
+            am, cm = a[idx].to(self._acc)[None, :, None], coef[idx].to(self._acc)
+            p = self._pairs.index_select(1, idx).to(self._acc) * am + torch.matmul(cm, self._kp[:, :k].to(self._acc))
+            q = self._reals.index_select(1, idx).to(self._acc) * am + torch.matmul(cm, self._kr[:, :k].to(self._acc))
+            self._pairs.index_copy_(1, idx, p.to(self.dtype))
+            self._reals.index_copy_(1, idx, q.to(self.dtype))
+            # the touched cubes are in hand: take their norms exactly (orthonormal packing)
+            self._sqnorm[idx] = p.to(torch.float64).pow(2).sum((0, 2)) + q.to(torch.float64).pow(2).sum((0, 2))
+        self._a.fill_(1.0)
+        self._coef.zero_()
+        self._k = 0
+
+    # ------------------------------------------------------------------ public API
+    def _prepare(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        x = check_features(x, (self.c, self.h, self.w)).to(self.device)
+        xr, xp = self._pack_keys(x)
+        gram = (torch.einsum("kbc,kdc->bd", xp, xp) + torch.einsum("kbc,kdc->bd", xr, xr)).to(torch.float64)
+        return x, xr, xp, gram
+
+    def read(self, x: torch.Tensor) -> ReadResult:
+        """Read the memory with x (c, h, w) or a batch (B, c, h, w): eqs. (4)-(7)."""
+        single = x.dim() == 3 if isinstance(x, torch.Tensor) else False
+        x, xr, xp, gram = self._prepare(x)
+        res, _ = self._read(x, xr, xp, torch.diagonal(gram))
+        return res[0] if single else res
+
+    def write(self, x: torch.Tensor) -> torch.Tensor:
+        """Write x (c, h, w), or each key of a batch in turn: eqs. (1)-(3). Returns weights."""
+        single = x.dim() == 3 if isinstance(x, torch.Tensor) else False
+        x, xr, xp, gram = self._prepare(x)
+        w = self._apply_writes(xr, xp, self._dots(xr, xp), gram)
+        return w[0] if single else w
+
+    def _dots(self, xr: torch.Tensor, xp: torch.Tensor) -> torch.Tensor:
+        """Zero-shift inner products <x_b, M_i>, (B, n): one pass, no FFT (numerator of eq. 3)."""
+        prod, real = self._products(xr, xp, conj=False)
+        return prod.sum(0).T + real.sum(0).T
+
+    def online_step_batch(self, x: torch.Tensor) -> StepResult:
+        """Online learning (Sec. 4.3) for a batch: read, score, then write, one correlation."""
+        x, xr, xp, gram = self._prepare(x)
+        res, corr = self._read(x, xr, xp, torch.diagonal(gram))
+        scores = interest_score(x.to(res.features.dtype), res.features)
+        w = self._apply_writes(xr, xp, corr.dots, gram)
+        return StepResult(scores, res, w)
+
+    def online_step(self, x: torch.Tensor) -> float:
+        """Read, score, then write one key (c, h, w); returns its interestingness."""
+        if isinstance(x, torch.Tensor) and x.dim() != 3:
+            raise MemoryError_(f"features: online_step takes one (c, h, w) key, got shape {tuple(x.shape)}")
+        return float(self.online_step_batch(x).scores[0])
+
+    def learn_step_batch(self, x: torch.Tensor) -> StepResult:
+        """Short-term learning (Sec. 4.2): write each key, then read them back."""
+        x, xr, xp, gram = self._prepare(x)
+        w = self._apply_writes(xr, xp, self._dots(xr, xp), gram)
+        res, _ = self._read(x, xr, xp, torch.diagonal(gram))
+        return StepResult(interest_score(x.to(res.features.dtype), res.features), res, w)
+
+    def learn_step(self, x: torch.Tensor) -> ReadResult:
+        """Write then read one key or a batch; returns the reading."""
+        single = x.dim() == 3 if isinstance(x, torch.Tensor) else False
+        res = self.learn_step_batch(x).reading
+        return res[0] if single else res
+
+    def reset(self, seed: int | None = None) -> None:
+        """Back to a fresh seeded initial state."""
+        self.seed = self.seed if seed is None else seed
+        g = torch.Generator().manual_seed(self.seed)
+        self.state = torch.normal(0.05, 0.027, self.shape, generator=g).clamp_(min=0)
+        self.writes, self.last_write_time = 0, None
+
+    # ------------------------------------------------------------------ persistence
+    def metadata(self) -> dict:
+        return {"format": FORMAT_VERSION, "n": self.n, "c": self.c, "h": self.h, "w": self.w,
+                "read_rate": self.read_rate, "write_rate": self.write_rate, "backbone": self.backbone,
+                "writes": self.writes, "last_write_time": self.last_write_time,
+                "translation": self.translation, "tangent": self.tangent, "seed": self.seed,
+                "dtype": str(self.dtype).removeprefix("torch."), "cubes_in_use": self.cubes_in_use()}
+
+    def to_bytes(self) -> bytes:
+        """The saved state as bytes (an .npz archive, no pickle)."""
+        import io
+        buf = io.BytesIO()
+        np.savez(buf, state=self.state.float().cpu().numpy(), usage=self.usage.cpu().numpy(),
+                 meta=np.frombuffer(json.dumps(self.metadata()).encode(), dtype=np.uint8))
+        return buf.getvalue()
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the memory atomically: a temporary file in the same folder, then rename."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        data = self.to_bytes()
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def from_bytes(cls, data: bytes, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
+                   what: str = "memory") -> VisualMemory:
+        """Rebuild a memory from ``to_bytes`` output; MemoryError_ if it is not a valid one."""
+        import io
+        import zipfile
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as z:
+                meta = json.loads(bytes(z["meta"]).decode())
+                state = torch.from_numpy(np.array(z["state"], dtype=np.float32))
+                usage = torch.from_numpy(np.array(z["usage"], dtype=np.float64)) if "usage" in z else None
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
+            raise MemoryError_(f"{what}: not a valid ivm memory file ({type(e).__name__}: {e})") from None
+        try:
+            shape = (int(meta["n"]), int(meta["c"]), int(meta["h"]), int(meta["w"]))
+            if tuple(state.shape) != shape:
+                raise MemoryError_(f"{what}: state shape {tuple(state.shape)} does not match its metadata {shape}")
+            mem = cls(*shape, read_rate=float(meta["read_rate"]), write_rate=float(meta["write_rate"]),
+                      seed=int(meta.get("seed", 0)), translation=bool(meta.get("translation", True)),
+                      tangent=bool(meta.get("tangent", True)), device=device, dtype=dtype,
+                      backbone=str(meta.get("backbone", "")))
+        except (KeyError, TypeError, ValueError) as e:
+            raise MemoryError_(f"{what}: bad metadata ({e})") from None
+        mem.state = state
+        if usage is not None and usage.shape == (mem.n,):
+            mem.usage = usage.to(mem.device)
+        mem.writes = int(meta.get("writes", 0))
+        mem.last_write_time = meta.get("last_write_time")
+        return mem
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu",
+             dtype: torch.dtype = torch.float32) -> VisualMemory:
+        path = Path(path)
+        try:
+            data = path.read_bytes()
+        except OSError as e:
+            raise MemoryError_(f"memory file {path}: cannot read ({e.strerror})") from None
+        return cls.from_bytes(data, device=device, dtype=dtype, what=f"memory file {path}")
+
+
+def _positive_rate(name: str, value: float) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise MemoryError_(f"{name}: expected a number, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise MemoryError_(f"{name}: must be a finite number > 0, got {value!r}")
+    return v

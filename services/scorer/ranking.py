@@ -1,0 +1,81 @@
+"""Online ranking of interestingness scores: smoothing, sliding-window top-K, top-K so far.
+
+Everything here is causal: a frame's decision uses only that frame and earlier ones.
+
+Example::
+
+    >>> r = StreamRanker(window=5, k=1, smoothing=1)
+    >>> [r.push(s).interesting for s in [0.1, 0.5, 0.2, 0.3, 0.1]]
+    [True, True, False, False, False]
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Ranked:
+    """One frame's place in its stream."""
+
+    frame: int  # index in the stream
+    raw: float  # score as given
+    score: float  # after the moving average
+    rank: int  # 1 = highest among the last `window` frames (itself included)
+    interesting: bool  # rank <= k
+
+
+class StreamRanker:
+    """Per-stream moving average, rank within the last ``window`` frames, and the top-K so far."""
+
+    def __init__(self, window: int = 100, k: int = 5, smoothing: int = 1, keep_top: int = 10) -> None:
+        for name, v in (("window", window), ("k", k), ("smoothing", smoothing), ("keep_top", keep_top)):
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+        self.window, self.k, self.smoothing, self.keep_top = window, k, smoothing, keep_top
+        self._raw: deque[float] = deque(maxlen=smoothing)
+        self._recent: deque[float] = deque(maxlen=window)
+        self._top: list[tuple[float, int]] = []  # min-heap of (score, frame)
+        self.frames = 0
+
+    def push(self, raw: float) -> Ranked:
+        """Add the next frame's score; returns its smoothed score, rank and decision."""
+        raw = float(raw)
+        if not np.isfinite(raw):
+            raise ValueError(f"score: must be finite, got {raw}")
+        self._raw.append(raw)
+        score = float(sum(self._raw) / len(self._raw))  # causal moving average
+        self._recent.append(score)
+        rank = 1 + sum(1 for s in self._recent if s > score)
+        frame = self.frames
+        self.frames += 1
+        item = (score, frame)
+        if len(self._top) < self.keep_top:
+            heapq.heappush(self._top, item)
+        elif item > self._top[0]:
+            heapq.heapreplace(self._top, item)
+        return Ranked(frame, raw, score, rank, rank <= self.k)
+
+    def top(self) -> list[tuple[int, float]]:
+        """The highest-scoring frames so far, best first, as (frame, score)."""
+        return [(f, s) for s, f in sorted(self._top, reverse=True)]
+
+    def recent(self) -> list[float]:
+        """The smoothed scores of the current window, oldest first."""
+        return list(self._recent)
+
+
+def moving_average(scores: Iterable[float], window: int = 1) -> np.ndarray:
+    """Causal moving average: mean of each score and the (window - 1) before it."""
+    if window < 1:
+        raise ValueError(f"window: must be >= 1, got {window}")
+    s = np.asarray(list(scores), dtype=np.float64)
+    c = np.concatenate([[0.0], np.cumsum(s)])
+    idx = np.arange(len(s))
+    lo = np.maximum(0, idx - window + 1)
+    return (c[idx + 1] - c[lo]) / (idx + 1 - lo)
