@@ -33,11 +33,15 @@ class Ranked:
 class StreamRanker:
     """Per-stream moving average, rank within the last ``window`` frames, and the top-K so far."""
 
-    def __init__(self, window: int = 100, k: int = 5, smoothing: int = 1, keep_top: int = 10) -> None:
+    def __init__(self, window: int = 100, k: int = 5, smoothing: int = 1, keep_top: int = 10,
+                 separation: int = 0) -> None:
         for name, v in (("window", window), ("k", k), ("smoothing", smoothing), ("keep_top", keep_top)):
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+        if not isinstance(separation, int) or separation < 0:
+            raise ValueError(f"separation: must be an integer >= 0, got {separation!r}")
         self.window, self.k, self.smoothing, self.keep_top = window, k, smoothing, keep_top
+        self.separation = separation
         self._raw: deque[float] = deque(maxlen=smoothing)
         self._recent: deque[float] = deque(maxlen=window)
         self._top: list[tuple[float, int]] = []  # min-heap of (score, frame)
@@ -54,15 +58,27 @@ class StreamRanker:
         rank = 1 + sum(1 for s in self._recent if s > score)
         frame = self.frames
         self.frames += 1
+        self._keep(score, frame)
+        return Ranked(frame, raw, score, rank, rank <= self.k)
+
+    def _keep(self, score: float, frame: int) -> None:
+        """Top frames so far; with ``separation`` > 0 each is the best of its neighbourhood
+        (frames within ``separation`` of a kept one count as the same event)."""
         item = (score, frame)
+        if self.separation:
+            near = [t for t in self._top if abs(t[1] - frame) <= self.separation]
+            if any(t >= item for t in near):
+                return
+            if near:
+                self._top = [t for t in self._top if t not in near]
+                heapq.heapify(self._top)
         if len(self._top) < self.keep_top:
             heapq.heappush(self._top, item)
         elif item > self._top[0]:
             heapq.heapreplace(self._top, item)
-        return Ranked(frame, raw, score, rank, rank <= self.k)
 
     def top(self) -> list[tuple[int, float]]:
-        """The highest-scoring frames so far, best first, as (frame, score)."""
+        """The highest-scoring frames so far (distinct events with ``separation``), best first."""
         return [(f, s) for s, f in sorted(self._top, reverse=True)]
 
     def recent(self) -> list[float]:

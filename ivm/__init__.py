@@ -1,0 +1,1 @@
+"""ivm: visual memorability for robotic interestingness."""

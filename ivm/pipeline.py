@@ -1,0 +1,340 @@
+"""The three learning stages in one process: long-term, short-term and online (paper Sec. 4).
+
+These functions wire the pure cores together (encoder, memory, ranking); the CLI and the
+Zenoh services call them.  Nothing here uses a later frame to score an earlier one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.encoder import Autoencoder, Encoder, FrameSource, build_encoder, frames_to_tensor
+from services.encoder.model import load_model, save_model
+from services.memory import VisualMemory
+from services.memory.cubes import combine_scores, merge_cubes, split_cubes
+from services.memory.memory import MemoryError_, novelty_map
+from services.scorer import StreamRanker
+from shared.config import IvmConfig
+
+DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16, "bfloat16": torch.bfloat16}
+
+
+class Progress:
+    """Progress on stderr: a line every ``every`` seconds with rate and ETA."""
+
+    def __init__(self, what: str, total: int = 0, every: float = 2.0, stream=sys.stderr) -> None:
+        self.what, self.total, self.every, self.stream = what, total, every, stream
+        self.start = self.last = time.monotonic()
+        self.count = 0
+
+    def update(self, n: int = 1, note: str = "") -> None:
+        self.count += n
+        now = time.monotonic()
+        if now - self.last >= self.every or (self.total and self.count >= self.total):
+            self.last = now
+            rate = self.count / max(now - self.start, 1e-9)
+            tot = f"/{self.total}" if self.total else ""
+            eta = f", eta {max(self.total - self.count, 0) / rate:.0f}s" if self.total and rate > 0 else ""
+            print(f"  {self.what} {self.count}{tot} ({rate:.1f}/s{eta}){' ' + note if note else ''}",
+                  file=self.stream, flush=True)
+
+
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """Call write(tmp) on a temporary file beside path, then rename it over path."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def feature_shape(encoder: Encoder, input_size: int) -> tuple[int, int, int]:
+    s = math.ceil(input_size / 32)
+    return encoder.out_channels, s, s
+
+
+def build_memory(cfg: IvmConfig, encoder: Encoder) -> VisualMemory:
+    c, H, W = feature_shape(encoder, cfg.input_size)
+    h, w = cfg.cube_size or (H, W)
+    if H % h or W % w:
+        raise MemoryError_(f"cube_size {h}x{w} does not tile the {H}x{W} feature map of input_size {cfg.input_size}")
+    return VisualMemory(cfg.memory_size, c, h, w, read_rate=cfg.read_rate, write_rate=cfg.write_rate, seed=cfg.seed,
+                        translation=cfg.translation, tangent=cfg.tangent, device=cfg.device,
+                        dtype=DTYPES[cfg.state_dtype], backbone=encoder.name)
+
+
+def open_memory(cfg: IvmConfig, encoder: Encoder, path: str | Path | None) -> VisualMemory:
+    """A fresh seeded memory, or the one saved at path (checked against the encoder)."""
+    if not path:
+        return build_memory(cfg, encoder)
+    mem = VisualMemory.load(path, device=cfg.device, dtype=DTYPES[cfg.state_dtype])
+    c, H, W = feature_shape(encoder, cfg.input_size)
+    if mem.c != c or H % mem.h or W % mem.w:
+        raise MemoryError_(f"memory file {path}: cubes {mem.c}x{mem.h}x{mem.w} do not fit {encoder.name} features "
+                           f"{c}x{H}x{W} at input_size {cfg.input_size}")
+    if mem.backbone and mem.backbone != encoder.name:
+        raise MemoryError_(f"memory file {path}: written with backbone {mem.backbone}, not {encoder.name}")
+    mem.read_rate, mem.write_rate = cfg.read_rate, cfg.write_rate
+    mem.translation, mem.tangent = cfg.translation, cfg.tangent
+    return mem
+
+
+def batched(it: Iterable, n: int) -> Iterator[list]:
+    buf: list = []
+    for x in it:
+        buf.append(x)
+        if len(buf) == n:
+            yield buf
+            buf = []
+    if buf:
+        yield buf
+
+
+@torch.no_grad()
+def encode_frames(encoder: Encoder, frames: list[np.ndarray]) -> torch.Tensor:
+    """RGB uint8 frames -> features (B, c, H, W), one forward pass."""
+    return encoder(frames_to_tensor(frames))
+
+
+def encode_source(encoder: Encoder, source: FrameSource, batch_size: int, what: str = "frames"
+                  ) -> Iterator[tuple[int, np.ndarray, torch.Tensor]]:
+    """(index, frame, features) for every frame of a source, encoded in batches, with progress."""
+    prog = Progress(what, len(source))
+    for batch in batched(source, batch_size):
+        feats = encode_frames(encoder, [f for _, f in batch])
+        for (i, frame), x in zip(batch, feats, strict=True):
+            yield i, frame, x
+        prog.update(len(batch))
+
+
+@dataclass
+class FrameResult:
+    index: int
+    score: float  # after smoothing
+    raw: float
+    rank: int
+    interesting: bool
+    novelty: np.ndarray  # (H, W) per-position 1 - cosine
+
+
+@dataclass
+class OnlineRun:
+    """What ``run_online`` produced."""
+
+    frames: list[FrameResult] = field(default_factory=list)
+    top: list[tuple[int, float]] = field(default_factory=list)
+    thumbs: dict[int, np.ndarray] = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+class OnlineScorer:
+    """Online learning for one stream: encoder features -> memory step -> ranking."""
+
+    def __init__(self, memory: VisualMemory, cfg: IvmConfig) -> None:
+        self.memory, self.cfg = memory, cfg
+        self.ranker = StreamRanker(cfg.window, cfg.top_k, cfg.smoothing, keep_top=max(12, cfg.top_k),
+                                   separation=cfg.top_separation)
+
+    def step(self, features: torch.Tensor) -> tuple[float, np.ndarray, object]:
+        """Online step of one frame's features (c, H, W): its raw score, novelty map, ranking."""
+        tiles = split_cubes(features, (self.memory.h, self.memory.w))
+        res = self.memory.online_step_batch(tiles)  # read, score, then write (Sec. 4.3)
+        raw = combine_scores(res.scores, self.cfg.cube_reduce)
+        nov = novelty_map(tiles.to(res.reading.features.dtype), res.reading.features)
+        H, W = features.shape[-2:]
+        grid = (H // self.memory.h, W // self.memory.w)
+        return raw, merge_cubes(nov, grid).float().cpu().numpy(), self.ranker.push(raw)
+
+
+def run_online(source: FrameSource, cfg: IvmConfig, encoder: Encoder, memory: VisualMemory,
+               keep_thumbs: int = 12) -> OnlineRun:
+    """Score every frame of a stream online: read, score, then write; no later frame is used."""
+    scorer = OnlineScorer(memory, cfg)
+    run = OnlineRun()
+    t0 = time.monotonic()
+    for i, frame, x in encode_source(encoder, source, cfg.batch_size):
+        raw, nov, ranked = scorer.step(x)
+        run.frames.append(FrameResult(i, ranked.score, raw, ranked.rank, ranked.interesting, nov))
+        top_ids = {j for j, _ in scorer.ranker.top()[:keep_thumbs]}  # stream positions
+        if ranked.frame in top_ids:
+            run.thumbs[i] = frame
+        for k in [k for k in run.thumbs if k not in {run.frames[j].index for j in top_ids}]:
+            del run.thumbs[k]
+    run.seconds = time.monotonic() - t0
+    run.top = [(run.frames[j].index, s) for j, s in scorer.ranker.top()]
+    if not run.frames:
+        raise MemoryError_(f"source {source.spec}: gave no readable frame")
+    return run
+
+
+def write_results(run: OnlineRun, path: Path) -> None:
+    """DIR/results.txt in the SubT format: one line 'frame_index score' per frame."""
+    def w(tmp: Path) -> None:
+        tmp.write_text("".join(f"{f.index} {f.score:.6f}\n" for f in run.frames))
+    atomic_write(path, w)
+
+
+def save_online_outputs(run: OnlineRun, out: Path, source: str, cfg: IvmConfig, top_n: int = 8) -> dict:
+    """results.txt, summary.json and the pictures (montage, timeline, heat maps) in out."""
+    from . import plots
+    out.mkdir(parents=True, exist_ok=True)
+    write_results(run, out / "results.txt")
+    top = run.top[:top_n]
+    by_index = {f.index: f for f in run.frames}
+    plots.timeline(run, out / "timeline.png", [i for i, _ in top], title=f"interestingness of {Path(source).name}")
+    shown = [(i, s) for i, s in top if i in run.thumbs]
+    plots.montage([run.thumbs[i] for i, _ in shown], [f"frame {i}  {s:.3f}" for i, s in shown], out / "top_frames.png")
+    plots.heatmaps([run.thumbs[i] for i, _ in shown], [by_index[i].novelty for i, _ in shown],
+                   [f"frame {i}" for i, _ in shown], out / "heatmaps.png")
+    summary = {"source": str(source), "frames": len(run.frames), "seconds": round(run.seconds, 2),
+               "fps": round(len(run.frames) / max(run.seconds, 1e-9), 2),
+               "top": [{"frame": i, "score": round(s, 6)} for i, s in run.top],
+               "interesting": [f.index for f in run.frames if f.interesting],
+               "config": cfg.model_dump(mode="json"),
+               "files": {k: str(out / v) for k, v in (("results", "results.txt"), ("timeline", "timeline.png"),
+                                                       ("top_frames", "top_frames.png"),
+                                                       ("heatmaps", "heatmaps.png"))}}
+    atomic_write(out / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    return summary
+
+
+# ---------------------------------------------------------------------------- short-term learning
+@torch.no_grad()
+def learn_short(sources: list[FrameSource], cfg: IvmConfig, encoder: Encoder, memory: VisualMemory,
+                decoder: torch.nn.Module | None = None, epochs: int = 10, patience: int = 2, min_delta: float = 0.01,
+                log: Callable[[str], None] = print) -> list[dict]:
+    """Short-term learning (Sec. 4.2): write then read each image with the frozen model.
+
+    The loss per epoch is the decoder's reconstruction MSE of the reading when a decoder is
+    given (the paper's signal), else the feature-space MSE between reading and encoding.
+    Stops when the loss improves by less than ``min_delta`` (relative) ``patience`` times.
+    """
+    feats = []
+    for src in sources:
+        for _, frame, x in encode_source(encoder, src, cfg.batch_size, what=f"encoding {Path(src.spec).name}"):
+            feats.append((frame, x) if decoder is not None else (None, x))
+    if not feats:
+        raise MemoryError_("learn-short: no readable image in the inputs")
+    history: list[dict] = []
+    best, stale = math.inf, 0
+    for epoch in range(1, epochs + 1):
+        t0 = time.monotonic()
+        total, recon, count = 0.0, 0.0, 0
+        prog = Progress(f"epoch {epoch}", len(feats))
+        for frame, x in feats:
+            tiles = split_cubes(x, (memory.h, memory.w))
+            res = memory.learn_step_batch(tiles)  # write, then read
+            f = res.reading.features.float()
+            total += float(torch.nn.functional.mse_loss(f, tiles.float()))
+            if decoder is not None:
+                H, W = x.shape[-2:]
+                reading = merge_cubes(f, (H // memory.h, W // memory.w))
+                rgb = frames_to_tensor([frame])
+                recon += float(torch.nn.functional.mse_loss(decoder(reading[None]), encoder.normalise(rgb)))
+            count += 1
+            prog.update()
+        loss = (recon if decoder is not None else total) / count
+        rec = {"epoch": epoch, "loss": loss, "feature_mse": total / count, "seconds": time.monotonic() - t0,
+               "kind": "decoder reconstruction MSE" if decoder is not None else "feature MSE (no decoder given)"}
+        history.append(rec)
+        log(f"epoch {epoch}: {rec['kind']} {loss:.5f} (feature MSE {total / count:.5f}, "
+            f"{rec['seconds']:.1f}s, cubes in use {memory.cubes_in_use()})")
+        if best - loss < min_delta * abs(best if math.isfinite(best) else loss):
+            stale += 1
+            if stale >= patience:
+                log(f"stopping: loss plateaued (improved < {min_delta:.0%} for {patience} epochs)")
+                break
+        else:
+            stale = 0
+        best = min(best, loss)
+    return history
+
+
+# ---------------------------------------------------------------------------- long-term learning
+def train_long(sources: list[FrameSource], cfg: IvmConfig, out: Path, epochs: int = 2, lr: float = 1e-3,
+               fine_tune: bool = False, resume: bool = True, max_frames: int | None = None,
+               log: Callable[[str], None] = print) -> list[dict]:
+    """Long-term learning (Sec. 4.1): unsupervised reconstruction, encoder frozen by default.
+
+    A checkpoint (model, optimiser, epoch) is saved after every epoch to ``out`` + ".ckpt";
+    with ``resume`` an existing one is continued.
+    """
+    ckpt_path = out.with_name(out.name + ".ckpt")
+    encoder = build_encoder(cfg.backbone, cfg.weights)
+    model = Autoencoder(encoder)
+    for p in model.encoder.parameters():
+        p.requires_grad_(fine_tune)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=lr)
+    start = 1
+    if resume and ckpt_path.exists():
+        try:
+            ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+            model.decoder.load_state_dict(ck["decoder"])
+            model.encoder.net.load_state_dict(ck["encoder"])
+            opt.load_state_dict(ck["optimizer"])
+            start = int(ck["epoch"]) + 1
+            log(f"resuming from {ckpt_path} after epoch {start - 1}")
+        except Exception as e:  # noqa: BLE001
+            raise MemoryError_(f"checkpoint {ckpt_path}: cannot resume ({type(e).__name__}); delete it to restart") \
+                from None
+    frames = [f for src in sources for _, f in src]
+    if max_frames:
+        frames = frames[:max_frames]
+    if not frames:
+        raise MemoryError_("train-long: no readable frame in the inputs")
+    history = []
+    gen = torch.Generator().manual_seed(cfg.seed)
+    for epoch in range(start, epochs + 1):
+        model.train()
+        if not fine_tune:
+            model.encoder.eval()  # frozen BatchNorm statistics too
+        order = torch.randperm(len(frames), generator=gen).tolist()
+        total, count, t0 = 0.0, 0, time.monotonic()
+        prog = Progress(f"epoch {epoch}/{epochs}", len(frames))
+        for batch in batched(order, cfg.batch_size):
+            rgb = frames_to_tensor([frames[i] for i in batch])
+            with torch.set_grad_enabled(True):
+                if fine_tune:
+                    z = model.encoder(rgb)
+                else:
+                    with torch.no_grad():
+                        z = model.encoder(rgb)
+                loss = model.loss(rgb, model.decoder(z))
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            total += float(loss) * len(batch)
+            count += len(batch)
+            prog.update(len(batch), f"loss {total / count:.4f}")
+        rec = {"epoch": epoch, "loss": total / count, "seconds": time.monotonic() - t0}
+        history.append(rec)
+        log(f"epoch {epoch}/{epochs}: reconstruction MSE {rec['loss']:.4f} ({rec['seconds']:.0f}s)")
+        state = {"decoder": model.decoder.state_dict(), "encoder": model.encoder.net.state_dict(),
+                 "optimizer": opt.state_dict(), "epoch": epoch}
+        atomic_write(ckpt_path, lambda p, s=state: torch.save(s, p))
+        save_model(model.eval(), out, {"epoch": epoch, "loss": rec["loss"]})
+    return history
+
+
+def load_decoder(path: str | Path, encoder: Encoder) -> torch.nn.Module:
+    """The decoder of a model saved by train-long, checked against the encoder."""
+    model, ck = load_model(path)
+    if model.encoder.name != encoder.name:
+        raise MemoryError_(f"model {path}: trained with backbone {model.encoder.name}, not {encoder.name}")
+    return model.decoder.eval()

@@ -1,0 +1,89 @@
+"""Pictures of results: score timeline, top-frame montage, novelty heat maps, curves."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import cv2  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _save(fig, path: Path) -> Path:
+    from .pipeline import atomic_write
+    atomic_write(Path(path), lambda p: fig.savefig(p, dpi=110, bbox_inches="tight", format="png"))
+    plt.close(fig)
+    return Path(path)
+
+
+def timeline(run, path: Path, marked: Sequence[int], title: str = "interestingness") -> Path:
+    idx = np.array([f.index for f in run.frames])
+    score = np.array([f.score for f in run.frames])
+    inter = np.array([f.interesting for f in run.frames])
+    fig, ax = plt.subplots(figsize=(11, 3.2))
+    ax.plot(idx, score, lw=1.2, color="tab:blue", label="score (online)")
+    ax.scatter(idx[inter], score[inter], s=10, color="tab:orange", zorder=3, label="interesting (top-K of window)")
+    for k in marked:
+        ax.axvline(k, color="tab:red", lw=0.8, alpha=0.6)
+    if len(marked):
+        ax.plot([], [], color="tab:red", lw=0.8, label="top frames overall")
+    ax.set_xlabel("frame")
+    ax.set_ylabel("1 - reading cosine")
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def _label(img: np.ndarray, text: str) -> np.ndarray:
+    img = np.ascontiguousarray(img.copy())
+    cv2.rectangle(img, (0, 0), (img.shape[1], 22), (0, 0, 0), -1)
+    cv2.putText(img, text, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+def montage(frames: Sequence[np.ndarray], labels: Sequence[str], path: Path, cols: int = 4) -> Path:
+    """A grid of RGB frames with labels, written as PNG."""
+    path = Path(path)
+    if not frames:
+        frames, labels = [np.zeros((64, 64, 3), np.uint8)], ["no frames"]
+    h, w = frames[0].shape[:2]
+    cols = min(cols, len(frames))
+    rows = (len(frames) + cols - 1) // cols
+    grid = np.zeros((rows * h, cols * w, 3), np.uint8)
+    for k, (f, t) in enumerate(zip(frames, labels, strict=True)):
+        r, c = divmod(k, cols)
+        grid[r * h:(r + 1) * h, c * w:(c + 1) * w] = _label(cv2.resize(f, (w, h)), t)
+    from .pipeline import atomic_write
+    atomic_write(path, lambda p: cv2.imwrite(str(p.with_suffix(".png")) if p.suffix != ".png" else str(p),
+                                             cv2.cvtColor(grid, cv2.COLOR_RGB2BGR)))
+    return path
+
+
+def heatmaps(frames: Sequence[np.ndarray], maps: Sequence[np.ndarray], labels: Sequence[str], path: Path,
+             cols: int = 4) -> Path:
+    """Each frame with its per-position novelty (1 - cosine) upsampled over it."""
+    over = []
+    for f, m in zip(frames, maps, strict=True):
+        up = cv2.resize(m.astype(np.float32), (f.shape[1], f.shape[0]), interpolation=cv2.INTER_CUBIC)
+        up = np.clip(up, 0, 1)
+        col = cv2.applyColorMap((up * 255).astype(np.uint8), cv2.COLORMAP_JET)[:, :, ::-1]
+        over.append((0.5 * f + 0.5 * col).astype(np.uint8))
+    return montage(over, labels, path, cols)
+
+
+def curves(x: np.ndarray, ys: dict[str, np.ndarray], path: Path, xlabel: str, ylabel: str, title: str,
+           styles: dict[str, str] | None = None) -> Path:
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, y in ys.items():
+        ax.plot(x, y, (styles or {}).get(name, "-"), label=name, lw=1.5)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)

@@ -1,0 +1,133 @@
+"""The reconstruction model of long-term learning (paper Sec. 4.1): encoder + decoder.
+
+Example::
+
+    >>> import torch
+    >>> model = Autoencoder(build_encoder("efficientnet-lite0", pretrained=False))
+    >>> model(torch.zeros(1, 3, 320, 320)).shape
+    torch.Size([1, 3, 320, 320])
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .backbones import EfficientNetLite0, EncoderError, VGG16, load_lite0, load_vgg16
+
+BACKBONES = ("efficientnet-lite0", "efficientnet-lite0-head", "vgg16")
+
+
+class Encoder(nn.Module):
+    """A backbone with its own input normalisation: uint8 RGB (B, 3, H, W) in, features out."""
+
+    def __init__(self, net: nn.Module, name: str, mean: tuple[float, ...], std: tuple[float, ...]) -> None:
+        super().__init__()
+        self.net, self.name = net, name
+        self.out_channels = int(net.out_channels)
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
+
+    def normalise(self, rgb: torch.Tensor) -> torch.Tensor:
+        return (rgb.float() - self.mean) / self.std
+
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        x = self.normalise(rgb)
+        return self.net.features(x) if isinstance(self.net, EfficientNetLite0) else self.net(x)
+
+
+def build_encoder(name: str = "efficientnet-lite0", weights: str | Path | None = None,
+                  pretrained: bool = True) -> Encoder:
+    """Build a backbone by id; Lite0 takes the ImageNet checkpoint, VGG16 the user's file."""
+    if name in ("efficientnet-lite0", "efficientnet-lite0-head"):
+        head = name.endswith("-head")
+        net = load_lite0(head) if pretrained else EfficientNetLite0(head)
+        if weights:
+            net.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True), strict=True)
+        return Encoder(net, name, (127.0,) * 3, (128.0,) * 3)  # the checkpoint's (x - 127) / 128
+    if name == "vgg16":
+        net = load_vgg16(weights) if pretrained or weights else VGG16()
+        return Encoder(net, name, (123.675, 116.28, 103.53), (58.395, 57.12, 57.375))  # ImageNet mean/std
+    raise EncoderError(f"backbone: unknown id {name!r}; choose one of {', '.join(BACKBONES)}")
+
+
+class Decoder(nn.Module):
+    """Five transposed-conv blocks (stride 2, BatchNorm, ReLU) and a 1x1 conv to RGB.
+
+    Channels ``cin -> 512 -> 256 -> 128 -> 64 -> 32 -> 3``: stride 32 features back to the
+    input size.  The output is in the encoder's normalised input space.
+    """
+
+    def __init__(self, cin: int, widths: tuple[int, ...] = (512, 256, 128, 64, 32)) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        for w in widths:
+            layers += [nn.ConvTranspose2d(cin, w, 3, stride=2, padding=1, output_padding=1),
+                       nn.BatchNorm2d(w), nn.ReLU(inplace=True)]
+            cin = w
+        layers.append(nn.Conv2d(cin, 3, 1))
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.layers(z)
+
+
+class Autoencoder(nn.Module):
+    """Encoder + decoder, trained by reconstruction (MSE) without labels."""
+
+    def __init__(self, encoder: Encoder, decoder: Decoder | None = None) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.decoder = decoder or Decoder(encoder.out_channels)
+
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        return self.decoder(self.encoder(rgb))
+
+    def loss(self, rgb: torch.Tensor, reconstruction: torch.Tensor) -> torch.Tensor:
+        return nn.functional.mse_loss(reconstruction, self.encoder.normalise(rgb))
+
+
+def frames_to_tensor(frames: list[np.ndarray] | np.ndarray) -> torch.Tensor:
+    """RGB uint8 frames (H, W, 3) -> a (B, 3, H, W) uint8 tensor."""
+    arr = np.stack(list(frames)) if not isinstance(frames, np.ndarray) or frames.ndim == 3 else frames
+    if arr.ndim == 3:
+        arr = arr[None]
+    return torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2)
+
+
+def save_model(model: Autoencoder, path: str | Path, extra: dict | None = None) -> None:
+    """Save the autoencoder's weights and backbone id atomically."""
+    import os
+    import tempfile
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save({"backbone": model.encoder.name, "encoder": model.encoder.net.state_dict(),
+                    "decoder": model.decoder.state_dict(), **(extra or {})}, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_model(path: str | Path) -> tuple[Autoencoder, dict]:
+    """Load a model saved by ``save_model`` (weights only, no code from the file)."""
+    path = Path(path)
+    if not path.is_file():
+        raise EncoderError(f"model file {path} does not exist")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+        enc = build_encoder(ck["backbone"], pretrained=False)
+        enc.net.load_state_dict(ck["encoder"], strict=True)
+        dec = Decoder(enc.out_channels)
+        dec.load_state_dict(ck["decoder"], strict=True)
+    except EncoderError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a corrupt file of any kind
+        raise EncoderError(f"model file {path}: not a valid ivm model ({type(e).__name__})") from None
+    return Autoencoder(enc, dec).eval(), ck

@@ -1,0 +1,131 @@
+"""Frame sources: video files, image folders (sorted), camera indices and stream URLs.
+
+Frames come out as RGB uint8 (H, W, 3), resized to the input size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
+VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv"}
+
+
+class SourceError(ValueError):
+    """A frame source cannot be opened or read."""
+
+
+def resize(frame: np.ndarray, size: int | tuple[int, int]) -> np.ndarray:
+    h, w = (size, size) if isinstance(size, int) else size
+    if frame.shape[:2] == (h, w):
+        return frame
+    return cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def decode_image(data: bytes | np.ndarray, what: str = "image") -> np.ndarray:
+    """Decode encoded image bytes (JPEG, PNG, ...) to RGB uint8."""
+    buf = np.frombuffer(data, dtype=np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) else data
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    if img is None:
+        raise SourceError(f"{what}: not a decodable image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise SourceError(f"image {path}: cannot read ({e.strerror})") from None
+    return decode_image(data, f"image {path}")
+
+
+class FrameSource:
+    """Iterate (index, RGB frame) over one source, resized to ``size``.
+
+    ``spec`` is a video file, a folder of images (sorted by name), a camera index ("0") or
+    a stream URL (rtsp://, http://, ...).  ``stride`` keeps every stride-th frame and
+    ``limit`` stops after that many frames.
+    """
+
+    def __init__(self, spec: str | Path, size: int | tuple[int, int] | None = 320, stride: int = 1,
+                 limit: int | None = None, skip_bad: bool = True) -> None:
+        self.spec, self.size, self.stride, self.limit, self.skip_bad = str(spec), size, max(1, stride), limit, skip_bad
+        self.kind = self._kind()
+        self.errors: list[str] = []
+        if self.kind == "folder":
+            self.files = sorted(p for p in Path(self.spec).iterdir() if p.suffix.lower() in IMAGE_EXTS)
+            if not self.files:
+                raise SourceError(f"image folder {self.spec}: contains no images ({', '.join(sorted(IMAGE_EXTS))})")
+        elif self.kind == "video":
+            cap = cv2.VideoCapture(self.spec)
+            ok = cap.isOpened() and cap.read()[0]
+            cap.release()
+            if not ok:
+                raise SourceError(f"video {self.spec}: cannot be opened or has no readable frame")
+
+    def _kind(self) -> str:
+        s = self.spec
+        if s.isdigit():
+            return "camera"
+        if "://" in s:
+            return "url"
+        p = Path(s)
+        if p.is_dir():
+            return "folder"
+        if p.is_file():
+            return "image" if p.suffix.lower() in IMAGE_EXTS else "video"
+        raise SourceError(f"source {s}: no such file, folder, camera index or URL")
+
+    def __len__(self) -> int:
+        """Number of frames this source will give, or 0 when unknown (live sources)."""
+        if self.kind == "folder":
+            n = len(self.files)
+        elif self.kind == "image":
+            n = 1
+        elif self.kind == "video":
+            cap = cv2.VideoCapture(self.spec)
+            n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+            cap.release()
+        else:
+            return 0
+        n = (n + self.stride - 1) // self.stride
+        return min(n, self.limit) if self.limit else n
+
+    def _prep(self, frame: np.ndarray) -> np.ndarray:
+        return resize(frame, self.size) if self.size else frame
+
+    def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
+        count = 0
+        if self.kind in ("folder", "image"):
+            files = self.files if self.kind == "folder" else [Path(self.spec)]
+            for i, f in enumerate(files[::self.stride]):
+                if self.limit and count >= self.limit:
+                    return
+                try:
+                    yield i * self.stride, self._prep(read_image(f))
+                    count += 1
+                except SourceError as e:
+                    if not self.skip_bad:
+                        raise
+                    self.errors.append(str(e))
+            return
+        cap = cv2.VideoCapture(int(self.spec) if self.kind == "camera" else self.spec)
+        if not cap.isOpened():
+            raise SourceError(f"{self.kind} {self.spec}: cannot be opened")
+        try:
+            i = 0
+            while not (self.limit and count >= self.limit):
+                ok, bgr = cap.read()
+                if not ok:
+                    break
+                if i % self.stride == 0:
+                    yield i, self._prep(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+                    count += 1
+                i += 1
+        finally:
+            cap.release()

@@ -1,0 +1,1 @@
+"""Common code of the ivm services: configuration, wire schemas, key expressions."""

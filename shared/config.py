@@ -1,0 +1,134 @@
+"""Every ivm setting in one pydantic model: file (YAML/JSON), then environment, then flags.
+
+Precedence: defaults < config file < ``IVM_<FIELD>`` environment variables < CLI flags.
+An invalid value is refused with a one-line message naming the field.
+
+Example::
+
+    >>> cfg = load_config(overrides={"read_rate": 2.0})
+    >>> cfg.read_rate, cfg.write_rate, cfg.memory_size
+    (2.0, 5.0, 1000)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+ENV_PREFIX = "IVM_"
+
+
+class ConfigError(ValueError):
+    """A configuration value or file is invalid."""
+
+
+class IvmConfig(BaseModel):
+    """All settings of the pipeline (the paper's values by default)."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    read_rate: float = Field(5.0, gt=0, description="gamma_r, reading rate of eq. (5)")
+    write_rate: float = Field(5.0, gt=0, description="gamma_w, writing rate of eq. (2)")
+    memory_size: int = Field(1000, ge=1, description="n, number of memory cubes")
+    cube_size: tuple[int, int] | None = Field(None, description="(h, w) of a cube; None: the whole feature map")
+    cube_reduce: Literal["max", "mean"] = Field("max", description="how a frame's score combines its cubes")
+    input_size: int = Field(320, ge=32, description="frames are resized to input_size x input_size")
+    backbone: Literal["efficientnet-lite0", "efficientnet-lite0-head", "vgg16"] = "efficientnet-lite0"
+    weights: str | None = Field(None, description="backbone weights file (required for vgg16)")
+    window: int = Field(100, ge=1, description="n of the sliding ranking window (frames)")
+    top_k: int = Field(5, ge=1, description="a frame is interesting if in the top K of the window")
+    smoothing: int = Field(1, ge=1, description="moving-average window of the scores (1: none)")
+    top_separation: int = Field(10, ge=0, description="top frames so far are distinct events this many frames apart")
+    translation: bool = Field(True, description="read with translation invariance (False: plain cosine)")
+    tangent: bool = Field(True, description="write with the tangent (False: softmax(gamma D), eq. 9)")
+    seed: int = 0
+    device: str = "cpu"
+    state_dtype: Literal["float32", "float64", "float16", "bfloat16"] = "float32"
+    batch_size: int = Field(8, ge=1, description="frames per encoder forward pass")
+    stride: int = Field(1, ge=1, description="keep every stride-th frame of the source")
+
+    @field_validator("cube_size", mode="before")
+    @classmethod
+    def _cube(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            v = v.strip().lower()
+            if v in ("", "none", "full"):
+                return None
+            v = [int(p) for p in v.replace("x", ",").split(",")]
+        if isinstance(v, int):
+            v = (v, v)
+        if v is not None and (len(v) != 2 or min(v) < 1):
+            raise ValueError("must be two positive integers (h, w), e.g. 5x5")
+        return v
+
+    @field_validator("device")
+    @classmethod
+    def _device(cls, v: str) -> str:
+        if not (v == "cpu" or v.startswith("cuda") or v == "mps"):
+            raise ValueError("must be 'cpu', 'cuda', 'cuda:N' or 'mps'")
+        return v
+
+
+def _format_error(e: ValidationError, source: str) -> str:
+    err = e.errors()[0]
+    field = ".".join(str(p) for p in err["loc"]) or "config"
+    return f"invalid config value for '{field}' ({source}): {err['msg']}; got {err.get('input')!r}"
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"config file {path}: cannot read ({e.strerror})") from None
+    try:
+        if path.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            import yaml
+            data = yaml.safe_load(text)
+    except Exception as e:  # noqa: BLE001 - yaml and json raise different types
+        raise ConfigError(f"config file {path}: not valid {path.suffix.lstrip('.') or 'YAML'} "
+                          f"({type(e).__name__})") from None
+    data = data or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}: expected a mapping of settings at the top level")
+    return data
+
+
+def env_overrides(environ: Mapping[str, str] | None = None, fields: set[str] | None = None) -> dict[str, Any]:
+    """``IVM_READ_RATE=2`` -> {"read_rate": "2"}; only names of known fields are taken."""
+    environ = os.environ if environ is None else environ
+    fields = set(IvmConfig.model_fields) if fields is None else fields
+    out: dict[str, Any] = {}
+    for key, value in environ.items():
+        if key.startswith(ENV_PREFIX):
+            name = key[len(ENV_PREFIX):].lower()
+            if name in fields:
+                out[name] = value
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None,
+                environ: Mapping[str, str] | None = None) -> IvmConfig:
+    """Defaults < file < environment < overrides (flags; None values are skipped)."""
+    data: dict[str, Any] = {}
+    source = "defaults"
+    if path:
+        data.update(read_config_file(path))
+        source = f"file {path}"
+    env = env_overrides(environ)
+    data.update(env)
+    flags = {k: v for k, v in (overrides or {}).items() if v is not None}
+    data.update(flags)
+    try:
+        return IvmConfig.model_validate(data)
+    except ValidationError as e:
+        field = str(e.errors()[0]["loc"][0]) if e.errors()[0]["loc"] else ""
+        where = "flag" if field in flags else ("environment " + ENV_PREFIX + field.upper()) if field in env else source
+        raise ConfigError(_format_error(e, where)) from None
