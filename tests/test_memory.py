@@ -1,0 +1,226 @@
+"""The visual memory against the paper's equations, written out by brute force."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from services.memory import MemoryError_, VisualMemory, interest_score, sharpen
+from services.memory.cubes import merge_cubes, split_cubes
+from services.memory.reference import PlainMemory
+
+
+def brute_force_similarity(x: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Max cosine over every circular shift, and the roll (dy, dx) that lines M_i up with x."""
+    n, _, h, w = m.shape
+    best = torch.full((n,), -math.inf, dtype=torch.float64)
+    shift = torch.zeros(n, 2, dtype=torch.long)
+    for i in range(n):
+        for dy in range(h):
+            for dx in range(w):
+                rolled = torch.roll(m[i], (dy, dx), (-2, -1))
+                cos = float((rolled * x).sum() / (rolled.norm() * x.norm()))
+                if cos > best[i]:
+                    best[i], shift[i] = cos, torch.tensor([dy, dx])
+    return best, shift
+
+
+@pytest.mark.parametrize("hw", [(6, 6), (5, 7), (4, 1), (1, 1), (3, 8)])
+def test_fft_similarity_and_shift_equal_brute_force(hw):
+    h, w = hw
+    torch.manual_seed(1)
+    mem = VisualMemory(7, 3, h, w, seed=2, dtype=torch.float64)
+    mem.state = torch.randn(7, 3, h, w, dtype=torch.float64)
+    x = torch.randn(3, h, w, dtype=torch.float64)
+    res = mem.read(x)
+    best, shift = brute_force_similarity(x, mem.state)
+    assert torch.allclose(res.similarity, best, atol=1e-10)
+    assert torch.equal(res.shifts, shift)
+
+
+def test_translated_copy_is_recalled_with_its_shift():
+    torch.manual_seed(0)
+    mem = VisualMemory(50, 16, 10, 10, seed=0)
+    stored = torch.rand(50, 16, 10, 10) ** 3
+    mem.state = stored
+    x = torch.roll(stored[17], (3, 6), (-2, -1))
+    res = mem.read(x)
+    assert res.similarity[17] == pytest.approx(1.0, abs=1e-5)
+    assert int(res.similarity.argmax()) == 17
+    assert res.shifts[17].tolist() == [3, 6]
+    assert res.weights[17] > 0.999
+    assert float(interest_score(x, res.features)) == pytest.approx(0.0, abs=1e-4)
+    # without translation invariance the same copy is not recalled
+    mem.translation = False
+    assert float(interest_score(x, mem.read(x).features)) > 0.05
+
+
+def test_write_weights_stay_finite_when_similarity_reaches_one():
+    mem = VisualMemory(20, 4, 5, 5, seed=0)
+    x = torch.rand(4, 5, 5)
+    for _ in range(6):
+        w = mem.write(x)
+        assert torch.isfinite(w).all() and torch.isfinite(mem.state).all()
+        assert float(w.sum()) == pytest.approx(1.0, abs=1e-5)
+    assert float(w.max()) == pytest.approx(1.0, abs=1e-6)  # D = 1: all weight on one cube
+    assert torch.isfinite(sharpen(torch.tensor([1.0, 1.0 + 1e-6, -1.0]), 5.0)).all()
+
+
+def _compare(fast: VisualMemory, plain: PlainMemory, keys, atol_f: float, atol_s: float) -> None:
+    for t, x in enumerate(keys):
+        a, b = fast.read(x), plain.read(x)
+        scale = float(b.features.abs().max())
+        assert float((a.features - b.features).abs().max()) <= atol_f * scale, f"step {t}: reading differs"
+        assert float((a.similarity - b.similarity).abs().max()) <= atol_s, f"step {t}: similarity differs"
+        sf, sp = fast.online_step(x), plain.online_step(x)
+        assert abs(sf - sp) <= atol_s, f"step {t}: score {sf} vs {sp}"
+    assert float((fast.state - plain.state).abs().max()) <= atol_f * float(plain.state.abs().max())
+
+
+def _keys(plain_state: torch.Tensor, steps: int, seed: int, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    n, c, h, w = plain_state.shape
+    out = []
+    for t in range(steps):
+        x = torch.rand(c, h, w, generator=g, dtype=dtype) ** 2
+        if t % 4 == 0:  # a shifted, noisy copy of something stored: sparse weights
+            x = torch.roll(plain_state[t % n], (t % h, (2 * t) % w), (-2, -1)) + 0.01 * x
+        out.append(x)
+    return out
+
+
+@pytest.mark.parametrize("pending", [1, 3, 16])
+def test_fast_memory_equals_plain_equations_exactly_in_float64(pending):
+    mem = VisualMemory(24, 5, 6, 4, seed=3, dtype=torch.float64, read_eps=0.0, write_eps=0.0,
+                       pending_capacity=pending)
+    plain = PlainMemory(mem.state)
+    _compare(mem, plain, _keys(mem.state, 40, seed=pending), atol_f=1e-9, atol_s=1e-9)
+
+
+def test_fast_memory_with_sparsity_stays_within_bounds():
+    mem = VisualMemory(64, 8, 10, 10, seed=5)
+    plain = PlainMemory(mem.state.double())
+    keys = _keys(mem.state, 60, seed=9, dtype=torch.float32)
+    _compare(mem, plain, [k.float() for k in keys], atol_f=1e-4, atol_s=1e-5)
+
+
+def test_ablation_switches_match_the_plain_equations():
+    for translation, tangent in [(False, True), (True, False), (False, False)]:
+        mem = VisualMemory(16, 4, 5, 5, seed=1, dtype=torch.float64, translation=translation, tangent=tangent)
+        plain = PlainMemory(mem.state, translation=translation, tangent=tangent)
+        _compare(mem, plain, _keys(mem.state, 20, seed=2), atol_f=1e-6, atol_s=1e-7)
+
+
+def test_batched_writes_equal_sequential_writes_and_reads_see_the_state_before():
+    torch.manual_seed(0)
+    a = VisualMemory(30, 6, 5, 5, seed=4, dtype=torch.float64)
+    b = VisualMemory(30, 6, 5, 5, seed=4, dtype=torch.float64)
+    xs = torch.rand(4, 6, 5, 5, dtype=torch.float64)
+    reads_before = [b.read(x) for x in xs]
+    res = a.online_step_batch(xs)
+    seq_w = torch.stack([b.write(x) for x in xs])
+    assert torch.allclose(res.write_weights.double(), seq_w, atol=1e-10)
+    assert torch.allclose(a.state, b.state, atol=1e-10)
+    for k in range(4):
+        assert torch.allclose(res.reading.features[k], reads_before[k].features, atol=1e-10)
+
+
+def test_learn_step_writes_then_reads():
+    mem = VisualMemory(40, 4, 6, 6, seed=0)
+    x = torch.rand(4, 6, 6)
+    before = float(interest_score(x, mem.read(x).features))
+    after = float(interest_score(x, mem.learn_step(x).features))
+    assert after < before
+    assert mem.writes == 1
+
+
+def test_writing_vector_experiment_tangent_keeps_key_one():
+    from ivm.experiments import write_two_keys
+    tan = write_two_keys(tangent=True)
+    plain = write_two_keys(tangent=False)
+    # both learn f1 in its five writes
+    assert tan["f1"][5] > 0.99 and plain["f1"][5] > tan["f1"][0]
+    # while f2 is written: the tangent keeps f1, plain softmax(gamma D) lets it fade
+    assert min(tan["f1"][6:]) > 0.99
+    assert plain["f1"][-1] < plain["f1"][5] - 0.01
+    assert tan["f2"][-1] > 0.99
+
+
+def test_capacity_experiment_small_memory_forgets_first_key():
+    from ivm.experiments import write_two_keys
+    small, large = write_two_keys(n=1), write_two_keys(n=100)
+    assert small["f1"][5] > 0.99 and large["f1"][5] > 0.99
+    assert small["f1"][-1] < 0.9 < 0.99 < large["f1"][-1]
+
+
+def test_rates_are_settable_and_validated():
+    mem = VisualMemory(10, 2, 3, 3)
+    mem.read_rate, mem.write_rate = 1.5, 0.2
+    assert (mem.read_rate, mem.write_rate) == (1.5, 0.2)
+    for bad in (0, -1, float("nan"), "x"):
+        with pytest.raises(MemoryError_, match="write_rate"):
+            mem.write_rate = bad
+
+
+def test_seeded_initial_state():
+    a, b, c = VisualMemory(5, 2, 3, 3, seed=1), VisualMemory(5, 2, 3, 3, seed=1), VisualMemory(5, 2, 3, 3, seed=2)
+    assert torch.allclose(a.state, b.state) and not torch.allclose(a.state, c.state)
+    assert float(a.state.min()) >= 0 and abs(float(a.state.mean()) - 0.05) < 0.01
+
+
+@pytest.mark.parametrize("bad,msg", [(torch.rand(3, 4, 4), "shape"), (torch.rand(2, 5, 5, 5), "shape"),
+                                     (torch.full((2, 4, 4), float("nan")), "NaN"),
+                                     (torch.ones(2, 4, 4, dtype=torch.long), "floating"), ([1, 2], "Tensor")])
+def test_bad_features_are_refused_and_change_nothing(bad, msg):
+    mem = VisualMemory(5, 2, 4, 4)
+    before = mem.state
+    for op in (mem.read, mem.write, mem.online_step, mem.learn_step):
+        with pytest.raises(MemoryError_, match=msg):
+            op(bad)
+    assert torch.equal(mem.state, before) and mem.writes == 0
+
+
+def test_save_load_roundtrip_and_corrupt_file(tmp_path):
+    mem = VisualMemory(12, 3, 4, 4, read_rate=2.0, write_rate=3.0, seed=7, backbone="efficientnet-lite0")
+    for _ in range(5):
+        mem.online_step(torch.rand(3, 4, 4))
+    path = mem.save(tmp_path / "m.ivm")
+    back = VisualMemory.load(path)
+    assert torch.allclose(back.state, mem.state, atol=1e-6)
+    meta = back.metadata()
+    assert (meta["n"], meta["c"], meta["h"], meta["w"], meta["writes"]) == (12, 3, 4, 4, 5)
+    assert (meta["read_rate"], meta["write_rate"], meta["backbone"]) == (2.0, 3.0, "efficientnet-lite0")
+    assert list(tmp_path.iterdir()) == [path]  # no temporary file left behind
+    bad = tmp_path / "bad.ivm"
+    bad.write_bytes(b"garbage" * 10)
+    with pytest.raises(MemoryError_, match="not a valid ivm memory file"):
+        VisualMemory.load(bad)
+    with pytest.raises(MemoryError_, match="cannot read"):
+        VisualMemory.load(tmp_path / "missing.ivm")
+    truncated = tmp_path / "t.ivm"
+    truncated.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(MemoryError_):
+        VisualMemory.load(truncated)
+
+
+def test_cubes_split_and_merge():
+    x = torch.arange(2 * 10 * 10, dtype=torch.float32).reshape(2, 10, 10)
+    tiles = split_cubes(x, (5, 5))
+    assert tiles.shape == (4, 2, 5, 5)
+    assert torch.equal(tiles[1], x[:, :5, 5:])
+    assert torch.equal(merge_cubes(tiles, (2, 2)), x)
+    with pytest.raises(MemoryError_, match="does not tile"):
+        split_cubes(x, (3, 3))
+
+
+def test_memory_cubes_in_use_and_nonnegative_numbers():
+    mem = VisualMemory(10, 2, 3, 3, seed=0)
+    assert mem.cubes_in_use() == 0
+    x = torch.rand(2, 3, 3)
+    for _ in range(3):
+        mem.write(x)
+    assert mem.cubes_in_use() >= 1
+    assert np.isfinite(mem.nbytes())

@@ -1,0 +1,94 @@
+"""Real weights, real video: the encoder, the memory on real features, losing interest."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from services.encoder import EncoderError, build_encoder, read_image
+from services.memory import VisualMemory
+from services.memory.reference import PlainMemory
+
+from .conftest import DATA
+
+IMAGENET_CATS = set(range(281, 286))  # tabby, tiger cat, Persian, Siamese, Egyptian cat
+
+
+def test_lite0_imagenet_weights_classify_a_cat(lite0):
+    img = cv2.resize(read_image(DATA / "chelsea.png"), (224, 224), interpolation=cv2.INTER_AREA)
+    x = lite0.normalise(torch.from_numpy(img).permute(2, 0, 1)[None])
+    with torch.no_grad():
+        top5 = lite0.net(x).topk(5).indices[0].tolist()
+    assert top5[0] in IMAGENET_CATS, top5
+
+
+def test_lite0_features_at_stride_32(lite0):
+    with torch.no_grad():
+        f = lite0(torch.zeros(2, 3, 320, 320, dtype=torch.uint8))
+    assert f.shape == (2, 320, 10, 10)
+
+
+def test_vgg16_is_the_papers_pool5_and_needs_weights(tmp_path):
+    with pytest.raises(EncoderError, match="no ImageNet VGG16 weights"):
+        build_encoder("vgg16")
+    enc = build_encoder("vgg16", pretrained=False)
+    with torch.no_grad():
+        assert enc(torch.zeros(1, 3, 320, 320, dtype=torch.uint8)).shape == (1, 512, 10, 10)
+    path = tmp_path / "vgg.pt"
+    torch.save(enc.net.state_dict(), path)
+    loaded = build_encoder("vgg16", weights=path)
+    assert torch.equal(loaded.net.features[0].weight, enc.net.features[0].weight)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(EncoderError, match="cannot read weights"):
+        build_encoder("vgg16", weights=bad)
+
+
+def _worst_gap(feats: torch.Tensor, dtype: torch.dtype) -> tuple[float, float]:
+    mem = VisualMemory(100, 320, 10, 10, seed=0, dtype=dtype)
+    plain = PlainMemory(mem.state.double())  # the oracle: the plain equations in float64
+    worst_s, worst_f = 0.0, 0.0
+    for t, x in enumerate(feats):
+        if t % 25 == 0:  # readings, compared relative to their size
+            a, b = mem.read(x.to(dtype)).features.double(), plain.read(x.double()).features
+            worst_f = max(worst_f, float((a - b).norm() / b.norm()))
+        sf, sp = mem.online_step(x.to(dtype)), plain.online_step(x.double())
+        worst_s = max(worst_s, abs(sf - sp))
+    return worst_s, worst_f
+
+
+def test_500_online_steps_on_real_features_match_the_oracle(bikes_features):
+    """Same arithmetic precision on both sides: the fast route (sparsity included) is the same maths.
+
+    In float32 both the plain equations and the fast memory drift from the float64 truth by up
+    to ~5e-5 on this clip (the tangent amplifies rounding near D = 1); that cost is bounded here too.
+    """
+    feats = torch.cat([bikes_features, bikes_features])  # 500 steps: the clip twice
+    worst_s, worst_f = _worst_gap(feats, torch.float64)
+    assert worst_s < 1e-5, worst_s
+    assert worst_f < 1e-4, worst_f
+    worst_s32, worst_f32 = _worst_gap(feats, torch.float32)
+    assert worst_s32 < 2e-4 and worst_f32 < 1e-3, (worst_s32, worst_f32)
+
+
+def test_losing_interest_faster_with_a_larger_write_rate(bikes_features):
+    clip = bikes_features[40:70]  # one scene, shown three times
+    drops = {}
+    for rate in (1.0, 0.2):
+        mem = VisualMemory(100, 320, 10, 10, write_rate=rate, seed=0)
+        scores = np.array([mem.online_step(x) for x in torch.cat([clip] * 3)])
+        first, third = scores[:30].mean(), scores[60:].mean()
+        assert third < first
+        drops[rate] = first - third
+    assert drops[1.0] > drops[0.2]
+
+
+def test_scene_cuts_score_higher_than_the_frames_before(bikes_features):
+    mem = VisualMemory(1000, 320, 10, 10, seed=0)
+    scores = np.array([mem.online_step(x) for x in bikes_features])
+    for cut in (30, 187, 242):
+        before = scores[cut - 15:cut - 1]
+        after = scores[cut:cut + 2].max()
+        assert after > before.max() + 0.3, (cut, after, before.max())
