@@ -252,7 +252,7 @@ def learn_short(sources: list[FrameSource], cfg: IvmConfig, encoder: Encoder, me
         rec = {"epoch": epoch, "loss": loss, "feature_mse": total / count, "seconds": time.monotonic() - t0,
                "kind": "decoder reconstruction MSE" if decoder is not None else "feature MSE (no decoder given)"}
         history.append(rec)
-        log(f"epoch {epoch}: {rec['kind']} {loss:.5f} (feature MSE {total / count:.5f}, "
+        log(f"epoch {epoch}: loss {loss:.5f} ({rec['kind']}; feature MSE {total / count:.5f}, "
             f"{rec['seconds']:.1f}s, cubes in use {memory.cubes_in_use()})")
         if best - loss < min_delta * abs(best if math.isfinite(best) else loss):
             stale += 1

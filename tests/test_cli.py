@@ -1,0 +1,145 @@
+"""The ivm command line as a user runs it: real processes, real video, bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from shared.config import ConfigError, load_config
+
+IVM = [sys.executable, "-m", "ivm.cli"]
+
+
+def ivm(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    import os
+    return subprocess.run([*IVM, *args], capture_output=True, text=True, timeout=600,
+                          env={**os.environ, **(env or {})})
+
+
+@pytest.fixture(scope="module")
+def frames_dir(tmp_path_factory, bikes) -> Path:
+    """A folder of 12 real frames of bikes.mp4 (every 10th)."""
+    d = tmp_path_factory.mktemp("frames")
+    cap = cv2.VideoCapture(str(bikes))
+    i = 0
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        if i % 10 == 0 and i < 120:
+            cv2.imwrite(str(d / f"{i:04d}.jpg"), f)
+        i += 1
+    return d
+
+
+def test_demo_reports_the_scene_cuts(tmp_path):
+    out = tmp_path / "demo"
+    res = ivm("demo", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    top = [t["frame"] for t in summary["top"]]
+    for cut in (30, 187, 242):
+        assert any(abs(f - cut) <= 2 for f in top), (cut, top)
+    lines = (out / "results.txt").read_text().splitlines()
+    assert len(lines) == 250 and lines[0].split()[0] == "0" and lines[-1].split()[0] == "249"
+    for name in ("timeline.png", "top_frames.png", "heatmaps.png"):
+        assert (out / name).stat().st_size > 5000
+    assert "scene cut near frame 187: rank" in res.stdout
+
+
+def test_learn_short_then_run_from_that_memory(tmp_path, frames_dir):
+    mem = tmp_path / "short.ivm"
+    res = ivm("learn-short", str(frames_dir), "--memory", str(mem), "--epochs", "3", "--memory-size", "50")
+    assert res.returncode == 0, res.stderr
+    assert "epoch 1:" in res.stdout and mem.exists()
+    losses = [float(line.split("loss ")[1].split()[0]) for line in res.stdout.splitlines() if line.startswith("epoch")]
+    assert losses[-1] < losses[0]  # the memory has learned the images
+    out = tmp_path / "run"
+    res = ivm("run", str(frames_dir), "--memory", str(mem), "--out", str(out), "--memory-size", "50",
+              "--save-memory", str(tmp_path / "after.ivm"))
+    assert res.returncode == 0, res.stderr
+    assert len((out / "results.txt").read_text().splitlines()) == 12
+    meta = json.loads(np.load(tmp_path / "after.ivm")["meta"].tobytes())
+    assert meta["writes"] == 3 * 12 + 12
+
+
+def test_train_long_resumes_and_feeds_learn_short(tmp_path, frames_dir):
+    model = tmp_path / "ae.pt"
+    args = ["train-long", str(frames_dir), "--out", str(model), "--input-size", "64", "--batch-size", "4"]
+    res = ivm(*args, "--epochs", "1")
+    assert res.returncode == 0, res.stderr
+    assert model.exists() and Path(str(model) + ".ckpt").exists()
+    res = ivm(*args, "--epochs", "2")
+    assert res.returncode == 0 and "resuming" in res.stdout + res.stderr
+    res = ivm("learn-short", str(frames_dir), "--memory", str(tmp_path / "m.ivm"), "--model", str(model),
+              "--input-size", "64", "--memory-size", "20", "--epochs", "1")
+    assert res.returncode == 0, res.stderr
+    assert "decoder reconstruction MSE" in res.stdout
+
+
+def test_bad_inputs_give_one_line_errors_and_touch_nothing(tmp_path, frames_dir):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    res = ivm("run", str(empty), "--out", str(tmp_path / "o1"))
+    assert res.returncode == 2 and "contains no images" in res.stderr and not (tmp_path / "o1").exists()
+    corrupt = tmp_path / "video.mp4"
+    corrupt.write_bytes(b"\x00garbage" * 100)
+    res = ivm("run", str(corrupt), "--out", str(tmp_path / "o2"))
+    assert res.returncode == 2 and "cannot be opened" in res.stderr
+    bad_mem = tmp_path / "bad.ivm"
+    bad_mem.write_bytes(b"not a memory")
+    res = ivm("run", str(frames_dir), "--memory", str(bad_mem), "--out", str(tmp_path / "o3"))
+    assert res.returncode == 2 and "not a valid ivm memory file" in res.stderr
+    assert bad_mem.read_bytes() == b"not a memory" and not (tmp_path / "o3" / "results.txt").exists()
+    res = ivm("run", str(frames_dir), "--out", str(tmp_path / "o4"), "--read-rate", "-1")
+    assert res.returncode == 2 and "read_rate" in res.stderr
+    res = ivm("run", str(frames_dir), "--out", str(tmp_path / "o5"), env={"IVM_MEMORY_SIZE": "lots"})
+    assert res.returncode == 2 and "memory_size" in res.stderr and "IVM_MEMORY_SIZE" in res.stderr
+    res = ivm("run", str(frames_dir), "--out", str(tmp_path / "o6"), "--backbone", "vgg16")
+    assert res.returncode == 2 and "weights" in res.stderr
+    res = ivm("run", str(tmp_path / "missing.mp4"), "--out", str(tmp_path / "o7"))
+    assert res.returncode == 2 and "no such file" in res.stderr
+    for r in (res,):
+        assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_corrupt_frame_in_a_folder_is_skipped(tmp_path, frames_dir):
+    d = tmp_path / "mixed"
+    d.mkdir()
+    for p in sorted(frames_dir.iterdir())[:3]:
+        (d / p.name).write_bytes(p.read_bytes())
+    (d / "0001.jpg").write_bytes(b"broken jpeg")
+    res = ivm("run", str(d), "--out", str(tmp_path / "o"), "--memory-size", "10")
+    assert res.returncode == 0, res.stderr
+    assert "skipped image" in res.stderr and "0001.jpg" in res.stderr
+    assert len((tmp_path / "o" / "results.txt").read_text().splitlines()) == 3
+
+
+def test_experiment_figures(tmp_path):
+    for name in ("writing", "capacity"):
+        png = tmp_path / f"{name}.png"
+        res = ivm("experiment", name, "--out", str(png))
+        assert res.returncode == 0, res.stderr
+        assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_config_precedence_and_errors(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("read_rate: 2\nwrite_rate: 3\ncube_size: 5x5\n")
+    cfg = load_config(f, {"write_rate": 4.0}, environ={"IVM_READ_RATE": "1.5", "IVM_WINDOW": "50"})
+    assert (cfg.read_rate, cfg.write_rate, cfg.window, cfg.cube_size) == (1.5, 4.0, 50, (5, 5))
+    f.write_text("top_k: 0\n")
+    with pytest.raises(ConfigError, match="'top_k'"):
+        load_config(f, environ={})
+    f.write_text("unknown_setting: 1\n")
+    with pytest.raises(ConfigError, match="unknown_setting"):
+        load_config(f, environ={})
+    f.write_text("read_rate: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid"):
+        load_config(f, environ={})
