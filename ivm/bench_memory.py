@@ -124,7 +124,8 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 20, as_json: bool = False, 
             print(f"{r['n']:>5} {impl:>6} {d['read']:8.1f} {d['write']:8.1f} {d['online']:8.1f} {d['learn']:8.1f} "
                   f"{b4} {d['peak_rss_mb']:7.0f}M {d['state_mb']:6.0f}M{extra}")
     print("times: median ms per step; peakRSS: whole process (torch itself ~"
-          f"{rows[0]['fast']['rss_before_mb']:.0f} MB before the memory); x pass: online step / one pass over the state")
+          f"{rows[0]['fast']['rss_before_mb']:.0f} MB before the memory); "
+          "x pass: online step / one pass over the state")
     return result
 
 

@@ -94,7 +94,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
 def cmd_learn_short(args: argparse.Namespace) -> None:
     from services.encoder import FrameSource, build_encoder
 
-    from .pipeline import load_decoder, open_memory, learn_short
+    from .pipeline import learn_short, load_decoder, open_memory
     cfg = config_from(args)
     sources = [FrameSource(s, cfg.input_size, stride=cfg.stride) for s in args.images]
     encoder = build_encoder(cfg.backbone, cfg.weights)

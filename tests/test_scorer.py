@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from services.scorer import StreamRanker, auc_op, moving_average, roc_auc
-from services.scorer.aucop import (EvaluationError, auc_op_loop, pair_subt_folders, read_ground_truth,
-                                   read_results)
+from services.scorer.aucop import EvaluationError, auc_op_loop, pair_subt_folders, read_ground_truth, read_results
 
 from .conftest import DATA
 

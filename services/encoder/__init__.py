@@ -1,6 +1,6 @@
 """Encoder core: backbones (EfficientNet-Lite0, VGG16), decoder, frame sources (no Zenoh)."""
 
-from .backbones import EfficientNetLite0, EncoderError, VGG16, load_lite0, load_vgg16
+from .backbones import VGG16, EfficientNetLite0, EncoderError, load_lite0, load_vgg16
 from .model import BACKBONES, Autoencoder, Decoder, Encoder, build_encoder, frames_to_tensor, load_model, save_model
 from .sources import FrameSource, SourceError, decode_image, read_image
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .backbones import EfficientNetLite0, EncoderError, VGG16, load_lite0, load_vgg16
+from .backbones import VGG16, EfficientNetLite0, EncoderError, load_lite0, load_vgg16
 
 BACKBONES = ("efficientnet-lite0", "efficientnet-lite0-head", "vgg16")
 

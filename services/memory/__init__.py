@@ -1,7 +1,6 @@
 """The visual memory (paper Sec. 3): ``VisualMemory`` and its helpers."""
 
-from .memory import (MemoryError_, ReadResult, StepResult, VisualMemory, interest_score, novelty_map,
-                     sharpen)
+from .memory import MemoryError_, ReadResult, StepResult, VisualMemory, interest_score, novelty_map, sharpen
 
 __all__ = ["MemoryError_", "ReadResult", "StepResult", "VisualMemory", "interest_score", "novelty_map",
            "sharpen"]
