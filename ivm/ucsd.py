@@ -11,6 +11,7 @@ per-clip normalisation, which would look at the whole clip).
 from __future__ import annotations
 
 import copy
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,7 @@ def bench_ucsd(root: Path, cfg: IvmConfig, train_stride: int = 1, continue_memor
     encoder = build_encoder(cfg.backbone, cfg.weights)
     memory = build_memory(cfg, encoder)
     learn_short([FrameSource(p, cfg.input_size, stride=train_stride) for p in train], cfg, encoder, memory,
-                epochs=epochs, patience=1)
+                epochs=epochs, patience=1, log=lambda m: print(m, file=sys.stderr))
     short_term = copy.deepcopy(memory)
     scores, clips = [], {}
     offset = 0
