@@ -415,7 +415,7 @@ class VisualMemory:
         f = self.pack.unpack(fr.permute(1, 2, 0), fp.permute(1, 2, 0, 3))
         return f.to(self._out)
 
-    def _read(self, x: torch.Tensor, xr: torch.Tensor, xp: torch.Tensor, xx: torch.Tensor
+    def _read(self, xr: torch.Tensor, xp: torch.Tensor, xx: torch.Tensor
               ) -> tuple[ReadResult, _Correlation]:
         corr = self._correlate(xr, xp)
         s = self._cosines(corr.best, xx)  # eq. (6)
@@ -499,7 +499,7 @@ class VisualMemory:
         """Read the memory with x (c, h, w) or a batch (B, c, h, w): eqs. (4)-(7)."""
         single = x.dim() == 3 if isinstance(x, torch.Tensor) else False
         x, xr, xp, gram = self._prepare(x)
-        res, _ = self._read(x, xr, xp, torch.diagonal(gram))
+        res, _ = self._read(xr, xp, torch.diagonal(gram))
         return res[0] if single else res
 
     def write(self, x: torch.Tensor) -> torch.Tensor:
@@ -517,7 +517,7 @@ class VisualMemory:
     def online_step_batch(self, x: torch.Tensor) -> StepResult:
         """Online learning (Sec. 4.3) for a batch: read, score, then write, one correlation."""
         x, xr, xp, gram = self._prepare(x)
-        res, corr = self._read(x, xr, xp, torch.diagonal(gram))
+        res, corr = self._read(xr, xp, torch.diagonal(gram))
         scores = interest_score(x.to(res.features.dtype), res.features)
         w = self._apply_writes(xr, xp, corr.dots, gram)
         return StepResult(scores, res, w)
@@ -532,7 +532,7 @@ class VisualMemory:
         """Short-term learning (Sec. 4.2): write each key, then read them back."""
         x, xr, xp, gram = self._prepare(x)
         w = self._apply_writes(xr, xp, self._dots(xr, xp), gram)
-        res, _ = self._read(x, xr, xp, torch.diagonal(gram))
+        res, _ = self._read(xr, xp, torch.diagonal(gram))
         return StepResult(interest_score(x.to(res.features.dtype), res.features), res, w)
 
     def learn_step(self, x: torch.Tensor) -> ReadResult:
