@@ -10,9 +10,10 @@ from pathlib import Path
 from shared.config import IvmConfig, load_config
 
 
-def add_config_flags(p: argparse.ArgumentParser) -> None:
+def add_config_flags(p: argparse.ArgumentParser, with_file: bool = True) -> None:
     g = p.add_argument_group("settings (defaults < --config file < IVM_* environment < these flags)")
-    g.add_argument("--config", help="YAML or JSON file of settings")
+    if with_file:
+        g.add_argument("--config", help="YAML or JSON file of settings")
     g.add_argument("--read-rate", type=float, help="gamma_r of eq. (5) (default 5)")
     g.add_argument("--write-rate", type=float, help="gamma_w of eq. (2) (default 5)")
     g.add_argument("--memory-size", type=int, help="n, number of memory cubes (default 1000)")
@@ -260,13 +261,16 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--epochs", type=int, default=1, help="ucsd: short-term epochs")
     add_config_flags(b)
     b.set_defaults(func=cmd_bench)
+
+    from .services_cli import add_service_parsers
+    add_service_parsers(sub, lambda q: add_config_flags(q, with_file=False))
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        args.func(args)
+        rc = args.func(args)
     except KeyboardInterrupt:
         print("ivm: interrupted", file=sys.stderr)
         return 130
@@ -274,7 +278,10 @@ def main(argv: list[str] | None = None) -> int:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"ivm {args.cmd}: error: {msg}", file=sys.stderr)
         return 2
-    return 0
+    except RuntimeError as e:  # a service or a remote answer failed
+        print(f"ivm {args.cmd}: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
+        return 1
+    return rc if isinstance(rc, int) else 0
 
 
 if __name__ == "__main__":

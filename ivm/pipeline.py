@@ -20,10 +20,11 @@ import numpy as np
 import torch
 
 from services.encoder import Autoencoder, Encoder, FrameSource, build_encoder, frames_to_tensor
+from services.encoder.model import feature_shape as encoder_feature_shape
 from services.encoder.model import load_model, save_model
 from services.memory import VisualMemory
-from services.memory.cubes import combine_scores, merge_cubes, split_cubes
-from services.memory.memory import MemoryError_, novelty_map
+from services.memory.cubes import merge_cubes, split_cubes, step_frames
+from services.memory.memory import MemoryError_
 from services.scorer import StreamRanker
 from shared.config import IvmConfig
 
@@ -64,8 +65,7 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
 
 
 def feature_shape(encoder: Encoder, input_size: int) -> tuple[int, int, int]:
-    s = math.ceil(input_size / 32)
-    return encoder.out_channels, s, s
+    return encoder_feature_shape(encoder.name, input_size)
 
 
 def build_memory(cfg: IvmConfig, encoder: Encoder) -> VisualMemory:
@@ -152,13 +152,9 @@ class OnlineScorer:
 
     def step(self, features: torch.Tensor) -> tuple[float, np.ndarray, object]:
         """Online step of one frame's features (c, H, W): its raw score, novelty map, ranking."""
-        tiles = split_cubes(features, (self.memory.h, self.memory.w))
-        res = self.memory.online_step_batch(tiles)  # read, score, then write (Sec. 4.3)
-        raw = combine_scores(res.scores, self.cfg.cube_reduce)
-        nov = novelty_map(tiles.to(res.reading.features.dtype), res.reading.features)
-        H, W = features.shape[-2:]
-        grid = (H // self.memory.h, W // self.memory.w)
-        return raw, merge_cubes(nov, grid).float().cpu().numpy(), self.ranker.push(raw)
+        res = step_frames(self.memory, features, "step", self.cfg.cube_reduce)  # read, score, write
+        raw = res.scores[0]
+        return raw, res.novelty[0].numpy(), self.ranker.push(raw)
 
 
 def run_online(source: FrameSource, cfg: IvmConfig, encoder: Encoder, memory: VisualMemory,

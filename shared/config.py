@@ -132,3 +132,148 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | N
         field = str(e.errors()[0]["loc"][0]) if e.errors()[0]["loc"] else ""
         where = "flag" if field in flags else ("environment " + ENV_PREFIX + field.upper()) if field in env else source
         raise ConfigError(_format_error(e, where)) from None
+
+
+# ---------------------------------------------------------------------------- services (Zenoh)
+def _name(v: str) -> str:
+    from .keys import check_name
+    return check_name(v)
+
+
+class ZenohSettings(BaseModel):
+    """How a service's Zenoh session is opened (mode, endpoints); scouting by multicast is off."""
+
+    model_config = ConfigDict(extra="forbid")
+    mode: Literal["peer", "client", "router"] = "peer"
+    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"],
+                               description="endpoints to connect to (the hub or router)")
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"],
+                              description="endpoints to listen on; always explicit (loopback by default)")
+    multicast_scouting: bool = False
+    config_file: str | None = Field(None, description="a Zenoh JSON5 config applied first (TLS, auth, ACL)")
+
+    @field_validator("connect", "listen")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        for e in v:
+            if "/" not in e or not e.split("/", 1)[1]:
+                raise ValueError(f"endpoint {e!r}: expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447")
+        return v
+
+
+class CameraSettings(BaseModel):
+    """One camera of the encoder service."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    source: str = Field(description="video file, image folder, camera index, rtsp/http URL, or zenoh/KEY")
+    realtime: bool | None = Field(None, description="drop frames when behind (latest wins); default: live "
+                                  "sources yes, files no (every frame, in lock-step)")
+    loop: bool = Field(False, description="replay a finite source from the start when it ends")
+    stride: int = Field(1, ge=1)
+    limit: int | None = Field(None, ge=1, description="stop after this many frames")
+
+    _n = field_validator("name")(classmethod(lambda cls, v: _name(v)))
+
+    @property
+    def live(self) -> bool:
+        return self.source.isdigit() or "://" in self.source or self.source.startswith("zenoh/")
+
+
+class MemorySettings(BaseModel):
+    """One named memory of the memory service, and the cameras it serves."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str = "main"
+    cameras: list[str] = Field(default_factory=lambda: ["*"], description="camera names, or '*' for all")
+    file: str | None = Field(None, description="loaded at start if it exists, saved atomically to")
+    save_every: float = Field(5.0, gt=0, description="seconds between saves while it changes")
+    queue: int = Field(32, ge=1, description="frames waiting at most; the oldest is dropped beyond")
+
+    _n = field_validator("name")(classmethod(lambda cls, v: _name(v)))
+
+    def serves(self, camera: str) -> bool:
+        return "*" in self.cameras or camera in self.cameras
+
+
+class ScorerSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    results_dir: str | None = Field(None, description="write <camera>.txt in the SubT results format here")
+
+
+class DeployConfig(BaseModel):
+    """Where the services run and how they talk (a YAML file; see deploy/)."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    robot: str = "robot"
+    prefix: str = "ivm"
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    hub: list[str] | None = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"],
+                                  description="ivm up's own session listens here (peers meet there)")
+    router: list[str] | None = Field(None, description="ivm up starts a Python Zenoh router listening here")
+    services: list[Literal["encoder", "memory", "scorer"]] = Field(
+        default_factory=lambda: ["encoder", "memory", "scorer"], description="what ivm up starts")
+    cameras: list[CameraSettings] = Field(default_factory=list)
+    memories: list[MemorySettings] = Field(default_factory=lambda: [MemorySettings()])
+    scorer: ScorerSettings = Field(default_factory=ScorerSettings)
+    settings: IvmConfig = Field(default_factory=IvmConfig)
+    torch_threads: int = Field(0, ge=0, description="torch threads per service (0: torch's default)")
+
+    _r = field_validator("robot")(classmethod(lambda cls, v: _name(v)))
+
+    @field_validator("memories")
+    @classmethod
+    def _unique(cls, v: list[MemorySettings]) -> list[MemorySettings]:
+        names = [m.name for m in v]
+        if len(set(names)) != len(names):
+            raise ValueError(f"memory names must be unique, got {names}")
+        return v
+
+    @field_validator("cameras")
+    @classmethod
+    def _unique_cams(cls, v: list[CameraSettings]) -> list[CameraSettings]:
+        names = [c.name for c in v]
+        if len(set(names)) != len(names):
+            raise ValueError(f"camera names must be unique, got {names}")
+        return v
+
+    def memory_for(self, camera: str) -> MemorySettings | None:
+        """The memory that serves a camera: the first that names it, else the first with '*'."""
+        named = [m for m in self.memories if camera in m.cameras]
+        return (named or [m for m in self.memories if "*" in m.cameras] or [None])[0]
+
+
+DEPLOY_ENV = {"IVM_ROBOT": "robot", "IVM_PREFIX": "prefix", "IVM_MODE": "zenoh.mode",
+              "IVM_CONNECT": "zenoh.connect", "IVM_LISTEN": "zenoh.listen"}
+
+
+def load_deploy(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None,
+                environ: Mapping[str, str] | None = None) -> DeployConfig:
+    """Defaults < file < environment (IVM_ROBOT, IVM_CONNECT=a,b, IVM_<SETTING>...) < overrides.
+
+    ``overrides`` use dotted names: {"zenoh.connect": [...], "robot": "r1", "settings.read_rate": 2}.
+    """
+    environ = os.environ if environ is None else environ
+    data: dict[str, Any] = read_config_file(path) if path else {}
+    source = f"file {path}" if path else "defaults"
+    layers: list[tuple[str, dict[str, Any]]] = []
+    env = {dotted: (environ[k].split(",") if dotted.endswith(("connect", "listen")) else environ[k])
+           for k, dotted in DEPLOY_ENV.items() if environ.get(k)}
+    env.update({f"settings.{k}": v for k, v in env_overrides(environ).items()})
+    layers.append(("environment", env))
+    layers.append(("flag", {k: v for k, v in (overrides or {}).items() if v is not None}))
+    origin: dict[str, str] = {}
+    for where, layer in layers:
+        for dotted, value in layer.items():
+            node = data
+            *parents, leaf = dotted.split(".")
+            for p in parents:
+                node = node.setdefault(p, {}) if isinstance(node.get(p, {}), dict) else node
+            node[leaf] = value
+            origin[dotted.split(".")[0]] = where
+    try:
+        return DeployConfig.model_validate(data)
+    except ValidationError as e:
+        loc = e.errors()[0]["loc"]
+        where = origin.get(str(loc[0]) if loc else "", source)
+        raise ConfigError(_format_error(e, where)) from None

@@ -19,6 +19,16 @@ from torch import nn
 from .backbones import VGG16, EfficientNetLite0, EncoderError, load_lite0, load_vgg16
 
 BACKBONES = ("efficientnet-lite0", "efficientnet-lite0-head", "vgg16")
+CHANNELS = {"efficientnet-lite0": 320, "efficientnet-lite0-head": 1280, "vgg16": 512}
+STRIDE = 32  # every backbone here downsamples by 32
+
+
+def feature_shape(backbone: str, input_size: int) -> tuple[int, int, int]:
+    """(c, H, W) of a backbone's features for square inputs, without building it."""
+    if backbone not in CHANNELS:
+        raise EncoderError(f"backbone: unknown id {backbone!r}; choose one of {', '.join(BACKBONES)}")
+    s = input_size // STRIDE if backbone == "vgg16" else -(-input_size // STRIDE)  # max-pool floors, SAME ceils
+    return CHANNELS[backbone], s, s
 
 
 class Encoder(nn.Module):

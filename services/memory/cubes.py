@@ -8,9 +8,11 @@ into non-overlapping keys; a frame's score is then the maximum over its tiles by
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
-from .memory import MemoryError_
+from .memory import MemoryError_, VisualMemory, interest_score, novelty_map
 
 
 def split_cubes(features: torch.Tensor, cube: tuple[int, int] | None) -> torch.Tensor:
@@ -44,3 +46,52 @@ def combine_scores(scores: torch.Tensor, how: str = "max") -> float:
     if how == "mean":
         return float(scores.mean())
     raise MemoryError_(f"cube_reduce: expected 'max' or 'mean', got {how!r}")
+
+
+@dataclass
+class FrameSteps:
+    """What a memory operation gave for a batch of B frames of G cubes each."""
+
+    scores: list[float]  # (B,) frame scores, combined from the cubes
+    cubes: torch.Tensor  # (B, G) score of each cube
+    reading: torch.Tensor | None  # (B, c, H, W) the memory's reading, merged back
+    novelty: torch.Tensor | None  # (B, H, W) per-position 1 - cosine of frame and reading
+
+
+def step_frames(memory: VisualMemory, frames: torch.Tensor, op: str = "step", reduce: str = "max") -> FrameSteps:
+    """Apply a memory operation to whole frames (B, c, H, W), split into the memory's cubes.
+
+    op: "step" (online: read, score, then write), "learn" (write, then read), "read", "write".
+    The B*G cubes go through the memory as one batch (see ``online_step_batch`` for what a
+    batch sees of its own writes).
+    """
+    if frames.dim() == 3:
+        frames = frames[None]
+    if frames.dim() != 4:
+        raise MemoryError_(f"frames: expected (c, H, W) or (B, c, H, W), got shape {tuple(frames.shape)}")
+    B, c, H, W = frames.shape
+    if c != memory.c or H % memory.h or W % memory.w:
+        raise MemoryError_(f"frames of shape {(c, H, W)} do not fit the memory's cubes "
+                           f"{(memory.c, memory.h, memory.w)}")
+    tiles = torch.cat([split_cubes(f, (memory.h, memory.w)) for f in frames])  # (B*G, c, h, w)
+    G = tiles.shape[0] // B
+    if op == "write":
+        memory.write(tiles)
+        return FrameSteps([], torch.empty(B, 0), None, None)
+    if op == "step":
+        res = memory.online_step_batch(tiles)
+        scores, reading = res.scores, res.reading.features
+    elif op == "learn":
+        res = memory.learn_step_batch(tiles)
+        scores, reading = res.scores, res.reading.features
+    elif op == "read":
+        reading = memory.read(tiles).features
+        scores = interest_score(tiles.to(reading.dtype), reading)
+    else:
+        raise MemoryError_(f"operation {op!r}: one of step, learn, read, write")
+    grid = (H // memory.h, W // memory.w)
+    cubes = scores.reshape(B, G).float().cpu()
+    nov = novelty_map(tiles.to(reading.dtype), reading).reshape(B, G, memory.h, memory.w)
+    merged = torch.stack([merge_cubes(reading[b * G:(b + 1) * G], grid) for b in range(B)])
+    return FrameSteps([combine_scores(cubes[b], reduce) for b in range(B)], cubes, merged.float().cpu(),
+                      torch.stack([merge_cubes(nov[b], grid) for b in range(B)]).float().cpu())

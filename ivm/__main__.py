@@ -1,0 +1,5 @@
+"""``python -m ivm`` is the ``ivm`` command."""
+
+from .cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,145 @@
+"""Clients of running services: ``ivm memory state|snapshot|restore|reset|rates`` and ``ivm watch``.
+
+They open a peer session that connects to ``-e/--connect`` (or the config's endpoints) and
+only send queries or subscribe: they hold no state of their own.
+
+Example (with services running)::
+
+    ivm memory state -e tcp/127.0.0.1:7447
+    ivm memory snapshot mem.snap --name main -e tcp/10.0.0.2:7447
+    ivm watch front --events
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from shared.config import DeployConfig
+from shared.keys import Keys
+from shared.transport import RemoteError, get, zenoh_config
+from shared.wire import (
+    Event,
+    MemoryState,
+    RatesRequest,
+    ResetRequest,
+    Score,
+    Snapshot,
+    WireError,
+    decode,
+    encode,
+    from_json,
+    to_json,
+)
+
+
+def client_session(deploy: DeployConfig) -> zenoh.Session:
+    """A peer that listens on loopback only and connects where the config says."""
+    z = deploy.zenoh.model_copy(update={"mode": "peer" if deploy.zenoh.mode == "router" else deploy.zenoh.mode})
+    return zenoh.open(zenoh_config(z, listen=["tcp/127.0.0.1:0"] if z.mode == "peer" else []))
+
+
+def wait_for_memory(session: zenoh.Session, keys: Keys, name: str, timeout: float) -> None:
+    """Queries right after open can miss a queryable not yet known: retry state until it answers."""
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            get(session, keys.memory(name, "state"), timeout=min(2.0, timeout))
+            return
+        except RemoteError:
+            if time.monotonic() > end:
+                raise
+            time.sleep(0.2)
+
+
+def memory_client(deploy: DeployConfig, args: argparse.Namespace) -> None:
+    """Run one memory client action and print its JSON answer."""
+    keys = Keys(deploy.robot, deploy.prefix)
+    action, names = args.action, args.name or []
+    name = names[0] if names else ("*" if action == "state" else deploy.memories[0].name)
+    with client_session(deploy) as session:
+        wait_for_memory(session, keys, name, min(args.timeout, 15.0))
+        if action == "state":
+            for _, data in get(session, keys.memory(name, "state"), timeout=args.timeout, all_replies=name == "*"):
+                print(json.dumps(json.loads(data)))
+            return
+        if action == "snapshot":
+            if not args.file:
+                raise ValueError("memory snapshot: give the FILE to write")
+            [(_, data)] = get(session, keys.memory(name, "snapshot"), timeout=args.timeout)[:1]
+            msg, body = decode(data, Snapshot)
+            from .pipeline import atomic_write
+            atomic_write(Path(args.file), lambda p: p.write_bytes(data))
+            print(json.dumps({"memory": msg.memory, "writes": msg.writes, "file": args.file,
+                              "bytes": len(data), "state_bytes": 0 if body is None else int(body.size)}))
+            return
+        if action == "restore":
+            if not args.file:
+                raise ValueError("memory restore: give the snapshot FILE to send")
+            try:
+                data = Path(args.file).read_bytes()
+            except OSError as e:
+                raise ValueError(f"memory restore: cannot read {args.file} ({e.strerror})") from None
+            if data[:3] != b"IVM":  # a memory file from `ivm learn-short` / save(): wrap it
+                data = encode(Snapshot(memory=name), data)
+            payload = data
+        elif action == "reset":
+            payload = to_json(ResetRequest(seed=args.seed))
+        elif action == "rates":
+            if args.set_read_rate is None and args.set_write_rate is None:
+                raise ValueError("memory rates: give --set-read-rate and/or --set-write-rate")
+            payload = to_json(RatesRequest(read_rate=args.set_read_rate, write_rate=args.set_write_rate))
+        else:
+            raise ValueError(f"memory {action}: unknown action")
+        [(_, data)] = get(session, keys.memory(name, action), payload=payload, timeout=args.timeout)[:1]
+        print(json.dumps(json.loads(from_json(data, MemoryState).model_dump_json())))
+
+
+def watch(deploy: DeployConfig, camera: str = "*", count: int | None = None, events: bool = False,
+          seconds: float | None = None, as_json: bool = False) -> int:
+    """Print scores (or only events) as they come; returns how many were printed."""
+    keys = Keys(deploy.robot, deploy.prefix)
+    done = threading.Event()
+    lock = threading.Lock()
+    printed = 0
+
+    def show(sample: zenoh.Sample) -> None:
+        nonlocal printed
+        try:
+            msg = from_json(sample.payload.to_bytes(), Event if events else Score)
+        except WireError as e:
+            print(f"ivm watch: refused a message on {sample.key_expr}: {e}", file=sys.stderr)
+            return
+        with lock:
+            if done.is_set():
+                return
+            if as_json:
+                print(msg.model_dump_json(), flush=True)
+            elif events:
+                print(f"{msg.camera:>10s} frame {msg.seq:6d}  score {msg.score:.4f}  rank {msg.rank}  INTERESTING",
+                      flush=True)
+            else:
+                star = "  *" if msg.interesting else ""
+                print(f"{msg.camera:>10s} frame {msg.seq:6d}  raw {msg.raw:.4f}  score {msg.score:.4f}  "
+                      f"rank {msg.rank:3d}/{msg.window}  {msg.latency_ms:7.1f} ms{star}", flush=True)
+            printed += 1
+            if count and printed >= count:
+                done.set()
+
+    with client_session(deploy) as session:
+        sub = session.declare_subscriber(keys.event(camera) if events else keys.score(camera), show)
+        print(f"ivm watch: {keys.event(camera) if events else keys.score(camera)} (Ctrl-C to stop)",
+              file=sys.stderr, flush=True)
+        try:
+            done.wait(seconds)
+        except KeyboardInterrupt:
+            pass
+        done.set()
+        sub.undeclare()
+    return printed

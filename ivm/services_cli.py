@@ -1,0 +1,297 @@
+"""``ivm up | router | encoder | memory | scorer | watch``: the Zenoh services and their clients.
+
+Every command takes the shared flags of zenoh-python's examples (``-m/--mode``,
+``-e/--connect``, ``-l/--listen``) and ``-c/--config`` for an ivm deploy file (see deploy/).
+Precedence: defaults < config file < environment (IVM_ROBOT, IVM_CONNECT, IVM_LISTEN,
+IVM_MODE, IVM_<SETTING>) < flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from shared.config import DeployConfig, load_deploy
+
+SERVICE_ORDER = ("encoder", "memory", "scorer")
+
+
+def add_zenoh_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("deployment (defaults < -c file < IVM_* environment < these flags)")
+    g.add_argument("-c", "--config", help="ivm deploy file (YAML/JSON), e.g. deploy/local.yaml")
+    g.add_argument("-m", "--mode", choices=["peer", "client", "router"], help="Zenoh session mode")
+    g.add_argument("-e", "--connect", action="append", help="Zenoh endpoint to connect to, e.g. tcp/HOST:7447")
+    g.add_argument("-l", "--listen", action="append", help="Zenoh endpoint to listen on")
+    g.add_argument("--robot", help="robot name: keys are ivm/<robot>/... (default 'robot')")
+
+
+def add_camera_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--camera", action="append", metavar="NAME=SOURCE",
+                   help="a camera (video, image folder, camera index, URL, zenoh/KEY); repeat for more")
+
+
+def deploy_from(args: argparse.Namespace, settings_keys: list[str] | None = None) -> DeployConfig:
+    from shared.config import IvmConfig
+    over: dict = {"zenoh.mode": args.mode, "zenoh.connect": args.connect, "zenoh.listen": args.listen,
+                  "robot": args.robot}
+    for k in settings_keys or [k for k in IvmConfig.model_fields if hasattr(args, k)]:
+        over[f"settings.{k}"] = getattr(args, k)
+    deploy = load_deploy(args.config, over)
+    cams = getattr(args, "camera", None)
+    if cams:
+        parsed = []
+        for spec in cams:
+            name, sep, source = spec.partition("=")
+            if not sep or not name or not source:
+                raise ValueError(f"--camera {spec!r}: expected NAME=SOURCE, e.g. front=video.mp4")
+            parsed.append({"name": name, "source": source})
+        deploy = DeployConfig.model_validate({**deploy.model_dump(), "cameras": parsed})
+    return deploy
+
+
+# ---------------------------------------------------------------------------- one service each
+def cmd_encoder(args: argparse.Namespace) -> None:
+    from services.encoder.service import main
+    main(deploy_from(args))
+
+
+def cmd_scorer(args: argparse.Namespace) -> None:
+    from services.scorer.service import main
+    deploy = deploy_from(args)
+    if args.results_dir:
+        deploy.scorer.results_dir = args.results_dir
+    main(deploy)
+
+
+def cmd_router(args: argparse.Namespace) -> None:
+    import zenoh
+
+    from shared.keys import Keys
+    from shared.transport import StopFlag, instance_id, log, zenoh_config
+    deploy = deploy_from(args)
+    listen = args.listen or deploy.router or ["tcp/127.0.0.1:7447"]
+    conf = zenoh_config(deploy.zenoh.model_copy(update={"mode": "router", "connect": []}), listen=listen)
+    stop = StopFlag().install()
+    with zenoh.open(conf) as session:
+        token = session.liveliness().declare_token(Keys(deploy.robot, deploy.prefix).alive("router",
+                                                                                            instance_id("router")))
+        log("router", f"routing on {', '.join(listen)}")
+        while not stop.wait(0.5):
+            pass
+        token.undeclare()
+
+
+def cmd_memory(args: argparse.Namespace) -> None:
+    if args.action == "serve":
+        from services.memory.service import main
+        main(deploy_from(args), names=args.name)
+        return
+    from .remote import memory_client
+    memory_client(deploy_from(args), args)
+
+
+def cmd_watch(args: argparse.Namespace) -> None:
+    from .remote import watch
+    watch(deploy_from(args), args.camera_name or "*", count=args.count, events=args.events,
+          seconds=args.seconds, as_json=args.json)
+
+
+# ---------------------------------------------------------------------------- ivm up
+def _spawn(cmd: list[str], log_dir: Path, name: str) -> subprocess.Popen:
+    log_file = (log_dir / f"{name}.log").open("ab")
+    # a new process image (fork + exec, before this process opens any Zenoh session)
+    return subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            start_new_session=True)
+
+
+def _stop(procs: list[tuple[str, subprocess.Popen]], grace: float = 20.0) -> None:
+    for name, p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(grace)
+            except subprocess.TimeoutExpired:
+                print(f"ivm up: {name} did not stop in {grace:.0f}s; killing it", file=sys.stderr)
+                p.kill()
+                p.wait()
+
+
+def _print_top(session, keys) -> None:
+    """The scorer's top frames of each camera, as `ivm up` ends."""
+    from shared.transport import RemoteError, get
+    from shared.wire import ScorerTop, from_json
+    try:
+        for _, data in get(session, keys.scorer("*", "top"), timeout=5.0, all_replies=True):
+            top = from_json(data, ScorerTop)
+            print(f"  {top.camera}: most interesting frames " + ", ".join(
+                f"{t.seq} ({t.score:.3f})" for t in top.top[:8]))
+    except RemoteError as e:
+        print(f"ivm up: no top frames ({e})", file=sys.stderr)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from shared.keys import Keys
+    from shared.transport import StopFlag, zenoh_config
+    from shared.wire import CameraStatus, Score, WireError, from_json
+    deploy = deploy_from(args)
+    if "encoder" in deploy.services and not deploy.cameras:
+        from .cli import bundled_video
+        deploy.cameras = [{"name": "bikes", "source": str(bundled_video())}]  # validated by pydantic
+    run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="ivm-up-"))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfg_file = run_dir / "deploy.json"
+    cfg_file.write_text(json.dumps(deploy.model_dump(mode="json"), indent=2))
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    for k in [k for k in env if k.startswith("IVM_")]:
+        env.pop(k)  # already resolved into deploy.json
+    procs: list[tuple[str, subprocess.Popen]] = []
+    base = [sys.executable, "-m", "ivm"]
+    keys = Keys(deploy.robot, deploy.prefix)
+    stop = StopFlag().install()
+    try:
+        if deploy.router:
+            procs.append(("router", _spawn(base + ["router", "-c", str(cfg_file)], run_dir, "router")))
+        for svc in SERVICE_ORDER:
+            if svc in deploy.services:
+                procs.append((svc, _spawn(base + [svc, "-c", str(cfg_file)], run_dir, svc)))
+        own = deploy.zenoh.model_copy(update={"mode": "peer"})
+        listen = deploy.hub if (deploy.hub and not deploy.router) else ["tcp/127.0.0.1:0"]
+        conf = zenoh_config(own, listen=listen)
+        if deploy.hub and not deploy.router:
+            conf.insert_json5("connect/endpoints", "[]")  # the hub is us
+        with zenoh.open(conf) as session:
+            alive: dict[str, set[str]] = {}
+            statuses: dict[str, CameraStatus] = {}
+            scored: dict[str, int] = {}  # last seq scored per camera
+            counts: dict[str, int] = {}  # frames scored per camera
+
+            def on_alive(sample: zenoh.Sample) -> None:
+                svc, ident = keys.alive_of(str(sample.key_expr))
+                ids = alive.setdefault(svc, set())
+                (ids.discard if sample.kind == zenoh.SampleKind.DELETE else ids.add)(ident)
+
+            def on_status(sample: zenoh.Sample) -> None:
+                try:
+                    s = from_json(sample.payload.to_bytes(), CameraStatus)
+                    statuses[s.camera] = s
+                except WireError:
+                    pass
+
+            def on_score(sample: zenoh.Sample) -> None:
+                try:
+                    s = from_json(sample.payload.to_bytes(), Score)
+                    scored[s.camera] = max(scored.get(s.camera, -1), s.seq)
+                    counts[s.camera] = counts.get(s.camera, 0) + 1
+                except WireError:
+                    pass
+
+            subs = [session.liveliness().declare_subscriber(f"{keys.root}/alive/**", on_alive, history=True),
+                    session.declare_subscriber(keys.status("*"), on_status),
+                    session.declare_subscriber(keys.score("*"), on_score)]
+            wanted = [name for name, _ in procs]
+            t0 = time.monotonic()
+            print(f"ivm up: starting {', '.join(wanted)} (logs in {run_dir})", file=sys.stderr, flush=True)
+            while not all(alive.get(n) for n in wanted):
+                dead = [(n, p.returncode) for n, p in procs if p.poll() is not None]
+                if dead:
+                    name, rc = dead[0]
+                    tail = (run_dir / f"{name}.log").read_text(errors="replace").strip().splitlines()[-1:] or [""]
+                    raise RuntimeError(f"{name} exited with code {rc} while starting: {tail[0]}")
+                if time.monotonic() - t0 > args.start_timeout:
+                    missing = [n for n in wanted if not alive.get(n)]
+                    raise RuntimeError(f"{', '.join(missing)} not alive after {args.start_timeout:.0f}s "
+                                       f"(see {run_dir})")
+                if stop.wait(0.2):
+                    return 130
+            print(f"ivm up: all running on robot '{deploy.robot}' ({time.monotonic() - t0:.1f}s)")
+            for c in deploy.cameras:
+                print(f"  camera {c.name}: {c.source}")
+            print(f"  scores:  {keys.score()}   events: {keys.event()}")
+            print(f"  memory:  {keys.root}/memory/<name>/<op>   ({', '.join(m.name for m in deploy.memories)})")
+            print(f"  try:     ivm watch -e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}"
+                  f"   |   ivm memory state -e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}")
+            print(f"  logs:    {run_dir}   (Ctrl-C stops everything)", flush=True)
+            quiet_since: float | None = None
+            while not stop.wait(0.5):
+                dead = [(n, p.returncode) for n, p in procs if p.poll() is not None]
+                if dead:
+                    print(f"ivm up: {dead[0][0]} exited with code {dead[0][1]} (see {run_dir}); stopping",
+                          file=sys.stderr)
+                    return 1
+                if args.exit_when_done and deploy.cameras:
+                    done = all(c.name in statuses and statuses[c.name].state == "finished"
+                               and scored.get(c.name, -1) >= statuses[c.name].last_seq for c in deploy.cameras)
+                    finished = all(statuses.get(c.name) and statuses[c.name].state == "finished"
+                                   for c in deploy.cameras)
+                    quiet_since = (quiet_since or time.monotonic()) if finished else None
+                    if done or (quiet_since and time.monotonic() - quiet_since > 30):
+                        print("ivm up: every camera finished and was scored: " + ", ".join(
+                            f"{c.name} {counts.get(c.name, 0)} frames" for c in deploy.cameras))
+                        _print_top(session, keys)
+                        return 0
+            for s in subs:
+                s.undeclare()
+        return 0
+    finally:
+        print("ivm up: stopping " + ", ".join(n for n, _ in procs), file=sys.stderr, flush=True)
+        _stop(procs)
+
+
+def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
+    """The service commands, added to the ``ivm`` parser."""
+    u = sub.add_parser("up", help="start the Zenoh services as separate processes (and a router if asked)")
+    add_zenoh_flags(u)
+    add_camera_flag(u)
+    u.add_argument("--run-dir", help="folder for deploy.json and each service's log (default: a temp folder)")
+    u.add_argument("--start-timeout", type=float, default=180.0, help="seconds to wait for the services")
+    u.add_argument("--exit-when-done", action="store_true",
+                   help="stop when every (finite) camera has finished and its last frame was scored")
+    add_settings(u)
+    u.set_defaults(func=cmd_up)
+
+    r = sub.add_parser("router", help="a Zenoh router (a Python session in mode router)")
+    add_zenoh_flags(r)
+    r.set_defaults(func=cmd_router)
+
+    e = sub.add_parser("encoder", help="the encoder service: cameras -> feature tensors")
+    add_zenoh_flags(e)
+    add_camera_flag(e)
+    add_settings(e)
+    e.set_defaults(func=cmd_encoder)
+
+    m = sub.add_parser("memory", help="the memory service, or a client of it (state, snapshot, restore, ...)")
+    m.add_argument("action", nargs="?", default="serve",
+                   choices=["serve", "state", "snapshot", "restore", "reset", "rates"],
+                   help="serve (default) runs the service; the others query a running one")
+    m.add_argument("file", nargs="?", help="snapshot: file to write; restore: file to send")
+    m.add_argument("--name", action="append", help="memory name (serve: only these; clients: default all/'main')")
+    m.add_argument("--set-read-rate", type=float, help="rates: new gamma_r")
+    m.add_argument("--set-write-rate", type=float, help="rates: new gamma_w")
+    m.add_argument("--timeout", type=float, default=60.0, help="clients: seconds to wait for the answer")
+    add_zenoh_flags(m)
+    add_settings(m)
+    m.set_defaults(func=cmd_memory)
+
+    s = sub.add_parser("scorer", help="the scorer service: raw scores -> ranks, interesting events")
+    s.add_argument("--results-dir", help="write <camera>.txt in the SubT results format here")
+    add_zenoh_flags(s)
+    add_settings(s)
+    s.set_defaults(func=cmd_scorer)
+
+    w = sub.add_parser("watch", help="print live scores (and events) per camera")
+    w.add_argument("camera_name", nargs="?", help="one camera (default all)")
+    w.add_argument("--count", type=int, help="exit after this many scores")
+    w.add_argument("--seconds", type=float, help="exit after this many seconds")
+    w.add_argument("--events", action="store_true", help="only interesting frames")
+    w.add_argument("--json", action="store_true", help="one JSON message per line")
+    add_zenoh_flags(w)
+    w.set_defaults(func=cmd_watch)

@@ -1,0 +1,179 @@
+"""Encoder service: reads one or more cameras and publishes their feature tensors.
+
+Inputs: the configured cameras (video file, image folder, camera index, rtsp/http URL, or
+``zenoh/KEY``: framed Image messages or JPEG/PNG bytes published on a Zenoh key).
+Outputs: ``camera/<cam>/features`` (framed Features, congestion control BLOCK, since DROP
+can lose large fragmented messages), ``camera/<cam>/status`` (JSON CameraStatus, published
+on change and answered as a query).
+
+All cameras that have a frame waiting are encoded in one forward pass.  Each camera keeps
+one frame at most (see ``cameras.py``): when the service falls behind, live cameras drop
+their older frames instead of queueing them.
+
+Run it with ``ivm encoder --config FILE`` or ``python -m services.encoder.service``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import torch
+import zenoh
+
+from shared.config import CameraSettings, DeployConfig
+from shared.transport import FRAMED, JSON, StopFlag, guarded, instance_id, log, reply_json, service_session
+from shared.wire import CameraStatus, Features, Image, WireError, decode, encode, to_json
+
+from .cameras import CameraReader, Frame, LatestSlot, file_source, prepare
+from .model import build_encoder, frames_to_tensor
+from .sources import SourceError, decode_image
+
+SERVICE = "encoder"
+MAX_BATCH = 16
+
+
+def decode_camera_image(data: bytes, what: str) -> tuple[np.ndarray, Image | None]:
+    """An image published on a Zenoh key: a framed Image (rgb8/bgr8) or JPEG/PNG bytes."""
+    if data[:3] == b"IVM":
+        msg, arr = decode(data, Image)
+        if arr is None or arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8:
+            raise WireError(f"{what}: expected a (H, W, 3) uint8 image, got "
+                            f"{None if arr is None else (list(arr.shape), str(arr.dtype))}")
+        return (arr[..., ::-1] if msg.encoding == "bgr8" else arr), msg
+    try:
+        return decode_image(data, what), None
+    except SourceError as e:
+        raise WireError(str(e)) from None
+
+
+class Camera:
+    """One camera: its slot, its reader (or Zenoh subscriber), its publishers and status."""
+
+    def __init__(self, cam: CameraSettings, deploy: DeployConfig, session: zenoh.Session, keys, notify,
+                 stop: threading.Event) -> None:
+        self.cfg, self.name = cam, cam.name
+        self.session, self.keys = session, keys
+        size = deploy.settings.input_size
+        self.slot = LatestSlot(notify)
+        self.status = CameraStatus(camera=cam.name, state="dropped", message="not opened yet")
+        self.pub = session.declare_publisher(keys.features(cam.name), encoding=FRAMED,
+                                             congestion_control=zenoh.CongestionControl.BLOCK)
+        self.status_pub = session.declare_publisher(keys.status(cam.name), encoding=JSON)
+        self.reader: CameraReader | None = None
+        self.sub = None
+        if cam.source.startswith("zenoh/"):
+            self._count = 0
+            self.sub = session.declare_subscriber(cam.source.removeprefix("zenoh/"), self._on_image)
+            self.set_status("dropped", f"waiting for images on {cam.source.removeprefix('zenoh/')}")
+        else:
+            opener, fps = file_source(cam.source, size, cam.stride, cam.limit)
+            realtime = cam.live if cam.realtime is None else cam.realtime
+            self.reader = CameraReader(cam.name, opener, self.slot, live=cam.live, realtime=realtime,
+                                       loop=cam.loop, fps=fps, stop=stop, on_status=self.set_status)
+        self.size = size
+        self.published = 0
+        # a file read frame by frame waits for the memory to listen, so that no frame is lost
+        self.lockstep = self.reader is not None and not self.reader.realtime
+        self._waiting_logged = False
+
+    def ready(self) -> bool:
+        """Whether a frame may be taken now: lock-step cameras wait for a subscriber."""
+        if not self.lockstep or self.pub.matching_status.matching:
+            return True
+        if not self._waiting_logged:
+            log(SERVICE, f"camera {self.name}: waiting for a subscriber of {self.keys.features(self.name)}")
+            self._waiting_logged = True
+        return False
+
+    def _on_image(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            img, msg = decode_camera_image(sample.payload.to_bytes(), f"image on {key}")
+            seq = msg.seq if msg and msg.seq else self._count
+            self.slot.put(Frame(seq, (msg.capture_time if msg and msg.capture_time else time.time()),
+                                prepare(img, self.size)))
+            if self._count == 0:
+                self.set_status("open", f"images on {key}")
+            self._count += 1
+        except WireError as e:
+            log(SERVICE, f"camera {self.name}: refused {e}")
+
+    def set_status(self, state: str, message: str) -> None:
+        r = self.reader
+        self.status = CameraStatus(camera=self.name, state=state, message=message,
+                                   frames=r.frames if r else self._count, last_seq=r.last_seq if r else -1,
+                                   dropped_frames=self.slot.dropped)
+        self.status_pub.put(to_json(self.status))
+        if state != "open" or message:
+            log(SERVICE, f"camera {self.name}: {state}{' (' + message + ')' if message else ''}")
+        else:
+            log(SERVICE, f"camera {self.name}: open ({self.cfg.source})")
+
+    @property
+    def done(self) -> bool:
+        return self.reader is not None and self.reader.finished.is_set() and self.slot.frame is None
+
+
+@torch.no_grad()
+def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
+    """Read, encode and publish every camera until SIGTERM/SIGINT (or ``stop`` is set)."""
+    stop = stop or StopFlag().install()
+    if not deploy.cameras:
+        raise ValueError("encoder: no cameras configured (cameras: [{name, source}] or --camera NAME=SOURCE)")
+    if deploy.torch_threads:
+        torch.set_num_threads(deploy.torch_threads)
+    cfg = deploy.settings
+    encoder = build_encoder(cfg.backbone, cfg.weights).eval().to(cfg.device)
+    notify = threading.Event()
+    with service_session(deploy, SERVICE, instance_id(SERVICE)) as (session, keys):
+        cams = [Camera(c, deploy, session, keys, notify, stop.event) for c in deploy.cameras]
+
+        def on_status_query(query: zenoh.Query) -> None:
+            for cam in cams:
+                key = keys.status(cam.name)
+                if zenoh.KeyExpr(key).intersects(query.key_expr):
+                    reply_json(query, key, cam.status)
+
+        qbl = session.declare_queryable(keys.status("*"), guarded(SERVICE, on_status_query))
+        for cam in cams:
+            if cam.reader:
+                cam.reader.start()
+        log(SERVICE, f"{encoder.name} on {cfg.device}, input {cfg.input_size}px, cameras "
+                     + ", ".join(f"{c.name}={c.cfg.source}" for c in cams) + f"; publishing {keys.features()}")
+        announced = False
+        try:
+            while not stop:
+                notify.wait(0.2)
+                notify.clear()
+                batch = []
+                for cam in cams:
+                    if len(batch) < MAX_BATCH and cam.ready() and (f := cam.slot.take()) is not None:
+                        batch.append((cam, f))
+                if not batch:
+                    if not announced and all(c.done for c in cams):
+                        log(SERVICE, "every camera finished; serving status until stopped")
+                        announced = True
+                    continue
+                try:
+                    feats = encoder(frames_to_tensor([f.image for _, f in batch]).to(cfg.device)).float().cpu()
+                except Exception as e:  # noqa: BLE001 - one bad batch must not stop the service
+                    log(SERVICE, f"encoding failed for {', '.join(c.name for c, _ in batch)}: {e}")
+                    continue
+                sent = time.time()
+                for (cam, f), x in zip(batch, feats, strict=True):
+                    msg = Features(camera=cam.name, seq=f.seq, capture_time=f.capture_time, backbone=encoder.name,
+                                   sent_time=sent)
+                    cam.pub.put(encode(msg, x.numpy()))
+                    cam.published += 1
+                notify.set()  # look again at once: other frames may be waiting
+        finally:
+            stop.set()
+            qbl.undeclare()
+            for cam in cams:
+                if cam.reader:
+                    cam.reader.join(timeout=5)
+                if cam.sub is not None:
+                    cam.sub.undeclare()
+            log(SERVICE, "stopped: " + ", ".join(f"{c.name} {c.published} frames published" for c in cams))

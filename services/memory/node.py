@@ -1,0 +1,184 @@
+"""One named memory as the memory service holds it: wire bytes in, wire bytes out.
+
+No Zenoh here (the service in ``service.py`` only moves bytes): every operation of the
+service is a method that takes the request's payload and returns the reply's, or raises
+``WireError`` / ``MemoryError_`` with a one-line message, having changed nothing.
+
+Example::
+
+    >>> from shared.config import IvmConfig, MemorySettings
+    >>> node = MemoryNode(MemorySettings(name="m"), IvmConfig(memory_size=10), channels=8, feature_hw=(4, 4))
+    >>> node.state().n, node.state().writes
+    (10, 0)
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared.config import IvmConfig, MemorySettings
+from shared.wire import (
+    Features,
+    MemoryReply,
+    MemoryRequest,
+    MemoryState,
+    RatesRequest,
+    RawScore,
+    ResetRequest,
+    Snapshot,
+    WireError,
+    decode,
+    encode,
+    from_json,
+)
+
+from .cubes import step_frames
+from .memory import MemoryError_, VisualMemory
+
+DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16, "bfloat16": torch.bfloat16}
+
+
+class MemoryNode:
+    """A memory, its file, and its counters; used from one thread at a time."""
+
+    def __init__(self, settings: MemorySettings, cfg: IvmConfig, channels: int, feature_hw: tuple[int, int],
+                 backbone: str = "") -> None:
+        self.settings, self.cfg, self.name = settings, cfg, settings.name
+        H, W = feature_hw
+        h, w = cfg.cube_size or (H, W)
+        if H % h or W % w:
+            raise MemoryError_(f"cube_size {h}x{w} does not tile the {H}x{W} feature map")
+        self.feature_shape = (channels, H, W)
+        self.backbone = backbone
+        self.file = Path(settings.file) if settings.file else None
+        self.frames = self.refused = self.dropped = 0
+        self.saved_time: float | None = None
+        self.cameras: set[str] = set()
+        if self.file and self.file.exists():
+            self.memory = VisualMemory.load(self.file, device=cfg.device, dtype=DTYPES[cfg.state_dtype])
+            self._check_fits(self.memory, f"memory file {self.file}")
+            self.memory.read_rate, self.memory.write_rate = cfg.read_rate, cfg.write_rate
+            self.saved_time = self.file.stat().st_mtime
+        else:
+            self.memory = VisualMemory(cfg.memory_size, channels, h, w, read_rate=cfg.read_rate,
+                                       write_rate=cfg.write_rate, seed=cfg.seed, translation=cfg.translation,
+                                       tangent=cfg.tangent, device=cfg.device, dtype=DTYPES[cfg.state_dtype],
+                                       backbone=backbone)
+        self._saved_writes = self.memory.writes
+        self._save_clock = time.monotonic()
+
+    def _check_fits(self, mem: VisualMemory, what: str) -> None:
+        c, H, W = self.feature_shape
+        if mem.c != c or H % mem.h or W % mem.w:
+            raise MemoryError_(f"{what}: cubes {mem.c}x{mem.h}x{mem.w} do not fit features {c}x{H}x{W}")
+        if self.backbone and mem.backbone and mem.backbone != self.backbone:
+            raise MemoryError_(f"{what}: written with backbone {mem.backbone}, not {self.backbone}")
+
+    # ------------------------------------------------------------------ checks
+    def frames_tensor(self, arr: np.ndarray | None, what: str) -> torch.Tensor:
+        """A validated (B, c, H, W) float tensor from a decoded body, else WireError."""
+        if arr is None:
+            raise WireError(f"{what}: carries no tensor")
+        if arr.dtype.kind != "f":
+            raise WireError(f"{what}: dtype {arr.dtype} is not a float type")
+        a = arr[None] if arr.ndim == 3 else arr
+        if a.ndim != 4 or tuple(a.shape[1:]) != self.feature_shape:
+            raise WireError(f"{what}: shape {list(arr.shape)} is not {list(self.feature_shape)} "
+                            f"or [B, {', '.join(map(str, self.feature_shape))}] (memory {self.name})")
+        return torch.from_numpy(np.array(a, dtype=np.float32))
+
+    def check_features(self, msg: Features) -> None:
+        if self.backbone and msg.backbone != self.backbone:
+            raise WireError(f"features of camera {msg.camera}: backbone {msg.backbone!r}, "
+                            f"memory {self.name} holds {self.backbone!r}")
+
+    # ------------------------------------------------------------------ the online path
+    def online(self, batch: list[tuple[Features, torch.Tensor]]) -> list[RawScore]:
+        """Online step (read, score, write) of frames from several cameras in one pass."""
+        t0 = time.perf_counter()
+        x = torch.cat([t for _, t in batch])
+        res = step_frames(self.memory, x, "step", self.cfg.cube_reduce)
+        ms = (time.perf_counter() - t0) * 1e3
+        self.frames += len(batch)
+        out = []
+        for (msg, _), score, cubes in zip(batch, res.scores, res.cubes, strict=True):
+            self.cameras.add(msg.camera)
+            out.append(RawScore(camera=msg.camera, seq=msg.seq, capture_time=msg.capture_time, memory=self.name,
+                                raw=score, cubes=[float(v) for v in cubes], writes=self.memory.writes,
+                                step_ms=round(ms, 3)))
+        return out
+
+    # ------------------------------------------------------------------ queries
+    def request(self, data: bytes) -> bytes:
+        """read | write | step | learn on framed frames; replies framed with the readings."""
+        msg, arr = decode(data, MemoryRequest)
+        x = self.frames_tensor(arr, f"{msg.op} request")
+        if msg.backbone and self.backbone and msg.backbone != self.backbone:
+            raise WireError(f"{msg.op} request: backbone {msg.backbone!r}, memory {self.name} holds {self.backbone!r}")
+        t0 = time.perf_counter()
+        res = step_frames(self.memory, x, msg.op, self.cfg.cube_reduce)
+        if msg.op == "step":
+            self.frames += x.shape[0]
+        reply = MemoryReply(op=msg.op, memory=self.name, scores=res.scores,
+                            cubes=[[float(v) for v in row] for row in res.cubes], writes=self.memory.writes,
+                            step_ms=round((time.perf_counter() - t0) * 1e3, 3))
+        return encode(reply, None if res.reading is None else res.reading.numpy())
+
+    def state(self) -> MemoryState:
+        m = self.memory
+        return MemoryState(name=self.name, n=m.n, c=m.c, h=m.h, w=m.w, dtype=str(m.dtype).removeprefix("torch."),
+                           device=str(m.device), read_rate=m.read_rate, write_rate=m.write_rate, writes=m.writes,
+                           last_write_time=m.last_write_time, backbone=m.backbone, cubes_in_use=m.cubes_in_use(),
+                           nbytes=m.nbytes(), cameras=sorted(self.cameras), frames=self.frames,
+                           refused=self.refused, dropped=self.dropped,
+                           file=str(self.file) if self.file else None, saved_time=self.saved_time)
+
+    def snapshot(self) -> bytes:
+        return encode(Snapshot(memory=self.name, writes=self.memory.writes), self.memory.to_bytes())
+
+    def restore(self, data: bytes) -> MemoryState:
+        """Replace the memory by a snapshot (checked first: a bad one changes nothing)."""
+        _, body = decode(data, Snapshot)
+        if body is None:
+            raise WireError("restore: the snapshot carries no memory")
+        cfg = self.cfg
+        mem = VisualMemory.from_bytes(body.tobytes(), device=cfg.device, dtype=DTYPES[cfg.state_dtype],
+                                      what="restore snapshot")
+        self._check_fits(mem, "restore snapshot")
+        self.memory = mem
+        self._saved_writes = -1  # save soon
+        return self.state()
+
+    def reset(self, data: bytes) -> MemoryState:
+        req = from_json(data, ResetRequest) if data else ResetRequest()
+        self.memory.reset(req.seed)
+        self.frames = 0
+        self._saved_writes = -1
+        return self.state()
+
+    def rates(self, data: bytes) -> MemoryState:
+        req = from_json(data, RatesRequest) if data else RatesRequest()
+        if req.read_rate is not None:
+            self.memory.read_rate = req.read_rate
+        if req.write_rate is not None:
+            self.memory.write_rate = req.write_rate
+        return self.state()
+
+    # ------------------------------------------------------------------ persistence
+    @property
+    def dirty(self) -> bool:
+        return self.memory.writes != self._saved_writes
+
+    def save_if_due(self, force: bool = False) -> bool:
+        """Save atomically when changed and ``save_every`` seconds passed (or ``force``)."""
+        if not self.file or not self.dirty:
+            return False
+        if not force and time.monotonic() - self._save_clock < self.settings.save_every:
+            return False
+        self.memory.save(self.file)
+        self.saved_time, self._saved_writes, self._save_clock = time.time(), self.memory.writes, time.monotonic()
+        return True

@@ -1,0 +1,218 @@
+"""Memory service: holds one or more named visual memories and serves them over Zenoh.
+
+Inputs: ``camera/*/features`` (framed Features, from the encoder) and the queryables
+``memory/<name>/{read,write,step,learn,state,snapshot,restore,reset,rates}``.
+Outputs: ``camera/<cam>/raw`` (JSON RawScore, to the scorer) and the query replies.
+
+Each memory has a worker thread that owns it: Zenoh callbacks only decode, check and queue
+(the features of a camera cross the network once).  The worker answers queued queries,
+then steps the waiting frames (at most one per camera, so several cameras sharing a memory
+go through it in one pass), then saves the memory atomically when it changed and
+``save_every`` seconds passed.  On SIGTERM it finishes the work in hand and saves.
+
+Run it with ``ivm memory --config FILE`` or ``python -m services.memory.service``.
+"""
+
+from __future__ import annotations
+
+import collections
+import queue
+import threading
+import time
+
+import torch
+import zenoh
+
+from services.encoder.model import feature_shape
+from shared.config import DeployConfig, MemorySettings
+from shared.keys import Keys
+from shared.transport import (
+    FRAMED,
+    JSON,
+    StopFlag,
+    guarded,
+    instance_id,
+    log,
+    query_payload,
+    reply_error,
+    reply_json,
+    service_session,
+)
+from shared.wire import Features, WireError, decode, to_json
+
+from .node import MemoryNode
+
+SERVICE = "memory"
+
+
+class MemoryWorker(threading.Thread):
+    """The thread that owns one MemoryNode."""
+
+    def __init__(self, node: MemoryNode, session: zenoh.Session, keys: Keys, stop: StopFlag) -> None:
+        super().__init__(name=f"memory-{node.name}", daemon=True)
+        self.node, self.session, self.keys, self.stop = node, session, keys, stop
+        self.frames: collections.deque = collections.deque()
+        self.queries: queue.SimpleQueue = queue.SimpleQueue()
+        self.lock = threading.Lock()
+        self.wake = threading.Event()
+        self.publishers: dict[str, zenoh.Publisher] = {}
+
+    # called on Zenoh threads ------------------------------------------------------------
+    def offer_frame(self, msg: Features, x: torch.Tensor) -> None:
+        with self.lock:
+            self.frames.append((msg, x))
+            while len(self.frames) > self.node.settings.queue:
+                old, _ = self.frames.popleft()
+                self.node.dropped += 1
+                log(SERVICE, f"memory {self.node.name} fell behind: dropped frame {old.seq} of camera {old.camera}")
+        self.wake.set()
+
+    def offer_query(self, op: str, query: zenoh.Query) -> None:
+        self.queries.put((op, query))
+        self.wake.set()
+
+    # the worker ---------------------------------------------------------------------------
+    def _batch(self) -> list:
+        """The oldest waiting frame of each camera, in arrival order."""
+        with self.lock:
+            taken, cams, rest = [], set(), collections.deque()
+            while self.frames:
+                item = self.frames.popleft()
+                (rest if item[0].camera in cams else taken).append(item)
+                cams.add(item[0].camera)
+            self.frames = rest
+            return taken
+
+    def _answer(self, op: str, query: zenoh.Query) -> None:
+        node, key = self.node, self.keys.memory(self.node.name, op)
+        data = query_payload(query)
+        if op in ("read", "write", "step", "learn"):
+            query.reply(key, node.request(data), encoding=FRAMED)
+        elif op == "state":
+            reply_json(query, key, node.state())
+        elif op == "snapshot":
+            query.reply(key, node.snapshot(), encoding=FRAMED)
+        elif op == "restore":
+            reply_json(query, key, node.restore(data))
+            log(SERVICE, f"memory {node.name} restored from a snapshot ({node.memory.writes} writes)")
+        elif op == "reset":
+            reply_json(query, key, node.reset(data))
+            log(SERVICE, f"memory {node.name} reset")
+        elif op == "rates":
+            reply_json(query, key, node.rates(data))
+            log(SERVICE, f"memory {node.name} rates now {node.memory.read_rate}/{node.memory.write_rate}")
+        else:
+            reply_error(query, f"unknown memory operation {op!r}")
+
+    def _publish(self, camera: str, payload: bytes) -> None:
+        if camera not in self.publishers:
+            self.publishers[camera] = self.session.declare_publisher(
+                self.keys.raw(camera), encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.publishers[camera].put(payload)
+
+    def run(self) -> None:
+        node = self.node
+        while True:
+            self.wake.wait(0.5)
+            self.wake.clear()
+            while not self.queries.empty():
+                op, query = self.queries.get()
+                guarded(SERVICE, lambda q, op=op: self._answer(op, q))(query)
+            batch = self._batch()
+            if batch:
+                try:
+                    for raw in node.online(batch):
+                        self._publish(raw.camera, to_json(raw))
+                except Exception as e:  # noqa: BLE001 - a bad batch must not stop the service
+                    node.refused += len(batch)
+                    log(SERVICE, f"memory {node.name}: step failed ({type(e).__name__}: {e})")
+                if self.frames:
+                    self.wake.set()
+            try:
+                node.save_if_due(force=bool(self.stop) and not self.frames)
+            except OSError as e:
+                log(SERVICE, f"memory {node.name}: cannot save to {node.file} ({e.strerror}); will retry")
+            if self.stop and not self.frames and self.queries.empty():
+                return
+
+
+def build_nodes(deploy: DeployConfig, names: list[str] | None = None) -> list[MemoryNode]:
+    """The configured memories (all, or those named), loaded from their files when present."""
+    cfg = deploy.settings
+    c, H, W = feature_shape(cfg.backbone, cfg.input_size)
+    chosen: list[MemorySettings] = [m for m in deploy.memories if not names or m.name in names]
+    if names and len(chosen) != len(set(names)):
+        missing = set(names) - {m.name for m in chosen}
+        raise ValueError(f"memory {', '.join(sorted(missing))}: not in the config "
+                         f"(configured: {', '.join(m.name for m in deploy.memories)})")
+    return [MemoryNode(m, cfg, c, (H, W), backbone=cfg.backbone) for m in chosen]
+
+
+def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | None = None) -> None:
+    """Serve the configured memories until SIGTERM/SIGINT (or ``stop`` is set)."""
+    stop = stop or StopFlag().install()
+    if deploy.torch_threads:
+        torch.set_num_threads(deploy.torch_threads)
+    nodes = build_nodes(deploy, names)
+    for n in nodes:
+        m = n.memory
+        src = f"loaded from {n.file} ({m.writes} writes)" if n.saved_time else "fresh"
+        log(SERVICE, f"memory {n.name}: {m.n}x{m.c}x{m.h}x{m.w} {str(m.dtype).removeprefix('torch.')} on "
+                     f"{m.device}, {src}, cameras {', '.join(n.settings.cameras)}")
+    with service_session(deploy, SERVICE, instance_id(SERVICE, "-".join(n.name for n in nodes))) as (session, keys):
+        workers = {n.name: MemoryWorker(n, session, keys, stop) for n in nodes}
+
+        def route(camera: str) -> MemoryWorker | None:
+            m = deploy.memory_for(camera)
+            return workers.get(m.name) if m else None
+
+        def on_features(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            camera = key.split("/")[-2]
+            worker = route(camera)
+            if worker is None:
+                return  # a camera that another memory service serves
+            try:
+                msg, arr = decode(sample.payload.to_bytes(), Features)
+                if msg.camera != camera:
+                    raise WireError(f"header camera {msg.camera!r} does not match the key's {camera!r}")
+                worker.node.check_features(msg)
+                worker.offer_frame(msg, worker.node.frames_tensor(arr, f"features of camera {camera}"))
+            except (WireError, ValueError) as e:
+                worker.node.refused += 1
+                log(SERVICE, f"refused a publication on {key}: {e}")
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                name, op = keys.memory_op_of(str(query.key_expr))
+                if name == "*":  # a look at every memory: answered here, it is quick
+                    if op != "state":
+                        raise ValueError(f"memory '*': name one memory for {op}")
+                    for w in workers.values():
+                        reply_json(query, keys.memory(w.node.name, "state"), w.node.state())
+                elif name in workers:
+                    workers[name].offer_query(op, query)  # answered (and dropped) by its worker
+                    return
+            except Exception as e:  # noqa: BLE001 - always answer
+                reply_error(query, str(e))
+            query.drop()
+
+        for w in workers.values():
+            w.start()
+        sub = session.declare_subscriber(keys.features("*"), on_features)
+        qbl = session.declare_queryable(f"{keys.root}/memory/**", on_query)
+        log(SERVICE, f"serving {', '.join(workers)} on {keys.root}/memory/<name>/<op>, stepping {keys.features()}")
+        try:
+            while not stop.wait(0.5):
+                pass
+        finally:
+            log(SERVICE, "stopping: finishing queued work and saving")
+            sub.undeclare()
+            qbl.undeclare()
+            for w in workers.values():
+                w.wake.set()
+                w.join(timeout=120)
+            for n in nodes:
+                if n.file:
+                    log(SERVICE, f"memory {n.name}: {n.memory.writes} writes, saved to {n.file}")
+        time.sleep(0.05)

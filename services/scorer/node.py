@@ -1,0 +1,86 @@
+"""The scorer as a service holds it: per-camera ranking of raw scores; no Zenoh here.
+
+Example::
+
+    >>> from shared.config import IvmConfig
+    >>> from shared.wire import RawScore
+    >>> node = ScorerNode(IvmConfig(window=3, top_k=1))
+    >>> score, event = node.push(RawScore(camera="c", seq=0, capture_time=0, memory="m", raw=0.5, cubes=[0.5],
+    ...                                   writes=1))
+    >>> score.rank, score.interesting, event is not None
+    (1, True, True)
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from pathlib import Path
+from typing import TextIO
+
+from shared.config import IvmConfig
+from shared.wire import Event, RawScore, Score, ScorerTop, ScorerWindow, TopEntry
+
+from .ranking import StreamRanker
+
+
+class CameraRanking:
+    """One camera's ranker, its frames' sequence numbers, and its results file."""
+
+    def __init__(self, camera: str, cfg: IvmConfig, results: Path | None) -> None:
+        self.camera = camera
+        self.ranker = StreamRanker(cfg.window, cfg.top_k, cfg.smoothing, keep_top=max(12, cfg.top_k),
+                                   separation=cfg.top_separation)
+        self.seqs: collections.deque[int] = collections.deque(maxlen=cfg.window)
+        self.by_position: list[int] = []  # stream position -> seq, for the top list
+        self.last_seq = -1
+        self.file: TextIO | None = None
+        if results:
+            results.mkdir(parents=True, exist_ok=True)
+            self.file = (results / f"{camera}.txt").open("a", buffering=1)  # whole lines, flushed each
+
+    def push(self, raw: RawScore) -> tuple[Score, Event | None]:
+        r = self.ranker.push(raw.raw)
+        self.seqs.append(raw.seq)
+        self.by_position.append(raw.seq)
+        self.last_seq = raw.seq
+        latency = max(0.0, (time.time() - raw.capture_time) * 1e3) if raw.capture_time else 0.0
+        score = Score(camera=self.camera, seq=raw.seq, capture_time=raw.capture_time, raw=r.raw, score=r.score,
+                      rank=r.rank, window=len(self.seqs), interesting=r.interesting, latency_ms=round(latency, 2))
+        if self.file:
+            self.file.write(f"{raw.seq} {r.score:.6f}\n")  # SubT results format: frame index, score
+        event = Event(camera=self.camera, seq=raw.seq, capture_time=raw.capture_time, score=r.score,
+                      rank=r.rank) if r.interesting else None
+        return score, event
+
+    def top(self) -> ScorerTop:
+        return ScorerTop(camera=self.camera, frames=self.ranker.frames,
+                         top=[TopEntry(seq=self.by_position[p], score=s) for p, s in self.ranker.top()])
+
+    def window(self) -> ScorerWindow:
+        return ScorerWindow(camera=self.camera, seqs=list(self.seqs), scores=self.ranker.recent())
+
+    def close(self) -> None:
+        if self.file:
+            self.file.close()
+
+
+class ScorerNode:
+    """Rankings of every camera seen; frames that arrive out of order are refused."""
+
+    def __init__(self, cfg: IvmConfig, results_dir: str | Path | None = None) -> None:
+        self.cfg = cfg
+        self.results = Path(results_dir) if results_dir else None
+        self.cameras: dict[str, CameraRanking] = {}
+
+    def push(self, raw: RawScore) -> tuple[Score, Event | None]:
+        cam = self.cameras.get(raw.camera)
+        if cam is None:
+            cam = self.cameras[raw.camera] = CameraRanking(raw.camera, self.cfg, self.results)
+        if raw.seq <= cam.last_seq:
+            raise ValueError(f"camera {raw.camera}: frame {raw.seq} after frame {cam.last_seq} (out of order)")
+        return cam.push(raw)
+
+    def close(self) -> None:
+        for cam in self.cameras.values():
+            cam.close()

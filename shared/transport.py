@@ -1,0 +1,137 @@
+"""Zenoh plumbing shared by the services: session config, liveliness, safe query handling.
+
+Only the services and the CLI import this; the pure cores (memory, models, ranking) never do.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+import zenoh
+
+from .config import DeployConfig, ZenohSettings
+from .keys import Keys
+from .wire import PROTOCOL_VERSION, Msg, WireError, error_body, error_text, to_json
+
+JSON = zenoh.Encoding.APPLICATION_JSON
+FRAMED = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(f"ivm/{PROTOCOL_VERSION}")
+
+
+def zenoh_config(z: ZenohSettings, listen: list[str] | None = None) -> zenoh.Config:
+    """A zenoh.Config from the settings; multicast scouting off unless asked, listen explicit."""
+    conf = zenoh.Config.from_file(z.config_file) if z.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(z.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
+    conf.insert_json5("listen/endpoints", json.dumps(z.listen if listen is None else listen))
+    conf.insert_json5("connect/endpoints", json.dumps(z.connect))
+    return conf
+
+
+def log(service: str, message: str) -> None:
+    """One line on stderr, prefixed by the service name and time."""
+    print(f"{time.strftime('%H:%M:%S')} ivm {service}: {message}", file=sys.stderr, flush=True)
+
+
+def instance_id(service: str, name: str = "") -> str:
+    host = socket.gethostname().split(".")[0].replace(" ", "-") or "host"
+    return f"{name or service}-{host}-{os.getpid()}"
+
+
+class StopFlag:
+    """Set by SIGTERM / SIGINT (or by code); services poll or wait on it."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+
+    def install(self) -> StopFlag:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, lambda *_: self.event.set())
+        return self
+
+    def wait(self, seconds: float) -> bool:
+        return self.event.wait(seconds)
+
+    def set(self) -> None:
+        self.event.set()
+
+    def __bool__(self) -> bool:
+        return self.event.is_set()
+
+
+@contextmanager
+def service_session(deploy: DeployConfig, service: str, ident: str = "") -> Iterator[tuple[zenoh.Session, Keys]]:
+    """Open the session, declare ``alive/<service>/<id>`` and yield (session, keys)."""
+    keys = Keys(deploy.robot, deploy.prefix)
+    ident = ident or instance_id(service)
+    with zenoh.open(zenoh_config(deploy.zenoh)) as session:
+        token = session.liveliness().declare_token(keys.alive(service, ident))
+        try:
+            yield session, keys
+        finally:
+            token.undeclare()
+
+
+def reply_error(query: zenoh.Query, message: str) -> None:
+    try:
+        query.reply_err(error_body(message), encoding=JSON)
+    except Exception:  # noqa: BLE001 - the caller may be gone; nothing else to do
+        pass
+
+
+def reply_json(query: zenoh.Query, key: str, msg: Msg) -> None:
+    query.reply(key, to_json(msg), encoding=JSON)
+
+
+def guarded(service: str, handler: Callable[[zenoh.Query], None]) -> Callable[[zenoh.Query], None]:
+    """Wrap a queryable handler: any exception becomes an error reply, the query is always dropped."""
+    def run(query: zenoh.Query) -> None:
+        try:
+            handler(query)
+        except (WireError, ValueError, OSError) as e:
+            log(service, f"refused {query.key_expr}: {e}")
+            reply_error(query, str(e).splitlines()[0] if str(e) else type(e).__name__)
+        except Exception as e:  # noqa: BLE001 - never let Zenoh swallow it and leave the caller waiting
+            log(service, f"error answering {query.key_expr}: {type(e).__name__}: {e}")
+            reply_error(query, f"internal error: {type(e).__name__}: {e}")
+        finally:
+            query.drop()
+    return run
+
+
+def query_payload(query: zenoh.Query) -> bytes:
+    return query.payload.to_bytes() if query.payload is not None else b""
+
+
+class RemoteError(RuntimeError):
+    """A service answered with an error, or nobody answered."""
+
+
+def get(session: zenoh.Session, key: str, payload: bytes | None = None, timeout: float = 10.0,
+        all_replies: bool = False) -> list[tuple[str, bytes]]:
+    """Query and return [(key, payload)]; an error reply or no reply raises RemoteError."""
+    kw = dict(timeout=timeout)
+    if payload is not None:
+        kw["payload"] = payload
+    if all_replies:
+        kw["consolidation"] = zenoh.ConsolidationMode.NONE
+        kw["target"] = zenoh.QueryTarget.ALL
+    out, errors = [], []
+    for reply in session.get(key, **kw):
+        if reply.ok is not None:
+            out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+        else:
+            errors.append(error_text(reply.err.payload.to_bytes()))
+    if errors and not out:
+        raise RemoteError(f"{key}: {errors[0]}")
+    if not out:
+        raise RemoteError(f"{key}: no service answered (is it running and reachable?)")
+    return out
