@@ -177,3 +177,10 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 if cam.sub is not None:
                     cam.sub.undeclare()
             log(SERVICE, "stopped: " + ", ".join(f"{c.name} {c.published} frames published" for c in cams))
+
+
+if __name__ == "__main__":  # python -m services.encoder.service [flags of `ivm encoder`]
+    import sys
+
+    from ivm.cli import main as cli_main
+    raise SystemExit(cli_main(["encoder", *sys.argv[1:]]))

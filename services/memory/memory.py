@@ -79,7 +79,7 @@ import torch
 
 TAN_SCALE = 3.14159 / 2  # slightly below pi/2, so that tan() stays finite at similarity 1
 _EPS = 1e-12
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 1: pixel-domain state; 2: the packed spectrum
 
 
 class MemoryError_(ValueError):
@@ -557,10 +557,17 @@ class VisualMemory:
                 "dtype": str(self.dtype).removeprefix("torch."), "cubes_in_use": self.cubes_in_use()}
 
     def to_bytes(self) -> bytes:
-        """The saved state as bytes (an .npz archive, no pickle)."""
+        """The saved state as bytes (an .npz archive, no pickle).
+
+        It holds the packed spectrum itself (``reals``, ``pairs``, the norms), so that a
+        memory rebuilt from it is bit-identical; ``VisualMemory.from_bytes(...).state`` gives
+        the (n, c, h, w) state.  Files of format 1 (a pixel-domain ``state``) still load.
+        """
         import io
+        self._flush()
         buf = io.BytesIO()
-        np.savez(buf, state=self.state.float().cpu().numpy(), usage=self.usage.cpu().numpy(),
+        np.savez(buf, reals=self._reals.cpu().numpy(), pairs=self._pairs.cpu().numpy(),
+                 sqnorm=self._sqnorm.cpu().numpy(), usage=self.usage.cpu().numpy(),
                  meta=np.frombuffer(json.dumps(self.metadata()).encode(), dtype=np.uint8))
         return buf.getvalue()
 
@@ -590,23 +597,39 @@ class VisualMemory:
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as z:
                 meta = json.loads(bytes(z["meta"]).decode())
-                state = torch.from_numpy(np.array(z["state"], dtype=np.float32))
-                usage = torch.from_numpy(np.array(z["usage"], dtype=np.float64)) if "usage" in z else None
+                arrays = {k: np.array(z[k]) for k in ("state", "reals", "pairs", "sqnorm", "usage") if k in z}
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
             raise MemoryError_(f"{what}: not a valid ivm memory file ({type(e).__name__}: {e})") from None
         try:
             shape = (int(meta["n"]), int(meta["c"]), int(meta["h"]), int(meta["w"]))
-            if tuple(state.shape) != shape:
-                raise MemoryError_(f"{what}: state shape {tuple(state.shape)} does not match its metadata {shape}")
             mem = cls(*shape, read_rate=float(meta["read_rate"]), write_rate=float(meta["write_rate"]),
                       seed=int(meta.get("seed", 0)), translation=bool(meta.get("translation", True)),
                       tangent=bool(meta.get("tangent", True)), device=device, dtype=dtype,
                       backbone=str(meta.get("backbone", "")))
         except (KeyError, TypeError, ValueError) as e:
             raise MemoryError_(f"{what}: bad metadata ({e})") from None
-        mem.state = state
+        if "reals" in arrays:  # format 2: the packed spectrum, restored bit for bit
+            n, c = shape[:2]
+            want = {"reals": (mem.pack.nreal, n, c), "pairs": (mem.pack.npair, n, 2 * c), "sqnorm": (n,)}
+            for k, sh in want.items():
+                if k not in arrays or arrays[k].shape != sh:
+                    got = arrays[k].shape if k in arrays else "missing"
+                    raise MemoryError_(f"{what}: {k} has shape {got}, its metadata needs {sh}")
+            if not all(np.isfinite(arrays[k]).all() for k in want):
+                raise MemoryError_(f"{what}: contains NaN or infinite values")
+            mem._reals = torch.from_numpy(arrays["reals"]).to(mem.device, mem.dtype).contiguous()
+            mem._pairs = torch.from_numpy(arrays["pairs"]).to(mem.device, mem.dtype).contiguous()
+            mem._sqnorm = torch.from_numpy(arrays["sqnorm"]).to(mem.device, torch.float64)
+        elif "state" in arrays:
+            state = torch.from_numpy(arrays["state"].astype(np.float32))
+            if tuple(state.shape) != shape:
+                raise MemoryError_(f"{what}: state shape {tuple(state.shape)} does not match its metadata {shape}")
+            mem.state = state
+        else:
+            raise MemoryError_(f"{what}: holds neither a spectrum nor a state")
+        usage = arrays.get("usage")
         if usage is not None and usage.shape == (mem.n,):
-            mem.usage = usage.to(mem.device)
+            mem.usage = torch.from_numpy(usage.astype(np.float64)).to(mem.device)
         mem.writes = int(meta.get("writes", 0))
         mem.last_write_time = meta.get("last_write_time")
         return mem

@@ -216,3 +216,10 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
                 if n.file:
                     log(SERVICE, f"memory {n.name}: {n.memory.writes} writes, saved to {n.file}")
         time.sleep(0.05)
+
+
+if __name__ == "__main__":  # python -m services.memory.service [flags of `ivm memory`]
+    import sys
+
+    from ivm.cli import main as cli_main
+    raise SystemExit(cli_main(["memory", *sys.argv[1:]]))

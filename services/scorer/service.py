@@ -76,3 +76,10 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 node.close()
             log(SERVICE, "stopped: " + ", ".join(f"{c.camera} {c.ranker.frames} frames"
                                                  for c in node.cameras.values()))
+
+
+if __name__ == "__main__":  # python -m services.scorer.service [flags of `ivm scorer`]
+    import sys
+
+    from ivm.cli import main as cli_main
+    raise SystemExit(cli_main(["scorer", *sys.argv[1:]]))

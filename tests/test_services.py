@@ -1,0 +1,256 @@
+"""The services as users deploy them: real processes, a real router, real Zenoh on loopback.
+
+One router process and one ``ivm up`` (encoder, memory, scorer as separate processes) stream
+the bundled clip through two cameras; the test watches from its own Zenoh session.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+import zenoh
+
+from services.memory import VisualMemory
+from shared.config import ZenohSettings
+from shared.keys import Keys
+from shared.transport import RemoteError, get, zenoh_config
+from shared.wire import CameraStatus, Event, Features, MemoryState, Score, Snapshot, decode, encode, from_json
+
+IVM = [sys.executable, "-m", "ivm"]
+CUTS = (30, 187, 242)  # scene cuts of bikes.mp4
+FRAMES = 250
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def ivm(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    return subprocess.run([*IVM, *args], capture_output=True, text=True, timeout=timeout, env=env)
+
+
+class Collector:
+    """Scores, events and camera status as seen by an outside subscriber."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.scores: dict[str, list[Score]] = {}
+        self.events: list[Event] = []
+        self.status: dict[str, CameraStatus] = {}
+        self.alive: dict[str, str] = {}  # token key -> "PUT" | "DELETE"
+        self.lock = threading.Lock()
+
+        def on(model, sink):
+            def cb(sample: zenoh.Sample) -> None:
+                with self.lock:
+                    sink(from_json(sample.payload.to_bytes(), model))
+            return cb
+
+        self.subs = [
+            session.declare_subscriber(keys.score("*"), on(Score, lambda m: self.scores.setdefault(m.camera, [])
+                                                           .append(m))),
+            session.declare_subscriber(keys.event("*"), on(Event, self.events.append)),
+            session.declare_subscriber(keys.status("*"), on(CameraStatus, lambda m: self.status.__setitem__(
+                m.camera, m))),
+            session.liveliness().declare_subscriber(f"{keys.root}/alive/**", self._alive, history=True),
+        ]
+
+    def _alive(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.alive[str(sample.key_expr)] = str(sample.kind).rsplit(".", 1)[-1]
+
+    def tokens(self, service: str) -> list[str]:
+        with self.lock:
+            return [k for k, v in self.alive.items() if f"/alive/{service}/" in k and v == "PUT"]
+
+
+def wait_for(cond, timeout: float, what: str, procs=()) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        for p in procs:
+            if p.poll() is not None:
+                raise AssertionError(f"{what}: a process exited early with {p.returncode}")
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.1)
+
+
+@pytest.fixture(scope="module")
+def deployment(tmp_path_factory, bikes):
+    """A router, then ``ivm up`` of the three services on two cameras; yields the handles."""
+    tmp = tmp_path_factory.mktemp("deploy")
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    robot = f"test{os.getpid()}"
+    cfg = {
+        "robot": robot, "hub": None,
+        "zenoh": {"mode": "peer", "connect": [endpoint], "listen": ["tcp/127.0.0.1:0"]},
+        "cameras": [{"name": "front", "source": str(bikes)}, {"name": "rear", "source": str(bikes)}],
+        "memories": [{"name": "front", "cameras": ["front"], "file": str(tmp / "front.npz"), "save_every": 1},
+                     {"name": "rear", "cameras": ["rear"], "file": str(tmp / "rear.npz"), "save_every": 1}],
+        "scorer": {"results_dir": str(tmp / "results")},
+        "settings": {"memory_size": 100},
+    }
+    cfg_file = tmp / "deploy.yaml"
+    cfg_file.write_text(yaml.safe_dump(cfg))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    router = subprocess.Popen([*IVM, "router", "-l", endpoint, "--robot", robot], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    keys = Keys(robot)
+    session = zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint])))
+    seen = Collector(session, keys)
+    wait_for(lambda: seen.tokens("router"), 30, "the router's liveliness token", [router])
+    up = subprocess.Popen([*IVM, "up", "-c", str(cfg_file), "--run-dir", str(tmp / "run")], env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        yield {"tmp": tmp, "cfg": cfg_file, "endpoint": endpoint, "robot": robot, "keys": keys, "session": session,
+               "seen": seen, "up": up, "router": router}
+    finally:
+        for p in (up, router):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(60)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+        session.close()
+
+
+@pytest.fixture(scope="module")
+def streamed(deployment):
+    """Waits until both cameras finished and every frame was scored."""
+    seen, up = deployment["seen"], deployment["up"]
+
+    def done() -> bool:
+        with seen.lock:
+            return all(seen.status.get(c) is not None and seen.status[c].state == "finished"
+                       and len(seen.scores.get(c, [])) >= FRAMES for c in ("front", "rear"))
+    wait_for(done, 400, "both cameras to be streamed and scored", [up])
+    return deployment
+
+
+def test_every_frame_of_both_cameras_is_scored_in_order(streamed):
+    seen = streamed["seen"]
+    for cam in ("front", "rear"):
+        seqs = [s.seq for s in seen.scores[cam]]
+        assert seqs == list(range(FRAMES)), f"{cam}: frames missing or out of order"
+        assert seen.status[cam].last_seq == FRAMES - 1
+        assert all(np.isfinite(s.score) and 1 <= s.rank <= s.window for s in seen.scores[cam])
+
+
+def test_frames_after_the_scene_cuts_are_interesting(streamed):
+    seen = streamed["seen"]
+    for cam in ("front", "rear"):
+        interesting = {s.seq for s in seen.scores[cam] if s.interesting}
+        for cut in CUTS:
+            assert interesting & set(range(cut, cut + 3)), f"{cam}: no interesting frame just after cut {cut}"
+        assert len(interesting) < FRAMES // 4  # ... and not everything is
+        assert {e.seq for e in seen.events if e.camera == cam} == interesting
+
+
+def test_memory_writes_equal_frames_and_results_files(streamed):
+    for name in ("front", "rear"):
+        out = ivm("memory", "state", "--name", name, "-e", streamed["endpoint"], "--robot", streamed["robot"])
+        assert out.returncode == 0, out.stderr
+        state = MemoryState.model_validate_json(out.stdout.strip().splitlines()[-1])
+        assert state.writes == state.frames == FRAMES and state.cameras == [name]
+        assert (state.n, state.c, state.h, state.w) == (100, 320, 10, 10)
+    lines = (streamed["tmp"] / "results" / "front.txt").read_text().split()
+    assert [int(v) for v in lines[0::2]] == list(range(FRAMES))  # SubT results: "frame score" per line
+
+
+def test_scorer_top_and_window_queries(streamed):
+    session, keys = streamed["session"], streamed["keys"]
+    [(key, data)] = get(session, keys.scorer("front", "top"))
+    top = json.loads(data)
+    assert key.endswith("/scorer/front/top") and top["frames"] == FRAMES
+    assert {t["seq"] for t in top["top"][:8]} & set(range(30, 33))
+    window = json.loads(get(session, keys.scorer("rear", "window"))[0][1])
+    assert window["seqs"] == list(range(FRAMES - 100, FRAMES)) and len(window["scores"]) == 100
+    both = get(session, keys.scorer("*", "top"), all_replies=True)
+    assert sorted(k.split("/")[-2] for k, _ in both) == ["front", "rear"]
+
+
+def test_garbage_and_bad_tensors_on_the_features_key_are_refused(streamed):
+    session, keys = streamed["session"], streamed["keys"]
+
+    def state() -> MemoryState:
+        return from_json(get(session, keys.memory("front", "state"))[0][1], MemoryState)
+
+    before = state()
+    snap_before = get(session, keys.memory("front", "snapshot"), timeout=30)[0][1]
+    nan = np.zeros((320, 10, 10), np.float32)
+    nan[0, 0, 0] = np.nan
+    bad = [b"garbage bytes", b"IVM\x01" + b"\xff" * 40,
+           encode(Features(camera="front", seq=999, capture_time=0, backbone="efficientnet-lite0"), nan),
+           encode(Features(camera="front", seq=999, capture_time=0, backbone="efficientnet-lite0"),
+                  np.zeros((320, 5, 10), np.float32)),
+           encode(Features(camera="front", seq=999, capture_time=0, backbone="vgg16"),
+                  np.zeros((320, 10, 10), np.float32))]
+    for payload in bad:
+        session.put(keys.features("front"), payload)
+    wait_for(lambda: state().refused >= before.refused + len(bad), 20, "the memory to refuse the messages")
+    after = state()
+    assert after.writes == before.writes and after.frames == before.frames
+    assert get(session, keys.memory("front", "snapshot"), timeout=30)[0][1] == snap_before
+    # an unknown operation and a bad query payload get an error reply, not silence
+    with pytest.raises(RemoteError, match="memory"):
+        get(session, keys.memory("front", "state") + "/extra")
+    with pytest.raises(RemoteError, match="MemoryRequest"):
+        get(session, keys.memory("front", "step"), payload=b"not a tensor")
+
+
+def test_snapshot_restored_into_a_fresh_memory_service_is_identical(streamed):
+    tmp, endpoint = streamed["tmp"], streamed["endpoint"]
+    snap = tmp / "front.snap"
+    out = ivm("memory", "snapshot", str(snap), "--name", "front", "-e", endpoint, "--robot", streamed["robot"])
+    assert out.returncode == 0, out.stderr
+    fresh_robot = streamed["robot"] + "b"
+    cfg = yaml.safe_load(streamed["cfg"].read_text())
+    cfg.update(robot=fresh_robot, memories=[{"name": "front", "file": str(tmp / "fresh" / "front.npz")}])
+    (tmp / "fresh.yaml").write_text(yaml.safe_dump(cfg))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    fresh = subprocess.Popen([*IVM, "memory", "-c", str(tmp / "fresh.yaml")], env={**env, "IVM_SEED": "7"},
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        out = ivm("memory", "restore", str(snap), "--name", "front", "-e", endpoint, "--robot", fresh_robot)
+        assert out.returncode == 0, out.stderr + (fresh.stderr.read() if fresh.poll() is not None else "")
+        restored = json.loads(out.stdout)
+        assert restored["writes"] == FRAMES
+        keys = Keys(fresh_robot)
+        again = get(streamed["session"], keys.memory("front", "snapshot"), timeout=30)[0][1]
+        a = VisualMemory.from_bytes(decode(snap.read_bytes(), Snapshot)[1].tobytes())
+        b = VisualMemory.from_bytes(decode(again, Snapshot)[1].tobytes())
+        assert a.writes == b.writes and np.array_equal(a.state.numpy(), b.state.numpy())
+    finally:
+        fresh.send_signal(signal.SIGTERM)
+        fresh.wait(60)
+
+
+def test_killed_service_token_disappears_and_up_stops_the_rest(streamed):
+    seen, up = streamed["seen"], streamed["up"]
+    [token] = seen.tokens("scorer")
+    pid = int(token.rsplit("-", 1)[-1])
+    os.kill(pid, signal.SIGKILL)
+    wait_for(lambda: not seen.tokens("scorer"), 10, "the killed scorer's token to disappear")
+    assert up.wait(90) == 1  # ivm up noticed, stopped the others and failed
+    wait_for(lambda: not seen.tokens("encoder") and not seen.tokens("memory"), 30, "the other tokens to go")
+    assert seen.tokens("router")  # the router was not ivm up's
+    out = up.stdout.read()
+    assert "scorer exited" in out
+    assert Path(streamed["tmp"] / "front.npz").exists()  # saved on SIGTERM
+    saved = VisualMemory.load(streamed["tmp"] / "front.npz")
+    assert saved.writes == FRAMES

@@ -1,0 +1,197 @@
+"""Wire protocol, keys, deploy config, and the service cores (memory node, scorer node, camera slot)."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from services.encoder.cameras import CameraReader, Frame, LatestSlot
+from services.memory import VisualMemory
+from services.memory.node import MemoryNode
+from services.scorer.node import ScorerNode
+from shared.config import ConfigError, IvmConfig, MemorySettings, load_deploy
+from shared.keys import Keys, check_name
+from shared.wire import (
+    Features,
+    MemoryReply,
+    MemoryRequest,
+    RatesRequest,
+    RawScore,
+    Snapshot,
+    WireError,
+    decode,
+    encode,
+    from_json,
+    to_json,
+)
+
+
+def features_msg(arr: np.ndarray, **kw) -> bytes:
+    return encode(Features(camera=kw.pop("camera", "front"), seq=kw.pop("seq", 0), capture_time=1.0,
+                           backbone=kw.pop("backbone", "efficientnet-lite0"), **kw), arr)
+
+
+def test_framed_round_trip_is_exact_and_little_endian():
+    x = np.random.default_rng(0).standard_normal((3, 4, 5)).astype(np.float32)
+    data = features_msg(x, seq=42)
+    msg, y = decode(data, Features)
+    assert msg.seq == 42 and msg.tensor.shape == (3, 4, 5) and msg.tensor.dtype == "float32"
+    assert np.array_equal(x, y)
+    assert data.endswith(x.astype("<f4").tobytes())  # raw little-endian bytes, no pickle
+    big = x.astype(">f4")  # a big-endian array is sent as little-endian values
+    assert np.array_equal(decode(features_msg(big), Features)[1], x)
+
+
+@pytest.mark.parametrize("mutate, what", [
+    (lambda d: b"garbage bytes on a topic", "not an ivm message"),
+    (lambda d: d[:5], "too short"),
+    (lambda d: d[:3] + bytes([9]) + d[4:], "protocol version 9"),
+    (lambda d: d[:-4], "body is"),
+    (lambda d: d + b"1234", "body is"),
+    (lambda d: d[:8] + b"x" + d[9:], "header"),
+])
+def test_bad_framed_messages_are_refused_with_a_reason(mutate, what):
+    data = features_msg(np.ones((2, 2, 2), np.float32))
+    with pytest.raises(WireError, match=what):
+        decode(mutate(data), Features)
+
+
+def test_wrong_version_kind_and_non_finite_values_are_refused():
+    x = np.ones((2, 2, 2), np.float32)
+    x[0, 0, 0] = np.nan
+    with pytest.raises(WireError, match="NaN"):
+        decode(features_msg(x), Features)
+    with pytest.raises(WireError, match="protocol version 2"):
+        from_json(json.dumps({"v": 2, "kind": "rates"}).encode(), RatesRequest)
+    with pytest.raises(WireError, match="kind"):
+        decode(encode(Snapshot(memory="m"), b"abc"), Features)
+    with pytest.raises(WireError, match="not JSON"):
+        from_json(b"\xff\x00", RatesRequest)
+    with pytest.raises(WireError, match="read_rate"):
+        from_json(b'{"kind": "rates", "read_rate": -1}', RatesRequest)
+
+
+def test_keys_and_names():
+    k = Keys("r1", "ivm")
+    assert k.features("cam") == "ivm/r1/camera/cam/features"
+    assert k.memory_op_of("ivm/r1/memory/main/snapshot") == ("main", "snapshot")
+    assert k.alive_of("ivm/r1/alive/memory/main-host-12") == ("memory", "main-host-12")
+    for bad in ("a/b", "*", "", "has space", "x$"):
+        with pytest.raises(ValueError):
+            check_name(bad)
+    with pytest.raises(ValueError, match="memory operation"):
+        k.memory("main", "explode")
+
+
+def test_deploy_config_layers_and_errors(tmp_path):
+    f = tmp_path / "d.yaml"
+    f.write_text("robot: r2\nsettings: {memory_size: 50}\nmemories: [{name: a, cameras: [front]}, {name: b}]\n")
+    d = load_deploy(f, {"settings.read_rate": 3.0}, environ={"IVM_CONNECT": "tcp/127.0.0.1:1,tcp/127.0.0.1:2",
+                                                             "IVM_WINDOW": "7"})
+    assert (d.robot, d.settings.memory_size, d.settings.read_rate, d.settings.window) == ("r2", 50, 3.0, 7)
+    assert d.zenoh.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
+    assert d.memory_for("front").name == "a" and d.memory_for("rear").name == "b"
+    with pytest.raises(ConfigError, match="memory_size"):
+        load_deploy(f, {"settings.memory_size": 0})
+    with pytest.raises(ConfigError, match="endpoint"):
+        load_deploy(None, {"zenoh.connect": ["nonsense"]})
+    with pytest.raises(ConfigError, match="unique"):
+        load_deploy(None, {"memories": [{"name": "a"}, {"name": "a"}]})
+
+
+@pytest.fixture()
+def node(tmp_path) -> MemoryNode:
+    cfg = IvmConfig(memory_size=20, cube_size=(2, 2), seed=3)
+    return MemoryNode(MemorySettings(name="m", file=str(tmp_path / "m.npz")), cfg, channels=6, feature_hw=(4, 4),
+                      backbone="efficientnet-lite0")
+
+
+def test_memory_node_request_equals_the_memory_itself(node):
+    x = torch.rand(2, 6, 4, 4)
+    twin = VisualMemory(20, 6, 2, 2, seed=3)
+    tiles = torch.cat([f.reshape(6, 2, 2, 2, 2).permute(1, 3, 0, 2, 4).reshape(4, 6, 2, 2) for f in x])
+    expected = twin.online_step_batch(tiles).scores.reshape(2, 4).max(1).values
+    msg, reading = decode(node.request(encode(MemoryRequest(op="step"), x.numpy())), MemoryReply)
+    assert reading.shape == (2, 6, 4, 4)
+    assert np.allclose(msg.scores, expected.numpy(), atol=1e-6)
+    assert msg.writes == twin.writes == 8
+    assert torch.allclose(node.memory.state, twin.state, atol=1e-6)
+
+
+def test_memory_node_refuses_bad_input_and_changes_nothing(node):
+    before = node.memory.state.clone()
+    for bad in (np.ones((5, 4, 4), np.float32), np.ones((6, 4, 4), np.uint8)):
+        with pytest.raises(WireError):
+            node.request(encode(MemoryRequest(op="step"), bad))
+    with pytest.raises(WireError):
+        node.restore(b"garbage")
+    with pytest.raises(ValueError, match="not a valid ivm memory"):
+        node.restore(encode(Snapshot(memory="m"), b"PK\x03\x04 not a zip"))
+    assert torch.equal(node.memory.state, before) and node.memory.writes == 0
+
+
+def test_snapshot_restore_reset_rates_and_atomic_save(node, tmp_path):
+    node.request(encode(MemoryRequest(op="step"), np.random.default_rng(1).random((3, 6, 4, 4), np.float32)))
+    snap = node.snapshot()
+    other = MemoryNode(MemorySettings(name="m2"), IvmConfig(memory_size=20, cube_size=(2, 2), seed=9), 6, (4, 4))
+    state = other.restore(snap)
+    assert state.writes == node.memory.writes == 12
+    assert torch.equal(other.memory.state, node.memory.state)
+    assert node.rates(to_json(RatesRequest(read_rate=2.5))).read_rate == 2.5
+    assert node.save_if_due(force=True) and (tmp_path / "m.npz").exists()
+    assert not list(tmp_path.glob(".m.npz*"))  # no temporary left behind
+    assert node.reset(b"").writes == 0
+    reloaded = MemoryNode(MemorySettings(name="m", file=str(tmp_path / "m.npz")), IvmConfig(memory_size=20,
+                          cube_size=(2, 2)), 6, (4, 4))
+    assert reloaded.memory.writes == 12  # the saved file, not the reset
+
+
+def test_scorer_node_ranks_in_order_and_writes_subt_results(tmp_path):
+    s = ScorerNode(IvmConfig(window=3, top_k=1, top_separation=0), tmp_path)
+    raws = [0.1, 0.9, 0.2, 0.3, 0.05]
+    out = [s.push(RawScore(camera="c", seq=10 + i, capture_time=0, memory="m", raw=r, cubes=[r], writes=i))
+           for i, r in enumerate(raws)]
+    assert [sc.interesting for sc, _ in out] == [True, True, False, False, False]
+    assert [e is not None for _, e in out] == [True, True, False, False, False]
+    assert [t.seq for t in s.cameras["c"].top().top][:2] == [11, 13]
+    with pytest.raises(ValueError, match="out of order"):
+        s.push(RawScore(camera="c", seq=12, capture_time=0, memory="m", raw=1.0, cubes=[1.0], writes=9))
+    s.close()
+    lines = (tmp_path / "c.txt").read_text().split("\n")
+    assert lines[0] == "10 0.100000" and len([ln for ln in lines if ln]) == 5
+
+
+def test_latest_slot_drops_old_frames_for_live_cameras_and_waits_for_files():
+    slot = LatestSlot()
+    for i in range(5):
+        slot.put(Frame(i, 0.0, None))
+    assert slot.take().seq == 4 and slot.dropped == 4 and slot.take() is None
+    slot.put(Frame(0, 0.0, None))
+    t = threading.Thread(target=slot.put, args=(Frame(1, 0.0, None), True))
+    t.start()
+    t.join(0.3)
+    assert t.is_alive()  # a file's next frame waits for the encoder
+    assert slot.take().seq == 0
+    t.join(2)
+    assert slot.take().seq == 1 and slot.dropped == 4  # nothing more dropped
+
+
+def test_camera_reader_reopens_a_dropped_camera_with_back_off():
+    opens, states = [], []
+
+    def flaky():
+        opens.append(1)
+        if len(opens) < 3:
+            raise OSError("camera unplugged")
+        yield from ((i, np.zeros((2, 2, 3), np.uint8)) for i in range(3))
+
+    slot, stop = LatestSlot(), threading.Event()
+    r = CameraReader("cam", flaky, slot, live=False, realtime=True, stop=stop,
+                     on_status=lambda s, m: states.append(s))
+    r.start()
+    r.join(5)
+    assert len(opens) == 3 and states == ["dropped", "dropped", "open", "finished"] and r.last_seq == 2
