@@ -254,3 +254,56 @@ def test_killed_service_token_disappears_and_up_stops_the_rest(streamed):
     assert Path(streamed["tmp"] / "front.npz").exists()  # saved on SIGTERM
     saved = VisualMemory.load(streamed["tmp"] / "front.npz")
     assert saved.writes == FRAMES
+
+
+def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_late(tmp_path, bikes):
+    """`ivm encoder` alone: a camera on a Zenoh key (framed RGB and JPEG), and a folder that is
+    missing at start (dropped, retried with back-off, then streamed); garbage images are refused."""
+    import cv2
+    port = free_port()
+    robot = f"enc{os.getpid()}"
+    keys = Keys(robot)
+    late = tmp_path / "late"
+    cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]},
+           "cameras": [{"name": "topic", "source": f"zenoh/{keys.image('topic')}"},
+                       {"name": "late", "source": str(late)}],
+           "settings": {"input_size": 64}}
+    (tmp_path / "enc.yaml").write_text(yaml.safe_dump(cfg))
+    got: dict[str, list[tuple[int, tuple]]] = {"topic": [], "late": []}
+    conf = zenoh_config(ZenohSettings(connect=[], listen=[f"tcp/127.0.0.1:{port}"]))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    with zenoh.open(conf) as session:
+        def on_features(sample: zenoh.Sample) -> None:
+            msg, arr = decode(sample.payload.to_bytes(), Features)
+            got[msg.camera].append((msg.seq, arr.shape))
+        sub = session.declare_subscriber(keys.features("*"), on_features)
+        statuses: list[tuple[str, str]] = []
+        st = session.declare_subscriber(keys.status("*"), lambda s: statuses.append(
+            (lambda m: (m.camera, m.state))(from_json(s.payload.to_bytes(), CameraStatus))))
+        enc = subprocess.Popen([*IVM, "encoder", "-c", str(tmp_path / "enc.yaml")], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            wait_for(lambda: ("late", "dropped") in statuses, 60, "the missing camera to be reported", [enc])
+            cap = cv2.VideoCapture(str(bikes))
+            frames = [cap.read()[1] for _ in range(3)]
+            cap.release()
+            late.mkdir()
+            for i, f in enumerate(frames):
+                cv2.imwrite(str(late / f"{i:03d}.png"), f)
+            wait_for(lambda: len(got["late"]) == 3, 60, "the late camera's frames", [enc])
+            rgb = cv2.cvtColor(frames[0], cv2.COLOR_BGR2RGB)
+            from shared.wire import Image
+            for i, payload in enumerate([encode(Image(seq=5), rgb), b"garbage", cv2.imencode(".jpg", frames[1])[1]
+                                         .tobytes()]):
+                session.put(keys.image("topic"), payload)
+                if i != 1:
+                    wait_for(lambda n=len(got["topic"]): len(got["topic"]) > n, 30, "a topic image's features",
+                             [enc])
+        finally:
+            enc.send_signal(signal.SIGTERM)
+            err = enc.communicate(timeout=60)[1]
+        sub.undeclare()
+        st.undeclare()
+    assert [s for s, _ in got["late"]] == [0, 1, 2] and got["late"][0][1] == (320, 2, 2)
+    assert [s for s, _ in got["topic"]][0] == 5 and len(got["topic"]) == 2
+    assert ("late", "finished") in statuses and "not a decodable image" in err

@@ -195,3 +195,12 @@ def test_camera_reader_reopens_a_dropped_camera_with_back_off():
     r.start()
     r.join(5)
     assert len(opens) == 3 and states == ["dropped", "dropped", "open", "finished"] and r.last_seq == 2
+
+
+@pytest.mark.parametrize("name", ["local.yaml", "robot/main-board.yaml", "robot/camera-board.yaml"])
+def test_shipped_deploy_files_are_valid(name):
+    from pathlib import Path
+    d = load_deploy(Path(__file__).parents[1] / "deploy" / name, environ={})
+    assert d.services and d.zenoh.mode in ("peer", "client")
+    if name.startswith("robot/"):
+        assert d.robot == "rover1" and d.hub is None
