@@ -9,11 +9,14 @@ $(BIN)/ivm: pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	touch $(BIN)/ivm
 
-.PHONY: setup run test lint bench
+.PHONY: setup run up test lint bench
 setup: $(BIN)/ivm
 
 run: setup
 	$(BIN)/ivm demo --out out/demo
+
+up: setup
+	$(BIN)/ivm up --exit-when-done
 
 test: setup
 	$(BIN)/python -m pytest
