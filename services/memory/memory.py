@@ -79,6 +79,8 @@ import torch
 
 TAN_SCALE = 3.14159 / 2  # slightly below pi/2, so that tan() stays finite at similarity 1
 _EPS = 1e-12
+DENSE_READ = 16  # sum eq. (4) over the whole state when more than n/16 cubes matter
+DENSE_FOLD = 8  # fold pending keys into the whole state when more than n/8 cubes changed
 FORMAT_VERSION = 2  # 1: pixel-domain state; 2: the packed spectrum
 
 
@@ -215,6 +217,16 @@ class StepResult:
 
 
 @dataclass
+class _Pass:
+    """The products of keys with the stored spectrum U (before the pending keys are mixed in)."""
+
+    rows: torch.Tensor  # (npair, 2B or B, 2c) the keys' rows
+    xr: torch.Tensor  # (nreal, B, c)
+    prod: torch.Tensor  # (npair, 2B or B, n)
+    real: torch.Tensor  # (nreal, B, n)
+
+
+@dataclass
 class _Correlation:
     best: torch.Tensor  # (B, n) max over shifts of <x, shifted M_i>
     shift: torch.Tensor  # (B, n) flat index s of the best shift: corr[s] = sum_u x[u] M[u + s]
@@ -238,7 +250,7 @@ class VisualMemory:
                  seed: int = 0, translation: bool = True, tangent: bool = True,
                  device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
                  read_eps: float = 1e-6, write_eps: float = 1e-7, backbone: str = "",
-                 pending_capacity: int = 16) -> None:
+                 pending_capacity: int = 64) -> None:
         if min(n, c, h, w) < 1:
             raise MemoryError_(f"memory shape must be positive, got n={n} c={c} h={h} w={w}")
         self.n, self.c, self.h, self.w = int(n), int(c), int(h), int(w)
@@ -294,8 +306,8 @@ class VisualMemory:
     def state(self) -> torch.Tensor:
         """The memory as an (n, c, h, w) tensor in the pixel domain (a new tensor)."""
         self._flush()
-        reals = self._reals.permute(1, 2, 0).to(self._acc)  # (n, c, nreal)
-        pairs = self._pairs.view(self.pack.npair, self.n, 2, self.c).permute(1, 3, 0, 2).to(self._acc)
+        reals = self._reals.permute(2, 1, 0).to(self._acc)  # (n, c, nreal)
+        pairs = self._pairs.view(self.pack.npair, 2, self.c, self.n).permute(3, 2, 0, 1).to(self._acc)
         return self.pack.unpack(reals, pairs).to(self._out)
 
     @state.setter
@@ -307,9 +319,9 @@ class VisualMemory:
             raise MemoryError_("state: contains NaN or infinite values")
         value = value.to(self.device, self._acc)
         reals, pairs = self.pack.pack(value)  # (n, c, nreal), (n, c, npair, 2)
-        self._reals = reals.permute(2, 0, 1).contiguous().to(self.dtype)  # (nreal, n, c)
-        self._pairs = pairs.permute(2, 0, 3, 1).reshape(self.pack.npair, self.n, 2 * self.c)
-        self._pairs = self._pairs.contiguous().to(self.dtype)  # (npair, n, 2c) = [Re | Im]
+        self._reals = reals.permute(2, 1, 0).contiguous().to(self.dtype)  # (nreal, c, n)
+        self._pairs = pairs.permute(2, 3, 1, 0).reshape(self.pack.npair, 2 * self.c, self.n)
+        self._pairs = self._pairs.contiguous().to(self.dtype)  # (npair, 2c, n): rows [Re | Im], cubes last
         self._sqnorm = value.flatten(1).to(torch.float64).pow(2).sum(1)  # ||M_i||_F^2
         self.usage = torch.zeros(self.n, dtype=torch.float64, device=self.device)
         self._init_pending(self.pending_capacity)
@@ -340,41 +352,50 @@ class VisualMemory:
         xp = pairs.permute(2, 0, 3, 1).reshape(self.pack.npair, x.shape[0], 2 * self.c).contiguous()
         return xr.to(self._acc), xp.to(self._acc)
 
-    def _products(self, xr: torch.Tensor, xp: torch.Tensor, conj: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-frequency products of every cube with every key: the one pass over the state.
+    def _stream(self, xr: torch.Tensor, xp: torch.Tensor) -> _Pass:
+        """The one pass over the stored spectrum U: per-frequency products of every cube with every key.
 
-        Returns (npair, n, 2B) pairs [Re | Im] of sum_c conj(X) M_i (or Re only, ``conj`` False,
-        as (npair, n, B)) and (nreal, n, B) for the self-conjugate frequencies.
+        Gives (npair, 2B, n) pairs [Re | Im] of sum_c conj(X) U_i (Re only, (npair, B, n), when
+        reading without translation) and (nreal, B, n) for the self-conjugate frequencies.  The
+        state is laid out with the cubes last, so each frequency is a (2B x 2c) @ (2c x n)
+        product that streams its block of the state once at memory bandwidth.
         """
         c = self.c
         alpha, beta = xp[..., :c], xp[..., c:]
-        cols = torch.cat([xp, torch.cat([-beta, alpha], -1)], 1) if conj else xp  # Re: a.P+b.Q, Im: a.Q-b.P
-        cols_t = cols.transpose(1, 2).to(self.dtype).contiguous()
-        xr_t = xr.transpose(1, 2).to(self.dtype).contiguous()
-        prod = torch.bmm(self._pairs, cols_t).to(self._acc)  # (npair, n, 2B)
-        real = torch.bmm(self._reals, xr_t).to(self._acc)  # (nreal, n, B)
-        if self._k:  # the pending keys, weighted by their coefficients
-            k, coef = self._k, self._coef[:, :self._k].to(self._acc)
-            prod = prod * self._a.to(self._acc)[None, :, None]
-            prod += torch.matmul(coef, torch.bmm(self._kp[:, :k], cols_t).to(self._acc))
-            real = real * self._a.to(self._acc)[None, :, None]
-            real += torch.matmul(coef, torch.bmm(self._kr[:, :k], xr_t).to(self._acc))
+        rows = torch.cat([xp, torch.cat([-beta, alpha], -1)], 1) if self.translation else xp  # Re, Im rows
+        rows, xr_ = rows.to(self.dtype), xr.to(self.dtype)
+        return _Pass(rows, xr_, torch.bmm(rows, self._pairs).to(self._acc), torch.bmm(xr_, self._reals).to(self._acc))
+
+    def _mixed(self, p: _Pass) -> tuple[torch.Tensor, torch.Tensor]:
+        """The products with the memory as it is now, M_i = a_i U_i + sum_j coef_ij K_j (pending keys).
+
+        Small work (the pending keys only): a learn step uses one stream before and after its write.
+        """
+        if not self._k:
+            return p.prod, p.real
+        k, coef_t, a = self._k, self._coef[:, :self._k].T.to(self._acc), self._a.to(self._acc)  # (k, n), (n,)
+        prod = p.prod * a + torch.matmul(torch.bmm(p.rows, self._kp[:, :k].transpose(1, 2)).to(self._acc), coef_t)
+        real = p.real * a + torch.matmul(torch.bmm(p.xr, self._kr[:, :k].transpose(1, 2)).to(self._acc), coef_t)
         return prod, real
 
-    def _correlate(self, xr: torch.Tensor, xp: torch.Tensor) -> _Correlation:
+    @staticmethod
+    def _zero_shift(prod: torch.Tensor, real: torch.Tensor) -> torch.Tensor:
+        """<x_b, M_i>, (B, n): the correlation at shift 0 (numerator of eq. 3), by Parseval."""
+        return prod[:, :real.shape[1]].sum(0) + real.sum(0)
+
+    def _correlate(self, p: _Pass) -> _Correlation:
         """Eqs. (3), (6), (7): circular cross-correlation of every key with every cube, by FFT."""
-        B = xr.shape[1]
-        if not self.translation:  # plain cosine: only the zero shift (sum over frequencies)
-            prod, real = self._products(xr, xp, conj=False)
-            dots = prod.sum(0).T + real.sum(0).T
+        prod, real = self._mixed(p)
+        B = real.shape[1]
+        dots = self._zero_shift(prod, real)
+        if not self.translation:  # plain cosine: only the zero shift
             return _Correlation(dots, torch.zeros_like(dots, dtype=torch.long), dots)
-        prod, real = self._products(xr, xp, conj=True)
         # inverse FFT of the n correlation spectra as one small real matrix product:
         # corr[s] = sum_real v cos(t_ks) + sum_pair (Re cos(t_ks) - Im sin(t_ks))
-        coeffs = torch.cat([real, prod[..., :B], prod[..., B:]], 0)  # (nreal + 2 npair, n, B)
-        corr = torch.matmul(coeffs.permute(2, 1, 0), self._inverse.to(self._acc))  # (B, n, h*w)
+        coeffs = torch.cat([real, prod[:, :B], prod[:, B:]], 0)  # (nreal + 2 npair, B, n)
+        corr = torch.matmul(coeffs.permute(1, 2, 0), self._inverse.to(self._acc))  # (B, n, h*w)
         best, shift = corr.max(-1)  # eq. (7): location of the maximum response
-        return _Correlation(best, shift, corr[..., 0])
+        return _Correlation(best, shift, dots)
 
     def _cosines(self, numerators: torch.Tensor, xx: torch.Tensor) -> torch.Tensor:
         """Divide inner products (B, n) by ||x|| ||M_i|| (eqs. 3 and 6)."""
@@ -385,16 +406,16 @@ class VisualMemory:
                    reals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """sum_i z_i * M_i per frequency, z complex (za + j zb) on pairs, real zr elsewhere."""
         B, c = za.shape[1], self.c
-        g = torch.bmm(torch.cat([za, zb], 1).to(self.dtype), pairs).to(self._acc)  # (npair, 2B, 2c)
+        g = torch.bmm(torch.cat([za, zb], 1).to(self.dtype), pairs.transpose(1, 2)).to(self._acc)  # (npair, 2B, 2c)
         ga, gb = g[:, :B], g[:, B:]
         fp = torch.stack([ga[..., :c] - gb[..., c:], ga[..., c:] + gb[..., :c]], -1)  # (npair, B, c, 2)
-        fr = torch.bmm(zr.to(self.dtype), reals).to(self._acc)  # (nreal, B, c)
+        fr = torch.bmm(zr.to(self.dtype), reals.transpose(1, 2)).to(self._acc)  # (nreal, B, c)
         return fp, fr
 
     def _recall(self, r: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """Eq. (4): f = sum_i r_i M_i translated by its best shift, as phases on the spectrum."""
         idx = (r >= self.read_eps / self.n).any(0).nonzero().squeeze(1)
-        dense = idx.numel() > self.n // 4
+        dense = idx.numel() > self.n // DENSE_READ  # gathering a cube touches a cache line per value
         if not dense:
             r, shift = r[:, idx], shift[:, idx]
         sy, sx = (shift // self.w).to(torch.float64), (shift % self.w).to(torch.float64)
@@ -405,19 +426,20 @@ class VisualMemory:
         r64 = r.to(torch.float64)
         za, zb, zr = r64 * torch.cos(theta), r64 * torch.sin(theta), r64 * cos_r  # r_i exp(j theta_ik)
         a = self._a if dense else self._a[idx]
-        pairs = self._pairs if dense else self._pairs.index_select(1, idx)
-        reals = self._reals if dense else self._reals.index_select(1, idx)
+        pairs = self._pairs if dense else self._pairs.index_select(2, idx)
+        reals = self._reals if dense else self._reals.index_select(2, idx)
         fp, fr = self._phase_sum(za * a, zb * a, zr * a, pairs, reals)
         if self._k:  # pending keys j: coefficient sum_i r_i coef_ij exp(j theta_ik)
             coef = self._coef[:, :self._k] if dense else self._coef[idx, :self._k]
-            kp, kr = self._phase_sum(za @ coef, zb @ coef, zr @ coef, self._kp[:, :self._k], self._kr[:, :self._k])
+            kp, kr = self._phase_sum(za @ coef, zb @ coef, zr @ coef, self._kp[:, :self._k].transpose(1, 2),
+                                     self._kr[:, :self._k].transpose(1, 2))
             fp, fr = fp + kp, fr + kr
         f = self.pack.unpack(fr.permute(1, 2, 0), fp.permute(1, 2, 0, 3))
         return f.to(self._out)
 
-    def _read(self, xr: torch.Tensor, xp: torch.Tensor, xx: torch.Tensor
+    def _read(self, xr: torch.Tensor, xp: torch.Tensor, xx: torch.Tensor, p: _Pass | None = None
               ) -> tuple[ReadResult, _Correlation]:
-        corr = self._correlate(xr, xp)
+        corr = self._correlate(p if p is not None else self._stream(xr, xp))
         s = self._cosines(corr.best, xx)  # eq. (6)
         r = sharpen(s, self.read_rate)  # eq. (5)
         f = self._recall(r, corr.shift)  # eq. (4)
@@ -472,18 +494,20 @@ class VisualMemory:
         k, a, coef = self._k, self._a, self._coef[:, :self._k]
         changed = ((1 - a) >= self.write_eps) | (coef >= self.write_eps).any(1)
         idx = changed.nonzero().squeeze(1)
-        if idx.numel() > self.n // 4:  # dense, in place: one pass over the state
+        if idx.numel() > self.n // DENSE_FOLD:  # dense, in place: one pass over the state
             for u, kk in ((self._pairs, self._kp), (self._reals, self._kr)):
-                u.mul_(a.to(self.dtype)[None, :, None])
-                u.baddbmm_(coef.to(self.dtype).expand(u.shape[0], -1, -1), kk[:, :k])
+                u.mul_(a.to(self.dtype))
+                u.baddbmm_(kk[:, :k].transpose(1, 2), coef.T.to(self.dtype).expand(u.shape[0], -1, -1))
         elif idx.numel():
-            am, cm = a[idx].to(self._acc)[None, :, None], coef[idx].to(self._acc)
-            p = self._pairs.index_select(1, idx).to(self._acc) * am + torch.matmul(cm, self._kp[:, :k].to(self._acc))
-            q = self._reals.index_select(1, idx).to(self._acc) * am + torch.matmul(cm, self._kr[:, :k].to(self._acc))
-            self._pairs.index_copy_(1, idx, p.to(self.dtype))
-            self._reals.index_copy_(1, idx, q.to(self.dtype))
+            am, cm = a[idx].to(self._acc), coef[idx].T.to(self._acc)  # (m,), (k, m)
+            p = self._pairs.index_select(2, idx).to(self._acc) * am
+            p += torch.matmul(self._kp[:, :k].transpose(1, 2).to(self._acc), cm)
+            q = self._reals.index_select(2, idx).to(self._acc) * am
+            q += torch.matmul(self._kr[:, :k].transpose(1, 2).to(self._acc), cm)
+            self._pairs.index_copy_(2, idx, p.to(self.dtype))
+            self._reals.index_copy_(2, idx, q.to(self.dtype))
             # the touched cubes are in hand: take their norms exactly (orthonormal packing)
-            self._sqnorm[idx] = p.to(torch.float64).pow(2).sum((0, 2)) + q.to(torch.float64).pow(2).sum((0, 2))
+            self._sqnorm[idx] = p.to(torch.float64).pow(2).sum((0, 1)) + q.to(torch.float64).pow(2).sum((0, 1))
         self._a.fill_(1.0)
         self._coef.zero_()
         self._k = 0
@@ -506,20 +530,24 @@ class VisualMemory:
         """Write x (c, h, w), or each key of a batch in turn: eqs. (1)-(3). Returns weights."""
         single = x.dim() == 3 if isinstance(x, torch.Tensor) else False
         x, xr, xp, gram = self._prepare(x)
-        w = self._apply_writes(xr, xp, self._dots(xr, xp), gram)
+        self._reserve(x.shape[0])
+        w = self._apply_writes(xr, xp, self._zero_shift(*self._mixed(self._stream(xr, xp))), gram)
         return w[0] if single else w
 
-    def _dots(self, xr: torch.Tensor, xp: torch.Tensor) -> torch.Tensor:
-        """Zero-shift inner products <x_b, M_i>, (B, n): one pass, no FFT (numerator of eq. 3)."""
-        prod, real = self._products(xr, xp, conj=False)
-        return prod.sum(0).T + real.sum(0).T
+    def _reserve(self, B: int) -> None:
+        """Make room for B pending keys now, so that one stream of the state serves a whole step."""
+        if self._k + B > self._coef.shape[1]:
+            self._flush()
+            if B > self._coef.shape[1]:
+                self._init_pending(B)
 
     def online_step_batch(self, x: torch.Tensor) -> StepResult:
-        """Online learning (Sec. 4.3) for a batch: read, score, then write, one correlation."""
+        """Online learning (Sec. 4.3) for a batch: read, score, then write, one pass over the state."""
         x, xr, xp, gram = self._prepare(x)
+        self._reserve(x.shape[0])
         res, corr = self._read(xr, xp, torch.diagonal(gram))
         scores = interest_score(x.to(res.features.dtype), res.features)
-        w = self._apply_writes(xr, xp, corr.dots, gram)
+        w = self._apply_writes(xr, xp, corr.dots, gram)  # D of eq. (3) = the read's zero shift
         return StepResult(scores, res, w)
 
     def online_step(self, x: torch.Tensor) -> float:
@@ -529,10 +557,16 @@ class VisualMemory:
         return float(self.online_step_batch(x).scores[0])
 
     def learn_step_batch(self, x: torch.Tensor) -> StepResult:
-        """Short-term learning (Sec. 4.2): write each key, then read them back."""
+        """Short-term learning (Sec. 4.2): write each key, then read them back, one pass over the state.
+
+        The stream of U is taken once: the write's D uses it with the pending keys before the
+        write, the read uses it with the pending keys after (the write only changes those).
+        """
         x, xr, xp, gram = self._prepare(x)
-        w = self._apply_writes(xr, xp, self._dots(xr, xp), gram)
-        res, _ = self._read(xr, xp, torch.diagonal(gram))
+        self._reserve(x.shape[0])
+        p = self._stream(xr, xp)
+        w = self._apply_writes(xr, xp, self._zero_shift(*self._mixed(p)), gram)
+        res, _ = self._read(xr, xp, torch.diagonal(gram), p)
         return StepResult(interest_score(x.to(res.features.dtype), res.features), res, w)
 
     def learn_step(self, x: torch.Tensor) -> ReadResult:
@@ -610,7 +644,7 @@ class VisualMemory:
             raise MemoryError_(f"{what}: bad metadata ({e})") from None
         if "reals" in arrays:  # format 2: the packed spectrum, restored bit for bit
             n, c = shape[:2]
-            want = {"reals": (mem.pack.nreal, n, c), "pairs": (mem.pack.npair, n, 2 * c), "sqnorm": (n,)}
+            want = {"reals": (mem.pack.nreal, c, n), "pairs": (mem.pack.npair, 2 * c, n), "sqnorm": (n,)}
             for k, sh in want.items():
                 if k not in arrays or arrays[k].shape != sh:
                     got = arrays[k].shape if k in arrays else "missing"
