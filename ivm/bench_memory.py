@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import time
@@ -19,14 +18,40 @@ import time
 C, H, W = 512, 10, 10
 
 
-def _median_ms(fn, keys) -> float:
+def _times_ms(fn, keys) -> list[float]:
     ts = []
     for x in keys:
         t = time.perf_counter()
         fn(x)
-        ts.append(time.perf_counter() - t)
-    ts.sort()
-    return 1e3 * ts[len(ts) // 2]
+        ts.append(1e3 * (time.perf_counter() - t))
+    return ts
+
+
+def _median_ms(fn, keys) -> float:
+    ts = sorted(_times_ms(fn, keys))
+    return ts[len(ts) // 2]
+
+
+def _rss_mb(field: str) -> float:
+    """VmRSS or VmHWM (peak) of this process from /proc, in MB."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _reset_peak() -> None:
+    """Give freed heap back to the system and restart the peak-RSS count (Linux)."""
+    import ctypes
+    import gc
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass
 
 
 def _workload(n: int, steps: int):
@@ -40,30 +65,66 @@ def _workload(n: int, steps: int):
 
 
 def run_one(impl: str, n: int, steps: int) -> dict:
+    """Time one implementation at one n; the step's own memory is the peak RSS during the
+    steps (set-up peaks excluded) minus the RSS before the memory was built."""
     import torch
     torch.set_num_threads(2)
     from services.memory import VisualMemory
     from services.memory.reference import PlainMemory
     state, keys = _workload(n, steps)
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    _reset_peak()
+    base = _rss_mb("VmRSS") - state.numel() * 4 / 2**20  # as if the workload's copy did not exist
     if impl == "plain":
         mem = PlainMemory(state)
     else:
-        mem = VisualMemory(n, C, H, W, seed=0, dtype={"fast": torch.float32, "fast-bf16": torch.bfloat16}[impl])
+        dtype = {"fast": torch.float32, "fast-bf16": torch.bfloat16, "fast-f64": torch.float64}[impl]
+        mem = VisualMemory(n, C, H, W, seed=0, dtype=dtype)
         mem.state = state
-    del state
-    out = {"impl": impl, "n": n}
+        del state
+    _reset_peak()
+    out = {"impl": impl, "n": n, "steps": len(keys)}
     for name in ("read", "write", "online", "learn"):
         fn = {"read": mem.read, "write": mem.write, "online": mem.online_step, "learn": mem.learn_step}[name]
-        out[name] = _median_ms(fn, keys)
+        ts = _times_ms(fn, keys)
+        out[name] = sorted(ts)[len(ts) // 2]
+        out[name + "_mean"] = sum(ts) / len(ts)
     if impl != "plain":
-        batch = [torch.stack([keys[(i + k) % len(keys)] for k in range(4)]) for i in range(len(keys))]
+        batch = (torch.stack([keys[(i + k) % len(keys)] for k in range(4)]) for i in range(len(keys)))  # lazily
         out["online_batch4"] = _median_ms(mem.online_step_batch, batch)
         out["active_read_cubes"] = int((mem.read(keys[0]).weights > mem.read_eps / n).sum())
-    out["state_mb"] = n * C * H * W * 4 / 1e6
-    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    out["rss_before_mb"] = base / 1024
+    out["state_mb"] = n * C * H * W * 4 / 2**20
+    out["peak_rss_mb"] = _rss_mb("VmHWM")
+    out["rss_before_mb"] = base
+    out["footprint_mb"] = out["peak_rss_mb"] - base
     return out
+
+
+def half_precision(n: int = 1000, steps: int = 60) -> dict:
+    """Accuracy cost of a bfloat16 / float16 state against float64 (itself equal to the plain
+    equations to 1e-9), on the benchmark's stream: scores and readings, step by step."""
+    import torch
+    torch.set_num_threads(2)
+    from services.memory import VisualMemory
+    state, keys = _workload(n, steps)
+    mems = {d: VisualMemory(n, C, H, W, seed=0, dtype=getattr(torch, d)) for d in ("float64", "float32", "bfloat16",
+                                                                                  "float16")}
+    for m in mems.values():
+        m.state = state
+    del state
+    err = {d: {"score_abs": 0.0, "reading_rel": 0.0, "ms": []} for d in mems if d != "float64"}
+    for x in keys:
+        ref = mems["float64"].online_step_batch(x.double())
+        for d, e in err.items():
+            t = time.perf_counter()
+            res = mems[d].online_step_batch(x.to(getattr(torch, d)) if d != "bfloat16" else x)
+            e["ms"].append(1e3 * (time.perf_counter() - t))
+            e["score_abs"] = max(e["score_abs"], float((res.scores.double() - ref.scores).abs().max()))
+            scale = float(ref.reading.features.abs().max())
+            diff = float((res.reading.features.double() - ref.reading.features).abs().max())
+            e["reading_rel"] = max(e["reading_rel"], diff / scale)
+    for e in err.values():
+        e["online_ms"] = sorted(e.pop("ms"))[steps // 2]
+    return {"n": n, "steps": steps, "vs_float64": err}
 
 
 def bandwidth(n: int = 1000) -> dict:
@@ -89,29 +150,39 @@ def _child(impl: str, n: int, steps: int) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def main(sizes=(100, 1000, 2000, 5000), steps: int = 20, as_json: bool = False, oracle_max: int = 2000) -> dict:
+def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False, oracle_max: int = 2000,
+         half: bool = True) -> dict:
+    """The table of the fast-memory issue.  ``steps`` >= twice the 64 pending keys, so that
+    the folds of pending keys into the state are in the figures."""
     bw = bandwidth()
     rows = []
     for n in sizes:
         print(f"  n={n} ...", file=sys.stderr, flush=True)
         fast = _child("fast", n, steps)
-        plain = _child("plain", n, max(3, steps // 4)) if n <= oracle_max else None
+        plain = _child("plain", n, min(steps, 6)) if n <= oracle_max else None
         pass_ms = bw["pass_ms_per_1000"] * n / 1000
         row = {"n": n, "fast": fast, "plain": plain, "pass_ms": pass_ms,
                "online_over_pass": fast["online"] / pass_ms,
                "speedup_online": plain["online"] / fast["online"] if plain else None,
-               "peak_rss_over_state": (fast["peak_rss_mb"] - fast["rss_before_mb"]) / fast["state_mb"],
+               "peak_rss_over_state": fast["footprint_mb"] / fast["state_mb"],
                "batch4_over_one": fast["online_batch4"] / fast["online"]}
         rows.append(row)
     result = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, torch threads 2",
               "c_h_w": [C, H, W], "bandwidth": bw, "rows": rows}
+    if half:
+        print("  half precision ...", file=sys.stderr, flush=True)
+        cmd = [sys.executable, "-m", "ivm.bench_memory", "half", "1000", "60"]
+        res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "2"})
+        if res.returncode:
+            raise RuntimeError(f"bench half precision failed: {res.stderr.strip().splitlines()[-1:]}")
+        result["half_precision"] = json.loads(res.stdout.strip().splitlines()[-1])
     if as_json:
         print(json.dumps(result))
         return result
     print(f"memory bench: c={C}, {H}x{W}, 2 threads, {result['machine']}; "
           f"bandwidth {bw['gb_per_s']:.1f} GB/s (one pass over n=1000: {bw['pass_ms_per_1000']:.1f} ms)")
-    print(f"{'n':>5} {'impl':>6} {'read':>8} {'write':>8} {'online':>8} {'learn':>8} {'batch4':>8} "
-          f"{'peakRSS':>8} {'state':>7} {'x pass':>7} {'speedup':>8}")
+    print(f"{'n':>5} {'impl':>6} {'read':>8} {'write':>8} {'online':>8} {'(mean)':>8} {'learn':>8} {'batch4':>8} "
+          f"{'memory':>8} {'state':>7} {'x state':>7} {'x pass':>7} {'speedup':>8}")
     for r in rows:
         for impl in ("plain", "fast"):
             d = r[impl]
@@ -119,16 +190,22 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 20, as_json: bool = False, 
                 print(f"{r['n']:>5} {impl:>6} {'(skipped: slow)':>35}")
                 continue
             b4 = f"{d['online_batch4']:8.1f}" if "online_batch4" in d else f"{'':>8}"
-            extra = (f" {r['online_over_pass']:7.2f} {r['speedup_online'] or float('nan'):7.0f}x"
-                     if impl == "fast" else "")
-            print(f"{r['n']:>5} {impl:>6} {d['read']:8.1f} {d['write']:8.1f} {d['online']:8.1f} {d['learn']:8.1f} "
-                  f"{b4} {d['peak_rss_mb']:7.0f}M {d['state_mb']:6.0f}M{extra}")
-    print("times: median ms per step; peakRSS: whole process (torch itself ~"
-          f"{rows[0]['fast']['rss_before_mb']:.0f} MB before the memory); "
-          "x pass: online step / one pass over the state")
+            extra = (f" {r['peak_rss_over_state']:7.2f} {r['online_over_pass']:7.2f} "
+                     f"{r['speedup_online'] or float('nan'):7.0f}x" if impl == "fast" else "")
+            print(f"{r['n']:>5} {impl:>6} {d['read']:8.1f} {d['write']:8.1f} {d['online']:8.1f} "
+                  f"{d['online_mean']:8.1f} {d['learn']:8.1f} {b4} {d['footprint_mb']:7.0f}M "
+                  f"{d['state_mb']:6.0f}M{extra}")
+    print("times: median ms per step (mean for online) over the stream; memory: peak RSS during the steps "
+          "minus RSS before the memory; x pass: online step / one pass over the state")
+    if "half_precision" in result:
+        hp = result["half_precision"]
+        print(f"state precision vs float64, n={hp['n']}, {hp['steps']} online steps:")
+        for d, e in hp["vs_float64"].items():
+            print(f"  {d:9s} max |score diff| {e['score_abs']:.2e}, max reading diff {e['reading_rel']:.2e} "
+                  f"(of the reading's max), online step {e['online_ms']:.1f} ms")
     return result
 
 
 if __name__ == "__main__":
     impl, n, steps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-    print(json.dumps(run_one(impl, n, steps)))
+    print(json.dumps(half_precision(n, steps) if impl == "half" else run_one(impl, n, steps)))

@@ -173,7 +173,8 @@ def cmd_experiment(args: argparse.Namespace) -> None:
 def cmd_bench(args: argparse.Namespace) -> None:
     if args.what == "memory":
         from .bench_memory import main as bench_memory
-        bench_memory(sizes=args.sizes, steps=args.steps, as_json=args.json, oracle_max=args.oracle_max)
+        bench_memory(sizes=args.sizes, steps=args.steps, as_json=args.json, oracle_max=args.oracle_max,
+                     half=not args.no_half)
     else:
         if not args.root:
             raise ValueError("bench ucsd: give the dataset ROOT (training/NN/*.jpg, testing/NN/*.jpg, labels)")
@@ -254,7 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("root", nargs="?", help="ucsd: dataset root")
     b.add_argument("--json", action="store_true")
     b.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 2000, 5000], help="memory: n values")
-    b.add_argument("--steps", type=int, default=20, help="memory: timed steps per figure")
+    b.add_argument("--steps", type=int, default=130, help="memory: timed steps per figure (>= 128: folds included)")
+    b.add_argument("--no-half", action="store_true", help="memory: skip the half-precision accuracy run")
     b.add_argument("--oracle-max", type=int, default=2000, help="memory: skip the slow oracle above this n")
     b.add_argument("--train-stride", type=int, default=1, help="ucsd: use every k-th training frame")
     b.add_argument("--continue-memory", action="store_true", help="ucsd: each test clip continues the memory")

@@ -128,6 +128,23 @@ def test_batched_writes_equal_sequential_writes_and_reads_see_the_state_before()
         assert torch.allclose(res.reading.features[k], reads_before[k].features, atol=1e-10)
 
 
+@pytest.mark.parametrize("batch", [1, 4])
+def test_learn_step_equals_plain_write_then_read_in_float64(batch):
+    """One stream of the state serves both the write's D and the read after it; a batch of 4
+    takes the complex product path, a single key the real one."""
+    mem = VisualMemory(24, 5, 6, 4, seed=7, dtype=torch.float64, read_eps=0.0, write_eps=0.0, pending_capacity=5)
+    plain = PlainMemory(mem.state)
+    keys = _keys(mem.state, 24, seed=11)
+    for t in range(0, len(keys), batch):
+        xs = torch.stack(keys[t:t + batch])
+        res = mem.learn_step_batch(xs)
+        for x in xs:
+            plain.write(x)
+        for b, x in enumerate(xs):  # the batch's reads come after all of its writes
+            assert torch.allclose(res.reading.features[b], plain.read(x).features, atol=1e-9)
+    assert torch.allclose(mem.state, plain.state, atol=1e-9)
+
+
 def test_learn_step_writes_then_reads():
     mem = VisualMemory(40, 4, 6, 6, seed=0)
     x = torch.rand(4, 6, 6)

@@ -113,13 +113,16 @@ def deployment(tmp_path_factory, bikes):
     session = zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint])))
     seen = Collector(session, keys)
     wait_for(lambda: seen.tokens("router"), 30, "the router's liveliness token", [router])
+    watch = subprocess.Popen([*IVM, "watch", "rear", "--count", "20", "--json", "-e", endpoint, "--robot", robot],
+                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(2)  # let the watcher subscribe before the first frame
     up = subprocess.Popen([*IVM, "up", "-c", str(cfg_file), "--run-dir", str(tmp / "run")], env=env,
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         yield {"tmp": tmp, "cfg": cfg_file, "endpoint": endpoint, "robot": robot, "keys": keys, "session": session,
-               "seen": seen, "up": up, "router": router}
+               "seen": seen, "up": up, "router": router, "watch": watch}
     finally:
-        for p in (up, router):
+        for p in (watch, up, router):
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
                 try:
@@ -149,6 +152,14 @@ def test_every_frame_of_both_cameras_is_scored_in_order(streamed):
         assert seqs == list(range(FRAMES)), f"{cam}: frames missing or out of order"
         assert seen.status[cam].last_seq == FRAMES - 1
         assert all(np.isfinite(s.score) and 1 <= s.rank <= s.window for s in seen.scores[cam])
+
+
+def test_watch_prints_the_live_scores_of_one_camera(streamed):
+    out, err = streamed["watch"].communicate(timeout=60)
+    assert streamed["watch"].returncode == 0, err
+    lines = [Score.model_validate_json(line) for line in out.strip().splitlines()]
+    assert len(lines) == 20 and {s.camera for s in lines} == {"rear"}
+    assert [s.seq for s in lines] == list(range(20))
 
 
 def test_frames_after_the_scene_cuts_are_interesting(streamed):

@@ -25,11 +25,17 @@ that the packing is an orthonormal real transform.  A cube therefore takes exact
 * eq. (1) is applied to the packed spectrum with the same weights (writing is linear), so a
   read never re-transforms the memory;
 * the cross-correlation of eq. (6) for all cubes and all shifts is, per frequency, a product
-  of the ``(n, 2c)`` block of the spectrum with a ``(2c, 2)`` matrix built from ``x``: one
-  batched matrix product (``bmm``) that streams the state once at memory bandwidth, followed
-  by a tiny inverse FFT of ``n`` correlation maps;
+  of a few rows built from ``x`` with that frequency's block of the spectrum: one batched
+  matrix product (``bmm``) that streams the state once at memory bandwidth, followed by a
+  tiny inverse FFT of ``n`` correlation maps;
+* the spectrum is laid out ``(frequency, channel, cube, Re/Im)``, cubes last: the product is
+  then (2B x c) @ (c x 2n) per frequency, the shape the CPU's BLAS runs at bandwidth (the
+  cube-major layout measured 1.5x slower here); for more than two keys the same storage is
+  read as complex, (B x c) @ (c x n), which costs fewer flops per key;
 * the cosine ``D`` of eq. (3) is the zero-shift value of that same correlation, so the online
-  step (read, then write on the same state) computes the correlation once;
+  step (read, then write on the same state) streams the state once; the learn step (write,
+  then read) too: the write only adds pending keys (below), so the stream of the stored
+  spectrum taken before the write serves the read after it;
 * the squared norms ``||M_i||^2`` are updated in closed form from ``D``'s numerator:
   ``||(1-w)M + w x||^2 = (1-w)^2 ||M||^2 + 2w(1-w) <M, x> + w^2 ||x||^2``;
 * a shift is a phase in the Fourier domain, so eq. (4)'s translated sum is another batched
@@ -37,15 +43,19 @@ that the packing is an orthonormal real transform.  A cube therefore takes exact
 * several keys written in turn (eq. (1) applied sequentially) compose into
   ``M_i <- a_i M_i + sum_j B_ij x_j``; the weights of each later key are computed exactly
   from the earlier ones because ``<x_j, M_i>`` after a write is
-  ``(1-w_i) <x_j, M_i> + w_i <x_j, x_k>``.  A batch of writes is one pass over the state.
+  ``(1-w_i) <x_j, M_i> + w_i <x_j, x_k>``.  Written keys wait as *pending keys* with these
+  coefficients (64 by default) and are folded into the stored spectrum when the set is full,
+  so a write touches no state-sized memory.
 
 Sparsity, with a stated bound
------------------------------
+------------------------------
 The sum of eq. (4) skips cubes with ``r_i < read_eps / n``, so the reading weight left out
-is below ``read_eps`` in total (default 1e-6).  Eq. (1) skips cubes whose total write weight
-over the batch is below ``write_eps`` (default 1e-7): such a cube would change by less than
-``write_eps * |x - M_i|`` elementwise, which is below float32 rounding of ``M_i``.  When more
-than a quarter of the cubes are active the dense path is used (in-place, one pass).
+is below ``read_eps`` in total (default 1e-6).  Folding pending keys skips cubes whose total
+write weight is below ``write_eps`` (default 1e-7): such a cube would change by less than
+``write_eps * |x - M_i|`` elementwise, which is below float32 rounding of ``M_i``.  With the
+cubes last, gathering one cube touches a cache line per value, so the sparse paths are taken
+only while few cubes matter: the reading sums over the whole state when more than n/16
+cubes matter, and folding is dense (in place, one pass) when more than n/8 cubes changed.
 
 Batched steps (several cameras, one memory): every key in a batch *reads* the state as it
 was before the batch (cameras in one batch do not see each other's writes when reading);
@@ -264,6 +274,8 @@ class VisualMemory:
         self.pack = SpectralPacking(self.h, self.w, self.device)
         self._acc = torch.float64 if dtype == torch.float64 else torch.float32  # accumulation dtype
         self._out = self._acc  # dtype of what the API returns
+        self._complex = dtype in (torch.float32, torch.float64)  # complex products need a complex dtype
+        self._cdtype = torch.complex128 if dtype == torch.float64 else torch.complex64
         self.pending_capacity = max(1, int(pending_capacity))
         self._inverse = self._inverse_matrix()
         self.writes = 0
@@ -307,7 +319,7 @@ class VisualMemory:
         """The memory as an (n, c, h, w) tensor in the pixel domain (a new tensor)."""
         self._flush()
         reals = self._reals.permute(2, 1, 0).to(self._acc)  # (n, c, nreal)
-        pairs = self._pairs.view(self.pack.npair, 2, self.c, self.n).permute(3, 2, 0, 1).to(self._acc)
+        pairs = self._spec.permute(2, 1, 0, 3).to(self._acc)  # (n, c, npair, 2)
         return self.pack.unpack(reals, pairs).to(self._out)
 
     @state.setter
@@ -320,8 +332,8 @@ class VisualMemory:
         value = value.to(self.device, self._acc)
         reals, pairs = self.pack.pack(value)  # (n, c, nreal), (n, c, npair, 2)
         self._reals = reals.permute(2, 1, 0).contiguous().to(self.dtype)  # (nreal, c, n)
-        self._pairs = pairs.permute(2, 3, 1, 0).reshape(self.pack.npair, 2 * self.c, self.n)
-        self._pairs = self._pairs.contiguous().to(self.dtype)  # (npair, 2c, n): rows [Re | Im], cubes last
+        # (npair, c, n, 2): per frequency, channel rows of (Re, Im) interleaved, cubes last
+        self._spec = pairs.permute(2, 1, 0, 3).contiguous().to(self.dtype)
         self._sqnorm = value.flatten(1).to(torch.float64).pow(2).sum(1)  # ||M_i||_F^2
         self.usage = torch.zeros(self.n, dtype=torch.float64, device=self.device)
         self._init_pending(self.pending_capacity)
@@ -341,7 +353,7 @@ class VisualMemory:
 
     def nbytes(self) -> int:
         """Bytes held by the state (spectrum, pending keys and their coefficients)."""
-        t = (self._pairs, self._reals, self._kp, self._kr, self._coef, self._a, self._sqnorm)
+        t = (self._spec, self._reals, self._kp, self._kr, self._coef, self._a, self._sqnorm)
         return sum(x.element_size() * x.numel() for x in t)
 
     # ------------------------------------------------------------------ core equations
@@ -357,14 +369,25 @@ class VisualMemory:
 
         Gives (npair, 2B, n) pairs [Re | Im] of sum_c conj(X) U_i (Re only, (npair, B, n), when
         reading without translation) and (nreal, B, n) for the self-conjugate frequencies.  The
-        state is laid out with the cubes last, so each frequency is a (2B x 2c) @ (2c x n)
-        product that streams its block of the state once at memory bandwidth.
+        state is laid out with the cubes last, so each frequency is one small-by-large matrix
+        product that streams its block of the state once at memory bandwidth: a real one,
+        (2B x c) @ (c x 2n) on the interleaved (Re, Im) columns, for one or two keys; a complex
+        one, (B x c) @ (c x n), for more (fewer flops per key).
         """
-        c = self.c
+        c, B = self.c, xp.shape[1]
         alpha, beta = xp[..., :c], xp[..., c:]
-        rows = torch.cat([xp, torch.cat([-beta, alpha], -1)], 1) if self.translation else xp  # Re, Im rows
+        rows = torch.cat([xp, torch.cat([-beta, alpha], -1)], 1) if self.translation else xp  # key layout
         rows, xr_ = rows.to(self.dtype), xr.to(self.dtype)
-        return _Pass(rows, xr_, torch.bmm(rows, self._pairs).to(self._acc), torch.bmm(xr_, self._reals).to(self._acc))
+        real = torch.bmm(xr_, self._reals).to(self._acc)
+        if B > 2 and self._complex:
+            g = torch.bmm(torch.complex(alpha, -beta).to(self._cdtype), torch.view_as_complex(self._spec))
+            prod = torch.cat([g.real, g.imag], 1) if self.translation else g.real
+            return _Pass(rows, xr_, prod.to(self._acc), real)
+        g = torch.bmm(torch.cat([alpha, beta], 1).to(self.dtype), self._spec.view(self.pack.npair, c, 2 * self.n))
+        g = g.to(self._acc).view(self.pack.npair, 2 * B, self.n, 2)  # rows a.(P, Q) then b.(P, Q)
+        re = g[:, :B, :, 0] + g[:, B:, :, 1]  # a.P + b.Q
+        prod = torch.cat([re, g[:, :B, :, 1] - g[:, B:, :, 0]], 1) if self.translation else re  # Im: a.Q - b.P
+        return _Pass(rows, xr_, prod, real)
 
     def _mixed(self, p: _Pass) -> tuple[torch.Tensor, torch.Tensor]:
         """The products with the memory as it is now, M_i = a_i U_i + sum_j coef_ij K_j (pending keys).
@@ -402,15 +425,39 @@ class VisualMemory:
         denom = (xx.clamp_min(0).sqrt()[:, None] * self._sqnorm.sqrt()[None, :]).clamp_min(_EPS)
         return (numerators.to(torch.float64) / denom).to(self._acc)
 
-    def _phase_sum(self, za: torch.Tensor, zb: torch.Tensor, zr: torch.Tensor, pairs: torch.Tensor,
+    def _phase_sum(self, za: torch.Tensor, zb: torch.Tensor, zr: torch.Tensor, spec: torch.Tensor,
                    reals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """sum_i z_i * M_i per frequency, z complex (za + j zb) on pairs, real zr elsewhere."""
+        """sum_i z_i * U_i per frequency over stored cubes (npair, c, m, 2), z = za + j zb; real zr elsewhere."""
+        B, m, npair = za.shape[1], za.shape[2], za.shape[0]
+        fr = torch.bmm(zr.to(self.dtype), reals.transpose(1, 2)).to(self._acc)  # (nreal, B, c)
+        if B > 1 and self._complex:
+            g = torch.bmm(torch.complex(za, zb).to(self._cdtype), torch.view_as_complex(spec).transpose(1, 2))
+            return torch.view_as_real(g).to(self._acc), fr  # (npair, B, c, 2)
+        # Re f = sum za P - zb Q, Im f = sum zb P + za Q, as one real product on interleaved columns
+        zr_ = torch.stack([torch.stack([za, -zb], -1), torch.stack([zb, za], -1)], 1)  # (npair, 2, B, m, 2)
+        cols = spec.reshape(npair, self.c, 2 * m).transpose(1, 2)
+        g = torch.bmm(zr_.reshape(npair, 2 * B, 2 * m).to(self.dtype), cols)
+        return g.to(self._acc).view(npair, 2, B, self.c).permute(0, 2, 3, 1), fr
+
+    def _phase_sum_keys(self, za: torch.Tensor, zb: torch.Tensor, zr: torch.Tensor, kp: torch.Tensor,
+                        kr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The same over pending keys in key layout, kp (npair, k, 2c) [Re | Im], kr (nreal, k, c)."""
         B, c = za.shape[1], self.c
-        g = torch.bmm(torch.cat([za, zb], 1).to(self.dtype), pairs.transpose(1, 2)).to(self._acc)  # (npair, 2B, 2c)
+        g = torch.bmm(torch.cat([za, zb], 1).to(self.dtype), kp).to(self._acc)  # (npair, 2B, 2c)
         ga, gb = g[:, :B], g[:, B:]
         fp = torch.stack([ga[..., :c] - gb[..., c:], ga[..., c:] + gb[..., :c]], -1)  # (npair, B, c, 2)
-        fr = torch.bmm(zr.to(self.dtype), reals.transpose(1, 2)).to(self._acc)  # (nreal, B, c)
-        return fp, fr
+        return fp, torch.bmm(zr.to(self.dtype), kr).to(self._acc)
+
+    def _gather(self, idx: torch.Tensor) -> torch.Tensor:
+        """The stored spectrum of some cubes, (npair, c, m, 2): (Re, Im) pairs move together."""
+        if self._complex:
+            return torch.view_as_real(torch.view_as_complex(self._spec).index_select(2, idx))
+        return self._spec.index_select(2, idx)
+
+    def _keys_by_channel(self, k: int) -> torch.Tensor:
+        """Pending keys (npair, k, 2c) [Re | Im] as (npair, c, 2k) interleaved, the state's layout."""
+        return self._kp[:, :k].view(self.pack.npair, k, 2, self.c).permute(0, 3, 1, 2).reshape(
+            self.pack.npair, self.c, 2 * k)
 
     def _recall(self, r: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """Eq. (4): f = sum_i r_i M_i translated by its best shift, as phases on the spectrum."""
@@ -426,13 +473,13 @@ class VisualMemory:
         r64 = r.to(torch.float64)
         za, zb, zr = r64 * torch.cos(theta), r64 * torch.sin(theta), r64 * cos_r  # r_i exp(j theta_ik)
         a = self._a if dense else self._a[idx]
-        pairs = self._pairs if dense else self._pairs.index_select(2, idx)
+        spec = self._spec if dense else self._gather(idx)
         reals = self._reals if dense else self._reals.index_select(2, idx)
-        fp, fr = self._phase_sum(za * a, zb * a, zr * a, pairs, reals)
+        fp, fr = self._phase_sum(za * a, zb * a, zr * a, spec, reals)
         if self._k:  # pending keys j: coefficient sum_i r_i coef_ij exp(j theta_ik)
             coef = self._coef[:, :self._k] if dense else self._coef[idx, :self._k]
-            kp, kr = self._phase_sum(za @ coef, zb @ coef, zr @ coef, self._kp[:, :self._k].transpose(1, 2),
-                                     self._kr[:, :self._k].transpose(1, 2))
+            kp, kr = self._phase_sum_keys(za @ coef, zb @ coef, zr @ coef, self._kp[:, :self._k],
+                                          self._kr[:, :self._k])
             fp, fr = fp + kp, fr + kr
         f = self.pack.unpack(fr.permute(1, 2, 0), fp.permute(1, 2, 0, 3))
         return f.to(self._out)
@@ -494,20 +541,28 @@ class VisualMemory:
         k, a, coef = self._k, self._a, self._coef[:, :self._k]
         changed = ((1 - a) >= self.write_eps) | (coef >= self.write_eps).any(1)
         idx = changed.nonzero().squeeze(1)
+        kc = self._keys_by_channel(k)  # (npair, c, 2k)
+        npair, c = self.pack.npair, self.c
+        eye2 = torch.eye(2, dtype=torch.float64, device=self.device)
         if idx.numel() > self.n // DENSE_FOLD:  # dense, in place: one pass over the state
-            for u, kk in ((self._pairs, self._kp), (self._reals, self._kr)):
-                u.mul_(a.to(self.dtype))
-                u.baddbmm_(kk[:, :k].transpose(1, 2), coef.T.to(self.dtype).expand(u.shape[0], -1, -1))
+            spec = self._spec.view(npair, c, 2 * self.n)
+            spec.mul_(a.repeat_interleave(2).to(self.dtype))
+            mix = torch.kron(coef.T.contiguous(), eye2).to(self.dtype)  # (2k, 2n): (Re, Im) kept apart
+            spec.baddbmm_(kc, mix.expand(npair, -1, -1))
+            self._reals.mul_(a.to(self.dtype))
+            self._reals.baddbmm_(self._kr[:, :k].transpose(1, 2), coef.T.to(self.dtype).expand(self.pack.nreal, -1, -1))
         elif idx.numel():
+            m = idx.numel()
             am, cm = a[idx].to(self._acc), coef[idx].T.to(self._acc)  # (m,), (k, m)
-            p = self._pairs.index_select(2, idx).to(self._acc) * am
-            p += torch.matmul(self._kp[:, :k].transpose(1, 2).to(self._acc), cm)
+            p = self._gather(idx).reshape(npair, c, 2 * m).to(self._acc) * am.repeat_interleave(2)
+            p += torch.matmul(kc.to(self._acc), torch.kron(cm.contiguous(), eye2.to(self._acc)))
             q = self._reals.index_select(2, idx).to(self._acc) * am
             q += torch.matmul(self._kr[:, :k].transpose(1, 2).to(self._acc), cm)
-            self._pairs.index_copy_(2, idx, p.to(self.dtype))
+            self._spec.index_copy_(2, idx, p.view(npair, c, m, 2).to(self.dtype))
             self._reals.index_copy_(2, idx, q.to(self.dtype))
             # the touched cubes are in hand: take their norms exactly (orthonormal packing)
-            self._sqnorm[idx] = p.to(torch.float64).pow(2).sum((0, 1)) + q.to(torch.float64).pow(2).sum((0, 1))
+            self._sqnorm[idx] = (p.to(torch.float64).view(npair, c, m, 2).pow(2).sum((0, 1, 3))
+                                 + q.to(torch.float64).pow(2).sum((0, 1)))
         self._a.fill_(1.0)
         self._coef.zero_()
         self._k = 0
@@ -600,7 +655,7 @@ class VisualMemory:
         import io
         self._flush()
         buf = io.BytesIO()
-        np.savez(buf, reals=self._reals.cpu().numpy(), pairs=self._pairs.cpu().numpy(),
+        np.savez(buf, reals=self._reals.cpu().numpy(), pairs=self._spec.cpu().numpy(),
                  sqnorm=self._sqnorm.cpu().numpy(), usage=self.usage.cpu().numpy(),
                  meta=np.frombuffer(json.dumps(self.metadata()).encode(), dtype=np.uint8))
         return buf.getvalue()
@@ -644,7 +699,7 @@ class VisualMemory:
             raise MemoryError_(f"{what}: bad metadata ({e})") from None
         if "reals" in arrays:  # format 2: the packed spectrum, restored bit for bit
             n, c = shape[:2]
-            want = {"reals": (mem.pack.nreal, c, n), "pairs": (mem.pack.npair, 2 * c, n), "sqnorm": (n,)}
+            want = {"reals": (mem.pack.nreal, c, n), "pairs": (mem.pack.npair, c, n, 2), "sqnorm": (n,)}
             for k, sh in want.items():
                 if k not in arrays or arrays[k].shape != sh:
                     got = arrays[k].shape if k in arrays else "missing"
@@ -652,7 +707,7 @@ class VisualMemory:
             if not all(np.isfinite(arrays[k]).all() for k in want):
                 raise MemoryError_(f"{what}: contains NaN or infinite values")
             mem._reals = torch.from_numpy(arrays["reals"]).to(mem.device, mem.dtype).contiguous()
-            mem._pairs = torch.from_numpy(arrays["pairs"]).to(mem.device, mem.dtype).contiguous()
+            mem._spec = torch.from_numpy(arrays["pairs"]).to(mem.device, mem.dtype).contiguous()
             mem._sqnorm = torch.from_numpy(arrays["sqnorm"]).to(mem.device, torch.float64)
         elif "state" in arrays:
             state = torch.from_numpy(arrays["state"].astype(np.float32))
