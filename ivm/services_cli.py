@@ -150,7 +150,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_file = run_dir / "deploy.json"
     cfg_file.write_text(json.dumps(deploy.model_dump(mode="json"), indent=2))
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # several torch processes share the cores: OpenMP threads that spin while waiting starve
+    # the other services (measured here: the memory's 5 ms step took over a second)
+    env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ, "PYTHONUNBUFFERED": "1"}
     for k in [k for k in env if k.startswith("IVM_")]:
         env.pop(k)  # already resolved into deploy.json
     procs: list[tuple[str, subprocess.Popen]] = []

@@ -107,6 +107,19 @@ def test_fast_memory_with_sparsity_stays_within_bounds():
     _compare(mem, plain, [k.float() for k in keys], atol_f=1e-4, atol_s=1e-5)
 
 
+def test_sparse_reading_and_sparse_folding_equal_the_plain_equations():
+    """Keys that are shifted copies of stored cubes: few cubes matter, so the reading and the
+    folding of pending keys take their sparse paths (with their stated bounds)."""
+    mem = VisualMemory(300, 6, 8, 8, seed=2, dtype=torch.float64, pending_capacity=4)
+    plain = PlainMemory(mem.state)
+    g = torch.Generator().manual_seed(3)
+    keys = [torch.roll(mem.state[(7 * t) % 300], (t % 8, (3 * t) % 8), (-2, -1))
+            + 0.001 * torch.rand(6, 8, 8, generator=g, dtype=torch.float64) for t in range(24)]
+    _compare(mem, plain, keys, atol_f=1e-6, atol_s=1e-6)
+    res = mem.read(keys[0])
+    assert int((res.weights > mem.read_eps / mem.n).sum()) < mem.n // 16  # the sparse reading ran
+
+
 def test_ablation_switches_match_the_plain_equations():
     for translation, tangent in [(False, True), (True, False), (False, False)]:
         mem = VisualMemory(16, 4, 5, 5, seed=1, dtype=torch.float64, translation=translation, tangent=tangent)

@@ -318,3 +318,43 @@ def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_lat
     assert [s for s, _ in got["late"]] == [0, 1, 2] and got["late"][0][1] == (320, 2, 2)
     assert [s for s, _ in got["topic"]][0] == 5 and len(got["topic"]) == 2
     assert ("late", "finished") in statuses and "not a decodable image" in err
+
+
+def test_ip_camera_keeps_the_newest_frame_and_is_reopened_after_it_drops(tmp_path, bikes):
+    """An MJPEG-over-HTTP camera faster than the encoder: frames are dropped, not queued (seq
+    gaps, counted); the camera server dies and comes back: the encoder reopens it by itself."""
+    port, zport = free_port(), free_port()
+    robot = f"ip{os.getpid()}"
+    keys = Keys(robot)
+    server_cmd = [sys.executable, str(Path(__file__).parent / "tools" / "mjpeg_server.py"), str(port), str(bikes)]
+    cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [f"tcp/127.0.0.1:{zport}"]},
+           "cameras": [{"name": "ipcam", "source": f"http://127.0.0.1:{port}/video.mjpg"}], "settings": {}}
+    (tmp_path / "ip.yaml").write_text(yaml.safe_dump(cfg))
+    seqs: list[int] = []
+    statuses: list[CameraStatus] = []
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    with zenoh.open(zenoh_config(ZenohSettings(connect=[], listen=[f"tcp/127.0.0.1:{zport}"]))) as session:
+        sub = session.declare_subscriber(keys.features("ipcam"), lambda s: seqs.append(
+            decode(s.payload.to_bytes(), Features)[0].seq))
+        st = session.declare_subscriber(keys.status("ipcam"), lambda s: statuses.append(
+            from_json(s.payload.to_bytes(), CameraStatus)))
+        server = subprocess.Popen(server_cmd)
+        enc = subprocess.Popen([*IVM, "encoder", "-c", str(tmp_path / "ip.yaml")], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            wait_for(lambda: len(seqs) >= 30, 90, "30 frames from the IP camera", [enc])
+            server.kill()
+            server.wait()
+            wait_for(lambda: any(s.state == "dropped" and s.frames for s in statuses), 30, "the drop", [enc])
+            before = len(seqs)
+            server = subprocess.Popen(server_cmd)
+            wait_for(lambda: len(seqs) >= before + 10, 60, "frames after the camera came back", [enc])
+        finally:
+            for p in (enc, server):
+                p.terminate()
+                p.wait(30)
+        sub.undeclare()
+        st.undeclare()
+    assert all(b > a for a, b in zip(seqs, seqs[1:], strict=False)), "frames out of order"
+    assert max(b - a for a, b in zip(seqs, seqs[1:], strict=False)) > 1, "no frame was dropped: frames queued"
+    assert [s.state for s in statuses].count("open") >= 2  # opened, dropped, opened again

@@ -543,11 +543,10 @@ class VisualMemory:
         idx = changed.nonzero().squeeze(1)
         kc = self._keys_by_channel(k)  # (npair, c, 2k)
         npair, c = self.pack.npair, self.c
-        eye2 = torch.eye(2, dtype=torch.float64, device=self.device)
         if idx.numel() > self.n // DENSE_FOLD:  # dense, in place: one pass over the state
             spec = self._spec.view(npair, c, 2 * self.n)
             spec.mul_(a.repeat_interleave(2).to(self.dtype))
-            mix = torch.kron(coef.T.contiguous(), eye2).to(self.dtype)  # (2k, 2n): (Re, Im) kept apart
+            mix = _pair_mix(coef.T).to(self.dtype)  # (2k, 2n): (Re, Im) kept apart
             spec.baddbmm_(kc, mix.expand(npair, -1, -1))
             self._reals.mul_(a.to(self.dtype))
             self._reals.baddbmm_(self._kr[:, :k].transpose(1, 2), coef.T.to(self.dtype).expand(self.pack.nreal, -1, -1))
@@ -555,7 +554,7 @@ class VisualMemory:
             m = idx.numel()
             am, cm = a[idx].to(self._acc), coef[idx].T.to(self._acc)  # (m,), (k, m)
             p = self._gather(idx).reshape(npair, c, 2 * m).to(self._acc) * am.repeat_interleave(2)
-            p += torch.matmul(kc.to(self._acc), torch.kron(cm.contiguous(), eye2.to(self._acc)))
+            p += torch.matmul(kc.to(self._acc), _pair_mix(cm))
             q = self._reals.index_select(2, idx).to(self._acc) * am
             q += torch.matmul(self._kr[:, :k].transpose(1, 2).to(self._acc), cm)
             self._spec.index_copy_(2, idx, p.view(npair, c, m, 2).to(self.dtype))
@@ -732,6 +731,15 @@ class VisualMemory:
         except OSError as e:
             raise MemoryError_(f"memory file {path}: cannot read ({e.strerror})") from None
         return cls.from_bytes(data, device=device, dtype=dtype, what=f"memory file {path}")
+
+
+def _pair_mix(ct: torch.Tensor) -> torch.Tensor:
+    """(k, m) coefficients -> (2k, 2m) acting on interleaved (Re, Im) columns alike."""
+    k, m = ct.shape
+    out = ct.new_zeros(2 * k, 2 * m)
+    out[0::2, 0::2] = ct
+    out[1::2, 1::2] = ct
+    return out
 
 
 def _positive_rate(name: str, value: float) -> float:

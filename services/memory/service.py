@@ -111,29 +111,37 @@ class MemoryWorker(threading.Thread):
         self.publishers[camera].put(payload)
 
     def run(self) -> None:
-        node = self.node
         while True:
-            self.wake.wait(0.5)
-            self.wake.clear()
-            while not self.queries.empty():
-                op, query = self.queries.get()
-                guarded(SERVICE, lambda q, op=op: self._answer(op, q))(query)
-            batch = self._batch()
-            if batch:
-                try:
-                    for raw in node.online(batch):
-                        self._publish(raw.camera, to_json(raw))
-                except Exception as e:  # noqa: BLE001 - a bad batch must not stop the service
-                    node.refused += len(batch)
-                    log(SERVICE, f"memory {node.name}: step failed ({type(e).__name__}: {e})")
-                if self.frames:
-                    self.wake.set()
             try:
-                node.save_if_due(force=bool(self.stop) and not self.frames)
-            except OSError as e:
-                log(SERVICE, f"memory {node.name}: cannot save to {node.file} ({e.strerror}); will retry")
-            if self.stop and not self.frames and self.queries.empty():
-                return
+                if self._cycle():
+                    return
+            except Exception as e:  # noqa: BLE001 - the worker must outlive any one failure
+                log(SERVICE, f"memory {self.node.name}: {type(e).__name__}: {e}")
+                self.stop.wait(0.5)
+
+    def _cycle(self) -> bool:
+        """One round: queued queries, one batch of frames, a save if due.  True: stopped."""
+        node = self.node
+        self.wake.wait(0.5)
+        self.wake.clear()
+        while not self.queries.empty():
+            op, query = self.queries.get()
+            guarded(SERVICE, lambda q, op=op: self._answer(op, q))(query)
+        batch = self._batch()
+        if batch:
+            try:
+                for raw in node.online(batch):
+                    self._publish(raw.camera, to_json(raw))
+            except Exception as e:  # noqa: BLE001 - a bad batch must not stop the service
+                node.refused += len(batch)
+                log(SERVICE, f"memory {node.name}: step failed ({type(e).__name__}: {e})")
+            if self.frames:
+                self.wake.set()
+        try:
+            node.save_if_due(force=bool(self.stop) and not self.frames)
+        except Exception as e:  # noqa: BLE001 - keep serving; the previous file is intact (atomic save)
+            log(SERVICE, f"memory {node.name}: cannot save to {node.file} ({type(e).__name__}: {e}); will retry")
+        return bool(self.stop) and not self.frames and self.queries.empty()
 
 
 def build_nodes(deploy: DeployConfig, names: list[str] | None = None) -> list[MemoryNode]:
