@@ -143,3 +143,14 @@ def test_config_precedence_and_errors(tmp_path):
     f.write_text("read_rate: [unclosed\n")
     with pytest.raises(ConfigError, match="not valid"):
         load_config(f, environ={})
+
+
+def test_bench_memory_prints_the_figures_of_the_fast_memory_issue():
+    out = ivm("bench", "memory", "--sizes", "100", "--steps", "3", "--no-half", "--json")
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["bandwidth"]["gb_per_s"] > 0
+    [row] = res["rows"]
+    for key in ("read", "write", "online", "learn", "online_batch4", "footprint_mb"):
+        assert row["fast"][key] > 0
+    assert row["plain"]["online"] > 0 and row["speedup_online"] > 0 and row["online_over_pass"] > 0
