@@ -221,20 +221,12 @@ class DeployConfig(BaseModel):
 
     _r = field_validator("robot")(classmethod(lambda cls, v: _name(v)))
 
-    @field_validator("memories")
+    @field_validator("memories", "cameras")
     @classmethod
-    def _unique(cls, v: list[MemorySettings]) -> list[MemorySettings]:
+    def _unique(cls, v: list, info) -> list:
         names = [m.name for m in v]
         if len(set(names)) != len(names):
-            raise ValueError(f"memory names must be unique, got {names}")
-        return v
-
-    @field_validator("cameras")
-    @classmethod
-    def _unique_cams(cls, v: list[CameraSettings]) -> list[CameraSettings]:
-        names = [c.name for c in v]
-        if len(set(names)) != len(names):
-            raise ValueError(f"camera names must be unique, got {names}")
+            raise ValueError(f"{info.field_name[:-1]} names must be unique, got {names}")
         return v
 
     def memory_for(self, camera: str) -> MemorySettings | None:
