@@ -1,1 +1,1 @@
-"""Common code of the ivm services: configuration, wire schemas, key expressions."""
+"""Common code of the ivm services: configuration, key expressions, wire schemas, Zenoh plumbing."""

@@ -1,4 +1,4 @@
-"""Encoder core: backbones (EfficientNet-Lite0, VGG16), decoder, frame sources (no Zenoh)."""
+"""Encoder core: backbones, decoder, frame sources, cameras (no Zenoh; `service.py` is the Zenoh service)."""
 
 from .backbones import VGG16, EfficientNetLite0, EncoderError, load_lite0, load_vgg16
 from .model import BACKBONES, Autoencoder, Decoder, Encoder, build_encoder, frames_to_tensor, load_model, save_model

@@ -1,4 +1,4 @@
-"""The visual memory (paper Sec. 3): ``VisualMemory`` and its helpers."""
+"""The visual memory (paper Sec. 3): `VisualMemory` and its helpers (no Zenoh; `service.py` is the Zenoh service)."""
 
 from .memory import MemoryError_, ReadResult, StepResult, VisualMemory, interest_score, novelty_map, sharpen
 

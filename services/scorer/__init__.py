@@ -1,4 +1,4 @@
-"""Scorer core: online ranking, AUC-OP and ROC AUC (pure code, no Zenoh)."""
+"""Scorer core: online ranking, AUC-OP and ROC AUC (no Zenoh; `service.py` is the Zenoh service)."""
 
 from .aucop import auc_op, online_precision_curves
 from .ranking import Ranked, StreamRanker, moving_average
