@@ -58,11 +58,34 @@ def wait_for_memory(session: zenoh.Session, keys: Keys, name: str, timeout: floa
             time.sleep(0.2)
 
 
+def _request_payload(action: str, args: argparse.Namespace, name: str) -> bytes | None:
+    """The request of a restore, reset or rates, checked before anything is sent."""
+    if action == "restore":
+        if not args.file:
+            raise ValueError("memory restore: give the snapshot FILE to send")
+        try:
+            data = Path(args.file).read_bytes()
+        except OSError as e:
+            raise ValueError(f"memory restore: cannot read {args.file} ({e.strerror})") from None
+        return data if data[:3] == b"IVM" else encode(Snapshot(memory=name), data)  # a plain memory file: wrap it
+    if action == "reset":
+        return to_json(ResetRequest(seed=args.seed))
+    if action == "rates":
+        if args.set_read_rate is None and args.set_write_rate is None:
+            raise ValueError("memory rates: give --set-read-rate and/or --set-write-rate")
+        return to_json(from_json(json.dumps({"kind": "rates", "read_rate": args.set_read_rate,
+                                             "write_rate": args.set_write_rate}).encode(), RatesRequest))
+    if action == "snapshot" and not args.file:
+        raise ValueError("memory snapshot: give the FILE to write")
+    return None
+
+
 def memory_client(deploy: DeployConfig, args: argparse.Namespace) -> None:
     """Run one memory client action and print its JSON answer."""
     keys = Keys(deploy.robot, deploy.prefix)
     action, names = args.action, args.name or []
     name = names[0] if names else ("*" if action == "state" else deploy.memories[0].name)
+    payload = _request_payload(action, args, name)
     with client_session(deploy) as session:
         wait_for_memory(session, keys, name, min(args.timeout, 15.0))
         if action == "state":
@@ -70,8 +93,6 @@ def memory_client(deploy: DeployConfig, args: argparse.Namespace) -> None:
                 print(json.dumps(json.loads(data)))
             return
         if action == "snapshot":
-            if not args.file:
-                raise ValueError("memory snapshot: give the FILE to write")
             [(_, data)] = get(session, keys.memory(name, "snapshot"), timeout=args.timeout)[:1]
             msg, body = decode(data, Snapshot)
             from .pipeline import atomic_write
@@ -79,24 +100,6 @@ def memory_client(deploy: DeployConfig, args: argparse.Namespace) -> None:
             print(json.dumps({"memory": msg.memory, "writes": msg.writes, "file": args.file,
                               "bytes": len(data), "state_bytes": 0 if body is None else int(body.size)}))
             return
-        if action == "restore":
-            if not args.file:
-                raise ValueError("memory restore: give the snapshot FILE to send")
-            try:
-                data = Path(args.file).read_bytes()
-            except OSError as e:
-                raise ValueError(f"memory restore: cannot read {args.file} ({e.strerror})") from None
-            if data[:3] != b"IVM":  # a memory file from `ivm learn-short` / save(): wrap it
-                data = encode(Snapshot(memory=name), data)
-            payload = data
-        elif action == "reset":
-            payload = to_json(ResetRequest(seed=args.seed))
-        elif action == "rates":
-            if args.set_read_rate is None and args.set_write_rate is None:
-                raise ValueError("memory rates: give --set-read-rate and/or --set-write-rate")
-            payload = to_json(RatesRequest(read_rate=args.set_read_rate, write_rate=args.set_write_rate))
-        else:
-            raise ValueError(f"memory {action}: unknown action")
         [(_, data)] = get(session, keys.memory(name, action), payload=payload, timeout=args.timeout)[:1]
         print(json.dumps(json.loads(from_json(data, MemoryState).model_dump_json())))
 

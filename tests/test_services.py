@@ -251,6 +251,20 @@ def test_snapshot_restored_into_a_fresh_memory_service_is_identical(streamed):
         fresh.wait(60)
 
 
+def test_rates_and_reset_from_the_command_line(streamed):
+    args = ["-e", streamed["endpoint"], "--robot", streamed["robot"]]
+    out = ivm("memory", "rates", "--name", "rear", "--set-read-rate", "2.5", *args)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["read_rate"] == 2.5
+    out = ivm("memory", "reset", "--name", "rear", *args)
+    assert out.returncode == 0 and json.loads(out.stdout)["writes"] == 0
+    out = ivm("memory", "rates", "--name", "rear", "--set-read-rate", "-1", *args)
+    assert out.returncode != 0 and "read_rate" in out.stderr  # refused, one line
+    out = ivm("memory", "state", *args)  # every memory
+    names = sorted(json.loads(line)["name"] for line in out.stdout.strip().splitlines())
+    assert names == ["front", "rear"]
+
+
 def test_killed_service_token_disappears_and_up_stops_the_rest(streamed):
     seen, up = streamed["seen"], streamed["up"]
     [token] = seen.tokens("scorer")
