@@ -372,3 +372,25 @@ def test_ip_camera_keeps_the_newest_frame_and_is_reopened_after_it_drops(tmp_pat
     assert all(b > a for a, b in zip(seqs, seqs[1:], strict=False)), "frames out of order"
     assert max(b - a for a, b in zip(seqs, seqs[1:], strict=False)) > 1, "no frame was dropped: frames queued"
     assert [s.state for s in statuses].count("open") >= 2  # opened, dropped, opened again
+
+
+def test_up_stops_its_services_cleanly_on_ctrl_c(tmp_path):
+    port = free_port()
+    robot = f"stop{os.getpid()}"
+    cfg = {"robot": robot, "hub": [f"tcp/127.0.0.1:{port}"], "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]},
+           "services": ["scorer"]}
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(cfg))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    up = subprocess.Popen([*IVM, "up", "-c", str(tmp_path / "s.yaml"), "--run-dir", str(tmp_path / "run")], env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in up.stdout:
+        lines.append(line)
+        if "all running" in line:
+            break
+    assert any("all running" in line for line in lines), "".join(lines)
+    log = (tmp_path / "run" / "scorer.log")
+    up.send_signal(signal.SIGINT)
+    out = up.communicate(timeout=60)[0]
+    assert up.returncode == 0, out
+    assert "stopping scorer" in out and "stopped" in log.read_text()  # the scorer ended through SIGTERM
