@@ -23,7 +23,7 @@ import zenoh
 
 from shared.config import DeployConfig
 from shared.keys import Keys
-from shared.transport import RemoteError, get, zenoh_config
+from shared.transport import RemoteError, get, open_session, zenoh_config
 from shared.wire import (
     Event,
     MemoryState,
@@ -42,7 +42,7 @@ from shared.wire import (
 def client_session(deploy: DeployConfig) -> zenoh.Session:
     """A peer that listens on loopback only and connects where the config says."""
     z = deploy.zenoh.model_copy(update={"mode": "peer" if deploy.zenoh.mode == "router" else deploy.zenoh.mode})
-    return zenoh.open(zenoh_config(z, listen=["tcp/127.0.0.1:0"] if z.mode == "peer" else []))
+    return open_session(zenoh_config(z, listen=["tcp/127.0.0.1:0"] if z.mode == "peer" else []), "client")
 
 
 def wait_for_memory(session: zenoh.Session, keys: Keys, name: str, timeout: float) -> None:

@@ -71,15 +71,14 @@ def cmd_scorer(args: argparse.Namespace) -> None:
 
 
 def cmd_router(args: argparse.Namespace) -> None:
-    import zenoh
 
     from shared.keys import Keys
-    from shared.transport import StopFlag, instance_id, log, zenoh_config
+    from shared.transport import StopFlag, instance_id, log, open_session, zenoh_config
     deploy = deploy_from(args)
     listen = args.listen or deploy.router or ["tcp/127.0.0.1:7447"]
     conf = zenoh_config(deploy.zenoh.model_copy(update={"mode": "router", "connect": []}), listen=listen)
     stop = StopFlag().install()
-    with zenoh.open(conf) as session:
+    with open_session(conf, "router") as session:
         token = session.liveliness().declare_token(Keys(deploy.robot, deploy.prefix).alive("router",
                                                                                             instance_id("router")))
         log("router", f"routing on {', '.join(listen)}")
@@ -140,7 +139,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     import zenoh
 
     from shared.keys import Keys
-    from shared.transport import StopFlag, zenoh_config
+    from shared.transport import StopFlag, open_session, zenoh_config
     from shared.wire import CameraStatus, Score, WireError, from_json
     deploy = deploy_from(args)
     if "encoder" in deploy.services and not deploy.cameras:
@@ -170,7 +169,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         conf = zenoh_config(own, listen=listen)
         if deploy.hub and not deploy.router:
             conf.insert_json5("connect/endpoints", "[]")  # the hub is us
-        with zenoh.open(conf) as session:
+        with open_session(conf, "up") as session:
             alive: dict[str, set[str]] = {}
             statuses: dict[str, CameraStatus] = {}
             scored: dict[str, int] = {}  # last seq scored per camera

@@ -35,6 +35,15 @@ def zenoh_config(z: ZenohSettings, listen: list[str] | None = None) -> zenoh.Con
     return conf
 
 
+def open_session(conf: zenoh.Config, what: str = "ivm") -> zenoh.Session:
+    """zenoh.open, with its error (a port in use, a bad endpoint, a refused TLS) as one line."""
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as e:
+        text = str(e).split(" at /")[0].strip()
+        raise RuntimeError(f"{what}: cannot open the Zenoh session: {text}") from None
+
+
 def log(service: str, message: str) -> None:
     """One line on stderr, prefixed by the service name and time."""
     print(f"{time.strftime('%H:%M:%S')} ivm {service}: {message}", file=sys.stderr, flush=True)
@@ -72,7 +81,7 @@ def service_session(deploy: DeployConfig, service: str, ident: str = "") -> Iter
     """Open the session, declare ``alive/<service>/<id>`` and yield (session, keys)."""
     keys = Keys(deploy.robot, deploy.prefix)
     ident = ident or instance_id(service)
-    with zenoh.open(zenoh_config(deploy.zenoh)) as session:
+    with open_session(zenoh_config(deploy.zenoh), service) as session:
         token = session.liveliness().declare_token(keys.alive(service, ident))
         try:
             yield session, keys

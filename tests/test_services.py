@@ -394,3 +394,19 @@ def test_up_stops_its_services_cleanly_on_ctrl_c(tmp_path):
     out = up.communicate(timeout=60)[0]
     assert up.returncode == 0, out
     assert "stopping scorer" in out and "stopped" in log.read_text()  # the scorer ended through SIGTERM
+
+
+def test_a_port_in_use_is_one_clear_line(tmp_path):
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    first = subprocess.Popen([*IVM, "router", "-l", f"tcp/127.0.0.1:{port}"], env=env, stderr=subprocess.PIPE,
+                             text=True)
+    try:
+        assert "routing on" in first.stderr.readline()
+        out = ivm("router", "-l", f"tcp/127.0.0.1:{port}")
+        assert out.returncode == 1
+        [line] = out.stderr.strip().splitlines()
+        assert "cannot open the Zenoh session" in line and "in use" in line
+    finally:
+        first.terminate()
+        first.wait(30)
