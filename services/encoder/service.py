@@ -63,6 +63,8 @@ class Camera:
         self.status_pub = session.declare_publisher(keys.status(cam.name), encoding=JSON)
         self.reader: CameraReader | None = None
         self.sub = None
+        self.size = size
+        self.published = 0
         if cam.source.startswith("zenoh/"):
             self._count = 0
             self.sub = session.declare_subscriber(cam.source.removeprefix("zenoh/"), self._on_image)
@@ -72,8 +74,6 @@ class Camera:
             realtime = cam.live if cam.realtime is None else cam.realtime
             self.reader = CameraReader(cam.name, opener, self.slot, live=cam.live, realtime=realtime,
                                        loop=cam.loop, fps=fps, stop=stop, on_status=self.set_status)
-        self.size = size
-        self.published = 0
         # a file read frame by frame waits for the memory to listen, so that no frame is lost
         self.lockstep = self.reader is not None and not self.reader.realtime
         self._waiting_logged = False
@@ -99,6 +99,8 @@ class Camera:
             self._count += 1
         except WireError as e:
             log(SERVICE, f"camera {self.name}: refused {e}")
+        except Exception as e:  # noqa: BLE001 - one bad image must not silence the camera
+            log(SERVICE, f"camera {self.name}: refused an image on {key} ({type(e).__name__}: {e})")
 
     def set_status(self, state: str, message: str) -> None:
         r = self.reader
