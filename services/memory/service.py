@@ -186,7 +186,7 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
                     raise WireError(f"header camera {msg.camera!r} does not match the key's {camera!r}")
                 worker.node.check_features(msg)
                 worker.offer_frame(msg, worker.node.frames_tensor(arr, f"features of camera {camera}"))
-            except (WireError, ValueError) as e:
+            except Exception as e:  # noqa: BLE001 - bad bytes are refused; the service goes on
                 worker.node.refused += 1
                 log(SERVICE, f"refused a publication on {key}: {e}")
 

@@ -48,6 +48,8 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                     pubs[raw.camera][1].put(to_json(event))
             except (WireError, ValueError) as e:
                 log(SERVICE, f"refused a publication on {key}: {e}")
+            except Exception as e:  # noqa: BLE001 - keep ranking the other frames and cameras
+                log(SERVICE, f"error on {key}: {type(e).__name__}: {e}")
 
         def on_query(query: zenoh.Query) -> None:
             parts = str(query.key_expr).split("/")
