@@ -23,12 +23,12 @@ from services.encoder import Autoencoder, Encoder, FrameSource, build_encoder, f
 from services.encoder.model import feature_shape as encoder_feature_shape
 from services.encoder.model import load_model, save_model
 from services.memory import VisualMemory
+from services.memory.build import new_memory
+from services.memory.build import open_memory as open_file
 from services.memory.cubes import merge_cubes, split_cubes, step_frames
 from services.memory.memory import MemoryError_
 from services.scorer import StreamRanker
 from shared.config import IvmConfig
-
-DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16, "bfloat16": torch.bfloat16}
 
 
 class Progress:
@@ -69,29 +69,12 @@ def feature_shape(encoder: Encoder, input_size: int) -> tuple[int, int, int]:
 
 
 def build_memory(cfg: IvmConfig, encoder: Encoder) -> VisualMemory:
-    c, H, W = feature_shape(encoder, cfg.input_size)
-    h, w = cfg.cube_size or (H, W)
-    if H % h or W % w:
-        raise MemoryError_(f"cube_size {h}x{w} does not tile the {H}x{W} feature map of input_size {cfg.input_size}")
-    return VisualMemory(cfg.memory_size, c, h, w, read_rate=cfg.read_rate, write_rate=cfg.write_rate, seed=cfg.seed,
-                        translation=cfg.translation, tangent=cfg.tangent, device=cfg.device,
-                        dtype=DTYPES[cfg.state_dtype], backbone=encoder.name)
+    return new_memory(cfg, feature_shape(encoder, cfg.input_size), encoder.name)
 
 
 def open_memory(cfg: IvmConfig, encoder: Encoder, path: str | Path | None) -> VisualMemory:
     """A fresh seeded memory, or the one saved at path (checked against the encoder)."""
-    if not path:
-        return build_memory(cfg, encoder)
-    mem = VisualMemory.load(path, device=cfg.device, dtype=DTYPES[cfg.state_dtype])
-    c, H, W = feature_shape(encoder, cfg.input_size)
-    if mem.c != c or H % mem.h or W % mem.w:
-        raise MemoryError_(f"memory file {path}: cubes {mem.c}x{mem.h}x{mem.w} do not fit {encoder.name} features "
-                           f"{c}x{H}x{W} at input_size {cfg.input_size}")
-    if mem.backbone and mem.backbone != encoder.name:
-        raise MemoryError_(f"memory file {path}: written with backbone {mem.backbone}, not {encoder.name}")
-    mem.read_rate, mem.write_rate = cfg.read_rate, cfg.write_rate
-    mem.translation, mem.tangent = cfg.translation, cfg.tangent
-    return mem
+    return open_file(cfg, feature_shape(encoder, cfg.input_size), encoder.name, path)
 
 
 def batched(it: Iterable, n: int) -> Iterator[list]:

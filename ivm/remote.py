@@ -45,13 +45,12 @@ def client_session(deploy: DeployConfig) -> zenoh.Session:
     return open_session(zenoh_config(z, listen=["tcp/127.0.0.1:0"] if z.mode == "peer" else []), "client")
 
 
-def wait_for_memory(session: zenoh.Session, keys: Keys, name: str, timeout: float) -> None:
-    """Queries right after open can miss a queryable not yet known: retry state until it answers."""
+def wait_for_memory(session: zenoh.Session, keys: Keys, name: str, timeout: float) -> list[tuple[str, bytes]]:
+    """The memories' state replies; right after open a queryable may not be known yet: retry."""
     end = time.monotonic() + timeout
     while True:
         try:
-            get(session, keys.memory(name, "state"), timeout=min(2.0, timeout))
-            return
+            return get(session, keys.memory(name, "state"), timeout=min(2.0, timeout), all_replies=name == "*")
         except RemoteError:
             if time.monotonic() > end:
                 raise
@@ -87,9 +86,9 @@ def memory_client(deploy: DeployConfig, args: argparse.Namespace) -> None:
     name = names[0] if names else ("*" if action == "state" else deploy.memories[0].name)
     payload = _request_payload(action, args, name)
     with client_session(deploy) as session:
-        wait_for_memory(session, keys, name, min(args.timeout, 15.0))
+        states = wait_for_memory(session, keys, name, min(args.timeout, 15.0))
         if action == "state":
-            for _, data in get(session, keys.memory(name, "state"), timeout=args.timeout, all_replies=name == "*"):
+            for _, data in states:
                 print(json.dumps(json.loads(data)))
             return
         if action == "snapshot":

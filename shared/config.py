@@ -16,9 +16,9 @@ import json
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 ENV_PREFIX = "IVM_"
 
@@ -140,6 +140,9 @@ def _name(v: str) -> str:
     return check_name(v)
 
 
+Name = Annotated[str, AfterValidator(_name)]  # a robot, camera or memory name: one key chunk
+
+
 class ZenohSettings(BaseModel):
     """How a service's Zenoh session is opened (mode, endpoints); scouting by multicast is off."""
 
@@ -165,15 +168,13 @@ class CameraSettings(BaseModel):
     """One camera of the encoder service."""
 
     model_config = ConfigDict(extra="forbid")
-    name: str
+    name: Name
     source: str = Field(description="video file, image folder, camera index, rtsp/http URL, or zenoh/KEY")
     realtime: bool | None = Field(None, description="drop frames when behind (latest wins); default: live "
                                   "sources yes, files no (every frame, in lock-step)")
     loop: bool = Field(False, description="replay a finite source from the start when it ends")
     stride: int = Field(1, ge=1)
     limit: int | None = Field(None, ge=1, description="stop after this many frames")
-
-    _n = field_validator("name")(classmethod(lambda cls, v: _name(v)))
 
     @property
     def live(self) -> bool:
@@ -184,13 +185,11 @@ class MemorySettings(BaseModel):
     """One named memory of the memory service, and the cameras it serves."""
 
     model_config = ConfigDict(extra="forbid")
-    name: str = "main"
+    name: Name = "main"
     cameras: list[str] = Field(default_factory=lambda: ["*"], description="camera names, or '*' for all")
     file: str | None = Field(None, description="loaded at start if it exists, saved atomically to")
     save_every: float = Field(5.0, gt=0, description="seconds between saves while it changes")
     queue: int = Field(32, ge=1, description="frames waiting at most; the oldest is dropped beyond")
-
-    _n = field_validator("name")(classmethod(lambda cls, v: _name(v)))
 
     def serves(self, camera: str) -> bool:
         return "*" in self.cameras or camera in self.cameras
@@ -205,7 +204,7 @@ class DeployConfig(BaseModel):
     """Where the services run and how they talk (a YAML file; see deploy/)."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
-    robot: str = "robot"
+    robot: Name = "robot"
     prefix: str = "ivm"
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     hub: list[str] | None = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"],
@@ -218,8 +217,6 @@ class DeployConfig(BaseModel):
     scorer: ScorerSettings = Field(default_factory=ScorerSettings)
     settings: IvmConfig = Field(default_factory=IvmConfig)
     torch_threads: int = Field(0, ge=0, description="torch threads per service (0: torch's default)")
-
-    _r = field_validator("robot")(classmethod(lambda cls, v: _name(v)))
 
     @field_validator("memories", "cameras")
     @classmethod

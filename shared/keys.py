@@ -21,7 +21,6 @@ NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 CAMERA_TOPICS = ("features", "raw", "score", "event", "status", "image")
 MEMORY_OPS = ("read", "write", "step", "learn", "state", "snapshot", "restore", "reset", "rates")
 SCORER_QUERIES = ("top", "window")
-SERVICES = ("router", "encoder", "memory", "scorer")
 
 
 def check_name(value: str, what: str = "name") -> str:

@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import math
 import struct
-import time
 from typing import Any, Literal, TypeVar
 
 import numpy as np
@@ -362,7 +361,3 @@ def error_text(data: bytes | bytearray | memoryview) -> str:
         return from_json(data, ErrorReply).error
     except WireError:
         return bytes(data).decode(errors="replace").strip() or "error reply without a message"
-
-
-def now() -> float:
-    return time.time()

@@ -517,10 +517,7 @@ class VisualMemory:
             a *= 1 - w
             coef *= (1 - w)[:, None]
             coef[:, k] += w
-        if self._k + B > self._coef.shape[1]:
-            self._flush()
-            if B > self._coef.shape[1]:
-                self._init_pending(B)
+        self._reserve(B)  # a no-op after the step's own _reserve
         k0 = self._k
         self._a *= a
         self._coef[:, :k0] *= a[:, None]

@@ -36,10 +36,9 @@ from shared.wire import (
     from_json,
 )
 
+from .build import STATE_DTYPES, check_fits, open_memory
 from .cubes import step_frames
-from .memory import MemoryError_, VisualMemory
-
-DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16, "bfloat16": torch.bfloat16}
+from .memory import VisualMemory
 
 
 class MemoryNode:
@@ -49,34 +48,18 @@ class MemoryNode:
                  backbone: str = "") -> None:
         self.settings, self.cfg, self.name = settings, cfg, settings.name
         H, W = feature_hw
-        h, w = cfg.cube_size or (H, W)
-        if H % h or W % w:
-            raise MemoryError_(f"cube_size {h}x{w} does not tile the {H}x{W} feature map")
         self.feature_shape = (channels, H, W)
         self.backbone = backbone
         self.file = Path(settings.file) if settings.file else None
         self.frames = self.refused = self.dropped = 0
         self.saved_time: float | None = None
         self.cameras: set[str] = set()
-        if self.file and self.file.exists():
-            self.memory = VisualMemory.load(self.file, device=cfg.device, dtype=DTYPES[cfg.state_dtype])
-            self._check_fits(self.memory, f"memory file {self.file}")
-            self.memory.read_rate, self.memory.write_rate = cfg.read_rate, cfg.write_rate
+        exists = bool(self.file and self.file.exists())
+        self.memory = open_memory(cfg, self.feature_shape, backbone, self.file if exists else None)
+        if exists:
             self.saved_time = self.file.stat().st_mtime
-        else:
-            self.memory = VisualMemory(cfg.memory_size, channels, h, w, read_rate=cfg.read_rate,
-                                       write_rate=cfg.write_rate, seed=cfg.seed, translation=cfg.translation,
-                                       tangent=cfg.tangent, device=cfg.device, dtype=DTYPES[cfg.state_dtype],
-                                       backbone=backbone)
         self._saved_writes = self.memory.writes
         self._save_clock = time.monotonic()
-
-    def _check_fits(self, mem: VisualMemory, what: str) -> None:
-        c, H, W = self.feature_shape
-        if mem.c != c or H % mem.h or W % mem.w:
-            raise MemoryError_(f"{what}: cubes {mem.c}x{mem.h}x{mem.w} do not fit features {c}x{H}x{W}")
-        if self.backbone and mem.backbone and mem.backbone != self.backbone:
-            raise MemoryError_(f"{what}: written with backbone {mem.backbone}, not {self.backbone}")
 
     # ------------------------------------------------------------------ checks
     def frames_tensor(self, arr: np.ndarray | None, what: str) -> torch.Tensor:
@@ -146,9 +129,9 @@ class MemoryNode:
         if body is None:
             raise WireError("restore: the snapshot carries no memory")
         cfg = self.cfg
-        mem = VisualMemory.from_bytes(body.tobytes(), device=cfg.device, dtype=DTYPES[cfg.state_dtype],
+        mem = VisualMemory.from_bytes(body.tobytes(), device=cfg.device, dtype=STATE_DTYPES[cfg.state_dtype],
                                       what="restore snapshot")
-        self._check_fits(mem, "restore snapshot")
+        check_fits(mem, self.feature_shape, self.backbone, "restore snapshot")
         self.memory = mem
         self._saved_writes = -1  # save soon
         return self.state()

@@ -32,7 +32,7 @@ class CameraRanking:
         self.ranker = StreamRanker(cfg.window, cfg.top_k, cfg.smoothing, keep_top=max(12, cfg.top_k),
                                    separation=cfg.top_separation)
         self.seqs: collections.deque[int] = collections.deque(maxlen=cfg.window)
-        self.by_position: list[int] = []  # stream position -> seq, for the top list
+        self.seq_at: dict[int, int] = {}  # stream position -> seq, for the frames in the top list only
         self.last_seq = -1
         self.file: TextIO | None = None
         if results:
@@ -42,7 +42,9 @@ class CameraRanking:
     def push(self, raw: RawScore) -> tuple[Score, Event | None]:
         r = self.ranker.push(raw.raw)
         self.seqs.append(raw.seq)
-        self.by_position.append(raw.seq)
+        self.seq_at[r.frame] = raw.seq
+        kept = {p for p, _ in self.ranker.top()}
+        self.seq_at = {p: q for p, q in self.seq_at.items() if p in kept}  # bounded on a long mission
         self.last_seq = raw.seq
         latency = max(0.0, (time.time() - raw.capture_time) * 1e3) if raw.capture_time else 0.0
         score = Score(camera=self.camera, seq=raw.seq, capture_time=raw.capture_time, raw=r.raw, score=r.score,
@@ -55,7 +57,7 @@ class CameraRanking:
 
     def top(self) -> ScorerTop:
         return ScorerTop(camera=self.camera, frames=self.ranker.frames,
-                         top=[TopEntry(seq=self.by_position[p], score=s) for p, s in self.ranker.top()])
+                         top=[TopEntry(seq=self.seq_at[p], score=s) for p, s in self.ranker.top()])
 
     def window(self) -> ScorerWindow:
         return ScorerWindow(camera=self.camera, seqs=list(self.seqs), scores=self.ranker.recent())
