@@ -243,6 +243,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                 s.undeclare()
         return 0
     finally:
+        procs = [p for p in procs if p[0] != "router"] + [p for p in procs if p[0] == "router"]  # router last
         print("ivm up: stopping " + ", ".join(n for n, _ in procs), file=sys.stderr, flush=True)
         _stop(procs)
 

@@ -179,6 +179,9 @@ def test_memory_writes_equal_frames_and_results_files(streamed):
         state = MemoryState.model_validate_json(out.stdout.strip().splitlines()[-1])
         assert state.writes == state.frames == FRAMES and state.cameras == [name]
         assert (state.n, state.c, state.h, state.w) == (100, 320, 10, 10)
+    # saved every second while it changes, long before any SIGTERM
+    wait_for(lambda: (streamed["tmp"] / "front.npz").exists(), 20, "the periodic save")
+    wait_for(lambda: VisualMemory.load(streamed["tmp"] / "front.npz").writes == FRAMES, 20, "a save of every write")
     lines = (streamed["tmp"] / "results" / "front.txt").read_text().split()
     assert [int(v) for v in lines[0::2]] == list(range(FRAMES))  # SubT results: "frame score" per line
 
@@ -205,7 +208,11 @@ def test_garbage_and_bad_tensors_on_the_features_key_are_refused(streamed):
     snap_before = get(session, keys.memory("front", "snapshot"), timeout=30)[0][1]
     nan = np.zeros((320, 10, 10), np.float32)
     nan[0, 0, 0] = np.nan
-    bad = [b"garbage bytes", b"IVM\x01" + b"\xff" * 40,
+    good = encode(Features(camera="front", seq=999, capture_time=0, backbone="efficientnet-lite0"),
+                  np.zeros((320, 10, 10), np.float32))
+    bad = [b"garbage bytes", b"IVM\x01" + b"\xff" * 40, good[:3] + bytes([2]) + good[4:],  # protocol version 2
+           encode(Features(camera="front", seq=999, capture_time=0, backbone="efficientnet-lite0"),
+                  np.zeros((320, 10, 10), np.uint8)),
            encode(Features(camera="front", seq=999, capture_time=0, backbone="efficientnet-lite0"), nan),
            encode(Features(camera="front", seq=999, capture_time=0, backbone="efficientnet-lite0"),
                   np.zeros((320, 5, 10), np.float32)),
@@ -249,6 +256,25 @@ def test_snapshot_restored_into_a_fresh_memory_service_is_identical(streamed):
     finally:
         fresh.send_signal(signal.SIGTERM)
         fresh.wait(60)
+
+
+def test_read_write_step_and_learn_queries(streamed):
+    from shared.wire import MemoryReply, MemoryRequest
+    session, keys = streamed["session"], streamed["keys"]
+    x = np.random.default_rng(0).random((2, 320, 10, 10), np.float32)
+
+    def ask(op: str):
+        data = get(session, keys.memory("rear", op), payload=encode(MemoryRequest(op=op), x), timeout=30)[0][1]
+        return decode(data, MemoryReply)
+
+    read, reading = ask("read")
+    assert read.writes == FRAMES and reading.shape == (2, 320, 10, 10) and len(read.scores) == 2
+    write, nothing = ask("write")
+    assert write.writes == FRAMES + 2 and nothing is None
+    step, _ = ask("step")
+    assert step.writes == FRAMES + 4 and step.scores[0] < read.scores[0]  # seen now: less interesting
+    learn, _ = ask("learn")
+    assert learn.writes == FRAMES + 6
 
 
 def test_rates_and_reset_from_the_command_line(streamed):
@@ -312,18 +338,23 @@ def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_lat
             cap = cv2.VideoCapture(str(bikes))
             frames = [cap.read()[1] for _ in range(3)]
             cap.release()
+            from shared.wire import Image
+
+            def publish(payload: bytes, expect: bool = True) -> None:
+                n = len(got["topic"])
+                session.put(keys.image("topic"), payload)
+                if expect:
+                    wait_for(lambda: len(got["topic"]) > n, 30, "a topic image's features", [enc])
+
+            # the topic camera is served while the other one is down
+            publish(encode(Image(seq=5), cv2.cvtColor(frames[0], cv2.COLOR_BGR2RGB)))
+            publish(b"garbage", expect=False)
+            assert not got["late"]
             late.mkdir()
             for i, f in enumerate(frames):
                 cv2.imwrite(str(late / f"{i:03d}.png"), f)
             wait_for(lambda: len(got["late"]) == 3, 60, "the late camera's frames", [enc])
-            rgb = cv2.cvtColor(frames[0], cv2.COLOR_BGR2RGB)
-            from shared.wire import Image
-            for i, payload in enumerate([encode(Image(seq=5), rgb), b"garbage", cv2.imencode(".jpg", frames[1])[1]
-                                         .tobytes()]):
-                session.put(keys.image("topic"), payload)
-                if i != 1:
-                    wait_for(lambda n=len(got["topic"]): len(got["topic"]) > n, 30, "a topic image's features",
-                             [enc])
+            publish(cv2.imencode(".jpg", frames[1])[1].tobytes())
         finally:
             enc.send_signal(signal.SIGTERM)
             err = enc.communicate(timeout=60)[1]
@@ -374,11 +405,11 @@ def test_ip_camera_keeps_the_newest_frame_and_is_reopened_after_it_drops(tmp_pat
     assert [s.state for s in statuses].count("open") >= 2  # opened, dropped, opened again
 
 
-def test_up_stops_its_services_cleanly_on_ctrl_c(tmp_path):
+def test_up_starts_a_router_when_asked_and_stops_everything_on_ctrl_c(tmp_path):
     port = free_port()
     robot = f"stop{os.getpid()}"
-    cfg = {"robot": robot, "hub": [f"tcp/127.0.0.1:{port}"], "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]},
-           "services": ["scorer"]}
+    cfg = {"robot": robot, "hub": None, "router": [f"tcp/127.0.0.1:{port}"],
+           "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]}, "services": ["scorer"]}
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(cfg))
     env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
     up = subprocess.Popen([*IVM, "up", "-c", str(tmp_path / "s.yaml"), "--run-dir", str(tmp_path / "run")], env=env,
@@ -393,7 +424,9 @@ def test_up_stops_its_services_cleanly_on_ctrl_c(tmp_path):
     up.send_signal(signal.SIGINT)
     out = up.communicate(timeout=60)[0]
     assert up.returncode == 0, out
-    assert "stopping scorer" in out and "stopped" in log.read_text()  # the scorer ended through SIGTERM
+    assert "stopping scorer, router" in out  # the router it started goes last
+    assert "stopped" in log.read_text()  # the scorer ended through SIGTERM
+    assert "routing on" in (tmp_path / "run" / "router.log").read_text()
 
 
 def test_a_port_in_use_is_one_clear_line(tmp_path):
