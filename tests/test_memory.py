@@ -198,7 +198,8 @@ def test_rates_are_settable_and_validated():
 def test_seeded_initial_state():
     a, b, c = VisualMemory(5, 2, 3, 3, seed=1), VisualMemory(5, 2, 3, 3, seed=1), VisualMemory(5, 2, 3, 3, seed=2)
     assert torch.allclose(a.state, b.state) and not torch.allclose(a.state, c.state)
-    assert float(a.state.min()) >= 0 and abs(float(a.state.mean()) - 0.05) < 0.01
+    # clamped at 0, up to the float32 rounding of the stored spectrum
+    assert float(a.state.min()) >= -1e-6 and abs(float(a.state.mean()) - 0.05) < 0.01
 
 
 @pytest.mark.parametrize("bad,msg", [(torch.rand(3, 4, 4), "shape"), (torch.rand(2, 5, 5, 5), "shape"),

@@ -134,7 +134,8 @@ def check_features(x: torch.Tensor, shape: tuple[int, int, int], what: str = "fe
                            "(expected (c, h, w) or (batch, c, h, w))")
     if x.shape[0] == 0:
         raise MemoryError_(f"{what}: empty batch")
-    if not bool(torch.isfinite(x).all()):
+    # a NaN or an infinity makes the sum non-finite; a finite sum that overflows is checked in full
+    if not bool(torch.isfinite(x.sum())) and not bool(torch.isfinite(x).all()):
         raise MemoryError_(f"{what}: contains NaN or infinite values")
     return x
 
@@ -145,7 +146,7 @@ class SpectralPacking:
     def __init__(self, h: int, w: int, device: torch.device | str = "cpu") -> None:
         self.h, self.w, self.w2 = h, w, w // 2 + 1
         self.size = h * w
-        real, pair, conj_dst, conj_src = [], [], [], []
+        real, pair = [], []
         for u in range(h):
             for v in range(self.w2):
                 pu, pv = (-u) % h, (-v) % w
@@ -155,15 +156,9 @@ class SpectralPacking:
                 elif pv != v:  # partner lies outside the half grid: this entry stands for two
                     pair.append(flat)
                 elif u < pu:  # partner in the half grid (v == 0 or v == w/2): keep the lower u
-                    pair.append(flat)
-                else:
-                    conj_dst.append(flat)
-                    conj_src.append(pu * self.w2 + pv)
+                    pair.append(flat)  # (the higher u is its conjugate: not kept)
         dev = torch.device(device)
-        self.real = torch.tensor(real, dtype=torch.long, device=dev)
-        self.pair = torch.tensor(pair, dtype=torch.long, device=dev)
-        self.conj_dst = torch.tensor(conj_dst, dtype=torch.long, device=dev)
-        self.conj_src = torch.tensor(conj_src, dtype=torch.long, device=dev)
+        self.real, self.pair = torch.tensor(real, dtype=torch.long), torch.tensor(pair, dtype=torch.long)
         self.nreal, self.npair = len(real), len(pair)
         assert self.nreal + 2 * self.npair == self.size
         uu = torch.tensor([i // self.w2 for i in pair], dtype=torch.float64)
@@ -174,29 +169,39 @@ class SpectralPacking:
         self.real_freq = torch.stack([ur / h, vr / w], 1).to(dev)
         self._s_real = 1.0 / math.sqrt(self.size)
         self._s_pair = math.sqrt(2.0 / self.size)
+        # the same transform as one orthonormal (h*w, h*w) matrix: columns [reals | (Re, Im) of each pair]
+        basis = torch.eye(self.size, dtype=torch.float64).view(self.size, h, w)
+        reals, pairs = self._fft_pack(basis)
+        self.matrix = torch.cat([reals, pairs.flatten(-2)], -1).to(dev)
+        self._matrices = {torch.float64: self.matrix}
+
+    def _fft_pack(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        spec = torch.fft.rfft2(x).flatten(-2)
+        reals = spec[..., self.real].real * self._s_real
+        p = spec[..., self.pair]
+        return reals, torch.stack([p.real, p.imag], -1) * self._s_pair
+
+    def _matrix(self, dtype: torch.dtype) -> torch.Tensor:
+        if dtype not in self._matrices:
+            self._matrices[dtype] = self.matrix.to(dtype)
+        return self._matrices[dtype]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., h, w) real -> (..., h*w) packed: [reals (nreal) | pairs (npair x (Re, Im))]."""
+        return torch.matmul(x.flatten(-2), self._matrix(x.dtype))
+
+    def inverse(self, packed: torch.Tensor) -> torch.Tensor:
+        """Inverse of ``forward`` (the transpose: the packing is orthonormal) -> (..., h, w)."""
+        return torch.matmul(packed, self._matrix(packed.dtype).T).unflatten(-1, (self.h, self.w))
 
     def pack(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(..., h, w) real -> (reals (..., nreal), pairs (..., npair, 2))."""
-        spec = torch.fft.rfft2(x.to(torch.float64) if x.dtype == torch.float64 else x.float()).flatten(-2)
-        reals = spec[..., self.real].real * self._s_real
-        p = spec[..., self.pair]
-        pairs = torch.stack([p.real, p.imag], -1) * self._s_pair
-        return reals, pairs
+        packed = self.forward(x if x.dtype == torch.float64 else x.float())
+        return packed[..., :self.nreal], packed[..., self.nreal:].unflatten(-1, (self.npair, 2))
 
     def unpack(self, reals: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
         """Inverse of ``pack``: (..., nreal), (..., npair, 2) -> (..., h, w) real."""
-        lead = reals.shape[:-1]
-        cdtype = torch.complex128 if reals.dtype == torch.float64 else torch.complex64
-        spec = torch.zeros(*lead, self.h * self.w2, dtype=cdtype, device=reals.device)
-        spec[..., self.real] = (reals / self._s_real).to(cdtype)
-        spec[..., self.pair] = torch.complex(pairs[..., 0], pairs[..., 1]).to(cdtype) / self._s_pair
-        self.fill_conjugates(spec)
-        return torch.fft.irfft2(spec.unflatten(-1, (self.h, self.w2)), s=(self.h, self.w))
-
-    def fill_conjugates(self, spec: torch.Tensor) -> None:
-        """Complete a flattened half-grid spectrum of a real map by Hermitian symmetry."""
-        if len(self.conj_dst):
-            spec[..., self.conj_dst] = spec[..., self.conj_src].conj()
+        return self.inverse(torch.cat([reals, pairs.flatten(-2)], -1))
 
 
 @dataclass
@@ -230,10 +235,9 @@ class StepResult:
 class _Pass:
     """The products of keys with the stored spectrum U (before the pending keys are mixed in)."""
 
-    rows: torch.Tensor  # (npair, 2B or B, 2c) the keys' rows
+    rows: torch.Tensor  # (npair, 2B or B, 2c) the keys' rows, in the pending keys' layout
     xr: torch.Tensor  # (nreal, B, c)
-    prod: torch.Tensor  # (npair, 2B or B, n)
-    real: torch.Tensor  # (nreal, B, n)
+    coeffs: torch.Tensor  # (nreal + npair [+ npair], B, n): [real | Re | Im] per frequency
 
 
 @dataclass
@@ -277,7 +281,11 @@ class VisualMemory:
         self._complex = dtype in (torch.float32, torch.float64)  # complex products need a complex dtype
         self._cdtype = torch.complex128 if dtype == torch.float64 else torch.complex64
         self.pending_capacity = max(1, int(pending_capacity))
-        self._inverse = self._inverse_matrix()
+        inverse = self._inverse_matrix()
+        self._inverse = inverse.to(self._acc)
+        # phases of a shift s at each frequency k, [cos (reals) | cos | sin (pairs)]: (h*w, nreal + 2 npair)
+        self._phases = inverse.T * torch.cat([torch.ones(self.pack.nreal + self.pack.npair),
+                                              -torch.ones(self.pack.npair)]).to(self.device, torch.float64)
         self.writes = 0
         self.last_write_time: float | None = None
         g = torch.Generator().manual_seed(seed)
@@ -357,66 +365,73 @@ class VisualMemory:
         return sum(x.element_size() * x.numel() for x in t)
 
     # ------------------------------------------------------------------ core equations
-    def _pack_keys(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, c, h, w) -> packed reals (nreal, B, c) and pairs (npair, B, 2c)."""
-        reals, pairs = self.pack.pack(x.to(self.device, self._acc))  # (B,c,nreal), (B,c,npair,2)
-        xr = reals.permute(2, 0, 1).contiguous()
-        xp = pairs.permute(2, 0, 3, 1).reshape(self.pack.npair, x.shape[0], 2 * self.c).contiguous()
-        return xr.to(self._acc), xp.to(self._acc)
+    def _pack_keys(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(B, c, h, w) -> packed reals (nreal, B, c), pairs (npair, B, 2c) [Re | Im], Gram matrix (B, B)."""
+        packed = self.pack.forward(x.to(self.device, self._acc))  # (B, c, h*w)
+        B, nr = x.shape[0], self.pack.nreal
+        xr = packed[..., :nr].permute(2, 0, 1).contiguous()
+        xp = packed[..., nr:].unflatten(-1, (self.pack.npair, 2)).permute(2, 0, 3, 1).reshape(
+            self.pack.npair, B, 2 * self.c)
+        flat = packed.flatten(1)
+        return xr, xp, (flat @ flat.T).to(torch.float64)  # Parseval: <x_j, x_k>
 
     def _stream(self, xr: torch.Tensor, xp: torch.Tensor) -> _Pass:
         """The one pass over the stored spectrum U: per-frequency products of every cube with every key.
 
-        Gives (npair, 2B, n) pairs [Re | Im] of sum_c conj(X) U_i (Re only, (npair, B, n), when
-        reading without translation) and (nreal, B, n) for the self-conjugate frequencies.  The
-        state is laid out with the cubes last, so each frequency is one small-by-large matrix
-        product that streams its block of the state once at memory bandwidth: a real one,
-        (2B x c) @ (c x 2n) on the interleaved (Re, Im) columns, for one or two keys; a complex
-        one, (B x c) @ (c x n), for more (fewer flops per key).
+        Gives, stacked along the first dim, (nreal, B, n) products at the self-conjugate
+        frequencies, then (npair, B, n) Re and (npair, B, n) Im of sum_c conj(X) U_i at the
+        others (Re only when reading without translation).  The state is laid out with the
+        cubes last, so each frequency is one small-by-large matrix product that streams its
+        block of the state once at memory bandwidth: a real one, (2B x c) @ (c x 2n) on the
+        interleaved (Re, Im) columns, for one or two keys; a complex one, (B x c) @ (c x n), for more.
         """
-        c, B = self.c, xp.shape[1]
+        c, B, nr, npair, n = self.c, xp.shape[1], self.pack.nreal, self.pack.npair, self.n
         alpha, beta = xp[..., :c], xp[..., c:]
         rows = torch.cat([xp, torch.cat([-beta, alpha], -1)], 1) if self.translation else xp  # key layout
         rows, xr_ = rows.to(self.dtype), xr.to(self.dtype)
-        real = torch.bmm(xr_, self._reals).to(self._acc)
+        coeffs = torch.empty(nr + (2 if self.translation else 1) * npair, B, n, dtype=self._acc, device=self.device)
+        coeffs[:nr] = torch.bmm(xr_, self._reals)
+        re, im = coeffs[nr:nr + npair], coeffs[nr + npair:]
         if B > 2 and self._complex:
             g = torch.bmm(torch.complex(alpha, -beta).to(self._cdtype), torch.view_as_complex(self._spec))
-            prod = torch.cat([g.real, g.imag], 1) if self.translation else g.real
-            return _Pass(rows, xr_, prod.to(self._acc), real)
-        g = torch.bmm(torch.cat([alpha, beta], 1).to(self.dtype), self._spec.view(self.pack.npair, c, 2 * self.n))
-        g = g.to(self._acc).view(self.pack.npair, 2 * B, self.n, 2)  # rows a.(P, Q) then b.(P, Q)
-        re = g[:, :B, :, 0] + g[:, B:, :, 1]  # a.P + b.Q
-        prod = torch.cat([re, g[:, :B, :, 1] - g[:, B:, :, 0]], 1) if self.translation else re  # Im: a.Q - b.P
-        return _Pass(rows, xr_, prod, real)
+            re.copy_(g.real)
+            if self.translation:
+                im.copy_(g.imag)
+            return _Pass(rows, xr_, coeffs)
+        g = torch.bmm(torch.cat([alpha, beta], 1).to(self.dtype), self._spec.view(npair, c, 2 * n))
+        g = g.to(self._acc).view(npair, 2 * B, n, 2)  # rows a.(P, Q) then b.(P, Q)
+        torch.add(g[:, :B, :, 0], g[:, B:, :, 1], out=re)  # Re: a.P + b.Q
+        if self.translation:
+            torch.sub(g[:, :B, :, 1], g[:, B:, :, 0], out=im)  # Im: a.Q - b.P
+        return _Pass(rows, xr_, coeffs)
 
-    def _mixed(self, p: _Pass) -> tuple[torch.Tensor, torch.Tensor]:
+    def _mixed(self, p: _Pass) -> torch.Tensor:
         """The products with the memory as it is now, M_i = a_i U_i + sum_j coef_ij K_j (pending keys).
 
         Small work (the pending keys only): a learn step uses one stream before and after its write.
         """
         if not self._k:
-            return p.prod, p.real
-        k, coef_t, a = self._k, self._coef[:, :self._k].T.to(self._acc), self._a.to(self._acc)  # (k, n), (n,)
-        prod = p.prod * a + torch.matmul(torch.bmm(p.rows, self._kp[:, :k].transpose(1, 2)).to(self._acc), coef_t)
-        real = p.real * a + torch.matmul(torch.bmm(p.xr, self._kr[:, :k].transpose(1, 2)).to(self._acc), coef_t)
-        return prod, real
+            return p.coeffs
+        k, B = self._k, p.xr.shape[1]
+        coef_t, a = self._coef[:, :k].T.to(self._acc), self._a.to(self._acc)  # (k, n), (n,)
+        pk = torch.bmm(p.rows, self._kp[:, :k].transpose(1, 2)).to(self._acc)  # (npair, 2B or B, k)
+        pk = pk.view(self.pack.npair, -1, B, k).transpose(0, 1).reshape(-1, B, k)  # [Re | Im] stacked
+        keys = torch.cat([torch.bmm(p.xr, self._kr[:, :k].transpose(1, 2)).to(self._acc), pk], 0)
+        return torch.addmm(p.coeffs.mul(a).view(-1, self.n), keys.view(-1, k), coef_t).view(p.coeffs.shape)
 
-    @staticmethod
-    def _zero_shift(prod: torch.Tensor, real: torch.Tensor) -> torch.Tensor:
+    def _zero_shift(self, coeffs: torch.Tensor) -> torch.Tensor:
         """<x_b, M_i>, (B, n): the correlation at shift 0 (numerator of eq. 3), by Parseval."""
-        return prod[:, :real.shape[1]].sum(0) + real.sum(0)
+        return coeffs[:self.pack.nreal + self.pack.npair].sum(0)
 
     def _correlate(self, p: _Pass) -> _Correlation:
         """Eqs. (3), (6), (7): circular cross-correlation of every key with every cube, by FFT."""
-        prod, real = self._mixed(p)
-        B = real.shape[1]
-        dots = self._zero_shift(prod, real)
+        coeffs = self._mixed(p)
+        dots = self._zero_shift(coeffs)
         if not self.translation:  # plain cosine: only the zero shift
             return _Correlation(dots, torch.zeros_like(dots, dtype=torch.long), dots)
         # inverse FFT of the n correlation spectra as one small real matrix product:
         # corr[s] = sum_real v cos(t_ks) + sum_pair (Re cos(t_ks) - Im sin(t_ks))
-        coeffs = torch.cat([real, prod[:, :B], prod[:, B:]], 0)  # (nreal + 2 npair, B, n)
-        corr = torch.matmul(coeffs.permute(1, 2, 0), self._inverse.to(self._acc))  # (B, n, h*w)
+        corr = torch.matmul(coeffs.permute(1, 2, 0), self._inverse)  # (B, n, h*w)
         best, shift = corr.max(-1)  # eq. (7): location of the maximum response
         return _Correlation(best, shift, dots)
 
@@ -465,13 +480,11 @@ class VisualMemory:
         dense = idx.numel() > self.n // DENSE_READ  # gathering a cube touches a cache line per value
         if not dense:
             r, shift = r[:, idx], shift[:, idx]
-        sy, sx = (shift // self.w).to(torch.float64), (shift % self.w).to(torch.float64)
-        # aligned M_i[u] = M_i[u + s]: its FFT is exp(+2 pi j k.s / N) * M_i_hat(k)
-        fq, fqr = self.pack.pair_freq, self.pack.real_freq
-        theta = 2 * math.pi * (fq[:, None, None, 0] * sy + fq[:, None, None, 1] * sx)  # (npair, B, m)
-        cos_r = torch.cos(2 * math.pi * (fqr[:, None, None, 0] * sy + fqr[:, None, None, 1] * sx))  # +-1
-        r64 = r.to(torch.float64)
-        za, zb, zr = r64 * torch.cos(theta), r64 * torch.sin(theta), r64 * cos_r  # r_i exp(j theta_ik)
+        # aligned M_i[u] = M_i[u + s]: its FFT is exp(+2 pi j k.s / N) * M_i_hat(k), so each cube
+        # comes with r_i exp(j theta_ik), theta_ik = 2 pi k.s_i / N (a table over the h*w shifts)
+        z = (self._phases[shift] * r.to(torch.float64)[..., None]).permute(2, 0, 1)  # (nreal + 2 npair, B, m)
+        nr, npair = self.pack.nreal, self.pack.npair
+        zr, za, zb = z[:nr], z[nr:nr + npair], z[nr + npair:]
         a = self._a if dense else self._a[idx]
         spec = self._spec if dense else self._gather(idx)
         reals = self._reals if dense else self._reals.index_select(2, idx)
@@ -566,9 +579,7 @@ class VisualMemory:
     # ------------------------------------------------------------------ public API
     def _prepare(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         x = check_features(x, (self.c, self.h, self.w)).to(self.device)
-        xr, xp = self._pack_keys(x)
-        gram = (torch.einsum("kbc,kdc->bd", xp, xp) + torch.einsum("kbc,kdc->bd", xr, xr)).to(torch.float64)
-        return x, xr, xp, gram
+        return (x, *self._pack_keys(x))
 
     def read(self, x: torch.Tensor) -> ReadResult:
         """Read the memory with x (c, h, w) or a batch (B, c, h, w): eqs. (4)-(7)."""
@@ -582,7 +593,7 @@ class VisualMemory:
         single = x.dim() == 3 if isinstance(x, torch.Tensor) else False
         x, xr, xp, gram = self._prepare(x)
         self._reserve(x.shape[0])
-        w = self._apply_writes(xr, xp, self._zero_shift(*self._mixed(self._stream(xr, xp))), gram)
+        w = self._apply_writes(xr, xp, self._zero_shift(self._mixed(self._stream(xr, xp))), gram)
         return w[0] if single else w
 
     def _reserve(self, B: int) -> None:
@@ -616,7 +627,7 @@ class VisualMemory:
         x, xr, xp, gram = self._prepare(x)
         self._reserve(x.shape[0])
         p = self._stream(xr, xp)
-        w = self._apply_writes(xr, xp, self._zero_shift(*self._mixed(p)), gram)
+        w = self._apply_writes(xr, xp, self._zero_shift(self._mixed(p)), gram)
         res, _ = self._read(xr, xp, torch.diagonal(gram), p)
         return StepResult(interest_score(x.to(res.features.dtype), res.features), res, w)
 
