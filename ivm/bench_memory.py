@@ -54,12 +54,15 @@ def _reset_peak() -> None:
         pass
 
 
-def _workload(n: int, steps: int):
+def _workload(n: int, steps: int, dwell: int = 1):
+    """A memory of noisy copies of 50 scenes, and keys: noisy, shifted scenes, each one held for
+    ``dwell`` steps (1: a different scene every step, the worst case for the sparse reading;
+    10: a camera that stays on a scene for 10 frames)."""
     import torch
     g = torch.Generator().manual_seed(0)
     scenes = torch.rand(50, C, H, W, generator=g) ** 3
     state = scenes[torch.arange(n) % 50] + 0.05 * torch.rand(n, C, H, W, generator=g)
-    keys = [torch.roll(scenes[i % 50], (i % 3, i % 2), (-2, -1)) + 0.05 * torch.rand(C, H, W, generator=g)
+    keys = [torch.roll(scenes[(i // dwell) % 50], (i % 3, i % 2), (-2, -1)) + 0.05 * torch.rand(C, H, W, generator=g)
             for i in range(steps)]
     return state, keys
 
@@ -71,6 +74,7 @@ def run_one(impl: str, n: int, steps: int) -> dict:
     torch.set_num_threads(2)
     from services.memory import VisualMemory
     from services.memory.reference import PlainMemory
+    dwell_keys = _workload(n, steps, dwell=10)[1] if impl != "plain" else []
     state, keys = _workload(n, steps)
     _reset_peak()
     base = _rss_mb("VmRSS") - state.numel() * 4 / 2**20  # as if the workload's copy did not exist
@@ -91,6 +95,7 @@ def run_one(impl: str, n: int, steps: int) -> dict:
     if impl != "plain":
         batch = (torch.stack([keys[(i + k) % len(keys)] for k in range(4)]) for i in range(len(keys)))  # lazily
         out["online_batch4"] = _median_ms(mem.online_step_batch, batch)
+        out["online_dwell10"] = _median_ms(mem.online_step, dwell_keys)
         out["active_read_cubes"] = int((mem.read(keys[0]).weights > mem.read_eps / n).sum())
     out["state_mb"] = n * C * H * W * 4 / 2**20
     out["peak_rss_mb"] = _rss_mb("VmHWM")
@@ -181,7 +186,7 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False,
         return result
     print(f"memory bench: c={C}, {H}x{W}, 2 threads, {result['machine']}; "
           f"bandwidth {bw['gb_per_s']:.1f} GB/s (one pass over n=1000: {bw['pass_ms_per_1000']:.1f} ms)")
-    print(f"{'n':>5} {'impl':>6} {'read':>8} {'write':>8} {'online':>8} {'(mean)':>8} {'learn':>8} {'batch4':>8} "
+    print(f"{'n':>5} {'impl':>6} {'read':>8} {'write':>8} {'online':>8} {'(mean)':>8} {'dwell10':>8} {'learn':>8} {'batch4':>8} "
           f"{'memory':>8} {'state':>7} {'x state':>7} {'x pass':>7} {'speedup':>8}")
     for r in rows:
         for impl in ("plain", "fast"):
@@ -190,13 +195,15 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False,
                 print(f"{r['n']:>5} {impl:>6} {'(skipped: slow)':>35}")
                 continue
             b4 = f"{d['online_batch4']:8.1f}" if "online_batch4" in d else f"{'':>8}"
+            dw = f"{d['online_dwell10']:8.1f}" if "online_dwell10" in d else f"{'':>8}"
             extra = (f" {r['peak_rss_over_state']:7.2f} {r['online_over_pass']:7.2f} "
                      f"{r['speedup_online'] or float('nan'):7.0f}x" if impl == "fast" else "")
             print(f"{r['n']:>5} {impl:>6} {d['read']:8.1f} {d['write']:8.1f} {d['online']:8.1f} "
-                  f"{d['online_mean']:8.1f} {d['learn']:8.1f} {b4} {d['footprint_mb']:7.0f}M "
+                  f"{d['online_mean']:8.1f} {dw} {d['learn']:8.1f} {b4} {d['footprint_mb']:7.0f}M "
                   f"{d['state_mb']:6.0f}M{extra}")
-    print("times: median ms per step (mean for online) over the stream; memory: peak RSS during the steps "
-          "minus RSS before the memory; x pass: online step / one pass over the state")
+    print("times: median ms per step (mean for online) over the stream, a different scene every step; dwell10: "
+          "online step, each scene held 10 steps; memory: peak RSS during the steps minus RSS before the memory; "
+          "x pass: online step / one pass over the state")
     if "half_precision" in result:
         hp = result["half_precision"]
         print(f"state precision vs float64, n={hp['n']}, {hp['steps']} online steps:")

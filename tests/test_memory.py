@@ -120,6 +120,36 @@ def test_sparse_reading_and_sparse_folding_equal_the_plain_equations():
     assert int((res.weights > mem.read_eps / mem.n).sum()) < mem.n // 16  # the sparse reading ran
 
 
+def test_copies_of_recently_read_cubes_are_used_replaced_and_forgotten_on_folding():
+    """A camera that dwells on scenes reads the same cubes again (from their copies); more scenes
+    than copies evict the least recent; folding forgets them all.  Every reading stays exact."""
+    g = torch.Generator().manual_seed(8)
+    scenes = torch.rand(6, 4, 6, 6, generator=g, dtype=torch.float64) ** 3
+    state = torch.rand(160, 4, 6, 6, generator=g, dtype=torch.float64) ** 3
+    state[:18] = scenes.repeat_interleave(3, 0) + 0.01 * state[:18]  # three near-copies of each scene
+    mem = VisualMemory(160, 4, 6, 6, seed=4, dtype=torch.float64, pending_capacity=16)
+    mem.state = state
+    plain = PlainMemory(mem.state)
+    cap = mem._owner.numel()
+    assert cap == 160 // 16
+    held = []
+    for t in range(30):
+        x = torch.roll(scenes[(t // 3) % 6], (t % 6, 1), (-2, -1)) + 0.001 * torch.rand(4, 6, 6, generator=g,
+                                                                                    dtype=torch.float64)
+        a, b = mem.read(x), plain.read(x)
+        assert float((a.features - b.features).abs().max()) <= 1e-9 * float(b.features.abs().max()), t
+        held.append(int((mem._owner >= 0).sum()))
+        assert abs(mem.online_step(x) - plain.online_step(x)) < 1e-9
+    assert max(held) == cap  # all copies used, then the least recent replaced
+    live = (mem._owner >= 0).nonzero().squeeze(1)  # the slots and their cubes agree
+    assert live.numel() and torch.equal(mem._slot_of[mem._owner[live]], live)
+    assert int((mem._slot_of >= 0).sum()) == live.numel()
+    assert torch.allclose(mem.state, plain.state, atol=1e-9)  # folds the pending keys...
+    assert int((mem._owner >= 0).sum()) == 0  # ...and forgets the copies
+    x = scenes[0]
+    assert torch.allclose(mem.read(x).features, plain.read(x).features, atol=1e-9)
+
+
 def test_ablation_switches_match_the_plain_equations():
     for translation, tangent in [(False, True), (True, False), (False, False)]:
         mem = VisualMemory(16, 4, 5, 5, seed=1, dtype=torch.float64, translation=translation, tangent=tangent)

@@ -28,6 +28,8 @@ that the packing is an orthonormal real transform.  A cube therefore takes exact
   of a few rows built from ``x`` with that frequency's block of the spectrum: one batched
   matrix product (``bmm``) that streams the state once at memory bandwidth, followed by a
   tiny inverse FFT of ``n`` correlation maps;
+* the packing is one orthonormal (h*w x h*w) real matrix: a key is packed, and a reading
+  unpacked, by one small matrix product; the inverse FFT of the correlation maps is one too;
 * the spectrum is laid out ``(frequency, channel, cube, Re/Im)``, cubes last: the product is
   then (2B x c) @ (c x 2n) per frequency, the shape the CPU's BLAS runs at bandwidth (the
   cube-major layout measured 1.5x slower here); for more than two keys the same storage is
@@ -56,6 +58,10 @@ write weight is below ``write_eps`` (default 1e-7): such a cube would change by 
 cubes last, gathering one cube touches a cache line per value, so the sparse paths are taken
 only while few cubes matter: the reading sums over the whole state when more than n/16
 cubes matter, and folding is dense (in place, one pass) when more than n/8 cubes changed.
+The sparse reading keeps cube-major copies of the cubes it gathered (n/16 at most, least
+recently read replaced, all dropped when pending keys are folded in, the only time a stored
+cube changes): a camera that stays on a scene reads the same cubes frame after frame, and
+reads them from contiguous copies instead of gathering them again.
 
 Batched steps (several cameras, one memory): every key in a batch *reads* the state as it
 was before the batch (cameras in one batch do not see each other's writes when reading);
@@ -235,7 +241,7 @@ class StepResult:
 class _Pass:
     """The products of keys with the stored spectrum U (before the pending keys are mixed in)."""
 
-    rows: torch.Tensor  # (npair, 2B or B, 2c) the keys' rows, in the pending keys' layout
+    ab: torch.Tensor  # (npair, 2B, c) the keys' rows: Re parts (alpha), then Im parts (beta)
     xr: torch.Tensor  # (nreal, B, c)
     coeffs: torch.Tensor  # (nreal + npair [+ npair], B, n): [real | Re | Im] per frequency
 
@@ -345,15 +351,63 @@ class VisualMemory:
         self._sqnorm = value.flatten(1).to(torch.float64).pow(2).sum(1)  # ||M_i||_F^2
         self.usage = torch.zeros(self.n, dtype=torch.float64, device=self.device)
         self._init_pending(self.pending_capacity)
+        self._init_recent()
 
     def _init_pending(self, capacity: int) -> None:
         """Pending keys: M_i = a_i U_i + sum_j coef_ij K_j, folded into U every few writes."""
         f64 = dict(dtype=torch.float64, device=self.device)
         self._a = torch.ones(self.n, **f64)
         self._coef = torch.zeros(self.n, capacity, **f64)
-        self._kp = torch.zeros(self.pack.npair, capacity, 2 * self.c, dtype=self.dtype, device=self.device)
-        self._kr = torch.zeros(self.pack.nreal, capacity, self.c, dtype=self.dtype, device=self.device)
+        self._kp = torch.zeros(self.pack.npair, self.c, capacity, 2, dtype=self.dtype, device=self.device)
+        self._kr = torch.zeros(self.pack.nreal, self.c, capacity, dtype=self.dtype, device=self.device)
         self._k = 0
+
+    def _init_recent(self) -> None:
+        """Copies of recently read cubes, cube-major: (slot, frequency, channel), complex.
+
+        The sparse reading sums over a few cubes; gathering them from the cubes-last state
+        touches a cache line per value, copying them once makes the next readings of the same
+        cubes (a camera sees the same scene frame after frame) read contiguous memory.  n/16
+        cubes at most (1/16 of the state), least recently read replaced first, all forgotten
+        when the pending keys are folded into the state (the only time a stored cube changes).
+        """
+        cap, dev = max(1, self.n // DENSE_READ), self.device
+        self._hot_p = torch.zeros(cap, self.pack.npair, self.c, dtype=self._cdtype, device=dev)
+        self._hot_r = torch.zeros(cap, self.pack.nreal, self.c, dtype=self._acc, device=dev)
+        self._slot_of = torch.full((self.n,), -1, dtype=torch.long, device=dev)  # cube -> slot, -1: none
+        self._owner = torch.full((cap,), -1, dtype=torch.long, device=dev)  # slot -> cube
+        self._stamp = torch.full((cap,), -1, dtype=torch.long, device=dev)  # slot -> last reading, -1: free
+        self._clock = 0
+
+    def _forget_recent(self) -> None:
+        self._slot_of.fill_(-1)
+        self._owner.fill_(-1)
+        self._stamp.fill_(-1)
+
+    def _recent(self, idx: torch.Tensor) -> torch.Tensor:
+        """Slots of the copies of cubes ``idx`` (at most n/16 of them), copying those not held yet."""
+        slots = self._slot_of[idx]
+        miss = (slots < 0).nonzero().squeeze(1)
+        if miss.numel():
+            stamp = self._stamp.clone()
+            stamp[slots[slots >= 0]] = torch.iinfo(torch.long).max  # held and needed now: keep
+            new = torch.topk(stamp, miss.numel(), largest=False).indices  # free first, then least recent
+            old = self._owner[new]
+            self._slot_of[old[old >= 0]] = -1
+            cubes = idx[miss]
+            for part, dst in zip(cubes.split(8), new.split(8), strict=True):  # 8 cubes at a time: small temporaries
+                if self._complex:
+                    pairs = torch.view_as_complex(self._spec).permute(2, 0, 1).index_select(0, part)
+                else:  # (half precision: copied as float32)
+                    pairs = torch.view_as_complex(self._spec.permute(2, 0, 1, 3).index_select(0, part).to(self._acc))
+                self._hot_p[dst] = pairs
+            self._hot_r[new] = self._reals.permute(2, 0, 1).index_select(0, cubes).to(self._acc)
+            self._owner[new] = cubes
+            self._slot_of[cubes] = new
+            slots[miss] = new
+        self._clock += 1
+        self._stamp[slots] = self._clock
+        return slots
 
     def cubes_in_use(self, threshold: float = 0.5) -> int:
         """Cubes that received at least ``threshold`` of a key in total write weight."""
@@ -361,7 +415,7 @@ class VisualMemory:
 
     def nbytes(self) -> int:
         """Bytes held by the state (spectrum, pending keys and their coefficients)."""
-        t = (self._spec, self._reals, self._kp, self._kr, self._coef, self._a, self._sqnorm)
+        t = (self._spec, self._reals, self._kp, self._kr, self._coef, self._a, self._sqnorm, self._hot_p, self._hot_r)
         return sum(x.element_size() * x.numel() for x in t)
 
     # ------------------------------------------------------------------ core equations
@@ -375,35 +429,48 @@ class VisualMemory:
         flat = packed.flatten(1)
         return xr, xp, (flat @ flat.T).to(torch.float64)  # Parseval: <x_j, x_k>
 
-    def _stream(self, xr: torch.Tensor, xp: torch.Tensor) -> _Pass:
-        """The one pass over the stored spectrum U: per-frequency products of every cube with every key.
+    def _stored(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The stored spectrum U as (npair, c, 2n) interleaved (Re, Im) columns, and (nreal, c, n)."""
+        return self._spec.view(self.pack.npair, self.c, 2 * self.n), self._reals
 
-        Gives, stacked along the first dim, (nreal, B, n) products at the self-conjugate
-        frequencies, then (npair, B, n) Re and (npair, B, n) Im of sum_c conj(X) U_i at the
-        others (Re only when reading without translation).  The state is laid out with the
-        cubes last, so each frequency is one small-by-large matrix product that streams its
-        block of the state once at memory bandwidth: a real one, (2B x c) @ (c x 2n) on the
-        interleaved (Re, Im) columns, for one or two keys; a complex one, (B x c) @ (c x n), for more.
+    def _pending(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The k pending keys in the same layout: (npair, c, 2k) and (nreal, c, k) views."""
+        k, cap = self._k, self._kr.shape[-1]
+        return self._kp.view(self.pack.npair, self.c, 2 * cap)[:, :, :2 * k], self._kr[:, :, :k]
+
+    def _stream(self, xr: torch.Tensor, xp: torch.Tensor) -> _Pass:
+        """The one pass over the stored spectrum U: per-frequency products of every cube with every key."""
+        c = self.c
+        ab = torch.cat([xp[..., :c], xp[..., c:]], 1).to(self.dtype)  # (npair, 2B, c): rows alpha, then beta
+        xr_ = xr.to(self.dtype)
+        return _Pass(ab, xr_, self._products(ab, xr_, *self._stored()))
+
+    def _products(self, ab: torch.Tensor, xr: torch.Tensor, pairs: torch.Tensor, reals: torch.Tensor
+                  ) -> torch.Tensor:
+        """sum_c conj(X) U_i at every frequency, for the keys (ab, xr) and the maps (pairs, reals).
+
+        Gives, stacked along the first dim, (nreal, B, m) products at the self-conjugate
+        frequencies, then (npair, B, m) Re and (npair, B, m) Im at the others (Re only when
+        reading without translation).  With the maps last, each frequency is one
+        small-by-large matrix product that streams its block once at memory bandwidth: a real
+        one, (2B x c) @ (c x 2m) on the interleaved (Re, Im) columns, for one or two keys; a
+        complex one, (B x c) @ (c x m), for more.
         """
-        c, B, nr, npair, n = self.c, xp.shape[1], self.pack.nreal, self.pack.npair, self.n
-        alpha, beta = xp[..., :c], xp[..., c:]
-        rows = torch.cat([xp, torch.cat([-beta, alpha], -1)], 1) if self.translation else xp  # key layout
-        rows, xr_ = rows.to(self.dtype), xr.to(self.dtype)
-        coeffs = torch.empty(nr + (2 if self.translation else 1) * npair, B, n, dtype=self._acc, device=self.device)
-        coeffs[:nr] = torch.bmm(xr_, self._reals)
+        nr, npair, B, m = self.pack.nreal, self.pack.npair, ab.shape[1] // 2, reals.shape[-1]
+        coeffs = torch.empty(nr + (2 if self.translation else 1) * npair, B, m, dtype=self._acc, device=self.device)
+        coeffs[:nr] = torch.bmm(xr, reals)
         re, im = coeffs[nr:nr + npair], coeffs[nr + npair:]
         if B > 2 and self._complex:
-            g = torch.bmm(torch.complex(alpha, -beta).to(self._cdtype), torch.view_as_complex(self._spec))
+            g = torch.bmm(torch.complex(ab[:, :B], -ab[:, B:]), torch.view_as_complex(pairs.unflatten(-1, (m, 2))))
             re.copy_(g.real)
             if self.translation:
                 im.copy_(g.imag)
-            return _Pass(rows, xr_, coeffs)
-        g = torch.bmm(torch.cat([alpha, beta], 1).to(self.dtype), self._spec.view(npair, c, 2 * n))
-        g = g.to(self._acc).view(npair, 2 * B, n, 2)  # rows a.(P, Q) then b.(P, Q)
+            return coeffs
+        g = torch.bmm(ab, pairs).to(self._acc).view(npair, 2 * B, m, 2)  # rows a.(P, Q) then b.(P, Q)
         torch.add(g[:, :B, :, 0], g[:, B:, :, 1], out=re)  # Re: a.P + b.Q
         if self.translation:
             torch.sub(g[:, :B, :, 1], g[:, B:, :, 0], out=im)  # Im: a.Q - b.P
-        return _Pass(rows, xr_, coeffs)
+        return coeffs
 
     def _mixed(self, p: _Pass) -> torch.Tensor:
         """The products with the memory as it is now, M_i = a_i U_i + sum_j coef_ij K_j (pending keys).
@@ -412,12 +479,9 @@ class VisualMemory:
         """
         if not self._k:
             return p.coeffs
-        k, B = self._k, p.xr.shape[1]
-        coef_t, a = self._coef[:, :k].T.to(self._acc), self._a.to(self._acc)  # (k, n), (n,)
-        pk = torch.bmm(p.rows, self._kp[:, :k].transpose(1, 2)).to(self._acc)  # (npair, 2B or B, k)
-        pk = pk.view(self.pack.npair, -1, B, k).transpose(0, 1).reshape(-1, B, k)  # [Re | Im] stacked
-        keys = torch.cat([torch.bmm(p.xr, self._kr[:, :k].transpose(1, 2)).to(self._acc), pk], 0)
-        return torch.addmm(p.coeffs.mul(a).view(-1, self.n), keys.view(-1, k), coef_t).view(p.coeffs.shape)
+        coef_t, a = self._coef[:, :self._k].T.to(self._acc), self._a.to(self._acc)  # (k, n), (n,)
+        keys = self._products(p.ab, p.xr, *self._pending())  # (K, B, k)
+        return torch.addmm(p.coeffs.mul(a).view(-1, self.n), keys.view(-1, self._k), coef_t).view(p.coeffs.shape)
 
     def _zero_shift(self, coeffs: torch.Tensor) -> torch.Tensor:
         """<x_b, M_i>, (B, n): the correlation at shift 0 (numerator of eq. 3), by Parseval."""
@@ -440,39 +504,25 @@ class VisualMemory:
         denom = (xx.clamp_min(0).sqrt()[:, None] * self._sqnorm.sqrt()[None, :]).clamp_min(_EPS)
         return (numerators.to(torch.float64) / denom).to(self._acc)
 
-    def _phase_sum(self, za: torch.Tensor, zb: torch.Tensor, zr: torch.Tensor, spec: torch.Tensor,
+    def _phase_sum(self, za: torch.Tensor, zb: torch.Tensor, zr: torch.Tensor, pairs: torch.Tensor,
                    reals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """sum_i z_i * U_i per frequency over stored cubes (npair, c, m, 2), z = za + j zb; real zr elsewhere."""
-        B, m, npair = za.shape[1], za.shape[2], za.shape[0]
+        """sum_i z_i U_i per frequency over maps (pairs (npair, c, 2m), reals (nreal, c, m)), z = za + j zb
+        at the pairs, real zr at the self-conjugate frequencies -> (npair, B, c, 2), (nreal, B, c)."""
+        B, npair, m = za.shape[1], za.shape[0], reals.shape[-1]
         fr = torch.bmm(zr.to(self.dtype), reals.transpose(1, 2)).to(self._acc)  # (nreal, B, c)
         if B > 1 and self._complex:
-            g = torch.bmm(torch.complex(za, zb).to(self._cdtype), torch.view_as_complex(spec).transpose(1, 2))
-            return torch.view_as_real(g).to(self._acc), fr  # (npair, B, c, 2)
+            cols = torch.view_as_complex(pairs.unflatten(-1, (m, 2))).transpose(1, 2)
+            return torch.view_as_real(torch.bmm(torch.complex(za, zb).to(self._cdtype), cols)).to(self._acc), fr
         # Re f = sum za P - zb Q, Im f = sum zb P + za Q, as one real product on interleaved columns
-        zr_ = torch.stack([torch.stack([za, -zb], -1), torch.stack([zb, za], -1)], 1)  # (npair, 2, B, m, 2)
-        cols = spec.reshape(npair, self.c, 2 * m).transpose(1, 2)
-        g = torch.bmm(zr_.reshape(npair, 2 * B, 2 * m).to(self.dtype), cols)
+        z2 = torch.stack([torch.stack([za, -zb], -1), torch.stack([zb, za], -1)], 1)  # (npair, 2, B, m, 2)
+        g = torch.bmm(z2.reshape(npair, 2 * B, 2 * m).to(self.dtype), pairs.transpose(1, 2))
         return g.to(self._acc).view(npair, 2, B, self.c).permute(0, 2, 3, 1), fr
-
-    def _phase_sum_keys(self, za: torch.Tensor, zb: torch.Tensor, zr: torch.Tensor, kp: torch.Tensor,
-                        kr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The same over pending keys in key layout, kp (npair, k, 2c) [Re | Im], kr (nreal, k, c)."""
-        B, c = za.shape[1], self.c
-        g = torch.bmm(torch.cat([za, zb], 1).to(self.dtype), kp).to(self._acc)  # (npair, 2B, 2c)
-        ga, gb = g[:, :B], g[:, B:]
-        fp = torch.stack([ga[..., :c] - gb[..., c:], ga[..., c:] + gb[..., :c]], -1)  # (npair, B, c, 2)
-        return fp, torch.bmm(zr.to(self.dtype), kr).to(self._acc)
 
     def _gather(self, idx: torch.Tensor) -> torch.Tensor:
         """The stored spectrum of some cubes, (npair, c, m, 2): (Re, Im) pairs move together."""
         if self._complex:
             return torch.view_as_real(torch.view_as_complex(self._spec).index_select(2, idx))
         return self._spec.index_select(2, idx)
-
-    def _keys_by_channel(self, k: int) -> torch.Tensor:
-        """Pending keys (npair, k, 2c) [Re | Im] as (npair, c, 2k) interleaved, the state's layout."""
-        return self._kp[:, :k].view(self.pack.npair, k, 2, self.c).permute(0, 3, 1, 2).reshape(
-            self.pack.npair, self.c, 2 * k)
 
     def _recall(self, r: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """Eq. (4): f = sum_i r_i M_i translated by its best shift, as phases on the spectrum."""
@@ -485,14 +535,23 @@ class VisualMemory:
         z = (self._phases[shift] * r.to(torch.float64)[..., None]).permute(2, 0, 1)  # (nreal + 2 npair, B, m)
         nr, npair = self.pack.nreal, self.pack.npair
         zr, za, zb = z[:nr], z[nr:nr + npair], z[nr + npair:]
-        a = self._a if dense else self._a[idx]
-        spec = self._spec if dense else self._gather(idx)
-        reals = self._reals if dense else self._reals.index_select(2, idx)
-        fp, fr = self._phase_sum(za * a, zb * a, zr * a, spec, reals)
+        if dense:
+            a = self._a
+            fp, fr = self._phase_sum(za * a, zb * a, zr * a, *self._stored())
+        else:
+            a, slots = self._a[idx].to(self._acc), self._recent(idx)
+            zc, zrc = torch.complex(za * a, zb * a).to(self._cdtype), (zr * a).to(self._acc)
+            if 2 * slots.numel() > self._hot_p.shape[0]:  # most copies needed: all of them, no gathering
+                zc = zc.new_zeros(*zc.shape[:2], self._hot_p.shape[0]).index_copy_(2, slots, zc)
+                zrc = zrc.new_zeros(*zrc.shape[:2], self._hot_r.shape[0]).index_copy_(2, slots, zrc)
+                hot_p, hot_r = self._hot_p.transpose(0, 1), self._hot_r.transpose(0, 1)
+            else:
+                hot_p = self._hot_p.index_select(0, slots).transpose(0, 1)  # (npair, m, c)
+                hot_r = self._hot_r.index_select(0, slots).transpose(0, 1)
+            fp, fr = torch.view_as_real(torch.bmm(zc, hot_p)), torch.bmm(zrc, hot_r)
         if self._k:  # pending keys j: coefficient sum_i r_i coef_ij exp(j theta_ik)
             coef = self._coef[:, :self._k] if dense else self._coef[idx, :self._k]
-            kp, kr = self._phase_sum_keys(za @ coef, zb @ coef, zr @ coef, self._kp[:, :self._k],
-                                          self._kr[:, :self._k])
+            kp, kr = self._phase_sum(za @ coef, zb @ coef, zr @ coef, *self._pending())
             fp, fr = fp + kp, fr + kr
         f = self.pack.unpack(fr.permute(1, 2, 0), fp.permute(1, 2, 0, 3))
         return f.to(self._out)
@@ -535,8 +594,8 @@ class VisualMemory:
         self._a *= a
         self._coef[:, :k0] *= a[:, None]
         self._coef[:, k0:k0 + B] = coef
-        self._kp[:, k0:k0 + B] = xp.to(self.dtype)
-        self._kr[:, k0:k0 + B] = xr.to(self.dtype)
+        self._kp[:, :, k0:k0 + B] = xp.view(self.pack.npair, B, 2, self.c).permute(0, 3, 1, 2)  # state layout
+        self._kr[:, :, k0:k0 + B] = xr.permute(0, 2, 1)
         self._k += B
         self._sqnorm = sq
         self.usage += 1 - a
@@ -548,10 +607,10 @@ class VisualMemory:
         """Fold the pending keys into the spectrum: U_i <- a_i U_i + sum_j coef_ij K_j."""
         if not self._k:
             return
-        k, a, coef = self._k, self._a, self._coef[:, :self._k]
+        a, coef = self._a, self._coef[:, :self._k]
         changed = ((1 - a) >= self.write_eps) | (coef >= self.write_eps).any(1)
         idx = changed.nonzero().squeeze(1)
-        kc = self._keys_by_channel(k)  # (npair, c, 2k)
+        kc, kr = self._pending()  # (npair, c, 2k), (nreal, c, k)
         npair, c = self.pack.npair, self.c
         if idx.numel() > self.n // DENSE_FOLD:  # dense, in place: one pass over the state
             spec = self._spec.view(npair, c, 2 * self.n)
@@ -559,22 +618,24 @@ class VisualMemory:
             mix = _pair_mix(coef.T).to(self.dtype)  # (2k, 2n): (Re, Im) kept apart
             spec.baddbmm_(kc, mix.expand(npair, -1, -1))
             self._reals.mul_(a.to(self.dtype))
-            self._reals.baddbmm_(self._kr[:, :k].transpose(1, 2), coef.T.to(self.dtype).expand(self.pack.nreal, -1, -1))
+            self._reals.baddbmm_(kr, coef.T.to(self.dtype).expand(self.pack.nreal, -1, -1))
         elif idx.numel():
             m = idx.numel()
             am, cm = a[idx].to(self._acc), coef[idx].T.to(self._acc)  # (m,), (k, m)
-            p = self._gather(idx).reshape(npair, c, 2 * m).to(self._acc) * am.repeat_interleave(2)
-            p += torch.matmul(kc.to(self._acc), _pair_mix(cm))
-            q = self._reals.index_select(2, idx).to(self._acc) * am
-            q += torch.matmul(self._kr[:, :k].transpose(1, 2).to(self._acc), cm)
+            p = self._gather(idx).reshape(npair, c, 2 * m).to(self._acc)  # in place from here: no more copies
+            p.mul_(am.repeat_interleave(2)).baddbmm_(kc.to(self._acc), _pair_mix(cm).expand(npair, -1, -1))
+            q = self._reals.index_select(2, idx).to(self._acc)
+            q.mul_(am).baddbmm_(kr.to(self._acc), cm.expand(self.pack.nreal, -1, -1))
             self._spec.index_copy_(2, idx, p.view(npair, c, m, 2).to(self.dtype))
             self._reals.index_copy_(2, idx, q.to(self.dtype))
             # the touched cubes are in hand: take their norms exactly (orthonormal packing)
-            self._sqnorm[idx] = (p.to(torch.float64).view(npair, c, m, 2).pow(2).sum((0, 1, 3))
-                                 + q.to(torch.float64).pow(2).sum((0, 1)))
+            # (in float64, a few frequencies at a time: no state-sized temporary)
+            sq = sum(part.to(torch.float64).pow(2).view(-1, m, 2).sum((0, 2)) for part in p.split(8))
+            self._sqnorm[idx] = sq + q.to(torch.float64).pow(2).sum((0, 1))
         self._a.fill_(1.0)
         self._coef.zero_()
         self._k = 0
+        self._forget_recent()
 
     # ------------------------------------------------------------------ public API
     def _prepare(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
