@@ -147,12 +147,36 @@ def bandwidth(n: int = 1000) -> dict:
     return {"pass_ms_per_1000": ms * 1000 / n, "gb_per_s": a.numel() * 4 / (ms / 1e3) / 1e9}
 
 
+def _cpu_times() -> list[int] | None:
+    """The machine's cpu line of /proc/stat (user, nice, system, idle, iowait, irq, softirq, steal...)."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+
+
+def _steal(before: list[int] | None, after: list[int] | None) -> float | None:
+    """Share of CPU time the hypervisor gave to others (steal) between two readings, or None."""
+    if not before or not after or len(before) < 8:
+        return None
+    d = [b - a for a, b in zip(before, after, strict=False)]
+    return d[7] / sum(d[:8]) if sum(d[:8]) > 0 else None
+
+
 def _child(impl: str, n: int, steps: int) -> dict:
     cmd = [sys.executable, "-m", "ivm.bench_memory", impl, str(n), str(steps)]
+    t0 = _cpu_times()
     res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "2"})
     if res.returncode:
         raise RuntimeError(f"bench {impl} n={n} failed: {res.stderr.strip().splitlines()[-1:]}")
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    out["cpu_steal"] = _steal(t0, _cpu_times())
+    return out
+
+
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{100 * v:.0f}%"
 
 
 def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False, oracle_max: int = 2000,
@@ -186,8 +210,8 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False,
         return result
     print(f"memory bench: c={C}, {H}x{W}, 2 threads, {result['machine']}; "
           f"bandwidth {bw['gb_per_s']:.1f} GB/s (one pass over n=1000: {bw['pass_ms_per_1000']:.1f} ms)")
-    print(f"{'n':>5} {'impl':>6} {'read':>8} {'write':>8} {'online':>8} {'(mean)':>8} {'dwell10':>8} {'learn':>8} {'batch4':>8} "
-          f"{'memory':>8} {'state':>7} {'x state':>7} {'x pass':>7} {'speedup':>8}")
+    print(f"{'n':>5} {'impl':>6} {'read':>8} {'write':>8} {'online':>8} {'(mean)':>8} {'dwell10':>8} {'learn':>8} "
+          f"{'batch4':>8} {'memory':>8} {'state':>7} {'steal':>6} {'x state':>7} {'x pass':>7} {'speedup':>8}")
     for r in rows:
         for impl in ("plain", "fast"):
             d = r[impl]
@@ -200,10 +224,11 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False,
                      f"{r['speedup_online'] or float('nan'):7.0f}x" if impl == "fast" else "")
             print(f"{r['n']:>5} {impl:>6} {d['read']:8.1f} {d['write']:8.1f} {d['online']:8.1f} "
                   f"{d['online_mean']:8.1f} {dw} {d['learn']:8.1f} {b4} {d['footprint_mb']:7.0f}M "
-                  f"{d['state_mb']:6.0f}M{extra}")
+                  f"{d['state_mb']:6.0f}M {_pct(d.get('cpu_steal')):>6}{extra}")
     print("times: median ms per step (mean for online) over the stream, a different scene every step; dwell10: "
           "online step, each scene held 10 steps; memory: peak RSS during the steps minus RSS before the memory; "
-          "x pass: online step / one pass over the state")
+          "x pass: online step / one pass over the state; steal: CPU time the hypervisor took for other "
+          "machines during the run (figures with a large steal are not the machine's own)")
     if "half_precision" in result:
         hp = result["half_precision"]
         print(f"state precision vs float64, n={hp['n']}, {hp['steps']} online steps:")
