@@ -93,6 +93,7 @@ def run_one(impl: str, n: int, steps: int) -> dict:
         out[name] = sorted(ts)[len(ts) // 2]
         out[name + "_mean"] = sum(ts) / len(ts)
     if impl != "plain":
+        out["online_over_own_pass"] = _step_over_pass(mem, keys)
         batch = (torch.stack([keys[(i + k) % len(keys)] for k in range(4)]) for i in range(len(keys)))  # lazily
         out["online_batch4"] = _median_ms(mem.online_step_batch, batch)
         out["online_dwell10"] = _median_ms(mem.online_step, dwell_keys)
@@ -102,6 +103,24 @@ def run_one(impl: str, n: int, steps: int) -> dict:
     out["rss_before_mb"] = base
     out["footprint_mb"] = out["peak_rss_mb"] - base
     return out
+
+
+def _step_over_pass(mem, keys) -> float:
+    """Median over the stream of (online step) / (one pass over this memory's own state, timed
+    right after the step): both under the same load, where the machine's bandwidth drifts."""
+    import torch
+    spec = mem._spec.view(-1, 2 * mem.n)
+    reals = mem._reals.view(-1, mem.n)
+    v2, v1 = torch.ones(2 * mem.n, dtype=spec.dtype), torch.ones(mem.n, dtype=spec.dtype)
+    ratios = []
+    for x in keys:
+        t0 = time.perf_counter()
+        mem.online_step(x)
+        t1 = time.perf_counter()
+        torch.mv(spec, v2)
+        torch.mv(reals, v1)
+        ratios.append((t1 - t0) / (time.perf_counter() - t1))
+    return sorted(ratios)[len(ratios) // 2]
 
 
 def half_precision(n: int = 1000, steps: int = 60) -> dict:
@@ -192,6 +211,7 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False,
         pass_ms = bw["pass_ms_per_1000"] * n / 1000
         row = {"n": n, "fast": fast, "plain": plain, "pass_ms": pass_ms,
                "online_over_pass": fast["online"] / pass_ms,
+               "online_over_own_pass": fast["online_over_own_pass"],
                "speedup_online": plain["online"] / fast["online"] if plain else None,
                "peak_rss_over_state": fast["footprint_mb"] / fast["state_mb"],
                "batch4_over_one": fast["online_batch4"] / fast["online"]}
@@ -211,7 +231,8 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False,
     print(f"memory bench: c={C}, {H}x{W}, 2 threads, {result['machine']}; "
           f"bandwidth {bw['gb_per_s']:.1f} GB/s (one pass over n=1000: {bw['pass_ms_per_1000']:.1f} ms)")
     print(f"{'n':>5} {'impl':>6} {'read':>8} {'write':>8} {'online':>8} {'(mean)':>8} {'dwell10':>8} {'learn':>8} "
-          f"{'batch4':>8} {'memory':>8} {'state':>7} {'steal':>6} {'x state':>7} {'x pass':>7} {'speedup':>8}")
+          f"{'batch4':>8} {'memory':>8} {'state':>7} {'steal':>6} {'x state':>7} {'x pass':>7} {'x pass*':>7} "
+          f"{'speedup':>8}")
     for r in rows:
         for impl in ("plain", "fast"):
             d = r[impl]
@@ -220,14 +241,15 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False,
                 continue
             b4 = f"{d['online_batch4']:8.1f}" if "online_batch4" in d else f"{'':>8}"
             dw = f"{d['online_dwell10']:8.1f}" if "online_dwell10" in d else f"{'':>8}"
-            extra = (f" {r['peak_rss_over_state']:7.2f} {r['online_over_pass']:7.2f} "
+            extra = (f" {r['peak_rss_over_state']:7.2f} {r['online_over_pass']:7.2f} {r['online_over_own_pass']:7.2f} "
                      f"{r['speedup_online'] or float('nan'):7.0f}x" if impl == "fast" else "")
             print(f"{r['n']:>5} {impl:>6} {d['read']:8.1f} {d['write']:8.1f} {d['online']:8.1f} "
                   f"{d['online_mean']:8.1f} {dw} {d['learn']:8.1f} {b4} {d['footprint_mb']:7.0f}M "
                   f"{d['state_mb']:6.0f}M {_pct(d.get('cpu_steal')):>6}{extra}")
     print("times: median ms per step (mean for online) over the stream, a different scene every step; dwell10: "
           "online step, each scene held 10 steps; memory: peak RSS during the steps minus RSS before the memory; "
-          "x pass: online step / one pass over the state; steal: CPU time the hypervisor took for other "
+          "x pass: online step / one pass over the state (bandwidth above); x pass*: median of each step / a pass "
+          "over the memory's own state timed right after it (same load); steal: CPU time the hypervisor took for other "
           "machines during the run (figures with a large steal are not the machine's own)")
     if "half_precision" in result:
         hp = result["half_precision"]
