@@ -581,13 +581,16 @@ class VisualMemory:
         sq = self._sqnorm
         weights = []
         for k in range(B):
-            denom = (gram[k, k].clamp_min(0).sqrt() * sq.sqrt()).clamp_min(_EPS)
-            w = sharpen(dots[k] / denom, self.write_rate, self.tangent)  # eqs. (2)/(3), or (9)
+            d, g = dots[k], gram[k, k]
+            denom = (g.clamp_min(0).sqrt() * sq.sqrt()).clamp_min(_EPS)
+            w = sharpen(d / denom, self.write_rate, self.tangent)  # eqs. (2)/(3), or (9)
             weights.append(w)
-            sq = (1 - w) ** 2 * sq + 2 * w * (1 - w) * dots[k] + w ** 2 * gram[k, k]  # ||M_i||^2 after eq. (1)
-            dots[k + 1:] = (1 - w) * dots[k + 1:] + w * gram[k + 1:, k:k + 1]
-            a *= 1 - w
-            coef *= (1 - w)[:, None]
+            om = 1 - w
+            sq = om * (om * sq + 2 * w * d) + (w * w) * g  # ||M_i||^2 after eq. (1)
+            if k + 1 < B:
+                dots[k + 1:] = om * dots[k + 1:] + w * gram[k + 1:, k:k + 1]
+            a *= om
+            coef *= om[:, None]
             coef[:, k] += w
         self._reserve(B)  # a no-op after the step's own _reserve
         k0 = self._k
