@@ -242,7 +242,8 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False,
             b4 = f"{d['online_batch4']:8.1f}" if "online_batch4" in d else f"{'':>8}"
             dw = f"{d['online_dwell10']:8.1f}" if "online_dwell10" in d else f"{'':>8}"
             extra = (f" {r['peak_rss_over_state']:7.2f} {r['online_over_pass']:7.2f} {r['online_over_own_pass']:7.2f} "
-                     f"{r['speedup_online'] or float('nan'):7.0f}x" if impl == "fast" else "")
+                     + (f"{r['speedup_online']:7.0f}x" if r["speedup_online"] else f"{'-':>8}")
+                     if impl == "fast" else "")
             print(f"{r['n']:>5} {impl:>6} {d['read']:8.1f} {d['write']:8.1f} {d['online']:8.1f} "
                   f"{d['online_mean']:8.1f} {dw} {d['learn']:8.1f} {b4} {d['footprint_mb']:7.0f}M "
                   f"{d['state_mb']:6.0f}M {_pct(d.get('cpu_steal')):>6}{extra}")
