@@ -54,17 +54,17 @@ def _reset_peak() -> None:
         pass
 
 
-def _workload(n: int, steps: int, dwell: int = 1):
-    """A memory of noisy copies of 50 scenes, and keys: noisy, shifted scenes, each one held for
-    ``dwell`` steps (1: a different scene every step, the worst case for the sparse reading;
-    10: a camera that stays on a scene for 10 frames)."""
+def _workload(n: int, steps: int, dwells: tuple[int, ...] = (1,)):
+    """A memory of noisy copies of 50 scenes, and one stream of keys per dwell: noisy, shifted
+    scenes, each one held for ``dwell`` steps (1: a different scene every step, the worst case
+    for the sparse reading; 10: a camera that stays on a scene for 10 frames)."""
     import torch
     g = torch.Generator().manual_seed(0)
     scenes = torch.rand(50, C, H, W, generator=g) ** 3
     state = scenes[torch.arange(n) % 50] + 0.05 * torch.rand(n, C, H, W, generator=g)
-    keys = [torch.roll(scenes[(i // dwell) % 50], (i % 3, i % 2), (-2, -1)) + 0.05 * torch.rand(C, H, W, generator=g)
-            for i in range(steps)]
-    return state, keys
+    streams = [[torch.roll(scenes[(i // d) % 50], (i % 3, i % 2), (-2, -1)) + 0.05 * torch.rand(C, H, W, generator=g)
+                for i in range(steps)] for d in dwells]
+    return state, *streams
 
 
 def run_one(impl: str, n: int, steps: int) -> dict:
@@ -74,8 +74,7 @@ def run_one(impl: str, n: int, steps: int) -> dict:
     torch.set_num_threads(2)
     from services.memory import VisualMemory
     from services.memory.reference import PlainMemory
-    dwell_keys = _workload(n, steps, dwell=10)[1] if impl != "plain" else []
-    state, keys = _workload(n, steps)
+    state, keys, dwell_keys = _workload(n, steps, dwells=(1, 10))
     _reset_peak()
     base = _rss_mb("VmRSS") - state.numel() * 4 / 2**20  # as if the workload's copy did not exist
     if impl == "plain":

@@ -539,7 +539,7 @@ class VisualMemory:
             a = self._a
             fp, fr = self._phase_sum(za * a, zb * a, zr * a, *self._stored())
         else:
-            a, slots = self._a[idx].to(self._acc), self._recent(idx)
+            a, slots = self._a[idx], self._recent(idx)
             zc, zrc = torch.complex(za * a, zb * a).to(self._cdtype), (zr * a).to(self._acc)
             if 2 * slots.numel() > self._hot_p.shape[0]:  # most copies needed: all of them, no gathering
                 zc = zc.new_zeros(*zc.shape[:2], self._hot_p.shape[0]).index_copy_(2, slots, zc)
