@@ -126,7 +126,8 @@ def test_copies_of_recently_read_cubes_are_used_replaced_and_forgotten_on_foldin
     g = torch.Generator().manual_seed(8)
     scenes = torch.rand(6, 4, 6, 6, generator=g, dtype=torch.float64) ** 3
     state = torch.rand(160, 4, 6, 6, generator=g, dtype=torch.float64) ** 3
-    state[:18] = scenes.repeat_interleave(3, 0) + 0.01 * state[:18]  # three near-copies of each scene
+    spread = torch.tensor([s + 53 * k for s in range(6) for k in range(3)])  # apart: not read in place
+    state[spread] = scenes.repeat_interleave(3, 0) + 1e-4 * state[spread]  # three near-copies of each scene
     mem = VisualMemory(160, 4, 6, 6, seed=4, dtype=torch.float64, pending_capacity=16)
     mem.state = state
     plain = PlainMemory(mem.state)
@@ -148,6 +149,77 @@ def test_copies_of_recently_read_cubes_are_used_replaced_and_forgotten_on_foldin
     assert int((mem._owner >= 0).sum()) == 0  # ...and forgets the copies
     x = scenes[0]
     assert torch.allclose(mem.read(x).features, plain.read(x).features, atol=1e-9)
+
+
+def test_relaying_the_cubes_changes_no_result():
+    """Cubes moved to other columns (any order, several times): every reading, score, weight,
+    shift and the state are still the plain equations', per cube, and files are in cube order."""
+    g = torch.Generator().manual_seed(3)
+    n, c, h, w = 64, 4, 5, 5
+    mem = VisualMemory(n, c, h, w, seed=1, dtype=torch.float64, pending_capacity=8)
+    plain = PlainMemory(mem.state)
+    for t in range(40):
+        if t in (5, 17, 30):
+            mem._reorder(torch.randperm(n, generator=g))
+        x = torch.rand(c, h, w, generator=g, dtype=torch.float64) ** 2
+        if t % 2 == 0:  # a shifted copy of a stored cube: sparse weights
+            x = torch.roll(plain.state[(7 * t) % n], (t % h, 1), (-2, -1)) + 0.01 * x
+        a, b = mem.read(x), plain.read(x)
+        assert float((a.features - b.features).abs().max()) <= 1e-9 * float(b.features.abs().max()), t
+        assert float((a.similarity - b.similarity).abs().max()) <= 1e-9, t
+        assert float((a.weights - b.weights).abs().max()) <= 1e-9, t
+        assert torch.equal(a.shifts, b.shifts), t
+        step = mem.online_step_batch(x)
+        assert abs(float(step.scores[0]) - plain.online_step(x)) <= 1e-9, t
+    assert mem._col is not None and not torch.equal(mem._col, torch.arange(n))
+    assert float((mem.state - plain.state).abs().max()) <= 1e-9
+    again = VisualMemory.from_bytes(mem.to_bytes(), dtype=torch.float64)
+    assert again._col is None and torch.equal(again.state, mem.state)
+    x = plain.state[3]
+    assert torch.allclose(again.read(x).weights, mem.read(x).weights, atol=1e-12)
+
+
+def test_cubes_read_together_are_laid_side_by_side_and_then_read_in_place():
+    """Each scene's ten copies lie scattered: the first readings copy them, the folds put the
+    cubes that one key matched best next to each other, later readings need no copies.  Exact."""
+    g = torch.Generator().manual_seed(5)
+    n, c, h, w, k = 240, 4, 5, 5, 24
+    scenes = torch.rand(k, c, h, w, generator=g, dtype=torch.float64) ** 3
+    state = scenes[torch.arange(n) % k] + 1e-6 * torch.rand(n, c, h, w, generator=g, dtype=torch.float64)
+    mem = VisualMemory(n, c, h, w, seed=0, dtype=torch.float64, pending_capacity=16)
+    mem.state = state
+    plain = PlainMemory(state)
+    copied, laid = [], None
+    for t in range(48):
+        x = torch.roll(scenes[t % k], (t % h, 1), (-2, -1)) + 0.01 * torch.rand(c, h, w, generator=g,
+                                                                                dtype=torch.float64)
+        assert abs(mem.online_step(x) - plain.online_step(x)) <= 1e-9, t
+        copied.append(mem._copied)  # cubes copied since the last fold (every 16 writes)
+        if laid is None and mem._col is not None:
+            laid = t
+    assert copied[14] == 150 and laid == 16  # scattered: 10 copies per reading, re-laid at the first fold
+    assert max(copied[33:]) == 0  # every scene seen since: read in place
+    cols = mem._col[torch.arange(n) % k == 3].sort().values  # one scene's cubes: side by side
+    assert torch.equal(cols, torch.arange(int(cols[0]), int(cols[0]) + n // k))
+    assert float((mem.state - plain.state).abs().max()) <= 1e-9 * float(plain.state.abs().max())
+
+
+def test_relaying_backs_off_when_readings_stay_scattered():
+    """Each key reads a new handful of scattered cubes: re-laying cannot put them side by side,
+    so each re-laying makes the next one wait for twice as many copies (not one per fold)."""
+    g = torch.Generator().manual_seed(6)
+    n, c, h, w = 256, 4, 5, 5
+    state = torch.rand(n, c, h, w, generator=g) ** 3
+    mem = VisualMemory(n, c, h, w, seed=0, pending_capacity=64, read_rate=50.0)
+    mem.state = state
+    layouts = []
+    for _ in range(448):  # 7 folds
+        pick = torch.randperm(n, generator=g)[:3]  # a mixture of three cubes: a new set every step
+        mem.online_step(state[pick].mean(0) + 0.01 * torch.rand(c, h, w, generator=g))
+        if mem._cube is not None and (not layouts or layouts[-1] is not mem._cube):
+            layouts.append(mem._cube)
+    assert 1 <= len(layouts) <= 3  # (one per fold without the back-off)
+    assert mem._reorder_at >= 4 * (n // 8)
 
 
 def test_ablation_switches_match_the_plain_equations():

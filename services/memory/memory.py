@@ -58,10 +58,18 @@ write weight is below ``write_eps`` (default 1e-7): such a cube would change by 
 cubes last, gathering one cube touches a cache line per value, so the sparse paths are taken
 only while few cubes matter: the reading sums over the whole state when more than n/16
 cubes matter, and folding is dense (in place, one pass) when more than n/8 cubes changed.
-The sparse reading keeps cube-major copies of the cubes it gathered (n/16 at most, least
-recently read replaced, all dropped when pending keys are folded in, the only time a stored
-cube changes): a camera that stays on a scene reads the same cubes frame after frame, and
-reads them from contiguous copies instead of gathering them again.
+
+Cubes read together are laid side by side.  Which column of the stored arrays holds which
+cube is free (the results are per cube), and a line of the state holds a value of 8 adjacent
+cubes: the sparse reading reads a few ranges of adjacent columns in place, which costs a few
+lines per value instead of one per cube.  Each column remembers the latest reading whose key
+was within ``MATCH_TOL`` of its best similarity so far (a scene's cubes share it); when the
+readings since the last fold had to copy more than n/8 scattered cubes, the fold re-lays the
+cubes in that order (a bit-exact move, a few MB at a time; the next re-laying waits for twice
+as many copies if readings stay scattered, as with keys that never come back).  Scattered
+readings use cube-major copies of the cubes they gathered (n/16 at most, least recently read
+replaced, all dropped when pending keys are folded in, the only time a stored cube changes):
+a camera that stays on a scene reads them from contiguous copies instead of gathering again.
 
 Batched steps (several cameras, one memory): every key in a batch *reads* the state as it
 was before the batch (cameras in one batch do not see each other's writes when reading);
@@ -97,6 +105,7 @@ TAN_SCALE = 3.14159 / 2  # slightly below pi/2, so that tan() stays finite at si
 _EPS = 1e-12
 DENSE_READ = 16  # sum eq. (4) over the whole state when more than n/16 cubes matter
 DENSE_FOLD = 8  # fold pending keys into the whole state when more than n/8 cubes changed
+MATCH_TOL = 0.02  # a key within this of a cube's best similarity so far claims the cube (its layout only)
 FORMAT_VERSION = 2  # 1: pixel-domain state; 2: the packed spectrum
 
 
@@ -289,9 +298,10 @@ class VisualMemory:
         self.pending_capacity = max(1, int(pending_capacity))
         inverse = self._inverse_matrix()
         self._inverse = inverse.to(self._acc)
-        # phases of a shift s at each frequency k, [cos (reals) | cos | sin (pairs)]: (h*w, nreal + 2 npair)
-        self._phases = inverse.T * torch.cat([torch.ones(self.pack.nreal + self.pack.npair),
-                                              -torch.ones(self.pack.npair)]).to(self.device, torch.float64)
+        # phases of a shift s at each frequency k: rows [cos (reals) | (cos, sin) of each pair], (nreal + 2 npair, h*w)
+        nr, npair = self.pack.nreal, self.pack.npair
+        self._phases = torch.cat([inverse[:nr], torch.stack([inverse[nr:nr + npair], -inverse[nr + npair:]], 1)
+                                  .flatten(0, 1)]).to(self._acc)
         self.writes = 0
         self.last_write_time: float | None = None
         g = torch.Generator().manual_seed(seed)
@@ -334,7 +344,7 @@ class VisualMemory:
         self._flush()
         reals = self._reals.permute(2, 1, 0).to(self._acc)  # (n, c, nreal)
         pairs = self._spec.permute(2, 1, 0, 3).to(self._acc)  # (n, c, npair, 2)
-        return self.pack.unpack(reals, pairs).to(self._out)
+        return self._in_cube_order(self.pack.unpack(reals, pairs).to(self._out), 0)
 
     @state.setter
     def state(self, value: torch.Tensor) -> None:
@@ -350,8 +360,43 @@ class VisualMemory:
         self._spec = pairs.permute(2, 1, 0, 3).contiguous().to(self.dtype)
         self._sqnorm = value.flatten(1).to(torch.float64).pow(2).sum(1)  # ||M_i||_F^2
         self.usage = torch.zeros(self.n, dtype=torch.float64, device=self.device)
+        self._init_order()
         self._init_pending(self.pending_capacity)
         self._init_recent()
+
+    def _init_order(self) -> None:
+        """Cube i is column i of the stored arrays, until a re-ordering puts cubes read together side by side."""
+        self._col: torch.Tensor | None = None  # column of each cube (None: the identity)
+        self._cube: torch.Tensor | None = None  # cube in each column
+        # per column: the best similarity S of any key read since the last re-ordering, and which reading it was
+        self._best = torch.full((self.n,), -math.inf, dtype=self._acc, device=self.device)
+        self._match = torch.zeros(self.n, dtype=torch.long, device=self.device)
+        self._reads = 0
+        self._copied = 0  # cubes copied for scattered sparse readings since the last fold
+        self._reorder_at = max(1, self.n // DENSE_FOLD)  # ...that make the fold re-lay the cubes
+        self._clock = 0  # sparse readings of copies so far
+
+    def _in_cube_order(self, v: torch.Tensor, dim: int = -1) -> torch.Tensor:
+        """Per-column values along ``dim`` -> per-cube values (what the API returns)."""
+        return v if self._col is None else v.index_select(dim, self._col)
+
+    def _reorder(self, order: torch.Tensor) -> None:
+        """Move the stored cubes so that column q holds what column ``order[q]`` held (exact: a layout change).
+
+        Gathering a few cubes from the cubes-last layout reads a cache line per value and cube;
+        cubes read together, once side by side, are read in place as a few column ranges.
+        """
+        self._flush()
+        for t in (self._spec.view(-1, self.n, 2), self._reals.view(-1, self.n)):
+            rows = _as_words(t)  # one word per stored value of a cube (a (Re, Im) pair is one)
+            for part in rows.split(max(1, (1 << 18) // self.n)):  # ~2 MB at a time: no state-sized temporary
+                part.copy_(torch.gather(part, 1, order.expand(part.shape[0], -1)))
+        self._sqnorm, self.usage, self._match = self._sqnorm[order], self.usage[order], self._match[order]
+        self._best = self._best[order] - MATCH_TOL  # old matches fade, so that cubes given new content can move
+        cube = order if self._cube is None else self._cube[order]
+        self._cube, self._col = cube, torch.empty_like(cube)
+        self._col[cube] = torch.arange(self.n, device=self.device)
+        self._forget_recent()
 
     def _init_pending(self, capacity: int) -> None:
         """Pending keys: M_i = a_i U_i + sum_j coef_ij K_j, folded into U every few writes."""
@@ -377,7 +422,6 @@ class VisualMemory:
         self._slot_of = torch.full((self.n,), -1, dtype=torch.long, device=dev)  # cube -> slot, -1: none
         self._owner = torch.full((cap,), -1, dtype=torch.long, device=dev)  # slot -> cube
         self._stamp = torch.full((cap,), -1, dtype=torch.long, device=dev)  # slot -> last reading, -1: free
-        self._clock = 0
 
     def _forget_recent(self) -> None:
         self._slot_of.fill_(-1)
@@ -403,6 +447,7 @@ class VisualMemory:
                 self._hot_p[dst] = pairs
             self._hot_r[new] = self._reals.permute(2, 0, 1).index_select(0, cubes).to(self._acc)
             self._owner[new] = cubes
+            self._copied += miss.numel()
             self._slot_of[cubes] = new
             slots[miss] = new
         self._clock += 1
@@ -532,26 +577,41 @@ class VisualMemory:
             r, shift = r[:, idx], shift[:, idx]
         # aligned M_i[u] = M_i[u + s]: its FFT is exp(+2 pi j k.s / N) * M_i_hat(k), so each cube
         # comes with r_i exp(j theta_ik), theta_ik = 2 pi k.s_i / N (a table over the h*w shifts)
-        z = (self._phases[shift] * r.to(torch.float64)[..., None]).permute(2, 0, 1)  # (nreal + 2 npair, B, m)
-        nr, npair = self.pack.nreal, self.pack.npair
-        zr, za, zb = z[:nr], z[nr:nr + npair], z[nr + npair:]
+        nr, npair, (B, m) = self.pack.nreal, self.pack.npair, r.shape
+        z = self._phases[:, shift] * r.to(self._acc)  # (nreal + 2 npair, B, m): [real | (cos, sin) per pair]
+        zu = z * (self._a if dense else self._a[idx]).to(self._acc)  # M_i = a_i U_i + pending keys
+        g = None  # (npair, 2B, 2c): rows (cos, sin) x key, columns (channel, Re/Im) of sum_i z_i (P_i, Q_i)
         if dense:
-            a = self._a
-            fp, fr = self._phase_sum(za * a, zb * a, zr * a, *self._stored())
+            zp = zu[nr:].view(npair, 2, B, m)
+            fp, fr = self._phase_sum(zp[:, 0], zp[:, 1], zu[:nr], *self._stored())
+        elif bool((self._slot_of[idx] < 0).any()) and (runs := _runs(idx, max(1, m // 2))) is not None:
+            # not all copied, and side by side: read in place (a line of the state holds several cubes)
+            spec, reals = self._stored()
+            fp = fr = j0 = 0
+            for c0, c1 in runs:  # columns c0:c1 of the state, their z in columns j0:j1 of zu
+                j1 = j0 + c1 - c0
+                zp = zu[nr:, :, j0:j1].view(npair, 2, B, j1 - j0)
+                kp, kr = self._phase_sum(zp[:, 0], zp[:, 1], zu[:nr, :, j0:j1], spec[:, :, 2 * c0:2 * c1],
+                                         reals[:, :, c0:c1])
+                fp, fr, j0 = fp + kp, fr + kr, j1
         else:
-            a, slots = self._a[idx], self._recent(idx)
-            zc, zrc = torch.complex(za * a, zb * a).to(self._cdtype), (zr * a).to(self._acc)
-            if 2 * slots.numel() > self._hot_p.shape[0]:  # most copies needed: all of them, no gathering
-                zc = zc.new_zeros(*zc.shape[:2], self._hot_p.shape[0]).index_copy_(2, slots, zc)
-                zrc = zrc.new_zeros(*zrc.shape[:2], self._hot_r.shape[0]).index_copy_(2, slots, zrc)
-                hot_p, hot_r = self._hot_p.transpose(0, 1), self._hot_r.transpose(0, 1)
+            slots, cap = self._recent(idx), self._hot_p.shape[0]
+            if 2 * slots.numel() > cap:  # most copies needed: all of them, no gathering
+                zu = zu.new_zeros(*zu.shape[:2], cap).index_copy_(2, slots, zu)
+                hot_p, hot_r = self._hot_p, self._hot_r
             else:
-                hot_p = self._hot_p.index_select(0, slots).transpose(0, 1)  # (npair, m, c)
-                hot_r = self._hot_r.index_select(0, slots).transpose(0, 1)
-            fp, fr = torch.view_as_real(torch.bmm(zc, hot_p)), torch.bmm(zrc, hot_r)
+                hot_p, hot_r = self._hot_p.index_select(0, slots), self._hot_r.index_select(0, slots)
+            hot_p = torch.view_as_real(hot_p).flatten(-2).transpose(0, 1)  # (npair, m, 2c)
+            g = torch.bmm(zu[nr:].view(npair, 2 * B, -1), hot_p)
+            fr, fp = torch.bmm(zu[:nr], hot_r.transpose(0, 1)), None
+        if g is not None:  # Re f = cos.P - sin.Q, Im f = cos.Q + sin.P
+            o = g.view(npair, 2, B, self.c, 2)
+            fp = torch.stack([o[:, 0, ..., 0] - o[:, 1, ..., 1], o[:, 0, ..., 1] + o[:, 1, ..., 0]], -1)
         if self._k:  # pending keys j: coefficient sum_i r_i coef_ij exp(j theta_ik)
-            coef = self._coef[:, :self._k] if dense else self._coef[idx, :self._k]
-            kp, kr = self._phase_sum(za @ coef, zb @ coef, zr @ coef, *self._pending())
+            coef = (self._coef[:, :self._k] if dense else self._coef[idx, :self._k]).to(self._acc)
+            zk = (z.view(-1, m) @ coef).view(-1, B, self._k)
+            zc, zs = zk[nr:].view(npair, 2, B, self._k).unbind(1)
+            kp, kr = self._phase_sum(zc, zs, zk[:nr], *self._pending())
             fp, fr = fp + kp, fr + kr
         f = self.pack.unpack(fr.permute(1, 2, 0), fp.permute(1, 2, 0, 3))
         return f.to(self._out)
@@ -560,11 +620,21 @@ class VisualMemory:
               ) -> tuple[ReadResult, _Correlation]:
         corr = self._correlate(p if p is not None else self._stream(xr, xp))
         s = self._cosines(corr.best, xx)  # eq. (6)
+        self._note_matches(s)
         r = sharpen(s, self.read_rate)  # eq. (5)
         f = self._recall(r, corr.shift)  # eq. (4)
         shift = corr.shift
         shifts = torch.stack([(-(shift // self.w)) % self.h, (-(shift % self.w)) % self.w], -1)
-        return ReadResult(f, s.to(self._out), r.to(self._out), shifts), corr
+        s, r, shifts = (self._in_cube_order(v, 1) for v in (s.to(self._out), r.to(self._out), shifts))
+        return ReadResult(f, s, r, shifts), corr
+
+    def _note_matches(self, s: torch.Tensor) -> None:
+        """Remember, per column, the latest reading whose key was about the most similar one so far (within
+        MATCH_TOL in S): the cubes of one scene share it, and the fold re-lays the cubes in that order."""
+        self._reads += 1
+        best = s.max(0).values
+        self._match = torch.where(best >= self._best - MATCH_TOL, self._reads, self._match)  # (ties: the latest)
+        self._best = torch.maximum(best, self._best)
 
     def _apply_writes(self, xr: torch.Tensor, xp: torch.Tensor, dots: torch.Tensor, gram: torch.Tensor
                       ) -> torch.Tensor:
@@ -604,7 +674,7 @@ class VisualMemory:
         self.usage += 1 - a
         self.writes += B
         self.last_write_time = time.time()
-        return torch.stack(weights).to(self._out)
+        return self._in_cube_order(torch.stack(weights).to(self._out))
 
     def _flush(self) -> None:
         """Fold the pending keys into the spectrum: U_i <- a_i U_i + sum_j coef_ij K_j."""
@@ -639,6 +709,13 @@ class VisualMemory:
         self._coef.zero_()
         self._k = 0
         self._forget_recent()
+        base = max(1, self.n // DENSE_FOLD)
+        if self._copied > self._reorder_at:  # scattered readings: put cubes matched by the same key side by side
+            self._reorder(torch.sort(self._match, stable=True).indices)
+            self._reorder_at *= 2  # if readings stay scattered (keys that never come back), wait longer each time
+        elif self._copied <= base:
+            self._reorder_at = base
+        self._copied = 0
 
     # ------------------------------------------------------------------ public API
     def _prepare(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -726,8 +803,10 @@ class VisualMemory:
         import io
         self._flush()
         buf = io.BytesIO()
-        np.savez(buf, reals=self._reals.cpu().numpy(), pairs=self._spec.cpu().numpy(),
-                 sqnorm=self._sqnorm.cpu().numpy(), usage=self.usage.cpu().numpy(),
+        arrays = {k: self._in_cube_order(v, 2 if k == "pairs" else -1).cpu().numpy()  # files: cube i first
+                  for k, v in (("reals", self._reals), ("pairs", self._spec), ("sqnorm", self._sqnorm),
+                               ("usage", self.usage))}
+        np.savez(buf, **arrays,
                  meta=np.frombuffer(json.dumps(self.metadata()).encode(), dtype=np.uint8))
         return buf.getvalue()
 
@@ -803,6 +882,24 @@ class VisualMemory:
         except OSError as e:
             raise MemoryError_(f"memory file {path}: cannot read ({e.strerror})") from None
         return cls.from_bytes(data, device=device, dtype=dtype, what=f"memory file {path}")
+
+
+def _runs(idx: torch.Tensor, limit: int) -> list[tuple[int, int]] | None:
+    """Ranges [start, stop) of consecutive values of the sorted ``idx``, or None if more than ``limit``."""
+    breaks = ((idx[1:] - idx[:-1]) != 1).nonzero().squeeze(1)
+    if breaks.numel() >= limit:
+        return None
+    v, cuts = idx.tolist(), [0, *(breaks + 1).tolist(), idx.numel()]
+    return [(v[a], v[b - 1] + 1) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+
+
+def _as_words(t: torch.Tensor) -> torch.Tensor:
+    """One word per stored value of a cube, for moving cubes bit for bit: (rows, n, 2) or (rows, n) -> (rows, n)."""
+    if t.dim() == 3 and t.dtype == torch.float64:
+        return torch.view_as_complex(t)  # a (Re, Im) pair of doubles: one complex128
+    width = t.element_size() * (t.shape[-1] if t.dim() == 3 else 1)
+    words = t.view({2: torch.int16, 4: torch.int32, 8: torch.int64}[width])
+    return words.squeeze(-1) if t.dim() == 3 else words
 
 
 def _pair_mix(ct: torch.Tensor) -> torch.Tensor:
