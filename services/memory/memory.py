@@ -550,18 +550,31 @@ class VisualMemory:
         return (numerators.to(torch.float64) / denom).to(self._acc)
 
     def _phase_sum(self, za: torch.Tensor, zb: torch.Tensor, zr: torch.Tensor, pairs: torch.Tensor,
-                   reals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                   reals: torch.Tensor, spans: list[tuple[int, int]] | None = None, complex_ok: bool = False
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
         """sum_i z_i U_i per frequency over maps (pairs (npair, c, 2m), reals (nreal, c, m)), z = za + j zb
-        at the pairs, real zr at the self-conjugate frequencies -> (npair, B, c, 2), (nreal, B, c)."""
-        B, npair, m = za.shape[1], za.shape[0], reals.shape[-1]
-        fr = torch.bmm(zr.to(self.dtype), reals.transpose(1, 2)).to(self._acc)  # (nreal, B, c)
-        if B > 1 and self._complex:
+        at the pairs, real zr at the self-conjugate frequencies -> (npair, B, c, 2), (nreal, B, c).
+
+        ``spans``: the ranges [c0, c1) of the maps that z's columns stand for, in turn (default:
+        all maps).  ``complex_ok``: complex products for several keys (torch's are slow for small ones).
+        """
+        B, npair, m = za.shape[1], za.shape[0], zr.shape[-1]
+        if B > 1 and self._complex and complex_ok and spans is None:
+            fr = torch.bmm(zr.to(self.dtype), reals.transpose(1, 2)).to(self._acc)  # (nreal, B, c)
             cols = torch.view_as_complex(pairs.unflatten(-1, (m, 2))).transpose(1, 2)
             return torch.view_as_real(torch.bmm(torch.complex(za, zb).to(self._cdtype), cols)).to(self._acc), fr
         # Re f = sum za P - zb Q, Im f = sum zb P + za Q, as one real product on interleaved columns
         z2 = torch.stack([torch.stack([za, -zb], -1), torch.stack([zb, za], -1)], 1)  # (npair, 2, B, m, 2)
-        g = torch.bmm(z2.reshape(npair, 2 * B, 2 * m).to(self.dtype), pairs.transpose(1, 2))
-        return g.to(self._acc).view(npair, 2, B, self.c).permute(0, 2, 3, 1), fr
+        z2, zr = z2.reshape(npair, 2 * B, 2 * m).to(self.dtype), zr.to(self.dtype)
+        g = fr = None
+        j0 = 0
+        for c0, c1 in spans or [(0, m)]:
+            j1 = j0 + c1 - c0
+            gp = torch.bmm(z2[:, :, 2 * j0:2 * j1], pairs[:, :, 2 * c0:2 * c1].transpose(1, 2)).to(self._acc)
+            rp = torch.bmm(zr[:, :, j0:j1], reals[:, :, c0:c1].transpose(1, 2)).to(self._acc)
+            g, fr = (gp, rp) if g is None else (g.add_(gp), fr.add_(rp))
+            j0 = j1
+        return g.view(npair, 2, B, self.c).permute(0, 2, 3, 1), fr
 
     def _gather(self, idx: torch.Tensor) -> torch.Tensor:
         """The stored spectrum of some cubes, (npair, c, m, 2): (Re, Im) pairs move together."""
@@ -572,7 +585,12 @@ class VisualMemory:
     def _recall(self, r: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """Eq. (4): f = sum_i r_i M_i translated by its best shift, as phases on the spectrum."""
         idx = (r >= self.read_eps / self.n).any(0).nonzero().squeeze(1)
-        dense = idx.numel() > self.n // DENSE_READ  # gathering a cube touches a cache line per value
+        m = idx.numel()
+        dense = m > self.n // DENSE_READ  # gathering a cube touches a cache line per value
+        runs = None  # a few ranges of adjacent columns hold every cube that matters: read them in place
+        if m <= self.n // 4 and (dense or bool((self._slot_of[idx] < 0).any())):  # (not when all are copied)
+            runs = _runs(idx, max(1, m // 2))
+        dense = dense and runs is None
         if not dense:
             r, shift = r[:, idx], shift[:, idx]
         # aligned M_i[u] = M_i[u + s]: its FFT is exp(+2 pi j k.s / N) * M_i_hat(k), so each cube
@@ -583,17 +601,10 @@ class VisualMemory:
         g = None  # (npair, 2B, 2c): rows (cos, sin) x key, columns (channel, Re/Im) of sum_i z_i (P_i, Q_i)
         if dense:
             zp = zu[nr:].view(npair, 2, B, m)
-            fp, fr = self._phase_sum(zp[:, 0], zp[:, 1], zu[:nr], *self._stored())
-        elif bool((self._slot_of[idx] < 0).any()) and (runs := _runs(idx, max(1, m // 2))) is not None:
-            # not all copied, and side by side: read in place (a line of the state holds several cubes)
-            spec, reals = self._stored()
-            fp = fr = j0 = 0
-            for c0, c1 in runs:  # columns c0:c1 of the state, their z in columns j0:j1 of zu
-                j1 = j0 + c1 - c0
-                zp = zu[nr:, :, j0:j1].view(npair, 2, B, j1 - j0)
-                kp, kr = self._phase_sum(zp[:, 0], zp[:, 1], zu[:nr, :, j0:j1], spec[:, :, 2 * c0:2 * c1],
-                                         reals[:, :, c0:c1])
-                fp, fr, j0 = fp + kp, fr + kr, j1
+            fp, fr = self._phase_sum(zp[:, 0], zp[:, 1], zu[:nr], *self._stored(), complex_ok=True)
+        elif runs is not None:  # (a line of the state holds a value of 8 adjacent cubes)
+            zp = zu[nr:].view(npair, 2, B, m)
+            fp, fr = self._phase_sum(zp[:, 0], zp[:, 1], zu[:nr], *self._stored(), spans=runs)
         else:
             slots, cap = self._recent(idx), self._hot_p.shape[0]
             if 2 * slots.numel() > cap:  # most copies needed: all of them, no gathering
