@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import time
@@ -197,21 +198,42 @@ def _pct(v: float | None) -> str:
     return "-" if v is None else f"{100 * v:.0f}%"
 
 
+def _median_run(runs: list[dict]) -> dict:
+    """Per figure, the median over rounds (the round itself for one round)."""
+    out = dict(runs[len(runs) // 2])
+    for k, v in runs[0].items():
+        if isinstance(v, float):
+            vals = [r[k] for r in runs if r.get(k) is not None]
+            out[k] = statistics.median(vals) if vals else None
+    return out
+
+
 def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False, oracle_max: int = 2000,
-         half: bool = True) -> dict:
+         half: bool = True, rounds: int = 1) -> dict:
     """The table of the fast-memory issue.  ``steps`` >= twice the 64 pending keys, so that
-    the folds of pending keys into the state are in the figures."""
+    the folds of pending keys into the state are in the figures.  With ``rounds`` > 1 the
+    two implementations run in turn that many times (this VM's host load drifts within
+    minutes): each figure is the median over rounds, the speed-up the median of the rounds'."""
     bw = bandwidth()
     rows = []
     for n in sizes:
-        print(f"  n={n} ...", file=sys.stderr, flush=True)
-        fast = _child("fast", n, steps)
-        plain = _child("plain", n, min(steps, 6)) if n <= oracle_max else None
+        fasts, plains, ratios = [], [], []
+        for k in range(max(1, rounds)):
+            print(f"  n={n} ..." + (f" round {k + 1}/{rounds}" if rounds > 1 else ""), file=sys.stderr, flush=True)
+            order = ("fast", "plain") if k % 2 == 0 else ("plain", "fast")  # neither always runs first
+            got = {impl: _child(impl, n, steps if impl == "fast" else min(steps, 6))
+                   for impl in order if impl == "fast" or n <= oracle_max}
+            fasts.append(got["fast"])
+            if "plain" in got:
+                plains.append(got["plain"])
+                ratios.append(got["plain"]["online"] / got["fast"]["online"])
+        fast, plain = _median_run(fasts), _median_run(plains) if plains else None
         pass_ms = bw["pass_ms_per_1000"] * n / 1000
-        row = {"n": n, "fast": fast, "plain": plain, "pass_ms": pass_ms,
+        row = {"n": n, "fast": fast, "plain": plain, "pass_ms": pass_ms, "rounds": len(fasts),
                "online_over_pass": fast["online"] / pass_ms,
                "online_over_own_pass": fast["online_over_own_pass"],
-               "speedup_online": plain["online"] / fast["online"] if plain else None,
+               "speedup_online": statistics.median(ratios) if ratios else None,
+               "speedup_rounds": ratios,
                "peak_rss_over_state": fast["footprint_mb"] / fast["state_mb"],
                "batch4_over_one": fast["online_batch4"] / fast["online"]}
         rows.append(row)
@@ -250,7 +272,10 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False,
           "online step, each scene held 10 steps; memory: peak RSS during the steps minus RSS before the memory; "
           "x pass: online step / one pass over the state (bandwidth above); x pass*: median of each step / a pass "
           "over the memory's own state timed right after it (same load); steal: CPU time the hypervisor took for other "
-          "machines during the run (figures with a large steal are not the machine's own)")
+          "machines during the run (figures with a large steal are not the machine's own)"
+          + ("; each figure: the median of the rounds, speed-up: the median of the rounds' (all: "
+             + ", ".join(f"n={r['n']} " + " ".join(f"{x:.0f}x" for x in r["speedup_rounds"]) for r in rows
+                         if r["speedup_rounds"]) + ")" if rounds > 1 else ""))
     if "half_precision" in result:
         hp = result["half_precision"]
         print(f"state precision vs float64, n={hp['n']}, {hp['steps']} online steps:")

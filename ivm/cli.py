@@ -173,8 +173,10 @@ def cmd_experiment(args: argparse.Namespace) -> None:
 def cmd_bench(args: argparse.Namespace) -> None:
     if args.what == "memory":
         from .bench_memory import main as bench_memory
+        if args.rounds < 1:
+            raise ValueError(f"bench memory: --rounds must be at least 1, got {args.rounds}")
         bench_memory(sizes=args.sizes, steps=args.steps, as_json=args.json, oracle_max=args.oracle_max,
-                     half=not args.no_half)
+                     half=not args.no_half, rounds=args.rounds)
     else:
         if not args.root:
             raise ValueError("bench ucsd: give the dataset ROOT (training/NN/*.jpg, testing/NN/*.jpg, labels)")
@@ -258,6 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=130, help="memory: timed steps per figure (>= 128: folds included)")
     b.add_argument("--no-half", action="store_true", help="memory: skip the half-precision accuracy run")
     b.add_argument("--oracle-max", type=int, default=2000, help="memory: skip the slow oracle above this n")
+    b.add_argument("--rounds", type=int, default=1,
+                   help="memory: run the two implementations in turn this many times (medians; a shared host drifts)")
     b.add_argument("--train-stride", type=int, default=1, help="ucsd: use every k-th training frame")
     b.add_argument("--continue-memory", action="store_true", help="ucsd: each test clip continues the memory")
     b.add_argument("--epochs", type=int, default=1, help="ucsd: short-term epochs")
