@@ -179,6 +179,16 @@ def test_relaying_the_cubes_changes_no_result():
     assert torch.allclose(again.read(x).weights, mem.read(x).weights, atol=1e-12)
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.bfloat16, torch.float16])
+def test_relaying_moves_the_cubes_bit_for_bit(dtype):
+    mem = VisualMemory(40, 3, 4, 4, seed=2, dtype=dtype)
+    mem.write(torch.rand(3, 4, 4))  # a pending key: folded first
+    before, snap = mem.state, mem.to_bytes()
+    mem._reorder(torch.randperm(40, generator=torch.Generator().manual_seed(1)))
+    assert torch.equal(mem.state, before) and mem.to_bytes() == snap
+    assert torch.equal(VisualMemory.from_bytes(snap, dtype=dtype).state, before)  # (bfloat16 saved as float32)
+
+
 def test_cubes_read_together_are_laid_side_by_side_and_then_read_in_place():
     """Each scene's ten copies lie scattered: the first readings copy them, the folds put the
     cubes that one key matched best next to each other, later readings need no copies.  Exact."""

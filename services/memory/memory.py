@@ -814,7 +814,7 @@ class VisualMemory:
         import io
         self._flush()
         buf = io.BytesIO()
-        arrays = {k: self._in_cube_order(v, 2 if k == "pairs" else -1).cpu().numpy()  # files: cube i first
+        arrays = {k: _numpy(self._in_cube_order(v, 2 if k == "pairs" else -1))  # files: cube i first
                   for k, v in (("reals", self._reals), ("pairs", self._spec), ("sqnorm", self._sqnorm),
                                ("usage", self.usage))}
         np.savez(buf, **arrays,
@@ -893,6 +893,11 @@ class VisualMemory:
         except OSError as e:
             raise MemoryError_(f"memory file {path}: cannot read ({e.strerror})") from None
         return cls.from_bytes(data, device=device, dtype=dtype, what=f"memory file {path}")
+
+
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    """A tensor as a numpy array; bfloat16 (which numpy lacks) as float32, exactly."""
+    return (t.float() if t.dtype == torch.bfloat16 else t).cpu().numpy()
 
 
 def _runs(idx: torch.Tensor, limit: int) -> list[tuple[int, int]] | None:
