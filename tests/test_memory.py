@@ -214,6 +214,28 @@ def test_cubes_read_together_are_laid_side_by_side_and_then_read_in_place():
     assert float((mem.state - plain.state).abs().max()) <= 1e-9 * float(plain.state.abs().max())
 
 
+def test_a_memory_only_read_is_relaid_too():
+    """No writes, so no folds: the reading itself re-lays the cubes once scattered readings have
+    copied more than n/8 cubes (then twice as many); scenes read again end up read in place."""
+    g = torch.Generator().manual_seed(7)
+    n, c, h, w, k = 240, 4, 5, 5, 24
+    scenes = torch.rand(k, c, h, w, generator=g, dtype=torch.float64) ** 3
+    state = scenes[torch.arange(n) % k] + 1e-6 * torch.rand(n, c, h, w, generator=g, dtype=torch.float64)
+    mem = VisualMemory(n, c, h, w, seed=0, dtype=torch.float64)
+    mem.state = state
+    plain = PlainMemory(state)
+    copied = []
+    for t in range(2 * k):
+        x = torch.roll(scenes[t % k], (t % h, 1), (-2, -1)) + 0.01 * torch.rand(c, h, w, generator=g,
+                                                                                dtype=torch.float64)
+        a, b = mem.read(x), plain.read(x)
+        assert float((a.features - b.features).abs().max()) <= 1e-9 * float(b.features.abs().max()), t
+        assert float((a.weights - b.weights).abs().max()) <= 1e-6, t  # (ten copies 1e-6 apart: ill-conditioned)
+        copied.append(mem._copied)
+    assert mem._col is not None and mem.writes == 0
+    assert max(copied) > 0 and copied[-k // 2:] == [0] * (k // 2)  # scenes read again: in place
+
+
 def test_relaying_backs_off_when_readings_stay_scattered():
     """Each key reads a new handful of scattered cubes: re-laying cannot put them side by side,
     so each re-laying makes the next one wait for twice as many copies (not one per fold)."""

@@ -386,7 +386,8 @@ class VisualMemory:
         Gathering a few cubes from the cubes-last layout reads a cache line per value and cube;
         cubes read together, once side by side, are read in place as a few column ranges.
         """
-        self._flush()
+        if self._k:
+            self._fold()
         for t in (self._spec.view(-1, self.n, 2), self._reals.view(-1, self.n)):
             rows = _as_words(t)  # one word per stored value of a cube (a (Re, Im) pair is one)
             for part in rows.split(max(1, (1 << 18) // self.n)):  # ~2 MB at a time: no state-sized temporary
@@ -688,9 +689,13 @@ class VisualMemory:
         return self._in_cube_order(torch.stack(weights).to(self._out))
 
     def _flush(self) -> None:
-        """Fold the pending keys into the spectrum: U_i <- a_i U_i + sum_j coef_ij K_j."""
-        if not self._k:
-            return
+        """Fold the pending keys into the spectrum, then re-lay the cubes if readings were scattered."""
+        if self._k:
+            self._fold()
+            self._relay_if_scattered()
+
+    def _fold(self) -> None:
+        """U_i <- a_i U_i + sum_j coef_ij K_j for the pending keys K_j."""
         a, coef = self._a, self._coef[:, :self._k]
         changed = ((1 - a) >= self.write_eps) | (coef >= self.write_eps).any(1)
         idx = changed.nonzero().squeeze(1)
@@ -720,8 +725,12 @@ class VisualMemory:
         self._coef.zero_()
         self._k = 0
         self._forget_recent()
+
+    def _relay_if_scattered(self) -> None:
+        """After a fold (or before a reading, for a memory only read): re-lay the cubes when the
+        readings since the last time copied more than ``_reorder_at`` scattered cubes."""
         base = max(1, self.n // DENSE_FOLD)
-        if self._copied > self._reorder_at:  # scattered readings: put cubes matched by the same key side by side
+        if self._copied > self._reorder_at:  # put the cubes that one key matched best side by side
             self._reorder(torch.sort(self._match, stable=True).indices)
             self._reorder_at *= 2  # if readings stay scattered (keys that never come back), wait longer each time
         elif self._copied <= base:
@@ -737,6 +746,11 @@ class VisualMemory:
         """Read the memory with x (c, h, w) or a batch (B, c, h, w): eqs. (4)-(7)."""
         single = x.dim() == 3 if isinstance(x, torch.Tensor) else False
         x, xr, xp, gram = self._prepare(x)
+        if self._copied > self._reorder_at:  # a memory only read has no folds: re-lay here
+            if self._k:
+                self._flush()
+            else:
+                self._relay_if_scattered()
         res, _ = self._read(xr, xp, torch.diagonal(gram))
         return res[0] if single else res
 
