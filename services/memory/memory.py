@@ -65,8 +65,9 @@ cubes: the sparse reading reads a few ranges of adjacent columns in place, which
 lines per value instead of one per cube.  Each column remembers the latest reading whose key
 was within ``MATCH_TOL`` of its best similarity so far (a scene's cubes share it); when the
 readings since the last fold had to copy more than n/8 scattered cubes, the fold re-lays the
-cubes in that order (a bit-exact move, a few MB at a time; the next re-laying waits for twice
-as many copies if readings stay scattered, as with keys that never come back).  Scattered
+cubes in that order (a memory that is only read does it at a reading; a bit-exact move, a few
+MB at a time; the next re-laying waits for twice as many copies if readings stay scattered,
+as with keys that never come back).  Scattered
 readings use cube-major copies of the cubes they gathered (n/16 at most, least recently read
 replaced, all dropped when pending keys are folded in, the only time a stored cube changes):
 a camera that stays on a scene reads them from contiguous copies instead of gathering again.
