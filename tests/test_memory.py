@@ -233,6 +233,13 @@ def test_a_memory_only_read_is_relaid_too():
         assert float((a.weights - b.weights).abs().max()) <= 1e-6, t  # (ten copies 1e-6 apart: ill-conditioned)
         copied.append(mem._copied)
     assert mem._col is not None and mem.writes == 0
+    batch = torch.stack([torch.roll(scenes[t], (1, 2), (-2, -1)) + 0.01 * torch.rand(c, h, w, generator=g,
+                                                                                  dtype=torch.float64)
+                         for t in (2, 9, 17)])
+    got = mem.read(batch)  # three scenes at once: their ranges read in place for the three keys
+    for b in range(3):
+        want = plain.read(batch[b])
+        assert float((got.features[b] - want.features).abs().max()) <= 1e-9 * float(want.features.abs().max())
     assert max(copied) > 0 and copied[-k // 2:] == [0] * (k // 2)  # scenes read again: in place
 
 
