@@ -600,14 +600,13 @@ class VisualMemory:
         nr, npair, (B, m) = self.pack.nreal, self.pack.npair, r.shape
         z = self._phases[:, shift] * r.to(self._acc)  # (nreal + 2 npair, B, m): [real | (cos, sin) per pair]
         zu = z * (self._a if dense else self._a[idx]).to(self._acc)  # M_i = a_i U_i + pending keys
-        g = None  # (npair, 2B, 2c): rows (cos, sin) x key, columns (channel, Re/Im) of sum_i z_i (P_i, Q_i)
         if dense:
             zp = zu[nr:].view(npair, 2, B, m)
             fp, fr = self._phase_sum(zp[:, 0], zp[:, 1], zu[:nr], *self._stored(), complex_ok=True)
         elif runs is not None:  # (a line of the state holds a value of 8 adjacent cubes)
             zp = zu[nr:].view(npair, 2, B, m)
             fp, fr = self._phase_sum(zp[:, 0], zp[:, 1], zu[:nr], *self._stored(), spans=runs)
-        else:
+        else:  # scattered cubes: from their cube-major copies
             slots, cap = self._recent(idx), self._hot_p.shape[0]
             if 2 * slots.numel() > cap:  # most copies needed: all of them, no gathering
                 zu = zu.new_zeros(*zu.shape[:2], cap).index_copy_(2, slots, zu)
@@ -615,11 +614,10 @@ class VisualMemory:
             else:
                 hot_p, hot_r = self._hot_p.index_select(0, slots), self._hot_r.index_select(0, slots)
             hot_p = torch.view_as_real(hot_p).flatten(-2).transpose(0, 1)  # (npair, m, 2c)
-            g = torch.bmm(zu[nr:].view(npair, 2 * B, -1), hot_p)
-            fr, fp = torch.bmm(zu[:nr], hot_r.transpose(0, 1)), None
-        if g is not None:  # Re f = cos.P - sin.Q, Im f = cos.Q + sin.P
-            o = g.view(npair, 2, B, self.c, 2)
+            # rows (cos, sin) x key, columns (channel, Re/Im): Re f = cos.P - sin.Q, Im f = cos.Q + sin.P
+            o = torch.bmm(zu[nr:].view(npair, 2 * B, -1), hot_p).view(npair, 2, B, self.c, 2)
             fp = torch.stack([o[:, 0, ..., 0] - o[:, 1, ..., 1], o[:, 0, ..., 1] + o[:, 1, ..., 0]], -1)
+            fr = torch.bmm(zu[:nr], hot_r.transpose(0, 1))
         if self._k:  # pending keys j: coefficient sum_i r_i coef_ij exp(j theta_ik)
             coef = (self._coef[:, :self._k] if dense else self._coef[idx, :self._k]).to(self._acc)
             zk = (z.view(-1, m) @ coef).view(-1, B, self._k)
