@@ -375,7 +375,6 @@ class VisualMemory:
         self._reads = 0
         self._copied = 0  # cubes copied for scattered sparse readings since the last fold
         self._reorder_at = max(1, self.n // DENSE_FOLD)  # ...that make the fold re-lay the cubes
-        self._clock = 0  # sparse readings of copies so far
 
     def _in_cube_order(self, v: torch.Tensor, dim: int = -1) -> torch.Tensor:
         """Per-column values along ``dim`` -> per-cube values (what the API returns)."""
@@ -424,6 +423,7 @@ class VisualMemory:
         self._slot_of = torch.full((self.n,), -1, dtype=torch.long, device=dev)  # cube -> slot, -1: none
         self._owner = torch.full((cap,), -1, dtype=torch.long, device=dev)  # slot -> cube
         self._stamp = torch.full((cap,), -1, dtype=torch.long, device=dev)  # slot -> last reading, -1: free
+        self._clock = 0  # readings of copies so far
 
     def _forget_recent(self) -> None:
         self._slot_of.fill_(-1)
@@ -600,12 +600,9 @@ class VisualMemory:
         nr, npair, (B, m) = self.pack.nreal, self.pack.npair, r.shape
         z = self._phases[:, shift] * r.to(self._acc)  # (nreal + 2 npair, B, m): [real | (cos, sin) per pair]
         zu = z * (self._a if dense else self._a[idx]).to(self._acc)  # M_i = a_i U_i + pending keys
-        if dense:
+        if dense or runs is not None:  # the stored spectrum itself: all of it, or the ranges in place
             zp = zu[nr:].view(npair, 2, B, m)
-            fp, fr = self._phase_sum(zp[:, 0], zp[:, 1], zu[:nr], *self._stored(), complex_ok=True)
-        elif runs is not None:  # (a line of the state holds a value of 8 adjacent cubes)
-            zp = zu[nr:].view(npair, 2, B, m)
-            fp, fr = self._phase_sum(zp[:, 0], zp[:, 1], zu[:nr], *self._stored(), spans=runs)
+            fp, fr = self._phase_sum(zp[:, 0], zp[:, 1], zu[:nr], *self._stored(), spans=runs, complex_ok=dense)
         else:  # scattered cubes: from their cube-major copies
             slots, cap = self._recent(idx), self._hot_p.shape[0]
             if 2 * slots.numel() > cap:  # most copies needed: all of them, no gathering
@@ -726,7 +723,7 @@ class VisualMemory:
         self._forget_recent()
 
     def _relay_if_scattered(self) -> None:
-        """After a fold (or before a reading, for a memory only read): re-lay the cubes when the
+        """After a fold (or at a reading, for a memory only read): re-lay the cubes when the
         readings since the last time copied more than ``_reorder_at`` scattered cubes."""
         base = max(1, self.n // DENSE_FOLD)
         if self._copied > self._reorder_at:  # put the cubes that one key matched best side by side
@@ -746,10 +743,7 @@ class VisualMemory:
         single = x.dim() == 3 if isinstance(x, torch.Tensor) else False
         x, xr, xp, gram = self._prepare(x)
         if self._copied > self._reorder_at:  # a memory only read has no folds: re-lay here
-            if self._k:
-                self._flush()
-            else:
-                self._relay_if_scattered()
+            self._relay_if_scattered()  # (re-laying folds any pending keys first)
         res, _ = self._read(xr, xp, torch.diagonal(gram))
         return res[0] if single else res
 
