@@ -14,13 +14,24 @@ def add_config_flags(p: argparse.ArgumentParser, with_file: bool = True) -> None
     g = p.add_argument_group("settings (defaults < --config file < IVM_* environment < these flags)")
     if with_file:
         g.add_argument("--config", help="YAML or JSON file of settings")
+    g.add_argument("--preset", choices=["local", "paper"],
+                   help="local (default): patch and motion novelty; paper: the paper's whole-frame memory")
+    g.add_argument("--write-delay", type=int, help="local: frames between reading and writing a frame (0: at once)")
+    g.add_argument("--no-motion", dest="motion", action="store_const", const=False,
+                   help="local: appearance only, no optical-flow cue")
+    g.add_argument("--patch-memory-size", type=int, help="local: cubes (patches) of the appearance memory (8192)")
+    g.add_argument("--pool-top", type=int, help="local: frame score = mean of the K most novel cells (default 5)")
+    g.add_argument("--match", type=float, help="local: below this cosine a patch takes a free cube (default 0.9)")
+    g.add_argument("--decision", choices=["event", "rank"],
+                   help="interesting = starts a top-K event of the window (local default) or ranks top K (paper)")
     g.add_argument("--read-rate", type=float, help="gamma_r of eq. (5) (default 5)")
     g.add_argument("--write-rate", type=float, help="gamma_w of eq. (2) (default 5)")
     g.add_argument("--memory-size", type=int, help="n, number of memory cubes (default 1000)")
     g.add_argument("--cube-size", help="HxW of a memory cube, e.g. 5x5 (default: the whole feature map)")
     g.add_argument("--cube-reduce", choices=["max", "mean"], help="frame score from its cubes (default max)")
     g.add_argument("--input-size", type=int, help="frames resized to this square size (default 320)")
-    g.add_argument("--backbone", help="efficientnet-lite0 (default), efficientnet-lite0-head or vgg16")
+    g.add_argument("--backbone", help="efficientnet-lite0-local (local default: blocks 4+7+10 at stride 16), "
+                   "efficientnet-lite0 (paper default), efficientnet-lite0-head or vgg16")
     g.add_argument("--weights", help="backbone weights file (required for vgg16)")
     g.add_argument("--window", type=int, help="ranking window in frames (default 100)")
     g.add_argument("--top-k", type=int, help="interesting = top K of the window (default 5)")
@@ -55,18 +66,20 @@ def bundled_video(name: str = "bikes.mp4") -> Path:
 
 
 def cmd_run(args: argparse.Namespace, source: str | None = None) -> dict:
-    from services.encoder import FrameSource, build_encoder
+    from services.encoder import FrameSource
+    from services.encoder.extract import build_extractor
+    from services.memory.build import describe_memory
 
     from .pipeline import open_memory, run_online, save_online_outputs
     cfg = config_from(args)
     source = source or args.source
     src = FrameSource(source, cfg.input_size, stride=cfg.stride, limit=getattr(args, "limit", None))
-    encoder = build_encoder(cfg.backbone, cfg.weights)
+    encoder = build_extractor(cfg)
     memory = open_memory(cfg, encoder, getattr(args, "memory", None))
-    print(f"ivm run: {source} ({len(src) or '?'} frames) with {encoder.name} features, memory "
-          f"{memory.n}x{memory.c}x{memory.h}x{memory.w}, rates {memory.read_rate}/{memory.write_rate}", file=sys.stderr)
+    print(f"ivm run: {source} ({len(src) or '?'} frames), {cfg.preset} preset: {encoder.name} features "
+          f"{'x'.join(map(str, encoder.shape))}, {describe_memory(memory)}", file=sys.stderr)
     run = run_online(src, cfg, encoder, memory)
-    summary = save_online_outputs(run, Path(args.out), source, cfg)
+    summary = save_online_outputs(run, Path(args.out), source, cfg, maps=getattr(args, "maps", False))
     if getattr(args, "save_memory", None):
         memory.save(args.save_memory)
         summary["files"]["memory"] = str(args.save_memory)
@@ -93,13 +106,14 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
 
 def cmd_learn_short(args: argparse.Namespace) -> None:
-    from services.encoder import FrameSource, build_encoder
+    from services.encoder import FrameSource
+    from services.encoder.extract import build_extractor
 
     from .pipeline import learn_short, load_decoder, open_memory
     cfg = config_from(args)
     sources = [FrameSource(s, cfg.input_size, stride=cfg.stride) for s in args.images]
-    encoder = build_encoder(cfg.backbone, cfg.weights)
-    decoder = load_decoder(args.model, encoder) if args.model else None
+    encoder = build_extractor(cfg)
+    decoder = load_decoder(args.model, encoder.encoder) if args.model else None
     memory = open_memory(cfg, encoder, args.start)
     hist = learn_short(sources, cfg, encoder, memory, decoder, epochs=args.epochs, patience=args.patience)
     memory.save(args.memory)
@@ -202,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="run online on the bundled real video (bikes.mp4) and show the top frames")
     d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     d.add_argument("--limit", type=int, help="stop after this many frames")
+    d.add_argument("--maps", action="store_true", help="also write OUT/maps.npy (the novelty map of every frame)")
     add_config_flags(d)
     d.set_defaults(func=cmd_demo)
 
@@ -211,6 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--save-memory", help="save the memory after the run to this file")
     r.add_argument("--out", required=True, help="output folder: results.txt, timeline.png, top_frames.png, ...")
     r.add_argument("--limit", type=int, help="stop after this many frames")
+    r.add_argument("--maps", action="store_true", help="also write OUT/maps.npy: float32 (frames, gh, gw) novelty "
+                   "maps, row 0 at the top, covering the whole frame")
     add_config_flags(r)
     r.set_defaults(func=cmd_run)
 

@@ -20,12 +20,12 @@ import numpy as np
 import torch
 
 from services.encoder import Autoencoder, Encoder, FrameSource, build_encoder, frames_to_tensor
-from services.encoder.model import feature_shape as encoder_feature_shape
+from services.encoder.extract import Extractor, as_extractor
 from services.encoder.model import load_model, save_model
-from services.memory import VisualMemory
-from services.memory.build import new_memory
+from services.memory.build import Memory, new_memory
 from services.memory.build import open_memory as open_file
 from services.memory.cubes import merge_cubes, split_cubes, step_frames
+from services.memory.local import LocalNovelty
 from services.memory.memory import MemoryError_
 from services.scorer import StreamRanker
 from shared.config import IvmConfig
@@ -64,17 +64,15 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
         raise
 
 
-def feature_shape(encoder: Encoder, input_size: int) -> tuple[int, int, int]:
-    return encoder_feature_shape(encoder.name, input_size)
+def build_memory(cfg: IvmConfig, encoder: Encoder | Extractor) -> Memory:
+    ex = as_extractor(encoder, cfg.input_size)
+    return new_memory(cfg, ex.shape, ex.name)
 
 
-def build_memory(cfg: IvmConfig, encoder: Encoder) -> VisualMemory:
-    return new_memory(cfg, feature_shape(encoder, cfg.input_size), encoder.name)
-
-
-def open_memory(cfg: IvmConfig, encoder: Encoder, path: str | Path | None) -> VisualMemory:
-    """A fresh seeded memory, or the one saved at path (checked against the encoder)."""
-    return open_file(cfg, feature_shape(encoder, cfg.input_size), encoder.name, path)
+def open_memory(cfg: IvmConfig, encoder: Encoder | Extractor, path: str | Path | None) -> Memory:
+    """A fresh memory, or the one saved at path (checked against the features)."""
+    ex = as_extractor(encoder, cfg.input_size)
+    return open_file(cfg, ex.shape, ex.name, path)
 
 
 def batched(it: Iterable, n: int) -> Iterator[list]:
@@ -88,18 +86,17 @@ def batched(it: Iterable, n: int) -> Iterator[list]:
         yield buf
 
 
-@torch.no_grad()
-def encode_frames(encoder: Encoder, frames: list[np.ndarray]) -> torch.Tensor:
-    """RGB uint8 frames -> features (B, c, H, W), one forward pass."""
-    return encoder(frames_to_tensor(frames))
-
-
-def encode_source(encoder: Encoder, source: FrameSource, batch_size: int, what: str = "frames"
+def encode_source(encoder: Encoder | Extractor, source: FrameSource, batch_size: int, what: str = "frames"
                   ) -> Iterator[tuple[int, np.ndarray, torch.Tensor]]:
-    """(index, frame, features) for every frame of a source, encoded in batches, with progress."""
+    """(index, frame, features) for every frame of a source, encoded in batches, with progress.
+
+    With an ``Extractor`` whose motion is on, the source is one stream (its motion cue starts
+    afresh at the source's first frame)."""
+    ex = as_extractor(encoder, source.size if isinstance(source.size, int) else 320)
+    ex.reset(str(source.spec))
     prog = Progress(what, len(source))
     for batch in batched(source, batch_size):
-        feats = encode_frames(encoder, [f for _, f in batch])
+        feats = ex([f for _, f in batch], [str(source.spec)] * len(batch))
         for (i, frame), x in zip(batch, feats, strict=True):
             yield i, frame, x
         prog.update(len(batch))
@@ -112,7 +109,7 @@ class FrameResult:
     raw: float
     rank: int
     interesting: bool
-    novelty: np.ndarray  # (H, W) per-position 1 - cosine
+    novelty: np.ndarray  # (gh, gw) the novelty map (local mode) or per-position 1 - cosine (paper mode)
 
 
 @dataclass
@@ -128,22 +125,21 @@ class OnlineRun:
 class OnlineScorer:
     """Online learning for one stream: encoder features -> memory step -> ranking."""
 
-    def __init__(self, memory: VisualMemory, cfg: IvmConfig) -> None:
-        self.memory, self.cfg = memory, cfg
-        self.ranker = StreamRanker(cfg.window, cfg.top_k, cfg.smoothing, keep_top=max(12, cfg.top_k),
-                                   separation=cfg.top_separation)
+    def __init__(self, memory: Memory, cfg: IvmConfig, stream: str = "") -> None:
+        self.memory, self.cfg, self.stream = memory, cfg, stream
+        self.ranker = StreamRanker.from_config(cfg)
 
     def step(self, features: torch.Tensor) -> tuple[float, np.ndarray, object]:
         """Online step of one frame's features (c, H, W): its raw score, novelty map, ranking."""
-        res = step_frames(self.memory, features, "step", self.cfg.cube_reduce)  # read, score, write
+        res = step_frames(self.memory, features, "step", self.cfg.cube_reduce, [self.stream])  # read, score, write
         raw = res.scores[0]
         return raw, res.novelty[0].numpy(), self.ranker.push(raw)
 
 
-def run_online(source: FrameSource, cfg: IvmConfig, encoder: Encoder, memory: VisualMemory,
+def run_online(source: FrameSource, cfg: IvmConfig, encoder: Encoder | Extractor, memory: Memory,
                keep_thumbs: int = 12) -> OnlineRun:
     """Score every frame of a stream online: read, score, then write; no later frame is used."""
-    scorer = OnlineScorer(memory, cfg)
+    scorer = OnlineScorer(memory, cfg, str(source.spec))
     run = OnlineRun()
     t0 = time.monotonic()
     for i, frame, x in encode_source(encoder, source, cfg.batch_size):
@@ -168,18 +164,28 @@ def write_results(run: OnlineRun, path: Path) -> None:
     atomic_write(path, w)
 
 
-def save_online_outputs(run: OnlineRun, out: Path, source: str, cfg: IvmConfig, top_n: int = 8) -> dict:
-    """results.txt, summary.json and the pictures (montage, timeline, heat maps) in out."""
+def save_maps(run: OnlineRun, path: Path) -> None:
+    """DIR/maps.npy: float32 (frames, gh, gw), row 0 at the top of the frame, the grid covering it all."""
+    maps = np.stack([f.novelty for f in run.frames]).astype(np.float32)
+    atomic_write(path, lambda p: np.save(p.open("wb"), maps, allow_pickle=False))
+
+
+def save_online_outputs(run: OnlineRun, out: Path, source: str, cfg: IvmConfig, top_n: int = 8,
+                        maps: bool = False) -> dict:
+    """results.txt, summary.json and the pictures (montage, timeline, heat maps) in out; maps.npy if asked."""
     from . import plots
     out.mkdir(parents=True, exist_ok=True)
     write_results(run, out / "results.txt")
+    if maps:
+        save_maps(run, out / "maps.npy")
     top = run.top[:top_n]
     by_index = {f.index: f for f in run.frames}
     plots.timeline(run, out / "timeline.png", [i for i, _ in top], title=f"interestingness of {Path(source).name}")
     shown = [(i, s) for i, s in top if i in run.thumbs]
     plots.montage([run.thumbs[i] for i, _ in shown], [f"frame {i}  {s:.3f}" for i, s in shown], out / "top_frames.png")
     plots.heatmaps([run.thumbs[i] for i, _ in shown], [by_index[i].novelty for i, _ in shown],
-                   [f"frame {i}" for i, _ in shown], out / "heatmaps.png")
+                   [f"frame {i}" for i, _ in shown], out / "heatmaps.png",
+                   vmax=1.0 if cfg.mode == "paper" else None)
     summary = {"source": str(source), "frames": len(run.frames), "seconds": round(run.seconds, 2),
                "fps": round(len(run.frames) / max(run.seconds, 1e-9), 2),
                "top": [{"frame": i, "score": round(s, 6)} for i, s in run.top],
@@ -188,13 +194,41 @@ def save_online_outputs(run: OnlineRun, out: Path, source: str, cfg: IvmConfig, 
                "files": {k: str(out / v) for k, v in (("results", "results.txt"), ("timeline", "timeline.png"),
                                                        ("top_frames", "top_frames.png"),
                                                        ("heatmaps", "heatmaps.png"))}}
+    if maps:
+        summary["files"]["maps"] = str(out / "maps.npy")
     atomic_write(out / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
     return summary
 
 
 # ---------------------------------------------------------------------------- short-term learning
 @torch.no_grad()
-def learn_short(sources: list[FrameSource], cfg: IvmConfig, encoder: Encoder, memory: VisualMemory,
+def learn_short_local(sources: list[FrameSource], cfg: IvmConfig, encoder: Encoder | Extractor, memory: LocalNovelty,
+                      log: Callable[[str], None] = print) -> list[dict]:
+    """Short-term learning of patch memories: one pass, each frame read (scored) then written.
+
+    Every patch unlike the stored ones takes its own cube at once, so one pass learns the
+    images; the scores of the second half of the frames, read before they are written, fix
+    each cue's scale (what "normal" novelty is on this site).
+    """
+    t0, cues, total = time.monotonic(), [], 0.0
+    for src in sources:
+        for _, _, x in encode_source(encoder, src, cfg.batch_size, what=f"learning {Path(src.spec).name}"):
+            res = memory.learn(x, str(src.spec))
+            cues.append(res.cue_scores)
+            total += res.score
+        memory.forget_stream(str(src.spec))
+    if not cues:
+        raise MemoryError_("learn-short: no readable image in the inputs")
+    scales = memory.calibrate(cues[len(cues) // 2:])
+    rec = {"epoch": 1, "loss": total / len(cues), "frames": len(cues), "seconds": time.monotonic() - t0,
+           "kind": "mean frame novelty before writing", "scales": {k: [v.median, v.q99] for k, v in scales.items()}}
+    log(f"learned {len(cues)} frames in {rec['seconds']:.1f}s; cubes in use "
+        + ", ".join(f"{k} {m.used}/{m.n}" for k, m in memory.mems.items()) + "; scales (median, q99) "
+        + ", ".join(f"{k} {v.median:.4f}, {v.q99:.4f}" for k, v in scales.items()))
+    return [rec]
+
+
+def learn_short(sources: list[FrameSource], cfg: IvmConfig, encoder: Encoder | Extractor, memory: Memory,
                 decoder: torch.nn.Module | None = None, epochs: int = 10, patience: int = 2, min_delta: float = 0.01,
                 log: Callable[[str], None] = print) -> list[dict]:
     """Short-term learning (Sec. 4.2): write then read each image with the frozen model.
@@ -203,6 +237,8 @@ def learn_short(sources: list[FrameSource], cfg: IvmConfig, encoder: Encoder, me
     given (the paper's signal), else the feature-space MSE between reading and encoding.
     Stops when the loss improves by less than ``min_delta`` (relative) ``patience`` times.
     """
+    if isinstance(memory, LocalNovelty):
+        return learn_short_local(sources, cfg, encoder, memory, log)
     feats = []
     for src in sources:
         for _, frame, x in encode_source(encoder, src, cfg.batch_size, what=f"encoding {Path(src.spec).name}"):

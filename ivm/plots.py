@@ -65,12 +65,14 @@ def montage(frames: Sequence[np.ndarray], labels: Sequence[str], path: Path, col
 
 
 def heatmaps(frames: Sequence[np.ndarray], maps: Sequence[np.ndarray], labels: Sequence[str], path: Path,
-             cols: int = 4) -> Path:
-    """Each frame with its per-position novelty (1 - cosine) upsampled over it."""
+             cols: int = 4, vmax: float | None = 1.0) -> Path:
+    """Each frame with its novelty map upsampled over it (0 to ``vmax``; None: the maps' own peak)."""
     over = []
+    if vmax is None:
+        vmax = max([float(np.max(m)) for m in maps] + [1e-6])
     for f, m in zip(frames, maps, strict=True):
         up = cv2.resize(m.astype(np.float32), (f.shape[1], f.shape[0]), interpolation=cv2.INTER_CUBIC)
-        up = np.clip(up, 0, 1)
+        up = np.clip(up / vmax, 0, 1)
         col = cv2.applyColorMap((up * 255).astype(np.uint8), cv2.COLORMAP_JET)[:, :, ::-1]
         over.append((0.5 * f + 0.5 * col).astype(np.uint8))
     return montage(over, labels, path, cols)

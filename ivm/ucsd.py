@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.encoder import FrameSource, build_encoder
+from services.encoder import FrameSource
+from services.encoder.extract import build_extractor
 from services.scorer import roc_auc
 from shared.config import IvmConfig
 
@@ -31,7 +32,7 @@ def bench_ucsd(root: Path, cfg: IvmConfig, train_stride: int = 1, continue_memor
     if not train or not test or not labels_files:
         raise ValueError(f"ucsd: {root} needs training/NN/, testing/NN/ folders and a frame_labels_*.npy file")
     labels = np.load(labels_files[0], allow_pickle=False).reshape(-1).astype(int)
-    encoder = build_encoder(cfg.backbone, cfg.weights)
+    encoder = build_extractor(cfg)
     memory = build_memory(cfg, encoder)
     learn_short([FrameSource(p, cfg.input_size, stride=train_stride) for p in train], cfg, encoder, memory,
                 epochs=epochs, patience=1, log=lambda m: print(m, file=sys.stderr))
@@ -40,7 +41,7 @@ def bench_ucsd(root: Path, cfg: IvmConfig, train_stride: int = 1, continue_memor
     offset = 0
     for clip in test:
         mem = memory if continue_memory else copy.deepcopy(short_term)
-        scorer = OnlineScorer(mem, cfg)
+        scorer = OnlineScorer(mem, cfg, str(clip))
         s = [scorer.step(x)[0] for _, _, x in encode_source(encoder, FrameSource(clip, cfg.input_size), cfg.batch_size,
                                                              what=f"clip {clip.name}")]
         memory = mem

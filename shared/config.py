@@ -18,7 +18,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 ENV_PREFIX = "IVM_"
 
@@ -27,18 +27,43 @@ class ConfigError(ValueError):
     """A configuration value or file is invalid."""
 
 
+# Presets: what ``preset`` sets unless a setting is given explicitly.  "local" (the default) finds
+# what is new in a part of the view; "paper" is the paper's whole-frame method as published.
+PRESETS: dict[str, dict[str, Any]] = {
+    "local": {"mode": "local", "backbone": "efficientnet-lite0-local", "motion": True, "write_delay": 0,
+              "decision": "event"},
+    "paper": {"mode": "paper", "backbone": "efficientnet-lite0", "motion": False, "write_delay": 0,
+              "decision": "rank"},
+}
+
+
 class IvmConfig(BaseModel):
-    """All settings of the pipeline (the paper's values by default)."""
+    """All settings of the pipeline; ``preset`` picks the method (see ``PRESETS``)."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
+    preset: Literal["local", "paper"] = Field("local", description="local: patch and motion novelty (default); "
+                                              "paper: the paper's whole-frame memory")
+    mode: Literal["local", "paper"] = Field("local", description="local: patch memories; paper: whole-frame cubes")
+    motion: bool = Field(True, description="local mode: motion (optical flow) as a second cue")
+    write_delay: int = Field(0, ge=0, le=100_000, description="local mode: a frame is written this many frames "
+                             "after it is read (the time scale on which interest fades; 0: at once)")
+    patch_memory_size: int = Field(8192, ge=16, le=1_000_000, description="local mode: cubes of the appearance "
+                                   "memory (one patch each)")
+    motion_memory_size: int = Field(2048, ge=16, le=1_000_000, description="local mode: cubes of the motion memory")
+    match: float = Field(0.9, ge=-1, le=1, description="local mode: a patch less similar than this to every "
+                         "stored one takes a free cube")
+    pool_top: int = Field(5, ge=1, description="local mode: a frame's score is the mean of its K most novel cells")
+    decision: Literal["event", "rank"] = Field("event", description="event: a frame that starts one of the window's "
+                                               "top-K distinct events; rank: a frame in the window's top K")
     read_rate: float = Field(5.0, gt=0, description="gamma_r, reading rate of eq. (5)")
     write_rate: float = Field(5.0, gt=0, description="gamma_w, writing rate of eq. (2)")
     memory_size: int = Field(1000, ge=1, description="n, number of memory cubes")
     cube_size: tuple[int, int] | None = Field(None, description="(h, w) of a cube; None: the whole feature map")
     cube_reduce: Literal["max", "mean"] = Field("max", description="how a frame's score combines its cubes")
     input_size: int = Field(320, ge=32, description="frames are resized to input_size x input_size")
-    backbone: Literal["efficientnet-lite0", "efficientnet-lite0-head", "vgg16"] = "efficientnet-lite0"
+    backbone: Literal["efficientnet-lite0-local", "efficientnet-lite0", "efficientnet-lite0-head", "vgg16"] = \
+        "efficientnet-lite0-local"
     weights: str | None = Field(None, description="backbone weights file (required for vgg16)")
     window: int = Field(100, ge=1, description="n of the sliding ranking window (frames)")
     top_k: int = Field(5, ge=1, description="a frame is interesting if in the top K of the window")
@@ -51,6 +76,15 @@ class IvmConfig(BaseModel):
     state_dtype: Literal["float32", "float64", "float16", "bfloat16"] = "float32"
     batch_size: int = Field(8, ge=1, description="frames per encoder forward pass")
     stride: int = Field(1, ge=1, description="keep every stride-th frame of the source")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _preset(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            preset = data.get("preset", "local")
+            if preset in PRESETS:
+                data = {**PRESETS[preset], **data}
+        return data
 
     @field_validator("cube_size", mode="before")
     @classmethod

@@ -115,6 +115,8 @@ class RawScore(Msg):
     cubes: list[float] = Field(description="score of each memory cube of the frame")
     writes: int = Field(description="writes into the memory after this frame")
     step_ms: float = 0.0
+    map: list[list[float]] | None = Field(None, description="local mode: the frame's novelty map (gh rows of gw "
+                                          "cells, row 0 at the top, covering the whole frame)")
 
 
 class Score(Msg):
@@ -130,6 +132,7 @@ class Score(Msg):
     window: int
     interesting: bool
     latency_ms: float = Field(0.0, description="capture to scoring")
+    map: list[list[float]] | None = Field(None, description="the frame's novelty map, as the memory gave it")
 
 
 class Event(Msg):

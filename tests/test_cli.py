@@ -55,14 +55,15 @@ def test_demo_reports_the_scene_cuts(tmp_path):
 
 def test_learn_short_then_run_from_that_memory(tmp_path, frames_dir):
     mem = tmp_path / "short.ivm"
-    res = ivm("learn-short", str(frames_dir), "--memory", str(mem), "--epochs", "3", "--memory-size", "50")
+    res = ivm("learn-short", str(frames_dir), "--memory", str(mem), "--epochs", "3", "--memory-size", "50",
+              "--preset", "paper")
     assert res.returncode == 0, res.stderr
     assert "epoch 1:" in res.stdout and mem.exists()
     losses = [float(line.split("loss ")[1].split()[0]) for line in res.stdout.splitlines() if line.startswith("epoch")]
     assert losses[-1] < losses[0]  # the memory has learned the images
     out = tmp_path / "run"
     res = ivm("run", str(frames_dir), "--memory", str(mem), "--out", str(out), "--memory-size", "50",
-              "--save-memory", str(tmp_path / "after.ivm"))
+              "--save-memory", str(tmp_path / "after.ivm"), "--preset", "paper")
     assert res.returncode == 0, res.stderr
     assert len((out / "results.txt").read_text().splitlines()) == 12
     meta = json.loads(np.load(tmp_path / "after.ivm")["meta"].tobytes())
@@ -71,14 +72,15 @@ def test_learn_short_then_run_from_that_memory(tmp_path, frames_dir):
 
 def test_train_long_resumes_and_feeds_learn_short(tmp_path, frames_dir):
     model = tmp_path / "ae.pt"
-    args = ["train-long", str(frames_dir), "--out", str(model), "--input-size", "64", "--batch-size", "4"]
+    args = ["train-long", str(frames_dir), "--out", str(model), "--input-size", "64", "--batch-size", "4",
+            "--preset", "paper"]
     res = ivm(*args, "--epochs", "1")
     assert res.returncode == 0, res.stderr
     assert model.exists() and Path(str(model) + ".ckpt").exists()
     res = ivm(*args, "--epochs", "2")
     assert res.returncode == 0 and "resuming" in res.stdout + res.stderr
     res = ivm("learn-short", str(frames_dir), "--memory", str(tmp_path / "m.ivm"), "--model", str(model),
-              "--input-size", "64", "--memory-size", "20", "--epochs", "1")
+              "--input-size", "64", "--memory-size", "20", "--epochs", "1", "--preset", "paper")
     assert res.returncode == 0, res.stderr
     assert "decoder reconstruction MSE" in res.stdout
 

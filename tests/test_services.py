@@ -102,7 +102,7 @@ def deployment(tmp_path_factory, bikes):
         "memories": [{"name": "front", "cameras": ["front"], "file": str(tmp / "front.npz"), "save_every": 1},
                      {"name": "rear", "cameras": ["rear"], "file": str(tmp / "rear.npz"), "save_every": 1}],
         "scorer": {"results_dir": str(tmp / "results")},
-        "settings": {"memory_size": 100},
+        "settings": {"memory_size": 100, "preset": "paper"},
     }
     cfg_file = tmp / "deploy.yaml"
     cfg_file.write_text(yaml.safe_dump(cfg))
@@ -318,7 +318,7 @@ def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_lat
     cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]},
            "cameras": [{"name": "topic", "source": f"zenoh/{keys.image('topic')}"},
                        {"name": "late", "source": str(late)}],
-           "settings": {"input_size": 64}}
+           "settings": {"input_size": 64, "preset": "paper"}}
     (tmp_path / "enc.yaml").write_text(yaml.safe_dump(cfg))
     got: dict[str, list[tuple[int, tuple]]] = {"topic": [], "late": []}
     conf = zenoh_config(ZenohSettings(connect=[], listen=[f"tcp/127.0.0.1:{port}"]))
@@ -373,7 +373,8 @@ def test_ip_camera_keeps_the_newest_frame_and_is_reopened_after_it_drops(tmp_pat
     keys = Keys(robot)
     server_cmd = [sys.executable, str(Path(__file__).parent / "tools" / "mjpeg_server.py"), str(port), str(bikes)]
     cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [f"tcp/127.0.0.1:{zport}"]},
-           "cameras": [{"name": "ipcam", "source": f"http://127.0.0.1:{port}/video.mjpg"}], "settings": {}}
+           "cameras": [{"name": "ipcam", "source": f"http://127.0.0.1:{port}/video.mjpg"}],
+           "settings": {"preset": "paper"}}
     (tmp_path / "ip.yaml").write_text(yaml.safe_dump(cfg))
     seqs: list[int] = []
     statuses: list[CameraStatus] = []

@@ -105,7 +105,7 @@ def test_deploy_config_layers_and_errors(tmp_path):
 
 @pytest.fixture()
 def node(tmp_path) -> MemoryNode:
-    cfg = IvmConfig(memory_size=20, cube_size=(2, 2), seed=3)
+    cfg = IvmConfig(preset="paper", memory_size=20, cube_size=(2, 2), seed=3)
     return MemoryNode(MemorySettings(name="m", file=str(tmp_path / "m.npz")), cfg, channels=6, feature_hw=(4, 4),
                       backbone="efficientnet-lite0")
 
@@ -137,7 +137,8 @@ def test_memory_node_refuses_bad_input_and_changes_nothing(node):
 def test_snapshot_restore_reset_rates_and_atomic_save(node, tmp_path):
     node.request(encode(MemoryRequest(op="step"), np.random.default_rng(1).random((3, 6, 4, 4), np.float32)))
     snap = node.snapshot()
-    other = MemoryNode(MemorySettings(name="m2"), IvmConfig(memory_size=20, cube_size=(2, 2), seed=9), 6, (4, 4))
+    other = MemoryNode(MemorySettings(name="m2"), IvmConfig(preset="paper", memory_size=20, cube_size=(2, 2), seed=9),
+                       6, (4, 4))
     state = other.restore(snap)
     assert state.writes == node.memory.writes == 12
     assert torch.equal(other.memory.state, node.memory.state)
@@ -145,13 +146,13 @@ def test_snapshot_restore_reset_rates_and_atomic_save(node, tmp_path):
     assert node.save_if_due(force=True) and (tmp_path / "m.npz").exists()
     assert not list(tmp_path.glob(".m.npz*"))  # no temporary left behind
     assert node.reset(b"").writes == 0
-    reloaded = MemoryNode(MemorySettings(name="m", file=str(tmp_path / "m.npz")), IvmConfig(memory_size=20,
-                          cube_size=(2, 2)), 6, (4, 4))
+    reloaded = MemoryNode(MemorySettings(name="m", file=str(tmp_path / "m.npz")),
+                          IvmConfig(preset="paper", memory_size=20, cube_size=(2, 2)), 6, (4, 4))
     assert reloaded.memory.writes == 12  # the saved file, not the reset
 
 
 def test_scorer_node_ranks_in_order_and_writes_subt_results(tmp_path):
-    s = ScorerNode(IvmConfig(window=3, top_k=1, top_separation=0), tmp_path)
+    s = ScorerNode(IvmConfig(preset="paper", window=3, top_k=1, top_separation=0), tmp_path)
     raws = [0.1, 0.9, 0.2, 0.3, 0.05]
     out = [s.push(RawScore(camera="c", seq=10 + i, capture_time=0, memory="m", raw=r, cubes=[r], writes=i))
            for i, r in enumerate(raws)]

@@ -70,6 +70,10 @@ LITE0_STAGES = [(1, 3, 1, 1, 32, 16), (2, 3, 2, 6, 16, 24), (2, 5, 2, 6, 24, 40)
                 (3, 5, 1, 6, 80, 112), (4, 5, 2, 6, 112, 192), (1, 3, 1, 6, 192, 320)]
 
 
+LOCAL_BLOCKS = (4, 7, 10)  # stride 8 (40 ch), 16 (80 ch), 16 (112 ch): texture to parts of objects
+LOCAL_CHANNELS = 40 + 80 + 112
+
+
 class EfficientNetLite0(nn.Module):
     """EfficientNet-Lite0 in the key layout of lukemelas' EfficientNet-PyTorch.
 
@@ -108,6 +112,30 @@ class EfficientNetLite0(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = F.relu6(self._bn1(self._conv_head(self._body(x))))
         return self._fc(torch.flatten(F.adaptive_avg_pool2d(x, 1), 1))
+
+    def local_features(self, x: torch.Tensor, blocks: tuple[int, ...] = LOCAL_BLOCKS) -> torch.Tensor:
+        """Patch descriptors at stride 16: the outputs of ``blocks`` (default MBConv 4, 7, 10:
+        40 + 80 + 112 channels), each averaged over 3x3 neighbours, pooled to the stride-16
+        grid and L2-normalised per position, then stacked (232 channels, 20x20 at 320x320).
+
+        Only the blocks up to the last one asked for are run (block 10 of 16: ~3/4 of the
+        network's cost).  Each block has unit norm per position, so the cosine of two stacked
+        descriptors is the mean of the blocks' cosines.
+        """
+        x = F.relu6(self._bn0(self._conv_stem(x)))
+        outs = []
+        for i, block in enumerate(self._blocks[:max(blocks) + 1]):
+            x = block(x)
+            if i in blocks:
+                outs.append(x)
+        grid = outs[-1].shape[-2:]
+        parts = []
+        for o in outs:
+            o = F.avg_pool2d(o, 3, stride=1, padding=1, count_include_pad=False)
+            if o.shape[-2:] != grid:
+                o = F.adaptive_avg_pool2d(o, grid)
+            parts.append(F.normalize(o, dim=1, eps=1e-6))
+        return torch.cat(parts, 1)
 
 
 def lite0_weights_path() -> Path:

@@ -16,28 +16,31 @@ import numpy as np
 import torch
 from torch import nn
 
-from .backbones import VGG16, EfficientNetLite0, EncoderError, load_lite0, load_vgg16
+from .backbones import LOCAL_CHANNELS, VGG16, EfficientNetLite0, EncoderError, load_lite0, load_vgg16
 
-BACKBONES = ("efficientnet-lite0", "efficientnet-lite0-head", "vgg16")
-CHANNELS = {"efficientnet-lite0": 320, "efficientnet-lite0-head": 1280, "vgg16": 512}
-STRIDE = 32  # every backbone here downsamples by 32
+BACKBONES = ("efficientnet-lite0-local", "efficientnet-lite0", "efficientnet-lite0-head", "vgg16")
+CHANNELS = {"efficientnet-lite0-local": LOCAL_CHANNELS, "efficientnet-lite0": 320, "efficientnet-lite0-head": 1280,
+            "vgg16": 512}
+STRIDES = {"efficientnet-lite0-local": 16}  # patch descriptors; every other backbone downsamples by 32
 
 
 def feature_shape(backbone: str, input_size: int) -> tuple[int, int, int]:
     """(c, H, W) of a backbone's features for square inputs, without building it."""
     if backbone not in CHANNELS:
         raise EncoderError(f"backbone: unknown id {backbone!r}; choose one of {', '.join(BACKBONES)}")
-    s = input_size // STRIDE if backbone == "vgg16" else -(-input_size // STRIDE)  # max-pool floors, SAME ceils
+    stride = STRIDES.get(backbone, 32)
+    s = input_size // stride if backbone == "vgg16" else -(-input_size // stride)  # max-pool floors, SAME ceils
     return CHANNELS[backbone], s, s
 
 
 class Encoder(nn.Module):
     """A backbone with its own input normalisation: uint8 RGB (B, 3, H, W) in, features out."""
 
-    def __init__(self, net: nn.Module, name: str, mean: tuple[float, ...], std: tuple[float, ...]) -> None:
+    def __init__(self, net: nn.Module, name: str, mean: tuple[float, ...], std: tuple[float, ...],
+                 local: bool = False) -> None:
         super().__init__()
-        self.net, self.name = net, name
-        self.out_channels = int(net.out_channels)
+        self.net, self.name, self.local = net, name, local
+        self.out_channels = LOCAL_CHANNELS if local else int(net.out_channels)
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
 
@@ -46,18 +49,21 @@ class Encoder(nn.Module):
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         x = self.normalise(rgb)
+        if self.local:
+            return self.net.local_features(x)
         return self.net.features(x) if isinstance(self.net, EfficientNetLite0) else self.net(x)
 
 
 def build_encoder(name: str = "efficientnet-lite0", weights: str | Path | None = None,
                   pretrained: bool = True) -> Encoder:
     """Build a backbone by id; Lite0 takes the ImageNet checkpoint, VGG16 the user's file."""
-    if name in ("efficientnet-lite0", "efficientnet-lite0-head"):
+    if name in ("efficientnet-lite0", "efficientnet-lite0-head", "efficientnet-lite0-local"):
         head = name.endswith("-head")
         net = load_lite0(head) if pretrained else EfficientNetLite0(head)
         if weights:
             net.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True), strict=True)
-        return Encoder(net, name, (127.0,) * 3, (128.0,) * 3)  # the checkpoint's (x - 127) / 128
+        # the checkpoint's (x - 127) / 128
+        return Encoder(net, name, (127.0,) * 3, (128.0,) * 3, local=name.endswith("-local"))
     if name == "vgg16":
         net = load_vgg16(weights) if pretrained or weights else VGG16()
         return Encoder(net, name, (123.675, 116.28, 103.53), (58.395, 57.12, 57.375))  # ImageNet mean/std
@@ -85,13 +91,18 @@ class Decoder(nn.Module):
         return self.layers(z)
 
 
+def decoder_for(encoder: Encoder) -> Decoder:
+    """A decoder back to the input size: 5 blocks from stride 32, 4 from the stride-16 patch descriptors."""
+    return Decoder(encoder.out_channels, (256, 128, 64, 32) if encoder.local else (512, 256, 128, 64, 32))
+
+
 class Autoencoder(nn.Module):
     """Encoder + decoder, trained by reconstruction (MSE) without labels."""
 
     def __init__(self, encoder: Encoder, decoder: Decoder | None = None) -> None:
         super().__init__()
         self.encoder = encoder
-        self.decoder = decoder or Decoder(encoder.out_channels)
+        self.decoder = decoder or decoder_for(encoder)
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         return self.decoder(self.encoder(rgb))
@@ -134,7 +145,7 @@ def load_model(path: str | Path) -> tuple[Autoencoder, dict]:
         ck = torch.load(path, map_location="cpu", weights_only=True)
         enc = build_encoder(ck["backbone"], pretrained=False)
         enc.net.load_state_dict(ck["encoder"], strict=True)
-        dec = Decoder(enc.out_channels)
+        dec = decoder_for(enc)
         dec.load_state_dict(ck["decoder"], strict=True)
     except EncoderError:
         raise

@@ -27,7 +27,7 @@ from shared.transport import FRAMED, JSON, StopFlag, guarded, instance_id, log, 
 from shared.wire import CameraStatus, Features, Image, WireError, decode, encode, to_json
 
 from .cameras import CameraReader, Frame, LatestSlot, file_source, prepare
-from .model import build_encoder, frames_to_tensor
+from .extract import build_extractor
 from .sources import SourceError, decode_image
 
 SERVICE = "encoder"
@@ -127,7 +127,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     if deploy.torch_threads:
         torch.set_num_threads(deploy.torch_threads)
     cfg = deploy.settings
-    encoder = build_encoder(cfg.backbone, cfg.weights).eval().to(cfg.device)
+    encoder = build_extractor(cfg)  # the backbone, and motion channels per camera in local mode
     notify = threading.Event()
     with service_session(deploy, SERVICE, instance_id(SERVICE)) as (session, keys):
         cams = [Camera(c, deploy, session, keys, notify, stop.event) for c in deploy.cameras]
@@ -159,7 +159,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                         announced = True
                     continue
                 try:
-                    feats = encoder(frames_to_tensor([f.image for _, f in batch]).to(cfg.device)).float().cpu()
+                    feats = encoder([f.image for _, f in batch], [c.name for c, _ in batch])
                 except Exception as e:  # noqa: BLE001 - one bad batch must not stop the service
                     log(SERVICE, f"encoding failed for {', '.join(c.name for c, _ in batch)}: {e}")
                     continue

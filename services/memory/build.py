@@ -1,32 +1,50 @@
-"""A memory from the settings: fresh and seeded, or loaded from a file and checked against the features.
+"""A memory from the settings: fresh, or loaded from a file and checked against the features.
 
-Used by the one-process pipeline and by the memory service alike.
+``mode: paper`` gives the paper's whole-frame ``VisualMemory``; ``mode: local`` (the default)
+gives ``LocalNovelty``, patch memories of appearance and motion.  Used by the one-process
+pipeline and by the memory service alike.
 
 Example::
 
     >>> from shared.config import IvmConfig
-    >>> mem = open_memory(IvmConfig(memory_size=10, cube_size=(2, 2)), (8, 4, 4), "efficientnet-lite0")
+    >>> mem = open_memory(IvmConfig(preset="paper", memory_size=10, cube_size=(2, 2)), (8, 4, 4), "efficientnet-lite0")
     >>> mem.shape
     (10, 8, 2, 2)
 """
 
 from __future__ import annotations
 
+import io
+import json
+import zipfile
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from shared.config import IvmConfig
 
+from .local import FORMAT as LOCAL_FORMAT
+from .local import LocalNovelty
 from .memory import MemoryError_, VisualMemory
 
 STATE_DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16,
                 "bfloat16": torch.bfloat16}
+MOTION_BINS = 8  # channels the encoder appends in local mode with motion on (services/encoder/motion.py)
+
+Memory = VisualMemory | LocalNovelty
 
 
-def new_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: str) -> VisualMemory:
-    """A fresh seeded memory whose cubes tile features of ``feature_shape`` (c, H, W)."""
+def new_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: str) -> Memory:
+    """A fresh memory for features of ``feature_shape`` (c, H, W), motion channels included."""
     c, H, W = feature_shape
+    if cfg.mode == "local":
+        motion = MOTION_BINS if cfg.motion else 0
+        if c <= motion:
+            raise MemoryError_(f"local memory: features of {c} channels leave none for appearance")
+        return LocalNovelty(c - motion, motion, cfg.patch_memory_size, cfg.motion_memory_size, cfg.read_rate,
+                            cfg.write_rate, cfg.match, write_delay=cfg.write_delay, pool_top=cfg.pool_top,
+                            tangent=cfg.tangent, seed=cfg.seed, device=cfg.device, backbone=backbone)
     h, w = cfg.cube_size or (H, W)
     if H % h or W % w:
         raise MemoryError_(f"cube_size {h}x{w} does not tile the {H}x{W} feature map of input_size {cfg.input_size}")
@@ -35,22 +53,50 @@ def new_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: st
                         dtype=STATE_DTYPES[cfg.state_dtype], backbone=backbone)
 
 
-def check_fits(mem: VisualMemory, feature_shape: tuple[int, int, int], backbone: str, what: str) -> None:
-    """MemoryError_ unless the memory's cubes tile the features and its backbone is theirs."""
+def describe_memory(memory: Memory) -> str:
+    if isinstance(memory, LocalNovelty):
+        return ("patch memories " + ", ".join(f"{k} {m.n}x{m.c}" for k, m in memory.mems.items())
+                + f", rates {memory.read_rate}/{memory.write_rate}, written {memory.write_delay} frames late")
+    return f"memory {memory.n}x{memory.c}x{memory.h}x{memory.w}, rates {memory.read_rate}/{memory.write_rate}"
+
+
+def memory_from_bytes(data: bytes, cfg: IvmConfig, what: str) -> Memory:
+    """A saved memory of either kind (told apart by the format in its metadata)."""
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            fmt = json.loads(bytes(z["meta"]).decode()).get("format")
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError, AttributeError) as e:
+        raise MemoryError_(f"{what}: not a valid ivm memory file ({type(e).__name__})") from None
+    if fmt == LOCAL_FORMAT:
+        return LocalNovelty.from_bytes(data, device=cfg.device, what=what)
+    return VisualMemory.from_bytes(data, device=cfg.device, dtype=STATE_DTYPES[cfg.state_dtype], what=what)
+
+
+def check_fits(mem: Memory, feature_shape: tuple[int, int, int], backbone: str, what: str) -> None:
+    """MemoryError_ unless the memory takes these features and its backbone is theirs."""
     c, H, W = feature_shape
-    if mem.c != c or H % mem.h or W % mem.w:
+    if isinstance(mem, LocalNovelty):
+        if mem.c != c:
+            raise MemoryError_(f"{what}: a local memory of {mem.channels['appearance']} appearance + "
+                               f"{mem.channels['motion']} motion channels does not fit features {c}x{H}x{W}")
+    elif mem.c != c or H % mem.h or W % mem.w:
         raise MemoryError_(f"{what}: cubes {mem.c}x{mem.h}x{mem.w} do not fit {backbone or 'the'} features {c}x{H}x{W}")
     if backbone and mem.backbone and mem.backbone != backbone:
         raise MemoryError_(f"{what}: written with backbone {mem.backbone}, not {backbone}")
 
 
 def open_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: str,
-                path: str | Path | None = None) -> VisualMemory:
+                path: str | Path | None = None) -> Memory:
     """The memory saved at ``path`` (checked, with the settings' rates and switches), else a fresh one."""
     if not path:
         return new_memory(cfg, feature_shape, backbone)
-    mem = VisualMemory.load(path, device=cfg.device, dtype=STATE_DTYPES[cfg.state_dtype])
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise MemoryError_(f"memory file {path}: cannot read ({e.strerror})") from None
+    mem = memory_from_bytes(data, cfg, f"memory file {path}")
     check_fits(mem, feature_shape, backbone, f"memory file {path}")
     mem.read_rate, mem.write_rate = cfg.read_rate, cfg.write_rate
-    mem.translation, mem.tangent = cfg.translation, cfg.tangent
+    if isinstance(mem, VisualMemory):
+        mem.translation, mem.tangent = cfg.translation, cfg.tangent
     return mem

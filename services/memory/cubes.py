@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .local import LocalNovelty
 from .memory import MemoryError_, VisualMemory, interest_score, novelty_map
 
 
@@ -58,17 +59,36 @@ class FrameSteps:
     novelty: torch.Tensor | None  # (B, H, W) per-position 1 - cosine of frame and reading
 
 
-def step_frames(memory: VisualMemory, frames: torch.Tensor, op: str = "step", reduce: str = "max") -> FrameSteps:
+def step_local(memory: LocalNovelty, frames: torch.Tensor, op: str, streams: list[str] | None) -> FrameSteps:
+    """A memory operation on frames (B, C, gh, gw) of a local-novelty memory, frame by frame in order."""
+    streams = streams or [""] * len(frames)
+    if op == "write":
+        for x, s in zip(frames, streams, strict=True):
+            memory.learn(x, s)
+        return FrameSteps([], torch.empty(len(frames), 0), None, None)
+    fn = {"step": memory.step, "learn": memory.learn, "read": memory.read}.get(op)
+    if fn is None:
+        raise MemoryError_(f"operation {op!r}: one of step, learn, read, write")
+    res = [fn(x, s) for x, s in zip(frames, streams, strict=True)]
+    scores = [r.score for r in res]
+    return FrameSteps(scores, torch.tensor(scores)[:, None], None, torch.stack([r.map for r in res]).float())
+
+
+def step_frames(memory: VisualMemory | LocalNovelty, frames: torch.Tensor, op: str = "step", reduce: str = "max",
+                streams: list[str] | None = None) -> FrameSteps:
     """Apply a memory operation to whole frames (B, c, H, W), split into the memory's cubes.
 
     op: "step" (online: read, score, then write), "learn" (write, then read), "read", "write".
     The B*G cubes go through the memory as one batch (see ``online_step_batch`` for what a
-    batch sees of its own writes).
+    batch sees of its own writes).  A local-novelty memory takes the frames one by one, each
+    of its stream (``streams``: a camera name per frame).
     """
     if frames.dim() == 3:
         frames = frames[None]
     if frames.dim() != 4:
         raise MemoryError_(f"frames: expected (c, H, W) or (B, c, H, W), got shape {tuple(frames.shape)}")
+    if isinstance(memory, LocalNovelty):
+        return step_local(memory, frames, op, streams)
     B, c, H, W = frames.shape
     if c != memory.c or H % memory.h or W % memory.w:
         raise MemoryError_(f"frames of shape {(c, H, W)} do not fit the memory's cubes "

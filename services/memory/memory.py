@@ -830,20 +830,7 @@ class VisualMemory:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the memory atomically: a temporary file in the same folder, then rename."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        data = self.to_bytes()
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(data)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return write_atomically(path, self.to_bytes())
 
     @classmethod
     def from_bytes(cls, data: bytes, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
@@ -900,6 +887,23 @@ class VisualMemory:
         except OSError as e:
             raise MemoryError_(f"memory file {path}: cannot read ({e.strerror})") from None
         return cls.from_bytes(data, device=device, dtype=dtype, what=f"memory file {path}")
+
+
+def write_atomically(path: str | os.PathLike, data: bytes) -> Path:
+    """Write bytes to a temporary file in the same folder, fsync, then rename it over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
 
 
 def _numpy(t: torch.Tensor) -> np.ndarray:

@@ -7,7 +7,8 @@ service is a method that takes the request's payload and returns the reply's, or
 Example::
 
     >>> from shared.config import IvmConfig, MemorySettings
-    >>> node = MemoryNode(MemorySettings(name="m"), IvmConfig(memory_size=10), channels=8, feature_hw=(4, 4))
+    >>> cfg = IvmConfig(preset="paper", memory_size=10)
+    >>> node = MemoryNode(MemorySettings(name="m"), cfg, channels=8, feature_hw=(4, 4))
     >>> node.state().n, node.state().writes
     (10, 0)
 """
@@ -36,9 +37,9 @@ from shared.wire import (
     from_json,
 )
 
-from .build import STATE_DTYPES, check_fits, open_memory
+from .build import check_fits, memory_from_bytes, open_memory
 from .cubes import step_frames
-from .memory import VisualMemory
+from .local import LocalNovelty
 
 
 class MemoryNode:
@@ -84,15 +85,17 @@ class MemoryNode:
         """Online step (read, score, write) of frames from several cameras in one pass."""
         t0 = time.perf_counter()
         x = torch.cat([t for _, t in batch])
-        res = step_frames(self.memory, x, "step", self.cfg.cube_reduce)
+        res = step_frames(self.memory, x, "step", self.cfg.cube_reduce, [m.camera for m, _ in batch])
         ms = (time.perf_counter() - t0) * 1e3
         self.frames += len(batch)
+        local = isinstance(self.memory, LocalNovelty)
         out = []
-        for (msg, _), score, cubes in zip(batch, res.scores, res.cubes, strict=True):
+        for k, ((msg, _), score, cubes) in enumerate(zip(batch, res.scores, res.cubes, strict=True)):
             self.cameras.add(msg.camera)
+            nmap = [[round(float(v), 4) for v in row] for row in res.novelty[k]] if local else None
             out.append(RawScore(camera=msg.camera, seq=msg.seq, capture_time=msg.capture_time, memory=self.name,
                                 raw=score, cubes=[float(v) for v in cubes], writes=self.memory.writes,
-                                step_ms=round(ms, 3)))
+                                step_ms=round(ms, 3), map=nmap))
         return out
 
     # ------------------------------------------------------------------ queries
@@ -113,7 +116,12 @@ class MemoryNode:
 
     def state(self) -> MemoryState:
         m = self.memory
-        return MemoryState(name=self.name, n=m.n, c=m.c, h=m.h, w=m.w, dtype=str(m.dtype).removeprefix("torch."),
+        if isinstance(m, LocalNovelty):  # patch memories: cubes of c x 1 x 1
+            h = w = 1
+            dtype = "float32"
+        else:
+            h, w, dtype = m.h, m.w, str(m.dtype).removeprefix("torch.")
+        return MemoryState(name=self.name, n=m.n, c=m.c, h=h, w=w, dtype=dtype,
                            device=str(m.device), read_rate=m.read_rate, write_rate=m.write_rate, writes=m.writes,
                            last_write_time=m.last_write_time, backbone=m.backbone, cubes_in_use=m.cubes_in_use(),
                            nbytes=m.nbytes(), cameras=sorted(self.cameras), frames=self.frames,
@@ -128,9 +136,7 @@ class MemoryNode:
         _, body = decode(data, Snapshot)
         if body is None:
             raise WireError("restore: the snapshot carries no memory")
-        cfg = self.cfg
-        mem = VisualMemory.from_bytes(body.tobytes(), device=cfg.device, dtype=STATE_DTYPES[cfg.state_dtype],
-                                      what="restore snapshot")
+        mem = memory_from_bytes(body.tobytes(), self.cfg, "restore snapshot")
         check_fits(mem, self.feature_shape, self.backbone, "restore snapshot")
         self.memory = mem
         self._saved_writes = -1  # save soon

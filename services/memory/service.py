@@ -23,7 +23,8 @@ import time
 import torch
 import zenoh
 
-from services.encoder.model import feature_shape
+from services.encoder.extract import feature_channels
+from services.memory.build import describe_memory
 from shared.config import DeployConfig, MemorySettings
 from shared.keys import Keys
 from shared.transport import (
@@ -147,7 +148,7 @@ class MemoryWorker(threading.Thread):
 def build_nodes(deploy: DeployConfig, names: list[str] | None = None) -> list[MemoryNode]:
     """The configured memories (all, or those named), loaded from their files when present."""
     cfg = deploy.settings
-    c, H, W = feature_shape(cfg.backbone, cfg.input_size)
+    c, H, W = feature_channels(cfg)
     chosen: list[MemorySettings] = [m for m in deploy.memories if not names or m.name in names]
     if names and len(chosen) != len(set(names)):
         missing = set(names) - {m.name for m in chosen}
@@ -165,8 +166,8 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
     for n in nodes:
         m = n.memory
         src = f"loaded from {n.file} ({m.writes} writes)" if n.saved_time else "fresh"
-        log(SERVICE, f"memory {n.name}: {m.n}x{m.c}x{m.h}x{m.w} {str(m.dtype).removeprefix('torch.')} on "
-                     f"{m.device}, {src}, cameras {', '.join(n.settings.cameras)}")
+        log(SERVICE, f"memory {n.name}: {describe_memory(m)} on {m.device}, {src}, cameras "
+                     f"{', '.join(n.settings.cameras)}")
     with service_session(deploy, SERVICE, instance_id(SERVICE, "-".join(n.name for n in nodes))) as (session, keys):
         workers = {n.name: MemoryWorker(n, session, keys, stop) for n in nodes}
 

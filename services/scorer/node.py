@@ -29,8 +29,7 @@ class CameraRanking:
 
     def __init__(self, camera: str, cfg: IvmConfig, results: Path | None) -> None:
         self.camera = camera
-        self.ranker = StreamRanker(cfg.window, cfg.top_k, cfg.smoothing, keep_top=max(12, cfg.top_k),
-                                   separation=cfg.top_separation)
+        self.ranker = StreamRanker.from_config(cfg)
         self.seqs: collections.deque[int] = collections.deque(maxlen=cfg.window)
         self.seq_at: dict[int, int] = {}  # stream position -> seq, for the frames in the top list only
         self.last_seq = -1
@@ -48,7 +47,8 @@ class CameraRanking:
         self.last_seq = raw.seq
         latency = max(0.0, (time.time() - raw.capture_time) * 1e3) if raw.capture_time else 0.0
         score = Score(camera=self.camera, seq=raw.seq, capture_time=raw.capture_time, raw=r.raw, score=r.score,
-                      rank=r.rank, window=len(self.seqs), interesting=r.interesting, latency_ms=round(latency, 2))
+                      rank=r.rank, window=len(self.seqs), interesting=r.interesting, latency_ms=round(latency, 2),
+                      map=raw.map)
         if self.file:
             self.file.write(f"{raw.seq} {r.score:.6f}\n")  # SubT results format: frame index, score
         event = Event(camera=self.camera, seq=raw.seq, capture_time=raw.capture_time, score=r.score,

@@ -34,14 +34,16 @@ class StreamRanker:
     """Per-stream moving average, rank within the last ``window`` frames, and the top-K so far."""
 
     def __init__(self, window: int = 100, k: int = 5, smoothing: int = 1, keep_top: int = 10,
-                 separation: int = 0) -> None:
+                 separation: int = 0, decision: str = "rank") -> None:
         for name, v in (("window", window), ("k", k), ("smoothing", smoothing), ("keep_top", keep_top)):
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
         if not isinstance(separation, int) or separation < 0:
             raise ValueError(f"separation: must be an integer >= 0, got {separation!r}")
         self.window, self.k, self.smoothing, self.keep_top = window, k, smoothing, keep_top
-        self.separation = separation
+        if decision not in ("rank", "event"):
+            raise ValueError(f"decision: 'rank' or 'event', got {decision!r}")
+        self.separation, self.decision = separation, decision
         self._raw: deque[float] = deque(maxlen=smoothing)
         self._recent: deque[float] = deque(maxlen=window)
         self._top: list[tuple[float, int]] = []  # min-heap of (score, frame)
@@ -59,7 +61,42 @@ class StreamRanker:
         frame = self.frames
         self.frames += 1
         self._keep(score, frame)
-        return Ranked(frame, raw, score, rank, rank <= self.k)
+        interesting = rank <= self.k if self.decision == "rank" else self._starts_event()
+        return Ranked(frame, raw, score, rank, interesting)
+
+    def _starts_event(self) -> bool:
+        """Whether the newest frame starts one of the window's top K distinct events.
+
+        It must rise above the frames just before it (the ``separation`` frames before, at
+        least 1) by a tenth of the window's spread (highest - median), and rank among the
+        window's K highest events, picked greedily highest first, each hiding the frames within
+        ``separation`` of it.  A rise to a new level is flagged on its first frame; the frames
+        that stay at that level (a scene held, an object staying) are not.
+        """
+        scores = list(self._recent)
+        sep, newest = max(1, self.separation), len(scores) - 1
+        if newest == 0:
+            return True
+        new = scores[newest]
+        margin = 0.1 * (max(scores) - float(np.median(scores)))
+        if new <= max(scores[max(0, newest - sep):newest]) + margin:
+            return False
+        picked: list[int] = []
+        for i in sorted(range(len(scores)), key=lambda i: (-scores[i], i)):
+            if any(abs(i - j) <= sep for j in picked):
+                continue
+            if i == newest:
+                return True
+            picked.append(i)
+            if len(picked) >= self.k:
+                return False
+        return False
+
+    @classmethod
+    def from_config(cls, cfg) -> StreamRanker:
+        """The ranker of the settings (``IvmConfig``): window, top_k, smoothing, separation, decision."""
+        return cls(cfg.window, cfg.top_k, cfg.smoothing, keep_top=max(12, cfg.top_k), separation=cfg.top_separation,
+                   decision=cfg.decision)
 
     def _keep(self, score: float, frame: int) -> None:
         """Top frames so far; with ``separation`` > 0 each is the best of its neighbourhood

@@ -1,0 +1,77 @@
+"""What the encoder publishes for a frame: appearance features, and motion histograms in local mode.
+
+``Extractor`` runs the backbone over a batch of frames (from any cameras) and, when motion is
+on, appends each frame's motion histograms (``motion.py``) as extra channels on the same grid;
+the motion cue keeps the previous frame of each stream, so frames of one stream must come in
+order.
+
+Example::
+
+    >>> import numpy as np
+    >>> from services.encoder import build_encoder
+    >>> ex = Extractor(build_encoder("efficientnet-lite0-local", pretrained=False), 64, motion=True)
+    >>> ex([np.zeros((64, 64, 3), np.uint8)], ["cam"]).shape
+    torch.Size([1, 240, 4, 4])
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .model import Encoder, feature_shape, frames_to_tensor
+from .motion import BINS, MotionCue
+
+
+class Extractor:
+    """Encoder features, plus per-stream motion channels when ``motion`` is on."""
+
+    def __init__(self, encoder: Encoder, input_size: int, motion: bool = False, max_streams: int = 256) -> None:
+        self.encoder, self.input_size, self.motion, self.max_streams = encoder, input_size, motion, max_streams
+        c, gh, gw = feature_shape(encoder.name, input_size)
+        self.grid = (gh, gw)
+        self.shape = (c + (BINS if motion else 0), gh, gw)
+        self._cues: dict[str, MotionCue] = {}
+
+    @property
+    def name(self) -> str:
+        return self.encoder.name
+
+    def cue(self, stream: str) -> MotionCue:
+        if stream not in self._cues:
+            if len(self._cues) >= self.max_streams:
+                self._cues.pop(next(iter(self._cues)))  # the oldest stream's previous frame
+            self._cues[stream] = MotionCue(self.grid, size=max(64, self.input_size * 3 // 4))
+        return self._cues[stream]
+
+    def reset(self, stream: str) -> None:
+        """Forget a stream's previous frame (a new clip, a reopened camera)."""
+        self._cues.pop(stream, None)
+
+    @torch.no_grad()
+    def __call__(self, frames: list[np.ndarray], streams: list[str] | None = None) -> torch.Tensor:
+        """RGB uint8 frames (one per stream entry) -> (B, C, gh, gw) float32 features."""
+        dev = next(self.encoder.parameters()).device
+        feats = self.encoder(frames_to_tensor(frames).to(dev)).float().cpu()
+        if not self.motion:
+            return feats
+        streams = streams or [""] * len(frames)
+        mot = torch.stack([self.cue(s)(f) for f, s in zip(frames, streams, strict=True)])
+        return torch.cat([feats, mot], 1)
+
+
+def build_extractor(cfg) -> Extractor:
+    """The settings' backbone (``IvmConfig``), with motion channels in local mode when ``motion`` is on."""
+    from .model import build_encoder
+    enc = build_encoder(cfg.backbone, cfg.weights).eval().to(cfg.device)
+    return Extractor(enc, cfg.input_size, motion=cfg.mode == "local" and cfg.motion)
+
+
+def feature_channels(cfg) -> tuple[int, int, int]:
+    """(C, gh, gw) of what the encoder publishes with the settings, without building it."""
+    c, gh, gw = feature_shape(cfg.backbone, cfg.input_size)
+    return c + (BINS if cfg.mode == "local" and cfg.motion else 0), gh, gw
+
+
+def as_extractor(encoder: Encoder | Extractor, input_size: int) -> Extractor:
+    return encoder if isinstance(encoder, Extractor) else Extractor(encoder, input_size)

@@ -1,0 +1,98 @@
+"""Motion as a second cue: per-cell histograms of the motion the camera itself does not explain.
+
+For each new frame of a stream, dense optical flow (OpenCV DIS) from the previous frame is
+computed at a small working size; the camera's own motion is removed by fitting one global
+similarity transform (rotation, scale, translation; RANSAC over a grid of flow samples, so
+moving objects do not bias it); what is left is binned per cell of the feature grid into a
+histogram of residual speed (fraction of the cell's pixels per speed bin, square-rooted so
+that the cosine of two histograms is their Bhattacharyya coefficient).  The result is a
+(bins, gh, gw) tensor on the same grid as the appearance descriptors, so that the memory can
+treat motion patches like appearance patches (matched at any position, read and written by
+the paper's equations).
+
+A moving robot: a pan, a zoom or a forward motion of a planar-ish scene is absorbed by the
+global fit; parallax of near objects is not (it shows up as residual motion).
+
+Example::
+
+    >>> import numpy as np
+    >>> cue = MotionCue(grid=(4, 4), size=64)
+    >>> a = np.zeros((64, 64, 3), np.uint8)
+    >>> cue(a).shape                        # the first frame has no motion
+    torch.Size([8, 4, 4])
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+# residual speed bins, in pixels per frame at the working size (240 px by default): 1/8 .. 6 px
+SPEED_EDGES = (0.125, 0.25, 0.5, 1.0, 2.0, 3.5, 6.0)
+BINS = len(SPEED_EDGES) + 1
+
+
+class MotionCue:
+    """Per-stream motion histograms; call it with each frame of one stream in order."""
+
+    def __init__(self, grid: tuple[int, int], size: int = 240, compensate: bool = True, still: float = 0.5) -> None:
+        self.grid, self.size, self.compensate, self.still = (int(grid[0]), int(grid[1])), int(size), compensate, still
+        self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        self._prev: np.ndarray | None = None
+        gy, gx = np.mgrid[0:self.size:12, 0:self.size:12]
+        self._samples = np.stack([gx.ravel(), gy.ravel()], 1).astype(np.float32) + 6.0
+        self.last_camera_motion = np.zeros(2, np.float32)  # px/frame at the working size
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def flow(self, gray: np.ndarray) -> np.ndarray | None:
+        """Dense flow (size, size, 2) from the previous frame, or None for the first frame."""
+        prev, self._prev = self._prev, gray
+        if prev is None:
+            return None
+        return self._dis.calc(prev, gray, None)
+
+    def residual(self, flow: np.ndarray) -> np.ndarray:
+        """Flow minus the global similarity transform that best explains it (the camera's motion)."""
+        if not self.compensate:
+            return flow
+        p = self._samples
+        q = p + flow[p[:, 1].astype(int), p[:, 0].astype(int)]
+        m, _ = cv2.estimateAffinePartial2D(p, q, method=cv2.RANSAC, ransacReprojThreshold=1.0, maxIters=200)
+        if m is None:
+            med = np.median(flow.reshape(-1, 2), 0)
+            self.last_camera_motion = med.astype(np.float32)
+            return flow - med
+        est = p @ m[:, :2].T + m[:, 2] - p  # the camera's flow at the samples
+        if float(np.sqrt((est * est).sum(1)).mean()) < self.still:
+            self.last_camera_motion = np.zeros(2, np.float32)  # a still camera: its fit is only noise
+            return flow
+        h, w = flow.shape[:2]
+        ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+        ex = m[0, 0] * xs + m[0, 1] * ys + m[0, 2] - xs
+        ey = m[1, 0] * xs + m[1, 1] * ys + m[1, 2] - ys
+        self.last_camera_motion = np.array([m[0, 2], m[1, 2]], np.float32)
+        return flow - np.stack([ex, ey], -1)
+
+    def histograms(self, speed: np.ndarray) -> np.ndarray:
+        """(size, size) residual speed -> (BINS, gh, gw) square roots of per-cell bin fractions."""
+        gh, gw = self.grid
+        idx = np.searchsorted(np.asarray(SPEED_EDGES, np.float32), speed)  # bin of each pixel
+        onehot = np.eye(BINS, dtype=np.float32)[idx]  # (size, size, BINS)
+        cells = cv2.resize(onehot, (gw, gh), interpolation=cv2.INTER_AREA)  # mean per cell
+        cells = cells.reshape(gh, gw, BINS)
+        return np.sqrt(np.clip(cells, 0, None)).transpose(2, 0, 1)
+
+    def __call__(self, frame: np.ndarray) -> torch.Tensor:
+        """One RGB uint8 frame of the stream -> (BINS, gh, gw) float32 motion descriptors."""
+        small = cv2.resize(frame, (self.size, self.size), interpolation=cv2.INTER_AREA)
+        gray = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
+        f = self.flow(gray)
+        if f is None:
+            speed = np.zeros((self.size, self.size), np.float32)
+        else:
+            r = self.residual(f)
+            speed = np.sqrt((r * r).sum(-1))
+        return torch.from_numpy(np.ascontiguousarray(self.histograms(speed)))

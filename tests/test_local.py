@@ -1,0 +1,154 @@
+"""Local novelty: patch memories (paper eqs. 1-5 with c x 1 x 1 cubes), delayed writes, motion, events."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from services.encoder import FrameSource
+from services.encoder.motion import MotionCue
+from services.memory import MemoryError_, sharpen
+from services.memory.local import LocalNovelty
+from services.memory.patches import PatchMemory
+from services.scorer import StreamRanker
+from shared.config import IvmConfig
+
+
+def test_patch_memory_starts_empty_learns_a_key_and_writes_by_eq_1():
+    g = torch.Generator().manual_seed(0)
+    mem = PatchMemory(32, 6, match=0.5)
+    x = torch.rand(3, 6, generator=g)
+    assert torch.equal(mem.read(x).novelty, torch.ones(3))
+    mem.write(x)
+    assert mem.used == 3 and float(mem.read(x).novelty.max()) < 1e-5
+    # one key near a stored one: eq. (1) with eq. (2)'s weights over the cubes, exactly
+    before = mem.state[:3].clone()
+    k = x[1:2] + 0.01
+    u = torch.nn.functional.normalize(k, dim=1) @ torch.nn.functional.normalize(before, dim=1).T
+    w = sharpen(u.sort(dim=1, descending=True).values, mem.write_rate)[0]
+    order = u.sort(dim=1, descending=True).indices[0]
+    mem.write(k)
+    for wi, i in zip(w, order, strict=True):
+        assert torch.allclose(mem.state[i], (1 - wi) * before[i] + wi * k[0], atol=1e-6)
+    assert mem.used == 3  # matched: no new cube
+
+
+def test_patch_memory_recycles_the_least_recently_used_cube_when_full():
+    mem = PatchMemory(4, 3, match=0.99)
+    keys = torch.eye(3)
+    mem.write(keys)  # 3 cubes
+    mem.read(keys[:1])  # cube 0 is used again
+    mem.write(torch.tensor([[1.0, 1.0, 0.0]]))  # the 4th, last free cube
+    mem.write(torch.tensor([[0.0, 1.0, 1.0]]))  # full: replaces the least recently used (cube 1)
+    assert mem.used == 4
+    assert torch.allclose(mem.state[1], torch.tensor([0.0, 1.0, 1.0]))
+    assert torch.allclose(mem.state[0], keys[0])
+
+
+def test_patch_memory_refuses_bad_keys_and_round_trips():
+    mem = PatchMemory(8, 4)
+    with pytest.raises(MemoryError_, match="shape"):
+        mem.read(torch.zeros(2, 5))
+    with pytest.raises(MemoryError_, match="NaN"):
+        mem.write(torch.full((1, 4), float("nan")))
+    mem.write(torch.rand(5, 4))
+    back = PatchMemory.from_bytes(mem.to_bytes())
+    x = torch.rand(3, 4)
+    assert torch.equal(back.read(x).novelty, mem.read(x).novelty)
+    with pytest.raises(MemoryError_, match="not a valid"):
+        PatchMemory.from_bytes(b"garbage")
+
+
+def test_interest_fades_after_the_write_delay():
+    x = torch.rand(8, 4, 4, generator=torch.Generator().manual_seed(1))
+    for delay in (0, 3):
+        nov = LocalNovelty(8, 0, memory_size=64, write_delay=delay)
+        s = [nov.step(x).score for _ in range(6)]
+        # new while unwritten (delay + 1 frames), familiar from then on
+        assert all(v > 0.99 for v in s[:delay + 1]) and all(v < 1e-3 for v in s[delay + 1:]), (delay, s)
+
+
+def test_local_novelty_saves_and_refuses_wrong_features(tmp_path):
+    nov = LocalNovelty(8, 8, memory_size=64, motion_memory_size=32)
+    g = torch.Generator().manual_seed(2)
+    for _ in range(4):
+        nov.step(torch.rand(16, 5, 5, generator=g))
+    nov.save(tmp_path / "m.ivm")
+    back = LocalNovelty.from_bytes((tmp_path / "m.ivm").read_bytes())
+    x = torch.rand(16, 5, 5, generator=g)
+    assert back.writes == nov.writes == 4
+    assert torch.equal(back.read(x).map, nov.read(x).map)
+    with pytest.raises(MemoryError_, match=r"expected \(16, gh, gw\)"):
+        nov.step(torch.rand(15, 5, 5))
+
+
+def test_event_decision_flags_rises_not_plateaus():
+    r = StreamRanker(window=50, k=3, separation=5, decision="event")
+    seq = [1.0] + [0.1] * 20 + [0.8] * 15 + [0.1] * 10 + [0.9] + [0.1] * 5
+    flags = [i for i, s in enumerate(seq) if r.push(s).interesting]
+    assert flags == [0, 21, 46]
+
+
+@pytest.fixture(scope="module")
+def bikes_frames(bikes):
+    return {i: f for i, f in FrameSource(bikes, 320)}
+
+
+def test_a_still_real_scene_stays_quiet_and_a_pasted_object_is_found(bikes_frames):
+    from ivm.paste import evaluate_case, pasted_case
+    scene = [bikes_frames[100]] * 60  # a camera standing still on a real scene
+    crop = bikes_frames[215][130:190, 140:200]  # a real patch of another shot
+    case = pasted_case(scene, crop, start=30, moving=20, still=10)
+    res = evaluate_case(case, IvmConfig())
+    s = np.array(res["scores"])
+    assert res["flagged"][0] == 0 and 30 in res["flagged"], res["flagged"]  # the entry is flagged at once
+    assert all(30 <= f <= 60 for f in res["flagged"][1:])  # nothing before it: the still scene stays quiet
+    assert s[1:30].max() < s[30] / 5
+    assert res["peak_on_object_moving"] >= 0.5, res  # the peak is on the moving object (cells: 16 of 400)
+
+
+def test_motion_of_a_panning_camera_is_compensated(bikes_frames):
+    f = bikes_frames[100]
+    cue = MotionCue((10, 10), size=240)
+    cue(f)
+    pan = np.roll(f, 6, axis=1)  # the whole view moves 6 px: the camera's motion
+    still_bins = cue(pan)[0]  # share of each cell in the slowest bin (square-rooted)
+    assert float(still_bins[2:-2, 2:-2].mean()) > 0.8  # most of the view: no residual motion
+    obj = pan.copy()
+    obj[100:160, 100:160] = np.roll(pan[100:160, 100:160], 12, axis=1)  # something moves on its own
+    moving = cue(obj)[0]
+    assert float(moving[3:5, 3:5].mean()) < float(still_bins[3:5, 3:5].mean()) - 0.3
+
+
+def test_run_writes_maps_and_flags_every_cut_of_bikes(tmp_path, bikes):
+    import json
+    import subprocess
+    import sys
+    out = tmp_path / "run"
+    res = subprocess.run([sys.executable, "-m", "ivm.cli", "run", str(bikes), "--out", str(out), "--maps"],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    maps = np.load(out / "maps.npy")
+    assert maps.dtype == np.float32 and maps.shape == (250, 20, 20)
+    flagged = json.loads((out / "summary.json").read_text())["interesting"]
+    for cut in (30, 187, 242):
+        assert any(cut <= f <= cut + 3 for f in flagged), (cut, flagged)
+    assert len(flagged) < 0.2 * 250
+
+
+def test_memory_node_steps_local_features_and_returns_their_maps(tmp_path):
+    from services.memory.node import MemoryNode
+    from shared.config import MemorySettings
+    from shared.wire import Features
+    cfg = IvmConfig(patch_memory_size=64, motion_memory_size=32)
+    node = MemoryNode(MemorySettings(name="m", file=str(tmp_path / "m.ivm")), cfg, 16, (3, 4))
+    x = torch.rand(1, 16, 3, 4, generator=torch.Generator().manual_seed(3))
+    msg = Features(camera="c", seq=0, capture_time=0.0, backbone="")
+    first, again = node.online([(msg, x)])[0], node.online([(msg, x)])[0]
+    assert len(first.map) == 3 and len(first.map[0]) == 4 and again.raw < first.raw
+    state = node.state()
+    assert (state.c, state.h, state.w, state.writes, state.frames) == (16, 1, 1, 2, 2)
+    assert node.save_if_due(force=True)
+    back = MemoryNode(MemorySettings(name="m", file=str(tmp_path / "m.ivm")), cfg, 16, (3, 4))
+    assert back.state().writes == 2 and back.state().cubes_in_use == state.cubes_in_use
