@@ -239,6 +239,7 @@ def learn_short(sources: list[FrameSource], cfg: IvmConfig, encoder: Encoder | E
     """
     if isinstance(memory, LocalNovelty):
         return learn_short_local(sources, cfg, encoder, memory, log)
+    enc = as_extractor(encoder, cfg.input_size).encoder
     feats = []
     for src in sources:
         for _, frame, x in encode_source(encoder, src, cfg.batch_size, what=f"encoding {Path(src.spec).name}"):
@@ -260,7 +261,7 @@ def learn_short(sources: list[FrameSource], cfg: IvmConfig, encoder: Encoder | E
                 H, W = x.shape[-2:]
                 reading = merge_cubes(f, (H // memory.h, W // memory.w))
                 rgb = frames_to_tensor([frame])
-                recon += float(torch.nn.functional.mse_loss(decoder(reading[None]), encoder.normalise(rgb)))
+                recon += float(torch.nn.functional.mse_loss(decoder(reading[None]), enc.normalise(rgb)))
             count += 1
             prog.update()
         loss = (recon if decoder is not None else total) / count
