@@ -19,8 +19,11 @@ def add_config_flags(p: argparse.ArgumentParser, with_file: bool = True) -> None
     g.add_argument("--write-delay", type=int, help="local: frames between reading and writing a frame (0: at once)")
     g.add_argument("--no-motion", dest="motion", action="store_const", const=False,
                    help="local: appearance only, no optical-flow cue")
-    g.add_argument("--patch-memory-size", type=int, help="local: cubes (patches) of the appearance memory (8192)")
+    g.add_argument("--patch-memory-size", type=int, help="local: cubes (patches) of the appearance memory (4096)")
     g.add_argument("--pool-top", type=int, help="local: frame score = mean of the K most novel cells (default 5)")
+    g.add_argument("--motion-weight", type=float, help="local: weight of motion against appearance (default 2)")
+    g.add_argument("--map-horizon", type=int,
+                   help="local: the map shows what is new against the memory of N written frames ago (100)")
     g.add_argument("--match", type=float, help="local: below this cosine a patch takes a free cube (default 0.9)")
     g.add_argument("--decision", choices=["event", "rank"],
                    help="interesting = starts a top-K event of the window (local default) or ranks top K (paper)")

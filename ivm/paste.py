@@ -65,10 +65,19 @@ def peak_on_object(nov: np.ndarray, box: tuple[int, int, int, int], size: tuple[
 
 
 @torch.no_grad()
-def evaluate_case(case: PastedCase, cfg: IvmConfig, batch: int = 8) -> dict:
-    """Score the case online with the settings; AUC-OP of the pasted frames and where the map peaks."""
+def evaluate_case(case: PastedCase, cfg: IvmConfig, batch: int = 8, learn: list[np.ndarray] | None = None) -> dict:
+    """Score the case online with the settings; AUC-OP of the pasted frames and where the map peaks.
+
+    ``learn``: frames of the same site written first (short-term learning), as before a mission."""
     ex = build_extractor(cfg)
     mem = new_memory(cfg, ex.shape, ex.name)
+    if learn:
+        cues = []
+        for b in range(0, len(learn), batch):
+            for x in ex(learn[b:b + batch], ["learn"] * len(learn[b:b + batch])):
+                cues.append(mem.learn(x, "learn").cue_scores)
+        mem.forget_stream("learn")
+        mem.calibrate(cues[len(cues) // 2:])
     ranker = StreamRanker.from_config(cfg)
     scores, maps, flags = [], [], []
     for b in range(0, len(case.frames), batch):

@@ -21,6 +21,7 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 ENV_PREFIX = "IVM_"
+MOTION_CHANNELS = 12  # local mode with motion: the encoder appends this many channels (services/encoder/motion.py)
 
 
 class ConfigError(ValueError):
@@ -48,12 +49,16 @@ class IvmConfig(BaseModel):
     motion: bool = Field(True, description="local mode: motion (optical flow) as a second cue")
     write_delay: int = Field(0, ge=0, le=100_000, description="local mode: a frame is written this many frames "
                              "after it is read (the time scale on which interest fades; 0: at once)")
-    patch_memory_size: int = Field(8192, ge=16, le=1_000_000, description="local mode: cubes of the appearance "
+    patch_memory_size: int = Field(4096, ge=16, le=1_000_000, description="local mode: cubes of the appearance "
                                    "memory (one patch each)")
     motion_memory_size: int = Field(2048, ge=16, le=1_000_000, description="local mode: cubes of the motion memory")
     match: float = Field(0.9, ge=-1, le=1, description="local mode: a patch less similar than this to every "
                          "stored one takes a free cube")
     pool_top: int = Field(5, ge=1, description="local mode: a frame's score is the mean of its K most novel cells")
+    motion_weight: float = Field(2.0, ge=0, le=100, description="local mode: weight of the motion cue's scaled "
+                                 "novelty against appearance's (1)")
+    map_horizon: int = Field(100, ge=0, le=100_000, description="local mode: the map shows what is new against the "
+                             "memory as it was this many written frames ago (0: the score's own map)")
     decision: Literal["event", "rank"] = Field("event", description="event: a frame that starts one of the window's "
                                                "top-K distinct events; rank: a frame in the window's top K")
     read_rate: float = Field(5.0, gt=0, description="gamma_r, reading rate of eq. (5)")

@@ -100,12 +100,15 @@ def test_a_still_real_scene_stays_quiet_and_a_pasted_object_is_found(bikes_frame
     scene = [bikes_frames[100]] * 60  # a camera standing still on a real scene
     crop = bikes_frames[215][130:190, 140:200]  # a real patch of another shot
     case = pasted_case(scene, crop, start=30, moving=20, still=10)
-    res = evaluate_case(case, IvmConfig())
+    res = evaluate_case(case, IvmConfig(map_horizon=40), learn=[bikes_frames[100]] * 5)
     s = np.array(res["scores"])
     assert res["flagged"][0] == 0 and 30 in res["flagged"], res["flagged"]  # the entry is flagged at once
     assert all(30 <= f <= 60 for f in res["flagged"][1:])  # nothing before it: the still scene stays quiet
     assert s[1:30].max() < s[30] / 5
-    assert res["peak_on_object_moving"] >= 0.5, res  # the peak is on the moving object (cells: 16 of 400)
+    # the map keeps pointing at the object, moving and still (cells on it: 16 of 400)
+    assert res["peak_on_object_moving"] >= 0.8 and res["peak_on_object_still"] >= 0.8, res
+    without = evaluate_case(case, IvmConfig(map_horizon=0), learn=[bikes_frames[100]] * 5)
+    assert without["peak_on_object_still"] < 0.5  # the score's own map has lost interest in it
 
 
 def test_motion_of_a_panning_camera_is_compensated(bikes_frames):
@@ -113,12 +116,15 @@ def test_motion_of_a_panning_camera_is_compensated(bikes_frames):
     cue = MotionCue((10, 10), size=240)
     cue(f)
     pan = np.roll(f, 6, axis=1)  # the whole view moves 6 px: the camera's motion
-    still_bins = cue(pan)[0]  # share of each cell in the slowest bin (square-rooted)
-    assert float(still_bins[2:-2, 2:-2].mean()) > 0.8  # most of the view: no residual motion
+    still = MotionCue.speed_of(cue(pan))
+    assert float(still[2:-2, 2:-2].median()) < 0.5  # most of the view: no motion left (px per frame)
     obj = pan.copy()
     obj[100:160, 100:160] = np.roll(pan[100:160, 100:160], 12, axis=1)  # something moves on its own
-    moving = cue(obj)[0]
-    assert float(moving[3:5, 3:5].mean()) < float(still_bins[3:5, 3:5].mean()) - 0.3
+    moving = MotionCue.speed_of(cue(obj))
+    assert float(moving[3:5, 3:5].mean()) > 3 * float(still[3:5, 3:5].mean()) + 1.0
+    uncompensated = MotionCue((10, 10), size=240, compensate=False)
+    uncompensated(f)
+    assert float(MotionCue.speed_of(uncompensated(pan))[2:-2, 2:-2].median()) > 2.0  # 6 px at 320 = 4.5 at 240
 
 
 def test_run_writes_maps_and_flags_every_cut_of_bikes(tmp_path, bikes):
@@ -143,12 +149,13 @@ def test_memory_node_steps_local_features_and_returns_their_maps(tmp_path):
     from shared.wire import Features
     cfg = IvmConfig(patch_memory_size=64, motion_memory_size=32)
     node = MemoryNode(MemorySettings(name="m", file=str(tmp_path / "m.ivm")), cfg, 16, (3, 4))
+    assert node.memory.channels == {"appearance": 4, "motion": 12}
     x = torch.rand(1, 16, 3, 4, generator=torch.Generator().manual_seed(3))
     msg = Features(camera="c", seq=0, capture_time=0.0, backbone="")
     first, again = node.online([(msg, x)])[0], node.online([(msg, x)])[0]
     assert len(first.map) == 3 and len(first.map[0]) == 4 and again.raw < first.raw
     state = node.state()
-    assert (state.c, state.h, state.w, state.writes, state.frames) == (16, 1, 1, 2, 2)
+    assert (state.c, state.h, state.w, state.writes, state.frames) == (16, 1, 1, 2, 2)  # 4 appearance + 12 motion
     assert node.save_if_due(force=True)
     back = MemoryNode(MemorySettings(name="m", file=str(tmp_path / "m.ivm")), cfg, 16, (3, 4))
     assert back.state().writes == 2 and back.state().cubes_in_use == state.cubes_in_use

@@ -318,7 +318,7 @@ def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_lat
     cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]},
            "cameras": [{"name": "topic", "source": f"zenoh/{keys.image('topic')}"},
                        {"name": "late", "source": str(late)}],
-           "settings": {"input_size": 64, "preset": "paper"}}
+           "settings": {"input_size": 64}}  # the local default: patch descriptors and motion codes
     (tmp_path / "enc.yaml").write_text(yaml.safe_dump(cfg))
     got: dict[str, list[tuple[int, tuple]]] = {"topic": [], "late": []}
     conf = zenoh_config(ZenohSettings(connect=[], listen=[f"tcp/127.0.0.1:{port}"]))
@@ -360,7 +360,7 @@ def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_lat
             err = enc.communicate(timeout=60)[1]
         sub.undeclare()
         st.undeclare()
-    assert [s for s, _ in got["late"]] == [0, 1, 2] and got["late"][0][1] == (320, 2, 2)
+    assert [s for s, _ in got["late"]] == [0, 1, 2] and got["late"][0][1] == (232 + 12, 4, 4)
     assert [s for s, _ in got["topic"]][0] == 5 and len(got["topic"]) == 2
     assert ("late", "finished") in statuses and "not a decodable image" in err
 
@@ -444,3 +444,39 @@ def test_a_port_in_use_is_one_clear_line(tmp_path):
     finally:
         first.terminate()
         first.wait(30)
+
+
+def test_up_with_the_local_default_publishes_scores_with_their_maps(tmp_path, bikes):
+    """The default preset through the three processes: every frame scored with its novelty map,
+    the cut in the first 80 frames of bikes.mp4 flagged by event, the memory's writes counted."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    robot = f"local{os.getpid()}"
+    cfg = {"robot": robot, "hub": None, "zenoh": {"mode": "peer", "connect": [endpoint], "listen": ["tcp/127.0.0.1:0"]},
+           "cameras": [{"name": "cam", "source": str(bikes), "limit": 80}],
+           "scorer": {"results_dir": str(tmp_path / "results")}}
+    (tmp_path / "l.yaml").write_text(yaml.safe_dump(cfg))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    router = subprocess.Popen([*IVM, "router", "-l", endpoint, "--robot", robot], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        conf = zenoh_config(ZenohSettings(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
+        with zenoh.open(conf) as session:
+            keys = Keys(robot)
+            seen = Collector(session, keys)
+            time.sleep(1.0)
+            up = subprocess.run([*IVM, "up", "-c", str(tmp_path / "l.yaml"), "--exit-when-done",
+                                 "--run-dir", str(tmp_path / "run")], env=env, capture_output=True, text=True,
+                                timeout=400)
+            assert up.returncode == 0, up.stdout + up.stderr
+            wait_for(lambda: len(seen.scores.get("cam", [])) == 80, 30, "every score")
+    finally:
+        router.terminate()
+        router.wait(30)
+    scores = seen.scores["cam"]
+    assert [s.seq for s in scores] == list(range(80))
+    assert all(s.map is not None and len(s.map) == 20 and len(s.map[0]) == 20 for s in scores)
+    flagged = [s.seq for s in scores if s.interesting]
+    assert any(30 <= f <= 33 for f in flagged), flagged  # the scene cut near frame 30
+    assert len(flagged) < 80 // 5
+    assert len((tmp_path / "results" / "cam.txt").read_text().splitlines()) == 80

@@ -1,7 +1,7 @@
-"""What the encoder publishes for a frame: appearance features, and motion histograms in local mode.
+"""What the encoder publishes for a frame: appearance features, and motion codes in local mode.
 
 ``Extractor`` runs the backbone over a batch of frames (from any cameras) and, when motion is
-on, appends each frame's motion histograms (``motion.py``) as extra channels on the same grid;
+on, appends each frame's motion codes (``motion.py``) as extra channels on the same grid;
 the motion cue keeps the previous frame of each stream, so frames of one stream must come in
 order.
 
@@ -11,7 +11,7 @@ Example::
     >>> from services.encoder import build_encoder
     >>> ex = Extractor(build_encoder("efficientnet-lite0-local", pretrained=False), 64, motion=True)
     >>> ex([np.zeros((64, 64, 3), np.uint8)], ["cam"]).shape
-    torch.Size([1, 240, 4, 4])
+    torch.Size([1, 244, 4, 4])
 """
 
 from __future__ import annotations

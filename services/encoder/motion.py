@@ -1,14 +1,15 @@
-"""Motion as a second cue: per-cell histograms of the motion the camera itself does not explain.
+"""Motion as a second cue: per-cell codes of the motion the camera itself does not explain.
 
-For each new frame of a stream, dense optical flow (OpenCV DIS) from the previous frame is
-computed at a small working size; the camera's own motion is removed by fitting one global
-similarity transform (rotation, scale, translation; RANSAC over a grid of flow samples, so
-moving objects do not bias it); what is left is binned per cell of the feature grid into a
-histogram of residual speed (fraction of the cell's pixels per speed bin, square-rooted so
-that the cosine of two histograms is their Bhattacharyya coefficient).  The result is a
-(bins, gh, gw) tensor on the same grid as the appearance descriptors, so that the memory can
-treat motion patches like appearance patches (matched at any position, read and written by
-the paper's equations).
+For each new frame of a stream, dense optical flow (OpenCV DIS, medium preset) from the
+previous frame is computed at a small working size; the camera's own motion is removed by
+fitting one global similarity transform (rotation, scale, translation; RANSAC over a grid of
+flow samples, so moving objects do not bias it), unless the fit moves the view by less than
+``still`` pixels (a still camera: its fit is noise); the residual speed is averaged per cell
+of the feature grid and coded on ``BINS`` Gaussian bumps evenly spaced in log speed (1/20 to
+10 px per frame at the working size).  The cosine of two codes falls smoothly with the ratio
+of their speeds (about exp(-d^2 / 4 s^2) for log-speed distance d and spacing s: 1.2x 0.97, 2x 0.6, 4x 0.13), so the motion memory can treat motion like
+appearance: matched at any position, read and written by the paper's equations.  The result
+is a (BINS, gh, gw) tensor on the same grid as the appearance descriptors.
 
 A moving robot: a pan, a zoom or a forward motion of a planar-ish scene is absorbed by the
 global fit; parallax of near objects is not (it shows up as residual motion).
@@ -19,7 +20,7 @@ Example::
     >>> cue = MotionCue(grid=(4, 4), size=64)
     >>> a = np.zeros((64, 64, 3), np.uint8)
     >>> cue(a).shape                        # the first frame has no motion
-    torch.Size([8, 4, 4])
+    torch.Size([12, 4, 4])
 """
 
 from __future__ import annotations
@@ -28,20 +29,22 @@ import cv2
 import numpy as np
 import torch
 
-# residual speed bins, in pixels per frame at the working size (240 px by default): 1/8 .. 6 px
-SPEED_EDGES = (0.125, 0.25, 0.5, 1.0, 2.0, 3.5, 6.0)
-BINS = len(SPEED_EDGES) + 1
+from shared.config import MOTION_CHANNELS as BINS  # speed code channels (the wire's layout)
+
+LOG_SPEEDS = np.linspace(np.log(0.05), np.log(10.0), BINS)  # bump centres, px per frame at the working size
+SPACING = float(LOG_SPEEDS[1] - LOG_SPEEDS[0])
 
 
 class MotionCue:
-    """Per-stream motion histograms; call it with each frame of one stream in order."""
+    """Per-stream motion codes; call it with each frame of one stream in order."""
 
     def __init__(self, grid: tuple[int, int], size: int = 240, compensate: bool = True, still: float = 0.5) -> None:
         self.grid, self.size, self.compensate, self.still = (int(grid[0]), int(grid[1])), int(size), compensate, still
         self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
         self._prev: np.ndarray | None = None
-        gy, gx = np.mgrid[0:self.size:12, 0:self.size:12]
-        self._samples = np.stack([gx.ravel(), gy.ravel()], 1).astype(np.float32) + 6.0
+        at = (np.arange(20, dtype=np.float32) + 0.5) * self.size / 20  # 20 x 20 flow samples for the camera fit
+        gy, gx = np.meshgrid(at, at, indexing="ij")
+        self._samples = np.stack([gx.ravel(), gy.ravel()], 1)
         self.last_camera_motion = np.zeros(2, np.float32)  # px/frame at the working size
 
     def reset(self) -> None:
@@ -76,17 +79,15 @@ class MotionCue:
         self.last_camera_motion = np.array([m[0, 2], m[1, 2]], np.float32)
         return flow - np.stack([ex, ey], -1)
 
-    def histograms(self, speed: np.ndarray) -> np.ndarray:
-        """(size, size) residual speed -> (BINS, gh, gw) square roots of per-cell bin fractions."""
+    def codes(self, speed: np.ndarray) -> np.ndarray:
+        """(size, size) residual speed -> (BINS, gh, gw): each cell's mean speed on Gaussian bumps in log speed."""
         gh, gw = self.grid
-        idx = np.searchsorted(np.asarray(SPEED_EDGES, np.float32), speed)  # bin of each pixel
-        onehot = np.eye(BINS, dtype=np.float32)[idx]  # (size, size, BINS)
-        cells = cv2.resize(onehot, (gw, gh), interpolation=cv2.INTER_AREA)  # mean per cell
-        cells = cells.reshape(gh, gw, BINS)
-        return np.sqrt(np.clip(cells, 0, None)).transpose(2, 0, 1)
+        cell = cv2.resize(speed.astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA)  # mean per cell
+        d = np.log(cell + 0.05)[None] - LOG_SPEEDS[:, None, None].astype(np.float32)
+        return np.exp(-0.5 * (d / SPACING) ** 2).astype(np.float32)
 
     def __call__(self, frame: np.ndarray) -> torch.Tensor:
-        """One RGB uint8 frame of the stream -> (BINS, gh, gw) float32 motion descriptors."""
+        """One RGB uint8 frame of the stream -> (BINS, gh, gw) float32 motion codes."""
         small = cv2.resize(frame, (self.size, self.size), interpolation=cv2.INTER_AREA)
         gray = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
         f = self.flow(gray)
@@ -95,4 +96,11 @@ class MotionCue:
         else:
             r = self.residual(f)
             speed = np.sqrt((r * r).sum(-1))
-        return torch.from_numpy(np.ascontiguousarray(self.histograms(speed)))
+        return torch.from_numpy(np.ascontiguousarray(self.codes(speed)))
+
+    @staticmethod
+    def speed_of(code: torch.Tensor) -> torch.Tensor:
+        """The mean speed per cell that a (BINS, gh, gw) code stands for (its best bump, refined)."""
+        w = code / code.sum(0, keepdim=True).clamp(min=1e-12)
+        logs = torch.as_tensor(LOG_SPEEDS, dtype=code.dtype)[:, None, None]
+        return ((w * logs).sum(0)).exp() - 0.05

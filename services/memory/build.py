@@ -6,7 +6,7 @@ pipeline and by the memory service alike.
 
 Example::
 
-    >>> from shared.config import IvmConfig
+    >>> from shared.config import MOTION_CHANNELS, IvmConfig
     >>> mem = open_memory(IvmConfig(preset="paper", memory_size=10, cube_size=(2, 2)), (8, 4, 4), "efficientnet-lite0")
     >>> mem.shape
     (10, 8, 2, 2)
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from shared.config import IvmConfig
+from shared.config import MOTION_CHANNELS, IvmConfig
 
 from .local import FORMAT as LOCAL_FORMAT
 from .local import LocalNovelty
@@ -30,7 +30,6 @@ from .memory import MemoryError_, VisualMemory
 
 STATE_DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16,
                 "bfloat16": torch.bfloat16}
-MOTION_BINS = 8  # channels the encoder appends in local mode with motion on (services/encoder/motion.py)
 
 Memory = VisualMemory | LocalNovelty
 
@@ -39,11 +38,12 @@ def new_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: st
     """A fresh memory for features of ``feature_shape`` (c, H, W), motion channels included."""
     c, H, W = feature_shape
     if cfg.mode == "local":
-        motion = MOTION_BINS if cfg.motion else 0
+        motion = MOTION_CHANNELS if cfg.motion else 0
         if c <= motion:
             raise MemoryError_(f"local memory: features of {c} channels leave none for appearance")
         return LocalNovelty(c - motion, motion, cfg.patch_memory_size, cfg.motion_memory_size, cfg.read_rate,
                             cfg.write_rate, cfg.match, write_delay=cfg.write_delay, pool_top=cfg.pool_top,
+                            motion_weight=cfg.motion_weight, map_horizon=cfg.map_horizon,
                             tangent=cfg.tangent, seed=cfg.seed, device=cfg.device, backbone=backbone)
     h, w = cfg.cube_size or (H, W)
     if H % h or W % w:

@@ -1,7 +1,7 @@
 """Local novelty: which part of a frame is new, through patch memories of appearance and motion.
 
 A frame arrives as one tensor (C, gh, gw) on a grid covering the whole image: the first
-channels are appearance descriptors, the optional last ones motion histograms (see
+channels are appearance descriptors, the optional last ones motion codes (see
 ``services/encoder/motion.py``).  Each cue has its own ``PatchMemory``; every cell of the
 grid is a key, read at any position.  Per cue, a cell's novelty is 1 - the cosine of its key
 and its reading; it is put on a common scale (``(v - median) / (q99 - median)`` of the
@@ -11,8 +11,13 @@ frame's score is the mean of the map's ``pool_top`` highest cells ("some part is
 
 Interest fades on a time scale the user chooses: a frame's keys are written ``write_delay``
 frames after it was read (0: at once, the paper's online order; then a scene or an object is
-familiar from the next frame on).  While an object stays in view, its cells stay novel for
-that many frames, and the map keeps pointing at it.
+familiar from the next frame on, and the score falls).
+
+The map can keep pointing at what is new for longer than the score stays high: with
+``map_horizon`` H > 0 the map is read, from the same cosines, against the cubes that were
+taken more than H written frames ago only (each cube keeps the frame it was taken at), i.e.
+against what the memory knew H frames ago.  An object that entered and stays is then still on
+the map for H frames, while the frame's score has already lost interest in it.
 
 Example::
 
@@ -28,6 +33,7 @@ from __future__ import annotations
 
 import io
 import json
+import time
 import zipfile
 from collections import deque
 from dataclasses import dataclass, field
@@ -77,6 +83,7 @@ class LocalNovelty:
     def __init__(self, appearance: int, motion: int = 0, memory_size: int = 8192, motion_memory_size: int = 2048,
                  read_rate: float = 5.0, write_rate: float = 5.0, match: float = 0.9, motion_match: float = 0.95,
                  top: int = 16, write_delay: int = 0, pool_top: int = 5, motion_weight: float = 1.0,
+                 map_horizon: int = 0,
                  tangent: bool = True, seed: int = 0, device: str | torch.device = "cpu", backbone: str = "") -> None:
         if appearance < 1 or motion < 0:
             raise MemoryError_(f"local novelty: needs appearance channels >= 1 and motion >= 0, got {appearance}, "
@@ -90,6 +97,7 @@ class LocalNovelty:
             self.mems["motion"] = PatchMemory(motion_memory_size, motion, read_rate, write_rate, motion_match, top,
                                               tangent, seed, device)
         self.write_delay, self.pool_top, self.motion_weight = int(write_delay), int(pool_top), float(motion_weight)
+        self.map_horizon = int(map_horizon)
         self.backbone, self.device = backbone, torch.device(device)
         self.scales: dict[str, Scale] | None = None  # calibrated; None: each stream's own past
         self._pending: dict[str, deque[torch.Tensor]] = {}
@@ -161,36 +169,48 @@ class LocalNovelty:
         h = self._history.get(stream, {}).get(cue)
         return Scale.of(list(h)) if h is not None and len(h) >= MIN_HISTORY else Scale()
 
+    def _read(self, keys: dict[str, torch.Tensor], grid: tuple[int, int], stream: str) -> tuple[LocalStep, dict]:
+        gh, gw = grid
+        now = torch.zeros(gh * gw, device=self.device)
+        old = torch.zeros_like(now) if self.map_horizon else None
+        cues, pooled, nears = {}, {}, {}
+        for cue, k in keys.items():
+            r = self.mems[cue].read(k, self.map_horizon)
+            cues[cue] = r.novelty.reshape(gh, gw).cpu()
+            pooled[cue] = self._pool(r.novelty)
+            nears[cue] = r.near
+            weight = self.motion_weight if cue == "motion" else 1.0
+            scale = self._scale(cue, stream)
+            now += weight * scale.apply(r.novelty)
+            if old is not None:
+                old += weight * scale.apply(r.older)
+        nmap = (old if old is not None else now).reshape(gh, gw).cpu()
+        return LocalStep(self._pool(now), nmap, cues, pooled), nears
+
     def read(self, x: torch.Tensor, stream: str = "") -> LocalStep:
         """Novelty of one frame's cells against the memories (nothing is written)."""
-        keys, (gh, gw) = self._keys(x)
-        total = torch.zeros(gh * gw, device=self.device)
-        cues, pooled = {}, {}
-        for cue, k in keys.items():
-            nov = self.mems[cue].read(k).novelty
-            cues[cue] = nov.reshape(gh, gw).cpu()
-            pooled[cue] = self._pool(nov)
-            weight = self.motion_weight if cue == "motion" else 1.0
-            total += weight * self._scale(cue, stream).apply(nov)
-        return LocalStep(self._pool(total), total.reshape(gh, gw).cpu(), cues, pooled)
+        keys, grid = self._keys(x)
+        return self._read(keys, grid, stream)[0]
 
     def _remember(self, step: LocalStep, stream: str) -> None:
         hist = self._history.setdefault(stream, {})
         for cue, v in step.cue_scores.items():
             hist.setdefault(cue, deque(maxlen=HISTORY)).append(v)
 
-    def _write_keys(self, keys: dict[str, torch.Tensor]) -> None:
-        import time
+    def _write_keys(self, keys: dict[str, torch.Tensor], nears: dict | None = None) -> None:
         for cue, k in keys.items():
-            self.mems[cue].write(k)
+            self.mems[cue].write(k, (nears or {}).get(cue))
         self._frames_written += 1
         self.last_write_time = time.time()
 
     def step(self, x: torch.Tensor, stream: str = "") -> LocalStep:
         """Online: read and score this frame, then write the frame seen ``write_delay`` frames ago."""
-        res = self.read(x, stream)
+        keys, grid = self._keys(x)
+        res, nears = self._read(keys, grid, stream)
         self._remember(res, stream)
-        keys, _ = self._keys(x)
+        if self.write_delay == 0:
+            self._write_keys(keys, nears)  # the state the reading saw: its similarities serve the write
+            return res
         q = self._pending.setdefault(stream, deque())
         q.append(torch.cat([keys[c] for c in keys], 1))
         while len(q) > self.write_delay:
@@ -203,9 +223,9 @@ class LocalNovelty:
 
     def learn(self, x: torch.Tensor, stream: str = "") -> LocalStep:
         """Short-term learning of one frame: read (its score feeds the calibration), then write at once."""
-        res = self.read(x, stream)
-        keys, _ = self._keys(x)
-        self._write_keys(keys)
+        keys, grid = self._keys(x)
+        res, nears = self._read(keys, grid, stream)
+        self._write_keys(keys, nears)
         return res
 
     def calibrate(self, cue_scores: list[dict[str, float]]) -> dict[str, Scale]:
@@ -231,6 +251,7 @@ class LocalNovelty:
     # ------------------------------------------------------------------ persistence
     def metadata(self) -> dict:
         return {"format": FORMAT, "channels": self.channels, "write_delay": self.write_delay,
+                "map_horizon": self.map_horizon,
                 "pool_top": self.pool_top, "motion_weight": self.motion_weight, "backbone": self.backbone,
                 "writes": self._frames_written, "last_write_time": self.last_write_time,
                 "scales": None if self.scales is None else {k: [s.median, s.q99] for k, s in self.scales.items()},
@@ -264,8 +285,8 @@ class LocalNovelty:
             nov = cls(int(ch["appearance"]), int(ch["motion"]), int(app["n"]), int(mot.get("n", 1)),
                       float(app["read_rate"]), float(app["write_rate"]), float(app["match"]),
                       float(mot.get("match", 0.95)), int(app["top"]), int(meta["write_delay"]), int(meta["pool_top"]),
-                      float(meta["motion_weight"]), bool(app["tangent"]), int(app["seed"]), device,
-                      str(meta.get("backbone", "")))
+                      float(meta["motion_weight"]), int(meta.get("map_horizon", 0)), bool(app["tangent"]),
+                      int(app["seed"]), device, str(meta.get("backbone", "")))
             for cue in nov.mems:
                 part = {k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(cue + ".")}
                 nov.mems[cue] = PatchMemory.from_parts(mm[cue], part, device, f"{what} ({cue})")

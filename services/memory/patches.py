@@ -64,6 +64,8 @@ class PatchRead:
     reading: torch.Tensor  # (B, c) eq. (4)
     novelty: torch.Tensor  # (B,) 1 - cos(x, f)
     best: torch.Tensor  # (B,) highest similarity to a stored cube (0 for an empty memory)
+    older: torch.Tensor | None = None  # (B,) novelty against the cubes written before the horizon only
+    near: tuple[torch.Tensor, torch.Tensor] | None = None  # the top similarities and cubes, for a write
 
 
 class PatchMemory:
@@ -86,7 +88,9 @@ class PatchMemory:
         self.state = torch.zeros(self.n, self.c, device=self.device)
         self._unit = torch.zeros_like(self.state)  # the cubes scaled to unit norm
         self.last_use = torch.zeros(self.n, dtype=torch.long, device=self.device)
+        self.born = torch.zeros(self.n, dtype=torch.long, device=self.device)  # batch written into a free cube
         self.used = 0
+        self.batches = 0  # batches written
         self.writes = 0  # keys written
         self.clock = 0  # batches read or written
 
@@ -99,50 +103,81 @@ class PatchMemory:
             raise MemoryError_(f"{what}: contains NaN or infinite values")
         return x.to(self.device, torch.float32)
 
-    def _similarities(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """eq. (3) against the cubes in use: the ``top`` highest (B, k) and their cube indices."""
-        u = torch.nn.functional.normalize(x, dim=1, eps=1e-8)
-        s = u @ self._unit[:self.used].T
-        k = min(self.top, self.used)
-        return s.topk(k, dim=1) if k < self.used else s.sort(dim=1, descending=True)
+    def _cosines(self, x: torch.Tensor) -> torch.Tensor:
+        """eq. (3) against every cube in use: (B, used)."""
+        return torch.nn.functional.normalize(x, dim=1, eps=1e-8) @ self._unit[:self.used].T
 
-    def read(self, x: torch.Tensor) -> PatchRead:
-        """eqs. (4)-(5) for each key, and its novelty 1 - cos(x, f)."""
+    def _top(self, s: torch.Tensor, k: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The ``k`` (default ``top``) highest similarities (B, k), best first, and their cube indices."""
+        k = min(k or self.top, s.shape[1])
+        return s.topk(k, dim=1) if k < s.shape[1] else s.sort(dim=1, descending=True)
+
+    def _similarities(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._top(self._cosines(x))
+
+    def _recall(self, x: torch.Tensor, sims: torch.Tensor, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """eqs. (4)-(5) over the given cubes, and the novelty 1 - cos(x, f)."""
+        r = sharpen(sims, self.read_rate, True)  # eq. (5)
+        f = torch.einsum("bk,bkc->bc", r, self.state[idx])  # eq. (4)
+        return f, (1.0 - torch.nn.functional.cosine_similarity(x, f, dim=1, eps=1e-8)).clamp_(0.0, 2.0)
+
+    def read(self, x: torch.Tensor, horizon: int = 0) -> PatchRead:
+        """eqs. (4)-(5) for each key, and its novelty 1 - cos(x, f).
+
+        With ``horizon`` > 0, also the novelty against the cubes taken more than ``horizon``
+        written batches ago (``older``): what the memory knew then; when it knew nothing then,
+        against every cube (what it knows now).  It is read from the 2 x ``top`` most similar
+        cubes: a key with no older cube among them gets 1 - the last of their similarities (its
+        best older cube is no more similar than that).
+        """
         x = self._check(x, "patch read")
         if self.used == 0:
             z = torch.zeros(len(x), device=self.device)
-            return PatchRead(torch.zeros_like(x), z + 1.0, z)
-        sims, idx = self._similarities(x)
-        r = sharpen(sims, self.read_rate, True)  # eq. (5)
-        f = torch.einsum("bk,bkc->bc", r, self.state[idx])  # eq. (4)
-        nov = 1.0 - torch.nn.functional.cosine_similarity(x, f, dim=1, eps=1e-8)
+            return PatchRead(torch.zeros_like(x), z + 1.0, z, z + 1.0 if horizon else None)
+        s = self._cosines(x)
+        young = self.born[:self.used] > self.batches - horizon if horizon else None
+        split = young is not None and bool(young.any()) and not bool(young.all())
+        wide, wide_idx = self._top(s, 2 * self.top if split else self.top)
+        sims, idx = wide[:, :self.top], wide_idx[:, :self.top]
+        f, nov = self._recall(x, sims, idx)
+        older = nov if horizon else None
+        if split:
+            yk = young[wide_idx]
+            o_sims, o = wide.masked_fill(yk, -1.0).topk(min(self.top, wide.shape[1]), dim=1)
+            older = self._recall(x, o_sims, wide_idx.gather(1, o))[1]
+            none_old = yk.all(1)
+            older[none_old] = torch.maximum(nov[none_old], 1.0 - wide[none_old, -1])
         self.clock += 1
         self.last_use[idx[:, 0]] = self.clock
-        return PatchRead(f, nov.clamp_(0.0, 2.0), sims[:, 0])
+        return PatchRead(f, nov, sims[:, 0], older, (sims, idx))
 
     # ------------------------------------------------------------------ eqs. (1)-(2)
-    def write(self, x: torch.Tensor) -> None:
-        """Write a batch of keys (B, c): free cubes for unmatched keys, eqs. (1)-(2) for the rest."""
+    def write(self, x: torch.Tensor, near: tuple[torch.Tensor, torch.Tensor] | None = None) -> None:
+        """Write a batch of keys (B, c): free cubes for unmatched keys, eqs. (1)-(2) for the rest.
+
+        ``near``: the keys' top similarities and cubes from a reading of the same state (it saves
+        computing them again)."""
         x = self._check(x, "patch write")
         if len(x) == 0:
             return
         self.clock += 1
+        self.batches += 1
         if self.used:
-            sims, idx = self._similarities(x)
+            sims, idx = near if near is not None else self._similarities(x)
             matched = sims[:, 0] >= self.match
         else:
             matched = torch.zeros(len(x), dtype=torch.bool, device=self.device)
         changed = []
         if bool(matched.any()):
             w = sharpen(sims[matched], self.write_rate, self.tangent)  # eq. (2), over the top cubes
-            cube, wv = idx[matched].reshape(-1), w.reshape(-1)
+            hit, inv = idx[matched].reshape(-1).unique(return_inverse=True)
+            wv = w.reshape(-1)
             keys = x[matched].repeat_interleave(w.shape[1], 0)
-            total = torch.zeros(self.n, device=self.device).index_add_(0, cube, wv)
-            pulled = torch.zeros_like(self.state).index_add_(0, cube, wv[:, None] * keys)
-            hit = (total > 0).nonzero().squeeze(1)
-            scale = 1.0 / total[hit].clamp(min=1.0)  # a cube's weight is capped at 1
-            a = (total[hit] * scale)[:, None]
-            self.state[hit] = (1.0 - a) * self.state[hit] + scale[:, None] * pulled[hit]  # eq. (1)
+            total = torch.zeros(len(hit), device=self.device).index_add_(0, inv, wv)
+            pulled = torch.zeros(len(hit), self.c, device=self.device).index_add_(0, inv, wv[:, None] * keys)
+            scale = 1.0 / total.clamp(min=1.0)  # a cube's weight is capped at 1
+            a = (total * scale)[:, None]
+            self.state[hit] = (1.0 - a) * self.state[hit] + scale[:, None] * pulled  # eq. (1)
             self.last_use[hit] = self.clock
             changed.append(hit)
         new = x[~matched]
@@ -151,6 +186,7 @@ class PatchMemory:
             new = new[-len(slots):]  # more new keys than cubes: the last ones win
             self.state[slots] = new  # eq. (1) with w = 1 on a free cube
             self.last_use[slots] = self.clock
+            self.born[slots] = self.batches
             changed.append(slots)
         for rows in changed:
             self._unit[rows] = torch.nn.functional.normalize(self.state[rows], dim=1, eps=1e-8)
@@ -177,10 +213,13 @@ class PatchMemory:
     def metadata(self) -> dict:
         return {"format": FORMAT, "n": self.n, "c": self.c, "read_rate": self.read_rate,
                 "write_rate": self.write_rate, "match": self.match, "top": self.top, "tangent": self.tangent,
-                "seed": self.seed, "used": self.used, "writes": self.writes, "clock": self.clock}
+                "seed": self.seed, "used": self.used, "writes": self.writes, "clock": self.clock,
+                "batches": self.batches}
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {"state": self.state[:self.used].cpu().numpy(), "last_use": self.last_use[:self.used].cpu().numpy()}
+        u = self.used
+        return {"state": self.state[:u].cpu().numpy(), "last_use": self.last_use[:u].cpu().numpy(),
+                "born": self.born[:u].cpu().numpy()}
 
     def to_bytes(self) -> bytes:
         """An .npz archive (no pickle): metadata and the cubes in use."""
@@ -197,7 +236,7 @@ class PatchMemory:
             mem = cls(int(meta["n"]), int(meta["c"]), float(meta["read_rate"]), float(meta["write_rate"]),
                       float(meta["match"]), int(meta["top"]), bool(meta["tangent"]), int(meta["seed"]), device)
             used = int(meta["used"])
-            state, last = arrays["state"], arrays["last_use"]
+            state, last = arrays["state"], arrays["last_use"]  # KeyError if missing
             if not 0 <= used <= mem.n or state.shape != (used, mem.c) or last.shape != (used,):
                 raise ValueError(f"arrays of shapes {state.shape}, {last.shape} for {used} cubes of {mem.c}")
             if not np.isfinite(state).all():
@@ -205,8 +244,12 @@ class PatchMemory:
         except (KeyError, TypeError, ValueError) as e:
             raise MemoryError_(f"{what}: bad contents ({e})") from None
         mem.used, mem.writes, mem.clock = used, int(meta.get("writes", 0)), int(meta.get("clock", 0))
+        mem.batches = int(meta.get("batches", 0))
         mem.state[:used] = torch.from_numpy(state.astype(np.float32))
         mem.last_use[:used] = torch.from_numpy(last.astype(np.int64))
+        born = arrays.get("born")
+        if born is not None and born.shape == (used,):
+            mem.born[:used] = torch.from_numpy(born.astype(np.int64))
         mem._unit[:used] = torch.nn.functional.normalize(mem.state[:used], dim=1, eps=1e-8)
         return mem
 
@@ -215,7 +258,7 @@ class PatchMemory:
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as z:
                 meta = json.loads(bytes(z["meta"]).decode())
-                arrays = {k: np.array(z[k]) for k in ("state", "last_use")}
+                arrays = {k: np.array(z[k]) for k in ("state", "last_use", "born") if k in z.files}
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
             raise MemoryError_(f"{what}: not a valid ivm patch memory ({type(e).__name__})") from None
         return cls.from_parts(meta, arrays, device, what)
