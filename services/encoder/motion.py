@@ -7,9 +7,10 @@ flow samples, so moving objects do not bias it), unless the fit moves the view b
 ``still`` pixels (a still camera: its fit is noise); the residual speed is averaged per cell
 of the feature grid and coded on ``BINS`` Gaussian bumps evenly spaced in log speed (1/20 to
 10 px per frame at the working size).  The cosine of two codes falls smoothly with the ratio
-of their speeds (about exp(-d^2 / 4 s^2) for log-speed distance d and spacing s: 1.2x 0.97, 2x 0.6, 4x 0.13), so the motion memory can treat motion like
-appearance: matched at any position, read and written by the paper's equations.  The result
-is a (BINS, gh, gw) tensor on the same grid as the appearance descriptors.
+of their speeds (about exp(-d^2 / 4 s^2) for a log-speed distance d and bump spacing s:
+1.2x 0.97, 2x 0.6, 4x 0.13), so the motion memory can treat motion like appearance: matched
+at any position, read and written by the paper's equations.  The result is a (BINS, gh, gw)
+tensor on the same grid as the appearance descriptors.
 
 A moving robot: a pan, a zoom or a forward motion of a planar-ish scene is absorbed by the
 global fit; parallax of near objects is not (it shows up as residual motion).
