@@ -194,6 +194,19 @@ def cmd_bench(args: argparse.Namespace) -> None:
             raise ValueError(f"bench memory: --rounds must be at least 1, got {args.rounds}")
         bench_memory(sizes=args.sizes, steps=args.steps, as_json=args.json, oracle_max=args.oracle_max,
                      half=not args.no_half, rounds=args.rounds)
+    elif args.what == "paste":
+        from .paste import bench_paste
+        if not args.root:
+            raise ValueError("bench paste: give the BASE clip (a video or image folder of one scene)")
+        res = bench_paste(args.root, config_from(args), crop_from=args.crop_from, crop_frame=args.crop_frame,
+                          crop_box=tuple(args.crop_box), learn=args.learn, start=args.start, moving=args.moving,
+                          still=args.still, limit=args.limit)
+        res.pop("scores")
+        print(json.dumps(res) if args.json else
+              f"pasted object, frames {res['first']}..{res['last']}: AUC-OP {res['auc_op']} (delta 1, 2, 4); map peak "
+              f"on the object {res['peak_on_object']:.0%} (moving {res['peak_on_object_moving']:.0%}, still "
+              f"{res['peak_on_object_still']:.0%}); entry flagged within 3 frames: {res['entry_flagged_within_3']}; "
+              f"flagged frames {res['flagged']}")
     else:
         if not args.root:
             raise ValueError("bench ucsd: give the dataset ROOT (training/NN/*.jpg, testing/NN/*.jpg, labels)")
@@ -272,9 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--out", help="PNG file (default out/experiment-NAME.png)")
     x.set_defaults(func=cmd_experiment)
 
-    b = sub.add_parser("bench", help="benchmarks: memory speed, UCSD frame AUC")
-    b.add_argument("what", choices=["memory", "ucsd"])
-    b.add_argument("root", nargs="?", help="ucsd: dataset root")
+    b = sub.add_parser("bench", help="benchmarks: memory speed, UCSD frame AUC, a pasted object's localisation")
+    b.add_argument("what", choices=["memory", "ucsd", "paste"])
+    b.add_argument("root", nargs="?", help="ucsd: dataset root; paste: the base clip (video or image folder)")
     b.add_argument("--json", action="store_true")
     b.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 2000, 5000], help="memory: n values")
     b.add_argument("--steps", type=int, default=130, help="memory: timed steps per figure (>= 128: folds included)")
@@ -285,6 +298,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--train-stride", type=int, default=1, help="ucsd: use every k-th training frame")
     b.add_argument("--continue-memory", action="store_true", help="ucsd: each test clip continues the memory")
     b.add_argument("--epochs", type=int, default=1, help="ucsd: short-term epochs")
+    b.add_argument("--crop-from", help="paste: the video the object is cut from (default: the bundled bikes.mp4)")
+    b.add_argument("--crop-frame", type=int, default=215, help="paste: its frame (default 215)")
+    b.add_argument("--crop-box", type=int, nargs=4, default=[140, 130, 200, 190], metavar=("X0", "Y0", "X1", "Y1"),
+                   help="paste: the crop in that frame at the input size (default 140 130 200 190)")
+    b.add_argument("--learn", help="paste: short-term learning on this clip of the same site first")
+    b.add_argument("--start", type=int, default=40, help="paste: first pasted frame (default 40)")
+    b.add_argument("--moving", type=int, default=30, help="paste: frames moving across (default 30)")
+    b.add_argument("--still", type=int, default=30, help="paste: frames standing still after (default 30)")
+    b.add_argument("--limit", type=int, default=130, help="paste: frames of the base clip used (default 130)")
     add_config_flags(b)
     b.set_defaults(func=cmd_bench)
 

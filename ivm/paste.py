@@ -10,6 +10,8 @@ Example (see ``ivm bench paste --help``)::
 
     case = pasted_case(base_frames, crop, start=40, moving=30, still=30)
     report = evaluate_case(case, cfg)
+
+or ``ivm bench paste BASE --learn OTHER_CLIP_OF_THE_SITE``.
 """
 
 from __future__ import annotations
@@ -100,3 +102,29 @@ def evaluate_case(case: PastedCase, cfg: IvmConfig, batch: int = 8, learn: list[
             "peak_on_object_still": round(float(np.mean([on[t] for t in still])), 3) if still else None,
             "entry_flagged_within_3": any(first <= i <= first + 3 for i in flagged),
             "flagged": flagged, "scores": [round(float(s), 5) for s in scores]}
+
+
+def bench_paste(base: str, cfg: IvmConfig, crop_from: str | None = None, crop_frame: int = 215,
+                crop_box: tuple[int, int, int, int] = (140, 130, 200, 190), learn: str | None = None,
+                start: int = 40, moving: int = 30, still: int = 30, limit: int = 130) -> dict:
+    """``ivm bench paste``: build the case from files and evaluate it."""
+    from services.encoder import FrameSource
+
+    from .cli import bundled_video
+    frames = [f for _, f in FrameSource(base, cfg.input_size, limit=limit)]
+    if len(frames) < start + 2:
+        raise ValueError(f"bench paste: {base} has {len(frames)} frames, fewer than the start {start} + 2")
+    src = FrameSource(crop_from or bundled_video(), cfg.input_size)
+    pick = next((f for i, f in src if i == crop_frame), None)
+    if pick is None:
+        raise ValueError(f"bench paste: {src.spec} has no frame {crop_frame}")
+    x0, y0, x1, y1 = crop_box
+    crop = pick[y0:y1, x0:x1]
+    if crop.size == 0 or crop.shape[0] >= frames[0].shape[0] or crop.shape[1] >= frames[0].shape[1]:
+        raise ValueError(f"bench paste: crop box {crop_box} is empty or larger than the frame")
+    learned = [f for _, f in FrameSource(learn, cfg.input_size)] if learn else None
+    case = pasted_case(frames, crop, start, moving, still)
+    res = evaluate_case(case, cfg, learn=learned)
+    gt = sorted(case.boxes)
+    return {**res, "first": gt[0], "last": gt[-1], "base": str(base), "learn": learn,
+            "crop": {"from": str(src.spec), "frame": crop_frame, "box": list(crop_box)}}
