@@ -208,8 +208,41 @@ def _median_run(runs: list[dict]) -> dict:
     return out
 
 
+def patch_bench(sizes=(4096, 8192), steps: int = 40, cells: int = 400, c: int = 232, motion: int = 12) -> list[dict]:
+    """The local mode's step (appearance + motion patch memories, 20x20 cells) beside the paper's.
+
+    The workload: 2,000 random patch "prototypes"; each frame's 400 cells are noisy copies of
+    prototypes, 5% of them new each frame (a moving scene); the memories are filled first
+    (every cube in use, the LRU recycling included)."""
+    import torch
+
+    from services.memory.local import LocalNovelty
+    torch.set_num_threads(2)
+    g = torch.Generator().manual_seed(0)
+    protos = torch.rand(2000, c, generator=g) ** 3
+
+    def frame() -> torch.Tensor:
+        pick = protos[torch.randint(0, 2000, (cells,), generator=g)]
+        fresh = torch.rand(cells, c, generator=g) ** 3
+        keys = torch.where(torch.rand(cells, 1, generator=g) < 0.05, fresh, pick)
+        keys = keys + 0.02 * torch.rand(cells, c, generator=g)
+        mot = torch.rand(cells, motion, generator=g)
+        side = int(cells ** 0.5)
+        return torch.cat([keys, mot], 1).T.reshape(c + motion, side, side)
+
+    rows = []
+    for n in sizes:
+        mem = LocalNovelty(c, motion, memory_size=n, map_horizon=100)
+        while mem.mems["appearance"].used < n:
+            mem.step(frame())
+        frames = [frame() for _ in range(steps)]
+        rows.append({"n": n, "c": c, "cells": cells, "online": _median_ms(mem.step, frames),
+                     "read": _median_ms(mem.read, frames), "used": mem.mems["appearance"].used})
+    return rows
+
+
 def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False, oracle_max: int = 2000,
-         half: bool = True, rounds: int = 1) -> dict:
+         half: bool = True, rounds: int = 1, patch_sizes=(4096, 8192)) -> dict:
     """The table of the fast-memory issue.  ``steps`` >= twice the 64 pending keys, so that
     the folds of pending keys into the state are in the figures.  With ``rounds`` > 1 the
     two implementations run in turn that many times (this VM's host load drifts within
@@ -246,6 +279,9 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False,
         if res.returncode:
             raise RuntimeError(f"bench half precision failed: {res.stderr.strip().splitlines()[-1:]}")
         result["half_precision"] = json.loads(res.stdout.strip().splitlines()[-1])
+    if patch_sizes:
+        print("  local mode (patch memories) ...", file=sys.stderr, flush=True)
+        result["patch"] = patch_bench(patch_sizes)
     if as_json:
         print(json.dumps(result))
         return result
@@ -282,6 +318,9 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False,
         for d, e in hp["vs_float64"].items():
             print(f"  {d:9s} max |score diff| {e['score_abs']:.2e}, max reading diff {e['reading_rel']:.2e} "
                   f"(of the reading's max), online step {e['online_ms']:.1f} ms")
+    for r in result.get("patch", []):
+        print(f"local mode: {r['cells']} cells of {r['c']} + 12 motion channels, appearance memory n={r['n']} (full): "
+              f"online step {r['online']:.1f} ms, read {r['read']:.1f} ms (median)")
     return result
 
 

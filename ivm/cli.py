@@ -102,10 +102,14 @@ def cmd_demo(args: argparse.Namespace) -> None:
     args.source = str(video)
     summary = cmd_run(args, str(video))
     top = [t["frame"] for t in summary["top"]]
+    flagged = summary["interesting"]
+    print(f"flagged interesting online: {len(flagged)} of {summary['frames']} frames: "
+          + ", ".join(map(str, flagged[:40])) + (" ..." if len(flagged) > 40 else ""))
     for cut in (30, 187, 242):
         near = [k for k, f in enumerate(top) if abs(f - cut) <= 2]
         where = f"rank {near[0] + 1} of the top {len(top)}" if near else f"not in the top {len(top)}"
-        print(f"  scene cut near frame {cut}: {where}")
+        hit = [f for f in flagged if cut - 2 <= f <= cut + 3]
+        print(f"  scene cut near frame {cut}: {where}; " + (f"flagged at frame {hit[0]}" if hit else "not flagged"))
 
 
 def cmd_learn_short(args: argparse.Namespace) -> None:
@@ -193,7 +197,7 @@ def cmd_bench(args: argparse.Namespace) -> None:
         if args.rounds < 1:
             raise ValueError(f"bench memory: --rounds must be at least 1, got {args.rounds}")
         bench_memory(sizes=args.sizes, steps=args.steps, as_json=args.json, oracle_max=args.oracle_max,
-                     half=not args.no_half, rounds=args.rounds)
+                     half=not args.no_half, rounds=args.rounds, patch_sizes=args.patch_sizes)
     elif args.what == "paste":
         from .paste import bench_paste
         if not args.root:
@@ -292,6 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 2000, 5000], help="memory: n values")
     b.add_argument("--steps", type=int, default=130, help="memory: timed steps per figure (>= 128: folds included)")
     b.add_argument("--no-half", action="store_true", help="memory: skip the half-precision accuracy run")
+    b.add_argument("--patch-sizes", type=int, nargs="*", default=[4096, 8192],
+                   help="memory: appearance patch memory sizes of the local mode to time (none: skip)")
     b.add_argument("--oracle-max", type=int, default=2000, help="memory: skip the slow oracle above this n")
     b.add_argument("--rounds", type=int, default=1,
                    help="memory: run the two implementations in turn this many times (medians; a shared host drifts)")

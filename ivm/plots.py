@@ -26,13 +26,13 @@ def timeline(run, path: Path, marked: Sequence[int], title: str = "interestingne
     inter = np.array([f.interesting for f in run.frames])
     fig, ax = plt.subplots(figsize=(11, 3.2))
     ax.plot(idx, score, lw=1.2, color="tab:blue", label="score (online)")
-    ax.scatter(idx[inter], score[inter], s=10, color="tab:orange", zorder=3, label="interesting (top-K of window)")
+    ax.scatter(idx[inter], score[inter], s=10, color="tab:orange", zorder=3, label="interesting (online decision)")
     for k in marked:
         ax.axvline(k, color="tab:red", lw=0.8, alpha=0.6)
     if len(marked):
         ax.plot([], [], color="tab:red", lw=0.8, label="top frames overall")
     ax.set_xlabel("frame")
-    ax.set_ylabel("1 - reading cosine")
+    ax.set_ylabel("novelty score")
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)

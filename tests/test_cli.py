@@ -148,7 +148,7 @@ def test_config_precedence_and_errors(tmp_path):
 
 
 def test_bench_memory_prints_the_figures_of_the_fast_memory_issue():
-    out = ivm("bench", "memory", "--sizes", "100", "--steps", "3", "--no-half", "--json")
+    out = ivm("bench", "memory", "--sizes", "100", "--steps", "3", "--no-half", "--json", "--patch-sizes", "256")
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["bandwidth"]["gb_per_s"] > 0
@@ -156,3 +156,5 @@ def test_bench_memory_prints_the_figures_of_the_fast_memory_issue():
     for key in ("read", "write", "online", "learn", "online_batch4", "footprint_mb"):
         assert row["fast"][key] > 0
     assert row["plain"]["online"] > 0 and row["speedup_online"] > 0 and row["online_over_pass"] > 0
+    [patch] = res["patch"]
+    assert patch["n"] == patch["used"] == 256 and patch["online"] > 0 and patch["read"] > 0  # timed on a full memory
