@@ -21,6 +21,8 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 ENV_PREFIX = "IVM_"
+MAX_RATE = 1000.0  # reading and writing rates: gamma in (0, 1000]; rate * tan(~pi/2) stays finite in float32
+MAX_SEED = 2**63 - 1  # a seed torch's generator takes
 MOTION_CHANNELS = 12  # local mode with motion: the encoder appends this many channels (services/encoder/motion.py)
 
 
@@ -59,10 +61,12 @@ class IvmConfig(BaseModel):
                                  "novelty against appearance's (1)")
     map_horizon: int = Field(100, ge=0, le=100_000, description="local mode: the map shows what is new against the "
                              "memory as it was this many written frames ago (0: the score's own map)")
+    score_from_map: bool = Field(False, description="local mode: pool the score from that map too (interest fades on "
+                                 "the horizon's time scale)")
     decision: Literal["event", "rank"] = Field("event", description="event: a frame that starts one of the window's "
                                                "top-K distinct events; rank: a frame in the window's top K")
-    read_rate: float = Field(5.0, gt=0, description="gamma_r, reading rate of eq. (5)")
-    write_rate: float = Field(5.0, gt=0, description="gamma_w, writing rate of eq. (2)")
+    read_rate: float = Field(5.0, gt=0, le=MAX_RATE, description="gamma_r, reading rate of eq. (5)")
+    write_rate: float = Field(5.0, gt=0, le=MAX_RATE, description="gamma_w, writing rate of eq. (2)")
     memory_size: int = Field(1000, ge=1, description="n, number of memory cubes")
     cube_size: tuple[int, int] | None = Field(None, description="(h, w) of a cube; None: the whole feature map")
     cube_reduce: Literal["max", "mean"] = Field("max", description="how a frame's score combines its cubes")
@@ -76,7 +80,7 @@ class IvmConfig(BaseModel):
     top_separation: int = Field(10, ge=0, description="top frames so far are distinct events this many frames apart")
     translation: bool = Field(True, description="read with translation invariance (False: plain cosine)")
     tangent: bool = Field(True, description="write with the tangent (False: softmax(gamma D), eq. 9)")
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=MAX_SEED)
     device: str = "cpu"
     state_dtype: Literal["float32", "float64", "float16", "bfloat16"] = "float32"
     batch_size: int = Field(8, ge=1, description="frames per encoder forward pass")

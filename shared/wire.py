@@ -32,6 +32,8 @@ from typing import Any, Literal, TypeVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from .config import MAX_RATE, MAX_SEED
+
 PROTOCOL_VERSION = 1
 MAGIC = b"IVM"
 _PRELUDE = struct.Struct("<3sBI")  # magic, version, header length
@@ -213,15 +215,15 @@ class RatesRequest(Msg):
     """Change gamma_r / gamma_w live (JSON); a missing one stays as it is."""
 
     kind: Literal["rates"] = "rates"
-    read_rate: float | None = Field(None, gt=0)
-    write_rate: float | None = Field(None, gt=0)
+    read_rate: float | None = Field(None, gt=0, le=MAX_RATE)
+    write_rate: float | None = Field(None, gt=0, le=MAX_RATE)
 
 
 class ResetRequest(Msg):
     """Back to a fresh seeded state (JSON); no seed: the configured one."""
 
     kind: Literal["reset"] = "reset"
-    seed: int | None = None
+    seed: int | None = Field(None, ge=0, le=MAX_SEED)
 
 
 class Snapshot(Msg):

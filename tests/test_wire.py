@@ -134,6 +134,22 @@ def test_memory_node_refuses_bad_input_and_changes_nothing(node):
     assert torch.equal(node.memory.state, before) and node.memory.writes == 0
 
 
+def test_hostile_rates_seeds_and_feature_values_are_refused_and_change_nothing(node, tmp_path):
+    node.request(encode(MemoryRequest(op="step"), np.random.default_rng(2).random((1, 6, 4, 4), np.float32)))
+    before, writes, seed = node.memory.state.clone(), node.memory.writes, node.memory.seed
+    for bad in ({"read_rate": 1e308}, {"write_rate": 0}, {"read_rate": float("nan")}):
+        with pytest.raises(WireError, match="rate"):
+            node.rates(json.dumps({"v": 1, "kind": "rates", **bad}).encode())
+    with pytest.raises(WireError, match="seed"):
+        node.reset(json.dumps({"v": 1, "kind": "reset", "seed": 2**64}).encode())
+    with pytest.raises(WireError, match="beyond the features' range"):
+        node.request(encode(MemoryRequest(op="step"), np.full((1, 6, 4, 4), 1e20, np.float32)))
+    assert torch.equal(node.memory.state, before) and node.memory.writes == writes and node.memory.seed == seed
+    assert (node.memory.read_rate, node.memory.write_rate) == (5.0, 5.0)
+    node.save_if_due(force=True)  # what is saved still loads
+    assert VisualMemory.load(tmp_path / "m.npz").writes == writes
+
+
 def test_snapshot_restore_reset_rates_and_atomic_save(node, tmp_path):
     node.request(encode(MemoryRequest(op="step"), np.random.default_rng(1).random((3, 6, 4, 4), np.float32)))
     snap = node.snapshot()

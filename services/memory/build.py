@@ -44,6 +44,7 @@ def new_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: st
         return LocalNovelty(c - motion, motion, cfg.patch_memory_size, cfg.motion_memory_size, cfg.read_rate,
                             cfg.write_rate, cfg.match, write_delay=cfg.write_delay, pool_top=cfg.pool_top,
                             motion_weight=cfg.motion_weight, map_horizon=cfg.map_horizon,
+                            score_from_map=cfg.score_from_map,
                             tangent=cfg.tangent, seed=cfg.seed, device=cfg.device, backbone=backbone)
     h, w = cfg.cube_size or (H, W)
     if H % h or W % w:

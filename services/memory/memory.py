@@ -102,6 +102,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from shared.config import MAX_RATE  # rate * tan(3.14159 / 2) stays far from float32's range
+
 TAN_SCALE = 3.14159 / 2  # slightly below pi/2, so that tan() stays finite at similarity 1
 _EPS = 1e-12
 DENSE_READ = 16  # sum eq. (4) over the whole state when more than n/16 cubes matter
@@ -798,9 +800,13 @@ class VisualMemory:
 
     def reset(self, seed: int | None = None) -> None:
         """Back to a fresh seeded initial state."""
-        self.seed = self.seed if seed is None else seed
-        g = torch.Generator().manual_seed(self.seed)
+        seed = self.seed if seed is None else seed
+        try:
+            g = torch.Generator().manual_seed(seed)
+        except (RuntimeError, TypeError, OverflowError, ValueError):
+            raise MemoryError_(f"seed: must be an integer in [0, 2**63), got {seed!r}") from None
         self.state = torch.normal(0.05, 0.027, self.shape, generator=g).clamp_(min=0)
+        self.seed = seed  # only once the state is the new one
         self.writes, self.last_write_time = 0, None
 
     # ------------------------------------------------------------------ persistence
@@ -943,6 +949,6 @@ def _positive_rate(name: str, value: float) -> float:
         v = float(value)
     except (TypeError, ValueError):
         raise MemoryError_(f"{name}: expected a number, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise MemoryError_(f"{name}: must be a finite number > 0, got {value!r}")
+    if not math.isfinite(v) or not 0 < v <= MAX_RATE:
+        raise MemoryError_(f"{name}: must be a number in (0, {MAX_RATE:g}], got {value!r}")
     return v

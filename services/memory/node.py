@@ -41,6 +41,8 @@ from .build import check_fits, memory_from_bytes, open_memory
 from .cubes import step_frames
 from .local import LocalNovelty
 
+FEATURE_LIMIT = 1e4  # backbone features are far below (ReLU6 <= 6, VGG pool5 ~1e2, patch descriptors <= 1)
+
 
 class MemoryNode:
     """A memory, its file, and its counters; used from one thread at a time."""
@@ -73,7 +75,13 @@ class MemoryNode:
         if a.ndim != 4 or tuple(a.shape[1:]) != self.feature_shape:
             raise WireError(f"{what}: shape {list(arr.shape)} is not {list(self.feature_shape)} "
                             f"or [B, {', '.join(map(str, self.feature_shape))}] (memory {self.name})")
-        return torch.from_numpy(np.array(a, dtype=np.float32))
+        t = torch.from_numpy(np.array(a, dtype=np.float32))
+        peak = float(t.abs().max()) if t.numel() else 0.0
+        if not np.isfinite(peak):
+            raise WireError(f"{what}: contains NaN or infinite values")
+        if peak > FEATURE_LIMIT:
+            raise WireError(f"{what}: values up to {peak:g}, beyond the features' range (|x| <= {FEATURE_LIMIT:g})")
+        return t
 
     def check_features(self, msg: Features) -> None:
         if self.backbone and msg.backbone != self.backbone:
