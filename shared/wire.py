@@ -279,12 +279,19 @@ def to_json(msg: Msg) -> bytes:
     return msg.model_dump_json().encode()
 
 
+MAX_JSON = 1 << 20  # a JSON message (score, state, request) is far smaller
+
+
 def from_json(data: bytes | bytearray | memoryview, model: type[M]) -> M:
     """Parse a JSON message of the given model, or raise WireError."""
+    if len(data) > MAX_JSON:
+        raise WireError(f"{model.__name__} message: {len(data)} bytes, more than a JSON message may have ({MAX_JSON})")
     try:
         obj = json.loads(bytes(data))
     except (UnicodeDecodeError, json.JSONDecodeError):
         raise WireError(f"{model.__name__} message: not JSON ({len(data)} bytes)") from None
+    except RecursionError:
+        raise WireError(f"{model.__name__} message: JSON nested too deeply") from None
     return _validate(obj, model)
 
 
@@ -338,8 +345,8 @@ def decode(data: bytes | bytearray | memoryview, model: type[M], finite: bool = 
         raise WireError(f"{name} message: header length {hlen} does not fit the {len(view)}-byte message")
     try:
         obj = json.loads(bytes(view[start:start + hlen]))
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise WireError(f"{name} message: header is not JSON") from None
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        raise WireError(f"{name} message: header is not JSON (or nested too deeply)") from None
     msg = _validate(obj, model)
     body = view[start + hlen:]
     info: TensorInfo | None = getattr(msg, "tensor", None)

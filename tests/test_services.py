@@ -275,6 +275,8 @@ def test_read_write_step_and_learn_queries(streamed):
     assert step.writes == FRAMES + 4 and step.scores[0] < read.scores[0]  # seen now: less interesting
     learn, _ = ask("learn")
     assert learn.writes == FRAMES + 6
+    with pytest.raises(RemoteError, match="no memory named 'nosuch'"):  # an answer, not silence
+        get(session, keys.memory("nosuch", "state"), timeout=10)
 
 
 def test_rates_and_reset_from_the_command_line(streamed):

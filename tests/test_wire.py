@@ -150,6 +150,40 @@ def test_hostile_rates_seeds_and_feature_values_are_refused_and_change_nothing(n
     assert VisualMemory.load(tmp_path / "m.npz").writes == writes
 
 
+def test_restore_refuses_other_sizes_kinds_and_bad_metadata_and_keeps_the_memory(node):
+    import io
+    node.request(encode(MemoryRequest(op="step"), np.random.default_rng(3).random((1, 6, 4, 4), np.float32)))
+    before, writes = node.memory.state.clone(), node.memory.writes
+    small = VisualMemory(2, 6, 2, 2, backbone="efficientnet-lite0")
+    with pytest.raises(ValueError, match="the settings give"):
+        node.restore(encode(Snapshot(memory="m"), small.to_bytes()))
+    unnamed = VisualMemory(20, 6, 2, 2)
+    with pytest.raises(ValueError, match="backbone"):
+        node.restore(encode(Snapshot(memory="m"), unnamed.to_bytes()))
+
+    def forged(**meta) -> bytes:
+        good = VisualMemory(20, 6, 2, 2, backbone="efficientnet-lite0")
+        with np.load(io.BytesIO(good.to_bytes()), allow_pickle=False) as z:
+            arrays = {k: np.array(z[k]) for k in z.files}
+        m = {**json.loads(bytes(arrays.pop("meta")).decode()), **meta}
+        buf = io.BytesIO()
+        np.savez(buf, meta=np.frombuffer(json.dumps(m).encode(), np.uint8), **arrays)
+        return encode(Snapshot(memory="m"), buf.getvalue())
+
+    for bad, match in (({"writes": -5}, "writes"), ({"last_write_time": "soon"}, "last_write_time"),
+                       ({"n": 4000}, "does not hold")):  # a header claiming 4000 cubes allocates nothing
+        with pytest.raises(ValueError, match=match):
+            node.restore(forged(**bad))
+    assert torch.equal(node.memory.state, before) and node.memory.writes == writes
+
+
+def test_deep_or_huge_json_is_one_clear_error():
+    with pytest.raises(WireError, match="nested too deeply"):
+        from_json(b"[" * 200_000 + b"]" * 200_000, RatesRequest)
+    with pytest.raises(WireError, match="more than a JSON message may have"):
+        from_json(b'{"v": 1, "kind": "rates", "x": "' + b"a" * (2 << 20) + b'"}', RatesRequest)
+
+
 def test_snapshot_restore_reset_rates_and_atomic_save(node, tmp_path):
     node.request(encode(MemoryRequest(op="step"), np.random.default_rng(1).random((3, 6, 4, 4), np.float32)))
     snap = node.snapshot()

@@ -852,6 +852,7 @@ class VisualMemory:
             raise MemoryError_(f"{what}: not a valid ivm memory file ({type(e).__name__}: {e})") from None
         try:
             shape = (int(meta["n"]), int(meta["c"]), int(meta["h"]), int(meta["w"]))
+            _check_stored_size(shape, arrays, int(meta.get("writes", 0)))  # before any state-sized allocation
             mem = cls(*shape, read_rate=float(meta["read_rate"]), write_rate=float(meta["write_rate"]),
                       seed=int(meta.get("seed", 0)), translation=bool(meta.get("translation", True)),
                       tangent=bool(meta.get("tangent", True)), device=device, dtype=dtype,
@@ -881,7 +882,10 @@ class VisualMemory:
         if usage is not None and usage.shape == (mem.n,):
             mem.usage = torch.from_numpy(usage.astype(np.float64)).to(mem.device)
         mem.writes = int(meta.get("writes", 0))
-        mem.last_write_time = meta.get("last_write_time")
+        lwt = meta.get("last_write_time")
+        if lwt is not None and (isinstance(lwt, bool) or not isinstance(lwt, int | float) or not math.isfinite(lwt)):
+            raise MemoryError_(f"{what}: bad metadata (last_write_time {lwt!r} is not a time)")
+        mem.last_write_time = lwt
         return mem
 
     @classmethod
@@ -942,6 +946,24 @@ def _pair_mix(ct: torch.Tensor) -> torch.Tensor:
     out[0::2, 0::2] = ct
     out[1::2, 1::2] = ct
     return out
+
+
+def _check_stored_size(shape: tuple[int, int, int, int], arrays: dict[str, np.ndarray], writes: int) -> None:
+    """ValueError unless the metadata's shape is what the stored arrays hold (checked from the
+    arrays, which the payload bounds, so a header claiming a huge memory allocates nothing)."""
+    n, c, h, w = shape
+    if min(shape) < 1 or h * w > 1 << 16:
+        raise ValueError(f"shape {shape} is not a memory's")
+    if writes < 0:
+        raise ValueError(f"writes {writes} < 0")
+    if "reals" in arrays:
+        reals, pairs = arrays["reals"], arrays.get("pairs")
+        if (pairs is None or reals.ndim != 3 or pairs.ndim != 4 or reals.shape[1:] != (c, n)
+                or pairs.shape[1:] != (c, n, 2) or reals.shape[0] + 2 * pairs.shape[0] != h * w):
+            got = (reals.shape, None if pairs is None else pairs.shape)
+            raise ValueError(f"stored spectrum of shapes {got} does not hold {n} cubes of {c}x{h}x{w}")
+    elif "state" in arrays and arrays["state"].shape != shape:
+        raise ValueError(f"state of shape {arrays['state'].shape} is not {shape}")
 
 
 def _positive_rate(name: str, value: float) -> float:

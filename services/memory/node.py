@@ -40,6 +40,7 @@ from shared.wire import (
 from .build import check_fits, memory_from_bytes, open_memory
 from .cubes import step_frames
 from .local import LocalNovelty
+from .memory import MemoryError_
 
 FEATURE_LIMIT = 1e4  # backbone features are far below (ReLU6 <= 6, VGG pool5 ~1e2, patch descriptors <= 1)
 
@@ -146,9 +147,26 @@ class MemoryNode:
             raise WireError("restore: the snapshot carries no memory")
         mem = memory_from_bytes(body.tobytes(), self.cfg, "restore snapshot")
         check_fits(mem, self.feature_shape, self.backbone, "restore snapshot")
+        self.check_same_kind(mem, "restore snapshot")
         self.memory = mem
         self._saved_writes = -1  # save soon
         return self.state()
+
+    def check_same_kind(self, mem, what: str) -> None:
+        """MemoryError_ unless ``mem`` is a memory of the settings' kind and size (and of this backbone)."""
+        cur = self.memory
+        if type(mem) is not type(cur):
+            raise MemoryError_(f"{what}: a {type(mem).__name__}, this memory is a {type(cur).__name__} (mode "
+                               f"{self.cfg.mode})")
+        if isinstance(cur, LocalNovelty):
+            got = {k: (m.n, m.c) for k, m in mem.mems.items()}
+            want = {k: (m.n, m.c) for k, m in cur.mems.items()}
+        else:
+            got, want = mem.shape, cur.shape
+        if got != want:
+            raise MemoryError_(f"{what}: holds {got}, the settings give {want}")
+        if self.backbone and mem.backbone != self.backbone:
+            raise MemoryError_(f"{what}: written with backbone {mem.backbone!r}, this memory takes {self.backbone!r}")
 
     def reset(self, data: bytes) -> MemoryState:
         req = from_json(data, ResetRequest) if data else ResetRequest()

@@ -202,6 +202,9 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
                 elif name in workers:
                     workers[name].offer_query(op, query)  # answered (and dropped) by its worker
                     return
+                elif name not in {m.name for m in deploy.memories}:  # nobody serves it: say so
+                    raise ValueError(f"no memory named {name!r} (configured: "
+                                     f"{', '.join(m.name for m in deploy.memories)})")
             except Exception as e:  # noqa: BLE001 - always answer
                 reply_error(query, str(e))
             query.drop()
