@@ -24,8 +24,6 @@ def add_config_flags(p: argparse.ArgumentParser, with_file: bool = True) -> None
     g.add_argument("--motion-weight", type=float, help="local: weight of motion against appearance (default 2)")
     g.add_argument("--map-horizon", type=int,
                    help="local: the map shows what is new against the memory of N written frames ago (100)")
-    g.add_argument("--score-from-map", dest="score_from_map", action="store_const", const=True,
-                   help="local: score against the memory of --map-horizon frames ago as well")
     g.add_argument("--match", type=float, help="local: below this cosine a patch takes a free cube (default 0.9)")
     g.add_argument("--decision", choices=["event", "rank"],
                    help="interesting = starts a top-K event of the window (local default) or ranks top K (paper)")

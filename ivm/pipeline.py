@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -29,6 +27,7 @@ from services.memory.local import LocalNovelty
 from services.memory.memory import MemoryError_
 from services.scorer import StreamRanker
 from shared.config import IvmConfig
+from shared.files import atomic_write
 
 
 class Progress:
@@ -49,19 +48,6 @@ class Progress:
             eta = f", eta {max(self.total - self.count, 0) / rate:.0f}s" if self.total and rate > 0 else ""
             print(f"  {self.what} {self.count}{tot} ({rate:.1f}/s{eta}){' ' + note if note else ''}",
                   file=self.stream, flush=True)
-
-
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Call write(tmp) on a temporary file beside path, then rename it over path."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def build_memory(cfg: IvmConfig, encoder: Encoder | Extractor) -> Memory:
@@ -167,7 +153,7 @@ def write_results(run: OnlineRun, path: Path) -> None:
 def save_maps(run: OnlineRun, path: Path) -> None:
     """DIR/maps.npy: float32 (frames, gh, gw), row 0 at the top of the frame, the grid covering it all."""
     maps = np.stack([f.novelty for f in run.frames]).astype(np.float32)
-    atomic_write(path, lambda p: np.save(p.open("wb"), maps, allow_pickle=False))
+    atomic_write(path, lambda p: np.save(p, maps, allow_pickle=False))
 
 
 def save_online_outputs(run: OnlineRun, out: Path, source: str, cfg: IvmConfig, top_n: int = 8,

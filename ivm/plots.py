@@ -12,9 +12,10 @@ import cv2  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from shared.files import atomic_write  # noqa: E402
+
 
 def _save(fig, path: Path) -> Path:
-    from .pipeline import atomic_write
     atomic_write(Path(path), lambda p: fig.savefig(p, dpi=110, bbox_inches="tight", format="png"))
     plt.close(fig)
     return Path(path)
@@ -58,7 +59,6 @@ def montage(frames: Sequence[np.ndarray], labels: Sequence[str], path: Path, col
     for k, (f, t) in enumerate(zip(frames, labels, strict=True)):
         r, c = divmod(k, cols)
         grid[r * h:(r + 1) * h, c * w:(c + 1) * w] = _label(cv2.resize(f, (w, h)), t)
-    from .pipeline import atomic_write
     atomic_write(path, lambda p: cv2.imwrite(str(p.with_suffix(".png")) if p.suffix != ".png" else str(p),
                                              cv2.cvtColor(grid, cv2.COLOR_RGB2BGR)))
     return path

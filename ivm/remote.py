@@ -94,7 +94,7 @@ def memory_client(deploy: DeployConfig, args: argparse.Namespace) -> None:
         if action == "snapshot":
             [(_, data)] = get(session, keys.memory(name, "snapshot"), timeout=args.timeout)[:1]
             msg, body = decode(data, Snapshot)
-            from .pipeline import atomic_write
+            from shared.files import atomic_write
             atomic_write(Path(args.file), lambda p: p.write_bytes(data))
             print(json.dumps({"memory": msg.memory, "writes": msg.writes, "file": args.file,
                               "bytes": len(data), "state_bytes": 0 if body is None else int(body.size)}))

@@ -61,8 +61,6 @@ class IvmConfig(BaseModel):
                                  "novelty against appearance's (1)")
     map_horizon: int = Field(100, ge=0, le=100_000, description="local mode: the map shows what is new against the "
                              "memory as it was this many written frames ago (0: the score's own map)")
-    score_from_map: bool = Field(False, description="local mode: pool the score from that map too (interest fades on "
-                                 "the horizon's time scale)")
     decision: Literal["event", "rank"] = Field("event", description="event: a frame that starts one of the window's "
                                                "top-K distinct events; rank: a frame in the window's top K")
     read_rate: float = Field(5.0, gt=0, le=MAX_RATE, description="gamma_r, reading rate of eq. (5)")

@@ -69,24 +69,19 @@ def test_interest_fades_after_the_write_delay():
         assert all(v > 0.99 for v in s[:delay + 1]) and all(v < 1e-3 for v in s[delay + 1:]), (delay, s)
 
 
-def test_the_map_keeps_what_is_new_for_its_horizon_and_the_score_can_follow_it():
+def test_the_map_keeps_what_is_new_for_its_horizon_while_the_score_moves_on():
     g = torch.Generator().manual_seed(4)
     scene, obj = torch.rand(8, 4, 4, generator=g), torch.rand(8, 4, 4, generator=g)
     with_obj = scene.clone()
     with_obj[:, 1, 2] = obj[:, 1, 2]  # one cell changes
-    for score_from_map in (False, True):
-        nov = LocalNovelty(8, 0, memory_size=64, map_horizon=3, match=0.999, score_from_map=score_from_map)
-        for _ in range(5):
-            nov.step(scene)  # the scene is known, and older than the horizon
-        steps = [nov.step(with_obj) for _ in range(6)]
-        peaks = [divmod(int(s.map.argmax()), 4) for s in steps]
-        assert peaks[:4] == [(1, 2)] * 4  # written at once, yet on the map for 3 more frames
-        assert float(steps[5].map.max()) < 0.5 * float(steps[0].map.max())  # then known
-        later = [s.score for s in steps[1:4]]
-        if score_from_map:
-            assert min(later) > 0.5 * steps[0].score  # the score follows the map
-        else:
-            assert max(later) < 0.1 * steps[0].score  # the score lost interest at once
+    nov = LocalNovelty(8, 0, memory_size=64, map_horizon=3, match=0.999)
+    for _ in range(5):
+        nov.step(scene)  # the scene is known, and older than the horizon
+    steps = [nov.step(with_obj) for _ in range(6)]
+    peaks = [divmod(int(s.map.argmax()), 4) for s in steps]
+    assert peaks[:4] == [(1, 2)] * 4  # written at once, yet on the map for 3 more frames
+    assert float(steps[5].map.max()) < 0.5 * float(steps[0].map.max())  # then known
+    assert max(s.score for s in steps[1:4]) < 0.1 * steps[0].score  # the score lost interest at once
 
 
 def test_local_novelty_saves_and_refuses_wrong_features(tmp_path):

@@ -217,7 +217,11 @@ def test_garbage_and_bad_tensors_on_the_features_key_are_refused(streamed):
            encode(Features(camera="front", seq=999, capture_time=0, backbone="efficientnet-lite0"),
                   np.zeros((320, 5, 10), np.float32)),
            encode(Features(camera="front", seq=999, capture_time=0, backbone="vgg16"),
-                  np.zeros((320, 10, 10), np.float32))]
+                  np.zeros((320, 10, 10), np.float32)),
+           encode(Features(camera="front", seq=999, capture_time=0, backbone="efficientnet-lite0"),
+                  np.zeros((8, 320, 10, 10), np.float32)),  # a batch of 8 in one publication: refused as one
+           encode(Features(camera="front", seq=999, capture_time=0, backbone="efficientnet-lite0"),
+                  np.full((320, 10, 10), 1e20, np.float32))]  # finite, but no feature is that large
     for payload in bad:
         session.put(keys.features("front"), payload)
     wait_for(lambda: state().refused >= before.refused + len(bad), 20, "the memory to refuse the messages")

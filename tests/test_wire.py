@@ -216,6 +216,22 @@ def test_scorer_node_ranks_in_order_and_writes_subt_results(tmp_path):
     assert lines[0] == "10 0.100000" and len([ln for ln in lines if ln]) == 5
 
 
+def test_scorer_refuses_forged_sequence_numbers_and_unbounded_camera_names():
+    s = ScorerNode(IvmConfig(), cameras=["front"], max_other=3)
+
+    def raw(cam: str, seq: int) -> RawScore:
+        return RawScore(camera=cam, seq=seq, capture_time=0, memory="m", raw=0.5, cubes=[0.5], writes=1)
+    s.push(raw("front", 0))
+    with pytest.raises(ValueError, match="not a frame of this stream"):
+        s.push(raw("front", 2**62))
+    assert s.push(raw("front", 1))[0].seq == 1  # the real stream goes on
+    for k in range(3):
+        s.push(raw(f"made-up-{k}", 0))
+    with pytest.raises(ValueError, match="not configured"):
+        s.push(raw("made-up-3", 0))
+    assert s.push(raw("front", 2))[0].seq == 2 and len(s.cameras) == 4
+
+
 def test_latest_slot_drops_old_frames_for_live_cameras_and_waits_for_files():
     slot = LatestSlot()
     for i in range(5):

@@ -121,19 +121,10 @@ def frames_to_tensor(frames: list[np.ndarray] | np.ndarray) -> torch.Tensor:
 
 def save_model(model: Autoencoder, path: str | Path, extra: dict | None = None) -> None:
     """Save the autoencoder's weights and backbone id atomically."""
-    import os
-    import tempfile
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save({"backbone": model.encoder.name, "encoder": model.encoder.net.state_dict(),
-                    "decoder": model.decoder.state_dict(), **(extra or {})}, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    from shared.files import atomic_write
+    state = {"backbone": model.encoder.name, "encoder": model.encoder.net.state_dict(),
+             "decoder": model.decoder.state_dict(), **(extra or {})}
+    atomic_write(path, lambda tmp: torch.save(state, tmp))
 
 
 def load_model(path: str | Path) -> tuple[Autoencoder, dict]:

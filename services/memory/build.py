@@ -44,7 +44,6 @@ def new_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: st
         return LocalNovelty(c - motion, motion, cfg.patch_memory_size, cfg.motion_memory_size, cfg.read_rate,
                             cfg.write_rate, cfg.match, write_delay=cfg.write_delay, pool_top=cfg.pool_top,
                             motion_weight=cfg.motion_weight, map_horizon=cfg.map_horizon,
-                            score_from_map=cfg.score_from_map,
                             tangent=cfg.tangent, seed=cfg.seed, device=cfg.device, backbone=backbone)
     h, w = cfg.cube_size or (H, W)
     if H % h or W % w:
@@ -100,4 +99,7 @@ def open_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: s
     mem.read_rate, mem.write_rate = cfg.read_rate, cfg.write_rate
     if isinstance(mem, VisualMemory):
         mem.translation, mem.tangent = cfg.translation, cfg.tangent
+    else:  # how it is read and scored is the run's setting; what it learned (cubes, scales) is the file's
+        mem.write_delay, mem.map_horizon = cfg.write_delay, cfg.map_horizon
+        mem.pool_top, mem.motion_weight = cfg.pool_top, cfg.motion_weight
     return mem

@@ -17,9 +17,7 @@ The map can keep pointing at what is new for longer than the score stays high: w
 ``map_horizon`` H > 0 the map is read, from the same cosines, against the cubes that were
 taken more than H written frames ago only (each cube keeps the frame it was taken at), i.e.
 against what the memory knew H frames ago.  An object that entered and stays is then still on
-the map for H frames, while the frame's score has already lost interest in it.  With
-``score_from_map`` the score is pooled from that map too: interest then fades on the
-horizon's time scale while every frame is still written at once.
+the map for H frames, while the frame's score has already lost interest in it.
 
 Example::
 
@@ -44,7 +42,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .memory import MemoryError_, write_atomically
+from shared.files import write_atomically
+
+from .memory import MemoryError_
 from .patches import PatchMemory
 
 FORMAT = "ivm-local-novelty-1"
@@ -85,7 +85,7 @@ class LocalNovelty:
     def __init__(self, appearance: int, motion: int = 0, memory_size: int = 8192, motion_memory_size: int = 2048,
                  read_rate: float = 5.0, write_rate: float = 5.0, match: float = 0.9, motion_match: float = 0.95,
                  top: int = 16, write_delay: int = 0, pool_top: int = 5, motion_weight: float = 1.0,
-                 map_horizon: int = 0, score_from_map: bool = False,
+                 map_horizon: int = 0,
                  tangent: bool = True, seed: int = 0, device: str | torch.device = "cpu", backbone: str = "") -> None:
         if appearance < 1 or motion < 0:
             raise MemoryError_(f"local novelty: needs appearance channels >= 1 and motion >= 0, got {appearance}, "
@@ -99,7 +99,7 @@ class LocalNovelty:
             self.mems["motion"] = PatchMemory(motion_memory_size, motion, read_rate, write_rate, motion_match, top,
                                               tangent, seed, device)
         self.write_delay, self.pool_top, self.motion_weight = int(write_delay), int(pool_top), float(motion_weight)
-        self.map_horizon, self.score_from_map = int(map_horizon), bool(score_from_map)
+        self.map_horizon = int(map_horizon)
         self.backbone, self.device = backbone, torch.device(device)
         self.scales: dict[str, Scale] | None = None  # calibrated; None: each stream's own past
         self._pending: dict[str, deque[torch.Tensor]] = {}
@@ -187,8 +187,7 @@ class LocalNovelty:
             if old is not None:
                 old += weight * scale.apply(r.older)
         nmap = (old if old is not None else now).reshape(gh, gw).cpu()
-        score = self._pool(old if old is not None and self.score_from_map else now)
-        return LocalStep(score, nmap, cues, pooled), nears
+        return LocalStep(self._pool(now), nmap, cues, pooled), nears
 
     def read(self, x: torch.Tensor, stream: str = "") -> LocalStep:
         """Novelty of one frame's cells against the memories (nothing is written)."""
@@ -254,7 +253,7 @@ class LocalNovelty:
     # ------------------------------------------------------------------ persistence
     def metadata(self) -> dict:
         return {"format": FORMAT, "channels": self.channels, "write_delay": self.write_delay,
-                "map_horizon": self.map_horizon, "score_from_map": self.score_from_map,
+                "map_horizon": self.map_horizon,
                 "pool_top": self.pool_top, "motion_weight": self.motion_weight, "backbone": self.backbone,
                 "writes": self._frames_written, "last_write_time": self.last_write_time,
                 "scales": None if self.scales is None else {k: [s.median, s.q99] for k, s in self.scales.items()},
@@ -288,8 +287,7 @@ class LocalNovelty:
             nov = cls(int(ch["appearance"]), int(ch["motion"]), int(app["n"]), int(mot.get("n", 1)),
                       float(app["read_rate"]), float(app["write_rate"]), float(app["match"]),
                       float(mot.get("match", 0.95)), int(app["top"]), int(meta["write_delay"]), int(meta["pool_top"]),
-                      float(meta["motion_weight"]), int(meta.get("map_horizon", 0)),
-                      bool(meta.get("score_from_map", False)), bool(app["tangent"]),
+                      float(meta["motion_weight"]), int(meta.get("map_horizon", 0)), bool(app["tangent"]),
                       int(app["seed"]), device, str(meta.get("backbone", "")))
             for cue in nov.mems:
                 part = {k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(cue + ".")}

@@ -94,7 +94,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -103,6 +102,7 @@ import numpy as np
 import torch
 
 from shared.config import MAX_RATE  # rate * tan(3.14159 / 2) stays far from float32's range
+from shared.files import write_atomically
 
 TAN_SCALE = 3.14159 / 2  # slightly below pi/2, so that tan() stays finite at similarity 1
 _EPS = 1e-12
@@ -897,23 +897,6 @@ class VisualMemory:
         except OSError as e:
             raise MemoryError_(f"memory file {path}: cannot read ({e.strerror})") from None
         return cls.from_bytes(data, device=device, dtype=dtype, what=f"memory file {path}")
-
-
-def write_atomically(path: str | os.PathLike, data: bytes) -> Path:
-    """Write bytes to a temporary file in the same folder, fsync, then rename it over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def _numpy(t: torch.Tensor) -> np.ndarray:

@@ -186,7 +186,11 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
                 if msg.camera != camera:
                     raise WireError(f"header camera {msg.camera!r} does not match the key's {camera!r}")
                 worker.node.check_features(msg)
-                worker.offer_frame(msg, worker.node.frames_tensor(arr, f"features of camera {camera}"))
+                x = worker.node.frames_tensor(arr, f"features of camera {camera}")
+                if x.shape[0] != 1:  # refused as one, before anything is written
+                    raise WireError(f"features of camera {camera}: a publication carries one frame, this one "
+                                    f"{x.shape[0]}")
+                worker.offer_frame(msg, x)
             except Exception as e:  # noqa: BLE001 - bad bytes are refused; the service goes on
                 worker.node.refused += 1
                 log(SERVICE, f"refused a publication on {key}: {e}")

@@ -67,20 +67,36 @@ class CameraRanking:
             self.file.close()
 
 
-class ScorerNode:
-    """Rankings of every camera seen; frames that arrive out of order are refused."""
+MAX_GAP = 1_000_000  # frames a camera's sequence number may jump (drops of a live camera are far fewer)
 
-    def __init__(self, cfg: IvmConfig, results_dir: str | Path | None = None) -> None:
+
+class ScorerNode:
+    """Rankings of every camera seen; frames out of order or far ahead are refused.
+
+    ``cameras``: the configured camera names; others are ranked too (a camera added to a running
+    robot), up to ``max_other`` of them, so that made-up names cannot grow the scorer without bound.
+    """
+
+    def __init__(self, cfg: IvmConfig, results_dir: str | Path | None = None, cameras: list[str] | None = None,
+                 max_other: int = 32) -> None:
         self.cfg = cfg
         self.results = Path(results_dir) if results_dir else None
         self.cameras: dict[str, CameraRanking] = {}
+        self.configured, self.max_other = set(cameras or []), max_other
 
     def push(self, raw: RawScore) -> tuple[Score, Event | None]:
         cam = self.cameras.get(raw.camera)
         if cam is None:
+            others = sum(1 for c in self.cameras if c not in self.configured)
+            if raw.camera not in self.configured and others >= self.max_other:
+                raise ValueError(f"camera {raw.camera}: not configured, and {others} other cameras are ranked "
+                                 "already (the most this scorer takes)")
             cam = self.cameras[raw.camera] = CameraRanking(raw.camera, self.cfg, self.results)
         if raw.seq <= cam.last_seq:
             raise ValueError(f"camera {raw.camera}: frame {raw.seq} after frame {cam.last_seq} (out of order)")
+        if cam.last_seq >= 0 and raw.seq > cam.last_seq + MAX_GAP:
+            raise ValueError(f"camera {raw.camera}: frame {raw.seq} is {raw.seq - cam.last_seq} frames after frame "
+                             f"{cam.last_seq} (more than {MAX_GAP}: not a frame of this stream)")
         return cam.push(raw)
 
     def close(self) -> None:

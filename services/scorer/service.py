@@ -26,7 +26,7 @@ SERVICE = "scorer"
 def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Rank every camera's frames until SIGTERM/SIGINT (or ``stop`` is set)."""
     stop = stop or StopFlag().install()
-    node = ScorerNode(deploy.settings, deploy.scorer.results_dir)
+    node = ScorerNode(deploy.settings, deploy.scorer.results_dir, cameras=[c.name for c in deploy.cameras])
     lock = threading.Lock()
     with service_session(deploy, SERVICE, instance_id(SERVICE)) as (session, keys):
         pubs: dict[str, tuple[zenoh.Publisher, zenoh.Publisher]] = {}

@@ -1,0 +1,41 @@
+"""Files written whole or not at all: a temporary file beside the target, fsync, then rename.
+
+Example::
+
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "out.txt"
+    >>> atomic_write(p, lambda tmp: tmp.write_text("done"))
+    >>> p.read_text()
+    'done'
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[Path], object]) -> Path:
+    """Call ``write(tmp)`` on a temporary file in ``path``'s folder, fsync it, then rename it over ``path``.
+
+    A crash leaves the old file (or none) and at worst a ``.NAME.*`` temporary, never a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_atomically(path: str | os.PathLike, data: bytes) -> Path:
+    """Write bytes to ``path`` atomically (see ``atomic_write``)."""
+    return atomic_write(path, lambda tmp: tmp.write_bytes(data))
