@@ -21,6 +21,7 @@ from pathlib import Path
 from shared.config import DeployConfig, load_deploy
 
 SERVICE_ORDER = ("encoder", "memory", "scorer")
+RESTART_WINDOW = 60.0  # ivm up restarts a service at most --max-restarts times within this many seconds
 
 
 def add_zenoh_flags(p: argparse.ArgumentParser) -> None:
@@ -222,12 +223,31 @@ def cmd_up(args: argparse.Namespace) -> int:
                   f"   |   ivm memory state -e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}")
             print(f"  logs:    {run_dir}   (Ctrl-C stops everything)", flush=True)
             quiet_since: float | None = None
+            restarts: dict[str, list[float]] = {}  # when each service was restarted
+            due: dict[str, float] = {}  # a dead service's restart time (back-off)
             while not stop.wait(0.5):
-                dead = [(n, p.returncode) for n, p in procs if p.poll() is not None]
-                if dead:
-                    print(f"ivm up: {dead[0][0]} exited with code {dead[0][1]} (see {run_dir}); stopping",
-                          file=sys.stderr)
-                    return 1
+                now = time.monotonic()
+                for name, p in procs:
+                    if p.poll() is None or name in due:
+                        continue
+                    recent = [t for t in restarts.get(name, []) if now - t < RESTART_WINDOW]
+                    if len(recent) >= args.max_restarts:
+                        print(f"ivm up: {name} exited with code {p.returncode} (see {run_dir}); "
+                              + (f"{len(recent)} restarts in {RESTART_WINDOW:.0f}s already; " if recent else "")
+                              + "stopping", file=sys.stderr, flush=True)
+                        return 1
+                    wait = min(30.0, 0.5 * 2 ** len(recent))
+                    print(f"ivm up: {name} exited with code {p.returncode} (see {run_dir}/{name}.log); restarting "
+                          f"it in {wait:.1f}s (restart {len(recent) + 1} of at most {args.max_restarts} in "
+                          f"{RESTART_WINDOW:.0f}s)", file=sys.stderr, flush=True)
+                    due[name] = now + wait
+                for name, at in list(due.items()):
+                    if now >= at:
+                        k = next(i for i, (n, _) in enumerate(procs) if n == name)
+                        procs[k] = (name, _spawn(base + [name, "-c", str(cfg_file)], run_dir, name))
+                        restarts.setdefault(name, []).append(now)
+                        del due[name]
+                        print(f"ivm up: {name} restarted", file=sys.stderr, flush=True)
                 if args.exit_when_done and deploy.cameras:
                     done = all(c.name in statuses and statuses[c.name].state == "finished"
                                and scored.get(c.name, -1) >= statuses[c.name].last_seq for c in deploy.cameras)
@@ -255,6 +275,9 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     add_camera_flag(u)
     u.add_argument("--run-dir", help="folder for deploy.json and each service's log (default: a temp folder)")
     u.add_argument("--start-timeout", type=float, default=180.0, help="seconds to wait for the services")
+    u.add_argument("--max-restarts", type=int, default=5,
+                   help="restart a service that dies, with back-off 0.5 s .. 30 s, at most this many times in 60 s; "
+                        "then stop everything and exit 1 (0: stop at the first death)")
     u.add_argument("--exit-when-done", action="store_true",
                    help="stop when every (finite) camera has finished and its last frame was scored")
     add_settings(u)

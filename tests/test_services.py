@@ -297,17 +297,24 @@ def test_rates_and_reset_from_the_command_line(streamed):
     assert names == ["front", "rear"]
 
 
-def test_killed_service_token_disappears_and_up_stops_the_rest(streamed):
+def test_a_killed_service_is_restarted_until_the_limit_then_up_stops_the_rest(streamed):
     seen, up = streamed["seen"], streamed["up"]
-    [token] = seen.tokens("scorer")
-    pid = int(token.rsplit("-", 1)[-1])
-    os.kill(pid, signal.SIGKILL)
-    wait_for(lambda: not seen.tokens("scorer"), 10, "the killed scorer's token to disappear")
-    assert up.wait(90) == 1  # ivm up noticed, stopped the others and failed
+    others = (seen.tokens("encoder"), seen.tokens("memory"))
+    pids = []
+    for k in range(6):  # ivm up restarts it 5 times (back-off 0.5 s .. 8 s), then gives up
+        wait_for(lambda: len(seen.tokens("scorer")) == 1, 60, f"scorer number {k + 1}", [up])
+        [token] = seen.tokens("scorer")
+        pids.append(int(token.rsplit("-", 1)[-1]))
+        os.kill(pids[-1], signal.SIGKILL)
+        wait_for(lambda t=token: t not in seen.tokens("scorer"), 10, "the killed scorer's token to disappear")
+        if k == 0:
+            assert up.poll() is None and (seen.tokens("encoder"), seen.tokens("memory")) == others  # the rest runs on
+    assert len(set(pids)) == 6  # a new process each time
+    assert up.wait(90) == 1  # past the limit: ivm up stopped the others and failed
     wait_for(lambda: not seen.tokens("encoder") and not seen.tokens("memory"), 30, "the other tokens to go")
     assert seen.tokens("router")  # the router was not ivm up's
     out = up.stdout.read()
-    assert "scorer exited" in out
+    assert "scorer exited" in out and out.count("scorer restarted") == 5 and "restarts in 60s already" in out
     assert Path(streamed["tmp"] / "front.npz").exists()  # saved on SIGTERM
     saved = VisualMemory.load(streamed["tmp"] / "front.npz")
     assert saved.writes == FRAMES
