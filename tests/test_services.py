@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import yaml
 import zenoh
 
@@ -493,3 +494,84 @@ def test_up_with_the_local_default_publishes_scores_with_their_maps(tmp_path, bi
     assert any(30 <= f <= 33 for f in flagged), flagged  # the scene cut near frame 30
     assert len(flagged) < 80 // 5
     assert len((tmp_path / "results" / "cam.txt").read_text().splitlines()) == 80
+
+
+def test_kill_9_of_the_memory_loses_no_reported_write(tmp_path):
+    """The memory service killed at random moments while frames stream in: after each restart
+    it holds every write it had reported (a published raw score), and its state is that of an
+    uninterrupted memory over the same frames."""
+    import random
+
+    from services.memory.node import MemoryNode
+    from shared.config import IvmConfig, MemorySettings
+    from shared.wire import RawScore
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    robot = f"wal{os.getpid()}"
+    settings = {"preset": "paper", "memory_size": 50}
+    cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [endpoint], "listen": ["tcp/127.0.0.1:0"]},
+           "services": ["memory"], "memories": [{"name": "m", "file": str(tmp_path / "m.npz"), "save_every": 2}],
+           "settings": settings}
+    (tmp_path / "m.yaml").write_text(yaml.safe_dump(cfg))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    router = subprocess.Popen([*IVM, "router", "-l", endpoint, "--robot", robot], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    keys = Keys(robot)
+    rng = np.random.default_rng(7)
+    frames = [rng.random((320, 10, 10), np.float32) for _ in range(60)]
+    reported: list[int] = []
+    lock = threading.Lock()
+
+    def on_raw(sample: zenoh.Sample) -> None:
+        with lock:
+            reported.append(from_json(sample.payload.to_bytes(), RawScore).writes)
+
+    def start() -> subprocess.Popen:
+        return subprocess.Popen([*IVM, "memory", "-c", str(tmp_path / "m.yaml")], env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def writes(session) -> int:
+        return from_json(get(session, keys.memory("m", "state"), timeout=20)[0][1], MemoryState).writes
+
+    random.seed(1)
+    try:
+        with zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))) as session:
+            sub = session.declare_subscriber(keys.raw("*"), on_raw)
+            mem, sent = start(), 0
+            for _ in range(3):  # three kills, at random moments of the stream
+                wait_for(lambda: _alive(session, keys), 60, "the memory service", [mem])
+                for _ in range(random.randint(5, 15)):
+                    session.put(keys.features("c"), encode(Features(camera="c", seq=sent, capture_time=0.0,
+                                                                    backbone="efficientnet-lite0"), frames[sent]))
+                    sent += 1
+                    time.sleep(random.uniform(0.0, 0.08))
+                time.sleep(random.uniform(0.0, 0.5))
+                mem.kill()  # SIGKILL
+                mem.wait(30)
+                with lock:
+                    last = max(reported, default=0)
+                mem = start()
+                wait_for(lambda: _alive(session, keys), 60, "the restarted memory service", [mem])
+                got = writes(session)
+                assert got >= last, f"reported {last} writes before kill -9, {got} after the restart"
+            # the same frames through a memory that never stopped
+            twin = MemoryNode(MemorySettings(name="t"), IvmConfig(**settings), 320, (10, 10),
+                              backbone="efficientnet-lite0")
+            for seq in range(writes(session)):
+                twin.online([(Features(camera="c", seq=seq, capture_time=0.0, backbone="efficientnet-lite0"),
+                              torch.from_numpy(frames[seq][None]))])
+            snap = get(session, keys.memory("m", "snapshot"), timeout=30)[0][1]
+            _, body = decode(snap, Snapshot)
+            restored = VisualMemory.from_bytes(body.tobytes())
+            assert torch.equal(restored.state, twin.memory.state) and restored.writes == twin.memory.writes
+            sub.undeclare()
+            mem.terminate()
+            mem.wait(60)
+    finally:
+        router.terminate()
+        router.wait(30)
+
+
+def _alive(session, keys) -> bool:
+    replies = list(session.liveliness().get(f"{keys.root}/alive/memory/**", timeout=2))
+    return any(r.ok is not None for r in replies)

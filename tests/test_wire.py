@@ -198,7 +198,7 @@ def test_snapshot_restore_reset_rates_and_atomic_save(node, tmp_path):
     assert node.reset(b"").writes == 0
     reloaded = MemoryNode(MemorySettings(name="m", file=str(tmp_path / "m.npz")),
                           IvmConfig(preset="paper", memory_size=20, cube_size=(2, 2)), 6, (4, 4))
-    assert reloaded.memory.writes == 12  # the saved file, not the reset
+    assert reloaded.memory.writes == 0  # a reset that was answered is on disk (the write log compacts at once)
 
 
 def test_scorer_node_ranks_in_order_and_writes_subt_results(tmp_path):
@@ -271,3 +271,41 @@ def test_shipped_deploy_files_are_valid(name):
     assert d.services and d.zenoh.mode in ("peer", "client")
     if name.startswith("robot/"):
         assert d.robot == "rover1" and d.hub is None
+
+
+def test_every_step_survives_a_crash_and_a_restart_equals_the_uninterrupted_memory(tmp_path):
+    """kill -9 at any point: a node opened on the same file is the snapshot plus the log replayed."""
+    from services.memory.wal import WriteLog
+    cfg = IvmConfig(preset="paper", memory_size=20, cube_size=(2, 2), seed=3)
+    settings = MemorySettings(name="m", file=str(tmp_path / "m.npz"), save_every=1e9)  # never saved on its own
+    crashed = MemoryNode(settings, cfg, 6, (4, 4), backbone="efficientnet-lite0")
+    twin = MemoryNode(MemorySettings(name="t"), cfg, 6, (4, 4), backbone="efficientnet-lite0")  # never stops
+    rng = np.random.default_rng(5)
+
+    def frame(seq: int) -> tuple[Features, torch.Tensor]:
+        return (Features(camera="c", seq=seq, capture_time=0.0, backbone="efficientnet-lite0"),
+                torch.from_numpy(rng.random((1, 6, 4, 4), np.float32)))
+    for seq in range(7):
+        f = frame(seq)
+        reported = crashed.online([f])[0].writes
+        twin.online([f])
+    crashed.rates(to_json(RatesRequest(read_rate=3.0)))
+    twin.rates(to_json(RatesRequest(read_rate=3.0)))
+    f = frame(7)
+    reported = crashed.online([f])[0].writes
+    twin.online([f])
+    # the process dies here: nothing saved since start, only the log; its last record torn in half
+    log = tmp_path / "m.npz.wal"
+    with open(log, "ab") as fh:
+        fh.write(b"F\x10\x00\x00")
+    back = MemoryNode(settings, cfg, 6, (4, 4), backbone="efficientnet-lite0")
+    assert back.replayed == 9 and back.memory.writes == reported == twin.memory.writes
+    assert torch.equal(back.memory.state, twin.memory.state) and back.memory.read_rate == 3.0
+    # a crash between saving the snapshot and switching to the new log: the old log is not replayed twice
+    back.log.prepare("gen-never-switched")
+    back.memory.wal = "gen-never-switched"
+    back.memory.save(back.file)
+    again = MemoryNode(settings, cfg, 6, (4, 4), backbone="efficientnet-lite0")
+    assert again.replayed == 0 and torch.equal(again.memory.state, twin.memory.state)
+    assert not list(tmp_path.glob(".m.npz*"))  # the crash's temporaries are gone
+    assert WriteLog(log).path.exists()

@@ -106,6 +106,7 @@ class LocalNovelty:
         self._history: dict[str, dict[str, deque[float]]] = {}
         self.last_write_time: float | None = None
         self._frames_written = 0
+        self.wal: str | None = None  # the generation of the write log this state goes with (wal.py)
 
     # ------------------------------------------------------------------ shape and counters
     @property
@@ -253,7 +254,7 @@ class LocalNovelty:
     # ------------------------------------------------------------------ persistence
     def metadata(self) -> dict:
         return {"format": FORMAT, "channels": self.channels, "write_delay": self.write_delay,
-                "map_horizon": self.map_horizon,
+                "map_horizon": self.map_horizon, "wal": self.wal,
                 "pool_top": self.pool_top, "motion_weight": self.motion_weight, "backbone": self.backbone,
                 "writes": self._frames_written, "last_write_time": self.last_write_time,
                 "scales": None if self.scales is None else {k: [s.median, s.q99] for k, s in self.scales.items()},
@@ -296,6 +297,7 @@ class LocalNovelty:
                 nov.scales = {k: Scale(float(a), float(b)) for k, (a, b) in meta["scales"].items()}
             nov._frames_written = int(meta.get("writes", 0))
             nov.last_write_time = meta.get("last_write_time")
+            nov.wal = meta.get("wal") if isinstance(meta.get("wal"), str) else None
         except (KeyError, TypeError, ValueError) as e:
             raise MemoryError_(f"{what}: bad metadata ({e})") from None
         return nov

@@ -292,6 +292,7 @@ class VisualMemory:
         self.device, self.dtype = torch.device(device), dtype
         self.read_eps, self.write_eps = read_eps, write_eps
         self.backbone = backbone
+        self.wal: str | None = None  # the generation of the write log this state goes with (wal.py)
         self.seed = seed
         self.pack = SpectralPacking(self.h, self.w, self.device)
         self._acc = torch.float64 if dtype == torch.float64 else torch.float32  # accumulation dtype
@@ -815,7 +816,8 @@ class VisualMemory:
                 "read_rate": self.read_rate, "write_rate": self.write_rate, "backbone": self.backbone,
                 "writes": self.writes, "last_write_time": self.last_write_time,
                 "translation": self.translation, "tangent": self.tangent, "seed": self.seed,
-                "dtype": str(self.dtype).removeprefix("torch."), "cubes_in_use": self.cubes_in_use()}
+                "dtype": str(self.dtype).removeprefix("torch."), "cubes_in_use": self.cubes_in_use(),
+                "wal": self.wal}
 
     def to_bytes(self) -> bytes:
         """The saved state as bytes (an .npz archive, no pickle).
@@ -886,6 +888,7 @@ class VisualMemory:
         if lwt is not None and (isinstance(lwt, bool) or not isinstance(lwt, int | float) or not math.isfinite(lwt)):
             raise MemoryError_(f"{what}: bad metadata (last_write_time {lwt!r} is not a time)")
         mem.last_write_time = lwt
+        mem.wal = meta.get("wal") if isinstance(meta.get("wal"), str) else None
         return mem
 
     @classmethod

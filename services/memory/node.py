@@ -41,6 +41,15 @@ from .build import check_fits, memory_from_bytes, open_memory
 from .cubes import step_frames
 from .local import LocalNovelty
 from .memory import MemoryError_
+from .wal import WriteLog, new_generation
+
+
+def remove_leftovers(file: Path) -> None:
+    """Temporaries of saves and compactions that a crash left beside the memory file."""
+    for prefix in (f".{file.name}.", f".{file.name}.wal."):
+        for p in file.parent.glob(prefix + "*"):
+            p.unlink(missing_ok=True)
+
 
 FEATURE_LIMIT = 1e4  # backbone features are far below (ReLU6 <= 6, VGG pool5 ~1e2, patch descriptors <= 1)
 
@@ -58,12 +67,56 @@ class MemoryNode:
         self.frames = self.refused = self.dropped = 0
         self.saved_time: float | None = None
         self.cameras: set[str] = set()
+        self.log = WriteLog(self.file.with_name(self.file.name + ".wal")) if self.file else None
+        if self.file:
+            remove_leftovers(self.file)
         exists = bool(self.file and self.file.exists())
         self.memory = open_memory(cfg, self.feature_shape, backbone, self.file if exists else None)
         if exists:
             self.saved_time = self.file.stat().st_mtime
         self._saved_writes = self.memory.writes
         self._save_clock = time.monotonic()
+        self.replayed = 0
+        if self.log is not None:
+            self._recover()
+
+    # ------------------------------------------------------------------ durability (wal.py)
+    def _recover(self) -> None:
+        """The snapshot plus its log's records, replayed in order; then a log to append to."""
+        gen = self.memory.wal
+        if gen:
+            for kind, payload in self.log.replay(gen):
+                try:
+                    self._apply(kind, payload)
+                    self.replayed += 1
+                except Exception:  # noqa: BLE001 - refused when it came, refused again: nothing changed
+                    pass
+        if self.log.generation != gen or not gen:  # no log of this snapshot: a snapshot that names a new one
+            self._compact()
+        self._saved_writes = -1 if self.replayed else self.memory.writes
+
+    def _apply(self, kind: bytes, payload: bytes) -> None:
+        if kind == b"F":
+            msg, arr = decode(payload, Features)
+            self.online([(msg, self.frames_tensor(arr, "logged frame"))], logged=True)
+        elif kind == b"Q":
+            self.request(payload, logged=True)
+        elif kind == b"R":
+            self.rates(payload, logged=True)
+        else:
+            raise WireError(f"write log: unknown record kind {kind!r}")
+
+    def _log(self, records: list[tuple[bytes, bytes]]) -> None:
+        if self.log is not None:
+            self.log.append(records)  # on disk before the operation is applied and reported
+
+    def _compact(self) -> None:
+        """Snapshot and a new, empty log, in the crash-safe order of wal.py."""
+        gen = new_generation()
+        tmp = self.log.prepare(gen)
+        self.memory.wal = gen
+        self.memory.save(self.file)
+        self.log.switch(tmp, gen)
 
     # ------------------------------------------------------------------ checks
     def frames_tensor(self, arr: np.ndarray | None, what: str) -> torch.Tensor:
@@ -90,8 +143,10 @@ class MemoryNode:
                             f"memory {self.name} holds {self.backbone!r}")
 
     # ------------------------------------------------------------------ the online path
-    def online(self, batch: list[tuple[Features, torch.Tensor]]) -> list[RawScore]:
+    def online(self, batch: list[tuple[Features, torch.Tensor]], logged: bool = False) -> list[RawScore]:
         """Online step (read, score, write) of frames from several cameras in one pass."""
+        if not logged:
+            self._log([(b"F", encode(m, t.numpy())) for m, t in batch])
         t0 = time.perf_counter()
         x = torch.cat([t for _, t in batch])
         res = step_frames(self.memory, x, "step", self.cfg.cube_reduce, [m.camera for m, _ in batch])
@@ -108,12 +163,14 @@ class MemoryNode:
         return out
 
     # ------------------------------------------------------------------ queries
-    def request(self, data: bytes) -> bytes:
+    def request(self, data: bytes, logged: bool = False) -> bytes:
         """read | write | step | learn on framed frames; replies framed with the readings."""
         msg, arr = decode(data, MemoryRequest)
         x = self.frames_tensor(arr, f"{msg.op} request")
         if msg.backbone and self.backbone and msg.backbone != self.backbone:
             raise WireError(f"{msg.op} request: backbone {msg.backbone!r}, memory {self.name} holds {self.backbone!r}")
+        if msg.op != "read" and not logged:
+            self._log([(b"Q", bytes(data))])
         t0 = time.perf_counter()
         res = step_frames(self.memory, x, msg.op, self.cfg.cube_reduce)
         if msg.op == "step":
@@ -149,7 +206,10 @@ class MemoryNode:
         check_fits(mem, self.feature_shape, self.backbone, "restore snapshot")
         self.check_same_kind(mem, "restore snapshot")
         self.memory = mem
-        self._saved_writes = -1  # save soon
+        self._saved_writes = -1
+        if self.log is not None:
+            self._compact()  # the restored state is the snapshot from now on
+            self._saved_writes = mem.writes
         return self.state()
 
     def check_same_kind(self, mem, what: str) -> None:
@@ -173,10 +233,15 @@ class MemoryNode:
         self.memory.reset(req.seed)
         self.frames = 0
         self._saved_writes = -1
+        if self.log is not None:
+            self._compact()
+            self._saved_writes = self.memory.writes
         return self.state()
 
-    def rates(self, data: bytes) -> MemoryState:
+    def rates(self, data: bytes, logged: bool = False) -> MemoryState:
         req = from_json(data, RatesRequest) if data else RatesRequest()
+        if not logged:
+            self._log([(b"R", bytes(data))])
         if req.read_rate is not None:
             self.memory.read_rate = req.read_rate
         if req.write_rate is not None:
@@ -194,6 +259,6 @@ class MemoryNode:
             return False
         if not force and time.monotonic() - self._save_clock < self.settings.save_every:
             return False
-        self.memory.save(self.file)
+        self._compact()
         self.saved_time, self._saved_writes, self._save_clock = time.time(), self.memory.writes, time.monotonic()
         return True
