@@ -121,6 +121,14 @@ class RawScore(Msg):
                                           "cells, row 0 at the top, covering the whole frame)")
 
 
+class RecentScores(Msg):
+    """Memory -> a (restarted) scorer: each camera's last raw scores, oldest first (JSON)."""
+
+    kind: Literal["recent"] = "recent"
+    memory: str
+    scores: list[RawScore]
+
+
 class Score(Msg):
     """Scorer -> anyone: a frame's smoothed score, rank in the window and decision (JSON)."""
 
@@ -279,7 +287,7 @@ def to_json(msg: Msg) -> bytes:
     return msg.model_dump_json().encode()
 
 
-MAX_JSON = 1 << 20  # a JSON message (score, state, request) is far smaller
+MAX_JSON = 4 << 20  # a JSON message (a score, a state, 64 cameras of recent scores) is smaller
 
 
 def from_json(data: bytes | bytearray | memoryview, model: type[M]) -> M:

@@ -575,3 +575,41 @@ def test_kill_9_of_the_memory_loses_no_reported_write(tmp_path):
 def _alive(session, keys) -> bool:
     replies = list(session.liveliness().get(f"{keys.root}/alive/memory/**", timeout=2))
     return any(r.ok is not None for r in replies)
+
+
+def _lines(path: Path) -> list[str]:
+    return path.read_text().splitlines() if path.exists() else []
+
+
+def test_a_restarted_scorer_recovers_its_window_and_misses_no_frame(tmp_path, bikes):
+    """kill -9 of the scorer in the middle of a stream under ivm up: it is restarted, takes its
+    windows and the frames scored while it was down from the memory, and its results file has
+    every frame exactly once, in order."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    robot = f"rec{os.getpid()}"
+    results = tmp_path / "results"
+    cfg = {"robot": robot, "hub": None, "zenoh": {"mode": "peer", "connect": [endpoint], "listen": ["tcp/127.0.0.1:0"]},
+           "cameras": [{"name": "cam", "source": str(bikes), "limit": 120}],
+           "scorer": {"results_dir": str(results)}, "settings": {"preset": "paper", "memory_size": 100}}
+    (tmp_path / "r.yaml").write_text(yaml.safe_dump(cfg))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    router = subprocess.Popen([*IVM, "router", "-l", endpoint, "--robot", robot], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        with zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))) as session:
+            seen = Collector(session, Keys(robot))
+            up = subprocess.Popen([*IVM, "up", "-c", str(tmp_path / "r.yaml"), "--exit-when-done",
+                                   "--run-dir", str(tmp_path / "run")], env=env, stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True)
+            wait_for(lambda: len(_lines(results / "cam.txt")) >= 40, 300, "40 frames scored", [up])
+            [token] = seen.tokens("scorer")
+            os.kill(int(token.rsplit("-", 1)[-1]), signal.SIGKILL)
+            out = up.communicate(timeout=400)[0]
+            assert up.returncode == 0, out
+    finally:
+        router.terminate()
+        router.wait(30)
+    assert "scorer restarted" in out
+    assert [int(line.split()[0]) for line in _lines(results / "cam.txt")] == list(range(120))  # none missed or twice
+    assert "recovered" in (tmp_path / "run" / "scorer.log").read_text()

@@ -181,7 +181,7 @@ def test_deep_or_huge_json_is_one_clear_error():
     with pytest.raises(WireError, match="nested too deeply"):
         from_json(b"[" * 200_000 + b"]" * 200_000, RatesRequest)
     with pytest.raises(WireError, match="more than a JSON message may have"):
-        from_json(b'{"v": 1, "kind": "rates", "x": "' + b"a" * (2 << 20) + b'"}', RatesRequest)
+        from_json(b'{"v": 1, "kind": "rates", "x": "' + b"a" * (5 << 20) + b'"}', RatesRequest)
 
 
 def test_snapshot_restore_reset_rates_and_atomic_save(node, tmp_path):
@@ -232,6 +232,23 @@ def test_scorer_refuses_forged_sequence_numbers_and_unbounded_camera_names():
     assert s.push(raw("front", 2))[0].seq == 2 and len(s.cameras) == 4
 
 
+def test_a_restarted_scorer_refills_its_window_and_publishes_only_what_it_missed(tmp_path):
+    def raw(seq: int) -> RawScore:
+        return RawScore(camera="c", seq=seq, capture_time=0, memory="m", raw=seq % 7 / 7, cubes=[0.0], writes=seq)
+    first = ScorerNode(IvmConfig(window=10), tmp_path)
+    for seq in range(10):
+        first.push(raw(seq))
+    first.close()  # killed here, in the middle of a line; frames 10..14 are scored while no scorer runs
+    with (tmp_path / "c.txt").open("a") as fh:
+        fh.write("10 0.1")
+    again = ScorerNode(IvmConfig(window=10), tmp_path)
+    out = again.recover([raw(s) for s in range(3, 15)])  # the memory's recent scores
+    assert [score.seq for score, _ in out] == [10, 11, 12, 13, 14]  # only the missed ones go out
+    assert again.cameras["c"].window().seqs == list(range(5, 15))  # a full window, as if it never stopped
+    again.close()
+    assert [int(v) for v in (tmp_path / "c.txt").read_text().split()[0::2]] == list(range(15))
+
+
 def test_latest_slot_drops_old_frames_for_live_cameras_and_waits_for_files():
     slot = LatestSlot()
     for i in range(5):
@@ -277,6 +294,8 @@ def test_every_step_survives_a_crash_and_a_restart_equals_the_uninterrupted_memo
     """kill -9 at any point: a node opened on the same file is the snapshot plus the log replayed."""
     from services.memory.wal import WriteLog
     cfg = IvmConfig(preset="paper", memory_size=20, cube_size=(2, 2), seed=3)
+    MemoryNode(MemorySettings(name="new", file=str(tmp_path / "not" / "yet" / "m.npz")), IvmConfig(preset="paper",
+               memory_size=20, cube_size=(2, 2)), 6, (4, 4))  # its folder is made, as a save would
     settings = MemorySettings(name="m", file=str(tmp_path / "m.npz"), save_every=1e9)  # never saved on its own
     crashed = MemoryNode(settings, cfg, 6, (4, 4), backbone="efficientnet-lite0")
     twin = MemoryNode(MemorySettings(name="t"), cfg, 6, (4, 4), backbone="efficientnet-lite0")  # never stops

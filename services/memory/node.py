@@ -15,6 +15,7 @@ Example::
 
 from __future__ import annotations
 
+import collections
 import time
 from pathlib import Path
 
@@ -29,6 +30,7 @@ from shared.wire import (
     MemoryState,
     RatesRequest,
     RawScore,
+    RecentScores,
     ResetRequest,
     Snapshot,
     WireError,
@@ -51,6 +53,7 @@ def remove_leftovers(file: Path) -> None:
             p.unlink(missing_ok=True)
 
 
+RECENT_CAMERAS = 64  # cameras whose recent scores the memory keeps
 FEATURE_LIMIT = 1e4  # backbone features are far below (ReLU6 <= 6, VGG pool5 ~1e2, patch descriptors <= 1)
 
 
@@ -77,6 +80,7 @@ class MemoryNode:
         self._saved_writes = self.memory.writes
         self._save_clock = time.monotonic()
         self.replayed = 0
+        self.recent: dict[str, collections.deque[RawScore]] = {}  # each camera's last raw scores
         if self.log is not None:
             self._recover()
 
@@ -160,7 +164,20 @@ class MemoryNode:
             out.append(RawScore(camera=msg.camera, seq=msg.seq, capture_time=msg.capture_time, memory=self.name,
                                 raw=score, cubes=[float(v) for v in cubes], writes=self.memory.writes,
                                 step_ms=round(ms, 3), map=nmap))
+            self._keep_recent(out[-1])
         return out
+
+    def _keep_recent(self, raw: RawScore) -> None:
+        q = self.recent.get(raw.camera)
+        if q is None:
+            if len(self.recent) >= RECENT_CAMERAS:
+                self.recent.pop(next(iter(self.recent)))  # the camera heard of longest ago
+            q = self.recent[raw.camera] = collections.deque(maxlen=self.cfg.window)
+        q.append(raw.model_copy(update={"map": None}))  # maps stay out: a window of them is large
+
+    def recent_scores(self) -> RecentScores:
+        """The last ``window`` raw scores of each camera (what a restarted scorer needs)."""
+        return RecentScores(memory=self.name, scores=[r for q in list(self.recent.values()) for r in list(q)])
 
     # ------------------------------------------------------------------ queries
     def request(self, data: bytes, logged: bool = False) -> bytes:

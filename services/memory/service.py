@@ -91,6 +91,8 @@ class MemoryWorker(threading.Thread):
             query.reply(key, node.request(data), encoding=FRAMED)
         elif op == "state":
             reply_json(query, key, node.state())
+        elif op == "recent":
+            reply_json(query, key, node.recent_scores())
         elif op == "snapshot":
             query.reply(key, node.snapshot(), encoding=FRAMED)
         elif op == "restore":
@@ -199,10 +201,11 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
             try:
                 name, op = keys.memory_op_of(str(query.key_expr))
                 if name == "*":  # a look at every memory: answered here, it is quick
-                    if op != "state":
+                    if op not in ("state", "recent"):
                         raise ValueError(f"memory '*': name one memory for {op}")
                     for w in workers.values():
-                        reply_json(query, keys.memory(w.node.name, "state"), w.node.state())
+                        reply_json(query, keys.memory(w.node.name, op),
+                                   w.node.state() if op == "state" else w.node.recent_scores())
                 elif name in workers:
                     workers[name].offer_query(op, query)  # answered (and dropped) by its worker
                     return

@@ -68,6 +68,7 @@ class WriteLog:
 
     def prepare(self, generation: str) -> Path:
         """Step 1 of compaction: the new, empty log as a temporary beside the current one."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f".{self.path.name}.{generation}.tmp")
         self._write_new(tmp, generation)
         return tmp

@@ -34,11 +34,17 @@ class CameraRanking:
         self.seq_at: dict[int, int] = {}  # stream position -> seq, for the frames in the top list only
         self.last_seq = -1
         self.file: TextIO | None = None
+        self.written = -1  # the last frame already in the results file (from an earlier run of the scorer)
         if results:
             results.mkdir(parents=True, exist_ok=True)
-            self.file = (results / f"{camera}.txt").open("a", buffering=1)  # whole lines, flushed each
+            path = results / f"{camera}.txt"
+            cut_torn_line(path)
+            self.written = last_frame_in(path)
+            self.file = path.open("a", buffering=1)  # whole lines, flushed each
 
     def push(self, raw: RawScore) -> tuple[Score, Event | None]:
+        """Rank a frame; frames already in the results file (a restarted scorer recovering its
+        window) are ranked but written and published again by nobody: see ``ScorerNode.recover``."""
         r = self.ranker.push(raw.raw)
         self.seqs.append(raw.seq)
         self.seq_at[r.frame] = raw.seq
@@ -49,7 +55,7 @@ class CameraRanking:
         score = Score(camera=self.camera, seq=raw.seq, capture_time=raw.capture_time, raw=r.raw, score=r.score,
                       rank=r.rank, window=len(self.seqs), interesting=r.interesting, latency_ms=round(latency, 2),
                       map=raw.map)
-        if self.file:
+        if self.file and raw.seq > self.written:
             self.file.write(f"{raw.seq} {r.score:.6f}\n")  # SubT results format: frame index, score
         event = Event(camera=self.camera, seq=raw.seq, capture_time=raw.capture_time, score=r.score,
                       rank=r.rank) if r.interesting else None
@@ -99,6 +105,53 @@ class ScorerNode:
                              f"{cam.last_seq} (more than {MAX_GAP}: not a frame of this stream)")
         return cam.push(raw)
 
+    def recover(self, raws: list[RawScore]) -> list[tuple[Score, Event | None]]:
+        """A (restarted) scorer's windows from the memory's recent raw scores.
+
+        Frames this scorer had already handled (up to the last line of its results file, when it
+        keeps one) refill the windows silently; the later ones, scored while it was down, are
+        ranked as if they had just come, and returned to be published."""
+        out = []
+        for raw in sorted(raws, key=lambda r: (r.camera, r.seq)):
+            cam = self.cameras.get(raw.camera)
+            if cam is not None and raw.seq <= cam.last_seq:
+                continue  # live frames came first
+            result = self.push(raw)
+            if raw.seq > self.cameras[raw.camera].written:
+                out.append(result)
+        return out
+
     def close(self) -> None:
         for cam in self.cameras.values():
             cam.close()
+
+
+def cut_torn_line(path: Path) -> None:
+    """Drop a last line that a killed scorer left without its newline."""
+    try:
+        with path.open("rb+") as fh:
+            fh.seek(0, 2)
+            size = fh.tell()
+            fh.seek(max(0, size - 4096))
+            tail = fh.read()
+            if tail and not tail.endswith(b"\n"):
+                fh.truncate(size - len(tail) + tail.rfind(b"\n") + 1)
+    except OSError:
+        pass
+
+
+def last_frame_in(path: Path) -> int:
+    """The frame index on the last complete line of a SubT results file (-1 if none)."""
+    try:
+        with path.open("rb") as fh:
+            fh.seek(0, 2)
+            fh.seek(max(0, fh.tell() - 4096))
+            lines = fh.read().split(b"\n")
+    except OSError:
+        return -1
+    for line in reversed(lines[:-1]):  # the part after the last newline is not a complete line
+        try:
+            return int(line.split()[0])
+        except (ValueError, IndexError):
+            continue
+    return -1

@@ -15,8 +15,8 @@ import threading
 import zenoh
 
 from shared.config import DeployConfig
-from shared.transport import JSON, StopFlag, guarded, instance_id, log, reply_json, service_session
-from shared.wire import RawScore, WireError, from_json, to_json
+from shared.transport import JSON, RemoteError, StopFlag, get, guarded, instance_id, log, reply_json, service_session
+from shared.wire import RawScore, RecentScores, WireError, from_json, to_json
 
 from .node import ScorerNode
 
@@ -31,6 +31,17 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     with service_session(deploy, SERVICE, instance_id(SERVICE)) as (session, keys):
         pubs: dict[str, tuple[zenoh.Publisher, zenoh.Publisher]] = {}
 
+        def publish(camera: str, score, event) -> None:
+            if camera not in pubs:
+                pubs[camera] = tuple(session.declare_publisher(  # type: ignore[assignment]
+                    k, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK)
+                    for k in (keys.score(camera), keys.event(camera)))
+            pubs[camera][0].put(to_json(score))
+            if event is not None:
+                pubs[camera][1].put(to_json(event))
+
+        waiting: list[RawScore] | None = []  # live frames that come while the windows are recovered
+
         def on_raw(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             try:
@@ -38,14 +49,11 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 if raw.camera != keys.camera_of(key):
                     raise WireError(f"camera {raw.camera!r} does not match the key")
                 with lock:
+                    if waiting is not None:
+                        waiting.append(raw)
+                        return
                     score, event = node.push(raw)
-                if raw.camera not in pubs:
-                    pubs[raw.camera] = tuple(session.declare_publisher(  # type: ignore[assignment]
-                        k, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK)
-                        for k in (keys.score(raw.camera), keys.event(raw.camera)))
-                pubs[raw.camera][0].put(to_json(score))
-                if event is not None:
-                    pubs[raw.camera][1].put(to_json(event))
+                publish(raw.camera, score, event)
             except (WireError, ValueError) as e:
                 log(SERVICE, f"refused a publication on {key}: {e}")
             except Exception as e:  # noqa: BLE001 - keep ranking the other frames and cameras
@@ -65,6 +73,23 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 raise ValueError(f"scorer: no frames scored yet for camera {cam_pat!r}")
 
         sub = session.declare_subscriber(keys.raw("*"), on_raw)
+        try:  # a scorer (re)started while the memory runs: its windows, and the frames it missed
+            recent = [r for _, data in get(session, keys.memory("*", "recent"), timeout=5, all_replies=True)
+                      for r in from_json(data, RecentScores).scores]
+        except (RemoteError, WireError):
+            recent = []  # no memory running yet: nothing to recover
+        with lock:
+            missed = node.recover(recent)
+            live, waiting = waiting, None
+            for raw in live:
+                cam = node.cameras.get(raw.camera)
+                if cam is None or raw.seq > cam.last_seq:
+                    missed.append(node.push(raw))
+        for score, event in missed:
+            publish(score.camera, score, event)
+        if recent:
+            log(SERVICE, f"recovered {len(recent)} recent scores of {len({r.camera for r in recent})} cameras from "
+                         f"the memory ({len(missed)} frames published that came while no scorer ran)")
         qbl = session.declare_queryable(f"{keys.root}/scorer/**", guarded(SERVICE, on_query))
         log(SERVICE, f"ranking {keys.raw()} (window {deploy.settings.window}, top {deploy.settings.top_k}), "
                      f"publishing {keys.score()} and {keys.event()}")
