@@ -110,7 +110,7 @@ def bench_paste(base: str, cfg: IvmConfig, crop_from: str | None = None, crop_fr
     """``ivm bench paste``: build the case from files and evaluate it."""
     from services.encoder import FrameSource
 
-    from .cli import bundled_video
+    from .data import bundled_video
     frames = [f for _, f in FrameSource(base, cfg.input_size, limit=limit)]
     if len(frames) < start + 2:
         raise ValueError(f"bench paste: {base} has {len(frames)} frames, fewer than the start {start} + 2")

@@ -144,7 +144,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from shared.wire import CameraStatus, Score, WireError, from_json
     deploy = deploy_from(args)
     if "encoder" in deploy.services and not deploy.cameras:
-        from .cli import bundled_video
+        from .data import bundled_video
         deploy.cameras = [{"name": "bikes", "source": str(bundled_video())}]  # validated by pydantic
     run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="ivm-up-"))
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -12,7 +12,7 @@ DATA = Path(__file__).parent / "data"
 
 @pytest.fixture(scope="session")
 def bikes() -> Path:
-    from ivm.cli import bundled_video
+    from ivm.data import bundled_video
     return bundled_video("bikes.mp4")
 
 

@@ -10,7 +10,7 @@ All cameras that have a frame waiting are encoded in one forward pass.  Each cam
 one frame at most (see ``cameras.py``): when the service falls behind, live cameras drop
 their older frames instead of queueing them.
 
-Run it with ``ivm encoder --config FILE`` or ``python -m services.encoder.service``.
+Run it with ``ivm encoder --config FILE`` (the entry point lives in the CLI, ``ivm/services_cli.py``).
 """
 
 from __future__ import annotations
@@ -179,10 +179,3 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 if cam.sub is not None:
                     cam.sub.undeclare()
             log(SERVICE, "stopped: " + ", ".join(f"{c.name} {c.published} frames published" for c in cams))
-
-
-if __name__ == "__main__":  # python -m services.encoder.service [flags of `ivm encoder`]
-    import sys
-
-    from ivm.cli import main as cli_main
-    raise SystemExit(cli_main(["encoder", *sys.argv[1:]]))

@@ -10,7 +10,7 @@ then steps the waiting frames (at most one per camera, so several cameras sharin
 go through it in one pass), then saves the memory atomically when it changed and
 ``save_every`` seconds passed.  On SIGTERM it finishes the work in hand and saves.
 
-Run it with ``ivm memory --config FILE`` or ``python -m services.memory.service``.
+Run it with ``ivm memory --config FILE`` (the entry point lives in the CLI, ``ivm/services_cli.py``).
 """
 
 from __future__ import annotations
@@ -235,10 +235,3 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
                 if n.file:
                     log(SERVICE, f"memory {n.name}: {n.memory.writes} writes, saved to {n.file}")
         time.sleep(0.05)
-
-
-if __name__ == "__main__":  # python -m services.memory.service [flags of `ivm memory`]
-    import sys
-
-    from ivm.cli import main as cli_main
-    raise SystemExit(cli_main(["memory", *sys.argv[1:]]))

@@ -5,7 +5,7 @@ Outputs: ``camera/<cam>/score`` (JSON Score, every frame), ``camera/<cam>/event`
 each interesting frame), queryables ``scorer/<cam>/top`` and ``scorer/<cam>/window`` (JSON;
 ``*`` for every camera), and optionally ``<results_dir>/<cam>.txt`` in the SubT results format.
 
-Run it with ``ivm scorer --config FILE`` or ``python -m services.scorer.service``.
+Run it with ``ivm scorer --config FILE`` (the entry point lives in the CLI, ``ivm/services_cli.py``).
 """
 
 from __future__ import annotations
@@ -103,10 +103,3 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 node.close()
             log(SERVICE, "stopped: " + ", ".join(f"{c.camera} {c.ranker.frames} frames"
                                                  for c in node.cameras.values()))
-
-
-if __name__ == "__main__":  # python -m services.scorer.service [flags of `ivm scorer`]
-    import sys
-
-    from ivm.cli import main as cli_main
-    raise SystemExit(cli_main(["scorer", *sys.argv[1:]]))
