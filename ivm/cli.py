@@ -188,6 +188,18 @@ def cmd_bench(args: argparse.Namespace) -> None:
             raise ValueError(f"bench memory: --rounds must be at least 1, got {args.rounds}")
         bench_memory(sizes=args.sizes, steps=args.steps, as_json=args.json, oracle_max=args.oracle_max,
                      half=not args.no_half, rounds=args.rounds, patch_sizes=args.patch_sizes)
+    elif args.what == "pipeline":
+        from .bench_pipeline import bench_pipeline, print_report
+        if args.cameras < 1 or args.seconds <= 0:
+            raise ValueError("bench pipeline: --cameras >= 1 and --seconds > 0")
+        given = {k: getattr(args, k) for k in IvmConfig.model_fields if getattr(args, k, None) is not None}
+        config_from(args)  # the settings are checked here, before anything starts
+        res = bench_pipeline(args.cameras, args.realtime, args.seconds, args.warmup, given,
+                             log=lambda m: print(m, file=sys.stderr))
+        if args.json:
+            print(json.dumps(res))
+        else:
+            print_report(res)
     elif args.what == "paste":
         from .paste import bench_paste
         if not args.root:
@@ -279,8 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--out", help="PNG file (default out/experiment-NAME.png)")
     x.set_defaults(func=cmd_experiment)
 
-    b = sub.add_parser("bench", help="benchmarks: memory speed, UCSD frame AUC, a pasted object's localisation")
-    b.add_argument("what", choices=["memory", "ucsd", "paste"])
+    b = sub.add_parser("bench", help="benchmarks: memory speed, UCSD frame AUC, a pasted object's localisation, "
+                       "the services under load")
+    b.add_argument("what", choices=["memory", "ucsd", "paste", "pipeline"])
     b.add_argument("root", nargs="?", help="ucsd: dataset root; paste: the base clip (video or image folder)")
     b.add_argument("--json", action="store_true")
     b.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 2000, 5000], help="memory: n values")
@@ -294,6 +307,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--train-stride", type=int, default=1, help="ucsd: use every k-th training frame")
     b.add_argument("--continue-memory", action="store_true", help="ucsd: each test clip continues the memory")
     b.add_argument("--epochs", type=int, default=1, help="ucsd: short-term epochs")
+    b.add_argument("--cameras", type=int, default=1, help="pipeline: cameras playing the bundled clip (default 1)")
+    b.add_argument("--realtime", action="store_true", help="pipeline: play at the clip's rate (default: as fast "
+                   "as the encoder takes frames)")
+    b.add_argument("--seconds", type=float, default=60.0, help="pipeline: seconds measured (default 60)")
+    b.add_argument("--warmup", type=float, default=15.0, help="pipeline: seconds before measuring (default 15)")
     b.add_argument("--crop-from", help="paste: the video the object is cut from (default: the bundled bikes.mp4)")
     b.add_argument("--crop-frame", type=int, default=215, help="paste: its frame (default 215)")
     b.add_argument("--crop-box", type=int, nargs=4, default=[140, 130, 200, 190], metavar=("X0", "Y0", "X1", "Y1"),

@@ -613,3 +613,14 @@ def test_a_restarted_scorer_recovers_its_window_and_misses_no_frame(tmp_path, bi
     assert "scorer restarted" in out
     assert [int(line.split()[0]) for line in _lines(results / "cam.txt")] == list(range(120))  # none missed or twice
     assert "recovered" in (tmp_path / "run" / "scorer.log").read_text()
+
+
+def test_bench_pipeline_measures_two_cameras_through_the_services():
+    out = ivm("bench", "pipeline", "--cameras", "2", "--seconds", "6", "--warmup", "3", "--json", "--preset", "paper",
+              "--memory-size", "50", timeout=400)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert sorted(res["per_camera"]) == ["cam0", "cam1"]
+    for cam in res["per_camera"].values():  # both cameras scored all along, latencies measured and ordered
+        assert cam["frames"] > 3 and 0 < cam["latency_ms"]["p50"] <= cam["latency_ms"]["p99"]
+    assert sorted(res["rss"]) == ["encoder", "memory", "scorer"] and res["total_fps"] > 0

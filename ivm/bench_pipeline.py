@@ -1,0 +1,173 @@
+"""``ivm bench pipeline``: the three services under load, measured from outside as a user sees them.
+
+A router and ``ivm up`` (encoder, memory, scorer as separate processes) with N cameras that
+each play the bundled clip in a loop, at its own frame rate (``--realtime``) or as fast as
+the encoder takes frames; an outside Zenoh session takes every published score.  After a
+warm-up, per camera: frames scored per second, capture-to-score latency (p50/p95/p99, the
+scorer's ``latency_ms``), frames dropped (gaps in the sequence numbers); per service: RSS
+sampled over the run (its growth after the warm-up shows leaks).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .data import bundled_video
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rss_mb(pid: int) -> float | None:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+def _service_pids(run_dir: Path) -> dict[str, int]:
+    """The pids of the services that ivm up started with this run folder's config."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if str(run_dir / "deploy.json").encode() in cmd:
+            for svc in (b"encoder", b"memory", b"scorer"):
+                if svc in cmd:
+                    out[svc.decode()] = int(d.name)
+    return out
+
+
+def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60.0, warmup: float = 15.0,
+                   settings: dict | None = None, log=print) -> dict:
+    """Run the services with ``cameras`` looping cameras for ``warmup + seconds`` of scores."""
+    import zenoh
+
+    from shared.config import ZenohSettings
+    from shared.keys import Keys
+    from shared.transport import zenoh_config
+    from shared.wire import Score, from_json
+    tmp = Path(tempfile.mkdtemp(prefix="ivm-bench-pipeline-"))
+    endpoint = f"tcp/127.0.0.1:{_port()}"
+    robot = f"bench{os.getpid()}"
+    video = str(bundled_video())
+    cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [endpoint], "listen": ["tcp/127.0.0.1:0"]},
+           "cameras": [{"name": f"cam{i}", "source": video, "realtime": realtime, "loop": True}
+                       for i in range(cameras)],
+           "memories": [{"name": "main", "file": str(tmp / "main.npz")}], "settings": settings or {}}
+    (tmp / "bench.yaml").write_text(yaml.safe_dump(cfg))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    ivm = [sys.executable, "-m", "ivm"]
+    router = subprocess.Popen([*ivm, "router", "-l", endpoint, "--robot", robot], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    got: dict[str, list[tuple[float, int, float]]] = {}  # camera -> (arrival, seq, latency ms)
+    lock = threading.Lock()
+
+    def on_score(sample: zenoh.Sample) -> None:
+        s = from_json(sample.payload.to_bytes(), Score)
+        with lock:
+            got.setdefault(s.camera, []).append((time.monotonic(), s.seq, s.latency_ms))
+
+    rss: dict[str, list[tuple[float, float]]] = {}
+    up = None
+    try:
+        time.sleep(1.0)
+        with zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))) as session:
+            sub = session.declare_subscriber(Keys(robot).score("*"), on_score)
+            up = subprocess.Popen([*ivm, "up", "-c", str(tmp / "bench.yaml"), "--run-dir", str(tmp / "run")], env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            t_first = None
+            deadline = time.monotonic() + 300
+            while time.monotonic() < deadline:
+                time.sleep(1.0)
+                if up.poll() is not None:
+                    raise RuntimeError(f"bench pipeline: ivm up exited with {up.returncode} (see {tmp / 'run'})")
+                with lock:
+                    ready = len(got) == cameras
+                if ready and t_first is None:
+                    t_first = time.monotonic()
+                    log(f"  scores of every camera arriving; warm-up {warmup:.0f}s, then {seconds:.0f}s measured")
+                if t_first is not None:
+                    now = time.monotonic()
+                    for svc, pid in _service_pids(tmp / "run").items():
+                        v = _rss_mb(pid)
+                        if v is not None:
+                            rss.setdefault(svc, []).append((now - t_first, v))
+                    if now - t_first >= warmup + seconds:
+                        break
+            if t_first is None:
+                raise RuntimeError("bench pipeline: no scores within 300 s")
+            sub.undeclare()
+    finally:
+        if up is not None and up.poll() is None:
+            up.send_signal(signal.SIGINT)
+            try:
+                up.wait(60)
+            except subprocess.TimeoutExpired:
+                up.kill()
+        router.terminate()
+        router.wait(30)
+    t0 = t_first + warmup
+    per_cam = {}
+    for cam, rows in sorted(got.items()):
+        rows = [r for r in rows if t0 <= r[0] <= t0 + seconds]
+        if len(rows) < 2:
+            per_cam[cam] = {"frames": len(rows)}
+            continue
+        seqs = np.array([r[1] for r in rows])
+        lat = np.array([r[2] for r in rows])
+        steps = np.diff(seqs)
+        per_cam[cam] = {"frames": len(rows), "fps": round(len(rows) / seconds, 2),
+                        "latency_ms": {q: round(float(np.percentile(lat, int(q[1:]))), 1) for q in ("p50", "p95",
+                                                                                                 "p99")},
+                        "dropped": int(steps[steps > 0].sum() - (steps > 0).sum())}  # gaps (loops restart at 0)
+    mem = {}
+    for svc, series in rss.items():
+        after = [v for t, v in series if t >= warmup]
+        if after:
+            mem[svc] = {"mb_start": round(after[0], 1), "mb_end": round(after[-1], 1), "mb_max": round(max(after), 1),
+                        "growth_pct": round(100 * (after[-1] - after[0]) / after[0], 1)}
+    return {"cameras": cameras, "realtime": realtime, "seconds": seconds, "warmup": warmup,
+            "total_fps": round(sum(c.get("fps", 0) for c in per_cam.values()), 2), "per_camera": per_cam,
+            "rss": mem, "settings": settings or {}, "machine": f"{os.cpu_count()} cores"}
+
+
+def print_report(res: dict) -> None:
+    print(f"pipeline bench: {res['cameras']} camera(s) of bikes.mp4 in a loop, "
+          f"{'at the clip rate (25 fps)' if res['realtime'] else 'as fast as the encoder takes them'}, "
+          f"{res['seconds']:.0f}s measured after {res['warmup']:.0f}s, {res['machine']}, settings "
+          f"{json.dumps(res['settings'])}")
+    print(f"  total {res['total_fps']} frames scored per second")
+    for cam, c in res["per_camera"].items():
+        if "fps" not in c:
+            print(f"  {cam}: {c['frames']} frames")
+            continue
+        lat = c["latency_ms"]
+        print(f"  {cam}: {c['fps']} fps, capture-to-score latency p50 {lat['p50']} ms, p95 {lat['p95']} ms, "
+              f"p99 {lat['p99']} ms, dropped {c['dropped']}")
+    for svc, m in res["rss"].items():
+        print(f"  {svc} RSS {m['mb_start']} -> {m['mb_end']} MB after the warm-up (max {m['mb_max']}, "
+              f"{m['growth_pct']:+.1f}%)")
