@@ -62,7 +62,7 @@ def _service_pids(run_dir: Path) -> dict[str, int]:
 
 
 def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60.0, warmup: float = 15.0,
-                   settings: dict | None = None, log=print) -> dict:
+                   settings: dict | None = None, log=print, torch_threads: int = 0) -> dict:
     """Run the services with ``cameras`` looping cameras for ``warmup + seconds`` of scores."""
     import zenoh
 
@@ -77,7 +77,8 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
     cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [endpoint], "listen": ["tcp/127.0.0.1:0"]},
            "cameras": [{"name": f"cam{i}", "source": video, "realtime": realtime, "loop": True}
                        for i in range(cameras)],
-           "memories": [{"name": "main", "file": str(tmp / "main.npz")}], "settings": settings or {}}
+           "memories": [{"name": "main", "file": str(tmp / "main.npz")}], "settings": settings or {},
+           "torch_threads": torch_threads}
     (tmp / "bench.yaml").write_text(yaml.safe_dump(cfg))
     env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
     ivm = [sys.executable, "-m", "ivm"]
@@ -152,14 +153,15 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
                         "growth_pct": round(100 * (after[-1] - after[0]) / after[0], 1)}
     return {"cameras": cameras, "realtime": realtime, "seconds": seconds, "warmup": warmup,
             "total_fps": round(sum(c.get("fps", 0) for c in per_cam.values()), 2), "per_camera": per_cam,
-            "rss": mem, "settings": settings or {}, "machine": f"{os.cpu_count()} cores"}
+            "rss": mem, "settings": settings or {}, "torch_threads": torch_threads,
+            "machine": f"{os.cpu_count()} cores"}
 
 
 def print_report(res: dict) -> None:
     print(f"pipeline bench: {res['cameras']} camera(s) of bikes.mp4 in a loop, "
           f"{'at the clip rate (25 fps)' if res['realtime'] else 'as fast as the encoder takes them'}, "
-          f"{res['seconds']:.0f}s measured after {res['warmup']:.0f}s, {res['machine']}, settings "
-          f"{json.dumps(res['settings'])}")
+          f"{res['seconds']:.0f}s measured after {res['warmup']:.0f}s, {res['machine']}, torch threads per service "
+          f"{res['torch_threads'] or 'default'}, settings {json.dumps(res['settings'])}")
     print(f"  total {res['total_fps']} frames scored per second")
     for cam, c in res["per_camera"].items():
         if "fps" not in c:

@@ -195,7 +195,7 @@ def cmd_bench(args: argparse.Namespace) -> None:
         given = {k: getattr(args, k) for k in IvmConfig.model_fields if getattr(args, k, None) is not None}
         config_from(args)  # the settings are checked here, before anything starts
         res = bench_pipeline(args.cameras, args.realtime, args.seconds, args.warmup, given,
-                             log=lambda m: print(m, file=sys.stderr))
+                             log=lambda m: print(m, file=sys.stderr), torch_threads=args.torch_threads)
         if args.json:
             print(json.dumps(res))
         else:
@@ -311,6 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--realtime", action="store_true", help="pipeline: play at the clip's rate (default: as fast "
                    "as the encoder takes frames)")
     b.add_argument("--seconds", type=float, default=60.0, help="pipeline: seconds measured (default 60)")
+    b.add_argument("--torch-threads", type=int, default=0, help="pipeline: torch threads per service (0: default)")
     b.add_argument("--warmup", type=float, default=15.0, help="pipeline: seconds before measuring (default 15)")
     b.add_argument("--crop-from", help="paste: the video the object is cut from (default: the bundled bikes.mp4)")
     b.add_argument("--crop-frame", type=int, default=215, help="paste: its frame (default 215)")

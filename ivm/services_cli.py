@@ -146,6 +146,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     if "encoder" in deploy.services and not deploy.cameras:
         from .data import bundled_video
         deploy.cameras = [{"name": "bikes", "source": str(bundled_video())}]  # validated by pydantic
+    if not deploy.torch_threads and {"encoder", "memory"} <= set(deploy.services):
+        # both torch services on these cores: one thread each (measured: 1 camera 10.4 -> 15.9 fps on 2 cores)
+        deploy.torch_threads = 1
     run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="ivm-up-"))
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_file = run_dir / "deploy.json"

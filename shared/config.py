@@ -257,7 +257,8 @@ class DeployConfig(BaseModel):
     memories: list[MemorySettings] = Field(default_factory=lambda: [MemorySettings()])
     scorer: ScorerSettings = Field(default_factory=ScorerSettings)
     settings: IvmConfig = Field(default_factory=IvmConfig)
-    torch_threads: int = Field(0, ge=0, description="torch threads per service (0: torch's default)")
+    torch_threads: int = Field(0, ge=0, description="torch threads per service (0: torch's default; ivm up "
+                               "running the encoder and the memory together makes it 1)")
 
     @field_validator("memories", "cameras")
     @classmethod
