@@ -298,6 +298,60 @@ def test_rates_and_reset_from_the_command_line(streamed):
     assert names == ["front", "rear"]
 
 
+def test_a_bounded_fuzz_run_changes_nothing_and_every_service_keeps_answering(streamed):
+    """A few thousand malformed publications and queries on every key the services serve: the
+    memory's snapshot is byte-identical afterwards, and the memory and the scorer still answer."""
+    import random
+    session, keys = streamed["session"], streamed["keys"]
+    rnd = random.Random(11)
+
+    def snapshot() -> bytes:
+        return get(session, keys.memory("front", "snapshot"), timeout=30)[0][1]
+    before = snapshot()
+    for _ in range(10):  # a save still due after the stream starts a new write-log generation: let it pass
+        time.sleep(1.5)
+        before, prev = snapshot(), before
+        if before == prev:
+            break
+    good = encode(Features(camera="front", seq=10**6, capture_time=0, backbone="efficientnet-lite0"),
+                  np.zeros((320, 10, 10), np.float32))
+
+    def junk() -> bytes:
+        kind = rnd.randrange(6)
+        if kind == 0:
+            return rnd.randbytes(rnd.randrange(1, 300))  # never empty: an empty reset is a real reset
+        if kind == 1:
+            return good[:rnd.randrange(1, len(good) - 1)]  # a valid message cut short
+        if kind == 2:
+            return b"IVM\x01" + rnd.randbytes(rnd.randrange(0, 64))
+        if kind == 3:
+            return json.dumps([rnd.random() for _ in range(rnd.randrange(5))]).encode()  # JSON, not an object
+        if kind == 4:
+            return b"[" * rnd.randrange(1000, 100_000)
+        return b'{"v": 1, "kind": ' + rnd.randbytes(rnd.randrange(1, 40))
+    puts = [keys.features("front"), keys.features("rear"), keys.raw("front"), keys.image("front")]
+    ops = ["read", "write", "step", "learn", "state", "snapshot", "restore", "reset", "rates", "recent", "nosuch"]
+    for i in range(2400):
+        if i % 3:
+            session.put(rnd.choice(puts), junk())
+        else:
+            key = rnd.choice([f"{keys.root}/memory/front/{rnd.choice(ops)}", f"{keys.root}/memory/*/{rnd.choice(ops)}",
+                              f"{keys.root}/scorer/front/{rnd.choice(['top', 'window', 'x'])}"])
+            for _ in session.get(key, payload=junk(), timeout=2):
+                pass  # any answer, or an error reply
+    time.sleep(1.5)  # a save that a change would have made
+    after = snapshot()
+    if after != before:  # say what differs
+        import io
+        ma = np.load(io.BytesIO(decode(before, Snapshot)[1].tobytes()))
+        mb = np.load(io.BytesIO(decode(after, Snapshot)[1].tobytes()))
+        diff = {k: (bytes(ma[k]).decode(), bytes(mb[k]).decode()) if k == "meta" else "differs"
+                for k in ma.files if not np.array_equal(ma[k], mb[k])}
+        raise AssertionError(f"the fuzz changed the memory: {diff}")
+    assert json.loads(get(session, keys.scorer("front", "top"))[0][1])["frames"] == FRAMES
+    assert from_json(get(session, keys.memory("rear", "state"))[0][1], MemoryState).writes >= FRAMES
+
+
 def test_a_killed_service_is_restarted_until_the_limit_then_up_stops_the_rest(streamed):
     seen, up = streamed["seen"], streamed["up"]
     others = (seen.tokens("encoder"), seen.tokens("memory"))
@@ -539,7 +593,7 @@ def test_kill_9_of_the_memory_loses_no_reported_write(tmp_path):
             sub = session.declare_subscriber(keys.raw("*"), on_raw)
             mem, sent = start(), 0
             for _ in range(3):  # three kills, at random moments of the stream
-                wait_for(lambda: _alive(session, keys), 60, "the memory service", [mem])
+                wait_for(lambda m=mem: _alive(session, keys, m.pid), 60, "the memory service", [mem])
                 for _ in range(random.randint(5, 15)):
                     session.put(keys.features("c"), encode(Features(camera="c", seq=sent, capture_time=0.0,
                                                                     backbone="efficientnet-lite0"), frames[sent]))
@@ -551,7 +605,7 @@ def test_kill_9_of_the_memory_loses_no_reported_write(tmp_path):
                 with lock:
                     last = max(reported, default=0)
                 mem = start()
-                wait_for(lambda: _alive(session, keys), 60, "the restarted memory service", [mem])
+                wait_for(lambda m=mem: _alive(session, keys, m.pid), 60, "the restarted memory service", [mem])
                 got = writes(session)
                 assert got >= last, f"reported {last} writes before kill -9, {got} after the restart"
             # the same frames through a memory that never stopped
@@ -572,9 +626,10 @@ def test_kill_9_of_the_memory_loses_no_reported_write(tmp_path):
         router.wait(30)
 
 
-def _alive(session, keys) -> bool:
+def _alive(session, keys, pid: int) -> bool:
+    """The memory process ``pid`` is up (its own token: a killed one's may linger until its lease ends)."""
     replies = list(session.liveliness().get(f"{keys.root}/alive/memory/**", timeout=2))
-    return any(r.ok is not None for r in replies)
+    return any(r.ok is not None and str(r.ok.key_expr).endswith(f"-{pid}") for r in replies)
 
 
 def _lines(path: Path) -> list[str]:
