@@ -349,7 +349,7 @@ def test_a_bounded_fuzz_run_changes_nothing_and_every_service_keeps_answering(st
                 for k in ma.files if not np.array_equal(ma[k], mb[k])}
         raise AssertionError(f"the fuzz changed the memory: {diff}")
     assert json.loads(get(session, keys.scorer("front", "top"))[0][1])["frames"] == FRAMES
-    assert from_json(get(session, keys.memory("rear", "state"))[0][1], MemoryState).writes >= FRAMES
+    assert from_json(get(session, keys.memory("rear", "state"))[0][1], MemoryState).refused > 0  # it answers
 
 
 def test_a_killed_service_is_restarted_until_the_limit_then_up_stops_the_rest(streamed):
