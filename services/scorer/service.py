@@ -21,6 +21,7 @@ from shared.wire import RawScore, RecentScores, WireError, from_json, to_json
 from .node import ScorerNode
 
 SERVICE = "scorer"
+RECOVERY_TRIES = 4
 
 
 def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
@@ -73,11 +74,14 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 raise ValueError(f"scorer: no frames scored yet for camera {cam_pat!r}")
 
         sub = session.declare_subscriber(keys.raw("*"), on_raw)
-        try:  # a scorer (re)started while the memory runs: its windows, and the frames it missed
-            recent = [r for _, data in get(session, keys.memory("*", "recent"), timeout=5, all_replies=True)
-                      for r in from_json(data, RecentScores).scores]
-        except (RemoteError, WireError):
-            recent = []  # no memory running yet: nothing to recover
+        recent: list[RawScore] = []  # a scorer (re)started while the memory runs: its windows, the frames it missed
+        for _ in range(RECOVERY_TRIES):  # a session just opened may not see the memory's queryable yet
+            try:
+                recent = [r for _, data in get(session, keys.memory("*", "recent"), timeout=3, all_replies=True)
+                          for r in from_json(data, RecentScores).scores]
+                break
+            except (RemoteError, WireError):
+                stop.wait(0.5)  # no memory (yet): nothing to recover
         with lock:
             missed = node.recover(recent)
             live, waiting = waiting, None
