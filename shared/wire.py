@@ -287,7 +287,7 @@ def to_json(msg: Msg) -> bytes:
     return msg.model_dump_json().encode()
 
 
-MAX_JSON = 4 << 20  # a JSON message (a score, a state, 64 cameras of recent scores) is smaller
+MAX_JSON = 8 << 20  # a JSON message (a score, a state, 32 cameras of recent scores and maps) is smaller
 
 
 def from_json(data: bytes | bytearray | memoryview, model: type[M]) -> M:

@@ -181,7 +181,7 @@ def test_deep_or_huge_json_is_one_clear_error():
     with pytest.raises(WireError, match="nested too deeply"):
         from_json(b"[" * 200_000 + b"]" * 200_000, RatesRequest)
     with pytest.raises(WireError, match="more than a JSON message may have"):
-        from_json(b'{"v": 1, "kind": "rates", "x": "' + b"a" * (5 << 20) + b'"}', RatesRequest)
+        from_json(b'{"v": 1, "kind": "rates", "x": "' + b"a" * (9 << 20) + b'"}', RatesRequest)
 
 
 def test_snapshot_restore_reset_rates_and_atomic_save(node, tmp_path):

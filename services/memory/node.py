@@ -53,7 +53,8 @@ def remove_leftovers(file: Path) -> None:
             p.unlink(missing_ok=True)
 
 
-RECENT_CAMERAS = 64  # cameras whose recent scores the memory keeps
+RECENT_CAMERAS = 32  # cameras whose recent scores the memory keeps
+RECENT_MAPS = 50  # ... the last of them with their novelty maps (a scorer started late publishes them)
 FEATURE_LIMIT = 1e4  # backbone features are far below (ReLU6 <= 6, VGG pool5 ~1e2, patch descriptors <= 1)
 
 
@@ -173,7 +174,9 @@ class MemoryNode:
             if len(self.recent) >= RECENT_CAMERAS:
                 self.recent.pop(next(iter(self.recent)))  # the camera heard of longest ago
             q = self.recent[raw.camera] = collections.deque(maxlen=self.cfg.window)
-        q.append(raw.model_copy(update={"map": None}))  # maps stay out: a window of them is large
+        q.append(raw)
+        if len(q) > RECENT_MAPS:  # the older ones without their maps: a window of maps is large
+            q[-RECENT_MAPS - 1] = q[-RECENT_MAPS - 1].model_copy(update={"map": None})
 
     def recent_scores(self) -> RecentScores:
         """The last ``window`` raw scores of each camera (what a restarted scorer needs)."""
