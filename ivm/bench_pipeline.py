@@ -27,7 +27,8 @@ import yaml
 from .data import bundled_video
 
 
-def _port() -> int:
+def free_port() -> int:
+    """A free TCP port on the loopback interface."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -71,7 +72,7 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
     from shared.transport import zenoh_config
     from shared.wire import Score, from_json
     tmp = Path(tempfile.mkdtemp(prefix="ivm-bench-pipeline-"))
-    endpoint = f"tcp/127.0.0.1:{_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     robot = f"bench{os.getpid()}"
     video = str(bundled_video())
     cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [endpoint], "listen": ["tcp/127.0.0.1:0"]},

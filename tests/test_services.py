@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -22,6 +21,7 @@ import torch
 import yaml
 import zenoh
 
+from ivm.bench_pipeline import free_port
 from services.memory import VisualMemory
 from shared.config import ZenohSettings
 from shared.keys import Keys
@@ -31,12 +31,6 @@ from shared.wire import CameraStatus, Event, Features, MemoryState, Score, Snaps
 IVM = [sys.executable, "-m", "ivm"]
 CUTS = (30, 187, 242)  # scene cuts of bikes.mp4
 FRAMES = 250
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def ivm(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
