@@ -109,8 +109,8 @@ def _step_over_pass(mem, keys) -> float:
     """Median over the stream of (online step) / (one pass over this memory's own state, timed
     right after the step): both under the same load, where the machine's bandwidth drifts."""
     import torch
-    spec = mem._spec.view(-1, 2 * mem.n)
-    reals = mem._reals.view(-1, mem.n)
+    spec = mem.store.spec.view(-1, 2 * mem.n)
+    reals = mem.store.reals.view(-1, mem.n)
     v2, v1 = torch.ones(2 * mem.n, dtype=spec.dtype), torch.ones(mem.n, dtype=spec.dtype)
     ratios = []
     for x in keys:

@@ -131,7 +131,7 @@ def test_copies_of_recently_read_cubes_are_used_replaced_and_forgotten_on_foldin
     mem = VisualMemory(160, 4, 6, 6, seed=4, dtype=torch.float64, pending_capacity=16)
     mem.state = state
     plain = PlainMemory(mem.state)
-    cap = mem._owner.numel()
+    cap = mem.store.owner.numel()
     assert cap == 160 // 16
     held = []
     for t in range(30):
@@ -139,14 +139,14 @@ def test_copies_of_recently_read_cubes_are_used_replaced_and_forgotten_on_foldin
                                                                                     dtype=torch.float64)
         a, b = mem.read(x), plain.read(x)
         assert float((a.features - b.features).abs().max()) <= 1e-9 * float(b.features.abs().max()), t
-        held.append(int((mem._owner >= 0).sum()))
+        held.append(int((mem.store.owner >= 0).sum()))
         assert abs(mem.online_step(x) - plain.online_step(x)) < 1e-9
     assert max(held) == cap  # all copies used, then the least recent replaced
-    live = (mem._owner >= 0).nonzero().squeeze(1)  # the slots and their cubes agree
-    assert live.numel() and torch.equal(mem._slot_of[mem._owner[live]], live)
-    assert int((mem._slot_of >= 0).sum()) == live.numel()
+    live = (mem.store.owner >= 0).nonzero().squeeze(1)  # the slots and their cubes agree
+    assert live.numel() and torch.equal(mem.store.slot_of[mem.store.owner[live]], live)
+    assert int((mem.store.slot_of >= 0).sum()) == live.numel()
     assert torch.allclose(mem.state, plain.state, atol=1e-9)  # folds the pending keys...
-    assert int((mem._owner >= 0).sum()) == 0  # ...and forgets the copies
+    assert int((mem.store.owner >= 0).sum()) == 0  # ...and forgets the copies
     x = scenes[0]
     assert torch.allclose(mem.read(x).features, plain.read(x).features, atol=1e-9)
 
@@ -171,10 +171,10 @@ def test_relaying_the_cubes_changes_no_result():
         assert torch.equal(a.shifts, b.shifts), t
         step = mem.online_step_batch(x)
         assert abs(float(step.scores[0]) - plain.online_step(x)) <= 1e-9, t
-    assert mem._col is not None and not torch.equal(mem._col, torch.arange(n))
+    assert mem.store.col is not None and not torch.equal(mem.store.col, torch.arange(n))
     assert float((mem.state - plain.state).abs().max()) <= 1e-9
     again = VisualMemory.from_bytes(mem.to_bytes(), dtype=torch.float64)
-    assert again._col is None and torch.equal(again.state, mem.state)
+    assert again.store.col is None and torch.equal(again.state, mem.state)
     x = plain.state[3]
     assert torch.allclose(again.read(x).weights, mem.read(x).weights, atol=1e-12)
 
@@ -204,12 +204,12 @@ def test_cubes_read_together_are_laid_side_by_side_and_then_read_in_place():
         x = torch.roll(scenes[t % k], (t % h, 1), (-2, -1)) + 0.01 * torch.rand(c, h, w, generator=g,
                                                                                 dtype=torch.float64)
         assert abs(mem.online_step(x) - plain.online_step(x)) <= 1e-9, t
-        copied.append(mem._copied)  # cubes copied since the last fold (every 16 writes)
-        if laid is None and mem._col is not None:
+        copied.append(mem.store.copied)  # cubes copied since the last fold (every 16 writes)
+        if laid is None and mem.store.col is not None:
             laid = t
     assert copied[14] == 150 and laid == 16  # scattered: 10 copies per reading, re-laid at the first fold
     assert max(copied[33:]) == 0  # every scene seen since: read in place
-    cols = mem._col[torch.arange(n) % k == 3].sort().values  # one scene's cubes: side by side
+    cols = mem.store.col[torch.arange(n) % k == 3].sort().values  # one scene's cubes: side by side
     assert torch.equal(cols, torch.arange(int(cols[0]), int(cols[0]) + n // k))
     assert float((mem.state - plain.state).abs().max()) <= 1e-9 * float(plain.state.abs().max())
 
@@ -231,8 +231,8 @@ def test_a_memory_only_read_is_relaid_too():
         a, b = mem.read(x), plain.read(x)
         assert float((a.features - b.features).abs().max()) <= 1e-9 * float(b.features.abs().max()), t
         assert float((a.weights - b.weights).abs().max()) <= 1e-6, t  # (ten copies 1e-6 apart: ill-conditioned)
-        copied.append(mem._copied)
-    assert mem._col is not None and mem.writes == 0
+        copied.append(mem.store.copied)
+    assert mem.store.col is not None and mem.writes == 0
     batch = torch.stack([torch.roll(scenes[t], (1, 2), (-2, -1)) + 0.01 * torch.rand(c, h, w, generator=g,
                                                                                   dtype=torch.float64)
                          for t in (2, 9, 17)])
@@ -255,10 +255,10 @@ def test_relaying_backs_off_when_readings_stay_scattered():
     for _ in range(448):  # 7 folds
         pick = torch.randperm(n, generator=g)[:3]  # a mixture of three cubes: a new set every step
         mem.online_step(state[pick].mean(0) + 0.01 * torch.rand(c, h, w, generator=g))
-        if mem._cube is not None and (not layouts or layouts[-1] is not mem._cube):
-            layouts.append(mem._cube)
+        if mem.store.cube is not None and (not layouts or layouts[-1] is not mem.store.cube):
+            layouts.append(mem.store.cube)
     assert 1 <= len(layouts) <= 3  # (one per fold without the back-off)
-    assert mem._reorder_at >= 4 * (n // 8)
+    assert mem.store.reorder_at >= 4 * (n // 8)
 
 
 def test_ablation_switches_match_the_plain_equations():
@@ -396,3 +396,24 @@ def test_memory_cubes_in_use_and_nonnegative_numbers():
         mem.write(x)
     assert mem.cubes_in_use() >= 1
     assert np.isfinite(mem.nbytes())
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float16, 0.01), (torch.bfloat16, 0.02)])
+def test_half_precision_state_follows_float64_on_features_of_real_magnitude(dtype, tol):
+    """320 channels of ReLU-like features (the zero-frequency product over them exceeds float16's
+    65504): the products are accumulated in float32, so scores stay finite and close to float64's,
+    cosines never pass 1, and the tracked norms are those of what is stored."""
+    g = torch.Generator().manual_seed(11)
+    scenes = torch.relu(torch.randn(4, 320, 10, 10, generator=g) * 3 + 1)
+    half = VisualMemory(60, 320, 10, 10, seed=0, dtype=dtype, pending_capacity=8)
+    ref = VisualMemory(60, 320, 10, 10, seed=0, dtype=torch.float64, pending_capacity=8)
+    assert float(scenes.flatten(1).pow(2).sum(1).min()) > 65504  # <x, M> for M like x: past float16's range
+    for t in range(40):
+        x = torch.roll(scenes[t // 10], (t % 3, 0), (-2, -1)) + 0.1 * torch.rand(320, 10, 10, generator=g)
+        a, b = half.online_step_batch(x), ref.online_step_batch(x.double())
+        assert bool(torch.isfinite(a.scores).all()) and bool(torch.isfinite(a.reading.features).all()), t
+        assert abs(float(a.scores[0]) - float(b.scores[0])) <= tol, t
+        assert float(a.reading.similarity.max()) <= 1.0 + 1e-6, t
+    stored = half.state.double().flatten(1).pow(2).sum(1)  # folds the pending keys
+    assert torch.allclose(half.store.sqnorm, stored, rtol=1e-5)
+    assert half.nbytes() < 0.6 * VisualMemory(60, 320, 10, 10, dtype=torch.float32).nbytes()

@@ -1,0 +1,106 @@
+"""A ``VisualMemory`` as bytes and back: an .npz archive (no pickle) of its stored spectrum and metadata.
+
+The archive holds the packed spectrum itself (``reals``, ``pairs``, the norms, the usage), in
+cube order, so that a memory rebuilt from it is bit-identical; files of format 1 (a
+pixel-domain ``state``) still load.  Everything is checked before anything state-sized is
+allocated: a header claiming a huge memory in a small payload allocates nothing.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import zipfile
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+if TYPE_CHECKING:
+    from .memory import VisualMemory
+
+FORMAT_VERSION = 2  # 1: pixel-domain state; 2: the packed spectrum
+
+
+def to_bytes(mem: VisualMemory) -> bytes:
+    """The saved memory (pending keys folded in first)."""
+    mem.flush()
+    s = mem.store
+    arrays = {k: _numpy(s.in_cube_order(v, 2 if k == "pairs" else -1))  # files: cube i first
+              for k, v in (("reals", s.reals), ("pairs", s.spec), ("sqnorm", s.sqnorm), ("usage", s.usage))}
+    buf = io.BytesIO()
+    np.savez(buf, **arrays, meta=np.frombuffer(json.dumps(mem.metadata()).encode(), dtype=np.uint8))
+    return buf.getvalue()
+
+
+def from_bytes(cls: type[VisualMemory], data: bytes, device: str | torch.device, dtype: torch.dtype,
+               what: str) -> VisualMemory:
+    """Rebuild a memory from ``to_bytes`` output; MemoryError_ if it is not a valid one."""
+    from .memory import MemoryError_
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            arrays = {k: np.array(z[k]) for k in ("state", "reals", "pairs", "sqnorm", "usage") if k in z}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
+        raise MemoryError_(f"{what}: not a valid ivm memory file ({type(e).__name__}: {e})") from None
+    try:
+        shape = (int(meta["n"]), int(meta["c"]), int(meta["h"]), int(meta["w"]))
+        check_stored_size(shape, arrays, int(meta.get("writes", 0)))  # before any state-sized allocation
+        mem = cls(*shape, read_rate=float(meta["read_rate"]), write_rate=float(meta["write_rate"]),
+                  seed=int(meta.get("seed", 0)), translation=bool(meta.get("translation", True)),
+                  tangent=bool(meta.get("tangent", True)), device=device, dtype=dtype,
+                  backbone=str(meta.get("backbone", "")))
+    except (KeyError, TypeError, ValueError) as e:
+        raise MemoryError_(f"{what}: bad metadata ({e})") from None
+    if "reals" in arrays:  # format 2: the packed spectrum, restored bit for bit
+        n, c = shape[:2]
+        pack = mem.store.pack
+        want = {"reals": (pack.nreal, c, n), "pairs": (pack.npair, c, n, 2), "sqnorm": (n,)}
+        for k, sh in want.items():
+            if k not in arrays or arrays[k].shape != sh:
+                got = arrays[k].shape if k in arrays else "missing"
+                raise MemoryError_(f"{what}: {k} has shape {got}, its metadata needs {sh}")
+        if not all(np.isfinite(arrays[k]).all() for k in want):
+            raise MemoryError_(f"{what}: contains NaN or infinite values")
+        mem.store.load_packed(*(torch.from_numpy(arrays[k]) for k in ("reals", "pairs", "sqnorm")))
+    elif "state" in arrays:
+        state = torch.from_numpy(arrays["state"].astype(np.float32))
+        if tuple(state.shape) != shape:
+            raise MemoryError_(f"{what}: state shape {tuple(state.shape)} does not match its metadata {shape}")
+        mem.state = state
+    else:
+        raise MemoryError_(f"{what}: holds neither a spectrum nor a state")
+    usage = arrays.get("usage")
+    if usage is not None and usage.shape == (mem.n,):
+        mem.store.usage = torch.from_numpy(usage.astype(np.float64)).to(mem.device)
+    mem.writes = int(meta.get("writes", 0))
+    lwt = meta.get("last_write_time")
+    if lwt is not None and (isinstance(lwt, bool) or not isinstance(lwt, int | float) or not math.isfinite(lwt)):
+        raise MemoryError_(f"{what}: bad metadata (last_write_time {lwt!r} is not a time)")
+    mem.last_write_time = lwt
+    mem.wal = meta.get("wal") if isinstance(meta.get("wal"), str) else None
+    return mem
+
+
+def check_stored_size(shape: tuple[int, int, int, int], arrays: dict[str, np.ndarray], writes: int) -> None:
+    """ValueError unless the metadata's shape is what the stored arrays hold (checked from the
+    arrays, which the payload bounds, so a header claiming a huge memory allocates nothing)."""
+    n, c, h, w = shape
+    if min(shape) < 1 or h * w > 1 << 16:
+        raise ValueError(f"shape {shape} is not a memory's")
+    if writes < 0:
+        raise ValueError(f"writes {writes} < 0")
+    if "reals" in arrays:
+        reals, pairs = arrays["reals"], arrays.get("pairs")
+        if (pairs is None or reals.ndim != 3 or pairs.ndim != 4 or reals.shape[1:] != (c, n)
+                or pairs.shape[1:] != (c, n, 2) or reals.shape[0] + 2 * pairs.shape[0] != h * w):
+            got = (reals.shape, None if pairs is None else pairs.shape)
+            raise ValueError(f"stored spectrum of shapes {got} does not hold {n} cubes of {c}x{h}x{w}")
+    elif "state" in arrays and arrays["state"].shape != shape:
+        raise ValueError(f"state of shape {arrays['state'].shape} is not {shape}")
+
+
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    """A tensor as a numpy array; bfloat16 (which numpy lacks) as float32, exactly."""
+    return (t.float() if t.dtype == torch.bfloat16 else t).cpu().numpy()
