@@ -38,6 +38,7 @@ def add_config_flags(p: argparse.ArgumentParser, with_file: bool = True) -> None
     g.add_argument("--backbone", help="efficientnet-lite0-local (local default: blocks 4+7+10 at stride 16), "
                    "efficientnet-lite0 (paper default), efficientnet-lite0-head or vgg16")
     g.add_argument("--weights", help="backbone weights file (required for vgg16)")
+    g.add_argument("--model", help="a train-long model file: its encoder makes the features (the long-term stage)")
     g.add_argument("--window", type=int, help="ranking window in frames (default 100)")
     g.add_argument("--top-k", type=int, help="interesting = top K of the window (default 5)")
     g.add_argument("--smoothing", type=int, help="moving-average window of scores (default 1)")
@@ -110,7 +111,7 @@ def cmd_learn_short(args: argparse.Namespace) -> None:
     cfg = config_from(args)
     sources = [FrameSource(s, cfg.input_size, stride=cfg.stride) for s in args.images]
     encoder = build_extractor(cfg)
-    decoder = load_decoder(args.model, encoder.encoder) if args.model else None
+    decoder = load_decoder(cfg.model, encoder.encoder) if cfg.model else None
     memory = open_memory(cfg, encoder, args.start)
     hist = learn_short(sources, cfg, encoder, memory, decoder, epochs=args.epochs, patience=args.patience)
     memory.save(args.memory)
@@ -256,7 +257,6 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("learn-short", help="short-term learning: write uninteresting images into a memory")
     s.add_argument("images", nargs="+", help="image folders, images or videos of uninteresting scenes")
     s.add_argument("--memory", required=True, help="where to save the learned memory")
-    s.add_argument("--model", help="model from train-long: its decoder's reconstruction loss is reported")
     s.add_argument("--start", help="continue from this memory file instead of a fresh one")
     s.add_argument("--epochs", type=int, default=10, help="at most this many passes (default 10)")
     s.add_argument("--patience", type=int, default=2, help="stop after this many epochs without 1%% gain")

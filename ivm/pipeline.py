@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from services.encoder import Autoencoder, Encoder, FrameSource, build_encoder, frames_to_tensor
+from services.encoder import Autoencoder, Encoder, FrameSource, frames_to_tensor
 from services.encoder.extract import Extractor, as_extractor
-from services.encoder.model import load_model, save_model
+from services.encoder.model import encoder_from_settings, load_model, save_model
 from services.memory.build import Memory, new_memory
 from services.memory.build import open_memory as open_file
 from services.memory.cubes import merge_cubes, split_cubes, step_frames
@@ -52,13 +52,15 @@ class Progress:
 
 def build_memory(cfg: IvmConfig, encoder: Encoder | Extractor) -> Memory:
     ex = as_extractor(encoder, cfg.input_size)
-    return new_memory(cfg, ex.shape, ex.name)
+    mem = new_memory(cfg, ex.shape, ex.name)
+    mem.encoder = ex.fingerprint
+    return mem
 
 
 def open_memory(cfg: IvmConfig, encoder: Encoder | Extractor, path: str | Path | None) -> Memory:
     """A fresh memory, or the one saved at path (checked against the features)."""
     ex = as_extractor(encoder, cfg.input_size)
-    return open_file(cfg, ex.shape, ex.name, path)
+    return open_file(cfg, ex.shape, ex.name, path, ex.fingerprint)
 
 
 def batched(it: Iterable, n: int) -> Iterator[list]:
@@ -268,16 +270,40 @@ def learn_short(sources: list[FrameSource], cfg: IvmConfig, encoder: Encoder | E
 
 
 # ---------------------------------------------------------------------------- long-term learning
+def shuffled_frames(sources: list[FrameSource], buffer: int, gen: torch.Generator, max_frames: int | None = None
+                    ) -> Iterator[np.ndarray]:
+    """The sources' frames streamed in a shuffled order: a buffer of ``buffer`` frames, one drawn at
+    random as each new frame comes in (memory bounded by the buffer, whatever the data's size)."""
+    pool: list[np.ndarray] = []
+    count = 0
+    for src in sources:
+        for _, frame in src:
+            if max_frames and count >= max_frames:
+                break
+            count += 1
+            if len(pool) < buffer:
+                pool.append(frame)
+                continue
+            i = int(torch.randint(len(pool), (1,), generator=gen))
+            yield pool[i]
+            pool[i] = frame
+    for i in torch.randperm(len(pool), generator=gen).tolist():
+        yield pool[i]
+
+
 def train_long(sources: list[FrameSource], cfg: IvmConfig, out: Path, epochs: int = 2, lr: float = 1e-3,
                fine_tune: bool = False, resume: bool = True, max_frames: int | None = None,
-               log: Callable[[str], None] = print) -> list[dict]:
+               log: Callable[[str], None] = print, buffer: int = 512) -> list[dict]:
     """Long-term learning (Sec. 4.1): unsupervised reconstruction, encoder frozen by default.
 
-    A checkpoint (model, optimiser, epoch) is saved after every epoch to ``out`` + ".ckpt";
-    with ``resume`` an existing one is continued.
+    Frames are streamed from the sources at every epoch (folders or videos of any size: at most
+    ``buffer`` frames are held, for shuffling).  The model (encoder + decoder, one file with the
+    encoder's fingerprint) is saved after every epoch to ``out``, and a checkpoint (model,
+    optimiser, epoch) to ``out`` + ".ckpt"; with ``resume`` an existing one is continued.
+    ``cfg.model`` starts from an earlier model's encoder.
     """
     ckpt_path = out.with_name(out.name + ".ckpt")
-    encoder = build_encoder(cfg.backbone, cfg.weights)
+    encoder = encoder_from_settings(cfg.backbone, cfg.weights, cfg.model)
     model = Autoencoder(encoder)
     for p in model.encoder.parameters():
         p.requires_grad_(fine_tune)
@@ -295,38 +321,33 @@ def train_long(sources: list[FrameSource], cfg: IvmConfig, out: Path, epochs: in
         except Exception as e:  # noqa: BLE001
             raise MemoryError_(f"checkpoint {ckpt_path}: cannot resume ({type(e).__name__}); delete it to restart") \
                 from None
-    frames = [f for src in sources for _, f in src]
-    if max_frames:
-        frames = frames[:max_frames]
-    if not frames:
-        raise MemoryError_("train-long: no readable frame in the inputs")
+    known = sum(len(src) for src in sources)
+    total = min(known, max_frames) if max_frames and known else known
     history = []
-    gen = torch.Generator().manual_seed(cfg.seed)
     for epoch in range(start, epochs + 1):
+        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)  # a resumed epoch draws the same order
         model.train()
         if not fine_tune:
             model.encoder.eval()  # frozen BatchNorm statistics too
-        order = torch.randperm(len(frames), generator=gen).tolist()
-        total, count, t0 = 0.0, 0, time.monotonic()
-        prog = Progress(f"epoch {epoch}/{epochs}", len(frames))
-        for batch in batched(order, cfg.batch_size):
-            rgb = frames_to_tensor([frames[i] for i in batch])
-            with torch.set_grad_enabled(True):
-                if fine_tune:
-                    z = model.encoder(rgb)
-                else:
-                    with torch.no_grad():
-                        z = model.encoder(rgb)
-                loss = model.loss(rgb, model.decoder(z))
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-            total += float(loss) * len(batch)
+        loss_sum, count, t0 = 0.0, 0, time.monotonic()
+        prog = Progress(f"epoch {epoch}/{epochs}", total)
+        for batch in batched(shuffled_frames(sources, buffer, gen, max_frames), cfg.batch_size):
+            rgb = frames_to_tensor(batch)
+            with torch.set_grad_enabled(fine_tune):
+                z = model.encoder(rgb)
+            loss = model.loss(rgb, model.decoder(z))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            loss_sum += float(loss) * len(batch)
             count += len(batch)
-            prog.update(len(batch), f"loss {total / count:.4f}")
-        rec = {"epoch": epoch, "loss": total / count, "seconds": time.monotonic() - t0}
+            prog.update(len(batch), f"loss {loss_sum / count:.4f}")
+        if not count:
+            raise MemoryError_("train-long: no readable frame in the inputs")
+        rec = {"epoch": epoch, "loss": loss_sum / count, "frames": count, "seconds": time.monotonic() - t0}
         history.append(rec)
-        log(f"epoch {epoch}/{epochs}: reconstruction MSE {rec['loss']:.4f} ({rec['seconds']:.0f}s)")
+        log(f"epoch {epoch}/{epochs}: reconstruction MSE {rec['loss']:.4f} over {count} frames "
+            f"({rec['seconds']:.0f}s)")
         state = {"decoder": model.decoder.state_dict(), "encoder": model.encoder.net.state_dict(),
                  "optimizer": opt.state_dict(), "epoch": epoch}
         atomic_write(ckpt_path, lambda p, s=state: torch.save(s, p))
@@ -335,8 +356,10 @@ def train_long(sources: list[FrameSource], cfg: IvmConfig, out: Path, epochs: in
 
 
 def load_decoder(path: str | Path, encoder: Encoder) -> torch.nn.Module:
-    """The decoder of a model saved by train-long, checked against the encoder."""
+    """The decoder of a model saved by train-long, checked to belong to the encoder (same fingerprint)."""
     model, ck = load_model(path)
-    if model.encoder.name != encoder.name:
-        raise MemoryError_(f"model {path}: trained with backbone {model.encoder.name}, not {encoder.name}")
+    if model.encoder.fingerprint != encoder.fingerprint:
+        raise MemoryError_(f"model {path}: its decoder was trained on encoder {model.encoder.fingerprint} "
+                           f"({model.encoder.name}), the features come from encoder {encoder.fingerprint} "
+                           f"({encoder.name})")
     return model.decoder.eval()

@@ -72,6 +72,8 @@ class IvmConfig(BaseModel):
     backbone: Literal["efficientnet-lite0-local", "efficientnet-lite0", "efficientnet-lite0-head", "vgg16"] = \
         "efficientnet-lite0-local"
     weights: str | None = Field(None, description="backbone weights file (required for vgg16)")
+    model: str | None = Field(None, description="a train-long model file: its encoder makes the features online "
+                              "(and its decoder reports learn-short's reconstruction loss)")
     window: int = Field(100, ge=1, description="n of the sliding ranking window (frames)")
     top_k: int = Field(5, ge=1, description="a frame is interesting if in the top K of the window")
     smoothing: int = Field(1, ge=1, description="moving-average window of the scores (1: none)")

@@ -90,6 +90,7 @@ class Features(Msg):
     seq: int = Field(ge=0, description="frame number in the camera's stream")
     capture_time: float = Field(description="unix time the frame was read")
     backbone: str
+    encoder: str = Field("", description="fingerprint of the encoder's weights (a memory refuses another's)")
     tensor: TensorInfo | None = None  # filled by encode()
     sent_time: float = 0.0
 
@@ -209,6 +210,7 @@ class MemoryState(Msg):
     writes: int
     last_write_time: float | None
     backbone: str
+    encoder: str = ""
     cubes_in_use: int
     nbytes: int
     cameras: list[str]

@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from shared.config import ConfigError, load_config
 
@@ -17,6 +18,10 @@ IVM = [sys.executable, "-m", "ivm.cli"]
 
 
 def ivm(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return _ivm(*args, env=env)
+
+
+def _ivm(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     import os
     return subprocess.run([*IVM, *args], capture_output=True, text=True, timeout=600,
                           env={**os.environ, **(env or {})})
@@ -70,22 +75,56 @@ def test_learn_short_then_run_from_that_memory(tmp_path, frames_dir):
     assert meta["writes"] == 3 * 12 + 12
 
 
-def test_train_long_resumes_and_feeds_learn_short(tmp_path, frames_dir):
+def _epochs(text: str) -> dict[int, float]:
+    """{epoch: reconstruction MSE} from train-long's output lines ``epoch E/N: reconstruction MSE X ...``."""
+    return {int(line.split()[1].split("/")[0]): float(line.split("MSE ")[1].split()[0])
+            for line in text.splitlines() if line.startswith("epoch ") and "MSE" in line}
+
+
+def test_train_long_streams_resumes_and_its_model_is_used_online(tmp_path, frames_dir):
+    """Loss falls over epochs; a second call resumes after the last epoch; the fine-tuned encoder of
+    the one model file makes the features of learn-short and run, and a memory refuses another encoder's."""
     model = tmp_path / "ae.pt"
     args = ["train-long", str(frames_dir), "--out", str(model), "--input-size", "64", "--batch-size", "4",
-            "--preset", "paper"]
-    res = ivm(*args, "--epochs", "1")
-    assert res.returncode == 0, res.stderr
-    assert model.exists() and Path(str(model) + ".ckpt").exists()
+            "--preset", "paper", "--fine-tune", "--lr", "3e-3"]
     res = ivm(*args, "--epochs", "2")
-    assert res.returncode == 0 and "resuming" in res.stdout + res.stderr
-    res = ivm("learn-short", str(frames_dir), "--memory", str(tmp_path / "m.ivm"), "--model", str(model),
-              "--input-size", "64", "--memory-size", "20", "--epochs", "1", "--preset", "paper")
+    assert res.returncode == 0, res.stderr
+    first = _epochs(res.stdout)
+    assert sorted(first) == [1, 2] and model.exists() and Path(str(model) + ".ckpt").exists()
+    assert "epoch 1/2 12/12" in res.stderr  # progress, with the streamed frame count
+    res = ivm(*args, "--epochs", "4")
+    assert res.returncode == 0, res.stderr
+    assert "resuming from" in res.stdout and "after epoch 2" in res.stdout
+    later = _epochs(res.stdout)
+    assert sorted(later) == [3, 4]  # only the epochs left
+    assert later[4] < first[1]  # the reconstruction has improved
+    ck = torch.load(model, weights_only=True)
+    assert ck["epoch"] == 4 and ck["format"] == "ivm-model-1" and len(ck["fingerprint"]) == 16
+    mem = tmp_path / "m.ivm"
+    common = ["--input-size", "64", "--memory-size", "20", "--preset", "paper"]
+    res = ivm("learn-short", str(frames_dir), "--memory", str(mem), "--model", str(model), "--epochs", "1", *common)
     assert res.returncode == 0, res.stderr
     assert "decoder reconstruction MSE" in res.stdout
+    meta = json.loads(np.load(mem)["meta"].tobytes())
+    assert meta["encoder"] == ck["fingerprint"]  # the fine-tuned encoder made the features
+    res = ivm("run", str(frames_dir), "--memory", str(mem), "--model", str(model), "--out", str(tmp_path / "r1"),
+              *common)
+    assert res.returncode == 0, res.stderr
+    res = ivm("run", str(frames_dir), "--memory", str(mem), "--out", str(tmp_path / "r2"), *common)  # ImageNet's
+    assert res.returncode == 2 and f"holds features of encoder {ck['fingerprint']}" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    bad = dict(ck, encoder={k: v + 1 if v.is_floating_point() else v for k, v in ck["encoder"].items()})
+    torch.save(bad, tmp_path / "bad.pt")  # another encoder beside the decoder: refused
+    res = ivm("run", str(frames_dir), "--model", str(tmp_path / "bad.pt"), "--out", str(tmp_path / "r3"), *common)
+    assert res.returncode == 2 and "not the ones its decoder was trained with" in res.stderr
 
 
 def test_bad_inputs_give_one_line_errors_and_touch_nothing(tmp_path, frames_dir):
+    results = []
+
+    def ivm(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+        results.append(_ivm(*args, env=env))
+        return results[-1]
     empty = tmp_path / "empty"
     empty.mkdir()
     res = ivm("run", str(empty), "--out", str(tmp_path / "o1"))
@@ -107,8 +146,9 @@ def test_bad_inputs_give_one_line_errors_and_touch_nothing(tmp_path, frames_dir)
     assert res.returncode == 2 and "weights" in res.stderr
     res = ivm("run", str(tmp_path / "missing.mp4"), "--out", str(tmp_path / "o7"))
     assert res.returncode == 2 and "no such file" in res.stderr
-    for r in (res,):
-        assert len(r.stderr.strip().splitlines()) == 1
+    assert len(results) == 7
+    for r in results:
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
 def test_corrupt_frame_in_a_folder_is_skipped(tmp_path, frames_dir):

@@ -37,6 +37,10 @@ class Extractor:
     def name(self) -> str:
         return self.encoder.name
 
+    @property
+    def fingerprint(self) -> str:
+        return self.encoder.fingerprint
+
     def cue(self, stream: str) -> MotionCue:
         if stream not in self._cues:
             if len(self._cues) >= self.max_streams:
@@ -61,9 +65,10 @@ class Extractor:
 
 
 def build_extractor(cfg) -> Extractor:
-    """The settings' backbone (``IvmConfig``), with motion channels in local mode when ``motion`` is on."""
-    from .model import build_encoder
-    enc = build_encoder(cfg.backbone, cfg.weights).eval().to(cfg.device)
+    """The settings' encoder (``IvmConfig``: a train-long model's, else the backbone), with motion channels
+    in local mode when ``motion`` is on."""
+    from .model import encoder_from_settings
+    enc = encoder_from_settings(cfg.backbone, cfg.weights, cfg.model).eval().to(cfg.device)
     return Extractor(enc, cfg.input_size, motion=cfg.mode == "local" and cfg.motion)
 
 

@@ -10,6 +10,7 @@ Example::
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +45,14 @@ class Encoder(nn.Module):
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
 
+    @property
+    def fingerprint(self) -> str:
+        """16 hex digits of SHA-256 over the backbone's weights: features of two encoders with the same
+        fingerprint are the same (taken once; an encoder being trained is fingerprinted when saved)."""
+        if getattr(self, "_fingerprint", None) is None:
+            self._fingerprint = weights_fingerprint(self.net)
+        return self._fingerprint
+
     def normalise(self, rgb: torch.Tensor) -> torch.Tensor:
         return (rgb.float() - self.mean) / self.std
 
@@ -70,6 +79,30 @@ def build_encoder(name: str = "efficientnet-lite0", weights: str | Path | None =
     raise EncoderError(f"backbone: unknown id {name!r}; choose one of {', '.join(BACKBONES)}")
 
 
+def weights_fingerprint(net: nn.Module) -> str:
+    """SHA-256 (16 hex digits) of a module's state dict: names, dtypes, shapes and bytes, in order."""
+    h = hashlib.sha256()
+    for name, t in net.state_dict().items():
+        t = t.detach().cpu().contiguous().reshape(-1)
+        h.update(f"{name}:{t.dtype}:{t.numel()};".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()[:16]
+
+
+def encoder_from_settings(backbone: str, weights: str | Path | None = None, model: str | Path | None = None
+                          ) -> Encoder:
+    """The encoder the settings name: a train-long model's (``model``), else the backbone with its weights."""
+    if model and weights:
+        raise EncoderError("settings: give either model (a train-long file) or weights (a backbone file), not both")
+    if not model:
+        return build_encoder(backbone, weights)
+    enc = load_model(model)[0].encoder
+    if enc.name != backbone:
+        raise EncoderError(f"model file {model}: trained with backbone {enc.name}, the settings say {backbone} "
+                           f"(--backbone {enc.name})")
+    return enc
+
+
 class Decoder(nn.Module):
     """Five transposed-conv blocks (stride 2, BatchNorm, ReLU) and a 1x1 conv to RGB.
 
@@ -79,6 +112,7 @@ class Decoder(nn.Module):
 
     def __init__(self, cin: int, widths: tuple[int, ...] = (512, 256, 128, 64, 32)) -> None:
         super().__init__()
+        self.widths = tuple(widths)
         layers: list[nn.Module] = []
         for w in widths:
             layers += [nn.ConvTranspose2d(cin, w, 3, stride=2, padding=1, output_padding=1),
@@ -119,16 +153,28 @@ def frames_to_tensor(frames: list[np.ndarray] | np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2)
 
 
+MODEL_FORMAT = "ivm-model-1"
+
+
 def save_model(model: Autoencoder, path: str | Path, extra: dict | None = None) -> None:
-    """Save the autoencoder's weights and backbone id atomically."""
+    """Save encoder and decoder as one file, atomically: weights, architecture and the encoder's fingerprint.
+
+    The decoder records the fingerprint of the encoder it was trained with, so that a decoder
+    is never paired with another encoder's features.
+    """
     from shared.files import atomic_write
-    state = {"backbone": model.encoder.name, "encoder": model.encoder.net.state_dict(),
-             "decoder": model.decoder.state_dict(), **(extra or {})}
+    fp = weights_fingerprint(model.encoder.net)
+    model.encoder._fingerprint = fp
+    widths = [m.out_channels for m in model.decoder.layers if isinstance(m, nn.ConvTranspose2d)]
+    state = {"format": MODEL_FORMAT, "backbone": model.encoder.name, "fingerprint": fp,
+             "architecture": {"backbone": model.encoder.name, "decoder_widths": widths,
+                              "feature_channels": model.encoder.out_channels},
+             "encoder": model.encoder.net.state_dict(), "decoder": model.decoder.state_dict(), **(extra or {})}
     atomic_write(path, lambda tmp: torch.save(state, tmp))
 
 
 def load_model(path: str | Path) -> tuple[Autoencoder, dict]:
-    """Load a model saved by ``save_model`` (weights only, no code from the file)."""
+    """Load a model saved by ``save_model`` (weights only, no code from the file), its fingerprint checked."""
     path = Path(path)
     if not path.is_file():
         raise EncoderError(f"model file {path} does not exist")
@@ -136,10 +182,16 @@ def load_model(path: str | Path) -> tuple[Autoencoder, dict]:
         ck = torch.load(path, map_location="cpu", weights_only=True)
         enc = build_encoder(ck["backbone"], pretrained=False)
         enc.net.load_state_dict(ck["encoder"], strict=True)
-        dec = decoder_for(enc)
+        widths = tuple(ck.get("architecture", {}).get("decoder_widths") or decoder_for(enc).widths)
+        dec = Decoder(enc.out_channels, widths)
         dec.load_state_dict(ck["decoder"], strict=True)
     except EncoderError:
         raise
     except Exception as e:  # noqa: BLE001 - a corrupt file of any kind
         raise EncoderError(f"model file {path}: not a valid ivm model ({type(e).__name__})") from None
+    fp = weights_fingerprint(enc.net)
+    if ck.get("fingerprint", fp) != fp:
+        raise EncoderError(f"model file {path}: its encoder weights are not the ones its decoder was trained with "
+                           f"(fingerprint {fp}, recorded {ck['fingerprint']})")
+    enc._fingerprint = fp
     return Autoencoder(enc, dec).eval(), ck

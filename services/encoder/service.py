@@ -166,7 +166,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 sent = time.time()
                 for (cam, f), x in zip(batch, feats, strict=True):
                     msg = Features(camera=cam.name, seq=f.seq, capture_time=f.capture_time, backbone=encoder.name,
-                                   sent_time=sent)
+                                   encoder=encoder.fingerprint, sent_time=sent)
                     cam.pub.put(encode(msg, x.numpy()))
                     cam.published += 1
                 notify.set()  # look again at once: other frames may be waiting

@@ -72,8 +72,9 @@ def memory_from_bytes(data: bytes, cfg: IvmConfig, what: str) -> Memory:
     return VisualMemory.from_bytes(data, device=cfg.device, dtype=STATE_DTYPES[cfg.state_dtype], what=what)
 
 
-def check_fits(mem: Memory, feature_shape: tuple[int, int, int], backbone: str, what: str) -> None:
-    """MemoryError_ unless the memory takes these features and its backbone is theirs."""
+def check_fits(mem: Memory, feature_shape: tuple[int, int, int], backbone: str, what: str, encoder: str = "") -> None:
+    """MemoryError_ unless the memory takes these features, its backbone is theirs, and so is its encoder
+    (weights fingerprint) when both are known."""
     c, H, W = feature_shape
     if isinstance(mem, LocalNovelty):
         if mem.c != c:
@@ -83,19 +84,31 @@ def check_fits(mem: Memory, feature_shape: tuple[int, int, int], backbone: str, 
         raise MemoryError_(f"{what}: cubes {mem.c}x{mem.h}x{mem.w} do not fit {backbone or 'the'} features {c}x{H}x{W}")
     if backbone and mem.backbone and mem.backbone != backbone:
         raise MemoryError_(f"{what}: written with backbone {mem.backbone}, not {backbone}")
+    check_encoder(mem, encoder, what)
+
+
+def check_encoder(mem: Memory, encoder: str, what: str) -> None:
+    """MemoryError_ if the memory holds features of another encoder (weights fingerprint) than ``encoder``."""
+    if encoder and mem.encoder and mem.encoder != encoder:
+        raise MemoryError_(f"{what}: holds features of encoder {mem.encoder}, these come from encoder {encoder} "
+                           "(another model or weights: --model)")
 
 
 def open_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: str,
-                path: str | Path | None = None) -> Memory:
-    """The memory saved at ``path`` (checked, with the settings' rates and switches), else a fresh one."""
+                path: str | Path | None = None, encoder: str = "") -> Memory:
+    """The memory saved at ``path`` (checked, with the settings' rates and switches), else a fresh one;
+    ``encoder``: the fingerprint of the encoder whose features it will take (recorded, or checked)."""
     if not path:
-        return new_memory(cfg, feature_shape, backbone)
+        mem = new_memory(cfg, feature_shape, backbone)
+        mem.encoder = encoder
+        return mem
     try:
         data = Path(path).read_bytes()
     except OSError as e:
         raise MemoryError_(f"memory file {path}: cannot read ({e.strerror})") from None
     mem = memory_from_bytes(data, cfg, f"memory file {path}")
-    check_fits(mem, feature_shape, backbone, f"memory file {path}")
+    check_fits(mem, feature_shape, backbone, f"memory file {path}", encoder)
+    mem.encoder = mem.encoder or encoder
     mem.read_rate, mem.write_rate = cfg.read_rate, cfg.write_rate
     if isinstance(mem, VisualMemory):
         mem.translation, mem.tangent = cfg.translation, cfg.tangent

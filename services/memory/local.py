@@ -101,6 +101,7 @@ class LocalNovelty:
         self.write_delay, self.pool_top, self.motion_weight = int(write_delay), int(pool_top), float(motion_weight)
         self.map_horizon = int(map_horizon)
         self.backbone, self.device = backbone, torch.device(device)
+        self.encoder = ""  # fingerprint of the encoder whose features it holds ("" until known)
         self.scales: dict[str, Scale] | None = None  # calibrated; None: each stream's own past
         self._pending: dict[str, deque[torch.Tensor]] = {}
         self._history: dict[str, dict[str, deque[float]]] = {}
@@ -256,6 +257,7 @@ class LocalNovelty:
         return {"format": FORMAT, "channels": self.channels, "write_delay": self.write_delay,
                 "map_horizon": self.map_horizon, "wal": self.wal,
                 "pool_top": self.pool_top, "motion_weight": self.motion_weight, "backbone": self.backbone,
+                "encoder": self.encoder,
                 "writes": self._frames_written, "last_write_time": self.last_write_time,
                 "scales": None if self.scales is None else {k: [s.median, s.q99] for k, s in self.scales.items()},
                 "memories": {k: m.metadata() for k, m in self.mems.items()}}
@@ -298,6 +300,7 @@ class LocalNovelty:
             nov._frames_written = int(meta.get("writes", 0))
             nov.last_write_time = meta.get("last_write_time")
             nov.wal = meta.get("wal") if isinstance(meta.get("wal"), str) else None
+            nov.encoder = str(meta.get("encoder") or "")
         except (KeyError, TypeError, ValueError) as e:
             raise MemoryError_(f"{what}: bad metadata ({e})") from None
         return nov

@@ -197,6 +197,7 @@ class VisualMemory:
         self.device, self.dtype = torch.device(device), dtype
         self.read_eps, self.write_eps = read_eps, write_eps
         self.backbone = backbone
+        self.encoder = ""  # fingerprint of the encoder whose features it holds ("" until known)
         self.wal: str | None = None  # the generation of the write log this state goes with (wal.py)
         self.seed = seed
         self.store = SpectralStore(self.n, self.c, self.h, self.w, dtype, self.device)
@@ -461,7 +462,7 @@ class VisualMemory:
     def metadata(self) -> dict:
         return {"format": FORMAT_VERSION, "n": self.n, "c": self.c, "h": self.h, "w": self.w,
                 "read_rate": self.read_rate, "write_rate": self.write_rate, "backbone": self.backbone,
-                "writes": self.writes, "last_write_time": self.last_write_time,
+                "encoder": self.encoder, "writes": self.writes, "last_write_time": self.last_write_time,
                 "translation": self.translation, "tangent": self.tangent, "seed": self.seed,
                 "dtype": str(self.dtype).removeprefix("torch."), "cubes_in_use": self.cubes_in_use(),
                 "wal": self.wal}

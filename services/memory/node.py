@@ -146,6 +146,9 @@ class MemoryNode:
         if self.backbone and msg.backbone != self.backbone:
             raise WireError(f"features of camera {msg.camera}: backbone {msg.backbone!r}, "
                             f"memory {self.name} holds {self.backbone!r}")
+        if msg.encoder and self.memory.encoder and msg.encoder != self.memory.encoder:
+            raise WireError(f"features of camera {msg.camera}: from encoder {msg.encoder}, memory {self.name} holds "
+                            f"features of encoder {self.memory.encoder} (another model or weights)")
 
     # ------------------------------------------------------------------ the online path
     def online(self, batch: list[tuple[Features, torch.Tensor]], logged: bool = False) -> list[RawScore]:
@@ -155,6 +158,8 @@ class MemoryNode:
         t0 = time.perf_counter()
         x = torch.cat([t for _, t in batch])
         res = step_frames(self.memory, x, "step", self.cfg.cube_reduce, [m.camera for m, _ in batch])
+        if not self.memory.encoder:  # the first frames written tell whose features this memory holds
+            self.memory.encoder = next((m.encoder for m, _ in batch if m.encoder), "")
         ms = (time.perf_counter() - t0) * 1e3
         self.frames += len(batch)
         local = isinstance(self.memory, LocalNovelty)
@@ -209,7 +214,8 @@ class MemoryNode:
             h, w, dtype = m.h, m.w, str(m.dtype).removeprefix("torch.")
         return MemoryState(name=self.name, n=m.n, c=m.c, h=h, w=w, dtype=dtype,
                            device=str(m.device), read_rate=m.read_rate, write_rate=m.write_rate, writes=m.writes,
-                           last_write_time=m.last_write_time, backbone=m.backbone, cubes_in_use=m.cubes_in_use(),
+                           last_write_time=m.last_write_time, backbone=m.backbone, encoder=m.encoder,
+                           cubes_in_use=m.cubes_in_use(),
                            nbytes=m.nbytes(), cameras=sorted(self.cameras), frames=self.frames,
                            refused=self.refused, dropped=self.dropped,
                            file=str(self.file) if self.file else None, saved_time=self.saved_time)

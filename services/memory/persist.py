@@ -80,6 +80,7 @@ def from_bytes(cls: type[VisualMemory], data: bytes, device: str | torch.device,
         raise MemoryError_(f"{what}: bad metadata (last_write_time {lwt!r} is not a time)")
     mem.last_write_time = lwt
     mem.wal = meta.get("wal") if isinstance(meta.get("wal"), str) else None
+    mem.encoder = str(meta.get("encoder") or "")
     return mem
 
 
