@@ -3,13 +3,52 @@
 Every read transforms the whole memory with an FFT, translates every cube and sums them;
 every write computes the dense cosine and updates every cube.  Slow on purpose: it has no
 cleverness that could hide a mistake.  ``VisualMemory`` must give the same results.
+
+It shares no code with the fast memory: the softmax weights (eqs. 2, 5, 9) and the score
+(Sec. 4.3) are written out here again, so that a mistake in either module shows up as a
+difference between them.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
-from .memory import ReadResult, check_features, interest_score, sharpen
+HALF_PI = 3.14159 / 2  # the paper's tan(pi/2 D), with pi to 5 digits as in the authors' code (finite at D = 1)
+
+
+@dataclass
+class PlainRead:
+    """features (c, h, w), similarity (n,), weights (n,), shifts (n, 2) as (dy, dx) rolls of each cube."""
+
+    features: torch.Tensor
+    similarity: torch.Tensor
+    weights: torch.Tensor
+    shifts: torch.Tensor
+
+
+def plain_sharpen(s: torch.Tensor, rate: float, tangent: bool = True) -> torch.Tensor:
+    """Eqs. (2)/(5): softmax(rate tan(pi/2 s)); eq. (9): softmax(rate s). Cosines clamped to [-1, 1]."""
+    s = torch.clamp(s, -1.0, 1.0)
+    logits = rate * torch.tan(HALF_PI * s) if tangent else rate * s
+    e = torch.exp(logits - logits.max())
+    return e / e.sum()
+
+
+def plain_score(x: torch.Tensor, f: torch.Tensor) -> float:
+    """Sec. 4.3: 1 - the mean over channels of cos(x_c, f_c), each over the h*w positions."""
+    xs, fs = x.flatten(1), f.flatten(1)
+    cos = (xs * fs).sum(1) / (xs.norm(dim=1).clamp_min(1e-8) * fs.norm(dim=1).clamp_min(1e-8))
+    return float(1.0 - cos.mean())
+
+
+def _key(x: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+    if x.dim() == 4 and x.shape[0] == 1:
+        x = x[0]
+    if tuple(x.shape) != tuple(shape):
+        raise ValueError(f"key of shape {tuple(x.shape)}, the memory's cubes are {tuple(shape)}")
+    return x
 
 
 class PlainMemory:
@@ -21,8 +60,8 @@ class PlainMemory:
         self.read_rate, self.write_rate = read_rate, write_rate
         self.translation, self.tangent = translation, tangent
 
-    def read(self, x: torch.Tensor) -> ReadResult:
-        x = check_features(x, tuple(self.state.shape[1:]))[0].to(self.state.dtype)
+    def read(self, x: torch.Tensor) -> PlainRead:
+        x = _key(x, tuple(self.state.shape[1:])).to(self.state.dtype)
         m = self.state
         n, _, h, w = m.shape
         norms = x.norm() * m.flatten(1).norm(dim=1)
@@ -36,26 +75,26 @@ class PlainMemory:
         else:
             s = (m * x[None]).flatten(1).sum(1) / norms.clamp_min(1e-12)  # eq. (3)
             dy = dx = torch.zeros(n, dtype=torch.long)
-        r = sharpen(s, self.read_rate)  # eq. (5)
+        r = plain_sharpen(s, self.read_rate)  # eq. (5)
         f = torch.zeros_like(x)
         for i in range(n):  # eq. (4), every cube translated by its own best shift
             f += r[i] * torch.roll(m[i], shifts=(int(dy[i]), int(dx[i])), dims=(-2, -1))
-        return ReadResult(f, s, r, torch.stack([dy, dx], 1))
+        return PlainRead(f, s, r, torch.stack([dy, dx], 1))
 
     def write(self, x: torch.Tensor) -> torch.Tensor:
-        x = check_features(x, tuple(self.state.shape[1:]))[0].to(self.state.dtype)
+        x = _key(x, tuple(self.state.shape[1:])).to(self.state.dtype)
         m = self.state
         d = (m * x[None]).flatten(1).sum(1) / (x.norm() * m.flatten(1).norm(dim=1)).clamp_min(1e-12)  # eq. (3)
-        wts = sharpen(d, self.write_rate, self.tangent)  # eq. (2) or (9)
+        wts = plain_sharpen(d, self.write_rate, self.tangent)  # eq. (2) or (9)
         self.state = (1 - wts)[:, None, None, None] * m + wts[:, None, None, None] * x[None]  # eq. (1)
         return wts
 
     def online_step(self, x: torch.Tensor) -> float:
         res = self.read(x)
-        score = float(interest_score(x.to(res.features.dtype), res.features))
+        score = plain_score(x.to(res.features.dtype), res.features)
         self.write(x)
         return score
 
-    def learn_step(self, x: torch.Tensor) -> ReadResult:
+    def learn_step(self, x: torch.Tensor) -> PlainRead:
         self.write(x)
         return self.read(x)
