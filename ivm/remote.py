@@ -23,7 +23,7 @@ import zenoh
 
 from shared.config import DeployConfig
 from shared.keys import Keys
-from shared.transport import RemoteError, get, open_session, zenoh_config
+from shared.transport import NoReply, RemoteError, deploy_config, get, open_session
 from shared.wire import (
     Event,
     MemoryState,
@@ -39,10 +39,23 @@ from shared.wire import (
 )
 
 
-def client_session(deploy: DeployConfig) -> zenoh.Session:
-    """A peer that listens on loopback only and connects where the config says."""
+def client_session(deploy: DeployConfig, identity: str | None = None) -> zenoh.Session:
+    """A peer that listens on loopback only and connects where the config says; in a secure
+    deployment a TLS client under ``identity`` (default ``security.identities.client``, viewer)."""
     z = deploy.zenoh.model_copy(update={"mode": "peer" if deploy.zenoh.mode == "router" else deploy.zenoh.mode})
-    return open_session(zenoh_config(z, listen=["tcp/127.0.0.1:0"] if z.mode == "peer" else []), "client")
+    conf = deploy_config(deploy.model_copy(update={"zenoh": z}), "client",
+                         listen=["tcp/127.0.0.1:0"] if z.mode == "peer" else [], identity=identity)
+    return open_session(conf, "client")
+
+
+def refused(deploy: DeployConfig, identity: str | None, what: str, e: NoReply) -> RemoteError:
+    """No reply in a secure deployment: most likely the router's access control; say so in one line."""
+    if deploy.security is None:
+        return e
+    who = identity or deploy.security.identity("client")
+    return RemoteError(f"{what}: refused or no reply: identity {who!r} may not do this (the router's access control "
+                       f"lets only {', '.join(deploy.security.operators)} reset, restore, change rates or snapshot), "
+                       "or no memory is running")
 
 
 def wait_for_memory(session: zenoh.Session, keys: Keys, name: str, timeout: float) -> list[tuple[str, bytes]]:
@@ -85,26 +98,40 @@ def memory_client(deploy: DeployConfig, args: argparse.Namespace) -> None:
     action, names = args.action, args.name or []
     name = names[0] if names else ("*" if action == "state" else deploy.memories[0].name)
     payload = _request_payload(action, args, name)
-    with client_session(deploy) as session:
-        states = wait_for_memory(session, keys, name, min(args.timeout, 15.0))
+    identity = getattr(args, "identity", None)
+    with client_session(deploy, identity) as session:
+        try:
+            # secure: a refused query gets no reply at once; retry only briefly for a memory just started
+            states = wait_for_memory(session, keys, name, min(args.timeout, 15.0 if deploy.security is None else 4.0))
+        except NoReply as e:
+            raise refused(deploy, identity, f"memory state of {name!r}", e) from None
         if action == "state":
             for _, data in states:
                 print(json.dumps(json.loads(data)))
             return
-        if action == "snapshot":
-            [(_, data)] = get(session, keys.memory(name, "snapshot"), timeout=args.timeout)[:1]
-            msg, body = decode(data, Snapshot)
-            from shared.files import atomic_write
-            atomic_write(Path(args.file), lambda p: p.write_bytes(data))
-            print(json.dumps({"memory": msg.memory, "writes": msg.writes, "file": args.file,
-                              "bytes": len(data), "state_bytes": 0 if body is None else int(body.size)}))
-            return
-        [(_, data)] = get(session, keys.memory(name, action), payload=payload, timeout=args.timeout)[:1]
-        print(json.dumps(json.loads(from_json(data, MemoryState).model_dump_json())))
+        try:
+            _memory_action(session, keys, action, name, payload, args)
+        except NoReply as e:
+            raise refused(deploy, identity, f"memory {action} of {name!r}", e) from None
+
+
+def _memory_action(session: zenoh.Session, keys: Keys, action: str, name: str, payload: bytes | None,
+                   args: argparse.Namespace) -> None:
+    """snapshot, restore, reset or rates: query and print the answer."""
+    if action == "snapshot":
+        [(_, data)] = get(session, keys.memory(name, "snapshot"), timeout=args.timeout)[:1]
+        msg, body = decode(data, Snapshot)
+        from shared.files import atomic_write
+        atomic_write(Path(args.file), lambda p: p.write_bytes(data))
+        print(json.dumps({"memory": msg.memory, "writes": msg.writes, "file": args.file,
+                          "bytes": len(data), "state_bytes": 0 if body is None else int(body.size)}))
+        return
+    [(_, data)] = get(session, keys.memory(name, action), payload=payload, timeout=args.timeout)[:1]
+    print(json.dumps(json.loads(from_json(data, MemoryState).model_dump_json())))
 
 
 def watch(deploy: DeployConfig, camera: str = "*", count: int | None = None, events: bool = False,
-          seconds: float | None = None, as_json: bool = False) -> int:
+          seconds: float | None = None, as_json: bool = False, identity: str | None = None) -> int:
     """Print scores (or only events) as they come; returns how many were printed."""
     keys = Keys(deploy.robot, deploy.prefix)
     done = threading.Event()
@@ -134,7 +161,7 @@ def watch(deploy: DeployConfig, camera: str = "*", count: int | None = None, eve
             if count and printed >= count:
                 done.set()
 
-    with client_session(deploy) as session:
+    with client_session(deploy, identity) as session:
         sub = session.declare_subscriber(keys.event(camera) if events else keys.score(camera), show)
         print(f"ivm watch: {keys.event(camera) if events else keys.score(camera)} (Ctrl-C to stop)",
               file=sys.stderr, flush=True)

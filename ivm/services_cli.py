@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from shared.config import DeployConfig, load_deploy
+from shared.security import CERT_DAYS
 
 SERVICE_ORDER = ("encoder", "memory", "scorer")
 RESTART_WINDOW = 60.0  # ivm up restarts a service at most --max-restarts times within this many seconds
@@ -31,6 +32,11 @@ def add_zenoh_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("-e", "--connect", action="append", help="Zenoh endpoint to connect to, e.g. tcp/HOST:7447")
     g.add_argument("-l", "--listen", action="append", help="Zenoh endpoint to listen on")
     g.add_argument("--robot", help="robot name: keys are ivm/<robot>/... (default 'robot')")
+
+
+def add_identity_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--identity", metavar="NAME", help="secure deployments: use this identity's certificate "
+                   "(NAME.pem/NAME.key of $IVM_CERTS), e.g. operator or viewer (default security.identities.client)")
 
 
 def add_camera_flag(p: argparse.ArgumentParser) -> None:
@@ -74,15 +80,19 @@ def cmd_scorer(args: argparse.Namespace) -> None:
 def cmd_router(args: argparse.Namespace) -> None:
 
     from shared.keys import Keys
-    from shared.transport import StopFlag, instance_id, log, open_session, zenoh_config
+    from shared.transport import StopFlag, deploy_config, instance_id, log, open_session
     deploy = deploy_from(args)
     listen = args.listen or deploy.router or ["tcp/127.0.0.1:7447"]
-    conf = zenoh_config(deploy.zenoh.model_copy(update={"mode": "router", "connect": []}), listen=listen)
+    conf = deploy_config(deploy, "router", listen=listen)
     stop = StopFlag().install()
     with open_session(conf, "router") as session:
         token = session.liveliness().declare_token(Keys(deploy.robot, deploy.prefix).alive("router",
                                                                                             instance_id("router")))
-        log("router", f"routing on {', '.join(listen)}")
+        sec = deploy.security
+        log("router", f"routing on {', '.join(listen)}" + ("" if sec is None else (
+            f"; mutual TLS (CA {sec.folder() / 'ca.pem'})" + (", user/password" if sec.passwords else "")
+            + f", access control: operators {', '.join(sec.operators)}, viewers {', '.join(sec.viewers)}, camera "
+            f"boards {', '.join(f'{b} ({chr(44).join(c)})' for b, c in sec.boards.items())}")))
         while not stop.wait(0.5):
             pass
         token.undeclare()
@@ -90,6 +100,9 @@ def cmd_router(args: argparse.Namespace) -> None:
 
 def cmd_memory(args: argparse.Namespace) -> None:
     if args.action == "serve":
+        if args.identity:
+            raise ValueError("--identity is for the clients (state, snapshot, ...); the service takes its identity "
+                             "from security.identities of the config")
         from services.memory.service import main
         main(deploy_from(args), names=args.name)
         return
@@ -100,7 +113,17 @@ def cmd_memory(args: argparse.Namespace) -> None:
 def cmd_watch(args: argparse.Namespace) -> None:
     from .remote import watch
     watch(deploy_from(args), args.camera_name or "*", count=args.count, events=args.events,
-          seconds=args.seconds, as_json=args.json)
+          seconds=args.seconds, as_json=args.json, identity=args.identity)
+
+
+def cmd_certs(args: argparse.Namespace) -> None:
+    from shared.certs import make_certs
+    names = make_certs(args.dir, boards=args.board or [], hosts=args.host or [], days=args.days,
+                       new_ca=args.new_ca, passwords=args.passwords)
+    print(f"ivm certs: {args.dir}: ca.pem, ca.key (keep ca.key off the robot) and for each identity NAME.pem, "
+          f"NAME.key (mode 0600){', NAME.password and users.txt' if args.passwords else ''}: {', '.join(names)}")
+    print(f"  start: IVM_CERTS={args.dir} ivm up -c deploy/secure/local.yaml;  rotate: run this again before "
+          f"{args.days} days pass (--new-ca replaces the CA too)")
 
 
 # ---------------------------------------------------------------------------- ivm up
@@ -140,7 +163,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     import zenoh
 
     from shared.keys import Keys
-    from shared.transport import StopFlag, open_session, zenoh_config
+    from shared.transport import StopFlag, deploy_config, open_session, zenoh_config
     from shared.wire import CameraStatus, Score, WireError, from_json
     deploy = deploy_from(args)
     if "encoder" in deploy.services and not deploy.cameras:
@@ -170,7 +193,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                 procs.append((svc, _spawn(base + [svc, "-c", str(cfg_file)], run_dir, svc)))
         own = deploy.zenoh.model_copy(update={"mode": "peer"})
         listen = deploy.hub if (deploy.hub and not deploy.router) else ["tcp/127.0.0.1:0"]
-        conf = zenoh_config(own, listen=listen)
+        # secure: a TLS client of the router under security.identities.up (viewer), no listener
+        conf = zenoh_config(own, listen=listen) if deploy.security is None else deploy_config(deploy, "up")
         if deploy.hub and not deploy.router:
             conf.insert_json5("connect/endpoints", "[]")  # the hub is us
         with open_session(conf, "up") as session:
@@ -222,8 +246,9 @@ def cmd_up(args: argparse.Namespace) -> int:
                 print(f"  camera {c.name}: {c.source}")
             print(f"  scores:  {keys.score()}   events: {keys.event()}")
             print(f"  memory:  {keys.root}/memory/<name>/<op>   ({', '.join(m.name for m in deploy.memories)})")
-            print(f"  try:     ivm watch -e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}"
-                  f"   |   ivm memory state -e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}")
+            where = (f"-c {args.config} --identity viewer" if deploy.security else
+                     f"-e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}")
+            print(f"  try:     ivm watch {where}   |   ivm memory state {where}")
             print(f"  logs:    {run_dir}   (Ctrl-C stops everything)", flush=True)
             quiet_since: float | None = None
             restarts: dict[str, list[float]] = {}  # when each service was restarted
@@ -305,6 +330,7 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     m.add_argument("--set-read-rate", type=float, help="rates: new gamma_r")
     m.add_argument("--set-write-rate", type=float, help="rates: new gamma_w")
     m.add_argument("--timeout", type=float, default=60.0, help="clients: seconds to wait for the answer")
+    add_identity_flag(m)
     add_zenoh_flags(m)
     add_settings(m)
     m.set_defaults(func=cmd_memory)
@@ -315,11 +341,26 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     add_settings(s)
     s.set_defaults(func=cmd_scorer)
 
+    c = sub.add_parser("certs", help="a CA and a certificate and key per identity, for deploy/secure/ (mutual TLS)")
+    c.add_argument("dir", help="folder to write (an existing CA there is kept)")
+    c.add_argument("--board", action="append", metavar="NAME",
+                   help="a camera board's identity (its cameras are set in security.boards); repeat for more")
+    c.add_argument("--host", action="append", metavar="HOST",
+                   help="another name or IP the router is reached at (the certificates always name 127.0.0.1 and "
+                        "localhost); repeat for more")
+    c.add_argument("--days", type=int, default=CERT_DAYS,
+                   help=f"lifetime of the identities' certificates (default {CERT_DAYS})")
+    c.add_argument("--new-ca", action="store_true", help="replace the CA too (then every board needs new files)")
+    c.add_argument("--passwords", action="store_true",
+                   help="also NAME.password per identity and the router's users.txt (security.passwords: true)")
+    c.set_defaults(func=cmd_certs)
+
     w = sub.add_parser("watch", help="print live scores (and events) per camera")
     w.add_argument("camera_name", nargs="?", help="one camera (default all)")
     w.add_argument("--count", type=int, help="exit after this many scores")
     w.add_argument("--seconds", type=float, help="exit after this many seconds")
     w.add_argument("--events", action="store_true", help="only interesting frames")
     w.add_argument("--json", action="store_true", help="one JSON message per line")
+    add_identity_flag(w)
     add_zenoh_flags(w)
     w.set_defaults(func=cmd_watch)

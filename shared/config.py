@@ -20,6 +20,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from .security import CERTS_ENV, SecuritySettings
+
 ENV_PREFIX = "IVM_"
 MAX_RATE = 1000.0  # reading and writing rates: gamma in (0, 1000]; rate * tan(~pi/2) stays finite in float32
 MAX_SEED = 2**63 - 1  # a seed torch's generator takes
@@ -259,6 +261,8 @@ class DeployConfig(BaseModel):
     settings: IvmConfig = Field(default_factory=IvmConfig)
     torch_threads: int = Field(0, ge=0, description="torch threads per service (0: torch's default; ivm up "
                                "running the encoder and the memory together makes it 1)")
+    security: SecuritySettings | None = Field(None, description="mutual TLS and the router's access control "
+                                              "(deploy/secure/, shared/security.py); none: plain TCP")
 
     @field_validator("memories", "cameras")
     @classmethod
@@ -267,6 +271,19 @@ class DeployConfig(BaseModel):
         if len(set(names)) != len(names):
             raise ValueError(f"{info.field_name[:-1]} names must be unique, got {names}")
         return v
+
+    @model_validator(mode="after")
+    def _secure(self) -> DeployConfig:
+        if self.security is not None:
+            from .security import check_endpoints
+            if self.hub:
+                raise ValueError("security: set hub: null (every process is a TLS client of the router)")
+            if self.zenoh.mode != "client" or self.zenoh.listen:
+                raise ValueError("security: set zenoh.mode: client and zenoh.listen: [] (every process is a TLS "
+                                 "client of the router, none listens)")
+            check_endpoints(self.zenoh.connect, "zenoh.connect")
+            check_endpoints(self.router or [], "router")
+        return self
 
     def memory_for(self, camera: str) -> MemorySettings | None:
         """The memory that serves a camera: the first that names it, else the first with '*'."""
@@ -291,6 +308,8 @@ def load_deploy(path: str | Path | None = None, overrides: Mapping[str, Any] | N
     env = {dotted: (environ[k].split(",") if dotted.endswith(("connect", "listen")) else environ[k])
            for k, dotted in DEPLOY_ENV.items() if environ.get(k)}
     env.update({f"settings.{k}": v for k, v in env_overrides(environ).items()})
+    if isinstance(data.get("security"), dict) and environ.get(CERTS_ENV):
+        env["security.certs"] = environ[CERTS_ENV]  # the certificate folder of a secure deployment
     layers.append(("environment", env))
     layers.append(("flag", {k: v for k, v in (overrides or {}).items() if v is not None}))
     origin: dict[str, str] = {}

@@ -35,6 +35,28 @@ def zenoh_config(z: ZenohSettings, listen: list[str] | None = None) -> zenoh.Con
     return conf
 
 
+def deploy_config(deploy: DeployConfig, role: str, listen: list[str] | None = None,
+                  identity: str | None = None) -> zenoh.Config:
+    """The Zenoh config of one process of a deployment; a secure one adds TLS, auth and (router) ACL.
+
+    ``role`` is router, memory, scorer, encoder, up or client; ``identity`` overrides the role's.
+    """
+    z = deploy.zenoh
+    if role == "router":
+        z = z.model_copy(update={"mode": "router", "connect": []})
+    conf = zenoh_config(z, listen)
+    if deploy.security is not None:
+        from .security import check_endpoints, zenoh_entries
+        if role == "router":
+            check_endpoints(z.listen if listen is None else listen, "router")
+        for key, value in zenoh_entries(deploy.security, Keys(deploy.robot, deploy.prefix), role, identity).items():
+            conf.insert_json5(key, json.dumps(value))
+    elif identity:
+        raise ValueError(f"identity {identity!r}: only a secure deployment has identities (a config with security:, "
+                         "e.g. deploy/secure/local.yaml)")
+    return conf
+
+
 def open_session(conf: zenoh.Config, what: str = "ivm") -> zenoh.Session:
     """zenoh.open, with its error (a port in use, a bad endpoint, a refused TLS) as one line."""
     try:
@@ -81,7 +103,7 @@ def service_session(deploy: DeployConfig, service: str, ident: str = "") -> Iter
     """Open the session, declare ``alive/<service>/<id>`` and yield (session, keys)."""
     keys = Keys(deploy.robot, deploy.prefix)
     ident = ident or instance_id(service)
-    with open_session(zenoh_config(deploy.zenoh), service) as session:
+    with open_session(deploy_config(deploy, service), service) as session:
         token = session.liveliness().declare_token(keys.alive(service, ident))
         try:
             yield session, keys
@@ -124,6 +146,10 @@ class RemoteError(RuntimeError):
     """A service answered with an error, or nobody answered."""
 
 
+class NoReply(RemoteError):
+    """Nobody answered: no service, or (in a secure deployment) the router's access control refused the query."""
+
+
 def get(session: zenoh.Session, key: str, payload: bytes | None = None, timeout: float = 10.0,
         all_replies: bool = False) -> list[tuple[str, bytes]]:
     """Query and return [(key, payload)]; an error reply or no reply raises RemoteError."""
@@ -142,5 +168,5 @@ def get(session: zenoh.Session, key: str, payload: bytes | None = None, timeout:
     if errors and not out:
         raise RemoteError(f"{key}: {errors[0]}")
     if not out:
-        raise RemoteError(f"{key}: no service answered (is it running and reachable?)")
+        raise NoReply(f"{key}: no service answered (is it running and reachable?)")
     return out

@@ -132,13 +132,11 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     with service_session(deploy, SERVICE, instance_id(SERVICE)) as (session, keys):
         cams = [Camera(c, deploy, session, keys, notify, stop.event) for c in deploy.cameras]
 
-        def on_status_query(query: zenoh.Query) -> None:
-            for cam in cams:
-                key = keys.status(cam.name)
-                if zenoh.KeyExpr(key).intersects(query.key_expr):
-                    reply_json(query, key, cam.status)
+        def status_answer(cam: Camera):
+            return guarded(SERVICE, lambda query: reply_json(query, keys.status(cam.name), cam.status))
 
-        qbl = session.declare_queryable(keys.status("*"), guarded(SERVICE, on_status_query))
+        # one queryable per camera: a camera board's access control allows it its own cameras' keys only
+        qbls = [session.declare_queryable(keys.status(cam.name), status_answer(cam)) for cam in cams]
         for cam in cams:
             if cam.reader:
                 cam.reader.start()
@@ -172,7 +170,8 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 notify.set()  # look again at once: other frames may be waiting
         finally:
             stop.set()
-            qbl.undeclare()
+            for q in qbls:
+                q.undeclare()
             for cam in cams:
                 if cam.reader:
                     cam.reader.join(timeout=5)

@@ -1,0 +1,230 @@
+"""Secure deployments: mutual TLS, optional user/password, and the router's access control (ACL).
+
+A deployment with a ``security:`` section (``deploy/secure/``) runs one router that listens only
+on ``tls/`` endpoints and accepts only clients with a certificate from the deployment's CA
+(``ivm certs DIR``).  Every other process (services, ``ivm up``, the command-line clients) is a
+TLS client of that router with no listener of its own, so every message crosses the router and
+its access control, which matches each client by its certificate's common name (its identity):
+
+* a camera board (``boards``: identity -> its cameras) publishes only its cameras' features,
+  status and images, and declares only ``alive/encoder/...`` tokens;
+* the memory and the scorer publish and answer only what they serve;
+* a viewer queries ``memory/*/state``, ``scorer/*/top`` and ``scorer/*/window`` and subscribes
+  to scores, events and camera status;
+* an operator may also query every memory and scorer operation: reset, restore, rates, snapshot...
+
+Default permission is deny.  A denied query gets no reply at once; a denied publication or
+subscription is dropped silently (Zenoh 1.10).  A Zenoh queryable is not told who asked
+(``Query.source_info`` is filled in by the querier, when at all), so the memory's control
+operations are guarded here, at the router.
+
+This module is pure: it only builds the values of Zenoh config keys; ``shared/transport.py``
+inserts them.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from .keys import Keys, check_name
+
+ROLES = ("router", "memory", "scorer", "encoder", "up", "client")
+DEFAULT_IDENTITIES = {"router": "router", "memory": "memory", "scorer": "scorer", "encoder": "encoder",
+                      "up": "viewer", "client": "viewer"}
+VIEWER_QUERIES = ("memory/*/state", "scorer/*/top", "scorer/*/window")
+VIEWER_TOPICS = ("camera/*/score", "camera/*/event", "camera/*/status")
+CERTS_ENV = "IVM_CERTS"
+SERVICE_CONNECT_TIMEOUT_MS = 30_000  # services (and ivm up) wait this long for the router at start
+CA_DAYS = 3650  # the CA of `ivm certs`: ten years (rotate it with --new-ca, then re-issue every identity)
+CERT_DAYS = 397  # its identities: about a year, the longest lifetime browsers accept for a server
+
+
+class SecuritySettings(BaseModel):
+    """The ``security:`` section of a deploy file (see deploy/secure/)."""
+
+    model_config = ConfigDict(extra="forbid")
+    certs: str | None = Field(None, description=f"folder made by `ivm certs` (default: ${CERTS_ENV})")
+    identities: dict[str, str] = Field(default_factory=dict, description="role -> identity (certificate name); "
+                                       f"roles {', '.join(ROLES)}; defaults {DEFAULT_IDENTITIES}")
+    boards: dict[str, list[str]] = Field(default_factory=lambda: {"encoder": ["*"]},
+                                         description="router: camera-board identity -> cameras it may publish "
+                                         "('*': any)")
+    operators: list[str] = Field(default_factory=lambda: ["operator"],
+                                 description="router: identities that may query every memory and scorer operation")
+    viewers: list[str] = Field(default_factory=lambda: ["viewer"],
+                               description="router: identities that may read state, top, window, scores, events")
+    passwords: bool = Field(False, description="also Zenoh user/password (identity:password files of `ivm certs "
+                            "--passwords`)")
+
+    @field_validator("certs")
+    @classmethod
+    def _abs(cls, v: str | None) -> str | None:
+        return os.path.abspath(os.path.expanduser(v)) if v else v
+
+    @field_validator("identities")
+    @classmethod
+    def _roles(cls, v: dict[str, str]) -> dict[str, str]:
+        for role, ident in v.items():
+            if role not in ROLES:
+                raise ValueError(f"role {role!r}: one of {', '.join(ROLES)}")
+            check_name(ident, "identity")
+        return v
+
+    @field_validator("boards")
+    @classmethod
+    def _boards(cls, v: dict[str, list[str]]) -> dict[str, list[str]]:
+        for ident, cams in v.items():
+            check_name(ident, "identity")
+            for c in cams:
+                if c != "*":
+                    check_name(c, "camera")
+        return v
+
+    @field_validator("operators", "viewers")
+    @classmethod
+    def _names(cls, v: list[str]) -> list[str]:
+        return [check_name(n, "identity") for n in v]
+
+    def identity(self, role: str) -> str:
+        return {**DEFAULT_IDENTITIES, **self.identities}[role]
+
+    def folder(self) -> Path:
+        if not self.certs:
+            raise ValueError(f"security: no certificate folder; set {CERTS_ENV}=DIR (made by `ivm certs DIR`) "
+                             "or security.certs")
+        return Path(self.certs)
+
+    def file(self, name: str) -> str:
+        """A file of the certificate folder; a clear error when it is missing."""
+        path = self.folder() / name
+        if not path.is_file():
+            raise ValueError(f"security: {path} is missing (make the files with `ivm certs {self.folder()}`)")
+        return str(path)
+
+
+def check_endpoints(endpoints: list[str], what: str) -> None:
+    """A secure deployment talks TLS only."""
+    for e in endpoints:
+        if not e.startswith("tls/"):
+            raise ValueError(f"{what} endpoint {e!r}: a secure deployment uses tls/HOST:PORT endpoints only")
+
+
+def tls(sec: SecuritySettings, identity: str, listening: bool) -> dict[str, Any]:
+    """``transport/link/tls``: the CA, this identity's certificate and key, mutual TLS on."""
+    conf: dict[str, Any] = {"root_ca_certificate": sec.file("ca.pem"), "enable_mtls": True,
+                            "verify_name_on_connect": True,
+                            "connect_certificate": sec.file(f"{identity}.pem"),
+                            "connect_private_key": sec.file(f"{identity}.key")}
+    if listening:
+        conf.update(listen_certificate=conf["connect_certificate"], listen_private_key=conf["connect_private_key"])
+    return conf
+
+
+def usrpwd(sec: SecuritySettings, identity: str, listening: bool) -> dict[str, Any]:
+    """``transport/auth/usrpwd``: the router checks the dictionary, a client sends its name and password."""
+    if listening:
+        return {"dictionary_file": sec.file("users.txt")}
+    password = Path(sec.file(f"{identity}.password")).read_text().strip()
+    return {"user": identity, "password": password}
+
+
+def _rule(rid: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
+    return {"id": rid, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": sorted(set(keys))}
+
+
+def access_control(sec: SecuritySettings, keys: Keys) -> dict[str, Any]:
+    """The router's ``access_control``: default deny, and what each identity may send and receive.
+
+    Ingress rules are what an identity sends to the router, egress what the router sends it.
+    Every identity may learn which keys are subscribed to or served (publishers only send when
+    they know of a subscriber) and may watch the liveliness tokens.
+    """
+    r = keys.root
+    rules: list[dict[str, Any]] = [
+        _rule("declarations", "egress", ["declare_subscriber", "declare_queryable", "declare_liveliness_subscriber"],
+              [f"{r}/**"]),
+        _rule("alive-watch-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [f"{r}/alive/**"]),
+        _rule("alive-watch-out", "egress", ["liveliness_token", "reply"], [f"{r}/alive/**"]),
+        _rule("memory-in", "ingress", ["declare_subscriber"], [f"{r}/camera/*/features"]),
+        _rule("memory-in-put", "ingress", ["put"], [f"{r}/camera/*/raw"]),
+        _rule("memory-in-serve", "ingress", ["declare_queryable", "reply"], [f"{r}/memory/**"]),
+        _rule("memory-in-alive", "ingress", ["liveliness_token"], [f"{r}/alive/memory/**"]),
+        _rule("memory-out", "egress", ["put"], [f"{r}/camera/*/features"]),
+        _rule("memory-out-query", "egress", ["query"], [f"{r}/memory/**"]),
+        _rule("scorer-in", "ingress", ["declare_subscriber"], [f"{r}/camera/*/raw"]),
+        _rule("scorer-in-put", "ingress", ["put"], [f"{r}/camera/*/score", f"{r}/camera/*/event"]),
+        _rule("scorer-in-serve", "ingress", ["declare_queryable", "reply"], [f"{r}/scorer/**"]),
+        _rule("scorer-in-recover", "ingress", ["query"], [f"{r}/memory/*/recent"]),
+        _rule("scorer-in-alive", "ingress", ["liveliness_token"], [f"{r}/alive/scorer/**"]),
+        _rule("scorer-out", "egress", ["put"], [f"{r}/camera/*/raw"]),
+        _rule("scorer-out-query", "egress", ["query"], [f"{r}/scorer/**"]),
+        _rule("scorer-out-reply", "egress", ["reply"], [f"{r}/memory/*/recent"]),
+        _rule("viewer-in", "ingress", ["query"], [f"{r}/{q}" for q in VIEWER_QUERIES]),
+        _rule("viewer-in-sub", "ingress", ["declare_subscriber"], [f"{r}/{t}" for t in VIEWER_TOPICS]),
+        _rule("viewer-out", "egress", ["reply"], [f"{r}/{q}" for q in VIEWER_QUERIES]),
+        _rule("viewer-out-put", "egress", ["put"], [f"{r}/{t}" for t in VIEWER_TOPICS]),
+        _rule("operator-in", "ingress", ["query"], [f"{r}/memory/**", f"{r}/scorer/**"]),
+        _rule("operator-out", "egress", ["reply"], [f"{r}/memory/**", f"{r}/scorer/**"]),
+    ]
+    grants: dict[str, list[str]] = {}
+
+    def grant(identity: str, *rule_ids: str) -> None:
+        grants.setdefault(identity, ["declarations", "alive-watch-in", "alive-watch-out"]).extend(rule_ids)
+
+    grant(sec.identity("memory"), *(x["id"] for x in rules if x["id"].startswith("memory-")))
+    grant(sec.identity("scorer"), *(x["id"] for x in rules if x["id"].startswith("scorer-")))
+    for v in sec.viewers:
+        grant(v, "viewer-in", "viewer-in-sub", "viewer-out", "viewer-out-put")
+    for o in sec.operators:
+        grant(o, "viewer-in", "viewer-in-sub", "viewer-out", "viewer-out-put", "operator-in", "operator-out")
+    for board, cams in sec.boards.items():
+        cam_keys = [f"{r}/camera/{c}" for c in cams]
+        status = [f"{k}/status" for k in cam_keys]
+        own = [
+            _rule(f"board-{board}-in-put", "ingress", ["put"],
+                  [f"{k}/{t}" for k in cam_keys for t in ("features", "status", "image")]),
+            _rule(f"board-{board}-in-serve", "ingress", ["declare_queryable", "reply"], status),
+            _rule(f"board-{board}-in-sub", "ingress", ["declare_subscriber"],
+                  [f"{k}/{t}" for k in cam_keys for t in ("status", "image")]),
+            _rule(f"board-{board}-in-alive", "ingress", ["liveliness_token"], [f"{r}/alive/encoder/**"]),
+            _rule(f"board-{board}-out-put", "egress", ["put"],
+                  [f"{k}/{t}" for k in cam_keys for t in ("status", "image")]),
+            _rule(f"board-{board}-out-query", "egress", ["query"], status),
+        ]
+        rules += own
+        grant(board, *(x["id"] for x in own))
+    subjects, policies = [], []
+    for identity, rule_ids in grants.items():
+        subject: dict[str, Any] = {"id": f"identity-{identity}", "cert_common_names": [identity]}
+        if sec.passwords:
+            subject["usernames"] = [identity]  # both must match: the certificate and the user
+        subjects.append(subject)
+        policies.append({"id": f"policy-{identity}", "rules": list(dict.fromkeys(rule_ids)),
+                         "subjects": [subject["id"]]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def zenoh_entries(sec: SecuritySettings, keys: Keys, role: str, identity: str | None = None) -> dict[str, Any]:
+    """Zenoh config keys and values for a process of a secure deployment.
+
+    The router (``role == "router"``) gets its certificate for listening, the user dictionary and
+    the access control; any other role is a client with no listener, under ``identity`` (default:
+    the role's identity).
+    """
+    listening = role == "router"
+    identity = check_name(identity or sec.identity(role), "identity")
+    out: dict[str, Any] = {"transport/link/tls": tls(sec, identity, listening)}
+    if sec.passwords:
+        out["transport/auth/usrpwd"] = usrpwd(sec, identity, listening)
+    if listening:
+        out["access_control"] = access_control(sec, keys)
+    else:
+        out.update({"mode": "client", "listen/endpoints": []})
+        if role != "client":  # a service may start before its router: keep trying; a command-line client fails at once
+            out["connect/timeout_ms"] = SERVICE_CONNECT_TIMEOUT_MS
+    return out
