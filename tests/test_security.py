@@ -1,0 +1,266 @@
+"""A secure deployment (deploy/secure/local.yaml) as users run it: real processes, TLS on loopback.
+
+``ivm certs`` makes a CA and an identity per process and role; ``ivm up`` starts the TLS router
+(mutual TLS, default-deny access control) and the services; the tests connect as each identity
+(and as strangers) from their own sessions and through the command line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import stat
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+import zenoh
+from cryptography import x509
+from cryptography.x509.oid import NameOID
+
+from ivm.bench_pipeline import free_port
+from shared.certs import make_certs
+from shared.config import ConfigError, load_deploy
+from shared.keys import Keys
+from shared.security import access_control
+from shared.transport import deploy_config, get
+from shared.wire import MemoryState, from_json
+from tests.test_services import IVM, ivm
+
+ROOT = Path(__file__).resolve().parents[1]
+FRAMES = 20
+
+
+def secure_config(tmp: Path, certs: Path | None, port: int, **changes) -> Path:
+    """deploy/secure/local.yaml on a free port (certificates from ``certs``, else $IVM_CERTS)."""
+    cfg = yaml.safe_load((ROOT / "deploy/secure/local.yaml").read_text())
+    cfg["router"] = [f"tls/127.0.0.1:{port}"]
+    cfg["zenoh"]["connect"] = [f"tls/127.0.0.1:{port}"]
+    cfg["robot"] = f"sec{os.getpid()}"
+    cfg["security"]["certs"] = str(certs) if certs else None
+    cfg["security"]["boards"]["camfront"] = ["front"]  # a camera board that may publish camera front only
+    cfg.update(changes)
+    path = tmp / f"secure-{len(list(tmp.glob('secure-*')))}.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> dict[str, Path]:
+    tmp = tmp_path_factory.mktemp("certs")
+    make_certs(tmp / "ours", boards=["camfront"], passwords=True)
+    make_certs(tmp / "theirs")  # the same identities, from another CA
+    return {"ours": tmp / "ours", "theirs": tmp / "theirs"}
+
+
+def session_as(endpoint: str, certs: Path | None, identity: str | None, ca: Path | None = None, **usrpwd):
+    """A raw Zenoh client session with this identity's certificate (None: no certificate)."""
+    conf = zenoh.Config()
+    for key, value in {"mode": "client", "connect/endpoints": [endpoint], "listen/endpoints": [],
+                       "scouting/multicast/enabled": False}.items():
+        conf.insert_json5(key, json.dumps(value))
+    tls = {"root_ca_certificate": str((ca or certs or Path()) / "ca.pem")}
+    if identity:
+        tls.update(connect_certificate=str(certs / f"{identity}.pem"),
+                   connect_private_key=str(certs / f"{identity}.key"), enable_mtls=True)
+    conf.insert_json5("transport/link/tls", json.dumps(tls))
+    if usrpwd:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+    return zenoh.open(conf)
+
+
+def refused_at_open(make) -> float:
+    """Seconds until opening the session failed (an AssertionError if it opened)."""
+    t0 = time.monotonic()
+    try:
+        s = make()
+    except zenoh.ZError:
+        return time.monotonic() - t0
+    s.close()
+    raise AssertionError("the session opened")
+
+
+@pytest.fixture(scope="module")
+def deployment(tmp_path_factory, certs, bikes):
+    """``IVM_CERTS=DIR ivm up -c secure.yaml --exit-when-done`` streams 20 frames through the router's
+    access control; then the router and the memory run on (from the memory's file) for the tests."""
+    tmp = tmp_path_factory.mktemp("secure")
+    port = free_port()
+    memories = [{"name": "main", "cameras": ["*"], "file": str(tmp / "main.npz"), "save_every": 1}]
+    streamed = secure_config(tmp, None, port, memories=memories,
+                             cameras=[{"name": "bikes", "source": str(bikes), "limit": FRAMES}],
+                             settings={"preset": "paper", "memory_size": 100})
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("IVM_")}, "IVM_CERTS": str(certs["ours"])}
+    up = subprocess.run([*IVM, "up", "-c", str(streamed), "--exit-when-done", "--run-dir", str(tmp / "run1")],
+                        env=env, capture_output=True, text=True, timeout=300)
+    cfg = secure_config(tmp, certs["ours"], port, memories=memories, services=["memory"],
+                        settings={"preset": "paper", "memory_size": 100})
+    env.pop("IVM_CERTS")  # the second file names the folder itself
+    serving = subprocess.Popen([*IVM, "up", "-c", str(cfg), "--run-dir", str(tmp / "run2")], env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in serving.stdout:
+        lines.append(line)
+        if "all running" in line or "error" in line:
+            break
+    assert any("all running" in line for line in lines), "".join(lines)
+    try:
+        yield {"up": up, "cfg": cfg, "endpoint": f"tls/127.0.0.1:{port}", "certs": certs,
+               "keys": Keys(f"sec{os.getpid()}"), "deploy": load_deploy(cfg)}
+    finally:
+        serving.send_signal(signal.SIGINT)
+        try:
+            serving.wait(60)
+        except subprocess.TimeoutExpired:
+            serving.kill()
+
+
+def state(deployment, identity: str = "operator") -> MemoryState:
+    out = ivm("memory", "state", "-c", str(deployment["cfg"]), "--identity", identity, timeout=30)
+    assert out.returncode == 0, out.stderr
+    return MemoryState.model_validate_json(out.stdout.strip())
+
+
+def test_ivm_certs_writes_a_ca_and_identities_with_private_keys_0600(tmp_path):
+    out = ivm("certs", str(tmp_path / "c"), "--board", "camfront", "--host", "10.1.2.3", "--host", "main.local")
+    assert out.returncode == 0, out.stderr
+    folder = tmp_path / "c"
+    for name in ("ca", "router", "memory", "scorer", "encoder", "operator", "viewer", "camfront"):
+        assert stat.S_IMODE((folder / f"{name}.key").stat().st_mode) == 0o600
+        assert stat.S_IMODE((folder / f"{name}.pem").stat().st_mode) == 0o644
+    ca = x509.load_pem_x509_certificate((folder / "ca.pem").read_bytes())
+    cert = x509.load_pem_x509_certificate((folder / "camfront.pem").read_bytes())
+    assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == "camfront"
+    assert cert.issuer == ca.subject
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert {str(ip) for ip in san.get_values_for_type(x509.IPAddress)} == {"127.0.0.1", "10.1.2.3"}
+    assert set(san.get_values_for_type(x509.DNSName)) == {"localhost", "main.local"}
+    days = (cert.not_valid_after_utc - cert.not_valid_before_utc).days
+    assert 390 <= days <= 400 and (ca.not_valid_after_utc - ca.not_valid_before_utc).days >= 3600
+    # rotation: run again; the CA stays, the identities get new certificates
+    before = (folder / "viewer.pem").read_bytes(), (folder / "ca.pem").read_bytes()
+    assert ivm("certs", str(folder)).returncode == 0
+    assert (folder / "ca.pem").read_bytes() == before[1] and (folder / "viewer.pem").read_bytes() != before[0]
+    bad = ivm("certs", str(folder), "--board", "no/slash")
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "identity" in bad.stderr
+
+
+def test_a_secure_config_refuses_plain_endpoints_and_names_the_missing_folder(tmp_path):
+    cfg = yaml.safe_load((ROOT / "deploy/secure/local.yaml").read_text())
+    cfg["zenoh"]["connect"] = ["tcp/127.0.0.1:7447"]
+    (tmp_path / "plain.yaml").write_text(yaml.safe_dump(cfg))
+    with pytest.raises(ConfigError, match="tls/HOST:PORT endpoints only"):
+        load_deploy(tmp_path / "plain.yaml", environ={})
+    deploy = load_deploy(ROOT / "deploy/secure/local.yaml", environ={})
+    with pytest.raises(ValueError, match="IVM_CERTS"):
+        deploy_config(deploy, "memory")
+    out = ivm("memory", "state", "--identity", "viewer")  # the plain default has no identities
+    assert out.returncode == 2 and "only a secure deployment has identities" in out.stderr
+
+
+def test_the_access_control_gives_a_camera_board_its_own_cameras_only():
+    deploy = load_deploy(ROOT / "deploy/secure/robot/main-board.yaml", environ={})
+    acl = access_control(deploy.security, Keys("rover1"))
+    rules = {r["id"]: r for r in acl["rules"]}
+    policy = {p["subjects"][0]: p["rules"] for p in acl["policies"]}
+    assert acl["default_permission"] == "deny"
+    puts = [k for rid in policy["identity-arm-board"] if rules[rid]["flows"] == ["ingress"]
+            and "put" in rules[rid]["messages"] for k in rules[rid]["key_exprs"]]
+    assert sorted(puts) == [f"ivm/rover1/camera/arm/{t}" for t in ("features", "image", "status")]
+    viewer_queries = [k for rid in policy["identity-viewer"] if "query" in rules[rid]["messages"]
+                      and rules[rid]["flows"] == ["ingress"] for k in rules[rid]["key_exprs"]]
+    assert sorted(viewer_queries) == ["ivm/rover1/memory/*/state", "ivm/rover1/scorer/*/top",
+                                      "ivm/rover1/scorer/*/window"]
+    assert "operator-in" in policy["identity-operator"] and "operator-in" not in policy["identity-viewer"]
+
+
+def test_ivm_up_streams_through_the_access_control(deployment):
+    """Every role at work: the encoder publishes, the memory steps, the scorer ranks, ivm up (viewer)
+    sees the status, the scores and the scorer's top frames."""
+    up = deployment["up"]
+    assert up.returncode == 0, up.stdout + up.stderr
+    assert f"every camera finished and was scored: bikes {FRAMES} frames" in up.stdout
+    assert "bikes: most interesting frames 0 " in up.stdout
+    assert state(deployment, "viewer").writes == FRAMES
+
+
+def test_no_certificate_another_ca_or_plain_tcp_cannot_connect(deployment, certs):
+    ep = deployment["endpoint"]
+    assert refused_at_open(lambda: session_as(ep, certs["ours"], None)) < 5  # no client certificate
+    assert refused_at_open(lambda: session_as(ep, certs["theirs"], "operator", ca=certs["ours"])) < 5
+    assert refused_at_open(lambda: session_as(ep, certs["theirs"], "operator")) < 5  # their CA both ways
+    plain = zenoh.Config()
+    plain.insert_json5("mode", '"client"')
+    plain.insert_json5("connect/endpoints", json.dumps([ep.replace("tls/", "tcp/")]))
+    assert refused_at_open(lambda: zenoh.open(plain)) < 5
+    with session_as(ep, certs["ours"], "viewer") as s:  # and ours opens
+        assert from_json(get(s, deployment["keys"].memory("main", "state"))[0][1], MemoryState).writes == FRAMES
+
+
+def test_viewer_reads_the_state_but_its_control_operations_are_refused(deployment, tmp_path):
+    cfg = str(deployment["cfg"])
+    for action, extra in (("reset", []), ("rates", ["--set-read-rate", "2"]), ("snapshot", [str(tmp_path / "s")]),
+                          ("restore", [str(deployment["deploy"].memories[0].file)])):
+        t0 = time.monotonic()
+        out = ivm("memory", action, *extra, "-c", cfg, "--identity", "viewer", timeout=30)
+        assert out.returncode == 1 and time.monotonic() - t0 < 10, out.stdout + out.stderr
+        [line] = out.stderr.strip().splitlines()
+        assert f"memory {action} of 'main': refused" in line and "'viewer'" in line
+    assert not (tmp_path / "s").exists()
+    after = state(deployment, "viewer")
+    assert after.writes == FRAMES and after.read_rate == 5.0
+
+
+def test_a_camera_board_publishes_its_own_camera_only_and_cannot_reset(deployment, certs):
+    keys, ep = deployment["keys"], deployment["endpoint"]
+    before = state(deployment).refused
+    with session_as(ep, certs["ours"], "camfront") as s:
+        s.put(keys.features("rear"), b"not features")  # another camera's key: dropped by the router
+        s.put(keys.features("front"), b"not features")  # its own: reaches the memory, which refuses the bytes
+        assert list(s.get(keys.memory("main", "reset"), timeout=5)) == []  # no reply, at once
+        assert list(s.get(keys.memory("main", "state"), timeout=5)) == []
+        time.sleep(1.0)
+    assert state(deployment).refused == before + 1
+    out = ivm("memory", "reset", "-c", str(deployment["cfg"]), "--identity", "camfront", timeout=30)
+    assert out.returncode == 1 and "refused" in out.stderr and "'camfront'" in out.stderr
+    assert state(deployment).writes == FRAMES
+
+
+def test_watch_takes_an_identity(deployment):
+    cfg = str(deployment["cfg"])
+    out = ivm("watch", "-c", cfg, "--identity", "viewer", "--seconds", "1", timeout=30)
+    assert out.returncode == 0, out.stderr
+    out = ivm("watch", "-c", cfg, "--identity", "nosuch", "--seconds", "1", timeout=30)
+    assert out.returncode == 2 and "nosuch.pem is missing" in out.stderr
+
+
+def test_operator_can_reset(deployment):
+    out = ivm("memory", "reset", "-c", str(deployment["cfg"]), "--identity", "operator", timeout=30)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["writes"] == 0 and state(deployment, "viewer").writes == 0
+
+
+def test_user_and_password_on_top_a_wrong_password_is_refused(tmp_path, certs):
+    port = free_port()
+    cfg = secure_config(tmp_path, certs["ours"], port, services=[])
+    data = yaml.safe_load(cfg.read_text())
+    data["security"]["passwords"] = True
+    cfg.write_text(yaml.safe_dump(data))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    router = subprocess.Popen([*IVM, "router", "-c", str(cfg)], env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        line = router.stderr.readline()
+        assert "routing on" in line and "user/password" in line, line
+        ep = f"tls/127.0.0.1:{port}"
+        password = (certs["ours"] / "viewer.password").read_text()
+        refused_at_open(lambda: session_as(ep, certs["ours"], "viewer", user="viewer", password=password + "x"))
+        refused_at_open(lambda: session_as(ep, certs["ours"], "viewer"))  # certificate but no password
+        session_as(ep, certs["ours"], "viewer", user="viewer", password=password).close()
+        with zenoh.open(deploy_config(load_deploy(cfg), "client", identity="operator")):
+            pass  # what the clients build: the identity's certificate and password
+    finally:
+        router.terminate()
+        router.wait(30)
