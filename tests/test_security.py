@@ -23,11 +23,11 @@ from cryptography.x509.oid import NameOID
 
 from ivm.bench_pipeline import free_port
 from shared.certs import make_certs
-from shared.config import ConfigError, load_deploy
+from shared.config import ConfigError, ZenohSettings, load_deploy
 from shared.keys import Keys
 from shared.security import access_control
-from shared.transport import deploy_config, get
-from shared.wire import MemoryState, from_json
+from shared.transport import RemoteError, deploy_config, get, zenoh_config
+from shared.wire import MemoryState, RatesRequest, from_json, to_json
 from tests.test_services import IVM, ivm
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -177,6 +177,20 @@ def test_the_access_control_gives_a_camera_board_its_own_cameras_only():
     assert "operator-in" in policy["identity-operator"] and "operator-in" not in policy["identity-viewer"]
 
 
+def test_the_secure_robot_files_give_every_process_a_zenoh_config(tmp_path):
+    """What each board's processes would open (not opened: the router would listen on 0.0.0.0)."""
+    make_certs(tmp_path, boards=["front-board", "arm-board"], hosts=["main-board.local"])
+    env = {"IVM_CERTS": str(tmp_path)}
+    main = load_deploy(ROOT / "deploy/secure/robot/main-board.yaml", environ=env)
+    camera = load_deploy(ROOT / "deploy/secure/robot/camera-board.yaml", environ=env)
+    for deploy, roles in ((main, ("router", "memory", "scorer", "up", "client")), (camera, ("encoder", "up"))):
+        for role in roles:
+            assert isinstance(deploy_config(deploy, role, listen=deploy.router if role == "router" else None),
+                              zenoh.Config)
+    assert camera.security.identity("encoder") == "front-board"
+    assert "front-board" in main.security.boards and main.router == ["tls/0.0.0.0:7447"]
+
+
 def test_ivm_up_streams_through_the_access_control(deployment):
     """Every role at work: the encoder publishes, the memory steps, the scorer ranks, ivm up (viewer)
     sees the status, the scores and the scorer's top frames."""
@@ -264,3 +278,33 @@ def test_user_and_password_on_top_a_wrong_password_is_refused(tmp_path, certs):
     finally:
         router.terminate()
         router.wait(30)
+
+
+def test_the_memory_refuses_control_operations_for_a_wildcard_robot_or_memory(tmp_path):
+    """Without the router too: a control operation must name this robot and one memory."""
+    port = free_port()
+    robot = f"plain{os.getpid()}"
+    cfg = {"robot": robot, "hub": None, "memories": [{"name": "main"}],
+           "settings": {"preset": "paper", "memory_size": 10},
+           "zenoh": {"connect": [], "listen": [f"tcp/127.0.0.1:{port}"]}}
+    (tmp_path / "p.yaml").write_text(yaml.safe_dump(cfg))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    mem = subprocess.Popen([*IVM, "memory", "-c", str(tmp_path / "p.yaml")], env=env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(5):
+            if "serving main" in mem.stderr.readline():
+                break
+        keys = Keys(robot)
+        rates = to_json(RatesRequest(read_rate=2.0))
+        with zenoh.open(zenoh_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"]))) as s:
+            with pytest.raises(RemoteError, match="not under"):
+                get(s, "ivm/*/memory/main/rates", payload=rates, timeout=10)
+            with pytest.raises(RemoteError, match="name one memory"):
+                get(s, keys.memory("*", "rates"), payload=rates, timeout=10)
+            assert from_json(get(s, keys.memory("main", "state"), timeout=10)[0][1], MemoryState).read_rate == 5.0
+            assert from_json(get(s, keys.memory("main", "rates"), payload=rates, timeout=10)[0][1],
+                             MemoryState).read_rate == 2.0  # named exactly, it is answered
+    finally:
+        mem.terminate()
+        mem.wait(30)

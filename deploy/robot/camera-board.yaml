@@ -1,3 +1,6 @@
+# !!! WARNING: PLAIN.  Connects to a main board that accepts anyone (deploy/robot/main-board.yaml: no TLS,
+# !!! no authentication, no access control).  On a network you do not fully trust use
+# !!! deploy/secure/robot/camera-board.yaml instead.
 # (b) A robot, camera board: the encoder for the cameras plugged into this board.
 #   ivm up -c deploy/robot/camera-board.yaml       (or deploy/systemd/ivm-encoder.service)
 # Set MAIN_BOARD's address below (or IVM_CONNECT=tcp/10.0.0.1:7447 in the environment).

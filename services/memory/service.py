@@ -221,6 +221,10 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
         sub = session.declare_subscriber(keys.features("*"), on_features)
         qbl = session.declare_queryable(f"{keys.root}/memory/**", on_query)
         log(SERVICE, f"serving {', '.join(workers)} on {keys.root}/memory/<name>/<op>, stepping {keys.features()}")
+        if deploy.security is not None:  # a queryable is not told who asked: the router's access control decides
+            log(SERVICE, f"secure: a TLS client of the router as {deploy.security.identity(SERVICE)!r}, no listener; "
+                         f"reset, restore, rates and snapshot only for {', '.join(deploy.security.operators)} "
+                         "(the router's access control)")
         try:
             while not stop.wait(0.5):
                 pass
