@@ -162,6 +162,11 @@ def watch(deploy: DeployConfig, camera: str = "*", count: int | None = None, eve
                 done.set()
 
     with client_session(deploy, identity) as session:
+        sec = deploy.security
+        if sec is not None and (identity or sec.identity("client")) not in sec.viewers + sec.operators:
+            # the router would drop the subscription without a word: say it now
+            raise RemoteError(f"watch: identity {identity or sec.identity('client')!r} may not subscribe to scores "
+                              "or events (only security.viewers and security.operators may)")
         sub = session.declare_subscriber(keys.event(camera) if events else keys.score(camera), show)
         print(f"ivm watch: {keys.event(camera) if events else keys.score(camera)} (Ctrl-C to stop)",
               file=sys.stderr, flush=True)

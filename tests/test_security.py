@@ -85,14 +85,18 @@ def refused_at_open(make) -> float:
 
 @pytest.fixture(scope="module")
 def deployment(tmp_path_factory, certs, bikes):
-    """``IVM_CERTS=DIR ivm up -c secure.yaml --exit-when-done`` streams 20 frames through the router's
-    access control; then the router and the memory run on (from the memory's file) for the tests."""
+    """``IVM_CERTS=DIR ivm up -c secure.yaml --exit-when-done`` streams 20 frames of camera front, from
+    the camera board camfront, through the router's access control; then the router and the memory
+    run on (from the memory's file) for the tests."""
     tmp = tmp_path_factory.mktemp("secure")
     port = free_port()
     memories = [{"name": "main", "cameras": ["*"], "file": str(tmp / "main.npz"), "save_every": 1}]
     streamed = secure_config(tmp, None, port, memories=memories,
-                             cameras=[{"name": "bikes", "source": str(bikes), "limit": FRAMES}],
+                             cameras=[{"name": "front", "source": str(bikes), "limit": FRAMES}],
                              settings={"preset": "paper", "memory_size": 100})
+    data = yaml.safe_load(streamed.read_text())
+    data["security"]["identities"]["encoder"] = "camfront"  # the encoder as a camera board: camera front only
+    streamed.write_text(yaml.safe_dump(data))
     env = {**{k: v for k, v in os.environ.items() if not k.startswith("IVM_")}, "IVM_CERTS": str(certs["ours"])}
     up = subprocess.run([*IVM, "up", "-c", str(streamed), "--exit-when-done", "--run-dir", str(tmp / "run1")],
                         env=env, capture_output=True, text=True, timeout=300)
@@ -196,8 +200,8 @@ def test_ivm_up_streams_through_the_access_control(deployment):
     sees the status, the scores and the scorer's top frames."""
     up = deployment["up"]
     assert up.returncode == 0, up.stdout + up.stderr
-    assert f"every camera finished and was scored: bikes {FRAMES} frames" in up.stdout
-    assert "bikes: most interesting frames 0 " in up.stdout
+    assert f"every camera finished and was scored: front {FRAMES} frames" in up.stdout
+    assert "front: most interesting frames 0 " in up.stdout
     assert state(deployment, "viewer").writes == FRAMES
 
 
@@ -249,6 +253,8 @@ def test_watch_takes_an_identity(deployment):
     assert out.returncode == 0, out.stderr
     out = ivm("watch", "-c", cfg, "--identity", "nosuch", "--seconds", "1", timeout=30)
     assert out.returncode == 2 and "nosuch.pem is missing" in out.stderr
+    out = ivm("watch", "-c", cfg, "--identity", "camfront", "--seconds", "1", timeout=30)
+    assert out.returncode == 1 and "identity 'camfront' may not subscribe" in out.stderr
 
 
 def test_operator_can_reset(deployment):
