@@ -27,7 +27,7 @@ from shared.config import ConfigError, ZenohSettings, load_deploy
 from shared.keys import Keys
 from shared.security import access_control
 from shared.transport import RemoteError, deploy_config, get, zenoh_config
-from shared.wire import MemoryState, RatesRequest, from_json, to_json
+from shared.wire import MemoryState, RatesRequest, RecentScores, from_json, to_json
 from tests.test_services import IVM, ivm
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -245,6 +245,15 @@ def test_a_camera_board_publishes_its_own_camera_only_and_cannot_reset(deploymen
     out = ivm("memory", "reset", "-c", str(deployment["cfg"]), "--identity", "camfront", timeout=30)
     assert out.returncode == 1 and "refused" in out.stderr and "'camfront'" in out.stderr
     assert state(deployment).writes == FRAMES
+
+
+def test_the_scorer_identity_recovers_recent_scores_but_cannot_reset(deployment, certs):
+    keys = deployment["keys"]
+    with session_as(deployment["endpoint"], certs["ours"], "scorer") as s:
+        [(key, data)] = get(s, keys.memory("*", "recent"), timeout=10, all_replies=True)
+        assert key == keys.memory("main", "recent") and from_json(data, RecentScores).memory == "main"
+        assert list(s.get(keys.memory("main", "reset"), timeout=5)) == []
+        assert list(s.get(keys.memory("main", "state"), timeout=5)) == []
 
 
 def test_watch_takes_an_identity(deployment):
