@@ -20,7 +20,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .security import CERTS_ENV, SecuritySettings
+from .security import CERTS_ENV, SecuritySettings, check_endpoints
 
 ENV_PREFIX = "IVM_"
 MAX_RATE = 1000.0  # reading and writing rates: gamma in (0, 1000]; rate * tan(~pi/2) stays finite in float32
@@ -275,7 +275,6 @@ class DeployConfig(BaseModel):
     @model_validator(mode="after")
     def _secure(self) -> DeployConfig:
         if self.security is not None:
-            from .security import check_endpoints
             if self.hub:
                 raise ValueError("security: set hub: null (every process is a TLS client of the router)")
             if self.zenoh.mode != "client" or self.zenoh.listen:

@@ -19,6 +19,7 @@ import zenoh
 
 from .config import DeployConfig, ZenohSettings
 from .keys import Keys
+from .security import check_endpoints, zenoh_entries
 from .wire import PROTOCOL_VERSION, Msg, WireError, error_body, error_text, to_json
 
 JSON = zenoh.Encoding.APPLICATION_JSON
@@ -46,7 +47,6 @@ def deploy_config(deploy: DeployConfig, role: str, listen: list[str] | None = No
         z = z.model_copy(update={"mode": "router", "connect": []})
     conf = zenoh_config(z, listen)
     if deploy.security is not None:
-        from .security import check_endpoints, zenoh_entries
         if role == "router":
             check_endpoints(z.listen if listen is None else listen, "router")
         for key, value in zenoh_entries(deploy.security, Keys(deploy.robot, deploy.prefix), role, identity).items():
