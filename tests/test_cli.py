@@ -168,7 +168,9 @@ def test_experiment_figures(tmp_path):
         png = tmp_path / f"{name}.png"
         res = ivm("experiment", name, "--out", str(png))
         assert res.returncode == 0, res.stderr
-        assert png.read_bytes()[:4] == b"\x89PNG"
+        img = cv2.imread(str(png))  # a real picture: decodes, a figure's size, not blank
+        assert img is not None and img.shape[0] > 200 and img.shape[1] > 300, name
+        assert float(img.std()) > 10 and len(np.unique(img.reshape(-1, 3), axis=0)) > 20, name
 
 
 def test_config_precedence_and_errors(tmp_path):
@@ -193,8 +195,15 @@ def test_bench_memory_prints_the_figures_of_the_fast_memory_issue():
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["bandwidth"]["gb_per_s"] > 0
     [row] = res["rows"]
+    fast, plain = row["fast"], row["plain"]
+    assert row["n"] == fast["n"] == plain["n"] == 100 and fast["steps"] == plain["steps"] == 3
     for key in ("read", "write", "online", "learn", "online_batch4", "footprint_mb"):
-        assert row["fast"][key] > 0
-    assert row["plain"]["online"] > 0 and row["speedup_online"] > 0 and row["online_over_pass"] > 0
+        assert fast[key] > 0
+    c, h, w = res["c_h_w"]
+    assert fast["state_mb"] == pytest.approx(100 * c * h * w * 4 / 2**20)
+    assert 1 <= fast["active_read_cubes"] <= 100
+    assert row["speedup_online"] == pytest.approx(plain["online"] / fast["online"])  # one round: its own ratio
+    assert row["online_over_pass"] == pytest.approx(fast["online"] / row["pass_ms"])
+    assert row["batch4_over_one"] == pytest.approx(fast["online_batch4"] / fast["online"])
     [patch] = res["patch"]
     assert patch["n"] == patch["used"] == 256 and patch["online"] > 0 and patch["read"] > 0  # timed on a full memory

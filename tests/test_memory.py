@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 import torch
 
@@ -388,14 +387,39 @@ def test_cubes_split_and_merge():
         split_cubes(x, (3, 3))
 
 
-def test_memory_cubes_in_use_and_nonnegative_numbers():
+def test_memory_cubes_in_use_follow_the_write_weights_and_nbytes_the_dtype():
+    """cubes_in_use counts the cubes whose total write weight (the sum of their w) reached 0.5; nbytes is
+    the state's size (float32: 4 bytes a value, half precision about half) plus small extras."""
     mem = VisualMemory(10, 2, 3, 3, seed=0)
     assert mem.cubes_in_use() == 0
-    x = torch.rand(2, 3, 3)
-    for _ in range(3):
-        mem.write(x)
-    assert mem.cubes_in_use() >= 1
-    assert np.isfinite(mem.nbytes())
+    g = torch.Generator().manual_seed(2)
+    total = torch.zeros(10, dtype=torch.float64)
+    for _ in range(6):
+        total += mem.write(torch.rand(2, 3, 3, generator=g)).double()
+    want = int((total >= 0.5).sum())
+    assert 1 <= want < 10 and mem.cubes_in_use() == want
+    assert torch.allclose(mem.usage, total, atol=1e-6)
+    values = 1000 * 32 * 8 * 8
+    full = VisualMemory(1000, 32, 8, 8, pending_capacity=4).nbytes()
+    half = VisualMemory(1000, 32, 8, 8, pending_capacity=4, dtype=torch.float16).nbytes()
+    assert 4 * values <= full <= 1.2 * 4 * values  # the spectrum, then 1/16 copies, norms, 4 pending keys
+    assert 2 * values <= half <= 0.65 * full
+
+
+def test_initial_state_is_normal_0_05_0_027_clamped_at_zero():
+    """The authors' initial memory: N(0.05, 0.027) clamped at 0, reproducible from its seed."""
+    x = VisualMemory(2000, 8, 4, 4, seed=3).state.double().flatten()
+    mu, sd = 0.05, 0.027
+    a = mu / sd
+    cdf, pdf = 0.5 * (1 + math.erf(a / math.sqrt(2))), math.exp(-a * a / 2) / math.sqrt(2 * math.pi)
+    mean = mu * cdf + sd * pdf  # of max(0, N(mu, sd^2))
+    second = (mu * mu + sd * sd) * cdf + mu * sd * pdf
+    zero = x.abs() < 1e-6  # (the state comes back through the packed spectrum: zeros within float32 rounding)
+    assert float(x.min()) > -1e-6 and abs(float(zero.double().mean()) - (1 - cdf)) < 0.003
+    assert abs(float(x.mean()) - mean) < 3e-4
+    assert abs(float(x.std()) - math.sqrt(second - mean * mean)) < 3e-4
+    assert torch.equal(VisualMemory(2000, 8, 4, 4, seed=3).state, VisualMemory(2000, 8, 4, 4, seed=3).state)
+    assert not torch.equal(VisualMemory(20, 8, 4, 4, seed=3).state, VisualMemory(20, 8, 4, 4, seed=4).state)
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float16, 0.01), (torch.bfloat16, 0.02)])
@@ -417,3 +441,23 @@ def test_half_precision_state_follows_float64_on_features_of_real_magnitude(dtyp
     stored = half.state.double().flatten(1).pow(2).sum(1)  # folds the pending keys
     assert torch.allclose(half.store.sqnorm, stored, rtol=1e-5)
     assert half.nbytes() < 0.6 * VisualMemory(60, 320, 10, 10, dtype=torch.float32).nbytes()
+
+
+def test_a_saved_memory_goes_on_bit_for_bit_like_the_one_that_was_saved():
+    """Files keep the pending writes (saving folds nothing in): a memory saved and loaded at any
+    write goes on exactly as the uninterrupted one, folds included (the durability promise)."""
+    g = torch.Generator().manual_seed(4)
+    frames = [torch.rand(16, 6, 6, generator=g) for _ in range(40)]
+    a = VisualMemory(200, 16, 6, 6, pending_capacity=16)
+    b = VisualMemory(200, 16, 6, 6, pending_capacity=16)
+    for i, x in enumerate(frames):
+        assert a.online_step(x) == b.online_step(x), i
+        if i in (5, 21, 30):  # pending keys waiting (16 per fold)
+            assert b.pending.k > 0
+            b = VisualMemory.from_bytes(b.to_bytes())
+            assert b.pending.capacity == 16
+    assert torch.equal(a.state, b.state) and a.writes == b.writes == 40
+    legacy = VisualMemory(200, 16, 6, 6)  # a file without pending writes (format 2) still loads
+    legacy.online_step(frames[0])
+    legacy.flush()
+    assert torch.equal(VisualMemory.from_bytes(legacy.to_bytes()).state, legacy.state)

@@ -462,7 +462,8 @@ class VisualMemory:
     def metadata(self) -> dict:
         return {"format": FORMAT_VERSION, "n": self.n, "c": self.c, "h": self.h, "w": self.w,
                 "read_rate": self.read_rate, "write_rate": self.write_rate, "backbone": self.backbone,
-                "encoder": self.encoder, "writes": self.writes, "last_write_time": self.last_write_time,
+                "encoder": self.encoder, "pending_capacity": self.pending.capacity, "writes": self.writes,
+                "last_write_time": self.last_write_time,
                 "translation": self.translation, "tangent": self.tangent, "seed": self.seed,
                 "dtype": str(self.dtype).removeprefix("torch."), "cubes_in_use": self.cubes_in_use(),
                 "wal": self.wal}

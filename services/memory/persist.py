@@ -1,8 +1,10 @@
 """A ``VisualMemory`` as bytes and back: an .npz archive (no pickle) of its stored spectrum and metadata.
 
-The archive holds the packed spectrum itself (``reals``, ``pairs``, the norms, the usage), in
-cube order, so that a memory rebuilt from it is bit-identical; files of format 1 (a
-pixel-domain ``state``) still load.  Everything is checked before anything state-sized is
+The archive holds the packed spectrum itself (``reals``, ``pairs``, the norms, the usage) and
+the pending writes as they are (their keys and coefficients: saving folds nothing in), in cube
+order, so that a memory rebuilt from it is bit-identical and goes on exactly as the saved one
+would have (its next fold comes after the same write); files of formats 1 (a pixel-domain
+``state``) and 2 (no pending writes) still load.  Everything is checked before anything state-sized is
 allocated: a header claiming a huge memory in a small payload allocates nothing.
 """
 
@@ -20,15 +22,18 @@ import torch
 if TYPE_CHECKING:
     from .memory import VisualMemory
 
-FORMAT_VERSION = 2  # 1: pixel-domain state; 2: the packed spectrum
+FORMAT_VERSION = 3  # 1: pixel-domain state; 2: the packed spectrum; 3: with the pending writes
 
 
 def to_bytes(mem: VisualMemory) -> bytes:
-    """The saved memory (pending keys folded in first)."""
-    mem.flush()
-    s = mem.store
+    """The saved memory, its pending writes as they are."""
+    s, p = mem.store, mem.pending
     arrays = {k: _numpy(s.in_cube_order(v, 2 if k == "pairs" else -1))  # files: cube i first
               for k, v in (("reals", s.reals), ("pairs", s.spec), ("sqnorm", s.sqnorm), ("usage", s.usage))}
+    if p.k:
+        kp, kr = p.views()
+        arrays.update(pending_a=_numpy(s.in_cube_order(p.a)), pending_coef=_numpy(s.in_cube_order(p.coef[:, :p.k], 0)),
+                      pending_pairs=_numpy(p.kp[:, :, :p.k]), pending_reals=_numpy(kr))
     buf = io.BytesIO()
     np.savez(buf, **arrays, meta=np.frombuffer(json.dumps(mem.metadata()).encode(), dtype=np.uint8))
     return buf.getvalue()
@@ -41,7 +46,8 @@ def from_bytes(cls: type[VisualMemory], data: bytes, device: str | torch.device,
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             meta = json.loads(bytes(z["meta"]).decode())
-            arrays = {k: np.array(z[k]) for k in ("state", "reals", "pairs", "sqnorm", "usage") if k in z}
+            arrays = {k: np.array(z[k]) for k in ("state", "reals", "pairs", "sqnorm", "usage", "pending_a",
+                                                  "pending_coef", "pending_pairs", "pending_reals") if k in z}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
         raise MemoryError_(f"{what}: not a valid ivm memory file ({type(e).__name__}: {e})") from None
     try:
@@ -64,6 +70,7 @@ def from_bytes(cls: type[VisualMemory], data: bytes, device: str | torch.device,
         if not all(np.isfinite(arrays[k]).all() for k in want):
             raise MemoryError_(f"{what}: contains NaN or infinite values")
         mem.store.load_packed(*(torch.from_numpy(arrays[k]) for k in ("reals", "pairs", "sqnorm")))
+        _load_pending(mem, arrays, int(meta.get("pending_capacity", mem.pending_capacity)), what)
     elif "state" in arrays:
         state = torch.from_numpy(arrays["state"].astype(np.float32))
         if tuple(state.shape) != shape:
@@ -82,6 +89,32 @@ def from_bytes(cls: type[VisualMemory], data: bytes, device: str | torch.device,
     mem.wal = meta.get("wal") if isinstance(meta.get("wal"), str) else None
     mem.encoder = str(meta.get("encoder") or "")
     return mem
+
+
+def _load_pending(mem: VisualMemory, arrays: dict[str, np.ndarray], capacity: int, what: str) -> None:
+    """The saved pending writes, checked against the memory's shape, into a pending set of the saved capacity."""
+    from .memory import MemoryError_
+    from .pending import PendingKeys
+    if "pending_a" not in arrays:
+        return
+    pack, n, c = mem.store.pack, mem.n, mem.c
+    k = arrays["pending_coef"].shape[-1] if "pending_coef" in arrays else -1
+    want = {"pending_a": (n,), "pending_coef": (n, k), "pending_pairs": (pack.npair, c, k, 2),
+            "pending_reals": (pack.nreal, c, k)}
+    for name, sh in want.items():
+        if name not in arrays or arrays[name].shape != sh or not 1 <= k <= 1 << 16:
+            got = arrays[name].shape if name in arrays else "missing"
+            raise MemoryError_(f"{what}: {name} has shape {got}, its metadata needs {sh}")
+        if not np.isfinite(arrays[name]).all():
+            raise MemoryError_(f"{what}: contains NaN or infinite values")
+    capacity = max(k, min(capacity, mem.pending_capacity))  # (bounded by what the payload holds)
+    mem.pending_capacity = capacity
+    p = mem.pending = PendingKeys(mem.store, capacity)
+    p.a.copy_(torch.from_numpy(arrays["pending_a"]))
+    p.coef[:, :k] = torch.from_numpy(arrays["pending_coef"])
+    p.kp[:, :, :k] = torch.from_numpy(arrays["pending_pairs"]).to(p.kp.dtype)
+    p.kr[:, :, :k] = torch.from_numpy(arrays["pending_reals"]).to(p.kr.dtype)
+    p.k = k
 
 
 def check_stored_size(shape: tuple[int, int, int, int], arrays: dict[str, np.ndarray], writes: int) -> None:
