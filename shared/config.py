@@ -85,6 +85,8 @@ class IvmConfig(BaseModel):
     seed: int = Field(0, ge=0, le=MAX_SEED)
     device: str = "cpu"
     state_dtype: Literal["float32", "float64", "float16", "bfloat16"] = "float32"
+    wire_dtype: Literal["float32", "float16"] = Field("float32", description="the features' dtype on the wire "
+                                                      "(float16: half the bytes; the memory computes in float32)")
     batch_size: int = Field(8, ge=1, description="frames per encoder forward pass")
     stride: int = Field(1, ge=1, description="keep every stride-th frame of the source")
 
@@ -198,6 +200,11 @@ class ZenohSettings(BaseModel):
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"],
                               description="endpoints to listen on; always explicit (loopback by default)")
     multicast_scouting: bool = False
+    lease_ms: int | None = Field(None, ge=500, le=600_000, description="a peer or router silent this long is gone "
+                                 "and its session closed (Zenoh's default 10000); a board's link that drops is "
+                                 "noticed this fast")
+    reconnect_ms: int | None = Field(None, ge=50, le=60_000, description="a lost connect endpoint is retried at "
+                                     "least this often (Zenoh's default: 1 s, doubling to 4 s)")
     config_file: str | None = Field(None, description="a Zenoh JSON5 config applied first (TLS, auth, ACL)")
 
     @field_validator("connect", "listen")

@@ -19,7 +19,7 @@ import re
 NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 CAMERA_TOPICS = ("features", "raw", "score", "event", "status", "image")
-MEMORY_OPS = ("read", "write", "step", "learn", "state", "snapshot", "restore", "reset", "rates", "recent")
+MEMORY_OPS = ("read", "write", "step", "learn", "state", "snapshot", "restore", "reset", "rates", "recent", "last")
 SCORER_QUERIES = ("top", "window")
 
 

@@ -194,6 +194,9 @@ def access_control(sec: SecuritySettings, keys: Keys) -> dict[str, Any]:
             _rule(f"board-{board}-out-put", "egress", ["put"],
                   [f"{k}/{t}" for k in cam_keys for t in ("status", "image")]),
             _rule(f"board-{board}-out-query", "egress", ["query"], status),
+            # where its cameras' streams stand in the memory (an encoder resumes after them)
+            _rule(f"board-{board}-in-last", "ingress", ["query"], [f"{r}/memory/*/last"]),
+            _rule(f"board-{board}-out-last", "egress", ["reply"], [f"{r}/memory/*/last"]),
         ]
         rules += own
         grant(board, *(x["id"] for x in own))

@@ -33,6 +33,12 @@ def zenoh_config(z: ZenohSettings, listen: list[str] | None = None) -> zenoh.Con
     conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
     conf.insert_json5("listen/endpoints", json.dumps(z.listen if listen is None else listen))
     conf.insert_json5("connect/endpoints", json.dumps(z.connect))
+    if z.lease_ms is not None:
+        conf.insert_json5("transport/link/tx/lease", json.dumps(z.lease_ms))
+    if z.reconnect_ms is not None:
+        conf.insert_json5("connect/retry", json.dumps({"period_init_ms": min(250, z.reconnect_ms),
+                                                       "period_max_ms": z.reconnect_ms,
+                                                       "period_increase_factor": 2}))
     return conf
 
 

@@ -165,7 +165,10 @@ class CameraStatus(Msg):
     state: Literal["open", "dropped", "finished"]
     frames: int = 0
     last_seq: int = -1
-    dropped_frames: int = 0
+    dropped_frames: int = Field(0, description="frames overwritten before the encoder took them (it fell behind)")
+    lost_frames: int = Field(0, description="live frames the memory never got because it was unreachable: read "
+                             "while no memory listened (a link or router down), or sent and lost in the cut")
+    connected: bool = Field(True, description="a memory listens to this camera's features now")
     message: str = ""
 
 
@@ -217,8 +220,21 @@ class MemoryState(Msg):
     frames: int = Field(description="feature frames stepped online")
     refused: int = Field(description="publications refused (bad version, shape, values, ...)")
     dropped: int = Field(description="frames dropped because the memory fell behind")
+    duplicates: int = Field(0, description="frames refused because the memory has that frame of the camera or a "
+                            "later one already (sent again after a cut)")
     file: str | None
     saved_time: float | None
+
+
+class StreamPositions(Msg):
+    """Memory -> an encoder (re)connecting: the last frame it has of each camera (JSON).
+
+    ``last``: camera -> the highest sequence number taken (stepped, or queued to be); a file
+    source resumes after it, a live camera numbers its frames after it."""
+
+    kind: Literal["positions"] = "positions"
+    memory: str
+    last: dict[str, int] = Field(default_factory=dict)
 
 
 class RatesRequest(Msg):

@@ -11,6 +11,8 @@ zenoh:
   mode: client
   connect: [tcp/main-board.local:7447]
   listen: []
+  lease_ms: 3000                   # a board whose link drops is noticed within 3 s (Zenoh default 10 s)
+  reconnect_ms: 500                # and reconnected within 0.5 s of the link or router coming back
 services: [encoder]
 cameras:
   - {name: front, source: "0"}                          # V4L2 camera index 0

@@ -36,6 +36,7 @@ class Frame:
     seq: int
     capture_time: float
     image: np.ndarray | None  # RGB uint8 (H, W, 3)
+    generation: int = 0  # the reader's generation when it was read (see CameraReader.seek)
 
 
 class LatestSlot:
@@ -68,34 +69,71 @@ class LatestSlot:
             return f
 
 
-OpenFn = Callable[[], Iterator[tuple[int, np.ndarray]]]
+OpenFn = Callable[..., Iterator[tuple[int, np.ndarray]]]  # opener(start=0)
 
 
 class CameraReader(threading.Thread):
     """Reads one camera into its slot; reopens it with back-off when it drops.
 
     ``on_status(state, message)`` is called with "open", "dropped" or "finished".
+
+    Sequence numbers: a file's frame is its index in the file (``period`` more per replay when it
+    loops); a live camera numbers the frames it reads, from ``renumber``'s value on.  ``seek(seq)``
+    (files) reopens the source at that frame, ``start`` is where the first opening begins: an
+    encoder restarted on a file resumes after the last frame the memory has.  ``limit``: a file
+    stops at frame ``limit * stride``, a live camera after ``limit`` frames read.  Every frame put
+    carries the reader's ``generation``, raised by each seek, so that a frame read before a seek is
+    told apart.
     """
 
     def __init__(self, name: str, open_frames: OpenFn, slot: LatestSlot, live: bool, realtime: bool,
                  loop: bool = False, fps: float = 0.0, stop: threading.Event | None = None,
-                 on_status: Callable[[str, str], None] | None = None) -> None:
+                 on_status: Callable[[str, str], None] | None = None, period: int = 0, limit: int | None = None,
+                 stride: int = 1, start: int = 0) -> None:
         super().__init__(name=f"camera-{name}", daemon=True)
         self.cam, self.open_frames, self.slot = name, open_frames, slot
         self.live, self.realtime, self.loop, self.fps = live, realtime, loop, fps
+        self.period, self.limit, self.stride = period, limit, max(1, stride)
         self.stop = stop or threading.Event()
         self.on_status = on_status or (lambda state, msg: None)
         self.frames = 0
         self.last_seq = -1
+        self.generation = 0
         self.finished = threading.Event()
+        self._lock = threading.Lock()
+        self._seek: int | None = None
+        self._next = max(0, start)  # files: the next frame to open at; live: the next sequence number
+
+    def seek(self, seq: int) -> None:
+        """Files: read on from frame ``seq`` (frames read before it are of an older generation)."""
+        with self._lock:
+            self._seek = max(0, seq)
+            self.generation += 1
+        self.slot.take()  # a frame of the old generation waiting there; a blocked put goes through
+        if self.slot.notify is not None:
+            self.slot.notify.set()
+
+    def renumber(self, seq: int) -> None:
+        """Live cameras: number the next frame at least ``seq`` (after the last one the memory has)."""
+        with self._lock:
+            self._next = max(self._next, seq)
+
+    def _open(self, start: int) -> Iterator[tuple[int, np.ndarray]]:
+        return self.open_frames(start) if start else self.open_frames()
 
     def run(self) -> None:
-        backoff, offset = BACKOFF_START, 0
+        backoff = BACKOFF_START
         while not self.stop.is_set():
+            with self._lock:
+                if self._seek is not None:
+                    self._next, self._seek = self._seek, None
+                gen, nxt = self.generation, self._next
+            offset, first = (nxt // self.period * self.period, nxt % self.period) if (
+                self.loop and self.period and not self.live) else (0, nxt)
             got = 0
             try:
                 start = time.monotonic()
-                for i, image in self.open_frames():
+                for i, image in self._open(0 if self.live else first):
                     if got == 0:
                         self.on_status("open", "")
                         backoff = BACKOFF_START
@@ -104,20 +142,33 @@ class CameraReader(threading.Thread):
                         delay = start + got / self.fps - time.monotonic()
                         if delay > 0:
                             self.stop.wait(delay)
-                    seq = offset + i if not self.live else self.frames
-                    self.slot.put(Frame(seq, time.time(), image), block=not self.realtime, stop=self.stop)
+                    with self._lock:
+                        if self._seek is not None:
+                            break
+                        if self.live:
+                            seq, self._next = self._next, self._next + 1
+                        else:
+                            seq = offset + i
+                            self._next = seq + 1
+                    if self._ended(seq):
+                        self._finish()
+                        return
+                    self.slot.put(Frame(seq, time.time(), image, gen), block=not self.realtime, stop=self.stop)
                     self.frames += 1
                     self.last_seq = seq
                     if self.stop.is_set():
                         return
-                if not self.live:
-                    if self.loop and got:
-                        offset = self.last_seq + 1
-                        continue
-                    self.on_status("finished", f"{self.frames} frames")
-                    self.finished.set()
-                    return
-                raise SourceError("stream ended")
+                else:
+                    if not self.live:
+                        if self.loop and got:
+                            with self._lock:
+                                if self._seek is None:
+                                    self._next = offset + (self.period or (self.last_seq - offset + 1))
+                            continue
+                        self._finish()
+                        return
+                    raise SourceError("stream ended")
+                continue  # a seek: reopen at once
             except SourceError as e:
                 self.on_status("dropped", f"{e}; retrying in {backoff:.1f}s")
             except Exception as e:  # noqa: BLE001 - a broken camera must not stop the others
@@ -125,21 +176,38 @@ class CameraReader(threading.Thread):
             self.stop.wait(backoff)
             backoff = min(backoff * 2, BACKOFF_MAX)
 
+    def _ended(self, seq: int) -> bool:
+        if not self.limit:
+            return False
+        return self.frames >= self.limit if self.live else seq >= self.limit * self.stride
 
-def file_source(spec: str, size: int, stride: int = 1, limit: int | None = None) -> tuple[OpenFn, float]:
-    """An opener for a video file, image folder, camera index or URL, and its frame rate.
+    def _finish(self) -> None:
+        self.on_status("finished", f"{self.frames} frames")
+        self.finished.set()
 
-    The source is opened anew at each call of the opener, so a file that is missing now
-    (a mount not ready, a camera unplugged) is tried again by the reader's back-off.
+
+def file_source(spec: str, size: int, stride: int = 1) -> tuple[OpenFn, float, int]:
+    """An opener for a video file, image folder, camera index or URL, its frame rate and its period.
+
+    The source is opened anew at each call of the opener (``opener(start)`` skips the frames
+    before index ``start``), so a file that is missing now (a mount not ready, a camera
+    unplugged) is tried again by the reader's back-off.  The period is the frame numbers one
+    pass of a file spans (0: a live source, or not known yet).
     """
-    fps = 0.0
+    fps, period = 0.0, 0
     if Path(spec).is_file():
         cap = cv2.VideoCapture(spec)
         fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0) / stride
         cap.release()
     elif Path(spec).is_dir():
         fps = 10.0 / stride
-    return (lambda: iter(FrameSource(spec, size, stride=stride, limit=limit))), fps
+    if Path(spec).exists():
+        try:
+            n = len(FrameSource(spec, None, stride=stride))
+            period = (n - 1) * stride + 1 if n else 0
+        except SourceError:
+            period = 0
+    return (lambda start=0: iter(FrameSource(spec, size, stride=stride, start=start))), fps, period
 
 
 def prepare(image: np.ndarray, size: int) -> np.ndarray:

@@ -10,11 +10,21 @@ All cameras that have a frame waiting are encoded in one forward pass.  Each cam
 one frame at most (see ``cameras.py``): when the service falls behind, live cameras drop
 their older frames instead of queueing them.
 
+Links that drop: each time a memory starts listening to a camera (at start, and after a link,
+router or memory came back) the encoder asks ``memory/*/last`` where that camera's stream
+stands.  A file read frame by frame waits while nobody listens, then resumes right after the
+last frame the memory has (the frames lost in the cut are sent again; a restarted encoder does
+not start again at frame 0).  A live camera (or a file played in real time) goes on while
+nobody listens: those frames, and the ones sent that never arrived, are counted in its status
+(``lost_frames``), and its frames are numbered after the memory's last one.  The memory refuses
+a frame it has already, so nothing is written twice.
+
 Run it with ``ivm encoder --config FILE`` (the entry point lives in the CLI, ``ivm/services_cli.py``).
 """
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 
@@ -23,8 +33,19 @@ import torch
 import zenoh
 
 from shared.config import CameraSettings, DeployConfig
-from shared.transport import FRAMED, JSON, StopFlag, guarded, instance_id, log, reply_json, service_session
-from shared.wire import CameraStatus, Features, Image, WireError, decode, encode, to_json
+from shared.transport import (
+    FRAMED,
+    JSON,
+    RemoteError,
+    StopFlag,
+    get,
+    guarded,
+    instance_id,
+    log,
+    reply_json,
+    service_session,
+)
+from shared.wire import CameraStatus, Features, Image, StreamPositions, WireError, decode, encode, from_json, to_json
 
 from .cameras import CameraReader, Frame, LatestSlot, file_source, prepare
 from .extract import build_extractor
@@ -32,6 +53,18 @@ from .sources import SourceError, decode_image
 
 SERVICE = "encoder"
 MAX_BATCH = 16
+SYNC_TRIES, SYNC_EVERY = 10, 0.3  # asking the memory where a stream stands: tries, seconds apart
+STATUS_EVERY = 1.0  # seconds between status publications while the counters change
+SENT_KEPT = 4096  # sequence numbers of a live camera's frames sent since the memory last answered
+
+
+def memory_last(session: zenoh.Session, keys, camera: str, timeout: float = 2.0) -> int | None:
+    """The last frame of ``camera`` the memories have (-1: none), or None when no memory answered."""
+    try:
+        replies = get(session, keys.memory("*", "last"), timeout=timeout, all_replies=True)
+    except RemoteError:
+        return None
+    return max(from_json(data, StreamPositions).last.get(camera, -1) for _, data in replies)
 
 
 def decode_camera_image(data: bytes, what: str) -> tuple[np.ndarray, Image | None]:
@@ -65,27 +98,97 @@ class Camera:
         self.sub = None
         self.size = size
         self.published = 0
+        self.lost = 0  # live frames the memory never got (see the module's docstring)
+        self.last_sent = -1
+        self.sent: collections.deque[int] = collections.deque(maxlen=SENT_KEPT)
+        self.connected = False  # a memory listens
+        self.synced = False  # ... and said where this stream stands
+        self._sync_tries, self._sync_at = 0, 0.0
+        self._published_status: tuple = ()
         if cam.source.startswith("zenoh/"):
             self._count = 0
             self.sub = session.declare_subscriber(cam.source.removeprefix("zenoh/"), self._on_image)
             self.set_status("dropped", f"waiting for images on {cam.source.removeprefix('zenoh/')}")
         else:
-            opener, fps = file_source(cam.source, size, cam.stride, cam.limit)
+            opener, fps, period = file_source(cam.source, size, cam.stride)
             realtime = cam.live if cam.realtime is None else cam.realtime
             self.reader = CameraReader(cam.name, opener, self.slot, live=cam.live, realtime=realtime,
-                                       loop=cam.loop, fps=fps, stop=stop, on_status=self.set_status)
+                                       loop=cam.loop, fps=fps, stop=stop, on_status=self.set_status, period=period,
+                                       limit=cam.limit, stride=cam.stride)
         # a file read frame by frame waits for the memory to listen, so that no frame is lost
         self.lockstep = self.reader is not None and not self.reader.realtime
         self._waiting_logged = False
 
     def ready(self) -> bool:
-        """Whether a frame may be taken now: lock-step cameras wait for a subscriber."""
-        if not self.lockstep or self.pub.matching_status.matching:
+        """Whether a frame may be taken now: lock-step cameras wait for a memory that said where they stand."""
+        self.check_link()
+        if not self.lockstep or (self.connected and self.synced):
             return True
         if not self._waiting_logged:
             log(SERVICE, f"camera {self.name}: waiting for a subscriber of {self.keys.features(self.name)}")
             self._waiting_logged = True
         return False
+
+    def check_link(self) -> None:
+        """Follow whether a memory listens; when one (again) does, ask it where this stream stands."""
+        now = self.pub.matching_status.matching
+        if now != self.connected:
+            self.connected, self.synced, self._sync_tries = now, False, 0
+            if not now and self.published:
+                log(SERVICE, f"camera {self.name}: no memory listens (link, router or memory down); "
+                             + ("waiting" if self.lockstep else "counting the frames lost"))
+            self.publish_status()
+        if self.connected and not self.synced and time.monotonic() >= self._sync_at:
+            self.sync()
+
+    def sync(self) -> None:
+        last = memory_last(self.session, self.keys, self.name)
+        self._sync_tries += 1
+        if last is None:
+            self._sync_at = time.monotonic() + SYNC_EVERY
+            if self._sync_tries >= SYNC_TRIES:
+                log(SERVICE, f"camera {self.name}: no memory says where the stream stands; going on from frame "
+                             f"{self.last_sent + 1}")
+                self.synced = True
+            return
+        self.synced = True
+        if self.reader is None:  # a Zenoh image topic numbers its own frames
+            return
+        if self.lockstep:
+            if last != self.last_sent:  # frames lost in a cut (sent again), or a restarted encoder
+                log(SERVICE, f"camera {self.name}: the memory has up to frame {last}; resuming at frame {last + 1}")
+                self.reader.seek(last + 1)
+                self.last_sent = last
+        else:
+            lost = sum(1 for s in self.sent if s > last)
+            if lost:
+                log(SERVICE, f"camera {self.name}: {lost} frames sent were lost in the cut")
+            self.lost += lost
+            self.reader.renumber(last + 1)
+        self.sent.clear()
+
+    def current(self, f: Frame) -> bool:
+        """Whether a frame taken from the slot is to be encoded: not of before a seek, not lost."""
+        if self.reader is not None and f.generation != self.reader.generation:
+            return False
+        if not self.connected and not self.lockstep:  # nobody to send it to: a live frame lost
+            self.lost += 1
+            return False
+        return True
+
+    def sent_frame(self, seq: int) -> None:
+        self.published += 1
+        self.last_sent = seq
+        if not self.lockstep:
+            self.sent.append(seq)
+
+    def publish_status(self, force: bool = False) -> None:
+        """The status again, quietly, when its counters changed."""
+        st = self.status
+        counts = (self.reader.frames if self.reader else self._count, self.reader.last_seq if self.reader else -1,
+                  self.slot.dropped, self.lost, self.connected)
+        if force or counts != self._published_status:
+            self.set_status(st.state, st.message, quiet=True)
 
     def _on_image(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -102,12 +205,16 @@ class Camera:
         except Exception as e:  # noqa: BLE001 - one bad image must not silence the camera
             log(SERVICE, f"camera {self.name}: refused an image on {key} ({type(e).__name__}: {e})")
 
-    def set_status(self, state: str, message: str) -> None:
+    def set_status(self, state: str, message: str, quiet: bool = False) -> None:
         r = self.reader
         self.status = CameraStatus(camera=self.name, state=state, message=message,
                                    frames=r.frames if r else self._count, last_seq=r.last_seq if r else -1,
-                                   dropped_frames=self.slot.dropped)
+                                   dropped_frames=self.slot.dropped, lost_frames=self.lost, connected=self.connected)
+        self._published_status = (self.status.frames, self.status.last_seq, self.slot.dropped, self.lost,
+                                  self.connected)
         self.status_pub.put(to_json(self.status))
+        if quiet:
+            return
         if state != "open" or message:
             log(SERVICE, f"camera {self.name}: {state}{' (' + message + ')' if message else ''}")
         else:
@@ -143,16 +250,25 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
         log(SERVICE, f"{encoder.name} on {cfg.device}, input {cfg.input_size}px, cameras "
                      + ", ".join(f"{c.name}={c.cfg.source}" for c in cams) + f"; publishing {keys.features()}")
         announced = False
+        wire = np.float16 if cfg.wire_dtype == "float16" else np.float32
+        status_at = time.monotonic() + STATUS_EVERY
         try:
             while not stop:
                 notify.wait(0.2)
                 notify.clear()
+                if time.monotonic() >= status_at:
+                    status_at = time.monotonic() + STATUS_EVERY
+                    for cam in cams:
+                        cam.publish_status()
                 batch = []
                 for cam in cams:
                     if len(batch) < MAX_BATCH and cam.ready() and (f := cam.slot.take()) is not None:
-                        batch.append((cam, f))
+                        if cam.current(f):
+                            batch.append((cam, f))
                 if not batch:
                     if not announced and all(c.done for c in cams):
+                        for cam in cams:
+                            cam.publish_status()
                         log(SERVICE, "every camera finished; serving status until stopped")
                         announced = True
                     continue
@@ -165,8 +281,8 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 for (cam, f), x in zip(batch, feats, strict=True):
                     msg = Features(camera=cam.name, seq=f.seq, capture_time=f.capture_time, backbone=encoder.name,
                                    encoder=encoder.fingerprint, sent_time=sent)
-                    cam.pub.put(encode(msg, x.numpy()))
-                    cam.published += 1
+                    cam.pub.put(encode(msg, x.numpy().astype(wire, copy=False)))
+                    cam.sent_frame(f.seq)
                 notify.set()  # look again at once: other frames may be waiting
         finally:
             stop.set()
@@ -177,4 +293,5 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                     cam.reader.join(timeout=5)
                 if cam.sub is not None:
                     cam.sub.undeclare()
-            log(SERVICE, "stopped: " + ", ".join(f"{c.name} {c.published} frames published" for c in cams))
+            log(SERVICE, "stopped: " + ", ".join(f"{c.name} {c.published} frames published, {c.lost} lost, "
+                                                 f"{c.slot.dropped} dropped" for c in cams))

@@ -52,12 +52,14 @@ class FrameSource:
 
     ``spec`` is a video file, a folder of images (sorted by name), a camera index ("0") or
     a stream URL (rtsp://, http://, ...).  ``stride`` keeps every stride-th frame and
-    ``limit`` stops after that many frames.
+    ``limit`` stops after that many frames; ``start`` skips (without decoding them in full) the
+    frames before index ``start``, which still count towards ``limit``.
     """
 
     def __init__(self, spec: str | Path, size: int | tuple[int, int] | None = 320, stride: int = 1,
-                 limit: int | None = None, skip_bad: bool = True) -> None:
+                 limit: int | None = None, skip_bad: bool = True, start: int = 0) -> None:
         self.spec, self.size, self.stride, self.limit, self.skip_bad = str(spec), size, max(1, stride), limit, skip_bad
+        self.start = max(0, start)
         self.kind = self._kind()
         self.errors: list[str] = []
         if self.kind == "folder":
@@ -109,6 +111,9 @@ class FrameSource:
             for i, f in enumerate(files[::self.stride]):
                 if self.limit and count >= self.limit:
                     return
+                if i * self.stride < self.start:
+                    count += 1
+                    continue
                 try:
                     yield i * self.stride, self._prep(read_image(f))
                     count += 1
@@ -123,10 +128,16 @@ class FrameSource:
         try:
             i = 0
             while not (self.limit and count >= self.limit):
+                if i < self.start and self.kind == "video":
+                    if not cap.grab():
+                        break
+                    count += i % self.stride == 0
+                    i += 1
+                    continue
                 ok, bgr = cap.read()
                 if not ok:
                     break
-                if i % self.stride == 0:
+                if i % self.stride == 0 and i >= self.start:
                     yield i, self._prep(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
                     count += 1
                 i += 1

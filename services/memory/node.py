@@ -16,6 +16,8 @@ Example::
 from __future__ import annotations
 
 import collections
+import json
+import os
 import time
 from pathlib import Path
 
@@ -33,6 +35,7 @@ from shared.wire import (
     RecentScores,
     ResetRequest,
     Snapshot,
+    StreamPositions,
     WireError,
     decode,
     encode,
@@ -44,6 +47,31 @@ from .cubes import step_frames
 from .local import LocalNovelty
 from .memory import MemoryError_
 from .wal import WriteLog, new_generation
+
+
+class DuplicateFrame(WireError):
+    """A camera's frame that the memory has taken already (or a later one)."""
+
+
+def positions_file(file: Path) -> Path:
+    """Beside the memory file: the last frame of each camera stream at the last snapshot."""
+    return file.with_name(file.name + ".positions.json")
+
+
+def read_positions(path: Path) -> dict[str, int]:
+    try:
+        data = json.loads(path.read_text())
+        return {str(k): int(v) for k, v in data.items()} if isinstance(data, dict) else {}
+    except (OSError, ValueError, TypeError):
+        return {}
+
+
+def write_positions(path: Path, last: dict[str, int]) -> None:
+    """Atomically; an older file only makes frames replayed from the log count again (taken as the max)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(last))
+    os.replace(tmp, path)
 
 
 def remove_leftovers(file: Path) -> None:
@@ -68,12 +96,15 @@ class MemoryNode:
         self.feature_shape = (channels, H, W)
         self.backbone = backbone
         self.file = Path(settings.file) if settings.file else None
-        self.frames = self.refused = self.dropped = 0
+        self.frames = self.refused = self.dropped = self.duplicates = 0
+        self.last_seq: dict[str, int] = {}  # camera -> the highest frame taken (stepped or queued)
         self.saved_time: float | None = None
         self.cameras: set[str] = set()
         self.log = WriteLog(self.file.with_name(self.file.name + ".wal")) if self.file else None
         if self.file:
             remove_leftovers(self.file)
+        if self.file:
+            self.last_seq = read_positions(positions_file(self.file))
         exists = bool(self.file and self.file.exists())
         self.memory = open_memory(cfg, self.feature_shape, backbone, self.file if exists else None)
         if exists:
@@ -118,6 +149,7 @@ class MemoryNode:
     def _compact(self) -> None:
         """Snapshot and a new, empty log, in the crash-safe order of wal.py."""
         gen = new_generation()
+        write_positions(positions_file(self.file), self.last_seq)  # before the log that holds them goes
         tmp = self.log.prepare(gen)
         self.memory.wal = gen
         self.memory.save(self.file)
@@ -150,6 +182,24 @@ class MemoryNode:
             raise WireError(f"features of camera {msg.camera}: from encoder {msg.encoder}, memory {self.name} holds "
                             f"features of encoder {self.memory.encoder} (another model or weights)")
 
+    # ------------------------------------------------------------------ streams: no frame twice
+    def take(self, msg: Features) -> None:
+        """Claim a camera's frame for stepping; WireError if that frame or a later one was taken already.
+
+        A frame sent again (an encoder that resumed after a cut, or restarted) is never written
+        twice; the encoder learns where each stream stands from ``positions``."""
+        last = self.last_seq.get(msg.camera, -1)
+        if msg.seq <= last:
+            self.duplicates += 1
+            raise DuplicateFrame(f"frame {msg.seq} of camera {msg.camera}: memory {self.name} has up to frame {last} "
+                            "already (a frame sent again)")
+        if msg.camera not in self.last_seq and len(self.last_seq) >= 4 * RECENT_CAMERAS:
+            raise WireError(f"camera {msg.camera}: memory {self.name} follows {len(self.last_seq)} cameras already")
+        self.last_seq[msg.camera] = msg.seq
+
+    def positions(self) -> StreamPositions:
+        return StreamPositions(memory=self.name, last=dict(self.last_seq))
+
     # ------------------------------------------------------------------ the online path
     def online(self, batch: list[tuple[Features, torch.Tensor]], logged: bool = False) -> list[RawScore]:
         """Online step (read, score, write) of frames from several cameras in one pass."""
@@ -166,6 +216,7 @@ class MemoryNode:
         out = []
         for k, ((msg, _), score, cubes) in enumerate(zip(batch, res.scores, res.cubes, strict=True)):
             self.cameras.add(msg.camera)
+            self.last_seq[msg.camera] = max(self.last_seq.get(msg.camera, -1), msg.seq)  # a logged frame, replayed
             nmap = [[round(float(v), 4) for v in row] for row in res.novelty[k]] if local else None
             out.append(RawScore(camera=msg.camera, seq=msg.seq, capture_time=msg.capture_time, memory=self.name,
                                 raw=score, cubes=[float(v) for v in cubes], writes=self.memory.writes,
@@ -217,7 +268,7 @@ class MemoryNode:
                            last_write_time=m.last_write_time, backbone=m.backbone, encoder=m.encoder,
                            cubes_in_use=m.cubes_in_use(),
                            nbytes=m.nbytes(), cameras=sorted(self.cameras), frames=self.frames,
-                           refused=self.refused, dropped=self.dropped,
+                           refused=self.refused, dropped=self.dropped, duplicates=self.duplicates,
                            file=str(self.file) if self.file else None, saved_time=self.saved_time)
 
     def snapshot(self) -> bytes:

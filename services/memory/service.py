@@ -41,7 +41,7 @@ from shared.transport import (
 )
 from shared.wire import Features, WireError, decode, to_json
 
-from .node import MemoryNode
+from .node import DuplicateFrame, MemoryNode
 
 SERVICE = "memory"
 
@@ -61,12 +61,17 @@ class MemoryWorker(threading.Thread):
     # called on Zenoh threads ------------------------------------------------------------
     def offer_frame(self, msg: Features, x: torch.Tensor) -> None:
         with self.lock:
+            self.node.take(msg)  # WireError for a frame it has already: never written twice
             self.frames.append((msg, x))
             while len(self.frames) > self.node.settings.queue:
                 old, _ = self.frames.popleft()
                 self.node.dropped += 1
                 log(SERVICE, f"memory {self.node.name} fell behind: dropped frame {old.seq} of camera {old.camera}")
         self.wake.set()
+
+    def positions(self):
+        with self.lock:
+            return self.node.positions()
 
     def offer_query(self, op: str, query: zenoh.Query) -> None:
         self.queries.put((op, query))
@@ -193,6 +198,8 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
                     raise WireError(f"features of camera {camera}: a publication carries one frame, this one "
                                     f"{x.shape[0]}")
                 worker.offer_frame(msg, x)
+            except DuplicateFrame as e:  # counted in the node's duplicates
+                log(SERVICE, str(e))
             except Exception as e:  # noqa: BLE001 - bad bytes are refused; the service goes on
                 worker.node.refused += 1
                 log(SERVICE, f"refused a publication on {key}: {e}")
@@ -200,7 +207,11 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
         def on_query(query: zenoh.Query) -> None:
             try:
                 name, op = keys.memory_op_of(str(query.key_expr))
-                if name == "*":  # a look at every memory: answered here, it is quick
+                if op == "last" and (name == "*" or name in workers):  # an encoder (re)connecting: quick
+                    for w in workers.values():
+                        if name in ("*", w.node.name):
+                            reply_json(query, keys.memory(w.node.name, op), w.positions())
+                elif name == "*":  # a look at every memory: answered here, it is quick
                     if op not in ("state", "recent"):
                         raise ValueError(f"memory '*': name one memory for {op}")
                     for w in workers.values():

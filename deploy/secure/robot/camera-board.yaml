@@ -10,6 +10,8 @@ zenoh:
   mode: client
   connect: [tls/main-board.local:7447]   # or IVM_CONNECT=tls/10.0.0.1:7447
   listen: []
+  lease_ms: 3000                   # a board whose link drops is noticed within 3 s (Zenoh default 10 s)
+  reconnect_ms: 500                # and reconnected within 0.5 s of the link or router coming back
 security:
   certs: null                      # $IVM_CERTS
   identities: {encoder: front-board, up: front-board}

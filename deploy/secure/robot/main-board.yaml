@@ -15,6 +15,8 @@ zenoh:
   mode: client
   connect: [tls/127.0.0.1:7447]
   listen: []
+  lease_ms: 3000                   # a board whose link drops is noticed within 3 s (Zenoh default 10 s)
+  reconnect_ms: 500                # and reconnected within 0.5 s of the link or router coming back
 security:
   certs: null                      # $IVM_CERTS, e.g. /etc/ivm/certs
   identities: {memory: memory, scorer: scorer, up: viewer, client: viewer}
