@@ -205,6 +205,9 @@ class ZenohSettings(BaseModel):
                                  "noticed this fast")
     reconnect_ms: int | None = Field(None, ge=50, le=60_000, description="a lost connect endpoint is retried at "
                                      "least this often (Zenoh's default: 1 s, doubling to 4 s)")
+    shared_memory: bool | None = Field(None, description="Zenoh's shared memory between processes of one host "
+                                       "(on by default); boards are separate hosts: false keeps every byte on the "
+                                       "link, as on the robot")
     config_file: str | None = Field(None, description="a Zenoh JSON5 config applied first (TLS, auth, ACL)")
 
     @field_validator("connect", "listen")

@@ -35,6 +35,8 @@ def zenoh_config(z: ZenohSettings, listen: list[str] | None = None) -> zenoh.Con
     conf.insert_json5("connect/endpoints", json.dumps(z.connect))
     if z.lease_ms is not None:
         conf.insert_json5("transport/link/tx/lease", json.dumps(z.lease_ms))
+    if z.shared_memory is not None:
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(z.shared_memory))
     if z.reconnect_ms is not None:
         conf.insert_json5("connect/retry", json.dumps({"period_init_ms": min(250, z.reconnect_ms),
                                                        "period_max_ms": z.reconnect_ms,

@@ -13,6 +13,7 @@ zenoh:
   listen: []
   lease_ms: 3000                   # a board whose link drops is noticed within 3 s (Zenoh default 10 s)
   reconnect_ms: 500                # and reconnected within 0.5 s of the link or router coming back
+  shared_memory: false             # a camera board is another host: its features cross the link
 services: [encoder]
 cameras:
   - {name: front, source: "0"}                          # V4L2 camera index 0

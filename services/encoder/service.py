@@ -286,6 +286,8 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 notify.set()  # look again at once: other frames may be waiting
         finally:
             stop.set()
+            for cam in cams:
+                cam.publish_status(force=True)  # the final counters
             for q in qbls:
                 q.undeclare()
             for cam in cams:

@@ -5,6 +5,10 @@ Outputs: ``camera/<cam>/score`` (JSON Score, every frame), ``camera/<cam>/event`
 each interesting frame), queryables ``scorer/<cam>/top`` and ``scorer/<cam>/window`` (JSON;
 ``*`` for every camera), and optionally ``<results_dir>/<cam>.txt`` in the SubT results format.
 
+Frames scored while the scorer could not hear the memory (a restart of the scorer, of the
+router, or a link between them down) are taken from the memory's recent scores
+(``memory/*/recent``): at start, and each time a memory's liveliness token (re)appears.
+
 Run it with ``ivm scorer --config FILE`` (the entry point lives in the CLI, ``ivm/services_cli.py``).
 """
 
@@ -22,6 +26,34 @@ from .node import ScorerNode
 
 SERVICE = "scorer"
 RECOVERY_TRIES = 4
+
+
+def fetch_recent(session: zenoh.Session, keys, stop: StopFlag) -> list[RawScore]:
+    """Every memory's recent raw scores ([] when no memory answers)."""
+    for _ in range(RECOVERY_TRIES):  # a session just opened may not see the memory's queryable yet
+        try:
+            return [r for _, data in get(session, keys.memory("*", "recent"), timeout=3, all_replies=True)
+                    for r in from_json(data, RecentScores).scores]
+        except (RemoteError, WireError):
+            stop.wait(0.5)  # no memory (yet): nothing to recover
+    return []
+
+
+def catch_up(node: ScorerNode, lock: threading.Lock, recent: list[RawScore], publish) -> None:
+    """Rank and publish the frames of ``recent`` later than each camera's last one (missed while unheard)."""
+    missed = []
+    with lock:
+        for r in sorted(recent, key=lambda r: (r.camera, r.seq)):
+            cam = node.cameras.get(r.camera)
+            if r.seq > (cam.last_seq if cam else -1):
+                try:
+                    missed.append(node.push(r))
+                except ValueError as e:
+                    log(SERVICE, f"refused a recovered score: {e}")
+    for score, event in missed:
+        publish(score.camera, score, event)
+    if missed:
+        log(SERVICE, f"caught up {len(missed)} frames scored while the memory was unheard")
 
 
 def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
@@ -74,15 +106,8 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 raise ValueError(f"scorer: no frames scored yet for camera {cam_pat!r}")
 
         sub = session.declare_subscriber(keys.raw("*"), on_raw)
-        recent: list[RawScore] = []  # a scorer (re)started while the memory runs: its windows, the frames it missed
-        for _ in range(RECOVERY_TRIES):  # a session just opened may not see the memory's queryable yet
-            try:
-                recent = [r for _, data in get(session, keys.memory("*", "recent"), timeout=3, all_replies=True)
-                          for r in from_json(data, RecentScores).scores]
-                break
-            except (RemoteError, WireError):
-                stop.wait(0.5)  # no memory (yet): nothing to recover
-        with lock:
+        recent = fetch_recent(session, keys, stop)  # a scorer (re)started while the memory runs: its windows, the
+        with lock:  # frames it missed
             missed = node.recover(recent)
             live, waiting = waiting, None
             for raw in live:
@@ -95,12 +120,22 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
             log(SERVICE, f"recovered {len(recent)} recent scores of {len({r.camera for r in recent})} cameras from "
                          f"the memory ({len(missed)} frames published that came while no scorer ran)")
         qbl = session.declare_queryable(f"{keys.root}/scorer/**", guarded(SERVICE, on_query))
+        memory_back = threading.Event()
+
+        def on_memory_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                memory_back.set()  # after a router restart or a cut: raw scores may have gone unheard
+
+        alive = session.liveliness().declare_subscriber(keys.alive("memory", "**"), on_memory_token)
         log(SERVICE, f"ranking {keys.raw()} (window {deploy.settings.window}, top {deploy.settings.top_k}), "
                      f"publishing {keys.score()} and {keys.event()}")
         try:
-            while not stop.wait(0.5):
-                pass
+            while not stop.wait(0.2):
+                if memory_back.is_set():
+                    memory_back.clear()
+                    catch_up(node, lock, fetch_recent(session, keys, stop), publish)
         finally:
+            alive.undeclare()
             sub.undeclare()
             qbl.undeclare()
             with lock:

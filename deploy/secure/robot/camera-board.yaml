@@ -12,6 +12,7 @@ zenoh:
   listen: []
   lease_ms: 3000                   # a board whose link drops is noticed within 3 s (Zenoh default 10 s)
   reconnect_ms: 500                # and reconnected within 0.5 s of the link or router coming back
+  shared_memory: false             # a camera board is another host: its features cross the link
 security:
   certs: null                      # $IVM_CERTS
   identities: {encoder: front-board, up: front-board}

@@ -1,0 +1,260 @@
+"""Across boards for real: a main board and two camera boards as network namespaces (ivm/boards.py).
+
+The main board runs the router, the memory and the scorer; camera board 1 an encoder with a
+live camera (the bundled clip played in real time) and a file read frame by frame; camera
+board 2 an encoder with another file.  All are configured from deploy/robot/.  With the stream
+running: board 2's encoder is killed and restarted, the main board's router is killed and
+restarted, board 1's link goes down for 10 s.  Then every frame count must add up.
+
+Needs root (``ip netns``); skipped, saying why, where namespaces cannot be made.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from ivm.boards import ROOT, Boards, board_configs, unavailable
+from services.encoder.cameras import CameraReader, LatestSlot
+from services.memory.node import DuplicateFrame, MemoryNode
+from shared.config import IvmConfig, MemorySettings
+from shared.wire import Features, MemoryState
+
+REASON = unavailable()
+RECONNECT = 2.0  # seconds: every service is back this soon after the link or the router
+CUT = 10.0  # seconds the camera board's link is down
+LIVE_STRIDE, LIVE_LIMIT = 5, 160  # the live camera: 5 fps of the 25 fps clip, until its frame 800 (32 s)
+ARM_LIMIT, REAR_LIMIT = 330, 420  # the files read frame by frame (looping the 250-frame clip)
+
+
+# ---------------------------------------------------------------------------- pure parts, no namespaces
+def test_a_file_reader_seeks_and_resumes_by_frame_number_across_loops(tmp_path):
+    import cv2
+    for i in range(7):
+        cv2.imwrite(str(tmp_path / f"{i:02d}.png"), np.full((8, 8, 3), i * 30, np.uint8))
+    from services.encoder.cameras import file_source
+    opener, _, period = file_source(str(tmp_path), 8)
+    assert period == 7
+    slot, stop = LatestSlot(), threading.Event()
+    r = CameraReader("c", opener, slot, live=False, realtime=False, loop=True, stop=stop, period=period, limit=12,
+                     start=5)  # a restarted encoder: the memory has up to frame 4
+    r.start()
+    seqs, pixels = [], []
+    while not r.finished.is_set() or slot.frame is not None:
+        f = slot.take(0.5)
+        if f is None:
+            continue
+        seqs.append(f.seq)
+        pixels.append(int(f.image[0, 0, 0]))
+        if f.seq == 8 and f.generation == 0:
+            r.seek(6)  # frames 6..8 were lost in a cut: read them again
+    r.join(5)
+    gen0 = seqs[:seqs.index(8) + 1]
+    assert gen0 == [5, 6, 7, 8] and seqs[len(gen0):] == [6, 7, 8, 9, 10, 11]  # stops at frame 12 (the limit)
+    assert pixels[seqs.index(7)] == 0 and pixels[-1] == 4 * 30  # frame 7 is the clip's first image again
+
+
+def test_the_memory_never_writes_a_frame_twice_and_says_where_each_stream_stands(tmp_path):
+    settings = MemorySettings(name="m", file=str(tmp_path / "m.npz"), save_every=1e9)
+    cfg = IvmConfig(preset="paper", memory_size=10)
+    node = MemoryNode(settings, cfg, 8, (2, 2), backbone="b")
+    x = torch.rand(1, 8, 2, 2)
+    for seq in (0, 1, 2):
+        msg = Features(camera="c", seq=seq, capture_time=0, backbone="b")
+        node.take(msg)
+        node.online([(msg, x)])
+    with pytest.raises(DuplicateFrame, match="has up to frame 2"):
+        node.take(Features(camera="c", seq=1, capture_time=0, backbone="b"))
+    assert node.positions().last == {"c": 2} and node.duplicates == 1 and node.memory.writes == 3
+    node.save_if_due(force=True)
+    msg = Features(camera="c", seq=3, capture_time=0, backbone="b")
+    node.take(msg)
+    node.online([(msg, x)])  # logged, not saved
+    again = MemoryNode(settings, cfg, 8, (2, 2), backbone="b")  # kill -9, restart: snapshot + log
+    assert again.positions().last == {"c": 3} and again.memory.writes == 4
+
+
+# ---------------------------------------------------------------------------- the boards
+class Observer:
+    """What a client of the main board's router sees (``python -m ivm.boards observe``), with times."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.proc = proc
+        self.alive: list[tuple[float, str, bool]] = []
+        self.status: dict[str, dict] = {}
+        self.scores: dict[str, list[tuple[float, int]]] = {}
+        self.lock = threading.Lock()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            m = json.loads(line)
+            with self.lock:
+                if m["kind"] == "alive":
+                    self.alive.append((m["t"], m["key"].split("/")[3] + "/" + m["key"].split("/")[4], m["put"]))
+                elif m["kind"] == "status":
+                    self.status[m["camera"]] = m
+                elif m["kind"] == "score":
+                    self.scores.setdefault(m["camera"], []).append((m["t"], m["seq"]))
+
+    def up(self, service: str) -> set[str]:
+        """Tokens of a service present now (service/id)."""
+        with self.lock:
+            now: dict[str, bool] = {}
+            for _, key, put in self.alive:
+                if key.startswith(service + "/"):
+                    now[key] = put
+        return {k for k, v in now.items() if v}
+
+    def back_at(self, service: str, after: float, count: int = 1) -> float | None:
+        """When ``count`` tokens of the service had (re)appeared after time ``after``."""
+        with self.lock:
+            times = sorted({k: t for t, k, put in self.alive if put and t > after and k.startswith(service + "/")}
+                           .values())
+        return times[count - 1] if len(times) >= count else None
+
+    def n_scores(self, cam: str) -> int:
+        with self.lock:
+            return len(self.scores.get(cam, []))
+
+    def last_score_after(self, cam: str, after: float) -> float | None:
+        with self.lock:
+            return next((t for t, _ in self.scores.get(cam, []) if t > after), None)
+
+
+def wait_for(cond, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.1)
+
+
+@pytest.fixture(scope="module")
+def robot(tmp_path_factory, bikes):
+    if REASON:
+        pytest.skip(f"boards as network namespaces: {REASON}")
+    tmp = tmp_path_factory.mktemp("boards")
+    boards = Boards(2)
+    try:
+        clip = str(bikes)
+        cameras = {1: [{"name": "front", "source": clip, "realtime": True, "loop": True, "stride": LIVE_STRIDE,
+                        "limit": LIVE_LIMIT},
+                       {"name": "arm", "source": clip, "loop": True, "limit": ARM_LIMIT}],
+                   2: [{"name": "rear", "source": clip, "loop": True, "limit": REAR_LIMIT}]}
+        main, cams = board_configs(boards, tmp, cameras, settings={"preset": "paper", "memory_size": 50})
+        obs = Observer(boards.run_in(boards.main, [sys.executable, "-m", "ivm.boards", "observe", str(main)],
+                                     stdout=subprocess.PIPE, stderr=(tmp / "observe.log").open("wb"), text=True))
+        h = {"boards": boards, "tmp": tmp, "main": main, "cams": cams, "obs": obs, "t0": time.time()}
+        h["router"] = boards.ivm(boards.main, ["router", "-c", str(main)], tmp / "router.log")
+        wait_for(lambda: obs.up("router"), 60, "the router")
+        h["memory"] = boards.ivm(boards.main, ["memory", "-c", str(main)], tmp / "memory.log")
+        h["scorer"] = boards.ivm(boards.main, ["scorer", "-c", str(main)], tmp / "scorer.log")
+        h["enc"] = [boards.ivm(ns, ["encoder", "-c", str(c)], tmp / f"encoder-{i}.log")
+                    for i, (ns, c) in enumerate(zip(boards.cams, cams, strict=True), 1)]
+        wait_for(lambda: all(obs.n_scores(c) for c in ("front", "arm", "rear")), 120, "scores of every camera")
+        yield h
+    finally:
+        boards.close()
+    assert not boards._made
+
+
+def _memory_state(h) -> MemoryState:
+    out = subprocess.run(["ip", "netns", "exec", h["boards"].main, sys.executable, "-m", "ivm", "memory", "state",
+                          "-c", str(h["main"]), "--name", "main"], capture_output=True, text=True, timeout=60,
+                         cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    return MemoryState.model_validate_json(out.stdout.strip().splitlines()[-1])
+
+
+def _results(h, cam: str) -> list[int]:
+    path = h["tmp"] / "results" / f"{cam}.txt"
+    return [int(line.split()[0]) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def test_faults_with_the_stream_running(robot):
+    h, obs, boards = robot, robot["obs"], robot["boards"]
+    log: list[str] = []
+
+    # 1. camera board 2's encoder killed (kill -9) and restarted: its file resumes at the next frame
+    wait_for(lambda: obs.n_scores("rear") >= 20, 60, "20 frames of the rear camera")
+    enc2 = h["enc"][1]
+    enc2.kill()
+    enc2.wait(10)
+    t_kill = time.time()
+    before = max(_results(h, "rear"))
+    h["enc"][1] = boards.ivm(boards.cams[1], ["encoder", "-c", str(h["cams"][1])], h["tmp"] / "encoder-2.log")
+    wait_for(lambda: obs.last_score_after("rear", t_kill + 0.5), 90, "rear frames after the encoder's restart")
+    with obs.lock:
+        after = [s for t, s in obs.scores["rear"] if t > t_kill]
+    log.append(f"encoder 2 restarted: rear frame {before} scored before, {after[0]} first after")
+    assert after[0] >= 20  # not frame 0 again (the frames in between: checked at the end)
+    assert "resuming at frame" in (h["tmp"] / "encoder-2.log").read_text()
+
+    # 2. the main board's router killed and restarted
+    h["router"].kill()
+    h["router"].wait(10)
+    t_kill = time.time()
+    time.sleep(2.0)
+    h["router"] = boards.ivm(boards.main, ["router", "-c", str(h["main"])], h["tmp"] / "router.log")
+    wait_for(lambda: obs.back_at("router", t_kill), 30, "the router back")
+    t_back = obs.back_at("router", t_kill)
+    for svc, n in (("memory", 1), ("scorer", 1), ("encoder", 2)):
+        wait_for(lambda s=svc, n=n: obs.back_at(s, t_kill, n), 30, f"{svc} back after the router")
+        delay = obs.back_at(svc, t_kill, n) - t_back
+        log.append(f"router restart: {svc} back {delay:.2f}s after the router")
+        assert delay <= RECONNECT, f"{svc} reconnected {delay:.2f}s after the router came back"
+    for cam in ("front", "arm", "rear"):
+        wait_for(lambda c=cam: obs.last_score_after(c, t_back), 30, f"{cam} scored again after the router")
+
+    # 3. camera board 1's link down for 10 s, then up
+    tx0 = boards.counters(1)[0]
+    boards.link(1, up=False)
+    t_down = time.time()
+    wait_for(lambda: len(obs.up("encoder")) == 1, 10,
+             "the main board to see board 1 gone (lease)")
+    log.append(f"link down: board 1 seen gone after {time.time() - t_down:.1f}s")
+    time.sleep(max(0.0, CUT - (time.time() - t_down)))
+    assert boards.counters(1)[0] - tx0 < 10_000  # nothing crossed the cable meanwhile
+    boards.link(1, up=True)
+    t_up = time.time()
+    wait_for(lambda: len(obs.up("encoder")) == 2, 10, "board 1's encoder back")
+    delay = obs.back_at("encoder", t_up) - t_up
+    log.append(f"link up: board 1's encoder back after {delay:.2f}s")
+    assert delay <= RECONNECT
+    for cam in ("front", "arm"):
+        wait_for(lambda c=cam: obs.last_score_after(c, t_up), 30, f"{cam} scored again after the link came back")
+    wait_for(lambda: obs.status.get("front", {}).get("lost_frames", 0) > 0, 10, "the live frames lost, counted")
+
+    # every stream to its end; nothing crashed
+    def finished() -> bool:
+        return all(obs.status.get(c, {}).get("state") == "finished" for c in ("front", "arm", "rear"))
+    wait_for(finished, 150, "every camera to finish")
+    expect = {"arm": list(range(ARM_LIMIT)), "rear": list(range(REAR_LIMIT))}
+    wait_for(lambda: all(_results(h, c) == v for c, v in expect.items()), 60, "every file frame scored")
+    for p in [h["router"], h["memory"], h["scorer"], *h["enc"]]:
+        assert p.poll() is None, f"{p.args[4:]} exited with {p.returncode}"
+    time.sleep(2 * 1.0)  # the encoders' last status (published every second while it changes)
+    state = _memory_state(h)
+    scored = {c: _results(h, c) for c in ("front", "arm", "rear")}
+    front = obs.status["front"]
+    log.append(f"memory {state.writes} writes, {state.frames} frames, {state.duplicates} duplicates refused; "
+               f"front {front}")
+    print("\n".join(log))
+    # the files: every frame once, in order, through every fault (resumed where they were)
+    for cam, seqs in expect.items():
+        assert scored[cam] == seqs, cam
+    # the live camera: each frame read was scored, overwritten (encoder behind) or lost in a cut
+    assert scored["front"] == sorted(set(scored["front"]))
+    assert front["frames"] == len(scored["front"]) + front["dropped_frames"] + front["lost_frames"], front
+    assert front["lost_frames"] >= CUT * 25 / LIVE_STRIDE / 2  # most of the 10 s, at 5 fps
+    # the memory: as many writes as frames scored, none twice, none made up
+    assert state.writes == state.frames == sum(len(v) for v in scored.values())
+    assert state.dropped == 0 and state.refused == 0
