@@ -201,6 +201,9 @@ def cmd_bench(args: argparse.Namespace) -> None:
             print(json.dumps(res))
         else:
             print_report(res)
+    elif args.what == "wire":
+        from .bench_wire import main as bench_wire
+        bench_wire(frames=args.frames, link=not args.no_link, scores=not args.no_scores, as_json=args.json)
     elif args.what == "paste":
         from .paste import bench_paste
         if not args.root:
@@ -292,8 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     x.set_defaults(func=cmd_experiment)
 
     b = sub.add_parser("bench", help="benchmarks: memory speed, UCSD frame AUC, a pasted object's localisation, "
-                       "the services under load")
-    b.add_argument("what", choices=["memory", "ucsd", "paste", "pipeline"])
+                       "the services under load, bytes on a camera board's link")
+    b.add_argument("what", choices=["memory", "ucsd", "paste", "pipeline", "wire"])
     b.add_argument("root", nargs="?", help="ucsd: dataset root; paste: the base clip (video or image folder)")
     b.add_argument("--json", action="store_true")
     b.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 2000, 5000], help="memory: n values")
@@ -313,6 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seconds", type=float, default=60.0, help="pipeline: seconds measured (default 60)")
     b.add_argument("--torch-threads", type=int, default=0, help="pipeline: torch threads per service (0: default)")
     b.add_argument("--warmup", type=float, default=15.0, help="pipeline: seconds before measuring (default 15)")
+    b.add_argument("--frames", type=int, default=60, help="wire: frames streamed per case (default 60)")
+    b.add_argument("--no-link", action="store_true", help="wire: skip the bytes on the link (needs root)")
+    b.add_argument("--no-scores", action="store_true", help="wire: skip the float16 effect on the scores")
     b.add_argument("--crop-from", help="paste: the video the object is cut from (default: the bundled bikes.mp4)")
     b.add_argument("--crop-frame", type=int, default=215, help="paste: its frame (default 215)")
     b.add_argument("--crop-box", type=int, nargs=4, default=[140, 130, 200, 190], metavar=("X0", "Y0", "X1", "Y1"),

@@ -49,7 +49,7 @@ def test_a_file_reader_seeks_and_resumes_by_frame_number_across_loops(tmp_path):
     seqs, pixels = [], []
     while not r.finished.is_set() or slot.frame is not None:
         f = slot.take(0.5)
-        if f is None:
+        if f is None or f.generation != r.generation:  # read before the seek: the encoder drops it too
             continue
         seqs.append(f.seq)
         pixels.append(int(f.image[0, 0, 0]))
@@ -79,6 +79,20 @@ def test_the_memory_never_writes_a_frame_twice_and_says_where_each_stream_stands
     node.online([(msg, x)])  # logged, not saved
     again = MemoryNode(settings, cfg, 8, (2, 2), backbone="b")  # kill -9, restart: snapshot + log
     assert again.positions().last == {"c": 3} and again.memory.writes == 4
+
+
+def test_float16_features_on_the_wire_are_computed_on_in_float32_and_halve_the_bytes():
+    from ivm.bench_wire import payload_bytes
+    from shared.wire import decode, encode
+    node = MemoryNode(MemorySettings(name="m"), IvmConfig(preset="paper", memory_size=10), 8, (2, 2), backbone="b")
+    x = np.random.default_rng(0).random((8, 2, 2)).astype(np.float32) * 6
+    msg, arr = decode(encode(Features(camera="c", seq=0, capture_time=0, backbone="b"), x.astype(np.float16)),
+                      Features)
+    assert msg.tensor.dtype == "float16"
+    t = node.frames_tensor(arr, "f16")
+    assert t.dtype == torch.float32 and float((t[0] - torch.from_numpy(x)).abs().max()) < 6 / 1024
+    full, half = payload_bytes("paper", "float32"), payload_bytes("paper", "float16")
+    assert full > 320 * 10 * 10 * 4 and full - half == 320 * 10 * 10 * 2
 
 
 # ---------------------------------------------------------------------------- the boards
@@ -255,6 +269,9 @@ def test_faults_with_the_stream_running(robot):
     assert scored["front"] == sorted(set(scored["front"]))
     assert front["frames"] == len(scored["front"]) + front["dropped_frames"] + front["lost_frames"], front
     assert front["lost_frames"] >= CUT * 25 / LIVE_STRIDE / 2  # most of the 10 s, at 5 fps
+    # the features crossed board 2's link (no shared memory between boards): at least one payload per frame
+    from ivm.bench_wire import payload_bytes
+    assert boards.counters(2)[0] >= REAR_LIMIT * payload_bytes("paper", "float32")
     # the memory: as many writes as frames scored, none twice, none made up
     assert state.writes == state.frames == sum(len(v) for v in scored.values())
     assert state.dropped == 0 and state.refused == 0
