@@ -4,7 +4,8 @@
 board i is joined to the main board by one veth pair, 10.203.i.2/24 on the board and
 10.203.i.1/24 on the main board (addresses only inside these namespaces).  ``link(i, False)``
 pulls board i's cable (its end of the pair goes down), ``counters(i)`` reads the bytes its end
-sent and received.  Processes run in a board with ``ip netns exec``.  Everything is removed on
+sent and received (MTU 1500, one packet per segment: Ethernet, IP and TCP headers counted as on
+a wired link).  Processes run in a board with ``ip netns exec``.  Everything is removed on
 ``close()``, at exit, and (namespaces of dead owners) at the next start.
 
 The services are configured from the robot's own files, ``deploy/robot/main-board.yaml`` and
@@ -86,8 +87,10 @@ class Boards:
                     self.dev(i), "netns", ns)
                 _ip("-n", self.main, "addr", "add", f"{self.main_addr(i)}/24", "dev", self.main_dev(i))
                 _ip("-n", ns, "addr", "add", f"{self.addr(i)}/24", "dev", self.dev(i))
-                _ip("-n", self.main, "link", "set", self.main_dev(i), "up")
-                _ip("-n", ns, "link", "set", self.dev(i), "up")
+                for where, dev in ((self.main, self.main_dev(i)), (ns, self.dev(i))):
+                    # one MTU-sized packet per buffer, as a real 1500-byte Ethernet link carries them (veth would
+                    # otherwise pass 64 kB TSO super-packets, and the counters would miss the per-packet headers)
+                    _ip("-n", where, "link", "set", dev, "gso_max_segs", "1", "up")
         except BaseException:
             self.close()
             raise

@@ -213,17 +213,18 @@ def test_faults_with_the_stream_running(robot):
     assert "resuming at frame" in (h["tmp"] / "encoder-2.log").read_text()
 
     # 2. the main board's router killed and restarted
+    router_log = h["tmp"] / "router.log"
     h["router"].kill()
     h["router"].wait(10)
     t_kill = time.time()
     time.sleep(2.0)
-    h["router"] = boards.ivm(boards.main, ["router", "-c", str(h["main"])], h["tmp"] / "router.log")
-    wait_for(lambda: obs.back_at("router", t_kill), 30, "the router back")
-    t_back = obs.back_at("router", t_kill)
+    h["router"] = boards.ivm(boards.main, ["router", "-c", str(h["main"])], router_log)
+    wait_for(lambda: router_log.read_text().count("routing on") == 2, 60, "the router listening again")
+    t_back = time.time()  # within 0.1 s of its line: the router listens (an upper bound on when it did)
     for svc, n in (("memory", 1), ("scorer", 1), ("encoder", 2)):
         wait_for(lambda s=svc, n=n: obs.back_at(s, t_kill, n), 30, f"{svc} back after the router")
-        delay = obs.back_at(svc, t_kill, n) - t_back
-        log.append(f"router restart: {svc} back {delay:.2f}s after the router")
+        delay = obs.back_at(svc, t_kill, n) - t_back  # as seen by the observer, itself a client that reconnects
+        log.append(f"router restart: {svc} seen back {delay:+.2f}s after the router listened")
         assert delay <= RECONNECT, f"{svc} reconnected {delay:.2f}s after the router came back"
     for cam in ("front", "arm", "rear"):
         wait_for(lambda c=cam: obs.last_score_after(c, t_back), 30, f"{cam} scored again after the router")
