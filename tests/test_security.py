@@ -174,6 +174,9 @@ def test_the_access_control_gives_a_camera_board_its_own_cameras_only():
     puts = [k for rid in policy["identity-arm-board"] if rules[rid]["flows"] == ["ingress"]
             and "put" in rules[rid]["messages"] for k in rules[rid]["key_exprs"]]
     assert sorted(puts) == [f"ivm/rover1/camera/arm/{t}" for t in ("features", "image", "status")]
+    board_queries = [k for rid in policy["identity-arm-board"] if rules[rid]["flows"] == ["ingress"]
+                     and "query" in rules[rid]["messages"] for k in rules[rid]["key_exprs"]]
+    assert board_queries == ["ivm/rover1/memory/*/last"]  # where its streams stand, nothing else of the memory
     viewer_queries = [k for rid in policy["identity-viewer"] if "query" in rules[rid]["messages"]
                       and rules[rid]["flows"] == ["ingress"] for k in rules[rid]["key_exprs"]]
     assert sorted(viewer_queries) == ["ivm/rover1/memory/*/state", "ivm/rover1/scorer/*/top",
