@@ -53,26 +53,61 @@ def add_config_flags(p: argparse.ArgumentParser, with_file: bool = True) -> None
     g.add_argument("--stride", type=int, help="keep every stride-th frame (default 1)")
 
 
+def add_ros_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("ROS (bags, ros2:/TOPIC sources)")
+    g.add_argument("--topic", help="a bag's image topic, e.g. /camera/image_raw (default: its only image topic)")
+    g.add_argument("-e", "--connect", action="append",
+                   help="ros2:/TOPIC: Zenoh router to connect to as a client (default tcp/127.0.0.1:7447, rmw_zenohd)")
+    g.add_argument("--idle", type=float, default=0.0, help="ros2:/TOPIC: stop after this many seconds without a "
+                   "message (default: run until --limit or Ctrl-C)")
+    from .services_cli import add_zenoh_file_flags
+    add_zenoh_file_flags(g)
+
+
 def config_from(args: argparse.Namespace) -> IvmConfig:
     keys = [k for k in IvmConfig.model_fields if hasattr(args, k)]
     return load_config(getattr(args, "config", None), {k: getattr(args, k) for k in keys})
 
 
-def cmd_run(args: argparse.Namespace, source: str | None = None) -> dict:
+def open_source(args: argparse.Namespace, spec: str, cfg: IvmConfig, limit: int | None = None):
+    """A frame source for ``ivm run`` / ``learn-short``: a file, folder, camera, URL, bag or ``ros2:/TOPIC``."""
     from services.encoder import FrameSource
+    from services.encoder.ros2 import Ros2Source
+    if spec.startswith("ros2:"):
+        from shared.config import ZenohSettings
+        z = {"mode": "client", "connect": getattr(args, "connect", None) or ["tcp/127.0.0.1:7447"], "listen": []}
+        z.update({k: v for k, v in (("config_file", getattr(args, "zenoh_config", None)),
+                                    ("cfg", getattr(args, "cfg", None))) if v})
+        return Ros2Source(spec, ZenohSettings(**z), cfg.input_size, stride=cfg.stride, limit=limit,
+                          idle=getattr(args, "idle", 0.0) or 0.0,
+                          log=lambda m: print(f"ivm {args.cmd}: {m}", file=sys.stderr, flush=True))
+    return FrameSource(spec, cfg.input_size, stride=cfg.stride, limit=limit, topic=getattr(args, "topic", None))
+
+
+def write_timestamps(src, path: Path) -> None:
+    """OUT/timestamps.txt: 'frame_index header_stamp log_time_ns' per frame of a bag or ROS 2 topic."""
+    from shared.files import atomic_write
+    lines = "".join(f"{i} {stamp:.9f} {logged}\n" for i, (stamp, logged) in sorted(src.stamps.items()))
+    atomic_write(path, lambda tmp: tmp.write_text(lines))
+
+
+def cmd_run(args: argparse.Namespace, source: str | None = None) -> dict:
     from services.encoder.extract import build_extractor
     from services.memory.build import describe_memory
 
     from .pipeline import open_memory, run_online, save_online_outputs
     cfg = config_from(args)
     source = source or args.source
-    src = FrameSource(source, cfg.input_size, stride=cfg.stride, limit=getattr(args, "limit", None))
+    src = open_source(args, source, cfg, limit=getattr(args, "limit", None))
     encoder = build_extractor(cfg)
     memory = open_memory(cfg, encoder, getattr(args, "memory", None))
     print(f"ivm run: {source} ({len(src) or '?'} frames), {cfg.preset} preset: {encoder.name} features "
           f"{'x'.join(map(str, encoder.shape))}, {describe_memory(memory)}", file=sys.stderr)
     run = run_online(src, cfg, encoder, memory)
     summary = save_online_outputs(run, Path(args.out), source, cfg, maps=getattr(args, "maps", False))
+    if getattr(src, "stamps", None):
+        write_timestamps(src, Path(args.out) / "timestamps.txt")
+        summary["files"]["timestamps"] = str(Path(args.out) / "timestamps.txt")
     if getattr(args, "save_memory", None):
         memory.save(args.save_memory)
         summary["files"]["memory"] = str(args.save_memory)
@@ -103,12 +138,11 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
 
 def cmd_learn_short(args: argparse.Namespace) -> None:
-    from services.encoder import FrameSource
     from services.encoder.extract import build_extractor
 
     from .pipeline import learn_short, load_decoder, open_memory
     cfg = config_from(args)
-    sources = [FrameSource(s, cfg.input_size, stride=cfg.stride) for s in args.images]
+    sources = [open_source(args, s, cfg) for s in args.images]
     encoder = build_extractor(cfg)
     decoder = load_decoder(args.model, encoder.encoder) if args.model else None
     memory = open_memory(cfg, encoder, args.start)
@@ -243,7 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demo)
 
     r = sub.add_parser("run", help="online learning over a stream: read, score, then write, frame by frame")
-    r.add_argument("source", help="video file, image folder, camera index or stream URL")
+    r.add_argument("source", help="video file, image folder, camera index, stream URL, ROS bag (.bag, a rosbag2 "
+                   "folder or its .mcap/.db3) or ros2:/TOPIC (live, over rmw_zenoh)")
+    add_ros_flags(r)
     r.add_argument("--memory", help="start from this memory file (from learn-short); default a fresh one")
     r.add_argument("--save-memory", help="save the memory after the run to this file")
     r.add_argument("--out", required=True, help="output folder: results.txt, timeline.png, top_frames.png, ...")
@@ -254,7 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_run)
 
     s = sub.add_parser("learn-short", help="short-term learning: write uninteresting images into a memory")
-    s.add_argument("images", nargs="+", help="image folders, images or videos of uninteresting scenes")
+    s.add_argument("images", nargs="+", help="image folders, images, videos or ROS bags of uninteresting scenes")
+    add_ros_flags(s)
     s.add_argument("--memory", required=True, help="where to save the learned memory")
     s.add_argument("--model", help="model from train-long: its decoder's reconstruction loss is reported")
     s.add_argument("--start", help="continue from this memory file instead of a fresh one")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from shared.config import DeployConfig, load_deploy
 
-SERVICE_ORDER = ("encoder", "memory", "scorer")
+SERVICE_ORDER = ("encoder", "memory", "scorer", "ros2")
 RESTART_WINDOW = 60.0  # ivm up restarts a service at most --max-restarts times within this many seconds
 
 
@@ -31,6 +31,16 @@ def add_zenoh_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("-e", "--connect", action="append", help="Zenoh endpoint to connect to, e.g. tcp/HOST:7447")
     g.add_argument("-l", "--listen", action="append", help="Zenoh endpoint to listen on")
     g.add_argument("--robot", help="robot name: keys are ivm/<robot>/... (default 'robot')")
+    add_zenoh_file_flags(g)
+
+
+def add_zenoh_file_flags(g) -> None:
+    """``--zenoh-config FILE`` and ``--cfg KEY:VALUE``, as zenoh-python's examples have them."""
+    g.add_argument("--zenoh-config", metavar="FILE",
+                   help="a Zenoh JSON5 config file, used as written (its mode and endpoints are not overridden "
+                        "unless -m/-e/-l are given)")
+    g.add_argument("--cfg", action="append", metavar="KEY:VALUE",
+                   help="a Zenoh config change, VALUE in JSON5, e.g. --cfg 'transport/link/tx/lease:1000'; repeat")
 
 
 def add_camera_flag(p: argparse.ArgumentParser) -> None:
@@ -41,6 +51,7 @@ def add_camera_flag(p: argparse.ArgumentParser) -> None:
 def deploy_from(args: argparse.Namespace, settings_keys: list[str] | None = None) -> DeployConfig:
     from shared.config import IvmConfig
     over: dict = {"zenoh.mode": args.mode, "zenoh.connect": args.connect, "zenoh.listen": args.listen,
+                  "zenoh.config_file": getattr(args, "zenoh_config", None), "zenoh.cfg": getattr(args, "cfg", None),
                   "robot": args.robot}
     for k in settings_keys or [k for k in IvmConfig.model_fields if hasattr(args, k)]:
         over[f"settings.{k}"] = getattr(args, k)
@@ -69,6 +80,11 @@ def cmd_scorer(args: argparse.Namespace) -> None:
     if args.results_dir:
         deploy.scorer.results_dir = args.results_dir
     main(deploy)
+
+
+def cmd_ros2(args: argparse.Namespace) -> None:
+    from services.ros2.service import main
+    main(deploy_from(args))
 
 
 def cmd_router(args: argparse.Namespace) -> None:
@@ -136,6 +152,22 @@ def _print_top(session, keys) -> None:
         print(f"ivm up: no top frames ({e})", file=sys.stderr)
 
 
+def router_at(endpoint: str) -> bool:
+    """Whether something accepts TCP connections at a ``tcp/HOST:PORT`` endpoint (a router already running)."""
+    import socket
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.split("#")[0].rpartition(":")
+    if proto != "tcp" or not port.isdigit():
+        return False
+    host = host.strip("[]")
+    host = "127.0.0.1" if host in ("", "0.0.0.0", "::", "localhost") else host
+    try:
+        with socket.create_connection((host, int(port)), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     import zenoh
 
@@ -149,10 +181,17 @@ def cmd_up(args: argparse.Namespace) -> int:
     if not deploy.torch_threads and {"encoder", "memory"} <= set(deploy.services):
         # both torch services on these cores: one thread each (measured: 1 camera 10.4 -> 15.9 fps on 2 cores)
         deploy.torch_threads = 1
+    attach = bool(deploy.hub and not deploy.router and router_at(deploy.hub[0]))
+    if attach:  # e.g. rmw_zenohd on 7447: every ivm session becomes its client instead of taking the port
+        print(f"ivm up: a router already listens on {deploy.hub[0]} (rmw_zenohd?): the services attach to it "
+              "as clients", file=sys.stderr, flush=True)
+        deploy.zenoh = deploy.zenoh.model_copy(update={"mode": "client", "connect": [deploy.hub[0]], "listen": []})
     run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="ivm-up-"))
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_file = run_dir / "deploy.json"
-    cfg_file.write_text(json.dumps(deploy.model_dump(mode="json"), indent=2))
+    data = deploy.model_dump(mode="json")
+    data["zenoh"] = deploy.zenoh.model_dump(mode="json", exclude_unset=True)  # a Zenoh config file stays as written
+    cfg_file.write_text(json.dumps(data, indent=2))
     # several torch processes share the cores: OpenMP threads that spin while waiting starve
     # the other services (measured here: the memory's 5 ms step took over a second)
     env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ, "PYTHONUNBUFFERED": "1"}
@@ -168,11 +207,14 @@ def cmd_up(args: argparse.Namespace) -> int:
         for svc in SERVICE_ORDER:
             if svc in deploy.services:
                 procs.append((svc, _spawn(base + [svc, "-c", str(cfg_file)], run_dir, svc)))
-        own = deploy.zenoh.model_copy(update={"mode": "peer"})
-        listen = deploy.hub if (deploy.hub and not deploy.router) else ["tcp/127.0.0.1:0"]
-        conf = zenoh_config(own, listen=listen)
-        if deploy.hub and not deploy.router:
-            conf.insert_json5("connect/endpoints", "[]")  # the hub is us
+        if attach or (deploy.zenoh.mode == "client" and not deploy.hub and not deploy.router):
+            conf = zenoh_config(deploy.zenoh)  # a client of the router the services use
+        else:
+            own = deploy.zenoh.model_copy(update={"mode": "peer"})
+            listen = deploy.hub if (deploy.hub and not deploy.router) else ["tcp/127.0.0.1:0"]
+            conf = zenoh_config(own, listen=listen)
+            if deploy.hub and not deploy.router:
+                conf.insert_json5("connect/endpoints", "[]")  # the hub is us
         with open_session(conf, "up") as session:
             alive: dict[str, set[str]] = {}
             statuses: dict[str, CameraStatus] = {}
@@ -308,6 +350,11 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     add_zenoh_flags(m)
     add_settings(m)
     m.set_defaults(func=cmd_memory)
+
+    o = sub.add_parser("ros2", help="the ROS 2 bridge: scores, events and heat maps as ROS 2 topics (rmw_zenoh)")
+    add_zenoh_flags(o)
+    add_settings(o)
+    o.set_defaults(func=cmd_ros2)
 
     s = sub.add_parser("scorer", help="the scorer service: raw scores -> ranks, interesting events")
     s.add_argument("--results-dir", help="write <camera>.txt in the SubT results format here")

@@ -194,7 +194,19 @@ class ZenohSettings(BaseModel):
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"],
                               description="endpoints to listen on; always explicit (loopback by default)")
     multicast_scouting: bool = False
-    config_file: str | None = Field(None, description="a Zenoh JSON5 config applied first (TLS, auth, ACL)")
+    config_file: str | None = Field(None, description="a Zenoh JSON5 config, used as written: mode, endpoints and "
+                                    "scouting above apply only where set explicitly (TLS, auth, ACL, ROS routers)")
+    cfg: list[str] = Field(default_factory=list, description="KEY:VALUE overrides applied last, VALUE in JSON5, as "
+                           "zenoh-python's --cfg (e.g. 'transport/link/tx/lease:1000')")
+
+    @field_validator("cfg")
+    @classmethod
+    def _cfg(cls, v: list[str]) -> list[str]:
+        for item in v:
+            key, sep, value = item.partition(":")
+            if not sep or not key or not value:
+                raise ValueError(f"{item!r}: expected KEY:VALUE, e.g. 'transport/link/tx/lease:1000'")
+        return v
 
     @field_validator("connect", "listen")
     @classmethod
@@ -210,16 +222,18 @@ class CameraSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     name: Name
-    source: str = Field(description="video file, image folder, camera index, rtsp/http URL, or zenoh/KEY")
+    source: str = Field(description="video file, image folder, camera index, rtsp/http URL, ROS bag, zenoh/KEY "
+                        "or ros2:/TOPIC")
     realtime: bool | None = Field(None, description="drop frames when behind (latest wins); default: live "
                                   "sources yes, files no (every frame, in lock-step)")
     loop: bool = Field(False, description="replay a finite source from the start when it ends")
     stride: int = Field(1, ge=1)
     limit: int | None = Field(None, ge=1, description="stop after this many frames")
+    topic: str | None = Field(None, description="a bag's image topic (default: its only one)")
 
     @property
     def live(self) -> bool:
-        return self.source.isdigit() or "://" in self.source or self.source.startswith("zenoh/")
+        return self.source.isdigit() or "://" in self.source or self.source.startswith(("zenoh/", "ros2:"))
 
 
 class MemorySettings(BaseModel):
@@ -241,6 +255,26 @@ class ScorerSettings(BaseModel):
     results_dir: str | None = Field(None, description="write <camera>.txt in the SubT results format here")
 
 
+class Ros2Settings(BaseModel):
+    """The ROS 2 bridge (``ivm ros2``): scores, events and heat maps as ROS 2 topics over rmw_zenoh."""
+
+    model_config = ConfigDict(extra="forbid")
+    domain_id: int | None = Field(None, ge=0, le=232, description="ROS domain (default: ROS_DOMAIN_ID, else 0)")
+    namespace: str = Field("/ivm", description="topics are <namespace>/<camera>/{score,event,heatmap/compressed}")
+    node: str = Field("ivm", pattern=r"^[A-Za-z_][A-Za-z0-9_]*$", description="the ROS node name ROS tools show")
+    heatmap: bool = Field(True, description="publish the heat-map overlay (local preset: the novelty map)")
+    heatmap_every: int = Field(1, ge=1, description="publish the heat map of every N-th frame")
+
+    @field_validator("namespace")
+    @classmethod
+    def _namespace(cls, v: str) -> str:
+        from .ros2 import RosError, check_topic
+        try:
+            return check_topic(v)
+        except RosError as e:
+            raise ValueError(str(e)) from None
+
+
 class DeployConfig(BaseModel):
     """Where the services run and how they talk (a YAML file; see deploy/)."""
 
@@ -251,11 +285,12 @@ class DeployConfig(BaseModel):
     hub: list[str] | None = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"],
                                   description="ivm up's own session listens here (peers meet there)")
     router: list[str] | None = Field(None, description="ivm up starts a Python Zenoh router listening here")
-    services: list[Literal["encoder", "memory", "scorer"]] = Field(
-        default_factory=lambda: ["encoder", "memory", "scorer"], description="what ivm up starts")
+    services: list[Literal["encoder", "memory", "scorer", "ros2"]] = Field(
+        default_factory=lambda: ["encoder", "memory", "scorer"], description="what ivm up starts (ros2: the bridge)")
     cameras: list[CameraSettings] = Field(default_factory=list)
     memories: list[MemorySettings] = Field(default_factory=lambda: [MemorySettings()])
     scorer: ScorerSettings = Field(default_factory=ScorerSettings)
+    ros2: Ros2Settings = Field(default_factory=Ros2Settings)
     settings: IvmConfig = Field(default_factory=IvmConfig)
     torch_threads: int = Field(0, ge=0, description="torch threads per service (0: torch's default; ivm up "
                                "running the encoder and the memory together makes it 1)")

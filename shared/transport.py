@@ -26,12 +26,34 @@ FRAMED = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(f"ivm/{PROTOCOL_VER
 
 
 def zenoh_config(z: ZenohSettings, listen: list[str] | None = None) -> zenoh.Config:
-    """A zenoh.Config from the settings; multicast scouting off unless asked, listen explicit."""
-    conf = zenoh.Config.from_file(z.config_file) if z.config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(z.mode))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
-    conf.insert_json5("listen/endpoints", json.dumps(z.listen if listen is None else listen))
-    conf.insert_json5("connect/endpoints", json.dumps(z.connect))
+    """A zenoh.Config from the settings; multicast scouting off unless asked, listen explicit.
+
+    With ``config_file`` the file is used as written: ivm's mode, endpoints and scouting are applied
+    only where they were set explicitly (in the deploy file, the environment or a flag) or, for
+    ``listen``, passed by the caller.  ``cfg`` (``KEY:VALUE``, JSON5 values) is applied last.
+    """
+    if z.config_file:
+        try:
+            conf = zenoh.Config.from_file(z.config_file)
+        except zenoh.ZError as e:
+            raise RuntimeError(f"Zenoh config {z.config_file}: {str(e).split(' at /')[0].strip()}") from None
+        given = z.model_fields_set
+    else:
+        conf, given = zenoh.Config(), {"mode", "multicast_scouting", "listen", "connect"}
+    if "mode" in given:
+        conf.insert_json5("mode", json.dumps(z.mode))
+    if "multicast_scouting" in given:
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
+    if listen is not None or "listen" in given:
+        conf.insert_json5("listen/endpoints", json.dumps(z.listen if listen is None else listen))
+    if "connect" in given:
+        conf.insert_json5("connect/endpoints", json.dumps(z.connect))
+    for item in z.cfg:
+        key, _, value = item.partition(":")
+        try:
+            conf.insert_json5(key, value)
+        except zenoh.ZError as e:
+            raise RuntimeError(f"Zenoh --cfg {item!r}: {str(e).split(' at /')[0].strip()}") from None
     return conf
 
 

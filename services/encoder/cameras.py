@@ -26,6 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from shared import ros2
+
 from .sources import FrameSource, SourceError, resize
 
 BACKOFF_START, BACKOFF_MAX = 0.5, 30.0
@@ -126,20 +128,23 @@ class CameraReader(threading.Thread):
             backoff = min(backoff * 2, BACKOFF_MAX)
 
 
-def file_source(spec: str, size: int, stride: int = 1, limit: int | None = None) -> tuple[OpenFn, float]:
-    """An opener for a video file, image folder, camera index or URL, and its frame rate.
+def file_source(spec: str, size: int, stride: int = 1, limit: int | None = None,
+                topic: str | None = None) -> tuple[OpenFn, float]:
+    """An opener for a video file, image folder, camera index, URL or ROS bag (``topic``), and its frame rate.
 
     The source is opened anew at each call of the opener, so a file that is missing now
     (a mount not ready, a camera unplugged) is tried again by the reader's back-off.
     """
     fps = 0.0
-    if Path(spec).is_file():
+    if ros2.is_bag(spec):
+        fps = 0.0
+    elif Path(spec).is_file():
         cap = cv2.VideoCapture(spec)
         fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0) / stride
         cap.release()
     elif Path(spec).is_dir():
         fps = 10.0 / stride
-    return (lambda: iter(FrameSource(spec, size, stride=stride, limit=limit))), fps
+    return (lambda: iter(FrameSource(spec, size, stride=stride, limit=limit, topic=topic))), fps
 
 
 def prepare(image: np.ndarray, size: int) -> np.ndarray:

@@ -1,10 +1,12 @@
 """Encoder service: reads one or more cameras and publishes their feature tensors.
 
-Inputs: the configured cameras (video file, image folder, camera index, rtsp/http URL, or
-``zenoh/KEY``: framed Image messages or JPEG/PNG bytes published on a Zenoh key).
+Inputs: the configured cameras (video file, image folder, camera index, rtsp/http URL, ROS bag,
+``zenoh/KEY``: framed Image messages or JPEG/PNG bytes published on a Zenoh key, or
+``ros2:/TOPIC``: sensor_msgs Image or CompressedImage over rmw_zenoh, see ``ros2.py``).
 Outputs: ``camera/<cam>/features`` (framed Features, congestion control BLOCK, since DROP
 can lose large fragmented messages), ``camera/<cam>/status`` (JSON CameraStatus, published
-on change and answered as a query).
+on change and answered as a query), and ``camera/<cam>/frame`` (framed Image, the frame at
+most 160 px, only while someone subscribes: the ROS 2 bridge draws its heat maps on them).
 
 All cameras that have a frame waiting are encoded in one forward pass.  Each camera keeps
 one frame at most (see ``cameras.py``): when the service falls behind, live cameras drop
@@ -28,10 +30,12 @@ from shared.wire import CameraStatus, Features, Image, WireError, decode, encode
 
 from .cameras import CameraReader, Frame, LatestSlot, file_source, prepare
 from .extract import build_extractor
-from .sources import SourceError, decode_image
+from .ros2 import Ros2Images, ros2_topic
+from .sources import SourceError, decode_image, resize
 
 SERVICE = "encoder"
 MAX_BATCH = 16
+FRAME_SIZE = 160  # frames published on camera/<cam>/frame (for heat-map overlays) are at most this size
 
 
 def decode_camera_image(data: bytes, what: str) -> tuple[np.ndarray, Image | None]:
@@ -61,16 +65,23 @@ class Camera:
         self.pub = session.declare_publisher(keys.features(cam.name), encoding=FRAMED,
                                              congestion_control=zenoh.CongestionControl.BLOCK)
         self.status_pub = session.declare_publisher(keys.status(cam.name), encoding=JSON)
+        self.frame_pub = session.declare_publisher(keys.frame(cam.name), encoding=FRAMED)
         self.reader: CameraReader | None = None
         self.sub = None
         self.size = size
         self.published = 0
-        if cam.source.startswith("zenoh/"):
+        topic = ros2_topic(cam.source)
+        if topic is not None:
+            self._count = 0
+            self.sub = Ros2Images(session, topic, self._on_ros_image,
+                                  lambda line: log(SERVICE, f"camera {self.name}: {line}"))
+            self.set_status("dropped", f"waiting for ROS 2 images on {topic} ({', '.join(self.sub.keys)})")
+        elif cam.source.startswith("zenoh/"):
             self._count = 0
             self.sub = session.declare_subscriber(cam.source.removeprefix("zenoh/"), self._on_image)
             self.set_status("dropped", f"waiting for images on {cam.source.removeprefix('zenoh/')}")
         else:
-            opener, fps = file_source(cam.source, size, cam.stride, cam.limit)
+            opener, fps = file_source(cam.source, size, cam.stride, cam.limit, cam.topic)
             realtime = cam.live if cam.realtime is None else cam.realtime
             self.reader = CameraReader(cam.name, opener, self.slot, live=cam.live, realtime=realtime,
                                        loop=cam.loop, fps=fps, stop=stop, on_status=self.set_status)
@@ -101,6 +112,18 @@ class Camera:
             log(SERVICE, f"camera {self.name}: refused {e}")
         except Exception as e:  # noqa: BLE001 - one bad image must not silence the camera
             log(SERVICE, f"camera {self.name}: refused an image on {key} ({type(e).__name__}: {e})")
+
+    def _on_ros_image(self, image: np.ndarray, stamp: float, att) -> None:
+        self.slot.put(Frame(self._count, stamp or time.time(), prepare(image, self.size)))
+        if self._count == 0:
+            self.set_status("open", f"ROS 2 images on {self.cfg.source.removeprefix('ros2:')}")
+        self._count += 1
+
+    def publish_frame(self, f: Frame) -> None:
+        """The frame, small, on camera/<cam>/frame when someone listens (the ROS 2 bridge's heat maps)."""
+        if self.frame_pub.matching_status.matching:
+            small = resize(f.image, min(FRAME_SIZE, self.size))
+            self.frame_pub.put(encode(Image(camera=self.name, seq=f.seq, capture_time=f.capture_time), small))
 
     def set_status(self, state: str, message: str) -> None:
         r = self.reader
@@ -167,6 +190,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 for (cam, f), x in zip(batch, feats, strict=True):
                     msg = Features(camera=cam.name, seq=f.seq, capture_time=f.capture_time, backbone=encoder.name,
                                    sent_time=sent)
+                    cam.publish_frame(f)
                     cam.pub.put(encode(msg, x.numpy()))
                     cam.published += 1
                 notify.set()  # look again at once: other frames may be waiting

@@ -1,6 +1,8 @@
-"""Frame sources: video files, image folders (sorted), camera indices and stream URLs.
+"""Frame sources: video files, image folders (sorted), camera indices, stream URLs and ROS bags.
 
-Frames come out as RGB uint8 (H, W, 3), resized to the input size.
+Frames come out as RGB uint8 (H, W, 3), resized to the input size.  A bag (ROS 1 ``.bag``, a
+rosbag2 folder or its ``.mcap``/``.db3``) gives the images of one topic in message order, and
+``FrameSource.stamps`` keeps each one's header stamp and log time.
 """
 
 from __future__ import annotations
@@ -10,6 +12,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from shared import ros2
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv"}
@@ -53,10 +57,25 @@ class FrameSource:
     """
 
     def __init__(self, spec: str | Path, size: int | tuple[int, int] | None = 320, stride: int = 1,
-                 limit: int | None = None, skip_bad: bool = True) -> None:
+                 limit: int | None = None, skip_bad: bool = True, topic: str | None = None) -> None:
         self.spec, self.size, self.stride, self.limit, self.skip_bad = str(spec), size, max(1, stride), limit, skip_bad
+        self.topic = topic
         self.kind = self._kind()
         self.errors: list[str] = []
+        self.stamps: dict[int, tuple[float, int]] = {}  # bags: index -> (header stamp s, log time ns)
+        if self.kind == "bag":
+            try:
+                topics = ros2.bag_image_topics(self.spec)
+            except ros2.RosError as e:
+                raise SourceError(str(e)) from None
+            if topic is None and len(topics) != 1:
+                raise SourceError(f"bag {self.spec}: give --topic, one of its image topics: "
+                                  f"{', '.join(topics) or 'none'}")
+            if topic is not None and topic not in topics:
+                raise SourceError(f"bag {self.spec}: no image topic {topic} (image topics: "
+                                  f"{', '.join(topics) or 'none'})")
+            self.topic = topic or next(iter(topics))
+            self.messages = topics[self.topic][1]
         if self.kind == "folder":
             self.files = sorted(p for p in Path(self.spec).iterdir() if p.suffix.lower() in IMAGE_EXTS)
             if not self.files:
@@ -75,6 +94,8 @@ class FrameSource:
         if "://" in s:
             return "url"
         p = Path(s)
+        if ros2.is_bag(p):
+            return "bag"
         if p.is_dir():
             return "folder"
         if p.is_file():
@@ -87,6 +108,8 @@ class FrameSource:
             n = len(self.files)
         elif self.kind == "image":
             n = 1
+        elif self.kind == "bag":
+            n = self.messages
         elif self.kind == "video":
             cap = cv2.VideoCapture(self.spec)
             n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -101,6 +124,18 @@ class FrameSource:
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         count = 0
+        if self.kind == "bag":
+            try:
+                for f in ros2.read_bag(self.spec, self.topic, self.errors):
+                    if self.limit and count >= self.limit:
+                        return
+                    if f.index % self.stride == 0:
+                        self.stamps[f.index] = (f.stamp, f.log_time_ns)
+                        yield f.index, self._prep(f.image)
+                        count += 1
+            except ros2.RosError as e:
+                raise SourceError(str(e)) from None
+            return
         if self.kind in ("folder", "image"):
             files = self.files if self.kind == "folder" else [Path(self.spec)]
             for i, f in enumerate(files[::self.stride]):

@@ -1,0 +1,130 @@
+"""Cameras on ROS 2 topics over rmw_zenoh (``ros2:/camera/image_raw``), no ROS installation needed.
+
+A topic is subscribed on its two rmw_zenoh keys, ``<domain>/<topic>/sensor_msgs::msg::dds_::Image_/*``
+and ``.../CompressedImage_/*`` (``*``: any type hash, Humble has none), the domain from
+``ROS_DOMAIN_ID``.  Each message is decoded from CDR (``shared/ros2.py``); one that cannot be is
+refused in one line and the camera goes on.  The session must reach the ROS graph: a client of
+the robot's ``rmw_zenohd`` router (``tcp/127.0.0.1:7447``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import zenoh
+
+from shared import ros2
+from shared.config import ZenohSettings
+
+from .cameras import Frame, LatestSlot
+from .sources import SourceError, resize
+
+PREFIX = "ros2:"
+
+
+def ros2_topic(spec: str) -> str | None:
+    """The topic of a ``ros2:/topic`` camera source, else None; a malformed name raises SourceError."""
+    if not spec.startswith(PREFIX):
+        return None
+    try:
+        return ros2.check_topic(spec[len(PREFIX):])
+    except ros2.RosError as e:
+        raise SourceError(f"camera source {spec}: {e}") from None
+
+
+OnImage = Callable[[np.ndarray, float, "ros2.Attachment | None"], None]
+
+
+class Ros2Images:
+    """Subscribes to a ROS 2 image topic; ``on_image(rgb, stamp, attachment)`` per message, ``on_error(line)``."""
+
+    def __init__(self, session: zenoh.Session, topic: str, on_image: OnImage, on_error: Callable[[str], None],
+                 domain: int | None = None) -> None:
+        self.topic, self.on_image, self.on_error = topic, on_image, on_error
+        self.domain = ros2.domain_id() if domain is None else domain
+        self.keys = [ros2.topic_key(topic, t, self.domain) for t in ros2.IMAGE_TYPES]
+        self.received = self.refused = 0
+        self.subs = [session.declare_subscriber(k, self._on_sample) for k in self.keys]
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            msgtype = ros2.parse_topic_key(key).msgtype
+            image, stamp = ros2.decode_image(sample.payload.to_bytes(), msgtype)
+            att = None
+            if sample.attachment is not None:
+                try:
+                    att = ros2.Attachment.decode(sample.attachment.to_bytes())
+                except ros2.RosError:
+                    att = None  # an older rmw_zenoh's attachment: the image is still good
+            self.received += 1
+            self.on_image(image, stamp, att)
+        except ros2.RosError as e:
+            self.refused += 1
+            self.on_error(f"refused a message on {key}: {e}")
+        except Exception as e:  # noqa: BLE001 - one bad message must not silence the camera
+            self.refused += 1
+            self.on_error(f"refused a message on {key} ({type(e).__name__}: {e})")
+
+    def undeclare(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+
+
+class Ros2Source:
+    """Frames of a ROS 2 topic for ``ivm run ros2:/topic``: its own Zenoh session, latest frame wins.
+
+    Iterates (index, RGB frame) until ``limit`` frames or Ctrl-C; ``stamps`` keeps each frame's
+    header stamp.  ``idle`` seconds without a message (0: wait for ever) also end it.
+    """
+
+    def __init__(self, spec: str, zenoh_settings: ZenohSettings, size: int | None = 320, stride: int = 1,
+                 limit: int | None = None, idle: float = 0.0, log: Callable[[str], None] = print) -> None:
+        self.spec, self.size, self.stride, self.limit, self.idle = spec, size, max(1, stride), limit, idle
+        self.topic = ros2_topic(spec)
+        if self.topic is None:
+            raise SourceError(f"source {spec}: expected ros2:/TOPIC")
+        self.zenoh, self.log = zenoh_settings, log
+        self.errors: list[str] = []
+        self.stamps: dict[int, tuple[float, int]] = {}
+        self.kind = "ros2"
+
+    def __len__(self) -> int:
+        return 0
+
+    def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
+        from shared.transport import open_session, zenoh_config
+        slot, count, seen = LatestSlot(), 0, [0]
+
+        def on_image(image: np.ndarray, stamp: float, att: ros2.Attachment | None) -> None:
+            seen[0] += 1
+            if (seen[0] - 1) % self.stride == 0:
+                slot.put(Frame(seen[0] - 1, stamp, resize(image, self.size) if self.size else image))
+
+        with open_session(zenoh_config(self.zenoh), "ros2 source") as session:
+            subs = Ros2Images(session, self.topic, on_image, self.log)
+            self.log(f"subscribed to {', '.join(subs.keys)}")
+            waited = 0.0
+            try:
+                while not (self.limit and count >= self.limit):
+                    f = slot.take(0.5)
+                    if f is None:
+                        waited += 0.5
+                        if self.idle and waited >= self.idle:
+                            self.log(f"no message on {self.topic} for {self.idle:.0f}s: ending")
+                            return
+                        continue
+                    waited = 0.0
+                    self.stamps[count] = (f.capture_time, 0)
+                    yield count, f.image
+                    count += 1
+            except KeyboardInterrupt:
+                self.log(f"interrupted after {count} frames")
+            finally:
+                subs.undeclare()
+                if slot.dropped:
+                    self.errors.append(f"{slot.dropped} messages dropped while the model was busy (latest wins)")
+                if subs.refused:
+                    self.errors.append(f"{subs.refused} messages refused")
+
