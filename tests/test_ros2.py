@@ -1,0 +1,373 @@
+"""ROS 2 without ROS: rmw_zenoh keys, CDR made by rosbags, bags written by rosbags' writers.
+
+A Python Zenoh router stands in for rmw_zenohd (it listens where ``ivm up`` would put its hub, so
+``ivm up`` must attach to it as a client); the test publishes sensor_msgs images on the exact
+rmw_zenoh keys with attachments from a client session, and reads ivm's ROS outputs back as ROS
+tools would: by key, decoded with rosbags as their declared types, found through liveliness tokens.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+import zenoh
+from zenoh.ext import Int64, z_serialize
+
+from ivm.bench_pipeline import free_port
+from services.encoder.sources import FrameSource, SourceError, resize
+from shared import ros2
+from shared.config import ZenohSettings, load_deploy
+from shared.transport import zenoh_config
+
+IVM = [sys.executable, "-m", "ivm"]
+TOPIC = "/camera/image_raw"
+DOMAIN = 7
+FRAMES = 250  # every frame of bikes.mp4, as the issue asks: scene cuts at 30, 187, 242
+SIZE = 160  # the runs' input size: the bags hold the frames at that size, as the video's are resized
+
+
+def bikes_frames(video: Path, n: int, size: int | tuple[int, int] = 320) -> list[np.ndarray]:
+    """The first n frames of the clip, RGB, resized as ivm's sources resize them."""
+    cap = cv2.VideoCapture(str(video))
+    out = []
+    while len(out) < n:
+        ok, bgr = cap.read()
+        if not ok:
+            break
+        out.append(resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), size))
+    cap.release()
+    return out
+
+
+# ---------------------------------------------------------------------------- the pure core
+def test_attachment_is_rmw_zenohs_layout():
+    gid = bytes(range(16))
+    att = ros2.Attachment(41, 1_700_000_000_123_456_789, gid)
+    assert att.encode() == z_serialize((Int64(41), Int64(1_700_000_000_123_456_789), gid)).to_bytes()
+    assert ros2.Attachment.decode(att.encode()) == att
+    for bad in (b"", b"x" * 16, att.encode()[:-1], att.encode() + b"\0"):
+        with pytest.raises(ros2.RosError):
+            ros2.Attachment.decode(bad)
+
+
+def test_keys_and_tokens():
+    assert ros2.topic_key(TOPIC, ros2.IMAGE, 0) == "0/camera/image_raw/sensor_msgs::msg::dds_::Image_/*"
+    key = ros2.topic_key("/ivm/front/score", ros2.FLOAT32, 3, None)
+    assert key == ("3/ivm/front/score/std_msgs::msg::dds_::Float32_/"
+                   "RIHS01_7170d3d8f841f7be3172ce5f4f59f3a4d7f63b0447e8b33327601ad64d83d6e2")
+    assert ros2.parse_topic_key(key) == ros2.TopicKey(3, "/ivm/front/score", ros2.FLOAT32, key.rsplit("/", 1)[1])
+    tok = ros2.entity_token(0, "ab12", 0, 3, "MP", "/", "ivm", "/ivm/front/heatmap/compressed", ros2.COMPRESSED)
+    assert tok.startswith("@ros2_lv/0/ab12/0/3/MP/%/%/ivm/%ivm%front%heatmap%compressed/"
+                          "sensor_msgs::msg::dds_::CompressedImage_/RIHS01_")
+    t = ros2.parse_token(tok)
+    assert (t.kind, t.topic, t.msgtype, t.qos) == ("MP", "/ivm/front/heatmap/compressed", ros2.COMPRESSED,
+                                                   ros2.DEFAULT_QOS)
+    assert ros2.parse_token(ros2.node_token(5, "ab12", 0, "/", "ivm")).kind == "NN"
+    for bad in ("camera/image_raw", "/camera//x", "/9lives", "/a b"):
+        with pytest.raises(ros2.RosError):
+            ros2.check_topic(bad)
+    with pytest.raises(ros2.RosError):
+        ros2.parse_token("@ros2_lv/0/zid/0/1/XX/%/%/ivm")
+    assert ros2.domain_id({"ROS_DOMAIN_ID": "42"}) == 42 and ros2.domain_id({}) == 0
+    with pytest.raises(ros2.RosError):
+        ros2.domain_id({"ROS_DOMAIN_ID": "999"})
+
+
+def test_image_encodings_decode_to_rgb():
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (6, 7, 3), dtype=np.uint8)
+    for enc, arr in (("rgb8", rgb), ("bgr8", rgb[..., ::-1]), ("rgba8", np.dstack([rgb, rgb[..., :1]])),
+                     ("bgra8", np.dstack([rgb[..., ::-1], rgb[..., :1]]))):
+        out, stamp = ros2.decode_image(ros2.image_msg(arr, 12.25, "cam", enc), ros2.IMAGE)
+        assert np.array_equal(out, rgb) and stamp == 12.25, enc
+    mono = rgb[..., 0]
+    out, _ = ros2.decode_image(ros2.image_msg(mono, 0, "", "mono8"), ros2.IMAGE)
+    assert np.array_equal(out, np.dstack([mono] * 3))
+    m16 = (mono.astype(np.uint16) << 8) | 0x7F  # 16-bit mono is scaled to 8 bits (value / 256)
+    out, _ = ros2.decode_image(ros2.image_msg(m16, 0, "", "mono16"), ros2.IMAGE)
+    assert np.array_equal(out[..., 1], mono)
+    png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
+    out, stamp = ros2.decode_image(ros2.compressed_msg(png, 3.5, "cam", "png"), ros2.COMPRESSED)
+    assert np.array_equal(out, rgb) and stamp == 3.5
+    jpg, _ = ros2.decode_image(ros2.compressed_msg(ros2.jpeg(rgb), 0, "", "rgb8; jpeg compressed bgr8"),
+                               ros2.COMPRESSED)
+    assert jpg.shape == rgb.shape
+
+
+def bad_messages() -> list[tuple[str, bytes, str]]:
+    """(msgtype, payload, what the refusal says) for garbage, an unknown encoding, a wrong size, bad JPEG."""
+    t = ros2.typestore().types
+    yuv = ros2.encode(t[ros2.IMAGE](header=ros2.header(1.0), height=2, width=2, encoding="yuv422", is_bigendian=0,
+                                    step=4, data=np.zeros(8, np.uint8)), ros2.IMAGE)
+    short = ros2.encode(t[ros2.IMAGE](header=ros2.header(1.0), height=20, width=20, encoding="rgb8", is_bigendian=0,
+                                      step=60, data=np.zeros(100, np.uint8)), ros2.IMAGE)
+    return [(ros2.IMAGE, b"\x00\x01garbage bytes", "not a CDR"), (ros2.IMAGE, yuv, "encoding 'yuv422'"),
+            (ros2.IMAGE, short, "100 bytes of data"),
+            (ros2.COMPRESSED, ros2.compressed_msg(b"not a jpeg", 1.0), "not a decodable image"),
+            (ros2.COMPRESSED, ros2.compressed_msg(b"x", 1.0, fmt="tiff"), "only jpeg and png")]
+
+
+def test_bad_messages_are_one_line_errors():
+    for msgtype, payload, says in bad_messages():
+        with pytest.raises(ros2.RosError) as e:
+            ros2.decode_image(payload, msgtype)
+        assert says in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+def test_zenoh_config_file_is_used_as_written(tmp_path):
+    f = tmp_path / "zenoh.json5"
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:17447"] }, '
+                 'scouting: { multicast: { enabled: false } } }  // a comment: JSON5')
+    conf = zenoh_config(load_deploy(overrides={"zenoh.config_file": str(f)}, environ={}).zenoh)
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:17447"]
+    # what is given explicitly still wins, and --cfg KEY:VALUE comes last
+    z = load_deploy(overrides={"zenoh.config_file": str(f), "zenoh.connect": ["tcp/127.0.0.1:9"],
+                               "zenoh.cfg": ["transport/link/tx/lease:1234", "mode:\"peer\""]}, environ={}).zenoh
+    conf = zenoh_config(z)
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 1234
+    assert json.loads(conf.get_json("mode")) == "peer"
+    # without a file: ivm's own settings as before
+    conf = zenoh_config(ZenohSettings())
+    assert json.loads(conf.get_json("mode")) == "peer" and json.loads(conf.get_json("listen/endpoints")) == [
+        "tcp/127.0.0.1:0"]
+    with pytest.raises(RuntimeError, match="unknown key"):
+        zenoh_config(ZenohSettings(cfg=["no/such/key:1"]))
+    with pytest.raises(ValueError, match="KEY:VALUE"):
+        ZenohSettings(cfg=["nocolon"])
+
+
+# ---------------------------------------------------------------------------- bags
+def write_bag(path: Path, frames: list[np.ndarray], storage: str, compressed: bool, t0: float = 1.7e9) -> None:
+    """A rosbag2 bag of the frames on TOPIC (Image rgb8, or CompressedImage png) plus an unrelated topic."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    ts = ros2.typestore()
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        msgtype = ros2.COMPRESSED if compressed else ros2.IMAGE
+        cam = w.add_connection(TOPIC + ("/compressed" if compressed else ""), msgtype, typestore=ts)
+        other = w.add_connection("/rosout_text", ros2.STRING, typestore=ts)
+        for i, f in enumerate(frames):
+            stamp = t0 + i / 30
+            if compressed:
+                png = cv2.imencode(".png", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))[1].tobytes()
+                data = ros2.compressed_msg(png, stamp, "cam", "png")
+            else:
+                data = ros2.image_msg(f, stamp, "cam")
+            w.write(cam, int(stamp * 1e9) + 1000, data)
+            w.write(other, int(stamp * 1e9) + 2000, ros2.string_msg(f"frame {i}"))
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory, bikes) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("bags")
+    frames = bikes_frames(bikes, FRAMES, SIZE)
+    write_bag(d / "raw_mcap", frames, "mcap", compressed=False)
+    write_bag(d / "png_db3", frames, "sqlite3", compressed=True)
+    return {"mcap": d / "raw_mcap", "db3": d / "png_db3"}
+
+
+def run_ivm(*args: str) -> str:
+    """``ivm ARGS`` in this process (the model is loaded once for all runs); its stdout."""
+    import contextlib
+    import io
+
+    from ivm.cli import main
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(list(args))
+    assert rc == 0, buf.getvalue()
+    return buf.getvalue()
+
+
+def test_bags_give_the_videos_results(tmp_path, bikes, bags):
+    common = ["--preset", "paper", "--memory-size", "100", "--input-size", str(SIZE)]
+    run_ivm("run", str(bikes), "--out", str(tmp_path / "video"), "--limit", str(FRAMES), *common)
+    video = json.loads((tmp_path / "video" / "summary.json").read_text())
+    runs = {"mcap": [str(bags["mcap"]), "--topic", TOPIC],
+            "db3": [str(next(bags["db3"].glob("*.db3"))), "--topic", TOPIC + "/compressed"]}  # a .db3 of a folder
+    for name, src in runs.items():
+        out = tmp_path / name
+        run_ivm("run", *src, "--out", str(out), *common)
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["frames"] == FRAMES
+        assert [t["frame"] for t in summary["top"]] == [t["frame"] for t in video["top"]], name
+        for cut in (30, 187, 242):
+            assert any(abs(t["frame"] - cut) <= 2 for t in summary["top"][:8]), (cut, summary["top"])
+        got = np.loadtxt(out / "results.txt")
+        assert np.array_equal(got[:, 0], np.arange(FRAMES))
+        np.testing.assert_allclose(got[:, 1], np.loadtxt(tmp_path / "video" / "results.txt")[:, 1], atol=1e-5)
+        stamps = np.loadtxt(out / "timestamps.txt")
+        assert stamps.shape == (FRAMES, 3)
+        np.testing.assert_allclose(stamps[:, 1], 1.7e9 + np.arange(FRAMES) / 30, atol=1e-6)
+        assert stamps[0, 2] == int(1.7e9 * 1e9) + 1000
+
+
+def test_bag_errors_and_learn_short(tmp_path, bags):
+    with pytest.raises(SourceError, match="no image topic /nope"):
+        FrameSource(bags["mcap"], 64, topic="/nope")
+    with pytest.raises(SourceError, match="no image topic /rosout_text"):
+        FrameSource(bags["mcap"], 64, topic="/rosout_text")
+    src = FrameSource(bags["mcap"], 64, limit=3)  # its only image topic
+    assert src.topic == TOPIC and len(src) == 3 and [i for i, _ in src] == [0, 1, 2]
+    lone = tmp_path / "lone.mcap"
+    lone.write_bytes(next(bags["mcap"].glob("*.mcap")).read_bytes())
+    with pytest.raises(SourceError, match="metadata.yaml"):
+        FrameSource(lone, 64)
+    # a ROS 1 bag (rosbags' rosbag1 writer, Noetic messages): the same frames come out
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+    noetic = get_typestore(Stores.ROS1_NOETIC)
+    t = noetic.types
+    frames = [f for _, f in FrameSource(bags["mcap"], None, limit=5)]
+    with Writer(tmp_path / "old.bag") as w:
+        conn = w.add_connection(TOPIC, ros2.IMAGE, typestore=noetic)
+        for i, f in enumerate(frames):
+            msg = t[ros2.IMAGE](header=t["std_msgs/msg/Header"](seq=i, stamp=t["builtin_interfaces/msg/Time"](
+                sec=100 + i, nanosec=5), frame_id="cam"), height=f.shape[0], width=f.shape[1], encoding="bgr8",
+                is_bigendian=0, step=f.shape[1] * 3, data=np.ascontiguousarray(f[..., ::-1]).reshape(-1))
+            w.write(conn, (100 + i) * 10**9, noetic.serialize_ros1(msg, ros2.IMAGE))
+    src = FrameSource(tmp_path / "old.bag", None)
+    got = [f for _, f in src]
+    assert len(got) == 5 and all(np.array_equal(a, b) for a, b in zip(got, frames, strict=True))
+    assert src.stamps[4] == (104 + 5e-9, 104 * 10**9)
+    mem = tmp_path / "site.ivm"
+    out = run_ivm("learn-short", str(bags["db3"]), "--memory", str(mem), "--preset", "paper", "--memory-size", "50",
+                  "--input-size", str(SIZE), "--stride", "6", "--epochs", "1")
+    assert mem.stat().st_size > 0 and "short-term learning" in out
+
+
+# ---------------------------------------------------------------------------- live: ros2:/TOPIC in, ROS 2 out
+class RosSide:
+    """What a ROS tool would see of ivm's outputs on one domain: samples by topic, decoded."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.samples: dict[str, list[tuple[object, ros2.Attachment]]] = {}
+        self.lock = threading.Lock()
+        self.errors: list[str] = []
+        self.sub = session.declare_subscriber(f"{DOMAIN}/ivm/**", self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        try:
+            k = ros2.parse_topic_key(str(sample.key_expr))
+            assert k.type_hash == ros2.type_hash(k.msgtype), k
+            msg = ros2.decode(sample.payload.to_bytes(), k.msgtype)
+            att = ros2.Attachment.decode(sample.attachment.to_bytes())
+            with self.lock:
+                self.samples.setdefault(k.topic, []).append((msg, att))
+        except Exception as e:  # noqa: BLE001 - collected and asserted on
+            self.errors.append(f"{sample.key_expr}: {type(e).__name__}: {e}")
+
+    def of(self, topic: str) -> list:
+        with self.lock:
+            return list(self.samples.get(topic, []))
+
+
+def wait_for(cond, timeout: float, what: str, proc: subprocess.Popen | None = None) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"{what}: ivm up exited with {proc.returncode}: {proc.stdout.read()[-2000:]}")
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.1)
+
+
+def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    robot = f"ros{os.getpid()}"
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith(("IVM_", "ROS_"))}, "ROS_DOMAIN_ID": str(DOMAIN)}
+    cfg = {"robot": robot, "hub": [endpoint],  # where rmw_zenohd is: ivm up must attach as a client, not listen
+           "cameras": [{"name": "front", "source": f"ros2:{TOPIC}"}],
+           "services": ["encoder", "memory", "scorer", "ros2"],
+           "settings": {"input_size": 160, "patch_memory_size": 256, "motion_memory_size": 128}}
+    (tmp_path / "robot.yaml").write_text(yaml.safe_dump(cfg))
+    router = subprocess.Popen([*IVM, "router", "-l", endpoint, "--robot", robot], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    up = None
+    try:
+        conf = zenoh_config(ZenohSettings(mode="client", connect=[endpoint], listen=[]))
+        wait_for(lambda: ivm_router_up(port), 30, "the router")
+        with zenoh.open(conf) as session:
+            seen = RosSide(session)
+            up = subprocess.Popen([*IVM, "up", "-c", str(tmp_path / "robot.yaml"), "--run-dir", str(tmp_path / "run")],
+                                  env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            image_key = ros2.topic_key(TOPIC, ros2.IMAGE, DOMAIN, None)
+            comp_key = ros2.topic_key(TOPIC, ros2.COMPRESSED, DOMAIN, None)
+            pub = session.declare_publisher(image_key)
+            cpub = session.declare_publisher(comp_key)
+            wait_for(lambda: pub.matching_status.matching, 120, "the encoder's subscription", up)
+            # the camera's ROS tokens are declared by the bridge at start
+            tokens = [ros2.parse_token(str(r.ok.key_expr)) for r in session.liveliness().get(f"@ros2_lv/{DOMAIN}/**")]
+            frames = bikes_frames(bikes, 48, (240, 320))
+            t0, gid, sent = 1.7e9, bytes(range(16)), {}
+            bad = bad_messages()
+            for i, f in enumerate(frames):
+                stamp = t0 + i * 0.125
+                sent[round(stamp, 3)] = i
+                att = ros2.Attachment(i + 1, int(stamp * 1e9), gid).encode()
+                if i % 4 == 3:  # every 4th as a CompressedImage, JPEG, on the same topic
+                    cpub.put(ros2.compressed_msg(ros2.jpeg(f), stamp, "cam"), attachment=att)
+                else:
+                    enc = ("rgb8", "bgr8", "mono8")[i % 4]
+                    img = f if enc == "rgb8" else f[..., ::-1] if enc == "bgr8" else f[..., 1]
+                    pub.put(ros2.image_msg(img, stamp, "cam", enc), attachment=att)
+                if i % 8 == 5 and bad:  # bad input among the good: refused, the camera goes on
+                    msgtype, payload, _ = bad.pop(0)
+                    (pub if msgtype == ros2.IMAGE else cpub).put(payload, attachment=att)
+                time.sleep(0.125)
+            score_topic, heat_topic = "/ivm/front/score", "/ivm/front/heatmap/compressed"
+            wait_for(lambda: len(seen.of(heat_topic)) >= 10 and len(seen.of(score_topic)) >= 20, 60,
+                     "ROS scores and heat maps", up)
+            time.sleep(1.0)
+            # scores: std_msgs/Float32, rmw_zenoh attachments with increasing sequence numbers and one GID
+            scores = seen.of(score_topic)
+            assert all(isinstance(m.data, float) and np.isfinite(m.data) for m, _ in scores)
+            seqs = [a.seq for _, a in scores]
+            assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs) and len({a.gid for _, a in scores}) == 1
+            # heat maps: sensor_msgs/CompressedImage JPEGs stamped with the frames' header stamps
+            heats = seen.of(heat_topic)
+            for m, _ in heats:
+                assert m.format == "jpeg" and round(ros2.stamp_of(m), 3) in sent, ros2.stamp_of(m)
+                assert ros2.image_from_msg(m, ros2.COMPRESSED).shape == (160, 160, 3)
+            # events: std_msgs/String JSON, the first frame at least is interesting
+            events = [json.loads(m.data) for m, _ in seen.of("/ivm/front/event")]
+            assert events and all(round(e["stamp"], 3) in sent for e in events), events
+            assert not seen.errors, seen.errors[:3]
+            # the bad messages were each refused in one line by the encoder, which went on
+            log = (tmp_path / "run" / "encoder.log").read_text()
+            for _, _, says in bad_messages():
+                assert sum(says in line and "refused a message on" in line for line in log.splitlines()) == 1, says
+            # liveliness: the node and a publisher per topic, with the declared types and hashes
+            tokens += [ros2.parse_token(str(r.ok.key_expr)) for r in session.liveliness().get(f"@ros2_lv/{DOMAIN}/**")]
+            pubs = {t.topic: t for t in tokens if t.kind == "MP"}
+            assert any(t.kind == "NN" and t.node == "ivm" for t in tokens)
+            assert pubs[score_topic].msgtype == ros2.FLOAT32 and pubs[heat_topic].msgtype == ros2.COMPRESSED
+            assert pubs["/ivm/front/event"].type_hash == ros2.type_hash(ros2.STRING)
+    finally:
+        for p in (up, router):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+    out = up.stdout.read() if up is not None else ""
+    assert "already listens on" in out and "attach to it as clients" in out, out[-2000:]
+
+
+def ivm_router_up(port: int) -> bool:
+    from ivm.services_cli import router_at
+    return router_at(f"tcp/127.0.0.1:{port}")
