@@ -153,8 +153,17 @@ def _print_top(session, keys) -> None:
 
 
 def router_at(endpoint: str) -> bool:
-    """Whether something accepts TCP connections at a ``tcp/HOST:PORT`` endpoint (a router already running)."""
+    """Whether a Zenoh *router* (rmw_zenohd, ``ivm router``) answers at a ``tcp/HOST:PORT`` endpoint.
+
+    Something else on the port (another ``ivm up``'s hub, a peer) is not one: ``ivm up`` then fails
+    on the port in use, as before, instead of joining it.
+    """
     import socket
+
+    import zenoh
+
+    from shared.config import ZenohSettings
+    from shared.transport import zenoh_config
     proto, _, addr = endpoint.partition("/")
     host, _, port = addr.split("#")[0].rpartition(":")
     if proto != "tcp" or not port.isdigit():
@@ -163,8 +172,14 @@ def router_at(endpoint: str) -> bool:
     host = "127.0.0.1" if host in ("", "0.0.0.0", "::", "localhost") else host
     try:
         with socket.create_connection((host, int(port)), timeout=0.5):
-            return True
+            pass
     except OSError:
+        return False
+    target = f"tcp/{'[' + host + ']' if ':' in host else host}:{port}"
+    try:
+        with zenoh.open(zenoh_config(ZenohSettings(mode="client", connect=[target], listen=[]))) as s:
+            return bool(list(s.info.routers_zid()))
+    except zenoh.ZError:
         return False
 
 

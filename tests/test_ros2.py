@@ -371,3 +371,13 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
 def ivm_router_up(port: int) -> bool:
     from ivm.services_cli import router_at
     return router_at(f"tcp/127.0.0.1:{port}")
+
+
+def test_up_attaches_only_to_a_router():
+    from ivm.services_cli import router_at
+    port, hub_port = free_port(), free_port()
+    assert not router_at(f"tcp/127.0.0.1:{port}")  # nothing there
+    with zenoh.open(zenoh_config(ZenohSettings(mode="router", connect=[], listen=[f"tcp/127.0.0.1:{port}"]))):
+        assert router_at(f"tcp/127.0.0.1:{port}") and router_at(f"tcp/0.0.0.0:{port}")
+    with zenoh.open(zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{hub_port}"]))):
+        assert not router_at(f"tcp/127.0.0.1:{hub_port}")  # another ivm up's hub: not joined
