@@ -381,3 +381,34 @@ def test_up_attaches_only_to_a_router():
         assert router_at(f"tcp/127.0.0.1:{port}") and router_at(f"tcp/0.0.0.0:{port}")
     with zenoh.open(zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{hub_port}"]))):
         assert not router_at(f"tcp/127.0.0.1:{hub_port}")  # another ivm up's hub: not joined
+
+
+def test_ivm_run_on_a_live_ros2_topic(tmp_path, bikes):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith(("IVM_", "ROS_"))}, "ROS_DOMAIN_ID": str(DOMAIN)}
+    frames = bikes_frames(bikes, 40, (120, 160))
+    with zenoh.open(zenoh_config(ZenohSettings(mode="router", connect=[], listen=[endpoint]))) as session:
+        pub = session.declare_publisher(ros2.topic_key(TOPIC, ros2.IMAGE, DOMAIN, None))
+        run = subprocess.Popen([*IVM, "run", f"ros2:{TOPIC}", "-e", endpoint, "--out", str(tmp_path / "out"),
+                                "--limit", "12", "--preset", "paper", "--input-size", "160", "--memory-size", "50"],
+                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        sent, i = set(), 0
+        try:
+            wait_for(lambda: pub.matching_status.matching, 120, "ivm run's subscription", run)
+            while run.poll() is None and i < 400:
+                stamp = 1.8e9 + i * 0.1
+                sent.add(round(stamp, 3))
+                pub.put(ros2.image_msg(frames[i % len(frames)], stamp, "cam"),
+                        attachment=ros2.Attachment(i + 1, int(stamp * 1e9), bytes(16)).encode())
+                i += 1
+                time.sleep(0.1)
+            out = run.communicate(timeout=60)[0]
+        finally:
+            if run.poll() is None:
+                run.kill()
+    assert run.returncode == 0, out[-2000:]
+    assert len((tmp_path / "out" / "results.txt").read_text().splitlines()) == 12
+    stamps = np.loadtxt(tmp_path / "out" / "timestamps.txt")
+    assert stamps.shape == (12, 3) and all(round(s, 3) in sent for s in stamps[:, 1])
+    assert np.all(np.diff(stamps[:, 1]) > 0)  # in order; newer frames win when the model is behind
