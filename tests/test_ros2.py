@@ -412,3 +412,15 @@ def test_ivm_run_on_a_live_ros2_topic(tmp_path, bikes):
     stamps = np.loadtxt(tmp_path / "out" / "timestamps.txt")
     assert stamps.shape == (12, 3) and all(round(s, 3) in sent for s in stamps[:, 1])
     assert np.all(np.diff(stamps[:, 1]) > 0)  # in order; newer frames win when the model is behind
+
+
+def test_shipped_ros2_deploy_files():
+    root = Path(__file__).parents[1] / "deploy" / "ros2"
+    d = load_deploy(root / "robot.yaml", environ={})
+    assert d.zenoh.mode == "client" and d.router is None and d.hub is None and d.zenoh.listen == []
+    assert "ros2" in d.services and all(c.live and c.source.startswith("ros2:/") for c in d.cameras)
+    d = load_deploy(root / "robot.yaml", overrides={"zenoh.config_file": str(root / "zenoh-client.json5")}, environ={})
+    conf = zenoh_config(d.zenoh)
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    compile((root / "ivm.launch.py").read_text(), "ivm.launch.py", "exec")  # untested with ROS: it parses
