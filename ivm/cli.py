@@ -142,6 +142,10 @@ def cmd_learn_short(args: argparse.Namespace) -> None:
 
     from .pipeline import learn_short, load_decoder, open_memory
     cfg = config_from(args)
+    live = [s for s in args.images if s.startswith("ros2:")]
+    if live:
+        raise ValueError(f"learn-short: {live[0]} is live and learning makes several passes; record a bag "
+                         "(ros2 bag record) and learn from it")
     sources = [open_source(args, s, cfg) for s in args.images]
     encoder = build_extractor(cfg)
     decoder = load_decoder(args.model, encoder.encoder) if args.model else None

@@ -278,6 +278,11 @@ def cmd_up(args: argparse.Namespace) -> int:
             for c in deploy.cameras:
                 print(f"  camera {c.name}: {c.source}")
             print(f"  scores:  {keys.score()}   events: {keys.event()}")
+            if "ros2" in deploy.services:
+                ns = deploy.ros2.namespace.rstrip("/")
+                print(f"  ROS 2:   {ns}/<camera>/score (std_msgs/Float32), {ns}/<camera>/event (std_msgs/String)"
+                      + (f", {ns}/<camera>/heatmap/compressed (sensor_msgs/CompressedImage)"
+                         if deploy.ros2.heatmap else ""))
             print(f"  memory:  {keys.root}/memory/<name>/<op>   ({', '.join(m.name for m in deploy.memories)})")
             print(f"  try:     ivm watch -e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}"
                   f"   |   ivm memory state -e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}")

@@ -310,7 +310,7 @@ class DeployConfig(BaseModel):
 
 
 DEPLOY_ENV = {"IVM_ROBOT": "robot", "IVM_PREFIX": "prefix", "IVM_MODE": "zenoh.mode",
-              "IVM_CONNECT": "zenoh.connect", "IVM_LISTEN": "zenoh.listen"}
+              "IVM_CONNECT": "zenoh.connect", "IVM_LISTEN": "zenoh.listen", "IVM_ZENOH_CONFIG": "zenoh.config_file"}
 
 
 def load_deploy(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None,

@@ -51,7 +51,10 @@ TOPIC_RE = re.compile(r"^(/[A-Za-z_][A-Za-z0-9_]*)+$")
 ENCODINGS: dict[str, tuple[int, str]] = {
     "rgb8": (3, "u1"), "bgr8": (3, "u1"), "rgba8": (4, "u1"), "bgra8": (4, "u1"), "mono8": (1, "u1"),
     "8UC1": (1, "u1"), "8UC3": (3, "u1"), "mono16": (1, "u2"), "16UC1": (1, "u2"),
+    "yuv422": (2, "u1"), "uyvy": (2, "u1"), "yuv422_yuy2": (2, "u1"), "yuyv": (2, "u1"),
 }
+YUV = {"yuv422": cv2.COLOR_YUV2RGB_UYVY, "uyvy": cv2.COLOR_YUV2RGB_UYVY, "yuv422_yuy2": cv2.COLOR_YUV2RGB_YUY2,
+       "yuyv": cv2.COLOR_YUV2RGB_YUY2}
 
 
 class RosError(ValueError):
@@ -256,7 +259,11 @@ def string_msg(text: str) -> bytes:
 
 
 def image_from_msg(msg: Any, msgtype: str) -> np.ndarray:
-    """RGB uint8 (H, W, 3) of a decoded Image (rgb8, bgr8, rgba8, bgra8, mono8, mono16 / 256) or CompressedImage."""
+    """RGB uint8 (H, W, 3) of a decoded Image or CompressedImage (jpeg, png).
+
+    Image encodings: rgb8, bgr8, rgba8, bgra8, mono8 / 8UC1, 8UC3 (OpenCV's BGR order), mono16 / 16UC1
+    (divided by 256, as cv_bridge does), yuv422 / uyvy and yuv422_yuy2 / yuyv (even widths).
+    """
     if msgtype == COMPRESSED:
         fmt = str(msg.format).lower()
         if "compresseddepth" in fmt or not any(f in fmt for f in ("jpeg", "jpg", "png")):
@@ -279,11 +286,15 @@ def image_from_msg(msg: Any, msgtype: str) -> np.ndarray:
                        f"{max(step, w * ch * itemsize) * max(h, 1)}")
     rows = data[:step * h].reshape(h, step)[:, :w * ch * itemsize]
     px = rows.copy().view(np.dtype(dt).newbyteorder(">" if msg.is_bigendian else "<")).reshape(h, w, ch)
+    if enc in YUV:
+        if w % 2:
+            raise RosError(f"Image {w}x{h} {enc}: 4:2:2 needs an even width")
+        return cv2.cvtColor(np.ascontiguousarray(px), YUV[enc])
     if itemsize == 2:
         px = (px >> 8).astype(np.uint8)  # 16-bit to 8-bit as cv_bridge does (value / 256)
     if ch == 1:
         return np.repeat(px, 3, axis=2)
-    if enc.startswith("bgr"):
+    if enc.startswith("bgr") or enc == "8UC3":
         px = px[..., 2::-1]
     return np.ascontiguousarray(px[..., :3])
 

@@ -96,6 +96,17 @@ def test_image_encodings_decode_to_rgb():
     m16 = (mono.astype(np.uint16) << 8) | 0x7F  # 16-bit mono is scaled to 8 bits (value / 256)
     out, _ = ros2.decode_image(ros2.image_msg(m16, 0, "", "mono16"), ros2.IMAGE)
     assert np.array_equal(out[..., 1], mono)
+    # 4:2:2: a pixel pair is U Y V Y (yuv422, UYVY) or Y U Y V (yuv422_yuy2); no chroma gives grey
+    luma = np.array([[40, 40, 200, 200, 90, 90]] * 2, np.uint8)
+    uyvy = np.stack([np.full_like(luma, 128), luma], axis=2)  # (U|V, Y) per pixel
+    yuyv = uyvy[..., ::-1]
+    outs = [ros2.decode_image(ros2.image_msg(a, 0, "", e), ros2.IMAGE)[0] for a, e in ((uyvy, "yuv422"),
+                                                                                       (yuyv, "yuv422_yuy2"))]
+    assert np.array_equal(outs[0], outs[1]) and outs[0].shape == (2, 6, 3)
+    assert (outs[0].max(axis=2) - outs[0].min(axis=2)).max() <= 1  # grey
+    assert outs[0][0, 0, 0] < outs[0][0, 4, 0] < outs[0][0, 2, 0]  # brightness follows Y
+    with pytest.raises(ros2.RosError, match="even width"):
+        ros2.decode_image(ros2.image_msg(uyvy[:, :5], 0, "", "yuv422"), ros2.IMAGE)
     png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
     out, stamp = ros2.decode_image(ros2.compressed_msg(png, 3.5, "cam", "png"), ros2.COMPRESSED)
     assert np.array_equal(out, rgb) and stamp == 3.5
@@ -107,11 +118,11 @@ def test_image_encodings_decode_to_rgb():
 def bad_messages() -> list[tuple[str, bytes, str]]:
     """(msgtype, payload, what the refusal says) for garbage, an unknown encoding, a wrong size, bad JPEG."""
     t = ros2.typestore().types
-    yuv = ros2.encode(t[ros2.IMAGE](header=ros2.header(1.0), height=2, width=2, encoding="yuv422", is_bigendian=0,
-                                    step=4, data=np.zeros(8, np.uint8)), ros2.IMAGE)
+    yuv = ros2.encode(t[ros2.IMAGE](header=ros2.header(1.0), height=2, width=2, encoding="32FC1", is_bigendian=0,
+                                    step=8, data=np.zeros(16, np.uint8)), ros2.IMAGE)
     short = ros2.encode(t[ros2.IMAGE](header=ros2.header(1.0), height=20, width=20, encoding="rgb8", is_bigendian=0,
                                       step=60, data=np.zeros(100, np.uint8)), ros2.IMAGE)
-    return [(ros2.IMAGE, b"\x00\x01garbage bytes", "not a CDR"), (ros2.IMAGE, yuv, "encoding 'yuv422'"),
+    return [(ros2.IMAGE, b"\x00\x01garbage bytes", "not a CDR"), (ros2.IMAGE, yuv, "encoding '32FC1'"),
             (ros2.IMAGE, short, "100 bytes of data"),
             (ros2.COMPRESSED, ros2.compressed_msg(b"not a jpeg", 1.0), "not a decodable image"),
             (ros2.COMPRESSED, ros2.compressed_msg(b"x", 1.0, fmt="tiff"), "only jpeg and png")]
@@ -246,6 +257,9 @@ def test_bag_errors_and_learn_short(tmp_path, bags):
     out = run_ivm("learn-short", str(bags["db3"]), "--memory", str(mem), "--preset", "paper", "--memory-size", "50",
                   "--input-size", str(SIZE), "--stride", "6", "--epochs", "1")
     assert mem.stat().st_size > 0 and "short-term learning" in out
+    from ivm.cli import main
+    assert main(["learn-short", f"ros2:{TOPIC}", "--memory", str(tmp_path / "no.ivm")]) == 2  # live: record a bag
+    assert not (tmp_path / "no.ivm").exists()
 
 
 # ---------------------------------------------------------------------------- live: ros2:/TOPIC in, ROS 2 out

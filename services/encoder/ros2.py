@@ -45,6 +45,7 @@ class Ros2Images:
         self.domain = ros2.domain_id() if domain is None else domain
         self.keys = [ros2.topic_key(topic, t, self.domain) for t in ros2.IMAGE_TYPES]
         self.received = self.refused = 0
+        self.reasons: dict[str, int] = {}  # how often each reason was seen: logged the 1st, 2nd, 4th, 8th... time
         self.subs = [session.declare_subscriber(k, self._on_sample) for k in self.keys]
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -61,11 +62,16 @@ class Ros2Images:
             self.received += 1
             self.on_image(image, stamp, att)
         except ros2.RosError as e:
-            self.refused += 1
-            self.on_error(f"refused a message on {key}: {e}")
+            self._refuse(key, str(e))
         except Exception as e:  # noqa: BLE001 - one bad message must not silence the camera
-            self.refused += 1
-            self.on_error(f"refused a message on {key} ({type(e).__name__}: {e})")
+            self._refuse(key, f"{type(e).__name__}: {e}")
+
+    def _refuse(self, key: str, reason: str) -> None:
+        """One line per refusal; a reason that repeats (a camera in an unknown encoding) is logged less and less."""
+        self.refused += 1
+        n = self.reasons[reason] = self.reasons.get(reason, 0) + 1
+        if n & (n - 1) == 0:
+            self.on_error(f"refused a message on {key}: {reason}" + (f" ({n} times so far)" if n > 1 else ""))
 
     def undeclare(self) -> None:
         for s in self.subs:
