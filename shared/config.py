@@ -264,6 +264,8 @@ class Ros2Settings(BaseModel):
     node: str = Field("ivm", pattern=r"^[A-Za-z_][A-Za-z0-9_]*$", description="the ROS node name ROS tools show")
     heatmap: bool = Field(True, description="publish the heat-map overlay (local preset: the novelty map)")
     heatmap_every: int = Field(1, ge=1, description="publish the heat map of every N-th frame")
+    distro: Literal["jazzy", "humble"] = Field("jazzy", description="jazzy (and later): RIHS01 type hashes in the "
+                                               "keys, 16-byte GIDs; humble: 'TypeHashNotSupported', 24-byte GIDs")
 
     @field_validator("namespace")
     @classmethod

@@ -43,7 +43,8 @@ IMAGE_TYPES = (IMAGE, COMPRESSED)
 LIVELINESS_PREFIX = "@ros2_lv"
 ENTITY_KINDS = ("NN", "MP", "MS", "SS", "SC")  # node, publisher, subscription, service, client
 DEFAULT_QOS = "::,10:,:,:,,"  # reliable, volatile, keep last 10 (the rmw default), as rmw_zenoh writes it
-GID_SIZE = 16
+GID_SIZE = 16  # Jazzy and later; Humble's rmw has 24-byte GIDs
+HUMBLE_HASH = "TypeHashNotSupported"  # what Humble's rmw_zenoh puts where later distributions put the RIHS01 hash
 MAX_DOMAIN = 232
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 TOPIC_RE = re.compile(r"^(/[A-Za-z_][A-Za-z0-9_]*)+$")
@@ -161,12 +162,12 @@ def node_token(domain: int, zid: str, node_id: int, namespace: str, node: str, e
 
 
 def entity_token(domain: int, zid: str, node_id: int, entity_id: int, kind: str, namespace: str, node: str,
-                 topic: str, msgtype: str, qos: str = DEFAULT_QOS, enclave: str = "/") -> str:
-    """The liveliness key of a publisher (MP) or subscription (MS) of a node."""
+                 topic: str, msgtype: str, qos: str = DEFAULT_QOS, enclave: str = "/", hash_: str | None = None) -> str:
+    """The liveliness key of a publisher (MP) or subscription (MS) of a node (``hash_`` None: the RIHS01 hash)."""
     if kind not in ENTITY_KINDS[1:]:
         raise RosError(f"entity kind {kind!r}: one of {', '.join(ENTITY_KINDS[1:])}")
     return (f"{LIVELINESS_PREFIX}/{domain}/{zid}/{node_id}/{entity_id}/{kind}/{mangle(enclave)}/{mangle(namespace)}/"
-            f"{node}/{mangle(check_topic(topic))}/{dds_type(msgtype)}/{type_hash(msgtype)}/{qos}")
+            f"{node}/{mangle(check_topic(topic))}/{dds_type(msgtype)}/{hash_ or type_hash(msgtype)}/{qos}")
 
 
 @dataclass(frozen=True)

@@ -438,3 +438,45 @@ def test_shipped_ros2_deploy_files():
     assert json.loads(conf.get_json("mode")) == "client"
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
     compile((root / "ivm.launch.py").read_text(), "ivm.launch.py", "exec")  # untested with ROS: it parses
+
+
+def test_bridge_node_for_humble_and_jazzy():
+    """RosNode on one session: keys, attachments and tokens as each distribution's rmw_zenoh writes them."""
+    from services.ros2 import Bridge
+    from services.ros2.service import RosNode
+    from shared.config import Ros2Settings
+    from shared.wire import Event, Score
+    port = free_port()
+    with zenoh.open(zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{port}"]))) as s:
+        got: list[zenoh.Sample] = []
+        sub = s.declare_subscriber("9/**", got.append)
+        for distro, hash_, gid in (("jazzy", ros2.type_hash(ros2.FLOAT32), 16), ("humble", ros2.HUMBLE_HASH, 24)):
+            got.clear()
+            bridge = Bridge(Ros2Settings(namespace="/robot/ivm", distro=distro))
+            node = RosNode(s, 9, "ivm_" + distro, humble=distro == "humble")
+            bridge.frame("front-left", 3, np.zeros((16, 16, 3), np.uint8))
+            score = Score(camera="front-left", seq=3, capture_time=5.5, raw=1.0, score=0.25, rank=1, window=4,
+                          interesting=True, map=[[0.0, 1.0], [2.0, 3.0]])
+            for m in bridge.score(score) + [bridge.event(Event(camera="front-left", seq=3, capture_time=5.5,
+                                                               score=0.25, rank=1))]:
+                node.put(m)
+            deadline = time.monotonic() + 5
+            while len(got) < 3 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            keys = {str(x.key_expr) for x in got}
+            assert f"9/robot/ivm/front_left/score/std_msgs::msg::dds_::Float32_/{hash_}" in keys, keys
+            atts = [ros2.Attachment.decode(x.attachment.to_bytes()) for x in got]
+            assert {len(a.gid) for a in atts} == {gid} and all(a.seq == 1 for a in atts)
+            heat = next(x for x in got if "heatmap" in str(x.key_expr))
+            msg = ros2.decode(heat.payload.to_bytes(), ros2.COMPRESSED)
+            assert ros2.stamp_of(msg) == 5.5 and msg.header.frame_id == "front_left"
+            assert ros2.image_from_msg(msg, ros2.COMPRESSED).shape == (16, 16, 3)
+            toks = [ros2.parse_token(str(r.ok.key_expr)) for r in s.liveliness().get("@ros2_lv/9/**")]
+            toks = [t for t in toks if t.node == f"ivm_{distro}"]
+            assert [t.kind for t in toks].count("NN") == 1
+            toks = [t for t in toks if t.kind == "MP"]
+            assert {t.topic for t in toks} == {t for t, _ in bridge.topics("front-left")}
+            assert all(t.type_hash == (ros2.HUMBLE_HASH if distro == "humble" else ros2.type_hash(t.msgtype))
+                       for t in toks)
+            node.close()
+        sub.undeclare()

@@ -27,5 +27,6 @@ ros2:
   node: ivm
   heatmap: true
   # domain_id: 0                   # default: ROS_DOMAIN_ID, else 0
+  distro: jazzy                    # jazzy, kilted, rolling; humble: no type hashes, 24-byte GIDs
 settings:
   input_size: 320

@@ -32,9 +32,9 @@ SERVICE = "ros2"
 class RosPublisher:
     """One ROS 2 publisher over rmw_zenoh: its key, liveliness token, GID and sequence numbers."""
 
-    def __init__(self, session: zenoh.Session, token_key: str, key: str) -> None:
+    def __init__(self, session: zenoh.Session, token_key: str, key: str, gid_size: int = ros2.GID_SIZE) -> None:
         self.key, self.token_key = key, token_key
-        self.gid = hashlib.blake2b(token_key.encode(), digest_size=ros2.GID_SIZE).digest()
+        self.gid = hashlib.blake2b(token_key.encode(), digest_size=gid_size).digest()
         self.pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         self.token = session.liveliness().declare_token(token_key)
         self.seq = 0
@@ -51,8 +51,10 @@ class RosPublisher:
 class RosNode:
     """The ROS 2 node ivm appears as: its liveliness token and its publishers, declared on first use."""
 
-    def __init__(self, session: zenoh.Session, domain: int, name: str, namespace: str = "/") -> None:
+    def __init__(self, session: zenoh.Session, domain: int, name: str, namespace: str = "/",
+                 humble: bool = False) -> None:
         self.session, self.domain, self.name, self.namespace = session, domain, name, namespace
+        self.hash, self.gid_size = (ros2.HUMBLE_HASH, 24) if humble else (None, ros2.GID_SIZE)
         self.zid = str(session.info.zid())
         self.token = session.liveliness().declare_token(ros2.node_token(domain, self.zid, 0, namespace, name))
         self.pubs: dict[str, RosPublisher] = {}
@@ -60,8 +62,9 @@ class RosNode:
     def publisher(self, topic: str, msgtype: str) -> RosPublisher:
         if topic not in self.pubs:
             token = ros2.entity_token(self.domain, self.zid, 0, len(self.pubs) + 1, "MP", self.namespace, self.name,
-                                      topic, msgtype)
-            self.pubs[topic] = RosPublisher(self.session, token, ros2.topic_key(topic, msgtype, self.domain, None))
+                                      topic, msgtype, hash_=self.hash)
+            self.pubs[topic] = RosPublisher(self.session, token, ros2.topic_key(topic, msgtype, self.domain, self.hash),
+                                            self.gid_size)
         return self.pubs[topic]
 
     def put(self, msg: RosMessage) -> None:
@@ -82,7 +85,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     lock = threading.Lock()
     counts = {"score": 0, "event": 0, "heatmap": 0}
     with service_session(deploy, SERVICE, instance_id(SERVICE)) as (session, keys):
-        node = RosNode(session, domain, cfg.node)
+        node = RosNode(session, domain, cfg.node, humble=cfg.distro == "humble")
         for cam in deploy.cameras:  # known cameras are listed by ROS tools before their first frame
             for topic, msgtype in bridge.topics(cam.name):
                 node.publisher(topic, msgtype)
