@@ -201,6 +201,9 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"ivm up: a router already listens on {deploy.hub[0]} (rmw_zenohd?): the services attach to it "
               "as clients", file=sys.stderr, flush=True)
         deploy.zenoh = deploy.zenoh.model_copy(update={"mode": "client", "connect": [deploy.hub[0]], "listen": []})
+    elif deploy.hub and not deploy.router and any(c.source.startswith("ros2:") for c in deploy.cameras):
+        print(f"ivm up: no Zenoh router answers on {deploy.hub[0]}: ivm's hub takes it, and ROS 2 nodes reach ivm "
+              "only through it (start rmw_zenohd first, or see deploy/ros2/robot.yaml)", file=sys.stderr, flush=True)
     run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="ivm-up-"))
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_file = run_dir / "deploy.json"
