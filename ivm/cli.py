@@ -38,6 +38,7 @@ def add_config_flags(p: argparse.ArgumentParser, with_file: bool = True) -> None
     g.add_argument("--backbone", help="efficientnet-lite0-local (local default: blocks 4+7+10 at stride 16), "
                    "efficientnet-lite0 (paper default), efficientnet-lite0-head or vgg16")
     g.add_argument("--weights", help="backbone weights file (required for vgg16)")
+    g.add_argument("--model", help="a train-long model file: its encoder makes the features (the long-term stage)")
     g.add_argument("--window", type=int, help="ranking window in frames (default 100)")
     g.add_argument("--top-k", type=int, help="interesting = top K of the window (default 5)")
     g.add_argument("--smoothing", type=int, help="moving-average window of scores (default 1)")
@@ -148,7 +149,7 @@ def cmd_learn_short(args: argparse.Namespace) -> None:
                          "(ros2 bag record) and learn from it")
     sources = [open_source(args, s, cfg) for s in args.images]
     encoder = build_extractor(cfg)
-    decoder = load_decoder(args.model, encoder.encoder) if args.model else None
+    decoder = load_decoder(cfg.model, encoder.encoder) if cfg.model else None
     memory = open_memory(cfg, encoder, args.start)
     hist = learn_short(sources, cfg, encoder, memory, decoder, epochs=args.epochs, patience=args.patience)
     memory.save(args.memory)
@@ -297,7 +298,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("images", nargs="+", help="image folders, images, videos or ROS bags of uninteresting scenes")
     add_ros_flags(s)
     s.add_argument("--memory", required=True, help="where to save the learned memory")
-    s.add_argument("--model", help="model from train-long: its decoder's reconstruction loss is reported")
     s.add_argument("--start", help="continue from this memory file instead of a fresh one")
     s.add_argument("--epochs", type=int, default=10, help="at most this many passes (default 10)")
     s.add_argument("--patience", type=int, default=2, help="stop after this many epochs without 1%% gain")

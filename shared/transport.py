@@ -19,6 +19,7 @@ import zenoh
 
 from .config import DeployConfig, ZenohSettings
 from .keys import Keys
+from .security import check_endpoints, zenoh_entries
 from .wire import PROTOCOL_VERSION, Msg, WireError, error_body, error_text, to_json
 
 JSON = zenoh.Encoding.APPLICATION_JSON
@@ -54,6 +55,27 @@ def zenoh_config(z: ZenohSettings, listen: list[str] | None = None) -> zenoh.Con
             conf.insert_json5(key, value)
         except zenoh.ZError as e:
             raise RuntimeError(f"Zenoh --cfg {item!r}: {str(e).split(' at /')[0].strip()}") from None
+    return conf
+
+
+def deploy_config(deploy: DeployConfig, role: str, listen: list[str] | None = None,
+                  identity: str | None = None) -> zenoh.Config:
+    """The Zenoh config of one process of a deployment; a secure one adds TLS, auth and (router) ACL.
+
+    ``role`` is router, memory, scorer, encoder, up or client; ``identity`` overrides the role's.
+    """
+    z = deploy.zenoh
+    if role == "router":
+        z = z.model_copy(update={"mode": "router", "connect": []})
+    conf = zenoh_config(z, listen)
+    if deploy.security is not None:
+        if role == "router":
+            check_endpoints(z.listen if listen is None else listen, "router")
+        for key, value in zenoh_entries(deploy.security, Keys(deploy.robot, deploy.prefix), role, identity).items():
+            conf.insert_json5(key, json.dumps(value))
+    elif identity:
+        raise ValueError(f"identity {identity!r}: only a secure deployment has identities (a config with security:, "
+                         "e.g. deploy/secure/local.yaml)")
     return conf
 
 
@@ -103,7 +125,7 @@ def service_session(deploy: DeployConfig, service: str, ident: str = "") -> Iter
     """Open the session, declare ``alive/<service>/<id>`` and yield (session, keys)."""
     keys = Keys(deploy.robot, deploy.prefix)
     ident = ident or instance_id(service)
-    with open_session(zenoh_config(deploy.zenoh), service) as session:
+    with open_session(deploy_config(deploy, service), service) as session:
         token = session.liveliness().declare_token(keys.alive(service, ident))
         try:
             yield session, keys
@@ -146,6 +168,10 @@ class RemoteError(RuntimeError):
     """A service answered with an error, or nobody answered."""
 
 
+class NoReply(RemoteError):
+    """Nobody answered: no service, or (in a secure deployment) the router's access control refused the query."""
+
+
 def get(session: zenoh.Session, key: str, payload: bytes | None = None, timeout: float = 10.0,
         all_replies: bool = False) -> list[tuple[str, bytes]]:
     """Query and return [(key, payload)]; an error reply or no reply raises RemoteError."""
@@ -164,5 +190,5 @@ def get(session: zenoh.Session, key: str, payload: bytes | None = None, timeout:
     if errors and not out:
         raise RemoteError(f"{key}: {errors[0]}")
     if not out:
-        raise RemoteError(f"{key}: no service answered (is it running and reachable?)")
+        raise NoReply(f"{key}: no service answered (is it running and reachable?)")
     return out

@@ -7,11 +7,14 @@ rosbag2 folder or its ``.mcap``/``.db3``) gives the images of one topic in messa
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
-import cv2
-import numpy as np
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # FFmpeg's own log lines: quiet (ours name what is wrong)
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
 
 from shared import ros2
 

@@ -78,6 +78,9 @@ class RosNode:
 
 def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Bridge every camera to ROS 2 until SIGTERM/SIGINT (or ``stop`` is set)."""
+    if deploy.security is not None:
+        raise ValueError("ros2 bridge: not available in a secure deployment yet (the router's access control has no "
+                         "identity or rule for ROS 2 keys); run it in a plain deployment on the robot's rmw_zenohd")
     stop = stop or StopFlag().install()
     cfg = deploy.ros2
     domain = ros2.domain_id() if cfg.domain_id is None else cfg.domain_id
