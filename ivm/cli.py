@@ -76,9 +76,14 @@ def open_source(args: argparse.Namespace, spec: str, cfg: IvmConfig, limit: int 
     from services.encoder.ros2 import Ros2Source
     if spec.startswith("ros2:"):
         from shared.config import ZenohSettings
-        z = {"mode": "client", "connect": getattr(args, "connect", None) or ["tcp/127.0.0.1:7447"], "listen": []}
-        z.update({k: v for k, v in (("config_file", getattr(args, "zenoh_config", None)),
-                                    ("cfg", getattr(args, "cfg", None))) if v})
+        connect, file = getattr(args, "connect", None), getattr(args, "zenoh_config", None)
+        # a Zenoh config file is used as written (only -e changes its endpoints); else a client of rmw_zenohd
+        z: dict = {"config_file": file} if file else {"mode": "client", "listen": [],
+                                                      "connect": connect or ["tcp/127.0.0.1:7447"]}
+        if file and connect:
+            z["connect"] = connect
+        if getattr(args, "cfg", None):
+            z["cfg"] = args.cfg
         return Ros2Source(spec, ZenohSettings(**z), cfg.input_size, stride=cfg.stride, limit=limit,
                           idle=getattr(args, "idle", 0.0) or 0.0,
                           log=lambda m: print(f"ivm {args.cmd}: {m}", file=sys.stderr, flush=True))

@@ -404,7 +404,10 @@ def test_ivm_run_on_a_live_ros2_topic(tmp_path, bikes):
     frames = bikes_frames(bikes, 40, (120, 160))
     with zenoh.open(zenoh_config(ZenohSettings(mode="router", connect=[], listen=[endpoint]))) as session:
         pub = session.declare_publisher(ros2.topic_key(TOPIC, ros2.IMAGE, DOMAIN, None))
-        run = subprocess.Popen([*IVM, "run", f"ros2:{TOPIC}", "-e", endpoint, "--out", str(tmp_path / "out"),
+        zconf = tmp_path / "client.json5"  # --zenoh-config used as written: its mode and endpoint, nothing else
+        zconf.write_text(f'{{ mode: "client", connect: {{ endpoints: ["{endpoint}"] }} }}')
+        run = subprocess.Popen([*IVM, "run", f"ros2:{TOPIC}", "--zenoh-config", str(zconf), "--cfg",
+                                "scouting/multicast/enabled:false", "--out", str(tmp_path / "out"),
                                 "--limit", "12", "--preset", "paper", "--input-size", "160", "--memory-size", "50"],
                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         sent, i = set(), 0
