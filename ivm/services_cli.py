@@ -51,7 +51,7 @@ def add_identity_flag(p: argparse.ArgumentParser) -> None:
 
 def add_camera_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera", action="append", metavar="NAME=SOURCE",
-                   help="a camera (video, image folder, camera index, URL, zenoh/KEY); repeat for more")
+                   help="a camera (video, image folder, camera index, URL, bag, zenoh/KEY, ros2:/TOPIC); repeat")
 
 
 def deploy_from(args: argparse.Namespace, settings_keys: list[str] | None = None) -> DeployConfig:
