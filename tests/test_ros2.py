@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -398,6 +399,7 @@ def test_up_attaches_only_to_a_router():
 
 
 def test_ivm_run_on_a_live_ros2_topic(tmp_path, bikes):
+    """``ivm run ros2:/TOPIC`` until Ctrl-C: the frame in hand is finished and every output is written."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     env = {**{k: v for k, v in os.environ.items() if not k.startswith(("IVM_", "ROS_"))}, "ROS_DOMAIN_ID": str(DOMAIN)}
@@ -408,27 +410,30 @@ def test_ivm_run_on_a_live_ros2_topic(tmp_path, bikes):
         zconf.write_text(f'{{ mode: "client", connect: {{ endpoints: ["{endpoint}"] }} }}')
         run = subprocess.Popen([*IVM, "run", f"ros2:{TOPIC}", "--zenoh-config", str(zconf), "--cfg",
                                 "scouting/multicast/enabled:false", "--out", str(tmp_path / "out"),
-                                "--limit", "12", "--preset", "paper", "--input-size", "160", "--memory-size", "50"],
+                                "--preset", "paper", "--input-size", "160", "--memory-size", "50"],
                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        sent, i = set(), 0
+        sent = set()
         try:
             wait_for(lambda: pub.matching_status.matching, 120, "ivm run's subscription", run)
-            while run.poll() is None and i < 400:
+            for i in range(30):
                 stamp = 1.8e9 + i * 0.1
                 sent.add(round(stamp, 3))
-                pub.put(ros2.image_msg(frames[i % len(frames)], stamp, "cam"),
+                pub.put(ros2.image_msg(frames[i], stamp, "cam"),
                         attachment=ros2.Attachment(i + 1, int(stamp * 1e9), bytes(16)).encode())
-                i += 1
                 time.sleep(0.1)
+            run.send_signal(signal.SIGINT)
             out = run.communicate(timeout=60)[0]
         finally:
             if run.poll() is None:
                 run.kill()
     assert run.returncode == 0, out[-2000:]
-    assert len((tmp_path / "out" / "results.txt").read_text().splitlines()) == 12
-    stamps = np.loadtxt(tmp_path / "out" / "timestamps.txt")
-    assert stamps.shape == (12, 3) and all(round(s, 3) in sent for s in stamps[:, 1])
+    assert "Ctrl-C: stopping after this frame" in out
+    results = np.loadtxt(tmp_path / "out" / "results.txt", ndmin=2)
+    stamps = np.loadtxt(tmp_path / "out" / "timestamps.txt", ndmin=2)
+    assert 5 <= len(results) == len(stamps) <= 30, (len(results), len(stamps))
+    assert all(round(s, 3) in sent for s in stamps[:, 1])
     assert np.all(np.diff(stamps[:, 1]) > 0)  # in order; newer frames win when the model is behind
+    assert (tmp_path / "out" / "summary.json").is_file()
 
 
 def test_shipped_ros2_deploy_files():

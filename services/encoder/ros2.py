@@ -9,6 +9,8 @@ the robot's ``rmw_zenohd`` router (``tcp/127.0.0.1:7447``).
 
 from __future__ import annotations
 
+import signal
+import threading
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -81,8 +83,9 @@ class Ros2Images:
 class Ros2Source:
     """Frames of a ROS 2 topic for ``ivm run ros2:/topic``: its own Zenoh session, latest frame wins.
 
-    Iterates (index, RGB frame) until ``limit`` frames or Ctrl-C; ``stamps`` keeps each frame's
-    header stamp.  ``idle`` seconds without a message (0: wait for ever) also end it.
+    Iterates (index, RGB frame) until ``limit`` frames or Ctrl-C (the frame in hand is finished, so the
+    run's outputs are written; a second Ctrl-C interrupts at once); ``stamps`` keeps each frame's header
+    stamp.  ``idle`` seconds without a message (0: wait for ever) also end it.
     """
 
     def __init__(self, spec: str, zenoh_settings: ZenohSettings, size: int | None = 320, stride: int = 1,
@@ -108,12 +111,20 @@ class Ros2Source:
             if (seen[0] - 1) % self.stride == 0:
                 slot.put(Frame(seen[0] - 1, stamp, resize(image, self.size) if self.size else image))
 
+        stop = threading.Event()
+        previous = None
+        if threading.current_thread() is threading.main_thread():
+            def on_sigint(*_) -> None:
+                stop.set()
+                signal.signal(signal.SIGINT, previous)  # a second Ctrl-C interrupts at once
+                self.log("Ctrl-C: stopping after this frame")
+            previous = signal.signal(signal.SIGINT, on_sigint)
         with open_session(zenoh_config(self.zenoh), "ros2 source") as session:
             subs = Ros2Images(session, self.topic, on_image, self.log)
             self.log(f"subscribed to {', '.join(subs.keys)}")
             waited = 0.0
             try:
-                while not (self.limit and count >= self.limit):
+                while not (self.limit and count >= self.limit) and not stop.is_set():
                     f = slot.take(0.5)
                     if f is None:
                         waited += 0.5
@@ -125,9 +136,9 @@ class Ros2Source:
                     self.stamps[count] = (f.capture_time, 0)
                     yield count, f.image
                     count += 1
-            except KeyboardInterrupt:
-                self.log(f"interrupted after {count} frames")
             finally:
+                if previous is not None and not stop.is_set():
+                    signal.signal(signal.SIGINT, previous)
                 subs.undeclare()
                 if slot.dropped:
                     self.errors.append(f"{slot.dropped} messages dropped while the model was busy (latest wins)")
