@@ -37,7 +37,7 @@ class Keys:
     * ``camera/<cam>/raw``: memory -> scorer, the frame's raw interestingness (JSON)
     * ``camera/<cam>/score`` and ``.../event``: scorer -> anyone (JSON)
     * ``camera/<cam>/status``: encoder's camera state: open, dropped, finished (JSON)
-    * ``camera/<cam>/frame``: encoder -> ROS 2 bridge, the frame at most 160 px (framed Image), on demand
+    * ``camera/<cam>/frame``: encoder -> ROS 2 bridge, the frame 160 px wide (framed Image), on demand
     * ``memory/<name>/<op>``: queryables of the memory service (``MEMORY_OPS``)
     * ``scorer/<cam>/{top,window}``: queryables of the scorer service
     * ``alive/<service>/<id>``: liveliness tokens

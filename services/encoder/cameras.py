@@ -38,6 +38,7 @@ class Frame:
     seq: int
     capture_time: float
     image: np.ndarray | None  # RGB uint8 (H, W, 3)
+    aspect: float = 1.0  # width / height of the camera's own frames, where known (the input is square)
 
 
 class LatestSlot:

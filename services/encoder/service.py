@@ -5,8 +5,9 @@ Inputs: the configured cameras (video file, image folder, camera index, rtsp/htt
 ``ros2:/TOPIC``: sensor_msgs Image or CompressedImage over rmw_zenoh, see ``ros2.py``).
 Outputs: ``camera/<cam>/features`` (framed Features, congestion control BLOCK, since DROP
 can lose large fragmented messages), ``camera/<cam>/status`` (JSON CameraStatus, published
-on change and answered as a query), and ``camera/<cam>/frame`` (framed Image, the frame at
-most 160 px, only while someone subscribes: the ROS 2 bridge draws its heat maps on them).
+on change and answered as a query), and ``camera/<cam>/frame`` (framed Image, the frame 160 px
+wide, in the camera's aspect for ROS 2 cameras, only while someone subscribes: the ROS 2 bridge
+draws its heat maps on them).
 
 All cameras that have a frame waiting are encoded in one forward pass.  Each camera keeps
 one frame at most (see ``cameras.py``): when the service falls behind, live cameras drop
@@ -114,7 +115,8 @@ class Camera:
             log(SERVICE, f"camera {self.name}: refused an image on {key} ({type(e).__name__}: {e})")
 
     def _on_ros_image(self, image: np.ndarray, stamp: float, att) -> None:
-        self.slot.put(Frame(self._count, stamp or time.time(), prepare(image, self.size)))
+        self.slot.put(Frame(self._count, stamp or time.time(), prepare(image, self.size),
+                            aspect=image.shape[1] / image.shape[0]))
         if self._count == 0:
             self.set_status("open", f"ROS 2 images on {self.cfg.source.removeprefix('ros2:')}")
         self._count += 1
@@ -122,7 +124,8 @@ class Camera:
     def publish_frame(self, f: Frame) -> None:
         """The frame, small, on camera/<cam>/frame when someone listens (the ROS 2 bridge's heat maps)."""
         if self.frame_pub.matching_status.matching:
-            small = resize(f.image, min(FRAME_SIZE, self.size))
+            w = min(FRAME_SIZE, self.size)  # the camera's own aspect where it is known (ROS 2 cameras)
+            small = resize(f.image, (max(1, round(w / f.aspect)), w))
             self.frame_pub.put(encode(Image(camera=self.name, seq=f.seq, capture_time=f.capture_time), small))
 
     def set_status(self, state: str, message: str) -> None:
