@@ -488,3 +488,12 @@ def test_bridge_node_for_humble_and_jazzy():
                        for t in toks)
             node.close()
         sub.undeclare()
+    bridge = Bridge(Ros2Settings())  # bad frames are refused, and memory stays bounded
+    for bad in (np.zeros((2000, 10, 3), np.uint8), np.zeros((10, 10), np.uint8)):
+        with pytest.raises(ValueError, match="expected"):
+            bridge.frame("a", 0, bad)
+    for i in range(64):
+        bridge.frame(f"c{i}", 0, np.zeros((4, 4, 3), np.uint8))
+    with pytest.raises(ValueError, match="64 cameras"):
+        bridge.frame("one-too-many", 0, np.zeros((4, 4, 3), np.uint8))
+    bridge.frame("c0", 1, np.zeros((4, 4, 3), np.uint8))  # a known camera goes on

@@ -23,6 +23,8 @@ from shared.config import Ros2Settings
 from shared.wire import Event, Score
 
 FRAMES_KEPT = 64  # frames kept per camera, waiting for their scores
+MAX_CAMERAS = 64  # cameras whose frames are kept (a publisher inventing names must not grow memory)
+MAX_SIDE = 1024  # frames larger than this are refused (the encoder sends 160 px)
 
 
 def ros_name(camera: str) -> str:
@@ -45,16 +47,24 @@ class Bridge:
         self.settings, self.vmax = settings, (1.0 if paper else None)
         self.frames: dict[str, OrderedDict[int, np.ndarray]] = {}
 
+    def topic(self, camera: str, what: str) -> str:
+        """The ROS topic of a camera's ``score``, ``event`` or ``heatmap``."""
+        base = f"{self.settings.namespace.rstrip('/')}/{ros_name(camera)}"
+        return f"{base}/heatmap/compressed" if what == "heatmap" else f"{base}/{what}"
+
     def topics(self, camera: str) -> list[tuple[str, str]]:
         """(topic, msgtype) of what is published for a camera."""
-        base = f"{self.settings.namespace.rstrip('/')}/{ros_name(camera)}"
-        out = [(f"{base}/score", ros2.FLOAT32), (f"{base}/event", ros2.STRING)]
+        out = [(self.topic(camera, "score"), ros2.FLOAT32), (self.topic(camera, "event"), ros2.STRING)]
         if self.settings.heatmap:
-            out.append((f"{base}/heatmap/compressed", ros2.COMPRESSED))
+            out.append((self.topic(camera, "heatmap"), ros2.COMPRESSED))
         return out
 
     def frame(self, camera: str, seq: int, image: np.ndarray) -> None:
-        """A frame (RGB uint8) its heat map will be drawn on."""
+        """A frame (RGB uint8) its heat map will be drawn on; ValueError for one too large or too many cameras."""
+        if image.ndim != 3 or image.shape[2] != 3 or max(image.shape[:2]) > MAX_SIDE:
+            raise ValueError(f"frame of shape {list(image.shape)}: expected (H, W, 3), sides up to {MAX_SIDE}")
+        if camera not in self.frames and len(self.frames) >= MAX_CAMERAS:
+            raise ValueError(f"camera {camera!r}: frames of {MAX_CAMERAS} cameras are kept already")
         kept = self.frames.setdefault(camera, OrderedDict())
         kept[seq] = image
         while len(kept) > FRAMES_KEPT:
@@ -62,19 +72,18 @@ class Bridge:
 
     def score(self, s: Score) -> list[RosMessage]:
         """The score message, and the heat map when the frame and its map are there."""
-        (score_topic, _), *_rest = self.topics(s.camera)
-        out = [RosMessage(score_topic, ros2.FLOAT32, ros2.float32_msg(s.score))]
+        out = [RosMessage(self.topic(s.camera, "score"), ros2.FLOAT32, ros2.float32_msg(s.score))]
         frames = self.frames.get(s.camera, {})
         image = frames.pop(s.seq, None) if self.settings.heatmap else None
         for old in [k for k in frames if k < s.seq]:
             del frames[old]
         if image is not None and s.map is not None and s.seq % self.settings.heatmap_every == 0:
             over = ros2.overlay(image, np.asarray(s.map, dtype=np.float32), vmax=self.vmax)
-            out.append(RosMessage(self.topics(s.camera)[2][0], ros2.COMPRESSED,
+            out.append(RosMessage(self.topic(s.camera, "heatmap"), ros2.COMPRESSED,
                                   ros2.compressed_msg(ros2.jpeg(over), s.capture_time, ros_name(s.camera))))
         return out
 
     def event(self, e: Event) -> RosMessage:
         body = json.dumps({"camera": e.camera, "seq": e.seq, "stamp": e.capture_time, "score": e.score,
                            "rank": e.rank})
-        return RosMessage(self.topics(e.camera)[1][0], ros2.STRING, ros2.string_msg(body))
+        return RosMessage(self.topic(e.camera, "event"), ros2.STRING, ros2.string_msg(body))

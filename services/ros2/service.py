@@ -106,8 +106,8 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
 
         def on_frame(sample: zenoh.Sample) -> None:
             msg, arr = decode(sample.payload.to_bytes(), Image)
-            if arr is None or arr.ndim != 3 or arr.shape[2] != 3:
-                raise WireError("expected an (H, W, 3) image")
+            if arr is None or msg.camera != keys.camera_of(str(sample.key_expr)):
+                raise WireError("expected an image of the key's camera")
             bridge.frame(msg.camera, msg.seq, arr.copy())
 
         def on_score(sample: zenoh.Sample) -> None:
