@@ -84,7 +84,12 @@ def open_source(args: argparse.Namespace, spec: str, cfg: IvmConfig, limit: int 
             z["connect"] = connect
         if getattr(args, "cfg", None):
             z["cfg"] = args.cfg
-        return Ros2Source(spec, ZenohSettings(**z), cfg.input_size, stride=cfg.stride, limit=limit,
+        from pydantic import ValidationError
+        try:
+            zs = ZenohSettings(**z)
+        except ValidationError as e:
+            raise ValueError(f"Zenoh settings: {e.errors()[0]['msg']}") from None
+        return Ros2Source(spec, zs, cfg.input_size, stride=cfg.stride, limit=limit,
                           idle=getattr(args, "idle", 0.0) or 0.0,
                           log=lambda m: print(f"ivm {args.cmd}: {m}", file=sys.stderr, flush=True))
     return FrameSource(spec, cfg.input_size, stride=cfg.stride, limit=limit, topic=getattr(args, "topic", None))

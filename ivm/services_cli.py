@@ -219,6 +219,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     if not deploy.torch_threads and {"encoder", "memory"} <= set(deploy.services):
         # both torch services on these cores: one thread each (measured: 1 camera 10.4 -> 15.9 fps on 2 cores)
         deploy.torch_threads = 1
+    if deploy.security is None:
+        zenoh_config(deploy.zenoh)  # a bad Zenoh file or --cfg is one line now, before any service starts
     attach = bool(deploy.security is None and deploy.hub and not deploy.router and router_at(deploy.hub[0]))
     if attach:  # e.g. rmw_zenohd on 7447: every ivm session becomes its client instead of taking the port
         print(f"ivm up: a router already listens on {deploy.hub[0]} (rmw_zenohd?): the services attach to it "

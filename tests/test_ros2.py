@@ -497,3 +497,18 @@ def test_bridge_node_for_humble_and_jazzy():
     with pytest.raises(ValueError, match="64 cameras"):
         bridge.frame("one-too-many", 0, np.zeros((4, 4, 3), np.uint8))
     bridge.frame("c0", 1, np.zeros((4, 4, 3), np.uint8))  # a known camera goes on
+
+
+def test_bad_ros_and_zenoh_flags_are_one_line_errors(tmp_path, capsys):
+    from ivm.cli import main
+    cases = [(["up", "--cfg", "no/such/key:1", "--run-dir", str(tmp_path / "r")], 1, "unknown key"),
+             (["up", "--zenoh-config", str(tmp_path / "none.json5"), "--run-dir", str(tmp_path / "r")], 1,
+              "No such file"),
+             (["run", "ros2:camera", "--out", str(tmp_path / "o")], 2, "fully qualified name"),
+             (["run", f"ros2:{TOPIC}", "--cfg", "nocolon", "--out", str(tmp_path / "o")], 2, "KEY:VALUE"),
+             (["run", str(tmp_path / "none.mcap"), "--out", str(tmp_path / "o")], 2, "no such file")]
+    for argv, rc, says in cases:
+        assert main(argv) == rc, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0], (argv, err)
+    assert not (tmp_path / "r" / "encoder.log").exists()  # ivm up stopped before starting anything

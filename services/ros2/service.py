@@ -121,10 +121,11 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
 
         subs = [session.declare_subscriber(keys.score("*"), guard("score", on_score)),
                 session.declare_subscriber(keys.event("*"), guard("event", on_event))]
-        if cfg.heatmap:
+        heatmaps = cfg.heatmap and deploy.settings.mode == "local"  # the paper's whole-frame cube has no map
+        if heatmaps:  # the encoders send their frames only while someone subscribes
             subs.append(session.declare_subscriber(keys.frame("*"), guard("frame", on_frame)))
         log(SERVICE, f"ROS 2 node {cfg.node} on domain {domain} (zid {node.zid}): publishing "
-                     f"{cfg.namespace}/<camera>/score, event" + (", heatmap/compressed" if cfg.heatmap else ""))
+                     f"{cfg.namespace}/<camera>/score, event" + (", heatmap/compressed" if heatmaps else ""))
         try:
             while not stop.wait(0.5):
                 pass
