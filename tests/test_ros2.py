@@ -327,6 +327,7 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
             # the camera's ROS tokens are declared by the bridge at start
             tokens = [ros2.parse_token(str(r.ok.key_expr)) for r in session.liveliness().get(f"@ros2_lv/{DOMAIN}/**")]
             frames = bikes_frames(bikes, 48, (240, 320))
+            encoder_log = tmp_path / "run" / "encoder.log"
             t0, gid, sent = 1.7e9, bytes(range(16)), {}
             bad = bad_messages()
             for i, f in enumerate(frames):
@@ -339,10 +340,12 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
                     enc = ("rgb8", "bgr8", "mono8")[i % 4]
                     img = f if enc == "rgb8" else f[..., ::-1] if enc == "bgr8" else f[..., 1]
                     pub.put(ros2.image_msg(img, stamp, "cam", enc), attachment=att)
-                if i % 8 == 5 and bad:  # bad input among the good: refused, the camera goes on
-                    msgtype, payload, _ = bad.pop(0)
-                    (pub if msgtype == ros2.IMAGE else cpub).put(payload, attachment=att)
                 time.sleep(0.125)
+                if i % 8 == 5 and bad:  # bad input among the good: refused in one line, the camera goes on
+                    msgtype, payload, says = bad.pop(0)
+                    (pub if msgtype == ros2.IMAGE else cpub).put(payload, attachment=att)
+                    # the newest message is decoded when the encoder is free: nothing newer until it was
+                    wait_for(lambda says=says: says in encoder_log.read_text(), 30, f"the refusal of {says}", up)
             score_topic, heat_topic = "/ivm/front/score", "/ivm/front/heatmap/compressed"
             wait_for(lambda: len(seen.of(heat_topic)) >= 10 and len(seen.of(score_topic)) >= 20, 60,
                      "ROS scores and heat maps", up)
@@ -362,7 +365,7 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
             assert events and all(round(e["stamp"], 3) in sent for e in events), events
             assert not seen.errors, seen.errors[:3]
             # the bad messages were each refused in one line by the encoder, which went on
-            log = (tmp_path / "run" / "encoder.log").read_text()
+            log = encoder_log.read_text()
             for _, _, says in bad_messages():
                 assert sum(says in line and "refused a message on" in line for line in log.splitlines()) == 1, says
             # liveliness: the node and a publisher per topic, with the declared types and hashes

@@ -62,6 +62,13 @@ class LatestSlot:
         if self.notify is not None:
             self.notify.set()
 
+    def wait_empty(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for the slot to be taken; whether it is empty."""
+        with self.cond:
+            if self.frame is not None and not self.closed:
+                self.cond.wait(timeout)
+            return self.frame is None
+
     def take(self, timeout: float = 0.0) -> Frame | None:
         with self.cond:
             if self.frame is None and timeout:

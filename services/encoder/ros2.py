@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import signal
 import threading
+import time
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -19,7 +20,6 @@ import zenoh
 from shared import ros2
 from shared.config import ZenohSettings
 
-from .cameras import Frame, LatestSlot
 from .sources import SourceError, resize
 
 PREFIX = "ros2:"
@@ -35,22 +35,41 @@ def ros2_topic(spec: str) -> str | None:
         raise SourceError(f"camera source {spec}: {e}") from None
 
 
-OnImage = Callable[[np.ndarray, float, "ros2.Attachment | None"], None]
-
-
 class Ros2Images:
-    """Subscribes to a ROS 2 image topic; ``on_image(rgb, stamp, attachment)`` per message, ``on_error(line)``."""
+    """A ROS 2 image topic, newest message first, decoded only when asked for (``next``).
 
-    def __init__(self, session: zenoh.Session, topic: str, on_image: OnImage, on_error: Callable[[str], None],
+    The Zenoh callback only keeps the newest sample (an older one not yet taken is counted in
+    ``dropped``), so a camera faster than the model costs no decoding of frames that would be
+    dropped anyway.  ``next(timeout)`` decodes the newest sample: (RGB image, header stamp,
+    attachment or None), or None when none came or it was refused (``on_error`` gets one line).
+    """
+
+    def __init__(self, session: zenoh.Session, topic: str, on_error: Callable[[str], None],
                  domain: int | None = None) -> None:
-        self.topic, self.on_image, self.on_error = topic, on_image, on_error
+        self.topic, self.on_error = topic, on_error
         self.domain = ros2.domain_id() if domain is None else domain
         self.keys = [ros2.topic_key(topic, t, self.domain) for t in ros2.IMAGE_TYPES]
-        self.received = self.refused = 0
+        self.received = self.refused = self.dropped = 0
         self.reasons: dict[str, int] = {}  # how often each reason was seen: logged the 1st, 2nd, 4th, 8th... time
+        self.cond = threading.Condition()
+        self.newest: zenoh.Sample | None = None
         self.subs = [session.declare_subscriber(k, self._on_sample) for k in self.keys]
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        with self.cond:
+            if self.newest is not None:
+                self.dropped += 1
+            self.newest = sample
+            self.received += 1
+            self.cond.notify_all()
+
+    def next(self, timeout: float = 0.5) -> tuple[np.ndarray, float, ros2.Attachment | None] | None:
+        with self.cond:
+            if self.newest is None:
+                self.cond.wait(timeout)
+            sample, self.newest = self.newest, None
+        if sample is None:
+            return None
         key = str(sample.key_expr)
         try:
             msgtype = ros2.parse_topic_key(key).msgtype
@@ -61,12 +80,12 @@ class Ros2Images:
                     att = ros2.Attachment.decode(sample.attachment.to_bytes())
                 except ros2.RosError:
                     att = None  # an older rmw_zenoh's attachment: the image is still good
-            self.received += 1
-            self.on_image(image, stamp, att)
+            return image, stamp, att
         except ros2.RosError as e:
             self._refuse(key, str(e))
         except Exception as e:  # noqa: BLE001 - one bad message must not silence the camera
             self._refuse(key, f"{type(e).__name__}: {e}")
+        return None
 
     def _refuse(self, key: str, reason: str) -> None:
         """One line per refusal; a reason that repeats (a camera in an unknown encoding) is logged less and less."""
@@ -95,6 +114,8 @@ class Ros2Source:
         if self.topic is None:
             raise SourceError(f"source {spec}: expected ros2:/TOPIC")
         self.zenoh, self.log = zenoh_settings, log
+        if self.stride > 1:
+            log(f"{spec}: --stride is not applied to a live topic (the newest message is taken when the model is free)")
         self.errors: list[str] = []
         self.stamps: dict[int, tuple[float, int]] = {}
         self.kind = "ros2"
@@ -104,13 +125,7 @@ class Ros2Source:
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         from shared.transport import open_session, zenoh_config
-        slot, count, seen = LatestSlot(), 0, [0]
-
-        def on_image(image: np.ndarray, stamp: float, att: ros2.Attachment | None) -> None:
-            seen[0] += 1
-            if (seen[0] - 1) % self.stride == 0:
-                slot.put(Frame(seen[0] - 1, stamp, resize(image, self.size) if self.size else image))
-
+        count = 0
         stop = threading.Event()
         previous = None
         if threading.current_thread() is threading.main_thread():
@@ -120,28 +135,29 @@ class Ros2Source:
                 self.log("Ctrl-C: stopping after this frame")
             previous = signal.signal(signal.SIGINT, on_sigint)
         with open_session(zenoh_config(self.zenoh), "ros2 source") as session:
-            subs = Ros2Images(session, self.topic, on_image, self.log)
+            subs = Ros2Images(session, self.topic, self.log)
             self.log(f"subscribed to {', '.join(subs.keys)}")
-            waited = 0.0
+            waited, since = 0.0, time.monotonic()
             try:
                 while not (self.limit and count >= self.limit) and not stop.is_set():
-                    f = slot.take(0.5)
-                    if f is None:
-                        waited += 0.5
+                    got = subs.next(0.5)
+                    if got is None:
+                        waited = time.monotonic() - since
                         if self.idle and waited >= self.idle:
                             self.log(f"no message on {self.topic} for {self.idle:.0f}s: ending")
                             return
                         continue
-                    waited = 0.0
-                    self.stamps[count] = (f.capture_time, 0)
-                    yield count, f.image
+                    since = time.monotonic()
+                    image, stamp, _ = got
+                    self.stamps[count] = (stamp, 0)
+                    yield count, resize(image, self.size) if self.size else image
                     count += 1
             finally:
                 if previous is not None and not stop.is_set():
                     signal.signal(signal.SIGINT, previous)
                 subs.undeclare()
-                if slot.dropped:
-                    self.errors.append(f"{slot.dropped} messages dropped while the model was busy (latest wins)")
+                if subs.dropped:
+                    self.errors.append(f"{subs.dropped} messages dropped while the model was busy (latest wins)")
                 if subs.refused:
                     self.errors.append(f"{subs.refused} messages refused")
 

@@ -69,14 +69,16 @@ class Camera:
         self.frame_pub = session.declare_publisher(keys.frame(cam.name), encoding=FRAMED)
         self.reader: CameraReader | None = None
         self.sub = None
+        self.puller: threading.Thread | None = None
         self.size = size
         self.published = 0
         topic = ros2_topic(cam.source)
         if topic is not None:
             self._count = 0
-            self.sub = Ros2Images(session, topic, self._on_ros_image,
-                                  lambda line: log(SERVICE, f"camera {self.name}: {line}"))
+            self.sub = Ros2Images(session, topic, lambda line: log(SERVICE, f"camera {self.name}: {line}"))
             self.set_status("dropped", f"waiting for ROS 2 images on {topic} ({', '.join(self.sub.keys)})")
+            self.puller = threading.Thread(target=self._pull_ros_images, args=(stop,), name=f"ros2-{cam.name}",
+                                           daemon=True)
         elif cam.source.startswith("zenoh/"):
             self._count = 0
             self.sub = session.declare_subscriber(cam.source.removeprefix("zenoh/"), self._on_image)
@@ -114,12 +116,20 @@ class Camera:
         except Exception as e:  # noqa: BLE001 - one bad image must not silence the camera
             log(SERVICE, f"camera {self.name}: refused an image on {key} ({type(e).__name__}: {e})")
 
-    def _on_ros_image(self, image: np.ndarray, stamp: float, att) -> None:
-        self.slot.put(Frame(self._count, stamp or time.time(), prepare(image, self.size),
-                            aspect=image.shape[1] / image.shape[0]))
-        if self._count == 0:
-            self.set_status("open", f"ROS 2 images on {self.cfg.source.removeprefix('ros2:')}")
-        self._count += 1
+    def _pull_ros_images(self, stop: threading.Event) -> None:
+        """Decode the newest ROS 2 message each time the slot is free (older ones are dropped undecoded)."""
+        while not stop.is_set():
+            if not self.slot.wait_empty(0.5):
+                continue
+            got = self.sub.next(0.5)
+            if got is None:
+                continue
+            image, stamp, _ = got
+            self.slot.put(Frame(self._count, stamp or time.time(), prepare(image, self.size),
+                                aspect=image.shape[1] / image.shape[0]))
+            if self._count == 0:
+                self.set_status("open", f"ROS 2 images on {self.cfg.source.removeprefix('ros2:')}")
+            self._count += 1
 
     def publish_frame(self, f: Frame) -> None:
         """The frame, small, on camera/<cam>/frame when someone listens (the ROS 2 bridge's heat maps)."""
@@ -132,7 +142,7 @@ class Camera:
         r = self.reader
         self.status = CameraStatus(camera=self.name, state=state, message=message,
                                    frames=r.frames if r else self._count, last_seq=r.last_seq if r else -1,
-                                   dropped_frames=self.slot.dropped)
+                                   dropped_frames=self.slot.dropped + getattr(self.sub, "dropped", 0))
         self.status_pub.put(to_json(self.status))
         if state != "open" or message:
             log(SERVICE, f"camera {self.name}: {state}{' (' + message + ')' if message else ''}")
@@ -164,8 +174,9 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
         # one queryable per camera: a camera board's access control allows it its own cameras' keys only
         qbls = [session.declare_queryable(keys.status(cam.name), status_answer(cam)) for cam in cams]
         for cam in cams:
-            if cam.reader:
-                cam.reader.start()
+            for t in (cam.reader, cam.puller):
+                if t is not None:
+                    t.start()
         log(SERVICE, f"{encoder.name} on {cfg.device}, input {cfg.input_size}px, cameras "
                      + ", ".join(f"{c.name}={c.cfg.source}" for c in cams) + f"; publishing {keys.features()}")
         announced = False
@@ -200,8 +211,9 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
             for q in qbls:
                 q.undeclare()
             for cam in cams:
-                if cam.reader:
-                    cam.reader.join(timeout=5)
+                for t in (cam.reader, cam.puller):
+                    if t is not None:
+                        t.join(timeout=5)
                 if cam.sub is not None:
                     cam.sub.undeclare()
             log(SERVICE, "stopped: " + ", ".join(f"{c.name} {c.published} frames published" for c in cams))
