@@ -35,6 +35,7 @@ TOPIC = "/camera/image_raw"
 DOMAIN = 7
 FRAMES = 250  # every frame of bikes.mp4, as the issue asks: scene cuts at 30, 187, 242
 SIZE = 160  # the runs' input size: the bags hold the frames at that size, as the video's are resized
+PREFIX = 80  # frames of the db3 bag: online scores of a prefix equal the whole run's (no frame sees later ones)
 
 
 def bikes_frames(video: Path, n: int, size: int | tuple[int, int] = 320) -> list[np.ndarray]:
@@ -186,7 +187,7 @@ def bags(tmp_path_factory, bikes) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("bags")
     frames = bikes_frames(bikes, FRAMES, SIZE)
     write_bag(d / "raw_mcap", frames, "mcap", compressed=False)
-    write_bag(d / "png_db3", frames, "sqlite3", compressed=True)
+    write_bag(d / "png_db3", frames[:PREFIX], "sqlite3", compressed=True)
     return {"mcap": d / "raw_mcap", "db3": d / "png_db3"}
 
 
@@ -203,30 +204,42 @@ def run_ivm(*args: str) -> str:
     return buf.getvalue()
 
 
-def test_bags_give_the_videos_results(tmp_path, bikes, bags):
+@pytest.fixture
+def one_torch_thread():
+    """Runs in this process on cores shared with other processes: one thread (two that spin took 20x longer)."""
+    import torch
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_bags_give_the_videos_results(tmp_path, bikes, bags, one_torch_thread):
     common = ["--preset", "paper", "--memory-size", "100", "--input-size", str(SIZE)]
-    run_ivm("run", str(bikes), "--out", str(tmp_path / "video"), "--limit", str(FRAMES), *common)
+    run_ivm("run", str(bikes), "--out", str(tmp_path / "video"), *common)
     video = json.loads((tmp_path / "video" / "summary.json").read_text())
-    runs = {"mcap": [str(bags["mcap"]), "--topic", TOPIC],
-            "db3": [str(next(bags["db3"].glob("*.db3"))), "--topic", TOPIC + "/compressed"]}  # a .db3 of a folder
-    for name, src in runs.items():
+    video_scores = np.loadtxt(tmp_path / "video" / "results.txt")[:, 1]
+    for cut in (30, 187, 242):
+        assert any(abs(t["frame"] - cut) <= 2 for t in video["top"][:8]), (cut, video["top"])
+    runs = {"mcap": ([str(bags["mcap"]), "--topic", TOPIC], FRAMES),  # all 250 frames, Image rgb8
+            "db3": ([str(next(bags["db3"].glob("*.db3"))), "--topic", TOPIC + "/compressed"], PREFIX)}  # png
+    for name, (src, n) in runs.items():
         out = tmp_path / name
         run_ivm("run", *src, "--out", str(out), *common)
         summary = json.loads((out / "summary.json").read_text())
-        assert summary["frames"] == FRAMES
-        assert [t["frame"] for t in summary["top"]] == [t["frame"] for t in video["top"]], name
-        for cut in (30, 187, 242):
-            assert any(abs(t["frame"] - cut) <= 2 for t in summary["top"][:8]), (cut, summary["top"])
+        assert summary["frames"] == n
+        if n == FRAMES:
+            assert [t["frame"] for t in summary["top"]] == [t["frame"] for t in video["top"]], name
         got = np.loadtxt(out / "results.txt")
-        assert np.array_equal(got[:, 0], np.arange(FRAMES))
-        np.testing.assert_allclose(got[:, 1], np.loadtxt(tmp_path / "video" / "results.txt")[:, 1], atol=1e-5)
+        assert np.array_equal(got[:, 0], np.arange(n))
+        np.testing.assert_allclose(got[:, 1], video_scores[:n], atol=1e-5)
         stamps = np.loadtxt(out / "timestamps.txt")
-        assert stamps.shape == (FRAMES, 3)
-        np.testing.assert_allclose(stamps[:, 1], 1.7e9 + np.arange(FRAMES) / 30, atol=1e-6)
+        assert stamps.shape == (n, 3)
+        np.testing.assert_allclose(stamps[:, 1], 1.7e9 + np.arange(n) / 30, atol=1e-6)
         assert stamps[0, 2] == int(1.7e9 * 1e9) + 1000
 
 
-def test_bag_errors_and_learn_short(tmp_path, bags):
+def test_bag_errors_and_learn_short(tmp_path, bags, one_torch_thread):
     with pytest.raises(SourceError, match="no image topic /nope"):
         FrameSource(bags["mcap"], 64, topic="/nope")
     with pytest.raises(SourceError, match="no image topic /rosout_text"):
@@ -405,7 +418,8 @@ def test_ivm_run_on_a_live_ros2_topic(tmp_path, bikes):
     """``ivm run ros2:/TOPIC`` until Ctrl-C: the frame in hand is finished and every output is written."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    env = {**{k: v for k, v in os.environ.items() if not k.startswith(("IVM_", "ROS_"))}, "ROS_DOMAIN_ID": str(DOMAIN)}
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith(("IVM_", "ROS_"))}, "ROS_DOMAIN_ID": str(DOMAIN),
+           "OMP_WAIT_POLICY": "PASSIVE"}  # shared cores: torch's threads must not spin
     frames = bikes_frames(bikes, 40, (120, 160))
     with zenoh.open(zenoh_config(ZenohSettings(mode="router", connect=[], listen=[endpoint]))) as session:
         pub = session.declare_publisher(ros2.topic_key(TOPIC, ros2.IMAGE, DOMAIN, None))
