@@ -36,6 +36,11 @@ def zenoh_config(z: ZenohSettings, listen: list[str] | None = None) -> zenoh.Con
     return conf
 
 
+# the largest message each service takes, enforced by Zenoh before it allocates (larger ones are dropped):
+# the scorer only takes JSON (at most wire.MAX_JSON); the encoder camera images (a 4K RGB frame is 25 MB)
+MAX_MESSAGE = {"scorer": 16 << 20, "encoder": 128 << 20}
+
+
 def deploy_config(deploy: DeployConfig, role: str, listen: list[str] | None = None,
                   identity: str | None = None) -> zenoh.Config:
     """The Zenoh config of one process of a deployment; a secure one adds TLS, auth and (router) ACL.
@@ -46,6 +51,8 @@ def deploy_config(deploy: DeployConfig, role: str, listen: list[str] | None = No
     if role == "router":
         z = z.model_copy(update={"mode": "router", "connect": []})
     conf = zenoh_config(z, listen)
+    if role in MAX_MESSAGE:
+        conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE[role]))
     if deploy.security is not None:
         if role == "router":
             check_endpoints(z.listen if listen is None else listen, "router")
@@ -136,6 +143,25 @@ def guarded(service: str, handler: Callable[[zenoh.Query], None]) -> Callable[[z
         finally:
             query.drop()
     return run
+
+
+def payload_bytes(payload: zenoh.ZBytes, limit: int, what: str) -> bytes:
+    """The payload's bytes, or WireError when it is longer than ``limit`` (refused before it is copied;
+    the memory a large one took is handed back to the system)."""
+    n = len(payload)
+    if n > limit:
+        threading.Timer(0.2, trim_heap).start()  # once the sample (and its buffer) is gone
+        raise WireError(f"{what}: {n} bytes, more than such a message may have ({limit})")
+    return payload.to_bytes()
+
+
+def trim_heap() -> None:
+    """Give freed heap memory back to the system (glibc keeps it otherwise): after large refused payloads."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def query_payload(query: zenoh.Query) -> bytes:

@@ -346,6 +346,28 @@ def test_a_bounded_fuzz_run_changes_nothing_and_every_service_keeps_answering(st
     assert from_json(get(session, keys.memory("rear", "state"))[0][1], MemoryState).refused > 0  # it answers
 
 
+def test_large_refused_payloads_leave_no_memory_behind(streamed):
+    """40 MB publications on the memory's and the scorer's keys are refused (the memory before copying
+    them, the scorer's transport before allocating them); neither service's RSS stays up."""
+    from ivm.bench_pipeline import _rss_mb, _service_pids
+    session, keys = streamed["session"], streamed["keys"]
+    pids = _service_pids(streamed["tmp"] / "run")
+    before = {svc: _rss_mb(pids[svc]) for svc in ("memory", "scorer")}
+    refused = from_json(get(session, keys.memory("front", "state"))[0][1], MemoryState).refused
+    big = b"IVM\x01" + b"\x00" * (40 << 20)
+    for key in (keys.features("front"), keys.raw("front")):
+        pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        for _ in range(4):
+            pub.put(big)
+        pub.undeclare()
+    wait_for(lambda: from_json(get(session, keys.memory("front", "state"))[0][1], MemoryState).refused
+             >= refused + 4, 60, "the memory to refuse the large publications", [streamed["up"]])
+    time.sleep(2)
+    for svc, mb in before.items():
+        assert _rss_mb(pids[svc]) < mb + 25, f"{svc}: RSS {mb:.0f} MB before, {_rss_mb(pids[svc]):.0f} MB after"
+    assert json.loads(get(session, keys.scorer("front", "top"))[0][1])["frames"] == FRAMES  # still answering
+
+
 def test_a_killed_service_is_restarted_until_the_limit_then_up_stops_the_rest(streamed):
     seen, up = streamed["seen"], streamed["up"]
     others = (seen.tokens("encoder"), seen.tokens("memory"))

@@ -66,6 +66,7 @@ class MemoryNode:
         self.settings, self.cfg, self.name = settings, cfg, settings.name
         H, W = feature_hw
         self.feature_shape = (channels, H, W)
+        self.max_payload = (64 << 10) + 8 * channels * H * W  # one frame's features, float64 at most, and a header
         self.backbone = backbone
         self.file = Path(settings.file) if settings.file else None
         self.frames = self.refused = self.dropped = 0

@@ -34,6 +34,7 @@ from shared.transport import (
     guarded,
     instance_id,
     log,
+    payload_bytes,
     query_payload,
     reply_error,
     reply_json,
@@ -184,7 +185,8 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
             if worker is None:
                 return  # a camera that another memory service serves
             try:
-                msg, arr = decode(sample.payload.to_bytes(), Features)
+                data = payload_bytes(sample.payload, worker.node.max_payload, f"features of camera {camera}")
+                msg, arr = decode(data, Features)
                 if msg.camera != camera:
                     raise WireError(f"header camera {msg.camera!r} does not match the key's {camera!r}")
                 worker.node.check_features(msg)

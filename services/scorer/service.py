@@ -15,8 +15,19 @@ import threading
 import zenoh
 
 from shared.config import DeployConfig
-from shared.transport import JSON, RemoteError, StopFlag, get, guarded, instance_id, log, reply_json, service_session
-from shared.wire import RawScore, RecentScores, WireError, from_json, to_json
+from shared.transport import (
+    JSON,
+    RemoteError,
+    StopFlag,
+    get,
+    guarded,
+    instance_id,
+    log,
+    payload_bytes,
+    reply_json,
+    service_session,
+)
+from shared.wire import MAX_JSON, RawScore, RecentScores, WireError, from_json, to_json
 
 from .node import ScorerNode
 
@@ -46,7 +57,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
         def on_raw(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             try:
-                raw = from_json(sample.payload.to_bytes(), RawScore)
+                raw = from_json(payload_bytes(sample.payload, MAX_JSON, "RawScore message"), RawScore)
                 if raw.camera != keys.camera_of(key):
                     raise WireError(f"camera {raw.camera!r} does not match the key")
                 with lock:
