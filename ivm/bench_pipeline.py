@@ -102,7 +102,7 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
             up = subprocess.Popen([*ivm, "up", "-c", str(tmp / "bench.yaml"), "--run-dir", str(tmp / "run")], env=env,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             t_first = None
-            deadline = time.monotonic() + 300
+            deadline = time.monotonic() + 300 + warmup + seconds
             while time.monotonic() < deadline:
                 time.sleep(1.0)
                 if up.poll() is not None:
@@ -150,8 +150,13 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
     for svc, series in rss.items():
         after = [v for t, v in series if t >= warmup]
         if after:
+            head = [v for t, v in series if warmup <= t < warmup + 60]
+            tail = [v for t, v in series if t >= warmup + seconds - 60]
+            first, last = float(np.median(head or after)), float(np.median(tail or after))
             mem[svc] = {"mb_start": round(after[0], 1), "mb_end": round(after[-1], 1), "mb_max": round(max(after), 1),
-                        "growth_pct": round(100 * (after[-1] - after[0]) / after[0], 1)}
+                        "growth_pct": round(100 * (after[-1] - after[0]) / after[0], 1),
+                        "first_minute_mb": round(first, 1), "last_minute_mb": round(last, 1),
+                        "minute_growth_pct": round(100 * (last - first) / first, 1)}
     return {"cameras": cameras, "realtime": realtime, "seconds": seconds, "warmup": warmup,
             "total_fps": round(sum(c.get("fps", 0) for c in per_cam.values()), 2), "per_camera": per_cam,
             "rss": mem, "settings": settings or {}, "torch_threads": torch_threads,
@@ -173,4 +178,5 @@ def print_report(res: dict) -> None:
               f"p99 {lat['p99']} ms, dropped {c['dropped']}")
     for svc, m in res["rss"].items():
         print(f"  {svc} RSS {m['mb_start']} -> {m['mb_end']} MB after the warm-up (max {m['mb_max']}, "
-              f"{m['growth_pct']:+.1f}%)")
+              f"{m['growth_pct']:+.1f}%); median of the first minute {m['first_minute_mb']} MB, of the last "
+              f"{m['last_minute_mb']} MB ({m['minute_growth_pct']:+.1f}%)")
