@@ -49,9 +49,13 @@ class LatestSlot:
         self.closed = False
 
     def put(self, frame: Frame, block: bool = False, stop: threading.Event | None = None) -> None:
+        """Offer a frame; with ``block`` wait until the previous one was taken, and stamp the frame's
+        capture time then (a file's frame enters the pipeline when it is offered, not when it was decoded)."""
         with self.cond:
             while block and self.frame is not None and not self.closed and not (stop and stop.is_set()):
                 self.cond.wait(0.1)
+            if block:
+                frame.capture_time = time.time()
             if self.frame is not None:
                 self.dropped += 1
             self.frame = frame
