@@ -39,13 +39,14 @@ from shared.wire import (
 )
 
 
-def client_session(deploy: DeployConfig, identity: str | None = None) -> zenoh.Session:
+def client_session(deploy: DeployConfig, identity: str | None = None, role: str = "client") -> zenoh.Session:
     """A peer that listens on loopback only and connects where the config says; in a secure
-    deployment a TLS client under ``identity`` (default ``security.identities.client``, viewer)."""
+    deployment a TLS client under ``identity`` (default: the role's, ``security.identities.client``:
+    viewer).  Role ``web`` (``ivm web``) waits for a router that is still starting."""
     z = deploy.zenoh.model_copy(update={"mode": "peer" if deploy.zenoh.mode == "router" else deploy.zenoh.mode})
-    conf = deploy_config(deploy.model_copy(update={"zenoh": z}), "client",
+    conf = deploy_config(deploy.model_copy(update={"zenoh": z}), role,
                          listen=["tcp/127.0.0.1:0"] if z.mode == "peer" else [], identity=identity)
-    return open_session(conf, "client")
+    return open_session(conf, role)
 
 
 def refused(deploy: DeployConfig, identity: str | None, what: str, e: NoReply) -> RemoteError:

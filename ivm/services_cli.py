@@ -1,4 +1,4 @@
-"""``ivm up | router | encoder | memory | scorer | watch``: the Zenoh services and their clients.
+"""``ivm up | router | encoder | memory | scorer | watch | web``: the Zenoh services and their clients.
 
 Every command takes the shared flags of zenoh-python's examples (``-m/--mode``,
 ``-e/--connect``, ``-l/--listen``) and ``-c/--config`` for an ivm deploy file (see deploy/).
@@ -116,6 +116,15 @@ def cmd_watch(args: argparse.Namespace) -> None:
           seconds=args.seconds, as_json=args.json, identity=args.identity)
 
 
+def cmd_web(args: argparse.Namespace) -> None:
+    from .web.service import main
+    deploy = deploy_from(args)
+    for field in ("port", "host"):
+        if getattr(args, field) is not None:
+            setattr(deploy.web, field, getattr(args, field))
+    main(deploy, identity=args.identity)
+
+
 def cmd_certs(args: argparse.Namespace) -> None:
     from shared.certs import make_certs
     names = make_certs(args.dir, boards=args.board or [], hosts=args.host or [], days=args.days,
@@ -166,6 +175,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     from shared.transport import StopFlag, deploy_config, open_session, zenoh_config
     from shared.wire import CameraStatus, Score, WireError, from_json
     deploy = deploy_from(args)
+    if args.web_port is not None:
+        deploy.web.port = args.web_port
     if "encoder" in deploy.services and not deploy.cameras:
         from .data import bundled_video
         deploy.cameras = [{"name": "bikes", "source": str(bundled_video())}]  # validated by pydantic
@@ -188,6 +199,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     try:
         if deploy.router:
             procs.append(("router", _spawn(base + ["router", "-c", str(cfg_file)], run_dir, "router")))
+        if args.web:  # before the encoder, to see the first frames (identity: security.identities.web)
+            procs.append(("web", _spawn(base + ["web", "-c", str(cfg_file)], run_dir, "web")))
         for svc in SERVICE_ORDER:
             if svc in deploy.services:
                 procs.append((svc, _spawn(base + [svc, "-c", str(cfg_file)], run_dir, svc)))
@@ -249,6 +262,9 @@ def cmd_up(args: argparse.Namespace) -> int:
             where = (f"-c {args.config} --identity viewer" if deploy.security else
                      f"-e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}")
             print(f"  try:     ivm watch {where}   |   ivm memory state {where}")
+            if args.web:
+                print(f"  web:     http://{deploy.web.host}:{deploy.web.port}/" if deploy.web.port else
+                      f"  web:     see {run_dir}/web.log for its port")
             print(f"  logs:    {run_dir}   (Ctrl-C stops everything)", flush=True)
             quiet_since: float | None = None
             restarts: dict[str, list[float]] = {}  # when each service was restarted
@@ -308,6 +324,9 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
                         "then stop everything and exit 1 (0: stop at the first death)")
     u.add_argument("--exit-when-done", action="store_true",
                    help="stop when every (finite) camera has finished and its last frame was scored")
+    u.add_argument("--web", action="store_true", help="also start the live web view (ivm web; identity "
+                   "security.identities.web in a secure deployment)")
+    u.add_argument("--web-port", type=int, help="its HTTP port (default web.port of the config, 8080)")
     add_settings(u)
     u.set_defaults(func=cmd_up)
 
@@ -354,6 +373,14 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     c.add_argument("--passwords", action="store_true",
                    help="also NAME.password per identity and the router's users.txt (security.passwords: true)")
     c.set_defaults(func=cmd_certs)
+
+    v = sub.add_parser("web", help="the live web view: cameras with their novelty maps, scores, interesting frames, "
+                       "memories and their controls")
+    v.add_argument("--port", type=int, help="HTTP port (default web.port of the config, 8080; 0: any free one)")
+    v.add_argument("--host", help="address to listen on (default web.host, 127.0.0.1)")
+    add_identity_flag(v)
+    add_zenoh_flags(v)
+    v.set_defaults(func=cmd_web)
 
     w = sub.add_parser("watch", help="print live scores (and events) per camera")
     w.add_argument("camera_name", nargs="?", help="one camera (default all)")

@@ -245,6 +245,19 @@ class ScorerSettings(BaseModel):
     results_dir: str | None = Field(None, description="write <camera>.txt in the SubT results format here")
 
 
+class WebSettings(BaseModel):
+    """The live web view (``ivm web``, ``ivm up --web``) and the previews the encoder sends it."""
+
+    model_config = ConfigDict(extra="forbid")
+    host: str = Field("127.0.0.1", description="ivm web listens here (loopback by default)")
+    port: int = Field(8080, ge=0, le=65535, description="ivm web's HTTP port (0: any free one)")
+    preview_fps: float = Field(5.0, ge=0, le=30, description="encoder: at most this many previews a second per "
+                               "camera, only while someone subscribes (0: none)")
+    preview_width: int = Field(320, ge=32, le=1920, description="encoder: previews are at most this wide")
+    timeline: int = Field(600, ge=10, le=100_000, description="scores kept per camera for the timeline")
+    gallery: int = Field(48, ge=1, le=10_000, description="interesting frames kept in the gallery")
+
+
 class DeployConfig(BaseModel):
     """Where the services run and how they talk (a YAML file; see deploy/)."""
 
@@ -260,6 +273,7 @@ class DeployConfig(BaseModel):
     cameras: list[CameraSettings] = Field(default_factory=list)
     memories: list[MemorySettings] = Field(default_factory=lambda: [MemorySettings()])
     scorer: ScorerSettings = Field(default_factory=ScorerSettings)
+    web: WebSettings = Field(default_factory=WebSettings)
     settings: IvmConfig = Field(default_factory=IvmConfig)
     torch_threads: int = Field(0, ge=0, description="torch threads per service (0: torch's default; ivm up "
                                "running the encoder and the memory together makes it 1)")

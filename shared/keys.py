@@ -18,7 +18,7 @@ import re
 # a name is one key chunk: no '/', no wildcard or selector characters, no spaces
 NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
-CAMERA_TOPICS = ("features", "raw", "score", "event", "status", "image")
+CAMERA_TOPICS = ("features", "raw", "score", "event", "status", "image", "preview")
 MEMORY_OPS = ("read", "write", "step", "learn", "state", "snapshot", "restore", "reset", "rates", "recent")
 SCORER_QUERIES = ("top", "window")
 
@@ -37,6 +37,7 @@ class Keys:
     * ``camera/<cam>/raw``: memory -> scorer, the frame's raw interestingness (JSON)
     * ``camera/<cam>/score`` and ``.../event``: scorer -> anyone (JSON)
     * ``camera/<cam>/status``: encoder's camera state: open, dropped, finished (JSON)
+    * ``camera/<cam>/preview``: encoder -> web view, a small JPEG of some frames (framed, at most a few Hz)
     * ``memory/<name>/<op>``: queryables of the memory service (``MEMORY_OPS``)
     * ``scorer/<cam>/{top,window}``: queryables of the scorer service
     * ``alive/<service>/<id>``: liveliness tokens
@@ -71,6 +72,9 @@ class Keys:
 
     def image(self, cam: str = "*") -> str:
         return self.camera(cam, "image")
+
+    def preview(self, cam: str = "*") -> str:
+        return self.camera(cam, "preview")
 
     def memory(self, name: str = "*", op: str = "*") -> str:
         if op != "*" and op not in MEMORY_OPS:

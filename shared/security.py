@@ -7,10 +7,10 @@ TLS client of that router with no listener of its own, so every message crosses 
 its access control, which matches each client by its certificate's common name (its identity):
 
 * a camera board (``boards``: identity -> its cameras) publishes only its cameras' features,
-  status and images, and declares only ``alive/encoder/...`` tokens;
+  status, images and previews, and declares only ``alive/encoder/...`` tokens;
 * the memory and the scorer publish and answer only what they serve;
-* a viewer queries ``memory/*/state``, ``scorer/*/top`` and ``scorer/*/window`` and subscribes
-  to scores, events and camera status;
+* a viewer queries ``memory/*/state``, ``scorer/*/top`` and ``scorer/*/window``, subscribes
+  to scores, events, camera status and previews, and declares ``alive/web/...`` (``ivm web``);
 * an operator may also query every memory and scorer operation: reset, restore, rates, snapshot...
 
 Default permission is deny.  A denied query gets no reply at once; a denied publication or
@@ -32,11 +32,11 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .keys import Keys, check_name
 
-ROLES = ("router", "memory", "scorer", "encoder", "up", "client")
+ROLES = ("router", "memory", "scorer", "encoder", "up", "client", "web")
 DEFAULT_IDENTITIES = {"router": "router", "memory": "memory", "scorer": "scorer", "encoder": "encoder",
-                      "up": "viewer", "client": "viewer"}
+                      "up": "viewer", "client": "viewer", "web": "viewer"}
 VIEWER_QUERIES = ("memory/*/state", "scorer/*/top", "scorer/*/window")
-VIEWER_TOPICS = ("camera/*/score", "camera/*/event", "camera/*/status")
+VIEWER_TOPICS = ("camera/*/score", "camera/*/event", "camera/*/status", "camera/*/preview")
 CERTS_ENV = "IVM_CERTS"
 SERVICE_CONNECT_TIMEOUT_MS = 30_000  # services (and ivm up) wait this long for the router at start
 CA_DAYS = 3650  # the CA of `ivm certs`: ten years (rotate it with --new-ca, then re-issue every identity)
@@ -165,6 +165,7 @@ def access_control(sec: SecuritySettings, keys: Keys) -> dict[str, Any]:
         _rule("scorer-out-reply", "egress", ["reply"], [f"{r}/memory/*/recent"]),
         _rule("viewer-in", "ingress", ["query"], [f"{r}/{q}" for q in VIEWER_QUERIES]),
         _rule("viewer-in-sub", "ingress", ["declare_subscriber"], [f"{r}/{t}" for t in VIEWER_TOPICS]),
+        _rule("viewer-in-alive", "ingress", ["liveliness_token"], [f"{r}/alive/web/**"]),  # ivm web's token
         _rule("viewer-out", "egress", ["reply"], [f"{r}/{q}" for q in VIEWER_QUERIES]),
         _rule("viewer-out-put", "egress", ["put"], [f"{r}/{t}" for t in VIEWER_TOPICS]),
         _rule("operator-in", "ingress", ["query"], [f"{r}/memory/**", f"{r}/scorer/**"]),
@@ -178,15 +179,16 @@ def access_control(sec: SecuritySettings, keys: Keys) -> dict[str, Any]:
     grant(sec.identity("memory"), *(x["id"] for x in rules if x["id"].startswith("memory-")))
     grant(sec.identity("scorer"), *(x["id"] for x in rules if x["id"].startswith("scorer-")))
     for v in sec.viewers:
-        grant(v, "viewer-in", "viewer-in-sub", "viewer-out", "viewer-out-put")
+        grant(v, "viewer-in", "viewer-in-sub", "viewer-in-alive", "viewer-out", "viewer-out-put")
     for o in sec.operators:
-        grant(o, "viewer-in", "viewer-in-sub", "viewer-out", "viewer-out-put", "operator-in", "operator-out")
+        grant(o, "viewer-in", "viewer-in-sub", "viewer-in-alive", "viewer-out", "viewer-out-put", "operator-in",
+              "operator-out")
     for board, cams in sec.boards.items():
         cam_keys = [f"{r}/camera/{c}" for c in cams]
         status = [f"{k}/status" for k in cam_keys]
         own = [
             _rule(f"board-{board}-in-put", "ingress", ["put"],
-                  [f"{k}/{t}" for k in cam_keys for t in ("features", "status", "image")]),
+                  [f"{k}/{t}" for k in cam_keys for t in ("features", "status", "image", "preview")]),
             _rule(f"board-{board}-in-serve", "ingress", ["declare_queryable", "reply"], status),
             _rule(f"board-{board}-in-sub", "ingress", ["declare_subscriber"],
                   [f"{k}/{t}" for k in cam_keys for t in ("status", "image")]),

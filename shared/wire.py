@@ -106,6 +106,18 @@ class Image(Msg):
     tensor: TensorInfo | None = None
 
 
+class Preview(Msg):
+    """Encoder -> web view: a small JPEG of one frame (the body, framed), sent at a limited rate."""
+
+    kind: Literal["preview"] = "preview"
+    camera: str
+    seq: int = Field(ge=0)
+    capture_time: float
+    width: int = Field(ge=1, le=4096)
+    height: int = Field(ge=1, le=4096)
+    tensor: TensorInfo | None = None  # (nbytes,) uint8: the JPEG
+
+
 class RawScore(Msg):
     """Memory -> scorer: a frame's raw interestingness (JSON)."""
 

@@ -4,7 +4,9 @@ Inputs: the configured cameras (video file, image folder, camera index, rtsp/htt
 ``zenoh/KEY``: framed Image messages or JPEG/PNG bytes published on a Zenoh key).
 Outputs: ``camera/<cam>/features`` (framed Features, congestion control BLOCK, since DROP
 can lose large fragmented messages), ``camera/<cam>/status`` (JSON CameraStatus, published
-on change and answered as a query).
+on change and answered as a query), ``camera/<cam>/preview`` (framed Preview: a small JPEG, at
+most ``web.preview_fps`` a second and only while someone subscribes, congestion control DROP:
+a slow viewer loses previews, never slows the pipeline).
 
 All cameras that have a frame waiting are encoded in one forward pass.  Each camera keeps
 one frame at most (see ``cameras.py``): when the service falls behind, live cameras drop
@@ -24,11 +26,11 @@ import zenoh
 
 from shared.config import CameraSettings, DeployConfig
 from shared.transport import FRAMED, JSON, StopFlag, guarded, instance_id, log, reply_json, service_session
-from shared.wire import CameraStatus, Features, Image, WireError, decode, encode, to_json
+from shared.wire import CameraStatus, Features, Image, Preview, WireError, decode, encode, to_json
 
 from .cameras import CameraReader, Frame, LatestSlot, file_source, prepare
 from .extract import build_extractor
-from .sources import SourceError, decode_image
+from .sources import SourceError, decode_image, jpeg_preview
 
 SERVICE = "encoder"
 MAX_BATCH = 16
@@ -61,6 +63,12 @@ class Camera:
         self.pub = session.declare_publisher(keys.features(cam.name), encoding=FRAMED,
                                              congestion_control=zenoh.CongestionControl.BLOCK)
         self.status_pub = session.declare_publisher(keys.status(cam.name), encoding=JSON)
+        self.preview_pub = session.declare_publisher(keys.preview(cam.name), encoding=FRAMED,
+                                                     congestion_control=zenoh.CongestionControl.DROP,
+                                                     priority=zenoh.Priority.DATA_LOW)
+        self.preview_every = 1.0 / deploy.web.preview_fps if deploy.web.preview_fps > 0 else None
+        self.preview_width = deploy.web.preview_width
+        self.next_preview = 0.0
         self.reader: CameraReader | None = None
         self.sub = None
         self.size = size
@@ -86,6 +94,17 @@ class Camera:
             log(SERVICE, f"camera {self.name}: waiting for a subscriber of {self.keys.features(self.name)}")
             self._waiting_logged = True
         return False
+
+    def send_preview(self, f: Frame) -> None:
+        """A JPEG of this frame, if a preview is due and someone (``ivm web``) subscribes."""
+        now = time.monotonic()
+        if (self.preview_every is None or now < self.next_preview or f.image is None
+                or not self.preview_pub.matching_status.matching):
+            return
+        self.next_preview = now + self.preview_every
+        jpeg, w, h = jpeg_preview(f.image, self.preview_width)
+        self.preview_pub.put(encode(Preview(camera=self.name, seq=f.seq, capture_time=f.capture_time, width=w,
+                                            height=h), jpeg))
 
     def _on_image(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -167,6 +186,10 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                                    encoder=encoder.fingerprint, sent_time=sent)
                     cam.pub.put(encode(msg, x.numpy()))
                     cam.published += 1
+                    try:
+                        cam.send_preview(f)
+                    except Exception as e:  # noqa: BLE001 - a preview must never stop the features
+                        log(SERVICE, f"camera {cam.name}: preview failed ({type(e).__name__}: {e})")
                 notify.set()  # look again at once: other frames may be waiting
         finally:
             stop.set()

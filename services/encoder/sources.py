@@ -38,6 +38,17 @@ def decode_image(data: bytes | np.ndarray, what: str = "image") -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+def jpeg_preview(image: np.ndarray, width: int, quality: int = 70) -> tuple[bytes, int, int]:
+    """An RGB uint8 image as a JPEG at most ``width`` wide: (bytes, width, height)."""
+    h, w = image.shape[:2]
+    if w > width:
+        image = cv2.resize(image, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise SourceError("preview: JPEG encoding failed")
+    return buf.tobytes(), image.shape[1], image.shape[0]
+
+
 def read_image(path: str | Path) -> np.ndarray:
     path = Path(path)
     try:

@@ -1,0 +1,334 @@
+"""``ivm web``: the live web view, a Starlette app served by uvicorn that subscribes over Zenoh.
+
+Inputs (Zenoh, as a client under the server's identity): ``camera/*/score``, ``camera/*/status``,
+``camera/*/preview`` (a ring of the newest few: a slow server drops previews, never the
+pipeline) and ``memory/*/state`` (polled once a second).  The state lives in
+:class:`ivm.web.state.WebState`; this module only moves bytes.
+
+HTTP: ``/`` the page (static files of ``ivm/web/static/``, no CDN), ``/api/events`` server-sent
+events (a bounded queue per browser: a slow one loses events, the latest frame is fetched
+when it is ready), ``GET /api/state`` (memory states), ``GET /api/cameras``, ``/api/gallery``,
+``/api/timeline/{camera}``, ``/api/frame/{camera}.jpg``, ``/api/thumb/{id}.jpg``, and the
+controls ``POST /api/memory/{name}/reset``, ``POST /api/memory/{name}/rates``,
+``GET /api/memory/{name}/snapshot``, done with the server's identity: in a secure deployment
+the router refuses them unless it is an operator, and the page says so.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import socket
+import threading
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import zenoh
+from starlette.applications import Starlette
+from starlette.concurrency import run_in_threadpool
+from starlette.requests import Request
+from starlette.responses import FileResponse, JSONResponse, Response, StreamingResponse
+from starlette.routing import Mount, Route
+from starlette.staticfiles import StaticFiles
+
+from shared.config import DeployConfig
+from shared.keys import Keys, check_name
+from shared.transport import NoReply, RemoteError, get, instance_id, log
+from shared.wire import (
+    CameraStatus,
+    MemoryState,
+    Preview,
+    RatesRequest,
+    ResetRequest,
+    Score,
+    WireError,
+    decode,
+    from_json,
+    to_json,
+)
+
+from ..remote import client_session, refused
+from .state import WebState
+
+SERVICE = "web"
+STATIC = Path(__file__).parent / "static"
+CLIENT_QUEUE = 256  # events waiting per browser; beyond, they are dropped for that browser
+PREVIEW_RING = 8  # previews waiting in the server; beyond, the oldest are dropped
+POLL_S = 1.0  # memory state poll period
+KEEPALIVE_S = 15.0
+
+
+class WebService:
+    """The Zenoh side: subscriptions, the memory poll, the controls, and the fan-out to browsers."""
+
+    def __init__(self, deploy: DeployConfig, identity: str | None = None) -> None:
+        self.deploy, self.identity = deploy, identity
+        self.keys = Keys(deploy.robot, deploy.prefix)
+        self.state = WebState(deploy.web.timeline, deploy.web.gallery)
+        self.stop = threading.Event()
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.clients: set[asyncio.Queue] = set()
+        self.dropped_events = 0
+        self.session: zenoh.Session | None = None
+        self._undeclare: list = []
+        self._threads: list[threading.Thread] = []
+
+    @property
+    def who(self) -> str | None:
+        sec = self.deploy.security
+        return None if sec is None else (self.identity or sec.identity("web"))
+
+    def info(self) -> dict:
+        sec = self.deploy.security
+        return {"robot": self.deploy.robot, "identity": self.who, "secure": sec is not None,
+                "operator": sec is None or self.who in sec.operators,
+                "memories": [m.name for m in self.deploy.memories]}
+
+    # ------------------------------------------------------------------ Zenoh
+    def start(self) -> None:
+        sec = self.deploy.security
+        if sec is not None and self.who not in sec.viewers + sec.operators:
+            raise ValueError(f"identity {self.who!r} may not subscribe to scores or previews (only security.viewers "
+                             "and security.operators may)")
+        self.session = client_session(self.deploy, self.identity, role=SERVICE)
+        s, k = self.session, self.keys
+        self._undeclare = [
+            s.liveliness().declare_token(k.alive(SERVICE, instance_id(SERVICE))),
+            s.declare_subscriber(k.score("*"), self._on(Score, lambda m, now: self.state.add_score(m, now))),
+            s.declare_subscriber(k.status("*"), self._on(CameraStatus, lambda m, now: self.state.add_status(m))),
+        ]
+        previews = s.declare_subscriber(k.preview("*"), zenoh.handlers.RingChannel(PREVIEW_RING))
+        self._undeclare.append(previews)
+        self._threads = [threading.Thread(target=self._preview_loop, args=(previews,), daemon=True, name="previews"),
+                         threading.Thread(target=self._poll_loop, daemon=True, name="memory-poll")]
+        for t in self._threads:
+            t.start()
+
+    def close(self) -> None:
+        self.stop.set()
+        for t in self._threads:
+            t.join(timeout=5)
+        for d in self._undeclare:
+            d.undeclare()
+        if self.session is not None:
+            self.session.close()
+
+    def _on(self, model, handle):
+        def callback(sample: zenoh.Sample) -> None:
+            try:
+                msg = from_json(sample.payload.to_bytes(), model)
+                if msg.camera != self.keys.camera_of(str(sample.key_expr)):
+                    raise WireError(f"camera {msg.camera!r} does not match the key")
+                self.push(handle(msg, time.time()))
+            except (WireError, ValueError) as e:
+                log(SERVICE, f"refused a publication on {sample.key_expr}: {e}")
+            except Exception as e:  # noqa: BLE001 - keep serving the other messages
+                log(SERVICE, f"error on {sample.key_expr}: {type(e).__name__}: {e}")
+        return callback
+
+    def _preview_loop(self, sub) -> None:
+        while not self.stop.is_set():
+            sample = sub.try_recv()
+            if sample is None:
+                self.stop.wait(0.02)
+                continue
+            try:
+                msg, body = decode(sample.payload.to_bytes(), Preview)
+                if msg.camera != self.keys.camera_of(str(sample.key_expr)) or body is None:
+                    raise WireError(f"camera {msg.camera!r} does not match the key, or no JPEG")
+                self.push(self.state.add_preview(msg, body.tobytes(), time.time()))
+            except (WireError, ValueError) as e:
+                log(SERVICE, f"refused a preview on {sample.key_expr}: {e}")
+            except Exception as e:  # noqa: BLE001 - keep showing the other previews
+                log(SERVICE, f"error on {sample.key_expr}: {type(e).__name__}: {e}")
+
+    def _poll_loop(self) -> None:
+        while not self.stop.wait(POLL_S):
+            try:
+                replies = get(self.session, self.keys.memory("*", "state"), timeout=2.0, all_replies=True)
+                states = [from_json(data, MemoryState) for _, data in replies]
+                self.push(self.state.set_memories(states, time.time()))
+            except RemoteError:
+                pass  # no memory (yet): the panel says when it last heard of one
+            except Exception as e:  # noqa: BLE001 - keep polling
+                log(SERVICE, f"memory state poll: {type(e).__name__}: {e}")
+
+    # ------------------------------------------------------------------ browsers
+    def push(self, events: list[dict]) -> None:
+        """From any thread: hand events to every browser's queue (dropped for a browser that is behind)."""
+        if events and self.loop is not None and not self.loop.is_closed():
+            self.loop.call_soon_threadsafe(self._fan_out, events)
+
+    def _fan_out(self, events: list[dict]) -> None:
+        for q in self.clients:
+            for e in events:
+                try:
+                    q.put_nowait(e)
+                except asyncio.QueueFull:
+                    self.dropped_events += 1
+
+    async def events(self, request: Request) -> AsyncIterator[str]:
+        q: asyncio.Queue = asyncio.Queue(CLIENT_QUEUE)
+        self.clients.add(q)
+        try:
+            yield _sse({**self.state.snapshot(), "info": self.info()})
+            while not self.stop.is_set():
+                try:
+                    e = await asyncio.wait_for(q.get(), KEEPALIVE_S)
+                except asyncio.TimeoutError:
+                    yield ": keep-alive\n\n"
+                    continue
+                yield _sse(e)
+        finally:
+            self.clients.discard(q)
+
+    # ------------------------------------------------------------------ controls
+    def control(self, name: str, op: str, payload: bytes | None) -> bytes:
+        """A memory operation with the server's identity; the reply's bytes, or RemoteError in one line."""
+        check_name(name, "memory")
+        try:
+            [(_, data)] = get(self.session, self.keys.memory(name, op), payload=payload, timeout=30.0)[:1]
+        except NoReply as e:
+            raise refused(self.deploy, self.who, f"memory {op} of {name!r}", e) from None
+        return data
+
+
+def _sse(event: dict) -> str:
+    return f"event: {event['type']}\ndata: {json.dumps(event, separators=(',', ':'))}\n\n"
+
+
+def _error(status: int, message: str) -> JSONResponse:
+    return JSONResponse({"error": message}, status_code=status)
+
+
+def build_app(svc: WebService) -> Starlette:
+    """The HTTP routes over a started (or, for tests of the routes, unstarted) service."""
+
+    async def page(request: Request) -> Response:
+        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
+
+    async def events(request: Request) -> Response:
+        return StreamingResponse(svc.events(request), media_type="text/event-stream",
+                                 headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
+
+    async def api_state(request: Request) -> Response:
+        return JSONResponse({"robot": svc.deploy.robot, "memories": svc.state.memories_json()})
+
+    async def api_cameras(request: Request) -> Response:
+        return JSONResponse({"robot": svc.deploy.robot, "cameras": svc.state.cameras_json()})
+
+    async def api_gallery(request: Request) -> Response:
+        return JSONResponse({"gallery": svc.state.gallery_json()})
+
+    async def api_info(request: Request) -> Response:
+        return JSONResponse(svc.info())
+
+    async def api_timeline(request: Request) -> Response:
+        return JSONResponse({"camera": request.path_params["camera"],
+                             "points": svc.state.timeline(request.path_params["camera"])})
+
+    async def frame(request: Request) -> Response:
+        got = svc.state.frame(request.path_params["camera"])
+        if got is None:
+            return _error(404, f"camera {request.path_params['camera']!r}: no preview yet")
+        return Response(got[0], media_type="image/jpeg",
+                        headers={"Cache-Control": "no-store", "X-Frame-Seq": str(got[1])})
+
+    async def thumb(request: Request) -> Response:
+        data = svc.state.thumb(request.path_params["id"])
+        if data is None:
+            return _error(404, f"gallery entry {request.path_params['id']}: no thumbnail")
+        return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+
+    async def control(request: Request) -> Response:
+        name, op = request.path_params["name"], request.path_params["op"]
+        try:
+            if op == "reset":
+                payload = to_json(ResetRequest())
+            elif op == "rates":
+                body = await request.body()
+                payload = to_json(from_json(json.dumps({"kind": "rates", **_object(body)}).encode(), RatesRequest))
+            else:
+                return _error(404, f"memory operation {op!r}: reset, rates or snapshot")
+            data = await run_in_threadpool(svc.control, name, op, payload)
+            return JSONResponse(json.loads(from_json(data, MemoryState).model_dump_json()))
+        except (WireError, ValueError) as e:
+            return _error(400, str(e).splitlines()[0])
+        except RemoteError as e:
+            return _error(403 if "refused" in str(e) else 502, str(e).splitlines()[0])
+
+    async def snapshot(request: Request) -> Response:
+        name = request.path_params["name"]
+        try:
+            data = await run_in_threadpool(svc.control, name, "snapshot", None)
+        except ValueError as e:
+            return _error(400, str(e).splitlines()[0])
+        except RemoteError as e:
+            return _error(403 if "refused" in str(e) else 502, str(e).splitlines()[0])
+        return Response(data, media_type="application/octet-stream", headers={
+            "Content-Disposition": f'attachment; filename="{svc.deploy.robot}-{name}.ivm"'})
+
+    routes = [
+        Route("/", page), Route("/api/events", events), Route("/api/state", api_state),
+        Route("/api/cameras", api_cameras), Route("/api/gallery", api_gallery), Route("/api/info", api_info),
+        Route("/api/timeline/{camera}", api_timeline), Route("/api/frame/{camera}.jpg", frame),
+        Route("/api/thumb/{id:int}.jpg", thumb),
+        Route("/api/memory/{name}/snapshot", snapshot),
+        Route("/api/memory/{name}/{op}", control, methods=["POST"]),
+        Mount("/static", StaticFiles(directory=STATIC), name="static"),
+    ]
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: Starlette) -> AsyncIterator[None]:
+        svc.loop = asyncio.get_running_loop()
+        yield
+        svc.stop.set()
+
+    return Starlette(routes=routes, lifespan=lifespan)
+
+
+def _object(body: bytes) -> dict:
+    """A request's JSON object body; ValueError in one line otherwise."""
+    try:
+        obj = json.loads(body or b"{}")
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise ValueError(f"request body: not JSON ({len(body)} bytes)") from None
+    if not isinstance(obj, dict) or not set(obj) <= {"read_rate", "write_rate"}:
+        raise ValueError("request body: expected {\"read_rate\": R, \"write_rate\": W} (either may be left out)")
+    return obj
+
+
+def listen_socket(host: str, port: int) -> socket.socket:
+    """The HTTP socket, bound now so that a port in use is one clear line (and port 0 gets a free one)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as e:
+        sock.close()
+        raise RuntimeError(f"cannot listen on {host}:{port} ({e.strerror})") from None
+    sock.listen(128)
+    return sock
+
+
+def main(deploy: DeployConfig, identity: str | None = None) -> None:
+    """Serve the web view until SIGTERM/SIGINT."""
+    import uvicorn
+
+    sock = listen_socket(deploy.web.host, deploy.web.port)
+    svc = WebService(deploy, identity)
+    svc.start()
+    try:
+        host, port = sock.getsockname()[:2]
+        log(SERVICE, f"http://{host}:{port}/ (robot {deploy.robot}"
+                     + (f", identity {svc.who}" if svc.who else "") + f"): {svc.keys.score()}, "
+                     f"{svc.keys.preview()}, {svc.keys.memory('*', 'state')}")
+        config = uvicorn.Config(build_app(svc), log_level="warning", access_log=False, lifespan="on",
+                                timeout_graceful_shutdown=2)
+        uvicorn.Server(config).run(sockets=[sock])
+    finally:
+        svc.close()
+        sock.close()

@@ -1,0 +1,211 @@
+// ivm live view: server-sent events in, DOM and <canvas> out. No dependencies.
+"use strict";
+
+const TIMELINE = 300;  // points drawn per camera
+const cams = new Map();  // name -> {el, points, img state}
+let info = {};
+
+function $(sel, root = document) { return root.querySelector(sel); }
+function fmt(x, d = 3) { return x === null || x === undefined ? "–" : Number(x).toFixed(d); }
+function clock(t) { return t ? new Date(t * 1000).toLocaleTimeString() : "–"; }
+
+function say(text, ok = false) {
+  const m = $("#message");
+  m.textContent = text;
+  m.className = ok ? "ok" : "";
+  m.hidden = !text;
+}
+
+function camera(name) {
+  let c = cams.get(name);
+  if (c) return c;
+  const el = $("#camera-template").content.firstElementChild.cloneNode(true);
+  el.id = "cam-" + name;
+  el.dataset.camera = name;
+  $(".name", el).textContent = name;
+  const list = $("#cameras");
+  const after = [...list.children].find(x => x.dataset.camera > name);
+  list.insertBefore(el, after || null);
+  c = {name, el, points: [], loading: false, wanted: null, shown: -1, dirty: false};
+  const img = $("img", el);
+  img.addEventListener("load", () => { c.loading = false; img.dataset.seq = c.shown; next(c); });
+  img.addEventListener("error", () => { c.loading = false; next(c); });
+  cams.set(name, c);
+  return c;
+}
+
+// Latest frame wins: a new preview is fetched only when the previous one has loaded.
+function next(c) {
+  if (c.loading || c.wanted === null || c.wanted === c.shown) return;
+  c.loading = true;
+  c.shown = c.wanted;
+  $("img", c.el).src = `/api/frame/${encodeURIComponent(c.name)}.jpg?seq=${c.wanted}`;
+}
+
+function showCamera(s) {
+  const c = camera(s.name);
+  $(".state", c.el).textContent = s.state ? `camera ${s.state}${s.status ? " (" + s.status + ")" : ""}` : "";
+  if (s.seq !== null && s.seq !== undefined) showScore({camera: s.name, ...s});
+  if (s.frame_seq !== null && s.frame_seq !== undefined) { c.wanted = s.frame_seq; next(c); }
+}
+
+function showScore(s) {
+  const c = camera(s.camera);
+  $(".seq", c.el).textContent = s.seq;
+  $(".score", c.el).textContent = fmt(s.score);
+  $(".rank", c.el).textContent = s.rank === null ? "–" : `${s.rank}/${s.window}`;
+  $(".latency", c.el).textContent = fmt(s.latency_ms, 1);
+  $(".flag", c.el).classList.toggle("on", !!s.interesting);
+  c.el.dataset.seq = s.seq;
+}
+
+function addPoint(c, p) {
+  if (c.points.length && p.seq <= c.points[c.points.length - 1].seq) {
+    c.points = c.points.filter(q => q.seq < p.seq);  // a camera that started again
+  }
+  c.points.push(p);
+  if (c.points.length > TIMELINE) c.points.splice(0, c.points.length - TIMELINE);
+  c.dirty = true;
+}
+
+function draw() {
+  for (const c of cams.values()) {
+    if (!c.dirty) continue;
+    c.dirty = false;
+    const cv = $("canvas", c.el), g = cv.getContext("2d"), w = cv.width, h = cv.height, pts = c.points;
+    cv.dataset.points = pts.length;
+    cv.dataset.interesting = pts.filter(p => p.interesting).length;
+    g.clearRect(0, 0, w, h);
+    if (!pts.length) continue;
+    const lo = pts[0].seq, hi = Math.max(pts[pts.length - 1].seq, lo + 1);
+    const top = Math.max(1e-6, ...pts.map(p => p.score)), bottom = Math.min(0, ...pts.map(p => p.score));
+    const x = s => 4 + (w - 8) * (s - lo) / (hi - lo), y = v => h - 6 - (h - 18) * (v - bottom) / (top - bottom);
+    g.strokeStyle = "#2a313b"; g.beginPath(); g.moveTo(0, y(0)); g.lineTo(w, y(0)); g.stroke();
+    g.strokeStyle = "#6cb4ff"; g.lineWidth = 1.5; g.beginPath();
+    pts.forEach((p, i) => (i ? g.lineTo(x(p.seq), y(p.score)) : g.moveTo(x(p.seq), y(p.score))));
+    g.stroke();
+    g.fillStyle = "#ff4d3d";
+    for (const p of pts) if (p.interesting) {
+      g.fillRect(x(p.seq) - 0.5, 10, 1, h - 16);
+      g.beginPath(); g.arc(x(p.seq), y(p.score), 3.5, 0, 2 * Math.PI); g.fill();
+    }
+    g.fillStyle = "#8a9099"; g.font = "11px sans-serif";
+    g.fillText(`frames ${lo}–${pts[pts.length - 1].seq}, max ${top.toFixed(3)}`, 6, 12);
+  }
+  requestAnimationFrame(draw);
+}
+
+function showGallery(items) {
+  const box = $("#gallery");
+  box.replaceChildren();
+  if (!items.length) { box.innerHTML = '<p class="muted">none yet</p>'; return; }
+  for (const g of items) {
+    const f = document.createElement("figure");
+    f.className = "gallery-item";
+    f.dataset.camera = g.camera; f.dataset.seq = g.seq;
+    if (g.thumb) {
+      const img = document.createElement("img");
+      img.src = `/api/thumb/${g.id}.jpg`; img.alt = `${g.camera} frame ${g.seq}`;
+      if (g.thumb_seq !== g.seq) img.title = `image of frame ${g.thumb_seq}, the first preview after it`;
+      f.append(img);
+    } else {
+      const d = document.createElement("div"); d.className = "noimg"; f.append(d);
+    }
+    const cap = document.createElement("figcaption");
+    cap.textContent = `${g.camera} · frame ${g.seq} · ${clock(g.capture_time)} · ${fmt(g.score)}`;
+    f.append(cap);
+    box.append(f);
+  }
+}
+
+function row(k, v) { return `<tr><td>${k}</td><td>${v}</td></tr>`; }
+
+function showMemories(list) {
+  const box = $("#memories");
+  for (const m of list) {
+    let el = document.getElementById("mem-" + m.name);
+    if (!el) {
+      if (!box.querySelector(".memory")) box.replaceChildren();
+      el = document.createElement("div");
+      el.className = "memory"; el.id = "mem-" + m.name; el.dataset.memory = m.name;
+      el.innerHTML = `<h2></h2><table></table><div class="controls">
+        <button class="reset">reset</button>
+        <a class="button snapshot" download>snapshot</a>
+        <label>γr <input type="number" class="read" step="0.5" min="0.1"></label>
+        <label>γw <input type="number" class="write" step="0.5" min="0.1"></label>
+        <button class="rates">set rates</button></div>`;
+      $("h2", el).textContent = m.name;
+      $(".snapshot", el).href = `/api/memory/${encodeURIComponent(m.name)}/snapshot`;
+      $(".snapshot", el).addEventListener("click", ev => { ev.preventDefault(); snapshot(m.name); });
+      $(".reset", el).addEventListener("click", () => control(m.name, "reset", {}));
+      $(".rates", el).addEventListener("click", () => {
+        const body = {};
+        const r = $(".read", el).value, w = $(".write", el).value;
+        if (r) body.read_rate = Number(r);
+        if (w) body.write_rate = Number(w);
+        control(m.name, "rates", body);
+      });
+      box.append(el);
+    }
+    el.dataset.writes = m.writes;
+    $("table", el).innerHTML = row("n (cubes)", `${m.n} × ${m.shape.join("×")}`) + row("writes", m.writes)
+      + row("cubes in use", m.cubes_in_use) + row("frames", m.frames)
+      + row("refused / dropped", `${m.refused} / ${m.dropped}`) + row("fps", fmt(m.fps, 1))
+      + row("latency (ms)", fmt(m.latency_ms, 1)) + row("rates γr / γw", `${m.read_rate} / ${m.write_rate}`)
+      + row("cameras", m.cameras.join(", ") || "–");
+  }
+}
+
+async function control(name, op, body) {
+  say(`${op} of ${name}…`, true);
+  try {
+    const r = await fetch(`/api/memory/${encodeURIComponent(name)}/${op}`, {
+      method: "POST", headers: {"Content-Type": "application/json"}, body: JSON.stringify(body)});
+    const out = await r.json();
+    if (!r.ok) { say(out.error || `${op}: HTTP ${r.status}`); return; }
+    say(`${op} of ${name}: done (writes ${out.writes}, rates ${out.read_rate} / ${out.write_rate})`, true);
+  } catch (e) { say(`${op} of ${name}: ${e}`); }
+}
+
+async function snapshot(name) {
+  say(`snapshot of ${name}…`, true);
+  try {
+    const r = await fetch(`/api/memory/${encodeURIComponent(name)}/snapshot`);
+    if (!r.ok) { say((await r.json()).error || `snapshot: HTTP ${r.status}`); return; }
+    const blob = await r.blob(), a = document.createElement("a");
+    a.href = URL.createObjectURL(blob); a.download = `${info.robot}-${name}.ivm`;
+    document.body.append(a); a.click(); a.remove();
+    setTimeout(() => URL.revokeObjectURL(a.href), 10000);
+    say(`snapshot of ${name}: ${blob.size} bytes`, true);
+  } catch (e) { say(`snapshot of ${name}: ${e}`); }
+}
+
+function connect() {
+  const es = new EventSource("/api/events");
+  const link = $("#link");
+  es.onopen = () => { link.textContent = "live"; link.className = "badge live"; };
+  es.onerror = () => { link.textContent = "reconnecting"; link.className = "badge off"; };
+  const on = (type, f) => es.addEventListener(type, ev => f(JSON.parse(ev.data)));
+  on("snapshot", s => {
+    info = s.info;
+    $("#robot").textContent = info.robot;
+    document.title = `ivm: ${info.robot}`;
+    $("#who").textContent = info.secure ? `identity ${info.identity}${info.operator ? " (operator)" : ""}` : "";
+    for (const cam of s.cameras) {
+      const c = camera(cam.name);
+      c.points = [];
+      for (const p of s.timelines[cam.name] || []) addPoint(c, p);
+      showCamera(cam);
+    }
+    showGallery(s.gallery);
+    showMemories(s.memories);
+  });
+  on("score", s => { showScore(s); addPoint(camera(s.camera), s); });
+  on("frame", f => { const c = camera(f.camera); c.wanted = f.seq; next(c); });
+  on("camera", m => showCamera(m.camera));
+  on("gallery", m => showGallery(m.gallery));
+  on("memory", m => showMemories(m.memories));
+}
+
+connect();
+requestAnimationFrame(draw);
