@@ -173,7 +173,7 @@ def test_the_access_control_gives_a_camera_board_its_own_cameras_only():
     assert acl["default_permission"] == "deny"
     puts = [k for rid in policy["identity-arm-board"] if rules[rid]["flows"] == ["ingress"]
             and "put" in rules[rid]["messages"] for k in rules[rid]["key_exprs"]]
-    assert sorted(puts) == [f"ivm/rover1/camera/arm/{t}" for t in ("features", "image", "status")]
+    assert sorted(puts) == [f"ivm/rover1/camera/arm/{t}" for t in ("features", "image", "preview", "status")]
     viewer_queries = [k for rid in policy["identity-viewer"] if "query" in rules[rid]["messages"]
                       and rules[rid]["flows"] == ["ingress"] for k in rules[rid]["key_exprs"]]
     assert sorted(viewer_queries) == ["ivm/rover1/memory/*/state", "ivm/rover1/scorer/*/top",

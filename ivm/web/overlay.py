@@ -1,7 +1,8 @@
 """A preview JPEG with its novelty map over it (pure: numpy and OpenCV only).
 
 The map is the memory's novelty grid (gh rows of gw cells, row 0 at the top, covering the whole
-frame; ``Score.map``), drawn from 0 (transparent) to ``vmax`` (opaque red) like ``heatmaps.png``.
+frame; ``Score.map``), coloured from 0 to ``vmax`` like ``heatmaps.png``; its opacity grows with
+the square of the novelty, so that the usual, slightly novel cells leave the frame visible.
 
 Example::
 
@@ -47,7 +48,7 @@ def check_map(nmap: Sequence[Sequence[float]]) -> np.ndarray:
 
 def compose(jpeg: bytes, nmap: Sequence[Sequence[float]] | None, vmax: float = 1.0, alpha: float = 0.6,
             quality: int = 80) -> bytes:
-    """The preview with the map blended over it (opacity ``alpha`` x novelty / vmax); no map: as it is."""
+    """The preview with the map blended over it (opacity ``alpha`` x (novelty / vmax)^2); no map: as it is."""
     img = decode_jpeg(jpeg)
     if nmap is None:
         return jpeg
@@ -55,7 +56,7 @@ def compose(jpeg: bytes, nmap: Sequence[Sequence[float]] | None, vmax: float = 1
     h, w = img.shape[:2]
     up = np.clip(cv2.resize(m / vmax, (w, h), interpolation=cv2.INTER_LINEAR), 0.0, 1.0)
     heat = cv2.applyColorMap((up * 255).astype(np.uint8), cv2.COLORMAP_JET).astype(np.float32)
-    a = (alpha * up)[..., None]
+    a = (alpha * up * up)[..., None]
     out = (img.astype(np.float32) * (1 - a) + heat * a).round().astype(np.uint8)
     ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:

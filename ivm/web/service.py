@@ -88,11 +88,12 @@ class WebService:
 
     # ------------------------------------------------------------------ Zenoh
     def start(self) -> None:
+        self.session = client_session(self.deploy, self.identity, role=SERVICE)  # a missing certificate: here
         sec = self.deploy.security
         if sec is not None and self.who not in sec.viewers + sec.operators:
+            self.session.close()
             raise ValueError(f"identity {self.who!r} may not subscribe to scores or previews (only security.viewers "
                              "and security.operators may)")
-        self.session = client_session(self.deploy, self.identity, role=SERVICE)
         s, k = self.session, self.keys
         self._undeclare = [
             s.liveliness().declare_token(k.alive(SERVICE, instance_id(SERVICE))),

@@ -142,7 +142,7 @@ class WebState:
             for seq, (t, old) in list(cam.pending.items()):
                 if now - t > PREVIEW_WAIT and seq != p.seq:  # no score for it: no scorer running?
                     del cam.pending[seq]
-                    events = self._show(cam, seq, old, None)
+                    events += self._show(cam, seq, old, None)
             return events
 
     def add_status(self, st: CameraStatus) -> list[Event]:

@@ -1,0 +1,304 @@
+"""The live web view: its pure parts, then a real browser against ``ivm up --web`` (secure deployment).
+
+The browser is Debian's headless Chromium driven by Playwright (no browser download): the
+``chromium`` fixture installs the package where it is missing (CI runs as root with apt).
+``ivm up --web`` streams the bundled clip in a loop (160 px input, every frame) through the TLS
+router, its web view under the ``operator`` identity; a second ``ivm web`` runs as ``viewer``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from ivm.bench_pipeline import free_port
+from ivm.web.overlay import check_map, compose
+from ivm.web.state import PENDING, WebState
+from shared.wire import MemoryState, Preview, Score
+from tests.test_security import certs, secure_config  # noqa: F401 - certs is a fixture
+from tests.test_services import CUTS, IVM, ivm
+
+CHROMIUM = Path("/usr/bin/chromium")
+SHOT = Path(__file__).parent / "out" / "web.png"
+CLIP = 250  # frames of bikes.mp4: the loop starts again at seq 250, 500, ...
+
+
+def jpeg(value: int = 0, size: int = 40) -> bytes:
+    return cv2.imencode(".jpg", np.full((size, size, 3), value, np.uint8))[1].tobytes()
+
+
+def score(seq: int, interesting: bool = False, nmap=None, camera: str = "front") -> Score:
+    return Score(camera=camera, seq=seq, capture_time=1000.0 + seq, raw=0.1, score=0.1, rank=1, window=100,
+                 interesting=interesting, latency_ms=10.0 + seq, map=nmap)
+
+
+def preview(seq: int, camera: str = "front") -> Preview:
+    return Preview(camera=camera, seq=seq, capture_time=1000.0 + seq, width=40, height=40)
+
+
+def decoded(data: bytes) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+
+
+# ---------------------------------------------------------------------------- pure parts
+def test_the_overlay_puts_the_map_where_the_novelty_is():
+    out = decoded(compose(jpeg(100), [[0.0, 0.0], [0.0, 2.0]]))  # bottom right novel (clipped at vmax 1)
+    assert out.shape == (40, 40, 3)
+    assert abs(int(out[5, 5].astype(int).sum()) - 300) < 12  # no novelty: the frame as it was
+    b, g, r = out[35, 35].astype(int)
+    assert r - b > 60 and r - g > 60  # full novelty: (JET's dark) red over grey
+    assert compose(jpeg(), None) == jpeg()
+    for bad, why in (([[1.0], [1.0, 2.0]], "rows of different lengths"), ([[float("nan")]], "NaN"),
+                     ([], "expected"), ([[0.0] * 300], "expected")):
+        with pytest.raises(ValueError, match=why):
+            check_map(bad)
+    with pytest.raises(ValueError, match="not a decodable JPEG"):
+        compose(b"not a jpeg", None)
+
+
+def test_a_preview_waits_for_its_score_and_is_composed_with_its_map():
+    st = WebState()
+    assert st.add_preview(preview(3), jpeg(100), now=0.0) == []  # its score has not come yet
+    events = st.add_score(score(3, nmap=[[1.0]]), now=0.1)
+    assert [e["type"] for e in events] == ["score", "frame"]
+    frame, seq = st.frame("front")
+    b, _, r = decoded(frame)[20, 20].astype(int)
+    assert seq == 3 and r - b > 60  # the map over it: red
+    # a preview after its score is composed at once; an older one than the frame shown is not shown
+    st.add_score(score(4), now=0.2)
+    assert [e["type"] for e in st.add_preview(preview(4), jpeg(50), now=0.3)] == ["frame"]
+    assert st.add_preview(preview(2), jpeg(50), now=0.3) == [] and st.frame("front")[1] == 4
+    # previews whose score never comes: bounded, and shown without a map after a while
+    for q in range(10, 10 + PENDING + 3):
+        st.add_preview(preview(q), jpeg(), now=1.0)
+    assert len(st.cameras["front"].pending) == PENDING
+    shown = st.add_preview(preview(99), jpeg(), now=5.0)  # 13 leaves the full queue; the rest shown in order
+    assert [e["seq"] for e in shown] == list(range(14, 10 + PENDING + 3)) and st.frame("front")[1] == 20
+    # a bad JPEG is counted and shows nothing
+    st.add_score(score(100), now=5.0)
+    assert st.add_preview(preview(100), b"garbage", now=5.1) == [] and st.frame("front")[1] == 20
+    assert st.refused == 1
+
+
+def test_the_gallery_is_bounded_newest_first_with_the_first_preview_at_or_after_the_frame():
+    st = WebState(timeline=5, gallery=3)
+    for seq in range(20):
+        st.add_score(score(seq, interesting=seq % 4 == 0), now=float(seq))
+    gallery = st.gallery_json()
+    assert [g["seq"] for g in gallery] == [16, 12, 8] and not any(g["thumb"] for g in gallery)
+    assert [p["seq"] for p in st.timeline("front")] == [15, 16, 17, 18, 19]
+    st.add_preview(preview(13), jpeg(), now=20.0)  # the first preview after 12 (composed: its score is known)
+    thumbs = {g["seq"]: g["thumb_seq"] for g in st.gallery_json()}
+    assert thumbs == {16: None, 12: 13, 8: 13}
+    assert st.thumb(st.gallery[1].id) is not None and st.thumb(12345) is None
+    cam = st.cameras_json()[0]
+    assert cam["seq"] == 19 and cam["frame_seq"] == 13 and cam["latency_ms"] == pytest.approx(10.0 + 9.5)
+
+
+def test_memory_fps_is_frames_stepped_between_two_polls():
+    st = WebState()
+    state = dict(name="main", n=100, c=320, h=10, w=10, dtype="float32", device="cpu", read_rate=5.0,
+                 write_rate=5.0, writes=10, last_write_time=None, backbone="b", cubes_in_use=7, nbytes=1,
+                 cameras=["front"], frames=10, refused=1, dropped=2, file=None, saved_time=None)
+    st.add_score(score(0), now=0.0)
+    [first] = st.set_memories([MemoryState(**state)], now=100.0)[0]["memories"]
+    assert first["fps"] is None and first["latency_ms"] == 10.0 and first["refused"] == 1
+    [second] = st.set_memories([MemoryState(**{**state, "frames": 40})], now=102.0)[0]["memories"]
+    assert second["fps"] == 15.0 and second["cubes_in_use"] == 7
+
+
+def test_a_slow_browser_loses_events_and_nobody_else_waits():
+    import asyncio
+
+    from ivm.web.service import CLIENT_QUEUE, WebService
+    from shared.config import DeployConfig
+    svc = WebService(DeployConfig())
+    slow, fast = asyncio.Queue(CLIENT_QUEUE), asyncio.Queue(CLIENT_QUEUE * 4)
+    svc.clients = {slow, fast}
+    svc._fan_out([{"type": "score", "seq": i} for i in range(CLIENT_QUEUE + 10)])
+    assert slow.qsize() == CLIENT_QUEUE and fast.qsize() == CLIENT_QUEUE + 10 and svc.dropped_events == 10
+
+
+# ---------------------------------------------------------------------------- in a real browser
+@pytest.fixture(scope="session")
+def chromium() -> Path:
+    """Debian's chromium; installed with apt where missing (the test set-up of a fresh machine)."""
+    if not CHROMIUM.exists():
+        if os.geteuid() != 0 or not shutil.which("apt-get"):
+            pytest.fail(f"{CHROMIUM} is missing: install Debian's chromium (apt-get install chromium)")
+        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+        if subprocess.run(["apt-get", "install", "-y", "chromium"], env=env, capture_output=True).returncode:
+            subprocess.run(["apt-get", "update"], env=env, capture_output=True)
+            out = subprocess.run(["apt-get", "install", "-y", "chromium"], env=env, capture_output=True, text=True)
+            assert out.returncode == 0, f"apt-get install chromium failed: {out.stderr[-500:]}"
+    return CHROMIUM
+
+
+def wait_line(proc: subprocess.Popen, needle: str, what: str) -> list[str]:
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if needle in line:
+            return lines
+    raise AssertionError(f"{what} ended before '{needle}': {''.join(lines)}")
+
+
+def http(url: str, method: str = "GET", body: dict | str | None = None) -> tuple[int, bytes]:
+    data = None if body is None else (body if isinstance(body, str) else json.dumps(body)).encode()
+    req = urllib.request.Request(url, data=data, method=method, headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=40) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, e.read()
+
+
+@pytest.fixture(scope="module")
+def web(tmp_path_factory, certs, bikes):  # noqa: F811 - the certs fixture
+    """``ivm up --web`` (secure; web identity operator) on the clip in a loop, and ``ivm web`` as viewer."""
+    tmp = tmp_path_factory.mktemp("web")
+    port, op_port, viewer_port = free_port(), free_port(), free_port()
+    cameras = [{"name": "front", "source": str(bikes), "loop": True}, {"name": "rear", "source": str(bikes),
+                                                                          "limit": 40}]
+    memories = [{"name": "main", "cameras": ["front"]}, {"name": "rear", "cameras": ["rear"]}]
+    cfg = secure_config(tmp, certs["ours"], port, cameras=cameras, memories=memories, settings={"input_size": 160},
+                        web={"port": op_port})
+    data = yaml.safe_load(cfg.read_text())
+    data["security"]["identities"]["web"] = "operator"
+    cfg.write_text(yaml.safe_dump(data))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    up = subprocess.Popen([*IVM, "up", "-c", str(cfg), "--web", "--run-dir", str(tmp / "run")], env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    viewer = None
+    try:
+        lines = wait_line(up, "all running", "ivm up")
+        viewer = subprocess.Popen([*IVM, "web", "-c", str(cfg), "--identity", "viewer", "--port", str(viewer_port)],
+                                  env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        wait_line(viewer, "http://", "ivm web --identity viewer")
+        yield {"cfg": cfg, "operator": f"http://127.0.0.1:{op_port}", "viewer": f"http://127.0.0.1:{viewer_port}",
+               "up_lines": lines}
+    finally:
+        for p in (viewer, up):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(60)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+
+
+@pytest.fixture(scope="module")
+def browser(chromium):
+    from playwright.sync_api import sync_playwright
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(chromium), args=["--no-sandbox"])
+        yield b
+        b.close()
+
+
+def open_page(browser, url: str):
+    page = browser.new_page(viewport={"width": 1280, "height": 900}, accept_downloads=True)
+    problems: list[str] = []
+    page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
+    page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+    page.on("response", lambda r: problems.append(f"HTTP {r.status} {r.url}") if r.status >= 400 else None)
+    page.goto(url)
+    return page, problems
+
+
+def writes(base: str, memory: str = "main") -> int:
+    status, body = http(f"{base}/api/state")
+    assert status == 200
+    return {m["name"]: m["writes"] for m in json.loads(body)["memories"]}[memory]
+
+
+def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_resets(web, browser):
+    page, problems = open_page(browser, web["operator"])
+    page.wait_for_function("document.querySelector('#cam-front canvas')?.dataset.points >= 20", timeout=60_000)
+    page.wait_for_selector("#cam-front img[data-seq]", timeout=30_000)
+    first = int(page.get_attribute("#cam-front img", "data-seq"))
+    page.wait_for_function(f"Number(document.querySelector('#cam-front img').dataset.seq) > {first} && "
+                           "document.querySelector('#cam-front img').naturalWidth === 160", timeout=30_000)
+    cuts = [0, *CUTS]
+    # a scene cut (or the clip's first frame, flagged too) in the gallery, with its thumbnail loaded
+    page.wait_for_function(f"[...document.querySelectorAll('.gallery-item')].some(g => {cuts}.includes("
+                           f"g.dataset.seq % {CLIP}) && g.querySelector('img')?.naturalWidth > 0)", timeout=60_000)
+    page.wait_for_function("document.querySelector('#mem-main')?.dataset.writes > 100", timeout=30_000)
+    assert "identity operator" in page.inner_text("#who")
+    # two cameras, two memories: the rear camera played its 40 frames into its own memory
+    page.wait_for_function("document.querySelector('#cam-rear .state')?.textContent.includes('finished') && "
+                           "document.querySelector('#mem-rear')?.dataset.writes == 40", timeout=30_000)
+    cams = {c["name"]: c for c in json.loads(http(f"{web['operator']}/api/cameras")[1])["cameras"]}
+    assert sorted(cams) == ["front", "rear"] and cams["front"]["seq"] > 30 and cams["front"]["state"] == "open"
+    assert cams["rear"]["seq"] == 39 and cams["rear"]["state"] == "finished"
+    rear_writes = writes(web["operator"], "rear")
+    page.screenshot(path=str(SHOT))
+    print(f"screenshot: {SHOT}")
+    before = writes(web["operator"])
+    page.click("#mem-main .reset")
+    page.wait_for_function("document.querySelector('#message').textContent.includes('reset of main: done')",
+                           timeout=30_000)
+    assert "writes 0" in page.inner_text("#message")
+    # the stream goes on: the panel's writes start again from 0
+    page.wait_for_function(f"document.querySelector('#mem-main').dataset.writes < {before}", timeout=10_000)
+    assert writes(web["operator"], "rear") == rear_writes  # the other memory is left as it was
+    page.fill("#mem-main .read", "2.5")
+    page.click("#mem-main .rates")
+    page.wait_for_function("document.querySelector('#message').textContent.includes('rates 2.5 / 5')",
+                           timeout=30_000)
+    with page.expect_download() as dl:
+        page.click("#mem-main .snapshot")
+    assert Path(dl.value.path()).read_bytes()[:3] == b"IVM"
+    assert problems == []
+    page.close()
+
+
+def test_the_viewer_sees_everything_but_its_reset_is_refused_with_a_message(web, browser):
+    page, problems = open_page(browser, web["viewer"])
+    page.wait_for_function("document.querySelector('#mem-main')?.dataset.writes > 0", timeout=30_000)
+    assert "identity viewer" in page.inner_text("#who")
+    before = writes(web["viewer"])
+    t0 = time.monotonic()
+    page.click("#mem-main .reset")
+    page.wait_for_function("document.querySelector('#message').textContent.includes('refused')", timeout=15_000)
+    message = page.inner_text("#message")
+    assert "memory reset of 'main': refused" in message and "'viewer'" in message and time.monotonic() - t0 < 10
+    assert page.is_visible("#message")
+    time.sleep(1.5)  # a poll later: the memory went on writing, it was not reset
+    assert writes(web["viewer"]) > before
+    status, body = http(f"{web['viewer']}/api/memory/main/snapshot")
+    assert status == 403 and "refused" in json.loads(body)["error"]
+    # the refusal itself (and Chromium's console line about it), nothing else
+    assert f"HTTP 403 {web['viewer']}/api/memory/main/reset" in problems
+    assert all("403" in p for p in problems), problems
+    page.close()
+
+
+def test_bad_requests_get_one_line_errors_and_the_server_keeps_serving(web):
+    base = web["operator"]
+    for body, status, why in (({"read_rate": -1}, 400, "read_rate"), ("not json", 400, "not JSON"),
+                              ({"gamma": 1}, 400, "expected")):
+        code, out = http(f"{base}/api/memory/main/rates", "POST", body)
+        assert code == status and why in json.loads(out)["error"], out
+    code, out = http(f"{base}/api/memory/bad%20name/reset", "POST", {})
+    assert code == 400 and "memory 'bad name'" in json.loads(out)["error"]
+    assert http(f"{base}/api/frame/nosuch.jpg")[0] == 404
+    assert http(f"{base}/api/memory/main/explode", "POST", {})[0] == 404
+    assert http(f"{base}/api/cameras")[0] == 200
+    busy = base.rsplit(":", 1)[1]
+    out = ivm("web", "-c", str(web["cfg"]), "--port", busy, timeout=60)
+    assert out.returncode == 1 and "cannot listen on 127.0.0.1:" in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    out = ivm("web", "-c", str(web["cfg"]), "--identity", "nosuch", "--port", "0", timeout=60)
+    assert out.returncode == 2 and "nosuch.pem is missing" in out.stderr, out.stderr
