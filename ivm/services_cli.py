@@ -44,10 +44,12 @@ def add_camera_flag(p: argparse.ArgumentParser) -> None:
                    help="a camera (video, image folder, camera index, URL, zenoh/KEY); repeat for more")
 
 
-def deploy_from(args: argparse.Namespace, settings_keys: list[str] | None = None) -> DeployConfig:
+def deploy_from(args: argparse.Namespace, settings_keys: list[str] | None = None,
+                extra: dict | None = None) -> DeployConfig:
+    """The deployment of a command: its file, environment and flags (``extra``: more dotted flags)."""
     from shared.config import IvmConfig
     over: dict = {"zenoh.mode": args.mode, "zenoh.connect": args.connect, "zenoh.listen": args.listen,
-                  "robot": args.robot}
+                  "robot": args.robot, **(extra or {})}
     for k in settings_keys or [k for k in IvmConfig.model_fields if hasattr(args, k)]:
         over[f"settings.{k}"] = getattr(args, k)
     deploy = load_deploy(args.config, over)
@@ -118,11 +120,7 @@ def cmd_watch(args: argparse.Namespace) -> None:
 
 def cmd_web(args: argparse.Namespace) -> None:
     from .web.service import main
-    deploy = deploy_from(args)
-    for field in ("port", "host"):
-        if getattr(args, field) is not None:
-            setattr(deploy.web, field, getattr(args, field))
-    main(deploy, identity=args.identity)
+    main(deploy_from(args, extra={"web.port": args.port, "web.host": args.host}), identity=args.identity)
 
 
 def cmd_certs(args: argparse.Namespace) -> None:
@@ -174,9 +172,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from shared.keys import Keys
     from shared.transport import StopFlag, deploy_config, open_session, zenoh_config
     from shared.wire import CameraStatus, Score, WireError, from_json
-    deploy = deploy_from(args)
-    if args.web_port is not None:
-        deploy.web.port = args.web_port
+    deploy = deploy_from(args, extra={"web.port": args.web_port})
     if "encoder" in deploy.services and not deploy.cameras:
         from .data import bundled_video
         deploy.cameras = [{"name": "bikes", "source": str(bundled_video())}]  # validated by pydantic

@@ -300,5 +300,7 @@ def test_bad_requests_get_one_line_errors_and_the_server_keeps_serving(web):
     out = ivm("web", "-c", str(web["cfg"]), "--port", busy, timeout=60)
     assert out.returncode == 1 and "cannot listen on 127.0.0.1:" in out.stderr, out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+    out = ivm("web", "--port", "99999", timeout=60)
+    assert out.returncode == 2 and "'web.port' (flag)" in out.stderr and len(out.stderr.strip().splitlines()) == 1
     out = ivm("web", "-c", str(web["cfg"]), "--identity", "nosuch", "--port", "0", timeout=60)
     assert out.returncode == 2 and "nosuch.pem is missing" in out.stderr, out.stderr
