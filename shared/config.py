@@ -266,8 +266,8 @@ class Ros2Settings(BaseModel):
     domain_id: int | None = Field(None, ge=0, le=232, description="ROS domain (default: ROS_DOMAIN_ID, else 0)")
     namespace: str = Field("/ivm", description="topics are <namespace>/<camera>/{score,event,heatmap/compressed}")
     node: str = Field("ivm", pattern=r"^[A-Za-z_][A-Za-z0-9_]*$", description="the ROS node name ROS tools show")
-    heatmap: bool = Field(True, description="publish the heat-map overlay (local preset: the novelty map)")
-    heatmap_every: int = Field(1, ge=1, description="publish the heat map of every N-th frame")
+    heatmap: bool = Field(True, description="publish the heat-map overlay (local preset: the novelty map) on the "
+                          "encoder's previews (web.preview_fps a second)")
     distro: Literal["jazzy", "humble"] = Field("jazzy", description="jazzy (and later): RIHS01 type hashes in the "
                                                "keys, 16-byte GIDs; humble: 'TypeHashNotSupported', 24-byte GIDs")
 
@@ -279,6 +279,19 @@ class Ros2Settings(BaseModel):
             return check_topic(v)
         except RosError as e:
             raise ValueError(str(e)) from None
+
+
+class WebSettings(BaseModel):
+    """The live web view (``ivm web``, ``ivm up --web``) and the previews the encoder sends it."""
+
+    model_config = ConfigDict(extra="forbid")
+    host: str = Field("127.0.0.1", description="ivm web listens here (loopback by default)")
+    port: int = Field(8080, ge=0, le=65535, description="ivm web's HTTP port (0: any free one)")
+    preview_fps: float = Field(5.0, ge=0, le=30, description="encoder: at most this many previews a second per "
+                               "camera, only while someone subscribes (0: none)")
+    preview_width: int = Field(320, ge=32, le=1920, description="encoder: previews are at most this wide")
+    timeline: int = Field(600, ge=10, le=100_000, description="scores kept per camera for the timeline")
+    gallery: int = Field(48, ge=1, le=10_000, description="interesting frames kept in the gallery")
 
 
 class DeployConfig(BaseModel):
@@ -297,6 +310,7 @@ class DeployConfig(BaseModel):
     memories: list[MemorySettings] = Field(default_factory=lambda: [MemorySettings()])
     scorer: ScorerSettings = Field(default_factory=ScorerSettings)
     ros2: Ros2Settings = Field(default_factory=Ros2Settings)
+    web: WebSettings = Field(default_factory=WebSettings)
     settings: IvmConfig = Field(default_factory=IvmConfig)
     torch_threads: int = Field(0, ge=0, description="torch threads per service (0: torch's default; ivm up "
                                "running the encoder and the memory together makes it 1)")

@@ -269,11 +269,7 @@ def image_from_msg(msg: Any, msgtype: str) -> np.ndarray:
         fmt = str(msg.format).lower()
         if "compresseddepth" in fmt or not any(f in fmt for f in ("jpeg", "jpg", "png")):
             raise RosError(f"CompressedImage format {msg.format!r}: only jpeg and png are read")
-        buf = np.asarray(msg.data, dtype=np.uint8)
-        bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
-        if bgr is None:
-            raise RosError(f"CompressedImage ({msg.format}, {buf.size} bytes): not a decodable image")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return decode_encoded(np.asarray(msg.data, dtype=np.uint8), f"CompressedImage ({msg.format})")
     if msgtype != IMAGE:
         raise RosError(f"message type {msgtype}: expected {IMAGE} or {COMPRESSED}")
     enc, h, w, step = str(msg.encoding), int(msg.height), int(msg.width), int(msg.step)
@@ -300,29 +296,19 @@ def image_from_msg(msg: Any, msgtype: str) -> np.ndarray:
     return np.ascontiguousarray(px[..., :3])
 
 
+def decode_encoded(data: bytes | np.ndarray, what: str = "image") -> np.ndarray:
+    """JPEG or PNG bytes as RGB uint8; RosError when they are not a decodable image."""
+    buf = np.frombuffer(data, dtype=np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) else data
+    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    if bgr is None:
+        raise RosError(f"{what}, {buf.size} bytes: not a decodable image")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
 def decode_image(data: bytes, msgtype: str) -> tuple[np.ndarray, float]:
     """(RGB uint8 image, header stamp in unix seconds) of a CDR Image or CompressedImage."""
     msg = decode(data, msgtype)
     return image_from_msg(msg, msgtype), stamp_of(msg)
-
-
-def overlay(image: np.ndarray, novelty: np.ndarray | list, vmax: float | None = None, alpha: float = 0.5
-            ) -> np.ndarray:
-    """The novelty map drawn over an RGB image (jet colours, 0 blue .. vmax red; vmax default the map's 99th pct)."""
-    m = np.asarray(novelty, dtype=np.float32)
-    top = float(vmax if vmax is not None else max(np.percentile(m, 99), 1e-6))
-    m8 = (np.clip(np.nan_to_num(m) / top, 0, 1) * 255).astype(np.uint8)
-    h, w = image.shape[:2]
-    heat = cv2.applyColorMap(cv2.resize(m8, (w, h), interpolation=cv2.INTER_NEAREST), cv2.COLORMAP_JET)
-    return cv2.addWeighted(image, 1 - alpha, cv2.cvtColor(heat, cv2.COLOR_BGR2RGB), alpha, 0)
-
-
-def jpeg(image: np.ndarray, quality: int = 85) -> bytes:
-    """RGB uint8 as JPEG bytes."""
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise RosError("JPEG encoding failed")
-    return buf.tobytes()
 
 
 # ---------------------------------------------------------------------------- bags

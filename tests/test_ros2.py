@@ -38,6 +38,10 @@ SIZE = 160  # the runs' input size: the bags hold the frames at that size, as th
 PREFIX = 80  # frames of the db3 bag: online scores of a prefix equal the whole run's (no frame sees later ones)
 
 
+def jpeg(rgb: np.ndarray) -> bytes:
+    return cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
+
+
 def bikes_frames(video: Path, n: int, size: int | tuple[int, int] = 320) -> list[np.ndarray]:
     """The first n frames of the clip, RGB, resized as ivm's sources resize them."""
     cap = cv2.VideoCapture(str(video))
@@ -112,7 +116,7 @@ def test_image_encodings_decode_to_rgb():
     png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
     out, stamp = ros2.decode_image(ros2.compressed_msg(png, 3.5, "cam", "png"), ros2.COMPRESSED)
     assert np.array_equal(out, rgb) and stamp == 3.5
-    jpg, _ = ros2.decode_image(ros2.compressed_msg(ros2.jpeg(rgb), 0, "", "rgb8; jpeg compressed bgr8"),
+    jpg, _ = ros2.decode_image(ros2.compressed_msg(jpeg(rgb), 0, "", "rgb8; jpeg compressed bgr8"),
                                ros2.COMPRESSED)
     assert jpg.shape == rgb.shape
 
@@ -348,7 +352,7 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
                 sent[round(stamp, 3)] = i
                 att = ros2.Attachment(i + 1, int(stamp * 1e9), gid).encode()
                 if i % 4 == 3:  # every 4th as a CompressedImage, JPEG, on the same topic
-                    cpub.put(ros2.compressed_msg(ros2.jpeg(f), stamp, "cam"), attachment=att)
+                    cpub.put(ros2.compressed_msg(jpeg(f), stamp, "cam"), attachment=att)
                 else:
                     enc = ("rgb8", "bgr8", "mono8")[i % 4]
                     img = f if enc == "rgb8" else f[..., ::-1] if enc == "bgr8" else f[..., 1]
@@ -372,7 +376,7 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
             heats = seen.of(heat_topic)
             for m, _ in heats:
                 assert m.format == "jpeg" and round(ros2.stamp_of(m), 3) in sent, ros2.stamp_of(m)
-                assert ros2.image_from_msg(m, ros2.COMPRESSED).shape == (120, 160, 3)  # the camera's 4:3
+                assert ros2.image_from_msg(m, ros2.COMPRESSED).shape == (160, 160, 3)  # the encoder's preview
             # events: std_msgs/String JSON, the first frame at least is interesting
             events = [json.loads(m.data) for m, _ in seen.of("/ivm/front/event")]
             assert events and all(round(e["stamp"], 3) in sent for e in events), events
@@ -479,7 +483,7 @@ def test_bridge_node_for_humble_and_jazzy():
             got.clear()
             bridge = Bridge(Ros2Settings(namespace="/robot/ivm", distro=distro))
             node = RosNode(s, 9, "ivm_" + distro, humble=distro == "humble")
-            bridge.frame("front-left", 3, np.zeros((16, 16, 3), np.uint8))
+            bridge.frame("front-left", 3, jpeg(np.zeros((16, 16, 3), np.uint8)))
             score = Score(camera="front-left", seq=3, capture_time=5.5, raw=1.0, score=0.25, rank=1, window=4,
                           interesting=True, map=[[0.0, 1.0], [2.0, 3.0]])
             for m in bridge.score(score) + [bridge.event(Event(camera="front-left", seq=3, capture_time=5.5,
@@ -505,15 +509,19 @@ def test_bridge_node_for_humble_and_jazzy():
                        for t in toks)
             node.close()
         sub.undeclare()
-    bridge = Bridge(Ros2Settings())  # bad frames are refused, and memory stays bounded
-    for bad in (np.zeros((2000, 10, 3), np.uint8), np.zeros((10, 10), np.uint8)):
-        with pytest.raises(ValueError, match="expected"):
-            bridge.frame("a", 0, bad)
+    bridge = Bridge(Ros2Settings())  # bad previews are refused, and memory stays bounded
+    with pytest.raises(ValueError, match="more than"):
+        bridge.frame("a", 0, bytes(5 << 20))
+    small = jpeg(np.zeros((4, 4, 3), np.uint8))
     for i in range(64):
-        bridge.frame(f"c{i}", 0, np.zeros((4, 4, 3), np.uint8))
+        bridge.frame(f"c{i}", 0, small)
     with pytest.raises(ValueError, match="64 cameras"):
-        bridge.frame("one-too-many", 0, np.zeros((4, 4, 3), np.uint8))
-    bridge.frame("c0", 1, np.zeros((4, 4, 3), np.uint8))  # a known camera goes on
+        bridge.frame("one-too-many", 0, small)
+    bridge.frame("c0", 1, small)  # a known camera goes on
+    score = Score(camera="c0", seq=1, capture_time=1.0, raw=1.0, score=0.5, rank=1, window=1, interesting=False,
+                  map=[[0.0, 1.0], [1.0, 0.0]])
+    heat = [m for m in bridge.score(score) if m.msgtype == ros2.COMPRESSED]
+    assert len(heat) == 1 and "c0" not in [k for k, v in bridge.frames.items() if v]  # drawn once, then let go
 
 
 def test_bad_ros_and_zenoh_flags_are_one_line_errors(tmp_path, capsys):

@@ -5,9 +5,9 @@ Inputs: the configured cameras (video file, image folder, camera index, rtsp/htt
 ``ros2:/TOPIC``: sensor_msgs Image or CompressedImage over rmw_zenoh, see ``ros2.py``).
 Outputs: ``camera/<cam>/features`` (framed Features, congestion control BLOCK, since DROP
 can lose large fragmented messages), ``camera/<cam>/status`` (JSON CameraStatus, published
-on change and answered as a query), and ``camera/<cam>/frame`` (framed Image, the frame 160 px
-wide, in the camera's aspect for ROS 2 cameras, only while someone subscribes: the ROS 2 bridge
-draws its heat maps on them).
+on change and answered as a query), ``camera/<cam>/preview`` (framed Preview: a small JPEG, at
+most ``web.preview_fps`` a second and only while someone subscribes, congestion control DROP:
+a slow viewer loses previews, never slows the pipeline).
 
 All cameras that have a frame waiting are encoded in one forward pass.  Each camera keeps
 one frame at most (see ``cameras.py``): when the service falls behind, live cameras drop
@@ -27,16 +27,15 @@ import zenoh
 
 from shared.config import CameraSettings, DeployConfig
 from shared.transport import FRAMED, JSON, StopFlag, guarded, instance_id, log, reply_json, service_session
-from shared.wire import CameraStatus, Features, Image, WireError, decode, encode, to_json
+from shared.wire import CameraStatus, Features, Image, Preview, WireError, decode, encode, to_json
 
 from .cameras import CameraReader, Frame, LatestSlot, file_source, prepare
 from .extract import build_extractor
 from .ros2 import Ros2Images, ros2_topic
-from .sources import SourceError, decode_image, resize
+from .sources import SourceError, decode_image, jpeg_preview
 
 SERVICE = "encoder"
 MAX_BATCH = 16
-FRAME_SIZE = 160  # frames published on camera/<cam>/frame (for heat-map overlays) are at most this size
 
 
 def decode_camera_image(data: bytes, what: str) -> tuple[np.ndarray, Image | None]:
@@ -66,7 +65,12 @@ class Camera:
         self.pub = session.declare_publisher(keys.features(cam.name), encoding=FRAMED,
                                              congestion_control=zenoh.CongestionControl.BLOCK)
         self.status_pub = session.declare_publisher(keys.status(cam.name), encoding=JSON)
-        self.frame_pub = session.declare_publisher(keys.frame(cam.name), encoding=FRAMED)
+        self.preview_pub = session.declare_publisher(keys.preview(cam.name), encoding=FRAMED,
+                                                     congestion_control=zenoh.CongestionControl.DROP,
+                                                     priority=zenoh.Priority.DATA_LOW)
+        self.preview_every = 1.0 / deploy.web.preview_fps if deploy.web.preview_fps > 0 else None
+        self.preview_width = deploy.web.preview_width
+        self.next_preview = 0.0
         self.reader: CameraReader | None = None
         self.sub = None
         self.puller: threading.Thread | None = None
@@ -101,6 +105,17 @@ class Camera:
             self._waiting_logged = True
         return False
 
+    def send_preview(self, f: Frame) -> None:
+        """A JPEG of this frame, if a preview is due and someone (``ivm web``) subscribes."""
+        now = time.monotonic()
+        if (self.preview_every is None or now < self.next_preview or f.image is None
+                or not self.preview_pub.matching_status.matching):
+            return
+        self.next_preview = now + self.preview_every
+        jpeg, w, h = jpeg_preview(f.image, self.preview_width)
+        self.preview_pub.put(encode(Preview(camera=self.name, seq=f.seq, capture_time=f.capture_time, width=w,
+                                            height=h), jpeg))
+
     def _on_image(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:
@@ -125,18 +140,10 @@ class Camera:
             if got is None:
                 continue
             image, stamp, _ = got
-            self.slot.put(Frame(self._count, stamp or time.time(), prepare(image, self.size),
-                                aspect=image.shape[1] / image.shape[0]))
+            self.slot.put(Frame(self._count, stamp or time.time(), prepare(image, self.size)))
             if self._count == 0:
                 self.set_status("open", f"ROS 2 images on {self.cfg.source.removeprefix('ros2:')}")
             self._count += 1
-
-    def publish_frame(self, f: Frame) -> None:
-        """The frame, small, on camera/<cam>/frame when someone listens (the ROS 2 bridge's heat maps)."""
-        if self.frame_pub.matching_status.matching:
-            w = min(FRAME_SIZE, self.size)  # the camera's own aspect where it is known (ROS 2 cameras)
-            small = resize(f.image, (max(1, round(w / f.aspect)), w))
-            self.frame_pub.put(encode(Image(camera=self.name, seq=f.seq, capture_time=f.capture_time), small))
 
     def set_status(self, state: str, message: str) -> None:
         r = self.reader
@@ -202,9 +209,12 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 for (cam, f), x in zip(batch, feats, strict=True):
                     msg = Features(camera=cam.name, seq=f.seq, capture_time=f.capture_time, backbone=encoder.name,
                                    encoder=encoder.fingerprint, sent_time=sent)
-                    cam.publish_frame(f)
                     cam.pub.put(encode(msg, x.numpy()))
                     cam.published += 1
+                    try:
+                        cam.send_preview(f)
+                    except Exception as e:  # noqa: BLE001 - a preview must never stop the features
+                        log(SERVICE, f"camera {cam.name}: preview failed ({type(e).__name__}: {e})")
                 notify.set()  # look again at once: other frames may be waiting
         finally:
             stop.set()

@@ -4,7 +4,8 @@
 * ``<ns>/<camera>/event``, ``std_msgs/msg/String``: each interesting frame, JSON
   {camera, seq, stamp, score, rank};
 * ``<ns>/<camera>/heatmap/compressed``, ``sensor_msgs/msg/CompressedImage``: frames with a novelty
-  map (local preset), the map over the frame as JPEG, header stamp = the frame's capture time.
+  map (local preset) and a preview from the encoder (``web.preview_fps``, 5 a second by default),
+  the map over the frame as JPEG, header stamp = the frame's capture time.
 
 ``<ns>`` is ``/ivm`` by default; a camera name is made a valid ROS name (``front-left`` -> ``front_left``).
 """
@@ -16,15 +17,14 @@ import re
 from collections import OrderedDict
 from dataclasses import dataclass
 
-import numpy as np
-
+from ivm.web.overlay import compose
 from shared import ros2
 from shared.config import Ros2Settings
 from shared.wire import Event, Score
 
 FRAMES_KEPT = 64  # frames kept per camera, waiting for their scores
 MAX_CAMERAS = 64  # cameras whose frames are kept (a publisher inventing names must not grow memory)
-MAX_SIDE = 1024  # frames larger than this are refused (the encoder sends 160 px)
+MAX_PREVIEW = 4 << 20  # a preview JPEG (320 px wide by default) is tens of kB
 
 
 def ros_name(camera: str) -> str:
@@ -43,9 +43,9 @@ class RosMessage:
 class Bridge:
     """Turns Score, Event and frames into ROS 2 messages; keeps each camera's last frames for the heat maps."""
 
-    def __init__(self, settings: Ros2Settings, paper: bool = False) -> None:
-        self.settings, self.vmax = settings, (1.0 if paper else None)
-        self.frames: dict[str, OrderedDict[int, np.ndarray]] = {}
+    def __init__(self, settings: Ros2Settings) -> None:
+        self.settings = settings
+        self.frames: dict[str, OrderedDict[int, bytes]] = {}
 
     def topic(self, camera: str, what: str) -> str:
         """The ROS topic of a camera's ``score``, ``event`` or ``heatmap``."""
@@ -59,14 +59,15 @@ class Bridge:
             out.append((self.topic(camera, "heatmap"), ros2.COMPRESSED))
         return out
 
-    def frame(self, camera: str, seq: int, image: np.ndarray) -> None:
-        """A frame (RGB uint8) its heat map will be drawn on; ValueError for one too large or too many cameras."""
-        if image.ndim != 3 or image.shape[2] != 3 or max(image.shape[:2]) > MAX_SIDE:
-            raise ValueError(f"frame of shape {list(image.shape)}: expected (H, W, 3), sides up to {MAX_SIDE}")
+    def frame(self, camera: str, seq: int, jpeg: bytes) -> None:
+        """The encoder's preview (JPEG) of a frame, its heat map drawn when its score comes; ValueError if too
+        large or beyond ``MAX_CAMERAS`` cameras."""
+        if len(jpeg) > MAX_PREVIEW:
+            raise ValueError(f"preview of {len(jpeg)} bytes: more than {MAX_PREVIEW}")
         if camera not in self.frames and len(self.frames) >= MAX_CAMERAS:
             raise ValueError(f"camera {camera!r}: frames of {MAX_CAMERAS} cameras are kept already")
         kept = self.frames.setdefault(camera, OrderedDict())
-        kept[seq] = image
+        kept[seq] = jpeg
         while len(kept) > FRAMES_KEPT:
             kept.popitem(last=False)
 
@@ -77,10 +78,9 @@ class Bridge:
         image = frames.pop(s.seq, None) if self.settings.heatmap else None
         for old in [k for k in frames if k < s.seq]:
             del frames[old]
-        if image is not None and s.map is not None and s.seq % self.settings.heatmap_every == 0:
-            over = ros2.overlay(image, np.asarray(s.map, dtype=np.float32), vmax=self.vmax)
+        if image is not None and s.map is not None:  # ivm web's overlay: the same picture as its page
             out.append(RosMessage(self.topic(s.camera, "heatmap"), ros2.COMPRESSED,
-                                  ros2.compressed_msg(ros2.jpeg(over), s.capture_time, ros_name(s.camera))))
+                                  ros2.compressed_msg(compose(image, s.map), s.capture_time, ros_name(s.camera))))
         return out
 
     def event(self, e: Event) -> RosMessage:

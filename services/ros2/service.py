@@ -1,7 +1,8 @@
 """ROS 2 bridge service: each camera's score, events and heat map as ROS 2 topics over rmw_zenoh.
 
-Inputs: ``camera/*/score`` and ``camera/*/event`` (JSON, from the scorer), ``camera/*/frame``
-(framed Image from the encoder, which publishes them only while this service listens).
+Inputs: ``camera/*/score`` and ``camera/*/event`` (JSON, from the scorer), ``camera/*/preview``
+(framed Preview JPEGs from the encoder, at most ``web.preview_fps`` a second, sent only while
+someone listens: the heat maps are drawn on them, so they come at that rate).
 Outputs: the topics of ``bridge.py`` on their rmw_zenoh keys
 ``<domain>/<topic>/<type>/<RIHS01 hash>``, CDR payloads, each sample with rmw_zenoh's attachment
 (sequence number, source time, publisher GID), and liveliness tokens for the node (``NN``) and
@@ -21,10 +22,10 @@ import zenoh
 
 from shared import ros2
 from shared.config import DeployConfig
-from shared.transport import StopFlag, instance_id, log, service_session
-from shared.wire import Event, Image, Score, WireError, decode, from_json
+from shared.transport import StopFlag, instance_id, log, payload_bytes, service_session
+from shared.wire import Event, Preview, Score, WireError, decode, from_json
 
-from .bridge import Bridge, RosMessage
+from .bridge import MAX_PREVIEW, Bridge, RosMessage
 
 SERVICE = "ros2"
 
@@ -84,7 +85,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     stop = stop or StopFlag().install()
     cfg = deploy.ros2
     domain = ros2.domain_id() if cfg.domain_id is None else cfg.domain_id
-    bridge = Bridge(cfg, paper=deploy.settings.mode == "paper")
+    bridge = Bridge(cfg)
     lock = threading.Lock()
     counts = {"score": 0, "event": 0, "heatmap": 0}
     with service_session(deploy, SERVICE, instance_id(SERVICE)) as (session, keys):
@@ -104,11 +105,11 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                     log(SERVICE, f"error on {sample.key_expr}: {type(e).__name__}: {e}")
             return cb
 
-        def on_frame(sample: zenoh.Sample) -> None:
-            msg, arr = decode(sample.payload.to_bytes(), Image)
+        def on_preview(sample: zenoh.Sample) -> None:
+            msg, arr = decode(payload_bytes(sample.payload, MAX_PREVIEW, "preview"), Preview)
             if arr is None or msg.camera != keys.camera_of(str(sample.key_expr)):
-                raise WireError("expected an image of the key's camera")
-            bridge.frame(msg.camera, msg.seq, arr.copy())
+                raise WireError("expected a JPEG of the key's camera")
+            bridge.frame(msg.camera, msg.seq, arr.tobytes())
 
         def on_score(sample: zenoh.Sample) -> None:
             for m in bridge.score(from_json(sample.payload.to_bytes(), Score)):
@@ -122,8 +123,8 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
         subs = [session.declare_subscriber(keys.score("*"), guard("score", on_score)),
                 session.declare_subscriber(keys.event("*"), guard("event", on_event))]
         heatmaps = cfg.heatmap and deploy.settings.mode == "local"  # the paper's whole-frame cube has no map
-        if heatmaps:  # the encoders send their frames only while someone subscribes
-            subs.append(session.declare_subscriber(keys.frame("*"), guard("frame", on_frame)))
+        if heatmaps:  # the encoders send their previews only while someone subscribes
+            subs.append(session.declare_subscriber(keys.preview("*"), guard("preview", on_preview)))
         log(SERVICE, f"ROS 2 node {cfg.node} on domain {domain} (zid {node.zid}): publishing "
                      f"{cfg.namespace}/<camera>/score, event" + (", heatmap/compressed" if heatmaps else ""))
         try:
