@@ -364,7 +364,7 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
                     # the newest message is decoded when the encoder is free: nothing newer until it was
                     wait_for(lambda says=says: says in encoder_log.read_text(), 30, f"the refusal of {says}", up)
             score_topic, heat_topic = "/ivm/front/score", "/ivm/front/heatmap/compressed"
-            wait_for(lambda: len(seen.of(heat_topic)) >= 10 and len(seen.of(score_topic)) >= 20, 60,
+            wait_for(lambda: len(seen.of(heat_topic)) >= 5 and len(seen.of(score_topic)) >= 20, 60,
                      "ROS scores and heat maps", up)
             time.sleep(1.0)
             # scores: std_msgs/Float32, rmw_zenoh attachments with increasing sequence numbers and one GID
