@@ -60,7 +60,7 @@ def zenoh_config(z: ZenohSettings, listen: list[str] | None = None) -> zenoh.Con
 
 # the largest message each service takes, enforced by Zenoh before it allocates (larger ones are dropped):
 # the scorer only takes JSON (at most wire.MAX_JSON); the encoder camera images (a 4K RGB frame is 25 MB)
-MAX_MESSAGE = {"scorer": 16 << 20, "encoder": 128 << 20, "ros2": 16 << 20}  # ros2: JSON scores, 160 px frames
+MAX_MESSAGE = {"scorer": 16 << 20, "encoder": 128 << 20, "ros2": 16 << 20}  # ros2: JSON scores, previews
 
 
 def deploy_config(deploy: DeployConfig, role: str, listen: list[str] | None = None,
