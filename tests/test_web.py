@@ -23,8 +23,8 @@ import pytest
 import yaml
 
 from ivm.bench_pipeline import free_port
-from ivm.web.overlay import check_map, compose
 from ivm.web.state import PENDING, WebState
+from shared.overlay import check_map, compose
 from shared.wire import MemoryState, Preview, Score
 from tests.test_security import certs, secure_config  # noqa: F401 - certs is a fixture
 from tests.test_services import CUTS, IVM, ivm

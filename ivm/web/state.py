@@ -28,9 +28,8 @@ from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from typing import Any
 
+from shared.overlay import compose
 from shared.wire import CameraStatus, MemoryState, Preview, Score
-
-from .overlay import compose
 
 PENDING = 8  # previews per camera waiting for their score
 MAPS = 32  # recent maps per camera, for a preview that comes after its score

@@ -17,9 +17,9 @@ import re
 from collections import OrderedDict
 from dataclasses import dataclass
 
-from ivm.web.overlay import compose
 from shared import ros2
 from shared.config import Ros2Settings
+from shared.overlay import compose
 from shared.wire import Event, Score
 
 FRAMES_KEPT = 64  # frames kept per camera, waiting for their scores
