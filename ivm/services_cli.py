@@ -1,4 +1,4 @@
-"""``ivm up | router | encoder | memory | scorer | watch``: the Zenoh services and their clients.
+"""``ivm up | router | encoder | memory | scorer | watch | web``: the Zenoh services and their clients.
 
 Every command takes the shared flags of zenoh-python's examples (``-m/--mode``,
 ``-e/--connect``, ``-l/--listen``) and ``-c/--config`` for an ivm deploy file (see deploy/).
@@ -21,7 +21,7 @@ from pathlib import Path
 from shared.config import DeployConfig, load_deploy
 from shared.security import CERT_DAYS
 
-SERVICE_ORDER = ("encoder", "memory", "scorer")
+SERVICE_ORDER = ("encoder", "memory", "scorer", "ros2")
 RESTART_WINDOW = 60.0  # ivm up restarts a service at most --max-restarts times within this many seconds
 
 
@@ -32,6 +32,16 @@ def add_zenoh_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("-e", "--connect", action="append", help="Zenoh endpoint to connect to, e.g. tcp/HOST:7447")
     g.add_argument("-l", "--listen", action="append", help="Zenoh endpoint to listen on")
     g.add_argument("--robot", help="robot name: keys are ivm/<robot>/... (default 'robot')")
+    add_zenoh_file_flags(g)
+
+
+def add_zenoh_file_flags(g) -> None:
+    """``--zenoh-config FILE`` and ``--cfg KEY:VALUE``, as zenoh-python's examples have them."""
+    g.add_argument("--zenoh-config", metavar="FILE",
+                   help="a Zenoh JSON5 config file, used as written (its mode and endpoints are not overridden "
+                        "unless -m/-e/-l are given)")
+    g.add_argument("--cfg", action="append", metavar="KEY:VALUE",
+                   help="a Zenoh config change, VALUE in JSON5, e.g. --cfg 'transport/link/tx/lease:1000'; repeat")
 
 
 def add_identity_flag(p: argparse.ArgumentParser) -> None:
@@ -41,13 +51,16 @@ def add_identity_flag(p: argparse.ArgumentParser) -> None:
 
 def add_camera_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera", action="append", metavar="NAME=SOURCE",
-                   help="a camera (video, image folder, camera index, URL, zenoh/KEY); repeat for more")
+                   help="a camera (video, image folder, camera index, URL, bag, zenoh/KEY, ros2:/TOPIC); repeat")
 
 
-def deploy_from(args: argparse.Namespace, settings_keys: list[str] | None = None) -> DeployConfig:
+def deploy_from(args: argparse.Namespace, settings_keys: list[str] | None = None,
+                extra: dict | None = None) -> DeployConfig:
+    """The deployment of a command: its file, environment and flags (``extra``: more dotted flags)."""
     from shared.config import IvmConfig
     over: dict = {"zenoh.mode": args.mode, "zenoh.connect": args.connect, "zenoh.listen": args.listen,
-                  "robot": args.robot}
+                  "zenoh.config_file": getattr(args, "zenoh_config", None), "zenoh.cfg": getattr(args, "cfg", None),
+                  "robot": args.robot, **(extra or {})}
     for k in settings_keys or [k for k in IvmConfig.model_fields if hasattr(args, k)]:
         over[f"settings.{k}"] = getattr(args, k)
     deploy = load_deploy(args.config, over)
@@ -75,6 +88,11 @@ def cmd_scorer(args: argparse.Namespace) -> None:
     if args.results_dir:
         deploy.scorer.results_dir = args.results_dir
     main(deploy)
+
+
+def cmd_ros2(args: argparse.Namespace) -> None:
+    from services.ros2.service import main
+    main(deploy_from(args))
 
 
 def cmd_router(args: argparse.Namespace) -> None:
@@ -114,6 +132,11 @@ def cmd_watch(args: argparse.Namespace) -> None:
     from .remote import watch
     watch(deploy_from(args), args.camera_name or "*", count=args.count, events=args.events,
           seconds=args.seconds, as_json=args.json, identity=args.identity)
+
+
+def cmd_web(args: argparse.Namespace) -> None:
+    from .web.service import main
+    main(deploy_from(args, extra={"web.port": args.port, "web.host": args.host}), identity=args.identity)
 
 
 def cmd_certs(args: argparse.Namespace) -> None:
@@ -159,23 +182,66 @@ def _print_top(session, keys) -> None:
         print(f"ivm up: no top frames ({e})", file=sys.stderr)
 
 
+def router_at(endpoint: str) -> bool:
+    """Whether a Zenoh *router* (rmw_zenohd, ``ivm router``) answers at a ``tcp/HOST:PORT`` endpoint.
+
+    Something else on the port (another ``ivm up``'s hub, a peer) is not one: ``ivm up`` then fails
+    on the port in use, as before, instead of joining it.
+    """
+    import socket
+
+    import zenoh
+
+    from shared.config import ZenohSettings
+    from shared.transport import zenoh_config
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.split("#")[0].rpartition(":")
+    if proto != "tcp" or not port.isdigit():
+        return False
+    host = host.strip("[]")
+    host = "127.0.0.1" if host in ("", "0.0.0.0", "::", "localhost") else host
+    try:
+        with socket.create_connection((host, int(port)), timeout=0.5):
+            pass
+    except OSError:
+        return False
+    target = f"tcp/{'[' + host + ']' if ':' in host else host}:{port}"
+    try:
+        with zenoh.open(zenoh_config(ZenohSettings(mode="client", connect=[target], listen=[]))) as s:
+            return bool(list(s.info.routers_zid()))
+    except zenoh.ZError:
+        return False
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     import zenoh
 
     from shared.keys import Keys
     from shared.transport import StopFlag, deploy_config, open_session, zenoh_config
     from shared.wire import CameraStatus, Score, WireError, from_json
-    deploy = deploy_from(args)
+    deploy = deploy_from(args, extra={"web.port": args.web_port})
     if "encoder" in deploy.services and not deploy.cameras:
         from .data import bundled_video
         deploy.cameras = [{"name": "bikes", "source": str(bundled_video())}]  # validated by pydantic
     if not deploy.torch_threads and {"encoder", "memory"} <= set(deploy.services):
         # both torch services on these cores: one thread each (measured: 1 camera 10.4 -> 15.9 fps on 2 cores)
         deploy.torch_threads = 1
+    if deploy.security is None:
+        zenoh_config(deploy.zenoh)  # a bad Zenoh file or --cfg is one line now, before any service starts
+    attach = bool(deploy.security is None and deploy.hub and not deploy.router and router_at(deploy.hub[0]))
+    if attach:  # e.g. rmw_zenohd on 7447: every ivm session becomes its client instead of taking the port
+        print(f"ivm up: a router already listens on {deploy.hub[0]} (rmw_zenohd?): the services attach to it "
+              "as clients", file=sys.stderr, flush=True)
+        deploy.zenoh = deploy.zenoh.model_copy(update={"mode": "client", "connect": [deploy.hub[0]], "listen": []})
+    elif deploy.hub and not deploy.router and any(c.source.startswith("ros2:") for c in deploy.cameras):
+        print(f"ivm up: no Zenoh router answers on {deploy.hub[0]}: ivm's hub takes it, and ROS 2 nodes reach ivm "
+              "only through it (start rmw_zenohd first, or see deploy/ros2/robot.yaml)", file=sys.stderr, flush=True)
     run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="ivm-up-"))
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_file = run_dir / "deploy.json"
-    cfg_file.write_text(json.dumps(deploy.model_dump(mode="json"), indent=2))
+    data = deploy.model_dump(mode="json")
+    data["zenoh"] = deploy.zenoh.model_dump(mode="json", exclude_unset=True)  # a Zenoh config file stays as written
+    cfg_file.write_text(json.dumps(data, indent=2))
     # several torch processes share the cores: OpenMP threads that spin while waiting starve
     # the other services (measured here: the memory's 5 ms step took over a second)
     env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ, "PYTHONUNBUFFERED": "1"}
@@ -188,15 +254,23 @@ def cmd_up(args: argparse.Namespace) -> int:
     try:
         if deploy.router:
             procs.append(("router", _spawn(base + ["router", "-c", str(cfg_file)], run_dir, "router")))
+        if args.web:  # before the encoder, to see the first frames (identity: security.identities.web)
+            procs.append(("web", _spawn(base + ["web", "-c", str(cfg_file)], run_dir, "web")))
         for svc in SERVICE_ORDER:
             if svc in deploy.services:
                 procs.append((svc, _spawn(base + [svc, "-c", str(cfg_file)], run_dir, svc)))
-        own = deploy.zenoh.model_copy(update={"mode": "peer"})
-        listen = deploy.hub if (deploy.hub and not deploy.router) else ["tcp/127.0.0.1:0"]
-        # secure: a TLS client of the router under security.identities.up (viewer), no listener
-        conf = zenoh_config(own, listen=listen) if deploy.security is None else deploy_config(deploy, "up")
-        if deploy.hub and not deploy.router:
-            conf.insert_json5("connect/endpoints", "[]")  # the hub is us
+        if deploy.security is not None:  # secure: a TLS client of the router under security.identities.up (viewer)
+            conf = deploy_config(deploy, "up")
+            if deploy.hub and not deploy.router:
+                conf.insert_json5("connect/endpoints", "[]")  # the hub is us
+        elif attach or (deploy.zenoh.mode == "client" and not deploy.hub and not deploy.router):
+            conf = zenoh_config(deploy.zenoh)  # a client of the router the services use
+        else:
+            own = deploy.zenoh.model_copy(update={"mode": "peer"})
+            listen = deploy.hub if (deploy.hub and not deploy.router) else ["tcp/127.0.0.1:0"]
+            conf = zenoh_config(own, listen=listen)
+            if deploy.hub and not deploy.router:
+                conf.insert_json5("connect/endpoints", "[]")  # the hub is us
         with open_session(conf, "up") as session:
             alive: dict[str, set[str]] = {}
             statuses: dict[str, CameraStatus] = {}
@@ -245,10 +319,18 @@ def cmd_up(args: argparse.Namespace) -> int:
             for c in deploy.cameras:
                 print(f"  camera {c.name}: {c.source}")
             print(f"  scores:  {keys.score()}   events: {keys.event()}")
+            if "ros2" in deploy.services:
+                ns = deploy.ros2.namespace.rstrip("/")
+                print(f"  ROS 2:   {ns}/<camera>/score (std_msgs/Float32), {ns}/<camera>/event (std_msgs/String)"
+                      + (f", {ns}/<camera>/heatmap/compressed (sensor_msgs/CompressedImage)"
+                         if deploy.ros2.heatmap else ""))
             print(f"  memory:  {keys.root}/memory/<name>/<op>   ({', '.join(m.name for m in deploy.memories)})")
             where = (f"-c {args.config} --identity viewer" if deploy.security else
                      f"-e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}")
             print(f"  try:     ivm watch {where}   |   ivm memory state {where}")
+            if args.web:
+                print(f"  web:     http://{deploy.web.host}:{deploy.web.port}/" if deploy.web.port else
+                      f"  web:     see {run_dir}/web.log for its port")
             print(f"  logs:    {run_dir}   (Ctrl-C stops everything)", flush=True)
             quiet_since: float | None = None
             restarts: dict[str, list[float]] = {}  # when each service was restarted
@@ -308,6 +390,9 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
                         "then stop everything and exit 1 (0: stop at the first death)")
     u.add_argument("--exit-when-done", action="store_true",
                    help="stop when every (finite) camera has finished and its last frame was scored")
+    u.add_argument("--web", action="store_true", help="also start the live web view (ivm web; identity "
+                   "security.identities.web in a secure deployment)")
+    u.add_argument("--web-port", type=int, help="its HTTP port (default web.port of the config, 8080)")
     add_settings(u)
     u.set_defaults(func=cmd_up)
 
@@ -335,6 +420,11 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     add_settings(m)
     m.set_defaults(func=cmd_memory)
 
+    o = sub.add_parser("ros2", help="the ROS 2 bridge: scores, events and heat maps as ROS 2 topics (rmw_zenoh)")
+    add_zenoh_flags(o)
+    add_settings(o)
+    o.set_defaults(func=cmd_ros2)
+
     s = sub.add_parser("scorer", help="the scorer service: raw scores -> ranks, interesting events")
     s.add_argument("--results-dir", help="write <camera>.txt in the SubT results format here")
     add_zenoh_flags(s)
@@ -354,6 +444,14 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     c.add_argument("--passwords", action="store_true",
                    help="also NAME.password per identity and the router's users.txt (security.passwords: true)")
     c.set_defaults(func=cmd_certs)
+
+    v = sub.add_parser("web", help="the live web view: cameras with their novelty maps, scores, interesting frames, "
+                       "memories and their controls")
+    v.add_argument("--port", type=int, help="HTTP port (default web.port of the config, 8080; 0: any free one)")
+    v.add_argument("--host", help="address to listen on (default web.host, 127.0.0.1)")
+    add_identity_flag(v)
+    add_zenoh_flags(v)
+    v.set_defaults(func=cmd_web)
 
     w = sub.add_parser("watch", help="print live scores (and events) per camera")
     w.add_argument("camera_name", nargs="?", help="one camera (default all)")

@@ -208,7 +208,19 @@ class ZenohSettings(BaseModel):
     shared_memory: bool | None = Field(None, description="Zenoh's shared memory between processes of one host "
                                        "(on by default); boards are separate hosts: false keeps every byte on the "
                                        "link, as on the robot")
-    config_file: str | None = Field(None, description="a Zenoh JSON5 config applied first (TLS, auth, ACL)")
+    config_file: str | None = Field(None, description="a Zenoh JSON5 config, used as written: mode, endpoints and "
+                                    "scouting above apply only where set explicitly (TLS, auth, ACL, ROS routers)")
+    cfg: list[str] = Field(default_factory=list, description="KEY:VALUE overrides applied last, VALUE in JSON5, as "
+                           "zenoh-python's --cfg (e.g. 'transport/link/tx/lease:1000')")
+
+    @field_validator("cfg")
+    @classmethod
+    def _cfg(cls, v: list[str]) -> list[str]:
+        for item in v:
+            key, sep, value = item.partition(":")
+            if not sep or not key or not value:
+                raise ValueError(f"{item!r}: expected KEY:VALUE, e.g. 'transport/link/tx/lease:1000'")
+        return v
 
     @field_validator("connect", "listen")
     @classmethod
@@ -224,16 +236,18 @@ class CameraSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     name: Name
-    source: str = Field(description="video file, image folder, camera index, rtsp/http URL, or zenoh/KEY")
+    source: str = Field(description="video file, image folder, camera index, rtsp/http URL, ROS bag, zenoh/KEY "
+                        "or ros2:/TOPIC")
     realtime: bool | None = Field(None, description="drop frames when behind (latest wins); default: live "
                                   "sources yes, files no (every frame, in lock-step)")
     loop: bool = Field(False, description="replay a finite source from the start when it ends")
     stride: int = Field(1, ge=1)
     limit: int | None = Field(None, ge=1, description="stop after this many frames")
+    topic: str | None = Field(None, description="a bag's image topic (default: its only one)")
 
     @property
     def live(self) -> bool:
-        return self.source.isdigit() or "://" in self.source or self.source.startswith("zenoh/")
+        return self.source.isdigit() or "://" in self.source or self.source.startswith(("zenoh/", "ros2:"))
 
 
 class MemorySettings(BaseModel):
@@ -255,6 +269,41 @@ class ScorerSettings(BaseModel):
     results_dir: str | None = Field(None, description="write <camera>.txt in the SubT results format here")
 
 
+class Ros2Settings(BaseModel):
+    """The ROS 2 bridge (``ivm ros2``): scores, events and heat maps as ROS 2 topics over rmw_zenoh."""
+
+    model_config = ConfigDict(extra="forbid")
+    domain_id: int | None = Field(None, ge=0, le=232, description="ROS domain (default: ROS_DOMAIN_ID, else 0)")
+    namespace: str = Field("/ivm", description="topics are <namespace>/<camera>/{score,event,heatmap/compressed}")
+    node: str = Field("ivm", pattern=r"^[A-Za-z_][A-Za-z0-9_]*$", description="the ROS node name ROS tools show")
+    heatmap: bool = Field(True, description="publish the heat-map overlay (local preset: the novelty map) on the "
+                          "encoder's previews (web.preview_fps a second)")
+    distro: Literal["jazzy", "humble"] = Field("jazzy", description="jazzy (and later): RIHS01 type hashes in the "
+                                               "keys, 16-byte GIDs; humble: 'TypeHashNotSupported', 24-byte GIDs")
+
+    @field_validator("namespace")
+    @classmethod
+    def _namespace(cls, v: str) -> str:
+        from .ros2 import RosError, check_topic
+        try:
+            return check_topic(v)
+        except RosError as e:
+            raise ValueError(str(e)) from None
+
+
+class WebSettings(BaseModel):
+    """The live web view (``ivm web``, ``ivm up --web``) and the previews the encoder sends it."""
+
+    model_config = ConfigDict(extra="forbid")
+    host: str = Field("127.0.0.1", description="ivm web listens here (loopback by default)")
+    port: int = Field(8080, ge=0, le=65535, description="ivm web's HTTP port (0: any free one)")
+    preview_fps: float = Field(5.0, ge=0, le=30, description="encoder: at most this many previews a second per "
+                               "camera, only while someone subscribes (0: none)")
+    preview_width: int = Field(320, ge=32, le=1920, description="encoder: previews are at most this wide")
+    timeline: int = Field(600, ge=10, le=100_000, description="scores kept per camera for the timeline")
+    gallery: int = Field(48, ge=1, le=10_000, description="interesting frames kept in the gallery")
+
+
 class DeployConfig(BaseModel):
     """Where the services run and how they talk (a YAML file; see deploy/)."""
 
@@ -265,11 +314,13 @@ class DeployConfig(BaseModel):
     hub: list[str] | None = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"],
                                   description="ivm up's own session listens here (peers meet there)")
     router: list[str] | None = Field(None, description="ivm up starts a Python Zenoh router listening here")
-    services: list[Literal["encoder", "memory", "scorer"]] = Field(
-        default_factory=lambda: ["encoder", "memory", "scorer"], description="what ivm up starts")
+    services: list[Literal["encoder", "memory", "scorer", "ros2"]] = Field(
+        default_factory=lambda: ["encoder", "memory", "scorer"], description="what ivm up starts (ros2: the bridge)")
     cameras: list[CameraSettings] = Field(default_factory=list)
     memories: list[MemorySettings] = Field(default_factory=lambda: [MemorySettings()])
     scorer: ScorerSettings = Field(default_factory=ScorerSettings)
+    ros2: Ros2Settings = Field(default_factory=Ros2Settings)
+    web: WebSettings = Field(default_factory=WebSettings)
     settings: IvmConfig = Field(default_factory=IvmConfig)
     torch_threads: int = Field(0, ge=0, description="torch threads per service (0: torch's default; ivm up "
                                "running the encoder and the memory together makes it 1)")
@@ -303,7 +354,7 @@ class DeployConfig(BaseModel):
 
 
 DEPLOY_ENV = {"IVM_ROBOT": "robot", "IVM_PREFIX": "prefix", "IVM_MODE": "zenoh.mode",
-              "IVM_CONNECT": "zenoh.connect", "IVM_LISTEN": "zenoh.listen"}
+              "IVM_CONNECT": "zenoh.connect", "IVM_LISTEN": "zenoh.listen", "IVM_ZENOH_CONFIG": "zenoh.config_file"}
 
 
 def load_deploy(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None,

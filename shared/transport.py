@@ -27,12 +27,28 @@ FRAMED = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(f"ivm/{PROTOCOL_VER
 
 
 def zenoh_config(z: ZenohSettings, listen: list[str] | None = None) -> zenoh.Config:
-    """A zenoh.Config from the settings; multicast scouting off unless asked, listen explicit."""
-    conf = zenoh.Config.from_file(z.config_file) if z.config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(z.mode))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
-    conf.insert_json5("listen/endpoints", json.dumps(z.listen if listen is None else listen))
-    conf.insert_json5("connect/endpoints", json.dumps(z.connect))
+    """A zenoh.Config from the settings; multicast scouting off unless asked, listen explicit.
+
+    With ``config_file`` the file is used as written: ivm's mode, endpoints and scouting are applied
+    only where they were set explicitly (in the deploy file, the environment or a flag) or, for
+    ``listen``, passed by the caller.  ``cfg`` (``KEY:VALUE``, JSON5 values) is applied last.
+    """
+    if z.config_file:
+        try:
+            conf = zenoh.Config.from_file(z.config_file)
+        except zenoh.ZError as e:
+            raise RuntimeError(f"Zenoh config {z.config_file}: {str(e).split(' at /')[0].strip()}") from None
+        given = z.model_fields_set
+    else:
+        conf, given = zenoh.Config(), {"mode", "multicast_scouting", "listen", "connect"}
+    if "mode" in given:
+        conf.insert_json5("mode", json.dumps(z.mode))
+    if "multicast_scouting" in given:
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
+    if listen is not None or "listen" in given:
+        conf.insert_json5("listen/endpoints", json.dumps(z.listen if listen is None else listen))
+    if "connect" in given:
+        conf.insert_json5("connect/endpoints", json.dumps(z.connect))
     if z.lease_ms is not None:
         conf.insert_json5("transport/link/tx/lease", json.dumps(z.lease_ms))
     if z.shared_memory is not None:
@@ -41,7 +57,18 @@ def zenoh_config(z: ZenohSettings, listen: list[str] | None = None) -> zenoh.Con
         conf.insert_json5("connect/retry", json.dumps({"period_init_ms": min(250, z.reconnect_ms),
                                                        "period_max_ms": z.reconnect_ms,
                                                        "period_increase_factor": 2}))
+    for item in z.cfg:
+        key, _, value = item.partition(":")
+        try:
+            conf.insert_json5(key, value)
+        except zenoh.ZError as e:
+            raise RuntimeError(f"Zenoh --cfg {item!r}: {str(e).split(' at /')[0].strip()}") from None
     return conf
+
+
+# the largest message each service takes, enforced by Zenoh before it allocates (larger ones are dropped):
+# the scorer only takes JSON (at most wire.MAX_JSON); the encoder camera images (a 4K RGB frame is 25 MB)
+MAX_MESSAGE = {"scorer": 16 << 20, "encoder": 128 << 20, "ros2": 16 << 20}  # ros2: JSON scores, previews
 
 
 def deploy_config(deploy: DeployConfig, role: str, listen: list[str] | None = None,
@@ -54,6 +81,8 @@ def deploy_config(deploy: DeployConfig, role: str, listen: list[str] | None = No
     if role == "router":
         z = z.model_copy(update={"mode": "router", "connect": []})
     conf = zenoh_config(z, listen)
+    if role in MAX_MESSAGE:
+        conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE[role]))
     if deploy.security is not None:
         if role == "router":
             check_endpoints(z.listen if listen is None else listen, "router")
@@ -144,6 +173,25 @@ def guarded(service: str, handler: Callable[[zenoh.Query], None]) -> Callable[[z
         finally:
             query.drop()
     return run
+
+
+def payload_bytes(payload: zenoh.ZBytes, limit: int, what: str) -> bytes:
+    """The payload's bytes, or WireError when it is longer than ``limit`` (refused before it is copied;
+    the memory a large one took is handed back to the system)."""
+    n = len(payload)
+    if n > limit:
+        threading.Timer(0.2, trim_heap).start()  # once the sample (and its buffer) is gone
+        raise WireError(f"{what}: {n} bytes, more than such a message may have ({limit})")
+    return payload.to_bytes()
+
+
+def trim_heap() -> None:
+    """Give freed heap memory back to the system (glibc keeps it otherwise): after large refused payloads."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def query_payload(query: zenoh.Query) -> bytes:

@@ -26,6 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from shared import ros2
+
 from .sources import FrameSource, SourceError, resize
 
 BACKOFF_START, BACKOFF_MAX = 0.5, 30.0
@@ -50,15 +52,26 @@ class LatestSlot:
         self.closed = False
 
     def put(self, frame: Frame, block: bool = False, stop: threading.Event | None = None) -> None:
+        """Offer a frame; with ``block`` wait until the previous one was taken, and stamp the frame's
+        capture time then (a file's frame enters the pipeline when it is offered, not when it was decoded)."""
         with self.cond:
             while block and self.frame is not None and not self.closed and not (stop and stop.is_set()):
                 self.cond.wait(0.1)
+            if block:
+                frame.capture_time = time.time()
             if self.frame is not None:
                 self.dropped += 1
             self.frame = frame
             self.cond.notify_all()
         if self.notify is not None:
             self.notify.set()
+
+    def wait_empty(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for the slot to be taken; whether it is empty."""
+        with self.cond:
+            if self.frame is not None and not self.closed:
+                self.cond.wait(timeout)
+            return self.frame is None
 
     def take(self, timeout: float = 0.0) -> Frame | None:
         with self.cond:
@@ -186,8 +199,9 @@ class CameraReader(threading.Thread):
         self.finished.set()
 
 
-def file_source(spec: str, size: int, stride: int = 1) -> tuple[OpenFn, float, int]:
-    """An opener for a video file, image folder, camera index or URL, its frame rate and its period.
+def file_source(spec: str, size: int, stride: int = 1, topic: str | None = None) -> tuple[OpenFn, float, int]:
+    """An opener for a video file, image folder, camera index, URL or ROS bag (``topic``), its frame rate and
+    its period.
 
     The source is opened anew at each call of the opener (``opener(start)`` skips the frames
     before index ``start``), so a file that is missing now (a mount not ready, a camera
@@ -195,7 +209,9 @@ def file_source(spec: str, size: int, stride: int = 1) -> tuple[OpenFn, float, i
     pass of a file spans (0: a live source, or not known yet).
     """
     fps, period = 0.0, 0
-    if Path(spec).is_file():
+    if ros2.is_bag(spec):
+        fps = 0.0
+    elif Path(spec).is_file():
         cap = cv2.VideoCapture(spec)
         fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0) / stride
         cap.release()
@@ -203,11 +219,11 @@ def file_source(spec: str, size: int, stride: int = 1) -> tuple[OpenFn, float, i
         fps = 10.0 / stride
     if Path(spec).exists():
         try:
-            n = len(FrameSource(spec, None, stride=stride))
+            n = len(FrameSource(spec, None, stride=stride, topic=topic))
             period = (n - 1) * stride + 1 if n else 0
         except SourceError:
             period = 0
-    return (lambda start=0: iter(FrameSource(spec, size, stride=stride, start=start))), fps, period
+    return (lambda start=0: iter(FrameSource(spec, size, stride=stride, start=start, topic=topic))), fps, period
 
 
 def prepare(image: np.ndarray, size: int) -> np.ndarray:

@@ -1,10 +1,13 @@
 """Encoder service: reads one or more cameras and publishes their feature tensors.
 
-Inputs: the configured cameras (video file, image folder, camera index, rtsp/http URL, or
-``zenoh/KEY``: framed Image messages or JPEG/PNG bytes published on a Zenoh key).
+Inputs: the configured cameras (video file, image folder, camera index, rtsp/http URL, ROS bag,
+``zenoh/KEY``: framed Image messages or JPEG/PNG bytes published on a Zenoh key, or
+``ros2:/TOPIC``: sensor_msgs Image or CompressedImage over rmw_zenoh, see ``ros2.py``).
 Outputs: ``camera/<cam>/features`` (framed Features, congestion control BLOCK, since DROP
 can lose large fragmented messages), ``camera/<cam>/status`` (JSON CameraStatus, published
-on change and answered as a query).
+on change and answered as a query), ``camera/<cam>/preview`` (framed Preview: a small JPEG, at
+most ``web.preview_fps`` a second and only while someone subscribes, congestion control DROP:
+a slow viewer loses previews, never slows the pipeline).
 
 All cameras that have a frame waiting are encoded in one forward pass.  Each camera keeps
 one frame at most (see ``cameras.py``): when the service falls behind, live cameras drop
@@ -45,11 +48,23 @@ from shared.transport import (
     reply_json,
     service_session,
 )
-from shared.wire import CameraStatus, Features, Image, StreamPositions, WireError, decode, encode, from_json, to_json
+from shared.wire import (
+    CameraStatus,
+    Features,
+    Image,
+    Preview,
+    StreamPositions,
+    WireError,
+    decode,
+    encode,
+    from_json,
+    to_json,
+)
 
 from .cameras import CameraReader, Frame, LatestSlot, file_source, prepare
 from .extract import build_extractor
-from .sources import SourceError, decode_image
+from .ros2 import Ros2Images, ros2_topic
+from .sources import SourceError, decode_image, jpeg_preview
 
 SERVICE = "encoder"
 MAX_BATCH = 16
@@ -94,8 +109,15 @@ class Camera:
         self.pub = session.declare_publisher(keys.features(cam.name), encoding=FRAMED,
                                              congestion_control=zenoh.CongestionControl.BLOCK)
         self.status_pub = session.declare_publisher(keys.status(cam.name), encoding=JSON)
+        self.preview_pub = session.declare_publisher(keys.preview(cam.name), encoding=FRAMED,
+                                                     congestion_control=zenoh.CongestionControl.DROP,
+                                                     priority=zenoh.Priority.DATA_LOW)
+        self.preview_every = 1.0 / deploy.web.preview_fps if deploy.web.preview_fps > 0 else None
+        self.preview_width = deploy.web.preview_width
+        self.next_preview = 0.0
         self.reader: CameraReader | None = None
         self.sub = None
+        self.puller: threading.Thread | None = None
         self.size = size
         self.published = 0
         self.lost = 0  # live frames the memory never got (see the module's docstring)
@@ -105,12 +127,19 @@ class Camera:
         self.synced = False  # ... and said where this stream stands
         self._sync_tries, self._sync_at = 0, 0.0
         self._published_status: tuple = ()
-        if cam.source.startswith("zenoh/"):
+        topic = ros2_topic(cam.source)
+        if topic is not None:
+            self._count = 0
+            self.sub = Ros2Images(session, topic, lambda line: log(SERVICE, f"camera {self.name}: {line}"))
+            self.set_status("dropped", f"waiting for ROS 2 images on {topic} ({', '.join(self.sub.keys)})")
+            self.puller = threading.Thread(target=self._pull_ros_images, args=(stop,), name=f"ros2-{cam.name}",
+                                           daemon=True)
+        elif cam.source.startswith("zenoh/"):
             self._count = 0
             self.sub = session.declare_subscriber(cam.source.removeprefix("zenoh/"), self._on_image)
             self.set_status("dropped", f"waiting for images on {cam.source.removeprefix('zenoh/')}")
         else:
-            opener, fps, period = file_source(cam.source, size, cam.stride)
+            opener, fps, period = file_source(cam.source, size, cam.stride, cam.topic)
             realtime = cam.live if cam.realtime is None else cam.realtime
             self.reader = CameraReader(cam.name, opener, self.slot, live=cam.live, realtime=realtime,
                                        loop=cam.loop, fps=fps, stop=stop, on_status=self.set_status, period=period,
@@ -190,6 +219,17 @@ class Camera:
         if force or counts != self._published_status:
             self.set_status(st.state, st.message, quiet=True)
 
+    def send_preview(self, f: Frame) -> None:
+        """A JPEG of this frame, if a preview is due and someone (``ivm web``) subscribes."""
+        now = time.monotonic()
+        if (self.preview_every is None or now < self.next_preview or f.image is None
+                or not self.preview_pub.matching_status.matching):
+            return
+        self.next_preview = now + self.preview_every
+        jpeg, w, h = jpeg_preview(f.image, self.preview_width)
+        self.preview_pub.put(encode(Preview(camera=self.name, seq=f.seq, capture_time=f.capture_time, width=w,
+                                            height=h), jpeg))
+
     def _on_image(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:
@@ -205,11 +245,26 @@ class Camera:
         except Exception as e:  # noqa: BLE001 - one bad image must not silence the camera
             log(SERVICE, f"camera {self.name}: refused an image on {key} ({type(e).__name__}: {e})")
 
+    def _pull_ros_images(self, stop: threading.Event) -> None:
+        """Decode the newest ROS 2 message each time the slot is free (older ones are dropped undecoded)."""
+        while not stop.is_set():
+            if not self.slot.wait_empty(0.5):
+                continue
+            got = self.sub.next(0.5)
+            if got is None:
+                continue
+            image, stamp, _ = got
+            self.slot.put(Frame(self._count, stamp or time.time(), prepare(image, self.size)))
+            if self._count == 0:
+                self.set_status("open", f"ROS 2 images on {self.cfg.source.removeprefix('ros2:')}")
+            self._count += 1
+
     def set_status(self, state: str, message: str, quiet: bool = False) -> None:
         r = self.reader
         self.status = CameraStatus(camera=self.name, state=state, message=message,
                                    frames=r.frames if r else self._count, last_seq=r.last_seq if r else -1,
-                                   dropped_frames=self.slot.dropped, lost_frames=self.lost, connected=self.connected)
+                                   dropped_frames=self.slot.dropped + getattr(self.sub, "dropped", 0),
+                                   lost_frames=self.lost, connected=self.connected)
         self._published_status = (self.status.frames, self.status.last_seq, self.slot.dropped, self.lost,
                                   self.connected)
         self.status_pub.put(to_json(self.status))
@@ -245,8 +300,9 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
         # one queryable per camera: a camera board's access control allows it its own cameras' keys only
         qbls = [session.declare_queryable(keys.status(cam.name), status_answer(cam)) for cam in cams]
         for cam in cams:
-            if cam.reader:
-                cam.reader.start()
+            for t in (cam.reader, cam.puller):
+                if t is not None:
+                    t.start()
         log(SERVICE, f"{encoder.name} on {cfg.device}, input {cfg.input_size}px, cameras "
                      + ", ".join(f"{c.name}={c.cfg.source}" for c in cams) + f"; publishing {keys.features()}")
         announced = False
@@ -283,6 +339,10 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                                    encoder=encoder.fingerprint, sent_time=sent)
                     cam.pub.put(encode(msg, x.numpy().astype(wire, copy=False)))
                     cam.sent_frame(f.seq)
+                    try:
+                        cam.send_preview(f)
+                    except Exception as e:  # noqa: BLE001 - a preview must never stop the features
+                        log(SERVICE, f"camera {cam.name}: preview failed ({type(e).__name__}: {e})")
                 notify.set()  # look again at once: other frames may be waiting
         finally:
             stop.set()
@@ -291,8 +351,9 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
             for q in qbls:
                 q.undeclare()
             for cam in cams:
-                if cam.reader:
-                    cam.reader.join(timeout=5)
+                for t in (cam.reader, cam.puller):
+                    if t is not None:
+                        t.join(timeout=5)
                 if cam.sub is not None:
                     cam.sub.undeclare()
             log(SERVICE, "stopped: " + ", ".join(f"{c.name} {c.published} frames published, {c.lost} lost, "

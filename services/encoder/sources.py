@@ -1,6 +1,8 @@
-"""Frame sources: video files, image folders (sorted), camera indices and stream URLs.
+"""Frame sources: video files, image folders (sorted), camera indices, stream URLs and ROS bags.
 
-Frames come out as RGB uint8 (H, W, 3), resized to the input size.
+Frames come out as RGB uint8 (H, W, 3), resized to the input size.  A bag (ROS 1 ``.bag``, a
+rosbag2 folder or its ``.mcap``/``.db3``) gives the images of one topic in message order, and
+``FrameSource.stamps`` keeps each one's header stamp and log time.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # FFmpeg's own log lines:
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+
+from shared import ros2
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv"}
@@ -38,6 +42,17 @@ def decode_image(data: bytes | np.ndarray, what: str = "image") -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+def jpeg_preview(image: np.ndarray, width: int, quality: int = 70) -> tuple[bytes, int, int]:
+    """An RGB uint8 image as a JPEG at most ``width`` wide: (bytes, width, height)."""
+    h, w = image.shape[:2]
+    if w > width:
+        image = cv2.resize(image, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise SourceError("preview: JPEG encoding failed")
+    return buf.tobytes(), image.shape[1], image.shape[0]
+
+
 def read_image(path: str | Path) -> np.ndarray:
     path = Path(path)
     try:
@@ -57,11 +72,26 @@ class FrameSource:
     """
 
     def __init__(self, spec: str | Path, size: int | tuple[int, int] | None = 320, stride: int = 1,
-                 limit: int | None = None, skip_bad: bool = True, start: int = 0) -> None:
+                 limit: int | None = None, skip_bad: bool = True, start: int = 0, topic: str | None = None) -> None:
         self.spec, self.size, self.stride, self.limit, self.skip_bad = str(spec), size, max(1, stride), limit, skip_bad
         self.start = max(0, start)
+        self.topic = topic
         self.kind = self._kind()
         self.errors: list[str] = []
+        self.stamps: dict[int, tuple[float, int]] = {}  # bags: index -> (header stamp s, log time ns)
+        if self.kind == "bag":
+            try:
+                topics = ros2.bag_image_topics(self.spec)
+            except ros2.RosError as e:
+                raise SourceError(str(e)) from None
+            if topic is None and len(topics) != 1:
+                raise SourceError(f"bag {self.spec}: give --topic, one of its image topics: "
+                                  f"{', '.join(topics) or 'none'}")
+            if topic is not None and topic not in topics:
+                raise SourceError(f"bag {self.spec}: no image topic {topic} (image topics: "
+                                  f"{', '.join(topics) or 'none'})")
+            self.topic = topic or next(iter(topics))
+            self.messages = topics[self.topic][1]
         if self.kind == "folder":
             self.files = sorted(p for p in Path(self.spec).iterdir() if p.suffix.lower() in IMAGE_EXTS)
             if not self.files:
@@ -80,6 +110,8 @@ class FrameSource:
         if "://" in s:
             return "url"
         p = Path(s)
+        if ros2.is_bag(p):
+            return "bag"
         if p.is_dir():
             return "folder"
         if p.is_file():
@@ -92,6 +124,8 @@ class FrameSource:
             n = len(self.files)
         elif self.kind == "image":
             n = 1
+        elif self.kind == "bag":
+            n = self.messages
         elif self.kind == "video":
             cap = cv2.VideoCapture(self.spec)
             n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -106,6 +140,18 @@ class FrameSource:
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         count = 0
+        if self.kind == "bag":
+            try:
+                for f in ros2.read_bag(self.spec, self.topic, self.errors):
+                    if self.limit and count >= self.limit:
+                        return
+                    if f.index % self.stride == 0:
+                        self.stamps[f.index] = (f.stamp, f.log_time_ns)
+                        yield f.index, self._prep(f.image)
+                        count += 1
+            except ros2.RosError as e:
+                raise SourceError(str(e)) from None
+            return
         if self.kind in ("folder", "image"):
             files = self.files if self.kind == "folder" else [Path(self.spec)]
             for i, f in enumerate(files[::self.stride]):
