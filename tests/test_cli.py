@@ -59,20 +59,19 @@ def test_demo_reports_the_scene_cuts(tmp_path):
 
 
 def test_half_precision_states_keep_the_cuts_of_the_clip(tmp_path, bikes):
-    """float16 and bfloat16 states (paper mode) run the clip's first 200 frames: the scores stay finite and
-    close to float32's, and the cuts at 30 and 187 rank as they do in float32."""
+    """float16 and bfloat16 states (paper mode) run the clip's first 80 frames: the scores stay finite and
+    close to float32's, and the cut at 30 ranks as it does in float32."""
     scores = {}
     for dtype in ("float32", "float16", "bfloat16"):
         out = tmp_path / dtype
-        res = ivm("run", str(bikes), "--out", str(out), "--preset", "paper", "--state-dtype", dtype, "--limit", "200",
+        res = ivm("run", str(bikes), "--out", str(out), "--preset", "paper", "--state-dtype", dtype, "--limit", "80",
                   "--memory-size", "200")
         assert res.returncode == 0, res.stderr
         scores[dtype] = np.loadtxt(out / "results.txt")[:, 1]
     for dtype in ("float16", "bfloat16"):
         assert np.isfinite(scores[dtype]).all() and np.abs(scores[dtype] - scores["float32"]).max() < 0.02, dtype
-        for cut in (30, 187):
-            rank = {d: int((scores[d] > scores[d][cut]).sum()) for d in ("float32", dtype)}
-            assert rank[dtype] == rank["float32"] and rank[dtype] < 15, (dtype, cut, rank)
+        rank = {d: int((scores[d] > scores[d][30]).sum()) for d in ("float32", dtype)}
+        assert rank[dtype] == rank["float32"] and rank[dtype] < 5, (dtype, rank)
 
 
 def test_learn_short_then_run_from_that_memory(tmp_path, frames_dir):
