@@ -297,7 +297,7 @@ def image_from_msg(msg: Any, msgtype: str) -> np.ndarray:
 
 
 def decode_encoded(data: bytes | np.ndarray, what: str = "image") -> np.ndarray:
-    """JPEG or PNG bytes as RGB uint8; RosError when they are not a decodable image."""
+    """JPEG or PNG (any encoded image) bytes as RGB uint8; RosError when they are not a decodable image."""
     buf = np.frombuffer(data, dtype=np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) else data
     bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
     if bgr is None:

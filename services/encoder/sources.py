@@ -34,12 +34,11 @@ def resize(frame: np.ndarray, size: int | tuple[int, int]) -> np.ndarray:
 
 
 def decode_image(data: bytes | np.ndarray, what: str = "image") -> np.ndarray:
-    """Decode encoded image bytes (JPEG, PNG, ...) to RGB uint8."""
-    buf = np.frombuffer(data, dtype=np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) else data
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
-    if img is None:
-        raise SourceError(f"{what}: not a decodable image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    """Decode encoded image bytes (JPEG, PNG, ...) to RGB uint8; SourceError when they are not an image."""
+    try:
+        return ros2.decode_encoded(data, what)
+    except ros2.RosError as e:
+        raise SourceError(str(e)) from None
 
 
 def jpeg_preview(image: np.ndarray, width: int, quality: int = 70) -> tuple[bytes, int, int]:
