@@ -230,9 +230,9 @@ def test_faults_with_the_stream_running(robot):
         wait_for(lambda c=cam: obs.last_score_after(c, t_back), 30, f"{cam} scored again after the router")
 
     # 3. camera board 1's link down for 10 s, then up
-    tx0 = boards.counters(1)[0]
     boards.link(1, up=False)
     t_down = time.time()
+    tx0 = boards.counters(1)[0]  # once its end is down (a frame being sent the moment before is not a leak)
     wait_for(lambda: len(obs.up("encoder")) == 1, 10,
              "the main board to see board 1 gone (lease)")
     log.append(f"link down: board 1 seen gone after {time.time() - t_down:.1f}s")
