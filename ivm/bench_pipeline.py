@@ -25,6 +25,7 @@ import numpy as np
 import yaml
 
 from .data import bundled_video
+from .services_cli import stop_processes
 
 
 def free_port() -> int:
@@ -124,12 +125,8 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
                 raise RuntimeError("bench pipeline: no scores within 300 s")
             sub.undeclare()
     finally:
-        if up is not None and up.poll() is None:
-            up.send_signal(signal.SIGINT)
-            try:
-                up.wait(60)
-            except subprocess.TimeoutExpired:
-                up.kill()
+        if up is not None:
+            stop_processes([("ivm up", up)], 60, signal.SIGINT, "bench pipeline")
         router.terminate()
         router.wait(30)
     t0 = t_first + warmup

@@ -157,14 +157,16 @@ def _spawn(cmd: list[str], log_dir: Path, name: str) -> subprocess.Popen:
                             start_new_session=True)
 
 
-def _stop(procs: list[tuple[str, subprocess.Popen]], grace: float = 20.0) -> None:
+def stop_processes(procs: list[tuple[str, subprocess.Popen]], grace: float = 20.0, sig: int = signal.SIGTERM,
+                   what: str = "ivm up") -> None:
+    """Signal each process still running, wait ``grace`` seconds for it, then kill it (said on stderr)."""
     for name, p in procs:
         if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
+            p.send_signal(sig)
             try:
                 p.wait(grace)
             except subprocess.TimeoutExpired:
-                print(f"ivm up: {name} did not stop in {grace:.0f}s; killing it", file=sys.stderr)
+                print(f"{what}: {name} did not stop in {grace:.0f}s; killing it", file=sys.stderr)
                 p.kill()
                 p.wait()
 
@@ -375,7 +377,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     finally:
         procs = [p for p in procs if p[0] != "router"] + [p for p in procs if p[0] == "router"]  # router last
         print("ivm up: stopping " + ", ".join(n for n, _ in procs), file=sys.stderr, flush=True)
-        _stop(procs)
+        stop_processes(procs)
 
 
 def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:

@@ -99,6 +99,13 @@ class IvmConfig(BaseModel):
                 data = {**PRESETS[preset], **data}
         return data
 
+    @model_validator(mode="after")
+    def _state_dtype_of_the_paper_memory(self) -> IvmConfig:
+        if self.mode == "local" and self.state_dtype != "float32":
+            raise ValueError(f"state_dtype {self.state_dtype}: only the paper mode's memory has a half or double "
+                             "precision state (the local patch memories are float32); use --preset paper")
+        return self
+
     @field_validator("cube_size", mode="before")
     @classmethod
     def _cube(cls, v: Any) -> Any:

@@ -200,6 +200,10 @@ def test_config_precedence_and_errors(tmp_path):
     f.write_text("unknown_setting: 1\n")
     with pytest.raises(ConfigError, match="unknown_setting"):
         load_config(f, environ={})
+    f.write_text("state_dtype: float16\n")  # the local patch memories have no half-precision state
+    with pytest.raises(ConfigError, match="state_dtype"):
+        load_config(f, environ={})
+    assert load_config(f, {"preset": "paper"}, environ={}).state_dtype == "float16"
     f.write_text("read_rate: [unclosed\n")
     with pytest.raises(ConfigError, match="not valid"):
         load_config(f, environ={})

@@ -22,6 +22,7 @@ import yaml
 import zenoh
 
 from ivm.bench_pipeline import free_port
+from ivm.services_cli import stop_processes
 from services.memory import VisualMemory
 from shared.config import ZenohSettings
 from shared.keys import Keys
@@ -117,13 +118,7 @@ def deployment(tmp_path_factory, bikes):
         yield {"tmp": tmp, "cfg": cfg_file, "endpoint": endpoint, "robot": robot, "keys": keys, "session": session,
                "seen": seen, "up": up, "router": router, "watch": watch}
     finally:
-        for p in (watch, up, router):
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-                try:
-                    p.wait(60)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        stop_processes([("watch", watch), ("ivm up", up), ("router", router)], 60, signal.SIGINT, "test")
         session.close()
 
 
