@@ -30,6 +30,41 @@ def test_lite0_features_at_stride_32(lite0):
     assert f.shape == (2, 320, 10, 10)
 
 
+def test_same_padding_without_a_padded_copy_equals_tensorflows_same():
+    """The zero-first-row kernel trick of SameConv2d against an explicitly padded input, values and grads."""
+    import math
+
+    import torch.nn.functional as F
+
+    from services.encoder.backbones import SameConv2d
+    torch.manual_seed(0)
+    for k, stride, size, groups in ((3, 2, 32, 1), (3, 2, 33, 1), (5, 2, 20, 4), (5, 2, 21, 4), (3, 1, 16, 4),
+                                    (1, 1, 9, 1), (4, 2, 10, 1)):
+        conv = SameConv2d(4, 8, k, stride=stride, groups=groups)
+        x = torch.randn(2, 4, size, size, requires_grad=True)
+        p = max((math.ceil(size / stride) - 1) * stride + k - size, 0)
+        want = F.conv2d(F.pad(x, [p // 2, p - p // 2] * 2), conv.weight, conv.bias, stride, 0, 1, groups)
+        got = conv(x)
+        assert got.shape == want.shape and torch.allclose(got, want, atol=1e-5), (k, stride, size)
+        g1 = torch.autograd.grad(got.sum(), (x, conv.weight))
+        g2 = torch.autograd.grad(want.sum(), (x, conv.weight))
+        assert all(torch.allclose(a, b, atol=1e-4) for a, b in zip(g1, g2, strict=True)), (k, stride, size)
+
+
+def test_inference_copy_gives_the_same_features_and_fingerprint(lite0):
+    """BatchNorm folded, channels-last: the features of a real frame to float rounding, the same fingerprint."""
+    img = cv2.resize(read_image(DATA / "chelsea.png"), (320, 320), interpolation=cv2.INTER_AREA)
+    x = torch.from_numpy(img).permute(2, 0, 1)[None]
+    for enc in (lite0, build_encoder("efficientnet-lite0-local")):
+        fast = enc.for_inference()
+        with torch.no_grad():
+            a, b = enc(x), fast(x)
+        assert fast.fingerprint == enc.fingerprint and b.is_contiguous()
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-4 * float(a.abs().max())), float((a - b).abs().max())
+        assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+        assert any(isinstance(m, torch.nn.BatchNorm2d) for m in enc.modules())  # the original is untouched
+
+
 def test_vgg16_is_the_papers_pool5_and_needs_weights(tmp_path):
     with pytest.raises(EncoderError, match="no ImageNet VGG16 weights"):
         build_encoder("vgg16")

@@ -12,12 +12,14 @@ Example::
 
 from __future__ import annotations
 
+import copy
 import math
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 
 class EncoderError(ValueError):
@@ -25,17 +27,27 @@ class EncoderError(ValueError):
 
 
 class SameConv2d(nn.Conv2d):
-    """Conv2d with TensorFlow "SAME" padding, computed for the input size."""
+    """Conv2d with TensorFlow "SAME" padding, computed for the input size.
+
+    SAME pads ``total // 2`` before and the rest after.  Where that is one more after than
+    before (a stride-2 conv on an even size), the kernel gets a leading row/column of zeros
+    and the padding is taken symmetric: the same sums, without a padded copy of the input
+    (that copy cost ~13% of the network on a CPU)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        ih, iw = x.shape[-2:]
         kh, kw = self.weight.shape[-2:]
         sh, sw = self.stride
+        ih, iw = x.shape[-2:]
         ph = max((math.ceil(ih / sh) - 1) * sh + kh - ih, 0)
         pw = max((math.ceil(iw / sw) - 1) * sw + kw - iw, 0)
-        if ph or pw:
-            x = F.pad(x, [pw // 2, pw - pw // 2, ph // 2, ph - ph // 2])
-        return F.conv2d(x, self.weight, self.bias, self.stride, 0, self.dilation, self.groups)
+        (top, bottom), (left, right) = (ph // 2, ph - ph // 2), (pw // 2, pw - pw // 2)
+        w = self.weight
+        if self.dilation != (1, 1):
+            x = F.pad(x, [left, right, top, bottom]) if ph or pw else x
+            return F.conv2d(x, w, self.bias, self.stride, 0, self.dilation, self.groups)
+        if bottom > top or right > left:  # one more after: a zero first row/column of the kernel
+            w = F.pad(w, [right - left, 0, bottom - top, 0])
+        return F.conv2d(x, w, self.bias, self.stride, (bottom, right), 1, self.groups)
 
 
 def _bn(c: int) -> nn.BatchNorm2d:
@@ -59,8 +71,8 @@ class MBConv(nn.Module):
         self.skip = stride == 1 and cin == cout
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = F.relu6(self._bn0(self._expand_conv(x))) if self.expand else x
-        y = F.relu6(self._bn1(self._depthwise_conv(y)))
+        y = F.relu6(self._bn0(self._expand_conv(x)), inplace=True) if self.expand else x
+        y = F.relu6(self._bn1(self._depthwise_conv(y)), inplace=True)
         y = self._bn2(self._project_conv(y))
         return y + x if self.skip else y
 
@@ -100,18 +112,32 @@ class EfficientNetLite0(nn.Module):
             self.out_channels = 1280
 
     def _body(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.relu6(self._bn0(self._conv_stem(x)))
+        x = F.relu6(self._bn0(self._conv_stem(x)), inplace=True)
         for block in self._blocks:
             x = block(x)
         return x
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         x = self._body(x)
-        return F.relu6(self._bn1(self._conv_head(x))) if self.head else x
+        return F.relu6(self._bn1(self._conv_head(x)), inplace=True) if self.head else x
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.relu6(self._bn1(self._conv_head(self._body(x))))
+        x = F.relu6(self._bn1(self._conv_head(self._body(x))), inplace=True)
         return self._fc(torch.flatten(F.adaptive_avg_pool2d(x, 1), 1))
+
+    def folded(self) -> EfficientNetLite0:
+        """An inference copy with each BatchNorm folded into the convolution before it (same
+        outputs to float rounding, ~1.5x faster on a CPU with channels-last inputs)."""
+        net = copy.deepcopy(self).eval()
+        pairs = [(net, "_conv_stem", "_bn0"), (net, "_conv_head", "_bn1")]
+        for b in net._blocks:
+            pairs += [(b, "_depthwise_conv", "_bn1"), (b, "_project_conv", "_bn2")]
+            if b.expand:
+                pairs.append((b, "_expand_conv", "_bn0"))
+        for owner, conv, bn in pairs:
+            setattr(owner, conv, fuse_conv_bn_eval(getattr(owner, conv), getattr(owner, bn)))
+            setattr(owner, bn, nn.Identity())
+        return net.requires_grad_(False)
 
     def local_features(self, x: torch.Tensor, blocks: tuple[int, ...] = LOCAL_BLOCKS) -> torch.Tensor:
         """Patch descriptors at stride 16: the outputs of ``blocks`` (default MBConv 4, 7, 10:
@@ -122,7 +148,7 @@ class EfficientNetLite0(nn.Module):
         network's cost).  Each block has unit norm per position, so the cosine of two stacked
         descriptors is the mean of the blocks' cosines.
         """
-        x = F.relu6(self._bn0(self._conv_stem(x)))
+        x = F.relu6(self._bn0(self._conv_stem(x)), inplace=True)
         outs = []
         for i, block in enumerate(self._blocks[:max(blocks) + 1]):
             x = block(x)

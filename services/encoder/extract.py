@@ -52,11 +52,19 @@ class Extractor:
         """Forget a stream's previous frame (a new clip, a reopened camera)."""
         self._cues.pop(stream, None)
 
+    @property
+    def chunk(self) -> int:
+        """Frames per forward pass: 1 on a CPU (a batch of 4 costs ~2x per frame there, measured on a
+        2-core Xeon: its activations no longer fit the caches), 16 on an accelerator."""
+        return 1 if next(self.encoder.parameters()).device.type == "cpu" else 16
+
     @torch.no_grad()
     def __call__(self, frames: list[np.ndarray], streams: list[str] | None = None) -> torch.Tensor:
         """RGB uint8 frames (one per stream entry) -> (B, C, gh, gw) float32 features."""
         dev = next(self.encoder.parameters()).device
-        feats = self.encoder(frames_to_tensor(frames).to(dev)).float().cpu()
+        n = self.chunk
+        feats = torch.cat([self.encoder(frames_to_tensor(frames[i:i + n]).to(dev)).float().cpu()
+                           for i in range(0, len(frames), n)])
         if not self.motion:
             return feats
         streams = streams or [""] * len(frames)
@@ -68,7 +76,7 @@ def build_extractor(cfg) -> Extractor:
     """The settings' encoder (``IvmConfig``: a train-long model's, else the backbone), with motion channels
     in local mode when ``motion`` is on."""
     from .model import encoder_from_settings
-    enc = encoder_from_settings(cfg.backbone, cfg.weights, cfg.model).eval().to(cfg.device)
+    enc = encoder_from_settings(cfg.backbone, cfg.weights, cfg.model).eval().to(cfg.device).for_inference()
     return Extractor(enc, cfg.input_size, motion=cfg.mode == "local" and cfg.motion)
 
 

@@ -10,6 +10,7 @@ Example::
 
 from __future__ import annotations
 
+import copy
 import hashlib
 from pathlib import Path
 
@@ -42,6 +43,7 @@ class Encoder(nn.Module):
         super().__init__()
         self.net, self.name, self.local = net, name, local
         self.out_channels = LOCAL_CHANNELS if local else int(net.out_channels)
+        self.channels_last = False  # set on the copies of ``for_inference``
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
 
@@ -58,9 +60,24 @@ class Encoder(nn.Module):
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         x = self.normalise(rgb)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
         if self.local:
-            return self.net.local_features(x)
-        return self.net.features(x) if isinstance(self.net, EfficientNetLite0) else self.net(x)
+            y = self.net.local_features(x)
+        else:
+            y = self.net.features(x) if isinstance(self.net, EfficientNetLite0) else self.net(x)
+        return y.contiguous() if self.channels_last else y
+
+    def for_inference(self) -> Encoder:
+        """A frozen copy to run online: BatchNorm folded into the convolutions (EfficientNet) and
+        channels-last activations, ~1.5-2x faster on a CPU.  The same features to float rounding
+        (~1e-6), and the same fingerprint (that of the weights as trained)."""
+        fp = self.fingerprint
+        net = self.net.folded() if isinstance(self.net, EfficientNetLite0) else copy.deepcopy(self.net)
+        enc = Encoder(net, self.name, tuple(self.mean.flatten().tolist()), tuple(self.std.flatten().tolist()),
+                      local=self.local).to(self.mean.device)
+        enc._fingerprint, enc.channels_last = fp, True
+        return enc.eval().requires_grad_(False)
 
 
 def build_encoder(name: str = "efficientnet-lite0", weights: str | Path | None = None,
