@@ -179,7 +179,7 @@ class LocalNovelty:
         old = torch.zeros_like(now) if self.map_horizon else None
         cues, pooled, nears = {}, {}, {}
         for cue, k in keys.items():
-            r = self.mems[cue].read(k, self.map_horizon)
+            r = self.mems[cue].read(k, self.map_horizon, checked=True)  # _keys checked them
             cues[cue] = r.novelty.reshape(gh, gw).cpu()
             pooled[cue] = self._pool(r.novelty)
             nears[cue] = r.near
@@ -203,7 +203,7 @@ class LocalNovelty:
 
     def _write_keys(self, keys: dict[str, torch.Tensor], nears: dict | None = None) -> None:
         for cue, k in keys.items():
-            self.mems[cue].write(k, (nears or {}).get(cue))
+            self.mems[cue].write(k, (nears or {}).get(cue), checked=True)
         self._frames_written += 1
         self.last_write_time = time.time()
 

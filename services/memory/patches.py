@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import io
 import json
+import warnings
 import zipfile
 from dataclasses import dataclass
 
@@ -55,6 +56,13 @@ import torch
 from .memory import MemoryError_, sharpen
 
 FORMAT = "ivm-patch-memory-1"
+
+
+def _csr(crow: torch.Tensor, col: torch.Tensor, val: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
+    """A sparse CSR matrix of weights (torch calls its CSR support beta: that one warning is silenced)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta", category=UserWarning)
+        return torch.sparse_csr_tensor(crow, col, val, shape, check_invariants=False)
 
 
 @dataclass
@@ -115,22 +123,32 @@ class PatchMemory:
     def _similarities(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self._top(self._cosines(x))
 
-    def _recall(self, x: torch.Tensor, sims: torch.Tensor, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """eqs. (4)-(5) over the given cubes, and the novelty 1 - cos(x, f)."""
-        r = sharpen(sims, self.read_rate, True)  # eq. (5)
-        f = torch.einsum("bk,bkc->bc", r, self.state[idx])  # eq. (4)
-        return f, (1.0 - torch.nn.functional.cosine_similarity(x, f, dim=1, eps=1e-8)).clamp_(0.0, 2.0)
+    def _recall(self, x: torch.Tensor, weights: list[tuple[torch.Tensor, torch.Tensor]]) -> list[torch.Tensor]:
+        """eq. (4) for each (similarities (B, k), cube indices (B, k)) pair, and the novelty 1 - cos(x, f).
 
-    def read(self, x: torch.Tensor, horizon: int = 0) -> PatchRead:
+        The weights of eq. (5) are taken over each row's k cubes.  All readings are one sparse
+        product (B x k weights per reading) with the cubes: no (B, k, c) copy of them."""
+        rows = [(sharpen(sims, self.read_rate, True), idx) for sims, idx in weights]  # eq. (5)
+        b = len(x)
+        per_row = torch.tensor([0] + [w.shape[1] for w, _ in rows], device=self.device)
+        crow = torch.cat([per_row[:1], per_row[1:].repeat_interleave(b).cumsum(0)])
+        r = _csr(crow, torch.cat([i.reshape(-1) for _, i in rows]), torch.cat([w.reshape(-1) for w, _ in rows]),
+                 (len(rows) * b, self.used))
+        f = (r @ self.state[:self.used]).view(len(rows), b, self.c)  # eq. (4)
+        nov = 1.0 - torch.nn.functional.cosine_similarity(x[None], f, dim=2, eps=1e-8)
+        return [f[0]] + list(nov.clamp_(0.0, 2.0))
+
+    def read(self, x: torch.Tensor, horizon: int = 0, checked: bool = False) -> PatchRead:
         """eqs. (4)-(5) for each key, and its novelty 1 - cos(x, f).
 
         With ``horizon`` > 0, also the novelty against the cubes taken more than ``horizon``
         written batches ago (``older``): what the memory knew then; when it knew nothing then,
         against every cube (what it knows now).  It is read from the 2 x ``top`` most similar
         cubes: a key with no older cube among them gets 1 - the last of their similarities (its
-        best older cube is no more similar than that).
+        best older cube is no more similar than that).  ``checked``: x is known to be (B, c),
+        float32 and finite (the caller checked it).
         """
-        x = self._check(x, "patch read")
+        x = x if checked else self._check(x, "patch read")
         if self.used == 0:
             z = torch.zeros(len(x), device=self.device)
             return PatchRead(torch.zeros_like(x), z + 1.0, z, z + 1.0 if horizon else None)
@@ -139,25 +157,27 @@ class PatchMemory:
         split = young is not None and bool(young.any()) and not bool(young.all())
         wide, wide_idx = self._top(s, 2 * self.top if split else self.top)
         sims, idx = wide[:, :self.top], wide_idx[:, :self.top]
-        f, nov = self._recall(x, sims, idx)
-        older = nov if horizon else None
         if split:
             yk = young[wide_idx]
             o_sims, o = wide.masked_fill(yk, -1.0).topk(min(self.top, wide.shape[1]), dim=1)
-            older = self._recall(x, o_sims, wide_idx.gather(1, o))[1]
+            f, nov, older = self._recall(x, [(sims, idx), (o_sims, wide_idx.gather(1, o))])
             none_old = yk.all(1)
             older[none_old] = torch.maximum(nov[none_old], 1.0 - wide[none_old, -1])
+        else:
+            f, nov = self._recall(x, [(sims, idx)])
+            older = nov if horizon else None
         self.clock += 1
         self.last_use[idx[:, 0]] = self.clock
         return PatchRead(f, nov, sims[:, 0], older, (sims, idx))
 
     # ------------------------------------------------------------------ eqs. (1)-(2)
-    def write(self, x: torch.Tensor, near: tuple[torch.Tensor, torch.Tensor] | None = None) -> None:
+    def write(self, x: torch.Tensor, near: tuple[torch.Tensor, torch.Tensor] | None = None,
+              checked: bool = False) -> None:
         """Write a batch of keys (B, c): free cubes for unmatched keys, eqs. (1)-(2) for the rest.
 
         ``near``: the keys' top similarities and cubes from a reading of the same state (it saves
-        computing them again)."""
-        x = self._check(x, "patch write")
+        computing them again); ``checked`` as for ``read``."""
+        x = x if checked else self._check(x, "patch write")
         if len(x) == 0:
             return
         self.clock += 1
@@ -170,11 +190,16 @@ class PatchMemory:
         changed = []
         if bool(matched.any()):
             w = sharpen(sims[matched], self.write_rate, self.tangent)  # eq. (2), over the top cubes
-            hit, inv = idx[matched].reshape(-1).unique(return_inverse=True)
-            wv = w.reshape(-1)
-            keys = x[matched].repeat_interleave(w.shape[1], 0)
-            total = torch.zeros(len(hit), device=self.device).index_add_(0, inv, wv)
-            pulled = torch.zeros(len(hit), self.c, device=self.device).index_add_(0, inv, wv[:, None] * keys)
+            # the weights as a sparse (cubes hit x keys) matrix, rows sorted by cube
+            cube = idx[matched].reshape(-1)
+            order = cube.argsort(stable=True)
+            hit, counts = torch.unique_consecutive(cube[order], return_counts=True)
+            wv = w.reshape(-1)[order]
+            key = torch.arange(len(w), device=self.device).repeat_interleave(w.shape[1])[order]
+            crow = torch.cat([counts.new_zeros(1), counts.cumsum(0)])
+            total = torch.zeros(len(hit), device=self.device).index_add_(
+                0, torch.arange(len(hit), device=self.device).repeat_interleave(counts), wv)
+            pulled = _csr(crow, key, wv, (len(hit), len(w))) @ x[matched]
             scale = 1.0 / total.clamp(min=1.0)  # a cube's weight is capped at 1
             a = (total * scale)[:, None]
             self.state[hit] = (1.0 - a) * self.state[hit] + scale[:, None] * pulled  # eq. (1)
