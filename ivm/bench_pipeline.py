@@ -64,7 +64,8 @@ def _service_pids(run_dir: Path) -> dict[str, int]:
 
 
 def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60.0, warmup: float = 15.0,
-                   settings: dict | None = None, log=print, torch_threads: int = 0) -> dict:
+                   settings: dict | None = None, log=print, torch_threads: int = 0, in_flight: int | None = None,
+                   in_flight_total: int | None = None) -> dict:
     """Run the services with ``cameras`` looping cameras for ``warmup + seconds`` of scores."""
     import zenoh
 
@@ -81,6 +82,10 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
                        for i in range(cameras)],
            "memories": [{"name": "main", "file": str(tmp / "main.npz")}], "settings": settings or {},
            "torch_threads": torch_threads}
+    cfg["encoder"] = {k: v for k, v in (("in_flight", in_flight), ("in_flight_total", in_flight_total))
+                      if v is not None}
+    from shared.config import DeployConfig
+    flow = DeployConfig.model_validate(cfg).encoder  # checked before anything starts
     (tmp / "bench.yaml").write_text(yaml.safe_dump(cfg))
     env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
     ivm = [sys.executable, "-m", "ivm"]
@@ -157,6 +162,7 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
     return {"cameras": cameras, "realtime": realtime, "seconds": seconds, "warmup": warmup,
             "total_fps": round(sum(c.get("fps", 0) for c in per_cam.values()), 2), "per_camera": per_cam,
             "rss": mem, "settings": settings or {}, "torch_threads": torch_threads,
+            "in_flight": flow.in_flight, "in_flight_total": flow.in_flight_total,
             "machine": f"{os.cpu_count()} cores"}
 
 
@@ -164,7 +170,9 @@ def print_report(res: dict) -> None:
     print(f"pipeline bench: {res['cameras']} camera(s) of bikes.mp4 in a loop, "
           f"{'at the clip rate (25 fps)' if res['realtime'] else 'as fast as the encoder takes them'}, "
           f"{res['seconds']:.0f}s measured after {res['warmup']:.0f}s, {res['machine']}, torch threads per service "
-          f"{res['torch_threads'] or 'default'}, settings {json.dumps(res['settings'])}")
+          f"{res['torch_threads'] or 'default'}, frames in flight at most {res.get('in_flight')} per camera "
+          f"and {res.get('in_flight_total')} in all, "
+          f"settings {json.dumps(res['settings'])}")
     print(f"  total {res['total_fps']} frames scored per second")
     for cam, c in res["per_camera"].items():
         if "fps" not in c:

@@ -244,7 +244,8 @@ def cmd_bench(args: argparse.Namespace) -> None:
         given = {k: getattr(args, k) for k in IvmConfig.model_fields if getattr(args, k, None) is not None}
         config_from(args)  # the settings are checked here, before anything starts
         res = bench_pipeline(args.cameras, args.realtime, args.seconds, args.warmup, given,
-                             log=lambda m: print(m, file=sys.stderr), torch_threads=args.torch_threads)
+                             log=lambda m: print(m, file=sys.stderr), torch_threads=args.torch_threads,
+                             in_flight=args.in_flight, in_flight_total=args.in_flight_total)
         if args.json:
             print(json.dumps(res))
         else:
@@ -366,6 +367,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "as the encoder takes frames)")
     b.add_argument("--seconds", type=float, default=60.0, help="pipeline: seconds measured (default 60)")
     b.add_argument("--torch-threads", type=int, default=0, help="pipeline: torch threads per service (0: default)")
+    b.add_argument("--in-flight", type=int, default=None, help="pipeline: the encoder's encoder.in_flight "
+                   "(default: the setting's default)")
+    b.add_argument("--in-flight-total", type=int, default=None, help="pipeline: the encoder's "
+                   "encoder.in_flight_total (default: the setting's default)")
     b.add_argument("--warmup", type=float, default=15.0, help="pipeline: seconds before measuring (default 15)")
     b.add_argument("--frames", type=int, default=60, help="wire: frames streamed per case (default 60)")
     b.add_argument("--no-link", action="store_true", help="wire: skip the bytes on the link (needs root)")

@@ -257,6 +257,20 @@ class CameraSettings(BaseModel):
         return self.source.isdigit() or "://" in self.source or self.source.startswith(("zenoh/", "ros2:"))
 
 
+class EncoderSettings(BaseModel):
+    """The encoder service's flow control: how far it may run ahead of the memory."""
+
+    model_config = ConfigDict(extra="forbid")
+    in_flight: int = Field(2, ge=0, le=64, description="frames of a camera sent and not yet scored by a memory "
+                           "(its raw score seen); beyond, the encoder waits (files) or the camera's newest frame "
+                           "waits in its slot and older ones are dropped (live). 0: no limit")
+    in_flight_total: int = Field(2, ge=0, le=1024, description="frames sent and not yet scored over all the "
+                                 "encoder's cameras (0: no such limit); the camera served least recently goes "
+                                 "next")
+    ack_timeout: float = Field(2.0, gt=0, le=60, description="seconds after which a frame still unscored no longer "
+                               "counts as in flight (a memory that refused it or restarted)")
+
+
 class MemorySettings(BaseModel):
     """One named memory of the memory service, and the cameras it serves."""
 
@@ -324,6 +338,7 @@ class DeployConfig(BaseModel):
     services: list[Literal["encoder", "memory", "scorer", "ros2"]] = Field(
         default_factory=lambda: ["encoder", "memory", "scorer"], description="what ivm up starts (ros2: the bridge)")
     cameras: list[CameraSettings] = Field(default_factory=list)
+    encoder: EncoderSettings = Field(default_factory=EncoderSettings)
     memories: list[MemorySettings] = Field(default_factory=lambda: [MemorySettings()])
     scorer: ScorerSettings = Field(default_factory=ScorerSettings)
     ros2: Ros2Settings = Field(default_factory=Ros2Settings)

@@ -191,10 +191,11 @@ def access_control(sec: SecuritySettings, keys: Keys) -> dict[str, Any]:
                   [f"{k}/{t}" for k in cam_keys for t in ("features", "status", "image", "preview")]),
             _rule(f"board-{board}-in-serve", "ingress", ["declare_queryable", "reply"], status),
             _rule(f"board-{board}-in-sub", "ingress", ["declare_subscriber"],
-                  [f"{k}/{t}" for k in cam_keys for t in ("status", "image")]),
+                  [f"{k}/{t}" for k in cam_keys for t in ("status", "image", "raw")]),
             _rule(f"board-{board}-in-alive", "ingress", ["liveliness_token"], [f"{r}/alive/encoder/**"]),
+            # raw: its frames' scores, the encoder's flow control (at most encoder.in_flight unscored)
             _rule(f"board-{board}-out-put", "egress", ["put"],
-                  [f"{k}/{t}" for k in cam_keys for t in ("status", "image")]),
+                  [f"{k}/{t}" for k in cam_keys for t in ("status", "image", "raw")]),
             _rule(f"board-{board}-out-query", "egress", ["query"], status),
             # where its cameras' streams stand in the memory (an encoder resumes after them)
             _rule(f"board-{board}-in-last", "ingress", ["query"], [f"{r}/memory/*/last"]),

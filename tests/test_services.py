@@ -444,6 +444,63 @@ def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_lat
     assert ("late", "finished") in statuses and "not a decodable image" in err
 
 
+def test_encoder_keeps_at_most_in_flight_frames_unscored(tmp_path, bikes):
+    """Flow control, with the test as the memory: a file camera sends 2 frames, then one more per raw
+    score seen; a forged score of a frame never sent releases nothing; unscored frames stop counting
+    after ack_timeout, so a memory that goes quiet slows the stream but never stops it."""
+    import cv2
+
+    from shared.wire import RawScore, StreamPositions, to_json
+    port, robot = free_port(), f"flow{os.getpid()}"
+    keys = Keys(robot)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cap = cv2.VideoCapture(str(bikes))
+    for i in range(8):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), cap.read()[1])
+    cap.release()
+    cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]},
+           "cameras": [{"name": "cam", "source": str(folder)}], "settings": {"input_size": 64},
+           "encoder": {"in_flight": 2, "ack_timeout": 3.0}}
+    (tmp_path / "enc.yaml").write_text(yaml.safe_dump(cfg))
+    got: list[tuple[int, float]] = []
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+
+    def score(seq: int) -> bytes:
+        return to_json(RawScore(camera="cam", seq=seq, capture_time=time.time(), memory="test", raw=0.5,
+                                cubes=[0.5], writes=seq + 1))
+
+    with zenoh.open(zenoh_config(ZenohSettings(connect=[], listen=[f"tcp/127.0.0.1:{port}"]))) as session:
+        sub = session.declare_subscriber(keys.features("cam"), lambda s: got.append(
+            (decode(s.payload.to_bytes(), Features)[0].seq, time.monotonic())))
+        last = session.declare_queryable(keys.memory("test", "last"), lambda q: q.reply(
+            keys.memory("test", "last"), to_json(StreamPositions(memory="test"))))
+        raw = session.declare_publisher(keys.raw("cam"))
+        enc = subprocess.Popen([*IVM, "encoder", "-c", str(tmp_path / "enc.yaml")], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            wait_for(lambda: len(got) >= 2, 60, "the first two frames", [enc])
+            raw.put(score(10**6))  # a score for a frame never sent
+            time.sleep(1.0)
+            assert [s for s, _ in got] == [0, 1], got  # waits for its frames to be scored
+            raw.put(score(0))
+            wait_for(lambda: len(got) >= 3, 10, "one more frame per score", [enc])
+            time.sleep(0.5)
+            assert [s for s, _ in got] == [0, 1, 2]
+            raw.put(score(2))  # scores 1 and 2 at once: frames 3 and 4
+            wait_for(lambda: len(got) >= 5, 10, "two more frames", [enc])
+            quiet = time.monotonic()
+            wait_for(lambda: len(got) >= 8, 30, "the rest, released by the ack timeout", [enc])
+        finally:
+            enc.send_signal(signal.SIGTERM)
+            err = enc.communicate(timeout=60)[1]
+        for x in (sub, last, raw):
+            x.undeclare()
+    assert [s for s, _ in got] == list(range(8))
+    assert got[5][1] - quiet >= 2.0  # frame 5 waited for frame 3 to time out
+    assert "flow control off" not in err  # scores did come back: the flow control stayed on
+
+
 def test_ip_camera_keeps_the_newest_frame_and_is_reopened_after_it_drops(tmp_path, bikes):
     """An MJPEG-over-HTTP camera faster than the encoder: frames are dropped, not queued (seq
     gaps, counted); the camera server dies and comes back: the encoder reopens it by itself."""

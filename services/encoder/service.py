@@ -9,7 +9,17 @@ on change and answered as a query), ``camera/<cam>/preview`` (framed Preview: a 
 most ``web.preview_fps`` a second and only while someone subscribes, congestion control DROP:
 a slow viewer loses previews, never slows the pipeline).
 
-All cameras that have a frame waiting are encoded in one forward pass.  Each camera keeps
+Flow control: the encoder also listens to ``camera/<cam>/raw`` (the memory's score of each
+frame) and keeps at most ``encoder.in_flight`` frames of a camera, and ``encoder.in_flight_total``
+over all its cameras, sent and not yet scored (default 2 and 2: one being stepped, one waiting;
+the camera served least recently goes next).  Beyond that a file waits, and a live camera's
+newest frame waits in its slot while older ones are dropped there: an encoder faster than
+the memory no longer fills the memory's queue (where frames waited and were dropped).  A frame
+unscored for ``encoder.ack_timeout`` seconds stops counting; a camera whose scores never come
+back (no access to its raw key) runs without flow control, said once in the log.
+
+On a CPU one frame is encoded at a time, the least recently served camera's (a batch costs more per
+frame there); on an accelerator the waiting cameras' frames go in one pass.  Each camera keeps
 one frame at most (see ``cameras.py``): when the service falls behind, live cameras drop
 their older frames instead of queueing them.
 
@@ -53,6 +63,7 @@ from shared.wire import (
     Features,
     Image,
     Preview,
+    RawScore,
     StreamPositions,
     WireError,
     decode,
@@ -147,22 +158,64 @@ class Camera:
         # a file read frame by frame waits for the memory to listen, so that no frame is lost
         self.lockstep = self.reader is not None and not self.reader.realtime
         self._waiting_logged = False
+        # flow control: frames sent and not yet scored (their raw score seen), oldest first
+        self.in_flight, self.ack_timeout = deploy.encoder.in_flight, deploy.encoder.ack_timeout
+        self.served_at = 0.0  # when a frame was last taken from its slot (the least recently served goes next)
+        self.tracked = bool(self.in_flight or deploy.encoder.in_flight_total)  # False: off, or no scores come back
+        self.flight: collections.deque[tuple[int, float]] = collections.deque()
+        self.flight_lock = threading.Lock()
+        self.acked, self.acks_seen, self.unacked = -1, False, 0
+        self.notify = notify
+        self.ack_sub = session.declare_subscriber(keys.raw(cam.name), self._on_raw) if self.tracked else None
 
     def ready(self) -> bool:
-        """Whether a frame may be taken now: lock-step cameras wait for a memory that said where they stand."""
+        """Whether a frame may be taken now: lock-step cameras wait for a memory that said where they stand,
+        and every camera for its frames in flight to be scored (at most ``encoder.in_flight``)."""
         self.check_link()
-        if not self.lockstep or (self.connected and self.synced):
-            return True
-        if not self._waiting_logged:
-            log(SERVICE, f"camera {self.name}: waiting for a subscriber of {self.keys.features(self.name)}")
-            self._waiting_logged = True
-        return False
+        if self.lockstep and not (self.connected and self.synced):
+            if not self._waiting_logged:
+                log(SERVICE, f"camera {self.name}: waiting for a subscriber of {self.keys.features(self.name)}")
+                self._waiting_logged = True
+            return False
+        return not (self.tracked and self.in_flight) or self._flying() < self.in_flight
+
+    def in_flight_now(self) -> int:
+        """Frames of this camera sent and not yet scored (0 without flow control)."""
+        return self._flying() if self.tracked else 0
+
+    def _on_raw(self, sample: zenoh.Sample) -> None:
+        """A memory scored a frame of this camera: it is no longer in flight."""
+        try:
+            seq = from_json(sample.payload.to_bytes(), RawScore).seq
+        except WireError:
+            return  # not ours to judge: the scorer reports bad raw scores
+        with self.flight_lock:
+            if seq > self.last_sent:  # a score for a frame never sent: forged or of another encoder
+                return
+            self.acked, self.acks_seen = max(self.acked, seq), True
+        self.notify.set()
+
+    def _flying(self) -> int:
+        """Frames in flight now: those scored leave, so do those unscored for ``ack_timeout`` seconds."""
+        now = time.monotonic()
+        with self.flight_lock:
+            while self.flight and (self.flight[0][0] <= self.acked or now - self.flight[0][1] > self.ack_timeout):
+                seq, _ = self.flight.popleft()
+                if seq > self.acked:
+                    self.unacked += 1
+                    if not self.acks_seen:
+                        log(SERVICE, f"camera {self.name}: no raw score came back on {self.keys.raw(self.name)} "
+                                     f"within {self.ack_timeout:g} s; flow control off for this camera")
+                        self.tracked = False
+            return len(self.flight)
 
     def check_link(self) -> None:
         """Follow whether a memory listens; when one (again) does, ask it where this stream stands."""
         now = self.pub.matching_status.matching
         if now != self.connected:
             self.connected, self.synced, self._sync_tries = now, False, 0
+            with self.flight_lock:
+                self.flight.clear()  # what was in flight is lost or will be scored; nothing to wait for
             if not now and self.published:
                 log(SERVICE, f"camera {self.name}: no memory listens (link, router or memory down); "
                              + ("waiting" if self.lockstep else "counting the frames lost"))
@@ -207,7 +260,10 @@ class Camera:
 
     def sent_frame(self, seq: int) -> None:
         self.published += 1
-        self.last_sent = seq
+        with self.flight_lock:
+            self.last_sent = seq
+            if self.tracked:
+                self.flight.append((seq, time.monotonic()))
         if not self.lockstep:
             self.sent.append(seq)
 
@@ -280,6 +336,42 @@ class Camera:
         return self.reader is not None and self.reader.finished.is_set() and self.slot.frame is None
 
 
+def take_frames(cams: list[Camera], chunk: int, total: int) -> list[tuple[Camera, Frame]]:
+    """The frames to encode next: those of the cameras that may send, the least recently served first, at most
+    ``chunk`` (one on a CPU: the others stay in their slots, where a live camera's frame is replaced by a
+    newer one meanwhile) and at most ``total`` frames in flight over all cameras (0: no such limit)."""
+    room = MAX_BATCH if not total else total - sum(c.in_flight_now() for c in cams)
+    waiting = sorted((c for c in cams if c.ready() and c.slot.frame is not None), key=lambda c: c.served_at)
+    batch = []
+    for cam in waiting:
+        if len(batch) >= min(chunk, room):
+            break
+        f = cam.slot.take()
+        cam.served_at = time.monotonic()
+        if f is not None and cam.current(f):
+            batch.append((cam, f))
+    return batch
+
+
+def encode_and_publish(encoder, part: list[tuple[Camera, Frame]], wire: type) -> None:
+    """Encode frames of some cameras in one forward pass and publish each one's features (and preview)."""
+    try:
+        feats = encoder([f.image for _, f in part], [c.name for c, _ in part])
+    except Exception as e:  # noqa: BLE001 - one bad batch must not stop the service
+        log(SERVICE, f"encoding failed for {', '.join(c.name for c, _ in part)}: {e}")
+        return
+    sent = time.time()
+    for (cam, f), x in zip(part, feats, strict=True):
+        msg = Features(camera=cam.name, seq=f.seq, capture_time=f.capture_time, backbone=encoder.name,
+                       encoder=encoder.fingerprint, sent_time=sent)
+        cam.pub.put(encode(msg, x.numpy().astype(wire, copy=False)))
+        cam.sent_frame(f.seq)
+        try:
+            cam.send_preview(f)
+        except Exception as e:  # noqa: BLE001 - a preview must never stop the features
+            log(SERVICE, f"camera {cam.name}: preview failed ({type(e).__name__}: {e})")
+
+
 @torch.no_grad()
 def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Read, encode and publish every camera until SIGTERM/SIGINT (or ``stop`` is set)."""
@@ -316,11 +408,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                     status_at = time.monotonic() + STATUS_EVERY
                     for cam in cams:
                         cam.publish_status()
-                batch = []
-                for cam in cams:
-                    if len(batch) < MAX_BATCH and cam.ready() and (f := cam.slot.take()) is not None:
-                        if cam.current(f):
-                            batch.append((cam, f))
+                batch = take_frames(cams, encoder.chunk, deploy.encoder.in_flight_total)
                 if not batch:
                     if not announced and all(c.done for c in cams):
                         for cam in cams:
@@ -328,21 +416,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                         log(SERVICE, "every camera finished; serving status until stopped")
                         announced = True
                     continue
-                try:
-                    feats = encoder([f.image for _, f in batch], [c.name for c, _ in batch])
-                except Exception as e:  # noqa: BLE001 - one bad batch must not stop the service
-                    log(SERVICE, f"encoding failed for {', '.join(c.name for c, _ in batch)}: {e}")
-                    continue
-                sent = time.time()
-                for (cam, f), x in zip(batch, feats, strict=True):
-                    msg = Features(camera=cam.name, seq=f.seq, capture_time=f.capture_time, backbone=encoder.name,
-                                   encoder=encoder.fingerprint, sent_time=sent)
-                    cam.pub.put(encode(msg, x.numpy().astype(wire, copy=False)))
-                    cam.sent_frame(f.seq)
-                    try:
-                        cam.send_preview(f)
-                    except Exception as e:  # noqa: BLE001 - a preview must never stop the features
-                        log(SERVICE, f"camera {cam.name}: preview failed ({type(e).__name__}: {e})")
+                encode_and_publish(encoder, batch, wire)
                 notify.set()  # look again at once: other frames may be waiting
         finally:
             stop.set()
@@ -354,7 +428,8 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 for t in (cam.reader, cam.puller):
                     if t is not None:
                         t.join(timeout=5)
-                if cam.sub is not None:
-                    cam.sub.undeclare()
+                for sub in (cam.sub, cam.ack_sub):
+                    if sub is not None:
+                        sub.undeclare()
             log(SERVICE, "stopped: " + ", ".join(f"{c.name} {c.published} frames published, {c.lost} lost, "
                                                  f"{c.slot.dropped} dropped" for c in cams))
