@@ -218,7 +218,7 @@ class MemoryNode:
         for k, ((msg, _), score, cubes) in enumerate(zip(batch, res.scores, res.cubes, strict=True)):
             self.cameras.add(msg.camera)
             self.last_seq[msg.camera] = max(self.last_seq.get(msg.camera, -1), msg.seq)  # a logged frame, replayed
-            nmap = [[round(float(v), 4) for v in row] for row in res.novelty[k]] if local else None
+            nmap = [[round(v, 4) for v in row] for row in res.novelty[k].tolist()] if local else None
             out.append(RawScore(camera=msg.camera, seq=msg.seq, capture_time=msg.capture_time, memory=self.name,
                                 raw=score, cubes=[float(v) for v in cubes], writes=self.memory.writes,
                                 step_ms=round(ms, 3), map=nmap))
