@@ -275,8 +275,12 @@ def test_the_viewer_sees_everything_but_its_reset_is_refused_with_a_message(web,
     message = page.inner_text("#message")
     assert "memory reset of 'main': refused" in message and "'viewer'" in message and time.monotonic() - t0 < 10
     assert page.is_visible("#message")
-    time.sleep(1.5)  # a poll later: the memory went on writing, it was not reset
-    assert writes(web["viewer"]) > before
+    # the memory went on writing, it was not reset: its writes never fell below what they were
+    seen, end = [], time.monotonic() + 15
+    while time.monotonic() < end and not (seen and seen[-1] > before):
+        time.sleep(0.3)
+        seen.append(writes(web["viewer"]))
+    assert min(seen) >= before and seen[-1] > before, (before, seen)
     status, body = http(f"{web['viewer']}/api/memory/main/snapshot")
     assert status == 403 and "refused" in json.loads(body)["error"]
     # the refusal itself (and Chromium's console line about it), nothing else

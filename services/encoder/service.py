@@ -119,7 +119,10 @@ class Camera:
         self.status = CameraStatus(camera=cam.name, state="dropped", message="not opened yet")
         self.pub = session.declare_publisher(keys.features(cam.name), encoding=FRAMED,
                                              congestion_control=zenoh.CongestionControl.BLOCK)
-        self.status_pub = session.declare_publisher(keys.status(cam.name), encoding=JSON)
+        self.status_lock = threading.RLock()  # the reader thread and the main loop both publish the status
+        # BLOCK: a status is small and is not sent again until it changes (a dropped "finished" stays lost)
+        self.status_pub = session.declare_publisher(keys.status(cam.name), encoding=JSON,
+                                                    congestion_control=zenoh.CongestionControl.BLOCK)
         self.preview_pub = session.declare_publisher(keys.preview(cam.name), encoding=FRAMED,
                                                      congestion_control=zenoh.CongestionControl.DROP,
                                                      priority=zenoh.Priority.DATA_LOW)
@@ -268,12 +271,14 @@ class Camera:
             self.sent.append(seq)
 
     def publish_status(self, force: bool = False) -> None:
-        """The status again, quietly, when its counters changed."""
-        st = self.status
-        counts = (self.reader.frames if self.reader else self._count, self.reader.last_seq if self.reader else -1,
-                  self.slot.dropped, self.lost, self.connected)
-        if force or counts != self._published_status:
-            self.set_status(st.state, st.message, quiet=True)
+        """The status again, quietly, when its counters changed (under the status lock: a state that the
+        reader thread sets meanwhile, such as "finished", is never overwritten by an older one)."""
+        with self.status_lock:
+            st = self.status
+            counts = (self.reader.frames if self.reader else self._count,
+                      self.reader.last_seq if self.reader else -1, self.slot.dropped, self.lost, self.connected)
+            if force or counts != self._published_status:
+                self.set_status(st.state, st.message, quiet=True)
 
     def send_preview(self, f: Frame) -> None:
         """A JPEG of this frame, if a preview is due and someone (``ivm web``) subscribes."""
@@ -317,13 +322,14 @@ class Camera:
 
     def set_status(self, state: str, message: str, quiet: bool = False) -> None:
         r = self.reader
-        self.status = CameraStatus(camera=self.name, state=state, message=message,
-                                   frames=r.frames if r else self._count, last_seq=r.last_seq if r else -1,
-                                   dropped_frames=self.slot.dropped + getattr(self.sub, "dropped", 0),
-                                   lost_frames=self.lost, connected=self.connected)
-        self._published_status = (self.status.frames, self.status.last_seq, self.slot.dropped, self.lost,
-                                  self.connected)
-        self.status_pub.put(to_json(self.status))
+        with self.status_lock:
+            self.status = CameraStatus(camera=self.name, state=state, message=message,
+                                       frames=r.frames if r else self._count, last_seq=r.last_seq if r else -1,
+                                       dropped_frames=self.slot.dropped + getattr(self.sub, "dropped", 0),
+                                       lost_frames=self.lost, connected=self.connected)
+            self._published_status = (self.status.frames, self.status.last_seq, self.slot.dropped, self.lost,
+                                      self.connected)
+            self.status_pub.put(to_json(self.status))
         if quiet:
             return
         if state != "open" or message:
@@ -412,7 +418,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 if not batch:
                     if not announced and all(c.done for c in cams):
                         for cam in cams:
-                            cam.publish_status()
+                            cam.publish_status(force=True)
                         log(SERVICE, "every camera finished; serving status until stopped")
                         announced = True
                     continue
