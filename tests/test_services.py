@@ -501,6 +501,60 @@ def test_encoder_keeps_at_most_in_flight_frames_unscored(tmp_path, bikes):
     assert "flow control off" not in err  # scores did come back: the flow control stayed on
 
 
+def test_flow_control_is_off_while_no_score_comes_back_and_on_again_when_one_does(tmp_path, bikes):
+    """A subscriber of the features that is not a memory (no raw scores): after ack_timeout the
+    encoder sends freely; the first raw score turns the limit back on, and the stream is throttled."""
+    import cv2
+
+    from shared.wire import RawScore, StreamPositions, to_json
+    port, robot = free_port(), f"flow2{os.getpid()}"
+    keys = Keys(robot)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cap = cv2.VideoCapture(str(bikes))
+    for i in range(20):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), cap.read()[1])
+    cap.release()
+    cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]},
+           "cameras": [{"name": "cam", "source": str(folder), "loop": True}], "settings": {"input_size": 64},
+           "encoder": {"in_flight": 2, "ack_timeout": 1.0}}
+    (tmp_path / "enc.yaml").write_text(yaml.safe_dump(cfg))
+    got: list[tuple[int, float]] = []
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+
+    def since(t: float) -> int:
+        return sum(1 for _, at in got if at > t)
+
+    with zenoh.open(zenoh_config(ZenohSettings(connect=[], listen=[f"tcp/127.0.0.1:{port}"]))) as session:
+        sub = session.declare_subscriber(keys.features("cam"), lambda s: got.append(
+            (decode(s.payload.to_bytes(), Features)[0].seq, time.monotonic())))
+        last = session.declare_queryable(keys.memory("test", "last"), lambda q: q.reply(
+            keys.memory("test", "last"), to_json(StreamPositions(memory="test"))))
+        raw = session.declare_publisher(keys.raw("cam"))
+        enc = subprocess.Popen([*IVM, "encoder", "-c", str(tmp_path / "enc.yaml")], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            wait_for(lambda: len(got) >= 2, 60, "the first two frames", [enc])
+            wait_for(lambda: len(got) >= 12, 30, "frames sent freely once no score came back", [enc])
+            t_free = time.monotonic()
+            time.sleep(1.5)
+            free = since(t_free)
+            seq = got[-1][0]
+            raw.put(to_json(RawScore(camera="cam", seq=seq, capture_time=time.time(), memory="test", raw=0.5,
+                                     cubes=[0.5], writes=1)))
+            time.sleep(0.5)  # the score arrives, and the frames in flight then
+            t_on = time.monotonic()
+            time.sleep(1.5)
+            throttled = since(t_on)
+        finally:
+            enc.send_signal(signal.SIGTERM)
+            err = enc.communicate(timeout=60)[1]
+        for x in (sub, last, raw):
+            x.undeclare()
+    assert "flow control off until one does" in err and "flow control on" in err, err[-2000:]
+    assert throttled <= 4 < free, (free, throttled)  # 2 per ack timeout, once on again
+
+
 def test_ip_camera_keeps_the_newest_frame_and_is_reopened_after_it_drops(tmp_path, bikes):
     """An MJPEG-over-HTTP camera faster than the encoder: frames are dropped, not queued (seq
     gaps, counted); the camera server dies and comes back: the encoder reopens it by itself."""

@@ -15,8 +15,9 @@ over all its cameras, sent and not yet scored (default 2 and 2: one being steppe
 the camera served least recently goes next).  Beyond that a file waits, and a live camera's
 newest frame waits in its slot while older ones are dropped there: an encoder faster than
 the memory no longer fills the memory's queue (where frames waited and were dropped).  A frame
-unscored for ``encoder.ack_timeout`` seconds stops counting; a camera whose scores never come
-back (no access to its raw key) runs without flow control, said once in the log.
+unscored for ``encoder.ack_timeout`` seconds stops counting; a camera whose scores never came
+back (no memory yet, only another subscriber of its features, no access to its raw key) runs
+without flow control until one does, each switch said in the log.
 
 On a CPU one frame is encoded at a time, the least recently served camera's (a batch costs more per
 frame there); on an accelerator the waiting cameras' frames go in one pass.  Each camera keeps
@@ -196,6 +197,9 @@ class Camera:
             if seq > self.last_sent:  # a score for a frame never sent: forged or of another encoder
                 return
             self.acked, self.acks_seen = max(self.acked, seq), True
+            if not self.tracked:  # scores come back (again): flow control on
+                self.tracked, self.flight = True, collections.deque()
+                log(SERVICE, f"camera {self.name}: raw scores come back; flow control on")
         self.notify.set()
 
     def _flying(self) -> int:
@@ -208,8 +212,9 @@ class Camera:
                     self.unacked += 1
                     if not self.acks_seen:
                         log(SERVICE, f"camera {self.name}: no raw score came back on {self.keys.raw(self.name)} "
-                                     f"within {self.ack_timeout:g} s; flow control off for this camera")
+                                     f"within {self.ack_timeout:g} s; flow control off until one does")
                         self.tracked = False
+                        self.flight.clear()
             return len(self.flight)
 
     def check_link(self) -> None:
