@@ -181,6 +181,8 @@ class CameraStatus(Msg):
     lost_frames: int = Field(0, description="live frames the memory never got because it was unreachable: read "
                              "while no memory listened (a link or router down), or sent and lost in the cut")
     connected: bool = Field(True, description="a memory listens to this camera's features now")
+    unscored_frames: int = Field(0, description="frames sent that no memory scored within encoder.ack_timeout "
+                                 "(refused, lost, or a memory that hung); flow control stopped waiting for them")
     message: str = ""
 
 

@@ -476,6 +476,9 @@ def test_encoder_keeps_at_most_in_flight_frames_unscored(tmp_path, bikes):
         last = session.declare_queryable(keys.memory("test", "last"), lambda q: q.reply(
             keys.memory("test", "last"), to_json(StreamPositions(memory="test"))))
         raw = session.declare_publisher(keys.raw("cam"))
+        status: list[CameraStatus] = []
+        st = session.declare_subscriber(keys.status("cam"), lambda s: status.append(
+            from_json(s.payload.to_bytes(), CameraStatus)))
         enc = subprocess.Popen([*IVM, "encoder", "-c", str(tmp_path / "enc.yaml")], env=env,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
@@ -494,9 +497,10 @@ def test_encoder_keeps_at_most_in_flight_frames_unscored(tmp_path, bikes):
         finally:
             enc.send_signal(signal.SIGTERM)
             err = enc.communicate(timeout=60)[1]
-        for x in (sub, last, raw):
+        for x in (sub, last, raw, st):
             x.undeclare()
     assert [s for s, _ in got] == list(range(8))
+    assert status[-1].unscored_frames >= 4  # frames 3-6 timed out (counted in the camera's status)
     assert got[5][1] - quiet >= 2.0  # frame 5 waited for frame 3 to time out
     assert "flow control off" not in err  # scores did come back: the flow control stayed on
 

@@ -64,7 +64,9 @@ class CameraView:
                 "rank": s.rank if s else None, "window": s.window if s else None,
                 "capture_time": s.capture_time if s else None, "latency_ms": self.latency_ms(),
                 "frame_seq": self.frame_seq if self.frame is not None else None, "frames_shown": self.frames_shown,
-                "state": st.state if st else None, "status": st.message if st else ""}
+                "state": st.state if st else None, "status": st.message if st else "",
+                "counts": {"dropped": st.dropped_frames, "lost": st.lost_frames, "unscored": st.unscored_frames}
+                if st else {}}
 
 
 @dataclass

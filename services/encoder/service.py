@@ -142,6 +142,14 @@ class Camera:
         self.synced = False  # ... and said where this stream stands
         self._sync_tries, self._sync_at = 0, 0.0
         self._published_status: tuple = ()
+        # flow control: frames sent and not yet scored (their raw score seen), oldest first
+        self.in_flight, self.ack_timeout = deploy.encoder.in_flight, deploy.encoder.ack_timeout
+        self.served_at = 0.0  # when a frame was last taken from its slot (the least recently served goes next)
+        self.tracked = bool(self.in_flight or deploy.encoder.in_flight_total)  # False: off, or no scores come back
+        self.flight: collections.deque[tuple[int, float]] = collections.deque()
+        self.flight_lock = threading.Lock()
+        self.acked, self.acks_seen, self.unacked = -1, False, 0
+        self.notify = notify
         topic = ros2_topic(cam.source)
         if topic is not None:
             self._count = 0
@@ -162,14 +170,6 @@ class Camera:
         # a file read frame by frame waits for the memory to listen, so that no frame is lost
         self.lockstep = self.reader is not None and not self.reader.realtime
         self._waiting_logged = False
-        # flow control: frames sent and not yet scored (their raw score seen), oldest first
-        self.in_flight, self.ack_timeout = deploy.encoder.in_flight, deploy.encoder.ack_timeout
-        self.served_at = 0.0  # when a frame was last taken from its slot (the least recently served goes next)
-        self.tracked = bool(self.in_flight or deploy.encoder.in_flight_total)  # False: off, or no scores come back
-        self.flight: collections.deque[tuple[int, float]] = collections.deque()
-        self.flight_lock = threading.Lock()
-        self.acked, self.acks_seen, self.unacked = -1, False, 0
-        self.notify = notify
         self.ack_sub = session.declare_subscriber(keys.raw(cam.name), self._on_raw) if self.tracked else None
 
     def ready(self) -> bool:
@@ -281,7 +281,8 @@ class Camera:
         with self.status_lock:
             st = self.status
             counts = (self.reader.frames if self.reader else self._count,
-                      self.reader.last_seq if self.reader else -1, self.slot.dropped, self.lost, self.connected)
+                      self.reader.last_seq if self.reader else -1, self.slot.dropped, self.lost, self.connected,
+                      self.unacked)
             if force or counts != self._published_status:
                 self.set_status(st.state, st.message, quiet=True)
 
@@ -331,9 +332,10 @@ class Camera:
             self.status = CameraStatus(camera=self.name, state=state, message=message,
                                        frames=r.frames if r else self._count, last_seq=r.last_seq if r else -1,
                                        dropped_frames=self.slot.dropped + getattr(self.sub, "dropped", 0),
-                                       lost_frames=self.lost, connected=self.connected)
+                                       lost_frames=self.lost, connected=self.connected,
+                                       unscored_frames=self.unacked)
             self._published_status = (self.status.frames, self.status.last_seq, self.slot.dropped, self.lost,
-                                      self.connected)
+                                      self.connected, self.unacked)
             self.status_pub.put(to_json(self.status))
         if quiet:
             return
@@ -443,4 +445,4 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                     if sub is not None:
                         sub.undeclare()
             log(SERVICE, "stopped: " + ", ".join(f"{c.name} {c.published} frames published, {c.lost} lost, "
-                                                 f"{c.slot.dropped} dropped" for c in cams))
+                                                 f"{c.slot.dropped} dropped, {c.unacked} unscored" for c in cams))

@@ -44,7 +44,9 @@ function next(c) {
 
 function showCamera(s) {
   const c = camera(s.name);
-  $(".state", c.el).textContent = s.state ? `camera ${s.state}${s.status ? " (" + s.status + ")" : ""}` : "";
+  const counts = Object.entries(s.counts || {}).filter(([, v]) => v > 0).map(([k, v]) => `${v} ${k}`).join(", ");
+  $(".state", c.el).textContent = s.state
+    ? `camera ${s.state}${s.status ? " (" + s.status + ")" : ""}${counts ? "; frames " + counts : ""}` : "";
   if (s.seq !== null && s.seq !== undefined) showScore({camera: s.name, ...s});
   if (s.frame_seq !== null && s.frame_seq !== undefined) { c.wanted = s.frame_seq; next(c); }
 }
