@@ -23,6 +23,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -204,8 +205,13 @@ def observe(config: str) -> None:
     deploy = load_deploy(config, environ={})
     keys = Keys(deploy.robot, deploy.prefix)
 
+    lock = threading.Lock()
+
     def emit(kind: str, body: dict) -> None:
-        print(json.dumps({"t": time.time(), "kind": kind, **body}), flush=True)
+        line = json.dumps({"t": time.time(), "kind": kind, **body}) + "\n"
+        with lock:  # callbacks run on several Zenoh threads: one whole line at a time
+            sys.stdout.write(line)
+            sys.stdout.flush()
 
     def on_alive(s: zenoh.Sample) -> None:
         emit("alive", {"key": str(s.key_expr), "put": s.kind == zenoh.SampleKind.PUT})
