@@ -53,7 +53,7 @@ def fetch_recent(session: zenoh.Session, keys, stop: StopFlag) -> list[RawScore]
 def catch_up(node: ScorerNode, lock: threading.Lock, recent: list[RawScore], publish) -> None:
     """Rank and publish the frames of ``recent`` later than each camera's last one (missed while unheard)."""
     missed = []
-    with lock:
+    with lock:  # published under the lock too: a live frame is never published before an earlier one
         for r in sorted(recent, key=lambda r: (r.camera, r.seq)):
             cam = node.cameras.get(r.camera)
             if r.seq > (cam.last_seq if cam else -1):
@@ -61,8 +61,8 @@ def catch_up(node: ScorerNode, lock: threading.Lock, recent: list[RawScore], pub
                     missed.append(node.push(r))
                 except ValueError as e:
                     log(SERVICE, f"refused a recovered score: {e}")
-    for score, event in missed:
-        publish(score.camera, score, event)
+        for score, event in missed:
+            publish(score.camera, score, event)
     if missed:
         log(SERVICE, f"caught up {len(missed)} frames scored while the memory was unheard")
 
@@ -92,12 +92,12 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 raw = from_json(payload_bytes(sample.payload, MAX_JSON, "RawScore message"), RawScore)
                 if raw.camera != keys.camera_of(key):
                     raise WireError(f"camera {raw.camera!r} does not match the key")
-                with lock:
+                with lock:  # ranked and published in the order pushed (recovered frames come first)
                     if waiting is not None:
                         waiting.append(raw)
                         return
                     score, event = node.push(raw)
-                publish(raw.camera, score, event)
+                    publish(raw.camera, score, event)
             except (WireError, ValueError) as e:
                 log(SERVICE, f"refused a publication on {key}: {e}")
             except Exception as e:  # noqa: BLE001 - keep ranking the other frames and cameras
@@ -125,8 +125,8 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 cam = node.cameras.get(raw.camera)
                 if cam is None or raw.seq > cam.last_seq:
                     missed.append(node.push(raw))
-        for score, event in missed:
-            publish(score.camera, score, event)
+            for score, event in missed:  # before any live frame that comes now
+                publish(score.camera, score, event)
         if recent:
             log(SERVICE, f"recovered {len(recent)} recent scores of {len({r.camera for r in recent})} cameras from "
                          f"the memory ({len(missed)} frames published that came while no scorer ran)")
