@@ -69,7 +69,7 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
     """Run the services with ``cameras`` looping cameras for ``warmup + seconds`` of scores."""
     import zenoh
 
-    from shared.config import ZenohSettings
+    from shared.config import DeployConfig, ZenohSettings
     from shared.keys import Keys
     from shared.transport import zenoh_config
     from shared.wire import Score, from_json
@@ -84,7 +84,6 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
            "torch_threads": torch_threads}
     cfg["encoder"] = {k: v for k, v in (("in_flight", in_flight), ("in_flight_total", in_flight_total))
                       if v is not None}
-    from shared.config import DeployConfig
     flow = DeployConfig.model_validate(cfg).encoder  # checked before anything starts
     (tmp / "bench.yaml").write_text(yaml.safe_dump(cfg))
     env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}

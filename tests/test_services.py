@@ -6,6 +6,7 @@ the bundled clip through two cameras; the test watches from its own Zenoh sessio
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -444,118 +445,106 @@ def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_lat
     assert ("late", "finished") in statuses and "not a decodable image" in err
 
 
+class FakeMemory:
+    """The test as the memory of one encoder process: it takes the features of camera ``cam`` (a
+    folder of ``frames`` real frames), says where the stream stands, and publishes raw scores
+    when told to (``score``).  ``got``: (seq, arrival); ``status``: the camera's statuses;
+    ``err``: the encoder's stderr once stopped."""
+
+    def __init__(self, tmp_path: Path, bikes: Path, frames: int, **camera) -> None:
+        import cv2
+        self.tmp, self.port, self.robot = tmp_path, free_port(), f"flow{os.getpid()}"
+        self.keys = Keys(self.robot)
+        folder = tmp_path / "frames"
+        folder.mkdir()
+        cap = cv2.VideoCapture(str(bikes))
+        for i in range(frames):
+            cv2.imwrite(str(folder / f"{i:03d}.png"), cap.read()[1])
+        cap.release()
+        self.camera = {"name": "cam", "source": str(folder), **camera}
+        self.got: list[tuple[int, float]] = []
+        self.status: list[CameraStatus] = []
+        self.err = ""
+
+    def since(self, t: float) -> int:
+        return sum(1 for _, at in self.got if at > t)
+
+    def score(self, seq: int) -> None:
+        from shared.wire import RawScore, to_json
+        self.raw.put(to_json(RawScore(camera="cam", seq=seq, capture_time=time.time(), memory="test", raw=0.5,
+                                      cubes=[0.5], writes=seq + 1)))
+
+    @contextlib.contextmanager
+    def running(self, encoder: dict):
+        from shared.wire import StreamPositions, to_json
+        keys = self.keys
+        cfg = {"robot": self.robot, "hub": None, "zenoh": {"connect": [f"tcp/127.0.0.1:{self.port}"]},
+               "cameras": [self.camera], "settings": {"input_size": 64}, "encoder": encoder}
+        (self.tmp / "enc.yaml").write_text(yaml.safe_dump(cfg))
+        env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+        with zenoh.open(zenoh_config(ZenohSettings(connect=[], listen=[f"tcp/127.0.0.1:{self.port}"]))) as session:
+            decls = [
+                session.declare_subscriber(keys.features("cam"), lambda s: self.got.append(
+                    (decode(s.payload.to_bytes(), Features)[0].seq, time.monotonic()))),
+                session.declare_queryable(keys.memory("test", "last"), lambda q: q.reply(
+                    keys.memory("test", "last"), to_json(StreamPositions(memory="test")))),
+                session.declare_subscriber(keys.status("cam"), lambda s: self.status.append(
+                    from_json(s.payload.to_bytes(), CameraStatus)))]
+            self.raw = session.declare_publisher(keys.raw("cam"))
+            self.enc = subprocess.Popen([*IVM, "encoder", "-c", str(self.tmp / "enc.yaml")], env=env,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            try:
+                yield self
+            finally:
+                self.enc.send_signal(signal.SIGTERM)
+                self.err = self.enc.communicate(timeout=60)[1]
+                for x in (*decls, self.raw):
+                    x.undeclare()
+
+    def wait(self, n: int, timeout: float, what: str) -> None:
+        wait_for(lambda: len(self.got) >= n, timeout, what, [self.enc])
+
+
 def test_encoder_keeps_at_most_in_flight_frames_unscored(tmp_path, bikes):
     """Flow control, with the test as the memory: a file camera sends 2 frames, then one more per raw
     score seen; a forged score of a frame never sent releases nothing; unscored frames stop counting
     after ack_timeout, so a memory that goes quiet slows the stream but never stops it."""
-    import cv2
-
-    from shared.wire import RawScore, StreamPositions, to_json
-    port, robot = free_port(), f"flow{os.getpid()}"
-    keys = Keys(robot)
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    cap = cv2.VideoCapture(str(bikes))
-    for i in range(8):
-        cv2.imwrite(str(folder / f"{i:03d}.png"), cap.read()[1])
-    cap.release()
-    cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]},
-           "cameras": [{"name": "cam", "source": str(folder)}], "settings": {"input_size": 64},
-           "encoder": {"in_flight": 2, "ack_timeout": 3.0}}
-    (tmp_path / "enc.yaml").write_text(yaml.safe_dump(cfg))
-    got: list[tuple[int, float]] = []
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
-
-    def score(seq: int) -> bytes:
-        return to_json(RawScore(camera="cam", seq=seq, capture_time=time.time(), memory="test", raw=0.5,
-                                cubes=[0.5], writes=seq + 1))
-
-    with zenoh.open(zenoh_config(ZenohSettings(connect=[], listen=[f"tcp/127.0.0.1:{port}"]))) as session:
-        sub = session.declare_subscriber(keys.features("cam"), lambda s: got.append(
-            (decode(s.payload.to_bytes(), Features)[0].seq, time.monotonic())))
-        last = session.declare_queryable(keys.memory("test", "last"), lambda q: q.reply(
-            keys.memory("test", "last"), to_json(StreamPositions(memory="test"))))
-        raw = session.declare_publisher(keys.raw("cam"))
-        status: list[CameraStatus] = []
-        st = session.declare_subscriber(keys.status("cam"), lambda s: status.append(
-            from_json(s.payload.to_bytes(), CameraStatus)))
-        enc = subprocess.Popen([*IVM, "encoder", "-c", str(tmp_path / "enc.yaml")], env=env,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        try:
-            wait_for(lambda: len(got) >= 2, 60, "the first two frames", [enc])
-            raw.put(score(10**6))  # a score for a frame never sent
-            time.sleep(1.0)
-            assert [s for s, _ in got] == [0, 1], got  # waits for its frames to be scored
-            raw.put(score(0))
-            wait_for(lambda: len(got) >= 3, 10, "one more frame per score", [enc])
-            time.sleep(0.5)
-            assert [s for s, _ in got] == [0, 1, 2]
-            raw.put(score(2))  # scores 1 and 2 at once: frames 3 and 4
-            wait_for(lambda: len(got) >= 5, 10, "two more frames", [enc])
-            quiet = time.monotonic()
-            wait_for(lambda: len(got) >= 8, 30, "the rest, released by the ack timeout", [enc])
-        finally:
-            enc.send_signal(signal.SIGTERM)
-            err = enc.communicate(timeout=60)[1]
-        for x in (sub, last, raw, st):
-            x.undeclare()
-    assert [s for s, _ in got] == list(range(8))
-    assert status[-1].unscored_frames >= 4  # frames 3-6 timed out (counted in the camera's status)
-    assert got[5][1] - quiet >= 2.0  # frame 5 waited for frame 3 to time out
-    assert "flow control off" not in err  # scores did come back: the flow control stayed on
+    m = FakeMemory(tmp_path, bikes, 8)
+    with m.running({"in_flight": 2, "ack_timeout": 3.0}):
+        m.wait(2, 60, "the first two frames")
+        m.score(10**6)  # a score for a frame never sent
+        time.sleep(1.0)
+        assert [s for s, _ in m.got] == [0, 1], m.got  # waits for its frames to be scored
+        m.score(0)
+        m.wait(3, 10, "one more frame per score")
+        time.sleep(0.5)
+        assert [s for s, _ in m.got] == [0, 1, 2]
+        m.score(2)  # scores 1 and 2 at once: frames 3 and 4
+        m.wait(5, 10, "two more frames")
+        quiet = time.monotonic()
+        m.wait(8, 30, "the rest, released by the ack timeout")
+    assert [s for s, _ in m.got] == list(range(8))
+    assert m.status[-1].unscored_frames >= 4  # frames 3-6 timed out (counted in the camera's status)
+    assert m.got[5][1] - quiet >= 2.0  # frame 5 waited for frame 3 to time out
+    assert "flow control off" not in m.err  # scores did come back: the flow control stayed on
 
 
 def test_flow_control_is_off_while_no_score_comes_back_and_on_again_when_one_does(tmp_path, bikes):
     """A subscriber of the features that is not a memory (no raw scores): after ack_timeout the
     encoder sends freely; the first raw score turns the limit back on, and the stream is throttled."""
-    import cv2
-
-    from shared.wire import RawScore, StreamPositions, to_json
-    port, robot = free_port(), f"flow2{os.getpid()}"
-    keys = Keys(robot)
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    cap = cv2.VideoCapture(str(bikes))
-    for i in range(20):
-        cv2.imwrite(str(folder / f"{i:03d}.png"), cap.read()[1])
-    cap.release()
-    cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]},
-           "cameras": [{"name": "cam", "source": str(folder), "loop": True}], "settings": {"input_size": 64},
-           "encoder": {"in_flight": 2, "ack_timeout": 1.0}}
-    (tmp_path / "enc.yaml").write_text(yaml.safe_dump(cfg))
-    got: list[tuple[int, float]] = []
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
-
-    def since(t: float) -> int:
-        return sum(1 for _, at in got if at > t)
-
-    with zenoh.open(zenoh_config(ZenohSettings(connect=[], listen=[f"tcp/127.0.0.1:{port}"]))) as session:
-        sub = session.declare_subscriber(keys.features("cam"), lambda s: got.append(
-            (decode(s.payload.to_bytes(), Features)[0].seq, time.monotonic())))
-        last = session.declare_queryable(keys.memory("test", "last"), lambda q: q.reply(
-            keys.memory("test", "last"), to_json(StreamPositions(memory="test"))))
-        raw = session.declare_publisher(keys.raw("cam"))
-        enc = subprocess.Popen([*IVM, "encoder", "-c", str(tmp_path / "enc.yaml")], env=env,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        try:
-            wait_for(lambda: len(got) >= 2, 60, "the first two frames", [enc])
-            wait_for(lambda: len(got) >= 12, 30, "frames sent freely once no score came back", [enc])
-            t_free = time.monotonic()
-            time.sleep(1.5)
-            free = since(t_free)
-            seq = got[-1][0]
-            raw.put(to_json(RawScore(camera="cam", seq=seq, capture_time=time.time(), memory="test", raw=0.5,
-                                     cubes=[0.5], writes=1)))
-            time.sleep(0.5)  # the score arrives, and the frames in flight then
-            t_on = time.monotonic()
-            time.sleep(1.5)
-            throttled = since(t_on)
-        finally:
-            enc.send_signal(signal.SIGTERM)
-            err = enc.communicate(timeout=60)[1]
-        for x in (sub, last, raw):
-            x.undeclare()
-    assert "flow control off until one does" in err and "flow control on" in err, err[-2000:]
+    m = FakeMemory(tmp_path, bikes, 20, loop=True)
+    with m.running({"in_flight": 2, "ack_timeout": 1.0}):
+        m.wait(2, 60, "the first two frames")
+        m.wait(12, 30, "frames sent freely once no score came back")
+        t_free = time.monotonic()
+        time.sleep(1.5)
+        free = m.since(t_free)
+        m.score(m.got[-1][0])
+        time.sleep(0.5)  # the score arrives, and the frames in flight then
+        t_on = time.monotonic()
+        time.sleep(1.5)
+        throttled = m.since(t_on)
+    assert "flow control off until one does" in m.err and "flow control on" in m.err, m.err[-2000:]
     assert throttled <= 4 < free, (free, throttled)  # 2 per ack timeout, once on again
 
 

@@ -148,7 +148,7 @@ class Camera:
         self.tracked = bool(self.in_flight or deploy.encoder.in_flight_total)  # False: off, or no scores come back
         self.flight: collections.deque[tuple[int, float]] = collections.deque()
         self.flight_lock = threading.Lock()
-        self.acked, self.acks_seen, self.unacked = -1, False, 0
+        self.acked, self.acks_seen, self.unscored = -1, False, 0
         self.notify = notify
         topic = ros2_topic(cam.source)
         if topic is not None:
@@ -209,7 +209,7 @@ class Camera:
             while self.flight and (self.flight[0][0] <= self.acked or now - self.flight[0][1] > self.ack_timeout):
                 seq, _ = self.flight.popleft()
                 if seq > self.acked:
-                    self.unacked += 1
+                    self.unscored += 1
                     if not self.acks_seen:
                         log(SERVICE, f"camera {self.name}: no raw score came back on {self.keys.raw(self.name)} "
                                      f"within {self.ack_timeout:g} s; flow control off until one does")
@@ -279,12 +279,14 @@ class Camera:
         """The status again, quietly, when its counters changed (under the status lock: a state that the
         reader thread sets meanwhile, such as "finished", is never overwritten by an older one)."""
         with self.status_lock:
-            st = self.status
-            counts = (self.reader.frames if self.reader else self._count,
-                      self.reader.last_seq if self.reader else -1, self.slot.dropped, self.lost, self.connected,
-                      self.unacked)
-            if force or counts != self._published_status:
-                self.set_status(st.state, st.message, quiet=True)
+            if force or self._counts() != self._published_status:
+                self.set_status(self.status.state, self.status.message, quiet=True)
+
+    def _counts(self) -> tuple:
+        """What the status counts now (published again when it changes)."""
+        r = self.reader
+        return (r.frames if r else self._count, r.last_seq if r else -1,
+                self.slot.dropped + getattr(self.sub, "dropped", 0), self.lost, self.connected, self.unscored)
 
     def send_preview(self, f: Frame) -> None:
         """A JPEG of this frame, if a preview is due and someone (``ivm web``) subscribes."""
@@ -327,15 +329,12 @@ class Camera:
             self._count += 1
 
     def set_status(self, state: str, message: str, quiet: bool = False) -> None:
-        r = self.reader
         with self.status_lock:
-            self.status = CameraStatus(camera=self.name, state=state, message=message,
-                                       frames=r.frames if r else self._count, last_seq=r.last_seq if r else -1,
-                                       dropped_frames=self.slot.dropped + getattr(self.sub, "dropped", 0),
-                                       lost_frames=self.lost, connected=self.connected,
-                                       unscored_frames=self.unacked)
-            self._published_status = (self.status.frames, self.status.last_seq, self.slot.dropped, self.lost,
-                                      self.connected, self.unacked)
+            counts = self._published_status = self._counts()
+            frames, last_seq, dropped, lost, connected, unscored = counts
+            self.status = CameraStatus(camera=self.name, state=state, message=message, frames=frames,
+                                       last_seq=last_seq, dropped_frames=dropped, lost_frames=lost,
+                                       connected=connected, unscored_frames=unscored)
             self.status_pub.put(to_json(self.status))
         if quiet:
             return
@@ -445,4 +444,4 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                     if sub is not None:
                         sub.undeclare()
             log(SERVICE, "stopped: " + ", ".join(f"{c.name} {c.published} frames published, {c.lost} lost, "
-                                                 f"{c.slot.dropped} dropped, {c.unacked} unscored" for c in cams))
+                                                 f"{c.slot.dropped} dropped, {c.unscored} unscored" for c in cams))

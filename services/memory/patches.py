@@ -127,14 +127,12 @@ class PatchMemory:
         """eq. (4) for each (similarities (B, k), cube indices (B, k)) pair, and the novelty 1 - cos(x, f).
 
         The weights of eq. (5) are taken over each row's k cubes.  All readings are one sparse
-        product (B x k weights per reading) with the cubes: no (B, k, c) copy of them."""
-        rows = [(sharpen(sims, self.read_rate, True), idx) for sims, idx in weights]  # eq. (5)
-        b = len(x)
-        per_row = torch.tensor([0] + [w.shape[1] for w, _ in rows], device=self.device)
-        crow = torch.cat([per_row[:1], per_row[1:].repeat_interleave(b).cumsum(0)])
-        r = _csr(crow, torch.cat([i.reshape(-1) for _, i in rows]), torch.cat([w.reshape(-1) for w, _ in rows]),
-                 (len(rows) * b, self.used))
-        f = (r @ self.state[:self.used]).view(len(rows), b, self.c)  # eq. (4)
+        product (B x k weights per reading, the same k) with the cubes: no (B, k, c) copy of them."""
+        r = sharpen(torch.stack([sims for sims, _ in weights]), self.read_rate, True)  # eq. (5), (R, B, k)
+        n, b, k = r.shape
+        crow = torch.arange(0, n * b * k + 1, k, device=self.device)
+        r = _csr(crow, torch.stack([idx for _, idx in weights]).reshape(-1), r.reshape(-1), (n * b, self.used))
+        f = (r @ self.state[:self.used]).view(n, b, self.c)  # eq. (4)
         nov = 1.0 - torch.nn.functional.cosine_similarity(x[None], f, dim=2, eps=1e-8)
         return [f[0]] + list(nov.clamp_(0.0, 2.0))
 
