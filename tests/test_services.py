@@ -785,6 +785,62 @@ def test_a_restarted_scorer_recovers_its_window_and_misses_no_frame(tmp_path, bi
     assert "recovered" in (tmp_path / "run" / "scorer.log").read_text()
 
 
+def test_after_a_cut_the_scorer_ranks_the_unheard_frames_before_a_live_one_that_came_first(tmp_path):
+    """A memory reappears (a router restart): frames 5, 6 were scored while the scorer could not
+    hear them, and frame 7 comes live before the memory has answered for its recent scores.  The
+    scorer (a real process; the test is the memory) holds 7 until 5 and 6 are ranked: its results
+    have every frame once, in order."""
+    from shared.wire import RawScore, RecentScores, to_json
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    robot, keys, results = f"cut{os.getpid()}", Keys(f"cut{os.getpid()}"), tmp_path / "results"
+    scored: list[RawScore] = []  # what the memory scored: its recent scores
+    slow = threading.Event()
+
+    def raw(seq: int) -> RawScore:
+        r = RawScore(camera="cam", seq=seq, capture_time=time.time(), memory="test", raw=0.5, cubes=[0.5],
+                     writes=seq + 1)
+        scored.append(r)
+        return r
+
+    def recent(q: zenoh.Query) -> None:
+        if slow.is_set():
+            time.sleep(1.5)  # the memory busy, or the query slow across the new route
+        q.reply(keys.memory("test", "recent"), to_json(RecentScores(memory="test", scores=list(scored))))
+
+    cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [endpoint]}, "cameras": [{"name": "cam", "source": "0"}],
+           "scorer": {"results_dir": str(results)}}
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(cfg))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    with zenoh.open(zenoh_config(ZenohSettings(connect=[], listen=[endpoint]))) as session:
+        qbl = session.declare_queryable(keys.memory("test", "recent"), recent)
+        pub = session.declare_publisher(keys.raw("cam"))
+        token = session.liveliness().declare_token(keys.alive("memory", "test"))
+        scorer = subprocess.Popen([*IVM, "scorer", "-c", str(tmp_path / "s.yaml")], env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            wait_for(lambda: pub.matching_status.matching, 60, "the scorer subscribed", [scorer])
+            for seq in range(5):
+                pub.put(to_json(raw(seq)))
+            wait_for(lambda: len(_lines(results / "cam.txt")) == 5, 30, "frames 0-4 ranked", [scorer])
+            token.undeclare()  # the cut: the memory unheard
+            raw(5), raw(6)
+            time.sleep(0.5)
+            slow.set()
+            token = session.liveliness().declare_token(keys.alive("memory", "test"))  # back
+            time.sleep(0.2)
+            pub.put(to_json(raw(7)))  # a live frame, while the scorer's query for the recent scores waits
+            wait_for(lambda: len(_lines(results / "cam.txt")) >= 8, 30, "frames 5-7 ranked", [scorer])
+        finally:
+            scorer.send_signal(signal.SIGTERM)
+            err = scorer.communicate(timeout=60)[1]
+            token.undeclare()
+            qbl.undeclare()
+            pub.undeclare()
+    assert [int(line.split()[0]) for line in _lines(results / "cam.txt")] == list(range(8)), err
+    assert "caught up 3 frames" in err  # 5, 6, then 7
+
+
 def test_bench_pipeline_measures_two_cameras_through_the_services():
     out = ivm("bench", "pipeline", "--cameras", "2", "--seconds", "6", "--warmup", "3", "--json", "--preset", "paper",
               "--memory-size", "50", timeout=400)

@@ -242,11 +242,16 @@ def test_a_restarted_scorer_refills_its_window_and_publishes_only_what_it_missed
     with (tmp_path / "c.txt").open("a") as fh:
         fh.write("10 0.1")
     again = ScorerNode(IvmConfig(window=10), tmp_path)
-    out = again.recover([raw(s) for s in range(3, 15)])  # the memory's recent scores
-    assert [score.seq for score, _ in out] == [10, 11, 12, 13, 14]  # only the missed ones go out
+    out, refused = again.recover([raw(s) for s in range(3, 15)])  # the memory's recent scores
+    assert [score.seq for score, _ in out] == [10, 11, 12, 13, 14] and not refused  # only the missed ones go out
     assert again.cameras["c"].window().seqs == list(range(5, 15))  # a full window, as if it never stopped
+    # a cut (router restart): frames 15, 16 scored unheard; 17, 18 came live while the recent scores were asked
+    held = [raw(17), raw(18), raw(10**9)]  # and a score no stream could give
+    out, refused = again.recover([raw(s) for s in range(8, 18)] + held)
+    assert [score.seq for score, _ in out] == [15, 16, 17, 18]  # each once, in order
+    assert len(refused) == 1 and "frames after frame 18" in refused[0]
     again.close()
-    assert [int(v) for v in (tmp_path / "c.txt").read_text().split()[0::2]] == list(range(15))
+    assert [int(v) for v in (tmp_path / "c.txt").read_text().split()[0::2]] == list(range(19))
 
 
 def test_latest_slot_drops_old_frames_for_live_cameras_and_waits_for_files():

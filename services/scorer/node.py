@@ -105,21 +105,27 @@ class ScorerNode:
                              f"{cam.last_seq} (more than {MAX_GAP}: not a frame of this stream)")
         return cam.push(raw)
 
-    def recover(self, raws: list[RawScore]) -> list[tuple[Score, Event | None]]:
+    def recover(self, raws: list[RawScore]) -> tuple[list[tuple[Score, Event | None]], list[str]]:
         """A (restarted) scorer's windows from the memory's recent raw scores.
 
         Frames this scorer had already handled (up to the last line of its results file, when it
         keeps one) refill the windows silently; the later ones, scored while it was down, are
-        ranked as if they had just come, and returned to be published."""
-        out = []
+        ranked as if they had just come, and returned to be published.  Also after a cut: the
+        memory's recent scores with the live ones held meanwhile, each frame once, in order.  A
+        score that cannot be ranked is skipped: its reason is in the second list returned."""
+        out, refused = [], []
         for raw in sorted(raws, key=lambda r: (r.camera, r.seq)):
             cam = self.cameras.get(raw.camera)
             if cam is not None and raw.seq <= cam.last_seq:
-                continue  # live frames came first
-            result = self.push(raw)
+                continue  # had already (live, or the same frame twice in ``raws``)
+            try:
+                result = self.push(raw)
+            except ValueError as e:
+                refused.append(str(e))
+                continue
             if raw.seq > self.cameras[raw.camera].written:
                 out.append(result)
-        return out
+        return out, refused
 
     def close(self) -> None:
         for cam in self.cameras.values():

@@ -37,6 +37,7 @@ from .node import ScorerNode
 
 SERVICE = "scorer"
 RECOVERY_TRIES = 4
+MAX_HELD = 10_000  # live raw scores held while a recovery asks the memory (beyond: left to the memory's recent)
 
 
 def fetch_recent(session: zenoh.Session, keys, stop: StopFlag) -> list[RawScore]:
@@ -48,23 +49,6 @@ def fetch_recent(session: zenoh.Session, keys, stop: StopFlag) -> list[RawScore]
         except (RemoteError, WireError):
             stop.wait(0.5)  # no memory (yet): nothing to recover
     return []
-
-
-def catch_up(node: ScorerNode, lock: threading.Lock, recent: list[RawScore], publish) -> None:
-    """Rank and publish the frames of ``recent`` later than each camera's last one (missed while unheard)."""
-    missed = []
-    with lock:  # published under the lock too: a live frame is never published before an earlier one
-        for r in sorted(recent, key=lambda r: (r.camera, r.seq)):
-            cam = node.cameras.get(r.camera)
-            if r.seq > (cam.last_seq if cam else -1):
-                try:
-                    missed.append(node.push(r))
-                except ValueError as e:
-                    log(SERVICE, f"refused a recovered score: {e}")
-        for score, event in missed:
-            publish(score.camera, score, event)
-    if missed:
-        log(SERVICE, f"caught up {len(missed)} frames scored while the memory was unheard")
 
 
 def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
@@ -84,7 +68,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
             if event is not None:
                 pubs[camera][1].put(to_json(event))
 
-        waiting: list[RawScore] | None = []  # live frames that come while the windows are recovered
+        held: list[RawScore] | None = []  # live frames that come while the recent scores are asked (None: no recovery)
 
         def on_raw(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
@@ -93,8 +77,9 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 if raw.camera != keys.camera_of(key):
                     raise WireError(f"camera {raw.camera!r} does not match the key")
                 with lock:  # ranked and published in the order pushed (recovered frames come first)
-                    if waiting is not None:
-                        waiting.append(raw)
+                    if held is not None:
+                        if len(held) < MAX_HELD:
+                            held.append(raw)
                         return
                     score, event = node.push(raw)
                     publish(raw.camera, score, event)
@@ -102,6 +87,31 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 log(SERVICE, f"refused a publication on {key}: {e}")
             except Exception as e:  # noqa: BLE001 - keep ranking the other frames and cameras
                 log(SERVICE, f"error on {key}: {type(e).__name__}: {e}")
+
+        def recover() -> tuple[int, int]:
+            """The memory's recent scores not heard here, then the live ones held meanwhile: each frame once, in
+            order, published before any later live frame.  Returns (recent scores, frames published)."""
+            nonlocal held
+            recent = fetch_recent(session, keys, stop)
+            with lock:
+                pending, held = held or [], None
+                out, refused = node.recover(recent + pending)
+                for score, event in out:
+                    publish(score.camera, score, event)
+            if len(pending) >= MAX_HELD:
+                log(SERVICE, f"held {MAX_HELD} live scores while asking the memory (the most held); later ones "
+                             "were left to the memory's recent scores")
+            for reason in refused[:3]:
+                log(SERVICE, f"refused a recovered score: {reason}")
+            return len(recent), len(out)
+
+        def hold() -> None:
+            """From now on live frames wait until the next recovery (a memory (re)appeared: the frames it scored
+            while unheard come first; a live one heard before them would make the scorer skip them)."""
+            nonlocal held
+            with lock:
+                if held is None:
+                    held = []
 
         def on_query(query: zenoh.Query) -> None:
             parts = str(query.key_expr).split("/")
@@ -116,35 +126,31 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
             if not cams:
                 raise ValueError(f"scorer: no frames scored yet for camera {cam_pat!r}")
 
-        sub = session.declare_subscriber(keys.raw("*"), on_raw)
-        recent = fetch_recent(session, keys, stop)  # a scorer (re)started while the memory runs: its windows, the
-        with lock:  # frames it missed
-            missed = node.recover(recent)
-            live, waiting = waiting, None
-            for raw in live:
-                cam = node.cameras.get(raw.camera)
-                if cam is None or raw.seq > cam.last_seq:
-                    missed.append(node.push(raw))
-            for score, event in missed:  # before any live frame that comes now
-                publish(score.camera, score, event)
-        if recent:
-            log(SERVICE, f"recovered {len(recent)} recent scores of {len({r.camera for r in recent})} cameras from "
-                         f"the memory ({len(missed)} frames published that came while no scorer ran)")
-        qbl = session.declare_queryable(f"{keys.root}/scorer/**", guarded(SERVICE, on_query))
         memory_back = threading.Event()
 
         def on_memory_token(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.PUT:
-                memory_back.set()  # after a router restart or a cut: raw scores may have gone unheard
+            if sample.kind == zenoh.SampleKind.PUT:  # after a router restart or a cut: raw scores may have gone
+                hold()  # unheard; held here, not in the loop, so that no later live frame is ranked before them
+                memory_back.set()
 
+        # the token before the raw scores: after a router restart the memory's token tends to come first
         alive = session.liveliness().declare_subscriber(keys.alive("memory", "**"), on_memory_token)
+        sub = session.declare_subscriber(keys.raw("*"), on_raw)
+        n_recent, n_out = recover()  # a scorer (re)started while the memory runs: its windows, the frames it missed
+        if n_recent:
+            log(SERVICE, f"recovered {n_recent} recent scores from the memory ({n_out} frames published that came "
+                         "while no scorer ran)")
+        qbl = session.declare_queryable(f"{keys.root}/scorer/**", guarded(SERVICE, on_query))
         log(SERVICE, f"ranking {keys.raw()} (window {deploy.settings.window}, top {deploy.settings.top_k}), "
                      f"publishing {keys.score()} and {keys.event()}")
         try:
             while not stop.wait(0.2):
                 if memory_back.is_set():
                     memory_back.clear()
-                    catch_up(node, lock, fetch_recent(session, keys, stop), publish)
+                    _, n_out = recover()
+                    if n_out:
+                        log(SERVICE, f"caught up {n_out} frames after the memory came back (scored while it was "
+                                     "unheard, then the live ones held meanwhile)")
         finally:
             alive.undeclare()
             sub.undeclare()
