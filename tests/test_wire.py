@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -267,6 +268,17 @@ def test_latest_slot_drops_old_frames_for_live_cameras_and_waits_for_files():
     assert slot.take().seq == 0
     t.join(2)
     assert slot.take().seq == 1 and slot.dropped == 4  # nothing more dropped
+    # pulled (a file read frame by frame): even an empty slot waits until the encoder asks, then stamps
+    slot = LatestSlot(pull=True)
+    t = threading.Thread(target=slot.put, args=(Frame(2, 0.0, None), True), daemon=True)
+    t.start()
+    t.join(0.3)
+    assert t.is_alive() and slot.frame is None
+    asked = time.time()
+    slot.ask()
+    t.join(2)
+    f = slot.take()
+    assert f.seq == 2 and f.capture_time >= asked and not slot.asked  # one frame per ask
 
 
 def test_camera_reader_reopens_a_dropped_camera_with_back_off():

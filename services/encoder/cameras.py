@@ -4,8 +4,9 @@ A ``CameraReader`` opens its source, reads frames into a one-frame ``LatestSlot`
 the source drops, reopens it with exponential back-off (0.5 s doubling to 30 s) while the
 other cameras go on.  A live source (camera index, URL, Zenoh topic) or a file played in
 ``realtime`` overwrites the slot when the encoder is behind: the newest frame wins and the
-overwritten one is counted as dropped; a file or folder otherwise waits until the encoder
-took the previous frame (every frame, in order).  No queue grows.
+overwritten one is counted as dropped; a file or folder otherwise is pulled: its next frame is
+decoded ahead and offered when the encoder asks for it (every frame, in order, none waiting in
+the slot while the encoder is busy with another).  No queue grows.
 
 Example::
 
@@ -42,23 +43,36 @@ class Frame:
 
 
 class LatestSlot:
-    """Holds at most one frame; ``put(block=False)`` overwrites, ``put(block=True)`` waits."""
+    """Holds at most one frame; ``put(block=False)`` overwrites, ``put(block=True)`` waits.
 
-    def __init__(self, notify: threading.Event | None = None) -> None:
+    ``pull``: a blocking put also waits for the consumer to ``ask`` (a file is read like a triggered
+    camera, fired when its frame can be encoded at once, instead of when the slot empties)."""
+
+    def __init__(self, notify: threading.Event | None = None, pull: bool = False) -> None:
         self.notify = notify  # set on every put, so that one waiter can watch many slots
         self.cond = threading.Condition()
         self.frame: Frame | None = None
         self.dropped = 0
         self.closed = False
+        self.pull, self.asked = pull, False
+
+    def ask(self) -> None:
+        """The consumer can take a frame now: a blocked ``put`` of a pulled slot goes through."""
+        with self.cond:
+            self.asked = True
+            self.cond.notify_all()
 
     def put(self, frame: Frame, block: bool = False, stop: threading.Event | None = None) -> None:
-        """Offer a frame; with ``block`` wait until the previous one was taken, and stamp the frame's
-        capture time then (a file's frame enters the pipeline when it is offered, not when it was decoded)."""
+        """Offer a frame; with ``block`` wait until the previous one was taken (and, pulled, until asked),
+        and stamp the frame's capture time then (a file's frame enters the pipeline when it is offered,
+        not when it was decoded)."""
         with self.cond:
-            while block and self.frame is not None and not self.closed and not (stop and stop.is_set()):
+            while (block and (self.frame is not None or (self.pull and not self.asked)) and not self.closed
+                   and not (stop and stop.is_set())):
                 self.cond.wait(0.1)
             if block:
                 frame.capture_time = time.time()
+                self.asked = False
             if self.frame is not None:
                 self.dropped += 1
             self.frame = frame

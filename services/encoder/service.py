@@ -22,7 +22,9 @@ without flow control until one does, each switch said in the log.
 On a CPU one frame is encoded at a time, the least recently served camera's (a batch costs more per
 frame there); on an accelerator the waiting cameras' frames go in one pass.  Each camera keeps
 one frame at most (see ``cameras.py``): when the service falls behind, live cameras drop
-their older frames instead of queueing them.
+their older frames instead of queueing them.  A file read frame by frame is pulled: its reader
+decodes ahead, and offers (and stamps) its next frame when the encoder asks for it, that is when
+it would be encoded at once; so it never waits in the slot while another frame is encoded.
 
 Links that drop: each time a memory starts listening to a camera (at start, and after a link,
 router or memory came back) the encoder asks ``memory/*/last`` where that camera's stream
@@ -82,6 +84,7 @@ SERVICE = "encoder"
 MAX_BATCH = 16
 SYNC_TRIES, SYNC_EVERY = 10, 0.3  # asking the memory where a stream stands: tries, seconds apart
 STATUS_EVERY = 1.0  # seconds between status publications while the counters change
+ASK_WAIT = 0.1  # seconds a pulled file's frame, asked for, keeps its place in the batch (then others go)
 SENT_KEPT = 4096  # sequence numbers of a live camera's frames sent since the memory last answered
 
 
@@ -145,6 +148,7 @@ class Camera:
         # flow control: frames sent and not yet scored (their raw score seen), oldest first
         self.in_flight, self.ack_timeout = deploy.encoder.in_flight, deploy.encoder.ack_timeout
         self.served_at = 0.0  # when a frame was last taken from its slot (the least recently served goes next)
+        self.asked_at: float | None = None  # a pulled file: when its reader was asked for the frame to come
         self.tracked = bool(self.in_flight or deploy.encoder.in_flight_total)  # False: off, or no scores come back
         self.flight: collections.deque[tuple[int, float]] = collections.deque()
         self.flight_lock = threading.Lock()
@@ -167,8 +171,10 @@ class Camera:
             self.reader = CameraReader(cam.name, opener, self.slot, live=cam.live, realtime=realtime,
                                        loop=cam.loop, fps=fps, stop=stop, on_status=self.set_status, period=period,
                                        limit=cam.limit, stride=cam.stride)
-        # a file read frame by frame waits for the memory to listen, so that no frame is lost
+        # a file read frame by frame waits for the memory to listen, so that no frame is lost, and is pulled:
+        # its frame is offered when it can be encoded at once (``take_frames`` asks for it)
         self.lockstep = self.reader is not None and not self.reader.realtime
+        self.slot.pull = self.lockstep
         self._waiting_logged = False
         self.ack_sub = session.declare_subscriber(keys.raw(cam.name), self._on_raw) if self.tracked else None
 
@@ -182,6 +188,17 @@ class Camera:
                 self._waiting_logged = True
             return False
         return not (self.tracked and self.in_flight) or self._flying() < self.in_flight
+
+    def ask(self) -> int:
+        """Ask a pulled camera's reader for its next frame: 1 while its answer is due (a frame to come in
+        the room of the batch), 0 for other cameras, a finished file, or a reader slow to answer (reopening)."""
+        if not self.slot.pull or self.reader is None or self.reader.finished.is_set():
+            return 0
+        now = time.monotonic()
+        if self.asked_at is None:
+            self.asked_at = now
+            self.slot.ask()
+        return int(now - self.asked_at < ASK_WAIT)
 
     def in_flight_now(self) -> int:
         """Frames of this camera sent and not yet scored (0 without flow control)."""
@@ -353,13 +370,15 @@ def take_frames(cams: list[Camera], chunk: int, total: int) -> list[tuple[Camera
     ``chunk`` (one on a CPU: the others stay in their slots, where a live camera's frame is replaced by a
     newer one meanwhile) and at most ``total`` frames in flight over all cameras (0: no such limit)."""
     room = MAX_BATCH if not total else total - sum(c.in_flight_now() for c in cams)
-    waiting = sorted((c for c in cams if c.ready() and c.slot.frame is not None), key=lambda c: c.served_at)
-    batch = []
-    for cam in waiting:
-        if len(batch) >= min(chunk, room):
+    batch, asked = [], 0
+    for cam in sorted((c for c in cams if c.ready()), key=lambda c: c.served_at):
+        if len(batch) + asked >= min(chunk, room):
             break
+        if cam.slot.frame is None:
+            asked += cam.ask()  # a pulled file: its reader offers the next frame now, taken on the next look
+            continue
         f = cam.slot.take()
-        cam.served_at = time.monotonic()
+        cam.served_at, cam.asked_at = time.monotonic(), None
         if f is not None and cam.current(f):
             batch.append((cam, f))
     return batch
