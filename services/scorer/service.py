@@ -136,6 +136,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
         # the token before the raw scores: after a router restart the memory's token tends to come first
         alive = session.liveliness().declare_subscriber(keys.alive("memory", "**"), on_memory_token)
         sub = session.declare_subscriber(keys.raw("*"), on_raw)
+        memory_back.clear()  # a token heard so far is covered by this first recovery
         n_recent, n_out = recover()  # a scorer (re)started while the memory runs: its windows, the frames it missed
         if n_recent:
             log(SERVICE, f"recovered {n_recent} recent scores from the memory ({n_out} frames published that came "
