@@ -37,7 +37,7 @@ from .node import ScorerNode
 
 SERVICE = "scorer"
 RECOVERY_TRIES = 4
-MAX_HELD = 10_000  # live raw scores held while a recovery asks the memory (beyond: left to the memory's recent)
+MAX_HELD = 10_000  # live raw scores held while a recovery asks the memory (beyond: not ranked, said in the log)
 
 
 def fetch_recent(session: zenoh.Session, keys, stop: StopFlag) -> list[RawScore]:
@@ -99,8 +99,8 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                 for score, event in out:
                     publish(score.camera, score, event)
             if len(pending) >= MAX_HELD:
-                log(SERVICE, f"held {MAX_HELD} live scores while asking the memory (the most held); later ones "
-                             "were left to the memory's recent scores")
+                log(SERVICE, f"held {MAX_HELD} live scores while asking the memory, the most it holds: the later "
+                             "ones were not ranked")
             for reason in refused[:3]:
                 log(SERVICE, f"refused a recovered score: {reason}")
             return len(recent), len(out)
