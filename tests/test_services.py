@@ -445,6 +445,13 @@ def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_lat
     assert ("late", "finished") in statuses and "not a decodable image" in err
 
 
+def raw_score(seq: int):
+    """The memory's raw score of frame ``seq`` of camera "cam", as the test playing the memory sends it."""
+    from shared.wire import RawScore
+    return RawScore(camera="cam", seq=seq, capture_time=time.time(), memory="test", raw=0.5, cubes=[0.5],
+                    writes=seq + 1)
+
+
 class FakeMemory:
     """The test as the memory of one encoder process: it takes the features of camera ``cam`` (a
     folder of ``frames`` real frames), says where the stream stands, and publishes raw scores
@@ -470,9 +477,8 @@ class FakeMemory:
         return sum(1 for _, at in self.got if at > t)
 
     def score(self, seq: int) -> None:
-        from shared.wire import RawScore, to_json
-        self.raw.put(to_json(RawScore(camera="cam", seq=seq, capture_time=time.time(), memory="test", raw=0.5,
-                                      cubes=[0.5], writes=seq + 1)))
+        from shared.wire import to_json
+        self.raw.put(to_json(raw_score(seq)))
 
     @contextlib.contextmanager
     def running(self, encoder: dict):
@@ -798,10 +804,8 @@ def test_after_a_cut_the_scorer_ranks_the_unheard_frames_before_a_live_one_that_
     slow = threading.Event()
 
     def raw(seq: int) -> RawScore:
-        r = RawScore(camera="cam", seq=seq, capture_time=time.time(), memory="test", raw=0.5, cubes=[0.5],
-                     writes=seq + 1)
-        scored.append(r)
-        return r
+        scored.append(raw_score(seq))
+        return scored[-1]
 
     def recent(q: zenoh.Query) -> None:
         if slow.is_set():
