@@ -181,13 +181,14 @@ class VisualMemory:
         tangent: False writes with softmax(gamma_w D), eq. (9), the paper's ablation.
         device, dtype: where and how the state is held (float16/bfloat16 halve its size).
         read_eps, write_eps: sparsity bounds, see the module docstring.
+        blank: no initial state (the store stays zero), for a load that fills it at once.
     """
 
     def __init__(self, n: int, c: int, h: int, w: int, read_rate: float = 5.0, write_rate: float = 5.0,
                  seed: int = 0, translation: bool = True, tangent: bool = True,
                  device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
                  read_eps: float = 1e-6, write_eps: float = 1e-7, backbone: str = "",
-                 pending_capacity: int = 64) -> None:
+                 pending_capacity: int = 64, blank: bool = False) -> None:
         if min(n, c, h, w) < 1:
             raise MemoryError_(f"memory shape must be positive, got n={n} c={c} h={h} w={w}")
         self.n, self.c, self.h, self.w = int(n), int(c), int(h), int(w)
@@ -213,8 +214,9 @@ class VisualMemory:
                                   .flatten(0, 1)]).to(self._acc)
         self.writes = 0
         self.last_write_time: float | None = None
-        g = torch.Generator().manual_seed(seed)
-        self.state = torch.normal(0.05, 0.027, (self.n, self.c, self.h, self.w), generator=g).clamp_(min=0)
+        if not blank:
+            g = torch.Generator().manual_seed(seed)
+            self.state = torch.normal(0.05, 0.027, (self.n, self.c, self.h, self.w), generator=g).clamp_(min=0)
 
     def _inverse_matrix(self) -> torch.Tensor:
         """(nreal + 2 npair, h*w): packed correlation spectrum -> correlation at every shift s."""

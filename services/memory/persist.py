@@ -56,7 +56,7 @@ def from_bytes(cls: type[VisualMemory], data: bytes, device: str | torch.device,
         mem = cls(*shape, read_rate=float(meta["read_rate"]), write_rate=float(meta["write_rate"]),
                   seed=int(meta.get("seed", 0)), translation=bool(meta.get("translation", True)),
                   tangent=bool(meta.get("tangent", True)), device=device, dtype=dtype,
-                  backbone=str(meta.get("backbone", "")))
+                  backbone=str(meta.get("backbone", "")), blank=True)  # the arrays below fill it
     except (KeyError, TypeError, ValueError) as e:
         raise MemoryError_(f"{what}: bad metadata ({e})") from None
     if "reals" in arrays:  # format 2: the packed spectrum, restored bit for bit

@@ -134,6 +134,7 @@ class SpectralStore:
         self.spec = pairs.to(self.device, self.dtype).contiguous()
         same = reals.dtype == self.dtype and pairs.dtype == self.dtype
         self.sqnorm = sqnorm.to(self.device, torch.float64) if same else self.stored_sqnorm()
+        self.usage = torch.zeros(self.n, dtype=torch.float64, device=self.device)  # the saved one, if any, follows
         self.init_layout()
         self.init_recent()
 
