@@ -21,7 +21,11 @@ def add_config_flags(p: argparse.ArgumentParser, with_file: bool = True) -> None
     g.add_argument("--write-delay", type=int, help="local: frames between reading and writing a frame (0: at once)")
     g.add_argument("--no-motion", dest="motion", action="store_const", const=False,
                    help="local: appearance only, no optical-flow cue")
-    g.add_argument("--patch-memory-size", type=int, help="local: cubes (patches) of the appearance memory (4096)")
+    g.add_argument("--patch-memory-size", type=int, help="local: cubes (patches) of the appearance memory (16384)")
+    g.add_argument("--familiar-after", type=float, help="local: frames over which a new scene or object becomes "
+                   "familiar (default 3)")
+    g.add_argument("--interest-floor", type=float, help="local: a frame is interesting only at this absolute "
+                   "score or more (default 1)")
     g.add_argument("--pool-top", type=int, help="local: frame score = mean of the K most novel cells (default 5)")
     g.add_argument("--motion-weight", type=float, help="local: weight of motion against appearance (default 2)")
     g.add_argument("--map-horizon", type=int,
@@ -253,6 +257,12 @@ def cmd_bench(args: argparse.Namespace) -> None:
     elif args.what == "wire":
         from .bench_wire import main as bench_wire
         bench_wire(frames=args.frames, link=not args.no_link, scores=not args.no_scores, as_json=args.json)
+    elif args.what == "recall":
+        from .recall import bench_recall, print_recall
+        if min(args.gaps) < 1:
+            raise ValueError(f"bench recall: --gaps must be >= 1, got {args.gaps}")
+        res = bench_recall(config_from(args), args.gaps, Path(args.ped2) if args.ped2 else None)
+        print(json.dumps(res) if args.json else print_recall(res))
     elif args.what == "paste":
         from .paste import bench_paste
         if not args.root:
@@ -348,7 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks: memory speed, UCSD frame AUC, a pasted object's localisation, "
                        "the services under load, bytes on a camera board's link")
-    b.add_argument("what", choices=["memory", "ucsd", "paste", "pipeline", "wire"])
+    b.add_argument("what", choices=["memory", "ucsd", "paste", "pipeline", "wire", "recall"])
     b.add_argument("root", nargs="?", help="ucsd: dataset root; paste: the base clip (video or image folder)")
     b.add_argument("--json", action="store_true")
     b.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 2000, 5000], help="memory: n values")
@@ -384,6 +394,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--moving", type=int, default=30, help="paste: frames moving across (default 30)")
     b.add_argument("--still", type=int, default=30, help="paste: frames standing still after (default 30)")
     b.add_argument("--limit", type=int, default=130, help="paste: frames of the base clip used (default 130)")
+    b.add_argument("--gaps", type=int, nargs="+", default=[250, 1000],
+                   help="recall: frames of other content before the scene returns (default 250 1000)")
+    b.add_argument("--ped2", help="recall: a UCSD Ped2 root whose clips add other content (for long gaps)")
     add_config_flags(b)
     b.set_defaults(func=cmd_bench)
 

@@ -209,10 +209,10 @@ def learn_short_local(sources: list[FrameSource], cfg: IvmConfig, encoder: Encod
         raise MemoryError_("learn-short: no readable image in the inputs")
     scales = memory.calibrate(cues[len(cues) // 2:])
     rec = {"epoch": 1, "loss": total / len(cues), "frames": len(cues), "seconds": time.monotonic() - t0,
-           "kind": "mean frame novelty before writing", "scales": {k: [v.median, v.q99] for k, v in scales.items()}}
+           "kind": "mean frame novelty before writing", "scales": {k: [v.familiar, v.unit] for k, v in scales.items()}}
     log(f"learned {len(cues)} frames in {rec['seconds']:.1f}s; cubes in use "
-        + ", ".join(f"{k} {m.used}/{m.n}" for k, m in memory.mems.items()) + "; scales (median, q99) "
-        + ", ".join(f"{k} {v.median:.4f}, {v.q99:.4f}" for k, v in scales.items()))
+        + ", ".join(f"{k} {m.used}/{m.n}" for k, m in memory.mems.items()) + "; scales (familiar, unit) "
+        + ", ".join(f"{k} {v.familiar:.4f}, {v.unit:.4f}" for k, v in scales.items()))
     return [rec]
 
 

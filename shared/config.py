@@ -36,9 +36,9 @@ class ConfigError(ValueError):
 # what is new in a part of the view; "paper" is the paper's whole-frame method as published.
 PRESETS: dict[str, dict[str, Any]] = {
     "local": {"mode": "local", "backbone": "efficientnet-lite0-local", "motion": True, "write_delay": 0,
-              "decision": "event"},
+              "decision": "event", "interest_floor": 1.0},
     "paper": {"mode": "paper", "backbone": "efficientnet-lite0", "motion": False, "write_delay": 0,
-              "decision": "rank"},
+              "decision": "rank", "interest_floor": None},
 }
 
 
@@ -53,16 +53,22 @@ class IvmConfig(BaseModel):
     motion: bool = Field(True, description="local mode: motion (optical flow) as a second cue")
     write_delay: int = Field(0, ge=0, le=100_000, description="local mode: a frame is written this many frames "
                              "after it is read (the time scale on which interest fades; 0: at once)")
-    patch_memory_size: int = Field(4096, ge=16, le=1_000_000, description="local mode: cubes of the appearance "
+    patch_memory_size: int = Field(16384, ge=16, le=1_000_000, description="local mode: cubes of the appearance "
                                    "memory (one patch each)")
     motion_memory_size: int = Field(2048, ge=16, le=1_000_000, description="local mode: cubes of the motion memory")
     match: float = Field(0.9, ge=-1, le=1, description="local mode: a patch less similar than this to every "
                          "stored one takes a free cube")
+    familiar_after: float = Field(3.0, ge=1, le=10_000, description="local mode: a new patch becomes familiar "
+                                  "over this many frames it is seen in (interest in a new scene or object fades over "
+                                  "them)")
     pool_top: int = Field(5, ge=1, description="local mode: a frame's score is the mean of its K most novel cells")
     motion_weight: float = Field(2.0, ge=0, le=100, description="local mode: weight of the motion cue's scaled "
                                  "novelty against appearance's (1)")
     map_horizon: int = Field(100, ge=0, le=100_000, description="local mode: the map shows what is new against the "
                              "memory as it was this many written frames ago (0: the score's own map)")
+    interest_floor: float | None = Field(1.0, ge=-1e6, le=1e6, description="an online decision also needs a score "
+                                         "of at least this (local mode's absolute scale: 1 = one region as new as an "
+                                         "unseen patch); none: the window's rank alone (paper preset)")
     decision: Literal["event", "rank"] = Field("event", description="event: a frame that starts one of the window's "
                                                "top-K distinct events; rank: a frame in the window's top K")
     read_rate: float = Field(5.0, gt=0, le=MAX_RATE, description="gamma_r, reading rate of eq. (5)")

@@ -15,35 +15,76 @@ from services.scorer import StreamRanker
 from shared.config import IvmConfig
 
 
-def test_patch_memory_starts_empty_learns_a_key_and_writes_by_eq_1():
-    g = torch.Generator().manual_seed(0)
-    mem = PatchMemory(32, 6, match=0.5)
-    x = torch.rand(3, 6, generator=g)
+def test_patch_memory_starts_empty_and_learns_each_new_key_in_its_own_cube():
+    mem = PatchMemory(32, 3, match=0.9)
+    x = torch.eye(3)  # three keys unlike each other
     assert torch.equal(mem.read(x).novelty, torch.ones(3))
     mem.write(x)
     assert mem.used == 3 and float(mem.read(x).novelty.max()) < 1e-5
-    # one key near a stored one: eq. (1) with eq. (2)'s weights over the cubes, exactly
-    before = mem.state[:3].clone()
-    k = x[1:2] + 0.01
+
+
+def test_patch_memory_writes_a_matched_key_by_eq_1_as_a_running_mean():
+    mem = PatchMemory(32, 3, match=0.9)
+    mem.write(torch.eye(3))
+    before, hits = mem.state[:3].clone(), mem.hits[:3].clone()
+    k = torch.tensor([[1.0, 0.2, 0.0]])  # near cube 0 (cosine 0.98), far from the others
     u = torch.nn.functional.normalize(k, dim=1) @ torch.nn.functional.normalize(before, dim=1).T
-    w = sharpen(u.sort(dim=1, descending=True).values, mem.write_rate)[0]
-    order = u.sort(dim=1, descending=True).indices[0]
+    sims, order = u.sort(dim=1, descending=True)
+    w = sharpen(sims, mem.write_rate)[0]  # eq. (2) over the cubes
     mem.write(k)
-    for wi, i in zip(w, order, strict=True):
-        assert torch.allclose(mem.state[i], (1 - wi) * before[i] + wi * k[0], atol=1e-6)
+    for wi, i in zip(w, order[0], strict=True):
+        rate = wi / (hits[i] + wi)  # eq. (1) with w = a / (hits + a)
+        assert torch.allclose(mem.state[i], (1 - rate) * before[i] + rate * k[0], atol=1e-6)
     assert mem.used == 3  # matched: no new cube
 
 
-def test_patch_memory_recycles_the_least_recently_used_cube_when_full():
-    mem = PatchMemory(4, 3, match=0.99)
-    keys = torch.eye(3)
-    mem.write(keys)  # 3 cubes
-    mem.read(keys[:1])  # cube 0 is used again
-    mem.write(torch.tensor([[1.0, 1.0, 0.0]]))  # the 4th, last free cube
-    mem.write(torch.tensor([[0.0, 1.0, 1.0]]))  # full: replaces the least recently used (cube 1)
-    assert mem.used == 4
-    assert torch.allclose(mem.state[1], torch.tensor([0.0, 1.0, 1.0]))
-    assert torch.allclose(mem.state[0], keys[0])
+def test_alike_new_keys_of_one_frame_share_one_cube():
+    mem = PatchMemory(32, 3, match=0.9)
+    keys = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.1, 0.0], [0.0, 0.0, 1.0]])
+    mem.write(keys)
+    assert mem.used == 2
+    assert torch.allclose(mem.state[0], keys[:2].mean(0)) and torch.allclose(mem.state[1], keys[2])
+
+
+def test_a_full_memory_merges_its_most_alike_cubes_and_keeps_what_was_seen_once_long_ago():
+    mem = PatchMemory(6, 3, match=0.99)
+    rare = torch.tensor([[0.0, 0.0, 1.0]])
+    mem.write(rare)  # seen once, before everything else
+
+    def arc(angle: float) -> torch.Tensor:  # keys in another plane, 0.2 rad apart: cosine 0.98 < match
+        return torch.tensor([[float(np.cos(angle)), float(np.sin(angle)), 0.0]])
+    for t in range(30):
+        mem.write(arc(0.2 * t))  # far more new keys than cubes
+    assert mem.merges > 0 and mem.used == 6
+    assert float(mem.read(rare).novelty[0]) < 1e-6  # nothing was near it: never merged away
+    hits = mem.hits[:mem.used]
+    assert float(hits.sum()) == 31.0  # merging keeps every frame's weight
+
+
+def test_a_new_key_fades_over_familiar_after_frames():
+    mem = PatchMemory(32, 3, match=0.9, familiar_after=3)
+    mem.write(torch.eye(3)[:2])
+    for _ in range(5):
+        mem.write(torch.eye(3)[:2])  # an old, familiar scene
+    new = torch.eye(3)[2:]
+    seen = []
+    for _ in range(5):
+        seen.append(float(mem.read(new).novelty[0]))
+        mem.write(new)
+    assert seen[0] > seen[1] > seen[2] > seen[3] and seen[3] < 1e-4, seen  # new for 3 frames, then familiar
+    assert seen[1] > 0.5 * seen[0]
+
+
+def test_pinned_cubes_are_never_merged():
+    mem = PatchMemory(3, 2, match=0.999)
+    a = torch.tensor([[1.0, 0.0]])
+    mem.write(a)
+    mem.write(torch.tensor([[1.0, 0.05]]))  # nearly a (below match): the obvious merge
+    mem.write(torch.tensor([[0.0, 1.0]]))
+    assert mem.pin(a) == 1
+    for t in range(5):
+        mem.write(torch.tensor([[float(np.cos(0.5 + 0.2 * t)), float(np.sin(0.5 + 0.2 * t))]]))
+    assert mem.merges > 0 and torch.equal(mem.state[0], a[0])
 
 
 def test_patch_memory_refuses_bad_keys_and_round_trips():
@@ -117,8 +158,9 @@ def test_a_still_real_scene_stays_quiet_and_a_pasted_object_is_found(bikes_frame
     case = pasted_case(scene, crop, start=30, moving=20, still=10)
     res = evaluate_case(case, IvmConfig(map_horizon=40), learn=[bikes_frames[100]] * 5)
     s = np.array(res["scores"])
-    assert res["flagged"][0] == 0 and 30 in res["flagged"], res["flagged"]  # the entry is flagged at once
-    assert all(30 <= f <= 60 for f in res["flagged"][1:])  # nothing before it: the still scene stays quiet
+    # the learned scene is not interesting, not even on the stream's first frame; the entry is flagged at once
+    assert res["flagged"][0] == 30, res["flagged"]
+    assert all(30 <= f <= 60 for f in res["flagged"])
     assert s[1:30].max() < s[30] / 5
     # the map keeps pointing at the object, moving and still (cells on it: 16 of 400)
     assert res["peak_on_object_moving"] >= 0.8 and res["peak_on_object_still"] >= 0.8, res
@@ -174,3 +216,27 @@ def test_memory_node_steps_local_features_and_returns_their_maps(tmp_path):
     assert node.save_if_due(force=True)
     back = MemoryNode(MemorySettings(name="m", file=str(tmp_path / "m.ivm")), cfg, 16, (3, 4))
     assert back.state().writes == 2 and back.state().cubes_in_use == state.cubes_in_use
+
+
+@pytest.fixture(scope="module")
+def lite0_local():
+    from services.encoder.extract import build_extractor
+    return build_extractor(IvmConfig())
+
+
+def test_a_route_driven_again_flags_almost_nothing_while_what_is_new_on_it_is_flagged(lite0_local):
+    from ivm.recall import route_case
+    r = route_case(IvmConfig(), lite0_local, log=lambda m: None)
+    assert r["new_object_pass2_flagged"] and r["new_object_pass3_flagged"], r
+    assert r["flags_per_pass"][1] <= 5 and r["flags_per_pass"][2] <= 5, r  # the objects' entries and little else
+    for cut, scores in r["cut_scores_per_pass"].items():
+        assert max(scores[1:]) < 0.5 * scores[0], (cut, scores)  # a cut seen on pass 1 has lost its interest
+
+
+def test_the_second_and_third_frames_of_a_new_scene_outrank_the_familiar_frames_before_it(lite0_local):
+    from ivm.recall import onset_case
+    o = onset_case(IvmConfig(), lite0_local, log=lambda m: None)
+    # the cuts to a scene unlike the stream so far: bikes' second cut, then two new clips
+    for t in (187, 250, 382):
+        assert max(o["ranks_among_60_before"][t]) <= 5, o["ranks_among_60_before"]
+    assert o["auc_op"][1] >= 0.9, o["auc_op"]

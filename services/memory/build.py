@@ -44,7 +44,8 @@ def new_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: st
         return LocalNovelty(c - motion, motion, cfg.patch_memory_size, cfg.motion_memory_size, cfg.read_rate,
                             cfg.write_rate, cfg.match, write_delay=cfg.write_delay, pool_top=cfg.pool_top,
                             motion_weight=cfg.motion_weight, map_horizon=cfg.map_horizon,
-                            tangent=cfg.tangent, seed=cfg.seed, device=cfg.device, backbone=backbone)
+                            tangent=cfg.tangent, seed=cfg.seed, device=cfg.device, backbone=backbone,
+                            familiar_after=cfg.familiar_after)
     h, w = cfg.cube_size or (H, W)
     if H % h or W % w:
         raise MemoryError_(f"cube_size {h}x{w} does not tile the {H}x{W} feature map of input_size {cfg.input_size}")

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import time
 import zipfile
 from collections import deque
@@ -48,26 +49,26 @@ from .memory import MemoryError_
 from .patches import PatchMemory
 
 FORMAT = "ivm-local-novelty-1"
-HISTORY = 500  # frame scores kept per camera and cue for the online scale
-MIN_HISTORY = 50  # before this many frames of a stream, an uncalibrated cue's scale is the identity
+FAMILIAR_KEPT = 1000  # pooled novelty of the latest familiar frames kept per cue, for the absolute scale
+MIN_FAMILIAR = 50  # before this many familiar frames, an uncalibrated cue's scale is the identity
+RECENT_STREAMS = 32  # streams whose latest frames are kept for continuity
+FAMILIAR_SHARE = 0.98  # a frame is familiar when this share of its cells match familiar cubes
 
 
 @dataclass
 class Scale:
-    """A cue's scale: a cell's novelty v counts as (v - median) / (q99 - median)."""
+    """A cue's absolute scale: a cell's novelty v counts as ``(v - familiar) / unit``.
 
-    median: float = 0.0
-    q99: float = 1.0
+    ``familiar`` is what a frame with nothing new scores (the median pooled novelty of familiar
+    frames), ``unit`` the novelty of a patch at the memory's match threshold (``1 - match``): a
+    score of 1 is "one patch as unlike everything stored as a new patch is", whatever the stream's
+    recent past, so a familiar stream stays near 0 instead of being scaled up to its own noise."""
+
+    familiar: float = 0.0
+    unit: float = 1.0
 
     def apply(self, v: torch.Tensor) -> torch.Tensor:
-        # a spread of at least a quarter of the median: a stream that was quiet so far does not blow up
-        return (v - self.median) / max(self.q99 - self.median, 0.25 * abs(self.median), 1e-3)
-
-    @classmethod
-    def of(cls, scores: list[float] | np.ndarray) -> Scale:
-        s = np.asarray(scores, dtype=np.float64)
-        return cls(float(np.median(s)), float(np.quantile(s, 0.99)))
-
+        return (v - self.familiar) / max(self.unit, 1e-3)
 
 @dataclass
 class LocalStep:
@@ -85,8 +86,8 @@ class LocalNovelty:
     def __init__(self, appearance: int, motion: int = 0, memory_size: int = 8192, motion_memory_size: int = 2048,
                  read_rate: float = 5.0, write_rate: float = 5.0, match: float = 0.9, motion_match: float = 0.95,
                  top: int = 16, write_delay: int = 0, pool_top: int = 5, motion_weight: float = 1.0,
-                 map_horizon: int = 0,
-                 tangent: bool = True, seed: int = 0, device: str | torch.device = "cpu", backbone: str = "") -> None:
+                 map_horizon: int = 0, tangent: bool = True, seed: int = 0, device: str | torch.device = "cpu",
+                 backbone: str = "", familiar_after: float = 1.0) -> None:
         if appearance < 1 or motion < 0:
             raise MemoryError_(f"local novelty: needs appearance channels >= 1 and motion >= 0, got {appearance}, "
                                f"{motion}")
@@ -94,17 +95,21 @@ class LocalNovelty:
             raise MemoryError_(f"local novelty: write_delay >= 0 and pool_top >= 1, got {write_delay}, {pool_top}")
         self.channels = {"appearance": int(appearance), "motion": int(motion)}
         self.mems: dict[str, PatchMemory] = {"appearance": PatchMemory(
-            memory_size, appearance, read_rate, write_rate, match, top, tangent, seed, device)}
+            memory_size, appearance, read_rate, write_rate, match, top, tangent, seed, device, familiar_after)}
         if motion:
             self.mems["motion"] = PatchMemory(motion_memory_size, motion, read_rate, write_rate, motion_match, top,
-                                              tangent, seed, device)
+                                              tangent, seed, device, familiar_after)
         self.write_delay, self.pool_top, self.motion_weight = int(write_delay), int(pool_top), float(motion_weight)
         self.map_horizon = int(map_horizon)
         self.backbone, self.device = backbone, torch.device(device)
         self.encoder = ""  # fingerprint of the encoder whose features it holds ("" until known)
-        self.scales: dict[str, Scale] | None = None  # calibrated; None: each stream's own past
+        self.scales: dict[str, Scale] | None = None  # calibrated by short-term learning; None: familiar frames
         self._pending: dict[str, deque[torch.Tensor]] = {}
-        self._history: dict[str, dict[str, deque[float]]] = {}
+        self._turns: deque[str] = deque(maxlen=64)  # the streams of the latest frames stepped
+        # per stream, the unit keys of its latest frames (a patch that continues one of them is not new)
+        self._recent: dict[str, deque[dict[str, torch.Tensor]]] = {}
+        # pooled raw novelty of familiar frames (all streams): what "nothing new" scores, per cue
+        self.familiar: dict[str, deque[float]] = {cue: deque(maxlen=FAMILIAR_KEPT) for cue in self.mems}
         self.last_write_time: float | None = None
         self._frames_written = 0
         self.wal: str | None = None  # the generation of the write log this state goes with (wal.py)
@@ -167,51 +172,87 @@ class LocalNovelty:
         k = min(self.pool_top, v.numel())
         return float(v.reshape(-1).topk(k).values.mean())
 
-    def _scale(self, cue: str, stream: str) -> Scale:
+    def _scale(self, cue: str) -> Scale:
+        """The cue's absolute scale: calibrated by short-term learning, else the memory's own familiar frames
+        (the same for every stream, whatever its recent past), else the identity."""
         if self.scales is not None and cue in self.scales:
             return self.scales[cue]
-        h = self._history.get(stream, {}).get(cue)
-        return Scale.of(list(h)) if h is not None and len(h) >= MIN_HISTORY else Scale()
+        h, unit = self.familiar[cue], 1.0 - self.mems[cue].match
+        return Scale(float(np.median(list(h))) if len(h) >= MIN_FAMILIAR else 0.0, unit)
 
-    def _read(self, keys: dict[str, torch.Tensor], grid: tuple[int, int], stream: str) -> tuple[LocalStep, dict]:
+    @property
+    def _lag(self) -> int:
+        """How many frames back continuity looks: the frames a new thing stays new (written late, then fading)."""
+        return self.write_delay + max(1, math.ceil(self.mems["appearance"].familiar_after))
+
+    def _continued(self, cue: str, k: torch.Tensor, stream: str) -> torch.Tensor | None:
+        """(B,) 1 - the best cosine of each key (B, c) with the keys, at any position, of the stream's frame
+        ``_lag`` frames ago; None before there is one."""
+        ring = self._recent.get(stream)
+        if ring is None or len(ring) < self._lag:
+            return None
+        u = torch.nn.functional.normalize(k, dim=1, eps=1e-8)
+        return (1.0 - (u @ ring[0][cue].T).max(1).values).clamp_(0.0, 2.0)
+
+    def _keep_recent(self, keys: dict[str, torch.Tensor], stream: str) -> None:
+        ring = self._recent.pop(stream, None) or deque(maxlen=self._lag)
+        ring.append({c: torch.nn.functional.normalize(k, dim=1, eps=1e-8) for c, k in keys.items()})
+        self._recent[stream] = ring  # the most recent stream last
+        while len(self._recent) > RECENT_STREAMS:
+            self._recent.pop(next(iter(self._recent)))
+
+    def _read(self, keys: dict[str, torch.Tensor], grid: tuple[int, int],
+              stream: str = "") -> tuple[LocalStep, dict, bool]:
+        """The frame's step, the readings' nearest cubes (for its write), and whether the frame is familiar
+        (``FAMILIAR_SHARE`` of its appearance cells match familiar cubes)."""
         gh, gw = grid
+        span = max(1, len(set(self._turns)))  # cameras taking turns: familiar_after counts frames of each
         now = torch.zeros(gh * gw, device=self.device)
         old = torch.zeros_like(now) if self.map_horizon else None
         cues, pooled, nears = {}, {}, {}
+        known = False
         for cue, k in keys.items():
-            r = self.mems[cue].read(k, self.map_horizon, checked=True)  # _keys checked them
+            mem = self.mems[cue]
+            r = mem.read(k, self.map_horizon, checked=True, span=span)  # _keys checked them
+            if cue == "appearance" and r.familiar is not None:
+                known = float(((r.best >= mem.match) & (r.familiar >= 0.99)).float().mean()) >= FAMILIAR_SHARE
+            cont = self._continued(cue, k, stream)
+            if cont is not None:  # what continues the frame familiar_after frames ago is not new now
+                r.novelty = torch.minimum(r.novelty, cont)
             cues[cue] = r.novelty.reshape(gh, gw).cpu()
             pooled[cue] = self._pool(r.novelty)
             nears[cue] = r.near
             weight = self.motion_weight if cue == "motion" else 1.0
-            scale = self._scale(cue, stream)
+            scale = self._scale(cue)
             now += weight * scale.apply(r.novelty)
             if old is not None:
                 old += weight * scale.apply(r.older)
         nmap = (old if old is not None else now).reshape(gh, gw).cpu()
-        return LocalStep(self._pool(now), nmap, cues, pooled), nears
+        return LocalStep(self._pool(now), nmap, cues, pooled), nears, known
 
     def read(self, x: torch.Tensor, stream: str = "") -> LocalStep:
         """Novelty of one frame's cells against the memories (nothing is written)."""
         keys, grid = self._keys(x)
-        return self._read(keys, grid, stream)[0]
+        return self._read(keys, grid)[0]
 
-    def _remember(self, step: LocalStep, stream: str) -> None:
-        hist = self._history.setdefault(stream, {})
-        for cue, v in step.cue_scores.items():
-            hist.setdefault(cue, deque(maxlen=HISTORY)).append(v)
+    def _remember(self, step: LocalStep, known: bool) -> None:
+        if known:
+            for cue, v in step.cue_scores.items():
+                self.familiar[cue].append(v)
 
-    def _write_keys(self, keys: dict[str, torch.Tensor], nears: dict | None = None) -> None:
+    def _write_keys(self, keys: dict[str, torch.Tensor], nears: dict | None = None, familiar: bool = False) -> None:
         for cue, k in keys.items():
-            self.mems[cue].write(k, (nears or {}).get(cue), checked=True)
+            self.mems[cue].write(k, (nears or {}).get(cue), checked=True, familiar=familiar)
         self._frames_written += 1
         self.last_write_time = time.time()
 
     def step(self, x: torch.Tensor, stream: str = "") -> LocalStep:
         """Online: read and score this frame, then write the frame seen ``write_delay`` frames ago."""
         keys, grid = self._keys(x)
-        res, nears = self._read(keys, grid, stream)
-        self._remember(res, stream)
+        self._turns.append(stream)
+        res, nears, known = self._read(keys, grid, stream)
+        self._remember(res, known)
+        self._keep_recent(keys, stream)
         if self.write_delay == 0:
             self._write_keys(keys, nears)  # the state the reading saw: its similarities serve the write
             return res
@@ -226,29 +267,33 @@ class LocalNovelty:
         return {"appearance": flat[:, :a], **({"motion": flat[:, a:]} if "motion" in self.mems else {})}
 
     def learn(self, x: torch.Tensor, stream: str = "") -> LocalStep:
-        """Short-term learning of one frame: read (its score feeds the calibration), then write at once."""
+        """Short-term learning of one frame: read (its score feeds the calibration), then write at once, as
+        familiar (what short-term learning is shown is uninteresting by definition)."""
         keys, grid = self._keys(x)
-        res, nears = self._read(keys, grid, stream)
-        self._write_keys(keys, nears)
+        res, nears, _ = self._read(keys, grid)
+        self._write_keys(keys, nears, familiar=True)
         return res
 
     def calibrate(self, cue_scores: list[dict[str, float]]) -> dict[str, Scale]:
         """Fix each cue's scale from the pooled novelty of normal frames (read before written)."""
         if not cue_scores:
             raise MemoryError_("calibrate: no frame scores")
-        self.scales = {cue: Scale.of([s[cue] for s in cue_scores]) for cue in self.mems}
+        self.scales = {cue: Scale(float(np.median([s[cue] for s in cue_scores])), 1.0 - self.mems[cue].match)
+                       for cue in self.mems}
         return self.scales
 
     def forget_stream(self, stream: str) -> None:
-        """Drop a stream's pending writes and score history (e.g. at the end of a clip)."""
+        """Drop a stream's pending writes and latest frames (e.g. at the end of a clip)."""
         self._pending.pop(stream, None)
-        self._history.pop(stream, None)
+        self._recent.pop(stream, None)
 
     def reset(self, seed: int | None = None) -> None:
         for m in self.mems.values():
             m.reset(seed)
         self._pending.clear()
-        self._history.clear()
+        self._recent.clear()
+        for h in self.familiar.values():
+            h.clear()
         self._frames_written = 0
         self.last_write_time = None
 
@@ -259,13 +304,18 @@ class LocalNovelty:
                 "pool_top": self.pool_top, "motion_weight": self.motion_weight, "backbone": self.backbone,
                 "encoder": self.encoder,
                 "writes": self._frames_written, "last_write_time": self.last_write_time,
-                "scales": None if self.scales is None else {k: [s.median, s.q99] for k, s in self.scales.items()},
+                "scales": None if self.scales is None else {k: [s.familiar, s.unit] for k, s in self.scales.items()},
+                "familiar": {k: [round(v, 6) for v in h] for k, h in self.familiar.items()},
+                "recent": list(self._recent),
                 "memories": {k: m.metadata() for k, m in self.mems.items()}}
 
     def to_bytes(self) -> bytes:
         """An .npz archive (no pickle): metadata, then each memory's cubes.  Pending writes are not kept."""
         buf = io.BytesIO()
         arrays = {f"{cue}.{k}": v for cue, m in self.mems.items() for k, v in m.arrays().items()}
+        for j, ring in enumerate(self._recent.values()):
+            for cue in self.mems:
+                arrays[f"recent.{j}.{cue}"] = torch.stack([f[cue] for f in ring]).cpu().numpy()
         np.savez(buf, meta=np.frombuffer(json.dumps(self.metadata()).encode(), np.uint8), **arrays)
         return buf.getvalue()
 
@@ -291,12 +341,25 @@ class LocalNovelty:
                       float(app["read_rate"]), float(app["write_rate"]), float(app["match"]),
                       float(mot.get("match", 0.95)), int(app["top"]), int(meta["write_delay"]), int(meta["pool_top"]),
                       float(meta["motion_weight"]), int(meta.get("map_horizon", 0)), bool(app["tangent"]),
-                      int(app["seed"]), device, str(meta.get("backbone", "")))
+                      int(app["seed"]), device, str(meta.get("backbone", "")), float(app.get("familiar_after", 1.0)))
+            for j, name in enumerate(meta.get("recent") or []):
+                frames = {cue: arrays[f"recent.{j}.{cue}"] for cue in nov.mems}
+                if any(a.ndim != 3 or a.shape[2] != nov.channels[cue] or not np.isfinite(a).all()
+                       for cue, a in frames.items()):
+                    raise ValueError(f"recent frames of stream {name!r}: bad shape or values")
+                ring = deque(maxlen=nov._lag)
+                for i in range(min(len(a) for a in frames.values())):
+                    ring.append({cue: torch.from_numpy(a[i].astype(np.float32)).to(nov.device)
+                                 for cue, a in frames.items()})
+                nov._recent[str(name)] = ring
             for cue in nov.mems:
                 part = {k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(cue + ".")}
                 nov.mems[cue] = PatchMemory.from_parts(mm[cue], part, device, f"{what} ({cue})")
             if meta.get("scales"):
                 nov.scales = {k: Scale(float(a), float(b)) for k, (a, b) in meta["scales"].items()}
+            for cue, h in (meta.get("familiar") or {}).items():
+                if cue in nov.familiar:
+                    nov.familiar[cue].extend(float(v) for v in h[-FAMILIAR_KEPT:] if np.isfinite(float(v)))
             nov._frames_written = int(meta.get("writes", 0))
             nov.last_write_time = meta.get("last_write_time")
             nov.wal = meta.get("wal") if isinstance(meta.get("wal"), str) else None

@@ -21,10 +21,26 @@ Differences from the whole-frame memory, each stated where it is made:
   way, and its novelty high.
 * Free cubes.  The memory starts empty (no random state: random cubes would absorb the first
   writes evenly and all converge to the mean patch).  A key whose best similarity is below
-  ``match`` is unlike everything stored: it is written with weight 1 into a free cube, or, once
-  all ``n`` are in use, into the cube least recently read or written (each cube keeps the
-  clock of its last use, as the authors' later code keeps a usage counter per cube).  The
-  other keys are written by eqs. (1)-(2).
+  ``match`` is unlike everything stored: the new keys of one batch that are alike (cosine >=
+  ``match``) are grouped, and each group is written with weight 1 into a free cube as the mean
+  of its keys.  The other keys are written by eqs. (1)-(2).
+* Consolidation, not recency.  Once all ``n`` cubes are in use, room for new groups is made by
+  merging the two most similar cubes (their mean, weighted by how often each was seen) rather
+  than by dropping the least recently used: what was seen once long ago keeps a cube as long as
+  nothing else is near it, so the memory covers everything seen, at a fixed size and cost.  Each
+  cube keeps its nearest other cube (updated as cubes are added and merged, checked exactly
+  before a merge).  Cubes that are ``pinned`` are never merged away.
+* A cube is the running mean of its keys.  Each cube counts the weight it was written with
+  (``hits``, at most 1 per batch), as the authors' later code keeps a usage count per cube, and
+  eq. (1) writes it with ``w = a / (hits + a)`` for a batch weight ``a`` (hits counted up to
+  ``MEAN_OVER``).  With the tangent-sharpened weights alone (``w`` ~ 1 for the best cube) a cube
+  becomes the latest key like it, and a chain of keys each near the last (a camera moving
+  slowly) drags it away from what it held: the memory would track, not remember.
+* Interest fades over a time scale.  A new cube becomes familiar over ``familiar_after``
+  batches (``F_i``, from 1 / familiar_after in the batch after it was taken to 1).  A key's
+  novelty is ``F nu + (1 - F) nu_old``: ``nu`` against every cube, ``nu_old`` against the
+  familiar cubes only, ``F = sum_i r_i F_i`` the familiar share of its reading (eq. 5's
+  weights).  A new scene or object so stays new for its first frames, then fades.
 * A batch of keys (the cells of one frame) is written at once: each key's eq. (1) update is
   taken against the state before the batch and the updates are summed; a cube whose total
   weight exceeds 1 becomes the weighted mean of its keys (its weight is capped at 1).  One key
@@ -55,7 +71,9 @@ import torch
 
 from .memory import MemoryError_, sharpen
 
-FORMAT = "ivm-patch-memory-1"
+FORMAT = "ivm-patch-memory-2"
+PER_CUBE = ("born", "hits", "since", "nn_sim", "nn_idx", "pinned")  # saved beside the cubes
+MEAN_OVER = 100.0  # a cube is the mean of at most its last ~100 frames' keys: it still follows slow changes
 
 
 def _csr(crow: torch.Tensor, col: torch.Tensor, val: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
@@ -74,18 +92,23 @@ class PatchRead:
     best: torch.Tensor  # (B,) highest similarity to a stored cube (0 for an empty memory)
     older: torch.Tensor | None = None  # (B,) novelty against the cubes written before the horizon only
     near: tuple[torch.Tensor, torch.Tensor] | None = None  # the top similarities and cubes, for a write
+    familiar: torch.Tensor | None = None  # (B,) share F of the reading that comes from familiar cubes
 
 
 class PatchMemory:
     """``n`` cubes of ``c`` values; reads and writes batches of keys (B, c)."""
 
     def __init__(self, n: int, c: int, read_rate: float = 5.0, write_rate: float = 5.0, match: float = 0.9,
-                 top: int = 16, tangent: bool = True, seed: int = 0, device: str | torch.device = "cpu") -> None:
-        if n < 1 or c < 1:
-            raise MemoryError_(f"patch memory: n and c must be >= 1, got n={n}, c={c}")
+                 top: int = 16, tangent: bool = True, seed: int = 0, device: str | torch.device = "cpu",
+                 familiar_after: float = 1.0) -> None:
+        if n < 2 or c < 1:
+            raise MemoryError_(f"patch memory: n must be >= 2 and c >= 1, got n={n}, c={c}")
         if not -1.0 <= match <= 1.0:
             raise MemoryError_(f"patch memory: match must be a cosine in [-1, 1], got {match}")
+        if not 1.0 <= familiar_after <= 1e4:
+            raise MemoryError_(f"patch memory: familiar_after must be in [1, 10000] frames, got {familiar_after}")
         self.n, self.c, self.top, self.match, self.tangent = int(n), int(c), max(1, int(top)), float(match), tangent
+        self.familiar_after = float(familiar_after)
         self.read_rate, self.write_rate = float(read_rate), float(write_rate)
         self.seed, self.device = seed, torch.device(device)
         self.reset()
@@ -95,8 +118,13 @@ class PatchMemory:
         self.seed = self.seed if seed is None else seed
         self.state = torch.zeros(self.n, self.c, device=self.device)
         self._unit = torch.zeros_like(self.state)  # the cubes scaled to unit norm
-        self.last_use = torch.zeros(self.n, dtype=torch.long, device=self.device)
         self.born = torch.zeros(self.n, dtype=torch.long, device=self.device)  # batch written into a free cube
+        self.hits = torch.zeros(self.n, device=self.device)  # frames seen: the weight taken per batch, at most 1
+        self.since = torch.zeros(self.n, device=self.device)  # the batch its familiarity counts from
+        self.nn_sim = torch.full((self.n,), -2.0, device=self.device)  # cosine to the nearest other cube
+        self.nn_idx = torch.zeros(self.n, dtype=torch.long, device=self.device)
+        self.pinned = torch.zeros(self.n, dtype=torch.bool, device=self.device)  # never merged away
+        self.merges = 0  # cubes merged to make room
         self.used = 0
         self.batches = 0  # batches written
         self.writes = 0  # keys written
@@ -124,63 +152,90 @@ class PatchMemory:
         return self._top(self._cosines(x))
 
     def _recall(self, x: torch.Tensor, weights: list[tuple[torch.Tensor, torch.Tensor]]) -> list[torch.Tensor]:
-        """eq. (4) for each (similarities (B, k), cube indices (B, k)) pair, and the novelty 1 - cos(x, f).
+        """eq. (4) for each (similarities (B, k), cube indices (B, k)) pair: the first reading f (B, c), its
+        weights r (B, k), then the novelty 1 - cos(x, f) (B,) of each reading.
 
         The weights of eq. (5) are taken over each row's k cubes.  All readings are one sparse
         product (B x k weights per reading, the same k) with the cubes: no (B, k, c) copy of them."""
         r = sharpen(torch.stack([sims for sims, _ in weights]), self.read_rate, True)  # eq. (5), (R, B, k)
         n, b, k = r.shape
         crow = torch.arange(0, n * b * k + 1, k, device=self.device)
-        r = _csr(crow, torch.stack([idx for _, idx in weights]).reshape(-1), r.reshape(-1), (n * b, self.used))
-        f = (r @ self.state[:self.used]).view(n, b, self.c)  # eq. (4)
+        sparse = _csr(crow, torch.stack([idx for _, idx in weights]).reshape(-1), r.reshape(-1), (n * b, self.used))
+        f = (sparse @ self.state[:self.used]).view(n, b, self.c)  # eq. (4)
         nov = 1.0 - torch.nn.functional.cosine_similarity(x[None], f, dim=2, eps=1e-8)
-        return [f[0]] + list(nov.clamp_(0.0, 2.0))
+        return [f[0], r[0]] + list(nov.clamp_(0.0, 2.0))
 
-    def read(self, x: torch.Tensor, horizon: int = 0, checked: bool = False) -> PatchRead:
-        """eqs. (4)-(5) for each key, and its novelty 1 - cos(x, f).
+    def familiarity(self, span: float = 1.0) -> torch.Tensor:
+        """(used,) each cube's familiarity in [0, 1]: the batches written since it was taken, over
+        ``familiar_after`` x ``span`` (``span``: the streams that take turns writing, so that the time
+        scale counts frames of each camera)."""
+        return ((self.batches - self.since[:self.used] + 1) / (self.familiar_after * span)).clamp_(0.0, 1.0)
+
+    def read(self, x: torch.Tensor, horizon: int = 0, checked: bool = False, span: float = 1.0) -> PatchRead:
+        """eqs. (4)-(5) for each key, and its novelty ``F nu + (1 - F) nu_old`` (module docstring).
 
         With ``horizon`` > 0, also the novelty against the cubes taken more than ``horizon``
         written batches ago (``older``): what the memory knew then; when it knew nothing then,
-        against every cube (what it knows now).  It is read from the 2 x ``top`` most similar
-        cubes: a key with no older cube among them gets 1 - the last of their similarities (its
-        best older cube is no more similar than that).  ``checked``: x is known to be (B, c),
+        against every cube (what it knows now).  Readings against a subset of the cubes (the
+        familiar ones, the older ones) are taken from the 2 x ``top`` most similar cubes: a key
+        with none of the subset among them gets 1 - the last of their similarities (its best cube
+        of the subset is no more similar than that).  ``checked``: x is known to be (B, c),
         float32 and finite (the caller checked it).
         """
         x = x if checked else self._check(x, "patch read")
         if self.used == 0:
             z = torch.zeros(len(x), device=self.device)
-            return PatchRead(torch.zeros_like(x), z + 1.0, z, z + 1.0 if horizon else None)
+            return PatchRead(torch.zeros_like(x), z + 1.0, z, z + 1.0 if horizon else None, None, z)
         s = self._cosines(x)
-        young = self.born[:self.used] > self.batches - horizon if horizon else None
-        split = young is not None and bool(young.any()) and not bool(young.all())
-        wide, wide_idx = self._top(s, 2 * self.top if split else self.top)
+        phi = self.familiarity(span)
+        subsets = {}  # name -> mask of the cubes left out
+        if horizon:
+            young = self.born[:self.used] > self.batches - horizon
+            if bool(young.any()) and not bool(young.all()):
+                subsets["older"] = young
+        unfamiliar = phi < 1.0
+        if bool(unfamiliar.any()) and not bool(unfamiliar.all()):
+            subsets["familiar"] = unfamiliar
+        wide, wide_idx = self._top(s, 2 * self.top if subsets else self.top)
         sims, idx = wide[:, :self.top], wide_idx[:, :self.top]
-        if split:
-            yk = young[wide_idx]
-            o_sims, o = wide.masked_fill(yk, -1.0).topk(min(self.top, wide.shape[1]), dim=1)
-            f, nov, older = self._recall(x, [(sims, idx), (o_sims, wide_idx.gather(1, o))])
-            none_old = yk.all(1)
-            older[none_old] = torch.maximum(nov[none_old], 1.0 - wide[none_old, -1])
+        sets, names = [(sims, idx)], []
+        for name, out in subsets.items():
+            masked = out[wide_idx]
+            o_sims, o = wide.masked_fill(masked, -1.0).topk(min(self.top, wide.shape[1]), dim=1)
+            sets.append((o_sims, wide_idx.gather(1, o)))
+            names.append((name, masked.all(1)))
+        f, r, nov, *rest = self._recall(x, sets)
+        part = dict(zip([n for n, _ in names], rest, strict=True))
+        for name, none in names:  # no cube of the subset among the widest: no closer than the last one
+            part[name][none] = torch.maximum(nov[none], 1.0 - wide[none, -1])
+        fam = (r * phi[idx]).sum(1)  # F: the reading's share of familiar cubes
+        if "familiar" in part:
+            score = fam * nov + (1.0 - fam) * part["familiar"]
+        elif bool(unfamiliar.all()):
+            score = fam * nov + (1.0 - fam)  # nothing familiar yet: against nothing, novelty 1
         else:
-            f, nov = self._recall(x, [(sims, idx)])
-            older = nov if horizon else None
+            score = nov
+        older = part.get("older", score) if horizon else None
+        if older is not None and "familiar" in part:
+            older = torch.maximum(older, score)
         self.clock += 1
-        self.last_use[idx[:, 0]] = self.clock
-        return PatchRead(f, nov, sims[:, 0], older, (sims, idx))
+        return PatchRead(f, score, sims[:, 0], older, (sims, idx), fam)
 
     # ------------------------------------------------------------------ eqs. (1)-(2)
     def write(self, x: torch.Tensor, near: tuple[torch.Tensor, torch.Tensor] | None = None,
-              checked: bool = False) -> None:
-        """Write a batch of keys (B, c): free cubes for unmatched keys, eqs. (1)-(2) for the rest.
+              checked: bool = False, familiar: bool = False) -> None:
+        """Write a batch of keys (B, c): new groups into free cubes, eqs. (1)-(2) for the rest.
 
         ``near``: the keys' top similarities and cubes from a reading of the same state (it saves
-        computing them again); ``checked`` as for ``read``."""
+        computing them again); ``checked`` as for ``read``; ``familiar``: what is written counts as
+        familiar at once (short-term learning, an operator's "not interesting")."""
         x = x if checked else self._check(x, "patch write")
         if len(x) == 0:
             return
         self.clock += 1
         self.batches += 1
-        if self.used:
+        known = self.used > 0  # sims and idx describe the state before this batch
+        if known:
             sims, idx = near if near is not None else self._similarities(x)
             matched = sims[:, 0] >= self.match
         else:
@@ -198,51 +253,146 @@ class PatchMemory:
             total = torch.zeros(len(hit), device=self.device).index_add_(
                 0, torch.arange(len(hit), device=self.device).repeat_interleave(counts), wv)
             pulled = _csr(crow, key, wv, (len(hit), len(w))) @ x[matched]
-            scale = 1.0 / total.clamp(min=1.0)  # a cube's weight is capped at 1
-            a = (total * scale)[:, None]
-            self.state[hit] = (1.0 - a) * self.state[hit] + scale[:, None] * pulled  # eq. (1)
-            self.last_use[hit] = self.clock
+            a = total.clamp(max=1.0)  # the weight a cube takes from one batch is capped at 1
+            # eq. (1) with the weight a / (hits + a): a cube is the running mean of what it was written with,
+            # so a chain of keys, each near the last, cannot drag it away from what it first held
+            rate = (a / (self.hits[hit].clamp(max=MEAN_OVER) + a).clamp(min=1e-12))[:, None]
+            mean = pulled / total.clamp(min=1e-12)[:, None]  # the keys' mean, by their weights
+            self.state[hit] = (1.0 - rate) * self.state[hit] + rate * mean  # eq. (1)
+            self.hits[hit] += a
             changed.append(hit)
-        new = x[~matched]
-        if len(new):
-            slots = self._free(len(new))
-            new = new[-len(slots):]  # more new keys than cubes: the last ones win
-            self.state[slots] = new  # eq. (1) with w = 1 on a free cube
-            self.last_use[slots] = self.clock
-            self.born[slots] = self.batches
-            changed.append(slots)
+        if not bool(matched.all()):
+            new = x[~matched]
+            groups, leaders = self._group(new)
+            slots = self._free(len(leaders))
+            if len(slots) < len(leaders):  # more groups than cubes that can be freed: the last ones win
+                groups, leaders = groups[-len(slots):] if len(slots) else [], leaders[-len(slots):]
+            if len(slots):
+                means = torch.stack([new[g].mean(0) for g in groups])
+                self.state[slots] = means  # eq. (1) with w = 1 on a free cube (a group: its mean)
+                self.born[slots] = self.batches
+                self.since[slots] = self.batches - (self.familiar_after if familiar else 0.0)
+                self.hits[slots] = 1.0
+                self.pinned[slots] = False
+                self._unit[slots] = torch.nn.functional.normalize(means, dim=1, eps=1e-8)
+                if known:  # the nearest cube before this batch (checked exactly before any merge)
+                    rows = (~matched).nonzero().squeeze(1)[leaders]
+                    self.nn_sim[slots], self.nn_idx[slots] = sims[rows, 0], idx[rows, 0]
+                    self._link(slots)
+                else:
+                    self.nn_sim[slots] = -2.0
         for rows in changed:
             self._unit[rows] = torch.nn.functional.normalize(self.state[rows], dim=1, eps=1e-8)
         self.writes += len(x)
 
+    def _group(self, new: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """Greedy groups of alike new keys (cosine >= ``match`` to the group's first key): (member rows of
+        each group, each group's first row), in the order of the keys."""
+        u = torch.nn.functional.normalize(new, dim=1, eps=1e-8)
+        alike = (u @ u.T >= self.match).cpu().numpy()
+        free = np.ones(len(new), dtype=bool)
+        groups, leaders = [], []
+        for i in range(len(new)):
+            if free[i]:
+                members = np.flatnonzero(alike[i] & free)
+                free[members] = False
+                groups.append(torch.from_numpy(members).to(self.device))
+                leaders.append(i)
+        return groups, torch.tensor(leaders, dtype=torch.long, device=self.device)
+
+    def _link(self, rows: torch.Tensor) -> None:
+        """Cubes whose nearest cube is one of ``rows`` now (when it is nearer than their own)."""
+        better = self.nn_sim[rows] > self.nn_sim[self.nn_idx[rows]]
+        if bool(better.any()):
+            a, b = rows[better], self.nn_idx[rows][better]
+            self.nn_sim[b], self.nn_idx[b] = self.nn_sim[a], a
+
+    def _nearest(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Exact cosine and index of each row's nearest other cube in use."""
+        s = self._unit[rows] @ self._unit[:self.used].T
+        s[torch.arange(len(rows), device=self.device), rows] = -2.0
+        return s.max(1)
+
     def _free(self, k: int) -> torch.Tensor:
-        """k cubes to write new keys into: free ones first, then the least recently used."""
+        """Up to k cubes to write new keys into: free ones first, then cubes made free by consolidation."""
         take = min(k, self.n - self.used)
-        slots = [torch.arange(self.used, self.used + take, device=self.device)]
+        slots = torch.arange(self.used, self.used + take, device=self.device)
         self.used += take
         if k > take:
-            old = self.last_use[:self.used].clone()
-            old[slots[0]] = torch.iinfo(torch.long).max  # not the ones just taken
-            slots.append(old.topk(min(k - take, self.used - take), largest=False).indices)
-        return torch.cat(slots)
+            slots = torch.cat([slots, self._consolidate(k - take, protect=slots)])
+        return slots
+
+    def _consolidate(self, need: int, protect: torch.Tensor) -> torch.Tensor:
+        """Merge ``need`` pairs of the most similar cubes; returns the cubes freed.
+
+        Each merge keeps ``b``, the mean of ``a`` and ``b`` weighted by their hits (eq. (1) with
+        ``w = hits_a / (hits_a + hits_b)``), and frees ``a``.  Candidates are the cubes with the
+        highest recorded nearest-cube cosine; their nearest cubes are recomputed exactly first (the
+        recorded ones go stale as cubes change).  Pinned cubes, and cubes written in this batch,
+        are neither merged nor merged into."""
+        used = self.used
+        keep = self.pinned[:used].clone()
+        keep[protect] = True
+        score = self.nn_sim[:used].masked_fill(keep, -3.0)
+        m = min(int((~keep).sum()), need + 8)
+        if m < 2:
+            return torch.empty(0, dtype=torch.long, device=self.device)
+        cands = score.topk(m).indices
+        s = self._unit[cands] @ self._unit[:used].T
+        s[torch.arange(m, device=self.device), cands] = -2.0
+        s[:, keep] = -2.0
+        best, into = s.max(1)
+        self.nn_sim[cands], self.nn_idx[cands] = best, into
+        taken = torch.zeros(used, dtype=torch.bool)
+        pairs: list[tuple[int, int]] = []
+        for j in best.argsort(descending=True).tolist():
+            a, b = int(cands[j]), int(into[j])
+            if taken[a] or taken[b] or best[j] < -1.0:
+                continue
+            taken[a] = taken[b] = True
+            pairs.append((a, b))
+            if len(pairs) == need:
+                break
+        if not pairs:
+            return torch.empty(0, dtype=torch.long, device=self.device)
+        a, b = (torch.tensor(v, dtype=torch.long, device=self.device) for v in zip(*pairs, strict=True))
+        ha, hb = self.hits[a].clamp(min=1e-6), self.hits[b].clamp(min=1e-6)
+        wa = (ha / (ha + hb))[:, None]
+        self.state[b] = (1.0 - wa) * self.state[b] + wa * self.state[a]  # eq. (1), w = hits_a / (hits_a + hits_b)
+        self.hits[b] = ha + hb
+        self.born[b] = torch.minimum(self.born[a], self.born[b])
+        self.since[b] = torch.minimum(self.since[a], self.since[b])
+        self._unit[b] = torch.nn.functional.normalize(self.state[b], dim=1, eps=1e-8)
+        self.nn_sim[a] = -2.0
+        self.nn_sim[b], self.nn_idx[b] = self._nearest(b)
+        self.merges += len(pairs)
+        return a
+
+    def pin(self, x: torch.Tensor) -> int:
+        """Keep the cubes that best match keys (B, c) from being merged away (an operator's "interesting");
+        returns how many cubes are pinned now."""
+        x = self._check(x, "patch pin")
+        if self.used:
+            self.pinned[self._similarities(x)[1][:, 0]] = True
+        return int(self.pinned[:self.used].sum())
 
     def cubes_in_use(self) -> int:
         return self.used
 
     def nbytes(self) -> int:
-        return 2 * self.state.numel() * 4 + self.last_use.numel() * 8
+        return 2 * self.state.numel() * 4 + self.n * (8 + 4 + 4 + 8 + 1)
 
     # ------------------------------------------------------------------ persistence
     def metadata(self) -> dict:
         return {"format": FORMAT, "n": self.n, "c": self.c, "read_rate": self.read_rate,
                 "write_rate": self.write_rate, "match": self.match, "top": self.top, "tangent": self.tangent,
                 "seed": self.seed, "used": self.used, "writes": self.writes, "clock": self.clock,
-                "batches": self.batches}
+                "batches": self.batches, "familiar_after": self.familiar_after, "merges": self.merges}
 
     def arrays(self) -> dict[str, np.ndarray]:
         u = self.used
-        return {"state": self.state[:u].cpu().numpy(), "last_use": self.last_use[:u].cpu().numpy(),
-                "born": self.born[:u].cpu().numpy()}
+        per_cube = {k: getattr(self, k)[:u].cpu().numpy() for k in PER_CUBE}
+        return {"state": self.state[:u].cpu().numpy(), **per_cube}
 
     def to_bytes(self) -> bytes:
         """An .npz archive (no pickle): metadata and the cubes in use."""
@@ -253,26 +403,38 @@ class PatchMemory:
     @classmethod
     def from_parts(cls, meta: dict, arrays: dict[str, np.ndarray], device: str | torch.device = "cpu",
                    what: str = "patch memory") -> PatchMemory:
+        """A memory from its metadata and arrays (``arrays()``); MemoryError_ naming what is wrong."""
         try:
             if meta.get("format") != FORMAT:
                 raise ValueError(f"format {meta.get('format')!r}, expected {FORMAT!r}")
             mem = cls(int(meta["n"]), int(meta["c"]), float(meta["read_rate"]), float(meta["write_rate"]),
-                      float(meta["match"]), int(meta["top"]), bool(meta["tangent"]), int(meta["seed"]), device)
+                      float(meta["match"]), int(meta["top"]), bool(meta["tangent"]), int(meta["seed"]), device,
+                      float(meta.get("familiar_after", 1.0)))
             used = int(meta["used"])
-            state, last = arrays["state"], arrays["last_use"]  # KeyError if missing
-            if not 0 <= used <= mem.n or state.shape != (used, mem.c) or last.shape != (used,):
-                raise ValueError(f"arrays of shapes {state.shape}, {last.shape} for {used} cubes of {mem.c}")
+            state = arrays["state"]  # KeyError if missing
+            if not 0 <= used <= mem.n or state.shape != (used, mem.c):
+                raise ValueError(f"cubes of shape {state.shape} for {used} cubes of {mem.c}")
             if not np.isfinite(state).all():
                 raise ValueError("the cubes contain NaN or infinite values")
+            per_cube = {k: arrays[k] for k in PER_CUBE}
+            for k, v in per_cube.items():
+                if v.shape != (used,):
+                    raise ValueError(f"{k} of shape {v.shape} for {used} cubes")
+            if used and not (0 <= per_cube["nn_idx"].min() and per_cube["nn_idx"].max() < used):
+                raise ValueError("nearest-cube indices out of range")
+            if not all(np.isfinite(per_cube[k]).all() for k in ("hits", "since", "nn_sim")):
+                raise ValueError("hits or nearest-cube cosines contain NaN or infinite values")
         except (KeyError, TypeError, ValueError) as e:
             raise MemoryError_(f"{what}: bad contents ({e})") from None
         mem.used, mem.writes, mem.clock = used, int(meta.get("writes", 0)), int(meta.get("clock", 0))
-        mem.batches = int(meta.get("batches", 0))
+        mem.batches, mem.merges = int(meta.get("batches", 0)), int(meta.get("merges", 0))
         mem.state[:used] = torch.from_numpy(state.astype(np.float32))
-        mem.last_use[:used] = torch.from_numpy(last.astype(np.int64))
-        born = arrays.get("born")
-        if born is not None and born.shape == (used,):
-            mem.born[:used] = torch.from_numpy(born.astype(np.int64))
+        mem.born[:used] = torch.from_numpy(per_cube["born"].astype(np.int64))
+        mem.hits[:used] = torch.from_numpy(per_cube["hits"].astype(np.float32))
+        mem.since[:used] = torch.from_numpy(per_cube["since"].astype(np.float32))
+        mem.nn_sim[:used] = torch.from_numpy(per_cube["nn_sim"].astype(np.float32))
+        mem.nn_idx[:used] = torch.from_numpy(per_cube["nn_idx"].astype(np.int64))
+        mem.pinned[:used] = torch.from_numpy(per_cube["pinned"].astype(bool))
         mem._unit[:used] = torch.nn.functional.normalize(mem.state[:used], dim=1, eps=1e-8)
         return mem
 
@@ -281,7 +443,7 @@ class PatchMemory:
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as z:
                 meta = json.loads(bytes(z["meta"]).decode())
-                arrays = {k: np.array(z[k]) for k in ("state", "last_use", "born") if k in z.files}
+                arrays = {k: np.array(z[k]) for k in z.files if k != "meta"}
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
             raise MemoryError_(f"{what}: not a valid ivm patch memory ({type(e).__name__})") from None
         return cls.from_parts(meta, arrays, device, what)

@@ -31,10 +31,13 @@ class Ranked:
 
 
 class StreamRanker:
-    """Per-stream moving average, rank within the last ``window`` frames, and the top-K so far."""
+    """Per-stream moving average, rank within the last ``window`` frames, and the top-K so far.
+
+    With ``floor``, a frame is interesting only if its score is at least ``floor`` as well: the
+    window says what stands out among its neighbours, the floor that it is new at all."""
 
     def __init__(self, window: int = 100, k: int = 5, smoothing: int = 1, keep_top: int = 10,
-                 separation: int = 0, decision: str = "rank") -> None:
+                 separation: int = 0, decision: str = "rank", floor: float | None = None) -> None:
         for name, v in (("window", window), ("k", k), ("smoothing", smoothing), ("keep_top", keep_top)):
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
@@ -43,7 +46,9 @@ class StreamRanker:
         self.window, self.k, self.smoothing, self.keep_top = window, k, smoothing, keep_top
         if decision not in ("rank", "event"):
             raise ValueError(f"decision: 'rank' or 'event', got {decision!r}")
-        self.separation, self.decision = separation, decision
+        if floor is not None and not np.isfinite(floor):
+            raise ValueError(f"floor: must be finite or None, got {floor!r}")
+        self.separation, self.decision, self.floor = separation, decision, floor
         self._raw: deque[float] = deque(maxlen=smoothing)
         self._recent: deque[float] = deque(maxlen=window)
         self._top: list[tuple[float, int]] = []  # min-heap of (score, frame)
@@ -61,14 +66,18 @@ class StreamRanker:
         frame = self.frames
         self.frames += 1
         self._keep(score, frame)
-        interesting = rank <= self.k if self.decision == "rank" else self._starts_event()
+        if self.floor is not None and score < self.floor:
+            interesting = False  # not new to the memory, however it ranks among its neighbours
+        else:
+            interesting = rank <= self.k if self.decision == "rank" else self._starts_event()
         return Ranked(frame, raw, score, rank, interesting)
 
     def _starts_event(self) -> bool:
         """Whether the newest frame starts one of the window's top K distinct events.
 
         It must rise above the frames just before it (the ``separation`` frames before, at
-        least 1) by a tenth of the window's spread (highest - median), and rank among the
+        least 1) by a tenth of the window's spread (95th percentile - median: one extreme frame,
+        such as a stream's first against an empty memory, does not hide the rest), and rank among the
         window's K highest events, picked greedily highest first, each hiding the frames within
         ``separation`` of it.  A rise to a new level is flagged on its first frame; the frames
         that stay at that level (a scene held, an object staying) are not.
@@ -78,7 +87,7 @@ class StreamRanker:
         if newest == 0:
             return True
         new = scores[newest]
-        margin = 0.1 * (max(scores) - float(np.median(scores)))
+        margin = 0.1 * float(np.quantile(scores, 0.95) - np.median(scores))
         if new <= max(scores[max(0, newest - sep):newest]) + margin:
             return False
         picked: list[int] = []
@@ -94,9 +103,9 @@ class StreamRanker:
 
     @classmethod
     def from_config(cls, cfg) -> StreamRanker:
-        """The ranker of the settings (``IvmConfig``): window, top_k, smoothing, separation, decision."""
+        """The ranker of the settings (``IvmConfig``): window, top_k, smoothing, separation, decision, floor."""
         return cls(cfg.window, cfg.top_k, cfg.smoothing, keep_top=max(12, cfg.top_k), separation=cfg.top_separation,
-                   decision=cfg.decision)
+                   decision=cfg.decision, floor=cfg.interest_floor)
 
     def _keep(self, score: float, frame: int) -> None:
         """Top frames so far; with ``separation`` > 0 each is the best of its neighbourhood
