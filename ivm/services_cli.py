@@ -46,7 +46,7 @@ def add_zenoh_file_flags(g) -> None:
 
 def add_identity_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--identity", metavar="NAME", help="secure deployments: use this identity's certificate "
-                   "(NAME.pem/NAME.key of $IVM_CERTS), e.g. operator or viewer (default security.identities.client)")
+                   "(NAME/NAME.pem, NAME/NAME.key of $IVM_CERTS), e.g. operator or viewer (default security.identities.client)")
 
 
 def add_camera_flag(p: argparse.ArgumentParser) -> None:
@@ -96,24 +96,34 @@ def cmd_ros2(args: argparse.Namespace) -> None:
 
 
 def cmd_router(args: argparse.Namespace) -> None:
+    """The router; in a secure deployment SIGHUP (``systemctl reload``) re-reads ``revoked.txt``: the session is
+    reopened under the new access control, which drops every client's link (they reconnect at once)."""
+    import threading
 
     from shared.keys import Keys
     from shared.transport import StopFlag, deploy_config, instance_id, log, open_session
     deploy = deploy_from(args)
     listen = args.listen or deploy.router or ["tcp/127.0.0.1:7447"]
-    conf = deploy_config(deploy, "router", listen=listen)
     stop = StopFlag().install()
-    with open_session(conf, "router") as session:
-        token = session.liveliness().declare_token(Keys(deploy.robot, deploy.prefix).alive("router",
-                                                                                            instance_id("router")))
-        sec = deploy.security
-        log("router", f"routing on {', '.join(listen)}" + ("" if sec is None else (
-            f"; mutual TLS (CA {sec.folder() / 'ca.pem'})" + (", user/password" if sec.passwords else "")
-            + f", access control: operators {', '.join(sec.operators)}, viewers {', '.join(sec.viewers)}, camera "
-            f"boards {', '.join(f'{b} ({chr(44).join(c)})' for b, c in sec.boards.items())}")))
-        while not stop.wait(0.5):
-            pass
-        token.undeclare()
+    reload = threading.Event()
+    signal.signal(signal.SIGHUP, lambda *_: reload.set())
+    sec = deploy.security
+    while not stop:
+        conf = deploy_config(deploy, "router", listen=listen)  # a bad revoked.txt: one line, and no router
+        with open_session(conf, "router") as session:
+            token = session.liveliness().declare_token(Keys(deploy.robot, deploy.prefix).alive(
+                "router", instance_id("router")))
+            log("router", f"routing on {', '.join(listen)}" + ("" if sec is None else (
+                f"; mutual TLS (CA {sec.folder() / 'ca.pem'})" + (", user/password" if sec.passwords else "")
+                + f", access control: operators {', '.join(sec.operators)}, viewers {', '.join(sec.viewers)}, camera "
+                f"boards {', '.join(f'{b} ({chr(44).join(c)})' for b, c in sec.boards.items())}; revoked: "
+                f"{', '.join(sec.revoked()) or 'none'}")))
+            while not stop.wait(0.2) and not reload.is_set():
+                pass
+            token.undeclare()
+        if reload.is_set() and not stop:
+            reload.clear()
+            log("router", "reloading (SIGHUP): the revoked identities and the access control read again")
 
 
 def cmd_memory(args: argparse.Namespace) -> None:
@@ -140,11 +150,18 @@ def cmd_web(args: argparse.Namespace) -> None:
 
 
 def cmd_certs(args: argparse.Namespace) -> None:
-    from shared.certs import make_certs
+    from shared.certs import default_ca_dir, make_certs, revoke
+    if args.revoke:
+        names = revoke(args.dir, args.revoke)
+        print(f"ivm certs: {args.dir}/revoked.txt: {', '.join(names)}; the router refuses them once it reloads "
+              "(kill -HUP its pid, or systemctl reload ivm@router)")
+        return
+    ca_dir = args.ca_dir or default_ca_dir(args.dir)
     names = make_certs(args.dir, boards=args.board or [], hosts=args.host or [], days=args.days,
-                       new_ca=args.new_ca, passwords=args.passwords)
-    print(f"ivm certs: {args.dir}: ca.pem, ca.key (keep ca.key off the robot) and for each identity NAME.pem, "
-          f"NAME.key (mode 0600){', NAME.password and users.txt' if args.passwords else ''}: {', '.join(names)}")
+                       new_ca=args.new_ca, passwords=args.passwords, ca_dir=ca_dir)
+    print(f"ivm certs: {ca_dir}: ca.key, web-ca.key (keep them off the robot); {args.dir}: ca.pem, web-ca.pem and "
+          f"for each identity NAME/ (mode 0700: NAME.pem, NAME.key"
+          f"{', NAME.password' if args.passwords else ''}): {', '.join(names)}, and https/ (the web view's HTTPS)")
     print(f"  start: IVM_CERTS={args.dir} ivm up -c deploy/secure/local.yaml;  rotate: run this again before "
           f"{args.days} days pass (--new-ca replaces the CA too)")
 
@@ -434,7 +451,11 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     s.set_defaults(func=cmd_scorer)
 
     c = sub.add_parser("certs", help="a CA and a certificate and key per identity, for deploy/secure/ (mutual TLS)")
-    c.add_argument("dir", help="folder to write (an existing CA there is kept)")
+    c.add_argument("dir", help="deployment folder to write: ca.pem and a folder per identity")
+    c.add_argument("--ca-dir", metavar="DIR", help="where the CA keys are (kept if there) or go; outside the "
+                   "deployment folder (default: DIR-ca beside it)")
+    c.add_argument("--revoke", action="append", metavar="NAME",
+                   help="add an identity to DIR/revoked.txt (the router refuses it after a reload); repeat")
     c.add_argument("--board", action="append", metavar="NAME",
                    help="a camera board's identity (its cameras are set in security.boards); repeat for more")
     c.add_argument("--host", action="append", metavar="HOST",

@@ -1,19 +1,29 @@
 """``ivm certs DIR``: a certificate authority and one certificate and key per identity (mutual TLS).
 
-Made with the ``cryptography`` package: ECDSA P-256 keys, SHA-256 signatures.  In ``DIR``:
+Made with the ``cryptography`` package: ECDSA P-256 keys, SHA-256 signatures.  The deployment
+folder ``DIR`` holds only what the robot needs, one folder per identity:
 
-* ``ca.pem`` (the CA certificate, public: every board gets it) and ``ca.key`` (the CA's key:
-  keep it off the robot, it can sign new identities);
-* ``<identity>.pem`` and ``<identity>.key`` for every identity; the certificate's common name
-  is the identity, which the router's access control matches (``shared/security.py``);
-* with ``passwords``: ``<identity>.password`` (random) and ``users.txt`` (the router's
-  ``user:password`` dictionary) for Zenoh's user/password authentication on top.
+* ``ca.pem``: the CA certificate (public: every board gets it);
+* ``<identity>/<identity>.pem`` and ``<identity>/<identity>.key`` (the folder 0700, the key 0600):
+  the certificate's common name is the identity, which the router's access control matches
+  (``shared/security.py``); a service reads only its own folder;
+* ``https/https.pem``, ``https/https.key`` and ``web-ca.pem``: the web view's HTTPS certificate,
+  from a CA of its own (``web-ca.pem`` is what a browser imports), so that it can never pose as the
+  Zenoh router;
+* ``revoked.txt``: the identities the router refuses (``ivm certs DIR --revoke NAME``);
+* with ``passwords``: ``<identity>/<identity>.password`` (random) and ``router/users.txt`` (the
+  router's ``user:password`` dictionary) for Zenoh's user/password authentication on top.
 
-Keys and passwords are written with mode 0600.  Every certificate names ``IP:127.0.0.1`` and
-``DNS:localhost`` (and the ``hosts`` given) as subject alternative names, so a router's
-certificate is valid for ``tls/127.0.0.1:PORT`` and ``tls/localhost:PORT``.
+The CA keys (``ca.key``, ``web-ca.key``) are written to a CA folder outside ``DIR`` (default
+``DIR-ca`` beside it); ``make_certs`` refuses a CA folder inside ``DIR``.  Keep it off the robot.
 
-Running it again on the same folder keeps the CA (unless ``new_ca``) and issues fresh
+Only the router's certificate is for server use (extended key usage ``serverAuth``, and subject
+alternative names ``IP:127.0.0.1``, ``DNS:localhost`` and the ``hosts`` given, which the clients
+verify); every other identity's is for client use only (``clientAuth``, no address).  A stolen
+board key therefore cannot serve as the router: TLS clients refuse a server certificate without
+``serverAuth`` or without the address they dialled.
+
+Running it again on the same folder keeps the CAs (unless ``new_ca``) and issues fresh
 certificates: that is how certificates are rotated before they expire.
 """
 
@@ -36,6 +46,10 @@ from .security import CA_DAYS, CERT_DAYS
 
 SERVICE_IDENTITIES = ("router", "memory", "scorer", "encoder")  # one per service of a main board
 ROLE_IDENTITIES = ("operator", "viewer")  # the human roles: operator may change the memory, viewer only reads
+RESERVED = ("ca", "web-ca", "https")  # file and folder names of the CAs and of the web view's HTTPS pair
+ROUTER = "router"  # the one identity whose certificate is for server use
+HTTPS = "https"  # the web view's HTTPS certificate (signed by the web CA)
+REVOKED = "revoked.txt"  # in the deployment folder: one revoked identity a line (``#`` starts a comment)
 
 
 def _write(path: Path, data: bytes, secret: bool) -> None:
@@ -46,6 +60,13 @@ def _write(path: Path, data: bytes, secret: bool) -> None:
     with os.fdopen(fd, "wb") as f:
         f.write(data)
     os.replace(tmp, path)
+
+
+def _private_dir(path: Path) -> Path:
+    """A folder only its owner may enter (0700), made so or tightened."""
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(path, 0o700)
+    return path
 
 
 def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
@@ -70,11 +91,11 @@ def _san(hosts: Iterable[str]) -> x509.SubjectAlternativeName:
     return x509.SubjectAlternativeName(names)
 
 
-def make_ca(days: int = CA_DAYS) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
+def make_ca(days: int = CA_DAYS, name: str = "ivm CA") -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
     """A self-signed CA that may sign identities (path length 0: no intermediate CAs)."""
     key = ec.generate_private_key(ec.SECP256R1())
     now = dt.datetime.now(dt.timezone.utc)
-    cert = (x509.CertificateBuilder().subject_name(_name("ivm CA")).issuer_name(_name("ivm CA"))
+    cert = (x509.CertificateBuilder().subject_name(_name(name)).issuer_name(_name(name))
             .public_key(key.public_key()).serial_number(x509.random_serial_number())
             .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
             .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
@@ -87,67 +108,137 @@ def make_ca(days: int = CA_DAYS) -> tuple[ec.EllipticCurvePrivateKey, x509.Certi
 
 
 def issue(ca_key: ec.EllipticCurvePrivateKey, ca_cert: x509.Certificate, identity: str,
-          hosts: Iterable[str] = (), days: int = CERT_DAYS) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
-    """A certificate whose common name is ``identity``, for both ends of mutual TLS."""
+          hosts: Iterable[str] = (), days: int = CERT_DAYS,
+          server: bool = False) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
+    """A certificate whose common name is ``identity``.
+
+    ``server``: for server use only (``serverAuth``, the addresses ``hosts`` as subject
+    alternative names); otherwise for client use only (``clientAuth``, no address), which a TLS
+    client refuses as a server's certificate.
+    """
     key = ec.generate_private_key(ec.SECP256R1())
     now = dt.datetime.now(dt.timezone.utc)
     not_after = min(now + dt.timedelta(days=days), ca_cert.not_valid_after_utc)
-    cert = (x509.CertificateBuilder().subject_name(_name(identity)).issuer_name(ca_cert.subject)
-            .public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(not_after)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=False,
-                                         data_encipherment=False, key_agreement=False, key_cert_sign=False,
-                                         crl_sign=False, encipher_only=False, decipher_only=False), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
-                           critical=False)
-            .add_extension(_san(hosts), critical=False)
-            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
-            .sign(ca_key, hashes.SHA256()))
+    builder = (x509.CertificateBuilder().subject_name(_name(identity)).issuer_name(ca_cert.subject)
+               .public_key(key.public_key()).serial_number(x509.random_serial_number())
+               .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(not_after)
+               .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+               .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=False,
+                                            data_encipherment=False, key_agreement=False, key_cert_sign=False,
+                                            crl_sign=False, encipher_only=False, decipher_only=False), critical=True)
+               .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH if server
+                                                     else ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+               .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),
+                              critical=False))
+    if server:
+        builder = builder.add_extension(_san(hosts), critical=False)
+    return key, builder.sign(ca_key, hashes.SHA256())
+
+
+def default_ca_dir(folder: str | Path) -> Path:
+    """Where the CA keys go unless told: ``DIR-ca`` beside the deployment folder."""
+    folder = Path(folder).absolute()
+    return folder.with_name(folder.name + "-ca")
+
+
+def identity_file(folder: str | Path, identity: str, suffix: str) -> Path:
+    """``DIR/<identity>/<identity>.<suffix>``: an identity's own file."""
+    return Path(folder) / identity / f"{identity}.{suffix}"
+
+
+def revoked(folder: str | Path) -> list[str]:
+    """The identities in ``DIR/revoked.txt`` (none when the file is missing)."""
+    path = Path(folder) / REVOKED
+    if not path.is_file():
+        return []
+    names = [line.split("#", 1)[0].strip() for line in path.read_text().splitlines()]
+    return [check_name(n, f"{path}: identity") for n in names if n]
+
+
+def revoke(folder: str | Path, names: Iterable[str]) -> list[str]:
+    """Add identities to ``DIR/revoked.txt``; the whole list after."""
+    folder = Path(folder)
+    if not (folder / "ca.pem").is_file():
+        raise ValueError(f"{folder}: no ca.pem (not a folder made by `ivm certs`)")
+    now = revoked(folder)
+    for n in names:
+        if check_name(n, "identity") in RESERVED:
+            raise ValueError(f"identity {n!r}: reserved for the CA and HTTPS files, not an identity")
+        if n not in now:
+            now.append(n)
+    _write(folder / REVOKED, "".join(f"{n}\n" for n in now).encode(), secret=False)
+    return now
+
+
+def _load_or_make_ca(ca_dir: Path, stem: str, name: str, new_ca: bool) -> tuple[ec.EllipticCurvePrivateKey,
+                                                                                 x509.Certificate]:
+    pem, key_file = ca_dir / f"{stem}.pem", ca_dir / f"{stem}.key"
+    if pem.exists() and key_file.exists() and not new_ca:
+        cert = x509.load_pem_x509_certificate(pem.read_bytes())
+        key = serialization.load_pem_private_key(key_file.read_bytes(), password=None)
+        if not isinstance(key, ec.EllipticCurvePrivateKey):
+            raise ValueError(f"{key_file}: not an ECDSA key made by ivm certs")
+        return key, cert
+    if pem.exists() != key_file.exists() and not new_ca:
+        raise ValueError(f"{ca_dir}: has only one of {stem}.pem and {stem}.key; give --new-ca to start a new CA")
+    key, cert = make_ca(name=name)
+    _write(key_file, _key_pem(key), secret=True)
+    _write(pem, cert.public_bytes(serialization.Encoding.PEM), secret=False)
     return key, cert
 
 
 def make_certs(folder: str | Path, boards: Iterable[str] = (), hosts: Iterable[str] = (),
                identities: Iterable[str] | None = None, days: int = CERT_DAYS, new_ca: bool = False,
-               passwords: bool = False) -> list[str]:
-    """Write the CA (kept if present, unless ``new_ca``) and a fresh certificate and key per identity.
+               passwords: bool = False, ca_dir: str | Path | None = None) -> list[str]:
+    """Write the CAs to ``ca_dir`` (kept if present, unless ``new_ca``) and a fresh certificate and key per
+    identity, each in its own folder of ``folder``, and the web view's HTTPS pair.
 
     ``identities`` defaults to the services, ``operator``, ``viewer``, and one per camera board in
-    ``boards``.  Returns the identities issued.
+    ``boards``; revoked identities are skipped.  Returns the identities issued.
     """
-    folder = Path(folder)
+    folder = Path(folder).absolute()
+    ca_dir = Path(ca_dir).absolute() if ca_dir else default_ca_dir(folder)
+    if ca_dir == folder or ca_dir.is_relative_to(folder):
+        raise ValueError(f"CA folder {ca_dir}: inside the deployment folder {folder}; the CA key must be kept "
+                         "apart (the default is DIR-ca beside it)")
+    if (folder / "ca.key").exists():
+        raise ValueError(f"{folder / 'ca.key'}: the CA key must not be in the deployment folder; move it to "
+                         f"{ca_dir / 'ca.key'} (with ca.pem) and run this again")
     names = list(identities) if identities is not None else [*SERVICE_IDENTITIES, *ROLE_IDENTITIES]
     names += [b for b in boards if b not in names]
     for n in names:
         check_name(n, "identity")
-    if "ca" in names:
-        raise ValueError("identity 'ca': reserved for the certificate authority's files")
+        if n in RESERVED:
+            raise ValueError(f"identity {n!r}: reserved for the CA and HTTPS files")
     if not 1 <= days <= CA_DAYS:
         raise ValueError(f"certificate lifetime {days} days: give 1 to {CA_DAYS}")
     folder.mkdir(parents=True, exist_ok=True)
-    ca_pem, ca_key_file = folder / "ca.pem", folder / "ca.key"
-    if ca_pem.exists() and ca_key_file.exists() and not new_ca:
-        ca_cert = x509.load_pem_x509_certificate(ca_pem.read_bytes())
-        ca_key = serialization.load_pem_private_key(ca_key_file.read_bytes(), password=None)
-        if not isinstance(ca_key, ec.EllipticCurvePrivateKey):
-            raise ValueError(f"{ca_key_file}: not an ECDSA key made by ivm certs")
-    elif ca_pem.exists() != ca_key_file.exists() and not new_ca:
-        raise ValueError(f"{folder}: has only one of ca.pem and ca.key; give --new-ca to start a new CA")
-    else:
-        ca_key, ca_cert = make_ca()
-        _write(ca_key_file, _key_pem(ca_key), secret=True)
-        _write(ca_pem, ca_cert.public_bytes(serialization.Encoding.PEM), secret=False)
+    _private_dir(ca_dir)
+    ca_key, ca_cert = _load_or_make_ca(ca_dir, "ca", "ivm CA", new_ca)
+    web_key, web_cert = _load_or_make_ca(ca_dir, "web-ca", "ivm web CA", new_ca)
+    _write(folder / "ca.pem", ca_cert.public_bytes(serialization.Encoding.PEM), secret=False)
+    _write(folder / "web-ca.pem", web_cert.public_bytes(serialization.Encoding.PEM), secret=False)
+    gone = set(revoked(folder))
+    names = [n for n in names if n not in gone]
     users: dict[str, str] = {}
-    if passwords and (folder / "users.txt").exists():  # identities issued earlier keep their entries
-        users = dict(line.split(":", 1) for line in (folder / "users.txt").read_text().split() if ":" in line)
-    for n in names:
-        key, cert = issue(ca_key, ca_cert, n, hosts, days)
-        _write(folder / f"{n}.key", _key_pem(key), secret=True)
-        _write(folder / f"{n}.pem", cert.public_bytes(serialization.Encoding.PEM), secret=False)
-        if passwords:
+    users_file = folder / ROUTER / "users.txt"
+    if passwords and users_file.exists():  # identities issued earlier keep their entries
+        users = dict(line.split(":", 1) for line in users_file.read_text().split() if ":" in line)
+    for n in [*names, HTTPS]:
+        _private_dir(folder / n)
+        if n == HTTPS:
+            key, cert = issue(web_key, web_cert, HTTPS, hosts, days, server=True)
+        else:
+            key, cert = issue(ca_key, ca_cert, n, hosts, days, server=n == ROUTER)
+        _write(identity_file(folder, n, "key"), _key_pem(key), secret=True)
+        _write(identity_file(folder, n, "pem"), cert.public_bytes(serialization.Encoding.PEM), secret=False)
+        if passwords and n != HTTPS:
             pw = secrets.token_urlsafe(24)
-            _write(folder / f"{n}.password", pw.encode(), secret=True)
+            _write(identity_file(folder, n, "password"), pw.encode(), secret=True)
             users[n] = pw
+    for n in gone:
+        users.pop(n, None)
     if passwords:
-        _write(folder / "users.txt", "".join(f"{u}:{p}\n" for u, p in users.items()).encode(), secret=True)
+        _private_dir(users_file.parent)
+        _write(users_file, "".join(f"{u}:{p}\n" for u, p in users.items()).encode(), secret=True)
     return names

@@ -105,6 +105,15 @@ class SecuritySettings(BaseModel):
             raise ValueError(f"security: {path} is missing (make the files with `ivm certs {self.folder()}`)")
         return str(path)
 
+    def own(self, identity: str, suffix: str) -> str:
+        """An identity's own file, ``DIR/<identity>/<identity>.<suffix>``: a process reads only its own folder."""
+        return self.file(f"{identity}/{identity}.{suffix}")
+
+    def revoked(self) -> list[str]:
+        """The identities of ``DIR/revoked.txt`` (``ivm certs DIR --revoke NAME``): the router refuses them."""
+        from .certs import revoked
+        return revoked(self.folder())
+
 
 def check_endpoints(endpoints: list[str], what: str) -> None:
     """A secure deployment talks TLS only."""
@@ -116,9 +125,10 @@ def check_endpoints(endpoints: list[str], what: str) -> None:
 def tls(sec: SecuritySettings, identity: str, listening: bool) -> dict[str, Any]:
     """``transport/link/tls``: the CA, this identity's certificate and key, mutual TLS on."""
     conf: dict[str, Any] = {"root_ca_certificate": sec.file("ca.pem"), "enable_mtls": True,
+                            # the router's certificate must name the address dialled (only its has addresses)
                             "verify_name_on_connect": True,
-                            "connect_certificate": sec.file(f"{identity}.pem"),
-                            "connect_private_key": sec.file(f"{identity}.key")}
+                            "connect_certificate": sec.own(identity, "pem"),
+                            "connect_private_key": sec.own(identity, "key")}
     if listening:
         conf.update(listen_certificate=conf["connect_certificate"], listen_private_key=conf["connect_private_key"])
     return conf
@@ -127,21 +137,27 @@ def tls(sec: SecuritySettings, identity: str, listening: bool) -> dict[str, Any]
 def usrpwd(sec: SecuritySettings, identity: str, listening: bool) -> dict[str, Any]:
     """``transport/auth/usrpwd``: the router checks the dictionary, a client sends its name and password."""
     if listening:
-        return {"dictionary_file": sec.file("users.txt")}
-    password = Path(sec.file(f"{identity}.password")).read_text().strip()
+        return {"dictionary_file": sec.file(f"{identity}/users.txt")}
+    password = Path(sec.own(identity, "password")).read_text().strip()
     return {"user": identity, "password": password}
+
+
+MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token",
+            "declare_liveliness_subscriber", "liveliness_query")  # every message kind Zenoh 1.10's ACL knows
 
 
 def _rule(rid: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
     return {"id": rid, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": sorted(set(keys))}
 
 
-def access_control(sec: SecuritySettings, keys: Keys) -> dict[str, Any]:
+def access_control(sec: SecuritySettings, keys: Keys, revoked: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
     """The router's ``access_control``: default deny, and what each identity may send and receive.
 
     Ingress rules are what an identity sends to the router, egress what the router sends it.
     Every identity may learn which keys are subscribed to or served (publishers only send when
-    they know of a subscriber) and may watch the liveliness tokens.
+    they know of a subscriber) and may watch the liveliness tokens.  A ``revoked`` identity
+    (matched by its certificate's common name: Zenoh's TLS takes no revocation list) is in no
+    allow rule's subject, and an explicit deny rule covers every message of it both ways.
     """
     r = keys.root
     rules: list[dict[str, Any]] = [
@@ -204,7 +220,14 @@ def access_control(sec: SecuritySettings, keys: Keys) -> dict[str, Any]:
         rules += own
         grant(board, *(x["id"] for x in own))
     subjects, policies = [], []
+    if revoked:
+        rules.append({"id": "revoked", "permission": "deny", "flows": ["ingress", "egress"],
+                      "messages": list(MESSAGES), "key_exprs": ["**"]})
+        subjects.append({"id": "revoked", "cert_common_names": sorted(set(revoked))})
+        policies.append({"id": "policy-revoked", "rules": ["revoked"], "subjects": ["revoked"]})
     for identity, rule_ids in grants.items():
+        if identity in revoked:
+            continue
         subject: dict[str, Any] = {"id": f"identity-{identity}", "cert_common_names": [identity]}
         if sec.passwords:
             subject["usernames"] = [identity]  # both must match: the certificate and the user
@@ -228,7 +251,7 @@ def zenoh_entries(sec: SecuritySettings, keys: Keys, role: str, identity: str | 
     if sec.passwords:
         out["transport/auth/usrpwd"] = usrpwd(sec, identity, listening)
     if listening:
-        out["access_control"] = access_control(sec, keys)
+        out["access_control"] = access_control(sec, keys, sec.revoked())
     else:
         out.update({"mode": "client", "listen/endpoints": []})
         if role != "client":  # a service may start before its router: keep trying; a command-line client fails at once

@@ -19,7 +19,8 @@ import pytest
 import yaml
 import zenoh
 from cryptography import x509
-from cryptography.x509.oid import NameOID
+from cryptography.hazmat.primitives import serialization
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from ivm.bench_pipeline import free_port
 from shared.certs import make_certs
@@ -64,8 +65,8 @@ def session_as(endpoint: str, certs: Path | None, identity: str | None, ca: Path
         conf.insert_json5(key, json.dumps(value))
     tls = {"root_ca_certificate": str((ca or certs or Path()) / "ca.pem")}
     if identity:
-        tls.update(connect_certificate=str(certs / f"{identity}.pem"),
-                   connect_private_key=str(certs / f"{identity}.key"), enable_mtls=True)
+        tls.update(connect_certificate=str(certs / identity / f"{identity}.pem"),
+                   connect_private_key=str(certs / identity / f"{identity}.key"), enable_mtls=True)
     conf.insert_json5("transport/link/tls", json.dumps(tls))
     if usrpwd:
         conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
@@ -128,28 +129,47 @@ def state(deployment, identity: str = "operator") -> MemoryState:
     return MemoryState.model_validate_json(out.stdout.strip())
 
 
-def test_ivm_certs_writes_a_ca_and_identities_with_private_keys_0600(tmp_path):
+def test_ivm_certs_keeps_the_ca_key_apart_and_each_identity_in_its_own_folder(tmp_path):
     out = ivm("certs", str(tmp_path / "c"), "--board", "camfront", "--host", "10.1.2.3", "--host", "main.local")
     assert out.returncode == 0, out.stderr
-    folder = tmp_path / "c"
-    for name in ("ca", "router", "memory", "scorer", "encoder", "operator", "viewer", "camfront"):
-        assert stat.S_IMODE((folder / f"{name}.key").stat().st_mode) == 0o600
-        assert stat.S_IMODE((folder / f"{name}.pem").stat().st_mode) == 0o644
+    folder, ca_dir = tmp_path / "c", tmp_path / "c-ca"
+    assert sorted(p.name for p in ca_dir.iterdir()) == ["ca.key", "ca.pem", "web-ca.key", "web-ca.pem"]
+    assert stat.S_IMODE(ca_dir.stat().st_mode) == 0o700 and stat.S_IMODE((ca_dir / "ca.key").stat().st_mode) == 0o600
+    assert not list(folder.glob("**/*ca.key"))  # no CA key anywhere in the deployment folder
+    for name in ("router", "memory", "scorer", "encoder", "operator", "viewer", "camfront", "https"):
+        assert sorted(p.name for p in (folder / name).iterdir()) == [f"{name}.key", f"{name}.pem"]
+        assert stat.S_IMODE((folder / name).stat().st_mode) == 0o700
+        assert stat.S_IMODE((folder / name / f"{name}.key").stat().st_mode) == 0o600
     ca = x509.load_pem_x509_certificate((folder / "ca.pem").read_bytes())
-    cert = x509.load_pem_x509_certificate((folder / "camfront.pem").read_bytes())
+    assert ca.public_bytes(serialization.Encoding.PEM) == (ca_dir / "ca.pem").read_bytes()
+    router = x509.load_pem_x509_certificate((folder / "router" / "router.pem").read_bytes())
+    cert = x509.load_pem_x509_certificate((folder / "camfront" / "camfront.pem").read_bytes())
     assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == "camfront"
-    assert cert.issuer == ca.subject
-    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert cert.issuer == ca.subject == router.issuer
+    # only the router's certificate is for server use, and only it names addresses
+    eku = {c: list(x.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value) for c, x in
+           (("router", router), ("camfront", cert))}
+    assert eku == {"router": [ExtendedKeyUsageOID.SERVER_AUTH], "camfront": [ExtendedKeyUsageOID.CLIENT_AUTH]}
+    with pytest.raises(x509.ExtensionNotFound):
+        cert.extensions.get_extension_for_class(x509.SubjectAlternativeName)
+    san = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert {str(ip) for ip in san.get_values_for_type(x509.IPAddress)} == {"127.0.0.1", "10.1.2.3"}
     assert set(san.get_values_for_type(x509.DNSName)) == {"localhost", "main.local"}
+    https = x509.load_pem_x509_certificate((folder / "https" / "https.pem").read_bytes())
+    assert https.issuer != ca.subject  # the web view's own CA: its certificate is no Zenoh router's
     days = (cert.not_valid_after_utc - cert.not_valid_before_utc).days
     assert 390 <= days <= 400 and (ca.not_valid_after_utc - ca.not_valid_before_utc).days >= 3600
     # rotation: run again; the CA stays, the identities get new certificates
-    before = (folder / "viewer.pem").read_bytes(), (folder / "ca.pem").read_bytes()
+    before = (folder / "viewer" / "viewer.pem").read_bytes(), (folder / "ca.pem").read_bytes()
     assert ivm("certs", str(folder)).returncode == 0
-    assert (folder / "ca.pem").read_bytes() == before[1] and (folder / "viewer.pem").read_bytes() != before[0]
+    assert (folder / "ca.pem").read_bytes() == before[1] and (folder / "viewer" / "viewer.pem").read_bytes() != before[0]
     bad = ivm("certs", str(folder), "--board", "no/slash")
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "identity" in bad.stderr
+    inside = ivm("certs", str(folder), "--ca-dir", str(folder / "keys"))
+    assert inside.returncode == 2 and "inside the deployment folder" in inside.stderr
+    (folder / "ca.key").write_text("a CA key left in the folder")
+    left = ivm("certs", str(folder))
+    assert left.returncode == 2 and "must not be in the deployment folder" in left.stderr
 
 
 def test_a_secure_config_refuses_plain_endpoints_and_names_the_missing_folder(tmp_path):
@@ -287,7 +307,7 @@ def test_user_and_password_on_top_a_wrong_password_is_refused(tmp_path, certs):
         line = router.stderr.readline()
         assert "routing on" in line and "user/password" in line, line
         ep = f"tls/127.0.0.1:{port}"
-        password = (certs["ours"] / "viewer.password").read_text()
+        password = (certs["ours"] / "viewer" / "viewer.password").read_text()
         refused_at_open(lambda: session_as(ep, certs["ours"], "viewer", user="viewer", password=password + "x"))
         refused_at_open(lambda: session_as(ep, certs["ours"], "viewer"))  # certificate but no password
         session_as(ep, certs["ours"], "viewer", user="viewer", password=password).close()
@@ -326,3 +346,106 @@ def test_the_memory_refuses_control_operations_for_a_wildcard_robot_or_memory(tm
     finally:
         mem.terminate()
         mem.wait(30)
+
+
+def fake_router(certs: Path, identity: str, port: int):
+    """A Zenoh router on ``port`` presenting ``identity``'s certificate (of our CA), with no access control:
+    a stolen key serving as the router. Returns (session, what it heard)."""
+    conf = zenoh.Config()
+    own = {"certificate": str(certs / identity / f"{identity}.pem"), "private_key": str(certs / identity /
+                                                                                         f"{identity}.key")}
+    for key, value in {"mode": "router", "listen/endpoints": [f"tls/127.0.0.1:{port}"], "connect/endpoints": [],
+                       "scouting/multicast/enabled": False,
+                       "transport/link/tls": {"root_ca_certificate": str(certs / "ca.pem"), "enable_mtls": True,
+                                              "listen_certificate": own["certificate"],
+                                              "listen_private_key": own["private_key"]}}.items():
+        conf.insert_json5(key, json.dumps(value))
+    s = zenoh.open(conf)
+    heard: list[str] = []
+    remote = zenoh.Locality.REMOTE  # what others send it, not its own queries
+    keep = [s.declare_queryable("**", lambda q: heard.append(f"query {q.key_expr}"), allowed_origin=remote),
+            s.declare_subscriber("**", lambda x: heard.append(f"put {x.key_expr}"), allowed_origin=remote),
+            s.liveliness().declare_subscriber("**", lambda x: heard.append(f"token {x.key_expr}"))]
+    return s, heard, keep
+
+
+def test_a_fake_router_with_any_other_certificate_is_refused_and_hears_nothing(tmp_path, certs):
+    """A stolen key of any identity but the router's cannot serve: every client and service refuses it."""
+    port = free_port()
+    cfg = secure_config(tmp_path, certs["ours"], port, services=["memory"],
+                        memories=[{"name": "main", "cameras": ["*"], "file": str(tmp_path / "m.npz")}],
+                        settings={"preset": "paper", "memory_size": 10})
+    deploy = load_deploy(cfg)
+    for identity in ("camfront", "operator", "viewer", "memory", "scorer", "encoder"):
+        fake, heard, _keep = fake_router(certs["ours"], identity, port)
+        try:
+            for who in ("operator", "viewer", "camfront", "memory"):  # what every process of ours opens
+                assert refused_at_open(lambda w=who: zenoh.open(deploy_config(deploy, "client", identity=w))) < 5
+            if identity == "camfront":  # the command-line clients and a real memory service, against it
+                out = ivm("memory", "state", "-c", str(cfg), "--identity", "operator", timeout=30)
+                assert out.returncode == 1 and "cannot open the Zenoh session" in out.stderr, out.stderr
+                env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+                mem = subprocess.Popen([*IVM, "memory", "-c", str(cfg)], env=env, stdout=subprocess.DEVNULL,
+                                       stderr=subprocess.PIPE, text=True)
+                try:
+                    end = time.monotonic() + 8
+                    while time.monotonic() < end and mem.poll() is None:
+                        assert list(fake.get(Keys(deploy.robot).memory("main", "reset"), timeout=0.5)) == []
+                finally:
+                    mem.terminate()
+                    mem.wait(30)
+                assert "serving main" not in mem.stderr.read()
+            assert heard == [], (identity, heard)
+        finally:
+            fake.close()
+    fake, heard, _keep = fake_router(certs["ours"], "router", port)  # the router's own key is accepted
+    try:
+        with zenoh.open(deploy_config(deploy, "client", identity="viewer")) as s:
+            s.put(Keys(deploy.robot).features("front"), b"x")
+            time.sleep(0.5)
+        assert any("features" in h for h in heard)
+    finally:
+        fake.close()
+
+
+def test_a_revoked_board_is_refused_once_the_router_reloads(tmp_path):
+    folder = tmp_path / "certs"
+    make_certs(folder, boards=["camfront"])
+    port = free_port()
+    cfg = secure_config(tmp_path, folder, port, services=[])
+    keys, ep = Keys(f"sec{os.getpid()}"), f"tls/127.0.0.1:{port}"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    router = subprocess.Popen([*IVM, "router", "-c", str(cfg)], env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "revoked: none" in router.stderr.readline()
+        got: list[bytes] = []
+        with session_as(ep, folder, "memory") as memory, session_as(ep, folder, "camfront") as board:
+            memory.declare_subscriber(keys.features("*"), lambda s: got.append(s.payload.to_bytes()))
+            memory.declare_queryable(keys.memory("main", "last"),
+                                     lambda q: q.reply(keys.memory("main", "last"), b'{"last": {}}'))
+            time.sleep(0.5)
+            board.put(keys.features("front"), b"before")
+            assert len(list(board.get(keys.memory("*", "last"), timeout=5))) == 1
+            out = ivm("certs", str(folder), "--revoke", "camfront")
+            assert out.returncode == 0 and "camfront" in (folder / "revoked.txt").read_text(), out.stderr
+            router.send_signal(signal.SIGHUP)
+            assert "reloading" in router.stderr.readline()
+            line = router.stderr.readline()
+            assert "routing on" in line and "revoked: camfront" in line, line
+            time.sleep(2.0)  # both clients are back on the reloaded router (they reconnect by themselves)
+            t0 = time.monotonic()
+            assert list(board.get(keys.memory("*", "last"), timeout=5)) == []  # no reply, at once
+            assert time.monotonic() - t0 < 2
+            board.put(keys.features("front"), b"after")
+            with session_as(ep, folder, "camfront") as again:  # a new session of the board: the same
+                again.put(keys.features("front"), b"again")
+                assert list(again.get(keys.memory("*", "last"), timeout=5)) == []
+            with session_as(ep, folder, "encoder") as other:  # another board goes on, to the reconnected memory
+                time.sleep(0.5)
+                other.put(keys.features("rear"), b"other")
+                assert len(list(other.get(keys.memory("*", "last"), timeout=5))) == 1
+            time.sleep(1.0)
+        assert got == [b"before", b"other"]
+    finally:
+        router.terminate()
+        router.wait(30)
