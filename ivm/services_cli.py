@@ -46,7 +46,8 @@ def add_zenoh_file_flags(g) -> None:
 
 def add_identity_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--identity", metavar="NAME", help="secure deployments: use this identity's certificate "
-                   "(NAME/NAME.pem, NAME/NAME.key of $IVM_CERTS), e.g. operator or viewer (default security.identities.client)")
+                   "(NAME/NAME.pem, NAME/NAME.key of $IVM_CERTS), e.g. operator or viewer "
+                   "(default security.identities.client)")
 
 
 def add_camera_flag(p: argparse.ArgumentParser) -> None:
@@ -147,6 +148,38 @@ def cmd_watch(args: argparse.Namespace) -> None:
 def cmd_web(args: argparse.Namespace) -> None:
     from .web.service import main
     main(deploy_from(args, extra={"web.port": args.port, "web.host": args.host}), identity=args.identity)
+
+
+def cmd_web_user(args: argparse.Namespace) -> None:
+    """Add, change or remove a person of the web view's users file (the password read from stdin, or asked)."""
+    import getpass
+
+    from .web.auth import set_user
+    if args.remove:
+        set_user(args.file, args.name, None, None)
+        print(f"ivm web-user: {args.file}: {args.name} removed")
+        return
+    if not args.identity:
+        raise ValueError("web-user: give --identity (viewer, operator, ...: what this person may do) or --remove")
+    if sys.stdin.isatty():
+        password = getpass.getpass(f"password for {args.name}: ")
+        if getpass.getpass("again: ") != password:
+            raise ValueError("web-user: the two passwords differ")
+    else:
+        password = sys.stdin.readline().rstrip("\n")
+    set_user(args.file, args.name, args.identity, password)
+    print(f"ivm web-user: {args.file}: {args.name} as {args.identity} (scrypt hash; the web view reads it at start)")
+
+
+def cmd_access(args: argparse.Namespace) -> None:
+    """Print the table of who may do what, rendered from the access rules the router of this config would use."""
+    from shared.keys import Keys
+    from shared.security import access_table
+    deploy = deploy_from(args)
+    if deploy.security is None:
+        raise ValueError("access: not a secure deployment (no security: section): everything is allowed")
+    revoked = deploy.security.revoked() if deploy.security.certs else []
+    print(access_table(deploy.security, Keys(deploy.robot, deploy.prefix), revoked), end="")
 
 
 def cmd_certs(args: argparse.Namespace) -> None:
@@ -468,6 +501,10 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
                    help="also NAME.password per identity and the router's users.txt (security.passwords: true)")
     c.set_defaults(func=cmd_certs)
 
+    a = sub.add_parser("access", help="print who may do what in a secure deployment (the router's access rules)")
+    add_zenoh_flags(a)
+    a.set_defaults(func=cmd_access)
+
     v = sub.add_parser("web", help="the live web view: cameras with their novelty maps, scores, interesting frames, "
                        "memories and their controls")
     v.add_argument("--port", type=int, help="HTTP port (default web.port of the config, 8080; 0: any free one)")
@@ -475,6 +512,14 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     add_identity_flag(v)
     add_zenoh_flags(v)
     v.set_defaults(func=cmd_web)
+
+    wu = sub.add_parser("web-user", help="add, change or remove a person who may log in to the web view")
+    wu.add_argument("file", help="the users file (web.users; secure default: $IVM_CERTS/https/users.json)")
+    wu.add_argument("name", help="the user's login name")
+    wu.add_argument("--identity", help="what the user may do: an identity of security.operators (e.g. operator) or "
+                    "security.viewers (e.g. viewer)")
+    wu.add_argument("--remove", action="store_true", help="remove the user")
+    wu.set_defaults(func=cmd_web_user)
 
     w = sub.add_parser("watch", help="print live scores (and events) per camera")
     w.add_argument("camera_name", nargs="?", help="one camera (default all)")

@@ -316,7 +316,12 @@ class WebSettings(BaseModel):
     """The live web view (``ivm web``, ``ivm up --web``) and the previews the encoder sends it."""
 
     model_config = ConfigDict(extra="forbid")
-    host: str = Field("127.0.0.1", description="ivm web listens here (loopback by default)")
+    host: str = Field("127.0.0.1", description="ivm web listens here (loopback by default; beyond it, use a secure "
+                      "deployment: HTTPS and a login)")
+    names: list[str] = Field(default_factory=list, description="the names browsers reach ivm web by (its Host "
+                             "header; loopback's and web.host are always accepted), e.g. [main-board.local]")
+    users: str | None = Field(None, description="the users file of `ivm web-user` (a login for people); a secure "
+                              "deployment needs one (default: the certificate folder's https/users.json)")
     port: int = Field(8080, ge=0, le=65535, description="ivm web's HTTP port (0: any free one)")
     preview_fps: float = Field(5.0, ge=0, le=30, description="encoder: at most this many previews a second per "
                                "camera, only while someone subscribes (0: none)")

@@ -39,6 +39,7 @@ class Keys:
     * ``camera/<cam>/status``: encoder's camera state: open, dropped, finished (JSON)
     * ``camera/<cam>/preview``: encoder -> web view, a small JPEG of some frames (framed, at most a few Hz)
     * ``memory/<name>/<op>``: queryables of the memory service (``MEMORY_OPS``)
+    * ``memory/<name>/last/<cam>``: where one camera's stream stands (a camera board may ask for its own only)
     * ``scorer/<cam>/{top,window}``: queryables of the scorer service
     * ``alive/<service>/<id>``: liveliness tokens
     """
@@ -85,6 +86,15 @@ class Keys:
         if what != "*" and what not in SCORER_QUERIES:
             raise ValueError(f"scorer query {what!r}: one of {', '.join(SCORER_QUERIES)}")
         return f"{self.root}/scorer/{cam}/{what}"
+
+    def last(self, name: str = "*", cam: str = "*") -> str:
+        """``memory/<name>/last/<cam>``: the memory's last frame of one camera's stream."""
+        return f"{self.memory(name, 'last')}/{cam}"
+
+    def last_of(self, key: str) -> tuple[str, str] | None:
+        """(memory name, camera) of a ``memory/<name>/last/<cam>`` key; None for any other key."""
+        parts = self._chunks(key, "memory")
+        return (parts[0], parts[2]) if len(parts) == 3 and parts[1] == "last" else None
 
     def alive(self, service: str = "*", ident: str = "*") -> str:
         return f"{self.root}/alive/{service}/{ident}"

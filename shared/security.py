@@ -7,11 +7,13 @@ TLS client of that router with no listener of its own, so every message crosses 
 its access control, which matches each client by its certificate's common name (its identity):
 
 * a camera board (``boards``: identity -> its cameras) publishes only its cameras' features,
-  status, images and previews, and declares only ``alive/encoder/...`` tokens;
+  status, images and previews, declares only ``alive/encoder/*/<camera>`` tokens of its cameras,
+  and asks the memory where its own cameras' streams stand (``memory/*/last/<camera>``);
 * the memory and the scorer publish and answer only what they serve;
 * a viewer queries ``memory/*/state``, ``scorer/*/top`` and ``scorer/*/window``, subscribes
   to scores, events, camera status and previews, and declares ``alive/web/...`` (``ivm web``);
-* an operator may also query every memory and scorer operation: reset, restore, rates, snapshot...
+* an operator may also query every memory and scorer operation (reset, restore, rates,
+  snapshot...) and the camera boards' status queryables (``camera/*/status``).
 
 Default permission is deny.  A denied query gets no reply at once; a denied publication or
 subscription is dropped silently (Zenoh 1.10).  A Zenoh queryable is not told who asked
@@ -184,8 +186,8 @@ def access_control(sec: SecuritySettings, keys: Keys, revoked: list[str] | tuple
         _rule("viewer-in-alive", "ingress", ["liveliness_token"], [f"{r}/alive/web/**"]),  # ivm web's token
         _rule("viewer-out", "egress", ["reply"], [f"{r}/{q}" for q in VIEWER_QUERIES]),
         _rule("viewer-out-put", "egress", ["put"], [f"{r}/{t}" for t in VIEWER_TOPICS]),
-        _rule("operator-in", "ingress", ["query"], [f"{r}/memory/**", f"{r}/scorer/**"]),
-        _rule("operator-out", "egress", ["reply"], [f"{r}/memory/**", f"{r}/scorer/**"]),
+        _rule("operator-in", "ingress", ["query"], [f"{r}/memory/**", f"{r}/scorer/**", f"{r}/camera/*/status"]),
+        _rule("operator-out", "egress", ["reply"], [f"{r}/memory/**", f"{r}/scorer/**", f"{r}/camera/*/status"]),
     ]
     grants: dict[str, list[str]] = {}
 
@@ -208,14 +210,16 @@ def access_control(sec: SecuritySettings, keys: Keys, revoked: list[str] | tuple
             _rule(f"board-{board}-in-serve", "ingress", ["declare_queryable", "reply"], status),
             _rule(f"board-{board}-in-sub", "ingress", ["declare_subscriber"],
                   [f"{k}/{t}" for k in cam_keys for t in ("status", "image", "raw")]),
-            _rule(f"board-{board}-in-alive", "ingress", ["liveliness_token"], [f"{r}/alive/encoder/**"]),
+            # its encoder's tokens, one per camera (alive/encoder/<instance>/<camera>): its own cameras only
+            _rule(f"board-{board}-in-alive", "ingress", ["liveliness_token"],
+                  [f"{r}/alive/encoder/*/{c}" for c in cams]),
             # raw: its frames' scores, the encoder's flow control (at most encoder.in_flight unscored)
             _rule(f"board-{board}-out-put", "egress", ["put"],
                   [f"{k}/{t}" for k in cam_keys for t in ("status", "image", "raw")]),
             _rule(f"board-{board}-out-query", "egress", ["query"], status),
             # where its cameras' streams stand in the memory (an encoder resumes after them)
-            _rule(f"board-{board}-in-last", "ingress", ["query"], [f"{r}/memory/*/last"]),
-            _rule(f"board-{board}-out-last", "egress", ["reply"], [f"{r}/memory/*/last"]),
+            _rule(f"board-{board}-in-last", "ingress", ["query"], [f"{r}/memory/*/last/{c}" for c in cams]),
+            _rule(f"board-{board}-out-last", "egress", ["reply"], [f"{r}/memory/*/last/{c}" for c in cams]),
         ]
         rules += own
         grant(board, *(x["id"] for x in own))
@@ -257,3 +261,51 @@ def zenoh_entries(sec: SecuritySettings, keys: Keys, role: str, identity: str | 
         if role != "client":  # a service may start before its router: keep trying; a command-line client fails at once
             out["connect/timeout_ms"] = SERVICE_CONNECT_TIMEOUT_MS
     return out
+
+
+COMMON_RULES = ("declarations", "alive-watch-in", "alive-watch-out")  # granted to every identity
+
+
+def _summary(rules: list[dict[str, Any]], flow: str, root: str) -> str:
+    """``put camera/front/features, ...; query memory/*/last`` for the rules of one flow (keys without the root)."""
+    by_kind: dict[str, list[str]] = {}
+    for rule in rules:
+        if flow in rule["flows"] and rule["permission"] == "allow":
+            for m in rule["messages"]:
+                by_kind.setdefault(m, [])
+                by_kind[m] += [k.removeprefix(f"{root}/") for k in rule["key_exprs"]]
+    return "; ".join(f"`{m}` {_braced(k)}" for m, k in by_kind.items()) or "nothing"
+
+
+def _braced(keys: list[str]) -> str:
+    """``camera/front/{features,image}, memory/**``: keys that differ only in their last chunk, together."""
+    heads: dict[str, list[str]] = {}
+    for k in sorted(set(keys)):
+        head, _, last = k.rpartition("/")
+        heads.setdefault(head, []).append(last)
+    return ", ".join(f"{h + '/' if h else ''}{t[0] if len(t) == 1 else '{' + ','.join(t) + '}'}"
+                     for h, t in heads.items())
+
+
+def access_rows(acl: dict[str, Any], root: str) -> list[tuple[str, str, str]]:
+    """(who, what it may send to the router, what the router may send it) for every policy of an
+    ``access_control`` value, rendered from its rules; the rules every identity has come first, as "every identity"."""
+    rules = {r["id"]: r for r in acl["rules"]}
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    rows = [("every identity", _summary([rules[r] for r in COMMON_RULES], "ingress", root),
+             _summary([rules[r] for r in COMMON_RULES], "egress", root))]
+    for policy in acl["policies"]:
+        who = ", ".join(n for s in policy["subjects"] for n in subjects[s]["cert_common_names"])
+        own = [rules[r] for r in policy["rules"] if r not in COMMON_RULES]
+        if any(r["permission"] == "deny" for r in own):
+            rows.append((f"{who} (revoked)", "nothing: every message denied", "nothing: every message denied"))
+        else:
+            rows.append((who, _summary(own, "ingress", root), _summary(own, "egress", root)))
+    return rows
+
+
+def access_table(sec: SecuritySettings, keys: Keys, revoked: list[str] | tuple[str, ...] = ()) -> str:
+    """The markdown table of who may do what: the router's own access rules (``access_control``), rendered."""
+    rows = access_rows(access_control(sec, keys, revoked), keys.root)
+    return "\n".join(["| identity | may send (ingress) | may receive (egress) |", "|---|---|---|",
+                      *(f"| {who} | {send} | {receive} |" for who, send, receive in rows)]) + "\n"

@@ -136,16 +136,18 @@ class StopFlag:
 
 
 @contextmanager
-def service_session(deploy: DeployConfig, service: str, ident: str = "") -> Iterator[tuple[zenoh.Session, Keys]]:
-    """Open the session, declare ``alive/<service>/<id>`` and yield (session, keys)."""
+def service_session(deploy: DeployConfig, service: str,
+                    ident: str | list[str] = "") -> Iterator[tuple[zenoh.Session, Keys]]:
+    """Open the session, declare ``alive/<service>/<id>`` (one token per id of a list) and yield (session, keys)."""
     keys = Keys(deploy.robot, deploy.prefix)
-    ident = ident or instance_id(service)
+    idents = ident if isinstance(ident, list) else [ident or instance_id(service)]
     with open_session(deploy_config(deploy, service), service) as session:
-        token = session.liveliness().declare_token(keys.alive(service, ident))
+        tokens = [session.liveliness().declare_token(keys.alive(service, i)) for i in idents]
         try:
             yield session, keys
         finally:
-            token.undeclare()
+            for token in tokens:
+                token.undeclare()
 
 
 def reply_error(query: zenoh.Query, message: str) -> None:

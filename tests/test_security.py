@@ -28,7 +28,7 @@ from shared.config import ConfigError, ZenohSettings, load_deploy
 from shared.keys import Keys
 from shared.security import access_control
 from shared.transport import RemoteError, deploy_config, get, zenoh_config
-from shared.wire import MemoryState, RatesRequest, RecentScores, from_json, to_json
+from shared.wire import CameraStatus, MemoryState, RatesRequest, RecentScores, StreamPositions, from_json, to_json
 from tests.test_services import IVM, ivm
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -162,7 +162,8 @@ def test_ivm_certs_keeps_the_ca_key_apart_and_each_identity_in_its_own_folder(tm
     # rotation: run again; the CA stays, the identities get new certificates
     before = (folder / "viewer" / "viewer.pem").read_bytes(), (folder / "ca.pem").read_bytes()
     assert ivm("certs", str(folder)).returncode == 0
-    assert (folder / "ca.pem").read_bytes() == before[1] and (folder / "viewer" / "viewer.pem").read_bytes() != before[0]
+    assert (folder / "ca.pem").read_bytes() == before[1]
+    assert (folder / "viewer" / "viewer.pem").read_bytes() != before[0]
     bad = ivm("certs", str(folder), "--board", "no/slash")
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "identity" in bad.stderr
     inside = ivm("certs", str(folder), "--ca-dir", str(folder / "keys"))
@@ -196,7 +197,7 @@ def test_the_access_control_gives_a_camera_board_its_own_cameras_only():
     assert sorted(puts) == [f"ivm/rover1/camera/arm/{t}" for t in ("features", "image", "preview", "status")]
     board_queries = [k for rid in policy["identity-arm-board"] if rules[rid]["flows"] == ["ingress"]
                      and "query" in rules[rid]["messages"] for k in rules[rid]["key_exprs"]]
-    assert board_queries == ["ivm/rover1/memory/*/last"]  # where its streams stand, nothing else of the memory
+    assert board_queries == ["ivm/rover1/memory/*/last/arm"]  # where its stream stands, nothing else of the memory
     viewer_queries = [k for rid in policy["identity-viewer"] if "query" in rules[rid]["messages"]
                       and rules[rid]["flows"] == ["ingress"] for k in rules[rid]["key_exprs"]]
     assert sorted(viewer_queries) == ["ivm/rover1/memory/*/state", "ivm/rover1/scorer/*/top",
@@ -287,6 +288,33 @@ def test_watch_takes_an_identity(deployment):
     assert out.returncode == 2 and "nosuch.pem is missing" in out.stderr
     out = ivm("watch", "-c", cfg, "--identity", "camfront", "--seconds", "1", timeout=30)
     assert out.returncode == 1 and "identity 'camfront' may not subscribe" in out.stderr
+
+
+def test_a_board_holds_only_its_own_tokens_and_positions_and_the_operator_reads_its_status(deployment, certs):
+    keys, ep = deployment["keys"], deployment["endpoint"]
+    tokens: list[str] = []
+    with session_as(ep, certs["ours"], "operator") as op, session_as(ep, certs["ours"], "camfront") as board, \
+            session_as(ep, certs["ours"], "viewer") as viewer:
+        watch = op.liveliness().declare_subscriber(f"{keys.root}/alive/encoder/**",
+                                                   lambda s: tokens.append(str(s.key_expr)))
+        status = CameraStatus(camera="front", state="open", frames=3)
+        board.declare_queryable(keys.status("front"), lambda q: q.reply(keys.status("front"), to_json(status)))
+        own = [board.liveliness().declare_token(k) for k in (keys.alive("encoder", "test/front"),
+                                                             keys.alive("encoder", "test/rear"),
+                                                             keys.alive("encoder", "test"))]
+        time.sleep(1.0)
+        assert tokens == [keys.alive("encoder", "test/front")]  # another camera's token, or none: dropped
+        [(key, data)] = get(board, keys.last("*", "front"), timeout=10, all_replies=True)
+        assert key == keys.last("main", "front") and set(from_json(data, StreamPositions).last) <= {"front"}
+        assert from_json(data, StreamPositions).last.get("front") == FRAMES - 1
+        for other in (keys.last("*", "rear"), keys.last("*", "*"), keys.memory("*", "last")):
+            assert list(board.get(other, timeout=5)) == []  # another camera's position, or every one: no reply
+        [(_, data)] = get(op, keys.status("front"), timeout=10)
+        assert from_json(data, CameraStatus).frames == 3  # the operator reaches the board's status queryable
+        assert list(viewer.get(keys.status("front"), timeout=5)) == []  # the viewer does not
+        for t in own:
+            t.undeclare()
+        watch.undeclare()
 
 
 def test_operator_can_reset(deployment):

@@ -492,8 +492,8 @@ class FakeMemory:
             decls = [
                 session.declare_subscriber(keys.features("cam"), lambda s: self.got.append(
                     (decode(s.payload.to_bytes(), Features)[0].seq, time.monotonic()))),
-                session.declare_queryable(keys.memory("test", "last"), lambda q: q.reply(
-                    keys.memory("test", "last"), to_json(StreamPositions(memory="test")))),
+                session.declare_queryable(keys.last("test", "cam"), lambda q: q.reply(
+                    keys.last("test", "cam"), to_json(StreamPositions(memory="test")))),
                 session.declare_subscriber(keys.status("cam"), lambda s: self.status.append(
                     from_json(s.payload.to_bytes(), CameraStatus)))]
             self.raw = session.declare_publisher(keys.raw("cam"))

@@ -8,13 +8,19 @@ router, its web view under the ``operator`` identity; a second ``ivm web`` runs 
 
 from __future__ import annotations
 
+import functools
+import http.cookiejar
 import json
 import os
 import shutil
+import ssl
 import subprocess
+import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
+from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import cv2
@@ -154,19 +160,56 @@ def wait_line(proc: subprocess.Popen, needle: str, what: str) -> list[str]:
     raise AssertionError(f"{what} ended before '{needle}': {''.join(lines)}")
 
 
-def http(url: str, method: str = "GET", body: dict | str | None = None) -> tuple[int, bytes]:
-    data = None if body is None else (body if isinstance(body, str) else json.dumps(body)).encode()
-    req = urllib.request.Request(url, data=data, method=method, headers={"Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(req, timeout=40) as r:
-            return r.status, r.read()
-    except urllib.error.HTTPError as e:
-        return e.code, e.read()
+class Client:
+    """A person's HTTP client of ivm web: same-origin requests (its Origin header), the session cookie of a login,
+    and over HTTPS the web view's certificate checked against the deployment's web-ca.pem."""
+
+    def __init__(self, base: str, ca: Path | None = None) -> None:
+        self.base = base
+        handlers: list = [urllib.request.HTTPCookieProcessor(http.cookiejar.CookieJar())]
+        if ca is not None:
+            handlers.append(urllib.request.HTTPSHandler(context=ssl.create_default_context(cafile=str(ca))))
+        self.opener = urllib.request.build_opener(_NoRedirect, *handlers)
+
+    def __call__(self, path: str, method: str = "GET", body: dict | str | None = None,
+                 headers: dict | None = None) -> tuple[int, bytes]:
+        data = None if body is None else (body if isinstance(body, str) else json.dumps(body)).encode()
+        req = urllib.request.Request(self.base + path, data=data, method=method, headers={
+            "Content-Type": "application/json", "Origin": self.base, **(headers or {})})
+        try:
+            with self.opener.open(req, timeout=40) as r:
+                return r.status, r.read()
+        except urllib.error.HTTPError as e:
+            return e.code, e.read()
+
+    def login(self, user: str, password: str) -> Client:
+        code, _ = self("/login", "POST", urllib.parse.urlencode({"user": user, "password": password}),
+                       headers={"Content-Type": "application/x-www-form-urlencoded"})
+        assert code == 303, f"login of {user}: HTTP {code}"
+        return self
+
+
+class _NoRedirect(urllib.request.HTTPRedirectHandler):
+    def redirect_request(self, *args, **kwargs):
+        return None  # a 303 is returned as it is
+
+
+PASSWORDS = {"olga": "olga-operator-pw", "victor": "victor-viewer-pw"}
+
+
+def add_users(users: Path) -> None:
+    """The web view's people, with ``ivm web-user`` (the password on stdin): olga an operator, victor a viewer."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    for user, identity in (("olga", "operator"), ("victor", "viewer")):
+        out = subprocess.run([*IVM, "web-user", str(users), user, "--identity", identity], input=PASSWORDS[user] + "\n",
+                             env=env, capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
 
 
 @pytest.fixture(scope="module")
 def web(tmp_path_factory, certs, bikes):  # noqa: F811 - the certs fixture
-    """``ivm up --web`` (secure; web identity operator) on the clip in a loop, and ``ivm web`` as viewer."""
+    """``ivm up --web`` (secure; web identity operator) on the clip in a loop, and ``ivm web`` as viewer; both
+    over HTTPS with a login (the users file at its default place, the certificate folder's https/users.json)."""
     tmp = tmp_path_factory.mktemp("web")
     port, op_port, viewer_port = free_port(), free_port(), free_port()
     cameras = [{"name": "front", "source": str(bikes), "loop": True}, {"name": "rear", "source": str(bikes),
@@ -177,6 +220,7 @@ def web(tmp_path_factory, certs, bikes):  # noqa: F811 - the certs fixture
     data = yaml.safe_load(cfg.read_text())
     data["security"]["identities"]["web"] = "operator"
     cfg.write_text(yaml.safe_dump(data))
+    add_users(certs["ours"] / "https" / "users.json")
     env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
     up = subprocess.Popen([*IVM, "up", "-c", str(cfg), "--web", "--run-dir", str(tmp / "run")], env=env,
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -185,9 +229,12 @@ def web(tmp_path_factory, certs, bikes):  # noqa: F811 - the certs fixture
         lines = wait_line(up, "all running", "ivm up")
         viewer = subprocess.Popen([*IVM, "web", "-c", str(cfg), "--identity", "viewer", "--port", str(viewer_port)],
                                   env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        wait_line(viewer, "http://", "ivm web --identity viewer")
-        yield {"cfg": cfg, "operator": f"http://127.0.0.1:{op_port}", "viewer": f"http://127.0.0.1:{viewer_port}",
-               "up_lines": lines}
+        wait_line(viewer, "https://", "ivm web --identity viewer")
+        ca = certs["ours"] / "web-ca.pem"
+        op, vw = f"https://127.0.0.1:{op_port}", f"https://127.0.0.1:{viewer_port}"
+        yield {"cfg": cfg, "operator": op, "viewer": vw, "up_lines": lines, "ca": ca,
+               "olga": Client(op, ca).login("olga", PASSWORDS["olga"]),
+               "victor": Client(vw, ca).login("victor", PASSWORDS["victor"])}
     finally:
         for p in (viewer, up):
             if p is not None and p.poll() is None:
@@ -199,32 +246,79 @@ def web(tmp_path_factory, certs, bikes):  # noqa: F811 - the certs fixture
 
 
 @pytest.fixture(scope="module")
+def plain_web(tmp_path_factory, bikes):
+    """A plain ``ivm up --web`` on loopback as users run it today (no TLS, no login): 30 frames into the memory."""
+    tmp = tmp_path_factory.mktemp("plain-web")
+    hub, web_port = free_port(), free_port()
+    cfg = {"robot": f"plain{os.getpid()}", "hub": [f"tcp/127.0.0.1:{hub}"],
+           "zenoh": {"connect": [f"tcp/127.0.0.1:{hub}"], "listen": ["tcp/127.0.0.1:0"], "multicast_scouting": False},
+           "cameras": [{"name": "front", "source": str(bikes), "limit": 30}], "settings": {"input_size": 160},
+           "web": {"port": web_port}}
+    (tmp / "plain.yaml").write_text(yaml.safe_dump(cfg))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    up = subprocess.Popen([*IVM, "up", "-c", str(tmp / "plain.yaml"), "--web", "--run-dir", str(tmp / "run")],
+                          env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_line(up, "all running", "ivm up")
+        base = f"http://127.0.0.1:{web_port}"
+        client = Client(base)
+        end = time.monotonic() + 120
+        while time.monotonic() < end and '"writes":30' not in client("/api/state")[1].decode():
+            time.sleep(0.5)  # the memory's 30 frames, as the view polls them
+        assert writes(client) == 30
+        yield {"base": base, "client": client, "port": web_port}
+    finally:
+        up.terminate()
+        try:
+            up.wait(60)
+        except subprocess.TimeoutExpired:
+            up.kill()
+
+
+@pytest.fixture(scope="module")
 def browser(chromium):
     from playwright.sync_api import sync_playwright
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(chromium), args=["--no-sandbox"])
+        # evil.example and attacker.example resolve to loopback, as a DNS-rebinding attacker's names would
+        b = p.chromium.launch(executable_path=str(chromium), args=[
+            "--no-sandbox", "--host-resolver-rules=MAP evil.example 127.0.0.1, MAP attacker.example 127.0.0.1"])
         yield b
         b.close()
 
 
-def open_page(browser, url: str):
-    page = browser.new_page(viewport={"width": 1280, "height": 900}, accept_downloads=True)
+def open_page(browser, url: str, login: str | None = None):
+    """A page of a fresh browser context (its own cookies), logged in through the form when ``login`` names a user.
+
+    The web view's certificate is of the deployment's own web CA, which this Chromium does not know: its errors
+    are ignored here, and ``Client`` checks the chain with web-ca.pem."""
+    context = browser.new_context(viewport={"width": 1280, "height": 900}, accept_downloads=True,
+                                  ignore_https_errors=True)
+    page = context.new_page()
     problems: list[str] = []
     page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
     page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
     page.on("response", lambda r: problems.append(f"HTTP {r.status} {r.url}") if r.status >= 400 else None)
     page.goto(url)
+    if login:
+        assert page.url == f"{url}/login"  # no session: the login page
+        page.fill("input[name=user]", login)
+        page.fill("input[name=password]", PASSWORDS[login])
+        page.click("button[type=submit]")
+        page.wait_for_url(f"{url}/")
     return page, problems
 
 
-def writes(base: str, memory: str = "main") -> int:
-    status, body = http(f"{base}/api/state")
-    assert status == 200
-    return {m["name"]: m["writes"] for m in json.loads(body)["memories"]}[memory]
+def writes(client: Client, memory: str = "main", field: str = "writes") -> int:
+    status, body = client("/api/state")
+    assert status == 200, body
+    return {m["name"]: m[field] for m in json.loads(body)["memories"]}[memory]
 
 
 def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_resets(web, browser):
-    page, problems = open_page(browser, web["operator"])
+    page, problems = open_page(browser, web["operator"], login="olga")
+    cookie = next(c for c in page.context.cookies() if "ivm_session" in c["name"])
+    assert cookie["httpOnly"] and cookie["secure"] and cookie["sameSite"] == "Strict"
+    assert cookie["name"] == "__Host-ivm_session"
     page.wait_for_function("document.querySelector('#cam-front canvas')?.dataset.points >= 20", timeout=60_000)
     page.wait_for_selector("#cam-front img[data-seq]", timeout=30_000)
     first = int(page.get_attribute("#cam-front img", "data-seq"))
@@ -235,24 +329,25 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     page.wait_for_function(f"[...document.querySelectorAll('.gallery-item')].some(g => {cuts}.includes("
                            f"g.dataset.seq % {CLIP}) && g.querySelector('img')?.naturalWidth > 0)", timeout=60_000)
     page.wait_for_function("document.querySelector('#mem-main')?.dataset.writes > 100", timeout=30_000)
-    assert "identity operator" in page.inner_text("#who")
+    assert "olga (operator)" in page.inner_text("#who") and "identity operator" in page.inner_text("#who")
+    olga = web["olga"]
     # two cameras, two memories: the rear camera played its 40 frames into its own memory
     page.wait_for_function("document.querySelector('#cam-rear .state')?.textContent.includes('finished') && "
                            "document.querySelector('#mem-rear')?.dataset.writes == 40", timeout=30_000)
-    cams = {c["name"]: c for c in json.loads(http(f"{web['operator']}/api/cameras")[1])["cameras"]}
+    cams = {c["name"]: c for c in json.loads(olga("/api/cameras")[1])["cameras"]}
     assert sorted(cams) == ["front", "rear"] and cams["front"]["seq"] > 30 and cams["front"]["state"] == "open"
     assert cams["rear"]["seq"] == 39 and cams["rear"]["state"] == "finished"
-    rear_writes = writes(web["operator"], "rear")
+    rear_writes = writes(olga, "rear")
     page.screenshot(path=str(SHOT))
     print(f"screenshot: {SHOT}")
-    before = writes(web["operator"])
+    before = writes(olga)
     page.click("#mem-main .reset")
     page.wait_for_function("document.querySelector('#message').textContent.includes('reset of main: done')",
                            timeout=30_000)
     assert "writes 0" in page.inner_text("#message")
     # the stream goes on: the panel's writes start again from 0
     page.wait_for_function(f"document.querySelector('#mem-main').dataset.writes < {before}", timeout=10_000)
-    assert writes(web["operator"], "rear") == rear_writes  # the other memory is left as it was
+    assert writes(olga, "rear") == rear_writes  # the other memory is left as it was
     page.fill("#mem-main .read", "2.5")
     page.click("#mem-main .rates")
     page.wait_for_function("document.querySelector('#message').textContent.includes('rates 2.5 / 5')",
@@ -261,50 +356,143 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
         page.click("#mem-main .snapshot")
     assert Path(dl.value.path()).read_bytes()[:3] == b"IVM"
     assert problems == []
-    page.close()
+    page.click("#logout button")  # and out: the session is gone
+    page.wait_for_url(f"{web['operator']}/login")
+    assert page.request.get(f"{web['operator']}/api/state").status == 401
+    page.context.close()
 
 
-def test_the_viewer_sees_everything_but_its_reset_is_refused_with_a_message(web, browser):
-    page, problems = open_page(browser, web["viewer"])
+def test_the_viewer_sees_no_controls_and_its_posts_are_refused(web, browser):
+    page, problems = open_page(browser, web["viewer"], login="victor")
     page.wait_for_function("document.querySelector('#mem-main')?.dataset.writes > 0", timeout=30_000)
-    assert "identity viewer" in page.inner_text("#who")
-    before = writes(web["viewer"])
+    assert "victor (viewer)" in page.inner_text("#who")
+    assert page.query_selector_all(".controls, .reset, .rates, .snapshot") == []
+    victor = web["victor"]
+    before = writes(victor)
     t0 = time.monotonic()
-    page.click("#mem-main .reset")
-    page.wait_for_function("document.querySelector('#message').textContent.includes('refused')", timeout=15_000)
-    message = page.inner_text("#message")
-    assert "memory reset of 'main': refused" in message and "'viewer'" in message and time.monotonic() - t0 < 10
-    assert page.is_visible("#message")
+    for op in ("reset", "rates"):  # what the buttons would send, from the page itself (same origin, its cookie)
+        out = page.evaluate(f"""fetch("/api/memory/main/{op}", {{method: "POST", headers: {{"Content-Type":
+            "application/json"}}, body: JSON.stringify({{write_rate: 0.001}})}}).then(async r => [r.status,
+            (await r.json()).error])""")
+        assert out[0] == 403 and "'victor' (viewer, a viewer) may not" in out[1], out
+    assert time.monotonic() - t0 < 10
+    assert victor("/api/memory/main/snapshot")[0] == 403
+    # an operator's login on a view whose own identity is viewer: no controls either, and the router refuses
+    olga = Client(web["viewer"], web["ca"]).login("olga", PASSWORDS["olga"])
+    assert json.loads(olga("/api/info")[1])["operator"] is False
+    status, body = olga("/api/memory/main/reset", "POST", {})
+    assert status == 403 and "memory reset of 'main': refused" in json.loads(body)["error"]
+    assert "'viewer'" in json.loads(body)["error"]
+    status, body = olga("/api/memory/main/snapshot")
+    assert status == 403 and "refused" in json.loads(body)["error"]
     # the memory went on writing, it was not reset: its writes never fell below what they were
     seen, end = [], time.monotonic() + 15
     while time.monotonic() < end and not (seen and seen[-1] > before):
         time.sleep(0.3)
-        seen.append(writes(web["viewer"]))
+        seen.append(writes(victor))
     assert min(seen) >= before and seen[-1] > before, (before, seen)
-    status, body = http(f"{web['viewer']}/api/memory/main/snapshot")
-    assert status == 403 and "refused" in json.loads(body)["error"]
-    # the refusal itself (and Chromium's console line about it), nothing else
-    assert f"HTTP 403 {web['viewer']}/api/memory/main/reset" in problems
-    assert all("403" in p for p in problems), problems
-    page.close()
+    assert writes(victor, field="write_rate") == 5.0
+    assert all("403" in p for p in problems), problems  # the refusals (and Chromium's lines about them) only
+    page.context.close()
+
+
+ATTACK = """<!doctype html><title>a page of another site</title><link rel="icon" href="data:,">
+<form id="f" method="post" action="{target}/api/memory/main/reset" enctype="text/plain">
+<input name='{{"a":"' value='"}}'></form>
+<script>
+fetch("{target}/api/memory/main/rates", {{method: "POST", mode: "no-cors", headers: {{"Content-Type": "text/plain"}},
+      body: JSON.stringify({{write_rate: 0.001}})}}).finally(() => document.getElementById("f").submit());
+</script>"""
+
+
+def attacker_site(tmp: Path, target: str) -> tuple[ThreadingHTTPServer, str]:
+    """Another site (attacker.example, resolved to loopback by the browser) whose page posts to ``target``."""
+    (tmp / "index.html").write_text(ATTACK.format(target=target))
+    server = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(SimpleHTTPRequestHandler, directory=str(tmp)))
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server, f"http://attacker.example:{server.server_address[1]}/"
+
+
+def submitted(page, target: str) -> None:
+    """Wait for the attacker page's form to have gone to ``target`` (and been answered)."""
+    page.wait_for_url(f"{target}/api/memory/main/reset", timeout=30_000)
+
+
+def test_a_cross_site_post_and_dns_rebinding_are_refused_on_plain_loopback(plain_web, browser, tmp_path):
+    """The plain local view (no TLS, no login) as users run it: another site's form POST and no-cors fetch,
+    and a page of evil.example resolved to 127.0.0.1, reach the port and are refused; the memory is unchanged."""
+    base, client = plain_web["base"], plain_web["client"]
+    server, url = attacker_site(tmp_path, base)
+    try:
+        page, _ = open_page(browser, url)
+        submitted(page, base)
+        assert "cross-site request refused" in page.inner_text("body")
+        page.context.close()
+    finally:
+        server.shutdown()
+    rebound = f"http://evil.example:{plain_web['port']}"
+    page, _ = open_page(browser, rebound)
+    assert "is not a name of this server" in page.inner_text("body")
+    out = page.evaluate("""fetch("/api/memory/main/reset", {method: "POST", body: "{}"}).then(r => r.status)""")
+    assert out == 403
+    page.context.close()
+    assert writes(client) == 30 and writes(client, field="write_rate") == 5.0
+    # the same view is usable as before from its own page: same-origin requests pass
+    status, body = client("/api/memory/main/rates", "POST", {"read_rate": 4.0})
+    assert status == 200 and json.loads(body)["read_rate"] == 4.0
+    for headers, why in (({"Origin": "http://evil.example"}, "cross-site"), ({"Origin": ""}, "cross-site"),
+                         ({"Host": "evil.example"}, "not a name")):
+        status, body = client("/api/memory/main/reset", "POST", {}, headers=headers)
+        assert status == 403 and why in json.loads(body)["error"], body
+    assert writes(client) == 30
+
+
+def test_a_cross_site_post_to_the_secure_view_is_refused_even_logged_in(web, browser, tmp_path):
+    olga = web["olga"]
+    before, before_rates = writes(olga), writes(olga, field="write_rate")
+    assert before > 0
+    server, url = attacker_site(tmp_path, web["operator"])
+    try:
+        page, _ = open_page(browser, web["operator"], login="olga")  # olga is logged in, in this browser
+        page.goto(url)
+        submitted(page, web["operator"])
+        assert "cross-site request refused" in page.inner_text("body")
+        page.context.close()
+    finally:
+        server.shutdown()
+    time.sleep(1.5)  # two polls of the memory's state by the view
+    assert writes(olga) >= before  # never reset
+    assert writes(olga, field="write_rate") == before_rates
+    status, body = olga("/", headers={"Host": "evil.example"})
+    assert status == 403 and "not a name" in json.loads(body)["error"]
+    assert Client(web["operator"], web["ca"])("/api/state")[0] == 401  # no login: nothing
+    status, body = Client(web["operator"], web["ca"])("/login", "POST", "user=olga&password=wrong-password",
+                                                      headers={"Content-Type": "application/x-www-form-urlencoded"})
+    assert status == 401 and b"wrong user or password" in body
 
 
 def test_bad_requests_get_one_line_errors_and_the_server_keeps_serving(web):
-    base = web["operator"]
+    olga = web["olga"]
     for body, status, why in (({"read_rate": -1}, 400, "read_rate"), ("not json", 400, "not JSON"),
                               ({"gamma": 1}, 400, "expected")):
-        code, out = http(f"{base}/api/memory/main/rates", "POST", body)
+        code, out = olga("/api/memory/main/rates", "POST", body)
         assert code == status and why in json.loads(out)["error"], out
-    code, out = http(f"{base}/api/memory/bad%20name/reset", "POST", {})
+    code, out = olga("/api/memory/bad%20name/reset", "POST", {})
     assert code == 400 and "memory 'bad name'" in json.loads(out)["error"]
-    assert http(f"{base}/api/frame/nosuch.jpg")[0] == 404
-    assert http(f"{base}/api/memory/main/explode", "POST", {})[0] == 404
-    assert http(f"{base}/api/cameras")[0] == 200
-    busy = base.rsplit(":", 1)[1]
+    assert olga("/api/frame/nosuch.jpg")[0] == 404
+    assert olga("/api/memory/main/explode", "POST", {})[0] == 404
+    assert olga("/api/cameras")[0] == 200
+    busy = web["operator"].rsplit(":", 1)[1]
     out = ivm("web", "-c", str(web["cfg"]), "--port", busy, timeout=60)
     assert out.returncode == 1 and "cannot listen on 127.0.0.1:" in out.stderr, out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
     out = ivm("web", "--port", "99999", timeout=60)
     assert out.returncode == 2 and "'web.port' (flag)" in out.stderr and len(out.stderr.strip().splitlines()) == 1
     out = ivm("web", "-c", str(web["cfg"]), "--identity", "nosuch", "--port", "0", timeout=60)
-    assert out.returncode == 2 and "nosuch.pem is missing" in out.stderr, out.stderr
+    assert out.returncode == 2 and "nosuch/nosuch.pem is missing" in out.stderr, out.stderr
+    missing = web["cfg"].with_name("no-users.yaml")
+    data = yaml.safe_load(web["cfg"].read_text())
+    data["web"]["users"] = str(missing.with_suffix(".json"))
+    missing.write_text(yaml.safe_dump(data))
+    out = ivm("web", "-c", str(missing), "--port", "0", timeout=60)
+    assert out.returncode == 2 and "web users file" in out.stderr and "is missing" in out.stderr, out.stderr

@@ -12,12 +12,17 @@ when it is ready), ``GET /api/state`` (memory states), ``GET /api/cameras``, ``/
 controls ``POST /api/memory/{name}/reset``, ``POST /api/memory/{name}/rates``,
 ``GET /api/memory/{name}/snapshot``, done with the server's identity: in a secure deployment
 the router refuses them unless it is an operator, and the page says so.
+
+Every route sits behind :class:`ivm.web.auth.Gate` (Host and Origin checks; with a users file, a
+login and each user's role): a route added here is covered without a line of its own.  In a
+secure deployment the view is served over HTTPS (``DIR/https/``) and needs a users file.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import html
 import json
 import socket
 import threading
@@ -28,6 +33,7 @@ from pathlib import Path
 import zenoh
 from starlette.applications import Starlette
 from starlette.concurrency import run_in_threadpool
+from starlette.middleware import Middleware
 from starlette.requests import Request
 from starlette.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from starlette.routing import Mount, Route
@@ -50,6 +56,7 @@ from shared.wire import (
 )
 
 from ..remote import client_session, refused
+from .auth import NOBODY, Gate, User, host_names, is_loopback, load_users
 from .state import WebState
 
 SERVICE = "web"
@@ -80,11 +87,24 @@ class WebService:
         sec = self.deploy.security
         return None if sec is None else (self.identity or sec.identity("web"))
 
-    def info(self) -> dict:
+    def info(self, user: User = NOBODY) -> dict:
+        """What the page shows of who it is; ``operator``: whether it shows the controls (the user's role, and
+        in a secure deployment the server's identity too)."""
         sec = self.deploy.security
         return {"robot": self.deploy.robot, "identity": self.who, "secure": sec is not None,
-                "operator": sec is None or self.who in sec.operators,
+                "user": user.name, "role": user.role,
+                "operator": user.role == "operator" and (sec is None or self.who in sec.operators),
                 "memories": [m.name for m in self.deploy.memories]}
+
+    def role_of(self, identity: str) -> str:
+        """A user's role from the identity the users file maps it to."""
+        sec = self.deploy.security
+        return "operator" if identity in (sec.operators if sec is not None else ["operator"]) else "viewer"
+
+    def users_file(self) -> str | None:
+        """The users file: ``web.users``; in a secure deployment by default ``DIR/https/users.json``."""
+        sec, users = self.deploy.security, self.deploy.web.users
+        return users or (None if sec is None else str(sec.folder() / "https" / "users.json"))
 
     # ------------------------------------------------------------------ Zenoh
     def start(self) -> None:
@@ -174,7 +194,7 @@ class WebService:
         q: asyncio.Queue = asyncio.Queue(CLIENT_QUEUE)
         self.clients.add(q)
         try:
-            yield _sse({**self.state.snapshot(), "info": self.info()})
+            yield _sse({**self.state.snapshot(), "info": self.info(getattr(request.state, "user", NOBODY))})
             while not self.stop.is_set():
                 try:
                     e = await asyncio.wait_for(q.get(), KEEPALIVE_S)
@@ -204,8 +224,8 @@ def _error(status: int, message: str) -> JSONResponse:
     return JSONResponse({"error": message}, status_code=status)
 
 
-def build_app(svc: WebService) -> Starlette:
-    """The HTTP routes over a started (or, for tests of the routes, unstarted) service."""
+def build_app(svc: WebService, tls: bool = False, users: dict[str, dict] | None = None) -> Starlette:
+    """The HTTP routes over a started (or, for tests of the routes, unstarted) service, behind the gate."""
 
     async def page(request: Request) -> Response:
         return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
@@ -224,7 +244,7 @@ def build_app(svc: WebService) -> Starlette:
         return JSONResponse({"gallery": svc.state.gallery_json()})
 
     async def api_info(request: Request) -> Response:
-        return JSONResponse(svc.info())
+        return JSONResponse(svc.info(getattr(request.state, "user", NOBODY)))
 
     async def api_timeline(request: Request) -> Response:
         return JSONResponse({"camera": request.path_params["camera"],
@@ -287,7 +307,11 @@ def build_app(svc: WebService) -> Starlette:
         yield
         svc.stop.set()
 
-    return Starlette(routes=routes, lifespan=lifespan)
+    login = (STATIC / "login.html").read_text()
+    gate = Middleware(Gate, names=host_names(svc.deploy.web.host, svc.deploy.web.names), tls=tls, users=users,
+                      role_of=svc.role_of, login_page=lambda message: login.replace(
+                          "{robot}", html.escape(svc.deploy.robot)).replace("{message}", html.escape(message)))
+    return Starlette(routes=routes, lifespan=lifespan, middleware=[gate])
 
 
 def _object(body: bytes) -> dict:
@@ -316,19 +340,33 @@ def listen_socket(host: str, port: int) -> socket.socket:
 
 
 def main(deploy: DeployConfig, identity: str | None = None) -> None:
-    """Serve the web view until SIGTERM/SIGINT."""
+    """Serve the web view until SIGTERM/SIGINT (HTTPS and a login in a secure deployment)."""
     import uvicorn
 
-    sock = listen_socket(deploy.web.host, deploy.web.port)
     svc = WebService(deploy, identity)
+    sec, web = deploy.security, deploy.web
+    users_file = svc.users_file()
+    users = load_users(users_file) if users_file else None  # a missing or bad file: one line, before listening
+    tls = {} if sec is None else {"ssl_certfile": sec.own("https", "pem"), "ssl_keyfile": sec.own("https", "key")}
+    sock = listen_socket(web.host, web.port)
     svc.start()
     try:
         host, port = sock.getsockname()[:2]
-        log(SERVICE, f"http://{host}:{port}/ (robot {deploy.robot}"
-                     + (f", identity {svc.who}" if svc.who else "") + f"): {svc.keys.score()}, "
-                     f"{svc.keys.preview()}, {svc.keys.memory('*', 'state')}")
-        config = uvicorn.Config(build_app(svc), log_level="warning", access_log=False, lifespan="on",
-                                timeout_graceful_shutdown=2)
+        scheme = "https" if tls else "http"
+        log(SERVICE, f"{scheme}://{host}:{port}/ (robot {deploy.robot}"
+                     + (f", identity {svc.who}" if svc.who else "")
+                     + (f", login: {len(users)} users of {users_file}" if users is not None else ", no login")
+                     + f"): {svc.keys.score()}, {svc.keys.preview()}, {svc.keys.memory('*', 'state')}")
+        if not is_loopback(host):
+            if not tls:
+                log(SERVICE, f"WARNING: listening on {host}, beyond loopback, over plain HTTP"
+                             + ("" if users else " with no login") + ": anyone on the network reads the cameras"
+                             + ("" if users else " and may reset the memory") + "; use a secure deployment (HTTPS, "
+                             "login) or web.host: 127.0.0.1")
+            if not web.names:
+                log(SERVICE, "WARNING: web.names is empty: only requests to a loopback name are served")
+        config = uvicorn.Config(build_app(svc, tls=bool(tls), users=users), log_level="warning", access_log=False,
+                                lifespan="on", timeout_graceful_shutdown=2, **tls)
         uvicorn.Server(config).run(sockets=[sock])
     finally:
         svc.close()

@@ -91,7 +91,7 @@ SENT_KEPT = 4096  # sequence numbers of a live camera's frames sent since the me
 def memory_last(session: zenoh.Session, keys, camera: str, timeout: float = 2.0) -> int | None:
     """The last frame of ``camera`` the memories have (-1: none), or None when no memory answered."""
     try:
-        replies = get(session, keys.memory("*", "last"), timeout=timeout, all_replies=True)
+        replies = get(session, keys.last("*", camera), timeout=timeout, all_replies=True)
     except RemoteError:
         return None
     return max(from_json(data, StreamPositions).last.get(camera, -1) for _, data in replies)
@@ -414,7 +414,9 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     cfg = deploy.settings
     encoder = build_extractor(cfg)  # the backbone, and motion channels per camera in local mode
     notify = threading.Event()
-    with service_session(deploy, SERVICE, instance_id(SERVICE)) as (session, keys):
+    # a token per camera, under it: a camera board's access control lets it declare its own cameras' only
+    tokens = [f"{instance_id(SERVICE)}/{c.name}" for c in deploy.cameras]
+    with service_session(deploy, SERVICE, tokens) as (session, keys):
         cams = [Camera(c, deploy, session, keys, notify, stop.event) for c in deploy.cameras]
 
         def status_answer(cam: Camera):

@@ -26,7 +26,7 @@ import zenoh
 from services.encoder.extract import feature_channels
 from services.memory.build import describe_memory
 from shared.config import DeployConfig, MemorySettings
-from shared.keys import Keys
+from shared.keys import Keys, check_name
 from shared.transport import (
     FRAMED,
     JSON,
@@ -208,6 +208,16 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
 
         def on_query(query: zenoh.Query) -> None:
             try:
+                one = keys.last_of(str(query.key_expr))
+                if one is not None:  # one camera's position: what a camera board may ask (for its own cameras)
+                    check_name(one[1], "camera")
+                    for w in workers.values():
+                        if one[0] in ("*", w.node.name):
+                            pos = w.positions()
+                            reply_json(query, keys.last(w.node.name, one[1]), pos.model_copy(
+                                update={"last": {c: s for c, s in pos.last.items() if c == one[1]}}))
+                    query.drop()
+                    return
                 name, op = keys.memory_op_of(str(query.key_expr))
                 if op == "last" and (name == "*" or name in workers):  # an encoder (re)connecting: quick
                     for w in workers.values():

@@ -130,24 +130,26 @@ function showMemories(list) {
       if (!box.querySelector(".memory")) box.replaceChildren();
       el = document.createElement("div");
       el.className = "memory"; el.id = "mem-" + m.name; el.dataset.memory = m.name;
-      el.innerHTML = `<h2></h2><table></table><div class="controls">
+      el.innerHTML = `<h2></h2><table></table>` + (!info.operator ? "" : `<div class="controls">
         <button class="reset">reset</button>
         <a class="button snapshot" download>snapshot</a>
         <label>γr <input type="number" class="read" step="0.5" min="0.1"></label>
         <label>γw <input type="number" class="write" step="0.5" min="0.1"></label>
-        <button class="rates">set rates</button></div>`;
+        <button class="rates">set rates</button></div>`);
       $("h2", el).textContent = m.name;
-      $(".snapshot", el).href = `/api/memory/${encodeURIComponent(m.name)}/snapshot`;
-      $(".snapshot", el).addEventListener("click", ev => { ev.preventDefault(); snapshot(m.name); });
-      $(".reset", el).addEventListener("click", () => control(m.name, "reset", {}));
-      $(".rates", el).addEventListener("click", () => {
-        const body = {};
-        const r = $(".read", el).value, w = $(".write", el).value;
-        if (r) body.read_rate = Number(r);
-        if (w) body.write_rate = Number(w);
-        control(m.name, "rates", body);
-      });
       box.append(el);
+      if (info.operator) {  // a viewer gets no controls (and the server refuses its requests anyway)
+        $(".snapshot", el).href = `/api/memory/${encodeURIComponent(m.name)}/snapshot`;
+        $(".snapshot", el).addEventListener("click", ev => { ev.preventDefault(); snapshot(m.name); });
+        $(".reset", el).addEventListener("click", () => control(m.name, "reset", {}));
+        $(".rates", el).addEventListener("click", () => {
+          const body = {};
+          const r = $(".read", el).value, w = $(".write", el).value;
+          if (r) body.read_rate = Number(r);
+          if (w) body.write_rate = Number(w);
+          control(m.name, "rates", body);
+        });
+      }
     }
     el.dataset.writes = m.writes;
     $("table", el).innerHTML = row("n (cubes)", `${m.n} × ${m.shape.join("×")}`) + row("writes", m.writes)
@@ -192,7 +194,9 @@ function connect() {
     info = s.info;
     $("#robot").textContent = info.robot;
     document.title = `ivm: ${info.robot}`;
-    $("#who").textContent = info.secure ? `identity ${info.identity}${info.operator ? " (operator)" : ""}` : "";
+    $("#who").textContent = (info.user ? `${info.user} (${info.role}) · ` : "")
+      + (info.secure ? `identity ${info.identity}${info.operator ? " (operator)" : ""}` : "");
+    $("#logout").hidden = !info.user;
     for (const cam of s.cameras) {
       const c = camera(cam.name);
       c.points = [];

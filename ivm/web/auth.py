@@ -1,0 +1,256 @@
+"""The web view's gate: who may ask what, and from where (an ASGI middleware over every route).
+
+* **Host**: a request whose ``Host`` is not one of the configured names is refused (DNS
+  rebinding: a page of ``evil.example`` resolved to 127.0.0.1 still says ``Host: evil.example``).
+* **Origin**: every state-changing request (any method but GET, HEAD, OPTIONS) must carry an
+  ``Origin`` equal to this server's own (``scheme://Host``); a browser always sends it on a
+  cross-site POST and a page cannot forge it.  A cross-site fetch of ``/api/`` (``Sec-Fetch-Site:
+  cross-site``) is refused too.  Both hold with or without a login, on loopback as well.
+* **Login** (with a users file, always in a secure deployment): people log in at ``/login`` with a
+  password checked against its scrypt hash; the session is a random token in a cookie that is
+  HttpOnly, SameSite=Strict and, over TLS, Secure (``__Host-`` prefixed).  Every route but the
+  login page needs a session.
+* **Role**: each user is mapped to an identity; an operator's may change the memory, a viewer's
+  not: every state-changing request and every route of ``OPERATOR_GETS`` needs the operator role,
+  unless its path is in ``VIEWER_MAY``.
+
+A route added later is covered by all of it without a line of its own: the gate sits in front of
+the whole app.  The users file (``ivm web-user FILE NAME --identity IDENTITY``) is JSON:
+``{"users": {NAME: {"identity": ..., "hash": "scrypt$N$r$p$SALT$HASH"}}}``, mode 0600.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import hmac
+import ipaddress
+import json
+import secrets
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import parse_qs
+
+from starlette.requests import Request
+from starlette.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from shared.files import write_atomically
+from shared.keys import check_name
+
+SCRYPT = {"n": 2**14, "r": 8, "p": 1}  # 16 MiB and ~50 ms a try: the cost of every password guess
+SESSION_S = 12 * 3600  # a login lasts this long
+MAX_SESSIONS = 1000  # beyond, the oldest is dropped
+SAFE = frozenset({"GET", "HEAD", "OPTIONS"})
+# reachable without a session (the Host and Origin checks still hold)
+OPEN_PATHS = frozenset({"/login", "/static/style.css"})
+OPERATOR_GETS = ("/api/memory/{}/snapshot",)  # reads that copy out the memory: operators only
+VIEWER_MAY = frozenset({"/logout"})  # state-changing paths a viewer may use
+FAILED_LOGIN_DELAY_S = 1.0
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
+
+
+def hash_password(password: str) -> str:
+    """A scrypt hash with a random salt, as ``scrypt$N$r$p$SALT$HASH`` (base64)."""
+    if len(password) < 8:
+        raise ValueError("password: at least 8 characters")
+    salt = secrets.token_bytes(16)
+    digest = hashlib.scrypt(password.encode(), salt=salt, dklen=32, **SCRYPT)
+    b64 = base64.b64encode
+    return f"scrypt${SCRYPT['n']}${SCRYPT['r']}${SCRYPT['p']}${b64(salt).decode()}${b64(digest).decode()}"
+
+
+def check_password(password: str, stored: str) -> bool:
+    """Whether ``password`` matches a ``hash_password`` string (constant-time compare)."""
+    try:
+        kind, n, r, p, salt, digest = stored.split("$")
+        if kind != "scrypt":
+            return False
+        got = hashlib.scrypt(password.encode(), salt=base64.b64decode(salt), n=int(n), r=int(r), p=int(p),
+                             dklen=len(base64.b64decode(digest)))
+    except (ValueError, TypeError):
+        return False
+    return hmac.compare_digest(got, base64.b64decode(digest))
+
+
+@dataclass(frozen=True)
+class User:
+    """Who is asking: ``name`` None when the view has no login (plain, loopback); ``role`` operator or viewer."""
+
+    name: str | None
+    identity: str | None
+    role: str
+
+
+NOBODY = User(None, None, "operator")  # no users file: as before, whoever reaches the port (the Origin check holds)
+
+
+def load_users(path: str | Path) -> dict[str, dict]:
+    """The users file: name -> {"identity", "hash"}; ValueError in one line when it is not one."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+        users = data["users"]
+        for name, u in users.items():
+            check_name(name, "user")
+            check_name(u["identity"], "identity")
+            if not str(u["hash"]).startswith("scrypt$"):
+                raise ValueError(f"user {name!r}: not a scrypt hash")
+    except FileNotFoundError:
+        raise ValueError(f"web users file {path} is missing (make it with `ivm web-user {path} NAME "
+                         "--identity viewer`)") from None
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"web users file {path}: not a users file of `ivm web-user` ({e})") from None
+    return users
+
+
+def set_user(path: str | Path, name: str, identity: str | None, password: str | None) -> None:
+    """Add or change a user (``password`` hashed here), or remove it (``identity`` None); the file is 0600."""
+    path = Path(path)
+    users = load_users(path) if path.exists() else {}
+    check_name(name, "user")
+    if identity is None:
+        if users.pop(name, None) is None:
+            raise ValueError(f"user {name!r}: not in {path}")
+    else:
+        users[name] = {"identity": check_name(identity, "identity"), "hash": hash_password(password or "")}
+    write_atomically(path, (json.dumps({"users": users}, indent=1, sort_keys=True) + "\n").encode())
+
+
+def is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+def host_names(bound: str, names: Iterable[str]) -> set[str]:
+    """The names a request's Host may carry: the configured ones, loopback's, and the bound address."""
+    out = {*LOOPBACK_NAMES, *(n.lower() for n in names)}
+    if bound not in ("0.0.0.0", "::", ""):
+        out.add(bound.lower())
+    return out
+
+
+def _hostname(host: str) -> str:
+    """``Host`` without its port: ``[::1]:80`` -> ``::1``, ``a.b:80`` -> ``a.b``."""
+    host = host.strip().lower()
+    if host.startswith("["):
+        return host[1:].split("]", 1)[0]
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+class Sessions:
+    """Logged-in sessions: a random token -> (user, expiry); bounded, in memory (a restart logs everyone out)."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self.clock = clock
+        self.by_token: dict[str, tuple[User, float]] = {}
+
+    def open(self, user: User) -> str:
+        token = secrets.token_urlsafe(32)
+        if len(self.by_token) >= MAX_SESSIONS:
+            self.by_token.pop(next(iter(self.by_token)))
+        self.by_token[token] = (user, self.clock() + SESSION_S)
+        return token
+
+    def user(self, token: str | None) -> User | None:
+        got = self.by_token.get(token or "")
+        if got is None or got[1] < self.clock():
+            self.by_token.pop(token or "", None)
+            return None
+        return got[0]
+
+    def close(self, token: str | None) -> None:
+        self.by_token.pop(token or "", None)
+
+
+def _refuse(status: int, message: str) -> JSONResponse:
+    return JSONResponse({"error": message}, status_code=status)
+
+
+class Gate:
+    """The ASGI middleware in front of every route (see the module's docstring)."""
+
+    def __init__(self, app: ASGIApp, *, names: set[str], tls: bool, users: dict[str, dict] | None,
+                 role_of: Callable[[str], str], login_page: Callable[[str], str]) -> None:
+        self.app, self.names, self.tls, self.users = app, names, tls, users
+        self.role_of, self.login_page = role_of, login_page
+        self.sessions = Sessions()
+        self.cookie = "__Host-ivm_session" if tls else "ivm_session"
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        request = Request(scope, receive)
+        response = self.check(request)
+        if response is None and request.url.path in ("/login", "/logout") and request.method == "POST":
+            response = await (self.login(request) if request.url.path == "/login" else self.logout(request))
+        if response is None and request.url.path == "/login":
+            response = HTMLResponse(self.login_page(""), headers={"Cache-Control": "no-store"})
+        if response is not None:
+            await response(scope, receive, send)
+            return
+        await self.app(scope, receive, send)
+
+    def check(self, request: Request) -> Response | None:
+        """A refusal, or None with ``request.state.user`` set."""
+        host = request.headers.get("host", "")
+        if _hostname(host) not in self.names:
+            return _refuse(403, f"Host {host!r} is not a name of this server (web.names: "
+                                f"{', '.join(sorted(self.names))})")
+        scheme = "https" if self.tls else "http"
+        path, method = request.url.path, request.method
+        if method not in SAFE:
+            origin = request.headers.get("origin")
+            if origin != f"{scheme}://{host}":
+                return _refuse(403, f"cross-site request refused: Origin {origin!r}, this server is "
+                                    f"{scheme}://{host}")
+        elif path.startswith("/api/") and request.headers.get("sec-fetch-site") in ("cross-site", "same-site"):
+            return _refuse(403, "cross-site request refused (Sec-Fetch-Site)")
+        if self.users is None:
+            request.state.user = NOBODY
+            return None
+        if path in OPEN_PATHS:
+            return None
+        user = self.sessions.user(request.cookies.get(self.cookie))
+        if user is None:
+            if method in SAFE and not path.startswith("/api/"):
+                return RedirectResponse("/login", status_code=303)
+            return _refuse(401, "log in first (/login)")
+        request.state.user = user
+        operator_only = (method not in SAFE and path not in VIEWER_MAY) or any(
+            _matches(path, p) for p in OPERATOR_GETS)
+        if operator_only and user.role != "operator":
+            return _refuse(403, f"user {user.name!r} ({user.identity}, a viewer) may not do this")
+        return None
+
+    async def login(self, request: Request) -> Response:
+        form = parse_qs((await request.body()).decode("utf-8", "replace"))
+        name, password = form.get("user", [""])[0], form.get("password", [""])[0]
+        entry = (self.users or {}).get(name)
+        if entry is None or not check_password(password, entry["hash"]):
+            import asyncio
+            await asyncio.sleep(FAILED_LOGIN_DELAY_S)  # every wrong guess costs the guesser a second
+            return HTMLResponse(self.login_page("wrong user or password"), status_code=401,
+                                headers={"Cache-Control": "no-store"})
+        user = User(name, entry["identity"], self.role_of(entry["identity"]))
+        response = RedirectResponse("/", status_code=303)
+        response.set_cookie(self.cookie, self.sessions.open(user), max_age=SESSION_S, path="/", httponly=True,
+                            secure=self.tls, samesite="strict")
+        return response
+
+    async def logout(self, request: Request) -> Response:
+        self.sessions.close(request.cookies.get(self.cookie))
+        response = RedirectResponse("/login", status_code=303)
+        response.delete_cookie(self.cookie, path="/", httponly=True, secure=self.tls, samesite="strict")
+        return response
+
+
+def _matches(path: str, pattern: str) -> bool:
+    """``/api/memory/main/snapshot`` matches ``/api/memory/{}/snapshot`` (``{}``: one path segment)."""
+    a, b = path.split("/"), pattern.split("/")
+    return len(a) == len(b) and all(q == "{}" or p == q for p, q in zip(a, b, strict=True))
