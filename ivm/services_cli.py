@@ -97,8 +97,8 @@ def cmd_ros2(args: argparse.Namespace) -> None:
 
 
 def cmd_router(args: argparse.Namespace) -> None:
-    """The router; in a secure deployment SIGHUP (``systemctl reload``) re-reads ``revoked.txt``: the session is
-    reopened under the new access control, which drops every client's link (they reconnect at once)."""
+    """The router; in a secure deployment SIGHUP (``systemctl kill -s HUP ivm@router``) re-reads ``revoked.txt``:
+    the session is reopened under the new access control, which drops every client's link (they reconnect)."""
     import threading
 
     from shared.keys import Keys
@@ -187,7 +187,7 @@ def cmd_certs(args: argparse.Namespace) -> None:
     if args.revoke:
         names = revoke(args.dir, args.revoke)
         print(f"ivm certs: {args.dir}/revoked.txt: {', '.join(names)}; the router refuses them once it reloads "
-              "(kill -HUP its pid, or systemctl reload ivm@router)")
+              "(kill -HUP its pid, or systemctl kill -s HUP ivm@router)")
         return
     ca_dir = args.ca_dir or default_ca_dir(args.dir)
     names = make_certs(args.dir, boards=args.board or [], hosts=args.host or [], days=args.days,
@@ -381,7 +381,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                      f"-e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}")
             print(f"  try:     ivm watch {where}   |   ivm memory state {where}")
             if args.web:
-                print(f"  web:     http://{deploy.web.host}:{deploy.web.port}/" if deploy.web.port else
+                scheme = "https" if deploy.security else "http"  # a secure view: HTTPS and a login
+                print(f"  web:     {scheme}://{deploy.web.host}:{deploy.web.port}/" if deploy.web.port else
                       f"  web:     see {run_dir}/web.log for its port")
             print(f"  logs:    {run_dir}   (Ctrl-C stops everything)", flush=True)
             quiet_since: float | None = None

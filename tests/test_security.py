@@ -26,7 +26,7 @@ from ivm.bench_pipeline import free_port
 from shared.certs import make_certs
 from shared.config import ConfigError, ZenohSettings, load_deploy
 from shared.keys import Keys
-from shared.security import access_control
+from shared.security import access_control, access_table
 from shared.transport import RemoteError, deploy_config, get, zenoh_config
 from shared.wire import CameraStatus, MemoryState, RatesRequest, RecentScores, StreamPositions, from_json, to_json
 from tests.test_services import IVM, ivm
@@ -203,6 +203,45 @@ def test_the_access_control_gives_a_camera_board_its_own_cameras_only():
     assert sorted(viewer_queries) == ["ivm/rover1/memory/*/state", "ivm/rover1/scorer/*/top",
                                       "ivm/rover1/scorer/*/window"]
     assert "operator-in" in policy["identity-operator"] and "operator-in" not in policy["identity-viewer"]
+
+
+def test_the_readme_table_of_who_may_do_what_is_the_routers_rules():
+    """deploy/README.md's table is rendered from the rules the router of main-board.yaml uses, row by row."""
+    deploy = load_deploy(ROOT / "deploy/secure/robot/main-board.yaml", environ={})
+    keys = Keys(deploy.robot, deploy.prefix)
+    readme = (ROOT / "deploy/README.md").read_text()
+    begin = "<!-- access-table: deploy/secure/robot/main-board.yaml -->\n"
+    shown = readme[readme.index(begin) + len(begin):readme.index("<!-- end access-table -->")]
+    assert shown == access_table(deploy.security, keys)  # `ivm access -c FILE` renders it
+    out = ivm("access", "-c", str(ROOT / "deploy/secure/robot/main-board.yaml"))
+    assert out.returncode == 0 and out.stdout == shown, out.stderr
+    rows = {r.split(" | ")[0].strip("| "): r.split(" | ")[1:] for r in shown.splitlines()[2:]}
+    assert list(rows) == ["every identity", "memory", "scorer", "viewer", "operator", "front-board", "arm-board"]
+    send = {who: cells[0] for who, cells in rows.items()}
+    receive = {who: cells[1].rstrip(" |") for who, cells in rows.items()}
+    assert send["every identity"] == "`declare_liveliness_subscriber` alive/**; `liveliness_query` alive/**"
+    assert send["arm-board"] == ("`put` camera/arm/{features,image,preview,status}; `declare_queryable` "
+                                 "camera/arm/status; `reply` camera/arm/status; `declare_subscriber` "
+                                 "camera/arm/{image,raw,status}; `liveliness_token` alive/encoder/*/arm; "
+                                 "`query` memory/*/last/arm")
+    assert receive["arm-board"] == ("`put` camera/arm/{image,raw,status}; `query` camera/arm/status; `reply` "
+                                    "memory/*/last/arm")
+    assert "front" in send["front-board"] and "rear" in send["front-board"] and "arm" not in send["front-board"]
+    assert send["viewer"] == ("`query` memory/*/state, scorer/*/{top,window}; `declare_subscriber` "
+                              "camera/*/{event,preview,score,status}; `liveliness_token` alive/web/**")
+    assert "memory/**" not in send["viewer"] + receive["viewer"]
+    assert send["operator"].startswith("`query` camera/*/status, memory/**, memory/*/state, scorer/**")
+    assert send["memory"] == ("`declare_subscriber` camera/*/features; `put` camera/*/raw; `declare_queryable` "
+                              "memory/**; `reply` memory/**; `liveliness_token` alive/memory/**")
+    assert receive["memory"] == "`put` camera/*/features; `query` memory/**"
+    assert send["scorer"] == ("`declare_subscriber` camera/*/raw; `put` camera/*/{event,score}; `declare_queryable` "
+                              "scorer/**; `reply` scorer/**; `query` memory/*/recent; `liveliness_token` "
+                              "alive/scorer/**")
+    assert receive["scorer"] == "`put` camera/*/raw; `query` scorer/**; `reply` memory/*/recent"
+    # a revoked identity: its own row, every message denied, and in no other rule's subjects
+    revoked = access_table(deploy.security, keys, ["arm-board"]).splitlines()
+    assert "| arm-board (revoked) | nothing: every message denied | nothing: every message denied |" in revoked
+    assert not any(r.startswith("| arm-board |") for r in revoked)
 
 
 def test_the_secure_robot_files_give_every_process_a_zenoh_config(tmp_path):
@@ -449,11 +488,11 @@ def test_a_revoked_board_is_refused_once_the_router_reloads(tmp_path):
         got: list[bytes] = []
         with session_as(ep, folder, "memory") as memory, session_as(ep, folder, "camfront") as board:
             memory.declare_subscriber(keys.features("*"), lambda s: got.append(s.payload.to_bytes()))
-            memory.declare_queryable(keys.memory("main", "last"),
-                                     lambda q: q.reply(keys.memory("main", "last"), b'{"last": {}}'))
+            memory.declare_queryable(keys.last("main", "*"), lambda q: q.reply(
+                keys.last("main", keys.last_of(str(q.key_expr))[1]), b'{"last": {}}'))
             time.sleep(0.5)
             board.put(keys.features("front"), b"before")
-            assert len(list(board.get(keys.memory("*", "last"), timeout=5))) == 1
+            assert len(list(board.get(keys.last("*", "front"), timeout=5))) == 1
             out = ivm("certs", str(folder), "--revoke", "camfront")
             assert out.returncode == 0 and "camfront" in (folder / "revoked.txt").read_text(), out.stderr
             router.send_signal(signal.SIGHUP)
@@ -462,16 +501,16 @@ def test_a_revoked_board_is_refused_once_the_router_reloads(tmp_path):
             assert "routing on" in line and "revoked: camfront" in line, line
             time.sleep(2.0)  # both clients are back on the reloaded router (they reconnect by themselves)
             t0 = time.monotonic()
-            assert list(board.get(keys.memory("*", "last"), timeout=5)) == []  # no reply, at once
+            assert list(board.get(keys.last("*", "front"), timeout=5)) == []  # no reply, at once
             assert time.monotonic() - t0 < 2
             board.put(keys.features("front"), b"after")
             with session_as(ep, folder, "camfront") as again:  # a new session of the board: the same
                 again.put(keys.features("front"), b"again")
-                assert list(again.get(keys.memory("*", "last"), timeout=5)) == []
+                assert list(again.get(keys.last("*", "front"), timeout=5)) == []
             with session_as(ep, folder, "encoder") as other:  # another board goes on, to the reconnected memory
                 time.sleep(0.5)
                 other.put(keys.features("rear"), b"other")
-                assert len(list(other.get(keys.memory("*", "last"), timeout=5))) == 1
+                assert len(list(other.get(keys.last("*", "rear"), timeout=5))) == 1
             time.sleep(1.0)
         assert got == [b"before", b"other"]
     finally:

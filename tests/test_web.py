@@ -14,6 +14,7 @@ import json
 import os
 import shutil
 import ssl
+import stat
 import subprocess
 import threading
 import time
@@ -134,6 +135,30 @@ def test_a_slow_browser_loses_events_and_nobody_else_waits():
     svc.clients = {slow, fast}
     svc._fan_out([{"type": "score", "seq": i} for i in range(CLIENT_QUEUE + 10)])
     assert slow.qsize() == CLIENT_QUEUE and fast.qsize() == CLIENT_QUEUE + 10 and svc.dropped_events == 10
+
+
+def test_web_users_are_scrypt_hashed_in_a_0600_file_and_checked(tmp_path):
+    from ivm.web.auth import check_password, exposure_warnings, host_names, load_users
+    users = tmp_path / "users.json"
+    add_users(users)
+    assert stat.S_IMODE(users.stat().st_mode) == 0o600
+    loaded = load_users(users)
+    assert {u: e["identity"] for u, e in loaded.items()} == {"olga": "operator", "victor": "viewer"}
+    assert PASSWORDS["olga"] not in users.read_text() and loaded["olga"]["hash"].startswith("scrypt$16384$8$1$")
+    assert check_password(PASSWORDS["olga"], loaded["olga"]["hash"])
+    assert not check_password(PASSWORDS["victor"], loaded["olga"]["hash"]) and not check_password("x", "garbage")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    short = subprocess.run([*IVM, "web-user", str(users), "mallory", "--identity", "operator"], input="short\n",
+                           env=env, capture_output=True, text=True, timeout=60)
+    assert short.returncode == 2 and "at least 8 characters" in short.stderr and "mallory" not in users.read_text()
+    gone = subprocess.run([*IVM, "web-user", str(users), "victor", "--remove"], env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert gone.returncode == 0 and list(load_users(users)) == ["olga"]
+    assert host_names("0.0.0.0", ["Main-Board.local"]) == {"localhost", "127.0.0.1", "::1", "main-board.local"}
+    assert exposure_warnings("127.0.0.1", False, False, []) == exposure_warnings("::1", False, False, []) == []
+    [loud] = exposure_warnings("0.0.0.0", False, False, ["main-board.local"])
+    assert loud.startswith("WARNING: listening on 0.0.0.0, beyond loopback, over plain HTTP with no login")
+    assert exposure_warnings("10.0.0.1", True, True, ["main-board.local"]) == []
 
 
 # ---------------------------------------------------------------------------- in a real browser

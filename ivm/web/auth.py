@@ -47,7 +47,7 @@ SAFE = frozenset({"GET", "HEAD", "OPTIONS"})
 # reachable without a session (the Host and Origin checks still hold)
 OPEN_PATHS = frozenset({"/login", "/static/style.css"})
 OPERATOR_GETS = ("/api/memory/{}/snapshot",)  # reads that copy out the memory: operators only
-VIEWER_MAY = frozenset({"/logout"})  # state-changing paths a viewer may use
+VIEWER_MAY = ("/logout",)  # state-changing paths a viewer may use (``{}``: any one path segment)
 FAILED_LOGIN_DELAY_S = 1.0
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 
@@ -124,6 +124,20 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
         return host == "localhost"
+
+
+def exposure_warnings(host: str, tls: bool, login: bool, names: Iterable[str]) -> list[str]:
+    """The loud lines a view listening on ``host`` logs at start: beyond loopback without TLS (or a login)."""
+    if is_loopback(host):
+        return []
+    out = []
+    if not tls:
+        out.append(f"WARNING: listening on {host}, beyond loopback, over plain HTTP" + ("" if login else
+                   " with no login") + ": anyone on the network reads the cameras" + ("" if login else
+                   " and may reset the memory") + "; use a secure deployment (HTTPS, login) or web.host: 127.0.0.1")
+    if not list(names):
+        out.append("WARNING: web.names is empty: only requests to a loopback name are served")
+    return out
 
 
 def host_names(bound: str, names: Iterable[str]) -> set[str]:
@@ -222,7 +236,7 @@ class Gate:
                 return RedirectResponse("/login", status_code=303)
             return _refuse(401, "log in first (/login)")
         request.state.user = user
-        operator_only = (method not in SAFE and path not in VIEWER_MAY) or any(
+        operator_only = (method not in SAFE and not any(_matches(path, p) for p in VIEWER_MAY)) or any(
             _matches(path, p) for p in OPERATOR_GETS)
         if operator_only and user.role != "operator":
             return _refuse(403, f"user {user.name!r} ({user.identity}, a viewer) may not do this")

@@ -56,7 +56,7 @@ from shared.wire import (
 )
 
 from ..remote import client_session, refused
-from .auth import NOBODY, Gate, User, host_names, is_loopback, load_users
+from .auth import NOBODY, Gate, User, exposure_warnings, host_names, load_users
 from .state import WebState
 
 SERVICE = "web"
@@ -357,14 +357,8 @@ def main(deploy: DeployConfig, identity: str | None = None) -> None:
                      + (f", identity {svc.who}" if svc.who else "")
                      + (f", login: {len(users)} users of {users_file}" if users is not None else ", no login")
                      + f"): {svc.keys.score()}, {svc.keys.preview()}, {svc.keys.memory('*', 'state')}")
-        if not is_loopback(host):
-            if not tls:
-                log(SERVICE, f"WARNING: listening on {host}, beyond loopback, over plain HTTP"
-                             + ("" if users else " with no login") + ": anyone on the network reads the cameras"
-                             + ("" if users else " and may reset the memory") + "; use a secure deployment (HTTPS, "
-                             "login) or web.host: 127.0.0.1")
-            if not web.names:
-                log(SERVICE, "WARNING: web.names is empty: only requests to a loopback name are served")
+        for line in exposure_warnings(host, bool(tls), users is not None, web.names):
+            log(SERVICE, line)
         config = uvicorn.Config(build_app(svc, tls=bool(tls), users=users), log_level="warning", access_log=False,
                                 lifespan="on", timeout_graceful_shutdown=2, **tls)
         uvicorn.Server(config).run(sockets=[sock])
