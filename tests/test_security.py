@@ -513,6 +513,10 @@ def test_a_revoked_board_is_refused_once_the_router_reloads(tmp_path):
                 assert len(list(other.get(keys.last("*", "rear"), timeout=5))) == 1
             time.sleep(1.0)
         assert got == [b"before", b"other"]
+        before = (folder / "camfront" / "camfront.pem").read_bytes()
+        out = ivm("certs", str(folder), "--board", "camfront")  # a rotation issues nothing to a revoked name
+        assert out.returncode == 0 and "camfront" not in out.stdout.splitlines()[0].split("): ")[-1]
+        assert (folder / "camfront" / "camfront.pem").read_bytes() == before
     finally:
         router.terminate()
         router.wait(30)

@@ -1,6 +1,7 @@
 # (a') One machine, secure: mutual TLS and access control on loopback.
-#   ivm certs certs/                                   # once: a CA and an identity per process and role
+#   ivm certs certs/                                   # once: a CA (its keys in certs-ca/), certs/NAME/ per identity
 #   IVM_CERTS=certs/ ivm up -c deploy/secure/local.yaml
+#   ivm web-user certs/https/users.json olga --identity operator   # then: ... ivm up -c ... --web (HTTPS, login)
 #   IVM_CERTS=certs/ ivm memory state -c deploy/secure/local.yaml --identity viewer
 #   IVM_CERTS=certs/ ivm memory reset -c deploy/secure/local.yaml --identity operator
 # ivm up starts a router that listens only on tls/127.0.0.1:7447 and accepts only clients holding a

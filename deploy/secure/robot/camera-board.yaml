@@ -1,6 +1,7 @@
 # (b') A robot, secure: a camera board runs the encoder for its cameras, a TLS client of the main board.
 #   IVM_CERTS=/etc/ivm/certs ivm up -c deploy/secure/robot/camera-board.yaml
-# /etc/ivm/certs holds ca.pem and this board's front-board.pem and front-board.key (mode 0600), nothing more.
+# /etc/ivm/certs holds ca.pem and this board's folder front-board/ (front-board.pem, front-board.key; 0700/0600),
+# nothing more.
 # The router lets front-board publish only the cameras main-board.yaml lists for it (front, rear).
 # The router's certificate must name the address used below (`ivm certs ... --host main-board.local`).
 robot: rover1

@@ -1,6 +1,7 @@
 # (b') A robot, secure: the main board runs the router, the memory and the scorer.
 #   ivm certs /etc/ivm/certs --board front-board --board arm-board --host main-board.local --host 10.0.0.1
-#   (on a workstation; then copy to each board ca.pem and that board's NAME.pem/NAME.key only, never ca.key)
+#   (on a workstation; the CA keys stay in /etc/ivm/certs-ca/ there; copy to each board ca.pem and that board's
+#   own folder NAME/ only)
 #   IVM_CERTS=/etc/ivm/certs ivm up -c deploy/secure/robot/main-board.yaml
 # The router listens on every interface, but only for TLS with a client certificate of this robot's CA,
 # and its access control (shared/security.py) decides per identity what may pass:
