@@ -46,7 +46,8 @@ def add_zenoh_file_flags(g) -> None:
 
 def add_identity_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--identity", metavar="NAME", help="secure deployments: use this identity's certificate "
-                   "(NAME.pem/NAME.key of $IVM_CERTS), e.g. operator or viewer (default security.identities.client)")
+                   "(NAME/NAME.pem, NAME/NAME.key of $IVM_CERTS), e.g. operator or viewer "
+                   "(default security.identities.client)")
 
 
 def add_camera_flag(p: argparse.ArgumentParser) -> None:
@@ -96,24 +97,34 @@ def cmd_ros2(args: argparse.Namespace) -> None:
 
 
 def cmd_router(args: argparse.Namespace) -> None:
+    """The router; in a secure deployment SIGHUP (``systemctl kill -s HUP ivm@router``) re-reads ``revoked.txt``:
+    the session is reopened under the new access control, which drops every client's link (they reconnect)."""
+    import threading
 
     from shared.keys import Keys
     from shared.transport import StopFlag, deploy_config, instance_id, log, open_session
     deploy = deploy_from(args)
     listen = args.listen or deploy.router or ["tcp/127.0.0.1:7447"]
-    conf = deploy_config(deploy, "router", listen=listen)
     stop = StopFlag().install()
-    with open_session(conf, "router") as session:
-        token = session.liveliness().declare_token(Keys(deploy.robot, deploy.prefix).alive("router",
-                                                                                            instance_id("router")))
-        sec = deploy.security
-        log("router", f"routing on {', '.join(listen)}" + ("" if sec is None else (
-            f"; mutual TLS (CA {sec.folder() / 'ca.pem'})" + (", user/password" if sec.passwords else "")
-            + f", access control: operators {', '.join(sec.operators)}, viewers {', '.join(sec.viewers)}, camera "
-            f"boards {', '.join(f'{b} ({chr(44).join(c)})' for b, c in sec.boards.items())}")))
-        while not stop.wait(0.5):
-            pass
-        token.undeclare()
+    reload = threading.Event()
+    signal.signal(signal.SIGHUP, lambda *_: reload.set())
+    sec = deploy.security
+    while not stop:
+        conf = deploy_config(deploy, "router", listen=listen)  # a bad revoked.txt: one line, and no router
+        with open_session(conf, "router") as session:
+            token = session.liveliness().declare_token(Keys(deploy.robot, deploy.prefix).alive(
+                "router", instance_id("router")))
+            log("router", f"routing on {', '.join(listen)}" + ("" if sec is None else (
+                f"; mutual TLS (CA {sec.folder() / 'ca.pem'})" + (", user/password" if sec.passwords else "")
+                + f", access control: operators {', '.join(sec.operators)}, viewers {', '.join(sec.viewers)}, camera "
+                f"boards {', '.join(f'{b} ({chr(44).join(c)})' for b, c in sec.boards.items())}; revoked: "
+                f"{', '.join(sec.revoked()) or 'none'}")))
+            while not stop.wait(0.2) and not reload.is_set():
+                pass
+            token.undeclare()
+        if reload.is_set() and not stop:
+            reload.clear()
+            log("router", "reloading (SIGHUP): the revoked identities and the access control read again")
 
 
 def cmd_memory(args: argparse.Namespace) -> None:
@@ -139,12 +150,51 @@ def cmd_web(args: argparse.Namespace) -> None:
     main(deploy_from(args, extra={"web.port": args.port, "web.host": args.host}), identity=args.identity)
 
 
+def cmd_web_user(args: argparse.Namespace) -> None:
+    """Add, change or remove a person of the web view's users file (the password read from stdin, or asked)."""
+    import getpass
+
+    from .web.auth import set_user
+    if args.remove:
+        set_user(args.file, args.name, None, None)
+        print(f"ivm web-user: {args.file}: {args.name} removed")
+        return
+    if not args.identity:
+        raise ValueError("web-user: give --identity (viewer, operator, ...: what this person may do) or --remove")
+    if sys.stdin.isatty():
+        password = getpass.getpass(f"password for {args.name}: ")
+        if getpass.getpass("again: ") != password:
+            raise ValueError("web-user: the two passwords differ")
+    else:
+        password = sys.stdin.readline().rstrip("\n")
+    set_user(args.file, args.name, args.identity, password)
+    print(f"ivm web-user: {args.file}: {args.name} as {args.identity} (scrypt hash; the web view reads it at start)")
+
+
+def cmd_access(args: argparse.Namespace) -> None:
+    """Print the table of who may do what, rendered from the access rules the router of this config would use."""
+    from shared.keys import Keys
+    from shared.security import access_table
+    deploy = deploy_from(args)
+    if deploy.security is None:
+        raise ValueError("access: not a secure deployment (no security: section): everything is allowed")
+    revoked = deploy.security.revoked() if deploy.security.certs else []
+    print(access_table(deploy.security, Keys(deploy.robot, deploy.prefix), revoked), end="")
+
+
 def cmd_certs(args: argparse.Namespace) -> None:
-    from shared.certs import make_certs
+    from shared.certs import default_ca_dir, make_certs, revoke
+    if args.revoke:
+        names = revoke(args.dir, args.revoke)
+        print(f"ivm certs: {args.dir}/revoked.txt: {', '.join(names)}; the router refuses them once it reloads "
+              "(kill -HUP its pid, or systemctl kill -s HUP ivm@router)")
+        return
+    ca_dir = args.ca_dir or default_ca_dir(args.dir)
     names = make_certs(args.dir, boards=args.board or [], hosts=args.host or [], days=args.days,
-                       new_ca=args.new_ca, passwords=args.passwords)
-    print(f"ivm certs: {args.dir}: ca.pem, ca.key (keep ca.key off the robot) and for each identity NAME.pem, "
-          f"NAME.key (mode 0600){', NAME.password and users.txt' if args.passwords else ''}: {', '.join(names)}")
+                       new_ca=args.new_ca, passwords=args.passwords, ca_dir=ca_dir)
+    print(f"ivm certs: {ca_dir}: ca.key, web-ca.key (keep them off the robot); {args.dir}: ca.pem, web-ca.pem and "
+          f"for each identity NAME/ (mode 0700: NAME.pem, NAME.key"
+          f"{', NAME.password' if args.passwords else ''}): {', '.join(names)}, and https/ (the web view's HTTPS)")
     print(f"  start: IVM_CERTS={args.dir} ivm up -c deploy/secure/local.yaml;  rotate: run this again before "
           f"{args.days} days pass (--new-ca replaces the CA too)")
 
@@ -331,7 +381,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                      f"-e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}")
             print(f"  try:     ivm watch {where}   |   ivm memory state {where}")
             if args.web:
-                print(f"  web:     http://{deploy.web.host}:{deploy.web.port}/" if deploy.web.port else
+                scheme = "https" if deploy.security else "http"  # a secure view: HTTPS and a login
+                print(f"  web:     {scheme}://{deploy.web.host}:{deploy.web.port}/" if deploy.web.port else
                       f"  web:     see {run_dir}/web.log for its port")
             print(f"  logs:    {run_dir}   (Ctrl-C stops everything)", flush=True)
             quiet_since: float | None = None
@@ -434,7 +485,11 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     s.set_defaults(func=cmd_scorer)
 
     c = sub.add_parser("certs", help="a CA and a certificate and key per identity, for deploy/secure/ (mutual TLS)")
-    c.add_argument("dir", help="folder to write (an existing CA there is kept)")
+    c.add_argument("dir", help="deployment folder to write: ca.pem and a folder per identity")
+    c.add_argument("--ca-dir", metavar="DIR", help="where the CA keys are (kept if there) or go; outside the "
+                   "deployment folder (default: DIR-ca beside it)")
+    c.add_argument("--revoke", action="append", metavar="NAME",
+                   help="add an identity to DIR/revoked.txt (the router refuses it after a reload); repeat")
     c.add_argument("--board", action="append", metavar="NAME",
                    help="a camera board's identity (its cameras are set in security.boards); repeat for more")
     c.add_argument("--host", action="append", metavar="HOST",
@@ -447,6 +502,10 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
                    help="also NAME.password per identity and the router's users.txt (security.passwords: true)")
     c.set_defaults(func=cmd_certs)
 
+    a = sub.add_parser("access", help="print who may do what in a secure deployment (the router's access rules)")
+    add_zenoh_flags(a)
+    a.set_defaults(func=cmd_access)
+
     v = sub.add_parser("web", help="the live web view: cameras with their novelty maps, scores, interesting frames, "
                        "memories and their controls")
     v.add_argument("--port", type=int, help="HTTP port (default web.port of the config, 8080; 0: any free one)")
@@ -454,6 +513,14 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     add_identity_flag(v)
     add_zenoh_flags(v)
     v.set_defaults(func=cmd_web)
+
+    wu = sub.add_parser("web-user", help="add, change or remove a person who may log in to the web view")
+    wu.add_argument("file", help="the users file (web.users; secure default: $IVM_CERTS/https/users.json)")
+    wu.add_argument("name", help="the user's login name")
+    wu.add_argument("--identity", help="what the user may do: an identity of security.operators (e.g. operator) or "
+                    "security.viewers (e.g. viewer)")
+    wu.add_argument("--remove", action="store_true", help="remove the user")
+    wu.set_defaults(func=cmd_web_user)
 
     w = sub.add_parser("watch", help="print live scores (and events) per camera")
     w.add_argument("camera_name", nargs="?", help="one camera (default all)")

@@ -7,11 +7,13 @@ TLS client of that router with no listener of its own, so every message crosses 
 its access control, which matches each client by its certificate's common name (its identity):
 
 * a camera board (``boards``: identity -> its cameras) publishes only its cameras' features,
-  status, images and previews, and declares only ``alive/encoder/...`` tokens;
+  status, images and previews, declares only ``alive/encoder/*/<camera>`` tokens of its cameras,
+  and asks the memory where its own cameras' streams stand (``memory/*/last/<camera>``);
 * the memory and the scorer publish and answer only what they serve;
 * a viewer queries ``memory/*/state``, ``scorer/*/top`` and ``scorer/*/window``, subscribes
   to scores, events, camera status and previews, and declares ``alive/web/...`` (``ivm web``);
-* an operator may also query every memory and scorer operation: reset, restore, rates, snapshot...
+* an operator may also query every memory and scorer operation (reset, restore, rates,
+  snapshot...) and the camera boards' status queryables (``camera/*/status``).
 
 Default permission is deny.  A denied query gets no reply at once; a denied publication or
 subscription is dropped silently (Zenoh 1.10).  A Zenoh queryable is not told who asked
@@ -105,6 +107,15 @@ class SecuritySettings(BaseModel):
             raise ValueError(f"security: {path} is missing (make the files with `ivm certs {self.folder()}`)")
         return str(path)
 
+    def own(self, identity: str, suffix: str) -> str:
+        """An identity's own file, ``DIR/<identity>/<identity>.<suffix>``: a process reads only its own folder."""
+        return self.file(f"{identity}/{identity}.{suffix}")
+
+    def revoked(self) -> list[str]:
+        """The identities of ``DIR/revoked.txt`` (``ivm certs DIR --revoke NAME``): the router refuses them."""
+        from .certs import revoked
+        return revoked(self.folder())
+
 
 def check_endpoints(endpoints: list[str], what: str) -> None:
     """A secure deployment talks TLS only."""
@@ -116,9 +127,10 @@ def check_endpoints(endpoints: list[str], what: str) -> None:
 def tls(sec: SecuritySettings, identity: str, listening: bool) -> dict[str, Any]:
     """``transport/link/tls``: the CA, this identity's certificate and key, mutual TLS on."""
     conf: dict[str, Any] = {"root_ca_certificate": sec.file("ca.pem"), "enable_mtls": True,
+                            # the router's certificate must name the address dialled (only its has addresses)
                             "verify_name_on_connect": True,
-                            "connect_certificate": sec.file(f"{identity}.pem"),
-                            "connect_private_key": sec.file(f"{identity}.key")}
+                            "connect_certificate": sec.own(identity, "pem"),
+                            "connect_private_key": sec.own(identity, "key")}
     if listening:
         conf.update(listen_certificate=conf["connect_certificate"], listen_private_key=conf["connect_private_key"])
     return conf
@@ -127,21 +139,27 @@ def tls(sec: SecuritySettings, identity: str, listening: bool) -> dict[str, Any]
 def usrpwd(sec: SecuritySettings, identity: str, listening: bool) -> dict[str, Any]:
     """``transport/auth/usrpwd``: the router checks the dictionary, a client sends its name and password."""
     if listening:
-        return {"dictionary_file": sec.file("users.txt")}
-    password = Path(sec.file(f"{identity}.password")).read_text().strip()
+        return {"dictionary_file": sec.file(f"{identity}/users.txt")}
+    password = Path(sec.own(identity, "password")).read_text().strip()
     return {"user": identity, "password": password}
+
+
+MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token",
+            "declare_liveliness_subscriber", "liveliness_query")  # every message kind Zenoh 1.10's ACL knows
 
 
 def _rule(rid: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
     return {"id": rid, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": sorted(set(keys))}
 
 
-def access_control(sec: SecuritySettings, keys: Keys) -> dict[str, Any]:
+def access_control(sec: SecuritySettings, keys: Keys, revoked: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
     """The router's ``access_control``: default deny, and what each identity may send and receive.
 
     Ingress rules are what an identity sends to the router, egress what the router sends it.
     Every identity may learn which keys are subscribed to or served (publishers only send when
-    they know of a subscriber) and may watch the liveliness tokens.
+    they know of a subscriber) and may watch the liveliness tokens.  A ``revoked`` identity
+    (matched by its certificate's common name: Zenoh's TLS takes no revocation list) is in no
+    allow rule's subject, and an explicit deny rule covers every message of it both ways.
     """
     r = keys.root
     rules: list[dict[str, Any]] = [
@@ -168,8 +186,8 @@ def access_control(sec: SecuritySettings, keys: Keys) -> dict[str, Any]:
         _rule("viewer-in-alive", "ingress", ["liveliness_token"], [f"{r}/alive/web/**"]),  # ivm web's token
         _rule("viewer-out", "egress", ["reply"], [f"{r}/{q}" for q in VIEWER_QUERIES]),
         _rule("viewer-out-put", "egress", ["put"], [f"{r}/{t}" for t in VIEWER_TOPICS]),
-        _rule("operator-in", "ingress", ["query"], [f"{r}/memory/**", f"{r}/scorer/**"]),
-        _rule("operator-out", "egress", ["reply"], [f"{r}/memory/**", f"{r}/scorer/**"]),
+        _rule("operator-in", "ingress", ["query"], [f"{r}/memory/**", f"{r}/scorer/**", f"{r}/camera/*/status"]),
+        _rule("operator-out", "egress", ["reply"], [f"{r}/memory/**", f"{r}/scorer/**", f"{r}/camera/*/status"]),
     ]
     grants: dict[str, list[str]] = {}
 
@@ -192,19 +210,28 @@ def access_control(sec: SecuritySettings, keys: Keys) -> dict[str, Any]:
             _rule(f"board-{board}-in-serve", "ingress", ["declare_queryable", "reply"], status),
             _rule(f"board-{board}-in-sub", "ingress", ["declare_subscriber"],
                   [f"{k}/{t}" for k in cam_keys for t in ("status", "image", "raw")]),
-            _rule(f"board-{board}-in-alive", "ingress", ["liveliness_token"], [f"{r}/alive/encoder/**"]),
+            # its encoder's tokens, one per camera (alive/encoder/<instance>/<camera>): its own cameras only
+            _rule(f"board-{board}-in-alive", "ingress", ["liveliness_token"],
+                  [f"{r}/alive/encoder/*/{c}" for c in cams]),
             # raw: its frames' scores, the encoder's flow control (at most encoder.in_flight unscored)
             _rule(f"board-{board}-out-put", "egress", ["put"],
                   [f"{k}/{t}" for k in cam_keys for t in ("status", "image", "raw")]),
             _rule(f"board-{board}-out-query", "egress", ["query"], status),
             # where its cameras' streams stand in the memory (an encoder resumes after them)
-            _rule(f"board-{board}-in-last", "ingress", ["query"], [f"{r}/memory/*/last"]),
-            _rule(f"board-{board}-out-last", "egress", ["reply"], [f"{r}/memory/*/last"]),
+            _rule(f"board-{board}-in-last", "ingress", ["query"], [f"{r}/memory/*/last/{c}" for c in cams]),
+            _rule(f"board-{board}-out-last", "egress", ["reply"], [f"{r}/memory/*/last/{c}" for c in cams]),
         ]
         rules += own
         grant(board, *(x["id"] for x in own))
     subjects, policies = [], []
+    if revoked:
+        rules.append({"id": "revoked", "permission": "deny", "flows": ["ingress", "egress"],
+                      "messages": list(MESSAGES), "key_exprs": ["**"]})
+        subjects.append({"id": "revoked", "cert_common_names": sorted(set(revoked))})
+        policies.append({"id": "policy-revoked", "rules": ["revoked"], "subjects": ["revoked"]})
     for identity, rule_ids in grants.items():
+        if identity in revoked:
+            continue
         subject: dict[str, Any] = {"id": f"identity-{identity}", "cert_common_names": [identity]}
         if sec.passwords:
             subject["usernames"] = [identity]  # both must match: the certificate and the user
@@ -228,9 +255,57 @@ def zenoh_entries(sec: SecuritySettings, keys: Keys, role: str, identity: str | 
     if sec.passwords:
         out["transport/auth/usrpwd"] = usrpwd(sec, identity, listening)
     if listening:
-        out["access_control"] = access_control(sec, keys)
+        out["access_control"] = access_control(sec, keys, sec.revoked())
     else:
         out.update({"mode": "client", "listen/endpoints": []})
         if role != "client":  # a service may start before its router: keep trying; a command-line client fails at once
             out["connect/timeout_ms"] = SERVICE_CONNECT_TIMEOUT_MS
     return out
+
+
+COMMON_RULES = ("declarations", "alive-watch-in", "alive-watch-out")  # granted to every identity
+
+
+def _summary(rules: list[dict[str, Any]], flow: str, root: str) -> str:
+    """``put camera/front/features, ...; query memory/*/last`` for the rules of one flow (keys without the root)."""
+    by_kind: dict[str, list[str]] = {}
+    for rule in rules:
+        if flow in rule["flows"] and rule["permission"] == "allow":
+            for m in rule["messages"]:
+                by_kind.setdefault(m, [])
+                by_kind[m] += [k.removeprefix(f"{root}/") for k in rule["key_exprs"]]
+    return "; ".join(f"`{m}` {_braced(k)}" for m, k in by_kind.items()) or "nothing"
+
+
+def _braced(keys: list[str]) -> str:
+    """``camera/front/{features,image}, memory/**``: keys that differ only in their last chunk, together."""
+    heads: dict[str, list[str]] = {}
+    for k in sorted(set(keys)):
+        head, _, last = k.rpartition("/")
+        heads.setdefault(head, []).append(last)
+    return ", ".join(f"{h + '/' if h else ''}{t[0] if len(t) == 1 else '{' + ','.join(t) + '}'}"
+                     for h, t in heads.items())
+
+
+def access_rows(acl: dict[str, Any], root: str) -> list[tuple[str, str, str]]:
+    """(who, what it may send to the router, what the router may send it) for every policy of an
+    ``access_control`` value, rendered from its rules; the rules every identity has come first, as "every identity"."""
+    rules = {r["id"]: r for r in acl["rules"]}
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    rows = [("every identity", _summary([rules[r] for r in COMMON_RULES], "ingress", root),
+             _summary([rules[r] for r in COMMON_RULES], "egress", root))]
+    for policy in acl["policies"]:
+        who = ", ".join(n for s in policy["subjects"] for n in subjects[s]["cert_common_names"])
+        own = [rules[r] for r in policy["rules"] if r not in COMMON_RULES]
+        if any(r["permission"] == "deny" for r in own):
+            rows.append((f"{who} (revoked)", "nothing: every message denied", "nothing: every message denied"))
+        else:
+            rows.append((who, _summary(own, "ingress", root), _summary(own, "egress", root)))
+    return rows
+
+
+def access_table(sec: SecuritySettings, keys: Keys, revoked: list[str] | tuple[str, ...] = ()) -> str:
+    """The markdown table of who may do what: the router's own access rules (``access_control``), rendered."""
+    rows = access_rows(access_control(sec, keys, revoked), keys.root)
+    return "\n".join(["| identity | may send (ingress) | may receive (egress) |", "|---|---|---|",
+                      *(f"| {who} | {send} | {receive} |" for who, send, receive in rows)]) + "\n"

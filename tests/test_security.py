@@ -19,15 +19,16 @@ import pytest
 import yaml
 import zenoh
 from cryptography import x509
-from cryptography.x509.oid import NameOID
+from cryptography.hazmat.primitives import serialization
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from ivm.bench_pipeline import free_port
 from shared.certs import make_certs
 from shared.config import ConfigError, ZenohSettings, load_deploy
 from shared.keys import Keys
-from shared.security import access_control
+from shared.security import access_control, access_table
 from shared.transport import RemoteError, deploy_config, get, zenoh_config
-from shared.wire import MemoryState, RatesRequest, RecentScores, from_json, to_json
+from shared.wire import CameraStatus, MemoryState, RatesRequest, RecentScores, StreamPositions, from_json, to_json
 from tests.test_services import IVM, ivm
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,8 +65,8 @@ def session_as(endpoint: str, certs: Path | None, identity: str | None, ca: Path
         conf.insert_json5(key, json.dumps(value))
     tls = {"root_ca_certificate": str((ca or certs or Path()) / "ca.pem")}
     if identity:
-        tls.update(connect_certificate=str(certs / f"{identity}.pem"),
-                   connect_private_key=str(certs / f"{identity}.key"), enable_mtls=True)
+        tls.update(connect_certificate=str(certs / identity / f"{identity}.pem"),
+                   connect_private_key=str(certs / identity / f"{identity}.key"), enable_mtls=True)
     conf.insert_json5("transport/link/tls", json.dumps(tls))
     if usrpwd:
         conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
@@ -128,28 +129,48 @@ def state(deployment, identity: str = "operator") -> MemoryState:
     return MemoryState.model_validate_json(out.stdout.strip())
 
 
-def test_ivm_certs_writes_a_ca_and_identities_with_private_keys_0600(tmp_path):
+def test_ivm_certs_keeps_the_ca_key_apart_and_each_identity_in_its_own_folder(tmp_path):
     out = ivm("certs", str(tmp_path / "c"), "--board", "camfront", "--host", "10.1.2.3", "--host", "main.local")
     assert out.returncode == 0, out.stderr
-    folder = tmp_path / "c"
-    for name in ("ca", "router", "memory", "scorer", "encoder", "operator", "viewer", "camfront"):
-        assert stat.S_IMODE((folder / f"{name}.key").stat().st_mode) == 0o600
-        assert stat.S_IMODE((folder / f"{name}.pem").stat().st_mode) == 0o644
+    folder, ca_dir = tmp_path / "c", tmp_path / "c-ca"
+    assert sorted(p.name for p in ca_dir.iterdir()) == ["ca.key", "ca.pem", "web-ca.key", "web-ca.pem"]
+    assert stat.S_IMODE(ca_dir.stat().st_mode) == 0o700 and stat.S_IMODE((ca_dir / "ca.key").stat().st_mode) == 0o600
+    assert not list(folder.glob("**/*ca.key"))  # no CA key anywhere in the deployment folder
+    for name in ("router", "memory", "scorer", "encoder", "operator", "viewer", "camfront", "https"):
+        assert sorted(p.name for p in (folder / name).iterdir()) == [f"{name}.key", f"{name}.pem"]
+        assert stat.S_IMODE((folder / name).stat().st_mode) == 0o700
+        assert stat.S_IMODE((folder / name / f"{name}.key").stat().st_mode) == 0o600
     ca = x509.load_pem_x509_certificate((folder / "ca.pem").read_bytes())
-    cert = x509.load_pem_x509_certificate((folder / "camfront.pem").read_bytes())
+    assert ca.public_bytes(serialization.Encoding.PEM) == (ca_dir / "ca.pem").read_bytes()
+    router = x509.load_pem_x509_certificate((folder / "router" / "router.pem").read_bytes())
+    cert = x509.load_pem_x509_certificate((folder / "camfront" / "camfront.pem").read_bytes())
     assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == "camfront"
-    assert cert.issuer == ca.subject
-    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert cert.issuer == ca.subject == router.issuer
+    # only the router's certificate is for server use, and only it names addresses
+    eku = {c: list(x.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value) for c, x in
+           (("router", router), ("camfront", cert))}
+    assert eku == {"router": [ExtendedKeyUsageOID.SERVER_AUTH], "camfront": [ExtendedKeyUsageOID.CLIENT_AUTH]}
+    with pytest.raises(x509.ExtensionNotFound):
+        cert.extensions.get_extension_for_class(x509.SubjectAlternativeName)
+    san = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert {str(ip) for ip in san.get_values_for_type(x509.IPAddress)} == {"127.0.0.1", "10.1.2.3"}
     assert set(san.get_values_for_type(x509.DNSName)) == {"localhost", "main.local"}
+    https = x509.load_pem_x509_certificate((folder / "https" / "https.pem").read_bytes())
+    assert https.issuer != ca.subject  # the web view's own CA: its certificate is no Zenoh router's
     days = (cert.not_valid_after_utc - cert.not_valid_before_utc).days
     assert 390 <= days <= 400 and (ca.not_valid_after_utc - ca.not_valid_before_utc).days >= 3600
     # rotation: run again; the CA stays, the identities get new certificates
-    before = (folder / "viewer.pem").read_bytes(), (folder / "ca.pem").read_bytes()
+    before = (folder / "viewer" / "viewer.pem").read_bytes(), (folder / "ca.pem").read_bytes()
     assert ivm("certs", str(folder)).returncode == 0
-    assert (folder / "ca.pem").read_bytes() == before[1] and (folder / "viewer.pem").read_bytes() != before[0]
+    assert (folder / "ca.pem").read_bytes() == before[1]
+    assert (folder / "viewer" / "viewer.pem").read_bytes() != before[0]
     bad = ivm("certs", str(folder), "--board", "no/slash")
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "identity" in bad.stderr
+    inside = ivm("certs", str(folder), "--ca-dir", str(folder / "keys"))
+    assert inside.returncode == 2 and "inside the deployment folder" in inside.stderr
+    (folder / "ca.key").write_text("a CA key left in the folder")
+    left = ivm("certs", str(folder))
+    assert left.returncode == 2 and "must not be in the deployment folder" in left.stderr
 
 
 def test_a_secure_config_refuses_plain_endpoints_and_names_the_missing_folder(tmp_path):
@@ -176,12 +197,51 @@ def test_the_access_control_gives_a_camera_board_its_own_cameras_only():
     assert sorted(puts) == [f"ivm/rover1/camera/arm/{t}" for t in ("features", "image", "preview", "status")]
     board_queries = [k for rid in policy["identity-arm-board"] if rules[rid]["flows"] == ["ingress"]
                      and "query" in rules[rid]["messages"] for k in rules[rid]["key_exprs"]]
-    assert board_queries == ["ivm/rover1/memory/*/last"]  # where its streams stand, nothing else of the memory
+    assert board_queries == ["ivm/rover1/memory/*/last/arm"]  # where its stream stands, nothing else of the memory
     viewer_queries = [k for rid in policy["identity-viewer"] if "query" in rules[rid]["messages"]
                       and rules[rid]["flows"] == ["ingress"] for k in rules[rid]["key_exprs"]]
     assert sorted(viewer_queries) == ["ivm/rover1/memory/*/state", "ivm/rover1/scorer/*/top",
                                       "ivm/rover1/scorer/*/window"]
     assert "operator-in" in policy["identity-operator"] and "operator-in" not in policy["identity-viewer"]
+
+
+def test_the_readme_table_of_who_may_do_what_is_the_routers_rules():
+    """deploy/README.md's table is rendered from the rules the router of main-board.yaml uses, row by row."""
+    deploy = load_deploy(ROOT / "deploy/secure/robot/main-board.yaml", environ={})
+    keys = Keys(deploy.robot, deploy.prefix)
+    readme = (ROOT / "deploy/README.md").read_text()
+    begin = "<!-- access-table: deploy/secure/robot/main-board.yaml -->\n"
+    shown = readme[readme.index(begin) + len(begin):readme.index("<!-- end access-table -->")]
+    assert shown == access_table(deploy.security, keys)  # `ivm access -c FILE` renders it
+    out = ivm("access", "-c", str(ROOT / "deploy/secure/robot/main-board.yaml"))
+    assert out.returncode == 0 and out.stdout == shown, out.stderr
+    rows = {r.split(" | ")[0].strip("| "): r.split(" | ")[1:] for r in shown.splitlines()[2:]}
+    assert list(rows) == ["every identity", "memory", "scorer", "viewer", "operator", "front-board", "arm-board"]
+    send = {who: cells[0] for who, cells in rows.items()}
+    receive = {who: cells[1].rstrip(" |") for who, cells in rows.items()}
+    assert send["every identity"] == "`declare_liveliness_subscriber` alive/**; `liveliness_query` alive/**"
+    assert send["arm-board"] == ("`put` camera/arm/{features,image,preview,status}; `declare_queryable` "
+                                 "camera/arm/status; `reply` camera/arm/status; `declare_subscriber` "
+                                 "camera/arm/{image,raw,status}; `liveliness_token` alive/encoder/*/arm; "
+                                 "`query` memory/*/last/arm")
+    assert receive["arm-board"] == ("`put` camera/arm/{image,raw,status}; `query` camera/arm/status; `reply` "
+                                    "memory/*/last/arm")
+    assert "front" in send["front-board"] and "rear" in send["front-board"] and "arm" not in send["front-board"]
+    assert send["viewer"] == ("`query` memory/*/state, scorer/*/{top,window}; `declare_subscriber` "
+                              "camera/*/{event,preview,score,status}; `liveliness_token` alive/web/**")
+    assert "memory/**" not in send["viewer"] + receive["viewer"]
+    assert send["operator"].startswith("`query` camera/*/status, memory/**, memory/*/state, scorer/**")
+    assert send["memory"] == ("`declare_subscriber` camera/*/features; `put` camera/*/raw; `declare_queryable` "
+                              "memory/**; `reply` memory/**; `liveliness_token` alive/memory/**")
+    assert receive["memory"] == "`put` camera/*/features; `query` memory/**"
+    assert send["scorer"] == ("`declare_subscriber` camera/*/raw; `put` camera/*/{event,score}; `declare_queryable` "
+                              "scorer/**; `reply` scorer/**; `query` memory/*/recent; `liveliness_token` "
+                              "alive/scorer/**")
+    assert receive["scorer"] == "`put` camera/*/raw; `query` scorer/**; `reply` memory/*/recent"
+    # a revoked identity: its own row, every message denied, and in no other rule's subjects
+    revoked = access_table(deploy.security, keys, ["arm-board"]).splitlines()
+    assert "| arm-board (revoked) | nothing: every message denied | nothing: every message denied |" in revoked
+    assert not any(r.startswith("| arm-board |") for r in revoked)
 
 
 def test_the_secure_robot_files_give_every_process_a_zenoh_config(tmp_path):
@@ -269,6 +329,33 @@ def test_watch_takes_an_identity(deployment):
     assert out.returncode == 1 and "identity 'camfront' may not subscribe" in out.stderr
 
 
+def test_a_board_holds_only_its_own_tokens_and_positions_and_the_operator_reads_its_status(deployment, certs):
+    keys, ep = deployment["keys"], deployment["endpoint"]
+    tokens: list[str] = []
+    with session_as(ep, certs["ours"], "operator") as op, session_as(ep, certs["ours"], "camfront") as board, \
+            session_as(ep, certs["ours"], "viewer") as viewer:
+        watch = op.liveliness().declare_subscriber(f"{keys.root}/alive/encoder/**",
+                                                   lambda s: tokens.append(str(s.key_expr)))
+        status = CameraStatus(camera="front", state="open", frames=3)
+        board.declare_queryable(keys.status("front"), lambda q: q.reply(keys.status("front"), to_json(status)))
+        own = [board.liveliness().declare_token(k) for k in (keys.alive("encoder", "test/front"),
+                                                             keys.alive("encoder", "test/rear"),
+                                                             keys.alive("encoder", "test"))]
+        time.sleep(1.0)
+        assert tokens == [keys.alive("encoder", "test/front")]  # another camera's token, or none: dropped
+        [(key, data)] = get(board, keys.last("*", "front"), timeout=10, all_replies=True)
+        assert key == keys.last("main", "front") and set(from_json(data, StreamPositions).last) <= {"front"}
+        assert from_json(data, StreamPositions).last.get("front") == FRAMES - 1
+        for other in (keys.last("*", "rear"), keys.last("*", "*"), keys.memory("*", "last")):
+            assert list(board.get(other, timeout=5)) == []  # another camera's position, or every one: no reply
+        [(_, data)] = get(op, keys.status("front"), timeout=10)
+        assert from_json(data, CameraStatus).frames == 3  # the operator reaches the board's status queryable
+        assert list(viewer.get(keys.status("front"), timeout=5)) == []  # the viewer does not
+        for t in own:
+            t.undeclare()
+        watch.undeclare()
+
+
 def test_operator_can_reset(deployment):
     out = ivm("memory", "reset", "-c", str(deployment["cfg"]), "--identity", "operator", timeout=30)
     assert out.returncode == 0, out.stderr
@@ -287,7 +374,7 @@ def test_user_and_password_on_top_a_wrong_password_is_refused(tmp_path, certs):
         line = router.stderr.readline()
         assert "routing on" in line and "user/password" in line, line
         ep = f"tls/127.0.0.1:{port}"
-        password = (certs["ours"] / "viewer.password").read_text()
+        password = (certs["ours"] / "viewer" / "viewer.password").read_text()
         refused_at_open(lambda: session_as(ep, certs["ours"], "viewer", user="viewer", password=password + "x"))
         refused_at_open(lambda: session_as(ep, certs["ours"], "viewer"))  # certificate but no password
         session_as(ep, certs["ours"], "viewer", user="viewer", password=password).close()
@@ -326,3 +413,110 @@ def test_the_memory_refuses_control_operations_for_a_wildcard_robot_or_memory(tm
     finally:
         mem.terminate()
         mem.wait(30)
+
+
+def fake_router(certs: Path, identity: str, port: int):
+    """A Zenoh router on ``port`` presenting ``identity``'s certificate (of our CA), with no access control:
+    a stolen key serving as the router. Returns (session, what it heard)."""
+    conf = zenoh.Config()
+    own = {"certificate": str(certs / identity / f"{identity}.pem"), "private_key": str(certs / identity /
+                                                                                         f"{identity}.key")}
+    for key, value in {"mode": "router", "listen/endpoints": [f"tls/127.0.0.1:{port}"], "connect/endpoints": [],
+                       "scouting/multicast/enabled": False,
+                       "transport/link/tls": {"root_ca_certificate": str(certs / "ca.pem"), "enable_mtls": True,
+                                              "listen_certificate": own["certificate"],
+                                              "listen_private_key": own["private_key"]}}.items():
+        conf.insert_json5(key, json.dumps(value))
+    s = zenoh.open(conf)
+    heard: list[str] = []
+    remote = zenoh.Locality.REMOTE  # what others send it, not its own queries
+    keep = [s.declare_queryable("**", lambda q: heard.append(f"query {q.key_expr}"), allowed_origin=remote),
+            s.declare_subscriber("**", lambda x: heard.append(f"put {x.key_expr}"), allowed_origin=remote),
+            s.liveliness().declare_subscriber("**", lambda x: heard.append(f"token {x.key_expr}"))]
+    return s, heard, keep
+
+
+def test_a_fake_router_with_any_other_certificate_is_refused_and_hears_nothing(tmp_path, certs):
+    """A stolen key of any identity but the router's cannot serve: every client and service refuses it."""
+    port = free_port()
+    cfg = secure_config(tmp_path, certs["ours"], port, services=["memory"],
+                        memories=[{"name": "main", "cameras": ["*"], "file": str(tmp_path / "m.npz")}],
+                        settings={"preset": "paper", "memory_size": 10})
+    deploy = load_deploy(cfg)
+    for identity in ("camfront", "operator", "viewer", "memory", "scorer", "encoder"):
+        fake, heard, _keep = fake_router(certs["ours"], identity, port)
+        try:
+            for who in ("operator", "viewer", "camfront", "memory"):  # what every process of ours opens
+                assert refused_at_open(lambda w=who: zenoh.open(deploy_config(deploy, "client", identity=w))) < 5
+            if identity == "camfront":  # the command-line clients and a real memory service, against it
+                out = ivm("memory", "state", "-c", str(cfg), "--identity", "operator", timeout=30)
+                assert out.returncode == 1 and "cannot open the Zenoh session" in out.stderr, out.stderr
+                env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+                mem = subprocess.Popen([*IVM, "memory", "-c", str(cfg)], env=env, stdout=subprocess.DEVNULL,
+                                       stderr=subprocess.PIPE, text=True)
+                try:
+                    end = time.monotonic() + 8
+                    while time.monotonic() < end and mem.poll() is None:
+                        assert list(fake.get(Keys(deploy.robot).memory("main", "reset"), timeout=0.5)) == []
+                finally:
+                    mem.terminate()
+                    mem.wait(30)
+                assert "serving main" not in mem.stderr.read()
+            assert heard == [], (identity, heard)
+        finally:
+            fake.close()
+    fake, heard, _keep = fake_router(certs["ours"], "router", port)  # the router's own key is accepted
+    try:
+        with zenoh.open(deploy_config(deploy, "client", identity="viewer")) as s:
+            s.put(Keys(deploy.robot).features("front"), b"x")
+            time.sleep(0.5)
+        assert any("features" in h for h in heard)
+    finally:
+        fake.close()
+
+
+def test_a_revoked_board_is_refused_once_the_router_reloads(tmp_path):
+    folder = tmp_path / "certs"
+    make_certs(folder, boards=["camfront"])
+    port = free_port()
+    cfg = secure_config(tmp_path, folder, port, services=[])
+    keys, ep = Keys(f"sec{os.getpid()}"), f"tls/127.0.0.1:{port}"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    router = subprocess.Popen([*IVM, "router", "-c", str(cfg)], env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "revoked: none" in router.stderr.readline()
+        got: list[bytes] = []
+        with session_as(ep, folder, "memory") as memory, session_as(ep, folder, "camfront") as board:
+            memory.declare_subscriber(keys.features("*"), lambda s: got.append(s.payload.to_bytes()))
+            memory.declare_queryable(keys.last("main", "*"), lambda q: q.reply(
+                keys.last("main", keys.last_of(str(q.key_expr))[1]), b'{"last": {}}'))
+            time.sleep(0.5)
+            board.put(keys.features("front"), b"before")
+            assert len(list(board.get(keys.last("*", "front"), timeout=5))) == 1
+            out = ivm("certs", str(folder), "--revoke", "camfront")
+            assert out.returncode == 0 and "camfront" in (folder / "revoked.txt").read_text(), out.stderr
+            router.send_signal(signal.SIGHUP)
+            assert "reloading" in router.stderr.readline()
+            line = router.stderr.readline()
+            assert "routing on" in line and "revoked: camfront" in line, line
+            time.sleep(2.0)  # both clients are back on the reloaded router (they reconnect by themselves)
+            t0 = time.monotonic()
+            assert list(board.get(keys.last("*", "front"), timeout=5)) == []  # no reply, at once
+            assert time.monotonic() - t0 < 2
+            board.put(keys.features("front"), b"after")
+            with session_as(ep, folder, "camfront") as again:  # a new session of the board: the same
+                again.put(keys.features("front"), b"again")
+                assert list(again.get(keys.last("*", "front"), timeout=5)) == []
+            with session_as(ep, folder, "encoder") as other:  # another board goes on, to the reconnected memory
+                time.sleep(0.5)
+                other.put(keys.features("rear"), b"other")
+                assert len(list(other.get(keys.last("*", "rear"), timeout=5))) == 1
+            time.sleep(1.0)
+        assert got == [b"before", b"other"]
+        before = (folder / "camfront" / "camfront.pem").read_bytes()
+        out = ivm("certs", str(folder), "--board", "camfront")  # a rotation issues nothing to a revoked name
+        assert out.returncode == 0 and "camfront" not in out.stdout.splitlines()[0].split("): ")[-1]
+        assert (folder / "camfront" / "camfront.pem").read_bytes() == before
+    finally:
+        router.terminate()
+        router.wait(30)
