@@ -70,8 +70,11 @@ def config_from(args: argparse.Namespace) -> IvmConfig:
     return load_config(getattr(args, "config", None), {k: getattr(args, k) for k in keys})
 
 
-def open_source(args: argparse.Namespace, spec: str, cfg: IvmConfig, limit: int | None = None):
-    """A frame source for ``ivm run`` / ``learn-short``: a file, folder, camera, URL, bag or ``ros2:/TOPIC``."""
+def open_source(args: argparse.Namespace, spec: str, cfg: IvmConfig, limit: int | None = None,
+                size: int | None | str = "input"):
+    """A frame source for ``ivm run`` / ``learn-short``: a file, folder, camera, URL, bag or ``ros2:/TOPIC``;
+    frames resized to ``size`` (default the input size; None: as they are)."""
+    size = cfg.input_size if size == "input" else size
     from services.encoder import FrameSource
     from services.encoder.ros2 import Ros2Source
     if spec.startswith("ros2:"):
@@ -89,10 +92,10 @@ def open_source(args: argparse.Namespace, spec: str, cfg: IvmConfig, limit: int 
             zs = ZenohSettings(**z)
         except ValidationError as e:
             raise ValueError(f"Zenoh settings: {e.errors()[0]['msg']}") from None
-        return Ros2Source(spec, zs, cfg.input_size, stride=cfg.stride, limit=limit,
+        return Ros2Source(spec, zs, size, stride=cfg.stride, limit=limit,
                           idle=getattr(args, "idle", 0.0) or 0.0,
                           log=lambda m: print(f"ivm {args.cmd}: {m}", file=sys.stderr, flush=True))
-    return FrameSource(spec, cfg.input_size, stride=cfg.stride, limit=limit, topic=getattr(args, "topic", None))
+    return FrameSource(spec, size, stride=cfg.stride, limit=limit, topic=getattr(args, "topic", None))
 
 
 def write_timestamps(src, path: Path) -> None:
@@ -109,13 +112,31 @@ def cmd_run(args: argparse.Namespace, source: str | None = None) -> dict:
     from .pipeline import open_memory, run_online, save_online_outputs
     cfg = config_from(args)
     source = source or args.source
-    src = open_source(args, source, cfg, limit=getattr(args, "limit", None))
+    mcap = getattr(args, "mcap", None)
+    src = open_source(args, source, cfg, limit=getattr(args, "limit", None), size=None if mcap else cfg.input_size)
     encoder = build_extractor(cfg)
     memory = open_memory(cfg, encoder, getattr(args, "memory", None))
     print(f"ivm run: {source} ({len(src) or '?'} frames), {cfg.preset} preset: {encoder.name} features "
           f"{'x'.join(map(str, encoder.shape))}, {describe_memory(memory)}", file=sys.stderr)
-    run = run_online(src, cfg, encoder, memory)
+    if mcap:
+        from shared.config import FoxgloveSettings, WebSettings
+
+        from .foxglove.record import RecordingSource, RunRecording
+        src = RecordingSource(src, cfg.input_size, FoxgloveSettings().frame_width)
+        rec = RunRecording(mcap, WebSettings().map_range)
+        rec.begin(memory)
+        try:
+            run = run_online(src, cfg, encoder, memory, on_result=lambda f: rec.result(src, f, cfg.window))
+        except BaseException:
+            rec.close(ok=False)
+            raise
+        rec.end(memory)
+        rec.close()
+    else:
+        run = run_online(src, cfg, encoder, memory)
     summary = save_online_outputs(run, Path(args.out), source, cfg, maps=getattr(args, "maps", False))
+    if mcap:
+        summary["files"]["mcap"] = str(mcap)
     if getattr(src, "stamps", None):
         write_timestamps(src, Path(args.out) / "timestamps.txt")
         summary["files"]["timestamps"] = str(Path(args.out) / "timestamps.txt")
@@ -305,6 +326,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--limit", type=int, help="stop after this many frames")
     r.add_argument("--maps", action="store_true", help="also write OUT/maps.npy: float32 (frames, gh, gw) novelty "
                    "maps, row 0 at the top, covering the whole frame")
+    r.add_argument("--mcap", metavar="FILE", help="also record the run as one MCAP file for Foxglove: frames, "
+                   "novelty maps, scores and decisions, events, the memory's state at start and end")
     add_config_flags(r)
     r.set_defaults(func=cmd_run)
 

@@ -125,14 +125,18 @@ class OnlineScorer:
 
 
 def run_online(source: FrameSource, cfg: IvmConfig, encoder: Encoder | Extractor, memory: Memory,
-               keep_thumbs: int = 12) -> OnlineRun:
-    """Score every frame of a stream online: read, score, then write; no later frame is used."""
+               keep_thumbs: int = 12, on_result: Callable[[FrameResult], None] | None = None) -> OnlineRun:
+    """Score every frame of a stream online: read, score, then write; no later frame is used.
+
+    ``on_result`` is called with each frame's result as soon as it is scored (``--mcap``)."""
     scorer = OnlineScorer(memory, cfg, str(source.spec))
     run = OnlineRun()
     t0 = time.monotonic()
     for i, frame, x in encode_source(encoder, source, cfg.batch_size):
         raw, nov, ranked = scorer.step(x)
         run.frames.append(FrameResult(i, ranked.score, raw, ranked.rank, ranked.interesting, nov))
+        if on_result is not None:
+            on_result(run.frames[-1])
         top_ids = {j for j, _ in scorer.ranker.top()[:keep_thumbs]}  # stream positions
         if ranked.frame in top_ids:
             run.thumbs[i] = frame

@@ -13,6 +13,7 @@ Example::
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -322,7 +323,27 @@ class WebSettings(BaseModel):
                                "camera, only while someone subscribes (0: none)")
     preview_width: int = Field(320, ge=32, le=1920, description="encoder: previews are at most this wide")
     timeline: int = Field(600, ge=10, le=100_000, description="scores kept per camera for the timeline")
-    gallery: int = Field(48, ge=1, le=10_000, description="interesting frames kept in the gallery")
+    gallery: int = Field(48, ge=1, le=10_000, description="interesting events kept in the gallery")
+    map_range: tuple[float, float] = Field((0.0, 1.0), description="the novelty map's colour scale, the same for "
+                                           "every frame: lo and below is not coloured, hi and above is red")
+
+    @field_validator("map_range")
+    @classmethod
+    def _map_range(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not (math.isfinite(v[0]) and math.isfinite(v[1]) and v[0] < v[1]):
+            raise ValueError(f"map_range {list(v)}: expected [lo, hi], finite, lo < hi")
+        return v
+
+
+class FoxgloveSettings(BaseModel):
+    """Foxglove: the live WebSocket server (``ivm foxglove``, ``ivm up --foxglove``) and MCAP recordings."""
+
+    model_config = ConfigDict(extra="forbid")
+    host: str = Field("127.0.0.1", description="the Foxglove WebSocket server listens here (loopback by default)")
+    port: int = Field(8765, ge=0, le=65535, description="its port (Foxglove's default 8765; 0: any free one)")
+    backlog: int = Field(64, ge=1, le=100_000, description="messages queued per Foxglove client; a slow client "
+                         "loses the oldest beyond this, and slows nothing")
+    frame_width: int = Field(640, ge=32, le=4096, description="ivm run --mcap: frames are recorded at most this wide")
 
 
 class DeployConfig(BaseModel):
@@ -343,6 +364,7 @@ class DeployConfig(BaseModel):
     scorer: ScorerSettings = Field(default_factory=ScorerSettings)
     ros2: Ros2Settings = Field(default_factory=Ros2Settings)
     web: WebSettings = Field(default_factory=WebSettings)
+    foxglove: FoxgloveSettings = Field(default_factory=FoxgloveSettings)
     settings: IvmConfig = Field(default_factory=IvmConfig)
     torch_threads: int = Field(0, ge=0, description="torch threads per service (0: torch's default; ivm up "
                                "running the encoder and the memory together makes it 1)")

@@ -1,8 +1,11 @@
 """A preview JPEG with its novelty map over it (pure: numpy and OpenCV only).
 
 The map is the memory's novelty grid (gh rows of gw cells, row 0 at the top, covering the whole
-frame; ``Score.map``), coloured from 0 to ``vmax`` like ``heatmaps.png``; its opacity grows with
-the square of the novelty, so that the usual, slightly novel cells leave the frame visible.
+frame; ``Score.map``), coloured on an absolute scale: the same fixed range ``(lo, hi)`` for every
+frame (``web.map_range``, default 0 to 1), so that a cell at or below ``lo`` (familiar) is never
+red, whatever the other cells of its frame.  Over a frame its opacity grows with the square of the
+novelty, so that the usual, slightly novel cells leave the frame visible.  ``colorize`` gives the
+map alone as a picture of a given size (Foxglove's novelty image, aligned to its frame).
 
 Example::
 
@@ -22,6 +25,7 @@ import cv2
 import numpy as np
 
 MAX_CELLS = 256  # a map is at most this many cells a side
+MAP_RANGE = (0.0, 1.0)  # the default absolute colour scale of a map: 0 is familiar, 1 the 99th percentile of normal
 
 
 def decode_jpeg(jpeg: bytes) -> np.ndarray:
@@ -46,19 +50,37 @@ def check_map(nmap: Sequence[Sequence[float]]) -> np.ndarray:
     return m
 
 
-def compose(jpeg: bytes, nmap: Sequence[Sequence[float]] | None, vmax: float = 1.0, alpha: float = 0.6,
-            quality: int = 80) -> bytes:
-    """The preview with the map blended over it (opacity ``alpha`` x (novelty / vmax)^2); no map: as it is."""
-    img = decode_jpeg(jpeg)
-    if nmap is None:
-        return jpeg
-    m = check_map(nmap)
-    h, w = img.shape[:2]
-    up = np.clip(cv2.resize(m / vmax, (w, h), interpolation=cv2.INTER_LINEAR), 0.0, 1.0)
-    heat = cv2.applyColorMap((up * 255).astype(np.uint8), cv2.COLORMAP_JET).astype(np.float32)
-    a = (alpha * up * up)[..., None]
-    out = (img.astype(np.float32) * (1 - a) + heat * a).round().astype(np.uint8)
-    ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, quality])
+def scaled(nmap: Sequence[Sequence[float]] | np.ndarray, width: int, height: int,
+           vrange: tuple[float, float] = MAP_RANGE) -> np.ndarray:
+    """The map resized to (height, width), float32 in [0, 1] on the fixed range: lo and below 0, hi and above 1."""
+    lo, hi = vrange
+    if not hi > lo:
+        raise ValueError(f"map range {list(vrange)}: expected lo < hi")
+    m = (check_map(nmap) - lo) / (hi - lo)
+    return np.clip(cv2.resize(m, (width, height), interpolation=cv2.INTER_LINEAR), 0.0, 1.0)
+
+
+def colorize(nmap: Sequence[Sequence[float]] | np.ndarray, width: int, height: int,
+             vrange: tuple[float, float] = MAP_RANGE) -> np.ndarray:
+    """The map alone as a BGR uint8 (height, width, 3) picture, JET on the fixed range (lo: dark blue, hi: red)."""
+    return cv2.applyColorMap((scaled(nmap, width, height, vrange) * 255).astype(np.uint8), cv2.COLORMAP_JET)
+
+
+def encode_jpeg(bgr: np.ndarray, quality: int = 80) -> bytes:
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise ValueError("preview: JPEG encoding failed")
     return buf.tobytes()
+
+
+def compose(jpeg: bytes, nmap: Sequence[Sequence[float]] | None, vrange: tuple[float, float] = MAP_RANGE,
+            alpha: float = 0.6, quality: int = 80) -> bytes:
+    """The preview with the map blended over it (opacity ``alpha`` x scaled novelty^2); no map: as it is."""
+    img = decode_jpeg(jpeg)
+    if nmap is None:
+        return jpeg
+    h, w = img.shape[:2]
+    up = scaled(nmap, w, h, vrange)
+    heat = cv2.applyColorMap((up * 255).astype(np.uint8), cv2.COLORMAP_JET).astype(np.float32)
+    a = (alpha * up * up)[..., None]
+    return encode_jpeg((img.astype(np.float32) * (1 - a) + heat * a).round().astype(np.uint8), quality)

@@ -1,0 +1,1 @@
+"""Foxglove: ivm's results as Foxglove channels, live over WebSocket and recorded as MCAP."""
