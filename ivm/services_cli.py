@@ -1,4 +1,4 @@
-"""``ivm up | router | encoder | memory | scorer | watch | web``: the Zenoh services and their clients.
+"""``ivm up | router | encoder | memory | scorer | watch | web | foxglove``: the Zenoh services and their clients.
 
 Every command takes the shared flags of zenoh-python's examples (``-m/--mode``,
 ``-e/--connect``, ``-l/--listen``) and ``-c/--config`` for an ivm deploy file (see deploy/).
@@ -139,6 +139,12 @@ def cmd_web(args: argparse.Namespace) -> None:
     main(deploy_from(args, extra={"web.port": args.port, "web.host": args.host}), identity=args.identity)
 
 
+def cmd_foxglove(args: argparse.Namespace) -> None:
+    from .foxglove.service import main
+    main(deploy_from(args, extra={"foxglove.port": args.port, "foxglove.host": args.host}), mcap=args.mcap,
+         serve=not args.no_server, identity=args.identity)
+
+
 def cmd_certs(args: argparse.Namespace) -> None:
     from shared.certs import make_certs
     names = make_certs(args.dir, boards=args.board or [], hosts=args.host or [], days=args.days,
@@ -221,7 +227,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from shared.keys import Keys
     from shared.transport import StopFlag, deploy_config, open_session, zenoh_config
     from shared.wire import CameraStatus, Score, WireError, from_json
-    deploy = deploy_from(args, extra={"web.port": args.web_port})
+    deploy = deploy_from(args, extra={"web.port": args.web_port, "foxglove.port": args.foxglove_port})
     if "encoder" in deploy.services and not deploy.cameras:
         from .data import bundled_video
         deploy.cameras = [{"name": "bikes", "source": str(bundled_video())}]  # validated by pydantic
@@ -258,6 +264,11 @@ def cmd_up(args: argparse.Namespace) -> int:
             procs.append(("router", _spawn(base + ["router", "-c", str(cfg_file)], run_dir, "router")))
         if args.web:  # before the encoder, to see the first frames (identity: security.identities.web)
             procs.append(("web", _spawn(base + ["web", "-c", str(cfg_file)], run_dir, "web")))
+        if args.foxglove or args.mcap:  # also before the encoder; stopped first, so it logs the memory's end state
+            fox = base + ["foxglove", "-c", str(cfg_file)] + (["--mcap", str(Path(args.mcap).resolve())]
+                                                               if args.mcap else []) + ([] if args.foxglove
+                                                                                        else ["--no-server"])
+            procs.append(("foxglove", _spawn(fox, run_dir, "foxglove")))
         for svc in SERVICE_ORDER:
             if svc in deploy.services:
                 procs.append((svc, _spawn(base + [svc, "-c", str(cfg_file)], run_dir, svc)))
@@ -333,6 +344,11 @@ def cmd_up(args: argparse.Namespace) -> int:
             if args.web:
                 print(f"  web:     http://{deploy.web.host}:{deploy.web.port}/" if deploy.web.port else
                       f"  web:     see {run_dir}/web.log for its port")
+            if args.foxglove:
+                print(f"  foxglove: ws://{deploy.foxglove.host}:{deploy.foxglove.port}" if deploy.foxglove.port else
+                      f"  foxglove: see {run_dir}/foxglove.log for its port")
+            if args.mcap:
+                print(f"  mcap:    {args.mcap} (complete when ivm up stops)")
             print(f"  logs:    {run_dir}   (Ctrl-C stops everything)", flush=True)
             quiet_since: float | None = None
             restarts: dict[str, list[float]] = {}  # when each service was restarted
@@ -395,6 +411,10 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     u.add_argument("--web", action="store_true", help="also start the live web view (ivm web; identity "
                    "security.identities.web in a secure deployment)")
     u.add_argument("--web-port", type=int, help="its HTTP port (default web.port of the config, 8080)")
+    u.add_argument("--foxglove", action="store_true", help="also start the Foxglove WebSocket server (ivm foxglove)")
+    u.add_argument("--foxglove-port", type=int, help="its port (default foxglove.port of the config, 8765)")
+    u.add_argument("--mcap", metavar="FILE", help="record every camera into this MCAP file (frames at the preview "
+                   "rate, scores, maps, events, memory states), finished when ivm up stops")
     add_settings(u)
     u.set_defaults(func=cmd_up)
 
@@ -454,6 +474,16 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     add_identity_flag(v)
     add_zenoh_flags(v)
     v.set_defaults(func=cmd_web)
+
+    f = sub.add_parser("foxglove", help="every camera in Foxglove: a Foxglove WebSocket server (frames, novelty maps, "
+                       "scores, events, memory states) and/or an MCAP recording of them")
+    f.add_argument("--port", type=int, help="WebSocket port (default foxglove.port of the config, 8765; 0: any free)")
+    f.add_argument("--host", help="address to listen on (default foxglove.host, 127.0.0.1)")
+    f.add_argument("--mcap", metavar="FILE", help="also record into this MCAP file (complete at stop)")
+    f.add_argument("--no-server", action="store_true", help="only record (--mcap), no WebSocket server")
+    add_identity_flag(f)
+    add_zenoh_flags(f)
+    f.set_defaults(func=cmd_foxglove)
 
     w = sub.add_parser("watch", help="print live scores (and events) per camera")
     w.add_argument("camera_name", nargs="?", help="one camera (default all)")

@@ -3,15 +3,33 @@ spoken to by a minimal foxglove.websocket.v1 client of our own (``websockets``),
 
 from __future__ import annotations
 
+import base64
+import contextlib
 import json
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+import yaml
+import zenoh
 from mcap.reader import make_reader
 
+from ivm.bench_pipeline import free_port
+from shared.config import ZenohSettings
+from shared.keys import Keys
+from shared.transport import zenoh_config
+from shared.wire import Score, from_json
 from tests.test_ros2 import one_torch_thread, run_ivm  # noqa: F401 - fixtures
+
+IVM = [sys.executable, "-m", "ivm"]
 
 IMAGE_SCHEMA = "foxglove.CompressedImage"
 
@@ -106,3 +124,233 @@ def test_ivm_run_records_one_mcap_that_foxglove_and_the_mcap_reader_read(tmp_pat
     assert [s["phase"] for s in states] == ["start", "end"]
     assert states[0]["writes"] == 0 < states[1]["writes"]
     assert msgs["/ivm/memory/run/state"][0][0] == st[0] and msgs["/ivm/memory/run/state"][1][0] == st[-1]
+
+
+# ---------------------------------------------------------------------------- foxglove.websocket.v1, by hand
+# foxglove-sdk's server (0.30) asks for the subprotocol name "foxglove.sdk.v1" in the handshake; its messages are
+# foxglove.websocket.v1's (ws-protocol's spec: serverInfo, advertise, subscribe, binary messageData), as Foxglove
+# says of the two names (and the ROS 2 foxglove_bridge 3.x does the same)
+SUBPROTOCOL = "foxglove.sdk.v1"
+MESSAGE_DATA = 0x01  # server binary opcode: uint32 subscription id, uint64 log time (ns), payload (all LE)
+
+
+class FoxgloveClient:
+    """A minimal client of the foxglove.websocket.v1 messages: serverInfo, advertise, subscribe, binary messageData."""
+
+    def __init__(self, url: str) -> None:
+        from websockets.sync.client import connect
+        self.ws = connect(url, subprotocols=[SUBPROTOCOL], open_timeout=20, max_size=None)
+        assert self.ws.subprotocol == SUBPROTOCOL
+        self.info: dict = {}
+        self.channels: dict[str, dict] = {}  # topic -> advertised channel
+        self.subs: dict[int, str] = {}  # subscription id -> topic
+
+    def wait_channels(self, topics: list[str], timeout: float = 30.0) -> None:
+        end = time.monotonic() + timeout
+        while not set(topics) <= set(self.channels):
+            assert time.monotonic() < end, f"not advertised: {set(topics) - set(self.channels)}"
+            self.recv(end - time.monotonic())
+
+    def subscribe(self, topics: list[str]) -> None:
+        subs = []
+        for t in topics:
+            sid = len(self.subs) + 1
+            self.subs[sid] = t
+            subs.append({"id": sid, "channelId": self.channels[t]["id"]})
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+
+    def recv(self, timeout: float) -> tuple[str, int, bytes] | None:
+        """The next message data (topic, log time, payload); control messages are taken in on the way."""
+        msg = self.ws.recv(timeout=max(0.01, timeout))
+        if isinstance(msg, str):
+            op = json.loads(msg)
+            if op["op"] == "serverInfo":
+                self.info = op
+            elif op["op"] == "advertise":
+                self.channels.update({c["topic"]: c for c in op["channels"]})
+            return None
+        assert msg[0] == MESSAGE_DATA, msg[:1]
+        sid, log_time = struct.unpack_from("<IQ", msg, 1)
+        return self.subs[sid], log_time, bytes(msg[13:])
+
+    def collect(self, seconds: float) -> list[tuple[str, int, bytes]]:
+        out, end = [], time.monotonic() + seconds
+        while time.monotonic() < end:
+            try:
+                got = self.recv(end - time.monotonic())
+            except TimeoutError:
+                break
+            if got is not None:
+                out.append(got)
+        return out
+
+    def close(self) -> None:
+        self.ws.close()
+
+
+def stalled_client(port: int, channel_ids: list[int]) -> socket.socket:
+    """A client that subscribes and then never reads (a tiny receive buffer): the slowest client there is."""
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.connect(("127.0.0.1", port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    s.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+               f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+               f"Sec-WebSocket-Protocol: {SUBPROTOCOL}\r\n\r\n").encode())
+    head = b""
+    while b"\r\n\r\n" not in head:
+        head += s.recv(1)
+    assert head.startswith(b"HTTP/1.1 101"), head
+    body = json.dumps({"op": "subscribe", "subscriptions": [{"id": i + 1, "channelId": c}
+                                                            for i, c in enumerate(channel_ids)]}).encode()
+    mask = os.urandom(4)
+    assert len(body) < 126
+    s.sendall(bytes([0x81, 0x80 | len(body)]) + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(body)))
+    return s
+
+
+@pytest.fixture(scope="module")
+def foxglove_up(tmp_path_factory, bikes):
+    """``ivm up --foxglove --mcap`` on the clip in a loop (previews 640 px, as fast as they come)."""
+    tmp = tmp_path_factory.mktemp("fox")
+    port, fport = free_port(), free_port()
+    robot = f"fox{os.getpid()}"
+    cfg = {"robot": robot, "hub": None, "router": [f"tcp/127.0.0.1:{port}"],
+           "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]},
+           "cameras": [{"name": "front", "source": str(bikes), "loop": True}],
+           "settings": {"input_size": 160}, "web": {"preview_fps": 30, "preview_width": 640},
+           "foxglove": {"backlog": 8}}
+    (tmp / "up.yaml").write_text(yaml.safe_dump(cfg))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    mcap = tmp / "up.mcap"
+    up = subprocess.Popen([*IVM, "up", "-c", str(tmp / "up.yaml"), "--foxglove", "--foxglove-port", str(fport),
+                           "--mcap", str(mcap), "--run-dir", str(tmp / "run")], env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in up.stdout:
+        lines.append(line)
+        if "all running" in line or "exited" in line:
+            break
+    assert any("all running" in line for line in lines), "".join(lines)
+    conf = zenoh_config(ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"], listen=[]))
+    session = zenoh.open(conf)
+    scores: dict[int, float] = {}
+    sub = session.declare_subscriber(Keys(robot).score("front"),
+                                     lambda s: scores.__setitem__(*(lambda m: (m.seq, m.score))(
+                                         from_json(s.payload.to_bytes(), Score))))
+    state = {"up": up, "url": f"ws://127.0.0.1:{fport}", "port": fport, "mcap": mcap, "scores": scores,
+             "run": tmp / "run"}
+    try:
+        yield state
+    finally:
+        if up.poll() is None:
+            up.send_signal(signal.SIGINT)
+            try:
+                state["out"] = up.communicate(timeout=90)[0]
+            except subprocess.TimeoutExpired:
+                up.kill()
+        sub.undeclare()
+        session.close()
+
+
+TOPICS = ["/ivm/front/image", "/ivm/front/novelty", "/ivm/front/score", "/ivm/front/event"]
+
+
+def test_a_foxglove_client_sees_every_channel_and_decodes_the_messages(foxglove_up):
+    c = FoxgloveClient(foxglove_up["url"])
+    try:
+        c.wait_channels(TOPICS)
+        assert c.info["name"].startswith("ivm fox")
+        ch = c.channels
+        assert (ch["/ivm/front/image"]["schemaName"], ch["/ivm/front/image"]["encoding"]) == (IMAGE_SCHEMA, "protobuf")
+        assert (ch["/ivm/front/score"]["schemaName"], ch["/ivm/front/score"]["encoding"]) == ("ivm.Score", "json")
+        props = json.loads(ch["/ivm/front/score"]["schema"])["properties"]
+        assert {"score", "decision", "interesting", "seq"} <= set(props)
+        c.subscribe(TOPICS[:3])
+        got = c.collect(6.0)
+    finally:
+        c.close()
+    by = {t: [(lt, d) for tt, lt, d in got if tt == t] for t in TOPICS[:3]}
+    assert len(by["/ivm/front/score"]) > 20 and len(by["/ivm/front/image"]) > 3, {t: len(v) for t, v in by.items()}
+    for _, d in by["/ivm/front/score"]:
+        s = json.loads(d)
+        assert s["decision"] in (0, 1) and isinstance(s["score"], float)
+        if s["seq"] in foxglove_up["scores"]:
+            assert s["score"] == pytest.approx(foxglove_up["scores"][s["seq"]], abs=1e-9)
+    for lt, d in by["/ivm/front/image"]:
+        stamp, frame_id, data, fmt = compressed_image(d)
+        assert stamp == lt and frame_id == "front" and fmt == "jpeg"
+        assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR).shape == (272, 640, 3)
+    heat = cv2.imdecode(np.frombuffer(compressed_image(by["/ivm/front/novelty"][-1][1])[2], np.uint8),
+                        cv2.IMREAD_COLOR)
+    assert heat.shape == (272, 640, 3)
+
+
+def test_a_stalled_client_loses_messages_and_slows_nobody(foxglove_up):
+    fast = FoxgloveClient(foxglove_up["url"])
+    try:
+        fast.wait_channels(TOPICS)
+        slow = stalled_client(foxglove_up["port"], [fast.channels[t]["id"] for t in TOPICS[:3]])
+        fast.subscribe(TOPICS[:3])
+        got = fast.collect(10.0)
+    finally:
+        fast.close()
+    # the fast client kept getting frames and scores at the pipeline's pace, the whole time
+    times = [lt for t, lt, _ in got if t == "/ivm/front/score"]
+    assert len(times) > 40 and max(np.diff(times)) < 2e9, len(times)
+    # the stalled one, drained now: what the kernel's buffers held, then its queue (8 messages, the newest):
+    # the rest was dropped for it alone
+    data, end = b"", time.monotonic() + 3.0
+    slow.settimeout(0.5)
+    with contextlib.suppress(TimeoutError, socket.timeout):
+        while time.monotonic() < end and (chunk := slow.recv(1 << 20)):  # it reads now: new messages keep coming
+            data += chunk
+    slow.close()
+    fast_scores = [json.loads(d)["seq"] for t, _, d in got if t == "/ivm/front/score"]
+    slow_scores = [seq for op, p in server_frames(data) if op == 2 and struct.unpack_from("<I", p, 1)[0] == 3
+                   and (seq := json.loads(p[13:])["seq"]) <= fast_scores[-1]]  # the same period as the fast one's
+    assert fast_scores == list(range(fast_scores[0], fast_scores[0] + len(fast_scores)))  # every frame
+    assert len(slow_scores) < 0.8 * len(fast_scores), (len(slow_scores), len(fast_scores))
+    assert max(np.diff(slow_scores)) > 8  # a hole: messages dropped, not delayed
+
+
+def server_frames(data: bytes) -> list[tuple[int, bytes]]:
+    """(opcode, payload) of the unmasked WebSocket frames a server sent (a torn last one left out)."""
+    out, i = [], 0
+    while i + 2 <= len(data):
+        op, n, j = data[i] & 0x0F, data[i + 1] & 0x7F, i + 2
+        if n == 126:
+            n, j = struct.unpack_from(">H", data, j)[0], j + 2
+        elif n == 127:
+            n, j = struct.unpack_from(">Q", data, j)[0], j + 8
+        if j + n > len(data):
+            break
+        out.append((op, data[j:j + n]))
+        i = j + n
+    return out
+
+
+def test_ivm_up_records_every_camera_into_one_mcap(foxglove_up):
+    up = foxglove_up["up"]
+    time.sleep(2.0)
+    up.send_signal(signal.SIGINT)
+    foxglove_up["out"] = up.communicate(timeout=90)[0]
+    assert up.returncode == 0, foxglove_up["out"]
+    schemas, msgs = read_mcap(foxglove_up["mcap"])
+    assert {t: schemas[t] for t in TOPICS[:3]} == {TOPICS[0]: IMAGE_SCHEMA, TOPICS[1]: IMAGE_SCHEMA,
+                                                   TOPICS[2]: "ivm.Score"}
+    for topic, ms in msgs.items():
+        times = [t for t, _ in ms]
+        assert times == sorted(times), topic
+    scores = [json.loads(d) for _, d in msgs["/ivm/front/score"]]
+    heard = foxglove_up["scores"]
+    common = [s for s in scores if s["seq"] in heard]
+    assert len(common) > 0.9 * len(scores) > 50
+    assert all(s["score"] == pytest.approx(heard[s["seq"]], abs=1e-9) for s in common)
+    assert [json.loads(d)["seq"] for _, d in msgs["/ivm/front/event"]][:1] == [0]
+    states = [json.loads(d) for _, d in msgs["/ivm/memory/main/state"]]
+    assert states[0]["phase"] == "start" and states[-1]["phase"] == "end" and states[-1]["writes"] > 0
+    imgs = msgs["/ivm/front/image"]
+    assert len(imgs) > 10 and len(msgs["/ivm/front/novelty"]) > 0.8 * len(imgs)
+    log = (foxglove_up["run"] / "foxglove.log").read_text()
+    assert "stopped:" in log

@@ -38,8 +38,9 @@ BACKOFF_START, BACKOFF_MAX = 0.5, 30.0
 class Frame:
     seq: int
     capture_time: float
-    image: np.ndarray | None  # RGB uint8 (H, W, 3)
+    image: np.ndarray | None  # RGB uint8 (H, W, 3), the encoder's input
     generation: int = 0  # the reader's generation when it was read (see CameraReader.seek)
+    view: np.ndarray | None = None  # the frame as captured (its aspect ratio), at most the preview's width
 
 
 class LatestSlot:
@@ -116,8 +117,10 @@ class CameraReader(threading.Thread):
     def __init__(self, name: str, open_frames: OpenFn, slot: LatestSlot, live: bool, realtime: bool,
                  loop: bool = False, fps: float = 0.0, stop: threading.Event | None = None,
                  on_status: Callable[[str, str], None] | None = None, period: int = 0, limit: int | None = None,
-                 stride: int = 1, start: int = 0) -> None:
+                 stride: int = 1, start: int = 0,
+                 prep: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None) -> None:
         super().__init__(name=f"camera-{name}", daemon=True)
+        self.prep = prep  # frame as read -> (encoder input, view); None: the frames come prepared
         self.cam, self.open_frames, self.slot = name, open_frames, slot
         self.live, self.realtime, self.loop, self.fps = live, realtime, loop, fps
         self.period, self.limit, self.stride = period, limit, max(1, stride)
@@ -180,7 +183,8 @@ class CameraReader(threading.Thread):
                     if self._ended(seq):
                         self._finish()
                         return
-                    self.slot.put(Frame(seq, time.time(), image, gen), block=not self.realtime, stop=self.stop)
+                    image, view = self.prep(image) if self.prep is not None else (image, None)
+                    self.slot.put(Frame(seq, time.time(), image, gen, view), block=not self.realtime, stop=self.stop)
                     self.frames += 1
                     self.last_seq = seq
                     if self.stop.is_set():
@@ -213,7 +217,7 @@ class CameraReader(threading.Thread):
         self.finished.set()
 
 
-def file_source(spec: str, size: int, stride: int = 1, topic: str | None = None) -> tuple[OpenFn, float, int]:
+def file_source(spec: str, size: int | None, stride: int = 1, topic: str | None = None) -> tuple[OpenFn, float, int]:
     """An opener for a video file, image folder, camera index, URL or ROS bag (``topic``), its frame rate and
     its period.
 
@@ -243,3 +247,11 @@ def file_source(spec: str, size: int, stride: int = 1, topic: str | None = None)
 def prepare(image: np.ndarray, size: int) -> np.ndarray:
     """Any (H, W, 3) uint8 RGB image to the encoder's input size."""
     return resize(image, size)
+
+
+def prepare_view(image: np.ndarray, size: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(the encoder's input, the frame as captured at most ``width`` wide: what previews are made of)."""
+    h, w = image.shape[:2]
+    view = image if w <= width else cv2.resize(image, (width, max(1, round(h * width / w))),
+                                               interpolation=cv2.INTER_AREA)
+    return resize(image, size), view

@@ -75,7 +75,7 @@ from shared.wire import (
     to_json,
 )
 
-from .cameras import CameraReader, Frame, LatestSlot, file_source, prepare
+from .cameras import CameraReader, Frame, LatestSlot, file_source, prepare_view
 from .extract import build_extractor
 from .ros2 import Ros2Images, ros2_topic
 from .sources import SourceError, decode_image, jpeg_preview
@@ -166,11 +166,12 @@ class Camera:
             self.sub = session.declare_subscriber(cam.source.removeprefix("zenoh/"), self._on_image)
             self.set_status("dropped", f"waiting for images on {cam.source.removeprefix('zenoh/')}")
         else:
-            opener, fps, period = file_source(cam.source, size, cam.stride, cam.topic)
+            opener, fps, period = file_source(cam.source, None, cam.stride, cam.topic)
             realtime = cam.live if cam.realtime is None else cam.realtime
             self.reader = CameraReader(cam.name, opener, self.slot, live=cam.live, realtime=realtime,
                                        loop=cam.loop, fps=fps, stop=stop, on_status=self.set_status, period=period,
-                                       limit=cam.limit, stride=cam.stride)
+                                       limit=cam.limit, stride=cam.stride,
+                                       prep=lambda im: prepare_view(im, size, self.preview_width))
         # a file read frame by frame waits for the memory to listen, so that no frame is lost, and is pulled:
         # its frame is offered when it can be encoded at once (``take_frames`` asks for it)
         self.lockstep = self.reader is not None and not self.reader.realtime
@@ -312,7 +313,7 @@ class Camera:
                 or not self.preview_pub.matching_status.matching):
             return
         self.next_preview = now + self.preview_every
-        jpeg, w, h = jpeg_preview(f.image, self.preview_width)
+        jpeg, w, h = jpeg_preview(f.image if f.view is None else f.view, self.preview_width)
         self.preview_pub.put(encode(Preview(camera=self.name, seq=f.seq, capture_time=f.capture_time, width=w,
                                             height=h), jpeg))
 
@@ -321,8 +322,9 @@ class Camera:
         try:
             img, msg = decode_camera_image(sample.payload.to_bytes(), f"image on {key}")
             seq = msg.seq if msg and msg.seq else self._count
-            self.slot.put(Frame(seq, (msg.capture_time if msg and msg.capture_time else time.time()),
-                                prepare(img, self.size)))
+            model, view = prepare_view(img, self.size, self.preview_width)
+            self.slot.put(Frame(seq, (msg.capture_time if msg and msg.capture_time else time.time()), model,
+                                view=view))
             if self._count == 0:
                 self.set_status("open", f"images on {key}")
             self._count += 1
@@ -340,7 +342,8 @@ class Camera:
             if got is None:
                 continue
             image, stamp, _ = got
-            self.slot.put(Frame(self._count, stamp or time.time(), prepare(image, self.size)))
+            model, view = prepare_view(image, self.size, self.preview_width)
+            self.slot.put(Frame(self._count, stamp or time.time(), model, view=view))
             if self._count == 0:
                 self.set_status("open", f"ROS 2 images on {self.cfg.source.removeprefix('ros2:')}")
             self._count += 1
