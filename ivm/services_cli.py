@@ -140,9 +140,18 @@ def cmd_web(args: argparse.Namespace) -> None:
 
 
 def cmd_foxglove(args: argparse.Namespace) -> None:
+    deploy = deploy_from(args, extra={"foxglove.port": args.port, "foxglove.host": args.host})
+    if args.layout:
+        from shared.files import atomic_write
+
+        from .foxglove.layout import layout
+        cams = args.layout_camera or [c.name for c in deploy.cameras] or ["bikes"]  # ivm up's default camera
+        text = json.dumps(json.loads(layout(cams).to_json()), indent=2) + "\n"
+        atomic_write(Path(args.layout), lambda tmp: tmp.write_text(text))
+        print(f"ivm foxglove: layout of {', '.join(cams)} in {args.layout} (Foxglove: Layouts, Import from file)")
+        return
     from .foxglove.service import main
-    main(deploy_from(args, extra={"foxglove.port": args.port, "foxglove.host": args.host}), mcap=args.mcap,
-         serve=not args.no_server, identity=args.identity)
+    main(deploy, mcap=args.mcap, serve=not args.no_server, identity=args.identity)
 
 
 def cmd_certs(args: argparse.Namespace) -> None:
@@ -481,6 +490,10 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     f.add_argument("--host", help="address to listen on (default foxglove.host, 127.0.0.1)")
     f.add_argument("--mcap", metavar="FILE", help="also record into this MCAP file (complete at stop)")
     f.add_argument("--no-server", action="store_true", help="only record (--mcap), no WebSocket server")
+    f.add_argument("--layout", metavar="FILE", help="write a Foxglove layout of the cameras (frame with its map, "
+                   "the map, the score plot, events) to FILE and exit")
+    f.add_argument("--layout-camera", action="append", metavar="NAME",
+                   help="--layout: this camera (repeat; default the config's cameras, else bikes; ivm run --mcap: run)")
     add_identity_flag(f)
     add_zenoh_flags(f)
     f.set_defaults(func=cmd_foxglove)

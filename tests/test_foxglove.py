@@ -354,3 +354,35 @@ def test_ivm_up_records_every_camera_into_one_mcap(foxglove_up):
     assert len(imgs) > 10 and len(msgs["/ivm/front/novelty"]) > 0.8 * len(imgs)
     log = (foxglove_up["run"] / "foxglove.log").read_text()
     assert "stopped:" in log
+
+
+def layout_topics(node) -> set[str]:
+    """The topics a Foxglove layout (JSON) reads."""
+    out: set[str] = set()
+    if isinstance(node, dict):
+        for k, v in node.items():
+            if k in ("imageTopic", "topic", "topicPath") and isinstance(v, str):
+                out.add(v)
+            elif k == "value" and isinstance(v, str) and v.startswith("/"):
+                out.add(v.rsplit(".", 1)[0])
+            else:
+                out |= layout_topics(v)
+    elif isinstance(node, list):
+        for v in node:
+            out |= layout_topics(v)
+    return out
+
+
+def test_the_shipped_layouts_are_what_ivm_writes_and_read_ivms_channels(tmp_path):
+    from ivm.foxglove.channels import Recorder
+    root = Path(__file__).parent.parent / "deploy" / "foxglove"
+    for name, cams in (("bikes", ["bikes"]), ("run", ["run"]), ("front-rear", ["front", "rear"])):
+        out = tmp_path / f"{name}.json"
+        run_ivm("foxglove", "--layout", str(out), *[a for c in cams for a in ("--layout-camera", c)])
+        assert out.read_text() == (root / f"{name}.json").read_text(), f"deploy/foxglove/{name}.json is stale"
+        lay = json.loads(out.read_text())
+        shown = layout_topics(lay)
+        assert shown <= {t for c in cams for t in Recorder.topics(c)}
+        assert {f"/ivm/{c}/{w}" for c in cams for w in ("image", "novelty", "score")} <= shown
+        panels = json.dumps(lay)
+        assert '"panelType": "Plot"' in panels and '"overlayTopics"' in panels

@@ -92,7 +92,9 @@ class Recorder:
         self.memories: dict[str, foxglove.Channel] = {}
         self.counts = {"image": 0, "novelty": 0, "score": 0, "event": 0, "state": 0}
 
-    def topics(self, camera: str) -> list[str]:
+    @staticmethod
+    def topics(camera: str) -> list[str]:
+        """A camera's topics: image, novelty, score, event."""
         return [f"{PREFIX}/{camera}/{what}" for what in ("image", "novelty", "score", "event")]
 
     def camera(self, name: str) -> CameraChannels:
