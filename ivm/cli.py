@@ -61,6 +61,9 @@ def add_ros_flags(p: argparse.ArgumentParser) -> None:
                    help="ros2:/TOPIC: Zenoh router to connect to as a client (default tcp/127.0.0.1:7447, rmw_zenohd)")
     g.add_argument("--idle", type=float, default=0.0, help="ros2:/TOPIC: stop after this many seconds without a "
                    "message (default: run until --limit or Ctrl-C)")
+    g.add_argument("--ros-distro", choices=["jazzy", "humble"], default="jazzy",
+                   help="ros2:/TOPIC: the robot's distribution, for the subscription's liveliness token and GID size "
+                   "(default jazzy: later ones write the same)")
     from .services_cli import add_zenoh_file_flags
     add_zenoh_file_flags(g)
 
@@ -93,6 +96,7 @@ def open_source(args: argparse.Namespace, spec: str, cfg: IvmConfig, limit: int 
         except ValidationError as e:
             raise ValueError(f"Zenoh settings: {e.errors()[0]['msg']}") from None
         return Ros2Source(spec, zs, size, stride=cfg.stride, limit=limit,
+                          humble=getattr(args, "ros_distro", "") == "humble",
                           idle=getattr(args, "idle", 0.0) or 0.0,
                           log=lambda m: print(f"ivm {args.cmd}: {m}", file=sys.stderr, flush=True))
     return FrameSource(spec, size, stride=cfg.stride, limit=limit, topic=getattr(args, "topic", None))

@@ -8,7 +8,12 @@ Facts from rmw_zenoh (Jazzy and later; ``docs/design.md`` and ``liveliness_utils
 * each sample carries an attachment: int64 sequence number, int64 source time (ns), the publisher GID
   as a length byte and that many bytes (16 on Jazzy);
 * ROS tools discover entities by liveliness tokens under ``@ros2_lv/<domain>/...`` (``node_token``,
-  ``entity_token``).
+  ``entity_token``; ``rmw_zenoh_cpp/src/detail/liveliness_utils.cpp``): a node ``NN`` and each of its
+  publishers ``MP`` and subscriptions ``MS``;
+* an entity's GID is XXH3-128 of its liveliness key: the low 64 bits then the high 64 bits, each
+  little-endian (``gid``; zero-padded to Humble's 24-byte GIDs);
+* a publisher uses congestion control DROP, except BLOCK for reliable keep-all QoS
+  (``rmw_publisher_data.cpp``; ``blocks``).
 
 Messages are coded by ``rosbags`` (its ROS 2 Humble typestore: sensor_msgs, std_msgs are the same in
 later distributions, and so are their type hashes).
@@ -42,8 +47,12 @@ STRING = "std_msgs/msg/String"
 IMAGE_TYPES = (IMAGE, COMPRESSED)
 LIVELINESS_PREFIX = "@ros2_lv"
 ENTITY_KINDS = ("NN", "MP", "MS", "SS", "SC")  # node, publisher, subscription, service, client
-DEFAULT_QOS = "::,10:,:,:,,"  # reliable, volatile, keep last 10 (the rmw default), as rmw_zenoh writes it
+# QoS as rmw_zenoh writes it: reliability:durability:history,depth:deadline s,ns:lifespan s,ns:liveliness,s,ns with
+# each field left empty where it is rmw_zenoh's default (reliable, volatile, keep last 42, infinite durations)
+DEFAULT_QOS = "::,10:,:,:,,"  # reliable, volatile, keep last 10 (the rmw default profile)
+SENSOR_QOS = "2::,5:,:,:,,"  # best effort, volatile, keep last 5 (rmw_qos_profile_sensor_data): what ivm reads with
 GID_SIZE = 16  # Jazzy and later; Humble's rmw has 24-byte GIDs
+HUMBLE_GID_SIZE = 24
 HUMBLE_HASH = "TypeHashNotSupported"  # what Humble's rmw_zenoh puts where later distributions put the RIHS01 hash
 MAX_DOMAIN = 232
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
@@ -170,6 +179,23 @@ def entity_token(domain: int, zid: str, node_id: int, entity_id: int, kind: str,
             f"{node}/{mangle(check_topic(topic))}/{dds_type(msgtype)}/{hash_ or type_hash(msgtype)}/{qos}")
 
 
+def gid(token_key: str, size: int = GID_SIZE) -> bytes:
+    """The GID rmw_zenoh gives the entity of a liveliness key: XXH3-128 of the key, low then high 64 bits, each
+    little-endian (a little-endian u128), zero-padded to ``size`` bytes (24 on Humble)."""
+    import xxhash
+    if size < 16:
+        raise RosError(f"GID of {size} bytes: at least 16")
+    return xxhash.xxh3_128_intdigest(token_key.encode()).to_bytes(16, "little") + bytes(size - 16)
+
+
+def blocks(qos: str) -> bool:
+    """Whether rmw_zenoh publishes with congestion control BLOCK under this QoS key (reliable keep-all), else DROP."""
+    parts = qos.split(":")
+    if len(parts) < 6:
+        raise RosError(f"QoS {qos!r}: expected rmw_zenoh's reliability:durability:history,depth:... (6 fields)")
+    return parts[2].split(",")[0] == "2" and parts[0] in ("", "1")  # KEEP_ALL = 2; RELIABLE = 1 (the default)
+
+
 @dataclass(frozen=True)
 class Token:
     domain: int
@@ -184,20 +210,26 @@ class Token:
     msgtype: str = ""
     type_hash: str = ""
     qos: str = ""
+    extra: tuple[str, ...] = ()  # fields after the QoS, which later distributions may add
 
 
 def parse_token(key: str) -> Token:
-    """The parts of a rmw_zenoh liveliness key (node or entity); names unmangled."""
+    """The parts of a rmw_zenoh liveliness key (node or entity); names unmangled.
+
+    As rmw_zenoh's own parser (``Entity::make``): at least 9 parts, none empty; an entity (not ``NN``)
+    has at least 13, and parts after the QoS (a later distribution's) are kept in ``extra``, not refused."""
     parts = str(key).split("/")
-    if len(parts) not in (9, 13) or parts[0] != LIVELINESS_PREFIX or parts[5] not in ENTITY_KINDS:
+    entity = len(parts) > 5 and parts[5] in ENTITY_KINDS[1:]
+    if (len(parts) < (13 if entity else 9) or parts[0] != LIVELINESS_PREFIX or parts[5] not in ENTITY_KINDS
+            or "" in parts):
         raise RosError(f"liveliness key {key}: expected {LIVELINESS_PREFIX}/<domain>/<zid>/<node>/<id>/<kind>/"
-                       "<enclave>/<namespace>/<name>[/<topic>/<type>/<hash>/<qos>]")
+                       "<enclave>/<namespace>/<name>[/<topic>/<type>/<hash>/<qos>], no empty part")
     if not (parts[1].isdigit() and parts[3].isdigit() and parts[4].isdigit()):
         raise RosError(f"liveliness key {key}: domain, node id and entity id must be integers")
     un = lambda s: s.replace("%", "/")  # noqa: E731
-    topic = (un(parts[9]), msgtype_of(parts[10]), parts[11], parts[12]) if len(parts) == 13 else ("", "", "", "")
+    topic = (un(parts[9]), msgtype_of(parts[10]), parts[11], parts[12], tuple(parts[13:])) if entity else ()
     return Token(int(parts[1]), parts[2], int(parts[3]), int(parts[4]), parts[5], un(parts[6]), un(parts[7]),
-                 parts[8], *topic)
+                 un(parts[8]), *topic)
 
 
 # ---------------------------------------------------------------------------- messages

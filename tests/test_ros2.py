@@ -89,6 +89,78 @@ def test_keys_and_tokens():
         ros2.domain_id({"ROS_DOMAIN_ID": "999"})
 
 
+# Expected strings written from rmw_zenoh's own formats: ros2/rmw_zenoh, rmw_zenoh_cpp/src/detail/liveliness_utils.cpp
+# (Entity::Entity: the key's parts AdminSpace/DomainId/Zid/Nid/Id/EntityStr/Enclave/Namespace/NodeName/TopicName/
+# TopicType/TopicTypeHash/TopicQoS, '/' mangled to '%'; qos_to_keyexpr: a field is empty where it equals the default
+# of qos.cpp (reliable, volatile, keep last 42); the GID is simplified_XXH3_128bits of the whole key, low64 then
+# high64 memcpy'd) and rmw_publisher_data.cpp (Z_CONGESTION_CONTROL_DROP unless KEEP_ALL and RELIABLE).
+IMAGE_HASH = "RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47"
+ZID = "1f2e3d4c5b6a79880796a5b4c3d2e1f0"
+
+
+def test_liveliness_tokens_gids_and_congestion_are_rmw_zenohs():
+    assert ros2.node_token(0, ZID, 0, "/", "ivm_encoder") == f"@ros2_lv/0/{ZID}/0/0/NN/%/%/ivm_encoder"
+    assert ros2.entity_token(0, ZID, 0, 1, "MS", "/", "ivm_encoder", "/camera/image_raw", ros2.IMAGE,
+                             qos=ros2.SENSOR_QOS) == (
+        f"@ros2_lv/0/{ZID}/0/1/MS/%/%/ivm_encoder/%camera%image_raw/sensor_msgs::msg::dds_::Image_/{IMAGE_HASH}/"
+        "2::,5:,:,:,,")  # best effort (2), volatile and keep last (defaults: empty), depth 5
+    assert ros2.entity_token(7, ZID, 0, 2, "MS", "/robot", "ivm_run", "/camera/image_raw", ros2.IMAGE,
+                             qos=ros2.SENSOR_QOS, hash_=ros2.HUMBLE_HASH) == (
+        f"@ros2_lv/7/{ZID}/0/2/MS/%/%robot/ivm_run/%camera%image_raw/sensor_msgs::msg::dds_::Image_/"
+        "TypeHashNotSupported/2::,5:,:,:,,")
+    assert ros2.DEFAULT_QOS == "::,10:,:,:,,"  # reliable, volatile, keep last 10: only the depth differs
+    # XXH3-128("") = 0x99aa06d3014798d8_6001c324468d497f (xxHash's test vector): low64 LE, then high64 LE
+    assert ros2.gid("") == bytes.fromhex("7f498d4624c30160" "d8984701d306aa99")
+    tok = ros2.node_token(0, ZID, 0, "/", "ivm")
+    import xxhash
+    assert ros2.gid(tok) == xxhash.xxh3_128_digest(tok.encode())[::-1]
+    assert ros2.gid(tok, 24) == ros2.gid(tok) + bytes(8)  # Humble's 24-byte GID: the rest zero ({}-initialised)
+    assert not ros2.blocks(ros2.DEFAULT_QOS) and not ros2.blocks(ros2.SENSOR_QOS)  # keep last: DROP
+    assert ros2.blocks("::2,:,:,:,,") and ros2.blocks("1::2,:,:,:,,")  # reliable keep all: BLOCK
+    assert not ros2.blocks("2::2,:,:,:,,")  # best effort keep all: DROP
+
+
+def test_tokens_of_later_distributions_parse():
+    ms = (f"@ros2_lv/0/{ZID}/3/9/MS/%/%/listener/%chatter/std_msgs::msg::dds_::String_/"
+          "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18/::,7:,:,:,,")
+    t = ros2.parse_token(ms)
+    assert (t.domain, t.zid, t.node_id, t.entity_id, t.kind, t.node, t.topic, t.msgtype, t.qos, t.extra) == (
+        0, ZID, 3, 9, "MS", "listener", "/chatter", ros2.STRING, "::,7:,:,:,,", ())
+    later = ros2.parse_token(ms + "/type_description_v2/more")  # rmw_zenoh reads parts up to the QoS, so do we
+    assert later.extra == ("type_description_v2", "more") and later.qos == "::,7:,:,:,,"
+    assert ros2.parse_token(f"@ros2_lv/0/{ZID}/3/3/NN/%/%/listener/extra").kind == "NN"
+    for bad in (ms.rsplit("/", 1)[0],  # an entity without its QoS
+                ms.replace("/listener/", "//"),  # an empty part
+                f"@ros2_lv/0/{ZID}/3/3/NN/%/%"):  # no node name
+        with pytest.raises(ros2.RosError):
+            ros2.parse_token(bad)
+
+
+def test_a_ros2_camera_declares_its_node_and_subscriptions():
+    """What ``ros2 node list`` and ``ros2 topic info`` read: ivm's node and an MS token per image type; and a
+    publisher that waits for subscribers (as rmw_zenoh's do) finds one."""
+    from services.encoder.ros2 import Ros2Images
+    from shared.ros2_node import RosNode
+    port = free_port()
+    with zenoh.open(zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{port}"]))) as s:
+        for humble in (False, True):
+            node = RosNode(s, 4, "ivm_encoder", humble=humble)
+            cam = Ros2Images(s, "/front/image_raw", print, node=node)
+            toks = [ros2.parse_token(str(r.ok.key_expr)) for r in s.liveliness().get("@ros2_lv/4/**")]
+            zid = str(s.info.zid())
+            assert sorted((t.kind, t.node, t.zid, t.topic, t.msgtype, t.type_hash, t.qos) for t in toks) == sorted(
+                [("NN", "ivm_encoder", zid, "", "", "", "")]
+                + [("MS", "ivm_encoder", zid, "/front/image_raw", m,
+                    ros2.HUMBLE_HASH if humble else ros2.type_hash(m), ros2.SENSOR_QOS) for m in ros2.IMAGE_TYPES])
+            assert sorted(t.entity_id for t in toks) == [0, 1, 2]
+            pub = s.declare_publisher(ros2.topic_key("/front/image_raw", ros2.IMAGE, 4, None))
+            assert pub.matching_status.matching
+            pub.undeclare()
+            cam.undeclare()
+            node.close()
+            assert not list(s.liveliness().get("@ros2_lv/4/**"))
+
+
 def test_image_encodings_decode_to_rgb():
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (6, 7, 3), dtype=np.uint8)
@@ -472,8 +544,8 @@ def test_shipped_ros2_deploy_files():
 def test_bridge_node_for_humble_and_jazzy():
     """RosNode on one session: keys, attachments and tokens as each distribution's rmw_zenoh writes them."""
     from services.ros2 import Bridge
-    from services.ros2.service import RosNode
     from shared.config import Ros2Settings
+    from shared.ros2_node import RosNode
     from shared.wire import Event, Score
     port = free_port()
     with zenoh.open(zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{port}"]))) as s:
@@ -496,6 +568,10 @@ def test_bridge_node_for_humble_and_jazzy():
             assert f"9/robot/ivm/front_left/score/std_msgs::msg::dds_::Float32_/{hash_}" in keys, keys
             atts = [ros2.Attachment.decode(x.attachment.to_bytes()) for x in got]
             assert {len(a.gid) for a in atts} == {gid} and all(a.seq == 1 for a in atts)
+            by_key = {p.key: p for p in node.pubs.values()}
+            for x, a in zip(got, atts, strict=True):  # each GID is rmw_zenoh's: XXH3-128 of the publisher's token
+                assert a.gid == ros2.gid(by_key[str(x.key_expr)].token_key, gid)
+            assert {str(p.pub.congestion_control) for p in node.pubs.values()} == {"CongestionControl.DROP"}
             heat = next(x for x in got if "heatmap" in str(x.key_expr))
             msg = ros2.decode(heat.payload.to_bytes(), ros2.COMPRESSED)
             assert ros2.stamp_of(msg) == 5.5 and msg.header.frame_id == "front_left"

@@ -4,7 +4,9 @@ A topic is subscribed on its two rmw_zenoh keys, ``<domain>/<topic>/sensor_msgs:
 and ``.../CompressedImage_/*`` (``*``: any type hash, Humble has none), the domain from
 ``ROS_DOMAIN_ID``.  Each message is decoded from CDR (``shared/ros2.py``); one that cannot be is
 refused in one line and the camera goes on.  The session must reach the ROS graph: a client of
-the robot's ``rmw_zenohd`` router (``tcp/127.0.0.1:7447``).
+the robot's ``rmw_zenohd`` router (``tcp/127.0.0.1:7447``).  With a ``RosNode`` the reader also
+declares its subscriptions' liveliness tokens (``MS``, one per image type, best-effort sensor QoS),
+so that ROS tools list ivm as a subscriber and drivers that publish only to subscribers send to it.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import zenoh
 
 from shared import ros2
 from shared.config import ZenohSettings
+from shared.ros2_node import RosNode
 
 from .sources import SourceError, resize
 
@@ -45,10 +48,11 @@ class Ros2Images:
     """
 
     def __init__(self, session: zenoh.Session, topic: str, on_error: Callable[[str], None],
-                 domain: int | None = None) -> None:
+                 domain: int | None = None, node: RosNode | None = None) -> None:
         self.topic, self.on_error = topic, on_error
-        self.domain = ros2.domain_id() if domain is None else domain
+        self.domain = (node.domain if node is not None else ros2.domain_id()) if domain is None else domain
         self.keys = [ros2.topic_key(topic, t, self.domain) for t in ros2.IMAGE_TYPES]
+        self.tokens = [node.subscription(topic, t) for t in ros2.IMAGE_TYPES] if node is not None else []
         self.received = self.refused = self.dropped = 0
         self.reasons: dict[str, int] = {}  # how often each reason was seen: logged the 1st, 2nd, 4th, 8th... time
         self.cond = threading.Condition()
@@ -108,8 +112,10 @@ class Ros2Source:
     """
 
     def __init__(self, spec: str, zenoh_settings: ZenohSettings, size: int | None = 320, stride: int = 1,
-                 limit: int | None = None, idle: float = 0.0, log: Callable[[str], None] = print) -> None:
+                 limit: int | None = None, idle: float = 0.0, log: Callable[[str], None] = print,
+                 node: str = "ivm_run", humble: bool = False) -> None:
         self.spec, self.size, self.stride, self.limit, self.idle = spec, size, max(1, stride), limit, idle
+        self.node, self.humble = node, humble
         self.topic = ros2_topic(spec)
         if self.topic is None:
             raise SourceError(f"source {spec}: expected ros2:/TOPIC")
@@ -135,7 +141,8 @@ class Ros2Source:
                 self.log("Ctrl-C: stopping after this frame")
             previous = signal.signal(signal.SIGINT, on_sigint)
         with open_session(zenoh_config(self.zenoh), "ros2 source") as session:
-            subs = Ros2Images(session, self.topic, self.log)
+            node = RosNode(session, ros2.domain_id(), self.node, humble=self.humble)
+            subs = Ros2Images(session, self.topic, self.log, node=node)
             self.log(f"subscribed to {', '.join(subs.keys)}")
             waited, since = 0.0, time.monotonic()
             try:
@@ -156,6 +163,7 @@ class Ros2Source:
                 if previous is not None and not stop.is_set():
                     signal.signal(signal.SIGINT, previous)
                 subs.undeclare()
+                node.close()
                 if subs.dropped:
                     self.errors.append(f"{subs.dropped} messages dropped while the model was busy (latest wins)")
                 if subs.refused:

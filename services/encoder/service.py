@@ -48,7 +48,9 @@ import numpy as np
 import torch
 import zenoh
 
+from shared import ros2
 from shared.config import CameraSettings, DeployConfig
+from shared.ros2_node import RosNode
 from shared.transport import (
     FRAMED,
     JSON,
@@ -95,6 +97,19 @@ def memory_last(session: zenoh.Session, keys, camera: str, timeout: float = 2.0)
     except RemoteError:
         return None
     return max(from_json(data, StreamPositions).last.get(camera, -1) for _, data in replies)
+
+
+_ROS_NODES: dict[int, RosNode] = {}
+
+
+def ros_node(session: zenoh.Session, deploy: DeployConfig) -> RosNode:
+    """The ROS 2 node ``<ros2.node>_encoder`` of this session, whose subscriptions ROS tools see (made once; its
+    tokens go with the session)."""
+    if id(session) not in _ROS_NODES:
+        cfg = deploy.ros2
+        _ROS_NODES[id(session)] = RosNode(session, ros2.domain_id() if cfg.domain_id is None else cfg.domain_id,
+                                          f"{cfg.node}_encoder", humble=cfg.distro == "humble")
+    return _ROS_NODES[id(session)]
 
 
 def decode_camera_image(data: bytes, what: str) -> tuple[np.ndarray, Image | None]:
@@ -157,7 +172,8 @@ class Camera:
         topic = ros2_topic(cam.source)
         if topic is not None:
             self._count = 0
-            self.sub = Ros2Images(session, topic, lambda line: log(SERVICE, f"camera {self.name}: {line}"))
+            self.sub = Ros2Images(session, topic, lambda line: log(SERVICE, f"camera {self.name}: {line}"),
+                                  node=ros_node(session, deploy))
             self.set_status("dropped", f"waiting for ROS 2 images on {topic} ({', '.join(self.sub.keys)})")
             self.puller = threading.Thread(target=self._pull_ros_images, args=(stop,), name=f"ros2-{cam.name}",
                                            daemon=True)

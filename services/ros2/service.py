@@ -5,8 +5,9 @@ Inputs: ``camera/*/score`` and ``camera/*/event`` (JSON, from the scorer), ``cam
 someone listens: the heat maps are drawn on them, so they come at that rate).
 Outputs: the topics of ``bridge.py`` on their rmw_zenoh keys
 ``<domain>/<topic>/<type>/<RIHS01 hash>``, CDR payloads, each sample with rmw_zenoh's attachment
-(sequence number, source time, publisher GID), and liveliness tokens for the node (``NN``) and
-each publisher (``MP``) so that ``ros2 topic list`` / ``echo`` and rviz see them.  Its session must
+(sequence number, source time, publisher GID: XXH3-128 of its token, as rmw_zenoh's), congestion
+control DROP (keep-last QoS, as rmw_zenoh), and liveliness tokens for the node (``NN``) and each
+publisher (``MP``, ``shared/ros2_node.py``) so that ``ros2 topic list`` / ``echo`` and rviz see them.  Its session must
 reach the ROS graph: a client of the robot's ``rmw_zenohd`` (see ``deploy/ros2``).
 
 Run it with ``ivm ros2 -c FILE`` (the entry point lives in the CLI, ``ivm/services_cli.py``).
@@ -14,67 +15,19 @@ Run it with ``ivm ros2 -c FILE`` (the entry point lives in the CLI, ``ivm/servic
 
 from __future__ import annotations
 
-import hashlib
 import threading
-import time
 
 import zenoh
 
 from shared import ros2
 from shared.config import DeployConfig
+from shared.ros2_node import RosNode
 from shared.transport import StopFlag, instance_id, log, payload_bytes, service_session
 from shared.wire import Event, Preview, Score, WireError, decode, from_json
 
-from .bridge import MAX_PREVIEW, Bridge, RosMessage
+from .bridge import MAX_PREVIEW, Bridge
 
 SERVICE = "ros2"
-
-
-class RosPublisher:
-    """One ROS 2 publisher over rmw_zenoh: its key, liveliness token, GID and sequence numbers."""
-
-    def __init__(self, session: zenoh.Session, token_key: str, key: str, gid_size: int = ros2.GID_SIZE) -> None:
-        self.key, self.token_key = key, token_key
-        self.gid = hashlib.blake2b(token_key.encode(), digest_size=gid_size).digest()
-        self.pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-        self.token = session.liveliness().declare_token(token_key)
-        self.seq = 0
-
-    def put(self, payload: bytes) -> None:
-        self.seq += 1
-        self.pub.put(payload, attachment=ros2.Attachment(self.seq, time.time_ns(), self.gid).encode())
-
-    def undeclare(self) -> None:
-        self.token.undeclare()
-        self.pub.undeclare()
-
-
-class RosNode:
-    """The ROS 2 node ivm appears as: its liveliness token and its publishers, declared on first use."""
-
-    def __init__(self, session: zenoh.Session, domain: int, name: str, namespace: str = "/",
-                 humble: bool = False) -> None:
-        self.session, self.domain, self.name, self.namespace = session, domain, name, namespace
-        self.hash, self.gid_size = (ros2.HUMBLE_HASH, 24) if humble else (None, ros2.GID_SIZE)
-        self.zid = str(session.info.zid())
-        self.token = session.liveliness().declare_token(ros2.node_token(domain, self.zid, 0, namespace, name))
-        self.pubs: dict[str, RosPublisher] = {}
-
-    def publisher(self, topic: str, msgtype: str) -> RosPublisher:
-        if topic not in self.pubs:
-            token = ros2.entity_token(self.domain, self.zid, 0, len(self.pubs) + 1, "MP", self.namespace, self.name,
-                                      topic, msgtype, hash_=self.hash)
-            self.pubs[topic] = RosPublisher(self.session, token, ros2.topic_key(topic, msgtype, self.domain, self.hash),
-                                            self.gid_size)
-        return self.pubs[topic]
-
-    def put(self, msg: RosMessage) -> None:
-        self.publisher(msg.topic, msg.msgtype).put(msg.payload)
-
-    def close(self) -> None:
-        for p in self.pubs.values():
-            p.undeclare()
-        self.token.undeclare()
 
 
 def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
