@@ -281,6 +281,8 @@ class MemorySettings(BaseModel):
     file: str | None = Field(None, description="loaded at start if it exists, saved atomically to")
     save_every: float = Field(5.0, gt=0, description="seconds between saves while it changes")
     queue: int = Field(32, ge=1, description="frames waiting at most; the oldest is dropped beyond")
+    feedback_frames: int = Field(128, ge=0, le=10_000, description="each camera's last frames whose features "
+                                 "are kept (float16) for the operator's feedback on them (0: no feedback)")
 
     def serves(self, camera: str) -> bool:
         return "*" in self.cameras or camera in self.cameras

@@ -19,7 +19,8 @@ import re
 NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 CAMERA_TOPICS = ("features", "raw", "score", "event", "status", "image", "preview")
-MEMORY_OPS = ("read", "write", "step", "learn", "state", "snapshot", "restore", "reset", "rates", "recent", "last")
+MEMORY_OPS = ("read", "write", "step", "learn", "state", "snapshot", "restore", "reset", "rates", "recent", "last",
+              "feedback")
 SCORER_QUERIES = ("top", "window")
 
 

@@ -238,6 +238,9 @@ class MemoryState(Msg):
                             "later one already (sent again after a cut)")
     file: str | None
     saved_time: float | None
+    feedback: dict[str, int] = Field(default_factory=dict, description="the operator's feedback taken: "
+                                     "interesting, not_interesting")
+    pinned: int = Field(0, description="cubes kept for good by 'interesting' feedback")
 
 
 class StreamPositions(Msg):
@@ -257,6 +260,17 @@ class RatesRequest(Msg):
     kind: Literal["rates"] = "rates"
     read_rate: float | None = Field(None, gt=0, le=MAX_RATE)
     write_rate: float | None = Field(None, gt=0, le=MAX_RATE)
+
+
+class FeedbackRequest(Msg):
+    """The operator's word on a camera's frame (JSON; in the memory's write log framed with its features):
+    not interesting (the memory learns it) or interesting (its patches are kept)."""
+
+    kind: Literal["feedback"] = "feedback"
+    camera: str = Field(max_length=128)
+    seq: int = Field(ge=0)
+    interesting: bool
+    tensor: TensorInfo | None = None  # (1, C, H, W) float32: the frame's features, in the write log only
 
 
 class ResetRequest(Msg):

@@ -108,6 +108,7 @@ class LocalNovelty:
         self.last_write_time: float | None = None
         self._frames_written = 0
         self.wal: str | None = None  # the generation of the write log this state goes with (wal.py)
+        self.feedback_counts = {"interesting": 0, "not_interesting": 0}  # the operator's feedback (``feedback``)
 
     # ------------------------------------------------------------------ shape and counters
     @property
@@ -232,6 +233,22 @@ class LocalNovelty:
         self._write_keys(keys, nears)
         return res
 
+    def feedback(self, x: torch.Tensor, interesting: bool, stream: str = "") -> None:
+        """An operator's word on a frame's features x (C, gh, gw): not interesting, its keys are written at once (as
+        ``learn`` does); interesting, the cubes nearest its keys are pinned (kept, never evicted).  Counted in
+        ``feedback_counts``."""
+        keys, _ = self._keys(x)
+        if interesting:
+            for cue, k in keys.items():
+                self.mems[cue].pin(k)
+        else:
+            self._write_keys(keys)
+        self.feedback_counts["interesting" if interesting else "not_interesting"] += 1
+
+    def pinned(self) -> int:
+        """Cubes kept by the operator's "interesting" feedback."""
+        return sum(int(m.pinned.sum()) for m in self.mems.values())
+
     def calibrate(self, cue_scores: list[dict[str, float]]) -> dict[str, Scale]:
         """Fix each cue's scale from the pooled novelty of normal frames (read before written)."""
         if not cue_scores:
@@ -251,6 +268,7 @@ class LocalNovelty:
         self._history.clear()
         self._frames_written = 0
         self.last_write_time = None
+        self.feedback_counts = {"interesting": 0, "not_interesting": 0}
 
     # ------------------------------------------------------------------ persistence
     def metadata(self) -> dict:
@@ -259,6 +277,7 @@ class LocalNovelty:
                 "pool_top": self.pool_top, "motion_weight": self.motion_weight, "backbone": self.backbone,
                 "encoder": self.encoder,
                 "writes": self._frames_written, "last_write_time": self.last_write_time,
+                "feedback": dict(self.feedback_counts),
                 "scales": None if self.scales is None else {k: [s.median, s.q99] for k, s in self.scales.items()},
                 "memories": {k: m.metadata() for k, m in self.mems.items()}}
 
@@ -301,6 +320,8 @@ class LocalNovelty:
             nov.last_write_time = meta.get("last_write_time")
             nov.wal = meta.get("wal") if isinstance(meta.get("wal"), str) else None
             nov.encoder = str(meta.get("encoder") or "")
+            nov.feedback_counts.update({k: int(v) for k, v in (meta.get("feedback") or {}).items()
+                                        if k in nov.feedback_counts})
         except (KeyError, TypeError, ValueError) as e:
             raise MemoryError_(f"{what}: bad metadata ({e})") from None
         return nov

@@ -27,6 +27,7 @@ import torch
 from shared.config import IvmConfig, MemorySettings
 from shared.wire import (
     Features,
+    FeedbackRequest,
     MemoryReply,
     MemoryRequest,
     MemoryState,
@@ -114,6 +115,7 @@ class MemoryNode:
         self._save_clock = time.monotonic()
         self.replayed = 0
         self.recent: dict[str, collections.deque[RawScore]] = {}  # each camera's last raw scores
+        self.kept: dict[str, collections.OrderedDict[int, torch.Tensor]] = {}  # camera -> seq -> features (float16)
         if self.log is not None:
             self._recover()
 
@@ -140,6 +142,8 @@ class MemoryNode:
             self.request(payload, logged=True)
         elif kind == b"R":
             self.rates(payload, logged=True)
+        elif kind == b"B":
+            self.feedback(payload, logged=True)
         else:
             raise WireError(f"write log: unknown record kind {kind!r}")
 
@@ -223,7 +227,43 @@ class MemoryNode:
                                 raw=score, cubes=[float(v) for v in cubes], writes=self.memory.writes,
                                 step_ms=round(ms, 3), map=nmap))
             self._keep_recent(out[-1])
+            self._keep_features(msg.camera, msg.seq, x[k])
         return out
+
+    def _keep_features(self, camera: str, seq: int, x: torch.Tensor) -> None:
+        """A frame's features (C, H, W), kept (float16, the last ``feedback_frames`` per camera) for feedback."""
+        n = self.settings.feedback_frames
+        if not n or not isinstance(self.memory, LocalNovelty):
+            return
+        ring = self.kept.get(camera)
+        if ring is None:
+            if len(self.kept) >= RECENT_CAMERAS:
+                self.kept.pop(next(iter(self.kept)))
+            ring = self.kept[camera] = collections.OrderedDict()
+        ring[seq] = x.to(torch.float16)
+        while len(ring) > n:
+            ring.popitem(last=False)
+
+    def feedback(self, data: bytes, logged: bool = False) -> MemoryState:
+        """The operator's word on a kept frame: not interesting (learned: written at once) or interesting (its
+        patches kept); logged with the frame's features, so a restart replays it."""
+        if not isinstance(self.memory, LocalNovelty):
+            raise WireError(f"feedback: memory {self.name} is a whole-frame (paper preset) memory; only the local "
+                            "preset's patch memories take feedback")
+        if logged:
+            msg, arr = decode(data, FeedbackRequest)
+            x = self.frames_tensor(arr, "logged feedback")[0]
+        else:
+            msg = from_json(data, FeedbackRequest)
+            ring = self.kept.get(msg.camera, {})
+            if msg.seq not in ring:
+                have = f"frames {min(ring)}..{max(ring)}" if ring else "no frame"
+                raise WireError(f"feedback: frame {msg.seq} of camera {msg.camera!r} is not kept (memory {self.name} "
+                                f"keeps the last {self.settings.feedback_frames} frames of each camera; it has {have})")
+            x = ring[msg.seq].to(torch.float32)
+            self._log([(b"B", encode(msg, x[None].numpy()))])
+        self.memory.feedback(x, msg.interesting, msg.camera)
+        return self.state()
 
     def _keep_recent(self, raw: RawScore) -> None:
         q = self.recent.get(raw.camera)
@@ -270,7 +310,9 @@ class MemoryNode:
                            cubes_in_use=m.cubes_in_use(),
                            nbytes=m.nbytes(), cameras=sorted(self.cameras), frames=self.frames,
                            refused=self.refused, dropped=self.dropped, duplicates=self.duplicates,
-                           file=str(self.file) if self.file else None, saved_time=self.saved_time)
+                           file=str(self.file) if self.file else None, saved_time=self.saved_time,
+                           feedback=dict(getattr(m, "feedback_counts", {})),
+                           pinned=m.pinned() if isinstance(m, LocalNovelty) else 0)
 
     def snapshot(self) -> bytes:
         return encode(Snapshot(memory=self.name, writes=self.memory.writes), self.memory.to_bytes())

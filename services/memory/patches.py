@@ -97,6 +97,7 @@ class PatchMemory:
         self._unit = torch.zeros_like(self.state)  # the cubes scaled to unit norm
         self.last_use = torch.zeros(self.n, dtype=torch.long, device=self.device)
         self.born = torch.zeros(self.n, dtype=torch.long, device=self.device)  # batch written into a free cube
+        self.pinned = torch.zeros(self.n, dtype=torch.bool, device=self.device)  # kept: never evicted (feedback)
         self.used = 0
         self.batches = 0  # batches written
         self.writes = 0  # keys written
@@ -222,9 +223,21 @@ class PatchMemory:
         self.used += take
         if k > take:
             old = self.last_use[:self.used].clone()
-            old[slots[0]] = torch.iinfo(torch.long).max  # not the ones just taken
-            slots.append(old.topk(min(k - take, self.used - take), largest=False).indices)
+            keep = self.pinned[:self.used].clone()
+            keep[slots[0]] = True  # not the ones just taken, nor a pinned one
+            old[keep] = torch.iinfo(torch.long).max
+            slots.append(old.topk(min(k - take, int((~keep).sum())), largest=False).indices)
         return torch.cat(slots)
+
+    def pin(self, x: torch.Tensor) -> int:
+        """Keep the cube nearest each key (B, c) for good (``_free`` never evicts it); how many were newly pinned."""
+        x = self._check(x, "patch pin")
+        if not self.used or not len(x):
+            return 0
+        near = self._cosines(x).argmax(dim=1).unique()
+        new = int((~self.pinned[near]).sum())
+        self.pinned[near] = True
+        return new
 
     def cubes_in_use(self) -> int:
         return self.used
@@ -242,7 +255,7 @@ class PatchMemory:
     def arrays(self) -> dict[str, np.ndarray]:
         u = self.used
         return {"state": self.state[:u].cpu().numpy(), "last_use": self.last_use[:u].cpu().numpy(),
-                "born": self.born[:u].cpu().numpy()}
+                "born": self.born[:u].cpu().numpy(), "pinned": self.pinned[:u].cpu().numpy()}
 
     def to_bytes(self) -> bytes:
         """An .npz archive (no pickle): metadata and the cubes in use."""
@@ -273,6 +286,9 @@ class PatchMemory:
         born = arrays.get("born")
         if born is not None and born.shape == (used,):
             mem.born[:used] = torch.from_numpy(born.astype(np.int64))
+        pinned = arrays.get("pinned")
+        if pinned is not None and pinned.shape == (used,):
+            mem.pinned[:used] = torch.from_numpy(pinned.astype(bool))
         mem._unit[:used] = torch.nn.functional.normalize(mem.state[:used], dim=1, eps=1e-8)
         return mem
 
@@ -281,7 +297,7 @@ class PatchMemory:
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as z:
                 meta = json.loads(bytes(z["meta"]).decode())
-                arrays = {k: np.array(z[k]) for k in ("state", "last_use", "born") if k in z.files}
+                arrays = {k: np.array(z[k]) for k in ("state", "last_use", "born", "pinned") if k in z.files}
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
             raise MemoryError_(f"{what}: not a valid ivm patch memory ({type(e).__name__})") from None
         return cls.from_parts(meta, arrays, device, what)

@@ -1,7 +1,8 @@
 """Memory service: holds one or more named visual memories and serves them over Zenoh.
 
 Inputs: ``camera/*/features`` (framed Features, from the encoder) and the queryables
-``memory/<name>/{read,write,step,learn,state,snapshot,restore,reset,rates}``.
+``memory/<name>/{read,write,step,learn,state,snapshot,restore,reset,rates,feedback}`` (feedback: the
+operator's word on one of the camera's last ``feedback_frames`` frames, whose features it keeps).
 Outputs: ``camera/<cam>/raw`` (JSON RawScore, to the scorer) and the query replies.
 
 Each memory has a worker thread that owns it: Zenoh callbacks only decode, check and queue
@@ -107,6 +108,10 @@ class MemoryWorker(threading.Thread):
         elif op == "reset":
             reply_json(query, key, node.reset(data))
             log(SERVICE, f"memory {node.name} reset")
+        elif op == "feedback":
+            st = node.feedback(data)
+            reply_json(query, key, st)
+            log(SERVICE, f"memory {node.name} took the operator's feedback (now {st.feedback}, {st.pinned} cubes kept)")
         elif op == "rates":
             reply_json(query, key, node.rates(data))
             log(SERVICE, f"memory {node.name} rates now {node.memory.read_rate}/{node.memory.write_rate}")
