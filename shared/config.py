@@ -326,6 +326,8 @@ class WebSettings(BaseModel):
     preview_width: int = Field(320, ge=32, le=1920, description="encoder: previews are at most this wide")
     timeline: int = Field(600, ge=10, le=100_000, description="scores kept per camera for the timeline")
     gallery: int = Field(48, ge=1, le=10_000, description="interesting events kept in the gallery")
+    gallery_min_score: float = Field(0.0, description="events scoring this or less (no more novel than a normal "
+                                     "frame, on the local preset's scale) are left out of the gallery")
     map_range: tuple[float, float] = Field((0.0, 1.0), description="the novelty map's colour scale, the same for "
                                            "every frame: lo and below is not coloured, hi and above is red")
 

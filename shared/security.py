@@ -165,7 +165,8 @@ def access_control(sec: SecuritySettings, keys: Keys) -> dict[str, Any]:
         _rule("scorer-out-reply", "egress", ["reply"], [f"{r}/memory/*/recent"]),
         _rule("viewer-in", "ingress", ["query"], [f"{r}/{q}" for q in VIEWER_QUERIES]),
         _rule("viewer-in-sub", "ingress", ["declare_subscriber"], [f"{r}/{t}" for t in VIEWER_TOPICS]),
-        _rule("viewer-in-alive", "ingress", ["liveliness_token"], [f"{r}/alive/web/**"]),  # ivm web's token
+        _rule("viewer-in-alive", "ingress", ["liveliness_token"],  # the tokens of ivm web and ivm foxglove
+              [f"{r}/alive/web/**", f"{r}/alive/foxglove/**"]),
         _rule("viewer-out", "egress", ["reply"], [f"{r}/{q}" for q in VIEWER_QUERIES]),
         _rule("viewer-out-put", "egress", ["put"], [f"{r}/{t}" for t in VIEWER_TOPICS]),
         _rule("operator-in", "ingress", ["query"], [f"{r}/memory/**", f"{r}/scorer/**"]),

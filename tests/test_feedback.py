@@ -10,7 +10,7 @@ from services.memory.local import LocalNovelty
 from services.memory.node import MemoryNode
 from services.memory.patches import PatchMemory
 from shared.config import IvmConfig, MemorySettings
-from shared.wire import FeedbackRequest, Features, WireError, to_json
+from shared.wire import Features, FeedbackRequest, WireError, to_json
 
 
 def frame(seed: int, c: int = 16, h: int = 3, w: int = 4) -> torch.Tensor:

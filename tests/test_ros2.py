@@ -448,7 +448,7 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
             heats = seen.of(heat_topic)
             for m, _ in heats:
                 assert m.format == "jpeg" and round(ros2.stamp_of(m), 3) in sent, ros2.stamp_of(m)
-                assert ros2.image_from_msg(m, ros2.COMPRESSED).shape == (240, 320, 3)  # the frame as it came, not the model input
+                assert ros2.image_from_msg(m, ros2.COMPRESSED).shape == (240, 320, 3)  # as it came
             # events: std_msgs/String JSON, the first frame at least is interesting
             events = [json.loads(m.data) for m, _ in seen.of("/ivm/front/event")]
             assert events and all(round(e["stamp"], 3) in sent for e in events), events

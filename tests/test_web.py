@@ -25,7 +25,7 @@ import yaml
 from ivm.bench_pipeline import free_port
 from ivm.web.state import PENDING, WebState
 from shared.overlay import check_map, compose
-from shared.wire import MemoryState, Preview, Score
+from shared.wire import Event, MemoryState, Preview, Score
 from tests.test_security import certs, secure_config  # noqa: F401 - certs is a fixture
 from tests.test_services import CUTS, IVM, ivm
 
@@ -67,6 +67,20 @@ def test_the_overlay_puts_the_map_where_the_novelty_is():
         compose(b"not a jpeg", None)
 
 
+def test_the_colour_scale_is_absolute_the_same_for_every_frame():
+    """A familiar cell (<= lo) is never red, whatever the rest of its frame; a cell's colour is its value's."""
+    grey = decoded(jpeg(100))[20, 20].astype(int)
+    calm = decoded(compose(jpeg(100), [[-0.5, 0.0], [-2.0, 0.0]]))  # a frame with nothing novel: left as it is
+    assert np.abs(calm.astype(int) - grey).max() < 12
+    lone = decoded(compose(jpeg(100), [[0.0, 0.5], [0.0, 0.0]]))[5, 35]  # 0.5 alone in its frame ...
+    among = decoded(compose(jpeg(100), [[3.0, 0.5], [3.0, 3.0]]))[5, 35]  # ... and beside far more novel cells
+    assert np.abs(lone.astype(int) - among.astype(int)).max() < 12  # the same colour: no per-frame scaling
+    hot = decoded(compose(jpeg(100), [[0.0, 0.0], [0.0, 1.5]], vrange=(0.0, 3.0)))[35, 35].astype(int)
+    assert hot[2] - hot[0] < 60  # 1.5 on a range of 0..3 is half way: not red
+    with pytest.raises(ValueError, match="lo < hi"):
+        compose(jpeg(), [[0.0]], vrange=(1.0, 1.0))
+
+
 def test_a_preview_waits_for_its_score_and_is_composed_with_its_map():
     st = WebState()
     assert st.add_preview(preview(3), jpeg(100), now=0.0) == []  # its score has not come yet
@@ -91,19 +105,34 @@ def test_a_preview_waits_for_its_score_and_is_composed_with_its_map():
     assert st.refused == 1
 
 
-def test_the_gallery_is_bounded_newest_first_with_the_first_preview_at_or_after_the_frame():
-    st = WebState(timeline=5, gallery=3)
-    for seq in range(20):
-        st.add_score(score(seq, interesting=seq % 4 == 0), now=float(seq))
+def event(seq: int, score: float = 0.5, camera: str = "front") -> Event:
+    return Event(camera=camera, seq=seq, capture_time=1000.0 + seq, score=score, rank=1)
+
+
+def test_the_gallery_has_one_tile_per_event_newest_first_bounded_with_the_first_preview_at_or_after_it():
+    st = WebState(timeline=5, gallery=3, separation=10, robot="rover")
+    for seq in range(60):
+        st.add_score(score(seq), now=float(seq))
+    # the scorer's interesting frames: 0, 4, 8 are one event (10 frames apart at most), 30 another, 41 a third;
+    # 50 scored below a normal frame is left out; another camera's events are their own
+    for e in (event(0, 0.3), event(4, 0.9), event(8, 0.4), event(30), event(41), event(50, -0.2),
+              event(5, 1.0, "rear")):
+        st.add_event(e)
     gallery = st.gallery_json()
-    assert [g["seq"] for g in gallery] == [16, 12, 8] and not any(g["thumb"] for g in gallery)
-    assert [p["seq"] for p in st.timeline("front")] == [15, 16, 17, 18, 19]
-    st.add_preview(preview(13), jpeg(), now=20.0)  # the first preview after 12 (composed: its score is known)
-    thumbs = {g["seq"]: g["thumb_seq"] for g in st.gallery_json()}
-    assert thumbs == {16: None, 12: 13, 8: 13}
-    assert st.thumb(st.gallery[1].id) is not None and st.thumb(12345) is None
+    assert [(g["camera"], g["seq"], g["last_seq"], g["frames"]) for g in gallery] == [
+        ("rear", 5, 5, 1), ("front", 41, 41, 1), ("front", 30, 30, 1)]  # bounded: the first event fell out
+    assert all(g["robot"] == "rover" and not g["thumb"] for g in gallery)
+    st = WebState(gallery=5, separation=10)
+    for e in (event(0, 0.3), event(4, 0.9), event(12)):
+        st.add_event(e)
+    [g] = st.gallery_json()
+    assert (g["seq"], g["last_seq"], g["frames"], g["score"]) == (0, 12, 3, 0.9)  # the best score of the event
+    st.add_score(score(13), now=20.0)
+    st.add_preview(preview(13), jpeg(), now=20.0)  # the first preview after it
+    assert st.gallery_json()[0]["thumb_seq"] == 13 and st.thumb(st.gallery[0].id) is not None
+    assert st.thumb(12345) is None
     cam = st.cameras_json()[0]
-    assert cam["seq"] == 19 and cam["frame_seq"] == 13 and cam["latency_ms"] == pytest.approx(10.0 + 9.5)
+    assert cam["seq"] == 13 and cam["frame_seq"] == 13
 
 
 def test_memory_fps_is_frames_stepped_between_two_polls():
@@ -229,13 +258,45 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     page.wait_for_selector("#cam-front img[data-seq]", timeout=30_000)
     first = int(page.get_attribute("#cam-front img", "data-seq"))
     page.wait_for_function(f"Number(document.querySelector('#cam-front img').dataset.seq) > {first} && "
-                           "document.querySelector('#cam-front img').naturalWidth === 160", timeout=30_000)
+                           "document.querySelector('#cam-front img').naturalWidth === 320", timeout=30_000)
+    # the frame as it is (bikes.mp4 is 640x272: a 320x136 preview), not the model's square, and shown so
+    nat = page.eval_on_selector("#cam-front img", "i => [i.naturalWidth, i.naturalHeight, i.clientWidth, "
+                                "i.clientHeight]")
+    assert nat[:2] == [320, 136] and abs(nat[2] / nat[3] - 320 / 136) < 0.03, nat
     cuts = [0, *CUTS]
     # a scene cut (or the clip's first frame, flagged too) in the gallery, with its thumbnail loaded
     page.wait_for_function(f"[...document.querySelectorAll('.gallery-item')].some(g => {cuts}.includes("
                            f"g.dataset.seq % {CLIP}) && g.querySelector('img')?.naturalWidth > 0)", timeout=60_000)
     page.wait_for_function("document.querySelector('#mem-main')?.dataset.writes > 100", timeout=30_000)
     assert "identity operator" in page.inner_text("#who")
+    # the gallery: one tile per event (a camera's tiles more than top_separation frames apart), newest first,
+    # with robot, camera, time and score; thumbnails in their aspect ratio
+    tiles = page.eval_on_selector_all(".gallery-item", "gs => gs.map(g => [g.dataset.camera, Number(g.dataset.seq), "
+                                      "g.querySelector('figcaption').textContent, g.querySelector('img') ? "
+                                      "g.querySelector('img').naturalWidth / g.querySelector('img').naturalHeight "
+                                      ": 0])")
+    robot = yaml.safe_load(web["cfg"].read_text())["robot"]
+    for cam in ("front", "rear"):
+        seqs = [seq for c, seq, _, _ in tiles if c == cam]
+        assert seqs == sorted(seqs, reverse=True) and all(a - b > 10 for a, b in zip(seqs, seqs[1:], strict=False)), \
+            (cam, seqs)
+    assert all(cap.startswith(f"{robot} · ") and "score " in cap and ":" in cap for _, _, cap, _ in tiles), tiles
+    assert all(r == 0 or abs(r - 640 / 272) < 0.05 for *_, r in tiles), tiles
+    # feedback on the live frame: "not interesting" is learned, "interesting" kept, both counted in the state
+    page.click("#cam-front .fb-no")
+    page.wait_for_function("document.querySelector('#message').textContent.includes('learned by memory main')",
+                           timeout=30_000)
+    page.click("#cam-front .fb-yes")
+    page.wait_for_function("document.querySelector('#message').textContent.includes('kept by memory main')",
+                           timeout=30_000)
+    page.wait_for_function("JSON.parse(document.querySelector('#mem-main').dataset.feedback || '{}')"
+                           ".interesting >= 1", timeout=30_000)
+    st = {m["name"]: m for m in json.loads(http(f"{web['operator']}/api/state")[1])["memories"]}["main"]
+    assert st["feedback"] == {"interesting": 1, "not_interesting": 1} and st["pinned"] > 0
+    # and on a gallery tile: its event's frame, or one line saying it is no longer kept
+    page.click(".gallery-item .fb-no")
+    page.wait_for_function("/learned by memory|is not kept/.test(document.querySelector('#message').textContent)",
+                           timeout=30_000)
     # two cameras, two memories: the rear camera played its 40 frames into its own memory
     page.wait_for_function("document.querySelector('#cam-rear .state')?.textContent.includes('finished') && "
                            "document.querySelector('#mem-rear')?.dataset.writes == 40", timeout=30_000)
@@ -243,7 +304,8 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     assert sorted(cams) == ["front", "rear"] and cams["front"]["seq"] > 30 and cams["front"]["state"] == "open"
     assert cams["rear"]["seq"] == 39 and cams["rear"]["state"] == "finished"
     rear_writes = writes(web["operator"], "rear")
-    page.screenshot(path=str(SHOT))
+    page.evaluate("window.scrollTo(0, 0)")
+    page.screenshot(path=str(SHOT), full_page=True)
     print(f"screenshot: {SHOT}")
     before = writes(web["operator"])
     page.click("#mem-main .reset")
@@ -260,7 +322,7 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     with page.expect_download() as dl:
         page.click("#mem-main .snapshot")
     assert Path(dl.value.path()).read_bytes()[:3] == b"IVM"
-    assert problems == []
+    assert all("409" in p and "/api/feedback" in p for p in problems), problems  # a tile's frame no longer kept
     page.close()
 
 
@@ -283,6 +345,10 @@ def test_the_viewer_sees_everything_but_its_reset_is_refused_with_a_message(web,
     assert min(seen) >= before and seen[-1] > before, (before, seen)
     status, body = http(f"{web['viewer']}/api/memory/main/snapshot")
     assert status == 403 and "refused" in json.loads(body)["error"]
+    page.click("#cam-front .fb-no")  # feedback: refused for a viewer, in one line
+    page.wait_for_function("document.querySelector('#message').textContent.includes('feedback: refused')",
+                           timeout=15_000)
+    assert "'viewer'" in page.inner_text("#message")
     # the refusal itself (and Chromium's console line about it), nothing else
     assert f"HTTP 403 {web['viewer']}/api/memory/main/reset" in problems
     assert all("403" in p for p in problems), problems
@@ -295,6 +361,12 @@ def test_bad_requests_get_one_line_errors_and_the_server_keeps_serving(web):
                               ({"gamma": 1}, 400, "expected")):
         code, out = http(f"{base}/api/memory/main/rates", "POST", body)
         assert code == status and why in json.loads(out)["error"], out
+    for body, why in (({"camera": "front", "seq": -1, "interesting": True}, "seq"),
+                      ({"camera": "front"}, "expected an object with camera, interesting, seq"),
+                      ({"camera": "a b", "seq": 1, "interesting": False}, "camera 'a b'"),
+                      ({"camera": "front", "seq": 10**9, "interesting": False}, "is not kept")):
+        code, out = http(f"{base}/api/feedback", "POST", body)
+        assert code in (400, 409) and why in json.loads(out)["error"], out
     code, out = http(f"{base}/api/memory/bad%20name/reset", "POST", {})
     assert code == 400 and "memory 'bad name'" in json.loads(out)["error"]
     assert http(f"{base}/api/frame/nosuch.jpg")[0] == 404

@@ -38,6 +38,8 @@ from shared.keys import Keys, check_name
 from shared.transport import NoReply, RemoteError, get, instance_id, log
 from shared.wire import (
     CameraStatus,
+    Event,
+    FeedbackRequest,
     MemoryState,
     Preview,
     RatesRequest,
@@ -66,7 +68,8 @@ class WebService:
     def __init__(self, deploy: DeployConfig, identity: str | None = None) -> None:
         self.deploy, self.identity = deploy, identity
         self.keys = Keys(deploy.robot, deploy.prefix)
-        self.state = WebState(deploy.web.timeline, deploy.web.gallery)
+        self.state = WebState(deploy.web.timeline, deploy.web.gallery, deploy.settings.top_separation,
+                              deploy.web.gallery_min_score, deploy.web.map_range, deploy.robot)
         self.stop = threading.Event()
         self.loop: asyncio.AbstractEventLoop | None = None
         self.clients: set[asyncio.Queue] = set()
@@ -99,6 +102,7 @@ class WebService:
             s.liveliness().declare_token(k.alive(SERVICE, instance_id(SERVICE))),
             s.declare_subscriber(k.score("*"), self._on(Score, lambda m, now: self.state.add_score(m, now))),
             s.declare_subscriber(k.status("*"), self._on(CameraStatus, lambda m, now: self.state.add_status(m))),
+            s.declare_subscriber(k.event("*"), self._on(Event, lambda m, now: self.state.add_event(m))),
         ]
         previews = s.declare_subscriber(k.preview("*"), zenoh.handlers.RingChannel(PREVIEW_RING))
         self._undeclare.append(previews)
@@ -196,6 +200,21 @@ class WebService:
         return data
 
 
+    def feedback(self, body: bytes) -> tuple[FeedbackRequest, bytes]:
+        """The operator's word on a frame, to the memory that serves its camera: (the request, the reply's bytes)."""
+        sec = self.deploy.security
+        req = from_json(json.dumps({"kind": "feedback", **_object(body, {"camera", "seq", "interesting"})}).encode(),
+                        FeedbackRequest)
+        if sec is not None and self.who not in sec.operators:
+            raise PermissionError(f"feedback: refused: identity {self.who!r} is a viewer; only "
+                                  f"{', '.join(sec.operators)} may teach the memory")
+        check_name(req.camera, "camera")
+        mem = next((m.name for m in self.deploy.memories if m.serves(req.camera)), None)
+        if mem is None:
+            raise ValueError(f"feedback: no memory serves camera {req.camera!r}")
+        return req, self.control(mem, "feedback", to_json(req))
+
+
 def _sse(event: dict) -> str:
     return f"event: {event['type']}\ndata: {json.dumps(event, separators=(',', ':'))}\n\n"
 
@@ -260,6 +279,20 @@ def build_app(svc: WebService) -> Starlette:
         except RemoteError as e:
             return _error(403 if "refused" in str(e) else 502, str(e).splitlines()[0])
 
+    async def feedback(request: Request) -> Response:
+        try:
+            req, data = await run_in_threadpool(svc.feedback, await request.body())
+            st = from_json(data, MemoryState)
+            return JSONResponse({"camera": req.camera, "seq": req.seq, "interesting": req.interesting,
+                                 "memory": st.name, "feedback": st.feedback, "pinned": st.pinned, "writes": st.writes})
+        except PermissionError as e:
+            return _error(403, str(e))
+        except (WireError, ValueError) as e:
+            return _error(400, str(e).splitlines()[0])
+        except RemoteError as e:
+            msg = str(e).splitlines()[0]
+            return _error(403 if "refused" in msg else 409 if "not kept" in msg else 502, msg)
+
     async def snapshot(request: Request) -> Response:
         name = request.path_params["name"]
         try:
@@ -278,6 +311,7 @@ def build_app(svc: WebService) -> Starlette:
         Route("/api/thumb/{id:int}.jpg", thumb),
         Route("/api/memory/{name}/snapshot", snapshot),
         Route("/api/memory/{name}/{op}", control, methods=["POST"]),
+        Route("/api/feedback", feedback, methods=["POST"]),
         Mount("/static", StaticFiles(directory=STATIC), name="static"),
     ]
 
@@ -290,12 +324,16 @@ def build_app(svc: WebService) -> Starlette:
     return Starlette(routes=routes, lifespan=lifespan)
 
 
-def _object(body: bytes) -> dict:
-    """A request's JSON object body; ValueError in one line otherwise."""
+def _object(body: bytes, fields: set[str] | None = None) -> dict:
+    """A request's JSON object body with only ``fields`` (default the rates'); ValueError in one line otherwise."""
     try:
         obj = json.loads(body or b"{}")
     except (UnicodeDecodeError, json.JSONDecodeError):
         raise ValueError(f"request body: not JSON ({len(body)} bytes)") from None
+    if fields is not None:
+        if not isinstance(obj, dict) or set(obj) != fields:
+            raise ValueError(f"request body: expected an object with {', '.join(sorted(fields))}")
+        return obj
     if not isinstance(obj, dict) or not set(obj) <= {"read_rate", "write_rate"}:
         raise ValueError("request body: expected {\"read_rate\": R, \"write_rate\": W} (either may be left out)")
     return obj

@@ -1,9 +1,12 @@
 """What the web view shows, aggregated from the services' messages (pure: no Zenoh, no HTTP).
 
 Per camera: the last score, a rolling timeline (bounded), the latest preview with its novelty
-map over it, and the camera's status; a gallery of interesting frames, newest first (bounded);
-per memory its last state and the frames per second between two states.  Every ``add_*``
-returns the events to push to the browsers (dicts with a ``type``).
+map over it (on the fixed colour range ``map_range``, the same for every frame), and the camera's
+status; a gallery of interesting events, newest first (bounded): one tile per event, the scorer's
+events of a camera at most ``separation`` frames apart being one event (the highest score kept),
+and events scoring ``min_score`` or less (no more novel than a normal frame) left out; per memory
+its last state and the frames per second between two states.  Every ``add_*`` returns the events
+to push to the browsers (dicts with a ``type``).
 
 A preview usually comes before its frame's score (the memory and the scorer take a while): it
 waits (at most ``PENDING`` per camera, ``PREVIEW_WAIT`` seconds) for the score and its map, and is
@@ -12,13 +15,15 @@ are sent at a few Hz only); ``thumb_seq`` says which frame that is.
 
 Example::
 
-    >>> from shared.wire import Score
-    >>> st = WebState(timeline=3, gallery=2)
+    >>> from shared.wire import Event, Score
+    >>> st = WebState(timeline=3, gallery=2, separation=10)
     >>> for seq in range(5):
     ...     _ = st.add_score(Score(camera="front", seq=seq, capture_time=0.0, raw=0.1, score=0.1 * seq,
     ...                            rank=1, window=5, interesting=seq % 2 == 0), now=0.0)
-    >>> [p["seq"] for p in st.timeline("front")], [g["seq"] for g in st.gallery_json()]
-    ([2, 3, 4], [4, 2])
+    >>> for seq in (0, 2, 30):
+    ...     _ = st.add_event(Event(camera="front", seq=seq, capture_time=0.0, score=0.5, rank=1))
+    >>> [p["seq"] for p in st.timeline("front")], [(g["seq"], g["frames"]) for g in st.gallery_json()]
+    ([2, 3, 4], [(30, 1), (0, 2)])
 """
 
 from __future__ import annotations
@@ -28,8 +33,9 @@ from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from typing import Any
 
-from shared.overlay import compose
+from shared.overlay import MAP_RANGE, compose
 from shared.wire import CameraStatus, MemoryState, Preview, Score
+from shared.wire import Event as EventMsg
 
 PENDING = 8  # previews per camera waiting for their score
 MAPS = 32  # recent maps per camera, for a preview that comes after its score
@@ -71,25 +77,33 @@ class CameraView:
 
 @dataclass
 class GalleryEntry:
+    """One interesting event of a camera: its first frame (``seq``), its last, its best score."""
+
     id: int
+    robot: str
     camera: str
     seq: int
     capture_time: float
     score: float
     rank: int
+    last_seq: int
+    frames: int = 1  # the scorer's events merged into it
     thumb: bytes | None = None
     thumb_seq: int | None = None
 
     def json(self) -> Event:
-        return {"id": self.id, "camera": self.camera, "seq": self.seq, "capture_time": self.capture_time,
-                "score": self.score, "rank": self.rank, "thumb": self.thumb is not None, "thumb_seq": self.thumb_seq}
+        return {"id": self.id, "robot": self.robot, "camera": self.camera, "seq": self.seq,
+                "capture_time": self.capture_time, "score": self.score, "rank": self.rank, "last_seq": self.last_seq,
+                "frames": self.frames, "thumb": self.thumb is not None, "thumb_seq": self.thumb_seq}
 
 
 class WebState:
     """Thread-safe aggregate of scores, previews, statuses and memory states."""
 
-    def __init__(self, timeline: int = 600, gallery: int = 48) -> None:
+    def __init__(self, timeline: int = 600, gallery: int = 48, separation: int = 10, min_score: float = 0.0,
+                 map_range: tuple[float, float] = MAP_RANGE, robot: str = "robot") -> None:
         self.timeline_len = timeline
+        self.separation, self.min_score, self.map_range, self.robot = separation, min_score, tuple(map_range), robot
         self.cameras: dict[str, CameraView] = {}
         self.gallery: deque[GalleryEntry] = deque(maxlen=gallery)  # newest first
         self.memories: dict[str, Event] = {}
@@ -105,7 +119,7 @@ class WebState:
 
     # ------------------------------------------------------------------ inputs
     def add_score(self, s: Score, now: float) -> list[Event]:
-        """A frame's score: the timeline, the gallery if interesting, and its waiting preview."""
+        """A frame's score: the timeline, and its waiting preview."""
         with self.lock:
             cam = self._camera(s.camera)
             cam.last = s
@@ -118,15 +132,30 @@ class WebState:
                                     "raw": s.raw, "interesting": s.interesting, "rank": s.rank,
                                     "window": s.window, "latency_ms": cam.latency_ms(),
                                     "capture_time": s.capture_time}]
-            if s.interesting:
-                self._ids += 1
-                self.gallery.appendleft(GalleryEntry(self._ids, s.camera, s.seq, s.capture_time, s.score, s.rank))
-                events.append(self._gallery_event())
             for seq in [q for q in cam.pending if q <= s.seq]:  # scores come in order: older ones never will
                 _, jpeg = cam.pending.pop(seq)
                 if seq == s.seq:
                     events += self._show(cam, seq, jpeg, s.map)
             return events
+
+    def add_event(self, e: EventMsg) -> list[Event]:
+        """An interesting frame (the scorer's event): a new gallery tile, or part of its camera's last event."""
+        if e.score <= self.min_score:
+            return []  # flagged in a quiet window, yet no more novel than a normal frame
+        with self.lock:
+            last = next((g for g in self.gallery if g.camera == e.camera), None)
+            if last is not None and last.last_seq <= e.seq <= last.last_seq + self.separation:
+                last.last_seq, last.frames = e.seq, last.frames + 1
+                if e.score > last.score:
+                    last.score, last.rank = e.score, e.rank
+            else:
+                self._ids += 1
+                self.gallery.appendleft(GalleryEntry(self._ids, self.robot, e.camera, e.seq, e.capture_time, e.score,
+                                                     e.rank, e.seq))
+                cam = self.cameras.get(e.camera)
+                if cam is not None and cam.frame is not None and cam.frame_seq >= e.seq:
+                    self.gallery[0].thumb, self.gallery[0].thumb_seq = cam.frame, cam.frame_seq  # already shown
+            return [self._gallery_event()]
 
     def add_preview(self, p: Preview, jpeg: bytes, now: float) -> list[Event]:
         """A preview: composed at once if its score is known, else kept until it comes."""
@@ -169,7 +198,7 @@ class WebState:
                     "cubes_in_use": m.cubes_in_use, "frames": m.frames, "refused": m.refused, "dropped": m.dropped,
                     "read_rate": m.read_rate, "write_rate": m.write_rate, "cameras": m.cameras, "fps": fps,
                     "latency_ms": round(max(lat), 1) if lat else None, "backbone": m.backbone,
-                    "file": m.file, "polled": now}
+                    "file": m.file, "polled": now, "feedback": m.feedback, "pinned": m.pinned}
             return [{"type": "memory", "memories": list(self.memories.values())}]
 
     # ------------------------------------------------------------------ composing
@@ -178,7 +207,7 @@ class WebState:
         if seq < cam.frame_seq:
             return []  # a newer frame is shown already
         try:
-            out = compose(jpeg, nmap)
+            out = compose(jpeg, nmap, self.map_range)
         except ValueError:
             self.refused += 1
             try:

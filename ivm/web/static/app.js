@@ -30,6 +30,9 @@ function camera(name) {
   const img = $("img", el);
   img.addEventListener("load", () => { c.loading = false; img.dataset.seq = c.shown; next(c); });
   img.addEventListener("error", () => { c.loading = false; next(c); });
+  // feedback acts on the frame shown (its seq is set once it has loaded)
+  $(".fb-no", el).addEventListener("click", () => feedback(name, img.dataset.seq, false));
+  $(".fb-yes", el).addEventListener("click", () => feedback(name, img.dataset.seq, true));
   cams.set(name, c);
   return c;
 }
@@ -114,8 +117,18 @@ function showGallery(items) {
       const d = document.createElement("div"); d.className = "noimg"; f.append(d);
     }
     const cap = document.createElement("figcaption");
-    cap.textContent = `${g.camera} · frame ${g.seq} · ${clock(g.capture_time)} · ${fmt(g.score)}`;
+    const span = g.frames > 1 ? `frames ${g.seq}–${g.last_seq}` : `frame ${g.seq}`;
+    cap.textContent = `${g.robot} · ${g.camera} · ${span} · ${clock(g.capture_time)} · score ${fmt(g.score)}`;
     f.append(cap);
+    const fb = document.createElement("div");
+    fb.className = "feedback";
+    for (const [cls, label, yes] of [["fb-no", "not interesting", false], ["fb-yes", "interesting", true]]) {
+      const b = document.createElement("button");
+      b.className = cls; b.textContent = label;
+      b.addEventListener("click", () => feedback(g.camera, g.seq, yes));
+      fb.append(b);
+    }
+    f.append(fb);
     box.append(f);
   }
 }
@@ -154,8 +167,26 @@ function showMemories(list) {
       + row("cubes in use", m.cubes_in_use) + row("frames", m.frames)
       + row("refused / dropped", `${m.refused} / ${m.dropped}`) + row("fps", fmt(m.fps, 1))
       + row("latency (ms)", fmt(m.latency_ms, 1)) + row("rates γr / γw", `${m.read_rate} / ${m.write_rate}`)
-      + row("cameras", m.cameras.join(", ") || "–");
+      + row("cameras", m.cameras.join(", ") || "–")
+      + row("feedback", `${(m.feedback || {}).not_interesting || 0} not interesting, `
+            + `${(m.feedback || {}).interesting || 0} interesting (${m.pinned || 0} cubes kept)`);
+    el.dataset.feedback = JSON.stringify(m.feedback || {});
   }
+}
+
+async function feedback(camera, seq, interesting) {
+  const what = `${camera} frame ${seq}: ${interesting ? "interesting" : "not interesting"}`;
+  if (seq === undefined || seq === null || seq === "") { say(`feedback on ${camera}: no frame shown yet`); return; }
+  say(`${what}…`, true);
+  try {
+    const r = await fetch("/api/feedback", {method: "POST", headers: {"Content-Type": "application/json"},
+      body: JSON.stringify({camera, seq: Number(seq), interesting})});
+    const out = await r.json();
+    if (!r.ok) { say(out.error || `feedback: HTTP ${r.status}`); return; }
+    const fb = out.feedback || {};
+    say(`${what}: ${interesting ? "kept" : "learned"} by memory ${out.memory} (feedback: ${fb.not_interesting || 0} `
+        + `not interesting, ${fb.interesting || 0} interesting; ${out.pinned} cubes kept)`, true);
+  } catch (e) { say(`${what}: ${e}`); }
 }
 
 async function control(name, op, body) {
