@@ -139,7 +139,8 @@ class FoxgloveClient:
 
     def __init__(self, url: str) -> None:
         from websockets.sync.client import connect
-        self.ws = connect(url, subprotocols=[SUBPROTOCOL], open_timeout=20, max_size=None)
+        self.stack = contextlib.ExitStack()
+        self.ws = self.stack.enter_context(connect(url, subprotocols=[SUBPROTOCOL], open_timeout=20, max_size=None))
         assert self.ws.subprotocol == SUBPROTOCOL
         self.info: dict = {}
         self.channels: dict[str, dict] = {}  # topic -> advertised channel
@@ -185,7 +186,7 @@ class FoxgloveClient:
         return out
 
     def close(self) -> None:
-        self.ws.close()
+        self.stack.close()
 
 
 def stalled_client(port: int, channel_ids: list[int]) -> socket.socket:

@@ -197,17 +197,17 @@ def http(url: str, method: str = "GET", body: dict | str | None = None) -> tuple
 def web(tmp_path_factory, certs, bikes):  # noqa: F811 - the certs fixture
     """``ivm up --web`` (secure; web identity operator) on the clip in a loop, and ``ivm web`` as viewer."""
     tmp = tmp_path_factory.mktemp("web")
-    port, op_port, viewer_port = free_port(), free_port(), free_port()
+    port, op_port, viewer_port, fox_port = free_port(), free_port(), free_port(), free_port()
     cameras = [{"name": "front", "source": str(bikes), "loop": True}, {"name": "rear", "source": str(bikes),
                                                                           "limit": 40}]
     memories = [{"name": "main", "cameras": ["front"]}, {"name": "rear", "cameras": ["rear"]}]
     cfg = secure_config(tmp, certs["ours"], port, cameras=cameras, memories=memories, settings={"input_size": 160},
-                        web={"port": op_port})
+                        web={"port": op_port}, foxglove={"port": fox_port})
     data = yaml.safe_load(cfg.read_text())
     data["security"]["identities"]["web"] = "operator"
     cfg.write_text(yaml.safe_dump(data))
     env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
-    up = subprocess.Popen([*IVM, "up", "-c", str(cfg), "--web", "--run-dir", str(tmp / "run")], env=env,
+    up = subprocess.Popen([*IVM, "up", "-c", str(cfg), "--web", "--foxglove", "--run-dir", str(tmp / "run")], env=env,
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     viewer = None
     try:
@@ -216,7 +216,7 @@ def web(tmp_path_factory, certs, bikes):  # noqa: F811 - the certs fixture
                                   env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         wait_line(viewer, "http://", "ivm web --identity viewer")
         yield {"cfg": cfg, "operator": f"http://127.0.0.1:{op_port}", "viewer": f"http://127.0.0.1:{viewer_port}",
-               "up_lines": lines}
+               "up_lines": lines, "foxglove": f"ws://127.0.0.1:{fox_port}"}
     finally:
         for p in (viewer, up):
             if p is not None and p.poll() is None:
@@ -353,6 +353,19 @@ def test_the_viewer_sees_everything_but_its_reset_is_refused_with_a_message(web,
     assert f"HTTP 403 {web['viewer']}/api/memory/main/reset" in problems
     assert all("403" in p for p in problems), problems
     page.close()
+
+
+def test_foxglove_serves_a_secure_deployment_as_a_viewer(web):
+    """``ivm up --foxglove`` in the secure deployment: its server (identity viewer) gets every camera's scores."""
+    from tests.test_foxglove import FoxgloveClient
+    c = FoxgloveClient(web["foxglove"])
+    try:
+        c.wait_channels(["/ivm/front/score", "/ivm/rear/score", "/ivm/front/image"])
+        c.subscribe(["/ivm/front/score", "/ivm/front/image"])
+        got = c.collect(4.0)
+    finally:
+        c.close()
+    assert sum(t == "/ivm/front/score" for t, _, _ in got) > 10 and any(t == "/ivm/front/image" for t, _, _ in got)
 
 
 def test_bad_requests_get_one_line_errors_and_the_server_keeps_serving(web):
