@@ -143,9 +143,11 @@ def cmd_foxglove(args: argparse.Namespace) -> None:
     deploy = deploy_from(args, extra={"foxglove.port": args.port, "foxglove.host": args.host})
     if args.layout:
         from shared.files import atomic_write
+        from shared.keys import check_name
 
         from .foxglove.layout import layout
-        cams = args.layout_camera or [c.name for c in deploy.cameras] or ["bikes"]  # ivm up's default camera
+        cams = [check_name(c, "camera") for c in args.layout_camera or []] or [c.name for c in deploy.cameras] \
+            or ["bikes"]  # ivm up's default camera
         text = json.dumps(json.loads(layout(cams).to_json()), indent=2) + "\n"
         atomic_write(Path(args.layout), lambda tmp: tmp.write_text(text))
         print(f"ivm foxglove: layout of {', '.join(cams)} in {args.layout} (Foxglove: Layouts, Import from file)")

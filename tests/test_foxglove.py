@@ -387,3 +387,15 @@ def test_the_shipped_layouts_are_what_ivm_writes_and_read_ivms_channels(tmp_path
         assert {f"/ivm/{c}/{w}" for c in cams for w in ("image", "novelty", "score")} <= shown
         panels = json.dumps(lay)
         assert '"panelType": "Plot"' in panels and '"overlayTopics"' in panels
+
+
+def test_bad_foxglove_and_mcap_flags_are_one_line_errors(tmp_path, bikes):
+    from tests.test_services import ivm
+    for args, says in ((["foxglove", "--no-server"], "nothing to do"),
+                       (["foxglove", "--layout", str(tmp_path / "l.json"), "--layout-camera", "a b"], "camera 'a b'"),
+                       (["run", str(bikes), "--out", str(tmp_path / "o"), "--limit", "2", "--input-size", "160",
+                         "--mcap", "/proc/nope/x.mcap"], "--mcap /proc/nope/x.mcap: cannot be written")):
+        out = ivm(*args, timeout=120)
+        assert out.returncode != 0 and says in out.stderr.strip().splitlines()[-1], out.stderr
+        assert all(line.startswith("ivm ") for line in out.stderr.strip().splitlines())
+    assert not (tmp_path / "o" / "results.txt").exists()

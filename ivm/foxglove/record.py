@@ -61,6 +61,16 @@ class RecordingSource:
             yield i, resize(frame, self.size)
 
 
+def open_mcap(part: Path, context: foxglove.Context) -> foxglove.MCAPWriter:
+    """An MCAP writer on ``part`` (its folder made); ValueError in one line if it cannot be written."""
+    try:
+        part.parent.mkdir(parents=True, exist_ok=True)
+        return foxglove.open_mcap(str(part), allow_overwrite=True, context=context)
+    except Exception as e:  # noqa: BLE001 - OSError, or the SDK's own error
+        raise ValueError(f"--mcap {part.with_suffix('')}: cannot be written ({getattr(e, 'strerror', None) or e})") \
+            from None
+
+
 def memory_state(memory, name: str = CAMERA) -> dict:
     """What a one-process run's memory reports (the fields of the services' MemoryState it has)."""
     return {"name": name, "n": int(memory.n), "writes": int(memory.writes), "cubes_in_use": int(memory.cubes_in_use()),
@@ -73,10 +83,9 @@ class RunRecording:
 
     def __init__(self, path: str | Path, map_range: tuple[float, float]) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.part = self.path.with_name(self.path.name + ".part")  # the file appears only once complete
         self.context = foxglove.Context()
-        self.writer = foxglove.open_mcap(str(self.part), allow_overwrite=True, context=self.context)
+        self.writer = open_mcap(self.part, self.context)
         self.recorder = Recorder(self.context, map_range)
         self.frames, self.last_stamp = 0, 0.0
         self.start: dict | None = None

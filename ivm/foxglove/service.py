@@ -30,6 +30,7 @@ from shared.wire import Event, MemoryState, Preview, Score, WireError, decode, f
 
 from ..remote import client_session
 from .channels import Recorder
+from .record import open_mcap
 
 SERVICE = "foxglove"
 PREVIEW_RING = 8
@@ -159,16 +160,14 @@ def main(deploy: DeployConfig, mcap: str | None = None, serve: bool = True, iden
          stop: StopFlag | None = None) -> None:
     """Serve (and/or record) until SIGTERM/SIGINT."""
     if not serve and not mcap:
-        raise ValueError("ivm foxglove: nothing to do (--no-server and no --mcap FILE)")
+        raise ValueError("nothing to do (--no-server and no --mcap FILE)")
     stop = stop or StopFlag().install()
     fx = deploy.foxglove
     context = foxglove.Context()
     writer = part = None
     if mcap:
-        path = Path(mcap)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        part = path.with_name(path.name + ".part")
-        writer = foxglove.open_mcap(str(part), allow_overwrite=True, context=context)
+        part = Path(mcap).with_name(Path(mcap).name + ".part")
+        writer = open_mcap(part, context)
     server = None
     svc = FoxgloveService(deploy, context, identity)
     try:
