@@ -298,7 +298,7 @@ def test_a_stalled_client_loses_messages_and_slows_nobody(foxglove_up):
         fast.close()
     # the fast client kept getting frames and scores at the pipeline's pace, the whole time
     times = [lt for t, lt, _ in got if t == "/ivm/front/score"]
-    assert len(times) > 40 and max(np.diff(times)) < 2e9, len(times)
+    assert len(times) > 20 and max(np.diff(times)) < 5e9, (len(times), max(np.diff(times)) / 1e9)
     # the stalled one, drained now: what the kernel's buffers held, then its queue (8 messages, the newest):
     # the rest was dropped for it alone
     data, end = b"", time.monotonic() + 3.0

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import foxglove
@@ -57,6 +58,16 @@ STATE_SCHEMA = {
                    "n": {"type": "integer"}, "writes": {"type": "integer"}, "cubes_in_use": {"type": "integer"},
                    "frames": {"type": "integer"}},
 }
+
+
+def open_mcap(part: Path, context: foxglove.Context) -> foxglove.MCAPWriter:
+    """An MCAP writer on ``part`` (its folder made); ValueError in one line if it cannot be written."""
+    try:
+        part.parent.mkdir(parents=True, exist_ok=True)
+        return foxglove.open_mcap(str(part), allow_overwrite=True, context=context)
+    except Exception as e:  # noqa: BLE001 - OSError, or the SDK's own error
+        raise ValueError(f"--mcap {part.with_suffix('')}: cannot be written ({getattr(e, 'strerror', None) or e})") \
+            from None
 
 
 def json_schema(schema: dict) -> foxglove.Schema:

@@ -18,7 +18,7 @@ import numpy as np
 
 from services.encoder.sources import jpeg_preview, resize
 
-from .channels import Recorder
+from .channels import Recorder, open_mcap
 
 CAMERA = "run"  # the camera name of a one-process run's channels
 
@@ -59,16 +59,6 @@ class RecordingSource:
             jpeg, w, h = jpeg_preview(frame, self.width, quality=85)
             self.kept[i] = (jpeg, w, h, self.stamp(i))
             yield i, resize(frame, self.size)
-
-
-def open_mcap(part: Path, context: foxglove.Context) -> foxglove.MCAPWriter:
-    """An MCAP writer on ``part`` (its folder made); ValueError in one line if it cannot be written."""
-    try:
-        part.parent.mkdir(parents=True, exist_ok=True)
-        return foxglove.open_mcap(str(part), allow_overwrite=True, context=context)
-    except Exception as e:  # noqa: BLE001 - OSError, or the SDK's own error
-        raise ValueError(f"--mcap {part.with_suffix('')}: cannot be written ({getattr(e, 'strerror', None) or e})") \
-            from None
 
 
 def memory_state(memory, name: str = CAMERA) -> dict:

@@ -29,8 +29,7 @@ from shared.transport import RemoteError, StopFlag, get, instance_id, log
 from shared.wire import Event, MemoryState, Preview, Score, WireError, decode, from_json
 
 from ..remote import client_session
-from .channels import Recorder
-from .record import open_mcap
+from .channels import Recorder, open_mcap
 
 SERVICE = "foxglove"
 PREVIEW_RING = 8
@@ -50,6 +49,7 @@ class FoxgloveService:
         self.refused = 0
         self.started: set[str] = set()  # memories whose start state is logged
         self.session: zenoh.Session | None = None
+        self.token = None
         self._undeclare: list = []
         self._threads: list[threading.Thread] = []
         for cam in deploy.cameras:
@@ -58,11 +58,12 @@ class FoxgloveService:
     def start(self) -> None:
         self.session = client_session(self.deploy, self.identity, role="web")
         s, k = self.session, self.keys
-        self._undeclare = [s.liveliness().declare_token(k.alive(SERVICE, instance_id(SERVICE))),
-                           s.declare_subscriber(k.score("*"), self._on("score", self._score)),
+        self._undeclare = [s.declare_subscriber(k.score("*"), self._on("score", self._score)),
                            s.declare_subscriber(k.event("*"), self._on("event", self._event))]
         previews = s.declare_subscriber(k.preview("*"), zenoh.handlers.RingChannel(PREVIEW_RING))
         self._undeclare.append(previews)
+        # alive once it listens: ivm up waits for this token before it says all is running
+        self.token = s.liveliness().declare_token(k.alive(SERVICE, instance_id(SERVICE)))
         self._threads = [threading.Thread(target=self._preview_loop, args=(previews,), daemon=True, name="previews"),
                          threading.Thread(target=self._poll_loop, daemon=True, name="memory-poll")]
         for t in self._threads:
@@ -73,11 +74,12 @@ class FoxgloveService:
         self.stop.set()
         for t in self._threads:
             t.join(timeout=5)
-        for d in self._undeclare[1:]:
+        for d in self._undeclare:
             d.undeclare()
         if self.session is not None:
             self.poll("end")
-            self._undeclare[0].undeclare()
+            if self.token is not None:
+                self.token.undeclare()
             self.session.close()
 
     # ------------------------------------------------------------------ inputs
