@@ -1,4 +1,4 @@
-"""``ivm up | router | encoder | memory | scorer | watch | web``: the Zenoh services and their clients.
+"""``ivm up | router | encoder | memory | scorer | watch | web | foxglove``: the Zenoh services and their clients.
 
 Every command takes the shared flags of zenoh-python's examples (``-m/--mode``,
 ``-e/--connect``, ``-l/--listen``) and ``-c/--config`` for an ivm deploy file (see deploy/).
@@ -182,6 +182,23 @@ def cmd_access(args: argparse.Namespace) -> None:
     print(access_table(deploy.security, Keys(deploy.robot, deploy.prefix), revoked), end="")
 
 
+def cmd_foxglove(args: argparse.Namespace) -> None:
+    deploy = deploy_from(args, extra={"foxglove.port": args.port, "foxglove.host": args.host})
+    if args.layout:
+        from shared.files import atomic_write
+        from shared.keys import check_name
+
+        from .foxglove.layout import layout
+        cams = [check_name(c, "camera") for c in args.layout_camera or []] or [c.name for c in deploy.cameras] \
+            or ["bikes"]  # ivm up's default camera
+        text = json.dumps(json.loads(layout(cams).to_json()), indent=2) + "\n"
+        atomic_write(Path(args.layout), lambda tmp: tmp.write_text(text))
+        print(f"ivm foxglove: layout of {', '.join(cams)} in {args.layout} (Foxglove: Layouts, Import from file)")
+        return
+    from .foxglove.service import main
+    main(deploy, mcap=args.mcap, serve=not args.no_server, identity=args.identity)
+
+
 def cmd_certs(args: argparse.Namespace) -> None:
     from shared.certs import default_ca_dir, make_certs, revoke
     if args.revoke:
@@ -271,7 +288,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from shared.keys import Keys
     from shared.transport import StopFlag, deploy_config, open_session, zenoh_config
     from shared.wire import CameraStatus, Score, WireError, from_json
-    deploy = deploy_from(args, extra={"web.port": args.web_port})
+    deploy = deploy_from(args, extra={"web.port": args.web_port, "foxglove.port": args.foxglove_port})
     if "encoder" in deploy.services and not deploy.cameras:
         from .data import bundled_video
         deploy.cameras = [{"name": "bikes", "source": str(bundled_video())}]  # validated by pydantic
@@ -308,6 +325,11 @@ def cmd_up(args: argparse.Namespace) -> int:
             procs.append(("router", _spawn(base + ["router", "-c", str(cfg_file)], run_dir, "router")))
         if args.web:  # before the encoder, to see the first frames (identity: security.identities.web)
             procs.append(("web", _spawn(base + ["web", "-c", str(cfg_file)], run_dir, "web")))
+        if args.foxglove or args.mcap:  # also before the encoder; stopped first, so it logs the memory's end state
+            fox = base + ["foxglove", "-c", str(cfg_file)] + (["--mcap", str(Path(args.mcap).resolve())]
+                                                               if args.mcap else []) + ([] if args.foxglove
+                                                                                        else ["--no-server"])
+            procs.append(("foxglove", _spawn(fox, run_dir, "foxglove")))
         for svc in SERVICE_ORDER:
             if svc in deploy.services:
                 procs.append((svc, _spawn(base + [svc, "-c", str(cfg_file)], run_dir, svc)))
@@ -384,6 +406,11 @@ def cmd_up(args: argparse.Namespace) -> int:
                 scheme = "https" if deploy.security else "http"  # a secure view: HTTPS and a login
                 print(f"  web:     {scheme}://{deploy.web.host}:{deploy.web.port}/" if deploy.web.port else
                       f"  web:     see {run_dir}/web.log for its port")
+            if args.foxglove:
+                print(f"  foxglove: ws://{deploy.foxglove.host}:{deploy.foxglove.port}" if deploy.foxglove.port else
+                      f"  foxglove: see {run_dir}/foxglove.log for its port")
+            if args.mcap:
+                print(f"  mcap:    {args.mcap} (complete when ivm up stops)")
             print(f"  logs:    {run_dir}   (Ctrl-C stops everything)", flush=True)
             quiet_since: float | None = None
             restarts: dict[str, list[float]] = {}  # when each service was restarted
@@ -446,6 +473,10 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     u.add_argument("--web", action="store_true", help="also start the live web view (ivm web; identity "
                    "security.identities.web in a secure deployment)")
     u.add_argument("--web-port", type=int, help="its HTTP port (default web.port of the config, 8080)")
+    u.add_argument("--foxglove", action="store_true", help="also start the Foxglove WebSocket server (ivm foxglove)")
+    u.add_argument("--foxglove-port", type=int, help="its port (default foxglove.port of the config, 8765)")
+    u.add_argument("--mcap", metavar="FILE", help="record every camera into this MCAP file (frames at the preview "
+                   "rate, scores, maps, events, memory states), finished when ivm up stops")
     add_settings(u)
     u.set_defaults(func=cmd_up)
 
@@ -521,6 +552,21 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
                     "security.viewers (e.g. viewer)")
     wu.add_argument("--remove", action="store_true", help="remove the user")
     wu.set_defaults(func=cmd_web_user)
+
+
+    f = sub.add_parser("foxglove", help="every camera in Foxglove: a Foxglove WebSocket server (frames, novelty maps, "
+                       "scores, events, memory states) and/or an MCAP recording of them")
+    f.add_argument("--port", type=int, help="WebSocket port (default foxglove.port of the config, 8765; 0: any free)")
+    f.add_argument("--host", help="address to listen on (default foxglove.host, 127.0.0.1)")
+    f.add_argument("--mcap", metavar="FILE", help="also record into this MCAP file (complete at stop)")
+    f.add_argument("--no-server", action="store_true", help="only record (--mcap), no WebSocket server")
+    f.add_argument("--layout", metavar="FILE", help="write a Foxglove layout of the cameras (frame with its map, "
+                   "the map, the score plot, events) to FILE and exit")
+    f.add_argument("--layout-camera", action="append", metavar="NAME",
+                   help="--layout: this camera (repeat; default the config's cameras, else bikes; ivm run --mcap: run)")
+    add_identity_flag(f)
+    add_zenoh_flags(f)
+    f.set_defaults(func=cmd_foxglove)
 
     w = sub.add_parser("watch", help="print live scores (and events) per camera")
     w.add_argument("camera_name", nargs="?", help="one camera (default all)")

@@ -32,7 +32,7 @@ import yaml
 from ivm.bench_pipeline import free_port
 from ivm.web.state import PENDING, WebState
 from shared.overlay import check_map, compose
-from shared.wire import MemoryState, Preview, Score
+from shared.wire import Event, MemoryState, Preview, Score
 from tests.test_security import certs, secure_config  # noqa: F401 - certs is a fixture
 from tests.test_services import CUTS, IVM, ivm
 
@@ -74,6 +74,20 @@ def test_the_overlay_puts_the_map_where_the_novelty_is():
         compose(b"not a jpeg", None)
 
 
+def test_the_colour_scale_is_absolute_the_same_for_every_frame():
+    """A familiar cell (<= lo) is never red, whatever the rest of its frame; a cell's colour is its value's."""
+    grey = decoded(jpeg(100))[20, 20].astype(int)
+    calm = decoded(compose(jpeg(100), [[-0.5, 0.0], [-2.0, 0.0]]))  # a frame with nothing novel: left as it is
+    assert np.abs(calm.astype(int) - grey).max() < 12
+    lone = decoded(compose(jpeg(100), [[0.0, 0.5], [0.0, 0.0]]))[5, 35]  # 0.5 alone in its frame ...
+    among = decoded(compose(jpeg(100), [[3.0, 0.5], [3.0, 3.0]]))[5, 35]  # ... and beside far more novel cells
+    assert np.abs(lone.astype(int) - among.astype(int)).max() < 12  # the same colour: no per-frame scaling
+    hot = decoded(compose(jpeg(100), [[0.0, 0.0], [0.0, 1.5]], vrange=(0.0, 3.0)))[35, 35].astype(int)
+    assert hot[2] - hot[0] < 60  # 1.5 on a range of 0..3 is half way: not red
+    with pytest.raises(ValueError, match="lo < hi"):
+        compose(jpeg(), [[0.0]], vrange=(1.0, 1.0))
+
+
 def test_a_preview_waits_for_its_score_and_is_composed_with_its_map():
     st = WebState()
     assert st.add_preview(preview(3), jpeg(100), now=0.0) == []  # its score has not come yet
@@ -98,19 +112,34 @@ def test_a_preview_waits_for_its_score_and_is_composed_with_its_map():
     assert st.refused == 1
 
 
-def test_the_gallery_is_bounded_newest_first_with_the_first_preview_at_or_after_the_frame():
-    st = WebState(timeline=5, gallery=3)
-    for seq in range(20):
-        st.add_score(score(seq, interesting=seq % 4 == 0), now=float(seq))
+def event(seq: int, score: float = 0.5, camera: str = "front") -> Event:
+    return Event(camera=camera, seq=seq, capture_time=1000.0 + seq, score=score, rank=1)
+
+
+def test_the_gallery_has_one_tile_per_event_newest_first_bounded_with_the_first_preview_at_or_after_it():
+    st = WebState(timeline=5, gallery=3, separation=10, robot="rover")
+    for seq in range(60):
+        st.add_score(score(seq), now=float(seq))
+    # the scorer's interesting frames: 0, 4, 8 are one event (10 frames apart at most), 30 another, 41 a third;
+    # 50 scored below a normal frame is left out; another camera's events are their own
+    for e in (event(0, 0.3), event(4, 0.9), event(8, 0.4), event(30), event(41), event(50, -0.2),
+              event(5, 1.0, "rear")):
+        st.add_event(e)
     gallery = st.gallery_json()
-    assert [g["seq"] for g in gallery] == [16, 12, 8] and not any(g["thumb"] for g in gallery)
-    assert [p["seq"] for p in st.timeline("front")] == [15, 16, 17, 18, 19]
-    st.add_preview(preview(13), jpeg(), now=20.0)  # the first preview after 12 (composed: its score is known)
-    thumbs = {g["seq"]: g["thumb_seq"] for g in st.gallery_json()}
-    assert thumbs == {16: None, 12: 13, 8: 13}
-    assert st.thumb(st.gallery[1].id) is not None and st.thumb(12345) is None
+    assert [(g["camera"], g["seq"], g["last_seq"], g["frames"]) for g in gallery] == [
+        ("rear", 5, 5, 1), ("front", 41, 41, 1), ("front", 30, 30, 1)]  # bounded: the first event fell out
+    assert all(g["robot"] == "rover" and not g["thumb"] for g in gallery)
+    st = WebState(gallery=5, separation=10)
+    for e in (event(0, 0.3), event(4, 0.9), event(12)):
+        st.add_event(e)
+    [g] = st.gallery_json()
+    assert (g["seq"], g["last_seq"], g["frames"], g["score"]) == (0, 12, 3, 0.9)  # the best score of the event
+    st.add_score(score(13), now=20.0)
+    st.add_preview(preview(13), jpeg(), now=20.0)  # the first preview after it
+    assert st.gallery_json()[0]["thumb_seq"] == 13 and st.thumb(st.gallery[0].id) is not None
+    assert st.thumb(12345) is None
     cam = st.cameras_json()[0]
-    assert cam["seq"] == 19 and cam["frame_seq"] == 13 and cam["latency_ms"] == pytest.approx(10.0 + 9.5)
+    assert cam["seq"] == 13 and cam["frame_seq"] == 13
 
 
 def test_memory_fps_is_frames_stepped_between_two_polls():
@@ -236,18 +265,18 @@ def web(tmp_path_factory, certs, bikes):  # noqa: F811 - the certs fixture
     """``ivm up --web`` (secure; web identity operator) on the clip in a loop, and ``ivm web`` as viewer; both
     over HTTPS with a login (the users file at its default place, the certificate folder's https/users.json)."""
     tmp = tmp_path_factory.mktemp("web")
-    port, op_port, viewer_port = free_port(), free_port(), free_port()
+    port, op_port, viewer_port, fox_port = free_port(), free_port(), free_port(), free_port()
     cameras = [{"name": "front", "source": str(bikes), "loop": True}, {"name": "rear", "source": str(bikes),
                                                                           "limit": 40}]
     memories = [{"name": "main", "cameras": ["front"]}, {"name": "rear", "cameras": ["rear"]}]
     cfg = secure_config(tmp, certs["ours"], port, cameras=cameras, memories=memories, settings={"input_size": 160},
-                        web={"port": op_port})
+                        web={"port": op_port}, foxglove={"port": fox_port})
     data = yaml.safe_load(cfg.read_text())
     data["security"]["identities"]["web"] = "operator"
     cfg.write_text(yaml.safe_dump(data))
     add_users(certs["ours"] / "https" / "users.json")
     env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
-    up = subprocess.Popen([*IVM, "up", "-c", str(cfg), "--web", "--run-dir", str(tmp / "run")], env=env,
+    up = subprocess.Popen([*IVM, "up", "-c", str(cfg), "--web", "--foxglove", "--run-dir", str(tmp / "run")], env=env,
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     viewer = None
     try:
@@ -259,7 +288,8 @@ def web(tmp_path_factory, certs, bikes):  # noqa: F811 - the certs fixture
         op, vw = f"https://127.0.0.1:{op_port}", f"https://127.0.0.1:{viewer_port}"
         yield {"cfg": cfg, "operator": op, "viewer": vw, "up_lines": lines, "ca": ca,
                "olga": Client(op, ca).login("olga", PASSWORDS["olga"]),
-               "victor": Client(vw, ca).login("victor", PASSWORDS["victor"])}
+               "victor": Client(vw, ca).login("victor", PASSWORDS["victor"]),
+               "foxglove": f"ws://127.0.0.1:{fox_port}"}
     finally:
         for p in (viewer, up):
             if p is not None and p.poll() is None:
@@ -348,7 +378,11 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     page.wait_for_selector("#cam-front img[data-seq]", timeout=30_000)
     first = int(page.get_attribute("#cam-front img", "data-seq"))
     page.wait_for_function(f"Number(document.querySelector('#cam-front img').dataset.seq) > {first} && "
-                           "document.querySelector('#cam-front img').naturalWidth === 160", timeout=30_000)
+                           "document.querySelector('#cam-front img').naturalWidth === 320", timeout=30_000)
+    # the frame as it is (bikes.mp4 is 640x272: a 320x136 preview), not the model's square, and shown so
+    nat = page.eval_on_selector("#cam-front img", "i => [i.naturalWidth, i.naturalHeight, i.clientWidth, "
+                                "i.clientHeight]")
+    assert nat[:2] == [320, 136] and abs(nat[2] / nat[3] - 320 / 136) < 0.03, nat
     cuts = [0, *CUTS]
     # a scene cut (or the clip's first frame, flagged too) in the gallery, with its thumbnail loaded
     page.wait_for_function(f"[...document.querySelectorAll('.gallery-item')].some(g => {cuts}.includes("
@@ -356,6 +390,34 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     page.wait_for_function("document.querySelector('#mem-main')?.dataset.writes > 100", timeout=30_000)
     assert "olga (operator)" in page.inner_text("#who") and "identity operator" in page.inner_text("#who")
     olga = web["olga"]
+    # the gallery: one tile per event (a camera's tiles more than top_separation frames apart), newest first,
+    # with robot, camera, time and score; thumbnails in their aspect ratio
+    tiles = page.eval_on_selector_all(".gallery-item", "gs => gs.map(g => [g.dataset.camera, Number(g.dataset.seq), "
+                                      "g.querySelector('figcaption').textContent, g.querySelector('img') ? "
+                                      "g.querySelector('img').naturalWidth / g.querySelector('img').naturalHeight "
+                                      ": 0])")
+    robot = yaml.safe_load(web["cfg"].read_text())["robot"]
+    for cam in ("front", "rear"):
+        seqs = [seq for c, seq, _, _ in tiles if c == cam]
+        assert seqs == sorted(seqs, reverse=True) and all(a - b > 10 for a, b in zip(seqs, seqs[1:], strict=False)), \
+            (cam, seqs)
+    assert all(cap.startswith(f"{robot} · ") and "score " in cap and ":" in cap for _, _, cap, _ in tiles), tiles
+    assert all(r == 0 or abs(r - 640 / 272) < 0.05 for *_, r in tiles), tiles
+    # feedback on the live frame: "not interesting" is learned, "interesting" kept, both counted in the state
+    page.click("#cam-front .fb-no")
+    page.wait_for_function("document.querySelector('#message').textContent.includes('learned by memory main')",
+                           timeout=30_000)
+    page.click("#cam-front .fb-yes")
+    page.wait_for_function("document.querySelector('#message').textContent.includes('kept by memory main')",
+                           timeout=30_000)
+    page.wait_for_function("JSON.parse(document.querySelector('#mem-main').dataset.feedback || '{}')"
+                           ".interesting >= 1", timeout=30_000)
+    st = {m["name"]: m for m in json.loads(olga("/api/state")[1])["memories"]}["main"]
+    assert st["feedback"] == {"interesting": 1, "not_interesting": 1} and st["pinned"] > 0
+    # and on a gallery tile: its event's frame, or one line saying it is no longer kept
+    page.click(".gallery-item .fb-no")
+    page.wait_for_function("/learned by memory|is not kept/.test(document.querySelector('#message').textContent)",
+                           timeout=30_000)
     # two cameras, two memories: the rear camera played its 40 frames into its own memory
     page.wait_for_function("document.querySelector('#cam-rear .state')?.textContent.includes('finished') && "
                            "document.querySelector('#mem-rear')?.dataset.writes == 40", timeout=30_000)
@@ -363,7 +425,8 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     assert sorted(cams) == ["front", "rear"] and cams["front"]["seq"] > 30 and cams["front"]["state"] == "open"
     assert cams["rear"]["seq"] == 39 and cams["rear"]["state"] == "finished"
     rear_writes = writes(olga, "rear")
-    page.screenshot(path=str(SHOT))
+    page.evaluate("window.scrollTo(0, 0)")
+    page.screenshot(path=str(SHOT), full_page=True)
     print(f"screenshot: {SHOT}")
     before = writes(olga)
     page.click("#mem-main .reset")
@@ -380,7 +443,7 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     with page.expect_download() as dl:
         page.click("#mem-main .snapshot")
     assert Path(dl.value.path()).read_bytes()[:3] == b"IVM"
-    assert problems == []
+    assert all("409" in p and "/api/feedback" in p for p in problems), problems  # a tile's frame no longer kept
     page.click("#logout button")  # and out: the session is gone
     page.wait_for_url(f"{web['operator']}/login")
     assert page.request.get(f"{web['operator']}/api/state").status == 401
@@ -417,6 +480,9 @@ def test_the_viewer_sees_no_controls_and_its_posts_are_refused(web, browser):
         seen.append(writes(victor))
     assert min(seen) >= before and seen[-1] > before, (before, seen)
     assert writes(victor, field="write_rate") == 5.0
+    out = page.evaluate("""fetch("/api/feedback", {method: "POST", headers: {"Content-Type": "application/json"},
+        body: JSON.stringify({camera: "front", seq: 1, interesting: false})}).then(r => r.status)""")
+    assert out == 403  # feedback changes the memory: an operator's
     assert all("403" in p for p in problems), problems  # the refusals (and Chromium's lines about them) only
     page.context.close()
 
@@ -496,12 +562,31 @@ def test_a_cross_site_post_to_the_secure_view_is_refused_even_logged_in(web, bro
     assert status == 401 and b"wrong user or password" in body
 
 
+def test_foxglove_serves_a_secure_deployment_as_a_viewer(web):
+    """``ivm up --foxglove`` in the secure deployment: its server (identity viewer) gets every camera's scores."""
+    from tests.test_foxglove import FoxgloveClient
+    c = FoxgloveClient(web["foxglove"])
+    try:
+        c.wait_channels(["/ivm/front/score", "/ivm/rear/score", "/ivm/front/image"])
+        c.subscribe(["/ivm/front/score", "/ivm/front/image"])
+        got = c.collect(4.0)
+    finally:
+        c.close()
+    assert sum(t == "/ivm/front/score" for t, _, _ in got) > 10 and any(t == "/ivm/front/image" for t, _, _ in got)
+
+
 def test_bad_requests_get_one_line_errors_and_the_server_keeps_serving(web):
     olga = web["olga"]
     for body, status, why in (({"read_rate": -1}, 400, "read_rate"), ("not json", 400, "not JSON"),
                               ({"gamma": 1}, 400, "expected")):
         code, out = olga("/api/memory/main/rates", "POST", body)
         assert code == status and why in json.loads(out)["error"], out
+    for body, why in (({"camera": "front", "seq": -1, "interesting": True}, "seq"),
+                      ({"camera": "front"}, "expected an object with camera, interesting, seq"),
+                      ({"camera": "a b", "seq": 1, "interesting": False}, "camera 'a b'"),
+                      ({"camera": "front", "seq": 10**9, "interesting": False}, "is not kept")):
+        code, out = olga("/api/feedback", "POST", body)
+        assert code in (400, 409) and why in json.loads(out)["error"], out
     code, out = olga("/api/memory/bad%20name/reset", "POST", {})
     assert code == 400 and "memory 'bad name'" in json.loads(out)["error"]
     assert olga("/api/frame/nosuch.jpg")[0] == 404

@@ -369,12 +369,15 @@ class PatchMemory:
         return a
 
     def pin(self, x: torch.Tensor) -> int:
-        """Keep the cubes that best match keys (B, c) from being merged away (an operator's "interesting");
-        returns how many cubes are pinned now."""
+        """Keep the cube nearest each key (B, c) for good (an operator's "interesting": consolidation never merges
+        it away); how many were newly pinned."""
         x = self._check(x, "patch pin")
-        if self.used:
-            self.pinned[self._similarities(x)[1][:, 0]] = True
-        return int(self.pinned[:self.used].sum())
+        if not self.used or not len(x):
+            return 0
+        near = self._cosines(x).argmax(dim=1).unique()
+        new = int((~self.pinned[near]).sum())
+        self.pinned[near] = True
+        return new
 
     def cubes_in_use(self) -> int:
         return self.used
