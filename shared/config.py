@@ -339,7 +339,7 @@ class WebSettings(BaseModel):
     gallery: int = Field(48, ge=1, le=10_000, description="interesting events kept in the gallery")
     gallery_min_score: float = Field(0.0, description="events scoring this or less (no more novel than a normal "
                                      "frame, on the local preset's scale) are left out of the gallery")
-    map_range: tuple[float, float] = Field((0.0, 1.0), description="the novelty map's colour scale, the same for "
+    map_range: tuple[float, float] = Field((1.0, 6.0), description="the novelty map's colour scale, the same for "
                                            "every frame: lo and below is not coloured, hi and above is red")
 
     @field_validator("map_range")

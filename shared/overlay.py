@@ -2,9 +2,10 @@
 
 The map is the memory's novelty grid (gh rows of gw cells, row 0 at the top, covering the whole
 frame; ``Score.map``), coloured on an absolute scale: the same fixed range ``(lo, hi)`` for every
-frame (``web.map_range``, default 0 to 1), so that a cell at or below ``lo`` (familiar) is never
-red, whatever the other cells of its frame.  Over a frame its opacity grows with the square of the
-novelty, so that the usual, slightly novel cells leave the frame visible.  ``colorize`` gives the
+frame (``web.map_range``, default 1 to 6 in the memory's absolute units), so that a cell at or
+below ``lo`` (familiar) is never red, whatever the other cells of its frame.  Over a frame its
+opacity grows with the square of the novelty, so that the usual, slightly novel cells leave the
+frame visible.  ``colorize`` gives the
 map alone as a picture of a given size (Foxglove's novelty image, aligned to its frame).
 
 Example::
@@ -25,7 +26,7 @@ import cv2
 import numpy as np
 
 MAX_CELLS = 256  # a map is at most this many cells a side
-MAP_RANGE = (0.0, 1.0)  # the default absolute colour scale of a map: 0 is familiar, 1 the 99th percentile of normal
+MAP_RANGE = (1.0, 6.0)  # the default colour scale of a map (the memory's units): up to 1 familiar, 6 a scene cut
 
 
 def decode_jpeg(jpeg: bytes) -> np.ndarray:

@@ -228,7 +228,8 @@ def test_the_readme_table_of_who_may_do_what_is_the_routers_rules():
                                     "memory/*/last/arm")
     assert "front" in send["front-board"] and "rear" in send["front-board"] and "arm" not in send["front-board"]
     assert send["viewer"] == ("`query` memory/*/state, scorer/*/{top,window}; `declare_subscriber` "
-                              "camera/*/{event,preview,score,status}; `liveliness_token` alive/web/**")
+                              "camera/*/{event,preview,score,status}; `liveliness_token` "
+                              "alive/foxglove/**, alive/web/**")
     assert "memory/**" not in send["viewer"] + receive["viewer"]
     assert send["operator"].startswith("`query` camera/*/status, memory/**, memory/*/state, scorer/**")
     assert send["memory"] == ("`declare_subscriber` camera/*/features; `put` camera/*/raw; `declare_queryable` "

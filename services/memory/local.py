@@ -50,7 +50,7 @@ from .patches import PatchMemory
 
 FORMAT = "ivm-local-novelty-1"
 FAMILIAR_KEPT = 1000  # pooled novelty of the latest familiar frames kept per cue, for the absolute scale
-MIN_FAMILIAR = 50  # before this many familiar frames, an uncalibrated cue's scale is the identity
+MIN_FAMILIAR = 10  # before this many familiar frames, an uncalibrated cue's familiar level is 0
 RECENT_STREAMS = 32  # streams whose latest frames are kept for continuity
 FAMILIAR_SHARE = 0.98  # a frame is familiar when this share of its cells match familiar cubes
 
