@@ -60,7 +60,7 @@ def decoded(data: bytes) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- pure parts
 def test_the_overlay_puts_the_map_where_the_novelty_is():
-    out = decoded(compose(jpeg(100), [[0.0, 0.0], [0.0, 2.0]]))  # bottom right novel (clipped at vmax 1)
+    out = decoded(compose(jpeg(100), [[0.0, 0.0], [0.0, 2.0]], vrange=(0.0, 1.0)))  # bottom right novel (clipped)
     assert out.shape == (40, 40, 3)
     assert abs(int(out[5, 5].astype(int).sum()) - 300) < 12  # no novelty: the frame as it was
     b, g, r = out[35, 35].astype(int)
@@ -91,7 +91,7 @@ def test_the_colour_scale_is_absolute_the_same_for_every_frame():
 def test_a_preview_waits_for_its_score_and_is_composed_with_its_map():
     st = WebState()
     assert st.add_preview(preview(3), jpeg(100), now=0.0) == []  # its score has not come yet
-    events = st.add_score(score(3, nmap=[[1.0]]), now=0.1)
+    events = st.add_score(score(3, nmap=[[6.0]]), now=0.1)
     assert [e["type"] for e in events] == ["score", "frame"]
     frame, seq = st.frame("front")
     b, _, r = decoded(frame)[20, 20].astype(int)
