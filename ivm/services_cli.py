@@ -21,7 +21,7 @@ from pathlib import Path
 from shared.config import DeployConfig, load_deploy
 from shared.security import CERT_DAYS
 
-SERVICE_ORDER = ("encoder", "memory", "scorer", "ros2")
+SERVICE_ORDER = ("encoder", "memory", "scorer", "ros2", "uplink", "base")
 RESTART_WINDOW = 60.0  # ivm up restarts a service at most --max-restarts times within this many seconds
 
 
@@ -95,6 +95,16 @@ def cmd_ros2(args: argparse.Namespace) -> None:
     main(deploy_from(args))
 
 
+def cmd_uplink(args: argparse.Namespace) -> None:
+    from services.fleet.service import uplink_main
+    uplink_main(deploy_from(args))
+
+
+def cmd_base(args: argparse.Namespace) -> None:
+    from services.fleet.service import base_main
+    base_main(deploy_from(args))
+
+
 def cmd_router(args: argparse.Namespace) -> None:
 
     from shared.keys import Keys
@@ -107,7 +117,9 @@ def cmd_router(args: argparse.Namespace) -> None:
         token = session.liveliness().declare_token(Keys(deploy.robot, deploy.prefix).alive("router",
                                                                                             instance_id("router")))
         sec = deploy.security
-        log("router", f"routing on {', '.join(listen)}" + ("" if sec is None else (
+        log("router", f"routing on {', '.join(listen)}"
+            + (f"; joined to the routers at {', '.join(deploy.fleet.connect)}" if deploy.fleet.connect else "")
+            + ("" if sec is None else (
             f"; mutual TLS (CA {sec.folder() / 'ca.pem'})" + (", user/password" if sec.passwords else "")
             + f", access control: operators {', '.join(sec.operators)}, viewers {', '.join(sec.viewers)}, camera "
             f"boards {', '.join(f'{b} ({chr(44).join(c)})' for b, c in sec.boards.items())}")))
@@ -215,12 +227,113 @@ def router_at(endpoint: str) -> bool:
         return False
 
 
+FLEET_FILES = Path(__file__).resolve().parents[1] / "deploy" / "fleet"
+
+
+def fleet_files(n: int, run_dir: Path, port: int, settings: dict, cameras: list[dict] | None = None) -> list[Path]:
+    """deploy/fleet/ for a base and ``n`` robots on this machine: the base's router on ``port``, robot i's on
+    ``port + i``, each robot's router joined to the base's; files, outboxes and stores under ``run_dir``."""
+    from shared.config import load_deploy, read_config_file
+    run_dir.mkdir(parents=True, exist_ok=True)
+    files = []
+    base = read_config_file(FLEET_FILES / "base.yaml")
+    here = f"tcp/127.0.0.1:{port}"
+    base.update(router=[here])
+    base["zenoh"]["connect"] = [here]
+    base["fleet"]["store_dir"] = str(run_dir / "base" / "fleet")
+    files.append(run_dir / "base.json")
+    for i in range(1, n + 1):
+        robot = read_config_file(FLEET_FILES / "robot.yaml")
+        own = f"tcp/127.0.0.1:{port + i}"
+        robot.update(robot=f"rover{i}", router=[own])
+        robot["zenoh"]["connect"] = [own]
+        robot["fleet"].update(connect=[here], queue_dir=str(run_dir / f"rover{i}" / "uplink"))
+        robot["memories"][0]["file"] = str(run_dir / f"rover{i}" / "main.npz")
+        robot["scorer"]["results_dir"] = str(run_dir / f"rover{i}" / "results")
+        robot["cameras"] = cameras or []  # none: ivm up plays the bundled clip
+        robot["settings"].update(settings)
+        files.append(run_dir / f"rover{i}.json")
+        files[-1].write_text(json.dumps(robot, indent=1))
+    files[0].write_text(json.dumps(base, indent=1))
+    for f in files:
+        load_deploy(f, environ={})  # a bad value fails here, in one line
+    return files
+
+
+def fleet_up(args: argparse.Namespace) -> int:
+    """``ivm up --fleet N``: a base station and N robots on this machine, each an ``ivm up`` of its own."""
+    from shared.config import IvmConfig
+    from shared.keys import Keys
+    from shared.transport import RemoteError, StopFlag, get, open_session, zenoh_config
+    from shared.wire import FleetEvents, from_json
+    if args.fleet < 1:
+        raise ValueError(f"--fleet {args.fleet}: at least 1 robot")
+    if args.config or args.camera and len(args.camera) != 1:
+        raise ValueError("--fleet N: the robots are made from deploy/fleet/ (no -c); --camera NAME=SOURCE once: "
+                         "every robot drives that source")
+    run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="ivm-fleet-"))
+    settings = {k: getattr(args, k) for k in IvmConfig.model_fields if getattr(args, k, None) is not None}
+    cams = None
+    if args.camera:
+        name, _, source = args.camera[0].partition("=")
+        cams = [{"name": name, "source": source}]
+    files = fleet_files(args.fleet, run_dir, args.fleet_port, settings, cams)
+    stop = StopFlag().install()
+    base = [sys.executable, "-m", "ivm", "up", "--max-restarts", str(args.max_restarts), "--start-timeout",
+            str(args.start_timeout)]
+    procs: list[tuple[str, subprocess.Popen]] = []
+    try:
+        for f in files:
+            name = f.stem
+            extra = ["--exit-when-done"] if args.exit_when_done and name != "base" else []
+            procs.append((name, _spawn(base + ["-c", str(f), "--run-dir", str(run_dir / name), *extra], run_dir,
+                                       name)))
+        print(f"ivm up --fleet {args.fleet}: base station (router tcp/127.0.0.1:{args.fleet_port}) and robots "
+              f"{', '.join(n for n, _ in procs[1:])} (routers on the next ports, joined to the base's); logs in "
+              f"{run_dir}", flush=True)
+        print(f"  try:     ivm watch --fleet -e tcp/127.0.0.1:{args.fleet_port}   |   ivm memory state -e "
+              f"tcp/127.0.0.1:{args.fleet_port} --robot rover1", flush=True)
+        while not stop.wait(0.5):
+            robots = [(n, p) for n, p in procs if n != "base"]
+            failed = [(n, p.returncode) for n, p in procs if p.poll() not in (None, 0)]
+            if failed:
+                print(f"ivm up --fleet: {failed[0][0]} exited with code {failed[0][1]} (see {run_dir})",
+                      file=sys.stderr, flush=True)
+                return 1
+            if args.exit_when_done and all(p.poll() == 0 for _, p in robots):
+                break
+        else:
+            return 130
+        time.sleep(2.0)  # the last events' acknowledgements
+        conf = zenoh_config(load_deploy_file(files[0]).zenoh.model_copy(update={"mode": "client"}), listen=[])
+        with open_session(conf, "up") as session:
+            try:
+                data = get(session, Keys("base").fleet("*", "events"), timeout=10)[0][1]
+                events = from_json(data, FleetEvents).events
+            except RemoteError as e:
+                print(f"ivm up --fleet: the base did not answer ({e})", file=sys.stderr)
+                return 1
+        for name, _ in procs[1:]:
+            mine = [e for e in events if e.robot == name]
+            print(f"  {name}: {len(mine)} events at the base (frames {', '.join(str(e.frame) for e in mine[:12])}"
+                  f"{', ...' if len(mine) > 12 else ''}), {sum(e.jpeg_bytes for e in mine)} bytes of JPEG")
+        return 0
+    finally:
+        stop_processes(procs[1:] + procs[:1], grace=60.0, what="ivm up --fleet")
+
+
+def load_deploy_file(path: Path) -> DeployConfig:
+    return load_deploy(path, environ={})
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     import zenoh
 
     from shared.keys import Keys
     from shared.transport import StopFlag, deploy_config, open_session, zenoh_config
     from shared.wire import CameraStatus, Score, WireError, from_json
+    if args.fleet:
+        return fleet_up(args)
     deploy = deploy_from(args, extra={"web.port": args.web_port})
     if "encoder" in deploy.services and not deploy.cameras:
         from .data import bundled_video
@@ -395,6 +508,10 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     u.add_argument("--web", action="store_true", help="also start the live web view (ivm web; identity "
                    "security.identities.web in a secure deployment)")
     u.add_argument("--web-port", type=int, help="its HTTP port (default web.port of the config, 8080)")
+    u.add_argument("--fleet", type=int, metavar="N", help="a fleet on this machine (deploy/fleet/): a base station "
+                   "and N robots, each with its own router joined to the base's, each robot driving the bundled clip "
+                   "(or --camera); --exit-when-done stops when every robot has and prints the base's events")
+    u.add_argument("--fleet-port", type=int, default=7470, help="--fleet: the base's router port (robot i: +i)")
     add_settings(u)
     u.set_defaults(func=cmd_up)
 
@@ -426,6 +543,15 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     add_zenoh_flags(o)
     add_settings(o)
     o.set_defaults(func=cmd_ros2)
+
+    f = sub.add_parser("uplink", help="a fleet robot's uplink: its interesting events to the base station, under "
+                       "a budget, queued on disk while the link is down (deploy/fleet/)")
+    add_zenoh_flags(f)
+    f.set_defaults(func=cmd_uplink)
+
+    b = sub.add_parser("base", help="the fleet's base station: stores each robot's events once, acknowledges them")
+    add_zenoh_flags(b)
+    b.set_defaults(func=cmd_base)
 
     s = sub.add_parser("scorer", help="the scorer service: raw scores -> ranks, interesting events")
     s.add_argument("--results-dir", help="write <camera>.txt in the SubT results format here")

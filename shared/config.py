@@ -325,6 +325,30 @@ class WebSettings(BaseModel):
     gallery: int = Field(48, ge=1, le=10_000, description="interesting frames kept in the gallery")
 
 
+class FleetSettings(BaseModel):
+    """A robot of a fleet (``uplink`` service) or its base station (``base`` service); see deploy/fleet/."""
+
+    model_config = ConfigDict(extra="forbid")
+    base: Name = Field("base", description="the base station's name: its keys are <prefix>/<base>/fleet/...")
+    connect: list[str] = Field(default_factory=list, description="this board's router connects to these routers "
+                               "(a robot: the base's; Zenoh's router-to-router routing, nothing relayed by ivm)")
+    uplink_kbps: float = Field(256.0, gt=0, le=1_000_000, description="robot: the uplink's budget on the link to "
+                               "the base, kbit/s of events (JPEG, map, header)")
+    horizon_s: float = Field(60.0, gt=0, le=86_400, description="robot: a backlog the budget sends within this "
+                             "long goes oldest first; a larger one goes highest score first")
+    queue_dir: str | None = Field(None, description="robot: the events waiting for the base, one file each "
+                                  "(default: <run dir>/uplink, or a temporary folder)")
+    queue_events: int = Field(1000, ge=1, le=1_000_000, description="robot: events kept waiting at most; beyond, "
+                              "the lowest-scored waiting one is shed (counted)")
+    queue_mb: float = Field(64.0, gt=0, le=100_000, description="robot: bytes of waiting events at most (MB)")
+    jpeg_bytes: int = Field(24_000, ge=2_000, le=1_000_000, description="robot: an event's JPEG is at most this "
+                            "large (re-encoded smaller when the preview is larger)")
+    ack_timeout: float = Field(10.0, gt=0, le=600, description="robot: seconds to wait for the base's "
+                               "acknowledgement before sending the event again")
+    store_dir: str | None = Field(None, description="base: where the fleet's events are kept (default: <run "
+                                  "dir>/fleet, or a temporary folder)")
+
+
 class DeployConfig(BaseModel):
     """Where the services run and how they talk (a YAML file; see deploy/)."""
 
@@ -335,8 +359,9 @@ class DeployConfig(BaseModel):
     hub: list[str] | None = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"],
                                   description="ivm up's own session listens here (peers meet there)")
     router: list[str] | None = Field(None, description="ivm up starts a Python Zenoh router listening here")
-    services: list[Literal["encoder", "memory", "scorer", "ros2"]] = Field(
-        default_factory=lambda: ["encoder", "memory", "scorer"], description="what ivm up starts (ros2: the bridge)")
+    services: list[Literal["encoder", "memory", "scorer", "ros2", "uplink", "base"]] = Field(
+        default_factory=lambda: ["encoder", "memory", "scorer"], description="what ivm up starts (ros2: the bridge; "
+        "uplink: a fleet robot's events to the base; base: the base station's store)")
     cameras: list[CameraSettings] = Field(default_factory=list)
     encoder: EncoderSettings = Field(default_factory=EncoderSettings)
     memories: list[MemorySettings] = Field(default_factory=lambda: [MemorySettings()])
@@ -346,6 +371,7 @@ class DeployConfig(BaseModel):
     settings: IvmConfig = Field(default_factory=IvmConfig)
     torch_threads: int = Field(0, ge=0, description="torch threads per service (0: torch's default; ivm up "
                                "running the encoder and the memory together makes it 1)")
+    fleet: FleetSettings = Field(default_factory=FleetSettings)
     security: SecuritySettings | None = Field(None, description="mutual TLS and the router's access control "
                                               "(deploy/secure/, shared/security.py); none: plain TCP")
 

@@ -19,7 +19,8 @@ import re
 NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 CAMERA_TOPICS = ("features", "raw", "score", "event", "status", "image", "preview")
-MEMORY_OPS = ("read", "write", "step", "learn", "state", "snapshot", "restore", "reset", "rates", "recent", "last")
+MEMORY_OPS = ("read", "write", "step", "learn", "state", "snapshot", "restore", "reset", "rates", "recent", "last",
+              "merge")
 SCORER_QUERIES = ("top", "window")
 
 
@@ -41,6 +42,10 @@ class Keys:
     * ``memory/<name>/<op>``: queryables of the memory service (``MEMORY_OPS``)
     * ``scorer/<cam>/{top,window}``: queryables of the scorer service
     * ``alive/<service>/<id>``: liveliness tokens
+    * ``uplink/event``: a fleet robot -> its base station, one interesting event per query (framed),
+      answered by the base's acknowledgement (JSON)
+    * ``fleet/<robot>/event`` and ``fleet/<robot>/events``: the base station's keys (under the base's
+      own root): each event stored, as published; the stored events, as a queryable
     """
 
     def __init__(self, robot: str = "robot", prefix: str = "ivm") -> None:
@@ -88,6 +93,27 @@ class Keys:
 
     def alive(self, service: str = "*", ident: str = "*") -> str:
         return f"{self.root}/alive/{service}/{ident}"
+
+    def uplink(self) -> str:
+        """Where this robot sends its events (the base answers)."""
+        return f"{self.root}/uplink/event"
+
+    def uplink_any(self) -> str:
+        """What the base serves: every robot's ``uplink/event``."""
+        return f"{self.prefix}/*/uplink/event"
+
+    def robot_of(self, key: str) -> str:
+        """The robot chunk of any ``<prefix>/<robot>/...`` key."""
+        head = f"{self.prefix}/"
+        if not str(key).startswith(head):
+            raise ValueError(f"key {key}: not under {head}")
+        return check_name(str(key)[len(head):].split("/")[0], "robot")
+
+    def fleet(self, robot: str = "*", what: str = "event") -> str:
+        """The base station's ``fleet/<robot>/{event,events}`` (this Keys being the base's)."""
+        if what not in ("event", "events"):
+            raise ValueError(f"fleet key {what!r}: event or events")
+        return f"{self.root}/fleet/{robot}/{what}"
 
     def _chunks(self, key: str, section: str) -> list[str]:
         head = f"{self.root}/{section}/"

@@ -78,8 +78,8 @@ def deploy_config(deploy: DeployConfig, role: str, listen: list[str] | None = No
     ``role`` is router, memory, scorer, encoder, up or client; ``identity`` overrides the role's.
     """
     z = deploy.zenoh
-    if role == "router":
-        z = z.model_copy(update={"mode": "router", "connect": []})
+    if role == "router":  # in a fleet, joined to the other routers (router-to-router routing)
+        z = z.model_copy(update={"mode": "router", "connect": list(deploy.fleet.connect)})
     conf = zenoh_config(z, listen)
     if role in MAX_MESSAGE:
         conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE[role]))

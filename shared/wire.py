@@ -275,6 +275,84 @@ class Snapshot(Msg):
     tensor: TensorInfo | None = None  # (nbytes,) uint8
 
 
+class MergeRequest(Msg):
+    """Merge a peer's memory into this one (JSON): the peer's snapshot is fetched over Zenoh."""
+
+    kind: Literal["merge"] = "merge"
+    robot: str = Field(description="the peer robot (or base station) whose memory is merged")
+    memory: str = Field("main", description="the peer's memory name")
+
+    @field_validator("robot", "memory")
+    @classmethod
+    def _chunk(cls, v: str) -> str:
+        from .keys import check_name
+        return check_name(v)
+
+
+class MergeReply(Msg):
+    """What a merge did (JSON)."""
+
+    kind: Literal["merged"] = "merged"
+    memory: str
+    peer: str
+    cubes: dict[str, int] = Field(description="cue -> the peer's cubes written into this memory as keys")
+    snapshot_bytes: int = Field(description="bytes of the peer's snapshot that crossed the network")
+    state: MemoryState
+
+
+# ------------------------------------------------------------------ fleet: uplink to the base station
+class UplinkEvent(Msg):
+    """A robot -> its base station: one interesting frame, framed (the body: a JPEG of at most
+    ``fleet.jpeg_bytes``, or none when no picture of the frame was at hand)."""
+
+    kind: Literal["uplink"] = "uplink"
+    robot: str
+    seq: int = Field(ge=0, description="the robot's uplink number: 0, 1, 2, ... in the order sent, none skipped")
+    camera: str
+    frame: int = Field(ge=0, description="the frame's number in the camera's stream")
+    image_frame: int = Field(-1, description="the frame the JPEG shows (the encoder's nearest preview; -1: none)")
+    capture_time: float
+    queued_time: float = Field(description="unix time the robot queued the event")
+    score: float
+    rank: int
+    width: int = Field(0, ge=0, le=4096)
+    height: int = Field(0, ge=0, le=4096)
+    map: list[list[float]] | None = Field(None, description="the frame's novelty map (rows of cells, row 0 at top)")
+    tensor: TensorInfo | None = None  # (nbytes,) uint8: the JPEG
+
+
+class UplinkAck(Msg):
+    """The base station -> a robot: event ``seq`` is stored (JSON); ``duplicate``: it was already."""
+
+    kind: Literal["uplink-ack"] = "uplink-ack"
+    robot: str
+    seq: int
+    duplicate: bool = False
+
+
+class FleetEvent(Msg):
+    """The base station's record of an event it stored (JSON, without the JPEG)."""
+
+    kind: Literal["fleet-event"] = "fleet-event"
+    robot: str
+    seq: int
+    camera: str
+    frame: int
+    capture_time: float
+    score: float
+    rank: int
+    received_time: float
+    jpeg_bytes: int
+    map: list[list[float]] | None = None
+
+
+class FleetEvents(Msg):
+    """The base station's stored events of a robot (or all), oldest first (JSON)."""
+
+    kind: Literal["fleet-events"] = "fleet-events"
+    events: list[FleetEvent]
+
+
 # ------------------------------------------------------------------ scorer service
 class TopEntry(BaseModel):
     seq: int

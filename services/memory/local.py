@@ -252,6 +252,41 @@ class LocalNovelty:
         self._frames_written = 0
         self.last_write_time = None
 
+    # ------------------------------------------------------------------ what a peer learned
+    def check_merge(self, other: LocalNovelty) -> None:
+        """MemoryError_ (one line) unless ``other`` can be merged: same channels, backbone and encoder."""
+        for cue, m in other.mems.items():
+            if cue not in self.mems or m.c != self.mems[cue].c:
+                raise MemoryError_(f"merge: the peer's {cue} memory has {m.c} channels, this one "
+                                   f"{self.mems[cue].c if cue in self.mems else 'no such cue'}")
+        if other.backbone and self.backbone and other.backbone != self.backbone:
+            raise MemoryError_(f"merge: the peer's memory holds backbone {other.backbone!r}, this one "
+                               f"{self.backbone!r}")
+        if not other.encoder or (self.encoder and other.encoder != self.encoder):
+            raise MemoryError_(f"merge: refused: the peer's memory holds features of encoder "
+                               f"{other.encoder or 'unknown'}, this one of encoder {self.encoder or 'unknown'} "
+                               "(the encoders' fingerprints must match)")
+
+    def merge(self, other: LocalNovelty, batch: int = 256) -> dict[str, int]:
+        """Write ``other``'s cubes into this memory as keys, through each cue's normal write path.
+
+        Each cue's cubes in use go, least recently used first, in batches of ``batch`` keys through
+        ``PatchMemory.write``: a patch this memory knows is consolidated into its cubes by eqs.
+        (1)-(2), a new one takes a free (or the least recently used) cube, as with its own frames.
+        The frame count, scales and stream histories stay this memory's.  Returns cue -> keys
+        written.  ``check_merge`` first: nothing changes when it refuses."""
+        self.check_merge(other)
+        written = {}
+        for cue, m in other.mems.items():
+            order = m.last_use[:m.used].argsort(stable=True)  # least recently used first: the freshest last
+            keys = m.state[:m.used][order].to(self.device, torch.float32)
+            for k in range(0, len(keys), batch):
+                self.mems[cue].write(keys[k:k + batch])
+            written[cue] = len(keys)
+        self.encoder = self.encoder or other.encoder
+        self.last_write_time = time.time()
+        return written
+
     # ------------------------------------------------------------------ persistence
     def metadata(self) -> dict:
         return {"format": FORMAT, "channels": self.channels, "write_delay": self.write_delay,

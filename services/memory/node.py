@@ -30,6 +30,7 @@ from shared.wire import (
     MemoryReply,
     MemoryRequest,
     MemoryState,
+    MergeReply,
     RatesRequest,
     RawScore,
     RecentScores,
@@ -140,6 +141,9 @@ class MemoryNode:
             self.request(payload, logged=True)
         elif kind == b"R":
             self.rates(payload, logged=True)
+        elif kind == b"M":
+            peer, _, snap = payload.partition(b"\n")
+            self.merge(snap, peer.decode(), logged=True)
         else:
             raise WireError(f"write log: unknown record kind {kind!r}")
 
@@ -305,6 +309,27 @@ class MemoryNode:
             raise MemoryError_(f"{what}: holds {got}, the settings give {want}")
         if self.backbone and mem.backbone != self.backbone:
             raise MemoryError_(f"{what}: written with backbone {mem.backbone!r}, this memory takes {self.backbone!r}")
+
+    def merge(self, data: bytes, peer: str, logged: bool = False) -> MergeReply:
+        """Merge a peer's snapshot (framed Snapshot bytes) into this memory (``LocalNovelty.merge``), logged first.
+
+        Checked before anything is logged or changed: a local-preset memory of the same channels,
+        backbone and encoder fingerprint, else one line (MemoryError_ / WireError)."""
+        _, body = decode(data, Snapshot)
+        if body is None:
+            raise WireError(f"merge: the snapshot of {peer} carries no memory")
+        if not isinstance(self.memory, LocalNovelty):
+            raise MemoryError_(f"merge: memory {self.name} is a whole-frame memory (--preset paper); merging is for "
+                               "the local preset's patch memories")
+        other = memory_from_bytes(body.tobytes(), self.cfg, f"merge: the memory of {peer}")
+        if not isinstance(other, LocalNovelty):
+            raise MemoryError_(f"merge: the memory of {peer} is not a patch memory (local preset)")
+        self.memory.check_merge(other)
+        if not logged:
+            self._log([(b"M", peer.encode() + b"\n" + bytes(data))])
+        cubes = self.memory.merge(other)
+        self._saved_writes = -1
+        return MergeReply(memory=self.name, peer=peer, cubes=cubes, snapshot_bytes=len(data), state=self.state())
 
     def reset(self, data: bytes) -> MemoryState:
         req = from_json(data, ResetRequest) if data else ResetRequest()

@@ -1,0 +1,168 @@
+"""The fleet's two services: ``uplink`` on each robot, ``base`` on the base station.
+
+**uplink** (a client of the robot's own router): subscribes to ``camera/*/score`` (keeps the
+interesting ones, with their novelty maps) and ``camera/*/preview`` (the encoder's JPEGs), queues
+each interesting frame in its outbox on disk (``outbox.py``) and sends it, under the link's
+budget, as a query on ``<prefix>/<robot>/uplink/event``; the event leaves the outbox when the
+base's acknowledgement comes back, and is sent again (same number) until then.  The robot's
+router reaches the base's router by Zenoh's router-to-router routing (``fleet.connect``); when
+the link is down the query finds no one, the outbox fills and the robot goes on alone.
+
+**base** (a client of the base's router): answers ``<prefix>/*/uplink/event``, stores each event
+once (``store.py``), acknowledges it, publishes it (JSON, no JPEG) on
+``<prefix>/<base>/fleet/<robot>/event`` and answers ``<prefix>/<base>/fleet/<robot>/events``.
+
+Run them with ``ivm uplink -c FILE`` and ``ivm base -c FILE`` (or ``services: [..., uplink]``).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import threading
+
+import zenoh
+
+from shared.config import DeployConfig
+from shared.transport import (
+    JSON,
+    RemoteError,
+    StopFlag,
+    get,
+    guarded,
+    log,
+    payload_bytes,
+    query_payload,
+    reply_json,
+    service_session,
+)
+from shared.wire import (
+    FleetEvents,
+    Preview,
+    Score,
+    UplinkAck,
+    UplinkEvent,
+    WireError,
+    decode,
+    from_json,
+    to_json,
+)
+
+from .events import Pictures, event_of
+from .outbox import Outbox
+from .store import FleetStore
+
+MAX_EVENT = 2 << 20  # an uplink event's bytes at most (a bounded JPEG, a map, a header)
+MAX_PREVIEW = 4 << 20
+
+
+def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
+    """Send the robot's interesting events to the base until SIGTERM (see the module's docstring)."""
+    stop = stop or StopFlag().install()
+    fl = deploy.fleet
+    folder = fl.queue_dir or tempfile.mkdtemp(prefix="ivm-uplink-")
+    box = Outbox(folder, fl.uplink_kbps, fl.horizon_s, fl.queue_events, int(fl.queue_mb * 1e6))
+    pics = Pictures()
+    lock, wake = threading.Lock(), threading.Event()
+    with service_session(deploy, "uplink") as (session, keys):
+        def on_preview(sample: zenoh.Sample) -> None:
+            try:
+                msg, body = decode(payload_bytes(sample.payload, MAX_PREVIEW, "preview"), Preview)
+                if body is not None:
+                    with lock:
+                        pics.add(msg.camera, msg.seq, body.tobytes(), msg.width, msg.height)
+            except WireError as e:
+                log("uplink", f"refused a preview on {sample.key_expr}: {e}")
+
+        def on_score(sample: zenoh.Sample) -> None:
+            try:
+                s = from_json(payload_bytes(sample.payload, 1 << 20, "score"), Score)
+                if not s.interesting:
+                    return
+                with lock:
+                    ev, jpeg = event_of(s, deploy.robot, pics, fl.jpeg_bytes)
+                    shed = box.add(ev, jpeg)
+                if shed:
+                    log("uplink", f"outbox full ({fl.queue_events} events, {fl.queue_mb:g} MB): shed {len(shed)} "
+                                  f"lowest-scored event(s), {box.shed} in all")
+                wake.set()
+            except (WireError, ValueError, OSError) as e:
+                log("uplink", f"refused a score on {sample.key_expr}: {e}")
+
+        subs = [session.declare_subscriber(keys.preview("*"), on_preview),
+                session.declare_subscriber(keys.score("*"), on_score)]
+        log("uplink", f"events of {keys.score()} to {keys.uplink()} at most {fl.uplink_kbps:g} kbit/s; outbox "
+                      f"{folder} ({box.waiting} waiting, next number {box.next_seq})")
+        down, backoff = False, 0.25
+        while not stop:
+            with lock:
+                item = box.next()
+                wait = box.wait_time() if item is None else 0.0
+            if item is None:
+                wake.wait(min(wait, 0.5))
+                wake.clear()
+                continue
+            seq, data = item
+            try:
+                ack = from_json(get(session, keys.uplink(), data, timeout=fl.ack_timeout)[0][1], UplinkAck)
+                if ack.robot != deploy.robot or ack.seq != seq:
+                    raise RemoteError(f"the base acknowledged {ack.robot} {ack.seq}, not {deploy.robot} {seq}")
+                with lock:
+                    box.acked(seq)
+                if down:
+                    log("uplink", f"base reached again: event {seq} acknowledged, {box.waiting} waiting")
+                down, backoff = False, 0.25
+            except (RemoteError, WireError) as e:
+                if not down:
+                    log("uplink", f"base not reached ({str(e).splitlines()[0]}): events wait on disk, {box.waiting} "
+                                  "now")
+                down = True
+                stop.wait(backoff)
+                backoff = min(2.0, backoff * 2)
+        for s in subs:
+            s.undeclare()
+        log("uplink", f"stopping: {box.waiting} event(s) wait in {folder} (sent when it runs again)")
+
+
+def base_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
+    """Store the fleet's events until SIGTERM (see the module's docstring)."""
+    stop = stop or StopFlag().install()
+    folder = deploy.fleet.store_dir or tempfile.mkdtemp(prefix="ivm-base-")
+    store = FleetStore(folder)
+    lock = threading.Lock()
+    with service_session(deploy, "base") as (session, keys):
+        pubs: dict[str, zenoh.Publisher] = {}
+
+        def on_uplink(query: zenoh.Query) -> None:
+            robot = keys.robot_of(str(query.key_expr))
+            if query.payload is None:
+                raise WireError(f"uplink of robot {robot}: no event")
+            msg, body = decode(payload_bytes(query.payload, MAX_EVENT, f"uplink event of robot {robot}"), UplinkEvent)
+            if msg.robot != robot:
+                raise WireError(f"uplink event of robot {msg.robot!r} on robot {robot!r}'s key")
+            with lock:
+                ack = store.take(msg, b"" if body is None else body.tobytes())
+                ev = None if ack.duplicate else store.recent[robot][-1]
+            reply_json(query, str(query.key_expr), ack)
+            if ev is not None:
+                if robot not in pubs:
+                    pubs[robot] = session.declare_publisher(keys.fleet(robot, "event"), encoding=JSON)
+                pubs[robot].put(to_json(ev))
+
+        def on_events(query: zenoh.Query) -> None:
+            robot = str(query.key_expr).split("/")[-2]
+            query_payload(query)
+            with lock:
+                events = store.events(None if robot == "*" else robot)
+            reply_json(query, keys.fleet(robot, "events"), FleetEvents(events=events))
+
+        qbls = [session.declare_queryable(keys.uplink_any(), guarded("base", on_uplink)),
+                session.declare_queryable(keys.fleet("*", "events"), guarded("base", on_events))]
+        log("base", f"storing the fleet's events ({keys.uplink_any()}) in {folder}: "
+                    + (", ".join(f"{r} up to {n}" for r, n in sorted(store.last.items())) or "none yet")
+                    + f"; publishing {keys.fleet('*', 'event')}")
+        while not stop.wait(0.5):
+            pass
+        for q in qbls:
+            q.undeclare()
+        log("base", f"stopping: {sum(len(v) for v in store.recent.values())} events held, {store.duplicates} "
+                    f"duplicates acknowledged again, {store.gaps} gaps")

@@ -1,0 +1,91 @@
+"""The base station's store of the fleet's events: one copy of each robot's event number, on disk.
+
+No Zenoh here (``base.py`` moves the bytes).  Per robot a folder ``<robot>/`` with
+``events.jsonl`` (one ``FleetEvent`` a line, appended and fsync'ed: the line is the commit) and
+``<seq>.jpg`` (written atomically before its line).  An event whose number the robot has sent
+already is acknowledged again and not stored twice (``duplicates``); a number beyond the next one
+expected is stored and counted in ``gaps`` (the base lost its store, or a robot its outbox).
+
+Example::
+
+    >>> import tempfile
+    >>> from shared.wire import UplinkEvent
+    >>> store = FleetStore(tempfile.mkdtemp())
+    >>> ev = UplinkEvent(robot="r1", seq=0, camera="c", frame=5, capture_time=0, queued_time=0, score=1, rank=1)
+    >>> store.take(ev, b"").duplicate, store.take(ev, b"").duplicate
+    (False, True)
+    >>> [e.frame for e in store.events("r1")]
+    [5]
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import time
+from pathlib import Path
+
+from shared.files import write_atomically
+from shared.keys import check_name
+from shared.wire import FleetEvent, UplinkAck, UplinkEvent, WireError
+
+RECENT = 1000  # events per robot kept in memory for queries (all stay on disk)
+
+
+class FleetStore:
+    """Events of every robot (see the module's docstring); used from one thread at a time."""
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.last: dict[str, int] = {}
+        self.recent: dict[str, collections.deque[FleetEvent]] = {}
+        self.duplicates = self.gaps = 0
+        for d in sorted(p for p in self.folder.iterdir() if p.is_dir()):
+            for p in d.glob(".*"):
+                p.unlink(missing_ok=True)  # temporaries of a crash
+            for line in (d / "events.jsonl").read_text().splitlines() if (d / "events.jsonl").exists() else []:
+                try:
+                    ev = FleetEvent.model_validate_json(line)
+                except ValueError:
+                    continue  # a torn last line: that event was never acknowledged, it comes again
+                self._keep(ev)
+
+    def _keep(self, ev: FleetEvent) -> None:
+        self.last[ev.robot] = max(self.last.get(ev.robot, -1), ev.seq)
+        self.recent.setdefault(ev.robot, collections.deque(maxlen=RECENT)).append(ev)
+
+    def take(self, msg: UplinkEvent, jpeg: bytes) -> UplinkAck:
+        """Store an event once; the acknowledgement to send back."""
+        robot = check_name(msg.robot, "robot")
+        last = self.last.get(robot, -1)
+        if msg.seq <= last:
+            self.duplicates += 1
+            return UplinkAck(robot=robot, seq=msg.seq, duplicate=True)
+        if msg.seq > last + 1:
+            self.gaps += 1
+        d = self.folder / robot
+        if jpeg:
+            write_atomically(d / f"{msg.seq}.jpg", jpeg)
+        ev = FleetEvent(robot=robot, seq=msg.seq, camera=msg.camera, frame=msg.frame, capture_time=msg.capture_time,
+                        score=msg.score, rank=msg.rank, received_time=time.time(), jpeg_bytes=len(jpeg), map=msg.map)
+        d.mkdir(parents=True, exist_ok=True)
+        with open(d / "events.jsonl", "ab") as fh:
+            fh.write(ev.model_dump_json().encode() + b"\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        self._keep(ev)
+        return UplinkAck(robot=robot, seq=msg.seq)
+
+    def events(self, robot: str | None = None, limit: int = RECENT) -> list[FleetEvent]:
+        """The stored events of a robot (or of all, by time received), oldest first, at most ``limit``."""
+        if robot is not None:
+            return list(self.recent.get(robot, []))[-limit:]
+        every = sorted((e for q in self.recent.values() for e in q), key=lambda e: e.received_time)
+        return every[-limit:]
+
+    def jpeg(self, robot: str, seq: int) -> bytes:
+        path = self.folder / check_name(robot, "robot") / f"{int(seq)}.jpg"
+        if not path.exists():
+            raise WireError(f"no picture of event {seq} of robot {robot}")
+        return path.read_bytes()
