@@ -26,7 +26,10 @@ from shared.keys import Keys
 from shared.transport import NoReply, RemoteError, deploy_config, get, open_session
 from shared.wire import (
     Event,
+    FleetEvent,
     MemoryState,
+    MergeReply,
+    MergeRequest,
     RatesRequest,
     ResetRequest,
     Score,
@@ -88,6 +91,10 @@ def _request_payload(action: str, args: argparse.Namespace, name: str) -> bytes 
             raise ValueError("memory rates: give --set-read-rate and/or --set-write-rate")
         return to_json(from_json(json.dumps({"kind": "rates", "read_rate": args.set_read_rate,
                                              "write_rate": args.set_write_rate}).encode(), RatesRequest))
+    if action == "merge":
+        if not args.peer:
+            raise ValueError("memory merge: give --from ROBOT (the peer or base whose memory is merged)")
+        return to_json(MergeRequest(robot=args.peer, memory=args.peer_memory))
     if action == "snapshot" and not args.file:
         raise ValueError("memory snapshot: give the FILE to write")
     return None
@@ -128,13 +135,19 @@ def _memory_action(session: zenoh.Session, keys: Keys, action: str, name: str, p
                           "bytes": len(data), "state_bytes": 0 if body is None else int(body.size)}))
         return
     [(_, data)] = get(session, keys.memory(name, action), payload=payload, timeout=args.timeout)[:1]
-    print(json.dumps(json.loads(from_json(data, MemoryState).model_dump_json())))
+    model = MergeReply if action == "merge" else MemoryState
+    print(json.dumps(json.loads(from_json(data, model).model_dump_json())))
 
 
 def watch(deploy: DeployConfig, camera: str = "*", count: int | None = None, events: bool = False,
-          seconds: float | None = None, as_json: bool = False, identity: str | None = None) -> int:
-    """Print scores (or only events) as they come; returns how many were printed."""
+          seconds: float | None = None, as_json: bool = False, identity: str | None = None,
+          fleet: bool = False) -> int:
+    """Print scores (or only events) as they come; returns how many were printed.
+
+    ``fleet``: the events every robot sent the base station (``fleet.base``), with a robot column."""
     keys = Keys(deploy.robot, deploy.prefix)
+    if fleet:
+        keys, events = Keys(deploy.fleet.base, deploy.prefix), True
     done = threading.Event()
     lock = threading.Lock()
     printed = 0
@@ -142,7 +155,7 @@ def watch(deploy: DeployConfig, camera: str = "*", count: int | None = None, eve
     def show(sample: zenoh.Sample) -> None:
         nonlocal printed
         try:
-            msg = from_json(sample.payload.to_bytes(), Event if events else Score)
+            msg = from_json(sample.payload.to_bytes(), FleetEvent if fleet else Event if events else Score)
         except WireError as e:
             print(f"ivm watch: refused a message on {sample.key_expr}: {e}", file=sys.stderr)
             return
@@ -151,6 +164,11 @@ def watch(deploy: DeployConfig, camera: str = "*", count: int | None = None, eve
                 return
             if as_json:
                 print(msg.model_dump_json(), flush=True)
+            elif fleet:
+                if camera not in ("*", msg.camera):
+                    return
+                print(f"{msg.robot:>10s} {msg.camera:>10s} frame {msg.frame:6d}  score {msg.score:.4f}  rank "
+                      f"{msg.rank}  event {msg.seq}  {msg.jpeg_bytes} B JPEG", flush=True)
             elif events:
                 print(f"{msg.camera:>10s} frame {msg.seq:6d}  score {msg.score:.4f}  rank {msg.rank}  INTERESTING",
                       flush=True)
@@ -168,9 +186,9 @@ def watch(deploy: DeployConfig, camera: str = "*", count: int | None = None, eve
             # the router would drop the subscription without a word: say it now
             raise RemoteError(f"watch: identity {identity or sec.identity('client')!r} may not subscribe to scores "
                               "or events (only security.viewers and security.operators may)")
-        sub = session.declare_subscriber(keys.event(camera) if events else keys.score(camera), show)
-        print(f"ivm watch: {keys.event(camera) if events else keys.score(camera)} (Ctrl-C to stop)",
-              file=sys.stderr, flush=True)
+        key = keys.fleet("*", "event") if fleet else keys.event(camera) if events else keys.score(camera)
+        sub = session.declare_subscriber(key, show)
+        print(f"ivm watch: {key} (Ctrl-C to stop)", file=sys.stderr, flush=True)
         try:
             done.wait(seconds)
         except KeyboardInterrupt:

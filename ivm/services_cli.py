@@ -143,7 +143,7 @@ def cmd_memory(args: argparse.Namespace) -> None:
 def cmd_watch(args: argparse.Namespace) -> None:
     from .remote import watch
     watch(deploy_from(args), args.camera_name or "*", count=args.count, events=args.events,
-          seconds=args.seconds, as_json=args.json, identity=args.identity)
+          seconds=args.seconds, as_json=args.json, identity=args.identity, fleet=args.fleet)
 
 
 def cmd_web(args: argparse.Namespace) -> None:
@@ -527,12 +527,16 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
 
     m = sub.add_parser("memory", help="the memory service, or a client of it (state, snapshot, restore, ...)")
     m.add_argument("action", nargs="?", default="serve",
-                   choices=["serve", "state", "snapshot", "restore", "reset", "rates"],
-                   help="serve (default) runs the service; the others query a running one")
+                   choices=["serve", "state", "snapshot", "restore", "reset", "rates", "merge"],
+                   help="serve (default) runs the service; the others query a running one (merge: a peer's memory "
+                        "into this one, over Zenoh, without stopping)")
     m.add_argument("file", nargs="?", help="snapshot: file to write; restore: file to send")
     m.add_argument("--name", action="append", help="memory name (serve: only these; clients: default all/'main')")
     m.add_argument("--set-read-rate", type=float, help="rates: new gamma_r")
     m.add_argument("--set-write-rate", type=float, help="rates: new gamma_w")
+    m.add_argument("--from", dest="peer", metavar="ROBOT", help="merge: the robot (or base) whose memory is merged")
+    m.add_argument("--from-memory", dest="peer_memory", default="main", metavar="NAME",
+                   help="merge: the peer's memory name (default main)")
     m.add_argument("--timeout", type=float, default=60.0, help="clients: seconds to wait for the answer")
     add_identity_flag(m)
     add_zenoh_flags(m)
@@ -587,6 +591,8 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     w.add_argument("--seconds", type=float, help="exit after this many seconds")
     w.add_argument("--events", action="store_true", help="only interesting frames")
     w.add_argument("--json", action="store_true", help="one JSON message per line")
+    w.add_argument("--fleet", action="store_true", help="at a base station: every robot's events as the base "
+                   "stored them, with a robot column (fleet.base names the base)")
     add_identity_flag(w)
     add_zenoh_flags(w)
     w.set_defaults(func=cmd_watch)

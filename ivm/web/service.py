@@ -38,6 +38,7 @@ from shared.keys import Keys, check_name
 from shared.transport import NoReply, RemoteError, get, instance_id, log
 from shared.wire import (
     CameraStatus,
+    FleetEvents,
     MemoryState,
     Preview,
     RatesRequest,
@@ -196,6 +197,15 @@ class WebService:
         return data
 
 
+def fleet_events(svc: WebService, robot: str) -> dict:
+    """``GET /api/events?robot=R`` (R or '*'): the events the fleet's base station (``fleet.base``) stored."""
+    if robot != "*":
+        check_name(robot, "robot")
+    key = Keys(svc.deploy.fleet.base, svc.deploy.prefix).fleet(robot, "events")
+    [(_, data)] = get(svc.session, key, timeout=10.0)[:1]
+    return json.loads(from_json(data, FleetEvents).model_dump_json())
+
+
 def _sse(event: dict) -> str:
     return f"event: {event['type']}\ndata: {json.dumps(event, separators=(',', ':'))}\n\n"
 
@@ -211,6 +221,13 @@ def build_app(svc: WebService) -> Starlette:
         return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
 
     async def events(request: Request) -> Response:
+        if "robot" in request.query_params:  # a base station's view of its fleet: the events a robot sent it
+            try:
+                return JSONResponse(await run_in_threadpool(fleet_events, svc, request.query_params["robot"]))
+            except ValueError as e:
+                return _error(400, str(e).splitlines()[0])
+            except RemoteError as e:
+                return _error(502, str(e).splitlines()[0])
         return StreamingResponse(svc.events(request), media_type="text/event-stream",
                                  headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
 

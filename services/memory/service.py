@@ -31,6 +31,7 @@ from shared.transport import (
     FRAMED,
     JSON,
     StopFlag,
+    get,
     guarded,
     instance_id,
     log,
@@ -40,11 +41,12 @@ from shared.transport import (
     reply_json,
     service_session,
 )
-from shared.wire import Features, WireError, decode, to_json
+from shared.wire import Features, MergeRequest, WireError, decode, from_json, to_json
 
 from .node import DuplicateFrame, MemoryNode
 
 SERVICE = "memory"
+MERGE_TIMEOUT = 120.0  # seconds to fetch a peer's snapshot over a thin link
 
 
 class MemoryWorker(threading.Thread):
@@ -74,8 +76,8 @@ class MemoryWorker(threading.Thread):
         with self.lock:
             return self.node.positions()
 
-    def offer_query(self, op: str, query: zenoh.Query) -> None:
-        self.queries.put((op, query))
+    def offer_query(self, op: str, query: zenoh.Query, extra: object = None) -> None:
+        self.queries.put((op, query, extra))
         self.wake.set()
 
     # the worker ---------------------------------------------------------------------------
@@ -90,7 +92,7 @@ class MemoryWorker(threading.Thread):
             self.frames = rest
             return taken
 
-    def _answer(self, op: str, query: zenoh.Query) -> None:
+    def _answer(self, op: str, query: zenoh.Query, extra: object = None) -> None:
         node, key = self.node, self.keys.memory(self.node.name, op)
         data = query_payload(query)
         if op in ("read", "write", "step", "learn"):
@@ -107,6 +109,11 @@ class MemoryWorker(threading.Thread):
         elif op == "reset":
             reply_json(query, key, node.reset(data))
             log(SERVICE, f"memory {node.name} reset")
+        elif op == "merge":  # extra: (peer, its snapshot), fetched off this thread
+            reply = node.merge(extra[1], extra[0])
+            reply_json(query, key, reply)
+            log(SERVICE, f"memory {node.name}: merged {extra[0]}'s memory ({reply.snapshot_bytes} bytes; keys written "
+                         f"{', '.join(f'{c} {k}' for c, k in reply.cubes.items())})")
         elif op == "rates":
             reply_json(query, key, node.rates(data))
             log(SERVICE, f"memory {node.name} rates now {node.memory.read_rate}/{node.memory.write_rate}")
@@ -134,8 +141,8 @@ class MemoryWorker(threading.Thread):
         self.wake.wait(0.5)
         self.wake.clear()
         while not self.queries.empty():
-            op, query = self.queries.get()
-            guarded(SERVICE, lambda q, op=op: self._answer(op, q))(query)
+            op, query, extra = self.queries.get()
+            guarded(SERVICE, lambda q, op=op, extra=extra: self._answer(op, q, extra))(query)
         batch = self._batch()
         if batch:
             try:
@@ -206,6 +213,20 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
                 worker.node.refused += 1
                 log(SERVICE, f"refused a publication on {key}: {e}")
 
+        def fetch_peer(worker: MemoryWorker, query: zenoh.Query) -> None:
+            """A merge: the peer's snapshot over Zenoh (the existing snapshot query), then to the worker."""
+            try:
+                req = from_json(query_payload(query), MergeRequest)
+                if req.robot == keys.robot and req.memory == worker.node.name:
+                    raise ValueError(f"merge: memory {req.memory} of {req.robot} is this memory")
+                peer = Keys(req.robot, deploy.prefix).memory(req.memory, "snapshot")
+                data = get(session, peer, timeout=MERGE_TIMEOUT)[0][1]
+                worker.offer_query("merge", query, (req.robot, data))
+            except Exception as e:  # noqa: BLE001 - always answer, in one line
+                log(SERVICE, f"memory {worker.node.name}: merge refused: {e}")
+                reply_error(query, str(e).splitlines()[0] if str(e) else type(e).__name__)
+                query.drop()
+
         def on_query(query: zenoh.Query) -> None:
             try:
                 name, op = keys.memory_op_of(str(query.key_expr))
@@ -219,6 +240,9 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
                     for w in workers.values():
                         reply_json(query, keys.memory(w.node.name, op),
                                    w.node.state() if op == "state" else w.node.recent_scores())
+                elif name in workers and op == "merge":  # the peer's snapshot is fetched on a thread of its own
+                    threading.Thread(target=fetch_peer, args=(workers[name], query), daemon=True).start()
+                    return
                 elif name in workers:
                     workers[name].offer_query(op, query)  # answered (and dropped) by its worker
                     return
