@@ -30,6 +30,7 @@ from typing import Any
 
 PREFIX = "ivmb"  # every namespace these boards make is named ivmb<pid>-<board>
 NET = "10.203"  # 10.203.<board>.1 (main board's end), .2 (camera board's end): inside the namespaces only
+FLEET_PREFIX, FLEET_NET = "ivmfleet", "10.204"  # a fleet: ivmfleet<pid>-base, -robot<i>; 10.204.<robot>.1 the base
 PORT = 7447
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_FILES = ROOT / "deploy" / "robot"
@@ -54,29 +55,34 @@ def unavailable() -> str | None:
     return None
 
 
-def remove_stale() -> None:
+def remove_stale(prefix: str = PREFIX) -> None:
     """Namespaces of these boards whose owner process is gone."""
     out = _ip("netns", "list", check=False).stdout
     for line in out.splitlines():
         name = line.split()[0] if line.split() else ""
-        if name.startswith(PREFIX) and "-" in name:
-            pid = name[len(PREFIX):].split("-")[0]
+        if name.startswith(prefix) and "-" in name:
+            pid = name[len(prefix):].split("-")[0]
             if pid.isdigit() and not Path(f"/proc/{pid}").exists():
                 _ip("netns", "del", name, check=False)
 
 
 class Boards:
-    """A main board and ``cameras`` camera boards as network namespaces (see the module's docstring)."""
+    """A main board and ``cameras`` camera boards as network namespaces (see the module's docstring).
 
-    def __init__(self, cameras: int = 2) -> None:
+    ``prefix``, ``net`` and ``roles`` name another star of namespaces: a fleet is
+    ``Boards(3, FLEET_PREFIX, FLEET_NET, ("base", "robot"))``, the base in the middle."""
+
+    def __init__(self, cameras: int = 2, prefix: str = PREFIX, net: str = NET,
+                 roles: tuple[str, str] = ("main", "cam")) -> None:
         if not 1 <= cameras <= 200:
             raise ValueError(f"boards: 1 to 200 camera boards, got {cameras}")
-        tag = f"{PREFIX}{os.getpid()}"
-        self.main = f"{tag}-main"
-        self.cams = [f"{tag}-cam{i}" for i in range(1, cameras + 1)]
+        self.net = net
+        tag = f"{prefix}{os.getpid()}"
+        self.main = f"{tag}-{roles[0]}"
+        self.cams = [f"{tag}-{roles[1]}{i}" for i in range(1, cameras + 1)]
         self.procs: list[subprocess.Popen] = []
         self._made: list[str] = []
-        remove_stale()
+        remove_stale(prefix)
         atexit.register(self.close)
         try:
             for ns in [self.main, *self.cams]:
@@ -106,13 +112,17 @@ class Boards:
     def main_dev(i: int) -> str:
         return f"ivmmain{i}"
 
-    @staticmethod
-    def addr(i: int) -> str:
-        return f"{NET}.{i}.2"
+    def addr(self, i: int) -> str:
+        return f"{self.net}.{i}.2"
 
-    @staticmethod
-    def main_addr(i: int) -> str:
-        return f"{NET}.{i}.1"
+    def main_addr(self, i: int) -> str:
+        return f"{self.net}.{i}.1"
+
+    def limit(self, i: int, kbit: int) -> None:
+        """Board i's sending rate limited to ``kbit`` kbit/s (tc's token bucket filter on its end of the link)."""
+        subprocess.run(["tc", "-n", self.cams[i - 1], "qdisc", "replace", "dev", self.dev(i), "root", "tbf", "rate",
+                        f"{kbit}kbit", "burst", "32kbit", "latency", "400ms"], check=True, capture_output=True,
+                       timeout=30)
 
     def link(self, i: int, up: bool) -> None:
         """Camera board i's cable in (up) or out (its end down: the main board's end loses its carrier)."""

@@ -230,31 +230,32 @@ def router_at(endpoint: str) -> bool:
 FLEET_FILES = Path(__file__).resolve().parents[1] / "deploy" / "fleet"
 
 
-def fleet_files(n: int, run_dir: Path, port: int, settings: dict, cameras: list[dict] | None = None) -> list[Path]:
-    """deploy/fleet/ for a base and ``n`` robots on this machine: the base's router on ``port``, robot i's on
-    ``port + i``, each robot's router joined to the base's; files, outboxes and stores under ``run_dir``."""
+def fleet_files(n: int, run_dir: Path, base_listen: str, base_for, robot_listen, settings: dict | None = None,
+                cameras: list[dict] | None = None, fleet: dict | None = None) -> list[Path]:
+    """deploy/fleet/ for a base and ``n`` robots: [base file, robot 1's, ...], written under ``run_dir``.
+
+    Only what differs is set: the base's router listens on ``base_listen``; robot i (named rover<i>) has its
+    router on ``robot_listen(i)``, joined to the base's at ``base_for(i)``; its cameras (none: the bundled
+    clip), memory file, outbox and results under ``run_dir``; ``settings`` and ``fleet`` on every robot."""
     from shared.config import load_deploy, read_config_file
     run_dir.mkdir(parents=True, exist_ok=True)
-    files = []
     base = read_config_file(FLEET_FILES / "base.yaml")
-    here = f"tcp/127.0.0.1:{port}"
-    base.update(router=[here])
-    base["zenoh"]["connect"] = [here]
+    base.update(router=[base_listen])
+    base["zenoh"]["connect"] = [base_listen.replace("0.0.0.0", "127.0.0.1")]
     base["fleet"]["store_dir"] = str(run_dir / "base" / "fleet")
-    files.append(run_dir / "base.json")
+    files = [run_dir / "base.json"]
+    files[0].write_text(json.dumps(base, indent=1))
     for i in range(1, n + 1):
         robot = read_config_file(FLEET_FILES / "robot.yaml")
-        own = f"tcp/127.0.0.1:{port + i}"
-        robot.update(robot=f"rover{i}", router=[own])
-        robot["zenoh"]["connect"] = [own]
-        robot["fleet"].update(connect=[here], queue_dir=str(run_dir / f"rover{i}" / "uplink"))
+        robot.update(robot=f"rover{i}", router=[robot_listen(i)])
+        robot["zenoh"]["connect"] = [robot_listen(i).replace("0.0.0.0", "127.0.0.1")]
+        robot["fleet"].update(connect=[base_for(i)], queue_dir=str(run_dir / f"rover{i}" / "uplink"), **(fleet or {}))
         robot["memories"][0]["file"] = str(run_dir / f"rover{i}" / "main.npz")
         robot["scorer"]["results_dir"] = str(run_dir / f"rover{i}" / "results")
-        robot["cameras"] = cameras or []  # none: ivm up plays the bundled clip
-        robot["settings"].update(settings)
+        robot["cameras"] = cameras or []
+        robot["settings"].update(settings or {})
         files.append(run_dir / f"rover{i}.json")
         files[-1].write_text(json.dumps(robot, indent=1))
-    files[0].write_text(json.dumps(base, indent=1))
     for f in files:
         load_deploy(f, environ={})  # a bad value fails here, in one line
     return files
@@ -277,7 +278,9 @@ def fleet_up(args: argparse.Namespace) -> int:
     if args.camera:
         name, _, source = args.camera[0].partition("=")
         cams = [{"name": name, "source": source}]
-    files = fleet_files(args.fleet, run_dir, args.fleet_port, settings, cams)
+    here = f"tcp/127.0.0.1:{args.fleet_port}"
+    files = fleet_files(args.fleet, run_dir, here, lambda i: here, lambda i: f"tcp/127.0.0.1:{args.fleet_port + i}",
+                        settings, cams)
     stop = StopFlag().install()
     base = [sys.executable, "-m", "ivm", "up", "--max-restarts", str(args.max_restarts), "--start-timeout",
             str(args.start_timeout)]

@@ -1,0 +1,349 @@
+"""A fleet: robots with their own routers joined to a base station's, sending it only what is interesting.
+
+Pure parts first (the outbox's order, budget, bound and restarts; the base's store; bounded
+pictures; a memory merge, logged and refused).  Then, over real Zenoh on loopback, one robot's
+memory merged into another's through their routers.  Then the fleet as network namespaces
+(``ivm/boards.py``): a base and three robots, each robot's link limited by tc's tbf, one link cut
+and restored, the base's router killed and restarted; every event must reach the base exactly
+once, in order.  The robots' drives are one real scoring run of bikes.mp4 replayed on each robot
+(``tests/tools/fleet_player.py``), so three robots fit on two loaded cores.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from ivm.boards import FLEET_NET, FLEET_PREFIX, ROOT, Boards, unavailable
+from services.fleet.events import Pictures, bounded_jpeg, event_of
+from services.fleet.outbox import Outbox
+from services.fleet.store import FleetStore
+from services.memory.local import LocalNovelty
+from services.memory.memory import MemoryError_
+from shared.wire import FleetEvent, Score, UplinkEvent, decode
+
+LIMIT = 60  # frames of bikes.mp4 in the drive (its scene cut at frame 30 included)
+SIZE = 160
+
+
+def ev(score: float, frame: int = 0, robot: str = "r1") -> UplinkEvent:
+    return UplinkEvent(robot=robot, seq=0, camera="c", frame=frame, capture_time=0, queued_time=0, score=score,
+                       rank=1)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+# ---------------------------------------------------------------------------- the outbox and the store
+def test_the_outbox_numbers_what_it_sends_in_time_order_under_the_budget(tmp_path):
+    clock = Clock()
+    box = Outbox(tmp_path, kbps=8, horizon_s=3600, clock=clock)  # 1000 B/s, a burst of 2000 B
+    jpeg = b"x" * 700
+    for f in range(4):
+        box.add(ev(score=f % 2, frame=f), jpeg)
+    sent = []
+    while box.waiting:
+        item = box.next()
+        if item is None:
+            assert box.wait_time() > 0
+            clock.t += box.wait_time()
+            continue
+        seq, data = item
+        msg, body = decode(data, UplinkEvent)
+        assert msg.seq == seq and bytes(body) == jpeg
+        sent.append((seq, msg.frame, clock.t))
+        assert box.next() is None or box.inflight  # nothing new goes before the acknowledgement
+        box.acked(seq)
+    assert [(s, f) for s, f, _ in sent] == [(0, 0), (1, 1), (2, 2), (3, 3)]  # oldest first, numbered 0, 1, 2 ...
+    size = len(decode(data, UplinkEvent)[0].model_dump_json()) + 700
+    assert sent[-1][2] >= (4 * size - 2000) / 1000 - 0.01  # the budget spaced them: the burst, then 1000 B/s
+
+
+def test_over_budget_the_highest_scores_go_first_and_the_bound_sheds_the_lowest(tmp_path):
+    box = Outbox(tmp_path, kbps=8, horizon_s=1.0, max_events=5)  # a backlog over 1000 bytes is over budget
+    for f, s in enumerate([0.5, 3.0, 0.1, 2.0, 1.0, 0.7]):
+        box.add(ev(score=s, frame=f), b"y" * 400)
+    assert box.shed == 1 and box.waiting == 5  # frame 2 (score 0.1) shed
+    order = []
+    while box.waiting:
+        box.tokens = 1e9  # the budget is checked above; here, only the choice
+        seq, data = box.next(now=box._t)
+        order.append((seq, decode(data, UplinkEvent)[0].frame))
+        box.acked(seq)
+    assert order == [(0, 1), (1, 3), (2, 4), (3, 5), (4, 0)]  # by score, still numbered in the order sent
+
+
+def test_the_outbox_survives_a_restart_and_sends_the_event_in_flight_again_with_its_number(tmp_path):
+    box = Outbox(tmp_path)
+    for f in range(3):
+        box.add(ev(score=1, frame=f), b"")
+    seq, _ = box.next()
+    box.acked(seq)
+    seq, _ = box.next()  # event 1 in flight: sent, no acknowledgement yet, then kill -9
+    assert seq == 1
+    (tmp_path / ".e-000000000009.evt.tmp").write_bytes(b"half")  # a crash while adding
+    again = Outbox(tmp_path)
+    assert again.waiting == 2 and not list(tmp_path.glob(".e-*"))
+    seq, data = again.next()
+    assert seq == 1 and decode(data, UplinkEvent)[0].frame == 1  # the same number: the base keeps one copy
+    again.acked(seq)
+    seq, _ = again.next()
+    (tmp_path / "e-000000000002.evt").unlink()  # acknowledged and removed, then a crash before the state
+    third = Outbox(tmp_path)
+    assert third.inflight is None and third.next_seq == 3 and third.waiting == 0
+
+
+def test_the_base_keeps_one_copy_of_each_number_across_restarts(tmp_path):
+    store = FleetStore(tmp_path)
+    assert not store.take(ev(1, frame=10).model_copy(update={"seq": 0}), b"jpeg").duplicate
+    assert store.take(ev(1, frame=10).model_copy(update={"seq": 0}), b"jpeg").duplicate
+    store.take(ev(2, frame=20).model_copy(update={"seq": 1}), b"")
+    store.take(ev(2, frame=5, robot="r2").model_copy(update={"seq": 0}), b"")
+    with open(tmp_path / "r1" / "events.jsonl", "ab") as fh:
+        fh.write(b'{"kind": "fleet-ev')  # a torn last line: never acknowledged
+    again = FleetStore(tmp_path)
+    assert [(e.seq, e.frame) for e in again.events("r1")] == [(0, 10), (1, 20)]
+    assert again.last == {"r1": 1, "r2": 0} and again.jpeg("r1", 0) == b"jpeg"
+    assert again.take(ev(1).model_copy(update={"seq": 1}), b"").duplicate
+    assert not again.take(ev(1).model_copy(update={"seq": 5}), b"").duplicate and again.gaps == 1
+    assert [e.robot for e in again.events()] == ["r1", "r1", "r2", "r1"]
+
+
+def test_an_event_carries_a_bounded_picture_of_its_frame(bikes):
+    cap = cv2.VideoCapture(str(bikes))
+    ok, bgr = cap.read()
+    cap.release()
+    assert ok
+    _, big = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    small, w, h = bounded_jpeg(big.tobytes(), 6000)
+    assert len(big) > 6000 >= len(small) and cv2.imdecode(np.frombuffer(small, np.uint8), 1).shape[:2] == (h, w)
+    pics = Pictures()
+    for f in (0, 5, 10):
+        pics.add("c", f, big.tobytes(), bgr.shape[1], bgr.shape[0])
+    s = Score(camera="c", seq=7, capture_time=1, raw=1, score=2, rank=1, window=100, interesting=True,
+              map=[[0.5]])
+    e, jpeg = event_of(s, "r1", pics, 6000)
+    assert (e.frame, e.image_frame, e.map, e.score) == (7, 5, [[0.5]], 2) and len(jpeg) <= 6000
+    with pytest.raises(ValueError, match="not a JPEG"):
+        bounded_jpeg(b"garbage", 6000)
+
+
+# ---------------------------------------------------------------------------- a peer's memory
+@pytest.fixture(scope="module")
+def drive(bikes):
+    """One real drive: bikes.mp4's first frames at 160 px, robot A, B alone and B with A's memory merged."""
+    from ivm.bench_merge import merge_figures
+    torch.set_num_threads(2)
+    return merge_figures(bikes, SIZE, limit=LIMIT)
+
+
+def test_a_peer_memory_merges_through_the_write_path_and_refuses_another_encoder(drive, tmp_path):
+    from services.memory.node import MemoryNode
+    from shared.config import IvmConfig, MemorySettings
+    from shared.wire import Snapshot, encode
+    a = LocalNovelty.from_bytes(drive["memory_a"])
+    print(json.dumps({k: v for k, v in drive.items() if k not in ("drive_a", "raw_a", "memory_a")}))
+    assert drive["flags_a"] == drive["flags_b_alone"]  # the same drive, the same online result
+    assert drive["raw_mean_b_merged"] < drive["raw_mean_b_alone"]  # what A saw is less novel to B
+    assert drive["cubes_merged"]["appearance"] == a.mems["appearance"].used
+    cfg = IvmConfig(input_size=SIZE)
+    settings = MemorySettings(name="main", file=str(tmp_path / "b.npz"), save_every=1e9)
+    node = MemoryNode(settings, cfg, a.c, (10, 10), backbone=cfg.backbone)
+    snap = encode(Snapshot(memory="main", writes=a.writes), drive["memory_a"])
+    reply = node.merge(snap, "rover1")
+    assert reply.snapshot_bytes == len(snap) and reply.state.cubes_in_use > 0
+    assert node.memory.encoder == a.encoder
+    used = reply.state.cubes_in_use
+    again = MemoryNode(settings, cfg, a.c, (10, 10), backbone=cfg.backbone)  # kill -9: the log is replayed
+    assert again.memory.cubes_in_use() == used and again.replayed == 1
+    other = LocalNovelty.from_bytes(drive["memory_a"])
+    other.encoder = "0123456789abcdef"
+    with pytest.raises(MemoryError_, match="fingerprints must match") as e:
+        again.merge(encode(Snapshot(), other.to_bytes()), "rover3")
+    assert "\n" not in str(e.value) and again.memory.cubes_in_use() == used
+
+
+def test_ivm_memory_merge_fetches_a_peer_memory_over_the_fleet_routers(drive, tmp_path):
+    from ivm.bench_pipeline import free_port
+    from services.memory.service import main as memory_main
+    from shared.config import DeployConfig
+    from shared.transport import StopFlag, deploy_config, open_session
+    (tmp_path / "a.npz").write_bytes(drive["memory_a"])
+    pb, p1, p2 = free_port(), free_port(), free_port()
+
+    def deploy(robot: str, port: int, base: int | None, file: Path) -> DeployConfig:
+        return DeployConfig.model_validate({
+            "robot": robot, "hub": None, "router": [f"tcp/127.0.0.1:{port}"],
+            "zenoh": {"mode": "client", "connect": [f"tcp/127.0.0.1:{port}"], "listen": []},
+            "fleet": {"connect": [f"tcp/127.0.0.1:{base}"] if base else []},
+            "memories": [{"name": "main", "file": str(file), "save_every": 1e9}],
+            "settings": {"input_size": SIZE}, "torch_threads": 1})
+
+    ds = [deploy("base", pb, None, tmp_path / "x.npz"), deploy("rover1", p1, pb, tmp_path / "a.npz"),
+          deploy("rover2", p2, pb, tmp_path / "b.npz")]
+    routers = [open_session(deploy_config(d, "router", listen=d.router), "router") for d in ds]
+    stop = StopFlag()
+    threads = [threading.Thread(target=memory_main, args=(d,), kwargs={"stop": stop}, daemon=True) for d in ds[1:]]
+    for t in threads:
+        t.start()
+    out = None
+    try:
+        cmd = [sys.executable, "-m", "ivm", "memory", "merge", "--from", "rover1", "-e", f"tcp/127.0.0.1:{pb}",
+               "--robot", "rover2", "--timeout", "120"]
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=180, cwd=ROOT)  # from the base's router
+        assert out.returncode == 0, out.stderr
+        reply = json.loads(out.stdout.strip().splitlines()[-1])
+        assert reply["peer"] == "rover1" and reply["state"]["cubes_in_use"] > 0
+        assert reply["snapshot_bytes"] > len(drive["memory_a"])
+        bad = subprocess.run(cmd[:6] + ["rover9", *cmd[7:]], capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert bad.returncode == 1 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(60)
+        for r in routers:
+            r.close()
+    assert (tmp_path / "b.npz.wal").exists()
+
+
+# ---------------------------------------------------------------------------- the fleet as network namespaces
+REASON = unavailable()
+ROBOTS, KBIT = 3, 1000
+PLAY, CUT = 75.0, 20.0  # seconds each robot drives; seconds robot 1's link is cut
+
+
+def _drive_folder(drive, bikes, out: Path) -> Path:
+    """The drive as the player reads it: each frame's score and map, and its preview JPEG."""
+    from services.encoder.sources import jpeg_preview
+    out.mkdir(parents=True, exist_ok=True)
+    cap = cv2.VideoCapture(str(bikes))
+    frames = []
+    for i, (score, rank, interesting, nmap) in enumerate(drive["drive_a"]):
+        ok, bgr = cap.read()
+        assert ok
+        jpeg, w, h = jpeg_preview(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), 320)
+        (out / f"{i}.jpg").write_bytes(jpeg)
+        frames.append({"score": score, "raw": drive["raw_a"][i], "rank": rank, "interesting": interesting,
+                       "map": [[round(float(v), 4) for v in row] for row in nmap], "width": w, "height": h})
+    cap.release()
+    (out / "scores.json").write_text(json.dumps(frames))
+    return out
+
+
+def _every_frame_bytes(folder: Path, frames: int) -> int:
+    """What the link would carry if every frame played went out as an event (JPEG, map, header)."""
+    from shared.wire import encode
+    scores = json.loads((folder / "scores.json").read_text())
+    per = [len(encode(UplinkEvent(robot="rover1", seq=10**6, camera="front", frame=10**6, image_frame=10**6,
+                                  capture_time=time.time(), queued_time=time.time(), score=f["score"], rank=f["rank"],
+                                  width=f["width"], height=f["height"], map=f["map"]),
+                      (folder / f"{i}.jpg").read_bytes())) for i, f in enumerate(scores)]
+    return sum(per[i % len(per)] for i in range(frames))
+
+
+def _stored(store: Path, robot: str) -> list[FleetEvent]:
+    path = store / robot / "events.jsonl"
+    return [FleetEvent.model_validate_json(x) for x in path.read_text().splitlines()] if path.exists() else []
+
+
+def wait_for(cond, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.2)
+
+
+@pytest.mark.skipif(REASON is not None, reason=f"a fleet as network namespaces: {REASON}")
+def test_a_fleet_over_thin_links_that_drop_delivers_every_event_once_in_order(drive, bikes, tmp_path):
+    from ivm.services_cli import fleet_files
+    folder = _drive_folder(drive, bikes, tmp_path / "drive")
+    net = Boards(ROBOTS, FLEET_PREFIX, FLEET_NET, ("base", "robot"))
+    log: list[str] = []
+    try:
+        files = fleet_files(ROBOTS, tmp_path, "tcp/0.0.0.0:7447", lambda i: f"tcp/{net.main_addr(i)}:7447",
+                            lambda i: "tcp/127.0.0.1:7447", fleet={"uplink_kbps": 256, "ack_timeout": 5})
+        base_file, robot_files = files[0], files[1:]
+        store = tmp_path / "base" / "fleet"
+        for i in range(1, ROBOTS + 1):
+            net.limit(i, KBIT)
+        router_log = tmp_path / "base-router.log"
+        router = net.ivm(net.main, ["router", "-c", str(base_file)], router_log)
+        net.ivm(net.main, ["base", "-c", str(base_file)], tmp_path / "base.log")
+        for i, f in enumerate(robot_files, 1):
+            net.ivm(net.cams[i - 1], ["router", "-c", str(f)], tmp_path / f"router-{i}.log")
+            net.ivm(net.cams[i - 1], ["uplink", "-c", str(f)], tmp_path / f"uplink-{i}.log")
+        wait_for(lambda: all("events of" in (tmp_path / f"uplink-{i}.log").read_text()
+                             for i in range(1, ROBOTS + 1)) and "storing" in (tmp_path / "base.log").read_text(),
+                 90, "the uplinks and the base")
+        tx0 = [net.counters(i)[0] for i in range(1, ROBOTS + 1)]
+        t0 = time.monotonic()
+        players = [net.run_in(net.cams[i - 1], [sys.executable, str(ROOT / "tests/tools/fleet_player.py"),
+                                                str(f), str(folder), str(PLAY)],
+                              stdout=subprocess.PIPE, stderr=(tmp_path / f"player-{i}.log").open("wb"), text=True)
+                   for i, f in enumerate(robot_files, 1)]
+        wait_for(lambda: all(len(_stored(store, f"rover{i}")) >= 2 for i in range(1, ROBOTS + 1)), 60,
+                 "events of every robot at the base")
+
+        # robot 1's link cut, then restored: it goes on alone and its events wait on disk
+        net.link(1, up=False)
+        n_cut = len(_stored(store, "rover1"))
+        others = [len(_stored(store, f"rover{i}")) for i in range(2, ROBOTS + 1)]
+        time.sleep(CUT)
+        outbox = tmp_path / "rover1" / "uplink"
+        waiting = len(list(outbox.glob("e-*.evt")))
+        log.append(f"link 1 cut {CUT:.0f}s: {waiting} events waited on robot 1's disk, "
+                   f"{len(_stored(store, 'rover1')) - n_cut} reached the base meanwhile")
+        assert waiting >= 3 and len(_stored(store, "rover1")) <= n_cut + 1  # one may have been on the wire
+        assert all(len(_stored(store, f"rover{i}")) > n for i, n in enumerate(others, 2))  # the others go on
+        net.link(1, up=True)
+        t_up = time.monotonic()
+        wait_for(lambda: not list(outbox.glob("e-*.evt")), 60, "robot 1's backlog at the base")
+        log.append(f"link 1 back: its backlog at the base {time.monotonic() - t_up:.1f}s later")
+
+        # the base's router killed and restarted
+        router.kill()
+        router.wait(10)
+        time.sleep(2.0)
+        counts = [len(_stored(store, f"rover{i}")) for i in range(1, ROBOTS + 1)]
+        router = net.ivm(net.main, ["router", "-c", str(base_file)], router_log)
+        t_back = time.monotonic()
+        wait_for(lambda: all(len(_stored(store, f"rover{i}")) > counts[i - 1] for i in range(1, ROBOTS + 1)), 60,
+                 "every robot's events after the base's router came back")
+        log.append(f"base router restarted: every robot's events arriving again within "
+                   f"{time.monotonic() - t_back:.1f}s")
+
+        played = [json.loads(p.communicate(timeout=PLAY + 60)[0].strip().splitlines()[-1]) for p in players]
+        seconds = time.monotonic() - t0
+        wait_for(lambda: all(not list((tmp_path / f"rover{i}" / "uplink").glob("e-*.evt"))
+                             for i in range(1, ROBOTS + 1)), 60, "every outbox empty")
+        every = _every_frame_bytes(folder, played[0]["frames"])
+        for i in range(1, ROBOTS + 1):
+            got = _stored(store, f"rover{i}")
+            flagged = played[i - 1]["interesting"]
+            assert [e.seq for e in got] == list(range(len(got))), f"rover{i}: numbers not 0..n-1 once each"
+            assert [e.frame for e in got] == flagged, f"rover{i}: the base's events are not the flagged frames"
+            assert all(e.jpeg_bytes > 0 and e.map for e in got)
+            tx = net.counters(i)[0] - tx0[i - 1]
+            log.append(f"rover{i}: {len(got)} events of {played[i - 1]['frames']} frames, {tx / seconds * 60 / 1e3:.0f}"
+                       f" kB/min on its link (all traffic) vs {every / seconds * 60 / 1e3:.0f} kB/min to send every "
+                       f"frame as an event ({tx / every:.1%})")
+        dups = (tmp_path / "base.log").read_text()
+        log.append(f"{seconds:.0f}s of driving; base log: {dups.strip().splitlines()[-1] if dups.strip() else ''}")
+    finally:
+        print("\n".join(log))
+        net.close()
