@@ -393,6 +393,7 @@ class DeployConfig(BaseModel):
                                  "client of the router, none listens)")
             check_endpoints(self.zenoh.connect, "zenoh.connect")
             check_endpoints(self.router or [], "router")
+            check_endpoints(self.fleet.connect, "fleet.connect")
         return self
 
     def memory_for(self, camera: str) -> MemorySettings | None:

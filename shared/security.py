@@ -32,9 +32,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .keys import Keys, check_name
 
-ROLES = ("router", "memory", "scorer", "encoder", "up", "client", "web")
+ROLES = ("router", "memory", "scorer", "encoder", "up", "client", "web", "uplink", "base")
 DEFAULT_IDENTITIES = {"router": "router", "memory": "memory", "scorer": "scorer", "encoder": "encoder",
-                      "up": "viewer", "client": "viewer", "web": "viewer"}
+                      "up": "viewer", "client": "viewer", "web": "viewer", "uplink": "uplink", "base": "base"}
 VIEWER_QUERIES = ("memory/*/state", "scorer/*/top", "scorer/*/window")
 VIEWER_TOPICS = ("camera/*/score", "camera/*/event", "camera/*/status", "camera/*/preview")
 CERTS_ENV = "IVM_CERTS"
@@ -59,6 +59,12 @@ class SecuritySettings(BaseModel):
                                description="router: identities that may read state, top, window, scores, events")
     passwords: bool = Field(False, description="also Zenoh user/password (identity:password files of `ivm certs "
                             "--passwords`)")
+    fleet_robots: list[str] = Field(default_factory=list, description="a fleet's base router: the robots' router "
+                                    "identities, each the robot's name; robot R may send only under <prefix>/R/ "
+                                    "(and ask peers' memory snapshots, to merge)")
+    fleet_base: str | None = Field(None, description="a fleet robot's router: the base router's identity; what it "
+                                   "forwards (the base operators' control, peers' snapshot queries, the base's "
+                                   "acknowledgements) is let in")
 
     @field_validator("certs")
     @classmethod
@@ -84,7 +90,7 @@ class SecuritySettings(BaseModel):
                     check_name(c, "camera")
         return v
 
-    @field_validator("operators", "viewers")
+    @field_validator("operators", "viewers", "fleet_robots")
     @classmethod
     def _names(cls, v: list[str]) -> list[str]:
         return [check_name(n, "identity") for n in v]
@@ -203,6 +209,11 @@ def access_control(sec: SecuritySettings, keys: Keys) -> dict[str, Any]:
         ]
         rules += own
         grant(board, *(x["id"] for x in own))
+    if sec.fleet_robots or sec.fleet_base:
+        fleet_rules, fleet_grants = fleet_access(sec, keys)
+        rules += fleet_rules
+        for identity, rule_ids in fleet_grants.items():
+            grant(identity, *rule_ids)
     subjects, policies = [], []
     for identity, rule_ids in grants.items():
         subject: dict[str, Any] = {"id": f"identity-{identity}", "cert_common_names": [identity]}
@@ -213,6 +224,73 @@ def access_control(sec: SecuritySettings, keys: Keys) -> dict[str, Any]:
                          "subjects": [subject["id"]]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
+
+
+ANY_MESSAGE = ["put", "query", "reply", "declare_subscriber", "declare_queryable", "liveliness_token",
+               "declare_liveliness_subscriber", "liveliness_query"]
+DECLARATIONS = ["declare_subscriber", "declare_queryable", "declare_liveliness_subscriber"]
+
+
+def fleet_access(sec: SecuritySettings, keys: Keys) -> tuple[list[dict[str, Any]], dict[str, list[str]]]:
+    """A fleet's rules (deploy/fleet/secure/), added to a router's: (rules, identity -> rule ids).
+
+    * At the base's router: robot R's router (``fleet_robots``) may send and receive anything under
+      ``<prefix>/R/``, and ask for (and answer) memory snapshots of any robot (a merge), nothing else:
+      no robot publishes under another's key or resets another's memory.  The operators may query
+      every robot's memory and scorer; the base service serves every robot's ``uplink/event``.
+    * At a robot's router: the base's router (``fleet_base``) may send and receive anything under this
+      robot's key (what the base's operators and the peers' merges ask), its replies to this robot's
+      snapshot queries, and the base's declarations; the uplink queries this robot's
+      ``uplink/event`` and subscribes to its scores and previews; the memory may ask peers' snapshots.
+    """
+    p, r = keys.prefix, keys.root
+    snapshots, uplinks = f"{p}/*/memory/*/snapshot", f"{p}/*/uplink/event"
+    rules = [
+        _rule("fleet-declarations", "egress", DECLARATIONS, [f"{p}/**"]),
+        _rule("fleet-uplink-in", "ingress", ["query"], [f"{r}/uplink/event"]),
+        _rule("fleet-uplink-in-sub", "ingress", ["declare_subscriber"],
+              [f"{r}/camera/*/score", f"{r}/camera/*/preview"]),
+        _rule("fleet-uplink-in-alive", "ingress", ["liveliness_token"], [f"{r}/alive/uplink/**"]),
+        _rule("fleet-uplink-out", "egress", ["reply"], [f"{r}/uplink/event"]),
+        _rule("fleet-uplink-out-put", "egress", ["put"], [f"{r}/camera/*/score", f"{r}/camera/*/preview"]),
+        _rule("fleet-base-in", "ingress", ["declare_queryable", "reply"], [uplinks, f"{r}/fleet/*/events"]),
+        _rule("fleet-base-in-put", "ingress", ["put"], [f"{r}/fleet/*/event"]),
+        _rule("fleet-base-in-alive", "ingress", ["liveliness_token"], [f"{r}/alive/base/**"]),
+        _rule("fleet-base-out", "egress", ["query"], [uplinks, f"{r}/fleet/*/events"]),
+        _rule("fleet-merge-in", "ingress", ["query"], [snapshots]),
+        _rule("fleet-merge-out", "egress", ["reply"], [snapshots]),
+        _rule("fleet-operator-in", "ingress", ["query"], [f"{p}/*/memory/**", f"{p}/*/scorer/**"]),
+        _rule("fleet-operator-out", "egress", ["reply"], [f"{p}/*/memory/**", f"{p}/*/scorer/**"]),
+        _rule("fleet-viewer-in", "ingress", ["declare_subscriber", "query"], [f"{r}/fleet/*/event",
+                                                                              f"{r}/fleet/*/events"]),
+        _rule("fleet-viewer-out", "egress", ["put", "reply"], [f"{r}/fleet/*/event", f"{r}/fleet/*/events"]),
+    ]
+    watch = ["fleet-declarations", "fleet-viewer-in", "fleet-viewer-out"]
+    grants: dict[str, list[str]] = {
+        sec.identity("uplink"): ["fleet-declarations", "fleet-uplink-in", "fleet-uplink-in-sub",
+                                 "fleet-uplink-in-alive", "fleet-uplink-out", "fleet-uplink-out-put"],
+        sec.identity("base"): ["fleet-declarations", "fleet-base-in", "fleet-base-in-put", "fleet-base-in-alive",
+                               "fleet-base-out"],
+        sec.identity("memory"): ["fleet-declarations", "fleet-merge-in", "fleet-merge-out"],
+    }
+    for v in sec.viewers:
+        grants.setdefault(v, []).extend(watch)
+    for o in sec.operators:
+        grants.setdefault(o, []).extend([*watch, "fleet-operator-in", "fleet-operator-out"])
+    for robot in sec.fleet_robots:
+        own = [_rule(f"fleet-robot-{robot}-in", "ingress", ANY_MESSAGE, [f"{p}/{robot}/**"]),
+               _rule(f"fleet-robot-{robot}-out", "egress", ANY_MESSAGE, [f"{p}/{robot}/**"])]
+        rules += own
+        grants[robot] = [x["id"] for x in own] + ["fleet-declarations", "fleet-merge-in", "fleet-merge-out"]
+    if sec.fleet_base:
+        link = [_rule("fleet-base-link-in", "ingress", ANY_MESSAGE, [f"{r}/**"]),
+                _rule("fleet-base-link-in-declare", "ingress", ["reply", *DECLARATIONS, "liveliness_token"],
+                      [f"{p}/**"]),
+                _rule("fleet-base-link-out", "egress", ANY_MESSAGE, [f"{r}/**"]),
+                _rule("fleet-base-link-out-merge", "egress", ["query"], [snapshots])]
+        rules += link
+        grants[sec.fleet_base] = [x["id"] for x in link] + ["fleet-declarations"]
+    return rules, grants
 
 
 def zenoh_entries(sec: SecuritySettings, keys: Keys, role: str, identity: str | None = None) -> dict[str, Any]:

@@ -347,3 +347,88 @@ def test_a_fleet_over_thin_links_that_drop_delivers_every_event_once_in_order(dr
     finally:
         print("\n".join(log))
         net.close()
+
+
+# ---------------------------------------------------------------------------- a secure fleet
+def test_in_a_secure_fleet_a_robot_sends_only_under_its_own_key_and_the_base_operator_controls_all(tmp_path):
+    """Three TLS routers (the base's, rover1's, rover2's) with the fleet's access control: rover1's
+    identity may send its own events but not publish or reset under rover2's key; the base's operator
+    resets rover2's memory through the routers; rover1's own operator may not."""
+    from ivm.bench_pipeline import free_port
+    from shared.certs import make_certs
+    from shared.config import DeployConfig
+    from shared.transport import NoReply, deploy_config, get, open_session
+    certs = tmp_path / "certs"
+    make_certs(certs, boards=["rover1", "rover2", "uplink", "base"])  # robots, and the fleet services
+    pb, p1, p2 = free_port(), free_port(), free_port()
+
+    def deploy(robot: str, port: int, security: dict, connect: int | None = None) -> DeployConfig:
+        return DeployConfig.model_validate({
+            "robot": robot, "hub": None, "router": [f"tls/127.0.0.1:{port}"],
+            "zenoh": {"mode": "client", "connect": [f"tls/127.0.0.1:{port}"], "listen": []},
+            "fleet": {"connect": [f"tls/127.0.0.1:{connect}"] if connect else []},
+            "security": {"certs": str(certs), "boards": {}, **security}})
+
+    base = deploy("base", pb, {"fleet_robots": ["rover1", "rover2"]})
+    r1 = deploy("rover1", p1, {"identities": {"router": "rover1"}, "fleet_base": "router"}, pb)
+    r2 = deploy("rover2", p2, {"identities": {"router": "rover2"}, "fleet_base": "router"}, pb)
+    routers = [open_session(deploy_config(d, "router", listen=d.router), "router") for d in (base, r1, r2)]
+    clients = []
+
+    def client(d: DeployConfig, identity: str):
+        clients.append(open_session(deploy_config(d, "client", identity=identity), identity))
+        return clients[-1]
+
+    try:
+        asked: list[str] = []
+        mem2 = client(r2, "memory")  # rover2's memory: answers its own control queries
+
+        def answer(q):
+            asked.append(str(q.key_expr))
+            q.reply(q.key_expr, b"done")
+            q.drop()
+        qbl = mem2.declare_queryable("ivm/rover2/memory/**", answer)
+        got: list[str] = []
+        base_svc = client(base, "base")
+
+        def ack(q):
+            got.append(str(q.key_expr))
+            q.reply(q.key_expr, b"ack")
+            q.drop()
+        qbl2 = base_svc.declare_queryable("ivm/*/uplink/event", ack)
+        heard: list[str] = []
+        scorer2 = client(r2, "scorer")
+        sub = scorer2.declare_subscriber("ivm/rover2/camera/*/raw", lambda s: heard.append(str(s.key_expr)))
+        time.sleep(2.0)
+        uplink1 = client(r1, "uplink")
+        wait_for(lambda: _answered(get, uplink1, "ivm/rover1/uplink/event"), 20, "rover1's uplink reaching the base")
+        assert got[-1] == "ivm/rover1/uplink/event"
+        as_rover1 = client(DeployConfig.model_validate({**base.model_dump(), "robot": "base"}), "rover1")
+        assert _answered(get, as_rover1, "ivm/rover1/uplink/event")  # rover1's identity at the base: its own key
+        for who, key in ((as_rover1, "ivm/rover2/uplink/event"), (as_rover1, "ivm/rover2/memory/main/reset"),
+                         (uplink1, "ivm/rover2/memory/main/reset"), (client(r1, "operator"),
+                                                                     "ivm/rover2/memory/main/reset")):
+            with pytest.raises(NoReply):
+                get(who, key, timeout=3.0)
+        assert not [k for k in asked if k.endswith("/reset")]
+        as_rover1.put("ivm/rover2/camera/front/raw", b"{}")  # publishing under another robot's key: dropped
+        client(r2, "memory").put("ivm/rover2/camera/front/raw", b"{}")  # rover2's own memory: heard
+        wait_for(lambda: heard, 10, "rover2's own publication")
+        time.sleep(1.0)
+        assert heard == ["ivm/rover2/camera/front/raw"]
+        operator = client(base, "operator")
+        assert get(operator, "ivm/rover2/memory/main/reset", timeout=10.0)[0][1] == b"done"  # the base's operator
+        assert asked[-1] == "ivm/rover2/memory/main/reset"
+        for d in (qbl, qbl2, sub):
+            d.undeclare()
+    finally:
+        for s in clients + routers:
+            s.close()
+
+
+def _answered(get, session, key: str) -> bool:
+    from shared.transport import RemoteError
+    try:
+        return bool(get(session, key, timeout=2.0))
+    except RemoteError:
+        return False

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import tempfile
 import threading
+import time
 
 import zenoh
 
@@ -53,6 +54,7 @@ from .store import FleetStore
 
 MAX_EVENT = 2 << 20  # an uplink event's bytes at most (a bounded JPEG, a map, a header)
 MAX_PREVIEW = 4 << 20
+PICTURE_WAIT = 1.0  # seconds an interesting frame waits for a preview of its camera when none is at hand
 
 
 def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
@@ -73,17 +75,24 @@ def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
             except WireError as e:
                 log("uplink", f"refused a preview on {sample.key_expr}: {e}")
 
+        held: list[tuple[float, Score]] = []  # interesting scores waiting (briefly) for a picture, in order
+
+        def queue_held(now: float) -> None:
+            """Queue the held scores, in order, once each has a picture or waited ``PICTURE_WAIT`` (under lock)."""
+            while held and (pics.of(held[0][1].camera, held[0][1].seq) is not None or now >= held[0][0]):
+                ev, jpeg = event_of(held.pop(0)[1], deploy.robot, pics, fl.jpeg_bytes)
+                if box.add(ev, jpeg):
+                    log("uplink", f"outbox full ({fl.queue_events} events, {fl.queue_mb:g} MB): shed the "
+                                  f"lowest-scored event, {box.shed} in all")
+
         def on_score(sample: zenoh.Sample) -> None:
             try:
                 s = from_json(payload_bytes(sample.payload, 1 << 20, "score"), Score)
                 if not s.interesting:
                     return
-                with lock:
-                    ev, jpeg = event_of(s, deploy.robot, pics, fl.jpeg_bytes)
-                    shed = box.add(ev, jpeg)
-                if shed:
-                    log("uplink", f"outbox full ({fl.queue_events} events, {fl.queue_mb:g} MB): shed {len(shed)} "
-                                  f"lowest-scored event(s), {box.shed} in all")
+                with lock:  # previews come on another subscriber's thread: the frame's may be a moment behind
+                    held.append((time.monotonic() + PICTURE_WAIT, s))
+                    queue_held(time.monotonic())
                 wake.set()
             except (WireError, ValueError, OSError) as e:
                 log("uplink", f"refused a score on {sample.key_expr}: {e}")
@@ -95,8 +104,11 @@ def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
         down, backoff = False, 0.25
         while not stop:
             with lock:
+                queue_held(time.monotonic())
                 item = box.next()
                 wait = box.wait_time() if item is None else 0.0
+                if held:
+                    wait = min(wait, 0.1)
             if item is None:
                 wake.wait(min(wait, 0.5))
                 wake.clear()
