@@ -335,7 +335,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from shared.keys import Keys
     from shared.transport import StopFlag, deploy_config, open_session, zenoh_config
     from shared.wire import CameraStatus, Score, WireError, from_json
-    if args.fleet:
+    if args.fleet is not None:
         return fleet_up(args)
     deploy = deploy_from(args, extra={"web.port": args.web_port})
     if "encoder" in deploy.services and not deploy.cameras:

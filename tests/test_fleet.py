@@ -432,3 +432,19 @@ def _answered(get, session, key: str) -> bool:
         return bool(get(session, key, timeout=2.0))
     except RemoteError:
         return False
+
+
+def test_the_fleet_files_load_and_ivm_up_fleet_refuses_a_bad_count_in_one_line(tmp_path):
+    from ivm.services_cli import fleet_files
+    from shared.config import load_deploy
+    for f in sorted((ROOT / "deploy" / "fleet").rglob("*.yaml")):
+        d = load_deploy(f, environ={})
+        assert d.fleet.base == "base" and (d.security is not None) == ("secure" in f.parts)
+    files = fleet_files(2, tmp_path, "tcp/127.0.0.1:7470", lambda i: "tcp/127.0.0.1:7470",
+                        lambda i: f"tcp/127.0.0.1:{7470 + i}")
+    robots = [load_deploy(f, environ={}) for f in files[1:]]
+    assert [r.robot for r in robots] == ["rover1", "rover2"] and robots[1].router == ["tcp/127.0.0.1:7472"]
+    assert robots[0].fleet.connect == ["tcp/127.0.0.1:7470"] and "uplink" in robots[0].services
+    out = subprocess.run([sys.executable, "-m", "ivm", "up", "--fleet", "0"], capture_output=True, text=True,
+                         timeout=60, cwd=ROOT)
+    assert out.returncode != 0 and out.stderr.strip().splitlines() == ["ivm up: error: --fleet 0: at least 1 robot"]

@@ -1,0 +1,38 @@
+# A secure fleet robot's main board: its router (identity: the robot's name) joins the base's router over TLS;
+# the base's router (identity router) may forward to it only what the base's access control let through.
+#   IVM_CERTS=/etc/ivm/certs ivm up -c deploy/fleet/secure/robot.yaml       (rover1; for rover2 change the
+#   two names below: robot and identities.router)
+robot: rover1
+router: [tls/0.0.0.0:7447]
+hub: null
+zenoh:
+  mode: client
+  connect: [tls/127.0.0.1:7447]
+  listen: []
+  lease_ms: 3000
+  reconnect_ms: 500
+fleet:
+  base: base
+  connect: [tls/base.local:7447]   # the base's router (its certificate names base.local: ivm certs --host)
+  uplink_kbps: 256
+  queue_dir: /var/lib/ivm/uplink
+security:
+  certs: null                      # $IVM_CERTS
+  identities: {router: rover1, memory: memory, scorer: scorer, encoder: encoder, uplink: uplink, up: viewer,
+               client: viewer}
+  boards: {encoder: ["*"]}
+  fleet_base: router               # the base's router: what the base's operators and the peers ask comes through it
+  operators: [operator]
+  viewers: [viewer]
+services: [encoder, memory, scorer, uplink]
+cameras:
+  - {name: front, source: "0"}
+memories:
+  - name: main
+    cameras: ["*"]
+    file: /var/lib/ivm/main.npz
+    save_every: 5
+scorer:
+  results_dir: /var/lib/ivm/results
+settings:
+  input_size: 320
