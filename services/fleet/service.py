@@ -59,7 +59,7 @@ PICTURE_WAIT = 1.0  # seconds an interesting frame waits for a preview of its ca
 
 def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Send the robot's interesting events to the base until SIGTERM (see the module's docstring)."""
-    stop = stop or StopFlag().install()
+    stop = stop if stop is not None else StopFlag().install()  # an unset StopFlag is falsy
     fl = deploy.fleet
     folder = fl.queue_dir or tempfile.mkdtemp(prefix="ivm-uplink-")
     box = Outbox(folder, fl.uplink_kbps, fl.horizon_s, fl.queue_events, int(fl.queue_mb * 1e6))
@@ -137,7 +137,7 @@ def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
 
 def base_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Store the fleet's events until SIGTERM (see the module's docstring)."""
-    stop = stop or StopFlag().install()
+    stop = stop if stop is not None else StopFlag().install()  # an unset StopFlag is falsy
     folder = deploy.fleet.store_dir or tempfile.mkdtemp(prefix="ivm-base-")
     store = FleetStore(folder)
     lock = threading.Lock()
