@@ -448,3 +448,77 @@ def test_the_fleet_files_load_and_ivm_up_fleet_refuses_a_bad_count_in_one_line(t
     out = subprocess.run([sys.executable, "-m", "ivm", "up", "--fleet", "0"], capture_output=True, text=True,
                          timeout=60, cwd=ROOT)
     assert out.returncode != 0 and out.stderr.strip().splitlines() == ["ivm up: error: --fleet 0: at least 1 robot"]
+
+
+def test_the_base_shows_the_whole_fleet_in_ivm_watch_and_ivm_web(tmp_path):
+    """The base service stores what robots send; ``ivm watch --fleet`` prints it with a robot column and
+    ``GET /api/events?robot=R`` of ``ivm web`` lists a robot's events."""
+    import urllib.error
+    import urllib.request
+
+    from ivm.bench_pipeline import free_port
+    from services.fleet.service import base_main
+    from shared.config import DeployConfig
+    from shared.transport import RemoteError, StopFlag, deploy_config, get, open_session
+    from shared.wire import UplinkAck, encode, from_json
+    port, web_port = free_port(), free_port()
+    here = f"tcp/127.0.0.1:{port}"
+    d = DeployConfig.model_validate({"robot": "base", "hub": None, "router": [here],
+                                     "zenoh": {"mode": "client", "connect": [here], "listen": []},
+                                     "fleet": {"store_dir": str(tmp_path / "store")}})
+    router = open_session(deploy_config(d, "router", listen=[here]), "router")
+    stop = StopFlag()
+    base = threading.Thread(target=base_main, args=(d,), kwargs={"stop": stop}, daemon=True)
+    base.start()
+    watch = subprocess.Popen([sys.executable, "-m", "ivm", "watch", "--fleet", "--count", "2", "-e", here],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    web = subprocess.Popen([sys.executable, "-m", "ivm", "web", "-e", here, "--robot", "base", "--port",
+                            str(web_port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    client = open_session(deploy_config(d, "client"), "robot")
+    try:
+        _, jpeg = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))
+        assert watch.stderr.readline().startswith("ivm watch: ivm/base/fleet/*/event")
+        time.sleep(1.0)
+        acks = []
+        wait_for(lambda: _answered(get, client, "ivm/base/fleet/*/events"), 30, "the base")
+        for robot in ("rover1", "rover2"):
+            e = ev(2.5, frame=30, robot=robot)
+            data = get(client, f"ivm/{robot}/uplink/event", encode(e, jpeg.tobytes()), timeout=10)[0][1]
+            acks.append(from_json(data, UplinkAck))
+        assert [(a.robot, a.seq) for a in acks] == [("rover1", 0), ("rover2", 0)]
+        with pytest.raises(RemoteError, match="on robot 'rover2'"):
+            get(client, "ivm/rover2/uplink/event", encode(ev(1, robot="rover1")), timeout=10)
+        out, _ = watch.communicate(timeout=30)
+        lines = out.strip().splitlines()
+        assert [line.split()[:4] for line in lines] == [["rover1", "c", "frame", "30"], ["rover2", "c", "frame", "30"]]
+
+        def fetch(query: str) -> tuple[int, dict]:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/api/events?{query}", timeout=10) as r:
+                    return r.status, json.loads(r.read())
+            except urllib.error.HTTPError as e:
+                return e.code, json.loads(e.read())
+        wait_for(lambda: _up(web_port), 60, "ivm web")
+        status, body = fetch("robot=rover2")
+        assert status == 200 and [(e["robot"], e["frame"], e["jpeg_bytes"]) for e in body["events"]] == [
+            ("rover2", 30, len(jpeg))]
+        assert len(fetch("robot=*")[1]["events"]) == 2
+        status, body = fetch("robot=a/b")
+        assert status == 400 and "robot" in body["error"]
+    finally:
+        web.terminate()
+        watch.kill()
+        web.wait(30)
+        stop.set()
+        base.join(30)
+        client.close()
+        router.close()
+
+
+def _up(port: int) -> bool:
+    import socket
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+            return True
+    except OSError:
+        return False
