@@ -308,7 +308,7 @@ def fleet_up(args: argparse.Namespace) -> int:
         else:
             return 130
         time.sleep(2.0)  # the last events' acknowledgements
-        conf = zenoh_config(load_deploy_file(files[0]).zenoh.model_copy(update={"mode": "client"}), listen=[])
+        conf = zenoh_config(load_deploy(files[0], environ={}).zenoh.model_copy(update={"mode": "client"}), listen=[])
         with open_session(conf, "up") as session:
             try:
                 data = get(session, Keys("base").fleet("*", "events"), timeout=10)[0][1]
@@ -323,10 +323,6 @@ def fleet_up(args: argparse.Namespace) -> int:
         return 0
     finally:
         stop_processes(procs[1:] + procs[:1], grace=60.0, what="ivm up --fleet")
-
-
-def load_deploy_file(path: Path) -> DeployConfig:
-    return load_deploy(path, environ={})
 
 
 def cmd_up(args: argparse.Namespace) -> int:

@@ -15,7 +15,7 @@ zenoh:
   reconnect_ms: 500                # and the base reached again within 0.5 s of it coming back
 fleet:
   base: base
-  connect: [tcp/base.local:7447]   # the base station's router (IVM_ robots: set it per site)
+  connect: [tcp/base.local:7447]   # the base station's router (its address on the robots' radio network)
   uplink_kbps: 256                 # the events' share of the radio link
   horizon_s: 60                    # a backlog sent within a minute goes in time order, a larger one by score
   queue_dir: /var/lib/ivm/uplink   # events waiting for the base (survive restarts)
