@@ -22,11 +22,11 @@ Example::
     >>> ev = UplinkEvent(robot="r1", seq=0, camera="c", frame=5, capture_time=0, queued_time=0, score=1, rank=1)
     >>> box.add(ev, b"")
     []
-    >>> seq, data = box.next(now=0.0)
+    >>> seq, data = box.next()
     >>> seq, box.waiting
     (0, 1)
-    >>> box.acked(0); box.waiting
-    0
+    >>> box.acked(0), box.waiting
+    (True, 0)
 """
 
 from __future__ import annotations
