@@ -42,7 +42,8 @@ def drive(memory, cfg: IvmConfig, feats: list[torch.Tensor], stream: str) -> tup
 
 
 def merge_figures(source: str | Path, input_size: int = 160, limit: int | None = None, **settings) -> dict:
-    """Flags and mean raw novelty of A, of B alone, of B with A's memory merged; the merge's bytes.
+    """Flags and mean raw novelty of A, of B alone, of B with A's memory merged; the merge's bytes;
+    ``above_a_bar``: frames of B at least as novel (raw) as the least novel frame A flagged.
 
     Also ``drive_a``: A's per-frame (score, rank, interesting, map) and ``memory_a`` (its snapshot's
     memory bytes), for whoever replays A's drive."""
@@ -60,7 +61,11 @@ def merge_figures(source: str | Path, input_size: int = 160, limit: int | None =
     cubes = b.merge(LocalNovelty.from_bytes(memory_a))
     flags_merged, raw_merged, _ = drive(b, cfg, feats, "B")
     mean = lambda v: round(float(sum(v) / len(v)), 4)  # noqa: E731
-    return {"frames": len(feats), "input_size": input_size, "flags_a": flags_a, "flags_b_alone": flags_alone,
+    # an absolute reading of the same runs: frames at least as novel as the least novel frame A flagged
+    bar = min((raw_a[i] for i in flags_a), default=float("inf"))
+    above = {"b_alone": sum(r >= bar for r in raw_alone), "b_merged": sum(r >= bar for r in raw_merged)}
+    return {"above_a_bar": above, "frames": len(feats), "input_size": input_size, "flags_a": flags_a,
+            "flags_b_alone": flags_alone,
             "flags_b_merged": flags_merged, "raw_mean_a": mean(raw_a), "raw_mean_b_alone": mean(raw_alone),
             "raw_mean_b_merged": mean(raw_merged), "merge_bytes": len(snapshot), "cubes_merged": cubes,
             "drive_a": drive_a, "raw_a": raw_a, "memory_a": memory_a, "encoder": a.encoder}
