@@ -12,6 +12,7 @@ once, in order.  The robots' drives are one real scoring run of bikes.mp4 replay
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import threading
@@ -221,7 +222,7 @@ def test_ivm_memory_merge_fetches_a_peer_memory_over_the_fleet_routers(drive, tm
 
 
 # ---------------------------------------------------------------------------- the fleet as network namespaces
-REASON = unavailable()
+REASON = unavailable() or (None if shutil.which("tc") else "tc (iproute2) is missing: no link to limit")
 ROBOTS, KBIT = 3, 1000
 PLAY, CUT = 75.0, 20.0  # seconds each robot drives; seconds robot 1's link is cut
 
