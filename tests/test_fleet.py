@@ -523,3 +523,26 @@ def _up(port: int) -> bool:
             return True
     except OSError:
         return False
+
+
+def test_ivm_up_fleet_stands_up_a_base_and_a_robot_whose_events_reach_the_base(tmp_path, bikes):
+    """``ivm up --fleet 1 --exit-when-done``: a robot's whole pipeline (encoder, memory, scorer, uplink, its
+    router) and a base (router, base service) on this machine; the scene cut's event reaches the base."""
+    cap = cv2.VideoCapture(str(bikes))
+    clip = tmp_path / "clip"
+    clip.mkdir()
+    for i in range(40):  # frames 0..39: the scene cut at frame 30 included
+        ok, bgr = cap.read()
+        assert ok
+        cv2.imwrite(str(clip / f"{i:03d}.png"), bgr)
+    cap.release()
+    from ivm.bench_pipeline import free_port
+    port = free_port()
+    out = subprocess.run([sys.executable, "-m", "ivm", "up", "--fleet", "1", "--exit-when-done", "--input-size", "160",
+                          "--camera", f"front={clip}", "--fleet-port", str(port), "--run-dir", str(tmp_path / "run")],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    line = next(x for x in out.stdout.splitlines() if x.strip().startswith("rover1:"))
+    assert "events at the base (frames 0, 30" in line, out.stdout
+    got = _stored(tmp_path / "run" / "base" / "fleet", "rover1")
+    assert [e.seq for e in got] == list(range(len(got))) and got[1].frame == 30 and got[1].jpeg_bytes > 0
