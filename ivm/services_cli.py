@@ -21,7 +21,7 @@ from pathlib import Path
 from shared.config import DeployConfig, load_deploy
 from shared.security import CERT_DAYS
 
-SERVICE_ORDER = ("encoder", "memory", "scorer", "ros2")
+SERVICE_ORDER = ("encoder", "memory", "scorer", "ros2", "uplink", "base")
 RESTART_WINDOW = 60.0  # ivm up restarts a service at most --max-restarts times within this many seconds
 
 
@@ -96,6 +96,16 @@ def cmd_ros2(args: argparse.Namespace) -> None:
     main(deploy_from(args))
 
 
+def cmd_uplink(args: argparse.Namespace) -> None:
+    from services.fleet.service import uplink_main
+    uplink_main(deploy_from(args))
+
+
+def cmd_base(args: argparse.Namespace) -> None:
+    from services.fleet.service import base_main
+    base_main(deploy_from(args))
+
+
 def cmd_router(args: argparse.Namespace) -> None:
     """The router; in a secure deployment SIGHUP (``systemctl kill -s HUP ivm@router``) re-reads ``revoked.txt``:
     the session is reopened under the new access control, which drops every client's link (they reconnect)."""
@@ -114,7 +124,9 @@ def cmd_router(args: argparse.Namespace) -> None:
         with open_session(conf, "router") as session:
             token = session.liveliness().declare_token(Keys(deploy.robot, deploy.prefix).alive(
                 "router", instance_id("router")))
-            log("router", f"routing on {', '.join(listen)}" + ("" if sec is None else (
+            log("router", f"routing on {', '.join(listen)}"
+                + (f"; joined to the routers at {', '.join(deploy.fleet.connect)}" if deploy.fleet.connect else "")
+                + ("" if sec is None else (
                 f"; mutual TLS (CA {sec.folder() / 'ca.pem'})" + (", user/password" if sec.passwords else "")
                 + f", access control: operators {', '.join(sec.operators)}, viewers {', '.join(sec.viewers)}, camera "
                 f"boards {', '.join(f'{b} ({chr(44).join(c)})' for b, c in sec.boards.items())}; revoked: "
@@ -142,7 +154,7 @@ def cmd_memory(args: argparse.Namespace) -> None:
 def cmd_watch(args: argparse.Namespace) -> None:
     from .remote import watch
     watch(deploy_from(args), args.camera_name or "*", count=args.count, events=args.events,
-          seconds=args.seconds, as_json=args.json, identity=args.identity)
+          seconds=args.seconds, as_json=args.json, identity=args.identity, fleet=args.fleet)
 
 
 def cmd_web(args: argparse.Namespace) -> None:
@@ -282,12 +294,112 @@ def router_at(endpoint: str) -> bool:
         return False
 
 
+FLEET_FILES = Path(__file__).resolve().parents[1] / "deploy" / "fleet"
+
+
+def fleet_files(n: int, run_dir: Path, base_listen: str, base_for, robot_listen, settings: dict | None = None,
+                cameras: list[dict] | None = None, fleet: dict | None = None) -> list[Path]:
+    """deploy/fleet/ for a base and ``n`` robots: [base file, robot 1's, ...], written under ``run_dir``.
+
+    Only what differs is set: the base's router listens on ``base_listen``; robot i (named rover<i>) has its
+    router on ``robot_listen(i)``, joined to the base's at ``base_for(i)``; its cameras (none: the bundled
+    clip), memory file, outbox and results under ``run_dir``; ``settings`` and ``fleet`` on every robot."""
+    from shared.config import load_deploy, read_config_file
+    run_dir.mkdir(parents=True, exist_ok=True)
+    base = read_config_file(FLEET_FILES / "base.yaml")
+    base.update(router=[base_listen])
+    base["zenoh"]["connect"] = [base_listen.replace("0.0.0.0", "127.0.0.1")]
+    base["fleet"]["store_dir"] = str(run_dir / "base" / "fleet")
+    files = [run_dir / "base.json"]
+    files[0].write_text(json.dumps(base, indent=1))
+    for i in range(1, n + 1):
+        robot = read_config_file(FLEET_FILES / "robot.yaml")
+        robot.update(robot=f"rover{i}", router=[robot_listen(i)])
+        robot["zenoh"]["connect"] = [robot_listen(i).replace("0.0.0.0", "127.0.0.1")]
+        robot["fleet"].update(connect=[base_for(i)], queue_dir=str(run_dir / f"rover{i}" / "uplink"), **(fleet or {}))
+        robot["memories"][0]["file"] = str(run_dir / f"rover{i}" / "main.npz")
+        robot["scorer"]["results_dir"] = str(run_dir / f"rover{i}" / "results")
+        robot["cameras"] = cameras or []
+        robot["settings"].update(settings or {})
+        files.append(run_dir / f"rover{i}.json")
+        files[-1].write_text(json.dumps(robot, indent=1))
+    for f in files:
+        load_deploy(f, environ={})  # a bad value fails here, in one line
+    return files
+
+
+def fleet_up(args: argparse.Namespace) -> int:
+    """``ivm up --fleet N``: a base station and N robots on this machine, each an ``ivm up`` of its own."""
+    from shared.config import IvmConfig
+    from shared.keys import Keys
+    from shared.transport import RemoteError, StopFlag, get, open_session, zenoh_config
+    from shared.wire import FleetEvents, from_json
+    if args.fleet < 1:
+        raise ValueError(f"--fleet {args.fleet}: at least 1 robot")
+    if args.config or args.camera and len(args.camera) != 1:
+        raise ValueError("--fleet N: the robots are made from deploy/fleet/ (no -c); --camera NAME=SOURCE once: "
+                         "every robot drives that source")
+    run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="ivm-fleet-"))
+    settings = {k: getattr(args, k) for k in IvmConfig.model_fields if getattr(args, k, None) is not None}
+    cams = None
+    if args.camera:
+        name, _, source = args.camera[0].partition("=")
+        cams = [{"name": name, "source": source}]
+    here = f"tcp/127.0.0.1:{args.fleet_port}"
+    files = fleet_files(args.fleet, run_dir, here, lambda i: here, lambda i: f"tcp/127.0.0.1:{args.fleet_port + i}",
+                        settings, cams)
+    stop = StopFlag().install()
+    base = [sys.executable, "-m", "ivm", "up", "--max-restarts", str(args.max_restarts), "--start-timeout",
+            str(args.start_timeout)]
+    procs: list[tuple[str, subprocess.Popen]] = []
+    try:
+        for f in files:
+            name = f.stem
+            extra = ["--exit-when-done"] if args.exit_when_done and name != "base" else []
+            procs.append((name, _spawn(base + ["-c", str(f), "--run-dir", str(run_dir / name), *extra], run_dir,
+                                       name)))
+        print(f"ivm up --fleet {args.fleet}: base station (router tcp/127.0.0.1:{args.fleet_port}) and robots "
+              f"{', '.join(n for n, _ in procs[1:])} (routers on the next ports, joined to the base's); logs in "
+              f"{run_dir}", flush=True)
+        print(f"  try:     ivm watch --fleet -e tcp/127.0.0.1:{args.fleet_port}   |   ivm memory state -e "
+              f"tcp/127.0.0.1:{args.fleet_port} --robot rover1", flush=True)
+        while not stop.wait(0.5):
+            robots = [(n, p) for n, p in procs if n != "base"]
+            failed = [(n, p.returncode) for n, p in procs if p.poll() not in (None, 0)]
+            if failed:
+                print(f"ivm up --fleet: {failed[0][0]} exited with code {failed[0][1]} (see {run_dir})",
+                      file=sys.stderr, flush=True)
+                return 1
+            if args.exit_when_done and all(p.poll() == 0 for _, p in robots):
+                break
+        else:
+            return 130
+        time.sleep(2.0)  # the last events' acknowledgements
+        conf = zenoh_config(load_deploy(files[0], environ={}).zenoh.model_copy(update={"mode": "client"}), listen=[])
+        with open_session(conf, "up") as session:
+            try:
+                data = get(session, Keys("base").fleet("*", "events"), timeout=10)[0][1]
+                events = from_json(data, FleetEvents).events
+            except RemoteError as e:
+                print(f"ivm up --fleet: the base did not answer ({e})", file=sys.stderr)
+                return 1
+        for name, _ in procs[1:]:
+            mine = [e for e in events if e.robot == name]
+            print(f"  {name}: {len(mine)} events at the base (frames {', '.join(str(e.frame) for e in mine[:12])}"
+                  f"{', ...' if len(mine) > 12 else ''}), {sum(e.jpeg_bytes for e in mine)} bytes of JPEG")
+        return 0
+    finally:
+        stop_processes(procs[1:] + procs[:1], grace=60.0, what="ivm up --fleet")
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     import zenoh
 
     from shared.keys import Keys
     from shared.transport import StopFlag, deploy_config, open_session, zenoh_config
     from shared.wire import CameraStatus, Score, WireError, from_json
+    if args.fleet is not None:
+        return fleet_up(args)
     deploy = deploy_from(args, extra={"web.port": args.web_port, "foxglove.port": args.foxglove_port})
     if "encoder" in deploy.services and not deploy.cameras:
         from .data import bundled_video
@@ -477,6 +589,10 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     u.add_argument("--foxglove-port", type=int, help="its port (default foxglove.port of the config, 8765)")
     u.add_argument("--mcap", metavar="FILE", help="record every camera into this MCAP file (frames at the preview "
                    "rate, scores, maps, events, memory states), finished when ivm up stops")
+    u.add_argument("--fleet", type=int, metavar="N", help="a fleet on this machine (deploy/fleet/): a base station "
+                   "and N robots, each with its own router joined to the base's, each robot driving the bundled clip "
+                   "(or --camera); --exit-when-done stops when every robot has and prints the base's events")
+    u.add_argument("--fleet-port", type=int, default=7470, help="--fleet: the base's router port (robot i: +i)")
     add_settings(u)
     u.set_defaults(func=cmd_up)
 
@@ -492,12 +608,16 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
 
     m = sub.add_parser("memory", help="the memory service, or a client of it (state, snapshot, restore, ...)")
     m.add_argument("action", nargs="?", default="serve",
-                   choices=["serve", "state", "snapshot", "restore", "reset", "rates"],
-                   help="serve (default) runs the service; the others query a running one")
+                   choices=["serve", "state", "snapshot", "restore", "reset", "rates", "merge"],
+                   help="serve (default) runs the service; the others query a running one (merge: a peer's memory "
+                        "into this one, over Zenoh, without stopping)")
     m.add_argument("file", nargs="?", help="snapshot: file to write; restore: file to send")
     m.add_argument("--name", action="append", help="memory name (serve: only these; clients: default all/'main')")
     m.add_argument("--set-read-rate", type=float, help="rates: new gamma_r")
     m.add_argument("--set-write-rate", type=float, help="rates: new gamma_w")
+    m.add_argument("--from", dest="peer", metavar="ROBOT", help="merge: the robot (or base) whose memory is merged")
+    m.add_argument("--from-memory", dest="peer_memory", default="main", metavar="NAME",
+                   help="merge: the peer's memory name (default main)")
     m.add_argument("--timeout", type=float, default=60.0, help="clients: seconds to wait for the answer")
     add_identity_flag(m)
     add_zenoh_flags(m)
@@ -508,6 +628,15 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     add_zenoh_flags(o)
     add_settings(o)
     o.set_defaults(func=cmd_ros2)
+
+    f = sub.add_parser("uplink", help="a fleet robot's uplink: its interesting events to the base station, under "
+                       "a budget, queued on disk while the link is down (deploy/fleet/)")
+    add_zenoh_flags(f)
+    f.set_defaults(func=cmd_uplink)
+
+    b = sub.add_parser("base", help="the fleet's base station: stores each robot's events once, acknowledges them")
+    add_zenoh_flags(b)
+    b.set_defaults(func=cmd_base)
 
     s = sub.add_parser("scorer", help="the scorer service: raw scores -> ranks, interesting events")
     s.add_argument("--results-dir", help="write <camera>.txt in the SubT results format here")
@@ -574,6 +703,8 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     w.add_argument("--seconds", type=float, help="exit after this many seconds")
     w.add_argument("--events", action="store_true", help="only interesting frames")
     w.add_argument("--json", action="store_true", help="one JSON message per line")
+    w.add_argument("--fleet", action="store_true", help="at a base station: every robot's events as the base "
+                   "stored them, with a robot column (fleet.base names the base)")
     add_identity_flag(w)
     add_zenoh_flags(w)
     w.set_defaults(func=cmd_watch)

@@ -1,0 +1,548 @@
+"""A fleet: robots with their own routers joined to a base station's, sending it only what is interesting.
+
+Pure parts first (the outbox's order, budget, bound and restarts; the base's store; bounded
+pictures; a memory merge, logged and refused).  Then, over real Zenoh on loopback, one robot's
+memory merged into another's through their routers.  Then the fleet as network namespaces
+(``ivm/boards.py``): a base and three robots, each robot's link limited by tc's tbf, one link cut
+and restored, the base's router killed and restarted; every event must reach the base exactly
+once, in order.  The robots' drives are one real scoring run of bikes.mp4 replayed on each robot
+(``tests/tools/fleet_player.py``), so three robots fit on two loaded cores.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from ivm.boards import FLEET_NET, FLEET_PREFIX, ROOT, Boards, unavailable
+from services.fleet.events import Pictures, bounded_jpeg, event_of
+from services.fleet.outbox import Outbox
+from services.fleet.store import FleetStore
+from services.memory.local import LocalNovelty
+from services.memory.memory import MemoryError_
+from shared.wire import FleetEvent, Score, UplinkEvent, decode
+
+LIMIT = 60  # frames of bikes.mp4 in the drive (its scene cut at frame 30 included)
+SIZE = 160
+
+
+def ev(score: float, frame: int = 0, robot: str = "r1") -> UplinkEvent:
+    return UplinkEvent(robot=robot, seq=0, camera="c", frame=frame, capture_time=0, queued_time=0, score=score,
+                       rank=1)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+# ---------------------------------------------------------------------------- the outbox and the store
+def test_the_outbox_numbers_what_it_sends_in_time_order_under_the_budget(tmp_path):
+    clock = Clock()
+    box = Outbox(tmp_path, kbps=8, horizon_s=3600, clock=clock)  # 1000 B/s, a burst of 2000 B
+    jpeg = b"x" * 700
+    for f in range(4):
+        box.add(ev(score=f % 2, frame=f), jpeg)
+    sent = []
+    while box.waiting:
+        item = box.next()
+        if item is None:
+            assert box.wait_time() > 0
+            clock.t += box.wait_time()
+            continue
+        seq, data = item
+        msg, body = decode(data, UplinkEvent)
+        assert msg.seq == seq and bytes(body) == jpeg
+        sent.append((seq, msg.frame, clock.t))
+        assert box.next() is None or box.inflight  # nothing new goes before the acknowledgement
+        box.acked(seq)
+    assert [(s, f) for s, f, _ in sent] == [(0, 0), (1, 1), (2, 2), (3, 3)]  # oldest first, numbered 0, 1, 2 ...
+    size = len(decode(data, UplinkEvent)[0].model_dump_json()) + 700
+    assert sent[-1][2] >= (4 * size - 2000) / 1000 - 0.01  # the budget spaced them: the burst, then 1000 B/s
+
+
+def test_over_budget_the_highest_scores_go_first_and_the_bound_sheds_the_lowest(tmp_path):
+    box = Outbox(tmp_path, kbps=8, horizon_s=1.0, max_events=5)  # a backlog over 1000 bytes is over budget
+    for f, s in enumerate([0.5, 3.0, 0.1, 2.0, 1.0, 0.7]):
+        box.add(ev(score=s, frame=f), b"y" * 400)
+    assert box.shed == 1 and box.waiting == 5  # frame 2 (score 0.1) shed
+    order = []
+    while box.waiting:
+        box.tokens = 1e9  # the budget is checked above; here, only the choice
+        seq, data = box.next(now=box._t)
+        order.append((seq, decode(data, UplinkEvent)[0].frame))
+        box.acked(seq)
+    assert order == [(0, 1), (1, 3), (2, 4), (3, 5), (4, 0)]  # by score, still numbered in the order sent
+
+
+def test_the_outbox_survives_a_restart_and_sends_the_event_in_flight_again_with_its_number(tmp_path):
+    box = Outbox(tmp_path)
+    for f in range(3):
+        box.add(ev(score=1, frame=f), b"")
+    seq, _ = box.next()
+    box.acked(seq)
+    seq, _ = box.next()  # event 1 in flight: sent, no acknowledgement yet, then kill -9
+    assert seq == 1
+    (tmp_path / ".e-000000000009.evt.tmp").write_bytes(b"half")  # a crash while adding
+    again = Outbox(tmp_path)
+    assert again.waiting == 2 and not list(tmp_path.glob(".e-*"))
+    seq, data = again.next()
+    assert seq == 1 and decode(data, UplinkEvent)[0].frame == 1  # the same number: the base keeps one copy
+    again.acked(seq)
+    seq, _ = again.next()
+    (tmp_path / "e-000000000002.evt").unlink()  # acknowledged and removed, then a crash before the state
+    third = Outbox(tmp_path)
+    assert third.inflight is None and third.next_seq == 3 and third.waiting == 0
+
+
+def test_the_base_keeps_one_copy_of_each_number_across_restarts(tmp_path):
+    store = FleetStore(tmp_path)
+    assert not store.take(ev(1, frame=10).model_copy(update={"seq": 0}), b"jpeg").duplicate
+    assert store.take(ev(1, frame=10).model_copy(update={"seq": 0}), b"jpeg").duplicate
+    store.take(ev(2, frame=20).model_copy(update={"seq": 1}), b"")
+    store.take(ev(2, frame=5, robot="r2").model_copy(update={"seq": 0}), b"")
+    with open(tmp_path / "r1" / "events.jsonl", "ab") as fh:
+        fh.write(b'{"kind": "fleet-ev')  # a torn last line: never acknowledged
+    again = FleetStore(tmp_path)
+    assert [(e.seq, e.frame) for e in again.events("r1")] == [(0, 10), (1, 20)]
+    assert again.last == {"r1": 1, "r2": 0} and again.jpeg("r1", 0) == b"jpeg"
+    assert again.take(ev(1).model_copy(update={"seq": 1}), b"").duplicate
+    assert not again.take(ev(1).model_copy(update={"seq": 5}), b"").duplicate and again.gaps == 1
+    assert [e.robot for e in again.events()] == ["r1", "r1", "r2", "r1"]
+
+
+def test_an_event_carries_a_bounded_picture_of_its_frame(bikes):
+    cap = cv2.VideoCapture(str(bikes))
+    ok, bgr = cap.read()
+    cap.release()
+    assert ok
+    _, big = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    small, w, h = bounded_jpeg(big.tobytes(), 6000)
+    assert len(big) > 6000 >= len(small) and cv2.imdecode(np.frombuffer(small, np.uint8), 1).shape[:2] == (h, w)
+    pics = Pictures()
+    for f in (0, 5, 10):
+        pics.add("c", f, big.tobytes(), bgr.shape[1], bgr.shape[0])
+    s = Score(camera="c", seq=7, capture_time=1, raw=1, score=2, rank=1, window=100, interesting=True,
+              map=[[0.5]])
+    e, jpeg = event_of(s, "r1", pics, 6000)
+    assert (e.frame, e.image_frame, e.map, e.score) == (7, 5, [[0.5]], 2) and len(jpeg) <= 6000
+    with pytest.raises(ValueError, match="not a JPEG"):
+        bounded_jpeg(b"garbage", 6000)
+
+
+# ---------------------------------------------------------------------------- a peer's memory
+@pytest.fixture(scope="module")
+def drive(bikes):
+    """One real drive: bikes.mp4's first frames at 160 px, robot A, B alone and B with A's memory merged."""
+    from ivm.bench_merge import merge_figures
+    torch.set_num_threads(2)
+    return merge_figures(bikes, SIZE, limit=LIMIT)
+
+
+def test_a_peer_memory_merges_through_the_write_path_and_refuses_another_encoder(drive, tmp_path):
+    from services.memory.node import MemoryNode
+    from shared.config import IvmConfig, MemorySettings
+    from shared.wire import Snapshot, encode
+    a = LocalNovelty.from_bytes(drive["memory_a"])
+    print(json.dumps({k: v for k, v in drive.items() if k not in ("drive_a", "raw_a", "memory_a")}))
+    assert drive["flags_a"] == drive["flags_b_alone"]  # the same drive, the same online result
+    assert drive["raw_mean_b_merged"] < drive["raw_mean_b_alone"]  # what A saw is less novel to B
+    assert drive["cubes_merged"]["appearance"] == a.mems["appearance"].used
+    cfg = IvmConfig(input_size=SIZE)
+    settings = MemorySettings(name="main", file=str(tmp_path / "b.npz"), save_every=1e9)
+    node = MemoryNode(settings, cfg, a.c, (10, 10), backbone=cfg.backbone)
+    snap = encode(Snapshot(memory="main", writes=a.writes), drive["memory_a"])
+    reply = node.merge(snap, "rover1")
+    assert reply.snapshot_bytes == len(snap) and reply.state.cubes_in_use > 0
+    assert node.memory.encoder == a.encoder
+    used = reply.state.cubes_in_use
+    again = MemoryNode(settings, cfg, a.c, (10, 10), backbone=cfg.backbone)  # kill -9: the log is replayed
+    assert again.memory.cubes_in_use() == used and again.replayed == 1
+    other = LocalNovelty.from_bytes(drive["memory_a"])
+    other.encoder = "0123456789abcdef"
+    with pytest.raises(MemoryError_, match="fingerprints must match") as e:
+        again.merge(encode(Snapshot(), other.to_bytes()), "rover3")
+    assert "\n" not in str(e.value) and again.memory.cubes_in_use() == used
+
+
+def test_ivm_memory_merge_fetches_a_peer_memory_over_the_fleet_routers(drive, tmp_path):
+    from ivm.bench_pipeline import free_port
+    from services.memory.service import main as memory_main
+    from shared.config import DeployConfig
+    from shared.transport import StopFlag, deploy_config, open_session
+    (tmp_path / "a.npz").write_bytes(drive["memory_a"])
+    pb, p1, p2 = free_port(), free_port(), free_port()
+
+    def deploy(robot: str, port: int, base: int | None, file: Path) -> DeployConfig:
+        return DeployConfig.model_validate({
+            "robot": robot, "hub": None, "router": [f"tcp/127.0.0.1:{port}"],
+            "zenoh": {"mode": "client", "connect": [f"tcp/127.0.0.1:{port}"], "listen": []},
+            "fleet": {"connect": [f"tcp/127.0.0.1:{base}"] if base else []},
+            "memories": [{"name": "main", "file": str(file), "save_every": 1e9}],
+            "settings": {"input_size": SIZE}, "torch_threads": 1})
+
+    ds = [deploy("base", pb, None, tmp_path / "x.npz"), deploy("rover1", p1, pb, tmp_path / "a.npz"),
+          deploy("rover2", p2, pb, tmp_path / "b.npz")]
+    routers = [open_session(deploy_config(d, "router", listen=d.router), "router") for d in ds]
+    stop = StopFlag()
+    threads = [threading.Thread(target=memory_main, args=(d,), kwargs={"stop": stop}, daemon=True) for d in ds[1:]]
+    for t in threads:
+        t.start()
+    out = None
+    try:
+        cmd = [sys.executable, "-m", "ivm", "memory", "merge", "--from", "rover1", "-e", f"tcp/127.0.0.1:{pb}",
+               "--robot", "rover2", "--timeout", "120"]
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=180, cwd=ROOT)  # from the base's router
+        assert out.returncode == 0, out.stderr
+        reply = json.loads(out.stdout.strip().splitlines()[-1])
+        assert reply["peer"] == "rover1" and reply["state"]["cubes_in_use"] > 0
+        assert reply["snapshot_bytes"] > len(drive["memory_a"])
+        bad = subprocess.run(cmd[:6] + ["rover9", *cmd[7:]], capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert bad.returncode == 1 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(60)
+        for r in routers:
+            r.close()
+    assert (tmp_path / "b.npz.wal").exists()
+
+
+# ---------------------------------------------------------------------------- the fleet as network namespaces
+REASON = unavailable() or (None if shutil.which("tc") else "tc (iproute2) is missing: no link to limit")
+ROBOTS, KBIT = 3, 1000
+PLAY, CUT = 75.0, 20.0  # seconds each robot drives; seconds robot 1's link is cut
+
+
+def _drive_folder(drive, bikes, out: Path) -> Path:
+    """The drive as the player reads it: each frame's score and map, and its preview JPEG."""
+    from services.encoder.sources import jpeg_preview
+    out.mkdir(parents=True, exist_ok=True)
+    cap = cv2.VideoCapture(str(bikes))
+    frames = []
+    for i, (score, rank, interesting, nmap) in enumerate(drive["drive_a"]):
+        ok, bgr = cap.read()
+        assert ok
+        jpeg, w, h = jpeg_preview(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), 320)
+        (out / f"{i}.jpg").write_bytes(jpeg)
+        frames.append({"score": score, "raw": drive["raw_a"][i], "rank": rank, "interesting": interesting,
+                       "map": [[round(float(v), 4) for v in row] for row in nmap], "width": w, "height": h})
+    cap.release()
+    (out / "scores.json").write_text(json.dumps(frames))
+    return out
+
+
+def _every_frame_bytes(folder: Path, frames: int) -> int:
+    """What the link would carry if every frame played went out as an event (JPEG, map, header)."""
+    from shared.wire import encode
+    scores = json.loads((folder / "scores.json").read_text())
+    per = [len(encode(UplinkEvent(robot="rover1", seq=10**6, camera="front", frame=10**6, image_frame=10**6,
+                                  capture_time=time.time(), queued_time=time.time(), score=f["score"], rank=f["rank"],
+                                  width=f["width"], height=f["height"], map=f["map"]),
+                      (folder / f"{i}.jpg").read_bytes())) for i, f in enumerate(scores)]
+    return sum(per[i % len(per)] for i in range(frames))
+
+
+def _stored(store: Path, robot: str) -> list[FleetEvent]:
+    path = store / robot / "events.jsonl"
+    return [FleetEvent.model_validate_json(x) for x in path.read_text().splitlines()] if path.exists() else []
+
+
+def wait_for(cond, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.2)
+
+
+@pytest.mark.skipif(REASON is not None, reason=f"a fleet as network namespaces: {REASON}")
+def test_a_fleet_over_thin_links_that_drop_delivers_every_event_once_in_order(drive, bikes, tmp_path):
+    from ivm.services_cli import fleet_files
+    folder = _drive_folder(drive, bikes, tmp_path / "drive")
+    net = Boards(ROBOTS, FLEET_PREFIX, FLEET_NET, ("base", "robot"))
+    log: list[str] = []
+    try:
+        files = fleet_files(ROBOTS, tmp_path, "tcp/0.0.0.0:7447", lambda i: f"tcp/{net.main_addr(i)}:7447",
+                            lambda i: "tcp/127.0.0.1:7447", fleet={"uplink_kbps": 256, "ack_timeout": 5})
+        base_file, robot_files = files[0], files[1:]
+        store = tmp_path / "base" / "fleet"
+        for i in range(1, ROBOTS + 1):
+            net.limit(i, KBIT)
+        router_log = tmp_path / "base-router.log"
+        router = net.ivm(net.main, ["router", "-c", str(base_file)], router_log)
+        net.ivm(net.main, ["base", "-c", str(base_file)], tmp_path / "base.log")
+        for i, f in enumerate(robot_files, 1):
+            net.ivm(net.cams[i - 1], ["router", "-c", str(f)], tmp_path / f"router-{i}.log")
+            net.ivm(net.cams[i - 1], ["uplink", "-c", str(f)], tmp_path / f"uplink-{i}.log")
+        wait_for(lambda: all("events of" in (tmp_path / f"uplink-{i}.log").read_text()
+                             for i in range(1, ROBOTS + 1)) and "storing" in (tmp_path / "base.log").read_text(),
+                 90, "the uplinks and the base")
+        tx0 = [net.counters(i)[0] for i in range(1, ROBOTS + 1)]
+        t0 = time.monotonic()
+        players = [net.run_in(net.cams[i - 1], [sys.executable, str(ROOT / "tests/tools/fleet_player.py"),
+                                                str(f), str(folder), str(PLAY)],
+                              stdout=subprocess.PIPE, stderr=(tmp_path / f"player-{i}.log").open("wb"), text=True)
+                   for i, f in enumerate(robot_files, 1)]
+        wait_for(lambda: all(len(_stored(store, f"rover{i}")) >= 2 for i in range(1, ROBOTS + 1)), 60,
+                 "events of every robot at the base")
+
+        # robot 1's link cut, then restored: it goes on alone and its events wait on disk
+        net.link(1, up=False)
+        n_cut = len(_stored(store, "rover1"))
+        others = [len(_stored(store, f"rover{i}")) for i in range(2, ROBOTS + 1)]
+        time.sleep(CUT)
+        outbox = tmp_path / "rover1" / "uplink"
+        waiting = len(list(outbox.glob("e-*.evt")))
+        log.append(f"link 1 cut {CUT:.0f}s: {waiting} events waited on robot 1's disk, "
+                   f"{len(_stored(store, 'rover1')) - n_cut} reached the base meanwhile")
+        assert waiting >= 3 and len(_stored(store, "rover1")) <= n_cut + 1  # one may have been on the wire
+        assert all(len(_stored(store, f"rover{i}")) > n for i, n in enumerate(others, 2))  # the others go on
+        net.link(1, up=True)
+        t_up = time.monotonic()
+        wait_for(lambda: not list(outbox.glob("e-*.evt")), 60, "robot 1's backlog at the base")
+        log.append(f"link 1 back: its backlog at the base {time.monotonic() - t_up:.1f}s later")
+
+        # the base's router killed and restarted
+        router.kill()
+        router.wait(10)
+        time.sleep(2.0)
+        counts = [len(_stored(store, f"rover{i}")) for i in range(1, ROBOTS + 1)]
+        router = net.ivm(net.main, ["router", "-c", str(base_file)], router_log)
+        t_back = time.monotonic()
+        wait_for(lambda: all(len(_stored(store, f"rover{i}")) > counts[i - 1] for i in range(1, ROBOTS + 1)), 60,
+                 "every robot's events after the base's router came back")
+        log.append(f"base router restarted: every robot's events arriving again within "
+                   f"{time.monotonic() - t_back:.1f}s")
+
+        played = [json.loads(p.communicate(timeout=PLAY + 60)[0].strip().splitlines()[-1]) for p in players]
+        seconds = time.monotonic() - t0
+        wait_for(lambda: all(not list((tmp_path / f"rover{i}" / "uplink").glob("e-*.evt"))
+                             for i in range(1, ROBOTS + 1)), 60, "every outbox empty")
+        every = _every_frame_bytes(folder, played[0]["frames"])
+        for i in range(1, ROBOTS + 1):
+            got = _stored(store, f"rover{i}")
+            flagged = played[i - 1]["interesting"]
+            assert [e.seq for e in got] == list(range(len(got))), f"rover{i}: numbers not 0..n-1 once each"
+            assert [e.frame for e in got] == flagged, f"rover{i}: the base's events are not the flagged frames"
+            assert all(e.jpeg_bytes > 0 and e.map for e in got)
+            tx = net.counters(i)[0] - tx0[i - 1]
+            log.append(f"rover{i}: {len(got)} events of {played[i - 1]['frames']} frames, {tx / seconds * 60 / 1e3:.0f}"
+                       f" kB/min on its link (all traffic) vs {every / seconds * 60 / 1e3:.0f} kB/min to send every "
+                       f"frame as an event ({tx / every:.1%})")
+        dups = (tmp_path / "base.log").read_text()
+        log.append(f"{seconds:.0f}s of driving; base log: {dups.strip().splitlines()[-1] if dups.strip() else ''}")
+    finally:
+        print("\n".join(log))
+        net.close()
+
+
+# ---------------------------------------------------------------------------- a secure fleet
+def test_in_a_secure_fleet_a_robot_sends_only_under_its_own_key_and_the_base_operator_controls_all(tmp_path):
+    """Three TLS routers (the base's, rover1's, rover2's) with the fleet's access control: rover1's
+    identity may send its own events but not publish or reset under rover2's key; the base's operator
+    resets rover2's memory through the routers; rover1's own operator may not."""
+    from ivm.bench_pipeline import free_port
+    from shared.certs import make_certs
+    from shared.config import DeployConfig
+    from shared.transport import NoReply, deploy_config, get, open_session
+    certs = tmp_path / "certs"
+    make_certs(certs, boards=["rover1", "rover2", "uplink", "base"])  # robots, and the fleet services
+    pb, p1, p2 = free_port(), free_port(), free_port()
+
+    def deploy(robot: str, port: int, security: dict, connect: int | None = None) -> DeployConfig:
+        return DeployConfig.model_validate({
+            "robot": robot, "hub": None, "router": [f"tls/127.0.0.1:{port}"],
+            "zenoh": {"mode": "client", "connect": [f"tls/127.0.0.1:{port}"], "listen": []},
+            "fleet": {"connect": [f"tls/127.0.0.1:{connect}"] if connect else []},
+            "security": {"certs": str(certs), "boards": {}, **security}})
+
+    base = deploy("base", pb, {"fleet_robots": ["rover1", "rover2"]})
+    r1 = deploy("rover1", p1, {"identities": {"router": "rover1"}, "fleet_base": "router"}, pb)
+    r2 = deploy("rover2", p2, {"identities": {"router": "rover2"}, "fleet_base": "router"}, pb)
+    routers = [open_session(deploy_config(d, "router", listen=d.router), "router") for d in (base, r1, r2)]
+    clients = []
+
+    def client(d: DeployConfig, identity: str):
+        clients.append(open_session(deploy_config(d, "client", identity=identity), identity))
+        return clients[-1]
+
+    try:
+        asked: list[str] = []
+        mem2 = client(r2, "memory")  # rover2's memory: answers its own control queries
+
+        def answer(q):
+            asked.append(str(q.key_expr))
+            q.reply(q.key_expr, b"done")
+            q.drop()
+        qbl = mem2.declare_queryable("ivm/rover2/memory/**", answer)
+        got: list[str] = []
+        base_svc = client(base, "base")
+
+        def ack(q):
+            got.append(str(q.key_expr))
+            q.reply(q.key_expr, b"ack")
+            q.drop()
+        qbl2 = base_svc.declare_queryable("ivm/*/uplink/event", ack)
+        heard: list[str] = []
+        scorer2 = client(r2, "scorer")
+        sub = scorer2.declare_subscriber("ivm/rover2/camera/*/raw", lambda s: heard.append(str(s.key_expr)))
+        time.sleep(2.0)
+        uplink1 = client(r1, "uplink")
+        wait_for(lambda: _answered(get, uplink1, "ivm/rover1/uplink/event"), 20, "rover1's uplink reaching the base")
+        assert got[-1] == "ivm/rover1/uplink/event"
+        as_rover1 = client(DeployConfig.model_validate({**base.model_dump(), "robot": "base"}), "rover1")
+        assert _answered(get, as_rover1, "ivm/rover1/uplink/event")  # rover1's identity at the base: its own key
+        for who, key in ((as_rover1, "ivm/rover2/uplink/event"), (as_rover1, "ivm/rover2/memory/main/reset"),
+                         (uplink1, "ivm/rover2/memory/main/reset"), (client(r1, "operator"),
+                                                                     "ivm/rover2/memory/main/reset")):
+            with pytest.raises(NoReply):
+                get(who, key, timeout=3.0)
+        assert not [k for k in asked if k.endswith("/reset")]
+        as_rover1.put("ivm/rover2/camera/front/raw", b"{}")  # publishing under another robot's key: dropped
+        client(r2, "memory").put("ivm/rover2/camera/front/raw", b"{}")  # rover2's own memory: heard
+        wait_for(lambda: heard, 10, "rover2's own publication")
+        time.sleep(1.0)
+        assert heard == ["ivm/rover2/camera/front/raw"]
+        operator = client(base, "operator")
+        assert get(operator, "ivm/rover2/memory/main/reset", timeout=10.0)[0][1] == b"done"  # the base's operator
+        assert asked[-1] == "ivm/rover2/memory/main/reset"
+        for d in (qbl, qbl2, sub):
+            d.undeclare()
+    finally:
+        for s in clients + routers:
+            s.close()
+
+
+def _answered(get, session, key: str) -> bool:
+    from shared.transport import RemoteError
+    try:
+        return bool(get(session, key, timeout=2.0))
+    except RemoteError:
+        return False
+
+
+def test_the_fleet_files_load_and_ivm_up_fleet_refuses_a_bad_count_in_one_line(tmp_path):
+    from ivm.services_cli import fleet_files
+    from shared.config import load_deploy
+    for f in sorted((ROOT / "deploy" / "fleet").rglob("*.yaml")):
+        d = load_deploy(f, environ={})
+        assert d.fleet.base == "base" and (d.security is not None) == ("secure" in f.parts)
+    files = fleet_files(2, tmp_path, "tcp/127.0.0.1:7470", lambda i: "tcp/127.0.0.1:7470",
+                        lambda i: f"tcp/127.0.0.1:{7470 + i}")
+    robots = [load_deploy(f, environ={}) for f in files[1:]]
+    assert [r.robot for r in robots] == ["rover1", "rover2"] and robots[1].router == ["tcp/127.0.0.1:7472"]
+    assert robots[0].fleet.connect == ["tcp/127.0.0.1:7470"] and "uplink" in robots[0].services
+    out = subprocess.run([sys.executable, "-m", "ivm", "up", "--fleet", "0"], capture_output=True, text=True,
+                         timeout=60, cwd=ROOT)
+    assert out.returncode != 0 and out.stderr.strip().splitlines() == ["ivm up: error: --fleet 0: at least 1 robot"]
+
+
+def test_the_base_shows_the_whole_fleet_in_ivm_watch_and_ivm_web(tmp_path):
+    """The base service stores what robots send; ``ivm watch --fleet`` prints it with a robot column and
+    ``GET /api/events?robot=R`` of ``ivm web`` lists a robot's events."""
+    import urllib.error
+    import urllib.request
+
+    from ivm.bench_pipeline import free_port
+    from services.fleet.service import base_main
+    from shared.config import DeployConfig
+    from shared.transport import RemoteError, StopFlag, deploy_config, get, open_session
+    from shared.wire import UplinkAck, encode, from_json
+    port, web_port = free_port(), free_port()
+    here = f"tcp/127.0.0.1:{port}"
+    d = DeployConfig.model_validate({"robot": "base", "hub": None, "router": [here],
+                                     "zenoh": {"mode": "client", "connect": [here], "listen": []},
+                                     "fleet": {"store_dir": str(tmp_path / "store")}})
+    router = open_session(deploy_config(d, "router", listen=[here]), "router")
+    stop = StopFlag()
+    base = threading.Thread(target=base_main, args=(d,), kwargs={"stop": stop}, daemon=True)
+    base.start()
+    watch = subprocess.Popen([sys.executable, "-m", "ivm", "watch", "--fleet", "--count", "2", "-e", here],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    web = subprocess.Popen([sys.executable, "-m", "ivm", "web", "-e", here, "--robot", "base", "--port",
+                            str(web_port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    client = open_session(deploy_config(d, "client"), "robot")
+    try:
+        _, jpeg = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))
+        assert watch.stderr.readline().startswith("ivm watch: ivm/base/fleet/*/event")
+        time.sleep(1.0)
+        acks = []
+        wait_for(lambda: _answered(get, client, "ivm/base/fleet/*/events"), 30, "the base")
+        for robot in ("rover1", "rover2"):
+            e = ev(2.5, frame=30, robot=robot)
+            data = get(client, f"ivm/{robot}/uplink/event", encode(e, jpeg.tobytes()), timeout=10)[0][1]
+            acks.append(from_json(data, UplinkAck))
+        assert [(a.robot, a.seq) for a in acks] == [("rover1", 0), ("rover2", 0)]
+        with pytest.raises(RemoteError, match="on robot 'rover2'"):
+            get(client, "ivm/rover2/uplink/event", encode(ev(1, robot="rover1")), timeout=10)
+        out, _ = watch.communicate(timeout=30)
+        lines = out.strip().splitlines()
+        assert [line.split()[:4] for line in lines] == [["rover1", "c", "frame", "30"], ["rover2", "c", "frame", "30"]]
+
+        def fetch(query: str) -> tuple[int, dict]:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/api/events?{query}", timeout=10) as r:
+                    return r.status, json.loads(r.read())
+            except urllib.error.HTTPError as e:
+                return e.code, json.loads(e.read())
+        wait_for(lambda: _up(web_port), 60, "ivm web")
+        status, body = fetch("robot=rover2")
+        assert status == 200 and [(e["robot"], e["frame"], e["jpeg_bytes"]) for e in body["events"]] == [
+            ("rover2", 30, len(jpeg))]
+        assert len(fetch("robot=*")[1]["events"]) == 2
+        status, body = fetch("robot=a/b")
+        assert status == 400 and "robot" in body["error"]
+    finally:
+        web.terminate()
+        watch.kill()
+        web.wait(30)
+        stop.set()
+        base.join(30)
+        client.close()
+        router.close()
+
+
+def _up(port: int) -> bool:
+    import socket
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+def test_ivm_up_fleet_stands_up_a_base_and_a_robot_whose_events_reach_the_base(tmp_path, bikes):
+    """``ivm up --fleet 1 --exit-when-done``: a robot's whole pipeline (encoder, memory, scorer, uplink, its
+    router) and a base (router, base service) on this machine; the scene cut's event reaches the base."""
+    cap = cv2.VideoCapture(str(bikes))
+    clip = tmp_path / "clip"
+    clip.mkdir()
+    for i in range(40):  # frames 0..39: the scene cut at frame 30 included
+        ok, bgr = cap.read()
+        assert ok
+        cv2.imwrite(str(clip / f"{i:03d}.png"), bgr)
+    cap.release()
+    from ivm.bench_pipeline import free_port
+    port = free_port()
+    out = subprocess.run([sys.executable, "-m", "ivm", "up", "--fleet", "1", "--exit-when-done", "--input-size", "160",
+                          "--camera", f"front={clip}", "--fleet-port", str(port), "--run-dir", str(tmp_path / "run")],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    line = next(x for x in out.stdout.splitlines() if x.strip().startswith("rover1:"))
+    assert "events at the base (frames 0, 30" in line, out.stdout
+    got = _stored(tmp_path / "run" / "base" / "fleet", "rover1")
+    assert [e.seq for e in got] == list(range(len(got))) and got[1].frame == 30 and got[1].jpeg_bytes > 0
