@@ -46,6 +46,7 @@ from shared.wire import (
     CameraStatus,
     Event,
     FeedbackRequest,
+    FleetEvents,
     MemoryState,
     Preview,
     RatesRequest,
@@ -235,6 +236,15 @@ class WebService:
         return req, self.control(mem, "feedback", to_json(req))
 
 
+def fleet_events(svc: WebService, robot: str) -> dict:
+    """``GET /api/events?robot=R`` (R or '*'): the events the fleet's base station (``fleet.base``) stored."""
+    if robot != "*":
+        check_name(robot, "robot")
+    key = Keys(svc.deploy.fleet.base, svc.deploy.prefix).fleet(robot, "events")
+    [(_, data)] = get(svc.session, key, timeout=10.0)[:1]
+    return json.loads(from_json(data, FleetEvents).model_dump_json())
+
+
 def _sse(event: dict) -> str:
     return f"event: {event['type']}\ndata: {json.dumps(event, separators=(',', ':'))}\n\n"
 
@@ -250,6 +260,13 @@ def build_app(svc: WebService, tls: bool = False, users: dict[str, dict] | None 
         return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
 
     async def events(request: Request) -> Response:
+        if "robot" in request.query_params:  # a base station's view of its fleet: the events a robot sent it
+            try:
+                return JSONResponse(await run_in_threadpool(fleet_events, svc, request.query_params["robot"]))
+            except ValueError as e:
+                return _error(400, str(e).splitlines()[0])
+            except RemoteError as e:
+                return _error(502, str(e).splitlines()[0])
         return StreamingResponse(svc.events(request), media_type="text/event-stream",
                                  headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
 
