@@ -14,7 +14,7 @@ all scored online with the settings (no later frame used):
 * **onsets** -- ``bikes.mp4`` (cuts at 30, 187 and 242), then ``bigbuckbunny.mp4``, then
   ``carphone``, with the first 3 frames of every new scene labelled interesting, as the paper's
   human labels span several frames of an event.  Reported: AUC-OP at delta 1, 2 and 4 and where
-  each labelled frame ranks among the 60 frames before it.
+  each labelled frame ranks among the unlabelled frames of the 60 before it.
 
 Features are encoded once per clip (motion taken within each clip), then streamed in the order
 of each case; every case reports the memory's bytes and its step time.
@@ -160,7 +160,10 @@ def onset_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
         off += len(seq[-1])
     r = _run(cfg, torch.cat(seq))
     s, gt = r["scores"], np.array([t + k for t in starts for k in range(3)])
-    ranks = {int(t): [int((s[max(0, t - 60):t] > s[t + k]).sum()) + 1 for k in range(3)] for t in starts if t}
+    familiar = np.ones(len(s), dtype=bool)
+    familiar[gt] = False  # the unlabelled frames: what a new scene must stand out from
+    ranks = {int(t): [int((s[max(0, t - 60):t][familiar[max(0, t - 60):t]] > s[t + k]).sum()) + 1 for k in range(3)]
+             for t in starts if t}
     return {"frames": len(s), "labelled": len(gt), "auc_op": [round(float(v), 3) for v in auc_op(s, gt, (1, 2, 4))],
             "ranks_among_60_before": ranks, "flags": int(r["flags"].sum()), "step_ms": r["step_ms"],
             **_mem_facts(r["memory"])}
@@ -187,7 +190,8 @@ def print_recall(res: dict) -> str:
              f"pass 3 flagged {r['returning_object_pass3_flagged']}; cut scores per pass {r['cut_scores_per_pass']}; "
              f"{r['memory_bytes'] / 1e6:.1f} MB, {r['cubes_in_use']} cubes, {r['merges']} merges, {r['step_ms']} ms "
              "a step",
-             f"onsets (3-frame labels): AUC-OP {o['auc_op']} (delta 1, 2, 4); ranks among the 60 frames before "
+             f"onsets (3-frame labels): AUC-OP {o['auc_op']} (delta 1, 2, 4); ranks among the unlabelled of the 60 "
+             f"before "
              f"{o['ranks_among_60_before']}; {o['flags']} flagged of {o['frames']}"]
     for t in res["return"]:
         lines.append(f"return after {t['T']}: first showing {t['first_showing']}, again {t['again']}, ratio "

@@ -220,7 +220,7 @@ def cmd_certs(args: argparse.Namespace) -> None:
         return
     ca_dir = args.ca_dir or default_ca_dir(args.dir)
     names = make_certs(args.dir, boards=args.board or [], hosts=args.host or [], days=args.days,
-                       new_ca=args.new_ca, passwords=args.passwords, ca_dir=ca_dir)
+                       new_ca=args.new_ca, passwords=args.passwords, ca_dir=ca_dir, routers=args.fleet_router or [])
     print(f"ivm certs: {ca_dir}: ca.key, web-ca.key (keep them off the robot); {args.dir}: ca.pem, web-ca.pem and "
           f"for each identity NAME/ (mode 0700: NAME.pem, NAME.key"
           f"{', NAME.password' if args.passwords else ''}): {', '.join(names)}, and https/ (the web view's HTTPS)")
@@ -652,6 +652,9 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
                    help="add an identity to DIR/revoked.txt (the router refuses it after a reload); repeat")
     c.add_argument("--board", action="append", metavar="NAME",
                    help="a camera board's identity (its cameras are set in security.boards); repeat for more")
+    c.add_argument("--fleet-router", action="append", metavar="NAME",
+                   help="a fleet robot's router identity (serves its robot and joins the base's router: server and "
+                        "client use); repeat for more")
     c.add_argument("--host", action="append", metavar="HOST",
                    help="another name or IP the router is reached at (the certificates always name 127.0.0.1 and "
                         "localhost); repeat for more")

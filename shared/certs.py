@@ -109,13 +109,15 @@ def make_ca(days: int = CA_DAYS, name: str = "ivm CA") -> tuple[ec.EllipticCurve
 
 def issue(ca_key: ec.EllipticCurvePrivateKey, ca_cert: x509.Certificate, identity: str,
           hosts: Iterable[str] = (), days: int = CERT_DAYS,
-          server: bool = False) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
+          server: bool = False, client: bool | None = None) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
     """A certificate whose common name is ``identity``.
 
-    ``server``: for server use only (``serverAuth``, the addresses ``hosts`` as subject
-    alternative names); otherwise for client use only (``clientAuth``, no address), which a TLS
-    client refuses as a server's certificate.
+    ``server``: for server use (``serverAuth``, the addresses ``hosts`` as subject alternative
+    names); ``client`` (default: not ``server``): for client use (``clientAuth``).  A client-only
+    certificate has no address, and a TLS client refuses it as a server's.  Both: a fleet robot's
+    router, which serves its robot and is a client of the base's router.
     """
+    client = not server if client is None else client
     key = ec.generate_private_key(ec.SECP256R1())
     now = dt.datetime.now(dt.timezone.utc)
     not_after = min(now + dt.timedelta(days=days), ca_cert.not_valid_after_utc)
@@ -126,8 +128,9 @@ def issue(ca_key: ec.EllipticCurvePrivateKey, ca_cert: x509.Certificate, identit
                .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=False,
                                             data_encipherment=False, key_agreement=False, key_cert_sign=False,
                                             crl_sign=False, encipher_only=False, decipher_only=False), critical=True)
-               .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH if server
-                                                     else ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+               .add_extension(x509.ExtendedKeyUsage([u for u, on in ((ExtendedKeyUsageOID.SERVER_AUTH, server),
+                                                                     (ExtendedKeyUsageOID.CLIENT_AUTH, client)) if on]),
+                              critical=False)
                .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),
                               critical=False))
     if server:
@@ -189,13 +192,15 @@ def _load_or_make_ca(ca_dir: Path, stem: str, name: str, new_ca: bool) -> tuple[
 
 def make_certs(folder: str | Path, boards: Iterable[str] = (), hosts: Iterable[str] = (),
                identities: Iterable[str] | None = None, days: int = CERT_DAYS, new_ca: bool = False,
-               passwords: bool = False, ca_dir: str | Path | None = None) -> list[str]:
+               passwords: bool = False, ca_dir: str | Path | None = None, routers: Iterable[str] = ()) -> list[str]:
     """Write the CAs to ``ca_dir`` (kept if present, unless ``new_ca``) and a fresh certificate and key per
     identity, each in its own folder of ``folder``, and the web view's HTTPS pair.
 
     ``identities`` defaults to the services, ``operator``, ``viewer``, and one per camera board in
-    ``boards``; revoked identities are skipped.  Returns the identities issued.
+    ``boards``; ``routers`` are fleet robots' routers (server and client use: each serves its robot
+    and joins the base's router).  Revoked identities are skipped.  Returns the identities issued.
     """
+    routers = list(routers)
     folder = Path(folder).absolute()
     ca_dir = Path(ca_dir).absolute() if ca_dir else default_ca_dir(folder)
     if ca_dir == folder or ca_dir.is_relative_to(folder):
@@ -205,7 +210,7 @@ def make_certs(folder: str | Path, boards: Iterable[str] = (), hosts: Iterable[s
         raise ValueError(f"{folder / 'ca.key'}: the CA key must not be in the deployment folder; move it to "
                          f"{ca_dir / 'ca.key'} (with ca.pem) and run this again")
     names = list(identities) if identities is not None else [*SERVICE_IDENTITIES, *ROLE_IDENTITIES]
-    names += [b for b in boards if b not in names]
+    names += [b for b in [*boards, *routers] if b not in names]
     for n in names:
         check_name(n, "identity")
         if n in RESERVED:
@@ -229,7 +234,8 @@ def make_certs(folder: str | Path, boards: Iterable[str] = (), hosts: Iterable[s
         if n == HTTPS:
             key, cert = issue(web_key, web_cert, HTTPS, hosts, days, server=True)
         else:
-            key, cert = issue(ca_key, ca_cert, n, hosts, days, server=n == ROUTER)
+            link = n in routers  # a fleet robot's router: it serves and joins
+            key, cert = issue(ca_key, ca_cert, n, hosts, days, server=n == ROUTER or link, client=n != ROUTER)
         _write(identity_file(folder, n, "key"), _key_pem(key), secret=True)
         _write(identity_file(folder, n, "pem"), cert.public_bytes(serialization.Encoding.PEM), secret=False)
         if passwords and n != HTTPS:

@@ -360,7 +360,7 @@ def test_in_a_secure_fleet_a_robot_sends_only_under_its_own_key_and_the_base_ope
     from shared.config import DeployConfig
     from shared.transport import NoReply, deploy_config, get, open_session
     certs = tmp_path / "certs"
-    make_certs(certs, boards=["rover1", "rover2", "uplink", "base"])  # robots, and the fleet services
+    make_certs(certs, boards=["uplink", "base"], routers=["rover1", "rover2"])  # robots' routers, fleet services
     pb, p1, p2 = free_port(), free_port(), free_port()
 
     def deploy(robot: str, port: int, security: dict, connect: int | None = None) -> DeployConfig:

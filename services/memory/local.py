@@ -59,16 +59,27 @@ FAMILIAR_SHARE = 0.98  # a frame is familiar when this share of its cells match 
 class Scale:
     """A cue's absolute scale: a cell's novelty v counts as ``(v - familiar) / unit``.
 
-    ``familiar`` is what a frame with nothing new scores (the median pooled novelty of familiar
-    frames), ``unit`` the novelty of a patch at the memory's match threshold (``1 - match``): a
-    score of 1 is "one patch as unlike everything stored as a new patch is", whatever the stream's
-    recent past, so a familiar stream stays near 0 instead of being scaled up to its own noise."""
+    ``familiar`` is what a frame with nothing new scores, ``unit`` what counts as new.  Learned
+    (short-term learning): the normal frames' median and spread to their 99th percentile.  Else
+    the median pooled novelty of the memory's own familiar frames, and the novelty of a patch at
+    the match threshold (``1 - match``).  Either way a score of 1 is "beyond what normal looks
+    like", whatever the stream's recent past, so a familiar stream stays near 0 instead of being
+    scaled up to its own noise."""
 
     familiar: float = 0.0
     unit: float = 1.0
 
     def apply(self, v: torch.Tensor) -> torch.Tensor:
         return (v - self.familiar) / max(self.unit, 1e-3)
+
+    @classmethod
+    def of_normal(cls, scores: list[float]) -> Scale:
+        """The scale of normal frames' pooled novelty (short-term learning): their median, and the spread up
+        to their 99th percentile as the unit (at least a quarter of the median, so that a site that was
+        quiet in learning does not blow up)."""
+        s = np.asarray(scores, dtype=np.float64)
+        med = float(np.median(s))
+        return cls(med, max(float(np.quantile(s, 0.99)) - med, 0.25 * abs(med), 1e-3))
 
 @dataclass
 class LocalStep:
@@ -97,8 +108,10 @@ class LocalNovelty:
         self.mems: dict[str, PatchMemory] = {"appearance": PatchMemory(
             memory_size, appearance, read_rate, write_rate, match, top, tangent, seed, device, familiar_after)}
         if motion:
+            # motion codes are not grouped: averaging a frame's speed codes would blur the normal spread that
+            # calibrates the cue (UCSD Ped2: 89.0 pooled ungrouped, 73.6 grouped)
             self.mems["motion"] = PatchMemory(motion_memory_size, motion, read_rate, write_rate, motion_match, top,
-                                              tangent, seed, device, familiar_after)
+                                              tangent, seed, device, familiar_after, group=False)
         self.write_delay, self.pool_top, self.motion_weight = int(write_delay), int(pool_top), float(motion_weight)
         self.map_horizon = int(map_horizon)
         self.backbone, self.device = backbone, torch.device(device)
@@ -217,8 +230,8 @@ class LocalNovelty:
             r = mem.read(k, self.map_horizon, checked=True, span=span)  # _keys checked them
             if cue == "appearance" and r.familiar is not None:
                 known = float(((r.best >= mem.match) & (r.familiar >= 0.99)).float().mean()) >= FAMILIAR_SHARE
-            cont = self._continued(cue, k, stream)
-            if cont is not None:  # what continues the frame familiar_after frames ago is not new now
+            cont = self._continued(cue, k, stream) if cue == "appearance" else None
+            if cont is not None:  # a view that continues the frame familiar_after frames ago is not new now
                 r.novelty = torch.minimum(r.novelty, cont)
             cues[cue] = r.novelty.reshape(gh, gw).cpu()
             pooled[cue] = self._pool(r.novelty)
@@ -295,8 +308,7 @@ class LocalNovelty:
         """Fix each cue's scale from the pooled novelty of normal frames (read before written)."""
         if not cue_scores:
             raise MemoryError_("calibrate: no frame scores")
-        self.scales = {cue: Scale(float(np.median([s[cue] for s in cue_scores])), 1.0 - self.mems[cue].match)
-                       for cue in self.mems}
+        self.scales = {cue: Scale.of_normal([s[cue] for s in cue_scores]) for cue in self.mems}
         return self.scales
 
     def forget_stream(self, stream: str) -> None:

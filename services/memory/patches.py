@@ -21,9 +21,9 @@ Differences from the whole-frame memory, each stated where it is made:
   way, and its novelty high.
 * Free cubes.  The memory starts empty (no random state: random cubes would absorb the first
   writes evenly and all converge to the mean patch).  A key whose best similarity is below
-  ``match`` is unlike everything stored: the new keys of one batch that are alike (cosine >=
-  ``match``) are grouped, and each group is written with weight 1 into a free cube as the mean
-  of its keys.  The other keys are written by eqs. (1)-(2).
+  ``match`` is unlike everything stored: with ``group``, the new keys of one batch that are alike
+  (cosine >= ``match``) are grouped, and each group is written with weight 1 into a free cube as
+  the mean of its keys; else each new key takes its own.  The other keys are written by eqs. (1)-(2).
 * Consolidation, not recency.  Once all ``n`` cubes are in use, room for new groups is made by
   merging the two most similar cubes (their mean, weighted by how often each was seen) rather
   than by dropping the least recently used: what was seen once long ago keeps a cube as long as
@@ -100,7 +100,7 @@ class PatchMemory:
 
     def __init__(self, n: int, c: int, read_rate: float = 5.0, write_rate: float = 5.0, match: float = 0.9,
                  top: int = 16, tangent: bool = True, seed: int = 0, device: str | torch.device = "cpu",
-                 familiar_after: float = 1.0) -> None:
+                 familiar_after: float = 1.0, group: bool = True) -> None:
         if n < 2 or c < 1:
             raise MemoryError_(f"patch memory: n must be >= 2 and c >= 1, got n={n}, c={c}")
         if not -1.0 <= match <= 1.0:
@@ -108,7 +108,7 @@ class PatchMemory:
         if not 1.0 <= familiar_after <= 1e4:
             raise MemoryError_(f"patch memory: familiar_after must be in [1, 10000] frames, got {familiar_after}")
         self.n, self.c, self.top, self.match, self.tangent = int(n), int(c), max(1, int(top)), float(match), tangent
-        self.familiar_after = float(familiar_after)
+        self.familiar_after, self.group = float(familiar_after), bool(group)
         self.read_rate, self.write_rate = float(read_rate), float(write_rate)
         self.seed, self.device = seed, torch.device(device)
         self.reset()
@@ -287,7 +287,10 @@ class PatchMemory:
 
     def _group(self, new: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
         """Greedy groups of alike new keys (cosine >= ``match`` to the group's first key): (member rows of
-        each group, each group's first row), in the order of the keys."""
+        each group, each group's first row), in the order of the keys; one key a group without ``group``."""
+        if not self.group:
+            n = len(new)
+            return list(torch.arange(n, device=self.device)[:, None]), torch.arange(n, device=self.device)
         u = torch.nn.functional.normalize(new, dim=1, eps=1e-8)
         alike = (u @ u.T >= self.match).cpu().numpy()
         free = np.ones(len(new), dtype=bool)
@@ -390,7 +393,8 @@ class PatchMemory:
         return {"format": FORMAT, "n": self.n, "c": self.c, "read_rate": self.read_rate,
                 "write_rate": self.write_rate, "match": self.match, "top": self.top, "tangent": self.tangent,
                 "seed": self.seed, "used": self.used, "writes": self.writes, "clock": self.clock,
-                "batches": self.batches, "familiar_after": self.familiar_after, "merges": self.merges}
+                "batches": self.batches, "familiar_after": self.familiar_after, "merges": self.merges,
+                "group": self.group}
 
     def arrays(self) -> dict[str, np.ndarray]:
         u = self.used
@@ -412,7 +416,7 @@ class PatchMemory:
                 raise ValueError(f"format {meta.get('format')!r}, expected {FORMAT!r}")
             mem = cls(int(meta["n"]), int(meta["c"]), float(meta["read_rate"]), float(meta["write_rate"]),
                       float(meta["match"]), int(meta["top"]), bool(meta["tangent"]), int(meta["seed"]), device,
-                      float(meta.get("familiar_after", 1.0)))
+                      float(meta.get("familiar_after", 1.0)), bool(meta.get("group", True)))
             used = int(meta["used"])
             state = arrays["state"]  # KeyError if missing
             if not 0 <= used <= mem.n or state.shape != (used, mem.c):

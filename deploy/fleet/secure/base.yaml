@@ -1,6 +1,6 @@
 # A secure fleet's base station: its router takes only TLS clients and routers of the fleet's CA, and its access
 # control (shared/security.py, fleet_access) lets each robot's router send only under its own robot key.
-#   ivm certs /etc/ivm/certs --board rover1 --board rover2 --board uplink --board base --host base.local
+#   ivm certs /etc/ivm/certs --fleet-router rover1 --fleet-router rover2 --board uplink --board base --host base.local
 #   (on a workstation; each robot gets ca.pem and its own NAME.pem/NAME.key, plus uplink's; never ca.key)
 #   IVM_CERTS=/etc/ivm/certs ivm up -c deploy/fleet/secure/base.yaml
 #   IVM_CERTS=... ivm memory reset -c deploy/fleet/secure/base.yaml --robot rover2 --identity operator
