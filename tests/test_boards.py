@@ -244,8 +244,10 @@ def test_faults_with_the_stream_running(robot):
     delay = obs.back_at("encoder", t_up) - t_up
     log.append(f"link up: board 1's encoder back after {delay:.2f}s")
     assert delay <= RECONNECT
+    def resumed(cam: str) -> bool:  # a file that had reached its end before the cut has nothing left to score
+        return bool(obs.last_score_after(cam, t_up)) or (cam != "front" and _results(h, cam) == list(range(ARM_LIMIT)))
     for cam in ("front", "arm"):
-        wait_for(lambda c=cam: obs.last_score_after(c, t_up), 30, f"{cam} scored again after the link came back")
+        wait_for(lambda c=cam: resumed(c), 30, f"{cam} scored again after the link came back")
     wait_for(lambda: obs.status.get("front", {}).get("lost_frames", 0) > 0, 10, "the live frames lost, counted")
 
     # every stream to its end; nothing crashed
