@@ -33,11 +33,11 @@ LINK_MBIT = 10.0  # the Wi-Fi link the figures are given for
 
 def payload_bytes(preset: str, wire_dtype: str) -> int:
     """Bytes of one features message (header and tensor) of a preset at the default input size."""
-    from services.encoder.extract import feature_channels
     from shared.config import IvmConfig
+    from shared.features import published_shape
     from shared.wire import Features, encode
     cfg = IvmConfig(preset=preset)
-    shape = feature_channels(cfg)
+    shape = published_shape(cfg)
     t = 1_765_000_000.123456  # a unix time of these years, to the microsecond
     msg = Features(camera="front", seq=12345, capture_time=t, backbone=cfg.backbone, encoder="0" * 16, sent_time=t)
     return len(encode(msg, np.zeros(shape, np.float16 if wire_dtype == "float16" else np.float32)))

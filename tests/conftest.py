@@ -1,13 +1,46 @@
-"""Shared fixtures: the real bundled video and its EfficientNet-Lite0 features."""
+"""Shared fixtures (the real bundled video and its EfficientNet-Lite0 features) and helpers for tests
+that run ivm as processes or in this one: ``IVM``, ``clean_env``, ``wait_for``, ``run_ivm``."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
+from shared.certs import make_certs
+
+ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).parent / "data"
+IVM = [sys.executable, "-m", "ivm"]  # the command line, as a process
+
+
+def clean_env(*prefixes: str, **extra: str) -> dict[str, str]:
+    """This process's environment without ``IVM_*`` settings (nor any of ``prefixes``), plus ``extra``:
+    a process under test reads only the settings the test gives it."""
+    drop = ("IVM_", *prefixes)
+    return {**{k: v for k, v in os.environ.items() if not k.startswith(drop)}, **extra}
+
+
+def wait_for(cond: Callable[[], object], timeout: float, what: str, procs: Iterable[subprocess.Popen] = (),
+             poll: float = 0.1) -> None:
+    """Poll ``cond`` until it is true; AssertionError naming ``what`` after ``timeout`` seconds, or at once
+    when one of ``procs`` exits (with the end of its output where it was a pipe)."""
+    end = time.monotonic() + timeout
+    while not cond():
+        for p in procs:
+            if p.poll() is not None:
+                tail = p.stdout.read()[-2000:] if p.stdout is not None and not p.stdout.closed else ""
+                raise AssertionError(f"{what}: {' '.join(map(str, p.args[2:5]))} exited with {p.returncode} {tail}")
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(poll)
 
 
 @pytest.fixture(scope="session")
@@ -29,3 +62,53 @@ def bikes_features(bikes, lite0) -> torch.Tensor:
     from ivm.pipeline import encode_source
     from services.encoder import FrameSource
     return torch.stack([x for _, _, x in encode_source(lite0, FrameSource(bikes, 320), 16)])
+
+
+def run_ivm(*args: str) -> str:
+    """``ivm ARGS`` in this process (the model is loaded once for all runs); its stdout."""
+    import contextlib
+    import io
+
+    from ivm.cli import main
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(list(args))
+    assert rc == 0, buf.getvalue()
+    return buf.getvalue()
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Runs in this process on cores shared with other processes: one thread (two that spin took 20x longer)."""
+    import torch
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def ivm(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    """``ivm ARGS`` as a process without the caller's IVM_* settings; its completed process."""
+    return subprocess.run([*IVM, *args], capture_output=True, text=True, timeout=timeout, env=clean_env())
+
+
+def secure_config(tmp: Path, certs: Path | None, port: int, **changes) -> Path:
+    """deploy/secure/local.yaml on a free port (certificates from ``certs``, else $IVM_CERTS)."""
+    cfg = yaml.safe_load((ROOT / "deploy/secure/local.yaml").read_text())
+    cfg["router"] = [f"tls/127.0.0.1:{port}"]
+    cfg["zenoh"]["connect"] = [f"tls/127.0.0.1:{port}"]
+    cfg["robot"] = f"sec{os.getpid()}"
+    cfg["security"]["certs"] = str(certs) if certs else None
+    cfg["security"]["boards"]["camfront"] = ["front"]  # a camera board that may publish camera front only
+    cfg.update(changes)
+    path = tmp / f"secure-{len(list(tmp.glob('secure-*')))}.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> dict[str, Path]:
+    tmp = tmp_path_factory.mktemp("certs")
+    make_certs(tmp / "ours", boards=["camfront"], passwords=True)
+    make_certs(tmp / "theirs")  # the same identities, from another CA
+    return {"ours": tmp / "ours", "theirs": tmp / "theirs"}

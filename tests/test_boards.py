@@ -26,6 +26,7 @@ from services.encoder.cameras import CameraReader, LatestSlot
 from services.memory.node import DuplicateFrame, MemoryNode
 from shared.config import IvmConfig, MemorySettings
 from shared.wire import Features, MemoryState
+from tests.conftest import wait_for
 
 REASON = unavailable()
 RECONNECT = 2.0  # seconds: every service is back this soon after the link or the router
@@ -141,14 +142,6 @@ class Observer:
     def last_score_after(self, cam: str, after: float) -> float | None:
         with self.lock:
             return next((t for t, _ in self.scores.get(cam, []) if t > after), None)
-
-
-def wait_for(cond, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.1)
 
 
 @pytest.fixture(scope="module")

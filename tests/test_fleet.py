@@ -31,6 +31,7 @@ from services.fleet.store import FleetStore
 from services.memory.local import LocalNovelty
 from services.memory.memory import MemoryError_
 from shared.wire import FleetEvent, Score, UplinkEvent, decode
+from tests.conftest import wait_for
 
 LIMIT = 60  # frames of bikes.mp4 in the drive (its scene cut at frame 30 included)
 SIZE = 160
@@ -259,14 +260,6 @@ def _every_frame_bytes(folder: Path, frames: int) -> int:
 def _stored(store: Path, robot: str) -> list[FleetEvent]:
     path = store / robot / "events.jsonl"
     return [FleetEvent.model_validate_json(x) for x in path.read_text().splitlines()] if path.exists() else []
-
-
-def wait_for(cond, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.2)
 
 
 @pytest.mark.skipif(REASON is not None, reason=f"a fleet as network namespaces: {REASON}")

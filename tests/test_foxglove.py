@@ -11,7 +11,6 @@ import signal
 import socket
 import struct
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -27,9 +26,7 @@ from shared.config import ZenohSettings
 from shared.keys import Keys
 from shared.transport import zenoh_config
 from shared.wire import Score, from_json
-from tests.test_ros2 import one_torch_thread, run_ivm  # noqa: F401 - fixtures
-
-IVM = [sys.executable, "-m", "ivm"]
+from tests.conftest import IVM, clean_env, run_ivm
 
 IMAGE_SCHEMA = "foxglove.CompressedImage"
 
@@ -81,7 +78,7 @@ def read_mcap(path: Path) -> tuple[dict[str, str], dict[str, list[tuple[int, byt
 
 
 # ---------------------------------------------------------------------------- ivm run --mcap
-def test_ivm_run_records_one_mcap_that_foxglove_and_the_mcap_reader_read(tmp_path, bikes, one_torch_thread):  # noqa: F811
+def test_ivm_run_records_one_mcap_that_foxglove_and_the_mcap_reader_read(tmp_path, bikes, one_torch_thread):
     n = 40
     out, mcap = tmp_path / "out", tmp_path / "run.mcap"
     run_ivm("run", str(bikes), "--out", str(out), "--limit", str(n), "--input-size", "160", "--mcap", str(mcap))
@@ -222,7 +219,7 @@ def foxglove_up(tmp_path_factory, bikes):
            "settings": {"input_size": 160}, "web": {"preview_fps": 30, "preview_width": 640},
            "foxglove": {"backlog": 8}}
     (tmp / "up.yaml").write_text(yaml.safe_dump(cfg))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     mcap = tmp / "up.mcap"
     up = subprocess.Popen([*IVM, "up", "-c", str(tmp / "up.yaml"), "--foxglove", "--foxglove-port", str(fport),
                            "--mcap", str(mcap), "--run-dir", str(tmp / "run")], env=env,
@@ -390,7 +387,7 @@ def test_the_shipped_layouts_are_what_ivm_writes_and_read_ivms_channels(tmp_path
 
 
 def test_bad_foxglove_and_mcap_flags_are_one_line_errors(tmp_path, bikes):
-    from tests.test_services import ivm
+    from tests.conftest import ivm
     for args, says in ((["foxglove", "--no-server"], "nothing to do"),
                        (["foxglove", "--layout", str(tmp_path / "l.json"), "--layout-camera", "a b"], "camera 'a b'"),
                        (["run", str(bikes), "--out", str(tmp_path / "o"), "--limit", "2", "--input-size", "160",

@@ -12,7 +12,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -29,8 +28,8 @@ from services.encoder.sources import FrameSource, SourceError, resize
 from shared import ros2
 from shared.config import ZenohSettings, load_deploy
 from shared.transport import zenoh_config
+from tests.conftest import IVM, clean_env, run_ivm, wait_for
 
-IVM = [sys.executable, "-m", "ivm"]
 TOPIC = "/camera/image_raw"
 DOMAIN = 7
 FRAMES = 250  # every frame of bikes.mp4, as the issue asks: scene cuts at 30, 187, 242
@@ -267,29 +266,6 @@ def bags(tmp_path_factory, bikes) -> dict[str, Path]:
     return {"mcap": d / "raw_mcap", "db3": d / "png_db3"}
 
 
-def run_ivm(*args: str) -> str:
-    """``ivm ARGS`` in this process (the model is loaded once for all runs); its stdout."""
-    import contextlib
-    import io
-
-    from ivm.cli import main
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        rc = main(list(args))
-    assert rc == 0, buf.getvalue()
-    return buf.getvalue()
-
-
-@pytest.fixture
-def one_torch_thread():
-    """Runs in this process on cores shared with other processes: one thread (two that spin took 20x longer)."""
-    import torch
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def test_bags_give_the_videos_results(tmp_path, bikes, bags, one_torch_thread):
     common = ["--preset", "paper", "--memory-size", "100", "--input-size", str(SIZE)]
     run_ivm("run", str(bikes), "--out", str(tmp_path / "video"), *common)
@@ -378,21 +354,11 @@ class RosSide:
             return list(self.samples.get(topic, []))
 
 
-def wait_for(cond, timeout: float, what: str, proc: subprocess.Popen | None = None) -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"{what}: ivm up exited with {proc.returncode}: {proc.stdout.read()[-2000:]}")
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.1)
-
-
 def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     robot = f"ros{os.getpid()}"
-    env = {**{k: v for k, v in os.environ.items() if not k.startswith(("IVM_", "ROS_"))}, "ROS_DOMAIN_ID": str(DOMAIN)}
+    env = clean_env("ROS_", ROS_DOMAIN_ID=str(DOMAIN))
     cfg = {"robot": robot, "hub": [endpoint],  # where rmw_zenohd is: ivm up must attach as a client, not listen
            "cameras": [{"name": "front", "source": f"ros2:{TOPIC}"}],
            "services": ["encoder", "memory", "scorer", "ros2"],
@@ -412,7 +378,7 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
             comp_key = ros2.topic_key(TOPIC, ros2.COMPRESSED, DOMAIN, None)
             pub = session.declare_publisher(image_key)
             cpub = session.declare_publisher(comp_key)
-            wait_for(lambda: pub.matching_status.matching, 120, "the encoder's subscription", up)
+            wait_for(lambda: pub.matching_status.matching, 120, "the encoder's subscription", (up,))
             # the camera's ROS tokens are declared by the bridge at start
             tokens = [ros2.parse_token(str(r.ok.key_expr)) for r in session.liveliness().get(f"@ros2_lv/{DOMAIN}/**")]
             frames = bikes_frames(bikes, 48, (240, 320))
@@ -434,10 +400,10 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
                     msgtype, payload, says = bad.pop(0)
                     (pub if msgtype == ros2.IMAGE else cpub).put(payload, attachment=att)
                     # the newest message is decoded when the encoder is free: nothing newer until it was
-                    wait_for(lambda says=says: says in encoder_log.read_text(), 30, f"the refusal of {says}", up)
+                    wait_for(lambda says=says: says in encoder_log.read_text(), 30, f"the refusal of {says}", (up,))
             score_topic, heat_topic = "/ivm/front/score", "/ivm/front/heatmap/compressed"
             wait_for(lambda: len(seen.of(heat_topic)) >= 5 and len(seen.of(score_topic)) >= 20, 60,
-                     "ROS scores and heat maps", up)
+                     "ROS scores and heat maps", (up,))
             time.sleep(1.0)
             # scores: std_msgs/Float32, rmw_zenoh attachments with increasing sequence numbers and one GID
             scores = seen.of(score_topic)
@@ -494,7 +460,7 @@ def test_ivm_run_on_a_live_ros2_topic(tmp_path, bikes):
     """``ivm run ros2:/TOPIC`` until Ctrl-C: the frame in hand is finished and every output is written."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    env = {**{k: v for k, v in os.environ.items() if not k.startswith(("IVM_", "ROS_"))}, "ROS_DOMAIN_ID": str(DOMAIN),
+    env = {**clean_env("ROS_", ROS_DOMAIN_ID=str(DOMAIN)),
            "OMP_WAIT_POLICY": "PASSIVE"}  # shared cores: torch's threads must not spin
     frames = bikes_frames(bikes, 40, (120, 160))
     with zenoh.open(zenoh_config(ZenohSettings(mode="router", connect=[], listen=[endpoint]))) as session:
@@ -507,7 +473,7 @@ def test_ivm_run_on_a_live_ros2_topic(tmp_path, bikes):
                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         sent = set()
         try:
-            wait_for(lambda: pub.matching_status.matching, 120, "ivm run's subscription", run)
+            wait_for(lambda: pub.matching_status.matching, 120, "ivm run's subscription", (run,))
             for i in range(30):
                 stamp = 1.8e9 + i * 0.1
                 sent.add(round(stamp, 3))

@@ -29,32 +29,9 @@ from shared.keys import Keys
 from shared.security import access_control, access_table
 from shared.transport import RemoteError, deploy_config, get, zenoh_config
 from shared.wire import CameraStatus, MemoryState, RatesRequest, RecentScores, StreamPositions, from_json, to_json
-from tests.test_services import IVM, ivm
+from tests.conftest import IVM, ROOT, clean_env, ivm, secure_config
 
-ROOT = Path(__file__).resolve().parents[1]
 FRAMES = 20
-
-
-def secure_config(tmp: Path, certs: Path | None, port: int, **changes) -> Path:
-    """deploy/secure/local.yaml on a free port (certificates from ``certs``, else $IVM_CERTS)."""
-    cfg = yaml.safe_load((ROOT / "deploy/secure/local.yaml").read_text())
-    cfg["router"] = [f"tls/127.0.0.1:{port}"]
-    cfg["zenoh"]["connect"] = [f"tls/127.0.0.1:{port}"]
-    cfg["robot"] = f"sec{os.getpid()}"
-    cfg["security"]["certs"] = str(certs) if certs else None
-    cfg["security"]["boards"]["camfront"] = ["front"]  # a camera board that may publish camera front only
-    cfg.update(changes)
-    path = tmp / f"secure-{len(list(tmp.glob('secure-*')))}.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    return path
-
-
-@pytest.fixture(scope="module")
-def certs(tmp_path_factory) -> dict[str, Path]:
-    tmp = tmp_path_factory.mktemp("certs")
-    make_certs(tmp / "ours", boards=["camfront"], passwords=True)
-    make_certs(tmp / "theirs")  # the same identities, from another CA
-    return {"ours": tmp / "ours", "theirs": tmp / "theirs"}
 
 
 def session_as(endpoint: str, certs: Path | None, identity: str | None, ca: Path | None = None, **usrpwd):
@@ -98,7 +75,7 @@ def deployment(tmp_path_factory, certs, bikes):
     data = yaml.safe_load(streamed.read_text())
     data["security"]["identities"]["encoder"] = "camfront"  # the encoder as a camera board: camera front only
     streamed.write_text(yaml.safe_dump(data))
-    env = {**{k: v for k, v in os.environ.items() if not k.startswith("IVM_")}, "IVM_CERTS": str(certs["ours"])}
+    env = clean_env(IVM_CERTS=str(certs["ours"]))
     up = subprocess.run([*IVM, "up", "-c", str(streamed), "--exit-when-done", "--run-dir", str(tmp / "run1")],
                         env=env, capture_output=True, text=True, timeout=300)
     cfg = secure_config(tmp, certs["ours"], port, memories=memories, services=["memory"],
@@ -369,7 +346,7 @@ def test_user_and_password_on_top_a_wrong_password_is_refused(tmp_path, certs):
     data = yaml.safe_load(cfg.read_text())
     data["security"]["passwords"] = True
     cfg.write_text(yaml.safe_dump(data))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     router = subprocess.Popen([*IVM, "router", "-c", str(cfg)], env=env, stderr=subprocess.PIPE, text=True)
     try:
         line = router.stderr.readline()
@@ -394,7 +371,7 @@ def test_the_memory_refuses_control_operations_for_a_wildcard_robot_or_memory(tm
            "settings": {"preset": "paper", "memory_size": 10},
            "zenoh": {"connect": [], "listen": [f"tcp/127.0.0.1:{port}"]}}
     (tmp_path / "p.yaml").write_text(yaml.safe_dump(cfg))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     mem = subprocess.Popen([*IVM, "memory", "-c", str(tmp_path / "p.yaml")], env=env, stdout=subprocess.DEVNULL,
                            stderr=subprocess.PIPE, text=True)
     try:
@@ -452,7 +429,7 @@ def test_a_fake_router_with_any_other_certificate_is_refused_and_hears_nothing(t
             if identity == "camfront":  # the command-line clients and a real memory service, against it
                 out = ivm("memory", "state", "-c", str(cfg), "--identity", "operator", timeout=30)
                 assert out.returncode == 1 and "cannot open the Zenoh session" in out.stderr, out.stderr
-                env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+                env = clean_env()
                 mem = subprocess.Popen([*IVM, "memory", "-c", str(cfg)], env=env, stdout=subprocess.DEVNULL,
                                        stderr=subprocess.PIPE, text=True)
                 try:
@@ -482,7 +459,7 @@ def test_a_revoked_board_is_refused_once_the_router_reloads(tmp_path):
     port = free_port()
     cfg = secure_config(tmp_path, folder, port, services=[])
     keys, ep = Keys(f"sec{os.getpid()}"), f"tls/127.0.0.1:{port}"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     router = subprocess.Popen([*IVM, "router", "-c", str(cfg)], env=env, stderr=subprocess.PIPE, text=True)
     try:
         assert "revoked: none" in router.stderr.readline()

@@ -29,15 +29,10 @@ from shared.config import ZenohSettings
 from shared.keys import Keys
 from shared.transport import RemoteError, get, zenoh_config
 from shared.wire import CameraStatus, Event, Features, MemoryState, Score, Snapshot, decode, encode, from_json
+from tests.conftest import IVM, clean_env, ivm, wait_for
 
-IVM = [sys.executable, "-m", "ivm"]
 CUTS = (30, 187, 242)  # scene cuts of bikes.mp4
 FRAMES = 250
-
-
-def ivm(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
-    return subprocess.run([*IVM, *args], capture_output=True, text=True, timeout=timeout, env=env)
 
 
 class Collector:
@@ -74,17 +69,6 @@ class Collector:
             return [k for k, v in self.alive.items() if f"/alive/{service}/" in k and v == "PUT"]
 
 
-def wait_for(cond, timeout: float, what: str, procs=()) -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        for p in procs:
-            if p.poll() is not None:
-                raise AssertionError(f"{what}: a process exited early with {p.returncode}")
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.1)
-
-
 @pytest.fixture(scope="module")
 def deployment(tmp_path_factory, bikes):
     """A router, then ``ivm up`` of the three services on two cameras; yields the handles."""
@@ -103,7 +87,7 @@ def deployment(tmp_path_factory, bikes):
     }
     cfg_file = tmp / "deploy.yaml"
     cfg_file.write_text(yaml.safe_dump(cfg))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     router = subprocess.Popen([*IVM, "router", "-l", endpoint, "--robot", robot], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     keys = Keys(robot)
@@ -235,7 +219,7 @@ def test_snapshot_restored_into_a_fresh_memory_service_is_identical(streamed):
     cfg = yaml.safe_load(streamed["cfg"].read_text())
     cfg.update(robot=fresh_robot, memories=[{"name": "front", "file": str(tmp / "fresh" / "front.npz")}])
     (tmp / "fresh.yaml").write_text(yaml.safe_dump(cfg))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     fresh = subprocess.Popen([*IVM, "memory", "-c", str(tmp / "fresh.yaml")], env={**env, "IVM_SEED": "7"},
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
@@ -402,7 +386,7 @@ def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_lat
     (tmp_path / "enc.yaml").write_text(yaml.safe_dump(cfg))
     got: dict[str, list[tuple[int, tuple]]] = {"topic": [], "late": []}
     conf = zenoh_config(ZenohSettings(connect=[], listen=[f"tcp/127.0.0.1:{port}"]))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     with zenoh.open(conf) as session:
         def on_features(sample: zenoh.Sample) -> None:
             msg, arr = decode(sample.payload.to_bytes(), Features)
@@ -487,7 +471,7 @@ class FakeMemory:
         cfg = {"robot": self.robot, "hub": None, "zenoh": {"connect": [f"tcp/127.0.0.1:{self.port}"]},
                "cameras": [self.camera], "settings": {"input_size": 64}, "encoder": encoder}
         (self.tmp / "enc.yaml").write_text(yaml.safe_dump(cfg))
-        env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+        env = clean_env()
         with zenoh.open(zenoh_config(ZenohSettings(connect=[], listen=[f"tcp/127.0.0.1:{self.port}"]))) as session:
             decls = [
                 session.declare_subscriber(keys.features("cam"), lambda s: self.got.append(
@@ -567,7 +551,7 @@ def test_ip_camera_keeps_the_newest_frame_and_is_reopened_after_it_drops(tmp_pat
     (tmp_path / "ip.yaml").write_text(yaml.safe_dump(cfg))
     seqs: list[int] = []
     statuses: list[CameraStatus] = []
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     with zenoh.open(zenoh_config(ZenohSettings(connect=[], listen=[f"tcp/127.0.0.1:{zport}"]))) as session:
         sub = session.declare_subscriber(keys.features("ipcam"), lambda s: seqs.append(
             decode(s.payload.to_bytes(), Features)[0].seq))
@@ -601,7 +585,7 @@ def test_up_starts_a_router_when_asked_and_stops_everything_on_ctrl_c(tmp_path):
     cfg = {"robot": robot, "hub": None, "router": [f"tcp/127.0.0.1:{port}"],
            "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]}, "services": ["scorer"]}
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(cfg))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     up = subprocess.Popen([*IVM, "up", "-c", str(tmp_path / "s.yaml"), "--run-dir", str(tmp_path / "run")], env=env,
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines = []
@@ -621,7 +605,7 @@ def test_up_starts_a_router_when_asked_and_stops_everything_on_ctrl_c(tmp_path):
 
 def test_a_port_in_use_is_one_clear_line(tmp_path):
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     first = subprocess.Popen([*IVM, "router", "-l", f"tcp/127.0.0.1:{port}"], env=env, stderr=subprocess.PIPE,
                              text=True)
     try:
@@ -645,7 +629,7 @@ def test_up_with_the_local_default_publishes_scores_with_their_maps(tmp_path, bi
            "cameras": [{"name": "cam", "source": str(bikes), "limit": 80}],
            "scorer": {"results_dir": str(tmp_path / "results")}}
     (tmp_path / "l.yaml").write_text(yaml.safe_dump(cfg))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     router = subprocess.Popen([*IVM, "router", "-l", endpoint, "--robot", robot], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -688,7 +672,7 @@ def test_kill_9_of_the_memory_loses_no_reported_write(tmp_path):
            "services": ["memory"], "memories": [{"name": "m", "file": str(tmp_path / "m.npz"), "save_every": 2}],
            "settings": settings}
     (tmp_path / "m.yaml").write_text(yaml.safe_dump(cfg))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     router = subprocess.Popen([*IVM, "router", "-l", endpoint, "--robot", robot], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     keys = Keys(robot)
@@ -769,7 +753,7 @@ def test_a_restarted_scorer_recovers_its_window_and_misses_no_frame(tmp_path, bi
            "cameras": [{"name": "cam", "source": str(bikes), "limit": 120}],
            "scorer": {"results_dir": str(results)}, "settings": {"preset": "paper", "memory_size": 100}}
     (tmp_path / "r.yaml").write_text(yaml.safe_dump(cfg))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     router = subprocess.Popen([*IVM, "router", "-l", endpoint, "--robot", robot], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -815,7 +799,7 @@ def test_after_a_cut_the_scorer_ranks_the_unheard_frames_before_a_live_one_that_
     cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [endpoint]}, "cameras": [{"name": "cam", "source": "0"}],
            "scorer": {"results_dir": str(results)}}
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(cfg))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     with zenoh.open(zenoh_config(ZenohSettings(connect=[], listen=[endpoint]))) as session:
         qbl = session.declare_queryable(keys.memory("test", "recent"), recent)
         pub = session.declare_publisher(keys.raw("cam"))

@@ -33,8 +33,8 @@ from ivm.bench_pipeline import free_port
 from ivm.web.state import PENDING, WebState
 from shared.overlay import check_map, compose
 from shared.wire import Event, MemoryState, Preview, Score
-from tests.test_security import certs, secure_config  # noqa: F401 - certs is a fixture
-from tests.test_services import CUTS, IVM, ivm
+from tests.conftest import IVM, clean_env, ivm, secure_config
+from tests.test_services import CUTS
 
 CHROMIUM = Path("/usr/bin/chromium")
 SHOT = Path(__file__).parent / "out" / "web.png"
@@ -176,7 +176,7 @@ def test_web_users_are_scrypt_hashed_in_a_0600_file_and_checked(tmp_path):
     assert PASSWORDS["olga"] not in users.read_text() and loaded["olga"]["hash"].startswith("scrypt$16384$8$1$")
     assert check_password(PASSWORDS["olga"], loaded["olga"]["hash"])
     assert not check_password(PASSWORDS["victor"], loaded["olga"]["hash"]) and not check_password("x", "garbage")
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     short = subprocess.run([*IVM, "web-user", str(users), "mallory", "--identity", "operator"], input="short\n",
                            env=env, capture_output=True, text=True, timeout=60)
     assert short.returncode == 2 and "at least 8 characters" in short.stderr and "mallory" not in users.read_text()
@@ -253,7 +253,7 @@ PASSWORDS = {"olga": "olga-operator-pw", "victor": "victor-viewer-pw"}
 
 def add_users(users: Path) -> None:
     """The web view's people, with ``ivm web-user`` (the password on stdin): olga an operator, victor a viewer."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     for user, identity in (("olga", "operator"), ("victor", "viewer")):
         out = subprocess.run([*IVM, "web-user", str(users), user, "--identity", identity], input=PASSWORDS[user] + "\n",
                              env=env, capture_output=True, text=True, timeout=60)
@@ -261,7 +261,7 @@ def add_users(users: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def web(tmp_path_factory, certs, bikes):  # noqa: F811 - the certs fixture
+def web(tmp_path_factory, certs, bikes):
     """``ivm up --web`` (secure; web identity operator) on the clip in a loop, and ``ivm web`` as viewer; both
     over HTTPS with a login (the users file at its default place, the certificate folder's https/users.json)."""
     tmp = tmp_path_factory.mktemp("web")
@@ -275,7 +275,7 @@ def web(tmp_path_factory, certs, bikes):  # noqa: F811 - the certs fixture
     data["security"]["identities"]["web"] = "operator"
     cfg.write_text(yaml.safe_dump(data))
     add_users(certs["ours"] / "https" / "users.json")
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     up = subprocess.Popen([*IVM, "up", "-c", str(cfg), "--web", "--foxglove", "--run-dir", str(tmp / "run")], env=env,
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     viewer = None
@@ -310,7 +310,7 @@ def plain_web(tmp_path_factory, bikes):
            "cameras": [{"name": "front", "source": str(bikes), "limit": 30}], "settings": {"input_size": 160},
            "web": {"port": web_port}}
     (tmp / "plain.yaml").write_text(yaml.safe_dump(cfg))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    env = clean_env()
     up = subprocess.Popen([*IVM, "up", "-c", str(tmp / "plain.yaml"), "--web", "--run-dir", str(tmp / "run")],
                           env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:

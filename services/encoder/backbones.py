@@ -21,6 +21,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
+from shared.features import LOCAL_BLOCKS
+
 
 class EncoderError(ValueError):
     """A backbone cannot be built or its weights cannot be loaded."""
@@ -82,8 +84,6 @@ LITE0_STAGES = [(1, 3, 1, 1, 32, 16), (2, 3, 2, 6, 16, 24), (2, 5, 2, 6, 24, 40)
                 (3, 5, 1, 6, 80, 112), (4, 5, 2, 6, 112, 192), (1, 3, 1, 6, 192, 320)]
 
 
-LOCAL_BLOCKS = (4, 7, 10)  # stride 8 (40 ch), 16 (80 ch), 16 (112 ch): texture to parts of objects
-LOCAL_CHANNELS = 40 + 80 + 112
 
 
 class EfficientNetLite0(nn.Module):

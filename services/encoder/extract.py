@@ -19,7 +19,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .model import Encoder, feature_shape, frames_to_tensor
+from shared.features import feature_shape
+
+from .model import Encoder, frames_to_tensor
 from .motion import BINS, MotionCue
 
 
@@ -78,12 +80,6 @@ def build_extractor(cfg) -> Extractor:
     from .model import encoder_from_settings
     enc = encoder_from_settings(cfg.backbone, cfg.weights, cfg.model).eval().to(cfg.device).for_inference()
     return Extractor(enc, cfg.input_size, motion=cfg.mode == "local" and cfg.motion)
-
-
-def feature_channels(cfg) -> tuple[int, int, int]:
-    """(C, gh, gw) of what the encoder publishes with the settings, without building it."""
-    c, gh, gw = feature_shape(cfg.backbone, cfg.input_size)
-    return c + (BINS if cfg.mode == "local" and cfg.motion else 0), gh, gw
 
 
 def as_extractor(encoder: Encoder | Extractor, input_size: int) -> Extractor:

@@ -18,21 +18,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from .backbones import LOCAL_CHANNELS, VGG16, EfficientNetLite0, EncoderError, load_lite0, load_vgg16
+from shared.features import BACKBONES, LOCAL_CHANNELS
 
-BACKBONES = ("efficientnet-lite0-local", "efficientnet-lite0", "efficientnet-lite0-head", "vgg16")
-CHANNELS = {"efficientnet-lite0-local": LOCAL_CHANNELS, "efficientnet-lite0": 320, "efficientnet-lite0-head": 1280,
-            "vgg16": 512}
-STRIDES = {"efficientnet-lite0-local": 16}  # patch descriptors; every other backbone downsamples by 32
-
-
-def feature_shape(backbone: str, input_size: int) -> tuple[int, int, int]:
-    """(c, H, W) of a backbone's features for square inputs, without building it."""
-    if backbone not in CHANNELS:
-        raise EncoderError(f"backbone: unknown id {backbone!r}; choose one of {', '.join(BACKBONES)}")
-    stride = STRIDES.get(backbone, 32)
-    s = input_size // stride if backbone == "vgg16" else -(-input_size // stride)  # max-pool floors, SAME ceils
-    return CHANNELS[backbone], s, s
+from .backbones import VGG16, EfficientNetLite0, EncoderError, load_lite0, load_vgg16
 
 
 class Encoder(nn.Module):

@@ -24,9 +24,9 @@ import time
 import torch
 import zenoh
 
-from services.encoder.extract import feature_channels
 from services.memory.build import describe_memory
 from shared.config import DeployConfig, MemorySettings
+from shared.features import published_shape
 from shared.keys import Keys, check_name
 from shared.transport import (
     FRAMED,
@@ -168,7 +168,7 @@ class MemoryWorker(threading.Thread):
 def build_nodes(deploy: DeployConfig, names: list[str] | None = None) -> list[MemoryNode]:
     """The configured memories (all, or those named), loaded from their files when present."""
     cfg = deploy.settings
-    c, H, W = feature_channels(cfg)
+    c, H, W = published_shape(cfg)
     chosen: list[MemorySettings] = [m for m in deploy.memories if not names or m.name in names]
     if names and len(chosen) != len(set(names)):
         missing = set(names) - {m.name for m in chosen}
