@@ -226,7 +226,7 @@ def test_zenoh_config_file_is_used_as_written(tmp_path):
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
     assert json.loads(conf.get_json("transport/link/tx/lease")) == 1234
     assert json.loads(conf.get_json("mode")) == "peer"
-    # without a file: ivm's own settings as before
+    # without a file: ivm's own defaults
     conf = zenoh_config(ZenohSettings())
     assert json.loads(conf.get_json("mode")) == "peer" and json.loads(conf.get_json("listen/endpoints")) == [
         "tcp/127.0.0.1:0"]

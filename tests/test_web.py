@@ -528,7 +528,7 @@ def test_a_cross_site_post_and_dns_rebinding_are_refused_on_plain_loopback(plain
     assert out == 403
     page.context.close()
     assert writes(client) == 30 and writes(client, field="write_rate") == 5.0
-    # the same view is usable as before from its own page: same-origin requests pass
+    # the same view stays usable from its own page: same-origin requests pass
     status, body = client("/api/memory/main/rates", "POST", {"read_rate": 4.0})
     assert status == 200 and json.loads(body)["read_rate"] == 4.0
     for headers, why in (({"Origin": "http://evil.example"}, "cross-site"), ({"Origin": ""}, "cross-site"),

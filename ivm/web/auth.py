@@ -84,7 +84,7 @@ class User:
     role: str
 
 
-NOBODY = User(None, None, "operator")  # no users file: as before, whoever reaches the port (the Origin check holds)
+NOBODY = User(None, None, "operator")  # no users file: whoever reaches the port may act (the Origin check still holds)
 
 
 def load_users(path: str | Path) -> dict[str, dict]:
