@@ -23,8 +23,8 @@ from services.encoder.model import encoder_from_settings, load_model, save_model
 from services.memory.build import Memory, new_memory
 from services.memory.build import open_memory as open_file
 from services.memory.cubes import merge_cubes, split_cubes, step_frames
+from services.memory.errors import MemoryInputError
 from services.memory.local import LocalNovelty
-from services.memory.memory import MemoryError_
 from services.scorer import StreamRanker
 from shared.config import IvmConfig
 from shared.files import atomic_write
@@ -145,7 +145,7 @@ def run_online(source: FrameSource, cfg: IvmConfig, encoder: Encoder | Extractor
     run.seconds = time.monotonic() - t0
     run.top = [(run.frames[j].index, s) for j, s in scorer.ranker.top()]
     if not run.frames:
-        raise MemoryError_(f"source {source.spec}: gave no readable frame")
+        raise MemoryInputError(f"source {source.spec}: gave no readable frame")
     return run
 
 
@@ -210,7 +210,7 @@ def learn_short_local(sources: list[FrameSource], cfg: IvmConfig, encoder: Encod
             total += res.score
         memory.forget_stream(str(src.spec))
     if not cues:
-        raise MemoryError_("learn-short: no readable image in the inputs")
+        raise MemoryInputError("learn-short: no readable image in the inputs")
     scales = memory.calibrate(cues[len(cues) // 2:])
     rec = {"epoch": 1, "loss": total / len(cues), "frames": len(cues), "seconds": time.monotonic() - t0,
            "kind": "mean frame novelty before writing", "scales": {k: [v.familiar, v.unit] for k, v in scales.items()}}
@@ -237,7 +237,7 @@ def learn_short(sources: list[FrameSource], cfg: IvmConfig, encoder: Encoder | E
         for _, frame, x in encode_source(encoder, src, cfg.batch_size, what=f"encoding {Path(src.spec).name}"):
             feats.append((frame, x) if decoder is not None else (None, x))
     if not feats:
-        raise MemoryError_("learn-short: no readable image in the inputs")
+        raise MemoryInputError("learn-short: no readable image in the inputs")
     history: list[dict] = []
     best, stale = math.inf, 0
     for epoch in range(1, epochs + 1):
@@ -323,8 +323,8 @@ def train_long(sources: list[FrameSource], cfg: IvmConfig, out: Path, epochs: in
             start = int(ck["epoch"]) + 1
             log(f"resuming from {ckpt_path} after epoch {start - 1}")
         except Exception as e:  # noqa: BLE001
-            raise MemoryError_(f"checkpoint {ckpt_path}: cannot resume ({type(e).__name__}); delete it to restart") \
-                from None
+            raise MemoryInputError(f"checkpoint {ckpt_path}: cannot resume ({type(e).__name__}); "
+                                   "delete it to restart") from None
     known = sum(len(src) for src in sources)
     total = min(known, max_frames) if max_frames and known else known
     history = []
@@ -347,7 +347,7 @@ def train_long(sources: list[FrameSource], cfg: IvmConfig, out: Path, epochs: in
             count += len(batch)
             prog.update(len(batch), f"loss {loss_sum / count:.4f}")
         if not count:
-            raise MemoryError_("train-long: no readable frame in the inputs")
+            raise MemoryInputError("train-long: no readable frame in the inputs")
         rec = {"epoch": epoch, "loss": loss_sum / count, "frames": count, "seconds": time.monotonic() - t0}
         history.append(rec)
         log(f"epoch {epoch}/{epochs}: reconstruction MSE {rec['loss']:.4f} over {count} frames "
@@ -363,7 +363,7 @@ def load_decoder(path: str | Path, encoder: Encoder) -> torch.nn.Module:
     """The decoder of a model saved by train-long, checked to belong to the encoder (same fingerprint)."""
     model, ck = load_model(path)
     if model.encoder.fingerprint != encoder.fingerprint:
-        raise MemoryError_(f"model {path}: its decoder was trained on encoder {model.encoder.fingerprint} "
+        raise MemoryInputError(f"model {path}: its decoder was trained on encoder {model.encoder.fingerprint} "
                            f"({model.encoder.name}), the features come from encoder {encoder.fingerprint} "
                            f"({encoder.name})")
     return model.decoder.eval()

@@ -36,6 +36,6 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], object]) -> Pa
     return path
 
 
-def write_atomically(path: str | os.PathLike, data: bytes) -> Path:
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write bytes to ``path`` atomically (see ``atomic_write``)."""
     return atomic_write(path, lambda tmp: tmp.write_bytes(data))

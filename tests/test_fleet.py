@@ -28,8 +28,8 @@ from ivm.boards import FLEET_NET, FLEET_PREFIX, ROOT, Boards, unavailable
 from services.fleet.events import Pictures, bounded_jpeg, event_of
 from services.fleet.outbox import Outbox
 from services.fleet.store import FleetStore
+from services.memory.errors import MemoryInputError
 from services.memory.local import LocalNovelty
-from services.memory.memory import MemoryError_
 from shared.wire import FleetEvent, Score, UplinkEvent, decode
 from tests.conftest import wait_for
 
@@ -174,7 +174,7 @@ def test_a_peer_memory_merges_through_the_write_path_and_refuses_another_encoder
     assert again.memory.cubes_in_use() == used and again.replayed == 1
     other = LocalNovelty.from_bytes(drive["memory_a"])
     other.encoder = "0123456789abcdef"
-    with pytest.raises(MemoryError_, match="fingerprints must match") as e:
+    with pytest.raises(MemoryInputError, match="fingerprints must match") as e:
         again.merge(encode(Snapshot(), other.to_bytes()), "rover3")
     assert "\n" not in str(e.value) and again.memory.cubes_in_use() == used
 

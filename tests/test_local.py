@@ -8,7 +8,7 @@ import torch
 
 from services.encoder import FrameSource
 from services.encoder.motion import MotionCue
-from services.memory import MemoryError_, sharpen
+from services.memory import MemoryInputError, sharpen
 from services.memory.local import LocalNovelty
 from services.memory.patches import PatchMemory
 from services.scorer import StreamRanker
@@ -89,15 +89,15 @@ def test_pinned_cubes_are_never_merged():
 
 def test_patch_memory_refuses_bad_keys_and_round_trips():
     mem = PatchMemory(8, 4)
-    with pytest.raises(MemoryError_, match="shape"):
+    with pytest.raises(MemoryInputError, match="shape"):
         mem.read(torch.zeros(2, 5))
-    with pytest.raises(MemoryError_, match="NaN"):
+    with pytest.raises(MemoryInputError, match="NaN"):
         mem.write(torch.full((1, 4), float("nan")))
     mem.write(torch.rand(5, 4))
     back = PatchMemory.from_bytes(mem.to_bytes())
     x = torch.rand(3, 4)
     assert torch.equal(back.read(x).novelty, mem.read(x).novelty)
-    with pytest.raises(MemoryError_, match="not a valid"):
+    with pytest.raises(MemoryInputError, match="not a valid"):
         PatchMemory.from_bytes(b"garbage")
 
 
@@ -135,7 +135,7 @@ def test_local_novelty_saves_and_refuses_wrong_features(tmp_path):
     x = torch.rand(16, 5, 5, generator=g)
     assert back.writes == nov.writes == 4
     assert torch.equal(back.read(x).map, nov.read(x).map)
-    with pytest.raises(MemoryError_, match=r"expected \(16, gh, gw\)"):
+    with pytest.raises(MemoryInputError, match=r"expected \(16, gh, gw\)"):
         nov.step(torch.rand(15, 5, 5))
 
 

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from services.memory import MemoryError_, VisualMemory, interest_score, sharpen
+from services.memory import MemoryInputError, VisualMemory, interest_score, sharpen
 from services.memory.cubes import merge_cubes, split_cubes
 from services.memory.reference import PlainMemory
 
@@ -331,7 +331,7 @@ def test_rates_are_settable_and_validated():
     mem.read_rate, mem.write_rate = 1.5, 0.2
     assert (mem.read_rate, mem.write_rate) == (1.5, 0.2)
     for bad in (0, -1, float("nan"), "x"):
-        with pytest.raises(MemoryError_, match="write_rate"):
+        with pytest.raises(MemoryInputError, match="write_rate"):
             mem.write_rate = bad
 
 
@@ -349,7 +349,7 @@ def test_bad_features_are_refused_and_change_nothing(bad, msg):
     mem = VisualMemory(5, 2, 4, 4)
     before = mem.state
     for op in (mem.read, mem.write, mem.online_step, mem.learn_step):
-        with pytest.raises(MemoryError_, match=msg):
+        with pytest.raises(MemoryInputError, match=msg):
             op(bad)
     assert torch.equal(mem.state, before) and mem.writes == 0
 
@@ -367,13 +367,13 @@ def test_save_load_roundtrip_and_corrupt_file(tmp_path):
     assert list(tmp_path.iterdir()) == [path]  # no temporary file left behind
     bad = tmp_path / "bad.ivm"
     bad.write_bytes(b"garbage" * 10)
-    with pytest.raises(MemoryError_, match="not a valid ivm memory file"):
+    with pytest.raises(MemoryInputError, match="not a valid ivm memory file"):
         VisualMemory.load(bad)
-    with pytest.raises(MemoryError_, match="cannot read"):
+    with pytest.raises(MemoryInputError, match="cannot read"):
         VisualMemory.load(tmp_path / "missing.ivm")
     truncated = tmp_path / "t.ivm"
     truncated.write_bytes(path.read_bytes()[:200])
-    with pytest.raises(MemoryError_):
+    with pytest.raises(MemoryInputError):
         VisualMemory.load(truncated)
 
 
@@ -383,7 +383,7 @@ def test_cubes_split_and_merge():
     assert tiles.shape == (4, 2, 5, 5)
     assert torch.equal(tiles[1], x[:, :5, 5:])
     assert torch.equal(merge_cubes(tiles, (2, 2)), x)
-    with pytest.raises(MemoryError_, match="does not tile"):
+    with pytest.raises(MemoryInputError, match="does not tile"):
         split_cubes(x, (3, 3))
 
 

@@ -37,7 +37,7 @@ from starlette.requests import Request
 from starlette.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from shared.files import write_atomically
+from shared.files import atomic_write_bytes
 from shared.keys import check_name
 
 SCRYPT = {"n": 2**14, "r": 8, "p": 1}  # 16 MiB and ~50 ms a try: the cost of every password guess
@@ -116,7 +116,7 @@ def set_user(path: str | Path, name: str, identity: str | None, password: str | 
             raise ValueError(f"user {name!r}: not in {path}")
     else:
         users[name] = {"identity": check_name(identity, "identity"), "hash": hash_password(password or "")}
-    write_atomically(path, (json.dumps({"users": users}, indent=1, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps({"users": users}, indent=1, sort_keys=True) + "\n").encode())
 
 
 def is_loopback(host: str) -> bool:

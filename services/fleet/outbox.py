@@ -36,7 +36,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from shared.files import write_atomically
+from shared.files import atomic_write_bytes
 from shared.wire import UplinkEvent, WireError, decode, encode
 
 STATE = "state.json"
@@ -92,7 +92,7 @@ class Outbox:
             return {}
 
     def _write_state(self) -> None:
-        write_atomically(self.folder / STATE, json.dumps(
+        atomic_write_bytes(self.folder / STATE, json.dumps(
             {"next_id": self.next_id, "next_seq": self.next_seq, "inflight": self.inflight, "sent": self.sent,
              "shed": self.shed}).encode())
 
@@ -117,7 +117,7 @@ class Outbox:
         data = encode(event, jpeg if jpeg else None)
         i = self.next_id
         self.next_id += 1
-        write_atomically(self._path(i), data)
+        atomic_write_bytes(self._path(i), data)
         self.events[i] = Waiting(i, event.score, len(data))
         shed = []
         while len(self.events) > self.max_events or self.waiting_bytes > self.max_bytes:

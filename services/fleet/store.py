@@ -25,7 +25,7 @@ import os
 import time
 from pathlib import Path
 
-from shared.files import write_atomically
+from shared.files import atomic_write_bytes
 from shared.keys import check_name
 from shared.wire import FleetEvent, UplinkAck, UplinkEvent, WireError
 
@@ -66,7 +66,7 @@ class FleetStore:
             self.gaps += 1
         d = self.folder / robot
         if jpeg:
-            write_atomically(d / f"{msg.seq}.jpg", jpeg)
+            atomic_write_bytes(d / f"{msg.seq}.jpg", jpeg)
         ev = FleetEvent(robot=robot, seq=msg.seq, camera=msg.camera, frame=msg.frame, capture_time=msg.capture_time,
                         score=msg.score, rank=msg.rank, received_time=time.time(), jpeg_bytes=len(jpeg), map=msg.map)
         d.mkdir(parents=True, exist_ok=True)

@@ -24,9 +24,10 @@ import torch
 
 from shared.config import MOTION_CHANNELS, IvmConfig
 
+from .errors import MemoryInputError
 from .local import FORMAT as LOCAL_FORMAT
 from .local import LocalNovelty
-from .memory import MemoryError_, VisualMemory
+from .memory import VisualMemory
 
 STATE_DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16,
                 "bfloat16": torch.bfloat16}
@@ -40,7 +41,7 @@ def new_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: st
     if cfg.mode == "local":
         motion = MOTION_CHANNELS if cfg.motion else 0
         if c <= motion:
-            raise MemoryError_(f"local memory: features of {c} channels leave none for appearance")
+            raise MemoryInputError(f"local memory: features of {c} channels leave none for appearance")
         return LocalNovelty(c - motion, motion, cfg.patch_memory_size, cfg.motion_memory_size, cfg.read_rate,
                             cfg.write_rate, cfg.match, write_delay=cfg.write_delay, pool_top=cfg.pool_top,
                             motion_weight=cfg.motion_weight, map_horizon=cfg.map_horizon,
@@ -48,7 +49,8 @@ def new_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: st
                             familiar_after=cfg.familiar_after)
     h, w = cfg.cube_size or (H, W)
     if H % h or W % w:
-        raise MemoryError_(f"cube_size {h}x{w} does not tile the {H}x{W} feature map of input_size {cfg.input_size}")
+        raise MemoryInputError(f"cube_size {h}x{w} does not tile the {H}x{W} feature map of "
+                               f"input_size {cfg.input_size}")
     return VisualMemory(cfg.memory_size, c, h, w, read_rate=cfg.read_rate, write_rate=cfg.write_rate, seed=cfg.seed,
                         translation=cfg.translation, tangent=cfg.tangent, device=cfg.device,
                         dtype=STATE_DTYPES[cfg.state_dtype], backbone=backbone)
@@ -67,31 +69,32 @@ def memory_from_bytes(data: bytes, cfg: IvmConfig, what: str) -> Memory:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             fmt = json.loads(bytes(z["meta"]).decode()).get("format")
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError, AttributeError) as e:
-        raise MemoryError_(f"{what}: not a valid ivm memory file ({type(e).__name__})") from None
+        raise MemoryInputError(f"{what}: not a valid ivm memory file ({type(e).__name__})") from None
     if fmt == LOCAL_FORMAT:
         return LocalNovelty.from_bytes(data, device=cfg.device, what=what)
     return VisualMemory.from_bytes(data, device=cfg.device, dtype=STATE_DTYPES[cfg.state_dtype], what=what)
 
 
 def check_fits(mem: Memory, feature_shape: tuple[int, int, int], backbone: str, what: str, encoder: str = "") -> None:
-    """MemoryError_ unless the memory takes these features, its backbone is theirs, and so is its encoder
+    """MemoryInputError unless the memory takes these features, its backbone is theirs, and so is its encoder
     (weights fingerprint) when both are known."""
     c, H, W = feature_shape
     if isinstance(mem, LocalNovelty):
         if mem.c != c:
-            raise MemoryError_(f"{what}: a local memory of {mem.channels['appearance']} appearance + "
+            raise MemoryInputError(f"{what}: a local memory of {mem.channels['appearance']} appearance + "
                                f"{mem.channels['motion']} motion channels does not fit features {c}x{H}x{W}")
     elif mem.c != c or H % mem.h or W % mem.w:
-        raise MemoryError_(f"{what}: cubes {mem.c}x{mem.h}x{mem.w} do not fit {backbone or 'the'} features {c}x{H}x{W}")
+        raise MemoryInputError(f"{what}: cubes {mem.c}x{mem.h}x{mem.w} do not fit "
+                               f"{backbone or 'the'} features {c}x{H}x{W}")
     if backbone and mem.backbone and mem.backbone != backbone:
-        raise MemoryError_(f"{what}: written with backbone {mem.backbone}, not {backbone}")
+        raise MemoryInputError(f"{what}: written with backbone {mem.backbone}, not {backbone}")
     check_encoder(mem, encoder, what)
 
 
 def check_encoder(mem: Memory, encoder: str, what: str) -> None:
-    """MemoryError_ if the memory holds features of another encoder (weights fingerprint) than ``encoder``."""
+    """MemoryInputError if the memory holds features of another encoder (weights fingerprint) than ``encoder``."""
     if encoder and mem.encoder and mem.encoder != encoder:
-        raise MemoryError_(f"{what}: holds features of encoder {mem.encoder}, these come from encoder {encoder} "
+        raise MemoryInputError(f"{what}: holds features of encoder {mem.encoder}, these come from encoder {encoder} "
                            "(another model or weights: --model)")
 
 
@@ -106,7 +109,7 @@ def open_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: s
     try:
         data = Path(path).read_bytes()
     except OSError as e:
-        raise MemoryError_(f"memory file {path}: cannot read ({e.strerror})") from None
+        raise MemoryInputError(f"memory file {path}: cannot read ({e.strerror})") from None
     mem = memory_from_bytes(data, cfg, f"memory file {path}")
     check_fits(mem, feature_shape, backbone, f"memory file {path}", encoder)
     mem.encoder = mem.encoder or encoder

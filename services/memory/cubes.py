@@ -12,20 +12,21 @@ from dataclasses import dataclass
 
 import torch
 
+from .errors import MemoryInputError
 from .local import LocalNovelty
-from .memory import MemoryError_, VisualMemory, interest_score, novelty_map
+from .memory import VisualMemory, interest_score, novelty_map
 
 
 def split_cubes(features: torch.Tensor, cube: tuple[int, int] | None) -> torch.Tensor:
     """(c, H, W) -> (K, c, h, w) tiles, row-major; cube None keeps the whole map."""
     if features.dim() != 3:
-        raise MemoryError_(f"features: expected (c, H, W), got shape {tuple(features.shape)}")
+        raise MemoryInputError(f"features: expected (c, H, W), got shape {tuple(features.shape)}")
     c, H, W = features.shape
     if cube is None or tuple(cube) == (H, W):
         return features[None]
     h, w = cube
     if H % h or W % w:
-        raise MemoryError_(f"cube size {h}x{w} does not tile the {H}x{W} feature map")
+        raise MemoryInputError(f"cube size {h}x{w} does not tile the {H}x{W} feature map")
     t = features.reshape(c, H // h, h, W // w, w).permute(1, 3, 0, 2, 4)
     return t.reshape(-1, c, h, w)
 
@@ -46,7 +47,7 @@ def combine_scores(scores: torch.Tensor, how: str = "max") -> float:
         return float(scores.max())
     if how == "mean":
         return float(scores.mean())
-    raise MemoryError_(f"cube_reduce: expected 'max' or 'mean', got {how!r}")
+    raise MemoryInputError(f"cube_reduce: expected 'max' or 'mean', got {how!r}")
 
 
 @dataclass
@@ -68,7 +69,7 @@ def step_local(memory: LocalNovelty, frames: torch.Tensor, op: str, streams: lis
         return FrameSteps([], torch.empty(len(frames), 0), None, None)
     fn = {"step": memory.step, "learn": memory.learn, "read": memory.read}.get(op)
     if fn is None:
-        raise MemoryError_(f"operation {op!r}: one of step, learn, read, write")
+        raise MemoryInputError(f"operation {op!r}: one of step, learn, read, write")
     res = [fn(x, s) for x, s in zip(frames, streams, strict=True)]
     scores = [r.score for r in res]
     return FrameSteps(scores, torch.tensor(scores)[:, None], None, torch.stack([r.map for r in res]).float())
@@ -86,12 +87,12 @@ def step_frames(memory: VisualMemory | LocalNovelty, frames: torch.Tensor, op: s
     if frames.dim() == 3:
         frames = frames[None]
     if frames.dim() != 4:
-        raise MemoryError_(f"frames: expected (c, H, W) or (B, c, H, W), got shape {tuple(frames.shape)}")
+        raise MemoryInputError(f"frames: expected (c, H, W) or (B, c, H, W), got shape {tuple(frames.shape)}")
     if isinstance(memory, LocalNovelty):
         return step_local(memory, frames, op, streams)
     B, c, H, W = frames.shape
     if c != memory.c or H % memory.h or W % memory.w:
-        raise MemoryError_(f"frames of shape {(c, H, W)} do not fit the memory's cubes "
+        raise MemoryInputError(f"frames of shape {(c, H, W)} do not fit the memory's cubes "
                            f"{(memory.c, memory.h, memory.w)}")
     tiles = torch.cat([split_cubes(f, (memory.h, memory.w)) for f in frames])  # (B*G, c, h, w)
     G = tiles.shape[0] // B
@@ -108,7 +109,7 @@ def step_frames(memory: VisualMemory | LocalNovelty, frames: torch.Tensor, op: s
         reading = memory.read(tiles).features
         scores = interest_score(tiles.to(reading.dtype), reading)
     else:
-        raise MemoryError_(f"operation {op!r}: one of step, learn, read, write")
+        raise MemoryInputError(f"operation {op!r}: one of step, learn, read, write")
     grid = (H // memory.h, W // memory.w)
     cubes = scores.reshape(B, G).float().cpu()
     nov = novelty_map(tiles.to(reading.dtype), reading).reshape(B, G, memory.h, memory.w)

@@ -43,9 +43,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from shared.files import write_atomically
+from shared.files import atomic_write_bytes
 
-from .memory import MemoryError_
+from .errors import MemoryInputError
 from .patches import PatchMemory
 
 FORMAT = "ivm-local-novelty-1"
@@ -100,10 +100,10 @@ class LocalNovelty:
                  map_horizon: int = 0, tangent: bool = True, seed: int = 0, device: str | torch.device = "cpu",
                  backbone: str = "", familiar_after: float = 1.0) -> None:
         if appearance < 1 or motion < 0:
-            raise MemoryError_(f"local novelty: needs appearance channels >= 1 and motion >= 0, got {appearance}, "
+            raise MemoryInputError(f"local novelty: needs appearance channels >= 1 and motion >= 0, got {appearance}, "
                                f"{motion}")
         if write_delay < 0 or pool_top < 1:
-            raise MemoryError_(f"local novelty: write_delay >= 0 and pool_top >= 1, got {write_delay}, {pool_top}")
+            raise MemoryInputError(f"local novelty: write_delay >= 0 and pool_top >= 1, got {write_delay}, {pool_top}")
         self.channels = {"appearance": int(appearance), "motion": int(motion)}
         self.mems: dict[str, PatchMemory] = {"appearance": PatchMemory(
             memory_size, appearance, read_rate, write_rate, match, top, tangent, seed, device, familiar_after)}
@@ -170,10 +170,10 @@ class LocalNovelty:
     def _keys(self, x: torch.Tensor) -> tuple[dict[str, torch.Tensor], tuple[int, int]]:
         if not isinstance(x, torch.Tensor) or x.dim() != 3 or x.shape[0] != self.c:
             shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
-            raise MemoryError_(f"features: expected ({self.c}, gh, gw) ({self.channels['appearance']} appearance + "
+            raise MemoryInputError(f"features: expected ({self.c}, gh, gw) ({self.channels['appearance']} appearance + "
                                f"{self.channels['motion']} motion channels), got {shape}")
         if not bool(torch.isfinite(x).all()):
-            raise MemoryError_("features: contains NaN or infinite values")
+            raise MemoryInputError("features: contains NaN or infinite values")
         gh, gw = x.shape[1:]
         flat = x.to(self.device, torch.float32).reshape(self.c, -1).T  # (cells, C)
         a = self.channels["appearance"]
@@ -307,7 +307,7 @@ class LocalNovelty:
     def calibrate(self, cue_scores: list[dict[str, float]]) -> dict[str, Scale]:
         """Fix each cue's scale from the pooled novelty of normal frames (read before written)."""
         if not cue_scores:
-            raise MemoryError_("calibrate: no frame scores")
+            raise MemoryInputError("calibrate: no frame scores")
         self.scales = {cue: Scale.of_normal([s[cue] for s in cue_scores]) for cue in self.mems}
         return self.scales
 
@@ -329,16 +329,16 @@ class LocalNovelty:
 
     # ------------------------------------------------------------------ what a peer learned
     def check_merge(self, other: LocalNovelty) -> None:
-        """MemoryError_ (one line) unless ``other`` can be merged: same channels, backbone and encoder."""
+        """MemoryInputError (one line) unless ``other`` can be merged: same channels, backbone and encoder."""
         for cue, m in other.mems.items():
             if cue not in self.mems or m.c != self.mems[cue].c:
-                raise MemoryError_(f"merge: the peer's {cue} memory has {m.c} channels, this one "
+                raise MemoryInputError(f"merge: the peer's {cue} memory has {m.c} channels, this one "
                                    f"{self.mems[cue].c if cue in self.mems else 'no such cue'}")
         if other.backbone and self.backbone and other.backbone != self.backbone:
-            raise MemoryError_(f"merge: the peer's memory holds backbone {other.backbone!r}, this one "
+            raise MemoryInputError(f"merge: the peer's memory holds backbone {other.backbone!r}, this one "
                                f"{self.backbone!r}")
         if not other.encoder or (self.encoder and other.encoder != self.encoder):
-            raise MemoryError_(f"merge: refused: the peer's memory holds features of encoder "
+            raise MemoryInputError(f"merge: refused: the peer's memory holds features of encoder "
                                f"{other.encoder or 'unknown'}, this one of encoder {self.encoder or 'unknown'} "
                                "(the encoders' fingerprints must match)")
 
@@ -387,7 +387,7 @@ class LocalNovelty:
 
     def save(self, path: str | Path) -> Path:
         """Write the memory atomically (temporary file, fsync, rename)."""
-        return write_atomically(path, self.to_bytes())
+        return atomic_write_bytes(path, self.to_bytes())
 
     @classmethod
     def from_bytes(cls, data: bytes, device: str | torch.device = "cpu", what: str = "memory") -> LocalNovelty:
@@ -396,7 +396,7 @@ class LocalNovelty:
                 meta = json.loads(bytes(z["meta"]).decode())
                 arrays = {k: np.array(z[k]) for k in z.files if k != "meta"}
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
-            raise MemoryError_(f"{what}: not a valid ivm memory file ({type(e).__name__})") from None
+            raise MemoryInputError(f"{what}: not a valid ivm memory file ({type(e).__name__})") from None
         try:
             if meta.get("format") != FORMAT:
                 raise ValueError(f"format {meta.get('format')!r}, expected {FORMAT!r}")
@@ -433,5 +433,5 @@ class LocalNovelty:
             nov.feedback_counts.update({k: int(v) for k, v in (meta.get("feedback") or {}).items()
                                         if k in nov.feedback_counts})
         except (KeyError, TypeError, ValueError) as e:
-            raise MemoryError_(f"{what}: bad metadata ({e})") from None
+            raise MemoryInputError(f"{what}: bad metadata ({e})") from None
         return nov

@@ -68,19 +68,16 @@ from pathlib import Path
 import torch
 
 from shared.config import MAX_RATE  # rate * tan(3.14159 / 2) stays far from float32's range
-from shared.files import write_atomically
+from shared.files import atomic_write_bytes
 
 from . import persist
+from .errors import MemoryInputError
 from .pending import PendingKeys
 from .persist import FORMAT_VERSION
 from .spectral import SpectralStore
 
 TAN_SCALE = 3.14159 / 2  # slightly below pi/2, so that tan() stays finite at similarity 1
 _EPS = 1e-12
-
-
-class MemoryError_(ValueError):
-    """Invalid input to the memory (wrong shape, non-finite values, corrupt file)."""
 
 
 def sharpen(similarity: torch.Tensor, rate: float, tangent: bool = True) -> torch.Tensor:
@@ -107,21 +104,21 @@ def novelty_map(x: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
 
 
 def check_features(x: torch.Tensor, shape: tuple[int, int, int], what: str = "features") -> torch.Tensor:
-    """Return x as a (B, c, h, w) batch, or raise MemoryError_ naming what is wrong."""
+    """Return x as a (B, c, h, w) batch, or raise MemoryInputError naming what is wrong."""
     if not isinstance(x, torch.Tensor):
-        raise MemoryError_(f"{what}: expected a torch.Tensor, got {type(x).__name__}")
+        raise MemoryInputError(f"{what}: expected a torch.Tensor, got {type(x).__name__}")
     if not (x.is_floating_point()):
-        raise MemoryError_(f"{what}: expected floating point values, got dtype {x.dtype}")
+        raise MemoryInputError(f"{what}: expected floating point values, got dtype {x.dtype}")
     if x.dim() == 3:
         x = x.unsqueeze(0)
     if x.dim() != 4 or tuple(x.shape[1:]) != tuple(shape):
-        raise MemoryError_(f"{what}: shape {tuple(x.shape)} does not match the memory cube {tuple(shape)} "
+        raise MemoryInputError(f"{what}: shape {tuple(x.shape)} does not match the memory cube {tuple(shape)} "
                            "(expected (c, h, w) or (batch, c, h, w))")
     if x.shape[0] == 0:
-        raise MemoryError_(f"{what}: empty batch")
+        raise MemoryInputError(f"{what}: empty batch")
     # a NaN or an infinity makes the sum non-finite; a finite sum that overflows is checked in full
     if not bool(torch.isfinite(x.sum())) and not bool(torch.isfinite(x).all()):
-        raise MemoryError_(f"{what}: contains NaN or infinite values")
+        raise MemoryInputError(f"{what}: contains NaN or infinite values")
     return x
 
 
@@ -190,7 +187,7 @@ class VisualMemory:
                  read_eps: float = 1e-6, write_eps: float = 1e-7, backbone: str = "",
                  pending_capacity: int = 64, blank: bool = False) -> None:
         if min(n, c, h, w) < 1:
-            raise MemoryError_(f"memory shape must be positive, got n={n} c={c} h={h} w={w}")
+            raise MemoryInputError(f"memory shape must be positive, got n={n} c={c} h={h} w={w}")
         self.n, self.c, self.h, self.w = int(n), int(c), int(h), int(w)
         self.read_rate = read_rate
         self.write_rate = write_rate
@@ -258,9 +255,9 @@ class VisualMemory:
     def state(self, value: torch.Tensor) -> None:
         if not isinstance(value, torch.Tensor) or tuple(value.shape) != self.shape:
             got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
-            raise MemoryError_(f"state: expected shape {self.shape}, got {got}")
+            raise MemoryInputError(f"state: expected shape {self.shape}, got {got}")
         if not bool(torch.isfinite(value).all()):
-            raise MemoryError_("state: contains NaN or infinite values")
+            raise MemoryInputError("state: contains NaN or infinite values")
         self.store.load_pixels(value.to(self.device, self._acc))
         self.pending = PendingKeys(self.store, self.pending_capacity)
 
@@ -427,7 +424,7 @@ class VisualMemory:
     def online_step(self, x: torch.Tensor) -> float:
         """Read, score, then write one key (c, h, w); returns its interestingness."""
         if isinstance(x, torch.Tensor) and x.dim() != 3:
-            raise MemoryError_(f"features: online_step takes one (c, h, w) key, got shape {tuple(x.shape)}")
+            raise MemoryInputError(f"features: online_step takes one (c, h, w) key, got shape {tuple(x.shape)}")
         return float(self.online_step_batch(x).scores[0])
 
     def learn_step_batch(self, x: torch.Tensor) -> StepResult:
@@ -455,7 +452,7 @@ class VisualMemory:
         try:
             g = torch.Generator().manual_seed(seed)
         except (RuntimeError, TypeError, OverflowError, ValueError):
-            raise MemoryError_(f"seed: must be an integer in [0, 2**63), got {seed!r}") from None
+            raise MemoryInputError(f"seed: must be an integer in [0, 2**63), got {seed!r}") from None
         self.state = torch.normal(0.05, 0.027, self.shape, generator=g).clamp_(min=0)
         self.seed = seed  # only once the state is the new one
         self.writes, self.last_write_time = 0, None
@@ -476,12 +473,12 @@ class VisualMemory:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the memory atomically: a temporary file in the same folder, then rename."""
-        return write_atomically(path, self.to_bytes())
+        return atomic_write_bytes(path, self.to_bytes())
 
     @classmethod
     def from_bytes(cls, data: bytes, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
                    what: str = "memory") -> VisualMemory:
-        """Rebuild a memory from ``to_bytes`` output; MemoryError_ if it is not a valid one."""
+        """Rebuild a memory from ``to_bytes`` output; MemoryInputError if it is not a valid one."""
         return persist.from_bytes(cls, data, device, dtype, what)
 
     @classmethod
@@ -491,7 +488,7 @@ class VisualMemory:
         try:
             data = path.read_bytes()
         except OSError as e:
-            raise MemoryError_(f"memory file {path}: cannot read ({e.strerror})") from None
+            raise MemoryInputError(f"memory file {path}: cannot read ({e.strerror})") from None
         return cls.from_bytes(data, device=device, dtype=dtype, what=f"memory file {path}")
 
 
@@ -499,7 +496,7 @@ def _positive_rate(name: str, value: float) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise MemoryError_(f"{name}: expected a number, got {value!r}") from None
+        raise MemoryInputError(f"{name}: expected a number, got {value!r}") from None
     if not math.isfinite(v) or not 0 < v <= MAX_RATE:
-        raise MemoryError_(f"{name}: must be a number in (0, {MAX_RATE:g}], got {value!r}")
+        raise MemoryInputError(f"{name}: must be a number in (0, {MAX_RATE:g}], got {value!r}")
     return v

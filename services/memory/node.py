@@ -2,7 +2,7 @@
 
 No Zenoh here (the service in ``service.py`` only moves bytes): every operation of the
 service is a method that takes the request's payload and returns the reply's, or raises
-``WireError`` / ``MemoryError_`` with a one-line message, having changed nothing.
+``WireError`` / ``MemoryInputError`` with a one-line message, having changed nothing.
 
 Example::
 
@@ -46,8 +46,8 @@ from shared.wire import (
 
 from .build import check_fits, memory_from_bytes, open_memory
 from .cubes import step_frames
+from .errors import MemoryInputError
 from .local import LocalNovelty
-from .memory import MemoryError_
 from .wal import WriteLog, new_generation
 
 
@@ -337,10 +337,10 @@ class MemoryNode:
         return self.state()
 
     def check_same_kind(self, mem, what: str) -> None:
-        """MemoryError_ unless ``mem`` is a memory of the settings' kind and size (and of this backbone)."""
+        """MemoryInputError unless ``mem`` is a memory of the settings' kind and size (and of this backbone)."""
         cur = self.memory
         if type(mem) is not type(cur):
-            raise MemoryError_(f"{what}: a {type(mem).__name__}, this memory is a {type(cur).__name__} (mode "
+            raise MemoryInputError(f"{what}: a {type(mem).__name__}, this memory is a {type(cur).__name__} (mode "
                                f"{self.cfg.mode})")
         if isinstance(cur, LocalNovelty):
             got = {k: (m.n, m.c) for k, m in mem.mems.items()}
@@ -348,24 +348,26 @@ class MemoryNode:
         else:
             got, want = mem.shape, cur.shape
         if got != want:
-            raise MemoryError_(f"{what}: holds {got}, the settings give {want}")
+            raise MemoryInputError(f"{what}: holds {got}, the settings give {want}")
         if self.backbone and mem.backbone != self.backbone:
-            raise MemoryError_(f"{what}: written with backbone {mem.backbone!r}, this memory takes {self.backbone!r}")
+            raise MemoryInputError(f"{what}: written with backbone {mem.backbone!r}, this memory "
+                                   f"takes {self.backbone!r}")
 
     def merge(self, data: bytes, peer: str, logged: bool = False) -> MergeReply:
         """Merge a peer's snapshot (framed Snapshot bytes) into this memory (``LocalNovelty.merge``), logged first.
 
         Checked before anything is logged or changed: a local-preset memory of the same channels,
-        backbone and encoder fingerprint, else one line (MemoryError_ / WireError)."""
+        backbone and encoder fingerprint, else one line (MemoryInputError / WireError)."""
         _, body = decode(data, Snapshot)
         if body is None:
             raise WireError(f"merge: the snapshot of {peer} carries no memory")
         if not isinstance(self.memory, LocalNovelty):
-            raise MemoryError_(f"merge: memory {self.name} is a whole-frame memory (--preset paper); merging is for "
+            raise MemoryInputError(f"merge: memory {self.name} is a whole-frame memory (--preset "
+                                   f"paper); merging is for "
                                "the local preset's patch memories")
         other = memory_from_bytes(body.tobytes(), self.cfg, f"merge: the memory of {peer}")
         if not isinstance(other, LocalNovelty):
-            raise MemoryError_(f"merge: the memory of {peer} is not a patch memory (local preset)")
+            raise MemoryInputError(f"merge: the memory of {peer} is not a patch memory (local preset)")
         self.memory.check_merge(other)
         if not logged:
             self._log([(b"M", peer.encode() + b"\n" + bytes(data))])

@@ -69,7 +69,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .memory import MemoryError_, sharpen
+from .errors import MemoryInputError
+from .memory import sharpen
 
 FORMAT = "ivm-patch-memory-2"
 PER_CUBE = ("born", "hits", "since", "nn_sim", "nn_idx", "pinned")  # saved beside the cubes
@@ -102,11 +103,11 @@ class PatchMemory:
                  top: int = 16, tangent: bool = True, seed: int = 0, device: str | torch.device = "cpu",
                  familiar_after: float = 1.0, group: bool = True) -> None:
         if n < 2 or c < 1:
-            raise MemoryError_(f"patch memory: n must be >= 2 and c >= 1, got n={n}, c={c}")
+            raise MemoryInputError(f"patch memory: n must be >= 2 and c >= 1, got n={n}, c={c}")
         if not -1.0 <= match <= 1.0:
-            raise MemoryError_(f"patch memory: match must be a cosine in [-1, 1], got {match}")
+            raise MemoryInputError(f"patch memory: match must be a cosine in [-1, 1], got {match}")
         if not 1.0 <= familiar_after <= 1e4:
-            raise MemoryError_(f"patch memory: familiar_after must be in [1, 10000] frames, got {familiar_after}")
+            raise MemoryInputError(f"patch memory: familiar_after must be in [1, 10000] frames, got {familiar_after}")
         self.n, self.c, self.top, self.match, self.tangent = int(n), int(c), max(1, int(top)), float(match), tangent
         self.familiar_after, self.group = float(familiar_after), bool(group)
         self.read_rate, self.write_rate = float(read_rate), float(write_rate)
@@ -134,9 +135,9 @@ class PatchMemory:
     def _check(self, x: torch.Tensor, what: str) -> torch.Tensor:
         if not isinstance(x, torch.Tensor) or x.dim() != 2 or x.shape[1] != self.c:
             shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
-            raise MemoryError_(f"{what}: expected keys of shape (B, {self.c}), got {shape}")
+            raise MemoryInputError(f"{what}: expected keys of shape (B, {self.c}), got {shape}")
         if not bool(torch.isfinite(x).all()):
-            raise MemoryError_(f"{what}: contains NaN or infinite values")
+            raise MemoryInputError(f"{what}: contains NaN or infinite values")
         return x.to(self.device, torch.float32)
 
     def _cosines(self, x: torch.Tensor) -> torch.Tensor:
@@ -410,7 +411,7 @@ class PatchMemory:
     @classmethod
     def from_parts(cls, meta: dict, arrays: dict[str, np.ndarray], device: str | torch.device = "cpu",
                    what: str = "patch memory") -> PatchMemory:
-        """A memory from its metadata and arrays (``arrays()``); MemoryError_ naming what is wrong."""
+        """A memory from its metadata and arrays (``arrays()``); MemoryInputError naming what is wrong."""
         try:
             if meta.get("format") != FORMAT:
                 raise ValueError(f"format {meta.get('format')!r}, expected {FORMAT!r}")
@@ -432,7 +433,7 @@ class PatchMemory:
             if not all(np.isfinite(per_cube[k]).all() for k in ("hits", "since", "nn_sim")):
                 raise ValueError("hits or nearest-cube cosines contain NaN or infinite values")
         except (KeyError, TypeError, ValueError) as e:
-            raise MemoryError_(f"{what}: bad contents ({e})") from None
+            raise MemoryInputError(f"{what}: bad contents ({e})") from None
         mem.used, mem.writes, mem.clock = used, int(meta.get("writes", 0)), int(meta.get("clock", 0))
         mem.batches, mem.merges = int(meta.get("batches", 0)), int(meta.get("merges", 0))
         mem.state[:used] = torch.from_numpy(state.astype(np.float32))
@@ -452,5 +453,5 @@ class PatchMemory:
                 meta = json.loads(bytes(z["meta"]).decode())
                 arrays = {k: np.array(z[k]) for k in z.files if k != "meta"}
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
-            raise MemoryError_(f"{what}: not a valid ivm patch memory ({type(e).__name__})") from None
+            raise MemoryInputError(f"{what}: not a valid ivm patch memory ({type(e).__name__})") from None
         return cls.from_parts(meta, arrays, device, what)

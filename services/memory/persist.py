@@ -14,18 +14,20 @@ import io
 import json
 import math
 import zipfile
-from typing import TYPE_CHECKING
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
 
-if TYPE_CHECKING:
-    from .memory import VisualMemory
+from .errors import MemoryInputError
+from .pending import PendingKeys
+
+Memory = TypeVar("Memory")  # a VisualMemory: this module is below memory.py, which calls it
 
 FORMAT_VERSION = 3  # 1: pixel-domain state; 2: the packed spectrum; 3: with the pending writes
 
 
-def to_bytes(mem: VisualMemory) -> bytes:
+def to_bytes(mem: Any) -> bytes:
     """The saved memory, its pending writes as they are."""
     s, p = mem.store, mem.pending
     arrays = {k: _numpy(s.in_cube_order(v, 2 if k == "pairs" else -1))  # files: cube i first
@@ -39,17 +41,16 @@ def to_bytes(mem: VisualMemory) -> bytes:
     return buf.getvalue()
 
 
-def from_bytes(cls: type[VisualMemory], data: bytes, device: str | torch.device, dtype: torch.dtype,
-               what: str) -> VisualMemory:
-    """Rebuild a memory from ``to_bytes`` output; MemoryError_ if it is not a valid one."""
-    from .memory import MemoryError_
+def from_bytes(cls: type[Memory], data: bytes, device: str | torch.device, dtype: torch.dtype,
+               what: str) -> Memory:
+    """Rebuild a memory from ``to_bytes`` output; MemoryInputError if it is not a valid one."""
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             meta = json.loads(bytes(z["meta"]).decode())
             arrays = {k: np.array(z[k]) for k in ("state", "reals", "pairs", "sqnorm", "usage", "pending_a",
                                                   "pending_coef", "pending_pairs", "pending_reals") if k in z}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
-        raise MemoryError_(f"{what}: not a valid ivm memory file ({type(e).__name__}: {e})") from None
+        raise MemoryInputError(f"{what}: not a valid ivm memory file ({type(e).__name__}: {e})") from None
     try:
         shape = (int(meta["n"]), int(meta["c"]), int(meta["h"]), int(meta["w"]))
         check_stored_size(shape, arrays, int(meta.get("writes", 0)))  # before any state-sized allocation
@@ -58,7 +59,7 @@ def from_bytes(cls: type[VisualMemory], data: bytes, device: str | torch.device,
                   tangent=bool(meta.get("tangent", True)), device=device, dtype=dtype,
                   backbone=str(meta.get("backbone", "")), blank=True)  # the arrays below fill it
     except (KeyError, TypeError, ValueError) as e:
-        raise MemoryError_(f"{what}: bad metadata ({e})") from None
+        raise MemoryInputError(f"{what}: bad metadata ({e})") from None
     if "reals" in arrays:  # format 2: the packed spectrum, restored bit for bit
         n, c = shape[:2]
         pack = mem.store.pack
@@ -66,35 +67,33 @@ def from_bytes(cls: type[VisualMemory], data: bytes, device: str | torch.device,
         for k, sh in want.items():
             if k not in arrays or arrays[k].shape != sh:
                 got = arrays[k].shape if k in arrays else "missing"
-                raise MemoryError_(f"{what}: {k} has shape {got}, its metadata needs {sh}")
+                raise MemoryInputError(f"{what}: {k} has shape {got}, its metadata needs {sh}")
         if not all(np.isfinite(arrays[k]).all() for k in want):
-            raise MemoryError_(f"{what}: contains NaN or infinite values")
+            raise MemoryInputError(f"{what}: contains NaN or infinite values")
         mem.store.load_packed(*(torch.from_numpy(arrays[k]) for k in ("reals", "pairs", "sqnorm")))
         _load_pending(mem, arrays, int(meta.get("pending_capacity", mem.pending_capacity)), what)
     elif "state" in arrays:
         state = torch.from_numpy(arrays["state"].astype(np.float32))
         if tuple(state.shape) != shape:
-            raise MemoryError_(f"{what}: state shape {tuple(state.shape)} does not match its metadata {shape}")
+            raise MemoryInputError(f"{what}: state shape {tuple(state.shape)} does not match its metadata {shape}")
         mem.state = state
     else:
-        raise MemoryError_(f"{what}: holds neither a spectrum nor a state")
+        raise MemoryInputError(f"{what}: holds neither a spectrum nor a state")
     usage = arrays.get("usage")
     if usage is not None and usage.shape == (mem.n,):
         mem.store.usage = torch.from_numpy(usage.astype(np.float64)).to(mem.device)
     mem.writes = int(meta.get("writes", 0))
     lwt = meta.get("last_write_time")
     if lwt is not None and (isinstance(lwt, bool) or not isinstance(lwt, int | float) or not math.isfinite(lwt)):
-        raise MemoryError_(f"{what}: bad metadata (last_write_time {lwt!r} is not a time)")
+        raise MemoryInputError(f"{what}: bad metadata (last_write_time {lwt!r} is not a time)")
     mem.last_write_time = lwt
     mem.wal = meta.get("wal") if isinstance(meta.get("wal"), str) else None
     mem.encoder = str(meta.get("encoder") or "")
     return mem
 
 
-def _load_pending(mem: VisualMemory, arrays: dict[str, np.ndarray], capacity: int, what: str) -> None:
+def _load_pending(mem: Any, arrays: dict[str, np.ndarray], capacity: int, what: str) -> None:
     """The saved pending writes, checked against the memory's shape, into a pending set of the saved capacity."""
-    from .memory import MemoryError_
-    from .pending import PendingKeys
     if "pending_a" not in arrays:
         return
     pack, n, c = mem.store.pack, mem.n, mem.c
@@ -104,9 +103,9 @@ def _load_pending(mem: VisualMemory, arrays: dict[str, np.ndarray], capacity: in
     for name, sh in want.items():
         if name not in arrays or arrays[name].shape != sh or not 1 <= k <= 1 << 16:
             got = arrays[name].shape if name in arrays else "missing"
-            raise MemoryError_(f"{what}: {name} has shape {got}, its metadata needs {sh}")
+            raise MemoryInputError(f"{what}: {name} has shape {got}, its metadata needs {sh}")
         if not np.isfinite(arrays[name]).all():
-            raise MemoryError_(f"{what}: contains NaN or infinite values")
+            raise MemoryInputError(f"{what}: contains NaN or infinite values")
     capacity = max(k, min(capacity, mem.pending_capacity))  # (bounded by what the payload holds)
     mem.pending_capacity = capacity
     p = mem.pending = PendingKeys(mem.store, capacity)
