@@ -153,15 +153,19 @@ def drive(bikes):
     return merge_figures(bikes, SIZE, limit=LIMIT)
 
 
-def test_a_peer_memory_merges_through_the_write_path_and_refuses_another_encoder(drive, tmp_path):
-    from services.memory.node import MemoryNode
-    from shared.config import IvmConfig, MemorySettings
-    from shared.wire import Snapshot, encode
+def test_a_merged_peer_memory_makes_what_the_peer_saw_less_novel(drive):
     a = LocalNovelty.from_bytes(drive["memory_a"])
     print(json.dumps({k: v for k, v in drive.items() if k not in ("drive_a", "raw_a", "memory_a")}))
     assert drive["flags_a"] == drive["flags_b_alone"]  # the same drive, the same online result
     assert drive["raw_mean_b_merged"] < drive["raw_mean_b_alone"]  # what A saw is less novel to B
     assert drive["cubes_merged"]["appearance"] == a.mems["appearance"].used
+
+
+def test_a_peer_memory_merges_through_the_write_path_and_refuses_another_encoder(drive, tmp_path):
+    from services.memory.node import MemoryNode
+    from shared.config import IvmConfig, MemorySettings
+    from shared.wire import Snapshot, encode
+    a = LocalNovelty.from_bytes(drive["memory_a"])
     cfg = IvmConfig(input_size=SIZE)
     settings = MemorySettings(name="main", file=str(tmp_path / "b.npz"), save_every=1e9)
     node = MemoryNode(settings, cfg, a.c, (10, 10), backbone=cfg.backbone)

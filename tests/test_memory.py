@@ -68,7 +68,8 @@ def test_write_weights_stay_finite_when_similarity_reaches_one():
     assert torch.isfinite(sharpen(torch.tensor([1.0, 1.0 + 1e-6, -1.0]), 5.0)).all()
 
 
-def _compare(fast: VisualMemory, plain: PlainMemory, keys, atol_f: float, atol_s: float) -> None:
+def assert_steps_agree(fast: VisualMemory, plain: PlainMemory, keys, atol_f: float, atol_s: float) -> None:
+    """Step both memories through ``keys``: readings, similarities, scores and the final state agree."""
     for t, x in enumerate(keys):
         a, b = fast.read(x), plain.read(x)
         scale = float(b.features.abs().max())
@@ -96,14 +97,14 @@ def test_fast_memory_equals_plain_equations_exactly_in_float64(pending):
     mem = VisualMemory(24, 5, 6, 4, seed=3, dtype=torch.float64, read_eps=0.0, write_eps=0.0,
                        pending_capacity=pending)
     plain = PlainMemory(mem.state)
-    _compare(mem, plain, _keys(mem.state, 40, seed=pending), atol_f=1e-9, atol_s=1e-9)
+    assert_steps_agree(mem, plain, _keys(mem.state, 40, seed=pending), atol_f=1e-9, atol_s=1e-9)
 
 
 def test_fast_memory_with_sparsity_stays_within_bounds():
     mem = VisualMemory(64, 8, 10, 10, seed=5)
     plain = PlainMemory(mem.state.double())
     keys = _keys(mem.state, 60, seed=9, dtype=torch.float32)
-    _compare(mem, plain, [k.float() for k in keys], atol_f=1e-4, atol_s=1e-5)
+    assert_steps_agree(mem, plain, [k.float() for k in keys], atol_f=1e-4, atol_s=1e-5)
 
 
 def test_sparse_reading_and_sparse_folding_equal_the_plain_equations():
@@ -114,7 +115,7 @@ def test_sparse_reading_and_sparse_folding_equal_the_plain_equations():
     g = torch.Generator().manual_seed(3)
     keys = [torch.roll(mem.state[(7 * t) % 300], (t % 8, (3 * t) % 8), (-2, -1))
             + 0.001 * torch.rand(6, 8, 8, generator=g, dtype=torch.float64) for t in range(24)]
-    _compare(mem, plain, keys, atol_f=1e-6, atol_s=1e-6)
+    assert_steps_agree(mem, plain, keys, atol_f=1e-6, atol_s=1e-6)
     res = mem.read(keys[0])
     assert int((res.weights > mem.read_eps / mem.n).sum()) < mem.n // 16  # the sparse reading ran
 
@@ -264,7 +265,7 @@ def test_ablation_switches_match_the_plain_equations():
     for translation, tangent in [(False, True), (True, False), (False, False)]:
         mem = VisualMemory(16, 4, 5, 5, seed=1, dtype=torch.float64, translation=translation, tangent=tangent)
         plain = PlainMemory(mem.state, translation=translation, tangent=tangent)
-        _compare(mem, plain, _keys(mem.state, 20, seed=2), atol_f=1e-6, atol_s=1e-7)
+        assert_steps_agree(mem, plain, _keys(mem.state, 20, seed=2), atol_f=1e-6, atol_s=1e-7)
 
 
 def test_batched_writes_equal_sequential_writes_and_reads_see_the_state_before():

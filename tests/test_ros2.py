@@ -291,7 +291,7 @@ def test_bags_give_the_videos_results(tmp_path, bikes, bags, one_torch_thread):
         assert stamps[0, 2] == int(1.7e9 * 1e9) + 1000
 
 
-def test_bag_errors_and_learn_short(tmp_path, bags, one_torch_thread):
+def test_a_bag_without_the_topic_or_its_metadata_is_refused_in_one_line(tmp_path, bags):
     with pytest.raises(SourceError, match="no image topic /nope"):
         FrameSource(bags["mcap"], 64, topic="/nope")
     with pytest.raises(SourceError, match="no image topic /rosout_text"):
@@ -302,7 +302,10 @@ def test_bag_errors_and_learn_short(tmp_path, bags, one_torch_thread):
     lone.write_bytes(next(bags["mcap"].glob("*.mcap")).read_bytes())
     with pytest.raises(SourceError, match="metadata.yaml"):
         FrameSource(lone, 64)
-    # a ROS 1 bag (rosbags' rosbag1 writer, Noetic messages): the same frames come out
+
+
+def test_a_ros1_bag_gives_the_same_frames_and_stamps(tmp_path, bags):
+    """A ROS 1 bag (rosbags' rosbag1 writer, Noetic messages) of the same images."""
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_typestore
     noetic = get_typestore(Stores.ROS1_NOETIC)
@@ -319,6 +322,9 @@ def test_bag_errors_and_learn_short(tmp_path, bags, one_torch_thread):
     got = [f for _, f in src]
     assert len(got) == 5 and all(np.array_equal(a, b) for a, b in zip(got, frames, strict=True))
     assert src.stamps[4] == (104 + 5e-9, 104 * 10**9)
+
+
+def test_learn_short_takes_a_bag_and_refuses_a_live_topic(tmp_path, bags, one_torch_thread):
     mem = tmp_path / "site.ivm"
     out = run_ivm("learn-short", str(bags["db3"]), "--memory", str(mem), "--preset", "paper", "--memory-size", "50",
                   "--input-size", str(SIZE), "--stride", "6", "--epochs", "1")
