@@ -4,7 +4,8 @@ Example::
 
     >>> import tempfile, pathlib
     >>> p = pathlib.Path(tempfile.mkdtemp()) / "out.txt"
-    >>> atomic_write(p, lambda tmp: tmp.write_text("done"))
+    >>> atomic_write(p, lambda tmp: tmp.write_text("done")) == p
+    True
     >>> p.read_text()
     'done'
 """

@@ -12,7 +12,7 @@ Example::
 
     >>> import cv2, numpy as np
     >>> jpeg = cv2.imencode(".jpg", np.zeros((40, 40, 3), np.uint8))[1].tobytes()
-    >>> out = compose(jpeg, [[0.0, 1.0], [0.0, 0.0]])
+    >>> out = compose(jpeg, [[0.0, 6.0], [0.0, 0.0]])    # one cell at the top of the default range
     >>> img = cv2.imdecode(np.frombuffer(out, np.uint8), cv2.IMREAD_COLOR)
     >>> img.shape, bool(img[5, 35].sum() > img[35, 5].sum())
     ((40, 40, 3), True)

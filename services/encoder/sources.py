@@ -27,6 +27,7 @@ class SourceError(ValueError):
 
 
 def resize(frame: np.ndarray, size: int | tuple[int, int]) -> np.ndarray:
+    """An image (H, W, 3) resized to (size, size, 3), or to (h, w, 3) for ``size`` (h, w); area-averaged."""
     h, w = (size, size) if isinstance(size, int) else size
     if frame.shape[:2] == (h, w):
         return frame
@@ -53,6 +54,7 @@ def jpeg_preview(image: np.ndarray, width: int, quality: int = 70) -> tuple[byte
 
 
 def read_image(path: str | Path) -> np.ndarray:
+    """The image file at ``path`` as RGB uint8 (H, W, 3); SourceError naming the file when it cannot be read."""
     path = Path(path)
     try:
         data = path.read_bytes()

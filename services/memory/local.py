@@ -92,7 +92,21 @@ class LocalStep:
 
 
 class LocalNovelty:
-    """Appearance (and motion) patch memories, delayed writes, scales and pooling."""
+    """Appearance (and motion) patch memories, delayed writes, scales and pooling.
+
+    A frame is its features x (C, gh, gw): ``appearance`` channels, then ``motion`` channels (the
+    encoder's layout, ``shared/features.py``); every cell is a key.  ``stream`` names the camera, so
+    that delayed writes, continuity and familiarity count frames per camera.
+
+    Example::
+
+        >>> import torch
+        >>> mem = LocalNovelty(appearance=8, motion=0, memory_size=64)
+        >>> x = torch.nn.functional.normalize(torch.rand(8, 4, 4), dim=0)
+        >>> first = mem.step(x, "front")                  # read, score, then write
+        >>> first.map.shape, mem.cubes_in_use() > 0
+        (torch.Size([4, 4]), True)
+    """
 
     def __init__(self, appearance: int, motion: int = 0, memory_size: int = 8192, motion_memory_size: int = 2048,
                  read_rate: float = 5.0, write_rate: float = 5.0, match: float = 0.9, motion_match: float = 0.95,
@@ -245,7 +259,8 @@ class LocalNovelty:
         return LocalStep(self._pool(now), nmap, cues, pooled), nears, known
 
     def read(self, x: torch.Tensor, stream: str = "") -> LocalStep:
-        """Novelty of one frame's cells against the memories (nothing is written)."""
+        """Novelty of one frame x (C, gh, gw) against the memories, nothing written: its score, its (gh, gw)
+        map and each cue's raw (gh, gw) map."""
         keys, grid = self._keys(x)
         return self._read(keys, grid)[0]
 
@@ -261,7 +276,8 @@ class LocalNovelty:
         self.last_write_time = time.time()
 
     def step(self, x: torch.Tensor, stream: str = "") -> LocalStep:
-        """Online: read and score this frame, then write the frame seen ``write_delay`` frames ago."""
+        """Online (Sec. 4.3): read and score the frame x (C, gh, gw) of ``stream``, then write that stream's frame
+        of ``write_delay`` frames ago (this one at 0).  Returns the frame's score and (gh, gw) maps."""
         keys, grid = self._keys(x)
         self._turns.append(stream)
         res, nears, known = self._read(keys, grid, stream)
@@ -281,8 +297,8 @@ class LocalNovelty:
         return {"appearance": flat[:, :a], **({"motion": flat[:, a:]} if "motion" in self.mems else {})}
 
     def learn(self, x: torch.Tensor, stream: str = "") -> LocalStep:
-        """Short-term learning of one frame: read (its score feeds the calibration), then write at once, as
-        familiar (what short-term learning is shown is uninteresting by definition)."""
+        """Short-term learning (Sec. 4.2) of one frame x (C, gh, gw): read (its score feeds the calibration), then
+        write at once, as familiar (what short-term learning is shown is uninteresting by definition)."""
         keys, grid = self._keys(x)
         res, nears, _ = self._read(keys, grid)
         self._write_keys(keys, nears, familiar=True)

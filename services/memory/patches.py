@@ -50,7 +50,7 @@ Example::
 
     >>> import torch
     >>> mem = PatchMemory(64, 8, seed=0)
-    >>> x = torch.rand(5, 8)
+    >>> x = torch.eye(8)[:5]                       # five keys unlike each other
     >>> bool((mem.read(x).novelty == 1).all())     # empty: everything is new
     True
     >>> mem.write(x)

@@ -5,8 +5,8 @@ Example::
     >>> from shared.config import IvmConfig
     >>> from shared.wire import RawScore
     >>> node = ScorerNode(IvmConfig(window=3, top_k=1))
-    >>> score, event = node.push(RawScore(camera="c", seq=0, capture_time=0, memory="m", raw=0.5, cubes=[0.5],
-    ...                                   writes=1))
+    >>> score, event = node.push(RawScore(camera="c", seq=0, capture_time=0, memory="m", raw=2.0, cubes=[2.0],
+    ...                                   writes=1))              # above the local preset's interest_floor
     >>> score.rank, score.interesting, event is not None
     (1, True, True)
 """
