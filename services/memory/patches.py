@@ -129,7 +129,6 @@ class PatchMemory:
         self.used = 0
         self.batches = 0  # batches written
         self.writes = 0  # keys written
-        self.clock = 0  # batches read or written
 
     # ------------------------------------------------------------------ eqs. (3)-(5)
     def _check(self, x: torch.Tensor, what: str) -> torch.Tensor:
@@ -219,7 +218,6 @@ class PatchMemory:
         older = part.get("older", score) if horizon else None
         if older is not None and "familiar" in part:
             older = torch.maximum(older, score)
-        self.clock += 1
         return PatchRead(f, score, sims[:, 0], older, (sims, idx), fam)
 
     # ------------------------------------------------------------------ eqs. (1)-(2)
@@ -233,7 +231,6 @@ class PatchMemory:
         x = x if checked else self._check(x, "patch write")
         if len(x) == 0:
             return
-        self.clock += 1
         self.batches += 1
         known = self.used > 0  # sims and idx describe the state before this batch
         if known:
@@ -393,7 +390,7 @@ class PatchMemory:
     def metadata(self) -> dict:
         return {"format": FORMAT, "n": self.n, "c": self.c, "read_rate": self.read_rate,
                 "write_rate": self.write_rate, "match": self.match, "top": self.top, "tangent": self.tangent,
-                "seed": self.seed, "used": self.used, "writes": self.writes, "clock": self.clock,
+                "seed": self.seed, "used": self.used, "writes": self.writes,
                 "batches": self.batches, "familiar_after": self.familiar_after, "merges": self.merges,
                 "group": self.group}
 
@@ -434,7 +431,7 @@ class PatchMemory:
                 raise ValueError("hits or nearest-cube cosines contain NaN or infinite values")
         except (KeyError, TypeError, ValueError) as e:
             raise MemoryInputError(f"{what}: bad contents ({e})") from None
-        mem.used, mem.writes, mem.clock = used, int(meta.get("writes", 0)), int(meta.get("clock", 0))
+        mem.used, mem.writes = used, int(meta.get("writes", 0))
         mem.batches, mem.merges = int(meta.get("batches", 0)), int(meta.get("merges", 0))
         mem.state[:used] = torch.from_numpy(state.astype(np.float32))
         mem.born[:used] = torch.from_numpy(per_cube["born"].astype(np.int64))
