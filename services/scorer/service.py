@@ -14,7 +14,9 @@ Run it with ``ivm scorer --config FILE`` (the entry point lives in the CLI, ``iv
 
 from __future__ import annotations
 
+import enum
 import threading
+from collections.abc import Callable
 
 import zenoh
 
@@ -31,7 +33,7 @@ from shared.transport import (
     reply_json,
     service_session,
 )
-from shared.wire import MAX_JSON, RawScore, RecentScores, WireError, from_json, to_json
+from shared.wire import MAX_JSON, Event, RawScore, RecentScores, Score, WireError, from_json, to_json
 
 from .node import ScorerNode
 
@@ -51,104 +53,144 @@ def fetch_recent(session: zenoh.Session, keys, stop: StopFlag) -> list[RawScore]
     return []
 
 
+class Phase(enum.Enum):
+    """Whether the scorer ranks the live raw scores as they come."""
+
+    LIVE = "live"  # ranked and published as they come
+    HOLDING = "holding"  # a recovery is due (at start, a memory (re)appeared): live scores wait for it
+
+
+class Arrivals:
+    """The order in which raw scores are ranked (no Zenoh): live ones as they come, except while a recovery
+    is due, when they are held until the memory's recent scores (the frames scored while unheard) have
+    been ranked before them; each frame once, in order.
+
+    ``publish(camera, score, event)`` publishes what ``node`` ranked (called under the lock, in the order
+    ranked); ``max_held``: the most live scores held.  A scorer starts holding: its first recovery comes
+    before any live frame."""
+
+    def __init__(self, node: ScorerNode, publish: Callable[[str, Score, Event | None], None],
+                 max_held: int = MAX_HELD) -> None:
+        self.node, self.publish, self.max_held = node, publish, max_held
+        self.lock = threading.Lock()  # ranked and published in the order pushed (recovered frames come first)
+        self.phase = Phase.HOLDING
+        self.held: list[RawScore] = []  # live scores that came while holding, oldest first
+
+    def live(self, raw: RawScore) -> None:
+        """A live raw score: ranked and published now, or held until the recovery."""
+        with self.lock:
+            if self.phase is Phase.HOLDING:
+                if len(self.held) < self.max_held:  # beyond: not ranked (said in the log after the recovery)
+                    self.held.append(raw)
+                return
+            score, event = self.node.push(raw)
+            self.publish(raw.camera, score, event)
+
+    def hold(self) -> None:
+        """From now on live scores wait until the next recovery (a memory (re)appeared: the frames it scored
+        while unheard come first; a live one heard before them would make the scorer skip them)."""
+        with self.lock:
+            self.phase = Phase.HOLDING
+
+    def recover(self, recent: list[RawScore]) -> tuple[int, list[str], bool]:
+        """Rank the memory's recent scores not heard here, then the live ones held meanwhile, and go live.
+        Returns (frames published, the reasons of the recent scores refused, whether as many live scores came
+        as are held at most: the later ones were not ranked)."""
+        with self.lock:
+            pending, self.held, self.phase = self.held, [], Phase.LIVE
+            out, refused = self.node.recover(recent + pending)
+            for score, event in out:
+                self.publish(score.camera, score, event)
+        return len(out), refused, len(pending) >= self.max_held
+
+
+class Scorer:
+    """The scorer's Zenoh side: the raw scores, the memories' liveliness and the queries, around ``Arrivals``."""
+
+    def __init__(self, node: ScorerNode, session: zenoh.Session, keys, stop: StopFlag) -> None:
+        self.node, self.session, self.keys, self.stop = node, session, keys, stop
+        self.arrivals = Arrivals(self.node, self.publish)
+        self.pubs: dict[str, tuple[zenoh.Publisher, zenoh.Publisher]] = {}
+        self.memory_back = threading.Event()
+
+    def publish(self, camera: str, score: Score, event: Event | None) -> None:
+        if camera not in self.pubs:
+            self.pubs[camera] = tuple(self.session.declare_publisher(  # type: ignore[assignment]
+                k, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in (self.keys.score(camera), self.keys.event(camera)))
+        self.pubs[camera][0].put(to_json(score))
+        if event is not None:
+            self.pubs[camera][1].put(to_json(event))
+
+    def on_raw(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            raw = from_json(payload_bytes(sample.payload, MAX_JSON, "RawScore message"), RawScore)
+            if raw.camera != self.keys.camera_of(key):
+                raise WireError(f"camera {raw.camera!r} does not match the key")
+            self.arrivals.live(raw)
+        except (WireError, ValueError) as e:
+            log(SERVICE, f"refused a publication on {key}: {e}")
+        except Exception as e:  # noqa: BLE001 - keep ranking the other frames and cameras
+            log(SERVICE, f"error on {key}: {type(e).__name__}: {e}")
+
+    def on_memory_token(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:  # after a router restart or a cut: raw scores may have gone
+            self.arrivals.hold()  # unheard; held here, not in the loop, so that no later live frame is ranked
+            self.memory_back.set()  # before them
+
+    def on_query(self, query: zenoh.Query) -> None:
+        parts = str(query.key_expr).split("/")
+        cam_pat, what = parts[-2], parts[-1]
+        if what not in ("top", "window", "*"):
+            raise ValueError(f"scorer query {what!r}: top or window")
+        with self.arrivals.lock:
+            cams = [c for name, c in self.node.cameras.items() if cam_pat in ("*", name)]
+            for cam in cams:
+                for w in (("top", "window") if what == "*" else (what,)):
+                    reply_json(query, self.keys.scorer(cam.camera, w), cam.top() if w == "top" else cam.window())
+        if not cams:
+            raise ValueError(f"scorer: no frames scored yet for camera {cam_pat!r}")
+
+    def recover(self) -> tuple[int, int]:
+        """The memory's recent scores not heard here, then the live ones held meanwhile: each frame once, in
+        order, published before any later live frame.  Returns (recent scores, frames published)."""
+        recent = fetch_recent(self.session, self.keys, self.stop)
+        n_out, refused, overflowed = self.arrivals.recover(recent)
+        if overflowed:
+            log(SERVICE, f"held {self.arrivals.max_held} live scores while asking the memory, the most it holds: "
+                         "the later ones were not ranked")
+        for reason in refused[:3]:
+            log(SERVICE, f"refused a recovered score: {reason}")
+        return len(recent), n_out
+
+    def close(self) -> None:
+        with self.arrivals.lock:
+            self.node.close()
+
+
 def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Rank every camera's frames until SIGTERM/SIGINT (or ``stop`` is set)."""
     stop = stop or StopFlag().install()
     node = ScorerNode(deploy.settings, deploy.scorer.results_dir, cameras=[c.name for c in deploy.cameras])
-    lock = threading.Lock()
     with service_session(deploy, SERVICE, instance_id(SERVICE)) as (session, keys):
-        pubs: dict[str, tuple[zenoh.Publisher, zenoh.Publisher]] = {}
-
-        def publish(camera: str, score, event) -> None:
-            if camera not in pubs:
-                pubs[camera] = tuple(session.declare_publisher(  # type: ignore[assignment]
-                    k, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK)
-                    for k in (keys.score(camera), keys.event(camera)))
-            pubs[camera][0].put(to_json(score))
-            if event is not None:
-                pubs[camera][1].put(to_json(event))
-
-        held: list[RawScore] | None = []  # live frames that come while the recent scores are asked (None: no recovery)
-
-        def on_raw(sample: zenoh.Sample) -> None:
-            key = str(sample.key_expr)
-            try:
-                raw = from_json(payload_bytes(sample.payload, MAX_JSON, "RawScore message"), RawScore)
-                if raw.camera != keys.camera_of(key):
-                    raise WireError(f"camera {raw.camera!r} does not match the key")
-                with lock:  # ranked and published in the order pushed (recovered frames come first)
-                    if held is not None:
-                        if len(held) < MAX_HELD:
-                            held.append(raw)
-                        return
-                    score, event = node.push(raw)
-                    publish(raw.camera, score, event)
-            except (WireError, ValueError) as e:
-                log(SERVICE, f"refused a publication on {key}: {e}")
-            except Exception as e:  # noqa: BLE001 - keep ranking the other frames and cameras
-                log(SERVICE, f"error on {key}: {type(e).__name__}: {e}")
-
-        def recover() -> tuple[int, int]:
-            """The memory's recent scores not heard here, then the live ones held meanwhile: each frame once, in
-            order, published before any later live frame.  Returns (recent scores, frames published)."""
-            nonlocal held
-            recent = fetch_recent(session, keys, stop)
-            with lock:
-                pending, held = held or [], None
-                out, refused = node.recover(recent + pending)
-                for score, event in out:
-                    publish(score.camera, score, event)
-            if len(pending) >= MAX_HELD:
-                log(SERVICE, f"held {MAX_HELD} live scores while asking the memory, the most it holds: the later "
-                             "ones were not ranked")
-            for reason in refused[:3]:
-                log(SERVICE, f"refused a recovered score: {reason}")
-            return len(recent), len(out)
-
-        def hold() -> None:
-            """From now on live frames wait until the next recovery (a memory (re)appeared: the frames it scored
-            while unheard come first; a live one heard before them would make the scorer skip them)."""
-            nonlocal held
-            with lock:
-                if held is None:
-                    held = []
-
-        def on_query(query: zenoh.Query) -> None:
-            parts = str(query.key_expr).split("/")
-            cam_pat, what = parts[-2], parts[-1]
-            if what not in ("top", "window", "*"):
-                raise ValueError(f"scorer query {what!r}: top or window")
-            with lock:
-                cams = [c for name, c in node.cameras.items() if cam_pat in ("*", name)]
-                for cam in cams:
-                    for w in (("top", "window") if what == "*" else (what,)):
-                        reply_json(query, keys.scorer(cam.camera, w), cam.top() if w == "top" else cam.window())
-            if not cams:
-                raise ValueError(f"scorer: no frames scored yet for camera {cam_pat!r}")
-
-        memory_back = threading.Event()
-
-        def on_memory_token(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.PUT:  # after a router restart or a cut: raw scores may have gone
-                hold()  # unheard; held here, not in the loop, so that no later live frame is ranked before them
-                memory_back.set()
-
+        scorer = Scorer(node, session, keys, stop)
         # the token before the raw scores: after a router restart the memory's token tends to come first
-        alive = session.liveliness().declare_subscriber(keys.alive("memory", "**"), on_memory_token)
-        sub = session.declare_subscriber(keys.raw("*"), on_raw)
-        memory_back.clear()  # a token heard so far is covered by this first recovery
-        n_recent, n_out = recover()  # a scorer (re)started while the memory runs: its windows, the frames it missed
-        if n_recent:
+        alive = session.liveliness().declare_subscriber(keys.alive("memory", "**"), scorer.on_memory_token)
+        sub = session.declare_subscriber(keys.raw("*"), scorer.on_raw)
+        scorer.memory_back.clear()  # a token heard so far is covered by this first recovery
+        n_recent, n_out = scorer.recover()  # a scorer (re)started while the memory runs: its windows, the frames
+        if n_recent:  # it missed
             log(SERVICE, f"recovered {n_recent} recent scores from the memory ({n_out} frames published that came "
                          "while no scorer ran)")
-        qbl = session.declare_queryable(f"{keys.root}/scorer/**", guarded(SERVICE, on_query))
+        qbl = session.declare_queryable(f"{keys.root}/scorer/**", guarded(SERVICE, scorer.on_query))
         log(SERVICE, f"ranking {keys.raw()} (window {deploy.settings.window}, top {deploy.settings.top_k}), "
                      f"publishing {keys.score()} and {keys.event()}")
         try:
             while not stop.wait(0.2):
-                if memory_back.is_set():
-                    memory_back.clear()
-                    _, n_out = recover()
+                if scorer.memory_back.is_set():
+                    scorer.memory_back.clear()
+                    _, n_out = scorer.recover()
                     if n_out:
                         log(SERVICE, f"caught up {n_out} frames after the memory came back (scored while it was "
                                      "unheard, then the live ones held meanwhile)")
@@ -156,7 +198,6 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
             alive.undeclare()
             sub.undeclare()
             qbl.undeclare()
-            with lock:
-                node.close()
+            scorer.close()
             log(SERVICE, "stopped: " + ", ".join(f"{c.camera} {c.ranker.frames} frames"
-                                                 for c in node.cameras.values()))
+                                                 for c in scorer.node.cameras.values()))
