@@ -99,6 +99,7 @@ def ros_node(session: zenoh.Session, deploy: DeployConfig) -> RosNode:
 
 
 def camera_log(line: str) -> None:
+    """A line of a camera's ``Stream``, in the service's log."""
     log(SERVICE, line)
 
 
