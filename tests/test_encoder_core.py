@@ -88,6 +88,17 @@ def pump(streams: list[Stream], n: int, timeout: float = 20.0, chunk: int = 1, t
     return sent
 
 
+def next_frame(s: Stream, timeout: float = 20.0):
+    """The next frame the service's loop would encode of this camera (not sent)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        for _, f in take_frames([s], 1, 0):
+            return f
+        s.notify.wait(0.02)
+        s.notify.clear()
+    raise AssertionError("no frame came")
+
+
 def rgb(i: int, h: int = 48, w: int = 64) -> np.ndarray:
     """A small real image (H, W, 3) uint8, different for each ``i``."""
     img = np.zeros((h, w, 3), np.uint8)
@@ -300,6 +311,23 @@ def test_a_pulled_source_is_decoded_only_when_the_slot_is_free():
     with running(s):
         assert pump([s], 3) == [0, 1, 2]
     assert s.slot.dropped == 0 and "camera live: open (ROS 2 images on /cam)" in lines
+
+
+def test_frames_from_a_file_carry_the_view_their_previews_are_made_of_at_most_preview_fps(bikes):
+    memory, lines, clock = Memory(), [], Clock()
+    s = Stream(CameraSettings(name="cam", source=str(bikes)), EncoderSettings(in_flight=0, in_flight_total=0),
+               Keys("core"), size=SIZE, listening=memory.listening, where=memory.where, log=lines.append,
+               preview_fps=5, preview_width=160, clock=clock)
+    with running(s):
+        f = next_frame(s)
+    assert f.image.shape == (SIZE, SIZE, 3) and f.view.shape == (68, 160, 3)  # 640x272 as captured
+    assert s.preview_due(f)
+    msg, jpeg = s.preview(f)
+    assert (msg.seq, msg.width, msg.height) == (0, 160, 68)
+    assert cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR).shape == (68, 160, 3)
+    assert not s.preview_due(f)  # the next one 0.2 s later
+    clock.now += 0.2
+    assert s.preview_due(f)
 
 
 # ------------------------------------------------------------------ the scorer's order of ranking

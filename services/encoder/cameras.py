@@ -118,9 +118,10 @@ class CameraReader(threading.Thread):
                  loop: bool = False, fps: float = 0.0, stop: threading.Event | None = None,
                  on_status: Callable[[str, str], None] | None = None, period: int = 0, limit: int | None = None,
                  stride: int = 1, start: int = 0,
-                 prep: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None) -> None:
+                 make_frame: Callable[[int, np.ndarray, int], Frame] | None = None) -> None:
         super().__init__(name=f"camera-{name}", daemon=True)
-        self.prep = prep  # frame as read -> (encoder input, view); None: the frames come prepared
+        # (seq, image as read, generation) -> the frame put in the slot; None: the image as read is the encoder input
+        self.make_frame = make_frame
         self.cam, self.open_frames, self.slot = name, open_frames, slot
         self.live, self.realtime, self.loop, self.fps = live, realtime, loop, fps
         self.period, self.limit, self.stride = period, limit, max(1, stride)
@@ -183,8 +184,9 @@ class CameraReader(threading.Thread):
                     if self._ended(seq):
                         self._finish()
                         return
-                    image, view = self.prep(image) if self.prep is not None else (image, None)
-                    self.slot.put(Frame(seq, time.time(), image, gen, view), block=not self.realtime, stop=self.stop)
+                    frame = (self.make_frame(seq, image, gen) if self.make_frame is not None
+                             else Frame(seq, time.time(), image, gen))
+                    self.slot.put(frame, block=not self.realtime, stop=self.stop)
                     self.frames += 1
                     self.last_seq = seq
                     if self.stop.is_set():

@@ -10,7 +10,7 @@ Sources: a file, folder, camera index, URL or bag is read by a ``CameraReader`` 
 ``cameras.py``); images that come to the encoder (a Zenoh key's, a ROS topic's) are handed to
 ``offer``, or, for a source that keeps its newest message undecoded, pulled by a thread of the
 stream each time the slot is free (``Pushed.next_image``).  Every image, from any of them,
-becomes a frame's encoder input and preview view in ``prepare``.
+becomes a frame (its encoder input and preview view) in ``frame``.
 
 Flow control: at most ``in_flight`` frames sent (``sent_frame``) and not yet scored
 (``scored``); a frame unscored for ``ack_timeout`` seconds stops counting, and while no score
@@ -136,7 +136,8 @@ class Stream:
             realtime = cam.live if cam.realtime is None else cam.realtime
             self.reader = CameraReader(cam.name, opener, self.slot, live=cam.live, realtime=realtime,
                                        loop=cam.loop, fps=fps, stop=self.stop, on_status=self.set_status,
-                                       period=period, limit=cam.limit, stride=cam.stride, prep=self.prepare)
+                                       period=period, limit=cam.limit, stride=cam.stride,
+                                       make_frame=lambda seq, image, gen: self.frame(image, seq, None, gen))
         # a file read frame by frame waits for the memory to listen, so that no frame is lost, and is pulled:
         # its frame is offered when it can be encoded at once (``take_frames`` asks for it)
         self.lockstep = self.reader is not None and not self.reader.realtime
@@ -155,17 +156,19 @@ class Stream:
             if t is not None and t.is_alive():
                 t.join(timeout=timeout)
 
-    def prepare(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Any RGB uint8 (H, W, 3) image as read or received -> (the encoder's input (size, size, 3), the view:
-        the frame as captured at most ``preview_width`` wide, what previews are made of)."""
-        return prepare_view(image, self.size, self.preview_width)
+    def frame(self, image: np.ndarray, seq: int, capture_time: float | None, generation: int = 0) -> Frame:
+        """The one place where an image, read or received (RGB uint8 (H, W, 3)), becomes a frame: its encoder
+        input (size, size, 3) and its view (the frame as captured, at most ``preview_width`` wide: what previews
+        are made of), stamped ``capture_time`` (None or 0: now; a pulled file's frame is stamped again when
+        offered) and the reader's ``generation``."""
+        model, view = prepare_view(image, self.size, self.preview_width)
+        return Frame(seq, capture_time or time.time(), model, generation, view)
 
     def offer(self, image: np.ndarray, seq: int | None, capture_time: float | None, source: str) -> Frame:
         """An image of a pushed source (RGB uint8 (H, W, 3)) as this camera's newest frame: numbered ``seq``
         (None or 0: the images made frames so far), stamped ``capture_time`` (None or 0: now).  ``source``
         says where it came from in the "open" status of the first one."""
-        model, view = self.prepare(image)
-        f = Frame(seq or self._count, capture_time or time.time(), model, view=view)
+        f = self.frame(image, seq or self._count, capture_time)
         self.slot.put(f)
         if self._count == 0:
             self.set_status("open", source)
