@@ -10,19 +10,27 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from shared.config import DeployConfig, load_deploy
 from shared.security import CERT_DAYS
 
+from .supervisor import CameraProgress, Decision, Done, FleetPolicy, GiveUp, Restart, Started, StartFailed, Supervisor
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from shared.transport import StopFlag
+
 SERVICE_ORDER = ("encoder", "memory", "scorer", "ros2", "uplink", "base")
-RESTART_WINDOW = 60.0  # ivm up restarts a service at most --max-restarts times within this many seconds
 
 
 def add_zenoh_flags(p: argparse.ArgumentParser) -> None:
@@ -328,78 +336,34 @@ def fleet_files(n: int, run_dir: Path, base_listen: str, base_for, robot_listen,
     return files
 
 
-def fleet_up(args: argparse.Namespace) -> int:
-    """``ivm up --fleet N``: a base station and N robots on this machine, each an ``ivm up`` of its own."""
-    from shared.config import IvmConfig
-    from shared.keys import Keys
-    from shared.transport import RemoteError, StopFlag, get, open_session, zenoh_config
-    from shared.wire import FleetEvents, from_json
-    if args.fleet < 1:
-        raise ValueError(f"--fleet {args.fleet}: at least 1 robot")
-    if args.config or args.camera and len(args.camera) != 1:
-        raise ValueError("--fleet N: the robots are made from deploy/fleet/ (no -c); --camera NAME=SOURCE once: "
-                         "every robot drives that source")
-    run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="ivm-fleet-"))
-    settings = {k: getattr(args, k) for k in IvmConfig.model_fields if getattr(args, k, None) is not None}
-    cams = None
-    if args.camera:
-        name, _, source = args.camera[0].partition("=")
-        cams = [{"name": name, "source": source}]
-    here = f"tcp/127.0.0.1:{args.fleet_port}"
-    files = fleet_files(args.fleet, run_dir, here, lambda i: here, lambda i: f"tcp/127.0.0.1:{args.fleet_port + i}",
-                        settings, cams)
-    stop = StopFlag().install()
-    base = [sys.executable, "-m", "ivm", "up", "--max-restarts", str(args.max_restarts), "--start-timeout",
-            str(args.start_timeout)]
-    procs: list[tuple[str, subprocess.Popen]] = []
-    try:
-        for f in files:
-            name = f.stem
-            extra = ["--exit-when-done"] if args.exit_when_done and name != "base" else []
-            procs.append((name, _spawn(base + ["-c", str(f), "--run-dir", str(run_dir / name), *extra], run_dir,
-                                       name)))
-        print(f"ivm up --fleet {args.fleet}: base station (router tcp/127.0.0.1:{args.fleet_port}) and robots "
-              f"{', '.join(n for n, _ in procs[1:])} (routers on the next ports, joined to the base's); logs in "
-              f"{run_dir}", flush=True)
-        print(f"  try:     ivm watch --fleet -e tcp/127.0.0.1:{args.fleet_port}   |   ivm memory state -e "
-              f"tcp/127.0.0.1:{args.fleet_port} --robot rover1", flush=True)
-        while not stop.wait(0.5):
-            robots = [(n, p) for n, p in procs if n != "base"]
-            failed = [(n, p.returncode) for n, p in procs if p.poll() not in (None, 0)]
-            if failed:
-                print(f"ivm up --fleet: {failed[0][0]} exited with code {failed[0][1]} (see {run_dir})",
-                      file=sys.stderr, flush=True)
-                return 1
-            if args.exit_when_done and all(p.poll() == 0 for _, p in robots):
-                break
-        else:
-            return 130
-        time.sleep(2.0)  # the last events' acknowledgements
-        conf = zenoh_config(load_deploy(files[0], environ={}).zenoh.model_copy(update={"mode": "client"}), listen=[])
-        with open_session(conf, "up") as session:
-            try:
-                data = get(session, Keys("base").fleet("*", "events"), timeout=10)[0][1]
-                events = from_json(data, FleetEvents).events
-            except RemoteError as e:
-                print(f"ivm up --fleet: the base did not answer ({e})", file=sys.stderr)
-                return 1
-        for name, _ in procs[1:]:
-            mine = [e for e in events if e.robot == name]
-            print(f"  {name}: {len(mine)} events at the base (frames {', '.join(str(e.frame) for e in mine[:12])}"
-                  f"{', ...' if len(mine) > 12 else ''}), {sum(e.jpeg_bytes for e in mine)} bytes of JPEG")
-        return 0
-    finally:
-        stop_processes(procs[1:] + procs[:1], grace=60.0, what="ivm up --fleet")
+# ---------------------------------------------------------------------------- ivm up: what it starts
+@dataclass
+class UpPlan:
+    """Everything ``ivm up`` starts, resolved from its file, environment and flags before anything starts."""
+
+    deploy: DeployConfig  # with ivm up's own defaults applied (the bundled clip, torch threads, attach)
+    attach: bool  # a router already listens on the hub: every session is its client
+    run_dir: Path  # deploy.json and each service's <name>.log
+    launches: list[tuple[str, list[str]]]  # (name, command), in start order
+    session: zenoh.Config  # ivm up's own session (it watches liveliness, statuses and scores)
+
+    @property
+    def cfg_file(self) -> Path:
+        return self.run_dir / "deploy.json"
+
+    def restart_command(self, name: str) -> list[str]:
+        """The command a dead service is restarted with: the service on deploy.json (foxglove without its
+        --mcap/--no-server)."""
+        return [sys.executable, "-m", "ivm", name, "-c", str(self.cfg_file)]
 
 
-def cmd_up(args: argparse.Namespace) -> int:
-    import zenoh
+def resolve_up(args: argparse.Namespace) -> UpPlan:
+    """The deployment of ``ivm up`` (its processes and session included); makes the run folder, starts nothing.
 
-    from shared.keys import Keys
-    from shared.transport import StopFlag, deploy_config, open_session, zenoh_config
-    from shared.wire import CameraStatus, Score, WireError, from_json
-    if args.fleet is not None:
-        return fleet_up(args)
+    A bad value, Zenoh file or --cfg fails here in one line. Whether a router already listens on the hub
+    is asked of the network (``router_at``).
+    """
+    from shared.transport import deploy_config, zenoh_config
     deploy = deploy_from(args, extra={"web.port": args.web_port, "foxglove.port": args.foxglove_port})
     if "encoder" in deploy.services and not deploy.cameras:
         from .data import bundled_video
@@ -419,49 +383,225 @@ def cmd_up(args: argparse.Namespace) -> int:
               "only through it (start rmw_zenohd first, or see deploy/ros2/robot.yaml)", file=sys.stderr, flush=True)
     run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="ivm-up-"))
     run_dir.mkdir(parents=True, exist_ok=True)
-    cfg_file = run_dir / "deploy.json"
-    data = deploy.model_dump(mode="json")
-    data["zenoh"] = deploy.zenoh.model_dump(mode="json", exclude_unset=True)  # a Zenoh config file stays as written
-    cfg_file.write_text(json.dumps(data, indent=2))
-    # several torch processes share the cores: OpenMP threads that spin while waiting starve
-    # the other services (measured here: the memory's 5 ms step took over a second)
-    env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ, "PYTHONUNBUFFERED": "1"}
-    for k in [k for k in env if k.startswith("IVM_")]:
-        env.pop(k)  # already resolved into deploy.json
-    procs: list[tuple[str, subprocess.Popen]] = []
+    cfg = ["-c", str(run_dir / "deploy.json")]
     base = [sys.executable, "-m", "ivm"]
+    launches: list[tuple[str, list[str]]] = []
+    if deploy.router:
+        launches.append(("router", base + ["router", *cfg]))
+    if args.web:  # before the encoder, to see the first frames (identity: security.identities.web)
+        launches.append(("web", base + ["web", *cfg]))
+    if args.foxglove or args.mcap:  # also before the encoder; stopped first, so it logs the memory's end state
+        launches.append(("foxglove", base + ["foxglove", *cfg] + (["--mcap", str(Path(args.mcap).resolve())]
+                                                                 if args.mcap else [])
+                         + ([] if args.foxglove else ["--no-server"])))
+    launches += [(svc, base + [svc, *cfg]) for svc in SERVICE_ORDER if svc in deploy.services]
+    if deploy.security is not None:  # secure: a TLS client of the router under security.identities.up (viewer)
+        session = deploy_config(deploy, "up")
+        if deploy.hub and not deploy.router:
+            session.insert_json5("connect/endpoints", "[]")  # the hub is us
+    elif attach or (deploy.zenoh.mode == "client" and not deploy.hub and not deploy.router):
+        session = zenoh_config(deploy.zenoh)  # a client of the router the services use
+    else:
+        own = deploy.zenoh.model_copy(update={"mode": "peer"})
+        session = zenoh_config(own, listen=deploy.hub if (deploy.hub and not deploy.router) else ["tcp/127.0.0.1:0"])
+        if deploy.hub and not deploy.router:
+            session.insert_json5("connect/endpoints", "[]")  # the hub is us
+    return UpPlan(deploy, attach, run_dir, launches, session)
+
+
+def write_deploy_file(plan: UpPlan) -> None:
+    """deploy.json in the run folder: what every service of ``plan`` reads (``-c``)."""
+    data = plan.deploy.model_dump(mode="json")
+    data["zenoh"] = plan.deploy.zenoh.model_dump(mode="json", exclude_unset=True)  # a Zenoh file stays as written
+    plan.cfg_file.write_text(json.dumps(data, indent=2))
+
+
+@dataclass
+class FleetPlan:
+    """Everything ``ivm up --fleet`` starts: an ``ivm up`` per deploy file (the base first, then the robots)."""
+
+    run_dir: Path  # the files, each ivm up's log (<name>.log) and its run folder (<name>/)
+    files: list[Path]  # base.json, rover1.json, ...
+    launches: list[tuple[str, list[str]]]  # (name, command): base, rover1, ...
+
+
+def resolve_fleet(args: argparse.Namespace) -> FleetPlan:
+    """The deploy files of ``ivm up --fleet N`` (written into the run folder) and the ``ivm up`` of each."""
+    from shared.config import IvmConfig
+    if args.fleet < 1:
+        raise ValueError(f"--fleet {args.fleet}: at least 1 robot")
+    if args.config or args.camera and len(args.camera) != 1:
+        raise ValueError("--fleet N: the robots are made from deploy/fleet/ (no -c); --camera NAME=SOURCE once: "
+                         "every robot drives that source")
+    run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="ivm-fleet-"))
+    settings = {k: getattr(args, k) for k in IvmConfig.model_fields if getattr(args, k, None) is not None}
+    cams = None
+    if args.camera:
+        name, _, source = args.camera[0].partition("=")
+        cams = [{"name": name, "source": source}]
+    here = f"tcp/127.0.0.1:{args.fleet_port}"
+    files = fleet_files(args.fleet, run_dir, here, lambda i: here, lambda i: f"tcp/127.0.0.1:{args.fleet_port + i}",
+                        settings, cams)
+    base = [sys.executable, "-m", "ivm", "up", "--max-restarts", str(args.max_restarts), "--start-timeout",
+            str(args.start_timeout)]
+    launches = [(f.stem, base + ["-c", str(f), "--run-dir", str(run_dir / f.stem),
+                                 *(["--exit-when-done"] if args.exit_when_done and f.stem != "base" else [])])
+                for f in files]
+    return FleetPlan(run_dir, files, launches)
+
+
+# ---------------------------------------------------------------------------- ivm up: the processes
+Procs = list[tuple[str, subprocess.Popen]]
+
+
+def _last_line(log: Path) -> str:
+    lines = log.read_text(errors="replace").strip().splitlines() if log.exists() else []
+    return lines[-1] if lines else ""
+
+
+def _report_exits(procs: Procs, policy: Supervisor | FleetPolicy, t: float, log_dir: Path) -> list[Decision]:
+    """Tell the policy of each process that ended since (in start order), up to the first that ends the run."""
+    out: list[Decision] = []
+    for name, p in procs:
+        if p.poll() is None or policy.handled(name):
+            continue
+        out += policy.exited(name, p.returncode, t, _last_line(log_dir / f"{name}.log"))
+        if any(isinstance(d, (GiveUp, StartFailed)) for d in out):
+            break
+    return out
+
+
+def wait_started(procs: Procs, sup: Supervisor, stop: StopFlag, alive: Callable[[], set[str]],
+                 log_dir: Path) -> Started | None:
+    """Until every service is alive (``alive()``: those with a liveliness token): Started, or None if stopped.
+
+    Raises RuntimeError when one dies or not all are alive in time."""
+    while True:
+        now = time.monotonic()
+        started = sup.alive(now, alive())
+        if started:
+            return started[0]
+        failed = _report_exits(procs, sup, now, log_dir) or sup.tick(time.monotonic(), alive())
+        if failed:
+            raise RuntimeError(failed[0].message)
+        if stop.wait(0.2):
+            return None
+
+
+def supervise(procs: Procs, policy: Supervisor | FleetPolicy, stop: StopFlag,
+              respawn: Callable[[str], subprocess.Popen], log_dir: Path) -> GiveUp | Done | None:
+    """Watch the processes every 0.5 s and do what the policy decides (restarts replace entries of ``procs``).
+
+    Returns the GiveUp or Done that ended the run (Done's message not printed yet), None once stopped."""
+    while not stop.wait(0.5):
+        now = time.monotonic()
+        for d in _report_exits(procs, policy, now, log_dir):
+            print(d.message, file=sys.stderr, flush=True)
+            if isinstance(d, GiveUp):
+                return d
+        for d in policy.tick(now):
+            if isinstance(d, Restart):
+                k = next(i for i, (n, _) in enumerate(procs) if n == d.service)
+                procs[k] = (d.service, respawn(d.service))
+                print(d.message, file=sys.stderr, flush=True)
+            elif isinstance(d, Done):
+                return d
+    return None
+
+
+def fleet_up(args: argparse.Namespace) -> int:
+    """``ivm up --fleet N``: a base station and N robots on this machine, each an ``ivm up`` of its own."""
+    from shared.keys import Keys
+    from shared.transport import RemoteError, StopFlag, get, open_session, zenoh_config
+    from shared.wire import FleetEvents, from_json
+    plan = resolve_fleet(args)
+    run_dir = plan.run_dir
+    stop = StopFlag().install()
+    procs: Procs = []
+    try:
+        for name, cmd in plan.launches:
+            procs.append((name, _spawn(cmd, run_dir, name)))
+        print(f"ivm up --fleet {args.fleet}: base station (router tcp/127.0.0.1:{args.fleet_port}) and robots "
+              f"{', '.join(n for n, _ in procs[1:])} (routers on the next ports, joined to the base's); logs in "
+              f"{run_dir}", flush=True)
+        print(f"  try:     ivm watch --fleet -e tcp/127.0.0.1:{args.fleet_port}   |   ivm memory state -e "
+              f"tcp/127.0.0.1:{args.fleet_port} --robot rover1", flush=True)
+        policy = FleetPolicy([n for n, _ in procs if n != "base"], exit_when_done=args.exit_when_done,
+                             log_dir=str(run_dir))
+        commands = dict(plan.launches)
+        end = supervise(procs, policy, stop, lambda name: _spawn(commands[name], run_dir, name), run_dir)
+        if end is None:
+            return 130
+        if isinstance(end, GiveUp):
+            return 1
+        time.sleep(2.0)  # the last events' acknowledgements
+        conf = zenoh_config(load_deploy(plan.files[0], environ={}).zenoh.model_copy(update={"mode": "client"}),
+                            listen=[])
+        with open_session(conf, "up") as session:
+            try:
+                data = get(session, Keys("base").fleet("*", "events"), timeout=10)[0][1]
+                events = from_json(data, FleetEvents).events
+            except RemoteError as e:
+                print(f"ivm up --fleet: the base did not answer ({e})", file=sys.stderr)
+                return 1
+        for name, _ in procs[1:]:
+            mine = [e for e in events if e.robot == name]
+            print(f"  {name}: {len(mine)} events at the base (frames {', '.join(str(e.frame) for e in mine[:12])}"
+                  f"{', ...' if len(mine) > 12 else ''}), {sum(e.jpeg_bytes for e in mine)} bytes of JPEG")
+        return 0
+    finally:
+        stop_processes(procs[1:] + procs[:1], grace=60.0, what="ivm up --fleet")
+
+
+def _print_banner(plan: UpPlan, args: argparse.Namespace, keys, elapsed: float) -> None:
+    """Where everything is, once every service is alive (stdout)."""
+    deploy, run_dir = plan.deploy, plan.run_dir
+    print(f"ivm up: all running on robot '{deploy.robot}' ({elapsed:.1f}s)")
+    for c in deploy.cameras:
+        print(f"  camera {c.name}: {c.source}")
+    print(f"  scores:  {keys.score()}   events: {keys.event()}")
+    if "ros2" in deploy.services:
+        ns = deploy.ros2.namespace.rstrip("/")
+        print(f"  ROS 2:   {ns}/<camera>/score (std_msgs/Float32), {ns}/<camera>/event (std_msgs/String)"
+              + (f", {ns}/<camera>/heatmap/compressed (sensor_msgs/CompressedImage)"
+                 if deploy.ros2.heatmap else ""))
+    print(f"  memory:  {keys.root}/memory/<name>/<op>   ({', '.join(m.name for m in deploy.memories)})")
+    where = (f"-c {args.config} --identity viewer" if deploy.security else
+             f"-e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}")
+    print(f"  try:     ivm watch {where}   |   ivm memory state {where}")
+    if args.web:
+        scheme = "https" if deploy.security else "http"  # a secure view: HTTPS and a login
+        print(f"  web:     {scheme}://{deploy.web.host}:{deploy.web.port}/" if deploy.web.port else
+              f"  web:     see {run_dir}/web.log for its port")
+    if args.foxglove:
+        print(f"  foxglove: ws://{deploy.foxglove.host}:{deploy.foxglove.port}" if deploy.foxglove.port else
+              f"  foxglove: see {run_dir}/foxglove.log for its port")
+    if args.mcap:
+        print(f"  mcap:    {args.mcap} (complete when ivm up stops)")
+    print(f"  logs:    {run_dir}   (Ctrl-C stops everything)", flush=True)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    """``ivm up``: resolve the deployment, start its processes, wait until they are alive, then supervise them."""
+    import zenoh
+
+    from shared.keys import Keys
+    from shared.transport import StopFlag, open_session
+    from shared.wire import CameraStatus, Score, WireError, from_json
+    if args.fleet is not None:
+        return fleet_up(args)
+    plan = resolve_up(args)
+    deploy, run_dir = plan.deploy, plan.run_dir
+    write_deploy_file(plan)
     keys = Keys(deploy.robot, deploy.prefix)
     stop = StopFlag().install()
+    procs: Procs = []
     try:
-        if deploy.router:
-            procs.append(("router", _spawn(base + ["router", "-c", str(cfg_file)], run_dir, "router")))
-        if args.web:  # before the encoder, to see the first frames (identity: security.identities.web)
-            procs.append(("web", _spawn(base + ["web", "-c", str(cfg_file)], run_dir, "web")))
-        if args.foxglove or args.mcap:  # also before the encoder; stopped first, so it logs the memory's end state
-            fox = base + ["foxglove", "-c", str(cfg_file)] + (["--mcap", str(Path(args.mcap).resolve())]
-                                                               if args.mcap else []) + ([] if args.foxglove
-                                                                                        else ["--no-server"])
-            procs.append(("foxglove", _spawn(fox, run_dir, "foxglove")))
-        for svc in SERVICE_ORDER:
-            if svc in deploy.services:
-                procs.append((svc, _spawn(base + [svc, "-c", str(cfg_file)], run_dir, svc)))
-        if deploy.security is not None:  # secure: a TLS client of the router under security.identities.up (viewer)
-            conf = deploy_config(deploy, "up")
-            if deploy.hub and not deploy.router:
-                conf.insert_json5("connect/endpoints", "[]")  # the hub is us
-        elif attach or (deploy.zenoh.mode == "client" and not deploy.hub and not deploy.router):
-            conf = zenoh_config(deploy.zenoh)  # a client of the router the services use
-        else:
-            own = deploy.zenoh.model_copy(update={"mode": "peer"})
-            listen = deploy.hub if (deploy.hub and not deploy.router) else ["tcp/127.0.0.1:0"]
-            conf = zenoh_config(own, listen=listen)
-            if deploy.hub and not deploy.router:
-                conf.insert_json5("connect/endpoints", "[]")  # the hub is us
-        with open_session(conf, "up") as session:
-            alive: dict[str, set[str]] = {}
-            statuses: dict[str, CameraStatus] = {}
-            scored: dict[str, int] = {}  # last seq scored per camera
-            counts: dict[str, int] = {}  # frames scored per camera
+        for name, cmd in plan.launches:
+            procs.append((name, _spawn(cmd, run_dir, name)))
+        with open_session(plan.session, "up") as session:
+            alive: dict[str, set[str]] = {}  # service -> the ids of its liveliness tokens
+            progress = CameraProgress([c.name for c in deploy.cameras])
 
             def on_alive(sample: zenoh.Sample) -> None:
                 svc, ident = keys.alive_of(str(sample.key_expr))
@@ -471,15 +611,14 @@ def cmd_up(args: argparse.Namespace) -> int:
             def on_status(sample: zenoh.Sample) -> None:
                 try:
                     s = from_json(sample.payload.to_bytes(), CameraStatus)
-                    statuses[s.camera] = s
+                    progress.status(s.camera, s.state, s.last_seq)
                 except WireError:
                     pass
 
             def on_score(sample: zenoh.Sample) -> None:
                 try:
                     s = from_json(sample.payload.to_bytes(), Score)
-                    scored[s.camera] = max(scored.get(s.camera, -1), s.seq)
-                    counts[s.camera] = counts.get(s.camera, 0) + 1
+                    progress.score(s.camera, s.seq)
                 except WireError:
                     pass
 
@@ -487,80 +626,22 @@ def cmd_up(args: argparse.Namespace) -> int:
                     session.declare_subscriber(keys.status("*"), on_status),
                     session.declare_subscriber(keys.score("*"), on_score)]
             wanted = [name for name, _ in procs]
-            t0 = time.monotonic()
+            sup = Supervisor(wanted, t0=time.monotonic(), max_restarts=args.max_restarts,
+                             start_timeout=args.start_timeout, log_dir=str(run_dir),
+                             progress=progress if args.exit_when_done and deploy.cameras else None)
             print(f"ivm up: starting {', '.join(wanted)} (logs in {run_dir})", file=sys.stderr, flush=True)
-            while not all(alive.get(n) for n in wanted):
-                dead = [(n, p.returncode) for n, p in procs if p.poll() is not None]
-                if dead:
-                    name, rc = dead[0]
-                    tail = (run_dir / f"{name}.log").read_text(errors="replace").strip().splitlines()[-1:] or [""]
-                    raise RuntimeError(f"{name} exited with code {rc} while starting: {tail[0]}")
-                if time.monotonic() - t0 > args.start_timeout:
-                    missing = [n for n in wanted if not alive.get(n)]
-                    raise RuntimeError(f"{', '.join(missing)} not alive after {args.start_timeout:.0f}s "
-                                       f"(see {run_dir})")
-                if stop.wait(0.2):
-                    return 130
-            print(f"ivm up: all running on robot '{deploy.robot}' ({time.monotonic() - t0:.1f}s)")
-            for c in deploy.cameras:
-                print(f"  camera {c.name}: {c.source}")
-            print(f"  scores:  {keys.score()}   events: {keys.event()}")
-            if "ros2" in deploy.services:
-                ns = deploy.ros2.namespace.rstrip("/")
-                print(f"  ROS 2:   {ns}/<camera>/score (std_msgs/Float32), {ns}/<camera>/event (std_msgs/String)"
-                      + (f", {ns}/<camera>/heatmap/compressed (sensor_msgs/CompressedImage)"
-                         if deploy.ros2.heatmap else ""))
-            print(f"  memory:  {keys.root}/memory/<name>/<op>   ({', '.join(m.name for m in deploy.memories)})")
-            where = (f"-c {args.config} --identity viewer" if deploy.security else
-                     f"-e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}")
-            print(f"  try:     ivm watch {where}   |   ivm memory state {where}")
-            if args.web:
-                scheme = "https" if deploy.security else "http"  # a secure view: HTTPS and a login
-                print(f"  web:     {scheme}://{deploy.web.host}:{deploy.web.port}/" if deploy.web.port else
-                      f"  web:     see {run_dir}/web.log for its port")
-            if args.foxglove:
-                print(f"  foxglove: ws://{deploy.foxglove.host}:{deploy.foxglove.port}" if deploy.foxglove.port else
-                      f"  foxglove: see {run_dir}/foxglove.log for its port")
-            if args.mcap:
-                print(f"  mcap:    {args.mcap} (complete when ivm up stops)")
-            print(f"  logs:    {run_dir}   (Ctrl-C stops everything)", flush=True)
-            quiet_since: float | None = None
-            restarts: dict[str, list[float]] = {}  # when each service was restarted
-            due: dict[str, float] = {}  # a dead service's restart time (back-off)
-            while not stop.wait(0.5):
-                now = time.monotonic()
-                for name, p in procs:
-                    if p.poll() is None or name in due:
-                        continue
-                    recent = [t for t in restarts.get(name, []) if now - t < RESTART_WINDOW]
-                    if len(recent) >= args.max_restarts:
-                        print(f"ivm up: {name} exited with code {p.returncode} (see {run_dir}); "
-                              + (f"{len(recent)} restarts in {RESTART_WINDOW:.0f}s already; " if recent else "")
-                              + "stopping", file=sys.stderr, flush=True)
-                        return 1
-                    wait = min(30.0, 0.5 * 2 ** len(recent))
-                    print(f"ivm up: {name} exited with code {p.returncode} (see {run_dir}/{name}.log); restarting "
-                          f"it in {wait:.1f}s (restart {len(recent) + 1} of at most {args.max_restarts} in "
-                          f"{RESTART_WINDOW:.0f}s)", file=sys.stderr, flush=True)
-                    due[name] = now + wait
-                for name, at in list(due.items()):
-                    if now >= at:
-                        k = next(i for i, (n, _) in enumerate(procs) if n == name)
-                        procs[k] = (name, _spawn(base + [name, "-c", str(cfg_file)], run_dir, name))
-                        restarts.setdefault(name, []).append(now)
-                        del due[name]
-                        print(f"ivm up: {name} restarted", file=sys.stderr, flush=True)
-                if args.exit_when_done and deploy.cameras:
-                    done = all(c.name in statuses and statuses[c.name].state == "finished"
-                               and scored.get(c.name, -1) >= statuses[c.name].last_seq for c in deploy.cameras)
-                    finished = all(statuses.get(c.name) and statuses[c.name].state == "finished"
-                                   for c in deploy.cameras)
-                    quiet_since = (quiet_since or time.monotonic()) if finished else None
-                    if done or (quiet_since and time.monotonic() - quiet_since > 30):
-                        print("ivm up: every camera finished and was scored: " + ", ".join(
-                            f"{c.name} {counts.get(c.name, 0)} frames" for c in deploy.cameras))
-                        _print_top(session, keys)
-                        return 0
+            started = wait_started(procs, sup, stop, lambda: {n for n in wanted if alive.get(n)}, run_dir)
+            if started is None:
+                return 130
+            _print_banner(plan, args, keys, started.elapsed)
+            end = supervise(procs, sup, stop, lambda name: _spawn(plan.restart_command(name), run_dir, name),
+                            run_dir)
+            if isinstance(end, GiveUp):
+                return 1
+            if isinstance(end, Done):
+                print(end.message)
+                _print_top(session, keys)
+                return 0
             for s in subs:
                 s.undeclare()
         return 0
