@@ -23,7 +23,18 @@ from typing import TYPE_CHECKING
 from shared.config import DeployConfig, load_deploy
 from shared.security import CERT_DAYS
 
-from .supervisor import CameraProgress, Decision, Done, FleetPolicy, GiveUp, Restart, Started, StartFailed, Supervisor
+from .supervisor import (
+    CameraProgress,
+    Decision,
+    Done,
+    FleetPolicy,
+    GiveUp,
+    Policy,
+    Restart,
+    Started,
+    StartFailed,
+    Supervisor,
+)
 
 if TYPE_CHECKING:
     import zenoh
@@ -459,7 +470,7 @@ def _last_line(log: Path) -> str:
     return lines[-1] if lines else ""
 
 
-def _report_exits(procs: Procs, policy: Supervisor | FleetPolicy, t: float, log_dir: Path) -> list[Decision]:
+def _report_exits(procs: Procs, policy: Policy, t: float, log_dir: Path) -> list[Decision]:
     """Tell the policy of each process that ended since (in start order), up to the first that ends the run."""
     out: list[Decision] = []
     for name, p in procs:
@@ -488,7 +499,7 @@ def wait_started(procs: Procs, sup: Supervisor, stop: StopFlag, alive: Callable[
             return None
 
 
-def supervise(procs: Procs, policy: Supervisor | FleetPolicy, stop: StopFlag,
+def supervise(procs: Procs, policy: Policy, stop: StopFlag,
               respawn: Callable[[str], subprocess.Popen], log_dir: Path) -> GiveUp | Done | None:
     """Watch the processes every 0.5 s and do what the policy decides (restarts replace entries of ``procs``).
 
@@ -581,13 +592,41 @@ def _print_banner(plan: UpPlan, args: argparse.Namespace, keys, elapsed: float) 
     print(f"  logs:    {run_dir}   (Ctrl-C stops everything)", flush=True)
 
 
-def cmd_up(args: argparse.Namespace) -> int:
-    """``ivm up``: resolve the deployment, start its processes, wait until they are alive, then supervise them."""
+def _watch_services(session: zenoh.Session, keys, alive: dict[str, set[str]], progress: CameraProgress) -> list:
+    """Subscribe ``ivm up``'s session: liveliness tokens into ``alive`` (service -> token ids), camera statuses and
+    scores into ``progress``. Returns the subscribers."""
     import zenoh
 
+    from shared.wire import CameraStatus, Score, WireError, from_json
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        svc, ident = keys.alive_of(str(sample.key_expr))
+        ids = alive.setdefault(svc, set())
+        (ids.discard if sample.kind == zenoh.SampleKind.DELETE else ids.add)(ident)
+
+    def on_status(sample: zenoh.Sample) -> None:
+        try:
+            s = from_json(sample.payload.to_bytes(), CameraStatus)
+            progress.status(s.camera, s.state, s.last_seq)
+        except WireError:
+            pass
+
+    def on_score(sample: zenoh.Sample) -> None:
+        try:
+            s = from_json(sample.payload.to_bytes(), Score)
+            progress.score(s.camera, s.seq)
+        except WireError:
+            pass
+
+    return [session.liveliness().declare_subscriber(f"{keys.root}/alive/**", on_alive, history=True),
+            session.declare_subscriber(keys.status("*"), on_status),
+            session.declare_subscriber(keys.score("*"), on_score)]
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    """``ivm up``: resolve the deployment, start its processes, wait until they are alive, then supervise them."""
     from shared.keys import Keys
     from shared.transport import StopFlag, open_session
-    from shared.wire import CameraStatus, Score, WireError, from_json
     if args.fleet is not None:
         return fleet_up(args)
     plan = resolve_up(args)
@@ -600,31 +639,9 @@ def cmd_up(args: argparse.Namespace) -> int:
         for name, cmd in plan.launches:
             procs.append((name, _spawn(cmd, run_dir, name)))
         with open_session(plan.session, "up") as session:
-            alive: dict[str, set[str]] = {}  # service -> the ids of its liveliness tokens
+            alive: dict[str, set[str]] = {}
             progress = CameraProgress([c.name for c in deploy.cameras])
-
-            def on_alive(sample: zenoh.Sample) -> None:
-                svc, ident = keys.alive_of(str(sample.key_expr))
-                ids = alive.setdefault(svc, set())
-                (ids.discard if sample.kind == zenoh.SampleKind.DELETE else ids.add)(ident)
-
-            def on_status(sample: zenoh.Sample) -> None:
-                try:
-                    s = from_json(sample.payload.to_bytes(), CameraStatus)
-                    progress.status(s.camera, s.state, s.last_seq)
-                except WireError:
-                    pass
-
-            def on_score(sample: zenoh.Sample) -> None:
-                try:
-                    s = from_json(sample.payload.to_bytes(), Score)
-                    progress.score(s.camera, s.seq)
-                except WireError:
-                    pass
-
-            subs = [session.liveliness().declare_subscriber(f"{keys.root}/alive/**", on_alive, history=True),
-                    session.declare_subscriber(keys.status("*"), on_status),
-                    session.declare_subscriber(keys.score("*"), on_score)]
+            subs = _watch_services(session, keys, alive, progress)
             wanted = [name for name, _ in procs]
             sup = Supervisor(wanted, t0=time.monotonic(), max_restarts=args.max_restarts,
                              start_timeout=args.start_timeout, log_dir=str(run_dir),

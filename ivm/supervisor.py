@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 RESTART_WINDOW = 60.0  # ivm up restarts a service at most --max-restarts times within this many seconds
 FIRST_BACKOFF = 0.5  # seconds before the first restart; doubled for each restart in the window
@@ -76,6 +77,16 @@ class Done:
 
 
 Decision = Started | StartFailed | Backoff | Restart | GiveUp | Done
+
+
+class Policy(Protocol):
+    """What the process loop feeds: :class:`Supervisor` (``ivm up``) or :class:`FleetPolicy` (``--fleet``)."""
+
+    def handled(self, service: str) -> bool: ...
+
+    def exited(self, service: str, code: int, t: float, last_line: str = "") -> list[Decision]: ...
+
+    def tick(self, t: float, alive: Iterable[str] = ()) -> list[Decision]: ...
 
 
 @dataclass

@@ -241,3 +241,21 @@ def test_resolve_up_fails_on_a_bad_zenoh_flag_before_writing_anything(tmp_path):
     with pytest.raises(Exception, match="unknown key"):
         resolve_up(args)
     assert not (tmp_path / "r").exists()
+
+
+def test_resolve_fleet_writes_a_file_per_station_and_an_ivm_up_of_each(tmp_path):
+    from ivm.cli import build_parser
+    from ivm.services_cli import resolve_fleet
+    from shared.config import load_deploy
+    args = build_parser().parse_args(["up", "--fleet", "2", "--fleet-port", "17600", "--run-dir", str(tmp_path),
+                                      "--exit-when-done", "--max-restarts", "3"])
+    plan = resolve_fleet(args)
+    assert plan.files == [tmp_path / "base.json", tmp_path / "rover1.json", tmp_path / "rover2.json"]
+    rover2 = load_deploy(plan.files[2], environ={})
+    assert rover2.robot == "rover2" and rover2.router == ["tcp/127.0.0.1:17602"]
+    assert rover2.fleet.connect == ["tcp/127.0.0.1:17600"]  # joined to the base's router
+    up = [sys.executable, "-m", "ivm", "up", "--max-restarts", "3", "--start-timeout", "180.0"]
+    assert plan.launches == [
+        ("base", [*up, "-c", str(plan.files[0]), "--run-dir", str(tmp_path / "base")]),
+        ("rover1", [*up, "-c", str(plan.files[1]), "--run-dir", str(tmp_path / "rover1"), "--exit-when-done"]),
+        ("rover2", [*up, "-c", str(plan.files[2]), "--run-dir", str(tmp_path / "rover2"), "--exit-when-done"])]
