@@ -1,4 +1,4 @@
-"""The ``ivm`` command line: demo, run, learn-short, train-long, evaluate, experiment, bench."""
+"""The ``ivm`` command line: demo, run, learn-short, train-long, evaluate, experiment, bench, settings."""
 
 from __future__ import annotations
 
@@ -10,52 +10,7 @@ from pathlib import Path
 from shared.config import IvmConfig, load_config
 
 from .data import bundled_video
-
-
-def add_config_flags(p: argparse.ArgumentParser, with_file: bool = True) -> None:
-    g = p.add_argument_group("settings (defaults < --config file < IVM_* environment < these flags)")
-    if with_file:
-        g.add_argument("--config", help="YAML or JSON file of settings")
-    g.add_argument("--preset", choices=["local", "paper"],
-                   help="local (default): patch and motion novelty; paper: the paper's whole-frame memory")
-    g.add_argument("--write-delay", type=int, help="local: frames between reading and writing a frame (0: at once)")
-    g.add_argument("--no-motion", dest="motion", action="store_const", const=False,
-                   help="local: appearance only, no optical-flow cue")
-    g.add_argument("--patch-memory-size", type=int, help="local: cubes (patches) of the appearance memory (16384)")
-    g.add_argument("--familiar-after", type=float, help="local: frames over which a new scene or object becomes "
-                   "familiar (default 3)")
-    g.add_argument("--interest-floor", type=float, help="local: a frame is interesting only at this absolute "
-                   "score or more (default 1)")
-    g.add_argument("--pool-top", type=int, help="local: frame score = mean of the K most novel cells (default 5)")
-    g.add_argument("--motion-weight", type=float, help="local: weight of motion against appearance (default 2)")
-    g.add_argument("--map-horizon", type=int,
-                   help="local: the map shows what is new against the memory of N written frames ago (100)")
-    g.add_argument("--match", type=float, help="local: below this cosine a patch takes a free cube (default 0.9)")
-    g.add_argument("--decision", choices=["event", "rank"],
-                   help="interesting = starts a top-K event of the window (local default) or ranks top K (paper)")
-    g.add_argument("--read-rate", type=float, help="gamma_r of eq. (5) (default 5)")
-    g.add_argument("--write-rate", type=float, help="gamma_w of eq. (2) (default 5)")
-    g.add_argument("--memory-size", type=int, help="n, number of memory cubes (default 1000)")
-    g.add_argument("--cube-size", help="HxW of a memory cube, e.g. 5x5 (default: the whole feature map)")
-    g.add_argument("--cube-reduce", choices=["max", "mean"], help="frame score from its cubes (default max)")
-    g.add_argument("--input-size", type=int, help="frames resized to this square size (default 320)")
-    g.add_argument("--backbone", help="efficientnet-lite0-local (local default: blocks 4+7+10 at stride 16), "
-                   "efficientnet-lite0 (paper default), efficientnet-lite0-head or vgg16")
-    g.add_argument("--weights", help="backbone weights file (required for vgg16)")
-    g.add_argument("--model", help="a train-long model file: its encoder makes the features (the long-term stage)")
-    g.add_argument("--window", type=int, help="ranking window in frames (default 100)")
-    g.add_argument("--top-k", type=int, help="interesting = top K of the window (default 5)")
-    g.add_argument("--smoothing", type=int, help="moving-average window of scores (default 1)")
-    g.add_argument("--top-separation", type=int, help="top frames are distinct events this far apart (default 10)")
-    g.add_argument("--no-translation", dest="translation", action="store_const", const=False,
-                   help="ablation: read by plain cosine, without translation invariance")
-    g.add_argument("--no-tangent", dest="tangent", action="store_const", const=False,
-                   help="ablation: write with softmax(gamma D), eq. (9)")
-    g.add_argument("--seed", type=int, help="seed of the initial memory (default 0)")
-    g.add_argument("--device", help="cpu (default), cuda, cuda:N")
-    g.add_argument("--state-dtype", help="float32 (default), float64, float16, bfloat16")
-    g.add_argument("--batch-size", type=int, help="frames per encoder pass (default 8)")
-    g.add_argument("--stride", type=int, help="keep every stride-th frame (default 1)")
+from .settings import add_config_flags
 
 
 def add_ros_flags(p: argparse.ArgumentParser) -> None:
@@ -259,63 +214,157 @@ def cmd_experiment(args: argparse.Namespace) -> None:
     print(f"figure: {res['figure']}")
 
 
-def cmd_bench(args: argparse.Namespace) -> None:
-    if args.what == "memory":
-        from .bench_memory import main as bench_memory
-        if args.rounds < 1:
-            raise ValueError(f"bench memory: --rounds must be at least 1, got {args.rounds}")
-        bench_memory(sizes=args.sizes, steps=args.steps, as_json=args.json, oracle_max=args.oracle_max,
-                     half=not args.no_half, rounds=args.rounds, patch_sizes=args.patch_sizes)
-    elif args.what == "pipeline":
-        from .bench_pipeline import bench_pipeline, print_report
-        if args.cameras < 1 or args.seconds <= 0:
-            raise ValueError("bench pipeline: --cameras >= 1 and --seconds > 0")
-        given = {k: getattr(args, k) for k in IvmConfig.model_fields if getattr(args, k, None) is not None}
-        config_from(args)  # the settings are checked here, before anything starts
-        res = bench_pipeline(args.cameras, args.realtime, args.seconds, args.warmup, given,
-                             log=lambda m: print(m, file=sys.stderr), torch_threads=args.torch_threads,
-                             in_flight=args.in_flight, in_flight_total=args.in_flight_total)
-        if args.json:
-            print(json.dumps(res))
-        else:
-            print_report(res)
-    elif args.what == "wire":
-        from .bench_wire import main as bench_wire
-        bench_wire(frames=args.frames, link=not args.no_link, scores=not args.no_scores, as_json=args.json)
-    elif args.what == "recall":
-        from .recall import bench_recall, print_recall
-        if min(args.gaps) < 1:
-            raise ValueError(f"bench recall: --gaps must be >= 1, got {args.gaps}")
-        res = bench_recall(config_from(args), args.gaps, Path(args.ped2) if args.ped2 else None)
-        print(json.dumps(res) if args.json else print_recall(res))
-    elif args.what == "paste":
-        from .paste import bench_paste
-        if not args.root:
-            raise ValueError("bench paste: give the BASE clip (a video or image folder of one scene)")
-        res = bench_paste(args.root, config_from(args), crop_from=args.crop_from, crop_frame=args.crop_frame,
-                          crop_box=tuple(args.crop_box), learn=args.learn, start=args.start, moving=args.moving,
-                          still=args.still, limit=args.limit)
-        res.pop("scores")
-        print(json.dumps(res) if args.json else
-              f"pasted object, frames {res['first']}..{res['last']}: AUC-OP {res['auc_op']} (delta 1, 2, 4); map peak "
-              f"on the object {res['peak_on_object']:.0%} (moving {res['peak_on_object_moving']:.0%}, still "
-              f"{res['peak_on_object_still']:.0%}); entry flagged within 3 frames: {res['entry_flagged_within_3']}; "
-              f"flagged frames {res['flagged']}")
+def cmd_bench_memory(args: argparse.Namespace) -> None:
+    from .bench.memory import main as bench_memory
+    if args.rounds < 1:
+        raise ValueError(f"bench memory: --rounds must be at least 1, got {args.rounds}")
+    bench_memory(sizes=args.sizes, steps=args.steps, as_json=args.json, oracle_max=args.oracle_max,
+                 half=not args.no_half, rounds=args.rounds, patch_sizes=args.patch_sizes)
+
+
+def cmd_bench_pipeline(args: argparse.Namespace) -> None:
+    from .bench.pipeline import bench_pipeline, print_report
+    if args.cameras < 1 or args.seconds <= 0:
+        raise ValueError("bench pipeline: --cameras >= 1 and --seconds > 0")
+    given = {k: getattr(args, k) for k in IvmConfig.model_fields if getattr(args, k, None) is not None}
+    config_from(args)  # the settings are checked here, before anything starts
+    res = bench_pipeline(args.cameras, args.realtime, args.seconds, args.warmup, given,
+                         log=lambda m: print(m, file=sys.stderr), torch_threads=args.torch_threads,
+                         in_flight=args.in_flight, in_flight_total=args.in_flight_total)
+    if args.json:
+        print(json.dumps(res))
     else:
-        if not args.root:
-            raise ValueError("bench ucsd: give the dataset ROOT (training/NN/*.jpg, testing/NN/*.jpg, labels)")
-        from .ucsd import bench_ucsd
-        cfg = config_from(args)
-        res = bench_ucsd(Path(args.root), cfg, train_stride=args.train_stride, continue_memory=args.continue_memory,
-                         epochs=args.epochs)
-        if args.json:
-            print(json.dumps(res))
-        else:
-            print(f"UCSD frame-level ROC AUC: {100 * res['auc']:.1f} (pooled over {res['frames']} test frames; "
-                  f"each clip {res['clip_start']})")
-            for k, v in res["clips"].items():
-                print(f"  clip {k}: {100 * v:.1f}" if v is not None else f"  clip {k}: n/a (one class only)")
-            print("published Ped2 frame AUC: MemAE 94.1, future-frame prediction 95.4, MNAD 97.0")
+        print_report(res)
+
+
+def cmd_bench_wire(args: argparse.Namespace) -> None:
+    from .bench.wire import main as bench_wire
+    bench_wire(frames=args.frames, link=not args.no_link, scores=not args.no_scores, as_json=args.json)
+
+
+def cmd_bench_recall(args: argparse.Namespace) -> None:
+    from .bench.recall import bench_recall, print_recall
+    if min(args.gaps) < 1:
+        raise ValueError(f"bench recall: --gaps must be >= 1, got {args.gaps}")
+    res = bench_recall(config_from(args), args.gaps, Path(args.ped2) if args.ped2 else None)
+    print(json.dumps(res) if args.json else print_recall(res))
+
+
+def cmd_bench_paste(args: argparse.Namespace) -> None:
+    from .bench.paste import bench_paste
+    if not args.root:
+        raise ValueError("bench paste: give the BASE clip (a video or image folder of one scene)")
+    res = bench_paste(args.root, config_from(args), crop_from=args.crop_from, crop_frame=args.crop_frame,
+                      crop_box=tuple(args.crop_box), learn=args.learn, start=args.start, moving=args.moving,
+                      still=args.still, limit=args.limit)
+    res.pop("scores")
+    print(json.dumps(res) if args.json else
+          f"pasted object, frames {res['first']}..{res['last']}: AUC-OP {res['auc_op']} (delta 1, 2, 4); map peak "
+          f"on the object {res['peak_on_object']:.0%} (moving {res['peak_on_object_moving']:.0%}, still "
+          f"{res['peak_on_object_still']:.0%}); entry flagged within 3 frames: {res['entry_flagged_within_3']}; "
+          f"flagged frames {res['flagged']}")
+
+
+def cmd_bench_ucsd(args: argparse.Namespace) -> None:
+    if not args.root:
+        raise ValueError("bench ucsd: give the dataset ROOT (training/NN/*.jpg, testing/NN/*.jpg, labels)")
+    from .bench.ucsd import bench_ucsd
+    cfg = config_from(args)
+    res = bench_ucsd(Path(args.root), cfg, train_stride=args.train_stride, continue_memory=args.continue_memory,
+                     epochs=args.epochs)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"UCSD frame-level ROC AUC: {100 * res['auc']:.1f} (pooled over {res['frames']} test frames; "
+              f"each clip {res['clip_start']})")
+        for k, v in res["clips"].items():
+            print(f"  clip {k}: {100 * v:.1f}" if v is not None else f"  clip {k}: n/a (one class only)")
+        print("published Ped2 frame AUC: MemAE 94.1, future-frame prediction 95.4, MNAD 97.0")
+
+
+def cmd_settings(args: argparse.Namespace) -> None:
+    from .settings import settings_markdown, settings_text
+    print(settings_markdown() if args.markdown else settings_text(), end="")
+
+
+JSON_HELP = "print the results as JSON"
+
+
+def add_bench_parsers(sub: argparse._SubParsersAction) -> None:
+    """``ivm bench NAME``: one parser per benchmark, each with its own flags (and the settings where it uses them)."""
+    b = sub.add_parser("bench", help="benchmarks: memory speed, UCSD frame AUC, a pasted object's localisation, "
+                       "the services under load, bytes on a camera board's link")
+    kinds = b.add_subparsers(dest="what", required=True)
+
+    m = kinds.add_parser("memory", help="the memory's speed and footprint against the plain equations")
+    m.add_argument("--json", action="store_true", help=JSON_HELP)
+    m.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 2000, 5000],
+                   help="n values (default 100 1000 2000 5000)")
+    m.add_argument("--steps", type=int, default=130,
+                   help="timed steps per figure (>= 128: folds included; default 130)")
+    m.add_argument("--no-half", action="store_true", help="skip the half-precision accuracy run")
+    m.add_argument("--patch-sizes", type=int, nargs="*", default=[4096, 8192],
+                   help="appearance patch memory sizes of the local mode to time (none: skip; default "
+                   "4096 8192)")
+    m.add_argument("--oracle-max", type=int, default=2000, help="skip the slow oracle above this n (default 2000)")
+    m.add_argument("--rounds", type=int, default=1,
+                   help="run the two implementations in turn this many times (medians; a shared host drifts; "
+                   "default 1)")
+    m.set_defaults(func=cmd_bench_memory)
+
+    u = kinds.add_parser("ucsd", help="frame-level ROC AUC on a UCSD-layout dataset")
+    u.add_argument("root", nargs="?", help="the dataset root (training/NN/*.jpg, testing/NN/*.jpg, labels)")
+    u.add_argument("--json", action="store_true", help=JSON_HELP)
+    u.add_argument("--train-stride", type=int, default=1, help="use every k-th training frame (default 1)")
+    u.add_argument("--continue-memory", action="store_true", help="each test clip continues the memory")
+    u.add_argument("--epochs", type=int, default=1, help="short-term epochs (default 1)")
+    add_config_flags(u)
+    u.set_defaults(func=cmd_bench_ucsd)
+
+    a = kinds.add_parser("paste", help="a real object pasted into a real clip: AUC-OP and where the map peaks")
+    a.add_argument("root", nargs="?", help="the base clip (video or image folder)")
+    a.add_argument("--json", action="store_true", help=JSON_HELP)
+    a.add_argument("--crop-from", help="the video the object is cut from (default: the bundled bikes.mp4)")
+    a.add_argument("--crop-frame", type=int, default=215, help="its frame (default 215)")
+    a.add_argument("--crop-box", type=int, nargs=4, default=[140, 130, 200, 190], metavar=("X0", "Y0", "X1", "Y1"),
+                   help="the crop in that frame at the input size (default 140 130 200 190)")
+    a.add_argument("--learn", help="short-term learning on this clip of the same site first")
+    a.add_argument("--start", type=int, default=40, help="first pasted frame (default 40)")
+    a.add_argument("--moving", type=int, default=30, help="frames moving across (default 30)")
+    a.add_argument("--still", type=int, default=30, help="frames standing still after (default 30)")
+    a.add_argument("--limit", type=int, default=130, help="frames of the base clip used (default 130)")
+    add_config_flags(a)
+    a.set_defaults(func=cmd_bench_paste)
+
+    p = kinds.add_parser("pipeline", help="the services under load: frames per second, latency, drops, memory")
+    p.add_argument("--json", action="store_true", help=JSON_HELP)
+    p.add_argument("--cameras", type=int, default=1, help="cameras playing the bundled clip (default 1)")
+    p.add_argument("--realtime", action="store_true", help="play at the clip's rate (default: as fast as the "
+                   "encoder takes frames)")
+    p.add_argument("--seconds", type=float, default=60.0, help="seconds measured (default 60)")
+    p.add_argument("--torch-threads", type=int, default=0, help="torch threads per service (0: default)")
+    p.add_argument("--in-flight", type=int, default=None, help="the encoder's encoder.in_flight "
+                   "(default: the setting's default)")
+    p.add_argument("--in-flight-total", type=int, default=None, help="the encoder's encoder.in_flight_total "
+                   "(default: the setting's default)")
+    p.add_argument("--warmup", type=float, default=15.0, help="seconds before measuring (default 15)")
+    add_config_flags(p)
+    p.set_defaults(func=cmd_bench_pipeline)
+
+    w = kinds.add_parser("wire", help="bytes per frame on a camera board's link (root), float16's effect on scores")
+    w.add_argument("--json", action="store_true", help=JSON_HELP)
+    w.add_argument("--frames", type=int, default=60, help="frames streamed per case (default 60)")
+    w.add_argument("--no-link", action="store_true", help="skip the bytes on the link (needs root)")
+    w.add_argument("--no-scores", action="store_true", help="skip the float16 effect on the scores")
+    w.set_defaults(func=cmd_bench_wire)
+
+    r = kinds.add_parser("recall", help="memorability: a scene and objects that return, interest that fades")
+    r.add_argument("--json", action="store_true", help=JSON_HELP)
+    r.add_argument("--gaps", type=int, nargs="+", default=[250, 1000],
+                   help="frames of other content before the scene returns (default 250 1000)")
+    r.add_argument("--ped2", help="a UCSD Ped2 root whose clips add other content (for long gaps)")
+    add_config_flags(r)
+    r.set_defaults(func=cmd_bench_recall)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -383,49 +432,11 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--out", help="PNG file (default out/experiment-NAME.png)")
     x.set_defaults(func=cmd_experiment)
 
-    b = sub.add_parser("bench", help="benchmarks: memory speed, UCSD frame AUC, a pasted object's localisation, "
-                       "the services under load, bytes on a camera board's link")
-    b.add_argument("what", choices=["memory", "ucsd", "paste", "pipeline", "wire", "recall"])
-    b.add_argument("root", nargs="?", help="ucsd: dataset root; paste: the base clip (video or image folder)")
-    b.add_argument("--json", action="store_true")
-    b.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 2000, 5000], help="memory: n values")
-    b.add_argument("--steps", type=int, default=130, help="memory: timed steps per figure (>= 128: folds included)")
-    b.add_argument("--no-half", action="store_true", help="memory: skip the half-precision accuracy run")
-    b.add_argument("--patch-sizes", type=int, nargs="*", default=[4096, 8192],
-                   help="memory: appearance patch memory sizes of the local mode to time (none: skip)")
-    b.add_argument("--oracle-max", type=int, default=2000, help="memory: skip the slow oracle above this n")
-    b.add_argument("--rounds", type=int, default=1,
-                   help="memory: run the two implementations in turn this many times (medians; a shared host drifts)")
-    b.add_argument("--train-stride", type=int, default=1, help="ucsd: use every k-th training frame")
-    b.add_argument("--continue-memory", action="store_true", help="ucsd: each test clip continues the memory")
-    b.add_argument("--epochs", type=int, default=1, help="ucsd: short-term epochs")
-    b.add_argument("--cameras", type=int, default=1, help="pipeline: cameras playing the bundled clip (default 1)")
-    b.add_argument("--realtime", action="store_true", help="pipeline: play at the clip's rate (default: as fast "
-                   "as the encoder takes frames)")
-    b.add_argument("--seconds", type=float, default=60.0, help="pipeline: seconds measured (default 60)")
-    b.add_argument("--torch-threads", type=int, default=0, help="pipeline: torch threads per service (0: default)")
-    b.add_argument("--in-flight", type=int, default=None, help="pipeline: the encoder's encoder.in_flight "
-                   "(default: the setting's default)")
-    b.add_argument("--in-flight-total", type=int, default=None, help="pipeline: the encoder's "
-                   "encoder.in_flight_total (default: the setting's default)")
-    b.add_argument("--warmup", type=float, default=15.0, help="pipeline: seconds before measuring (default 15)")
-    b.add_argument("--frames", type=int, default=60, help="wire: frames streamed per case (default 60)")
-    b.add_argument("--no-link", action="store_true", help="wire: skip the bytes on the link (needs root)")
-    b.add_argument("--no-scores", action="store_true", help="wire: skip the float16 effect on the scores")
-    b.add_argument("--crop-from", help="paste: the video the object is cut from (default: the bundled bikes.mp4)")
-    b.add_argument("--crop-frame", type=int, default=215, help="paste: its frame (default 215)")
-    b.add_argument("--crop-box", type=int, nargs=4, default=[140, 130, 200, 190], metavar=("X0", "Y0", "X1", "Y1"),
-                   help="paste: the crop in that frame at the input size (default 140 130 200 190)")
-    b.add_argument("--learn", help="paste: short-term learning on this clip of the same site first")
-    b.add_argument("--start", type=int, default=40, help="paste: first pasted frame (default 40)")
-    b.add_argument("--moving", type=int, default=30, help="paste: frames moving across (default 30)")
-    b.add_argument("--still", type=int, default=30, help="paste: frames standing still after (default 30)")
-    b.add_argument("--limit", type=int, default=130, help="paste: frames of the base clip used (default 130)")
-    b.add_argument("--gaps", type=int, nargs="+", default=[250, 1000],
-                   help="recall: frames of other content before the scene returns (default 250 1000)")
-    b.add_argument("--ped2", help="recall: a UCSD Ped2 root whose clips add other content (for long gaps)")
-    add_config_flags(b)
-    b.set_defaults(func=cmd_bench)
+    add_bench_parsers(sub)
+
+    g = sub.add_parser("settings", help="every setting: its default, flag and meaning")
+    g.add_argument("--markdown", action="store_true", help="as the README's settings table")
+    g.set_defaults(func=cmd_settings)
 
     from .services_cli import add_service_parsers
     add_service_parsers(sub, lambda q: add_config_flags(q, with_file=False))

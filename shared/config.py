@@ -48,53 +48,66 @@ class IvmConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
-    preset: Literal["local", "paper"] = Field("local", description="local: patch and motion novelty (default); "
-                                              "paper: the paper's whole-frame memory")
-    mode: Literal["local", "paper"] = Field("local", description="local: patch memories; paper: whole-frame cubes")
-    motion: bool = Field(True, description="local mode: motion (optical flow) as a second cue")
-    write_delay: int = Field(0, ge=0, le=100_000, description="local mode: a frame is written this many frames "
-                             "after it is read (the time scale on which interest fades; 0: at once)")
-    patch_memory_size: int = Field(16384, ge=16, le=1_000_000, description="local mode: cubes of the appearance "
-                                   "memory (one patch each)")
-    motion_memory_size: int = Field(2048, ge=16, le=1_000_000, description="local mode: cubes of the motion memory")
-    match: float = Field(0.9, ge=-1, le=1, description="local mode: a patch less similar than this to every "
+    # Each description is the one text of a setting: `ivm --help` shows it with the default (ivm/settings.py
+    # makes the flags from these fields), and the README's settings table is generated from it.
+    preset: Literal["local", "paper"] = Field("local", description="local: patch and motion novelty; paper: the "
+                                              "paper's whole-frame memory (each sets mode, backbone, motion, "
+                                              "write_delay, decision and interest_floor unless they are given)")
+    mode: Literal["local", "paper"] = Field("local", description="local: patch memories; paper: whole-frame cubes "
+                                            "(set by the preset)")
+    motion: bool = Field(True, description="local: optical-flow motion as a second cue beside appearance")
+    write_delay: int = Field(0, ge=0, le=100_000, description="local: frames between reading and writing a frame "
+                             "(the time scale on which interest fades; 0: at once)")
+    patch_memory_size: int = Field(16384, ge=16, le=1_000_000, description="local: cubes (patches) of the "
+                                   "appearance memory")
+    motion_memory_size: int = Field(2048, ge=16, le=1_000_000, description="local: cubes of the motion memory")
+    match: float = Field(0.9, ge=-1, le=1, description="local: a patch less similar (cosine) than this to every "
                          "stored one takes a free cube")
-    familiar_after: float = Field(3.0, ge=1, le=10_000, description="local mode: a new patch becomes familiar "
-                                  "over this many frames it is seen in (interest in a new scene or object fades over "
-                                  "them)")
-    pool_top: int = Field(5, ge=1, description="local mode: a frame's score is the mean of its K most novel cells")
-    motion_weight: float = Field(2.0, ge=0, le=100, description="local mode: weight of the motion cue's scaled "
-                                 "novelty against appearance's (1)")
-    map_horizon: int = Field(100, ge=0, le=100_000, description="local mode: the map shows what is new against the "
-                             "memory as it was this many written frames ago (0: the score's own map)")
-    interest_floor: float | None = Field(1.0, ge=-1e6, le=1e6, description="an online decision also needs a score "
-                                         "of at least this (local mode's absolute scale: 1 = one region as new as an "
-                                         "unseen patch); none: the window's rank alone (paper preset)")
-    decision: Literal["event", "rank"] = Field("event", description="event: a frame that starts one of the window's "
-                                               "top-K distinct events; rank: a frame in the window's top K")
+    familiar_after: float = Field(3.0, ge=1, le=10_000, description="local: frames over which a new scene or "
+                                  "object becomes familiar")
+    pool_top: int = Field(5, ge=1, description="local: frame score = mean of the K most novel cells")
+    motion_weight: float = Field(2.0, ge=0, le=100, description="local: weight of motion's novelty against "
+                                 "appearance's (1)")
+    map_horizon: int = Field(100, ge=0, le=100_000, description="local: the map shows what is new against the "
+                             "memory of N written frames ago (0: the score's own map)")
+    interest_floor: float | None = Field(1.0, ge=-1e6, le=1e6, description="a frame is interesting only at this "
+                                         "absolute score or more (local scale: 1 = one region as new as an unseen "
+                                         "patch); none: the window's rank alone")
+    decision: Literal["event", "rank"] = Field("event", description="interesting = starts one of the window's "
+                                               "top-K distinct events (event) or ranks in its top K (rank)")
     read_rate: float = Field(5.0, gt=0, le=MAX_RATE, description="gamma_r, reading rate of eq. (5)")
     write_rate: float = Field(5.0, gt=0, le=MAX_RATE, description="gamma_w, writing rate of eq. (2)")
-    memory_size: int = Field(1000, ge=1, description="n, number of memory cubes")
-    cube_size: tuple[int, int] | None = Field(None, description="(h, w) of a cube; None: the whole feature map")
-    cube_reduce: Literal["max", "mean"] = Field("max", description="how a frame's score combines its cubes")
-    input_size: int = Field(320, ge=32, description="frames are resized to input_size x input_size")
-    backbone: Literal["efficientnet-lite0-local", "efficientnet-lite0", "efficientnet-lite0-head", "vgg16"] = \
-        "efficientnet-lite0-local"
+    memory_size: int = Field(1000, ge=1, description="paper: n, number of memory cubes")
+    cube_size: tuple[int, int] | None = Field(None, description="paper: HxW of a memory cube, e.g. 5x5 (none: the "
+                                              "whole feature map)")
+    cube_reduce: Literal["max", "mean"] = Field("max", description="paper: frame score from its cubes' scores")
+    input_size: int = Field(320, ge=32, description="frames resized to this square size (320: 10x10 "
+                          "features, 20x20 patches in local mode)")
+    backbone: Literal["efficientnet-lite0-local", "efficientnet-lite0", "efficientnet-lite0-head", "vgg16"] = Field(
+        "efficientnet-lite0-local", description="efficientnet-lite0-local: blocks 4+7+10 at stride 16 (232 x 20 x "
+        "20 at 320 px); efficientnet-lite0: its last block (320 channels); efficientnet-lite0-head: 1280 channels; "
+        "vgg16: the paper's (needs weights)")
     weights: str | None = Field(None, description="backbone weights file (required for vgg16)")
-    model: str | None = Field(None, description="a train-long model file: its encoder makes the features online "
-                              "(and its decoder reports learn-short's reconstruction loss)")
-    window: int = Field(100, ge=1, description="n of the sliding ranking window (frames)")
-    top_k: int = Field(5, ge=1, description="a frame is interesting if in the top K of the window")
-    smoothing: int = Field(1, ge=1, description="moving-average window of the scores (1: none)")
-    top_separation: int = Field(10, ge=0, description="top frames so far are distinct events this many frames apart")
-    translation: bool = Field(True, description="read with translation invariance (False: plain cosine)")
-    tangent: bool = Field(True, description="write with the tangent (False: softmax(gamma D), eq. 9)")
-    seed: int = Field(0, ge=0, le=MAX_SEED)
-    device: str = "cpu"
-    state_dtype: Literal["float32", "float64", "float16", "bfloat16"] = "float32"
+    model: str | None = Field(None, description="a train-long model file: its encoder makes the features (the "
+                              "long-term stage; its decoder reports learn-short's reconstruction loss)")
+    window: int = Field(100, ge=1, description="ranking window in frames")
+    top_k: int = Field(5, ge=1, description="interesting = top K of the window")
+    smoothing: int = Field(1, ge=1, description="moving-average window of scores (1: none)")
+    top_separation: int = Field(10, ge=0, description="top frames are distinct events this many frames apart")
+    translation: bool = Field(True, description="paper: read with translation invariance (off, an ablation: "
+                              "plain cosine)")
+    tangent: bool = Field(True, description="write with the tangent, eq. (2) (off, an ablation: softmax(gamma D), "
+                          "eq. (9))")
+    seed: int = Field(0, ge=0, le=MAX_SEED, description="seed of the initial memory")
+    device: str = Field("cpu", description="cpu, cuda, cuda:N or mps")
+    state_dtype: Literal["float32", "float64", "float16", "bfloat16"] = Field("float32", description="paper: the "
+                                                                              "memory state's dtype (products "
+                                                                              "accumulated in float32; the local "
+                                                                              "patch memories are float32)")
     wire_dtype: Literal["float32", "float16"] = Field("float32", description="the features' dtype on the wire "
-                                                      "(float16: half the bytes; the memory computes in float32)")
-    batch_size: int = Field(8, ge=1, description="frames per encoder forward pass")
+                                                      "(float16: half a camera board's bytes; the memory computes "
+                                                      "in float32)")
+    batch_size: int = Field(8, ge=1, description="frames per encoder pass")
     stride: int = Field(1, ge=1, description="keep every stride-th frame of the source")
 
     @model_validator(mode="before")
@@ -355,7 +368,8 @@ class FoxgloveSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     host: str = Field("127.0.0.1", description="the Foxglove WebSocket server listens here (loopback by default)")
-    port: int = Field(8765, ge=0, le=65535, description="its port (Foxglove's default 8765; 0: any free one)")
+    port: int = Field(8765, ge=0, le=65535, description="the Foxglove WebSocket server's port (Foxglove's default "
+                      "8765; 0: any free one)")
     backlog: int = Field(64, ge=1, le=100_000, description="messages queued per Foxglove client; a slow client "
                          "loses the oldest beyond this, and slows nothing")
     frame_width: int = Field(640, ge=32, le=4096, description="ivm run --mcap: frames are recorded at most this wide")

@@ -82,7 +82,7 @@ def test_the_memory_never_writes_a_frame_twice_and_says_where_each_stream_stands
 
 
 def test_float16_features_on_the_wire_are_computed_on_in_float32_and_halve_the_bytes():
-    from ivm.bench_wire import payload_bytes
+    from ivm.bench.wire import payload_bytes
     from shared.wire import decode, encode
     node = MemoryNode(MemorySettings(name="m"), IvmConfig(preset="paper", memory_size=10), 8, (2, 2), backbone="b")
     x = np.random.default_rng(0).random((8, 2, 2)).astype(np.float32) * 6
@@ -273,7 +273,7 @@ def test_faults_with_the_stream_running(robot):
     assert front["frames"] == len(scored["front"]) + front["dropped_frames"] + front["lost_frames"], front
     assert front["lost_frames"] >= CUT * 25 / LIVE_STRIDE / 2  # most of the 10 s, at 5 fps
     # the features crossed board 2's link (no shared memory between boards): at least one payload per frame
-    from ivm.bench_wire import payload_bytes
+    from ivm.bench.wire import payload_bytes
     assert boards.counters(2)[0] >= REAR_LIMIT * payload_bytes("paper", "float32")
     # the memory: as many writes as frames scored, none twice, none made up
     assert state.writes == state.frames == sum(len(v) for v in scored.values())

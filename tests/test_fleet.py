@@ -147,7 +147,7 @@ def test_an_event_carries_a_bounded_picture_of_its_frame(bikes):
 @pytest.fixture(scope="module")
 def drive(bikes):
     """One real drive: bikes.mp4's first frames at 160 px, robot A, B alone and B with A's memory merged."""
-    from ivm.bench_merge import merge_figures
+    from ivm.bench.merge import merge_figures
     torch.set_num_threads(2)
     return merge_figures(bikes, SIZE, limit=LIMIT)
 
@@ -179,7 +179,7 @@ def test_a_peer_memory_merges_through_the_write_path_and_refuses_another_encoder
 
 
 def test_ivm_memory_merge_fetches_a_peer_memory_over_the_fleet_routers(drive, tmp_path):
-    from ivm.bench_pipeline import free_port
+    from ivm.netutil import free_port
     from services.memory.service import main as memory_main
     from shared.config import DeployConfig
     from shared.transport import StopFlag, deploy_config, open_session
@@ -355,7 +355,7 @@ def test_in_a_secure_fleet_a_robot_sends_only_under_its_own_key_and_the_base_ope
     """Three TLS routers (the base's, rover1's, rover2's) with the fleet's access control: rover1's
     identity may send its own events but not publish or reset under rover2's key; the base's operator
     resets rover2's memory through the routers; rover1's own operator may not."""
-    from ivm.bench_pipeline import free_port
+    from ivm.netutil import free_port
     from shared.certs import make_certs
     from shared.config import DeployConfig
     from shared.transport import NoReply, deploy_config, get, open_session
@@ -457,7 +457,7 @@ def test_the_base_shows_the_whole_fleet_in_ivm_watch_and_ivm_web(tmp_path):
     import urllib.error
     import urllib.request
 
-    from ivm.bench_pipeline import free_port
+    from ivm.netutil import free_port
     from services.fleet.service import base_main
     from shared.config import DeployConfig
     from shared.transport import RemoteError, StopFlag, deploy_config, get, open_session
@@ -536,7 +536,7 @@ def test_ivm_up_fleet_stands_up_a_base_and_a_robot_whose_events_reach_the_base(t
         assert ok
         cv2.imwrite(str(clip / f"{i:03d}.png"), bgr)
     cap.release()
-    from ivm.bench_pipeline import free_port
+    from ivm.netutil import free_port
     port = free_port()
     out = subprocess.run([sys.executable, "-m", "ivm", "up", "--fleet", "1", "--exit-when-done", "--input-size", "160",
                           "--camera", f"front={clip}", "--fleet-port", str(port), "--run-dir", str(tmp_path / "run")],

@@ -22,7 +22,7 @@ import yaml
 import zenoh
 from mcap.reader import make_reader
 
-from ivm.bench_pipeline import free_port
+from ivm.netutil import free_port
 from shared.config import ZenohSettings
 from shared.keys import Keys
 from shared.transport import zenoh_config

@@ -152,7 +152,7 @@ def bikes_frames(bikes):
 
 
 def test_a_still_real_scene_stays_quiet_and_a_pasted_object_is_found(bikes_frames):
-    from ivm.paste import evaluate_case, pasted_case
+    from ivm.bench.paste import evaluate_case, pasted_case
     scene = [bikes_frames[100]] * 60  # a camera standing still on a real scene
     crop = bikes_frames[215][130:190, 140:200]  # a real patch of another shot
     case = pasted_case(scene, crop, start=30, moving=20, still=10)
@@ -225,7 +225,7 @@ def lite0_local():
 
 
 def test_a_route_driven_again_flags_almost_nothing_while_what_is_new_on_it_is_flagged(lite0_local):
-    from ivm.recall import route_case
+    from ivm.bench.recall import route_case
     r = route_case(IvmConfig(), lite0_local, log=lambda m: None)
     assert r["new_object_pass2_flagged"] and r["new_object_pass3_flagged"], r
     assert r["flags_per_pass"][1] <= 5 and r["flags_per_pass"][2] <= 5, r  # the objects' entries and little else
@@ -234,7 +234,7 @@ def test_a_route_driven_again_flags_almost_nothing_while_what_is_new_on_it_is_fl
 
 
 def test_the_second_and_third_frames_of_a_new_scene_outrank_the_familiar_frames_before_it(lite0_local):
-    from ivm.recall import onset_case
+    from ivm.bench.recall import onset_case
     o = onset_case(IvmConfig(), lite0_local, log=lambda m: None)
     # a new scene stays interesting beyond its first frame: among the familiar (unlabelled) frames of the 60
     # before, its 1st and 2nd frames rank first or second, its 3rd (fading) still in the top third

@@ -24,7 +24,7 @@ import yaml
 import zenoh
 from zenoh.ext import Int64, z_serialize
 
-from ivm.bench_pipeline import free_port
+from ivm.netutil import free_port
 from services.encoder.sources import FrameSource, SourceError, resize
 from shared import ros2
 from shared.config import ZenohSettings, load_deploy

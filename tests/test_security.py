@@ -22,7 +22,7 @@ from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from ivm.bench_pipeline import free_port
+from ivm.netutil import free_port
 from shared.certs import make_certs
 from shared.config import ConfigError, ZenohSettings, load_deploy
 from shared.keys import Keys

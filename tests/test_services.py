@@ -22,7 +22,7 @@ import torch
 import yaml
 import zenoh
 
-from ivm.bench_pipeline import free_port
+from ivm.netutil import free_port
 from ivm.services_cli import stop_processes
 from services.memory import VisualMemory
 from shared.config import ZenohSettings
@@ -345,7 +345,7 @@ def test_a_bounded_fuzz_run_changes_nothing_and_every_service_keeps_answering(st
 def test_large_refused_payloads_leave_no_memory_behind(streamed):
     """40 MB publications on the memory's and the scorer's keys are refused (the memory before copying
     them, the scorer's transport before allocating them); neither service's RSS stays up."""
-    from ivm.bench_pipeline import _rss_mb, _service_pids
+    from ivm.bench.pipeline import _rss_mb, _service_pids
     session, keys = streamed["session"], streamed["keys"]
     pids = _service_pids(streamed["tmp"] / "run")
     before = {svc: _rss_mb(pids[svc]) for svc in ("memory", "scorer")}

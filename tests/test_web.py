@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 import yaml
 
-from ivm.bench_pipeline import free_port
+from ivm.netutil import free_port
 from ivm.web.state import PENDING, WebState
 from shared.overlay import check_map, compose
 from shared.wire import Event, MemoryState, Preview, Score

@@ -1,4 +1,4 @@
-"""``ivm bench memory``: the plain equations against the production memory, c=512, 10x10.
+"""A benchmark, run as ``ivm bench memory``: the plain equations against the production memory, c=512, 10x10.
 
 Each (implementation, n) runs in its own process so that its peak RSS is its own.  The
 workload: a memory of noisy copies of 50 random "scenes" and a stream of noisy, shifted
@@ -184,7 +184,7 @@ def _steal(before: list[int] | None, after: list[int] | None) -> float | None:
 
 
 def _child(impl: str, n: int, steps: int) -> dict:
-    cmd = [sys.executable, "-m", "ivm.bench_memory", impl, str(n), str(steps)]
+    cmd = [sys.executable, "-m", "ivm.bench.memory", impl, str(n), str(steps)]
     t0 = _cpu_times()
     res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "2"})
     if res.returncode:
@@ -274,7 +274,7 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False,
               "c_h_w": [C, H, W], "bandwidth": bw, "rows": rows}
     if half:
         print("  half precision ...", file=sys.stderr, flush=True)
-        cmd = [sys.executable, "-m", "ivm.bench_memory", "half", "1000", "60"]
+        cmd = [sys.executable, "-m", "ivm.bench.memory", "half", "1000", "60"]
         res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "2"})
         if res.returncode:
             raise RuntimeError(f"bench half precision failed: {res.stderr.strip().splitlines()[-1:]}")

@@ -1,4 +1,5 @@
-"""A localisation case built from real video: a real object pasted into a real clip, with its box.
+"""A benchmark, run as ``ivm bench paste BASE``: a localisation case built from real video, a real object pasted
+into a real clip, with its box.
 
 The object is a crop of one frame of another clip (another shot of another video); it enters
 at ``start``, moves across the frame for ``moving`` frames, then stays still for ``still``
@@ -110,7 +111,7 @@ def bench_paste(base: str, cfg: IvmConfig, crop_from: str | None = None, crop_fr
     """``ivm bench paste``: build the case from files and evaluate it."""
     from services.encoder import FrameSource
 
-    from .data import bundled_video
+    from ..data import bundled_video
     frames = [f for _, f in FrameSource(base, cfg.input_size, limit=limit)]
     if len(frames) < start + 2:
         raise ValueError(f"bench paste: {base} has {len(frames)} frames, fewer than the start {start} + 2")

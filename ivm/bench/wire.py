@@ -1,4 +1,5 @@
-"""``ivm bench wire``: the bytes a camera board sends per frame, and what a float16 wire does to the scores.
+"""A benchmark, run as ``ivm bench wire``: the bytes a camera board sends per frame, and what a float16 wire does
+to the scores.
 
 Two parts:
 
@@ -24,7 +25,7 @@ from tempfile import mkdtemp
 
 import numpy as np
 
-from .data import bundled_video
+from ..data import bundled_video
 
 CASES = [("local", "float32"), ("local", "float16"), ("paper", "float32"), ("paper", "float16")]
 CLIP_FPS = 25.0
@@ -45,7 +46,7 @@ def payload_bytes(preset: str, wire_dtype: str) -> int:
 
 def measure_link(frames: int = 60, log=print) -> list[dict]:
     """Bytes on the camera board's link per frame, for each (preset, wire dtype) of ``CASES``."""
-    from .boards import Boards, board_configs, unavailable
+    from ..boards import Boards, board_configs, unavailable
     why = unavailable()
     if why:
         raise RuntimeError(f"bench wire: the link part needs network namespaces ({why}); --no-link skips it")
@@ -97,7 +98,7 @@ def score_effect(log=print) -> list[dict]:
     from services.scorer.ranking import StreamRanker
     from shared.config import IvmConfig
 
-    from .pipeline import OnlineScorer, build_memory, encode_source
+    from ..pipeline import OnlineScorer, build_memory, encode_source
     out = []
     for preset in ("local", "paper"):
         cfg = IvmConfig(preset=preset)

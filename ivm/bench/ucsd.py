@@ -1,4 +1,5 @@
-"""Frame-level ROC AUC on a UCSD-layout anomaly dataset (e.g. UCSD Ped2).
+"""A benchmark, run as ``ivm bench ucsd ROOT``: frame-level ROC AUC on a UCSD-layout anomaly dataset (e.g. UCSD
+Ped2).
 
 Layout: ``ROOT/training/NN/*.jpg`` (normal clips), ``ROOT/testing/NN/*.jpg`` and frame labels
 ``ROOT/frame_labels_*.npy`` (shape (1, total test frames), 1 = anomalous, clips concatenated
@@ -21,7 +22,7 @@ from services.encoder.extract import build_extractor
 from services.scorer import roc_auc
 from shared.config import IvmConfig
 
-from .pipeline import OnlineScorer, build_memory, encode_source, learn_short
+from ..pipeline import OnlineScorer, build_memory, encode_source, learn_short
 
 
 def bench_ucsd(root: Path, cfg: IvmConfig, train_stride: int = 1, continue_memory: bool = False,

@@ -1,4 +1,5 @@
-"""What a peer's memory is worth: robot B drives the route robot A drove, alone and with A's memory merged.
+"""A benchmark harness, run from Python (``merge_figures``; tests/test_fleet.py and deploy/README.md use it):
+what a peer's memory is worth, robot B driving the route robot A drove, alone and with A's memory merged.
 
 ``merge_figures(SOURCE)`` encodes the clip once, then scores it online three times with the local
 preset: robot A (a fresh memory), robot B alone (a fresh memory: the same drive again, as B
@@ -24,7 +25,7 @@ from services.memory.local import LocalNovelty
 from shared.config import IvmConfig
 from shared.wire import Snapshot, encode
 
-from .pipeline import OnlineScorer, build_memory, encode_source
+from ..pipeline import OnlineScorer, build_memory, encode_source
 
 
 def drive(memory, cfg: IvmConfig, feats: list[torch.Tensor], stream: str) -> tuple[list[int], list[float], list]:

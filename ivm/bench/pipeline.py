@@ -1,4 +1,5 @@
-"""``ivm bench pipeline``: the three services under load, measured from outside as a user sees them.
+"""A benchmark, run as ``ivm bench pipeline``: the three services under load, measured from outside as a user sees
+them.
 
 A router and ``ivm up`` (encoder, memory, scorer as separate processes) with N cameras that
 each play the bundled clip in a loop, at its own frame rate (``--realtime``) or as fast as
@@ -13,7 +14,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -24,39 +24,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .data import bundled_video
-from .services_cli import stop_processes
-
-_GIVEN: set[int] = set()
-
-
-def free_port() -> int:
-    """A free TCP port, chosen below the kernel's ephemeral range.
-
-    A port found by binding port 0 comes from the range the kernel also gives outgoing
-    connections, so between choosing it and a service listening on it, any client (a Zenoh
-    session connecting out) may take it as its local port.  Ports below the range are never
-    given out that way.
-    """
-    try:
-        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
-    except (OSError, ValueError, IndexError):
-        low = 0
-    rng = np.random.default_rng()
-    for _ in range(200 if low > 12_000 else 0):
-        port = int(rng.integers(10_000, low))
-        if port in _GIVEN:
-            continue
-        with socket.socket() as s:
-            try:
-                s.bind(("", port))
-            except OSError:
-                continue
-        _GIVEN.add(port)
-        return port
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from ..data import bundled_video
+from ..netutil import free_port
+from ..services_cli import stop_processes
 
 
 def _rss_mb(pid: int) -> float | None:
