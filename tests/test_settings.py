@@ -95,6 +95,13 @@ def test_bench_takes_each_benchmarks_own_flags_only():
     assert (args.root, args.learn, args.crop_box, args.preset) == ("BASE", "OTHER", [140, 130, 200, 190], "paper")
     args = p.parse_args(["bench", "ucsd", "ROOT", "--train-stride", "5"])
     assert (args.root, args.train_stride, args.epochs) == ("ROOT", 5, 1)
+    args = p.parse_args(["bench", "pipeline", "--cameras", "2", "--seconds", "6", "--json", "--preset", "paper",
+                         "--memory-size", "50"])
+    assert (args.cameras, args.seconds, args.warmup, args.preset, args.memory_size) == (2, 6.0, 15.0, "paper", 50)
+    args = p.parse_args(["bench", "wire", "--frames", "60", "--no-scores"])
+    assert (args.frames, args.no_scores, args.no_link) == (60, True, False)
+    args = p.parse_args(["bench", "recall", "--gaps", "250", "1000", "--ped2", "ROOT"])
+    assert (args.gaps, args.ped2, args.read_rate) == ([250, 1000], "ROOT", None)
     for wrong in (["bench", "memory", "--crop-box", "1", "2", "3", "4"], ["bench", "wire", "--preset", "paper"],
                   ["bench", "recall", "--frames", "3"], ["bench", "pipeline", "--sizes", "100"]):
         with pytest.raises(SystemExit):
