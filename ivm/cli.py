@@ -38,7 +38,7 @@ def open_source(args: argparse.Namespace, spec: str, cfg: IvmConfig, limit: int 
     frames resized to ``size`` (default the input size; None: as they are)."""
     size = cfg.input_size if size == "input" else size
     from services.encoder import FrameSource
-    from services.encoder.ros2 import Ros2Source
+    from services.encoder.ros_images import Ros2Source
     if spec.startswith("ros2:"):
         from shared.config import ZenohSettings
         connect, file = getattr(args, "connect", None), getattr(args, "zenoh_config", None)
@@ -72,13 +72,13 @@ def cmd_run(args: argparse.Namespace, source: str | None = None) -> dict:
     from services.encoder.extract import build_extractor
     from services.memory.build import describe_memory
 
-    from .pipeline import open_memory, run_online, save_online_outputs
+    from .pipeline import memory_for, run_online, save_online_outputs
     cfg = config_from(args)
     source = source or args.source
     mcap = getattr(args, "mcap", None)
     src = open_source(args, source, cfg, limit=getattr(args, "limit", None), size=None if mcap else cfg.input_size)
     encoder = build_extractor(cfg)
-    memory = open_memory(cfg, encoder, getattr(args, "memory", None))
+    memory = memory_for(cfg, encoder, getattr(args, "memory", None))
     print(f"ivm run: {source} ({len(src) or '?'} frames), {cfg.preset} preset: {encoder.name} features "
           f"{'x'.join(map(str, encoder.shape))}, {describe_memory(memory)}", file=sys.stderr)
     if mcap:
@@ -135,7 +135,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
 def cmd_learn_short(args: argparse.Namespace) -> None:
     from services.encoder.extract import build_extractor
 
-    from .pipeline import learn_short, load_decoder, open_memory
+    from .pipeline import learn_short, load_decoder, memory_for
     cfg = config_from(args)
     live = [s for s in args.images if s.startswith("ros2:")]
     if live:
@@ -144,7 +144,7 @@ def cmd_learn_short(args: argparse.Namespace) -> None:
     sources = [open_source(args, s, cfg) for s in args.images]
     encoder = build_extractor(cfg)
     decoder = load_decoder(cfg.model, encoder.encoder) if cfg.model else None
-    memory = open_memory(cfg, encoder, args.start)
+    memory = memory_for(cfg, encoder, args.start)
     hist = learn_short(sources, cfg, encoder, memory, decoder, epochs=args.epochs, patience=args.patience)
     memory.save(args.memory)
     print(f"short-term learning: {len(hist)} epochs, loss {hist[0]['loss']:.5f} -> {hist[-1]['loss']:.5f} "

@@ -20,8 +20,7 @@ import torch
 from services.encoder import Autoencoder, Encoder, FrameSource, frames_to_tensor
 from services.encoder.extract import Extractor, as_extractor
 from services.encoder.model import encoder_from_settings, load_model, save_model
-from services.memory.build import Memory, new_memory
-from services.memory.build import open_memory as open_file
+from services.memory.build import Memory, open_memory
 from services.memory.cubes import merge_cubes, split_cubes, step_frames
 from services.memory.errors import MemoryInputError
 from services.memory.local import LocalNovelty
@@ -50,17 +49,11 @@ class Progress:
                   file=self.stream, flush=True)
 
 
-def build_memory(cfg: IvmConfig, encoder: Encoder | Extractor) -> Memory:
+def memory_for(cfg: IvmConfig, encoder: Encoder | Extractor, path: str | Path | None = None) -> Memory:
+    """A memory for this encoder's features (c, H, W): fresh, or the one saved at ``path`` (checked against
+    them and the encoder's fingerprint)."""
     ex = as_extractor(encoder, cfg.input_size)
-    mem = new_memory(cfg, ex.shape, ex.name)
-    mem.encoder = ex.fingerprint
-    return mem
-
-
-def open_memory(cfg: IvmConfig, encoder: Encoder | Extractor, path: str | Path | None) -> Memory:
-    """A fresh memory, or the one saved at path (checked against the features)."""
-    ex = as_extractor(encoder, cfg.input_size)
-    return open_file(cfg, ex.shape, ex.name, path, ex.fingerprint)
+    return open_memory(cfg, ex.shape, ex.name, path, ex.fingerprint)
 
 
 def batched(it: Iterable, n: int) -> Iterator[list]:

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from shared.certs import CERT_DAYS
 from shared.config import DeployConfig, load_deploy
-from shared.security import CERT_DAYS
 
 from .supervisor import (
     CameraProgress,
@@ -286,7 +286,7 @@ def router_at(endpoint: str) -> bool:
     """Whether a Zenoh *router* (rmw_zenohd, ``ivm router``) answers at a ``tcp/HOST:PORT`` endpoint.
 
     Something else on the port (another ``ivm up``'s hub, a peer) is not one: ``ivm up`` then fails
-    on the port in use, as before, instead of joining it.
+    on the port in use (one line saying so) instead of joining it.
     """
     import socket
 

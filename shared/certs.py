@@ -42,7 +42,9 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from .keys import check_name
-from .security import CA_DAYS, CERT_DAYS
+
+CA_DAYS = 3650  # the CA of `ivm certs`: ten years (rotate it with --new-ca, then re-issue every identity)
+CERT_DAYS = 397  # its identities: about a year, the longest lifetime browsers accept for a server
 
 SERVICE_IDENTITIES = ("router", "memory", "scorer", "encoder")  # one per service of a main board
 ROLE_IDENTITIES = ("operator", "viewer")  # the human roles: operator may change the memory, viewer only reads

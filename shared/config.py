@@ -327,7 +327,7 @@ class Ros2Settings(BaseModel):
     @field_validator("namespace")
     @classmethod
     def _namespace(cls, v: str) -> str:
-        from .ros2 import RosError, check_topic
+        from .rmw import RosError, check_topic
         try:
             return check_topic(v)
         except RosError as e:

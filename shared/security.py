@@ -41,8 +41,6 @@ VIEWER_QUERIES = ("memory/*/state", "scorer/*/top", "scorer/*/window")
 VIEWER_TOPICS = ("camera/*/score", "camera/*/event", "camera/*/status", "camera/*/preview")
 CERTS_ENV = "IVM_CERTS"
 SERVICE_CONNECT_TIMEOUT_MS = 30_000  # services (and ivm up) wait this long for the router at start
-CA_DAYS = 3650  # the CA of `ivm certs`: ten years (rotate it with --new-ca, then re-issue every identity)
-CERT_DAYS = 397  # its identities: about a year, the longest lifetime browsers accept for a server
 
 
 class SecuritySettings(BaseModel):

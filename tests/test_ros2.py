@@ -25,7 +25,7 @@ from zenoh.ext import Int64, z_serialize
 
 from ivm.netutil import free_port
 from services.encoder.sources import FrameSource, SourceError, resize
-from shared import ros2
+from shared import rmw
 from shared.config import ZenohSettings, load_deploy
 from shared.transport import zenoh_config
 from tests.conftest import IVM, clean_env, run_ivm, wait_for
@@ -57,35 +57,35 @@ def bikes_frames(video: Path, n: int, size: int | tuple[int, int] = 320) -> list
 # ---------------------------------------------------------------------------- the pure core
 def test_attachment_is_rmw_zenohs_layout():
     gid = bytes(range(16))
-    att = ros2.Attachment(41, 1_700_000_000_123_456_789, gid)
+    att = rmw.Attachment(41, 1_700_000_000_123_456_789, gid)
     assert att.encode() == z_serialize((Int64(41), Int64(1_700_000_000_123_456_789), gid)).to_bytes()
-    assert ros2.Attachment.decode(att.encode()) == att
+    assert rmw.Attachment.decode(att.encode()) == att
     for bad in (b"", b"x" * 16, att.encode()[:-1], att.encode() + b"\0"):
-        with pytest.raises(ros2.RosError):
-            ros2.Attachment.decode(bad)
+        with pytest.raises(rmw.RosError):
+            rmw.Attachment.decode(bad)
 
 
 def test_keys_and_tokens():
-    assert ros2.topic_key(TOPIC, ros2.IMAGE, 0) == "0/camera/image_raw/sensor_msgs::msg::dds_::Image_/*"
-    key = ros2.topic_key("/ivm/front/score", ros2.FLOAT32, 3, None)
+    assert rmw.topic_key(TOPIC, rmw.IMAGE, 0) == "0/camera/image_raw/sensor_msgs::msg::dds_::Image_/*"
+    key = rmw.topic_key("/ivm/front/score", rmw.FLOAT32, 3, None)
     assert key == ("3/ivm/front/score/std_msgs::msg::dds_::Float32_/"
                    "RIHS01_7170d3d8f841f7be3172ce5f4f59f3a4d7f63b0447e8b33327601ad64d83d6e2")
-    assert ros2.parse_topic_key(key) == ros2.TopicKey(3, "/ivm/front/score", ros2.FLOAT32, key.rsplit("/", 1)[1])
-    tok = ros2.entity_token(0, "ab12", 0, 3, "MP", "/", "ivm", "/ivm/front/heatmap/compressed", ros2.COMPRESSED)
+    assert rmw.parse_topic_key(key) == rmw.TopicKey(3, "/ivm/front/score", rmw.FLOAT32, key.rsplit("/", 1)[1])
+    tok = rmw.entity_token(0, "ab12", 0, 3, "MP", "/", "ivm", "/ivm/front/heatmap/compressed", rmw.COMPRESSED)
     assert tok.startswith("@ros2_lv/0/ab12/0/3/MP/%/%/ivm/%ivm%front%heatmap%compressed/"
                           "sensor_msgs::msg::dds_::CompressedImage_/RIHS01_")
-    t = ros2.parse_token(tok)
-    assert (t.kind, t.topic, t.msgtype, t.qos) == ("MP", "/ivm/front/heatmap/compressed", ros2.COMPRESSED,
-                                                   ros2.DEFAULT_QOS)
-    assert ros2.parse_token(ros2.node_token(5, "ab12", 0, "/", "ivm")).kind == "NN"
+    t = rmw.parse_token(tok)
+    assert (t.kind, t.topic, t.msgtype, t.qos) == ("MP", "/ivm/front/heatmap/compressed", rmw.COMPRESSED,
+                                                   rmw.DEFAULT_QOS)
+    assert rmw.parse_token(rmw.node_token(5, "ab12", 0, "/", "ivm")).kind == "NN"
     for bad in ("camera/image_raw", "/camera//x", "/9lives", "/a b"):
-        with pytest.raises(ros2.RosError):
-            ros2.check_topic(bad)
-    with pytest.raises(ros2.RosError):
-        ros2.parse_token("@ros2_lv/0/zid/0/1/XX/%/%/ivm")
-    assert ros2.domain_id({"ROS_DOMAIN_ID": "42"}) == 42 and ros2.domain_id({}) == 0
-    with pytest.raises(ros2.RosError):
-        ros2.domain_id({"ROS_DOMAIN_ID": "999"})
+        with pytest.raises(rmw.RosError):
+            rmw.check_topic(bad)
+    with pytest.raises(rmw.RosError):
+        rmw.parse_token("@ros2_lv/0/zid/0/1/XX/%/%/ivm")
+    assert rmw.domain_id({"ROS_DOMAIN_ID": "42"}) == 42 and rmw.domain_id({}) == 0
+    with pytest.raises(rmw.RosError):
+        rmw.domain_id({"ROS_DOMAIN_ID": "999"})
 
 
 # Expected strings written from rmw_zenoh's own formats: ros2/rmw_zenoh, rmw_zenoh_cpp/src/detail/liveliness_utils.cpp
@@ -98,61 +98,61 @@ ZID = "1f2e3d4c5b6a79880796a5b4c3d2e1f0"
 
 
 def test_liveliness_tokens_gids_and_congestion_are_rmw_zenohs():
-    assert ros2.node_token(0, ZID, 0, "/", "ivm_encoder") == f"@ros2_lv/0/{ZID}/0/0/NN/%/%/ivm_encoder"
-    assert ros2.entity_token(0, ZID, 0, 1, "MS", "/", "ivm_encoder", "/camera/image_raw", ros2.IMAGE,
-                             qos=ros2.SENSOR_QOS) == (
+    assert rmw.node_token(0, ZID, 0, "/", "ivm_encoder") == f"@ros2_lv/0/{ZID}/0/0/NN/%/%/ivm_encoder"
+    assert rmw.entity_token(0, ZID, 0, 1, "MS", "/", "ivm_encoder", "/camera/image_raw", rmw.IMAGE,
+                             qos=rmw.SENSOR_QOS) == (
         f"@ros2_lv/0/{ZID}/0/1/MS/%/%/ivm_encoder/%camera%image_raw/sensor_msgs::msg::dds_::Image_/{IMAGE_HASH}/"
         "2::,5:,:,:,,")  # best effort (2), volatile and keep last (defaults: empty), depth 5
-    assert ros2.entity_token(7, ZID, 0, 2, "MS", "/robot", "ivm_run", "/camera/image_raw", ros2.IMAGE,
-                             qos=ros2.SENSOR_QOS, hash_=ros2.HUMBLE_HASH) == (
+    assert rmw.entity_token(7, ZID, 0, 2, "MS", "/robot", "ivm_run", "/camera/image_raw", rmw.IMAGE,
+                             qos=rmw.SENSOR_QOS, hash_=rmw.HUMBLE_HASH) == (
         f"@ros2_lv/7/{ZID}/0/2/MS/%/%robot/ivm_run/%camera%image_raw/sensor_msgs::msg::dds_::Image_/"
         "TypeHashNotSupported/2::,5:,:,:,,")
-    assert ros2.DEFAULT_QOS == "::,10:,:,:,,"  # reliable, volatile, keep last 10: only the depth differs
+    assert rmw.DEFAULT_QOS == "::,10:,:,:,,"  # reliable, volatile, keep last 10: only the depth differs
     # XXH3-128("") = 0x99aa06d3014798d8_6001c324468d497f (xxHash's test vector): low64 LE, then high64 LE
-    assert ros2.gid("") == bytes.fromhex("7f498d4624c30160" "d8984701d306aa99")
-    tok = ros2.node_token(0, ZID, 0, "/", "ivm")
+    assert rmw.gid("") == bytes.fromhex("7f498d4624c30160" "d8984701d306aa99")
+    tok = rmw.node_token(0, ZID, 0, "/", "ivm")
     import xxhash
-    assert ros2.gid(tok) == xxhash.xxh3_128_digest(tok.encode())[::-1]
-    assert ros2.gid(tok, 24) == ros2.gid(tok) + bytes(8)  # Humble's 24-byte GID: the rest zero ({}-initialised)
-    assert not ros2.blocks(ros2.DEFAULT_QOS) and not ros2.blocks(ros2.SENSOR_QOS)  # keep last: DROP
-    assert ros2.blocks("::2,:,:,:,,") and ros2.blocks("1::2,:,:,:,,")  # reliable keep all: BLOCK
-    assert not ros2.blocks("2::2,:,:,:,,")  # best effort keep all: DROP
+    assert rmw.gid(tok) == xxhash.xxh3_128_digest(tok.encode())[::-1]
+    assert rmw.gid(tok, 24) == rmw.gid(tok) + bytes(8)  # Humble's 24-byte GID: the rest zero ({}-initialised)
+    assert not rmw.blocks(rmw.DEFAULT_QOS) and not rmw.blocks(rmw.SENSOR_QOS)  # keep last: DROP
+    assert rmw.blocks("::2,:,:,:,,") and rmw.blocks("1::2,:,:,:,,")  # reliable keep all: BLOCK
+    assert not rmw.blocks("2::2,:,:,:,,")  # best effort keep all: DROP
 
 
 def test_tokens_of_later_distributions_parse():
     ms = (f"@ros2_lv/0/{ZID}/3/9/MS/%/%/listener/%chatter/std_msgs::msg::dds_::String_/"
           "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18/::,7:,:,:,,")
-    t = ros2.parse_token(ms)
+    t = rmw.parse_token(ms)
     assert (t.domain, t.zid, t.node_id, t.entity_id, t.kind, t.node, t.topic, t.msgtype, t.qos, t.extra) == (
-        0, ZID, 3, 9, "MS", "listener", "/chatter", ros2.STRING, "::,7:,:,:,,", ())
-    later = ros2.parse_token(ms + "/type_description_v2/more")  # rmw_zenoh reads parts up to the QoS, so do we
+        0, ZID, 3, 9, "MS", "listener", "/chatter", rmw.STRING, "::,7:,:,:,,", ())
+    later = rmw.parse_token(ms + "/type_description_v2/more")  # rmw_zenoh reads parts up to the QoS, so do we
     assert later.extra == ("type_description_v2", "more") and later.qos == "::,7:,:,:,,"
-    assert ros2.parse_token(f"@ros2_lv/0/{ZID}/3/3/NN/%/%/listener/extra").kind == "NN"
+    assert rmw.parse_token(f"@ros2_lv/0/{ZID}/3/3/NN/%/%/listener/extra").kind == "NN"
     for bad in (ms.rsplit("/", 1)[0],  # an entity without its QoS
                 ms.replace("/listener/", "//"),  # an empty part
                 f"@ros2_lv/0/{ZID}/3/3/NN/%/%"):  # no node name
-        with pytest.raises(ros2.RosError):
-            ros2.parse_token(bad)
+        with pytest.raises(rmw.RosError):
+            rmw.parse_token(bad)
 
 
 def test_a_ros2_camera_declares_its_node_and_subscriptions():
     """What ``ros2 node list`` and ``ros2 topic info`` read: ivm's node and an MS token per image type; and a
     publisher that waits for subscribers (as rmw_zenoh's do) finds one."""
-    from services.encoder.ros2 import Ros2Images
+    from services.encoder.ros_images import Ros2Images
     from shared.ros2_node import RosNode
     port = free_port()
     with zenoh.open(zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{port}"]))) as s:
         for humble in (False, True):
             node = RosNode(s, 4, "ivm_encoder", humble=humble)
             cam = Ros2Images(s, "/front/image_raw", print, node=node)
-            toks = [ros2.parse_token(str(r.ok.key_expr)) for r in s.liveliness().get("@ros2_lv/4/**")]
+            toks = [rmw.parse_token(str(r.ok.key_expr)) for r in s.liveliness().get("@ros2_lv/4/**")]
             zid = str(s.info.zid())
             assert sorted((t.kind, t.node, t.zid, t.topic, t.msgtype, t.type_hash, t.qos) for t in toks) == sorted(
                 [("NN", "ivm_encoder", zid, "", "", "", "")]
                 + [("MS", "ivm_encoder", zid, "/front/image_raw", m,
-                    ros2.HUMBLE_HASH if humble else ros2.type_hash(m), ros2.SENSOR_QOS) for m in ros2.IMAGE_TYPES])
+                    rmw.HUMBLE_HASH if humble else rmw.type_hash(m), rmw.SENSOR_QOS) for m in rmw.IMAGE_TYPES])
             assert sorted(t.entity_id for t in toks) == [0, 1, 2]
-            pub = s.declare_publisher(ros2.topic_key("/front/image_raw", ros2.IMAGE, 4, None))
+            pub = s.declare_publisher(rmw.topic_key("/front/image_raw", rmw.IMAGE, 4, None))
             assert pub.matching_status.matching
             pub.undeclare()
             cam.undeclare()
@@ -165,50 +165,50 @@ def test_image_encodings_decode_to_rgb():
     rgb = rng.integers(0, 256, (6, 7, 3), dtype=np.uint8)
     for enc, arr in (("rgb8", rgb), ("bgr8", rgb[..., ::-1]), ("rgba8", np.dstack([rgb, rgb[..., :1]])),
                      ("bgra8", np.dstack([rgb[..., ::-1], rgb[..., :1]]))):
-        out, stamp = ros2.decode_image(ros2.image_msg(arr, 12.25, "cam", enc), ros2.IMAGE)
+        out, stamp = rmw.decode_image(rmw.image_msg(arr, 12.25, "cam", enc), rmw.IMAGE)
         assert np.array_equal(out, rgb) and stamp == 12.25, enc
     mono = rgb[..., 0]
-    out, _ = ros2.decode_image(ros2.image_msg(mono, 0, "", "mono8"), ros2.IMAGE)
+    out, _ = rmw.decode_image(rmw.image_msg(mono, 0, "", "mono8"), rmw.IMAGE)
     assert np.array_equal(out, np.dstack([mono] * 3))
     m16 = (mono.astype(np.uint16) << 8) | 0x7F  # 16-bit mono is scaled to 8 bits (value / 256)
-    out, _ = ros2.decode_image(ros2.image_msg(m16, 0, "", "mono16"), ros2.IMAGE)
+    out, _ = rmw.decode_image(rmw.image_msg(m16, 0, "", "mono16"), rmw.IMAGE)
     assert np.array_equal(out[..., 1], mono)
     # 4:2:2: a pixel pair is U Y V Y (yuv422, UYVY) or Y U Y V (yuv422_yuy2); no chroma gives grey
     luma = np.array([[40, 40, 200, 200, 90, 90]] * 2, np.uint8)
     uyvy = np.stack([np.full_like(luma, 128), luma], axis=2)  # (U|V, Y) per pixel
     yuyv = uyvy[..., ::-1]
-    outs = [ros2.decode_image(ros2.image_msg(a, 0, "", e), ros2.IMAGE)[0] for a, e in ((uyvy, "yuv422"),
+    outs = [rmw.decode_image(rmw.image_msg(a, 0, "", e), rmw.IMAGE)[0] for a, e in ((uyvy, "yuv422"),
                                                                                        (yuyv, "yuv422_yuy2"))]
     assert np.array_equal(outs[0], outs[1]) and outs[0].shape == (2, 6, 3)
     assert (outs[0].max(axis=2) - outs[0].min(axis=2)).max() <= 1  # grey
     assert outs[0][0, 0, 0] < outs[0][0, 4, 0] < outs[0][0, 2, 0]  # brightness follows Y
-    with pytest.raises(ros2.RosError, match="even width"):
-        ros2.decode_image(ros2.image_msg(uyvy[:, :5], 0, "", "yuv422"), ros2.IMAGE)
+    with pytest.raises(rmw.RosError, match="even width"):
+        rmw.decode_image(rmw.image_msg(uyvy[:, :5], 0, "", "yuv422"), rmw.IMAGE)
     png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
-    out, stamp = ros2.decode_image(ros2.compressed_msg(png, 3.5, "cam", "png"), ros2.COMPRESSED)
+    out, stamp = rmw.decode_image(rmw.compressed_msg(png, 3.5, "cam", "png"), rmw.COMPRESSED)
     assert np.array_equal(out, rgb) and stamp == 3.5
-    jpg, _ = ros2.decode_image(ros2.compressed_msg(jpeg(rgb), 0, "", "rgb8; jpeg compressed bgr8"),
-                               ros2.COMPRESSED)
+    jpg, _ = rmw.decode_image(rmw.compressed_msg(jpeg(rgb), 0, "", "rgb8; jpeg compressed bgr8"),
+                               rmw.COMPRESSED)
     assert jpg.shape == rgb.shape
 
 
 def bad_messages() -> list[tuple[str, bytes, str]]:
     """(msgtype, payload, what the refusal says) for garbage, an unknown encoding, a wrong size, bad JPEG."""
-    t = ros2.typestore().types
-    yuv = ros2.encode(t[ros2.IMAGE](header=ros2.header(1.0), height=2, width=2, encoding="32FC1", is_bigendian=0,
-                                    step=8, data=np.zeros(16, np.uint8)), ros2.IMAGE)
-    short = ros2.encode(t[ros2.IMAGE](header=ros2.header(1.0), height=20, width=20, encoding="rgb8", is_bigendian=0,
-                                      step=60, data=np.zeros(100, np.uint8)), ros2.IMAGE)
-    return [(ros2.IMAGE, b"\x00\x01garbage bytes", "not a CDR"), (ros2.IMAGE, yuv, "encoding '32FC1'"),
-            (ros2.IMAGE, short, "100 bytes of data"),
-            (ros2.COMPRESSED, ros2.compressed_msg(b"not a jpeg", 1.0), "not a decodable image"),
-            (ros2.COMPRESSED, ros2.compressed_msg(b"x", 1.0, fmt="tiff"), "only jpeg and png")]
+    t = rmw.typestore().types
+    yuv = rmw.encode(t[rmw.IMAGE](header=rmw.header(1.0), height=2, width=2, encoding="32FC1", is_bigendian=0,
+                                    step=8, data=np.zeros(16, np.uint8)), rmw.IMAGE)
+    short = rmw.encode(t[rmw.IMAGE](header=rmw.header(1.0), height=20, width=20, encoding="rgb8", is_bigendian=0,
+                                      step=60, data=np.zeros(100, np.uint8)), rmw.IMAGE)
+    return [(rmw.IMAGE, b"\x00\x01garbage bytes", "not a CDR"), (rmw.IMAGE, yuv, "encoding '32FC1'"),
+            (rmw.IMAGE, short, "100 bytes of data"),
+            (rmw.COMPRESSED, rmw.compressed_msg(b"not a jpeg", 1.0), "not a decodable image"),
+            (rmw.COMPRESSED, rmw.compressed_msg(b"x", 1.0, fmt="tiff"), "only jpeg and png")]
 
 
 def test_bad_messages_are_one_line_errors():
     for msgtype, payload, says in bad_messages():
-        with pytest.raises(ros2.RosError) as e:
-            ros2.decode_image(payload, msgtype)
+        with pytest.raises(rmw.RosError) as e:
+            rmw.decode_image(payload, msgtype)
         assert says in str(e.value) and "\n" not in str(e.value), str(e.value)
 
 
@@ -240,21 +240,21 @@ def test_zenoh_config_file_is_used_as_written(tmp_path):
 def write_bag(path: Path, frames: list[np.ndarray], storage: str, compressed: bool, t0: float = 1.7e9) -> None:
     """A rosbag2 bag of the frames on TOPIC (Image rgb8, or CompressedImage png) plus an unrelated topic."""
     from rosbags.rosbag2 import StoragePlugin, Writer
-    ts = ros2.typestore()
+    ts = rmw.typestore()
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     with Writer(path, version=9, storage_plugin=plugin) as w:
-        msgtype = ros2.COMPRESSED if compressed else ros2.IMAGE
+        msgtype = rmw.COMPRESSED if compressed else rmw.IMAGE
         cam = w.add_connection(TOPIC + ("/compressed" if compressed else ""), msgtype, typestore=ts)
-        other = w.add_connection("/rosout_text", ros2.STRING, typestore=ts)
+        other = w.add_connection("/rosout_text", rmw.STRING, typestore=ts)
         for i, f in enumerate(frames):
             stamp = t0 + i / 30
             if compressed:
                 png = cv2.imencode(".png", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))[1].tobytes()
-                data = ros2.compressed_msg(png, stamp, "cam", "png")
+                data = rmw.compressed_msg(png, stamp, "cam", "png")
             else:
-                data = ros2.image_msg(f, stamp, "cam")
+                data = rmw.image_msg(f, stamp, "cam")
             w.write(cam, int(stamp * 1e9) + 1000, data)
-            w.write(other, int(stamp * 1e9) + 2000, ros2.string_msg(f"frame {i}"))
+            w.write(other, int(stamp * 1e9) + 2000, rmw.string_msg(f"frame {i}"))
 
 
 @pytest.fixture(scope="module")
@@ -312,12 +312,12 @@ def test_a_ros1_bag_gives_the_same_frames_and_stamps(tmp_path, bags):
     t = noetic.types
     frames = [f for _, f in FrameSource(bags["mcap"], None, limit=5)]
     with Writer(tmp_path / "old.bag") as w:
-        conn = w.add_connection(TOPIC, ros2.IMAGE, typestore=noetic)
+        conn = w.add_connection(TOPIC, rmw.IMAGE, typestore=noetic)
         for i, f in enumerate(frames):
-            msg = t[ros2.IMAGE](header=t["std_msgs/msg/Header"](seq=i, stamp=t["builtin_interfaces/msg/Time"](
+            msg = t[rmw.IMAGE](header=t["std_msgs/msg/Header"](seq=i, stamp=t["builtin_interfaces/msg/Time"](
                 sec=100 + i, nanosec=5), frame_id="cam"), height=f.shape[0], width=f.shape[1], encoding="bgr8",
                 is_bigendian=0, step=f.shape[1] * 3, data=np.ascontiguousarray(f[..., ::-1]).reshape(-1))
-            w.write(conn, (100 + i) * 10**9, noetic.serialize_ros1(msg, ros2.IMAGE))
+            w.write(conn, (100 + i) * 10**9, noetic.serialize_ros1(msg, rmw.IMAGE))
     src = FrameSource(tmp_path / "old.bag", None)
     got = [f for _, f in src]
     assert len(got) == 5 and all(np.array_equal(a, b) for a, b in zip(got, frames, strict=True))
@@ -339,17 +339,17 @@ class RosSide:
     """What a ROS tool would see of ivm's outputs on one domain: samples by topic, decoded."""
 
     def __init__(self, session: zenoh.Session) -> None:
-        self.samples: dict[str, list[tuple[object, ros2.Attachment]]] = {}
+        self.samples: dict[str, list[tuple[object, rmw.Attachment]]] = {}
         self.lock = threading.Lock()
         self.errors: list[str] = []
         self.sub = session.declare_subscriber(f"{DOMAIN}/ivm/**", self._on)
 
     def _on(self, sample: zenoh.Sample) -> None:
         try:
-            k = ros2.parse_topic_key(str(sample.key_expr))
-            assert k.type_hash == ros2.type_hash(k.msgtype), k
-            msg = ros2.decode(sample.payload.to_bytes(), k.msgtype)
-            att = ros2.Attachment.decode(sample.attachment.to_bytes())
+            k = rmw.parse_topic_key(str(sample.key_expr))
+            assert k.type_hash == rmw.type_hash(k.msgtype), k
+            msg = rmw.decode(sample.payload.to_bytes(), k.msgtype)
+            att = rmw.Attachment.decode(sample.attachment.to_bytes())
             with self.lock:
                 self.samples.setdefault(k.topic, []).append((msg, att))
         except Exception as e:  # noqa: BLE001 - collected and asserted on
@@ -380,13 +380,13 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
             seen = RosSide(session)
             up = subprocess.Popen([*IVM, "up", "-c", str(tmp_path / "robot.yaml"), "--run-dir", str(tmp_path / "run")],
                                   env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-            image_key = ros2.topic_key(TOPIC, ros2.IMAGE, DOMAIN, None)
-            comp_key = ros2.topic_key(TOPIC, ros2.COMPRESSED, DOMAIN, None)
+            image_key = rmw.topic_key(TOPIC, rmw.IMAGE, DOMAIN, None)
+            comp_key = rmw.topic_key(TOPIC, rmw.COMPRESSED, DOMAIN, None)
             pub = session.declare_publisher(image_key)
             cpub = session.declare_publisher(comp_key)
             wait_for(lambda: pub.matching_status.matching, 120, "the encoder's subscription", (up,))
             # the camera's ROS tokens are declared by the bridge at start
-            tokens = [ros2.parse_token(str(r.ok.key_expr)) for r in session.liveliness().get(f"@ros2_lv/{DOMAIN}/**")]
+            tokens = [rmw.parse_token(str(r.ok.key_expr)) for r in session.liveliness().get(f"@ros2_lv/{DOMAIN}/**")]
             frames = bikes_frames(bikes, 48, (240, 320))
             encoder_log = tmp_path / "run" / "encoder.log"
             t0, gid, sent = 1.7e9, bytes(range(16)), {}
@@ -394,17 +394,17 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
             for i, f in enumerate(frames):
                 stamp = t0 + i * 0.125
                 sent[round(stamp, 3)] = i
-                att = ros2.Attachment(i + 1, int(stamp * 1e9), gid).encode()
+                att = rmw.Attachment(i + 1, int(stamp * 1e9), gid).encode()
                 if i % 4 == 3:  # every 4th as a CompressedImage, JPEG, on the same topic
-                    cpub.put(ros2.compressed_msg(jpeg(f), stamp, "cam"), attachment=att)
+                    cpub.put(rmw.compressed_msg(jpeg(f), stamp, "cam"), attachment=att)
                 else:
                     enc = ("rgb8", "bgr8", "mono8")[i % 4]
                     img = f if enc == "rgb8" else f[..., ::-1] if enc == "bgr8" else f[..., 1]
-                    pub.put(ros2.image_msg(img, stamp, "cam", enc), attachment=att)
+                    pub.put(rmw.image_msg(img, stamp, "cam", enc), attachment=att)
                 time.sleep(0.125)
                 if i % 8 == 5 and bad:  # bad input among the good: refused in one line, the camera goes on
                     msgtype, payload, says = bad.pop(0)
-                    (pub if msgtype == ros2.IMAGE else cpub).put(payload, attachment=att)
+                    (pub if msgtype == rmw.IMAGE else cpub).put(payload, attachment=att)
                     # the newest message is decoded when the encoder is free: nothing newer until it was
                     wait_for(lambda says=says: says in encoder_log.read_text(), 30, f"the refusal of {says}", (up,))
             score_topic, heat_topic = "/ivm/front/score", "/ivm/front/heatmap/compressed"
@@ -419,8 +419,8 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
             # heat maps: sensor_msgs/CompressedImage JPEGs stamped with the frames' header stamps
             heats = seen.of(heat_topic)
             for m, _ in heats:
-                assert m.format == "jpeg" and round(ros2.stamp_of(m), 3) in sent, ros2.stamp_of(m)
-                assert ros2.image_from_msg(m, ros2.COMPRESSED).shape == (240, 320, 3)  # as it came
+                assert m.format == "jpeg" and round(rmw.stamp_of(m), 3) in sent, rmw.stamp_of(m)
+                assert rmw.image_from_msg(m, rmw.COMPRESSED).shape == (240, 320, 3)  # as it came
             # events: std_msgs/String JSON, the first frame at least is interesting
             events = [json.loads(m.data) for m, _ in seen.of("/ivm/front/event")]
             assert events and all(round(e["stamp"], 3) in sent for e in events), events
@@ -430,11 +430,11 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
             for _, _, says in bad_messages():
                 assert sum(says in line and "refused a message on" in line for line in log.splitlines()) == 1, says
             # liveliness: the node and a publisher per topic, with the declared types and hashes
-            tokens += [ros2.parse_token(str(r.ok.key_expr)) for r in session.liveliness().get(f"@ros2_lv/{DOMAIN}/**")]
+            tokens += [rmw.parse_token(str(r.ok.key_expr)) for r in session.liveliness().get(f"@ros2_lv/{DOMAIN}/**")]
             pubs = {t.topic: t for t in tokens if t.kind == "MP"}
             assert any(t.kind == "NN" and t.node == "ivm" for t in tokens)
-            assert pubs[score_topic].msgtype == ros2.FLOAT32 and pubs[heat_topic].msgtype == ros2.COMPRESSED
-            assert pubs["/ivm/front/event"].type_hash == ros2.type_hash(ros2.STRING)
+            assert pubs[score_topic].msgtype == rmw.FLOAT32 and pubs[heat_topic].msgtype == rmw.COMPRESSED
+            assert pubs["/ivm/front/event"].type_hash == rmw.type_hash(rmw.STRING)
     finally:
         for p in (up, router):
             if p is not None and p.poll() is None:
@@ -470,7 +470,7 @@ def test_ivm_run_on_a_live_ros2_topic(tmp_path, bikes):
            "OMP_WAIT_POLICY": "PASSIVE"}  # shared cores: torch's threads must not spin
     frames = bikes_frames(bikes, 40, (120, 160))
     with zenoh.open(zenoh_config(ZenohSettings(mode="router", connect=[], listen=[endpoint]))) as session:
-        pub = session.declare_publisher(ros2.topic_key(TOPIC, ros2.IMAGE, DOMAIN, None))
+        pub = session.declare_publisher(rmw.topic_key(TOPIC, rmw.IMAGE, DOMAIN, None))
         zconf = tmp_path / "client.json5"  # --zenoh-config used as written: its mode and endpoint, nothing else
         zconf.write_text(f'{{ mode: "client", connect: {{ endpoints: ["{endpoint}"] }} }}')
         run = subprocess.Popen([*IVM, "run", f"ros2:{TOPIC}", "--zenoh-config", str(zconf), "--cfg",
@@ -483,8 +483,8 @@ def test_ivm_run_on_a_live_ros2_topic(tmp_path, bikes):
             for i in range(30):
                 stamp = 1.8e9 + i * 0.1
                 sent.add(round(stamp, 3))
-                pub.put(ros2.image_msg(frames[i], stamp, "cam"),
-                        attachment=ros2.Attachment(i + 1, int(stamp * 1e9), bytes(16)).encode())
+                pub.put(rmw.image_msg(frames[i], stamp, "cam"),
+                        attachment=rmw.Attachment(i + 1, int(stamp * 1e9), bytes(16)).encode())
                 time.sleep(0.1)
             run.send_signal(signal.SIGINT)
             out = run.communicate(timeout=60)[0]
@@ -523,7 +523,7 @@ def test_bridge_node_for_humble_and_jazzy():
     with zenoh.open(zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{port}"]))) as s:
         got: list[zenoh.Sample] = []
         sub = s.declare_subscriber("9/**", got.append)
-        for distro, hash_, gid in (("jazzy", ros2.type_hash(ros2.FLOAT32), 16), ("humble", ros2.HUMBLE_HASH, 24)):
+        for distro, hash_, gid in (("jazzy", rmw.type_hash(rmw.FLOAT32), 16), ("humble", rmw.HUMBLE_HASH, 24)):
             got.clear()
             bridge = Bridge(Ros2Settings(namespace="/robot/ivm", distro=distro))
             node = RosNode(s, 9, "ivm_" + distro, humble=distro == "humble")
@@ -538,22 +538,22 @@ def test_bridge_node_for_humble_and_jazzy():
                 time.sleep(0.05)
             keys = {str(x.key_expr) for x in got}
             assert f"9/robot/ivm/front_left/score/std_msgs::msg::dds_::Float32_/{hash_}" in keys, keys
-            atts = [ros2.Attachment.decode(x.attachment.to_bytes()) for x in got]
+            atts = [rmw.Attachment.decode(x.attachment.to_bytes()) for x in got]
             assert {len(a.gid) for a in atts} == {gid} and all(a.seq == 1 for a in atts)
             by_key = {p.key: p for p in node.pubs.values()}
             for x, a in zip(got, atts, strict=True):  # each GID is rmw_zenoh's: XXH3-128 of the publisher's token
-                assert a.gid == ros2.gid(by_key[str(x.key_expr)].token_key, gid)
+                assert a.gid == rmw.gid(by_key[str(x.key_expr)].token_key, gid)
             assert {str(p.pub.congestion_control) for p in node.pubs.values()} == {"CongestionControl.DROP"}
             heat = next(x for x in got if "heatmap" in str(x.key_expr))
-            msg = ros2.decode(heat.payload.to_bytes(), ros2.COMPRESSED)
-            assert ros2.stamp_of(msg) == 5.5 and msg.header.frame_id == "front_left"
-            assert ros2.image_from_msg(msg, ros2.COMPRESSED).shape == (16, 16, 3)
-            toks = [ros2.parse_token(str(r.ok.key_expr)) for r in s.liveliness().get("@ros2_lv/9/**")]
+            msg = rmw.decode(heat.payload.to_bytes(), rmw.COMPRESSED)
+            assert rmw.stamp_of(msg) == 5.5 and msg.header.frame_id == "front_left"
+            assert rmw.image_from_msg(msg, rmw.COMPRESSED).shape == (16, 16, 3)
+            toks = [rmw.parse_token(str(r.ok.key_expr)) for r in s.liveliness().get("@ros2_lv/9/**")]
             toks = [t for t in toks if t.node == f"ivm_{distro}"]
             assert [t.kind for t in toks].count("NN") == 1
             toks = [t for t in toks if t.kind == "MP"]
             assert {t.topic for t in toks} == {t for t, _ in bridge.topics("front-left")}
-            assert all(t.type_hash == (ros2.HUMBLE_HASH if distro == "humble" else ros2.type_hash(t.msgtype))
+            assert all(t.type_hash == (rmw.HUMBLE_HASH if distro == "humble" else rmw.type_hash(t.msgtype))
                        for t in toks)
             node.close()
         sub.undeclare()
@@ -568,7 +568,7 @@ def test_bridge_node_for_humble_and_jazzy():
     bridge.frame("c0", 1, small)  # a known camera goes on
     score = Score(camera="c0", seq=1, capture_time=1.0, raw=1.0, score=0.5, rank=1, window=1, interesting=False,
                   map=[[0.0, 1.0], [1.0, 0.0]])
-    heat = [m for m in bridge.score(score) if m.msgtype == ros2.COMPRESSED]
+    heat = [m for m in bridge.score(score) if m.msgtype == rmw.COMPRESSED]
     assert len(heat) == 1 and "c0" not in [k for k, v in bridge.frames.items() if v]  # drawn once, then let go
 
 

@@ -25,7 +25,7 @@ from services.memory.local import LocalNovelty
 from shared.config import IvmConfig
 from shared.wire import Snapshot, encode
 
-from ..pipeline import OnlineScorer, build_memory, encode_source
+from ..pipeline import OnlineScorer, encode_source, memory_for
 
 
 def drive(memory, cfg: IvmConfig, feats: list[torch.Tensor], stream: str) -> tuple[list[int], list[float], list]:
@@ -53,12 +53,12 @@ def merge_figures(source: str | Path, input_size: int = 160, limit: int | None =
         raise ValueError("merge figures: the local preset (patch memories) only")
     ex = build_extractor(cfg)
     feats = [x for _, _, x in encode_source(ex, FrameSource(source, input_size, limit=limit), cfg.batch_size)]
-    a = build_memory(cfg, ex)
+    a = memory_for(cfg, ex)
     flags_a, raw_a, drive_a = drive(a, cfg, feats, "A")
-    flags_alone, raw_alone, _ = drive(build_memory(cfg, ex), cfg, feats, "B")
+    flags_alone, raw_alone, _ = drive(memory_for(cfg, ex), cfg, feats, "B")
     memory_a = a.to_bytes()
     snapshot = encode(Snapshot(memory="main", writes=a.writes), memory_a)
-    b = build_memory(cfg, ex)
+    b = memory_for(cfg, ex)
     cubes = b.merge(LocalNovelty.from_bytes(memory_a))
     flags_merged, raw_merged, _ = drive(b, cfg, feats, "B")
     mean = lambda v: round(float(sum(v) / len(v)), 4)  # noqa: E731

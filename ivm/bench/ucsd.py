@@ -22,7 +22,7 @@ from services.encoder.extract import build_extractor
 from services.scorer import roc_auc
 from shared.config import IvmConfig
 
-from ..pipeline import OnlineScorer, build_memory, encode_source, learn_short
+from ..pipeline import OnlineScorer, encode_source, learn_short, memory_for
 
 
 def bench_ucsd(root: Path, cfg: IvmConfig, train_stride: int = 1, continue_memory: bool = False,
@@ -34,7 +34,7 @@ def bench_ucsd(root: Path, cfg: IvmConfig, train_stride: int = 1, continue_memor
         raise ValueError(f"ucsd: {root} needs training/NN/, testing/NN/ folders and a frame_labels_*.npy file")
     labels = np.load(labels_files[0], allow_pickle=False).reshape(-1).astype(int)
     encoder = build_extractor(cfg)
-    memory = build_memory(cfg, encoder)
+    memory = memory_for(cfg, encoder)
     learn_short([FrameSource(p, cfg.input_size, stride=train_stride) for p in train], cfg, encoder, memory,
                 epochs=epochs, patience=1, log=lambda m: print(m, file=sys.stderr))
     short_term = copy.deepcopy(memory)

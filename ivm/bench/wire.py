@@ -98,7 +98,7 @@ def score_effect(log=print) -> list[dict]:
     from services.scorer.ranking import StreamRanker
     from shared.config import IvmConfig
 
-    from ..pipeline import OnlineScorer, build_memory, encode_source
+    from ..pipeline import OnlineScorer, encode_source, memory_for
     out = []
     for preset in ("local", "paper"):
         cfg = IvmConfig(preset=preset)
@@ -107,7 +107,7 @@ def score_effect(log=print) -> list[dict]:
                                                 what=f"{preset} features")]
         runs = {}
         for dtype in ("float32", "float16"):
-            scorer = OnlineScorer(build_memory(cfg, ex), cfg, "bikes")
+            scorer = OnlineScorer(memory_for(cfg, ex), cfg, "bikes")
             raw, score, flagged = [], [], []
             for i, x in enumerate(feats):
                 x = x.to(torch.float16).to(torch.float32) if dtype == "float16" else x

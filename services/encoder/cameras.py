@@ -27,7 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared import ros2
+from shared import rmw
 
 from .sources import FrameSource, SourceError, resize
 
@@ -229,7 +229,7 @@ def file_source(spec: str, size: int | None, stride: int = 1, topic: str | None 
     pass of a file spans (0: a live source, or not known yet).
     """
     fps, period = 0.0, 0
-    if ros2.is_bag(spec):
+    if rmw.is_bag(spec):
         fps = 0.0
     elif Path(spec).is_file():
         cap = cv2.VideoCapture(spec)

@@ -2,7 +2,7 @@
 
 Inputs: the configured cameras (video file, image folder, camera index, rtsp/http URL, ROS bag,
 ``zenoh/KEY``: framed Image messages or JPEG/PNG bytes published on a Zenoh key, or
-``ros2:/TOPIC``: sensor_msgs Image or CompressedImage over rmw_zenoh, see ``ros2.py``).
+``ros2:/TOPIC``: sensor_msgs Image or CompressedImage over rmw_zenoh, see ``ros_images.py``).
 Outputs: ``camera/<cam>/features`` (framed Features, congestion control BLOCK, since DROP
 can lose large fragmented messages), ``camera/<cam>/status`` (JSON CameraStatus, published
 on change and answered as a query), ``camera/<cam>/preview`` (framed Preview: a small JPEG, at
@@ -50,7 +50,7 @@ import numpy as np
 import torch
 import zenoh
 
-from shared import ros2
+from shared import rmw
 from shared.config import CameraSettings, DeployConfig
 from shared.ros2_node import RosNode
 from shared.transport import (
@@ -69,7 +69,7 @@ from shared.wire import CameraStatus, Features, RawScore, StreamPositions, WireE
 
 from .cameras import Frame
 from .extract import build_extractor
-from .ros2 import Ros2Images, ros2_topic
+from .ros_images import Ros2Images, ros2_topic
 from .stream import Pushed, Stream, take_frames
 
 SERVICE = "encoder"
@@ -93,7 +93,7 @@ def ros_node(session: zenoh.Session, deploy: DeployConfig) -> RosNode:
     tokens go with the session)."""
     if id(session) not in _ROS_NODES:
         cfg = deploy.ros2
-        _ROS_NODES[id(session)] = RosNode(session, ros2.domain_id() if cfg.domain_id is None else cfg.domain_id,
+        _ROS_NODES[id(session)] = RosNode(session, rmw.domain_id() if cfg.domain_id is None else cfg.domain_id,
                                           f"{cfg.node}_encoder", humble=cfg.distro == "humble")
     return _ROS_NODES[id(session)]
 

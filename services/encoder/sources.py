@@ -16,7 +16,7 @@ os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # FFmpeg's own log lines:
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from shared import ros2
+from shared import rmw
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv"}
@@ -37,8 +37,8 @@ def resize(frame: np.ndarray, size: int | tuple[int, int]) -> np.ndarray:
 def decode_image(data: bytes | np.ndarray, what: str = "image") -> np.ndarray:
     """Decode encoded image bytes (JPEG, PNG, ...) to RGB uint8; SourceError when they are not an image."""
     try:
-        return ros2.decode_encoded(data, what)
-    except ros2.RosError as e:
+        return rmw.decode_encoded(data, what)
+    except rmw.RosError as e:
         raise SourceError(str(e)) from None
 
 
@@ -82,8 +82,8 @@ class FrameSource:
         self.stamps: dict[int, tuple[float, int]] = {}  # bags: index -> (header stamp s, log time ns)
         if self.kind == "bag":
             try:
-                topics = ros2.bag_image_topics(self.spec)
-            except ros2.RosError as e:
+                topics = rmw.bag_image_topics(self.spec)
+            except rmw.RosError as e:
                 raise SourceError(str(e)) from None
             if topic is None and len(topics) != 1:
                 raise SourceError(f"bag {self.spec}: give --topic, one of its image topics: "
@@ -111,7 +111,7 @@ class FrameSource:
         if "://" in s:
             return "url"
         p = Path(s)
-        if ros2.is_bag(p):
+        if rmw.is_bag(p):
             return "bag"
         if p.is_dir():
             return "folder"
@@ -143,14 +143,14 @@ class FrameSource:
         count = 0
         if self.kind == "bag":
             try:
-                for f in ros2.read_bag(self.spec, self.topic, self.errors):
+                for f in rmw.read_bag(self.spec, self.topic, self.errors):
                     if self.limit and count >= self.limit:
                         return
                     if f.index % self.stride == 0:
                         self.stamps[f.index] = (f.stamp, f.log_time_ns)
                         yield f.index, self._prep(f.image)
                         count += 1
-            except ros2.RosError as e:
+            except rmw.RosError as e:
                 raise SourceError(str(e)) from None
             return
         if self.kind in ("folder", "image"):

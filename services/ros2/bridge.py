@@ -17,7 +17,7 @@ import re
 from collections import OrderedDict
 from dataclasses import dataclass
 
-from shared import ros2
+from shared import rmw
 from shared.config import Ros2Settings
 from shared.overlay import compose
 from shared.wire import Event, Score
@@ -54,9 +54,9 @@ class Bridge:
 
     def topics(self, camera: str) -> list[tuple[str, str]]:
         """(topic, msgtype) of what is published for a camera."""
-        out = [(self.topic(camera, "score"), ros2.FLOAT32), (self.topic(camera, "event"), ros2.STRING)]
+        out = [(self.topic(camera, "score"), rmw.FLOAT32), (self.topic(camera, "event"), rmw.STRING)]
         if self.settings.heatmap:
-            out.append((self.topic(camera, "heatmap"), ros2.COMPRESSED))
+            out.append((self.topic(camera, "heatmap"), rmw.COMPRESSED))
         return out
 
     def frame(self, camera: str, seq: int, jpeg: bytes) -> None:
@@ -73,17 +73,17 @@ class Bridge:
 
     def score(self, s: Score) -> list[RosMessage]:
         """The score message, and the heat map when the frame and its map are there."""
-        out = [RosMessage(self.topic(s.camera, "score"), ros2.FLOAT32, ros2.float32_msg(s.score))]
+        out = [RosMessage(self.topic(s.camera, "score"), rmw.FLOAT32, rmw.float32_msg(s.score))]
         frames = self.frames.get(s.camera, {})
         image = frames.pop(s.seq, None) if self.settings.heatmap else None
         for old in [k for k in frames if k < s.seq]:
             del frames[old]
         if image is not None and s.map is not None:  # ivm web's overlay: the same picture as its page
-            out.append(RosMessage(self.topic(s.camera, "heatmap"), ros2.COMPRESSED,
-                                  ros2.compressed_msg(compose(image, s.map), s.capture_time, ros_name(s.camera))))
+            out.append(RosMessage(self.topic(s.camera, "heatmap"), rmw.COMPRESSED,
+                                  rmw.compressed_msg(compose(image, s.map), s.capture_time, ros_name(s.camera))))
         return out
 
     def event(self, e: Event) -> RosMessage:
         body = json.dumps({"camera": e.camera, "seq": e.seq, "stamp": e.capture_time, "score": e.score,
                            "rank": e.rank})
-        return RosMessage(self.topic(e.camera, "event"), ros2.STRING, ros2.string_msg(body))
+        return RosMessage(self.topic(e.camera, "event"), rmw.STRING, rmw.string_msg(body))

@@ -19,7 +19,7 @@ import threading
 
 import zenoh
 
-from shared import ros2
+from shared import rmw
 from shared.config import DeployConfig
 from shared.ros2_node import RosNode
 from shared.transport import StopFlag, instance_id, log, payload_bytes, service_session
@@ -37,7 +37,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
                          "identity or rule for ROS 2 keys); run it in a plain deployment on the robot's rmw_zenohd")
     stop = stop or StopFlag().install()
     cfg = deploy.ros2
-    domain = ros2.domain_id() if cfg.domain_id is None else cfg.domain_id
+    domain = rmw.domain_id() if cfg.domain_id is None else cfg.domain_id
     bridge = Bridge(cfg)
     lock = threading.Lock()
     counts = {"score": 0, "event": 0, "heatmap": 0}
@@ -67,7 +67,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
         def on_score(sample: zenoh.Sample) -> None:
             for m in bridge.score(from_json(sample.payload.to_bytes(), Score)):
                 node.put(m)
-                counts["heatmap" if m.msgtype == ros2.COMPRESSED else "score"] += 1
+                counts["heatmap" if m.msgtype == rmw.COMPRESSED else "score"] += 1
 
         def on_event(sample: zenoh.Sample) -> None:
             node.put(bridge.event(from_json(sample.payload.to_bytes(), Event)))

@@ -2,7 +2,7 @@
 
 A topic is subscribed on its two rmw_zenoh keys, ``<domain>/<topic>/sensor_msgs::msg::dds_::Image_/*``
 and ``.../CompressedImage_/*`` (``*``: any type hash, Humble has none), the domain from
-``ROS_DOMAIN_ID``.  Each message is decoded from CDR (``shared/ros2.py``); one that cannot be is
+``ROS_DOMAIN_ID``.  Each message is decoded from CDR (``shared/rmw.py``); one that cannot be is
 refused in one line and the camera goes on.  The session must reach the ROS graph: a client of
 the robot's ``rmw_zenohd`` router (``tcp/127.0.0.1:7447``).  With a ``RosNode`` the reader also
 declares its subscriptions' liveliness tokens (``MS``, one per image type, best-effort sensor QoS),
@@ -19,7 +19,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import zenoh
 
-from shared import ros2
+from shared import rmw
 from shared.config import ZenohSettings
 from shared.ros2_node import RosNode
 
@@ -33,8 +33,8 @@ def ros2_topic(spec: str) -> str | None:
     if not spec.startswith(PREFIX):
         return None
     try:
-        return ros2.check_topic(spec[len(PREFIX):])
-    except ros2.RosError as e:
+        return rmw.check_topic(spec[len(PREFIX):])
+    except rmw.RosError as e:
         raise SourceError(f"camera source {spec}: {e}") from None
 
 
@@ -50,9 +50,9 @@ class Ros2Images:
     def __init__(self, session: zenoh.Session, topic: str, on_error: Callable[[str], None],
                  domain: int | None = None, node: RosNode | None = None) -> None:
         self.topic, self.on_error = topic, on_error
-        self.domain = (node.domain if node is not None else ros2.domain_id()) if domain is None else domain
-        self.keys = [ros2.topic_key(topic, t, self.domain) for t in ros2.IMAGE_TYPES]
-        self.tokens = [node.subscription(topic, t) for t in ros2.IMAGE_TYPES] if node is not None else []
+        self.domain = (node.domain if node is not None else rmw.domain_id()) if domain is None else domain
+        self.keys = [rmw.topic_key(topic, t, self.domain) for t in rmw.IMAGE_TYPES]
+        self.tokens = [node.subscription(topic, t) for t in rmw.IMAGE_TYPES] if node is not None else []
         self.received = self.refused = self.dropped = 0
         self.reasons: dict[str, int] = {}  # how often each reason was seen: logged the 1st, 2nd, 4th, 8th... time
         self.cond = threading.Condition()
@@ -67,7 +67,7 @@ class Ros2Images:
             self.received += 1
             self.cond.notify_all()
 
-    def next(self, timeout: float = 0.5) -> tuple[np.ndarray, float, ros2.Attachment | None] | None:
+    def next(self, timeout: float = 0.5) -> tuple[np.ndarray, float, rmw.Attachment | None] | None:
         with self.cond:
             if self.newest is None:
                 self.cond.wait(timeout)
@@ -76,16 +76,16 @@ class Ros2Images:
             return None
         key = str(sample.key_expr)
         try:
-            msgtype = ros2.parse_topic_key(key).msgtype
-            image, stamp = ros2.decode_image(sample.payload.to_bytes(), msgtype)
+            msgtype = rmw.parse_topic_key(key).msgtype
+            image, stamp = rmw.decode_image(sample.payload.to_bytes(), msgtype)
             att = None
             if sample.attachment is not None:
                 try:
-                    att = ros2.Attachment.decode(sample.attachment.to_bytes())
-                except ros2.RosError:
+                    att = rmw.Attachment.decode(sample.attachment.to_bytes())
+                except rmw.RosError:
                     att = None  # an older rmw_zenoh's attachment: the image is still good
             return image, stamp, att
-        except ros2.RosError as e:
+        except rmw.RosError as e:
             self._refuse(key, str(e))
         except Exception as e:  # noqa: BLE001 - one bad message must not silence the camera
             self._refuse(key, f"{type(e).__name__}: {e}")
@@ -141,7 +141,7 @@ class Ros2Source:
                 self.log("Ctrl-C: stopping after this frame")
             previous = signal.signal(signal.SIGINT, on_sigint)
         with open_session(zenoh_config(self.zenoh), "ros2 source") as session:
-            node = RosNode(session, ros2.domain_id(), self.node, humble=self.humble)
+            node = RosNode(session, rmw.domain_id(), self.node, humble=self.humble)
             subs = Ros2Images(session, self.topic, self.log, node=node)
             self.log(f"subscribed to {', '.join(subs.keys)}")
             waited, since = 0.0, time.monotonic()
