@@ -209,7 +209,7 @@ def test_config_precedence_and_errors(tmp_path):
         load_config(f, environ={})
 
 
-def test_bench_memory_prints_the_figures_of_the_fast_memory_issue():
+def test_bench_memory_prints_its_speed_against_the_plain_equations():
     out = ivm("bench", "memory", "--sizes", "100", "--steps", "3", "--no-half", "--json", "--patch-sizes", "256")
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout.strip().splitlines()[-1])
