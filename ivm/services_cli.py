@@ -363,9 +363,9 @@ class UpPlan:
         return self.run_dir / "deploy.json"
 
     def restart_command(self, name: str) -> list[str]:
-        """The command a dead service is restarted with: the service on deploy.json (foxglove without its
-        --mcap/--no-server)."""
-        return [sys.executable, "-m", "ivm", name, "-c", str(self.cfg_file)]
+        """The command a dead service is restarted with: the one it was started with (a restarted recorder
+        goes on recording, to the same file)."""
+        return dict(self.launches)[name]
 
 
 def resolve_up(args: argparse.Namespace) -> UpPlan:

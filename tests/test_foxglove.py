@@ -26,7 +26,7 @@ from shared.config import ZenohSettings
 from shared.keys import Keys
 from shared.transport import zenoh_config
 from shared.wire import Score, from_json
-from tests.conftest import IVM, clean_env, run_ivm
+from tests.conftest import IVM, clean_env, run_ivm, wait_for
 
 IMAGE_SCHEMA = "foxglove.CompressedImage"
 
@@ -330,7 +330,7 @@ def server_frames(data: bytes) -> list[tuple[int, bytes]]:
 
 def test_ivm_up_records_every_camera_into_one_mcap(foxglove_up):
     up = foxglove_up["up"]
-    time.sleep(2.0)
+    wait_for(lambda: len(foxglove_up["scores"]) > 60, 120, "60 scores heard", (up,))
     up.send_signal(signal.SIGINT)
     foxglove_up["out"] = up.communicate(timeout=90)[0]
     assert up.returncode == 0, foxglove_up["out"]
@@ -352,6 +352,29 @@ def test_ivm_up_records_every_camera_into_one_mcap(foxglove_up):
     assert len(imgs) > 10 and len(msgs["/ivm/front/novelty"]) > 0.8 * len(imgs)
     log = (foxglove_up["run"] / "foxglove.log").read_text()
     assert "stopped:" in log
+
+
+def test_a_recorder_keeps_the_unfinished_file_of_one_that_died(tmp_path):
+    """ivm up restarts a recorder that died with the same --mcap: what the dead one wrote is kept beside it."""
+    mcap = tmp_path / "m.mcap"
+    (tmp_path / "m.mcap.part").write_bytes(b"what a killed recorder wrote")
+    (tmp_path / "m.mcap.1.part").write_bytes(b"an older one")
+    rec = subprocess.Popen([*IVM, "foxglove", "--no-server", "--mcap", str(mcap)], env=clean_env(),
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        for line in rec.stdout:
+            lines.append(line)
+            if f"MCAP {mcap}" in line:
+                break
+        assert any("kept as" in x and "m.mcap.2.part" in x for x in lines), "".join(lines)
+    finally:
+        rec.send_signal(signal.SIGINT)
+        out = rec.communicate(timeout=60)[0]
+    assert rec.returncode == 0, out
+    assert (tmp_path / "m.mcap.2.part").read_bytes() == b"what a killed recorder wrote"
+    assert (tmp_path / "m.mcap.1.part").read_bytes() == b"an older one"
+    assert read_mcap(mcap)[0] == {}  # its own recording, finished: a valid MCAP (nothing was published)
 
 
 def layout_topics(node) -> set[str]:

@@ -226,7 +226,7 @@ def test_resolve_up_gives_the_whole_deployment_before_anything_starts(tmp_path, 
                                            "--no-server"]),
                              ("encoder", [*ivm, "encoder", *on]), ("memory", [*ivm, "memory", *on]),
                              ("scorer", [*ivm, "scorer", *on])]
-    assert plan.restart_command("foxglove") == [*ivm, "foxglove", *on]
+    assert plan.restart_command("foxglove") == dict(plan.launches)["foxglove"]  # with its --mcap, --no-server
     assert json.loads(plan.session.get_json("mode")) == "peer"  # ivm up's own session, beside the router
     assert json.loads(plan.session.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
     assert json.loads(plan.session.get_json("connect/endpoints")) == ["tcp/127.0.0.1:17447"]

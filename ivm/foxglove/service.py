@@ -169,6 +169,11 @@ def main(deploy: DeployConfig, mcap: str | None = None, serve: bool = True, iden
     writer = part = None
     if mcap:
         part = Path(mcap).with_name(Path(mcap).name + ".part")
+        if part.exists():  # a recorder that died (ivm up restarts it): keep what it wrote, unfinished
+            tries = (part.with_name(f"{Path(mcap).name}.{i}.part") for i in range(1, 10_000))
+            kept = next(p for p in tries if not p.exists())
+            part.replace(kept)
+            log(SERVICE, f"{part} of a recorder that stopped without closing it: kept as {kept}")
         writer = open_mcap(part, context)
     server = None
     svc = FoxgloveService(deploy, context, identity)
