@@ -171,15 +171,17 @@ class FoxgloveClient:
         sid, log_time = struct.unpack_from("<IQ", msg, 1)
         return self.subs[sid], log_time, bytes(msg[13:])
 
-    def collect(self, seconds: float) -> list[tuple[str, int, bytes]]:
-        out, end = [], time.monotonic() + seconds
-        while time.monotonic() < end:
+    def collect(self, seconds: float, until_bytes: int | None = None) -> list[tuple[str, int, bytes]]:
+        """Messages (topic, log time, data) for ``seconds``, or until their data reach ``until_bytes``."""
+        out, end, size = [], time.monotonic() + seconds, 0
+        while time.monotonic() < end and (until_bytes is None or size < until_bytes):
             try:
                 got = self.recv(end - time.monotonic())
             except TimeoutError:
                 break
             if got is not None:
                 out.append(got)
+                size += len(got[2])
         return out
 
     def close(self) -> None:
@@ -290,10 +292,14 @@ def test_a_stalled_client_loses_messages_and_slows_nobody(foxglove_up):
         fast.wait_channels(TOPICS)
         slow = stalled_client(foxglove_up["port"], [fast.channels[t]["id"] for t in TOPICS[:3]])
         fast.subscribe(TOPICS[:3])
-        got = fast.collect(10.0)
+        # enough for the stalled client to overflow what the kernel buffers for it (its server's send
+        # buffer at most tcp_wmem's maximum): beyond that, what it misses is the server's dropping
+        wmem = int(Path("/proc/sys/net/ipv4/tcp_wmem").read_text().split()[2])
+        got = fast.collect(60.0, until_bytes=3 * wmem)
     finally:
         fast.close()
     # the fast client kept getting frames and scores at the pipeline's pace, the whole time
+    assert sum(len(d) for *_, d in got) >= 3 * wmem, "the pipeline sent too little to fill the kernel's buffers"
     times = [lt for t, lt, _ in got if t == "/ivm/front/score"]
     assert len(times) > 20 and max(np.diff(times)) < 5e9, (len(times), max(np.diff(times)) / 1e9)
     # the stalled one, drained now: what the kernel's buffers held, then its queue (8 messages, the newest):
