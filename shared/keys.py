@@ -21,7 +21,7 @@ NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 CAMERA_TOPICS = ("features", "raw", "score", "event", "status", "image", "preview")
 MEMORY_OPS = ("read", "write", "step", "learn", "state", "snapshot", "restore", "reset", "rates", "recent", "last",
               "feedback", "merge")
-SCORER_QUERIES = ("top", "window")
+SCORER_QUERIES = ("top", "window", "interesting")
 
 
 def check_name(value: str, what: str = "name") -> str:

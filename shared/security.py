@@ -267,17 +267,18 @@ def fleet_access(sec: SecuritySettings, keys: Keys) -> tuple[list[dict[str, Any]
     * At a robot's router: the base's router (``fleet_base``) may send and receive anything under this
       robot's key (what the base's operators and the peers' merges ask), its replies to this robot's
       snapshot queries, and the base's declarations; the uplink queries this robot's
-      ``uplink/event`` and subscribes to its scores and previews; the memory may ask peers' snapshots.
+      ``uplink/event`` and ``scorer/*/interesting`` (what it missed while down) and subscribes to its
+      scores and previews; the memory may ask peers' snapshots.
     """
     p, r = keys.prefix, keys.root
     snapshots, uplinks = f"{p}/*/memory/*/snapshot", f"{p}/*/uplink/event"
     rules = [
         _rule("fleet-declarations", "egress", DECLARATIONS, [f"{p}/**"]),
-        _rule("fleet-uplink-in", "ingress", ["query"], [f"{r}/uplink/event"]),
+        _rule("fleet-uplink-in", "ingress", ["query"], [f"{r}/uplink/event", f"{r}/scorer/*/interesting"]),
         _rule("fleet-uplink-in-sub", "ingress", ["declare_subscriber"],
               [f"{r}/camera/*/score", f"{r}/camera/*/preview"]),
         _rule("fleet-uplink-in-alive", "ingress", ["liveliness_token"], [f"{r}/alive/uplink/**"]),
-        _rule("fleet-uplink-out", "egress", ["reply"], [f"{r}/uplink/event"]),
+        _rule("fleet-uplink-out", "egress", ["reply"], [f"{r}/uplink/event", f"{r}/scorer/*/interesting"]),
         _rule("fleet-uplink-out-put", "egress", ["put"], [f"{r}/camera/*/score", f"{r}/camera/*/preview"]),
         _rule("fleet-base-in", "ingress", ["declare_queryable", "reply"], [uplinks, f"{r}/fleet/*/events"]),
         _rule("fleet-base-in-put", "ingress", ["put"], [f"{r}/fleet/*/event"]),

@@ -382,6 +382,23 @@ class ScorerTop(Msg):
     top: list[TopEntry]
 
 
+class InterestingAfter(Msg):
+    """The fleet's uplink -> the scorer: the interesting frames after these, per camera (JSON; a camera not
+    named: all that the scorer keeps)."""
+
+    kind: Literal["interesting-after"] = "interesting-after"
+    after: dict[str, int] = {}
+
+
+class InterestingScores(Msg):
+    """The scorer's last interesting frames of a camera, oldest first (JSON): what an uplink that was down
+    missed."""
+
+    kind: Literal["interesting"] = "interesting"
+    camera: str
+    scores: list[Score]
+
+
 class ScorerWindow(Msg):
     """The current sliding window of a camera, oldest first (JSON)."""
 

@@ -4,6 +4,7 @@ that run ivm as processes or in this one: ``IVM``, ``clean_env``, ``wait_for``, 
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -17,6 +18,7 @@ import yaml
 from shared.certs import make_certs
 
 ROOT = Path(__file__).resolve().parents[1]
+CHROMIUM = Path("/usr/bin/chromium")
 DATA = Path(__file__).parent / "data"
 IVM = [sys.executable, "-m", "ivm"]  # the command line, as a process
 
@@ -112,3 +114,28 @@ def certs(tmp_path_factory) -> dict[str, Path]:
     make_certs(tmp / "ours", boards=["camfront"], passwords=True)
     make_certs(tmp / "theirs")  # the same identities, from another CA
     return {"ours": tmp / "ours", "theirs": tmp / "theirs"}
+
+
+@pytest.fixture(scope="session")
+def chromium() -> Path:
+    """Debian's chromium; installed with apt where missing (the test set-up of a fresh machine)."""
+    if not CHROMIUM.exists():
+        if os.geteuid() != 0 or not shutil.which("apt-get"):
+            pytest.fail(f"{CHROMIUM} is missing: install Debian's chromium (apt-get install chromium)")
+        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+        if subprocess.run(["apt-get", "install", "-y", "chromium"], env=env, capture_output=True).returncode:
+            subprocess.run(["apt-get", "update"], env=env, capture_output=True)
+            out = subprocess.run(["apt-get", "install", "-y", "chromium"], env=env, capture_output=True, text=True)
+            assert out.returncode == 0, f"apt-get install chromium failed: {out.stderr[-500:]}"
+    return CHROMIUM
+
+
+@pytest.fixture(scope="module")
+def browser(chromium):
+    from playwright.sync_api import sync_playwright
+    with sync_playwright() as p:
+        # evil.example and attacker.example resolve to loopback, as a DNS-rebinding attacker's names would
+        b = p.chromium.launch(executable_path=str(chromium), args=[
+            "--no-sandbox", "--host-resolver-rules=MAP evil.example 127.0.0.1, MAP attacker.example 127.0.0.1"])
+        yield b
+        b.close()

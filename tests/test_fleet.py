@@ -226,10 +226,80 @@ def test_ivm_memory_merge_fetches_a_peer_memory_over_the_fleet_routers(drive, tm
     assert (tmp_path / "b.npz.wal").exists()
 
 
+def test_an_uplink_that_was_down_sends_what_the_scorer_flagged_meanwhile(drive, tmp_path, capfd):
+    """The real scorer ranks a real drive's raw scores on one router; the uplink is stopped for frames 20-39
+    (the scene cut at 30 among them) and started again: the base gets every flagged frame once, in order."""
+    from ivm.netutil import free_port
+    from services.fleet.service import base_main, uplink_main
+    from services.scorer.service import main as scorer_main
+    from shared.config import DeployConfig
+    from shared.keys import Keys
+    from shared.transport import JSON, StopFlag, deploy_config, open_session
+    from shared.wire import RawScore, from_json, to_json
+    here = f"tcp/127.0.0.1:{free_port()}"
+
+    def deploy(robot: str, **fleet) -> DeployConfig:
+        return DeployConfig.model_validate({"robot": robot, "hub": None, "router": [here],
+                                            "zenoh": {"mode": "client", "connect": [here], "listen": []},
+                                            "settings": {"input_size": SIZE}, "fleet": fleet})
+    robot = deploy("rover1", queue_dir=str(tmp_path / "outbox"))
+    base = deploy("base", store_dir=str(tmp_path / "store"))
+    keys = Keys("rover1")
+    router = open_session(deploy_config(base, "router", listen=[here]), "router")
+    client = open_session(deploy_config(robot, "client"), "test")
+    stops = {name: StopFlag() for name in ("scorer", "base", "uplink", "uplink again")}
+    threads = {name: threading.Thread(target=main, args=(d,), kwargs={"stop": stops[name]}, daemon=True)
+               for name, main, d in (("scorer", scorer_main, robot), ("base", base_main, base),
+                                     ("uplink", uplink_main, robot), ("uplink again", uplink_main, robot))}
+    flagged: list[int] = []
+    sub = client.declare_subscriber(keys.score("front"), lambda s: flagged.extend(
+        [m.seq] if (m := from_json(s.payload.to_bytes(), Score)).interesting else []))
+    pub = client.declare_publisher(keys.raw("front"), encoding=JSON)
+
+    def alive(service: str) -> bool:
+        return any(r.ok is not None for r in client.liveliness().get(keys.alive(service, "**"), timeout=2))
+
+    def play(frames: range) -> None:
+        for i in frames:
+            raw = drive["raw_a"][i]
+            pub.put(to_json(RawScore(camera="front", seq=i, capture_time=time.time(), memory="main", raw=raw,
+                                     cubes=[raw], writes=i + 1, map=[[raw]])))
+            time.sleep(0.05)
+    try:
+        for name in ("scorer", "base", "uplink"):
+            threads[name].start()
+        wait_for(lambda: alive("scorer") and alive("base") and alive("uplink"), 60, "scorer, base and uplink")
+        play(range(0, 20))
+        wait_for(lambda: flagged and flagged[-1] < 20, 10, "a flagged frame")
+        time.sleep(1.5)  # the uplink's picture wait: what it heard is queued
+        stops["uplink"].set()
+        threads["uplink"].join(30)
+        play(range(20, 40))  # scored and flagged while no uplink listens
+        missed = [f for f in flagged if 20 <= f < 40]
+        assert 30 in missed, flagged  # the scene cut
+        threads["uplink again"].start()
+        wait_for(lambda: alive("uplink"), 60, "the uplink again")
+        play(range(40, LIMIT))
+        wait_for(lambda: len(_stored(tmp_path / "store", "rover1")) >= len(flagged), 60, "every flagged frame")
+        time.sleep(1.0)  # nothing more comes
+        got = _stored(tmp_path / "store", "rover1")
+        assert [e.frame for e in got] == flagged and [e.seq for e in got] == list(range(len(flagged)))
+        assert all(e.map for e in got)
+        assert f"{len(missed)} interesting frame(s) scored while the uplink was down" in capfd.readouterr().err
+    finally:
+        sub.undeclare()
+        for name, stop in stops.items():
+            stop.set()
+            if threads[name].is_alive():
+                threads[name].join(30)
+        client.close()
+        router.close()
+
+
 # ---------------------------------------------------------------------------- the fleet as network namespaces
 REASON = unavailable() or (None if shutil.which("tc") else "tc (iproute2) is missing: no link to limit")
 ROBOTS, KBIT = 3, 1000
-PLAY, CUT = 75.0, 20.0  # seconds each robot drives; seconds robot 1's link is cut
+PLAY, CUT = 75.0, 30.0  # seconds each robot drives; seconds robot 1's link is cut
 
 
 def _drive_folder(drive, bikes, out: Path) -> Path:
@@ -448,9 +518,10 @@ def test_the_fleet_files_load_and_ivm_up_fleet_refuses_a_bad_count_in_one_line(t
     assert out.returncode != 0 and out.stderr.strip().splitlines() == ["ivm up: error: --fleet 0: at least 1 robot"]
 
 
-def test_the_base_shows_the_whole_fleet_in_ivm_watch_and_ivm_web(tmp_path):
-    """The base service stores what robots send; ``ivm watch --fleet`` prints it with a robot column and
-    ``GET /api/events?robot=R`` of ``ivm web`` lists a robot's events."""
+def test_the_base_shows_the_whole_fleet_in_ivm_watch_and_ivm_web(tmp_path, browser):
+    """The base service stores what robots send; ``ivm watch --fleet`` prints it with a robot column,
+    ``GET /api/events?robot=R`` of ``ivm web`` lists a robot's events, and the base's page shows them in a
+    table with a robot column and filter."""
     import urllib.error
     import urllib.request
 
@@ -503,6 +574,15 @@ def test_the_base_shows_the_whole_fleet_in_ivm_watch_and_ivm_web(tmp_path):
         assert len(fetch("robot=*")[1]["events"]) == 2
         status, body = fetch("robot=a/b")
         assert status == 400 and "robot" in body["error"]
+        page = browser.new_page()
+        page.goto(f"http://127.0.0.1:{web_port}/")
+        rows = page.locator("#fleet tbody tr")
+        page.wait_for_function("document.querySelectorAll('#fleet tbody tr').length === 2", timeout=30_000)
+        assert sorted(rows.nth(i).locator("td").first.inner_text() for i in range(2)) == ["rover1", "rover2"]
+        page.select_option("#fleet-robot", "rover2")
+        page.wait_for_function("document.querySelectorAll('#fleet tbody tr').length === 1", timeout=30_000)
+        assert rows.first.locator("td").all_inner_texts()[:3] == ["rover2", "c", "30"]
+        page.close()
     finally:
         web.terminate()
         watch.kill()

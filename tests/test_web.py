@@ -12,7 +12,6 @@ import functools
 import http.cookiejar
 import json
 import os
-import shutil
 import ssl
 import stat
 import subprocess
@@ -36,7 +35,6 @@ from shared.wire import Event, MemoryState, Preview, Score
 from tests.conftest import IVM, clean_env, ivm, secure_config
 from tests.test_services import CUTS
 
-CHROMIUM = Path("/usr/bin/chromium")
 SHOT = Path(__file__).parent / "out" / "web.png"
 CLIP = 250  # frames of bikes.mp4: the loop starts again at seq 250, 500, ...
 
@@ -191,20 +189,6 @@ def test_web_users_are_scrypt_hashed_in_a_0600_file_and_checked(tmp_path):
 
 
 # ---------------------------------------------------------------------------- in a real browser
-@pytest.fixture(scope="session")
-def chromium() -> Path:
-    """Debian's chromium; installed with apt where missing (the test set-up of a fresh machine)."""
-    if not CHROMIUM.exists():
-        if os.geteuid() != 0 or not shutil.which("apt-get"):
-            pytest.fail(f"{CHROMIUM} is missing: install Debian's chromium (apt-get install chromium)")
-        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-        if subprocess.run(["apt-get", "install", "-y", "chromium"], env=env, capture_output=True).returncode:
-            subprocess.run(["apt-get", "update"], env=env, capture_output=True)
-            out = subprocess.run(["apt-get", "install", "-y", "chromium"], env=env, capture_output=True, text=True)
-            assert out.returncode == 0, f"apt-get install chromium failed: {out.stderr[-500:]}"
-    return CHROMIUM
-
-
 def wait_line(proc: subprocess.Popen, needle: str, what: str) -> list[str]:
     lines = []
     for line in proc.stdout:
@@ -328,17 +312,6 @@ def plain_web(tmp_path_factory, bikes):
             up.wait(60)
         except subprocess.TimeoutExpired:
             up.kill()
-
-
-@pytest.fixture(scope="module")
-def browser(chromium):
-    from playwright.sync_api import sync_playwright
-    with sync_playwright() as p:
-        # evil.example and attacker.example resolve to loopback, as a DNS-rebinding attacker's names would
-        b = p.chromium.launch(executable_path=str(chromium), args=[
-            "--no-sandbox", "--host-resolver-rules=MAP evil.example 127.0.0.1, MAP attacker.example 127.0.0.1"])
-        yield b
-        b.close()
 
 
 def open_page(browser, url: str, login: str | None = None):

@@ -98,7 +98,8 @@ class WebService:
         return {"robot": self.deploy.robot, "identity": self.who, "secure": sec is not None,
                 "user": user.name, "role": user.role,
                 "operator": user.role == "operator" and (sec is None or self.who in sec.operators),
-                "memories": [m.name for m in self.deploy.memories]}
+                "memories": [m.name for m in self.deploy.memories],
+                "fleet": self.deploy.robot == self.deploy.fleet.base}  # a base station's page: its fleet's events
 
     def role_of(self, identity: str) -> str:
         """A user's role from the identity the users file maps it to."""

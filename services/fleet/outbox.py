@@ -63,6 +63,7 @@ class Outbox:
         self.horizon_s, self.max_events, self.max_bytes = horizon_s, max_events, max_bytes
         self.clock = clock
         self.events: dict[int, Waiting] = {}
+        self.found_frames: dict[str, int] = {}  # per camera, the last frame of the events found waiting at start
         state = self._read_state()
         self.next_id, self.next_seq = int(state.get("next_id", 0)), int(state.get("next_seq", 0))
         self.inflight: tuple[int, int] | None = tuple(state["inflight"]) if state.get("inflight") else None
@@ -77,6 +78,7 @@ class Outbox:
                 continue
             i = int(p.stem[2:])
             self.events[i] = Waiting(i, msg.score, p.stat().st_size)
+            self.found_frames[msg.camera] = max(self.found_frames.get(msg.camera, -1), msg.frame)
             self.next_id = max(self.next_id, i + 1)
         if self.inflight and self.inflight[0] not in self.events:  # acknowledged, then a crash before the state
             self.next_seq = max(self.next_seq, self.inflight[1] + 1)

@@ -4,7 +4,10 @@
 interesting ones, with their novelty maps) and ``camera/*/preview`` (the encoder's JPEGs), queues
 each interesting frame in its outbox on disk (``outbox.py``) and sends it, under the link's
 budget, as a query on ``<prefix>/<robot>/uplink/event``; the event leaves the outbox when the
-base's acknowledgement comes back, and is sent again (same number) until then.  The robot's
+base's acknowledgement comes back, and is sent again (same number) until then.  The last frame
+queued per camera is kept beside the outbox (``queued.json``): an uplink that starts (again) first
+asks the scorer for the interesting frames after those (``scorer/*/interesting``), so that what
+was scored while it was down goes out too, in order, with its map (its picture is gone).  The robot's
 router reaches the base's router by Zenoh's router-to-router routing (``fleet.connect``); when
 the link is down the query finds no one, the outbox fills and the robot goes on alone.
 
@@ -17,13 +20,16 @@ Run them with ``ivm uplink -c FILE`` and ``ivm base -c FILE`` (or ``services: [.
 
 from __future__ import annotations
 
+import json
 import tempfile
 import threading
 import time
+from pathlib import Path
 
 import zenoh
 
 from shared.config import DeployConfig
+from shared.files import atomic_write_bytes
 from shared.transport import (
     JSON,
     RemoteError,
@@ -38,6 +44,8 @@ from shared.transport import (
 )
 from shared.wire import (
     FleetEvents,
+    InterestingAfter,
+    InterestingScores,
     Preview,
     Score,
     UplinkAck,
@@ -55,6 +63,30 @@ from .store import FleetStore
 MAX_EVENT = 2 << 20  # an uplink event's bytes at most (a bounded JPEG, a map, a header)
 MAX_PREVIEW = 4 << 20
 PICTURE_WAIT = 1.0  # seconds an interesting frame waits for a preview of its camera when none is at hand
+RECOVERY_TRIES = 4  # asks of the scorer at start (a session just opened may not see its queryable yet)
+
+
+def read_queued(path: Path) -> dict[str, int]:
+    """The last frame queued per camera ({} for a missing or unreadable file: nothing to skip)."""
+    try:
+        data = json.loads(path.read_text())
+        return {str(k): int(v) for k, v in data.items()}
+    except (OSError, ValueError, TypeError, AttributeError):
+        return {}
+
+
+def missed_scores(session: zenoh.Session, keys, queued: dict[str, int], stop: StopFlag) -> list[Score]:
+    """The scorer's interesting frames after those queued, per camera in order ([] when no scorer answers)."""
+    for _ in range(RECOVERY_TRIES):
+        try:
+            replies = get(session, keys.scorer("*", "interesting"), to_json(InterestingAfter(after=queued)),
+                          timeout=3, all_replies=True)
+            found = [s for _, data in replies for s in from_json(data, InterestingScores).scores]
+            return sorted(found, key=lambda s: (s.camera, s.seq))
+        except (RemoteError, WireError):
+            if stop.wait(0.5):
+                break
+    return []
 
 
 def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
@@ -64,7 +96,12 @@ def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     folder = fl.queue_dir or tempfile.mkdtemp(prefix="ivm-uplink-")
     box = Outbox(folder, fl.uplink_kbps, fl.horizon_s, fl.queue_events, int(fl.queue_mb * 1e6))
     pics = Pictures()
+    queued_file = Path(folder) / "queued.json"
+    queued = read_queued(queued_file)
+    for cam, frame in box.found_frames.items():  # queued, then killed before queued.json said so
+        queued[cam] = max(queued.get(cam, -1), frame)
     lock, wake = threading.Lock(), threading.Event()
+    recovering = True  # live scores wait in ``held`` until the missed ones are queued before them
     with service_session(deploy, "uplink") as (session, keys):
         def on_preview(sample: zenoh.Sample) -> None:
             try:
@@ -77,13 +114,23 @@ def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
 
         held: list[tuple[float, Score]] = []  # interesting scores waiting (briefly) for a picture, in order
 
+        def queue(score: Score, pictures: Pictures) -> None:
+            """Queue one interesting score, once: a frame at or before its camera's last queued one is not (under
+            lock)."""
+            if score.seq <= queued.get(score.camera, -1):
+                return
+            ev, jpeg = event_of(score, deploy.robot, pictures, fl.jpeg_bytes)
+            if box.add(ev, jpeg):
+                log("uplink", f"outbox full ({fl.queue_events} events, {fl.queue_mb:g} MB): shed the "
+                              f"lowest-scored event, {box.shed} in all")
+            queued[score.camera] = score.seq
+            atomic_write_bytes(queued_file, json.dumps(queued).encode())
+
         def queue_held(now: float) -> None:
             """Queue the held scores, in order, once each has a picture or waited ``PICTURE_WAIT`` (under lock)."""
-            while held and (pics.of(held[0][1].camera, held[0][1].seq) is not None or now >= held[0][0]):
-                ev, jpeg = event_of(held.pop(0)[1], deploy.robot, pics, fl.jpeg_bytes)
-                if box.add(ev, jpeg):
-                    log("uplink", f"outbox full ({fl.queue_events} events, {fl.queue_mb:g} MB): shed the "
-                                  f"lowest-scored event, {box.shed} in all")
+            while not recovering and held and (pics.of(held[0][1].camera, held[0][1].seq) is not None
+                                               or now >= held[0][0]):
+                queue(held.pop(0)[1], pics)
 
         def on_score(sample: zenoh.Sample) -> None:
             try:
@@ -99,6 +146,15 @@ def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
 
         subs = [session.declare_subscriber(keys.preview("*"), on_preview),
                 session.declare_subscriber(keys.score("*"), on_score)]
+        missed = missed_scores(session, keys, queued, stop)
+        with lock:
+            for s in missed:
+                queue(s, Pictures())  # no picture: the encoder's previews of those frames are gone
+            recovering = False
+            queue_held(time.monotonic())
+        if missed:
+            log("uplink", f"{len(missed)} interesting frame(s) scored while the uplink was down, from the scorer: "
+                          "queued first, without pictures")
         log("uplink", f"events of {keys.score()} to {keys.uplink()} at most {fl.uplink_kbps:g} kbit/s; outbox "
                       f"{folder} ({box.waiting} waiting, next number {box.next_seq})")
         down, backoff = False, 0.25

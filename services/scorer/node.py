@@ -19,9 +19,11 @@ from pathlib import Path
 from typing import TextIO
 
 from shared.config import IvmConfig
-from shared.wire import Event, RawScore, Score, ScorerTop, ScorerWindow, TopEntry
+from shared.wire import Event, InterestingScores, RawScore, Score, ScorerTop, ScorerWindow, TopEntry
 
 from .ranking import StreamRanker
+
+KEEP_INTERESTING = 512  # interesting frames kept per camera for an uplink that was down (~3% of frames: minutes)
 
 
 class CameraRanking:
@@ -33,6 +35,7 @@ class CameraRanking:
         self.seqs: collections.deque[int] = collections.deque(maxlen=cfg.window)
         self.seq_at: dict[int, int] = {}  # stream position -> seq, for the frames in the top list only
         self.last_seq = -1
+        self.interesting: collections.deque[Score] = collections.deque(maxlen=KEEP_INTERESTING)
         self.file: TextIO | None = None
         self.written = -1  # the last frame already in the results file (from an earlier run of the scorer)
         if results:
@@ -59,6 +62,8 @@ class CameraRanking:
             self.file.write(f"{raw.seq} {r.score:.6f}\n")  # SubT results format: frame index, score
         event = Event(camera=self.camera, seq=raw.seq, capture_time=raw.capture_time, score=r.score,
                       rank=r.rank) if r.interesting else None
+        if r.interesting:
+            self.interesting.append(score)
         return score, event
 
     def top(self) -> ScorerTop:
@@ -67,6 +72,10 @@ class CameraRanking:
 
     def window(self) -> ScorerWindow:
         return ScorerWindow(camera=self.camera, seqs=list(self.seqs), scores=self.ranker.recent())
+
+    def interesting_after(self, seq: int = -1) -> InterestingScores:
+        """The kept interesting frames after frame ``seq``, oldest first (the last ``KEEP_INTERESTING``)."""
+        return InterestingScores(camera=self.camera, scores=[s for s in self.interesting if s.seq > seq])
 
     def close(self) -> None:
         if self.file:

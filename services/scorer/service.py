@@ -2,8 +2,10 @@
 
 Inputs: ``camera/*/raw`` (JSON RawScore, from the memory service).
 Outputs: ``camera/<cam>/score`` (JSON Score, every frame), ``camera/<cam>/event`` (JSON Event,
-each interesting frame), queryables ``scorer/<cam>/top`` and ``scorer/<cam>/window`` (JSON;
-``*`` for every camera), and optionally ``<results_dir>/<cam>.txt`` in the SubT results format.
+each interesting frame), queryables ``scorer/<cam>/top``, ``scorer/<cam>/window`` and
+``scorer/<cam>/interesting`` (JSON; ``*`` for every camera; the last interesting frames, with their
+maps, for a fleet uplink that was down), and optionally ``<results_dir>/<cam>.txt`` in the SubT
+results format.
 
 Frames scored while the scorer could not hear the memory (a restart of the scorer, of the
 router, or a link between them down) are taken from the memory's recent scores
@@ -33,7 +35,17 @@ from shared.transport import (
     reply_json,
     service_session,
 )
-from shared.wire import MAX_JSON, Event, RawScore, RecentScores, Score, WireError, from_json, to_json
+from shared.wire import (
+    MAX_JSON,
+    Event,
+    InterestingAfter,
+    RawScore,
+    RecentScores,
+    Score,
+    WireError,
+    from_json,
+    to_json,
+)
 
 from .node import ScorerNode
 
@@ -142,13 +154,22 @@ class Scorer:
     def on_query(self, query: zenoh.Query) -> None:
         parts = str(query.key_expr).split("/")
         cam_pat, what = parts[-2], parts[-1]
-        if what not in ("top", "window", "*"):
-            raise ValueError(f"scorer query {what!r}: top or window")
+        if what not in ("top", "window", "interesting", "*"):
+            raise ValueError(f"scorer query {what!r}: top, window or interesting")
+        after = {}
+        if what == "interesting" and query.payload is not None:
+            after = from_json(payload_bytes(query.payload, MAX_JSON, "interesting query"), InterestingAfter).after
         with self.arrivals.lock:
             cams = [c for name, c in self.node.cameras.items() if cam_pat in ("*", name)]
             for cam in cams:
                 for w in (("top", "window") if what == "*" else (what,)):
-                    reply_json(query, self.keys.scorer(cam.camera, w), cam.top() if w == "top" else cam.window())
+                    if w == "top":
+                        reply = cam.top()
+                    elif w == "window":
+                        reply = cam.window()
+                    else:
+                        reply = cam.interesting_after(after.get(cam.camera, -1))
+                    reply_json(query, self.keys.scorer(cam.camera, w), reply)
         if not cams:
             raise ValueError(f"scorer: no frames scored yet for camera {cam_pat!r}")
 

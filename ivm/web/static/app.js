@@ -215,6 +215,49 @@ async function snapshot(name) {
   } catch (e) { say(`snapshot of ${name}: ${e}`); }
 }
 
+// A base station's page: the events its fleet sent, newest first, one row each, filtered by robot.
+const FLEET_ROWS = 200, FLEET_EVERY_MS = 3000;
+let fleetTimer = null;
+const fleetRobots = new Set();
+
+async function pollFleet() {
+  const sel = $("#fleet-robot");
+  try {
+    const r = await fetch(`/api/events?robot=${encodeURIComponent(sel.value)}`, {cache: "no-store"});
+    const body = await r.json();
+    if (!r.ok) { say(`fleet: ${body.error || r.status}`); return; }
+    showFleet(body.events);
+  } catch (e) { say(`fleet: ${e}`); }
+}
+
+function showFleet(events) {
+  const sel = $("#fleet-robot"), rows = $("#fleet tbody");
+  for (const e of events) {
+    if (!fleetRobots.has(e.robot)) {
+      fleetRobots.add(e.robot);
+      const o = document.createElement("option"); o.value = o.textContent = e.robot; sel.append(o);
+    }
+  }
+  rows.replaceChildren();
+  for (const e of events.slice(-FLEET_ROWS).reverse()) {
+    const tr = document.createElement("tr");
+    tr.dataset.robot = e.robot;
+    for (const v of [e.robot, e.camera, e.frame, clock(e.capture_time), fmt(e.score), (e.jpeg_bytes / 1000).toFixed(1)]) {
+      const td = document.createElement("td"); td.textContent = v; tr.append(td);
+    }
+    rows.append(tr);
+  }
+  $("#fleet-none").hidden = events.length > 0;
+}
+
+function startFleet() {
+  $("#fleet-panel").hidden = false;
+  if (fleetTimer !== null) return;
+  $("#fleet-robot").addEventListener("change", pollFleet);
+  pollFleet();
+  fleetTimer = setInterval(pollFleet, FLEET_EVERY_MS);
+}
+
 function connect() {
   const es = new EventSource("/api/events");
   const link = $("#link");
@@ -228,6 +271,7 @@ function connect() {
     $("#who").textContent = (info.user ? `${info.user} (${info.role}) · ` : "")
       + (info.secure ? `identity ${info.identity}${info.operator ? " (operator)" : ""}` : "");
     $("#logout").hidden = !info.user;
+    if (info.fleet) startFleet();
     for (const cam of s.cameras) {
       const c = camera(cam.name);
       c.points = [];
