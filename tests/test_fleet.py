@@ -161,6 +161,31 @@ def test_a_merged_peer_memory_makes_what_the_peer_saw_less_novel(drive):
     assert drive["cubes_merged"]["appearance"] == a.mems["appearance"].used
 
 
+def test_after_a_merge_b_flags_only_what_a_did_not_see(bikes):
+    """The whole clip at 160 px. B driving A's whole route with A's memory merged flags at most a quarter as
+    many frames as alone; B driving it with the memory of A's first half flags none of A's events, and the
+    scene cuts of the second half, which A never saw."""
+    from ivm.bench.merge import drive
+    from ivm.pipeline import encode_source, memory_for
+    from services.encoder import FrameSource
+    from services.encoder.extract import build_extractor
+    from shared.config import IvmConfig
+    cfg = IvmConfig(input_size=SIZE)
+    ex = build_extractor(cfg)
+    feats = [x for _, _, x in encode_source(ex, FrameSource(bikes, SIZE), cfg.batch_size)]
+
+    def b_after(a_frames: int) -> tuple[list[int], list[int]]:
+        a = memory_for(cfg, ex)
+        flags_a, _, _ = drive(a, cfg, feats[:a_frames], "A")
+        b = memory_for(cfg, ex)
+        b.merge(LocalNovelty.from_bytes(a.to_bytes()))
+        return flags_a, drive(b, cfg, feats, "B")[0]
+    flags_alone, merged = b_after(len(feats))
+    assert len(merged) * 4 <= len(flags_alone), (flags_alone, merged)
+    flags_a, flags_b = b_after(125)
+    assert not set(flags_a) & set(flags_b) and {137, 187, 242} <= set(flags_b), (flags_a, flags_b)
+
+
 def test_a_peer_memory_merges_through_the_write_path_and_refuses_another_encoder(drive, tmp_path):
     from services.memory.node import MemoryNode
     from shared.config import IvmConfig, MemorySettings
@@ -256,8 +281,8 @@ def test_an_uplink_that_was_down_sends_what_the_scorer_flagged_meanwhile(drive, 
         [m.seq] if (m := from_json(s.payload.to_bytes(), Score)).interesting else []))
     pub = client.declare_publisher(keys.raw("front"), encoding=JSON)
 
-    def alive(service: str) -> bool:
-        return any(r.ok is not None for r in client.liveliness().get(keys.alive(service, "**"), timeout=2))
+    def alive(service: str, robot: str = "rover1") -> bool:
+        return any(r.ok is not None for r in client.liveliness().get(Keys(robot).alive(service, "**"), timeout=2))
 
     def play(frames: range) -> None:
         for i in frames:
@@ -268,7 +293,7 @@ def test_an_uplink_that_was_down_sends_what_the_scorer_flagged_meanwhile(drive, 
     try:
         for name in ("scorer", "base", "uplink"):
             threads[name].start()
-        wait_for(lambda: alive("scorer") and alive("base") and alive("uplink"), 60, "scorer, base and uplink")
+        wait_for(lambda: alive("scorer") and alive("base", "base") and alive("uplink"), 60, "scorer, base and uplink")
         play(range(0, 20))
         wait_for(lambda: flagged and flagged[-1] < 20, 10, "a flagged frame")
         time.sleep(1.5)  # the uplink's picture wait: what it heard is queued

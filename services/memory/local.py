@@ -364,16 +364,24 @@ class LocalNovelty:
         Each cue's cubes in use go, oldest first, in batches of ``batch`` keys through
         ``PatchMemory.write``, as familiar (the peer has seen them): a patch this memory knows is
         written into its cubes by eqs. (1)-(2), a new one takes a free cube, or one freed by
-        consolidation, as with its own frames.  The frame count, scales and streams stay this
-        memory's.  Returns cue -> keys written.  ``check_merge`` first: nothing changes when it refuses."""
+        consolidation, as with its own frames.  What the peer's familiar frames scored joins this memory's
+        (before its own, which are kept first when the pool is full), and a peer's calibrated scales serve a
+        memory that has none: what the peer found boring reads as boring at once, on the same scale.  The frame
+        count and streams stay this memory's.  Returns cue -> keys written.  ``check_merge`` first: nothing
+        changes when it refuses."""
         self.check_merge(other)
         written = {}
         for cue, m in other.mems.items():
             order = m.born[:m.used].argsort(stable=True)  # oldest first: the freshest last
             keys = m.state[:m.used][order].to(self.device, torch.float32)
             for k in range(0, len(keys), batch):
-                self.mems[cue].write(keys[k:k + batch], familiar=True)
+                self.mems[cue].write(keys[k:k + batch], familiar=True, group=False)
             written[cue] = len(keys)
+            own = list(self.familiar[cue])
+            self.familiar[cue].clear()
+            self.familiar[cue].extend(list(other.familiar.get(cue, ())) + own)
+        if self.scales is None and other.scales is not None:
+            self.scales = dict(other.scales)
         self.encoder = self.encoder or other.encoder
         self.last_write_time = time.time()
         return written

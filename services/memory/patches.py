@@ -222,12 +222,13 @@ class PatchMemory:
 
     # ------------------------------------------------------------------ eqs. (1)-(2)
     def write(self, x: torch.Tensor, near: tuple[torch.Tensor, torch.Tensor] | None = None,
-              checked: bool = False, familiar: bool = False) -> None:
+              checked: bool = False, familiar: bool = False, group: bool | None = None) -> None:
         """Write a batch of keys (B, c): new groups into free cubes, eqs. (1)-(2) for the rest.
 
         ``near``: the keys' top similarities and cubes from a reading of the same state (it saves
         computing them again); ``checked`` as for ``read``; ``familiar``: what is written counts as
-        familiar at once (short-term learning, an operator's "not interesting")."""
+        familiar at once (short-term learning, an operator's "not interesting"); ``group``: whether alike new
+        keys share a cube (default: the memory's ``group``; a peer's cubes, already distinct, do not)."""
         x = x if checked else self._check(x, "patch write")
         if len(x) == 0:
             return
@@ -261,7 +262,7 @@ class PatchMemory:
             changed.append(hit)
         if not bool(matched.all()):
             new = x[~matched]
-            groups, leaders = self._group(new)
+            groups, leaders = self._group(new, self.group if group is None else group)
             slots = self._free(len(leaders))
             if len(slots) < len(leaders):  # more groups than cubes that can be freed: the last ones win
                 groups, leaders = groups[-len(slots):] if len(slots) else [], leaders[-len(slots):]
@@ -283,10 +284,10 @@ class PatchMemory:
             self._unit[rows] = torch.nn.functional.normalize(self.state[rows], dim=1, eps=1e-8)
         self.writes += len(x)
 
-    def _group(self, new: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
+    def _group(self, new: torch.Tensor, group: bool) -> tuple[list[torch.Tensor], torch.Tensor]:
         """Greedy groups of alike new keys (cosine >= ``match`` to the group's first key): (member rows of
         each group, each group's first row), in the order of the keys; one key a group without ``group``."""
-        if not self.group:
+        if not group:
             n = len(new)
             return list(torch.arange(n, device=self.device)[:, None]), torch.arange(n, device=self.device)
         u = torch.nn.functional.normalize(new, dim=1, eps=1e-8)
