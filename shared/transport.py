@@ -231,3 +231,16 @@ def get(session: zenoh.Session, key: str, payload: bytes | None = None, timeout:
     if not out:
         raise NoReply(f"{key}: no service answered (is it running and reachable?)")
     return out
+
+
+def ask_at_start(session: zenoh.Session, key: str, payload: bytes | None, stop: StopFlag, tries: int = 4,
+                 timeout: float = 3.0) -> list[tuple[str, bytes]]:
+    """Every service's answer to ``key`` ([] when none answers after ``tries``): a session just opened may not
+    see the queryables yet, so no answer is asked again, half a second later, until ``stop``."""
+    for _ in range(tries):
+        try:
+            return get(session, key, payload, timeout=timeout, all_replies=True)
+        except RemoteError:
+            if stop.wait(0.5):
+                break
+    return []

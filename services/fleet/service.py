@@ -34,6 +34,7 @@ from shared.transport import (
     JSON,
     RemoteError,
     StopFlag,
+    ask_at_start,
     get,
     guarded,
     log,
@@ -63,7 +64,6 @@ from .store import FleetStore
 MAX_EVENT = 2 << 20  # an uplink event's bytes at most (a bounded JPEG, a map, a header)
 MAX_PREVIEW = 4 << 20
 PICTURE_WAIT = 1.0  # seconds an interesting frame waits for a preview of its camera when none is at hand
-RECOVERY_TRIES = 4  # asks of the scorer at start (a session just opened may not see its queryable yet)
 
 
 def read_queued(path: Path) -> dict[str, int]:
@@ -77,16 +77,12 @@ def read_queued(path: Path) -> dict[str, int]:
 
 def missed_scores(session: zenoh.Session, keys, queued: dict[str, int], stop: StopFlag) -> list[Score]:
     """The scorer's interesting frames after those queued, per camera in order ([] when no scorer answers)."""
-    for _ in range(RECOVERY_TRIES):
-        try:
-            replies = get(session, keys.scorer("*", "interesting"), to_json(InterestingAfter(after=queued)),
-                          timeout=3, all_replies=True)
-            found = [s for _, data in replies for s in from_json(data, InterestingScores).scores]
-            return sorted(found, key=lambda s: (s.camera, s.seq))
-        except (RemoteError, WireError):
-            if stop.wait(0.5):
-                break
-    return []
+    try:
+        replies = ask_at_start(session, keys.scorer("*", "interesting"), to_json(InterestingAfter(after=queued)), stop)
+        return sorted((s for _, data in replies for s in from_json(data, InterestingScores).scores),
+                      key=lambda s: (s.camera, s.seq))
+    except WireError:
+        return []
 
 
 def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:

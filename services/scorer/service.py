@@ -25,9 +25,8 @@ import zenoh
 from shared.config import DeployConfig
 from shared.transport import (
     JSON,
-    RemoteError,
     StopFlag,
-    get,
+    ask_at_start,
     guarded,
     instance_id,
     log,
@@ -50,19 +49,16 @@ from shared.wire import (
 from .node import ScorerNode
 
 SERVICE = "scorer"
-RECOVERY_TRIES = 4
 MAX_HELD = 10_000  # live raw scores held while a recovery asks the memory (beyond: not ranked, said in the log)
 
 
 def fetch_recent(session: zenoh.Session, keys, stop: StopFlag) -> list[RawScore]:
     """Every memory's recent raw scores ([] when no memory answers)."""
-    for _ in range(RECOVERY_TRIES):  # a session just opened may not see the memory's queryable yet
-        try:
-            return [r for _, data in get(session, keys.memory("*", "recent"), timeout=3, all_replies=True)
-                    for r in from_json(data, RecentScores).scores]
-        except (RemoteError, WireError):
-            stop.wait(0.5)  # no memory (yet): nothing to recover
-    return []
+    try:  # no memory (yet): nothing to recover
+        return [r for _, data in ask_at_start(session, keys.memory("*", "recent"), None, stop)
+                for r in from_json(data, RecentScores).scores]
+    except WireError:
+        return []
 
 
 class Phase(enum.Enum):
