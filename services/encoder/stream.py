@@ -220,7 +220,9 @@ class Stream:
         if not self.slot.pull or self.reader is None or self.reader.finished.is_set():
             return 0
         now = self.clock()
-        if self.asked_at is None:
+        # asked again once an answer is overdue and nothing waits in the slot: a seek after a cut takes the
+        # frame that answered, and the reader, reopened, waits for an ask that would otherwise never come
+        if self.asked_at is None or (now - self.asked_at >= ASK_WAIT and self.slot.frame is None):
             self.asked_at = now
             self.slot.ask()
         return int(now - self.asked_at < ASK_WAIT)
