@@ -37,7 +37,7 @@ class ConfigError(ValueError):
 # what is new in a part of the view; "paper" is the paper's whole-frame method as published.
 PRESETS: dict[str, dict[str, Any]] = {
     "local": {"mode": "local", "backbone": "efficientnet-lite0-local", "motion": True, "write_delay": 0,
-              "decision": "event", "interest_floor": 1.0},
+              "decision": "event", "interest_floor": 1.5},
     "paper": {"mode": "paper", "backbone": "efficientnet-lite0", "motion": False, "write_delay": 0,
               "decision": "rank", "interest_floor": None},
 }
@@ -70,7 +70,7 @@ class IvmConfig(BaseModel):
                                  "appearance's (1)")
     map_horizon: int = Field(100, ge=0, le=100_000, description="local: the map shows what is new against the "
                              "memory of N written frames ago (0: the score's own map)")
-    interest_floor: float | None = Field(1.0, ge=-1e6, le=1e6, description="a frame is interesting only at this "
+    interest_floor: float | None = Field(1.5, ge=-1e6, le=1e6, description="a frame is interesting only at this "
                                          "absolute score or more (local scale: 1 = one region as new as an unseen "
                                          "patch); none: the window's rank alone")
     decision: Literal["event", "rank"] = Field("event", description="interesting = starts one of the window's "

@@ -202,7 +202,9 @@ def test_faults_with_the_stream_running(robot):
     with obs.lock:
         after = [s for t, s in obs.scores["rear"] if t > t_kill]
     log.append(f"encoder 2 restarted: rear frame {before} scored before, {after[0]} first after")
-    assert after[0] >= 20  # not frame 0 again (the frames in between: checked at the end)
+    # it resumes where it was, not at frame 0 again; a score on its way at the kill may arrive just after it (the
+    # frames in between: checked at the end)
+    assert min(after) >= before - 2, (before, after[:5])
     assert "resuming at frame" in (h["tmp"] / "encoder-2.log").read_text()
 
     # 2. the main board's router killed and restarted

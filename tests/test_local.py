@@ -224,11 +224,12 @@ def lite0_local():
     return build_extractor(IvmConfig())
 
 
-def test_a_route_driven_again_flags_almost_nothing_while_what_is_new_on_it_is_flagged(lite0_local):
+def test_a_route_driven_again_flags_almost_nothing_but_what_is_new_on_it_and_not_what_came_back(lite0_local):
     from ivm.bench.recall import route_case
     r = route_case(IvmConfig(), lite0_local, log=lambda m: None)
     assert r["new_object_pass2_flagged"] and r["new_object_pass3_flagged"], r
-    assert r["flags_per_pass"][1] <= 5 and r["flags_per_pass"][2] <= 5, r  # the objects' entries and little else
+    assert r["flags_per_pass"][1] <= 2 and r["flags_per_pass"][2] <= 2, r  # 1% of a pass: the new objects' entries
+    assert not r["returning_object_pass3_flagged"], r  # the pass-2 object, seen again on pass 3
     for cut, scores in r["cut_scores_per_pass"].items():
         assert max(scores[1:]) < 0.5 * scores[0], (cut, scores)  # a cut seen on pass 1 has lost its interest
 

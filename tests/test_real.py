@@ -94,13 +94,15 @@ def _worst_gap(feats: torch.Tensor, dtype: torch.dtype) -> tuple[float, float]:
     return worst_s, worst_f
 
 
-def test_500_online_steps_on_real_features_match_the_oracle(bikes_features):
+def test_online_steps_on_real_features_match_the_oracle(bikes_features):
     """Same arithmetic precision on both sides: the fast route (sparsity included) is the same maths.
 
     In float32 both the plain equations and the fast memory drift from the float64 truth by up
     to ~5e-5 on this clip (the tangent amplifies rounding near D = 1); that cost is bounded here too.
     """
-    feats = torch.cat([bikes_features, bikes_features])  # 500 steps: the clip twice
+    # 250 steps: the clip's first half (a cut at 30) twice, so that scenes come back (D near 1, where the tangent
+    # amplifies rounding most)
+    feats = torch.cat([bikes_features[:125], bikes_features[:125]])
     worst_s, worst_f = _worst_gap(feats, torch.float64)
     assert worst_s < 1e-5, worst_s
     assert worst_f < 1e-4, worst_f
