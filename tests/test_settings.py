@@ -68,7 +68,7 @@ def test_preset_dependent_defaults_resolve_as_before(monkeypatch):
         ("paper", "efficientnet-lite0", False, "rank", None)
     local = config_from(p.parse_args([]))
     assert (local.mode, local.backbone, local.motion, local.decision, local.interest_floor) == \
-        ("local", "efficientnet-lite0-local", True, "event", 1.0)
+        ("local", "efficientnet-lite0-local", True, "event", 1.5)
     given = config_from(p.parse_args(["--preset", "paper", "--decision", "event"]))
     assert given.decision == "event" and given.mode == "paper"
 
