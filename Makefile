@@ -19,7 +19,7 @@ up: setup
 	$(BIN)/ivm up --exit-when-done
 
 test: setup
-	$(BIN)/python -m pytest -n 2 --dist loadgroup  # two workers: see tests/conftest.py
+	$(BIN)/python -m pytest
 
 lint: setup
 	$(BIN)/ruff check .

@@ -18,21 +18,9 @@ import yaml
 from shared.certs import make_certs
 
 ROOT = Path(__file__).resolve().parents[1]
-# Modules that build network namespaces and shape links with tc: run one after the other, on one worker
-ONE_AT_A_TIME = {"test_boards", "test_fleet"}
 CHROMIUM = Path("/usr/bin/chromium")
 DATA = Path(__file__).parent / "data"
 IVM = [sys.executable, "-m", "ivm"]  # the command line, as a process
-
-
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """``make test`` runs two pytest-xdist workers (``-n 2 --dist loadgroup``): most tests wait on processes
-    and links, so two share the two cores.  Each module runs whole on one worker (its module fixtures, whole
-    deployments, are made once), and the modules of ``ONE_AT_A_TIME`` share one worker.  Without ``-n`` the
-    marks do nothing."""
-    for item in items:
-        name = item.module.__name__.rsplit(".", 1)[-1] if item.module else item.nodeid
-        item.add_marker(pytest.mark.xdist_group("namespaces" if name in ONE_AT_A_TIME else name))
 
 
 def clean_env(*prefixes: str, **extra: str) -> dict[str, str]:
@@ -130,15 +118,7 @@ def certs(tmp_path_factory) -> dict[str, Path]:
 
 @pytest.fixture(scope="session")
 def chromium() -> Path:
-    """Debian's chromium; installed with apt where missing (the test set-up of a fresh machine), by one test
-    worker at a time."""
-    import fcntl
-    with open(Path(os.environ.get("TMPDIR", "/tmp")) / "ivm-tests-chromium.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        return _install_chromium()
-
-
-def _install_chromium() -> Path:
+    """Debian's chromium; installed with apt where missing (the test set-up of a fresh machine)."""
     if not CHROMIUM.exists():
         if os.geteuid() != 0 or not shutil.which("apt-get"):
             pytest.fail(f"{CHROMIUM} is missing: install Debian's chromium (apt-get install chromium)")
