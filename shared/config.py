@@ -41,6 +41,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"mode": "paper", "backbone": "efficientnet-lite0", "motion": False, "write_delay": 0,
               "decision": "rank", "interest_floor": None},
 }
+LOCAL = PRESETS["local"]  # the default preset: its values are the fields' defaults, written once
 
 
 class IvmConfig(BaseModel):
@@ -53,11 +54,13 @@ class IvmConfig(BaseModel):
     preset: Literal["local", "paper"] = Field("local", description="local: patch and motion novelty; paper: the "
                                               "paper's whole-frame memory (each sets mode, backbone, motion, "
                                               "write_delay, decision and interest_floor unless they are given)")
-    mode: Literal["local", "paper"] = Field("local", description="local: patch memories; paper: whole-frame cubes "
-                                            "(set by the preset)")
-    motion: bool = Field(True, description="local: optical-flow motion as a second cue beside appearance")
-    write_delay: int = Field(0, ge=0, le=100_000, description="local: frames between reading and writing a frame "
-                             "(the time scale on which interest fades; 0: at once)")
+    mode: Literal["local", "paper"] = Field(LOCAL["mode"],
+        description="local: patch memories; paper: whole-frame cubes "
+                    "(set by the preset)")
+    motion: bool = Field(LOCAL["motion"], description="local: optical-flow motion as a second cue beside appearance")
+    write_delay: int = Field(LOCAL["write_delay"], ge=0, le=100_000,
+        description="local: frames between reading and writing a frame "
+                    "(the time scale on which interest fades; 0: at once)")
     patch_memory_size: int = Field(16384, ge=16, le=1_000_000, description="local: cubes (patches) of the "
                                    "appearance memory")
     motion_memory_size: int = Field(2048, ge=16, le=1_000_000, description="local: cubes of the motion memory")
@@ -70,11 +73,13 @@ class IvmConfig(BaseModel):
                                  "appearance's (1)")
     map_horizon: int = Field(100, ge=0, le=100_000, description="local: the map shows what is new against the "
                              "memory of N written frames ago (0: the score's own map)")
-    interest_floor: float | None = Field(1.5, ge=-1e6, le=1e6, description="a frame is interesting only at this "
-                                         "absolute score or more (local scale: 1 = one region as new as an unseen "
-                                         "patch); none: the window's rank alone")
-    decision: Literal["event", "rank"] = Field("event", description="interesting = starts one of the window's "
-                                               "top-K distinct events (event) or ranks in its top K (rank)")
+    interest_floor: float | None = Field(LOCAL["interest_floor"], ge=-1e6, le=1e6,
+        description="a frame is interesting only at this "
+                    "absolute score or more (local scale: 1 = one region as new as an unseen "
+                    "patch); none: the window's rank alone")
+    decision: Literal["event", "rank"] = Field(LOCAL["decision"],
+        description="interesting = starts one of the window's "
+                    "top-K distinct events (event) or ranks in its top K (rank)")
     read_rate: float = Field(5.0, gt=0, le=MAX_RATE, description="gamma_r, reading rate of eq. (5)")
     write_rate: float = Field(5.0, gt=0, le=MAX_RATE, description="gamma_w, writing rate of eq. (2)")
     memory_size: int = Field(1000, ge=1, description="paper: n, number of memory cubes")
@@ -84,7 +89,7 @@ class IvmConfig(BaseModel):
     input_size: int = Field(320, ge=32, description="frames resized to this square size (320: 10x10 "
                           "features, 20x20 patches in local mode)")
     backbone: Literal["efficientnet-lite0-local", "efficientnet-lite0", "efficientnet-lite0-head", "vgg16"] = Field(
-        "efficientnet-lite0-local", description="efficientnet-lite0-local: blocks 4+7+10 at stride 16 (232 x 20 x "
+        LOCAL["backbone"], description="efficientnet-lite0-local: blocks 4+7+10 at stride 16 (232 x 20 x "
         "20 at 320 px); efficientnet-lite0: its last block (320 channels); efficientnet-lite0-head: 1280 channels; "
         "vgg16: the paper's (needs weights)")
     weights: str | None = Field(None, description="backbone weights file (required for vgg16)")
