@@ -105,6 +105,9 @@ class IvmConfig(BaseModel):
                           "eq. (9))")
     seed: int = Field(0, ge=0, le=MAX_SEED, description="seed of the initial memory")
     device: str = Field("cpu", description="cpu, cuda, cuda:N or mps")
+    encoder_runtime: Literal["auto", "openvino", "torch"] = Field(
+        "auto", description="where the encoder runs: openvino (a CPU only; the same features, ~2x faster), torch; "
+        "auto: openvino on a CPU where it is installed, else torch")
     state_dtype: Literal["float32", "float64", "float16", "bfloat16"] = Field("float32", description="paper: the "
                                                                               "memory state's dtype (products "
                                                                               "accumulated in float32; the local "

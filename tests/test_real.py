@@ -65,6 +65,37 @@ def test_inference_copy_gives_the_same_features_and_fingerprint(lite0):
         assert any(isinstance(m, torch.nn.BatchNorm2d) for m in enc.modules())  # the original is untouched
 
 
+def test_openvino_runs_the_same_features_as_torch_and_caches_its_conversion(bikes, tmp_path, monkeypatch):
+    """The default CPU runtime is OpenVINO: features of real frames equal torch's to float rounding, for the
+    local and the paper backbone; the converted model is cached, and a damaged cache entry is converted again."""
+    from services.encoder import FrameSource
+    from services.encoder.extract import build_extractor
+    from shared.config import IvmConfig
+    monkeypatch.setenv("IVM_CACHE", str(tmp_path / "cache"))
+    frames = [f for _, f in FrameSource(bikes, 320, limit=40)][::10]
+    torch_features = {}
+    for preset in ("local", "paper"):
+        ov, pt = build_extractor(IvmConfig(preset=preset)), build_extractor(IvmConfig(preset=preset,
+                                                                                     encoder_runtime="torch"))
+        assert (ov.runtime, pt.runtime) == ("openvino", "torch")
+        a, b = ov(frames, ["s"] * 4), pt(frames, ["s"] * 4)
+        assert a.shape == b.shape and float((a - b).abs().max()) < 1e-4, float((a - b).abs().max())
+        torch_features[preset] = b
+    cached = sorted((tmp_path / "cache" / "openvino").iterdir())
+    assert [p.name.split("-e")[0] for p in cached] == ["efficientnet-lite0", "efficientnet-lite0-local"]
+    (cached[1] / "model.xml").write_text("garbage")
+    again = build_extractor(IvmConfig())
+    assert float((again(frames[:1], ["t"]) - torch_features["local"][:1]).abs().max()) < 1e-4
+    assert (cached[1] / "model.xml").read_text() != "garbage"  # converted again and cached anew
+
+
+def test_openvino_asked_for_where_it_cannot_run_is_a_clear_error():
+    from services.encoder.runtime import resolve_runtime
+    with pytest.raises(EncoderError, match="runs on a CPU only, the device is cuda"):
+        resolve_runtime("openvino", "cuda")
+    assert resolve_runtime("auto", "cuda") == "torch" and resolve_runtime("auto", "cpu") == "openvino"
+
+
 def test_vgg16_is_the_papers_pool5_and_needs_weights(tmp_path):
     with pytest.raises(EncoderError, match="no ImageNet VGG16 weights"):
         build_encoder("vgg16")

@@ -23,13 +23,17 @@ from shared.features import feature_shape
 
 from .model import Encoder, frames_to_tensor
 from .motion import BINS, MotionCue
+from .runtime import OpenVinoForward, resolve_runtime
 
 
 class Extractor:
     """Encoder features, plus per-stream motion channels when ``motion`` is on."""
 
-    def __init__(self, encoder: Encoder, input_size: int, motion: bool = False, max_streams: int = 256) -> None:
+    def __init__(self, encoder: Encoder, input_size: int, motion: bool = False, max_streams: int = 256,
+                 runtime: str = "torch", threads: int = 0) -> None:
         self.encoder, self.input_size, self.motion, self.max_streams = encoder, input_size, motion, max_streams
+        self.runtime = runtime  # torch, or openvino (``runtime.py``): the same features
+        self.forward = OpenVinoForward(encoder, threads) if runtime == "openvino" else encoder
         c, gh, gw = feature_shape(encoder.name, input_size)
         self.grid = (gh, gw)
         self.shape = (c + (BINS if motion else 0), gh, gw)
@@ -65,7 +69,7 @@ class Extractor:
         """RGB uint8 frames (one per stream entry) -> (B, C, gh, gw) float32 features."""
         dev = next(self.encoder.parameters()).device
         n = self.chunk
-        feats = torch.cat([self.encoder(frames_to_tensor(frames[i:i + n]).to(dev)).float().cpu()
+        feats = torch.cat([self.forward(frames_to_tensor(frames[i:i + n]).to(dev)).float().cpu()
                            for i in range(0, len(frames), n)])
         if not self.motion:
             return feats
@@ -76,10 +80,12 @@ class Extractor:
 
 def build_extractor(cfg) -> Extractor:
     """The settings' encoder (``IvmConfig``: a train-long model's, else the backbone), with motion channels
-    in local mode when ``motion`` is on."""
+    in local mode when ``motion`` is on, run where ``encoder_runtime`` says."""
     from .model import encoder_from_settings
+    runtime = resolve_runtime(cfg.encoder_runtime, cfg.device)
     enc = encoder_from_settings(cfg.backbone, cfg.weights, cfg.model).eval().to(cfg.device).for_inference()
-    return Extractor(enc, cfg.input_size, motion=cfg.mode == "local" and cfg.motion)
+    return Extractor(enc, cfg.input_size, motion=cfg.mode == "local" and cfg.motion, runtime=runtime,
+                     threads=torch.get_num_threads())
 
 
 def as_extractor(encoder: Encoder | Extractor, input_size: int) -> Extractor:

@@ -209,7 +209,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
         qbls = [session.declare_queryable(keys.status(cam.name), status_answer(cam)) for cam in cams]
         for cam in cams:
             cam.stream.start()
-        log(SERVICE, f"{encoder.name} on {cfg.device}, input {cfg.input_size}px, cameras "
+        log(SERVICE, f"{encoder.name} on {cfg.device} ({encoder.runtime}), input {cfg.input_size}px, cameras "
                      + ", ".join(f"{c.name}={c.cfg.source}" for c in cams) + f"; publishing {keys.features()}")
         announced = False
         wire = np.float16 if cfg.wire_dtype == "float16" else np.float32
