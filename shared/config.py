@@ -307,6 +307,8 @@ class MemorySettings(BaseModel):
     cameras: list[str] = Field(default_factory=lambda: ["*"], description="camera names, or '*' for all")
     file: str | None = Field(None, description="loaded at start if it exists, saved atomically to")
     save_every: float = Field(5.0, gt=0, description="seconds between saves while it changes")
+    replay_budget: float = Field(1.0, gt=0, le=3600, description="seconds a restart may spend replaying the log: "
+                                 "saved sooner than save_every when replaying its frames would take longer")
     queue: int = Field(32, ge=1, description="frames waiting at most; the oldest is dropped beyond")
     feedback_frames: int = Field(128, ge=0, le=10_000, description="each camera's last frames whose features "
                                  "are kept (float16) for the operator's feedback on them (0: no feedback)")

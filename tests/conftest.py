@@ -66,6 +66,12 @@ def bikes_features(bikes, lite0) -> torch.Tensor:
     return torch.stack([x for _, _, x in encode_source(lite0, FrameSource(bikes, 320), 16)])
 
 
+def same_to_rounding(a: torch.Tensor, b: torch.Tensor, rel: float = 1e-4) -> bool:
+    """Two memory states equal to float rounding, as a paper memory's log replayed in batches of writes is to the
+    memory that stepped the same frames in turn (``MemoryNode._recover``)."""
+    return a.shape == b.shape and float((a - b).abs().max()) <= rel * float(a.abs().max())
+
+
 def run_ivm(*args: str) -> str:
     """``ivm ARGS`` in this process (the model is loaded once for all runs); its stdout."""
     import contextlib

@@ -29,7 +29,7 @@ from shared.config import ZenohSettings
 from shared.keys import Keys
 from shared.transport import RemoteError, get, zenoh_config
 from shared.wire import CameraStatus, Event, Features, MemoryState, Score, Snapshot, decode, encode, from_json
-from tests.conftest import IVM, clean_env, ivm, wait_for
+from tests.conftest import IVM, clean_env, ivm, same_to_rounding, wait_for
 
 CUTS = (30, 187, 242)  # scene cuts of bikes.mp4
 FRAMES = 250
@@ -722,7 +722,7 @@ def test_kill_9_of_the_memory_loses_no_reported_write(tmp_path):
             snap = get(session, keys.memory("m", "snapshot"), timeout=30)[0][1]
             _, body = decode(snap, Snapshot)
             restored = VisualMemory.from_bytes(body.tobytes())
-            assert torch.equal(restored.state, twin.memory.state) and restored.writes == twin.memory.writes
+            assert same_to_rounding(restored.state, twin.memory.state) and restored.writes == twin.memory.writes
             sub.undeclare()
             mem.terminate()
             mem.wait(60)

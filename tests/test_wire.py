@@ -29,6 +29,7 @@ from shared.wire import (
     from_json,
     to_json,
 )
+from tests.conftest import same_to_rounding
 
 
 def features_msg(arr: np.ndarray, **kw) -> bytes:
@@ -307,6 +308,42 @@ def test_shipped_deploy_files_are_valid(name):
         assert d.robot == "rover1" and d.hub is None
 
 
+def test_a_paper_memorys_log_replayed_in_batches_of_writes_is_the_memory_that_stepped_in_turn(tmp_path):
+    """Replaying logged frames as one batch of writes is exact: in float64 the restarted state equals the
+    uninterrupted one to 1e-10 (float32 rounds differently, see ``same_to_rounding``), over a rates change."""
+    cfg = IvmConfig(preset="paper", memory_size=20, cube_size=(2, 2), seed=3, state_dtype="float64")
+    settings = MemorySettings(name="m", file=str(tmp_path / "m.npz"), save_every=1e9)
+    crashed, twin = MemoryNode(settings, cfg, 6, (4, 4)), MemoryNode(MemorySettings(name="t"), cfg, 6, (4, 4))
+    rng = np.random.default_rng(5)
+    for seq in range(40):
+        f = (Features(camera="c", seq=seq, capture_time=0.0, backbone="efficientnet-lite0"),
+             torch.from_numpy(rng.random((1, 6, 4, 4), np.float32)))
+        crashed.online([f])
+        twin.online([f])
+        if seq == 20:
+            for node in (crashed, twin):
+                node.rates(to_json(RatesRequest(write_rate=2.0)))
+    back = MemoryNode(settings, cfg, 6, (4, 4))
+    assert back.replayed == 41 and back.last_seq == {"c": 39} and back.memory.writes == twin.memory.writes
+    assert float((back.memory.state - twin.memory.state).abs().max()) < 1e-10
+
+
+def test_the_log_is_compacted_before_replaying_it_would_take_longer_than_the_budget(tmp_path):
+    """A memory saves sooner than save_every once replaying its log at a restart would exceed replay_budget."""
+    cfg = IvmConfig(preset="paper", memory_size=20, cube_size=(2, 2))
+    rng = np.random.default_rng(1)
+    for budget, saves in ((1e-9, 3), (3600.0, 0)):
+        node = MemoryNode(MemorySettings(name="m", file=str(tmp_path / f"m{saves}.npz"), save_every=1e9,
+                                         replay_budget=budget), cfg, 6, (4, 4))
+        done = 0
+        for seq in range(3):
+            node.online([(Features(camera="c", seq=seq, capture_time=0.0, backbone="efficientnet-lite0"),
+                          torch.from_numpy(rng.random((1, 6, 4, 4), np.float32)))])
+            assert node.replay_estimate() > 0
+            done += node.save_if_due()
+        assert done == saves and node.log.records == (0 if saves else 3)
+
+
 def test_every_step_survives_a_crash_and_a_restart_equals_the_uninterrupted_memory(tmp_path):
     """kill -9 at any point: a node opened on the same file is the snapshot plus the log replayed."""
     from services.memory.wal import WriteLog
@@ -336,12 +373,14 @@ def test_every_step_survives_a_crash_and_a_restart_equals_the_uninterrupted_memo
         fh.write(b"F\x10\x00\x00")
     back = MemoryNode(settings, cfg, 6, (4, 4), backbone="efficientnet-lite0")
     assert back.replayed == 9 and back.memory.writes == reported == twin.memory.writes
-    assert torch.equal(back.memory.state, twin.memory.state) and back.memory.read_rate == 3.0
+    assert same_to_rounding(back.memory.state, twin.memory.state) and back.memory.read_rate == 3.0
+    f = frame(8)
+    assert abs(back.online([f])[0].raw - twin.online([f])[0].raw) < 1e-5  # the next score too
     # a crash between saving the snapshot and switching to the new log: the old log is not replayed twice
     back.log.prepare("gen-never-switched")
     back.memory.wal = "gen-never-switched"
     back.memory.save(back.file)
     again = MemoryNode(settings, cfg, 6, (4, 4), backbone="efficientnet-lite0")
-    assert again.replayed == 0 and torch.equal(again.memory.state, twin.memory.state)
+    assert again.replayed == 0 and torch.equal(again.memory.state, back.memory.state)
     assert not list(tmp_path.glob(".m.npz*"))  # the crash's temporaries are gone
     assert WriteLog(log).path.exists()

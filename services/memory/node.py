@@ -86,6 +86,8 @@ def remove_leftovers(file: Path) -> None:
 RECENT_CAMERAS = 32  # cameras whose recent scores the memory keeps
 RECENT_MAPS = 50  # ... the last of them with their novelty maps (a scorer started late publishes them)
 FEATURE_LIMIT = 1e4  # backbone features are far below (ReLU6 <= 6, VGG pool5 ~1e2, patch descriptors <= 1)
+REPLAY_BATCH = 64  # a paper memory's logged frames written at a time at a restart (its pending keys' room)
+REPLAY_SHARE = 0.25  # a paper memory's replay of a logged frame against its step (0.15 measured; ``_recover``)
 
 
 class MemoryNode:
@@ -115,6 +117,8 @@ class MemoryNode:
         self._saved_writes = self.memory.writes
         self._save_clock = time.monotonic()
         self.replayed = 0
+        self.replay_s = 0.0  # seconds the last start took to replay the log
+        self.step_ms = 0.0  # a moving average of a frame's step: what replaying a logged frame costs
         self.recent: dict[str, collections.deque[RawScore]] = {}  # each camera's last raw scores
         self.kept: dict[str, collections.OrderedDict[int, torch.Tensor]] = {}  # camera -> seq -> features (float16)
         if self.log is not None:
@@ -122,18 +126,50 @@ class MemoryNode:
 
     # ------------------------------------------------------------------ durability (wal.py)
     def _recover(self) -> None:
-        """The snapshot plus its log's records, replayed in order; then a log to append to."""
+        """The snapshot plus its log's records, replayed in order; then a log to append to.
+
+        A paper memory's logged frames are replayed as writes, up to ``REPLAY_BATCH`` at a time: the
+        state after one batch of writes is the state after the same writes in turn (eq. (1) composed
+        exactly, to float rounding), its reads change nothing, and a batch takes one pass over the state
+        (~10 ms a frame against ~65 ms for a step at n=1000 on a 2-core Xeon).  A local memory's
+        writes depend on its reads, so its frames are stepped again one by one."""
         gen = self.memory.wal
+        t0 = time.perf_counter()
         if gen:
+            frames: list[tuple[Features, torch.Tensor]] = []
             for kind, payload in self.log.replay(gen):
                 try:
+                    if kind == b"F" and not isinstance(self.memory, LocalNovelty):
+                        msg, arr = decode(payload, Features)
+                        frames.append((msg, self.frames_tensor(arr, "logged frame")))
+                        self.replayed += 1
+                        if len(frames) >= REPLAY_BATCH:
+                            self._replay_writes(frames)
+                        continue
+                    self._replay_writes(frames)
                     self._apply(kind, payload)
                     self.replayed += 1
                 except Exception:  # noqa: BLE001 - refused when it came, refused again: nothing changed
                     pass
+            self._replay_writes(frames)
+        self.replay_s = time.perf_counter() - t0
         if self.log.generation != gen or not gen:  # no log of this snapshot: a snapshot that names a new one
             self._compact()
         self._saved_writes = -1 if self.replayed else self.memory.writes
+
+    def _replay_writes(self, frames: list[tuple[Features, torch.Tensor]]) -> None:
+        """Logged frames of a paper memory written as one batch (and the list emptied)."""
+        if not frames:
+            return
+        batch = frames[:]
+        frames.clear()
+        step_frames(self.memory, torch.cat([t for _, t in batch]), "write", self.cfg.cube_reduce)
+        for msg, _ in batch:
+            self.cameras.add(msg.camera)
+            self.last_seq[msg.camera] = max(self.last_seq.get(msg.camera, -1), msg.seq)
+            if not self.memory.encoder and msg.encoder:
+                self.memory.encoder = msg.encoder
+        self.frames += len(batch)
 
     def _apply(self, kind: bytes, payload: bytes) -> None:
         if kind == b"F":
@@ -220,6 +256,8 @@ class MemoryNode:
         if not self.memory.encoder:  # the first frames written tell whose features this memory holds
             self.memory.encoder = next((m.encoder for m, _ in batch if m.encoder), "")
         ms = (time.perf_counter() - t0) * 1e3
+        per = ms / len(batch)
+        self.step_ms = per if not self.step_ms else 0.9 * self.step_ms + 0.1 * per
         self.frames += len(batch)
         local = isinstance(self.memory, LocalNovelty)
         out = []
@@ -400,11 +438,21 @@ class MemoryNode:
     def dirty(self) -> bool:
         return self.memory.writes != self._saved_writes
 
+    def replay_estimate(self) -> float:
+        """Seconds that replaying the log as it stands would take at a restart (from the measured step)."""
+        if self.log is None:
+            return 0.0
+        share = 1.0 if isinstance(self.memory, LocalNovelty) else REPLAY_SHARE
+        return self.log.records * self.step_ms * share / 1e3
+
     def save_if_due(self, force: bool = False) -> bool:
-        """Save atomically when changed and ``save_every`` seconds passed (or ``force``)."""
+        """Save atomically when changed and ``save_every`` seconds passed, or before replaying the log would
+        take longer than ``replay_budget`` seconds (a restart stays short whatever came), or when ``force``."""
         if not self.file or not self.dirty:
             return False
-        if not force and time.monotonic() - self._save_clock < self.settings.save_every:
+        due = (time.monotonic() - self._save_clock >= self.settings.save_every
+               or self.replay_estimate() > self.settings.replay_budget)
+        if not force and not due:
             return False
         self._compact()
         self.saved_time, self._saved_writes, self._save_clock = time.time(), self.memory.writes, time.monotonic()
