@@ -10,7 +10,7 @@ from services.encoder import FrameSource
 from services.encoder.motion import MotionCue
 from services.memory import MemoryInputError, sharpen
 from services.memory.local import LocalNovelty
-from services.memory.patches import PatchMemory
+from services.memory.patches import PatchMemory, top_rows
 from services.scorer import StreamRanker
 from shared.config import IvmConfig
 
@@ -243,3 +243,18 @@ def test_the_second_and_third_frames_of_a_new_scene_outrank_the_familiar_frames_
         first, second, third = o["ranks_among_60_before"][t]
         assert first <= 2 and second <= 2 and third <= 20, o["ranks_among_60_before"]
     assert o["auc_op"][1] >= 0.85, o["auc_op"]
+
+
+def test_the_two_pass_top_k_is_torchs_top_k():
+    """Group maxima, then the best groups' columns: the same k values, best first, at their columns, for widths that
+    are and are not a multiple of the group, with ties and with -inf."""
+    g = torch.Generator().manual_seed(0)
+    for m in (16384, 5000, 4097, 300):
+        s = torch.randn(50, m, generator=g)
+        s[:, :40] = 0.5  # ties
+        s[3, 100:] = float("-inf")
+        for k in (1, 16, 32):
+            v, i = top_rows(s, k)
+            want = s.topk(k, dim=1).values
+            assert torch.equal(v, want) and torch.equal(s.gather(1, i), v), (m, k)
+            assert bool((i < m).all()) and all(len(set(r.tolist())) == k for r in i)

@@ -96,6 +96,40 @@ def test_openvino_asked_for_where_it_cannot_run_is_a_clear_error():
     assert resolve_runtime("auto", "cuda") == "torch" and resolve_runtime("auto", "cpu") == "openvino"
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA GPU on this machine")
+def test_ivm_up_on_cuda_scores_as_the_cpu_does(tmp_path, bikes):
+    """``ivm up --device cuda``: the encoder and the memory on the GPU, end to end through the three services;
+    every frame scored, the scores those of ``ivm run`` on the CPU (to float rounding and its consequences)."""
+    import subprocess
+    import sys
+
+    import yaml
+
+    from services.encoder import FrameSource
+
+    from .conftest import run_ivm
+    clip = tmp_path / "clip"
+    clip.mkdir()
+    for i, f in FrameSource(bikes, None, limit=40):
+        cv2.imwrite(str(clip / f"{i:03d}.png"), f[..., ::-1])
+    from ivm.netutil import free_port
+    port = free_port()
+    cfg = {"robot": "gpu", "hub": [f"tcp/127.0.0.1:{port}"], "router": None,
+           "zenoh": {"mode": "peer", "connect": [f"tcp/127.0.0.1:{port}"], "listen": ["tcp/127.0.0.1:0"]},
+           "cameras": [{"name": "front", "source": str(clip)}], "scorer": {"results_dir": str(tmp_path / "gpu")},
+           "settings": {"device": "cuda"}}
+    (tmp_path / "gpu.yaml").write_text(yaml.safe_dump(cfg))
+    up = subprocess.run([sys.executable, "-m", "ivm", "up", "-c", str(tmp_path / "gpu.yaml"), "--exit-when-done",
+                         "--run-dir", str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
+    assert up.returncode == 0, up.stderr[-2000:]
+    run_ivm("run", str(clip), "--out", str(tmp_path / "cpu"), "--device", "cpu")
+    gpu = np.loadtxt(tmp_path / "gpu" / "front.txt", usecols=1)
+    cpu = np.loadtxt(tmp_path / "cpu" / "results.txt", usecols=1)
+    assert len(gpu) == len(cpu) == 40
+    # float rounding differs on the GPU, and a cosine at the memory's match threshold may then write otherwise
+    assert np.corrcoef(gpu, cpu)[0, 1] > 0.999 and np.abs(gpu - cpu).max() < 0.05 * np.abs(cpu).max(), (gpu, cpu)
+
+
 def test_vgg16_is_the_papers_pool5_and_needs_weights(tmp_path):
     with pytest.raises(EncoderError, match="no ImageNet VGG16 weights"):
         build_encoder("vgg16")
