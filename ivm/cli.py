@@ -237,6 +237,14 @@ def cmd_bench_pipeline(args: argparse.Namespace) -> None:
         print_report(res)
 
 
+def cmd_bench_stages(args: argparse.Namespace) -> None:
+    from .bench.stages import bench_stages, print_stages
+    if args.frames < 1 or args.rounds < 1 or not args.threads or min(args.threads) < 1 or not 1 <= args.fill <= 200:
+        raise ValueError("bench stages: --frames, --rounds and --threads >= 1, --fill in [1, 200]")
+    res = bench_stages(args.frames, args.rounds, args.fill, tuple(args.threads))
+    print(json.dumps(res, indent=2)) if args.json else print_stages(res)
+
+
 def cmd_bench_wire(args: argparse.Namespace) -> None:
     from .bench.wire import main as bench_wire
     bench_wire(frames=args.frames, link=not args.no_link, scores=not args.no_scores, as_json=args.json)
@@ -350,6 +358,14 @@ def add_bench_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--warmup", type=float, default=15.0, help="seconds before measuring (default 15)")
     add_config_flags(p)
     p.set_defaults(func=cmd_bench_pipeline)
+
+    g = kinds.add_parser("stages", help="where a frame's time goes: encoder (torch, OpenVINO), motion, memory step")
+    g.add_argument("--json", action="store_true", help=JSON_HELP)
+    g.add_argument("--frames", type=int, default=40, help="timed frames per stage and round (default 40)")
+    g.add_argument("--rounds", type=int, default=3, help="rounds of all stages in turn (medians; default 3)")
+    g.add_argument("--fill", type=int, default=200, help="frames written into the memory first (default 200)")
+    g.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch threads (default 1 2)")
+    g.set_defaults(func=cmd_bench_stages)
 
     w = kinds.add_parser("wire", help="bytes per frame on a camera board's link (root), float16's effect on scores")
     w.add_argument("--json", action="store_true", help=JSON_HELP)
