@@ -228,9 +228,10 @@ def cmd_bench_pipeline(args: argparse.Namespace) -> None:
         raise ValueError("bench pipeline: --cameras >= 1 and --seconds > 0")
     given = {k: getattr(args, k) for k in IvmConfig.model_fields if getattr(args, k, None) is not None}
     config_from(args)  # the settings are checked here, before anything starts
+    stride = given.pop("stride", 1)  # each camera's (with --realtime: the clip's 25 fps / stride)
     res = bench_pipeline(args.cameras, args.realtime, args.seconds, args.warmup, given,
                          log=lambda m: print(m, file=sys.stderr), torch_threads=args.torch_threads,
-                         in_flight=args.in_flight, in_flight_total=args.in_flight_total)
+                         in_flight=args.in_flight, in_flight_total=args.in_flight_total, stride=stride)
     if args.json:
         print(json.dumps(res))
     else:

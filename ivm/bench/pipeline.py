@@ -59,8 +59,9 @@ def _service_pids(run_dir: Path) -> dict[str, int]:
 
 def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60.0, warmup: float = 15.0,
                    settings: dict | None = None, log=print, torch_threads: int = 0, in_flight: int | None = None,
-                   in_flight_total: int | None = None) -> dict:
-    """Run the services with ``cameras`` looping cameras for ``warmup + seconds`` of scores."""
+                   in_flight_total: int | None = None, stride: int = 1) -> dict:
+    """Run the services with ``cameras`` looping cameras for ``warmup + seconds`` of scores (each camera every
+    ``stride``-th frame of the clip: at the clip's 25 fps / stride with ``realtime``)."""
     import zenoh
 
     from shared.config import DeployConfig, ZenohSettings
@@ -72,7 +73,7 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
     robot = f"bench{os.getpid()}"
     video = str(bundled_video())
     cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [endpoint], "listen": ["tcp/127.0.0.1:0"]},
-           "cameras": [{"name": f"cam{i}", "source": video, "realtime": realtime, "loop": True}
+           "cameras": [{"name": f"cam{i}", "source": video, "realtime": realtime, "loop": True, "stride": stride}
                        for i in range(cameras)],
            "memories": [{"name": "main", "file": str(tmp / "main.npz")}], "settings": settings or {},
            "torch_threads": torch_threads}
@@ -136,7 +137,7 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
             continue
         seqs = np.array([r[1] for r in rows])
         lat = np.array([r[2] for r in rows])
-        steps = np.diff(seqs)
+        steps = np.diff(seqs) // stride  # frame numbers of the clip: a stride apart
         per_cam[cam] = {"frames": len(rows), "fps": round(len(rows) / seconds, 2),
                         "latency_ms": {q: round(float(np.percentile(lat, int(q[1:]))), 1) for q in ("p50", "p95",
                                                                                                  "p99")},
@@ -152,7 +153,7 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
                         "growth_pct": round(100 * (after[-1] - after[0]) / after[0], 1),
                         "first_minute_mb": round(first, 1), "last_minute_mb": round(last, 1),
                         "minute_growth_pct": round(100 * (last - first) / first, 1)}
-    return {"cameras": cameras, "realtime": realtime, "seconds": seconds, "warmup": warmup,
+    return {"cameras": cameras, "realtime": realtime, "stride": stride, "seconds": seconds, "warmup": warmup,
             "total_fps": round(sum(c.get("fps", 0) for c in per_cam.values()), 2), "per_camera": per_cam,
             "rss": mem, "settings": settings or {}, "torch_threads": torch_threads,
             "in_flight": flow.in_flight, "in_flight_total": flow.in_flight_total,
@@ -160,8 +161,12 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
 
 
 def print_report(res: dict) -> None:
+    stride = res.get("stride", 1)
+    rate = "as fast as the encoder takes them"
+    if res["realtime"]:
+        rate = f"at the clip rate (25 fps{f' / stride {stride}' if stride > 1 else ''})"
     print(f"pipeline bench: {res['cameras']} camera(s) of bikes.mp4 in a loop, "
-          f"{'at the clip rate (25 fps)' if res['realtime'] else 'as fast as the encoder takes them'}, "
+          f"{rate}, "
           f"{res['seconds']:.0f}s measured after {res['warmup']:.0f}s, {res['machine']}, torch threads per service "
           f"{res['torch_threads'] or 'default'}, frames in flight at most {res.get('in_flight')} per camera "
           f"and {res.get('in_flight_total')} in all, "
