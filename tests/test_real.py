@@ -89,6 +89,17 @@ def test_openvino_runs_the_same_features_as_torch_and_caches_its_conversion(bike
     assert (cached[1] / "model.xml").read_text() != "garbage"  # converted again and cached anew
 
 
+def test_openvino_runs_where_its_cache_cannot_be_written(tmp_path, monkeypatch):
+    """A cache folder that cannot be made (here: a file in its way) costs a conversion at each start, nothing else."""
+    from services.encoder.extract import build_extractor
+    from shared.config import IvmConfig
+    (tmp_path / "cache").write_text("a file, not a folder")
+    monkeypatch.setenv("IVM_CACHE", str(tmp_path / "cache"))
+    ex = build_extractor(IvmConfig(preset="paper", input_size=64))
+    assert ex.runtime == "openvino" and ex([np.zeros((64, 64, 3), np.uint8)]).shape == (1, 320, 2, 2)
+    assert (tmp_path / "cache").read_text() == "a file, not a folder"
+
+
 def test_openvino_asked_for_where_it_cannot_run_is_a_clear_error():
     from services.encoder.runtime import resolve_runtime
     with pytest.raises(EncoderError, match="runs on a CPU only, the device is cuda"):

@@ -110,16 +110,18 @@ class OpenVinoForward:
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore")  # the tracer's notes on shape arithmetic, fixed by the static shape
             model = self._ov.convert_model(self.module, example_input=rgb, input=[tuple(rgb.shape)])
+        tmp: Path | None = None
         try:
             where.parent.mkdir(parents=True, exist_ok=True)
             tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=where.parent))
             self._ov.save_model(model, str(tmp / "model.xml"), compress_to_fp16=False)  # the weights as they are
-            try:
-                tmp.rename(where)
-            except OSError:  # another process cached it meanwhile
-                shutil.rmtree(tmp, ignore_errors=True)
-        except OSError:  # a read-only home: runs, converted at each start
+            tmp.rename(where)
+            tmp = None
+        except Exception:  # noqa: BLE001 - a read-only or full disk, or another process cached it meanwhile: runs
             pass
+        finally:
+            if tmp is not None:
+                shutil.rmtree(tmp, ignore_errors=True)
         return model
 
     def __call__(self, rgb: torch.Tensor) -> torch.Tensor:
