@@ -117,7 +117,6 @@ class MemoryNode:
         self._saved_writes = self.memory.writes
         self._save_clock = time.monotonic()
         self.replayed = 0
-        self.replay_s = 0.0  # seconds the last start took to replay the log
         self.step_ms = 0.0  # a moving average of a frame's step: what replaying a logged frame costs
         self.recent: dict[str, collections.deque[RawScore]] = {}  # each camera's last raw scores
         self.kept: dict[str, collections.OrderedDict[int, torch.Tensor]] = {}  # camera -> seq -> features (float16)
@@ -134,7 +133,6 @@ class MemoryNode:
         (~10 ms a frame against ~65 ms for a step at n=1000 on a 2-core Xeon).  A local memory's
         writes depend on its reads, so its frames are stepped again one by one."""
         gen = self.memory.wal
-        t0 = time.perf_counter()
         if gen:
             frames: list[tuple[Features, torch.Tensor]] = []
             for kind, payload in self.log.replay(gen):
@@ -152,7 +150,6 @@ class MemoryNode:
                 except Exception:  # noqa: BLE001 - refused when it came, refused again: nothing changed
                     pass
             self._replay_writes(frames)
-        self.replay_s = time.perf_counter() - t0
         if self.log.generation != gen or not gen:  # no log of this snapshot: a snapshot that names a new one
             self._compact()
         self._saved_writes = -1 if self.replayed else self.memory.writes
@@ -164,12 +161,17 @@ class MemoryNode:
         batch = frames[:]
         frames.clear()
         step_frames(self.memory, torch.cat([t for _, t in batch]), "write", self.cfg.cube_reduce)
-        for msg, _ in batch:
-            self.cameras.add(msg.camera)
-            self.last_seq[msg.camera] = max(self.last_seq.get(msg.camera, -1), msg.seq)
-            if not self.memory.encoder and msg.encoder:
-                self.memory.encoder = msg.encoder
-        self.frames += len(batch)
+        self._taken([m for m, _ in batch])
+
+    def _taken(self, msgs: list[Features]) -> None:
+        """Frames written (stepped, or replayed from the log): counted, their cameras and positions noted, and the
+        first ones tell whose features this memory holds."""
+        if not self.memory.encoder:
+            self.memory.encoder = next((m.encoder for m in msgs if m.encoder), "")
+        for m in msgs:
+            self.cameras.add(m.camera)
+            self.last_seq[m.camera] = max(self.last_seq.get(m.camera, -1), m.seq)  # a logged frame, replayed
+        self.frames += len(msgs)
 
     def _apply(self, kind: bytes, payload: bytes) -> None:
         if kind == b"F":
@@ -253,17 +255,13 @@ class MemoryNode:
         t0 = time.perf_counter()
         x = torch.cat([t for _, t in batch])
         res = step_frames(self.memory, x, "step", self.cfg.cube_reduce, [m.camera for m, _ in batch])
-        if not self.memory.encoder:  # the first frames written tell whose features this memory holds
-            self.memory.encoder = next((m.encoder for m, _ in batch if m.encoder), "")
         ms = (time.perf_counter() - t0) * 1e3
         per = ms / len(batch)
         self.step_ms = per if not self.step_ms else 0.9 * self.step_ms + 0.1 * per
-        self.frames += len(batch)
+        self._taken([m for m, _ in batch])
         local = isinstance(self.memory, LocalNovelty)
         out = []
         for k, ((msg, _), score, cubes) in enumerate(zip(batch, res.scores, res.cubes, strict=True)):
-            self.cameras.add(msg.camera)
-            self.last_seq[msg.camera] = max(self.last_seq.get(msg.camera, -1), msg.seq)  # a logged frame, replayed
             nmap = [[round(v, 4) for v in row] for row in res.novelty[k].tolist()] if local else None
             out.append(RawScore(camera=msg.camera, seq=msg.seq, capture_time=msg.capture_time, memory=self.name,
                                 raw=score, cubes=[float(v) for v in cubes], writes=self.memory.writes,
