@@ -27,6 +27,12 @@ def add_ros_flags(p: argparse.ArgumentParser) -> None:
     add_zenoh_file_flags(g)
 
 
+def settings_given(args: argparse.Namespace) -> dict:
+    """The settings given as flags (none of the defaults), checked: what a benchmark passes on to its services."""
+    config_from(args)  # a bad value is one line here, before anything starts
+    return {k: getattr(args, k) for k in IvmConfig.model_fields if getattr(args, k, None) is not None}
+
+
 def config_from(args: argparse.Namespace) -> IvmConfig:
     keys = [k for k in IvmConfig.model_fields if hasattr(args, k)]
     return load_config(getattr(args, "config", None), {k: getattr(args, k) for k in keys})
@@ -226,8 +232,7 @@ def cmd_bench_pipeline(args: argparse.Namespace) -> None:
     from .bench.pipeline import bench_pipeline, print_report
     if args.cameras < 1 or args.seconds <= 0:
         raise ValueError("bench pipeline: --cameras >= 1 and --seconds > 0")
-    given = {k: getattr(args, k) for k in IvmConfig.model_fields if getattr(args, k, None) is not None}
-    config_from(args)  # the settings are checked here, before anything starts
+    given = settings_given(args)
     stride = given.pop("stride", 1)  # each camera's (with --realtime: the clip's 25 fps / stride)
     res = bench_pipeline(args.cameras, args.realtime, args.seconds, args.warmup, given,
                          log=lambda m: print(m, file=sys.stderr), torch_threads=args.torch_threads,
@@ -244,6 +249,14 @@ def cmd_bench_stages(args: argparse.Namespace) -> None:
         raise ValueError("bench stages: --frames, --rounds and --threads >= 1, --fill in [1, 200]")
     res = bench_stages(args.frames, args.rounds, args.fill, tuple(args.threads))
     print(json.dumps(res, indent=2)) if args.json else print_stages(res)
+
+
+def cmd_bench_restart(args: argparse.Namespace) -> None:
+    from .bench.restart import bench_restart, print_restart
+    if args.kills < 1 or args.interval <= 0 or args.fps <= 0:
+        raise ValueError("bench restart: --kills >= 1, --interval > 0 and --fps > 0")
+    res = bench_restart(args.kills, args.interval, args.fps, settings_given(args), args.save_every)
+    print(json.dumps(res, indent=2) if args.json else print_restart(res))
 
 
 def cmd_bench_wire(args: argparse.Namespace) -> None:
@@ -368,6 +381,16 @@ def add_bench_parsers(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch threads (default 1 2)")
     g.set_defaults(func=cmd_bench_stages)
 
+    s = kinds.add_parser("restart", help="how long the memory service is gone after kill -9 under ivm up, with "
+                         "and without its standby process")
+    s.add_argument("--json", action="store_true", help=JSON_HELP)
+    s.add_argument("--kills", type=int, default=3, help="kills each way (default 3)")
+    s.add_argument("--interval", type=float, default=20.0, help="seconds streamed before each kill (default 20)")
+    s.add_argument("--fps", type=float, default=10.0, help="frames per second streamed (default 10)")
+    s.add_argument("--save-every", type=float, default=5.0, help="the memory's save_every in seconds (default 5)")
+    add_config_flags(s)
+    s.set_defaults(func=cmd_bench_restart)
+
     w = kinds.add_parser("wire", help="bytes per frame on a camera board's link (root), float16's effect on scores")
     w.add_argument("--json", action="store_true", help=JSON_HELP)
     w.add_argument("--frames", type=int, default=60, help="frames streamed per case (default 60)")
@@ -460,8 +483,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None = None) -> int:
+    """``ivm ARGV``: its exit code (``parser``: one built already by :func:`build_parser`)."""
+    args = (parser or build_parser()).parse_args(argv)
     try:
         rc = args.func(args)
     except KeyboardInterrupt:

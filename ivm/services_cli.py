@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 from shared.certs import CERT_DAYS
 from shared.config import DeployConfig, load_deploy
 
+from .standby import Standby
 from .supervisor import (
     CameraProgress,
     Decision,
@@ -454,7 +455,7 @@ def resolve_fleet(args: argparse.Namespace) -> FleetPlan:
     files = fleet_files(args.fleet, run_dir, here, lambda i: here, lambda i: f"tcp/127.0.0.1:{args.fleet_port + i}",
                         settings, cams)
     base = [sys.executable, "-m", "ivm", "up", "--max-restarts", str(args.max_restarts), "--start-timeout",
-            str(args.start_timeout)]
+            str(args.start_timeout), *(["--no-standby"] if args.no_standby else [])]
     launches = [(f.stem, base + ["-c", str(f), "--run-dir", str(run_dir / f.stem),
                                  *(["--exit-when-done"] if args.exit_when_done and f.stem != "base" else [])])
                 for f in files]
@@ -499,12 +500,16 @@ def wait_started(procs: Procs, sup: Supervisor, stop: StopFlag, alive: Callable[
             return None
 
 
-def supervise(procs: Procs, policy: Policy, stop: StopFlag,
-              respawn: Callable[[str], subprocess.Popen], log_dir: Path) -> GiveUp | Done | None:
-    """Watch the processes every 0.5 s and do what the policy decides (restarts replace entries of ``procs``).
+POLL = 0.1  # seconds between looks at the processes: a death is seen this soon (a poll is one waitpid each)
+
+
+def supervise(procs: Procs, policy: Policy, stop: StopFlag, command: Callable[[str], list[str]],
+              log_dir: Path, standby: Standby | None = None) -> GiveUp | Done | None:
+    """Watch the processes every :data:`POLL` s and do what the policy decides (restarts replace entries of
+    ``procs``); a restart runs ``command(name)`` in the ``standby`` where one waits, else in a new process.
 
     Returns the GiveUp or Done that ended the run (Done's message not printed yet), None once stopped."""
-    while not stop.wait(0.5):
+    while not stop.wait(POLL):
         now = time.monotonic()
         for d in _report_exits(procs, policy, now, log_dir):
             print(d.message, file=sys.stderr, flush=True)
@@ -513,10 +518,14 @@ def supervise(procs: Procs, policy: Policy, stop: StopFlag,
         for d in policy.tick(now):
             if isinstance(d, Restart):
                 k = next(i for i, (n, _) in enumerate(procs) if n == d.service)
-                procs[k] = (d.service, respawn(d.service))
-                print(d.message, file=sys.stderr, flush=True)
+                cmd = command(d.service)
+                taken = standby.take(cmd, log_dir / f"{d.service}.log", now) if standby else None
+                procs[k] = (d.service, taken or _spawn(cmd, log_dir, d.service))
+                print(d.message + (" (in the standby process)" if taken else ""), file=sys.stderr, flush=True)
             elif isinstance(d, Done):
                 return d
+        if standby is not None:
+            standby.tick(now)
     return None
 
 
@@ -540,7 +549,7 @@ def fleet_up(args: argparse.Namespace) -> int:
         policy = FleetPolicy([n for n, _ in procs if n != "base"], exit_when_done=args.exit_when_done,
                              log_dir=str(run_dir))
         commands = dict(plan.launches)
-        end = supervise(procs, policy, stop, lambda name: _spawn(commands[name], run_dir, name), run_dir)
+        end = supervise(procs, policy, stop, commands.__getitem__, run_dir)
         if end is None:
             return 130
         if isinstance(end, GiveUp):
@@ -635,6 +644,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     keys = Keys(deploy.robot, deploy.prefix)
     stop = StopFlag().install()
     procs: Procs = []
+    standby = None if args.no_standby else Standby(run_dir)
     try:
         for name, cmd in plan.launches:
             procs.append((name, _spawn(cmd, run_dir, name)))
@@ -651,8 +661,9 @@ def cmd_up(args: argparse.Namespace) -> int:
             if started is None:
                 return 130
             _print_banner(plan, args, keys, started.elapsed)
-            end = supervise(procs, sup, stop, lambda name: _spawn(plan.restart_command(name), run_dir, name),
-                            run_dir)
+            if standby is not None:
+                standby.ready_at = time.monotonic()  # every service is up: the cores are free for its imports
+            end = supervise(procs, sup, stop, plan.restart_command, run_dir, standby)
             if isinstance(end, GiveUp):
                 return 1
             if isinstance(end, Done):
@@ -663,6 +674,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                 s.undeclare()
         return 0
     finally:
+        if standby is not None:
+            standby.stop()
         procs = [p for p in procs if p[0] != "router"] + [p for p in procs if p[0] == "router"]  # router last
         print("ivm up: stopping " + ", ".join(n for n, _ in procs), file=sys.stderr, flush=True)
         stop_processes(procs)
@@ -678,6 +691,9 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
     u.add_argument("--max-restarts", type=int, default=5,
                    help="restart a service that dies, with back-off 0.5 s .. 30 s, at most this many times in 60 s; "
                         "then stop everything and exit 1 (0: stop at the first death)")
+    u.add_argument("--no-standby", action="store_true",
+                   help="keep no standby process (one with a service's imports done, ~250 MB, that a dead service "
+                        "restarts in: 2-3 s sooner on 2 cores); a restart then starts a new process")
     u.add_argument("--exit-when-done", action="store_true",
                    help="stop when every (finite) camera has finished and its last frame was scored")
     u.add_argument("--web", action="store_true", help="also start the live web view (ivm web; identity "

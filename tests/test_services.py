@@ -366,9 +366,48 @@ def test_a_killed_service_is_restarted_until_the_limit_then_up_stops_the_rest(st
     assert seen.tokens("router")  # the router was not ivm up's
     out = up.stdout.read()
     assert "scorer exited" in out and out.count("scorer restarted") == 5 and "restarts in 60s already" in out
+    first = next(line for line in out.splitlines() if "scorer restarted" in line)
+    assert first.endswith("(in the standby process)"), first  # the imports done ahead; the next ones afresh
     assert Path(streamed["tmp"] / "front.npz").exists()  # saved on SIGTERM
     saved = VisualMemory.load(streamed["tmp"] / "front.npz")
     assert saved.writes == FRAMES
+
+
+def test_the_standby_becomes_the_service_it_is_given_at_normal_priority_and_logs_to_its_log(tmp_path):
+    """``ivm up``'s standby: it imports at idle priority, then runs the command it is handed as that process (its
+    output in the service's log, its exit code the service's); the next one comes only after the delay."""
+    from ivm.standby import Standby, idle_allowed
+    sb = Standby(tmp_path, delay=5.0)
+    sb.ready_at = 0.0
+    sb.tick(1.0)
+    first = sb.proc
+    assert first is not None
+    if idle_allowed():  # root here and in CI: the imports run at idle priority
+        wait_for(lambda: os.sched_getscheduler(first.pid) == os.SCHED_IDLE, 30, "the standby at idle priority")
+    assert sb.take(["/bin/true"], tmp_path / "x.log", 1.5) is None and sb.proc is first  # not an ivm command
+    proc = sb.take([sys.executable, "-m", "ivm", "settings", "--markdown"], tmp_path / "svc.log", 2.0)
+    assert proc is first and sb.proc is None and sb.taken == 1
+    tids = os.listdir(f"/proc/{proc.pid}/task")
+    assert all(os.sched_getscheduler(int(t)) == os.SCHED_OTHER for t in tids)  # a service now: normal priority
+    assert proc.wait(120) == 0
+    assert "| `patch_memory_size` |" in (tmp_path / "svc.log").read_text()
+    sb.tick(6.0)
+    assert sb.proc is None  # the next standby only after the delay (the restart has the cores first)
+    sb.tick(7.0)
+    assert sb.proc is not None and sb.proc.pid != first.pid
+    bad = sb.take([sys.executable, "-m", "ivm", "memory", "-c", str(tmp_path / "missing.yaml")],
+                  tmp_path / "mem.log", 8.0)
+    assert bad is not None and bad.wait(120) == 2  # the service's own exit code and one-line error
+    assert "missing.yaml: cannot read" in (tmp_path / "mem.log").read_text()
+    sb.tick(20.0)
+    dead = sb.proc
+    dead.kill()
+    dead.wait()
+    assert sb.take([sys.executable, "-m", "ivm", "settings"], tmp_path / "y.log", 21.0) is None  # died: not used
+    sb.ready_at = 0.0
+    sb.tick(22.0)
+    sb.stop()
+    assert sb.proc is None and (tmp_path / "standby.log").exists()
 
 
 def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_late(tmp_path, bikes):
@@ -838,3 +877,17 @@ def test_bench_pipeline_measures_two_cameras_through_the_services():
     for cam in res["per_camera"].values():  # both cameras scored all along, latencies measured and ordered
         assert cam["frames"] > 3 and 0 < cam["latency_ms"]["p50"] <= cam["latency_ms"]["p99"]
     assert sorted(res["rss"]) == ["encoder", "memory", "scorer"] and res["total_fps"] > 0
+
+
+def test_bench_restart_kills_the_memory_under_ivm_up_each_way_and_no_write_is_lost():
+    out = ivm("bench", "restart", "--kills", "1", "--interval", "3", "--json", "--preset", "paper", "--memory-size",
+              "50", timeout=400)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout)
+    assert res["settings"] == {"preset": "paper", "memory_size": 50}
+    for way in ("standby", "no_standby"):  # each way: killed once, back with every write, the back-off taken off
+        [kill] = res[way]["kills"]
+        assert kill["writes_before"] > 0 and kill["writes_after"] == kill["writes_before"], res
+        assert kill["backoff_s"] == 0.5 and 0 < kill["restart_s"] < kill["gone_s"], res
+        assert res[way]["lost_writes"] == 0
+    assert "standby:" in out.stderr and "no standby:" in out.stderr

@@ -185,7 +185,8 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
     nodes = build_nodes(deploy, names)
     for n in nodes:
         m = n.memory
-        src = f"loaded from {n.file} ({m.writes} writes)" if n.saved_time else "fresh"
+        src = (f"loaded from {n.file} ({m.writes} writes, {n.replayed} frames of them replayed from its log)"
+               if n.saved_time else "fresh")
         log(SERVICE, f"memory {n.name}: {describe_memory(m)} on {m.device}, {src}, cameras "
                      f"{', '.join(n.settings.cameras)}")
     with service_session(deploy, SERVICE, instance_id(SERVICE, "-".join(n.name for n in nodes))) as (session, keys):
