@@ -182,11 +182,13 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
     stop = stop if stop is not None else StopFlag().install()  # an unset StopFlag is falsy
     if deploy.torch_threads:
         torch.set_num_threads(deploy.torch_threads)
+    t0 = time.monotonic()
     nodes = build_nodes(deploy, names)
+    opened = time.monotonic() - t0
     for n in nodes:
         m = n.memory
-        src = (f"loaded from {n.file} ({m.writes} writes, {n.replayed} frames of them replayed from its log)"
-               if n.saved_time else "fresh")
+        src = (f"loaded from {n.file} ({m.writes} writes, {n.replayed} frames of them replayed from its log; "
+               f"{opened:.2f}s to open)" if n.saved_time else "fresh")
         log(SERVICE, f"memory {n.name}: {describe_memory(m)} on {m.device}, {src}, cameras "
                      f"{', '.join(n.settings.cameras)}")
     with service_session(deploy, SERVICE, instance_id(SERVICE, "-".join(n.name for n in nodes))) as (session, keys):
