@@ -93,6 +93,7 @@ def _one_way(standby: bool, kills: int, interval: float, fps: float, feats: list
             while state(1.0) is None:
                 if up.poll() is not None or time.monotonic() > end:
                     raise RuntimeError(f"bench restart: the memory service did not start (see {tmp / 'run'})")
+                time.sleep(0.2)
             sent = 0
             for k in range(kills):
                 t_end = time.monotonic() + interval
@@ -110,6 +111,7 @@ def _one_way(standby: bool, kills: int, interval: float, fps: float, feats: list
                 while (after := state(0.25)) is None:
                     if time.monotonic() - t0 > 120:
                         raise RuntimeError(f"bench restart: the memory service did not come back (see {tmp})")
+                    time.sleep(0.05)  # a query nobody answers returns at once: a loop of them took a core from it
                 gone = time.monotonic() - t0
                 waits = [ln for ln in (tmp / "up.log").read_text().splitlines() if "restarting it in " in ln]
                 backoff = float(waits[-1].split("restarting it in ")[1].split("s")[0]) if waits else 0.0
