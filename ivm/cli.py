@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
@@ -251,6 +252,11 @@ def cmd_bench_stages(args: argparse.Namespace) -> None:
     print(json.dumps(res, indent=2)) if args.json else print_stages(res)
 
 
+def cmd_standby(args: argparse.Namespace) -> int:
+    from .standby import serve
+    return serve(lambda: functools.partial(main, parser=build_parser()))
+
+
 def cmd_bench_restart(args: argparse.Namespace) -> None:
     from .bench.restart import bench_restart, print_restart
     if args.kills < 1 or args.interval <= 0 or args.fps <= 0:
@@ -477,6 +483,10 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("settings", help="every setting: its default, flag and meaning")
     g.add_argument("--markdown", action="store_true", help="as the README's settings table")
     g.set_defaults(func=cmd_settings)
+
+    sb = sub.add_parser("standby", help="(ivm up's own) a process that does the services' imports, then runs the "
+                        "ivm command that ivm up sends on its stdin as one JSON line (see ivm/standby.py)")
+    sb.set_defaults(func=cmd_standby)
 
     from .services_cli import add_service_parsers
     add_service_parsers(sub, lambda q: add_config_flags(q, with_file=False))

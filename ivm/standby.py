@@ -7,7 +7,7 @@ becomes it, and a new standby is started :data:`RESPAWN_DELAY` seconds later.  A
 idle priority (SCHED_IDLE, where this user may leave it again: root, or a nice limit that allows
 it), so it takes no time from the services running beside it, even on cores they keep busy.
 
-The protocol, on the standby's stdin: one line of JSON ``{"argv": [...], "log": PATH}`` -- the
+The standby is ``ivm standby``.  The protocol, on its stdin: one line of JSON ``{"argv": [...], "log": PATH}`` -- the
 ``ivm`` arguments of the service (``memory -c deploy.json``) and the log file its output is
 appended to.  End of input (``ivm up`` gone) ends the standby.
 
@@ -25,6 +25,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 RESPAWN_DELAY = 10.0  # seconds after a standby is taken before the next starts: the restart has the cores first
@@ -33,17 +34,14 @@ PRELOAD = ("torch", "cv2", "services.memory.service", "services.encoder.service"
            "openvino", "yaml", "ivm.services_cli")
 
 
-def preload():
-    """Import what the services need (a module that is not installed, as openvino may not be, is skipped); the
-    ``ivm`` command's parser, built."""
+def preload() -> None:
+    """Import what the services need; a module that is not installed (openvino may not be) is skipped."""
     import importlib
     for name in PRELOAD:
         try:
             importlib.import_module(name)
         except ImportError:
             pass
-    from .cli import build_parser
-    return build_parser()
 
 
 def idle_allowed() -> bool:
@@ -66,15 +64,18 @@ def set_idle(pid: int | str, on: bool) -> bool:
     return True
 
 
-def serve(stdin=None) -> int:
-    """The standby's life: preload, wait for one command, then run it as this process (its exit code).
+def serve(prepare: Callable[[], Callable[[list[str]], int]], stdin=None) -> int:
+    """The standby's life (``ivm standby``): preload, wait for one command, then run it as this process; its exit
+    code.  ``prepare()``, called once the imports are done, gives what runs an ``ivm`` command line (the
+    command line's ``main`` with its parser built).
 
     It preloads at idle priority, so that it takes no time from the services running beside it; a command that
     comes before the imports are done finishes them at normal priority (``ivm up`` lifts it)."""
     stdin = stdin or sys.stdin
     idle = set_idle("self", True)
     t0 = time.monotonic()
-    parser = preload()
+    preload()
+    run = prepare()
     print(f"ivm standby: ready, pid {os.getpid()} (imports {time.monotonic() - t0:.1f}s"
           f"{' at idle priority' if idle else ''})", flush=True)
     line = stdin.readline()
@@ -99,8 +100,7 @@ def serve(stdin=None) -> int:
     os.dup2(null, 0)  # as a service spawned directly: no input
     os.close(null)
     sys.argv = [sys.argv[0], *argv]
-    from .cli import main
-    return main(argv, parser)
+    return run(argv)
 
 
 class Standby:
@@ -118,7 +118,7 @@ class Standby:
     def tick(self, t: float) -> None:
         if self.proc is None and self.ready_at is not None and t >= self.ready_at:
             with (self.log_dir / "standby.log").open("ab") as log:
-                self.proc = subprocess.Popen([sys.executable, "-m", "ivm.standby"], stdin=subprocess.PIPE,
+                self.proc = subprocess.Popen([sys.executable, "-m", "ivm", "standby"], stdin=subprocess.PIPE,
                                              stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
             self.ready_at = None
 
@@ -155,7 +155,3 @@ class Standby:
             proc.kill()
         if proc is not None:
             proc.wait()
-
-
-if __name__ == "__main__":
-    raise SystemExit(serve())

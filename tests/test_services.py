@@ -453,9 +453,11 @@ def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_lat
             publish(encode(Image(seq=5), cv2.cvtColor(frames[0], cv2.COLOR_BGR2RGB)))
             publish(b"garbage", expect=False)
             assert not got["late"]
-            late.mkdir()
+            staging = tmp_path / "staging"  # the folder appears whole (a retry must not open it half-written)
+            staging.mkdir()
             for i, f in enumerate(frames):
-                cv2.imwrite(str(late / f"{i:03d}.png"), f)
+                cv2.imwrite(str(staging / f"{i:03d}.png"), f)
+            staging.rename(late)
             wait_for(lambda: len(got["late"]) == 3, 60, "the late camera's frames", [enc])
             publish(cv2.imencode(".jpg", frames[1])[1].tobytes())
         finally:
