@@ -693,7 +693,7 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
                         "then stop everything and exit 1 (0: stop at the first death)")
     u.add_argument("--no-standby", action="store_true",
                    help="keep no standby process (one with a service's imports done, ~250 MB, that a dead service "
-                        "restarts in: 2-3 s sooner on 2 cores); a restart then starts a new process")
+                        "restarts in: 3-4 s sooner on 2 cores, ivm bench restart); a restart then starts a new process")
     u.add_argument("--exit-when-done", action="store_true",
                    help="stop when every (finite) camera has finished and its last frame was scored")
     u.add_argument("--web", action="store_true", help="also start the live web view (ivm web; identity "

@@ -57,6 +57,18 @@ def _service_pids(run_dir: Path) -> dict[str, int]:
     return out
 
 
+IVM = [sys.executable, "-m", "ivm"]  # the command line, as a process
+
+
+def start_router(endpoint: str, robot: str) -> tuple[subprocess.Popen, dict[str, str]]:
+    """A router of a benchmark's own on ``endpoint``, and the environment its ``ivm`` processes run in (this
+    one's, without IVM_* settings: they read only the benchmark's config)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
+    router = subprocess.Popen([*IVM, "router", "-l", endpoint, "--robot", robot], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return router, env
+
+
 def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60.0, warmup: float = 15.0,
                    settings: dict | None = None, log=print, torch_threads: int = 0, in_flight: int | None = None,
                    in_flight_total: int | None = None, stride: int = 1) -> dict:
@@ -81,10 +93,7 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
                       if v is not None}
     flow = DeployConfig.model_validate(cfg).encoder  # checked before anything starts
     (tmp / "bench.yaml").write_text(yaml.safe_dump(cfg))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
-    ivm = [sys.executable, "-m", "ivm"]
-    router = subprocess.Popen([*ivm, "router", "-l", endpoint, "--robot", robot], env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    router, env = start_router(endpoint, robot)
     got: dict[str, list[tuple[float, int, float]]] = {}  # camera -> (arrival, seq, latency ms)
     lock = threading.Lock()
 
@@ -99,7 +108,7 @@ def bench_pipeline(cameras: int = 1, realtime: bool = False, seconds: float = 60
         time.sleep(1.0)
         with zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))) as session:
             sub = session.declare_subscriber(Keys(robot).score("*"), on_score)
-            up = subprocess.Popen([*ivm, "up", "-c", str(tmp / "bench.yaml"), "--run-dir", str(tmp / "run")], env=env,
+            up = subprocess.Popen([*IVM, "up", "-c", str(tmp / "bench.yaml"), "--run-dir", str(tmp / "run")], env=env,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             t_first = None
             deadline = time.monotonic() + 300 + warmup + seconds

@@ -29,6 +29,7 @@ import yaml
 
 from ..netutil import free_port
 from ..services_cli import stop_processes
+from .pipeline import IVM, start_router
 
 
 def _real_features(settings: dict, frames: int) -> tuple[list[np.ndarray], str]:
@@ -64,16 +65,13 @@ def _one_way(standby: bool, kills: int, interval: float, fps: float, feats: list
            "services": ["memory"], "memories": [{"name": "main", "file": str(tmp / "main.npz"),
                                                  "save_every": save_every}], "settings": settings}
     (tmp / "bench.yaml").write_text(yaml.safe_dump(cfg))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("IVM_")}
-    ivm = [sys.executable, "-m", "ivm"]
-    router = subprocess.Popen([*ivm, "router", "-l", endpoint, "--robot", robot], env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    router, env = start_router(endpoint, robot)
     up, out = None, []
     try:
         time.sleep(1.0)
         with zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))) as session:
             with (tmp / "up.log").open("w") as up_log:
-                up = subprocess.Popen([*ivm, "up", "-c", str(tmp / "bench.yaml"), "--run-dir", str(tmp / "run"),
+                up = subprocess.Popen([*IVM, "up", "-c", str(tmp / "bench.yaml"), "--run-dir", str(tmp / "run"),
                                        "--max-restarts", str(kills + 1), *([] if standby else ["--no-standby"])],
                                       env=env, stdout=up_log, stderr=subprocess.STDOUT)
 
