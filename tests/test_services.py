@@ -197,9 +197,10 @@ def test_garbage_and_bad_tensors_on_the_features_key_are_refused(streamed):
                   np.zeros((8, 320, 10, 10), np.float32)),  # a batch of 8 in one publication: refused as one
            encode(Features(camera="front", seq=999, capture_time=0, backbone="efficientnet-lite0"),
                   np.full((320, 10, 10), 1e20, np.float32))]  # finite, but no feature is that large
-    for payload in bad:
-        session.put(keys.features("front"), payload)
-    wait_for(lambda: state().refused >= before.refused + len(bad), 20, "the memory to refuse the messages")
+    for payload in bad:  # BLOCK: the default (DROP) may lose the fragmented 1 MB batch on a busy machine
+        session.put(keys.features("front"), payload, congestion_control=zenoh.CongestionControl.BLOCK)
+    wait_for(lambda: state().refused >= before.refused + len(bad), 30,
+             f"the memory to refuse the {len(bad)} messages (refused before: {before.refused})")
     after = state()
     assert after.writes == before.writes and after.frames == before.frames
     assert get(session, keys.memory("front", "snapshot"), timeout=30)[0][1] == snap_before
