@@ -203,7 +203,11 @@ def test_garbage_and_bad_tensors_on_the_features_key_are_refused(streamed):
              f"the memory to refuse the {len(bad)} messages (refused before: {before.refused})")
     after = state()
     assert after.writes == before.writes and after.frames == before.frames
-    assert get(session, keys.memory("front", "snapshot"), timeout=30)[0][1] == snap_before
+    snap_after = get(session, keys.memory("front", "snapshot"), timeout=30)[0][1]
+    a, b = (VisualMemory.from_bytes(decode(x, Snapshot)[1].tobytes()) for x in (snap_before, snap_after))
+    # the same state; only the generation of its write log may differ, had a periodic save come between
+    assert a.writes == b.writes and torch.equal(a.state, b.state)
+    assert {**a.metadata(), "wal": None} == {**b.metadata(), "wal": None}
     # an unknown operation and a bad query payload get an error reply, not silence
     with pytest.raises(RemoteError, match="memory"):
         get(session, keys.memory("front", "state") + "/extra")
@@ -446,7 +450,8 @@ def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_lat
 
             def publish(payload: bytes, expect: bool = True) -> None:
                 n = len(got["topic"])
-                session.put(keys.image("topic"), payload)
+                # BLOCK: a whole frame, which the default DROP may lose on a busy machine
+                session.put(keys.image("topic"), payload, congestion_control=zenoh.CongestionControl.BLOCK)
                 if expect:
                     wait_for(lambda: len(got["topic"]) > n, 30, "a topic image's features", [enc])
 
