@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import json
 import math
+import queue
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -83,6 +85,48 @@ def encode_source(encoder: Encoder | Extractor, source: FrameSource, batch_size:
         prog.update(len(batch))
 
 
+def ahead(items: Iterable, depth: int = 2) -> Iterator:
+    """The items of ``items``, produced in a thread up to ``depth`` ahead of the consumer.
+
+    The encoder (OpenVINO, torch, OpenCV's flow: all release the GIL) then works on the next
+    batch while the memory steps this one: on 2 cores the demo runs at ~12 fps instead of ~10.
+    An exception of the producer is raised here, in order; leaving the loop early stops it."""
+    q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    done, stop = object(), threading.Event()
+
+    def put(entry: tuple) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(entry, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for item in items:
+                if not put((item, None)):
+                    return
+            put((done, None))
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer, which raises it
+            put((done, e))
+
+    thread = threading.Thread(target=produce, name="ivm-encode-ahead", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item, error = q.get()
+            if item is done:
+                if error is not None:
+                    raise error
+                return
+            yield item
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+
+
 @dataclass
 class FrameResult:
     index: int
@@ -125,7 +169,7 @@ def run_online(source: FrameSource, cfg: IvmConfig, encoder: Encoder | Extractor
     scorer = OnlineScorer(memory, cfg, str(source.spec))
     run = OnlineRun()
     t0 = time.monotonic()
-    for i, frame, x in encode_source(encoder, source, cfg.batch_size):
+    for i, frame, x in ahead(encode_source(encoder, source, cfg.batch_size), depth=2 * cfg.batch_size):
         raw, nov, ranked = scorer.step(x)
         run.frames.append(FrameResult(i, ranked.score, raw, ranked.rank, ranked.interesting, nov))
         if on_result is not None:

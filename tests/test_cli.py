@@ -43,6 +43,28 @@ def frames_dir(tmp_path_factory, bikes) -> Path:
     return d
 
 
+def test_frames_encoded_ahead_come_in_order_with_the_sources_error_in_its_place(bikes):
+    import threading
+
+    from ivm.pipeline import ahead
+    from services.encoder import FrameSource
+    frames = list(ahead(FrameSource(bikes, 64, limit=20), depth=3))
+    assert [i for i, _ in frames] == list(range(20)) and frames[0][1].shape == (64, 64, 3)
+
+    def failing():
+        yield from FrameSource(bikes, 64, limit=3)
+        raise ValueError("source broke after 3 frames")
+    got = []
+    with pytest.raises(ValueError, match="after 3 frames"):
+        for i, _ in ahead(failing()):
+            got.append(i)
+    assert got == [0, 1, 2]
+    early = ahead(FrameSource(bikes, 64), depth=2)
+    next(early)
+    early.close()  # the consumer leaves: the producer must not keep decoding the clip
+    assert not any(t.name == "ivm-encode-ahead" and t.is_alive() for t in threading.enumerate())
+
+
 def test_demo_reports_the_scene_cuts(tmp_path):
     out = tmp_path / "demo"
     res = ivm("demo", "--out", str(out))
