@@ -241,7 +241,8 @@ def learn_short_local(sources: list[FrameSource], cfg: IvmConfig, encoder: Encod
     """
     t0, cues, total = time.monotonic(), [], 0.0
     for src in sources:
-        for _, _, x in encode_source(encoder, src, cfg.batch_size, what=f"learning {Path(src.spec).name}"):
+        for _, _, x in ahead(encode_source(encoder, src, cfg.batch_size, what=f"learning {Path(src.spec).name}"),
+                             depth=2 * cfg.batch_size):
             res = memory.learn(x, str(src.spec))
             cues.append(res.cue_scores)
             total += res.score
