@@ -89,8 +89,9 @@ def ahead(items: Iterable, depth: int = 2) -> Iterator:
     """The items of ``items``, produced in a thread up to ``depth`` ahead of the consumer.
 
     The encoder (OpenVINO, torch, OpenCV's flow: all release the GIL) then works on the next
-    batch while the memory steps this one: on 2 cores the demo runs at ~12 fps instead of ~10.
-    An exception of the producer is raised here, in order; leaving the loop early stops it."""
+    batch while the memory steps this one: on 2 cores the demo runs ~7% faster.  For sources of
+    known length only: a live one must give its newest frame when the consumer is free.  An
+    exception of the producer is raised here, in order; leaving the loop early stops it."""
     q: queue.Queue = queue.Queue(maxsize=max(1, depth))
     done, stop = object(), threading.Event()
 
@@ -169,7 +170,10 @@ def run_online(source: FrameSource, cfg: IvmConfig, encoder: Encoder | Extractor
     scorer = OnlineScorer(memory, cfg, str(source.spec))
     run = OnlineRun()
     t0 = time.monotonic()
-    for i, frame, x in ahead(encode_source(encoder, source, cfg.batch_size), depth=2 * cfg.batch_size):
+    frames = encode_source(encoder, source, cfg.batch_size)
+    # a live source (its length unknown) is read here, as before: the newest frame is taken when the memory is free,
+    # and its own Ctrl-C handler works only in the main thread
+    for i, frame, x in (ahead(frames, depth=2 * cfg.batch_size) if len(source) else frames):
         raw, nov, ranked = scorer.step(x)
         run.frames.append(FrameResult(i, ranked.score, raw, ranked.rank, ranked.interesting, nov))
         if on_result is not None:
@@ -241,8 +245,8 @@ def learn_short_local(sources: list[FrameSource], cfg: IvmConfig, encoder: Encod
     """
     t0, cues, total = time.monotonic(), [], 0.0
     for src in sources:
-        for _, _, x in ahead(encode_source(encoder, src, cfg.batch_size, what=f"learning {Path(src.spec).name}"),
-                             depth=2 * cfg.batch_size):
+        frames = encode_source(encoder, src, cfg.batch_size, what=f"learning {Path(src.spec).name}")
+        for _, _, x in ahead(frames, depth=2 * cfg.batch_size) if len(src) else frames:
             res = memory.learn(x, str(src.spec))
             cues.append(res.cue_scores)
             total += res.score
