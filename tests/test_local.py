@@ -10,7 +10,7 @@ from services.encoder import FrameSource
 from services.encoder.motion import MotionCue
 from services.memory import MemoryInputError, sharpen
 from services.memory.local import LocalNovelty
-from services.memory.patches import PatchMemory, top_rows
+from services.memory.patches import PatchMemory, row_max, top_rows
 from services.scorer import StreamRanker
 from shared.config import IvmConfig
 
@@ -243,6 +243,19 @@ def test_the_second_and_third_frames_of_a_new_scene_outrank_the_familiar_frames_
         first, second, third = o["ranks_among_60_before"][t]
         assert first <= 2 and second <= 2 and third <= 20, o["ranks_among_60_before"]
     assert o["auc_op"][1] >= 0.85, o["auc_op"]
+
+
+def test_the_two_pass_row_maximum_is_torchs_max_with_the_first_column():
+    g = torch.Generator().manual_seed(1)
+    for m in (16384, 5000, 4097, 300, 100, 33):
+        s = torch.randn(40, m, generator=g)
+        s[0] = 0.5  # a row of ties: the first column
+        s[1, -1] = 9.0  # the maximum in the last, shorter group
+        s[2, 5] = s[2, 4000 % m] = 9.0  # two maxima in different groups
+        s[3] = float("-inf")
+        s[3, m // 2] = 1.0
+        v, i = row_max(s)
+        assert torch.equal(v, s.amax(1)) and torch.equal(i, s.argmax(1)), m
 
 
 def test_the_two_pass_top_k_is_torchs_top_k():

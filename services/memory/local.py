@@ -220,7 +220,7 @@ class LocalNovelty:
         if ring is None or len(ring) < self._lag:
             return None
         u = torch.nn.functional.normalize(k, dim=1, eps=1e-8)
-        return (1.0 - (u @ ring[0][cue].T).max(1).values).clamp_(0.0, 2.0)
+        return (1.0 - (u @ ring[0][cue].T).amax(1)).clamp_(0.0, 2.0)
 
     def _keep_recent(self, keys: dict[str, torch.Tensor], stream: str) -> None:
         ring = self._recent.pop(stream, None) or deque(maxlen=self._lag)

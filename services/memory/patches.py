@@ -102,6 +102,27 @@ def top_rows(s: torch.Tensor, k: int, group: int = TOP_GROUP) -> tuple[torch.Ten
     return v, cols.gather(1, j)
 
 
+def row_max(s: torch.Tensor, group: int = TOP_GROUP) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each row's highest value of s (B, m) and its first column: ``s.max(1)``, ~2x faster over 16384 columns.
+
+    torch's ``max`` with indices (and ``argmax``) over a row is not vectorised on this CPU, ``amax`` is: the
+    group maxima are taken with ``amax``, then the first group holding the row's maximum, then the first
+    column of that group holding it."""
+    b, m = s.shape
+    full = m // group
+    if full < 4:
+        return s.max(1)
+    gm = s[:, :full * group].unflatten(1, (full, group)).amax(2)  # (B, groups)
+    if m > full * group:
+        gm = torch.cat([gm, s[:, full * group:].amax(1, keepdim=True)], 1)
+    v = gm.amax(1)
+    g = (gm == v[:, None]).to(torch.uint8).argmax(1)  # the first group with the maximum
+    cols = (g[:, None] * group + torch.arange(group, device=s.device)).clamp_(max=m - 1)
+    block = s.gather(1, cols)
+    j = (block == v[:, None]).to(torch.uint8).argmax(1)  # its first column with it
+    return v, cols.gather(1, j[:, None])[:, 0]
+
+
 def _csr(crow: torch.Tensor, col: torch.Tensor, val: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
     """A sparse CSR matrix of weights (torch calls its CSR support beta: that one warning is silenced)."""
     with warnings.catch_warnings():
@@ -338,7 +359,7 @@ class PatchMemory:
         """Exact cosine and index of each row's nearest other cube in use."""
         s = self._unit[rows] @ self._unit[:self.used].T
         s[torch.arange(len(rows), device=self.device), rows] = -2.0
-        return s.max(1)
+        return row_max(s)
 
     def _free(self, k: int) -> torch.Tensor:
         """Up to k cubes to write new keys into: free ones first, then cubes made free by consolidation."""
@@ -367,8 +388,8 @@ class PatchMemory:
         cands = score.topk(m).indices
         s = self._unit[cands] @ self._unit[:used].T
         s[torch.arange(m, device=self.device), cands] = -2.0
-        s[:, keep] = -2.0
-        best, into = s.max(1)
+        s.index_fill_(1, keep.nonzero().squeeze(1), -2.0)
+        best, into = row_max(s)
         self.nn_sim[cands], self.nn_idx[cands] = best, into
         taken = torch.zeros(used, dtype=torch.bool)
         pairs: list[tuple[int, int]] = []
