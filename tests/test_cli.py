@@ -59,10 +59,12 @@ def test_frames_encoded_ahead_come_in_order_with_the_sources_error_in_its_place(
         for i, _ in ahead(failing()):
             got.append(i)
     assert got == [0, 1, 2]
+    before = set(threading.enumerate())
     early = ahead(FrameSource(bikes, 64), depth=2)
     next(early)
+    mine = [t for t in threading.enumerate() if t.name == "ivm-encode-ahead" and t not in before]
     early.close()  # the consumer leaves: the producer must not keep decoding the clip
-    assert not any(t.name == "ivm-encode-ahead" and t.is_alive() for t in threading.enumerate())
+    assert len(mine) == 1 and not mine[0].is_alive()
 
 
 def test_demo_reports_the_scene_cuts(tmp_path):
