@@ -85,13 +85,22 @@ def encode_source(encoder: Encoder | Extractor, source: FrameSource, batch_size:
         prog.update(len(batch))
 
 
+def encode_ahead(encoder: Encoder | Extractor, source: FrameSource, batch_size: int, what: str = "frames"
+                 ) -> Iterator[tuple[int, np.ndarray, torch.Tensor]]:
+    """``encode_source``, run ``ahead`` of its consumer when the source has a known length.  A live source (its
+    length unknown) is read by the consumer's thread, as it comes: its newest frame is taken when the consumer is
+    free, and its own Ctrl-C handler works only in the main thread."""
+    frames = encode_source(encoder, source, batch_size, what)
+    return ahead(frames, depth=2 * batch_size) if len(source) else frames
+
+
 def ahead(items: Iterable, depth: int = 2) -> Iterator:
     """The items of ``items``, produced in a thread up to ``depth`` ahead of the consumer.
 
     The encoder (OpenVINO, torch, OpenCV's flow: all release the GIL) then works on the next
-    batch while the memory steps this one: on 2 cores the demo runs ~7% faster.  For sources of
-    known length only: a live one must give its newest frame when the consumer is free.  An
-    exception of the producer is raised here, in order; leaving the loop early stops it."""
+    batch while the memory steps this one: on 2 cores the demo runs ~7% faster (``encode_ahead``
+    uses it for sources of known length only).  An exception of the producer is raised here, in
+    order; leaving the loop early stops it."""
     q: queue.Queue = queue.Queue(maxsize=max(1, depth))
     done, stop = object(), threading.Event()
 
@@ -170,10 +179,7 @@ def run_online(source: FrameSource, cfg: IvmConfig, encoder: Encoder | Extractor
     scorer = OnlineScorer(memory, cfg, str(source.spec))
     run = OnlineRun()
     t0 = time.monotonic()
-    frames = encode_source(encoder, source, cfg.batch_size)
-    # a live source (its length unknown) is read here, as before: the newest frame is taken when the memory is free,
-    # and its own Ctrl-C handler works only in the main thread
-    for i, frame, x in (ahead(frames, depth=2 * cfg.batch_size) if len(source) else frames):
+    for i, frame, x in encode_ahead(encoder, source, cfg.batch_size):
         raw, nov, ranked = scorer.step(x)
         run.frames.append(FrameResult(i, ranked.score, raw, ranked.rank, ranked.interesting, nov))
         if on_result is not None:
@@ -245,8 +251,7 @@ def learn_short_local(sources: list[FrameSource], cfg: IvmConfig, encoder: Encod
     """
     t0, cues, total = time.monotonic(), [], 0.0
     for src in sources:
-        frames = encode_source(encoder, src, cfg.batch_size, what=f"learning {Path(src.spec).name}")
-        for _, _, x in ahead(frames, depth=2 * cfg.batch_size) if len(src) else frames:
+        for _, _, x in encode_ahead(encoder, src, cfg.batch_size, what=f"learning {Path(src.spec).name}"):
             res = memory.learn(x, str(src.spec))
             cues.append(res.cue_scores)
             total += res.score

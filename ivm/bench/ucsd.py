@@ -22,7 +22,7 @@ from services.encoder.extract import build_extractor
 from services.scorer import roc_auc
 from shared.config import IvmConfig
 
-from ..pipeline import OnlineScorer, ahead, encode_source, learn_short, memory_for
+from ..pipeline import OnlineScorer, encode_ahead, learn_short, memory_for
 
 
 def bench_ucsd(root: Path, cfg: IvmConfig, train_stride: int = 1, continue_memory: bool = False,
@@ -43,8 +43,8 @@ def bench_ucsd(root: Path, cfg: IvmConfig, train_stride: int = 1, continue_memor
     for clip in test:
         mem = memory if continue_memory else copy.deepcopy(short_term)
         scorer = OnlineScorer(mem, cfg, str(clip))
-        frames = encode_source(encoder, FrameSource(clip, cfg.input_size), cfg.batch_size, what=f"clip {clip.name}")
-        s = [scorer.step(x)[0] for _, _, x in ahead(frames, depth=2 * cfg.batch_size)]
+        s = [scorer.step(x)[0] for _, _, x in encode_ahead(encoder, FrameSource(clip, cfg.input_size), cfg.batch_size,
+                                                           what=f"clip {clip.name}")]
         memory = mem
         y = labels[offset:offset + len(s)]
         offset += len(s)

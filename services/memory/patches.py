@@ -78,6 +78,16 @@ TOP_GROUP = 32  # columns per group of ``top_rows``
 MEAN_OVER = 100.0  # a cube is the mean of at most its last ~100 frames' keys: it still follows slow changes
 
 
+def _group_maxima(s: torch.Tensor, group: int) -> torch.Tensor:
+    """(B, ceil(m / group)) the maximum of each group of ``group`` columns of s (B, m); the last may be shorter."""
+    b, m = s.shape
+    full = m // group
+    gm = s[:, :full * group].unflatten(1, (full, group)).amax(2)
+    if m > full * group:
+        gm = torch.cat([gm, s[:, full * group:].amax(1, keepdim=True)], 1)
+    return gm
+
+
 def top_rows(s: torch.Tensor, k: int, group: int = TOP_GROUP) -> tuple[torch.Tensor, torch.Tensor]:
     """The k highest values of each row of s (B, m), best first, and their columns: ``s.topk(k, dim=1)``.
 
@@ -89,9 +99,7 @@ def top_rows(s: torch.Tensor, k: int, group: int = TOP_GROUP) -> tuple[torch.Ten
     full = m // group
     if full < 4 * k:
         return s.topk(k, dim=1)
-    gm = s[:, :full * group].unflatten(1, (full, group)).amax(2)  # (B, groups)
-    if m > full * group:
-        gm = torch.cat([gm, s[:, full * group:].amax(1, keepdim=True)], 1)
+    gm = _group_maxima(s, group)  # (B, groups)
     best = gm.topk(k, dim=1).indices  # (B, k)
     cols = (best[:, :, None] * group + torch.arange(group, device=s.device)).reshape(b, -1)
     past = cols >= m  # the last, shorter group's columns beyond the end
@@ -112,9 +120,7 @@ def row_max(s: torch.Tensor, group: int = TOP_GROUP) -> tuple[torch.Tensor, torc
     full = m // group
     if full < 4:
         return s.max(1)
-    gm = s[:, :full * group].unflatten(1, (full, group)).amax(2)  # (B, groups)
-    if m > full * group:
-        gm = torch.cat([gm, s[:, full * group:].amax(1, keepdim=True)], 1)
+    gm = _group_maxima(s, group)  # (B, groups)
     v = gm.amax(1)
     g = (gm == v[:, None]).to(torch.uint8).argmax(1)  # the first group with the maximum
     cols = (g[:, None] * group + torch.arange(group, device=s.device)).clamp_(max=m - 1)
