@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
@@ -10,7 +12,7 @@ from services.encoder import FrameSource
 from services.encoder.motion import MotionCue
 from services.memory import MemoryInputError, sharpen
 from services.memory.local import LocalNovelty
-from services.memory.patches import PatchMemory, row_max, top_rows
+from services.memory.patches import PatchMemory, cosines_with, row_max, top_rows
 from services.scorer import StreamRanker
 from shared.config import IvmConfig
 
@@ -254,8 +256,9 @@ def test_the_two_pass_row_maximum_is_torchs_max_with_the_first_column():
         s[2, 5] = s[2, 4000 % m] = 9.0  # two maxima in different groups
         s[3] = float("-inf")
         s[3, m // 2] = 1.0
-        v, i = row_max(s)
-        assert torch.equal(v, s.amax(1)) and torch.equal(i, s.argmax(1)), m
+        for layout in (s, s.T.contiguous().T):  # row-major, and column-major as ``cosines_with`` gives
+            v, i = row_max(layout)
+            assert torch.equal(v, s.amax(1)) and torch.equal(i, s.argmax(1)), (m, layout.stride())
 
 
 def test_the_two_pass_top_k_is_torchs_top_k():
@@ -266,8 +269,21 @@ def test_the_two_pass_top_k_is_torchs_top_k():
         s = torch.randn(50, m, generator=g)
         s[:, :40] = 0.5  # ties
         s[3, 100:] = float("-inf")
-        for k in (1, 16, 32):
-            v, i = top_rows(s, k)
+        for k, layout in itertools.product((1, 16, 32), (s, s.T.contiguous().T)):
+            v, i = top_rows(layout, k)
             want = s.topk(k, dim=1).values
-            assert torch.equal(v, want) and torch.equal(s.gather(1, i), v), (m, k)
+            assert torch.equal(v, want) and torch.equal(s.gather(1, i), v), (m, k, layout.stride())
             assert bool((i < m).all()) and all(len(set(r.tolist())) == k for r in i)
+
+
+def test_cosines_come_column_major_with_the_same_values():
+    """The memory's product (B keys x m cubes), laid out cubes-first for speed, holds the same values as ``x @ M.T``
+    and reads the same through the two-pass top-k."""
+    g = torch.Generator().manual_seed(2)
+    x = torch.nn.functional.normalize(torch.randn(400, 232, generator=g), dim=1)
+    cubes = torch.nn.functional.normalize(torch.randn(5000, 232, generator=g), dim=1)
+    s = cosines_with(x, cubes)
+    assert s.shape == (400, 5000) and s.stride() == (1, 400)
+    assert torch.allclose(s, x @ cubes.T, atol=1e-5)
+    v, i = top_rows(s, 16)
+    assert torch.equal(v, s.topk(16, dim=1).values) and torch.equal(s.gather(1, i), v)

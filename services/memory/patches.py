@@ -78,10 +78,28 @@ TOP_GROUP = 32  # columns per group of ``top_rows``
 MEAN_OVER = 100.0  # a cube is the mean of at most its last ~100 frames' keys: it still follows slow changes
 
 
+def cosines_with(x: torch.Tensor, cubes: torch.Tensor) -> torch.Tensor:
+    """(B, m) the products of rows x (B, c) and cubes (m, c), computed as ``cubes @ x.T`` and returned as its
+    transposed view (column-major).
+
+    Measured on a 2-core AMD EPYC (AVX2; ``bench/README.md``): for 400 keys against 8k-20k cubes the product
+    runs 5-25% faster in this layout, and the read of a full 16384-cube memory (the product and its top 32)
+    ~12% faster.  Each value is the same dot product (the demo's scores are equal to the bit); ``top_rows`` and
+    ``row_max`` read either layout."""
+    return (cubes @ x.T).T
+
+
 def _group_maxima(s: torch.Tensor, group: int) -> torch.Tensor:
-    """(B, ceil(m / group)) the maximum of each group of ``group`` columns of s (B, m); the last may be shorter."""
+    """(B, ceil(m / group)) the maximum of each group of ``group`` columns of s (B, m); the last may be shorter.
+    A column-major s (``cosines_with``) is reduced along its contiguous rows of cubes."""
     b, m = s.shape
     full = m // group
+    if b > 1 and s.stride(0) == 1 and s.stride(1) == b:  # column-major: reduce (m, B) over groups of rows
+        t = s.T
+        gm = t[:full * group].view(full, group, b).amax(1)
+        if m > full * group:
+            gm = torch.cat([gm, t[full * group:].amax(0, keepdim=True)], 0)
+        return gm.T
     gm = s[:, :full * group].unflatten(1, (full, group)).amax(2)
     if m > full * group:
         gm = torch.cat([gm, s[:, full * group:].amax(1, keepdim=True)], 1)
@@ -193,7 +211,7 @@ class PatchMemory:
 
     def _cosines(self, x: torch.Tensor) -> torch.Tensor:
         """eq. (3) against every cube in use: (B, used)."""
-        return torch.nn.functional.normalize(x, dim=1, eps=1e-8) @ self._unit[:self.used].T
+        return cosines_with(torch.nn.functional.normalize(x, dim=1, eps=1e-8), self._unit[:self.used])
 
     def _top(self, s: torch.Tensor, k: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The ``k`` (default ``top``) highest similarities (B, k), best first, and their cube indices."""
@@ -363,7 +381,7 @@ class PatchMemory:
 
     def _nearest(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact cosine and index of each row's nearest other cube in use."""
-        s = self._unit[rows] @ self._unit[:self.used].T
+        s = cosines_with(self._unit[rows], self._unit[:self.used])
         s[torch.arange(len(rows), device=self.device), rows] = -2.0
         return row_max(s)
 
@@ -392,7 +410,7 @@ class PatchMemory:
         if m < 2:
             return torch.empty(0, dtype=torch.long, device=self.device)
         cands = score.topk(m).indices
-        s = self._unit[cands] @ self._unit[:used].T
+        s = cosines_with(self._unit[cands], self._unit[:used])
         s[torch.arange(m, device=self.device), cands] = -2.0
         s.index_fill_(1, keep.nonzero().squeeze(1), -2.0)
         best, into = row_max(s)
