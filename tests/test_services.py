@@ -714,7 +714,9 @@ def test_kill_9_of_the_memory_loses_no_reported_write(tmp_path):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     robot = f"wal{os.getpid()}"
-    settings = {"preset": "paper", "memory_size": 50}
+    # float64: the replay is exact, so the states agree to float64 rounding; in float32, 30 chained writes round
+    # differently on different CPUs (1.07e-4 of the state's maximum on an AMD Zen 3, against the 1e-4 allowed)
+    settings = {"preset": "paper", "memory_size": 50, "state_dtype": "float64"}
     cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [endpoint], "listen": ["tcp/127.0.0.1:0"]},
            "services": ["memory"], "memories": [{"name": "m", "file": str(tmp_path / "m.npz"), "save_every": 2}],
            "settings": settings}
@@ -768,8 +770,8 @@ def test_kill_9_of_the_memory_loses_no_reported_write(tmp_path):
                               torch.from_numpy(frames[seq][None]))])
             snap = get(session, keys.memory("m", "snapshot"), timeout=30)[0][1]
             _, body = decode(snap, Snapshot)
-            restored = VisualMemory.from_bytes(body.tobytes())
-            assert same_to_rounding(restored.state, twin.memory.state) and restored.writes == twin.memory.writes
+            restored = VisualMemory.from_bytes(body.tobytes(), dtype=torch.float64)
+            assert same_to_rounding(restored.state, twin.memory.state, 1e-9) and restored.writes == twin.memory.writes
             sub.undeclare()
             mem.terminate()
             mem.wait(60)

@@ -82,9 +82,10 @@ def cosines_with(x: torch.Tensor, cubes: torch.Tensor) -> torch.Tensor:
     """(B, m) the products of rows x (B, c) and cubes (m, c), computed as ``cubes @ x.T`` and returned as its
     transposed view (column-major).
 
-    Measured on a 2-core AMD EPYC (AVX2; ``bench/README.md``): for 400 keys against 8k-20k cubes the product
-    runs 5-25% faster in this layout, and the read of a full 16384-cube memory (the product and its top 32)
-    ~12% faster.  Each value is the same dot product (the demo's scores are equal to the bit); ``top_rows`` and
+    Measured on a 2-core AMD EPYC (AVX2; ``bench/README.md``): for a frame's 400 keys against 8k-20k cubes the
+    product runs 5-25% faster in this layout, and the read of a full 16384-cube memory (the product and its
+    top 32) ~12% faster.  Each value is the same dot product there (the demo's scores are equal to the bit).
+    Consolidation's few rows stay row-major: at 2-8 rows the layouts round differently.  ``top_rows`` and
     ``row_max`` read either layout."""
     return (cubes @ x.T).T
 
@@ -381,7 +382,7 @@ class PatchMemory:
 
     def _nearest(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact cosine and index of each row's nearest other cube in use."""
-        s = cosines_with(self._unit[rows], self._unit[:self.used])
+        s = self._unit[rows] @ self._unit[:self.used].T
         s[torch.arange(len(rows), device=self.device), rows] = -2.0
         return row_max(s)
 
@@ -410,7 +411,7 @@ class PatchMemory:
         if m < 2:
             return torch.empty(0, dtype=torch.long, device=self.device)
         cands = score.topk(m).indices
-        s = cosines_with(self._unit[cands], self._unit[:used])
+        s = self._unit[cands] @ self._unit[:used].T
         s[torch.arange(m, device=self.device), cands] = -2.0
         s.index_fill_(1, keep.nonzero().squeeze(1), -2.0)
         best, into = row_max(s)
