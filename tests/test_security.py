@@ -29,7 +29,7 @@ from shared.keys import Keys
 from shared.security import access_control, access_table
 from shared.transport import RemoteError, deploy_config, get, zenoh_config
 from shared.wire import CameraStatus, MemoryState, RatesRequest, RecentScores, StreamPositions, from_json, to_json
-from tests.conftest import IVM, ROOT, clean_env, ivm, secure_config
+from tests.conftest import IVM, ROOT, clean_env, ivm, secure_config, wait_for
 
 FRAMES = 20
 
@@ -281,7 +281,8 @@ def test_a_camera_board_publishes_its_own_camera_only_and_cannot_reset(deploymen
         s.put(keys.features("front"), b"not features")  # its own: reaches the memory, which refuses the bytes
         assert list(s.get(keys.memory("main", "reset"), timeout=5)) == []  # no reply, at once
         assert list(s.get(keys.memory("main", "state"), timeout=5)) == []
-        time.sleep(1.0)
+        wait_for(lambda: state(deployment).refused > before, 10, "the memory's refusal of its own camera's bytes")
+        time.sleep(1.0)  # time for the other camera's bytes too, were they let through
     assert state(deployment).refused == before + 1
     out = ivm("memory", "reset", "-c", str(deployment["cfg"]), "--identity", "camfront", timeout=30)
     assert out.returncode == 1 and "refused" in out.stderr and "'camfront'" in out.stderr
@@ -319,7 +320,8 @@ def test_a_board_holds_only_its_own_tokens_and_positions_and_the_operator_reads_
         own = [board.liveliness().declare_token(k) for k in (keys.alive("encoder", "test/front"),
                                                              keys.alive("encoder", "test/rear"),
                                                              keys.alive("encoder", "test"))]
-        time.sleep(1.0)
+        wait_for(lambda: tokens, 10, "the board's own token at the operator")
+        time.sleep(1.0)  # time for the other tokens too, were they let through
         assert tokens == [keys.alive("encoder", "test/front")]  # another camera's token, or none: dropped
         [(key, data)] = get(board, keys.last("*", "front"), timeout=10, all_replies=True)
         assert key == keys.last("main", "front") and set(from_json(data, StreamPositions).last) <= {"front"}
@@ -447,8 +449,7 @@ def test_a_fake_router_with_any_other_certificate_is_refused_and_hears_nothing(t
     try:
         with zenoh.open(deploy_config(deploy, "client", identity="viewer")) as s:
             s.put(Keys(deploy.robot).features("front"), b"x")
-            time.sleep(0.5)
-        assert any("features" in h for h in heard)
+            wait_for(lambda: any("features" in h for h in heard), 10, "the viewer's put at the fake router")
     finally:
         fake.close()
 
@@ -489,7 +490,8 @@ def test_a_revoked_board_is_refused_once_the_router_reloads(tmp_path):
                 time.sleep(0.5)
                 other.put(keys.features("rear"), b"other")
                 assert len(list(other.get(keys.last("*", "rear"), timeout=5))) == 1
-            time.sleep(1.0)
+            wait_for(lambda: b"other" in got, 10, "the other board's features at the memory")
+            time.sleep(1.0)  # time for the revoked board's bytes too, were they let through
         assert got == [b"before", b"other"]
         before = (folder / "camfront" / "camfront.pem").read_bytes()
         out = ivm("certs", str(folder), "--board", "camfront")  # a rotation issues nothing to a revoked name
