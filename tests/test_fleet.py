@@ -324,7 +324,7 @@ def test_an_uplink_that_was_down_sends_what_the_scorer_flagged_meanwhile(drive, 
 # ---------------------------------------------------------------------------- the fleet as network namespaces
 REASON = unavailable() or (None if shutil.which("tc") else "tc (iproute2) is missing: no link to limit")
 ROBOTS, KBIT = 3, 1000
-PLAY, CUT = 75.0, 30.0  # seconds each robot drives; seconds robot 1's link is cut
+PLAY, CUT = 55.0, 30.0  # seconds each robot drives (the faults below take ~40); seconds robot 1's link is cut
 
 
 def _drive_folder(drive, bikes, out: Path) -> Path:
