@@ -508,6 +508,12 @@ def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None =
     except RuntimeError as e:  # a service or a remote answer failed
         print(f"ivm {args.cmd}: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
         return 1
+    except Exception as e:
+        from shared.transport import Stopped  # imported here: the quick commands load no Zenoh
+        if not isinstance(e, Stopped):
+            raise
+        print(f"ivm {args.cmd}: {e}", file=sys.stderr)  # told to stop before its router answered: a stop
+        return 0
     return rc if isinstance(rc, int) else 0
 
 

@@ -97,8 +97,36 @@ def deploy_config(deploy: DeployConfig, role: str, listen: list[str] | None = No
     return conf
 
 
-def open_session(conf: zenoh.Config, what: str = "ivm") -> zenoh.Session:
-    """zenoh.open, with its error (a port in use, a bad endpoint, a refused TLS) as one line."""
+class Stopped(Exception):
+    """SIGTERM / SIGINT (a :class:`StopFlag`) came while a service still waited for its router."""
+
+
+def open_session(conf: zenoh.Config, what: str = "ivm", stop: StopFlag | None = None) -> zenoh.Session:
+    """zenoh.open, with its error (a port in use, a bad endpoint, a refused TLS) as one line.
+
+    With ``stop``, the open runs in a thread and :class:`Stopped` is raised as soon as ``stop`` is set: a
+    service waits up to ``connect/timeout_ms`` (30 s) for its router inside zenoh.open, where Python runs no
+    signal handler, so a SIGTERM would otherwise wait that long (``ivm up`` stopping, systemd, a supervisor)."""
+    if stop is None:
+        return _open(conf, what)
+    box: list[zenoh.Session | RuntimeError] = []
+
+    def run() -> None:
+        try:
+            box.append(_open(conf, what))
+        except RuntimeError as e:
+            box.append(e)
+    opener = threading.Thread(target=run, name=f"{what} open", daemon=True)
+    opener.start()
+    while opener.is_alive():
+        if stop.wait(0.05):  # the session, were it to open later, goes with the process
+            raise Stopped(f"{what}: stopped while waiting for the router")
+    if isinstance(box[0], RuntimeError):
+        raise box[0]
+    return box[0]
+
+
+def _open(conf: zenoh.Config, what: str) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except zenoh.ZError as e:
@@ -139,12 +167,13 @@ class StopFlag:
 
 
 @contextmanager
-def service_session(deploy: DeployConfig, service: str,
-                    ident: str | list[str] = "") -> Iterator[tuple[zenoh.Session, Keys]]:
-    """Open the session, declare ``alive/<service>/<id>`` (one token per id of a list) and yield (session, keys)."""
+def service_session(deploy: DeployConfig, service: str, ident: str | list[str] = "",
+                    stop: StopFlag | None = None) -> Iterator[tuple[zenoh.Session, Keys]]:
+    """Open the session, declare ``alive/<service>/<id>`` (one token per id of a list) and yield (session, keys).
+    :class:`Stopped` when ``stop`` is set before the router answered."""
     keys = Keys(deploy.robot, deploy.prefix)
     idents = ident if isinstance(ident, list) else [ident or instance_id(service)]
-    with open_session(deploy_config(deploy, service), service) as session:
+    with open_session(deploy_config(deploy, service), service, stop) as session:
         tokens = [session.liveliness().declare_token(keys.alive(service, i)) for i in idents]
         try:
             yield session, keys

@@ -666,6 +666,31 @@ def test_a_port_in_use_is_one_clear_line(tmp_path):
         first.wait(30)
 
 
+def test_a_service_waiting_for_its_router_stops_at_once_on_sigterm(tmp_path):
+    """A service waits up to 30 s for its router at start (inside zenoh.open); SIGTERM meanwhile stops it at once,
+    with one line and exit code 0, as ``ivm up`` and systemd expect."""
+    port = free_port()  # nothing listens there
+    cfg = {"robot": f"wait{os.getpid()}", "hub": None, "router": [f"tcp/127.0.0.1:{port}"],
+           "zenoh": {"mode": "client", "connect": [f"tcp/127.0.0.1:{port}"], "listen": []},
+           "settings": {"preset": "paper", "memory_size": 10}}
+    (tmp_path / "w.yaml").write_text(yaml.safe_dump(cfg))
+    procs = {svc: subprocess.Popen([*IVM, svc, "-c", str(tmp_path / "w.yaml")], env=clean_env(),
+                                   stderr=subprocess.PIPE, text=True) for svc in ("memory", "scorer")}
+    try:
+        time.sleep(6.0)  # both have imported what they serve with and wait in zenoh.open
+        for p in procs.values():
+            assert p.poll() is None
+            p.send_signal(signal.SIGTERM)
+        for svc, p in procs.items():
+            err = p.communicate(timeout=10)[1]  # not the 30 s of the connect timeout
+            assert p.returncode == 0 and err.strip().splitlines()[-1] == f"ivm {svc}: {svc}: stopped while waiting " \
+                "for the router", err
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+
+
 def test_up_with_the_local_default_publishes_scores_with_their_maps(tmp_path, bikes):
     """The default preset through the three processes: every frame scored with its novelty map,
     the cut in the first 80 frames of bikes.mp4 flagged by event, the memory's writes counted."""

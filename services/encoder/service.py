@@ -188,7 +188,7 @@ def encode_and_publish(encoder, part: list[tuple[Camera, Frame]], wire: type) ->
 @torch.no_grad()
 def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Read, encode and publish every camera until SIGTERM/SIGINT (or ``stop`` is set)."""
-    stop = stop or StopFlag().install()
+    stop = stop if stop is not None else StopFlag().install()  # an unset StopFlag is falsy
     if not deploy.cameras:
         raise ValueError("encoder: no cameras configured (cameras: [{name, source}] or --camera NAME=SOURCE)")
     if deploy.torch_threads:
@@ -198,7 +198,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     notify = threading.Event()
     # a token per camera, under it: a camera board's access control lets it declare its own cameras' only
     tokens = [f"{instance_id(SERVICE)}/{c.name}" for c in deploy.cameras]
-    with service_session(deploy, SERVICE, tokens) as (session, keys):
+    with service_session(deploy, SERVICE, tokens, stop) as (session, keys):
         cams = [Camera(c, deploy, session, keys, notify, stop.event) for c in deploy.cameras]
         streams, by_name = [c.stream for c in cams], {c.name: c for c in cams}
 

@@ -98,7 +98,7 @@ def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
         queued[cam] = max(queued.get(cam, -1), frame)
     lock, wake = threading.Lock(), threading.Event()
     recovering = True  # live scores wait in ``held`` until the missed ones are queued before them
-    with service_session(deploy, "uplink") as (session, keys):
+    with service_session(deploy, "uplink", stop=stop) as (session, keys):
         def on_preview(sample: zenoh.Sample) -> None:
             try:
                 msg, body = decode(payload_bytes(sample.payload, MAX_PREVIEW, "preview"), Preview)
@@ -193,7 +193,7 @@ def base_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     folder = deploy.fleet.store_dir or tempfile.mkdtemp(prefix="ivm-base-")
     store = FleetStore(folder)
     lock = threading.Lock()
-    with service_session(deploy, "base") as (session, keys):
+    with service_session(deploy, "base", stop=stop) as (session, keys):
         pubs: dict[str, zenoh.Publisher] = {}
 
         def on_uplink(query: zenoh.Query) -> None:

@@ -191,7 +191,8 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
                f"{opened:.2f}s to open)" if n.saved_time else "fresh")
         log(SERVICE, f"memory {n.name}: {describe_memory(m)} on {m.device}, {src}, cameras "
                      f"{', '.join(n.settings.cameras)}")
-    with service_session(deploy, SERVICE, instance_id(SERVICE, "-".join(n.name for n in nodes))) as (session, keys):
+    ident = instance_id(SERVICE, "-".join(n.name for n in nodes))
+    with service_session(deploy, SERVICE, ident, stop) as (session, keys):
         workers = {n.name: MemoryWorker(n, session, keys, stop) for n in nodes}
 
         def route(camera: str) -> MemoryWorker | None:

@@ -35,13 +35,13 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     if deploy.security is not None:
         raise ValueError("ros2 bridge: not available in a secure deployment yet (the router's access control has no "
                          "identity or rule for ROS 2 keys); run it in a plain deployment on the robot's rmw_zenohd")
-    stop = stop or StopFlag().install()
+    stop = stop if stop is not None else StopFlag().install()  # an unset StopFlag is falsy
     cfg = deploy.ros2
     domain = rmw.domain_id() if cfg.domain_id is None else cfg.domain_id
     bridge = Bridge(cfg)
     lock = threading.Lock()
     counts = {"score": 0, "event": 0, "heatmap": 0}
-    with service_session(deploy, SERVICE, instance_id(SERVICE)) as (session, keys):
+    with service_session(deploy, SERVICE, instance_id(SERVICE), stop) as (session, keys):
         node = RosNode(session, domain, cfg.node, humble=cfg.distro == "humble")
         for cam in deploy.cameras:  # known cameras are listed by ROS tools before their first frame
             for topic, msgtype in bridge.topics(cam.name):

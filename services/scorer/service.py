@@ -188,9 +188,9 @@ class Scorer:
 
 def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Rank every camera's frames until SIGTERM/SIGINT (or ``stop`` is set)."""
-    stop = stop or StopFlag().install()
+    stop = stop if stop is not None else StopFlag().install()  # an unset StopFlag is falsy
     node = ScorerNode(deploy.settings, deploy.scorer.results_dir, cameras=[c.name for c in deploy.cameras])
-    with service_session(deploy, SERVICE, instance_id(SERVICE)) as (session, keys):
+    with service_session(deploy, SERVICE, instance_id(SERVICE), stop) as (session, keys):
         scorer = Scorer(node, session, keys, stop)
         # the token before the raw scores: after a router restart the memory's token tends to come first
         alive = session.liveliness().declare_subscriber(keys.alive("memory", "**"), scorer.on_memory_token)
