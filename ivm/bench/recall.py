@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import sys
 import time
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +56,18 @@ def _encode(ex: Extractor, frames: list[np.ndarray], stream: str) -> torch.Tenso
     """(T, C, gh, gw) features of one clip, motion taken within it."""
     ex.reset(stream)
     return torch.cat([ex(frames[i:i + 8], [stream] * len(frames[i:i + 8])) for i in range(0, len(frames), 8)])
+
+
+_CLIPS: weakref.WeakKeyDictionary[Extractor, dict[tuple[str, int], torch.Tensor]] = weakref.WeakKeyDictionary()
+
+
+def _clip(ex: Extractor, name: str, size: int) -> torch.Tensor:
+    """A whole bundled clip's features by this extractor, encoded once (the cases share bikes.mp4 and the other
+    clips; the stream's name only separates the motion state, reset for each clip)."""
+    cache = _CLIPS.setdefault(ex, {})
+    if (name, size) not in cache:
+        cache[name, size] = _encode(ex, _frames(name, size), name)
+    return cache[name, size]
 
 
 def _variants(frames: list[np.ndarray]) -> list[list[np.ndarray]]:
@@ -94,7 +107,8 @@ def route_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
     pass3 = pasted_case(pasted_case(bikes, obj_b, start=120, moving=20, still=0).frames, obj_a, start=200, moving=20,
                         still=0)
     log("  route: encoding 3 passes of bikes.mp4")
-    seq = torch.cat([_encode(ex, fr, f"pass{i}") for i, fr in enumerate([bikes, pass2.frames, pass3.frames])])
+    seq = torch.cat([_clip(ex, "bikes.mp4", s)] + [_encode(ex, fr, f"pass{i}") for i, fr in enumerate(
+        [pass2.frames, pass3.frames], 2)])
     r = _run(cfg, seq)
     L, fl = len(bikes), r["flags"]
 
@@ -111,10 +125,10 @@ def route_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
 def other_content(cfg: IvmConfig, ex: Extractor, need: int, ped2: Path | None, log=print) -> torch.Tensor:
     """At least ``need`` frames of varied real content that is not the returning scene (bikes' first shot)."""
     parts = []
-    clips = [_frames("bigbuckbunny.mp4", cfg.input_size), _frames("carphone_pristine.mp4", cfg.input_size),
-             _frames("bikes.mp4", cfg.input_size)[40:180]]
+    names = ("bigbuckbunny.mp4", "carphone_pristine.mp4")
+    clips = [_frames(n, cfg.input_size) for n in names] + [_frames("bikes.mp4", cfg.input_size)[40:180]]
     for i, clip in enumerate(clips):
-        parts.append(_encode(ex, clip, f"other{i}"))
+        parts.append(_clip(ex, names[i], cfg.input_size) if i < 2 else _encode(ex, clip, f"other{i}"))
         for j, v in enumerate(_variants(clip)):
             if sum(len(p) for p in parts) >= need:
                 break
@@ -155,7 +169,7 @@ def onset_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
     clips = [("bikes.mp4", (0,) + CUTS), ("bigbuckbunny.mp4", (0,)), ("carphone_pristine.mp4", (0,))]
     seq, starts, off = [], [], 0
     for name, cuts in clips:
-        seq.append(_encode(ex, _frames(name, cfg.input_size), name))
+        seq.append(_clip(ex, name, cfg.input_size))
         starts += [off + c for c in cuts]
         off += len(seq[-1])
     r = _run(cfg, torch.cat(seq))
