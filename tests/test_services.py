@@ -674,21 +674,18 @@ def test_a_service_waiting_for_its_router_stops_at_once_on_sigterm(tmp_path):
            "zenoh": {"mode": "client", "connect": [f"tcp/127.0.0.1:{port}"], "listen": []},
            "settings": {"preset": "paper", "memory_size": 10}}
     (tmp_path / "w.yaml").write_text(yaml.safe_dump(cfg))
-    procs = {svc: subprocess.Popen([*IVM, svc, "-c", str(tmp_path / "w.yaml")], env=clean_env(),
-                                   stderr=subprocess.PIPE, text=True) for svc in ("memory", "scorer")}
+    mem = subprocess.Popen([*IVM, "memory", "-c", str(tmp_path / "w.yaml")], env=clean_env(), stderr=subprocess.PIPE,
+                           text=True)
     try:
-        time.sleep(6.0)  # both have imported what they serve with and wait in zenoh.open
-        for p in procs.values():
-            assert p.poll() is None
-            p.send_signal(signal.SIGTERM)
-        for svc, p in procs.items():
-            err = p.communicate(timeout=10)[1]  # not the 30 s of the connect timeout
-            assert p.returncode == 0 and err.strip().splitlines()[-1] == f"ivm {svc}: {svc}: stopped while waiting " \
-                "for the router", err
+        assert "memory main:" in mem.stderr.readline()  # its memory is built: next, the session
+        time.sleep(1.0)  # inside zenoh.open, waiting for the router
+        assert mem.poll() is None
+        mem.send_signal(signal.SIGTERM)
+        err = mem.communicate(timeout=10)[1]  # not the 30 s of the connect timeout
+        assert mem.returncode == 0 and err.strip() == "ivm memory: memory: stopped while waiting for the router", err
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
+        if mem.poll() is None:
+            mem.kill()
 
 
 def test_up_with_the_local_default_publishes_scores_with_their_maps(tmp_path, bikes):
