@@ -109,19 +109,19 @@ def open_session(conf: zenoh.Config, what: str = "ivm", stop: StopFlag | None = 
     signal handler, so a SIGTERM would otherwise wait that long (``ivm up`` stopping, systemd, a supervisor)."""
     if stop is None:
         return _open(conf, what)
-    box: list[zenoh.Session | RuntimeError] = []
+    box: list[zenoh.Session | Exception] = []
 
     def run() -> None:
         try:
             box.append(_open(conf, what))
-        except RuntimeError as e:
+        except Exception as e:  # noqa: BLE001 - raised again in the caller's thread
             box.append(e)
     opener = threading.Thread(target=run, name=f"{what} open", daemon=True)
     opener.start()
     while opener.is_alive():
         if stop.wait(0.05):  # the session, were it to open later, goes with the process
             raise Stopped(f"{what}: stopped while waiting for the router")
-    if isinstance(box[0], RuntimeError):
+    if isinstance(box[0], Exception):
         raise box[0]
     return box[0]
 
