@@ -313,8 +313,9 @@ def test_a_board_holds_only_its_own_tokens_and_positions_and_the_operator_reads_
     tokens: list[str] = []
     with session_as(ep, certs["ours"], "operator") as op, session_as(ep, certs["ours"], "camfront") as board, \
             session_as(ep, certs["ours"], "viewer") as viewer:
+        # with history: a token that reaches the router before this subscriber's interest is reported too
         watch = op.liveliness().declare_subscriber(f"{keys.root}/alive/encoder/**",
-                                                   lambda s: tokens.append(str(s.key_expr)))
+                                                   lambda s: tokens.append(str(s.key_expr)), history=True)
         status = CameraStatus(camera="front", state="open", frames=3)
         board.declare_queryable(keys.status("front"), lambda q: q.reply(keys.status("front"), to_json(status)))
         own = [board.liveliness().declare_token(k) for k in (keys.alive("encoder", "test/front"),
