@@ -470,8 +470,9 @@ def test_a_revoked_board_is_refused_once_the_router_reloads(tmp_path):
             memory.declare_subscriber(keys.features("*"), lambda s: got.append(s.payload.to_bytes()))
             memory.declare_queryable(keys.last("main", "*"), lambda q: q.reply(
                 keys.last("main", keys.last_of(str(q.key_expr))[1]), b'{"last": {}}'))
-            time.sleep(0.5)
-            board.put(keys.features("front"), b"before")
+            front = board.declare_publisher(keys.features("front"))
+            wait_for(lambda: front.matching_status.matching, 10, "the memory's subscription at the board")
+            front.put(b"before")
             assert len(list(board.get(keys.last("*", "front"), timeout=5))) == 1
             out = ivm("certs", str(folder), "--revoke", "camfront")
             assert out.returncode == 0 and "camfront" in (folder / "revoked.txt").read_text(), out.stderr
@@ -488,8 +489,9 @@ def test_a_revoked_board_is_refused_once_the_router_reloads(tmp_path):
                 again.put(keys.features("front"), b"again")
                 assert list(again.get(keys.last("*", "front"), timeout=5)) == []
             with session_as(ep, folder, "encoder") as other:  # another board goes on, to the reconnected memory
-                time.sleep(0.5)
-                other.put(keys.features("rear"), b"other")
+                rear = other.declare_publisher(keys.features("rear"))
+                wait_for(lambda: rear.matching_status.matching, 10, "the memory's subscription at the other board")
+                rear.put(b"other")
                 assert len(list(other.get(keys.last("*", "rear"), timeout=5))) == 1
             wait_for(lambda: b"other" in got, 10, "the other board's features at the memory")
             time.sleep(1.0)  # time for the revoked board's bytes too, were they let through
