@@ -225,6 +225,7 @@ def test_faults_with_the_stream_running(robot):
         wait_for(lambda c=cam: obs.last_score_after(c, t_back), 30, f"{cam} scored again after the router")
 
     # 3. camera board 1's link down for 10 s, then up
+    missed0 = sum(obs.status.get("front", {}).get(k, 0) for k in ("dropped_frames", "lost_frames"))
     boards.link(1, up=False)
     t_down = time.time()
     tx0 = boards.counters(1)[0]  # once its end is down (a frame being sent the moment before is not a leak)
@@ -266,7 +267,11 @@ def test_faults_with_the_stream_running(robot):
     # the live camera: each frame read was scored, overwritten (encoder behind) or lost in a cut
     assert scored["front"] == sorted(set(scored["front"]))
     assert front["frames"] == len(scored["front"]) + front["dropped_frames"] + front["lost_frames"], front
-    assert front["lost_frames"] >= CUT * 25 / LIVE_STRIDE / 2  # most of the 10 s, at 5 fps
+    # most of the 10 s, at 5 fps: lost, or dropped while the encoder's put blocked on the dead link until Zenoh
+    # closed it (its slot overwrites frames meanwhile; ~8 s of them in one run: 16 lost and 48 dropped, against
+    # 56 and 8 in another, the same 64)
+    assert front["lost_frames"] > 0 and front["dropped_frames"] + front["lost_frames"] - missed0 >= CUT * 25 / \
+        LIVE_STRIDE / 2, (missed0, front)
     # the features crossed board 2's link (no shared memory between boards): at least one payload per frame
     from ivm.bench.wire import payload_bytes
     assert boards.counters(2)[0] >= REAR_LIMIT * payload_bytes("paper", "float32")
