@@ -150,6 +150,12 @@ class StopFlag:
     def __init__(self) -> None:
         self.event = threading.Event()
 
+    @classmethod
+    def given(cls, stop: StopFlag | None) -> StopFlag:
+        """The caller's flag, set or not (an unset one is falsy: never ``stop or ...``), else a new one set by
+        SIGTERM / SIGINT."""
+        return stop if stop is not None else cls().install()
+
     def install(self) -> StopFlag:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):

@@ -61,12 +61,13 @@ def _encode(ex: Extractor, frames: list[np.ndarray], stream: str) -> torch.Tenso
 _CLIPS: weakref.WeakKeyDictionary[Extractor, dict[tuple[str, int], torch.Tensor]] = weakref.WeakKeyDictionary()
 
 
-def _clip(ex: Extractor, name: str, size: int) -> torch.Tensor:
+def _clip(ex: Extractor, name: str, size: int, frames: list[np.ndarray] | None = None) -> torch.Tensor:
     """A whole bundled clip's features by this extractor, encoded once (the cases share bikes.mp4 and the other
-    clips; the stream's name only separates the motion state, reset for each clip)."""
+    clips; the stream's name only separates the motion state, reset for each clip).  ``frames``: the clip's
+    frames where the caller has them already (else they are read when not cached)."""
     cache = _CLIPS.setdefault(ex, {})
     if (name, size) not in cache:
-        cache[name, size] = _encode(ex, _frames(name, size), name)
+        cache[name, size] = _encode(ex, frames if frames is not None else _frames(name, size), name)
     return cache[name, size]
 
 
@@ -107,8 +108,8 @@ def route_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
     pass3 = pasted_case(pasted_case(bikes, obj_b, start=120, moving=20, still=0).frames, obj_a, start=200, moving=20,
                         still=0)
     log("  route: encoding 3 passes of bikes.mp4")
-    seq = torch.cat([_clip(ex, "bikes.mp4", s)] + [_encode(ex, fr, f"pass{i}") for i, fr in enumerate(
-        [pass2.frames, pass3.frames], 2)])
+    seq = torch.cat([_clip(ex, "bikes.mp4", s, bikes), _encode(ex, pass2.frames, "pass2"),
+                     _encode(ex, pass3.frames, "pass3")])
     r = _run(cfg, seq)
     L, fl = len(bikes), r["flags"]
 
@@ -125,10 +126,12 @@ def route_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
 def other_content(cfg: IvmConfig, ex: Extractor, need: int, ped2: Path | None, log=print) -> torch.Tensor:
     """At least ``need`` frames of varied real content that is not the returning scene (bikes' first shot)."""
     parts = []
-    names = ("bigbuckbunny.mp4", "carphone_pristine.mp4")
-    clips = [_frames(n, cfg.input_size) for n in names] + [_frames("bikes.mp4", cfg.input_size)[40:180]]
-    for i, clip in enumerate(clips):
-        parts.append(_clip(ex, names[i], cfg.input_size) if i < 2 else _encode(ex, clip, f"other{i}"))
+    size = cfg.input_size
+    whole = [(n, _frames(n, size)) for n in ("bigbuckbunny.mp4", "carphone_pristine.mp4")]
+    bikes = _frames("bikes.mp4", size)[40:180]
+    clips = [(_clip(ex, n, size, f), f) for n, f in whole] + [(_encode(ex, bikes, "other2"), bikes)]
+    for i, (feats, clip) in enumerate(clips):
+        parts.append(feats)
         for j, v in enumerate(_variants(clip)):
             if sum(len(p) for p in parts) >= need:
                 break

@@ -163,7 +163,7 @@ def main(deploy: DeployConfig, mcap: str | None = None, serve: bool = True, iden
     """Serve (and/or record) until SIGTERM/SIGINT."""
     if not serve and not mcap:
         raise ValueError("nothing to do (--no-server and no --mcap FILE)")
-    stop = stop or StopFlag().install()
+    stop = StopFlag.given(stop)
     fx = deploy.foxglove
     context = foxglove.Context()
     writer = part = None

@@ -188,7 +188,7 @@ def encode_and_publish(encoder, part: list[tuple[Camera, Frame]], wire: type) ->
 @torch.no_grad()
 def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Read, encode and publish every camera until SIGTERM/SIGINT (or ``stop`` is set)."""
-    stop = stop if stop is not None else StopFlag().install()  # an unset StopFlag is falsy
+    stop = StopFlag.given(stop)
     if not deploy.cameras:
         raise ValueError("encoder: no cameras configured (cameras: [{name, source}] or --camera NAME=SOURCE)")
     if deploy.torch_threads:

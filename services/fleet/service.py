@@ -87,7 +87,7 @@ def missed_scores(session: zenoh.Session, keys, queued: dict[str, int], stop: St
 
 def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Send the robot's interesting events to the base until SIGTERM (see the module's docstring)."""
-    stop = stop if stop is not None else StopFlag().install()  # an unset StopFlag is falsy
+    stop = StopFlag.given(stop)
     fl = deploy.fleet
     folder = fl.queue_dir or tempfile.mkdtemp(prefix="ivm-uplink-")
     box = Outbox(folder, fl.uplink_kbps, fl.horizon_s, fl.queue_events, int(fl.queue_mb * 1e6))
@@ -189,7 +189,7 @@ def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
 
 def base_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Store the fleet's events until SIGTERM (see the module's docstring)."""
-    stop = stop if stop is not None else StopFlag().install()  # an unset StopFlag is falsy
+    stop = StopFlag.given(stop)
     folder = deploy.fleet.store_dir or tempfile.mkdtemp(prefix="ivm-base-")
     store = FleetStore(folder)
     lock = threading.Lock()

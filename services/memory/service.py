@@ -179,7 +179,7 @@ def build_nodes(deploy: DeployConfig, names: list[str] | None = None) -> list[Me
 
 def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | None = None) -> None:
     """Serve the configured memories until SIGTERM/SIGINT (or ``stop`` is set)."""
-    stop = stop if stop is not None else StopFlag().install()  # an unset StopFlag is falsy
+    stop = StopFlag.given(stop)
     if deploy.torch_threads:
         torch.set_num_threads(deploy.torch_threads)
     t0 = time.monotonic()

@@ -35,7 +35,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     if deploy.security is not None:
         raise ValueError("ros2 bridge: not available in a secure deployment yet (the router's access control has no "
                          "identity or rule for ROS 2 keys); run it in a plain deployment on the robot's rmw_zenohd")
-    stop = stop if stop is not None else StopFlag().install()  # an unset StopFlag is falsy
+    stop = StopFlag.given(stop)
     cfg = deploy.ros2
     domain = rmw.domain_id() if cfg.domain_id is None else cfg.domain_id
     bridge = Bridge(cfg)

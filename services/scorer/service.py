@@ -188,7 +188,7 @@ class Scorer:
 
 def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Rank every camera's frames until SIGTERM/SIGINT (or ``stop`` is set)."""
-    stop = stop if stop is not None else StopFlag().install()  # an unset StopFlag is falsy
+    stop = StopFlag.given(stop)
     node = ScorerNode(deploy.settings, deploy.scorer.results_dir, cameras=[c.name for c in deploy.cameras])
     with service_session(deploy, SERVICE, instance_id(SERVICE), stop) as (session, keys):
         scorer = Scorer(node, session, keys, stop)
