@@ -69,8 +69,9 @@ class IvmConfig(BaseModel):
     familiar_after: float = Field(3.0, ge=1, le=10_000, description="local: frames over which a new scene or "
                                   "object becomes familiar")
     pool_top: int = Field(5, ge=1, description="local: frame score = mean of the K most novel cells")
-    motion_weight: float = Field(2.0, ge=0, le=100, description="local: weight of motion's novelty against "
-                                 "appearance's (1)")
+    motion_weight: float = Field(6.0, ge=0, le=100, description="local: weight of motion's novelty against "
+                                 "appearance's, which counts 1 (UCSD Ped2 with online writes: 86.9 at 2, 90.7 at 6; "
+                                 "bench/README.md)")
     map_horizon: int = Field(100, ge=0, le=100_000, description="local: the map shows what is new against the "
                              "memory of N written frames ago (0: the score's own map)")
     interest_floor: float | None = Field(LOCAL["interest_floor"], ge=-1e6, le=1e6,

@@ -77,6 +77,23 @@ def test_a_new_key_fades_over_familiar_after_frames():
     assert seen[1] > 0.5 * seen[0]
 
 
+def test_a_key_with_a_lead_fades_that_many_frames_sooner():
+    # a motion code is the flow from the frame before: it was under way one frame before it is written
+    faded = {}
+    for lead in (0.0, 1.0):
+        mem = PatchMemory(32, 3, match=0.9, familiar_after=3, lead=lead)
+        for _ in range(5):
+            mem.write(torch.eye(3)[:2])  # an old, familiar scene
+        new, seen = torch.eye(3)[2:], []
+        for _ in range(5):
+            seen.append(float(mem.read(new).novelty[0]))
+            mem.write(new)
+        faded[lead] = next(i for i, v in enumerate(seen) if v < 1e-4)
+    assert faded == {0.0: 3, 1.0: 2}, faded
+    with pytest.raises(MemoryInputError, match="lead must be in"):
+        PatchMemory(8, 3, lead=-1.0)
+
+
 def test_pinned_cubes_are_never_merged():
     mem = PatchMemory(3, 2, match=0.999)
     a = torch.tensor([[1.0, 0.0]])
@@ -146,6 +163,18 @@ def test_event_decision_flags_rises_not_plateaus():
     seq = [1.0] + [0.1] * 20 + [0.8] * 15 + [0.1] * 10 + [0.9] + [0.1] * 5
     flags = [i for i, s in enumerate(seq) if r.push(s).interesting]
     assert flags == [0, 21, 46]
+
+
+def test_an_extreme_start_does_not_hide_the_next_rises_above_the_floor():
+    # a stream's first frames against an empty memory score tens of floors; a cut 30 frames later (6 floors
+    # over its neighbours at 1.5) must still be flagged
+    seq = [90.0, 87.0, 60.0] + [1.5, 1.7] * 13 + [1.6, 6.2, 4.1]
+    flags = {}
+    for floor in (None, 1.5):
+        r = StreamRanker(window=100, k=5, separation=10, decision="event", floor=floor)
+        flags[floor] = [i for i, s in enumerate(seq) if r.push(s).interesting]
+    assert flags[1.5] == [0, 30], flags
+    assert flags[None] == [0], flags  # without a floor the spread is the window's own (no absolute scale)
 
 
 @pytest.fixture(scope="module")

@@ -53,6 +53,7 @@ FAMILIAR_KEPT = 1000  # pooled novelty of the latest familiar frames kept per cu
 MIN_FAMILIAR = 10  # before this many familiar frames, an uncalibrated cue's familiar level is 0
 RECENT_STREAMS = 32  # streams whose latest frames are kept for continuity
 FAMILIAR_SHARE = 0.98  # a frame is familiar when this share of its cells match familiar cubes
+MOTION_LEAD = 1.0  # a motion code is the flow from the frame before: its familiarity counts from that frame
 
 
 @dataclass
@@ -124,8 +125,11 @@ class LocalNovelty:
         if motion:
             # motion codes are not grouped: averaging a frame's speed codes would blur the normal spread that
             # calibrates the cue (UCSD Ped2: 89.0 pooled ungrouped, 73.6 grouped)
+            # the lead: motion seen at frame t was under way at t - 1, so a new motion fades with the appearance
+            # that came with it (a stream's 4th frame against an empty memory: 9.7 with motion weight 4 and no
+            # lead, 5.1 with it, where the 3 new frames before scored 60-90; bench/README.md)
             self.mems["motion"] = PatchMemory(motion_memory_size, motion, read_rate, write_rate, motion_match, top,
-                                              tangent, seed, device, familiar_after, group=False)
+                                              tangent, seed, device, familiar_after, group=False, lead=MOTION_LEAD)
         self.write_delay, self.pool_top, self.motion_weight = int(write_delay), int(pool_top), float(motion_weight)
         self.map_horizon = int(map_horizon)
         self.backbone, self.device = backbone, torch.device(device)
@@ -445,6 +449,8 @@ class LocalNovelty:
             for cue in nov.mems:
                 part = {k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(cue + ".")}
                 nov.mems[cue] = PatchMemory.from_parts(mm[cue], part, device, f"{what} ({cue})")
+                if "lead" not in mm[cue]:  # saved before motion had its lead: what a motion code means is fixed
+                    nov.mems[cue].lead = MOTION_LEAD if cue == "motion" else 0.0
             if meta.get("scales"):
                 nov.scales = {k: Scale(float(a), float(b)) for k, (a, b) in meta["scales"].items()}
             for cue, h in (meta.get("familiar") or {}).items():

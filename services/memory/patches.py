@@ -40,7 +40,10 @@ Differences from the whole-frame memory, each stated where it is made:
   batches (``F_i``, from 1 / familiar_after in the batch after it was taken to 1).  A key's
   novelty is ``F nu + (1 - F) nu_old``: ``nu`` against every cube, ``nu_old`` against the
   familiar cubes only, ``F = sum_i r_i F_i`` the familiar share of its reading (eq. 5's
-  weights).  A new scene or object so stays new for its first frames, then fades.
+  weights).  A new scene or object so stays new for its first frames, then fades.  A key that
+  describes an interval rather than an instant (motion: the flow from frame t - 1 to t) was
+  already under way ``lead`` batches before it is written, and its cube's clock counts from then:
+  what moves stays new for the same frames as what it looks like, not one frame longer.
 * A batch of keys (the cells of one frame) is written at once: each key's eq. (1) update is
   taken against the state before the batch and the updates are summed; a cube whose total
   weight exceeds 1 becomes the weighted mean of its keys (its weight is capped at 1).  One key
@@ -172,15 +175,17 @@ class PatchMemory:
 
     def __init__(self, n: int, c: int, read_rate: float = 5.0, write_rate: float = 5.0, match: float = 0.9,
                  top: int = 16, tangent: bool = True, seed: int = 0, device: str | torch.device = "cpu",
-                 familiar_after: float = 1.0, group: bool = True) -> None:
+                 familiar_after: float = 1.0, group: bool = True, lead: float = 0.0) -> None:
         if n < 2 or c < 1:
             raise MemoryInputError(f"patch memory: n must be >= 2 and c >= 1, got n={n}, c={c}")
         if not -1.0 <= match <= 1.0:
             raise MemoryInputError(f"patch memory: match must be a cosine in [-1, 1], got {match}")
         if not 1.0 <= familiar_after <= 1e4:
             raise MemoryInputError(f"patch memory: familiar_after must be in [1, 10000] frames, got {familiar_after}")
+        if not 0.0 <= lead <= 1e4:
+            raise MemoryInputError(f"patch memory: lead must be in [0, 10000] batches, got {lead}")
         self.n, self.c, self.top, self.match, self.tangent = int(n), int(c), max(1, int(top)), float(match), tangent
-        self.familiar_after, self.group = float(familiar_after), bool(group)
+        self.familiar_after, self.group, self.lead = float(familiar_after), bool(group), float(lead)
         self.read_rate, self.write_rate = float(read_rate), float(write_rate)
         self.seed, self.device = seed, torch.device(device)
         self.reset()
@@ -237,10 +242,11 @@ class PatchMemory:
         return [f[0], r[0]] + list(nov.clamp_(0.0, 2.0))
 
     def familiarity(self, span: float = 1.0) -> torch.Tensor:
-        """(used,) each cube's familiarity in [0, 1]: the batches written since it was taken, over
-        ``familiar_after`` x ``span`` (``span``: the streams that take turns writing, so that the time
+        """(used,) each cube's familiarity in [0, 1]: the batches written since it was taken (and its ``lead``),
+        over ``familiar_after`` x ``span`` (``span``: the streams that take turns writing, so that the time
         scale counts frames of each camera)."""
-        return ((self.batches - self.since[:self.used] + 1) / (self.familiar_after * span)).clamp_(0.0, 1.0)
+        age = self.batches - self.since[:self.used] + 1 + self.lead
+        return (age / (self.familiar_after * span)).clamp_(0.0, 1.0)
 
     def read(self, x: torch.Tensor, horizon: int = 0, checked: bool = False, span: float = 1.0) -> PatchRead:
         """eqs. (4)-(5) for each key, and its novelty ``F nu + (1 - F) nu_old`` (module docstring).
@@ -464,7 +470,7 @@ class PatchMemory:
                 "write_rate": self.write_rate, "match": self.match, "top": self.top, "tangent": self.tangent,
                 "seed": self.seed, "used": self.used, "writes": self.writes,
                 "batches": self.batches, "familiar_after": self.familiar_after, "merges": self.merges,
-                "group": self.group}
+                "group": self.group, "lead": self.lead}
 
     def arrays(self) -> dict[str, np.ndarray]:
         u = self.used
@@ -486,7 +492,8 @@ class PatchMemory:
                 raise ValueError(f"format {meta.get('format')!r}, expected {FORMAT!r}")
             mem = cls(int(meta["n"]), int(meta["c"]), float(meta["read_rate"]), float(meta["write_rate"]),
                       float(meta["match"]), int(meta["top"]), bool(meta["tangent"]), int(meta["seed"]), device,
-                      float(meta.get("familiar_after", 1.0)), bool(meta.get("group", True)))
+                      float(meta.get("familiar_after", 1.0)), bool(meta.get("group", True)),
+                      float(meta.get("lead", 0.0)))
             used = int(meta["used"])
             state = arrays["state"]  # KeyError if missing
             if not 0 <= used <= mem.n or state.shape != (used, mem.c):

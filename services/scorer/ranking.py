@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+SPREAD_FLOORS = 2.0  # with a floor, the event margin's spread counts at most this many floors
+
 
 @dataclass(frozen=True)
 class Ranked:
@@ -81,13 +83,21 @@ class StreamRanker:
         window's K highest events, picked greedily highest first, each hiding the frames within
         ``separation`` of it.  A rise to a new level is flagged on its first frame; the frames
         that stay at that level (a scene held, an object staying) are not.
+
+        With a floor (an absolute scale) the spread counts at most ``SPREAD_FLOORS`` floors: a stream's
+        first frames against an empty memory score tens of floors, and in a window of under 60 frames
+        they are its 95th percentile, so without the bound they hid every rise of the next 100 frames
+        under a few floors (bikes.mp4's cut at frame 30 with motion weight 4 or more).
         """
         scores = list(self._recent)
         sep, newest = max(1, self.separation), len(scores) - 1
         if newest == 0:
             return True
         new = scores[newest]
-        margin = 0.1 * float(np.quantile(scores, 0.95) - np.median(scores))
+        spread = float(np.quantile(scores, 0.95) - np.median(scores))
+        if self.floor is not None:
+            spread = min(spread, SPREAD_FLOORS * abs(self.floor))
+        margin = 0.1 * spread
         if new <= max(scores[max(0, newest - sep):newest]) + margin:
             return False
         picked: list[int] = []
