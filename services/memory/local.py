@@ -54,6 +54,10 @@ MIN_FAMILIAR = 10  # before this many familiar frames, an uncalibrated cue's fam
 RECENT_STREAMS = 32  # streams whose latest frames are kept for continuity
 FAMILIAR_SHARE = 0.98  # a frame is familiar when this share of its cells match familiar cubes
 MOTION_LEAD = 1.0  # a motion code is the flow from the frame before: its familiarity counts from that frame
+# A motion code lies on a curve (one speed per cell), so a fine match costs few cubes.  At 0.95 a cube averaged speeds
+# up to ~1.5x apart, and a scene's own motion read back 0.015 novel whether seen before or not: at motion weight 6
+# that noise alone gave a scene shown again after 1000 frames 0.29 of its first score; at 0.98, 0.11 (bench/README.md)
+MOTION_MATCH = 0.98
 
 
 @dataclass
@@ -110,8 +114,9 @@ class LocalNovelty:
     """
 
     def __init__(self, appearance: int, motion: int = 0, memory_size: int = 8192, motion_memory_size: int = 2048,
-                 read_rate: float = 5.0, write_rate: float = 5.0, match: float = 0.9, motion_match: float = 0.95,
-                 top: int = 16, write_delay: int = 0, pool_top: int = 5, motion_weight: float = 1.0,
+                 read_rate: float = 5.0, write_rate: float = 5.0, match: float = 0.9,
+                 motion_match: float = MOTION_MATCH, top: int = 16, write_delay: int = 0, pool_top: int = 5,
+                 motion_weight: float = 1.0,
                  map_horizon: int = 0, tangent: bool = True, seed: int = 0, device: str | torch.device = "cpu",
                  backbone: str = "", familiar_after: float = 1.0) -> None:
         if appearance < 1 or motion < 0:
@@ -126,8 +131,8 @@ class LocalNovelty:
             # motion codes are not grouped: averaging a frame's speed codes would blur the normal spread that
             # calibrates the cue (UCSD Ped2: 89.0 pooled ungrouped, 73.6 grouped)
             # the lead: motion seen at frame t was under way at t - 1, so a new motion fades with the appearance
-            # that came with it (a stream's 4th frame against an empty memory: 9.7 with motion weight 4 and no
-            # lead, 5.1 with it, where the 3 new frames before scored 60-90; bench/README.md)
+            # that came with it (bikes.mp4's 4th frame against an empty memory scores 14.3 without the lead, 1.4
+            # with it, at motion weight 6: the stream's first 3 frames are its new scene, not 4)
             self.mems["motion"] = PatchMemory(motion_memory_size, motion, read_rate, write_rate, motion_match, top,
                                               tangent, seed, device, familiar_after, group=False, lead=MOTION_LEAD)
         self.write_delay, self.pool_top, self.motion_weight = int(write_delay), int(pool_top), float(motion_weight)
@@ -433,9 +438,10 @@ class LocalNovelty:
             mot = mm.get("motion", {})
             nov = cls(int(ch["appearance"]), int(ch["motion"]), int(app["n"]), int(mot.get("n", 1)),
                       float(app["read_rate"]), float(app["write_rate"]), float(app["match"]),
-                      float(mot.get("match", 0.95)), int(app["top"]), int(meta["write_delay"]), int(meta["pool_top"]),
-                      float(meta["motion_weight"]), int(meta.get("map_horizon", 0)), bool(app["tangent"]),
-                      int(app["seed"]), device, str(meta.get("backbone", "")), float(app.get("familiar_after", 1.0)))
+                      float(mot.get("match", MOTION_MATCH)), int(app["top"]), int(meta["write_delay"]),
+                      int(meta["pool_top"]), float(meta["motion_weight"]), int(meta.get("map_horizon", 0)),
+                      bool(app["tangent"]), int(app["seed"]), device, str(meta.get("backbone", "")),
+                      float(app.get("familiar_after", 1.0)))
             for j, name in enumerate(meta.get("recent") or []):
                 frames = {cue: arrays[f"recent.{j}.{cue}"] for cue in nov.mems}
                 if any(a.ndim != 3 or a.shape[2] != nov.channels[cue] or not np.isfinite(a).all()
