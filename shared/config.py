@@ -70,7 +70,7 @@ class IvmConfig(BaseModel):
                                   "object becomes familiar")
     pool_top: int = Field(5, ge=1, description="local: frame score = mean of the K most novel cells")
     motion_weight: float = Field(6.0, ge=0, le=100, description="local: weight of motion's novelty against "
-                                 "appearance's, which counts 1 (UCSD Ped2 with online writes: 86.9 at 2, 90.7 at 6; "
+                                 "appearance's, which counts 1 (chosen on UCSD Ped2 and the recall cases, "
                                  "bench/README.md)")
     map_horizon: int = Field(100, ge=0, le=100_000, description="local: the map shows what is new against the "
                              "memory of N written frames ago (0: the score's own map)")
