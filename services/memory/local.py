@@ -116,9 +116,8 @@ class LocalNovelty:
     def __init__(self, appearance: int, motion: int = 0, memory_size: int = 8192, motion_memory_size: int = 2048,
                  read_rate: float = 5.0, write_rate: float = 5.0, match: float = 0.9,
                  motion_match: float = MOTION_MATCH, top: int = 16, write_delay: int = 0, pool_top: int = 5,
-                 motion_weight: float = 1.0,
-                 map_horizon: int = 0, tangent: bool = True, seed: int = 0, device: str | torch.device = "cpu",
-                 backbone: str = "", familiar_after: float = 1.0) -> None:
+                 motion_weight: float = 1.0, map_horizon: int = 0, tangent: bool = True, seed: int = 0,
+                 device: str | torch.device = "cpu", backbone: str = "", familiar_after: float = 1.0) -> None:
         if appearance < 1 or motion < 0:
             raise MemoryInputError(f"local novelty: needs appearance channels >= 1 and motion >= 0, got {appearance}, "
                                f"{motion}")
@@ -455,8 +454,8 @@ class LocalNovelty:
             for cue in nov.mems:
                 part = {k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(cue + ".")}
                 nov.mems[cue] = PatchMemory.from_parts(mm[cue], part, device, f"{what} ({cue})")
-                if "lead" not in mm[cue]:  # saved before motion had its lead: what a motion code means is fixed
-                    nov.mems[cue].lead = MOTION_LEAD if cue == "motion" else 0.0
+                if cue == "motion" and "lead" not in mm[cue]:  # saved before motion had its lead
+                    nov.mems[cue].lead = MOTION_LEAD
             if meta.get("scales"):
                 nov.scales = {k: Scale(float(a), float(b)) for k, (a, b) in meta["scales"].items()}
             for cue, h in (meta.get("familiar") or {}).items():
