@@ -219,7 +219,8 @@ def save_online_outputs(run: OnlineRun, out: Path, source: str, cfg: IvmConfig, 
         save_maps(run, out / "maps.npy")
     top = run.top[:top_n]
     by_index = {f.index: f for f in run.frames}
-    plots.timeline(run, out / "timeline.png", [i for i, _ in top], title=f"interestingness of {Path(source).name}")
+    plots.timeline(run, out / "timeline.png", [i for i, _ in top], title=f"interestingness of {Path(source).name}",
+                   floor=cfg.interest_floor)
     shown = [(i, s) for i, s in top if i in run.thumbs]
     plots.montage([run.thumbs[i] for i, _ in shown], [f"frame {i}  {s:.3f}" for i, s in shown], out / "top_frames.png")
     plots.heatmaps([run.thumbs[i] for i, _ in shown], [by_index[i].novelty for i, _ in shown],

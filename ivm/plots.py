@@ -21,10 +21,28 @@ def _save(fig, path: Path) -> Path:
     return Path(path)
 
 
-def timeline(run, path: Path, marked: Sequence[int], title: str = "interestingness") -> Path:
+LOG_ABOVE = 10.0  # scores (units of the absolute scale) past which the timeline's axis turns logarithmic
+
+
+def score_axis(ax, scores: np.ndarray, floor: float | None = None) -> str:
+    """Give ax the y axis for a stream's scores: linear, or symmetric-log (linear within +-1) when a score passes
+    ``LOG_ABOVE``.  On the absolute scale a stream's first frames against an empty memory score in the hundreds
+    and a cut a few units: on a linear axis every later event would be a flat line.  ``floor``: the interest
+    floor, drawn dashed.  Returns the scale's name."""
+    scale = "symlog" if scores.size and float(np.abs(scores).max()) > LOG_ABOVE else "linear"
+    if scale == "symlog":
+        ax.set_yscale("symlog", linthresh=1.0, linscale=1.0)
+    if floor is not None:
+        ax.axhline(floor, color="tab:gray", lw=0.9, ls="--", label=f"interest floor {floor:g}")
+    ax.set_ylabel("novelty score" + (" (log above 1)" if scale == "symlog" else ""))
+    return scale
+
+
+def timeline_figure(run, marked: Sequence[int], title: str = "interestingness", floor: float | None = None):
+    """The score timeline of a run (its frames' scores, the online decisions, ``marked`` frames) as a figure."""
     idx = np.array([f.index for f in run.frames])
     score = np.array([f.score for f in run.frames])
-    inter = np.array([f.interesting for f in run.frames])
+    inter = np.array([f.interesting for f in run.frames], dtype=bool)
     fig, ax = plt.subplots(figsize=(11, 3.2))
     ax.plot(idx, score, lw=1.2, color="tab:blue", label="score (online)")
     ax.scatter(idx[inter], score[inter], s=10, color="tab:orange", zorder=3, label="interesting (online decision)")
@@ -32,12 +50,18 @@ def timeline(run, path: Path, marked: Sequence[int], title: str = "interestingne
         ax.axvline(k, color="tab:red", lw=0.8, alpha=0.6)
     if len(marked):
         ax.plot([], [], color="tab:red", lw=0.8, label="top frames overall")
+    score_axis(ax, score, floor)
     ax.set_xlabel("frame")
-    ax.set_ylabel("novelty score")
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return fig
+
+
+def timeline(run, path: Path, marked: Sequence[int], title: str = "interestingness",
+             floor: float | None = None) -> Path:
+    """``timeline_figure`` saved as a PNG at path."""
+    return _save(timeline_figure(run, marked, title, floor), path)
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:

@@ -80,6 +80,27 @@ def test_demo_reports_the_scene_cuts(tmp_path):
     for name in ("timeline.png", "top_frames.png", "heatmaps.png"):
         assert (out / name).stat().st_size > 5000
     assert "scene cut near frame 187: rank" in res.stdout
+    _the_timeline_shows_the_cuts_beside_the_first_frames(np.loadtxt(out / "results.txt")[:, 1], summary)
+
+
+def _the_timeline_shows_the_cuts_beside_the_first_frames(scores: np.ndarray, summary: dict) -> None:
+    """The demo's first frames score in the hundreds on the absolute scale (an empty memory): the timeline's axis
+    must still show each cut well clear of the bottom, not a flat line under the first frames' peak."""
+    from ivm import plots
+    from ivm.pipeline import FrameResult, OnlineRun
+    flagged = set(summary["interesting"])
+    run = OnlineRun([FrameResult(i, float(s), float(s), 1, i in flagged, np.zeros((1, 1))) for i, s in
+                     enumerate(scores)])
+    fig = plots.timeline_figure(run, [], floor=summary["config"]["interest_floor"])
+    ax = fig.axes[0]
+    assert scores.max() > 20 * scores[30] > 0  # the case this guards: a peak far above the cuts
+    lo, hi = (ax.transData.transform((0, v))[1] for v in ax.get_ylim())
+    for cut in (30, 187, 242):
+        height = (ax.transData.transform((cut, scores[cut]))[1] - lo) / (hi - lo)
+        assert height > 0.25, (cut, scores[cut], height)  # 0.02 of the axis on a linear one
+    assert any(line.get_label().startswith("interest floor") for line in ax.get_lines())
+    plt = pytest.importorskip("matplotlib.pyplot")
+    plt.close(fig)
 
 
 def test_half_precision_states_keep_the_cuts_of_the_clip(tmp_path, bikes):

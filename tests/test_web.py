@@ -348,6 +348,9 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     assert cookie["httpOnly"] and cookie["secure"] and cookie["sameSite"] == "Strict"
     assert cookie["name"] == "__Host-ivm_session"
     page.wait_for_function("document.querySelector('#cam-front canvas')?.dataset.points >= 20", timeout=60_000)
+    # the timeline's axis: symmetric-log once a score passes 10 units (a stream's first frames), else linear
+    scale, peak = page.eval_on_selector("#cam-front canvas", "c => [c.dataset.scale, Number(c.dataset.peak)]")
+    assert scale == ("symlog" if peak > 10 else "linear"), (scale, peak)
     page.wait_for_selector("#cam-front img[data-seq]", timeout=30_000)
     first = int(page.get_attribute("#cam-front img", "data-seq"))
     page.wait_for_function(f"Number(document.querySelector('#cam-front img').dataset.seq) > {first} && "

@@ -2,6 +2,7 @@
 "use strict";
 
 const TIMELINE = 300;  // points drawn per camera
+const LOG_ABOVE = 10;  // as ivm/plots.py
 const cams = new Map();  // name -> {el, points, img state}
 let info = {};
 
@@ -83,9 +84,22 @@ function draw() {
     g.clearRect(0, 0, w, h);
     if (!pts.length) continue;
     const lo = pts[0].seq, hi = Math.max(pts[pts.length - 1].seq, lo + 1);
-    const top = Math.max(1e-6, ...pts.map(p => p.score)), bottom = Math.min(0, ...pts.map(p => p.score));
-    const x = s => 4 + (w - 8) * (s - lo) / (hi - lo), y = v => h - 6 - (h - 18) * (v - bottom) / (top - bottom);
+    const peak = Math.max(1e-6, ...pts.map(p => p.score)), low = Math.min(0, ...pts.map(p => p.score));
+    // a stream's first frames against an empty memory score in the hundreds, a cut a few units: past LOG_ABOVE the
+    // axis is symmetric-log (linear within +-1, a decade per unit beyond), as the demo's timeline.png
+    const log = Math.max(peak, -low) > LOG_ABOVE;
+    const t = v => (!log || Math.abs(v) <= 1 ? v : Math.sign(v) * (1 + Math.log10(Math.abs(v))));
+    const top = t(peak), bottom = t(low);
+    const x = s => 4 + (w - 8) * (s - lo) / (hi - lo), y = v => h - 6 - (h - 18) * (t(v) - bottom) / (top - bottom);
+    cv.dataset.scale = log ? "symlog" : "linear"; cv.dataset.peak = peak;
     g.strokeStyle = "#2a313b"; g.beginPath(); g.moveTo(0, y(0)); g.lineTo(w, y(0)); g.stroke();
+    if (log) {
+      g.fillStyle = "#5a6270"; g.font = "10px sans-serif";
+      for (let d = 1; d <= peak; d *= 10) {
+        g.beginPath(); g.moveTo(0, y(d)); g.lineTo(w, y(d)); g.stroke();
+        g.fillText(String(d), w - 24, y(d) - 2);
+      }
+    }
     g.strokeStyle = "#6cb4ff"; g.lineWidth = 1.5; g.beginPath();
     pts.forEach((p, i) => (i ? g.lineTo(x(p.seq), y(p.score)) : g.moveTo(x(p.seq), y(p.score))));
     g.stroke();
@@ -95,7 +109,7 @@ function draw() {
       g.beginPath(); g.arc(x(p.seq), y(p.score), 3.5, 0, 2 * Math.PI); g.fill();
     }
     g.fillStyle = "#8a9099"; g.font = "11px sans-serif";
-    g.fillText(`frames ${lo}–${pts[pts.length - 1].seq}, max ${top.toFixed(3)}`, 6, 12);
+    g.fillText(`frames ${lo}–${pts[pts.length - 1].seq}, max ${peak.toFixed(3)}${log ? ", log above 1" : ""}`, 6, 12);
   }
   requestAnimationFrame(draw);
 }
