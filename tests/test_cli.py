@@ -86,6 +86,8 @@ def test_demo_reports_the_scene_cuts(tmp_path):
 def _the_timeline_shows_the_cuts_beside_the_first_frames(scores: np.ndarray, summary: dict) -> None:
     """The demo's first frames score in the hundreds on the absolute scale (an empty memory): the timeline's axis
     must still show each cut well clear of the bottom, not a flat line under the first frames' peak."""
+    import matplotlib.pyplot as plt
+
     from ivm import plots
     from ivm.pipeline import FrameResult, OnlineRun
     flagged = set(summary["interesting"])
@@ -99,7 +101,6 @@ def _the_timeline_shows_the_cuts_beside_the_first_frames(scores: np.ndarray, sum
         height = (ax.transData.transform((cut, scores[cut]))[1] - lo) / (hi - lo)
         assert height > 0.25, (cut, scores[cut], height)  # 0.02 of the axis on a linear one
     assert any(line.get_label().startswith("interest floor") for line in ax.get_lines())
-    plt = pytest.importorskip("matplotlib.pyplot")
     plt.close(fig)
 
 
