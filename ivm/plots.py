@@ -24,18 +24,17 @@ def _save(fig, path: Path) -> Path:
 LOG_ABOVE = 10.0  # scores (units of the absolute scale) past which the timeline's axis turns logarithmic
 
 
-def score_axis(ax, scores: np.ndarray, floor: float | None = None) -> str:
+def _score_axis(ax, scores: np.ndarray, floor: float | None = None) -> None:
     """Give ax the y axis for a stream's scores: linear, or symmetric-log (linear within +-1) when a score passes
     ``LOG_ABOVE``.  On the absolute scale a stream's first frames against an empty memory score in the hundreds
     and a cut a few units: on a linear axis every later event would be a flat line.  ``floor``: the interest
-    floor, drawn dashed.  Returns the scale's name."""
-    scale = "symlog" if scores.size and float(np.abs(scores).max()) > LOG_ABOVE else "linear"
-    if scale == "symlog":
+    floor, drawn dashed."""
+    log = bool(scores.size) and float(np.abs(scores).max()) > LOG_ABOVE
+    if log:
         ax.set_yscale("symlog", linthresh=1.0, linscale=1.0)
     if floor is not None:
         ax.axhline(floor, color="tab:gray", lw=0.9, ls="--", label=f"interest floor {floor:g}")
-    ax.set_ylabel("novelty score" + (" (log above 1)" if scale == "symlog" else ""))
-    return scale
+    ax.set_ylabel("novelty score" + (" (log above 1)" if log else ""))
 
 
 def timeline_figure(run, marked: Sequence[int], title: str = "interestingness", floor: float | None = None):
@@ -50,7 +49,7 @@ def timeline_figure(run, marked: Sequence[int], title: str = "interestingness", 
         ax.axvline(k, color="tab:red", lw=0.8, alpha=0.6)
     if len(marked):
         ax.plot([], [], color="tab:red", lw=0.8, label="top frames overall")
-    score_axis(ax, score, floor)
+    _score_axis(ax, score, floor)
     ax.set_xlabel("frame")
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)
