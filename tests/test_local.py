@@ -276,6 +276,13 @@ def test_the_second_and_third_frames_of_a_new_scene_outrank_the_familiar_frames_
     assert o["auc_op"][1] >= 0.85, o["auc_op"]
 
 
+def test_a_scene_shown_again_after_1000_frames_of_other_content_scores_under_a_quarter_of_its_first(lite0_local):
+    from ivm.bench.recall import return_case
+    (r,) = return_case(IvmConfig(), lite0_local, [1000], None, log=lambda m: None)
+    assert r["first_showing"] > IvmConfig().interest_floor, r  # new the first time
+    assert r["ratio"] is not None and r["ratio"] < 0.25, r  # still familiar 1000 frames later
+
+
 def test_the_two_pass_row_maximum_is_torchs_max_with_the_first_column():
     g = torch.Generator().manual_seed(1)
     for m in (16384, 5000, 4097, 300, 100, 33):
