@@ -64,6 +64,10 @@ class IvmConfig(BaseModel):
     patch_memory_size: int = Field(16384, ge=16, le=1_000_000, description="local: cubes (patches) of the "
                                    "appearance memory")
     motion_memory_size: int = Field(2048, ge=16, le=1_000_000, description="local: cubes of the motion memory")
+    memory_search: Literal["auto", "graph", "exact"] = Field("auto", description="local: how a key's most similar "
+                                                             "cubes are found: graph (an HNSW index, every "
+                                                             "candidate re-scored exactly), exact (every cube), "
+                                                             "auto (the graph for memories of 4096 cubes or more)")
     match: float = Field(0.9, ge=-1, le=1, description="local: a patch less similar (cosine) than this to every "
                          "stored one takes a free cube")
     familiar_after: float = Field(3.0, ge=1, le=10_000, description="local: frames over which a new scene or "

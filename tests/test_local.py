@@ -12,7 +12,8 @@ from services.encoder import FrameSource
 from services.encoder.motion import MotionCue
 from services.memory import MemoryInputError, sharpen
 from services.memory.local import LocalNovelty
-from services.memory.patches import PatchMemory, cosines_with, row_max, top_rows
+from services.memory.patches import PatchMemory
+from services.memory.search import cosines_with, row_max, top_rows
 from services.scorer import StreamRanker
 from shared.config import IvmConfig
 

@@ -46,7 +46,7 @@ def new_memory(cfg: IvmConfig, feature_shape: tuple[int, int, int], backbone: st
                             cfg.write_rate, cfg.match, write_delay=cfg.write_delay, pool_top=cfg.pool_top,
                             motion_weight=cfg.motion_weight, map_horizon=cfg.map_horizon,
                             tangent=cfg.tangent, seed=cfg.seed, device=cfg.device, backbone=backbone,
-                            familiar_after=cfg.familiar_after)
+                            familiar_after=cfg.familiar_after, search=cfg.memory_search)
     h, w = cfg.cube_size or (H, W)
     if H % h or W % w:
         raise MemoryInputError(f"cube_size {h}x{w} does not tile the {H}x{W} feature map of "
@@ -63,15 +63,16 @@ def describe_memory(memory: Memory) -> str:
     return f"memory {memory.n}x{memory.c}x{memory.h}x{memory.w}, rates {memory.read_rate}/{memory.write_rate}"
 
 
-def memory_from_bytes(data: bytes, cfg: IvmConfig, what: str) -> Memory:
-    """A saved memory of either kind (told apart by the format in its metadata)."""
+def memory_from_bytes(data: bytes, cfg: IvmConfig, what: str, search: str | None = None) -> Memory:
+    """A saved memory of either kind (told apart by the format in its metadata); a local one searches its cubes
+    as ``search`` says (default: the settings' ``memory_search``)."""
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             fmt = json.loads(bytes(z["meta"]).decode()).get("format")
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError, AttributeError) as e:
         raise MemoryInputError(f"{what}: not a valid ivm memory file ({type(e).__name__})") from None
     if fmt == LOCAL_FORMAT:
-        return LocalNovelty.from_bytes(data, device=cfg.device, what=what)
+        return LocalNovelty.from_bytes(data, device=cfg.device, what=what, search=search or cfg.memory_search)
     return VisualMemory.from_bytes(data, device=cfg.device, dtype=STATE_DTYPES[cfg.state_dtype], what=what)
 
 

@@ -117,7 +117,8 @@ class LocalNovelty:
                  read_rate: float = 5.0, write_rate: float = 5.0, match: float = 0.9,
                  motion_match: float = MOTION_MATCH, top: int = 16, write_delay: int = 0, pool_top: int = 5,
                  motion_weight: float = 1.0, map_horizon: int = 0, tangent: bool = True, seed: int = 0,
-                 device: str | torch.device = "cpu", backbone: str = "", familiar_after: float = 1.0) -> None:
+                 device: str | torch.device = "cpu", backbone: str = "", familiar_after: float = 1.0,
+                 search: str = "exact") -> None:
         if appearance < 1 or motion < 0:
             raise MemoryInputError(f"local novelty: needs appearance channels >= 1 and motion >= 0, got {appearance}, "
                                f"{motion}")
@@ -125,7 +126,8 @@ class LocalNovelty:
             raise MemoryInputError(f"local novelty: write_delay >= 0 and pool_top >= 1, got {write_delay}, {pool_top}")
         self.channels = {"appearance": int(appearance), "motion": int(motion)}
         self.mems: dict[str, PatchMemory] = {"appearance": PatchMemory(
-            memory_size, appearance, read_rate, write_rate, match, top, tangent, seed, device, familiar_after)}
+            memory_size, appearance, read_rate, write_rate, match, top, tangent, seed, device, familiar_after,
+            search=search)}
         if motion:
             # motion codes are not grouped: averaging a frame's speed codes would blur the normal spread that
             # calibrates the cue (UCSD Ped2: 89.0 pooled ungrouped, 73.6 grouped)
@@ -133,7 +135,8 @@ class LocalNovelty:
             # that came with it (bikes.mp4's 4th frame against an empty memory scores 14.3 without the lead, 1.4
             # with it, at motion weight 6: the stream's first 3 frames are its new scene, not 4)
             self.mems["motion"] = PatchMemory(motion_memory_size, motion, read_rate, write_rate, motion_match, top,
-                                              tangent, seed, device, familiar_after, group=False, lead=MOTION_LEAD)
+                                              tangent, seed, device, familiar_after, group=False, lead=MOTION_LEAD,
+                                              search=search)
         self.write_delay, self.pool_top, self.motion_weight = int(write_delay), int(pool_top), float(motion_weight)
         self.map_horizon = int(map_horizon)
         self.backbone, self.device = backbone, torch.device(device)
@@ -187,6 +190,15 @@ class LocalNovelty:
     def write_rate(self, v: float) -> None:
         for m in self.mems.values():
             m.write_rate = float(v)
+
+    def search_stats(self) -> dict[str, dict]:
+        """Each memory's search: its kind and, for a graph, what it indexed and searched (``GraphSearch.stats``)."""
+        return {cue: m.search.stats() for cue, m in self.mems.items()}
+
+    def use_search(self, kind: str) -> None:
+        """Search each memory's cubes with ``kind`` ("exact", "graph", "auto": ``search.make_search``)."""
+        for m in self.mems.values():
+            m.use_search(kind)
 
     # ------------------------------------------------------------------ one frame
     def _keys(self, x: torch.Tensor) -> tuple[dict[str, torch.Tensor], tuple[int, int]]:
@@ -249,7 +261,7 @@ class LocalNovelty:
         known = False
         for cue, k in keys.items():
             mem = self.mems[cue]
-            r = mem.read(k, self.map_horizon, checked=True, span=span)  # _keys checked them
+            r = mem.read(k, self.map_horizon, checked=True, span=span, stream=stream)  # _keys checked them
             if cue == "appearance" and r.familiar is not None:
                 known = float(((r.best >= mem.match) & (r.familiar >= 0.99)).float().mean()) >= FAMILIAR_SHARE
             cont = self._continued(cue, k, stream) if cue == "appearance" else None
@@ -422,7 +434,9 @@ class LocalNovelty:
         return atomic_write_bytes(path, self.to_bytes())
 
     @classmethod
-    def from_bytes(cls, data: bytes, device: str | torch.device = "cpu", what: str = "memory") -> LocalNovelty:
+    def from_bytes(cls, data: bytes, device: str | torch.device = "cpu", what: str = "memory",
+                   search: str | None = None) -> LocalNovelty:
+        """A memory saved by ``to_bytes``; its cubes searched as ``search`` says (default: as when saved)."""
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as z:
                 meta = json.loads(bytes(z["meta"]).decode())
@@ -453,7 +467,7 @@ class LocalNovelty:
                 nov._recent[str(name)] = ring
             for cue in nov.mems:
                 part = {k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(cue + ".")}
-                nov.mems[cue] = PatchMemory.from_parts(mm[cue], part, device, f"{what} ({cue})")
+                nov.mems[cue] = PatchMemory.from_parts(mm[cue], part, device, f"{what} ({cue})", search)
                 if cue == "motion" and "lead" not in mm[cue]:  # saved before motion had its lead
                     nov.mems[cue].lead = MOTION_LEAD
             if meta.get("scales"):

@@ -74,81 +74,12 @@ import torch
 
 from .errors import MemoryInputError
 from .memory import sharpen
+from .search import ExactSearch, GraphSearch, cosines_with, make_search, row_max
 
 FORMAT = "ivm-patch-memory-2"
 PER_CUBE = ("born", "hits", "since", "nn_sim", "nn_idx", "pinned")  # saved beside the cubes
-TOP_GROUP = 32  # columns per group of ``top_rows``
+NEAR_K = 8  # cubes a graph search returns for a cube's nearest other cube (itself and kept cubes left out)
 MEAN_OVER = 100.0  # a cube is the mean of at most its last ~100 frames' keys: it still follows slow changes
-
-
-def cosines_with(x: torch.Tensor, cubes: torch.Tensor) -> torch.Tensor:
-    """(B, m) the products of rows x (B, c) and cubes (m, c), computed as ``cubes @ x.T`` and returned as its
-    transposed view (column-major).
-
-    Measured on a 2-core AMD EPYC (AVX2; ``bench/README.md``): for a frame's 400 keys against 8k-20k cubes the
-    product runs 5-25% faster in this layout, and the read of a full 16384-cube memory (the product and its
-    top 32) ~12% faster.  Each value is the same dot product there (the demo's scores are equal to the bit).
-    Consolidation's few rows stay row-major: at 2-8 rows the layouts round differently.  ``top_rows`` and
-    ``row_max`` read either layout."""
-    return (cubes @ x.T).T
-
-
-def _group_maxima(s: torch.Tensor, group: int) -> torch.Tensor:
-    """(B, ceil(m / group)) the maximum of each group of ``group`` columns of s (B, m); the last may be shorter.
-    A column-major s (``cosines_with``) is reduced along its contiguous rows of cubes."""
-    b, m = s.shape
-    full = m // group
-    if b > 1 and s.stride(0) == 1 and s.stride(1) == b:  # column-major: reduce (m, B) over groups of rows
-        t = s.T
-        gm = t[:full * group].view(full, group, b).amax(1)
-        if m > full * group:
-            gm = torch.cat([gm, t[full * group:].amax(0, keepdim=True)], 0)
-        return gm.T
-    gm = s[:, :full * group].unflatten(1, (full, group)).amax(2)
-    if m > full * group:
-        gm = torch.cat([gm, s[:, full * group:].amax(1, keepdim=True)], 1)
-    return gm
-
-
-def top_rows(s: torch.Tensor, k: int, group: int = TOP_GROUP) -> tuple[torch.Tensor, torch.Tensor]:
-    """The k highest values of each row of s (B, m), best first, and their columns: ``s.topk(k, dim=1)``.
-
-    In two passes over far fewer values: each group of ``group`` columns is represented by its
-    maximum, the k best groups per row are taken, and the k best values among their columns.  The
-    same values (the k highest of a row lie in at most k groups: those with the k highest maxima),
-    ~2x faster than one ``topk`` over 16384 columns on a 2-core Xeon."""
-    b, m = s.shape
-    full = m // group
-    if full < 4 * k:
-        return s.topk(k, dim=1)
-    gm = _group_maxima(s, group)  # (B, groups)
-    best = gm.topk(k, dim=1).indices  # (B, k)
-    cols = (best[:, :, None] * group + torch.arange(group, device=s.device)).reshape(b, -1)
-    past = cols >= m  # the last, shorter group's columns beyond the end
-    vals = s.gather(1, cols.clamp_(max=m - 1))
-    if bool(past.any()):
-        vals.masked_fill_(past, float("-inf"))
-    v, j = vals.topk(k, dim=1)
-    return v, cols.gather(1, j)
-
-
-def row_max(s: torch.Tensor, group: int = TOP_GROUP) -> tuple[torch.Tensor, torch.Tensor]:
-    """Each row's highest value of s (B, m) and its first column: ``s.max(1)``, ~2x faster over 16384 columns.
-
-    torch's ``max`` with indices (and ``argmax``) over a row is not vectorised on this CPU, ``amax`` is: the
-    group maxima are taken with ``amax``, then the first group holding the row's maximum, then the first
-    column of that group holding it."""
-    b, m = s.shape
-    full = m // group
-    if full < 4:
-        return s.max(1)
-    gm = _group_maxima(s, group)  # (B, groups)
-    v = gm.amax(1)
-    g = (gm == v[:, None]).to(torch.uint8).argmax(1)  # the first group with the maximum
-    cols = (g[:, None] * group + torch.arange(group, device=s.device)).clamp_(max=m - 1)
-    block = s.gather(1, cols)
-    j = (block == v[:, None]).to(torch.uint8).argmax(1)  # its first column with it
-    return v, cols.gather(1, j[:, None])[:, 0]
 
 
 def _csr(crow: torch.Tensor, col: torch.Tensor, val: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
@@ -175,7 +106,7 @@ class PatchMemory:
 
     def __init__(self, n: int, c: int, read_rate: float = 5.0, write_rate: float = 5.0, match: float = 0.9,
                  top: int = 16, tangent: bool = True, seed: int = 0, device: str | torch.device = "cpu",
-                 familiar_after: float = 1.0, group: bool = True, lead: float = 0.0) -> None:
+                 familiar_after: float = 1.0, group: bool = True, lead: float = 0.0, search: str = "exact") -> None:
         if n < 2 or c < 1:
             raise MemoryInputError(f"patch memory: n must be >= 2 and c >= 1, got n={n}, c={c}")
         if not -1.0 <= match <= 1.0:
@@ -188,6 +119,8 @@ class PatchMemory:
         self.familiar_after, self.group, self.lead = float(familiar_after), bool(group), float(lead)
         self.read_rate, self.write_rate = float(read_rate), float(write_rate)
         self.seed, self.device = seed, torch.device(device)
+        self.search_kind = search
+        self.search: ExactSearch | GraphSearch = make_search(search, self.n, self.c)
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -201,6 +134,7 @@ class PatchMemory:
         self.nn_sim = torch.full((self.n,), -2.0, device=self.device)  # cosine to the nearest other cube
         self.nn_idx = torch.zeros(self.n, dtype=torch.long, device=self.device)
         self.pinned = torch.zeros(self.n, dtype=torch.bool, device=self.device)  # never merged away
+        self.search.clear()
         self.merges = 0  # cubes merged to make room
         self.used = 0
         self.batches = 0  # batches written
@@ -219,13 +153,19 @@ class PatchMemory:
         """eq. (3) against every cube in use: (B, used)."""
         return cosines_with(torch.nn.functional.normalize(x, dim=1, eps=1e-8), self._unit[:self.used])
 
-    def _top(self, s: torch.Tensor, k: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """The ``k`` (default ``top``) highest similarities (B, k), best first, and their cube indices."""
-        k = min(k or self.top, s.shape[1])
-        return top_rows(s, k) if k < s.shape[1] else s.sort(dim=1, descending=True)
+    def _find(self, x: torch.Tensor, k: int | None = None,
+              stream: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """eq. (3) through the memory's search: the ``k`` (default ``top``) highest similarities (B, k) of keys
+        x (B, c) with the cubes in use, best first, and their cube indices (``stream``: the keys are a frame of
+        that stream, whose last frame's search may serve them)."""
+        u = torch.nn.functional.normalize(x, dim=1, eps=1e-8)
+        return self.search.top(self._unit, self.used, u, min(k or self.top, self.used), stream)
 
-    def _similarities(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self._top(self._cosines(x))
+    def use_search(self, kind: str) -> None:
+        """Search the cubes with ``kind`` ("exact", "graph", "auto"; ``search.make_search``) from now on."""
+        self.search_kind, self.search = kind, make_search(kind, self.n, self.c)
+        self.search.moved(self._unit, torch.arange(self.used, device=self.device))
+        self.search.maintain(self._unit, self.used, everything=True)
 
     def _recall(self, x: torch.Tensor, weights: list[tuple[torch.Tensor, torch.Tensor]]) -> list[torch.Tensor]:
         """eq. (4) for each (similarities (B, k), cube indices (B, k)) pair: the first reading f (B, c), its
@@ -248,7 +188,8 @@ class PatchMemory:
         age = self.batches - self.since[:self.used] + 1 + self.lead
         return (age / (self.familiar_after * span)).clamp_(0.0, 1.0)
 
-    def read(self, x: torch.Tensor, horizon: int = 0, checked: bool = False, span: float = 1.0) -> PatchRead:
+    def read(self, x: torch.Tensor, horizon: int = 0, checked: bool = False, span: float = 1.0,
+             stream: str | None = None) -> PatchRead:
         """eqs. (4)-(5) for each key, and its novelty ``F nu + (1 - F) nu_old`` (module docstring).
 
         With ``horizon`` > 0, also the novelty against the cubes taken more than ``horizon``
@@ -257,13 +198,12 @@ class PatchMemory:
         familiar ones, the older ones) are taken from the 2 x ``top`` most similar cubes: a key
         with none of the subset among them gets 1 - the last of their similarities (its best cube
         of the subset is no more similar than that).  ``checked``: x is known to be (B, c),
-        float32 and finite (the caller checked it).
+        float32 and finite (the caller checked it); ``stream``: x is a frame of that stream (``_find``).
         """
         x = x if checked else self._check(x, "patch read")
         if self.used == 0:
             z = torch.zeros(len(x), device=self.device)
             return PatchRead(torch.zeros_like(x), z + 1.0, z, z + 1.0 if horizon else None, None, z)
-        s = self._cosines(x)
         phi = self.familiarity(span)
         subsets = {}  # name -> mask of the cubes left out
         if horizon:
@@ -273,7 +213,7 @@ class PatchMemory:
         unfamiliar = phi < 1.0
         if bool(unfamiliar.any()) and not bool(unfamiliar.all()):
             subsets["familiar"] = unfamiliar
-        wide, wide_idx = self._top(s, 2 * self.top if subsets else self.top)
+        wide, wide_idx = self._find(x, 2 * self.top if subsets else self.top, stream)
         sims, idx = wide[:, :self.top], wide_idx[:, :self.top]
         sets, names = [(sims, idx)], []
         for name, out in subsets.items():
@@ -312,7 +252,7 @@ class PatchMemory:
         self.batches += 1
         known = self.used > 0  # sims and idx describe the state before this batch
         if known:
-            sims, idx = near if near is not None else self._similarities(x)
+            sims, idx = near if near is not None else self._find(x)
             matched = sims[:, 0] >= self.match
         else:
             matched = torch.zeros(len(x), dtype=torch.bool, device=self.device)
@@ -351,14 +291,18 @@ class PatchMemory:
                 self.hits[slots] = 1.0
                 self.pinned[slots] = False
                 self._unit[slots] = torch.nn.functional.normalize(means, dim=1, eps=1e-8)
+                changed.append(slots)
                 if known:  # the nearest cube before this batch (checked exactly before any merge)
                     rows = (~matched).nonzero().squeeze(1)[leaders]
                     self.nn_sim[slots], self.nn_idx[slots] = sims[rows, 0], idx[rows, 0]
                     self._link(slots)
                 else:
                     self.nn_sim[slots] = -2.0
-        for rows in changed:
+        for rows in changed[:1] if bool(matched.any()) else []:
             self._unit[rows] = torch.nn.functional.normalize(self.state[rows], dim=1, eps=1e-8)
+        for rows in changed:
+            self.search.moved(self._unit, rows)
+        self.search.maintain(self._unit, self.used)
         self.writes += len(x)
 
     def _group(self, new: torch.Tensor, group: bool) -> tuple[list[torch.Tensor], torch.Tensor]:
@@ -386,11 +330,22 @@ class PatchMemory:
             a, b = rows[better], self.nn_idx[rows][better]
             self.nn_sim[b], self.nn_idx[b] = self.nn_sim[a], a
 
-    def _nearest(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Exact cosine and index of each row's nearest other cube in use."""
-        s = self._unit[rows] @ self._unit[:self.used].T
-        s[torch.arange(len(rows), device=self.device), rows] = -2.0
-        return row_max(s)
+    def _nearest(self, rows: torch.Tensor, keep: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cosine and index of each row's nearest other cube in use, not one of ``keep`` (a mask over the cubes
+        in use); -2 where there is none.  Exact, or the best of the search's ``NEAR_K`` nearest cubes."""
+        if isinstance(self.search, ExactSearch):
+            s = self._unit[rows] @ self._unit[:self.used].T
+            s[torch.arange(len(rows), device=self.device), rows] = -2.0
+            if keep is not None:
+                s.index_fill_(1, keep.nonzero().squeeze(1), -2.0)
+            return row_max(s)
+        sims, idx = self.search.top(self._unit, self.used, self._unit[rows], min(NEAR_K, self.used))
+        out = idx == rows[:, None]
+        if keep is not None:
+            out |= keep[idx]
+        sims = sims.masked_fill(out, -2.0)
+        best, j = sims.max(1)
+        return best, idx.gather(1, j[:, None])[:, 0]
 
     def _free(self, k: int) -> torch.Tensor:
         """Up to k cubes to write new keys into: free ones first, then cubes made free by consolidation."""
@@ -417,10 +372,7 @@ class PatchMemory:
         if m < 2:
             return torch.empty(0, dtype=torch.long, device=self.device)
         cands = score.topk(m).indices
-        s = self._unit[cands] @ self._unit[:used].T
-        s[torch.arange(m, device=self.device), cands] = -2.0
-        s.index_fill_(1, keep.nonzero().squeeze(1), -2.0)
-        best, into = row_max(s)
+        best, into = self._nearest(cands, keep)
         self.nn_sim[cands], self.nn_idx[cands] = best, into
         taken = torch.zeros(used, dtype=torch.bool)
         pairs: list[tuple[int, int]] = []
@@ -442,6 +394,7 @@ class PatchMemory:
         self.born[b] = torch.minimum(self.born[a], self.born[b])
         self.since[b] = torch.minimum(self.since[a], self.since[b])
         self._unit[b] = torch.nn.functional.normalize(self.state[b], dim=1, eps=1e-8)
+        self.search.moved(self._unit, b)
         self.nn_sim[a] = -2.0
         self.nn_sim[b], self.nn_idx[b] = self._nearest(b)
         self.merges += len(pairs)
@@ -462,7 +415,7 @@ class PatchMemory:
         return self.used
 
     def nbytes(self) -> int:
-        return 2 * self.state.numel() * 4 + self.n * (8 + 4 + 4 + 8 + 1)
+        return 2 * self.state.numel() * 4 + self.n * (8 + 4 + 4 + 8 + 1) + self.search.nbytes()
 
     # ------------------------------------------------------------------ persistence
     def metadata(self) -> dict:
@@ -470,7 +423,7 @@ class PatchMemory:
                 "write_rate": self.write_rate, "match": self.match, "top": self.top, "tangent": self.tangent,
                 "seed": self.seed, "used": self.used, "writes": self.writes,
                 "batches": self.batches, "familiar_after": self.familiar_after, "merges": self.merges,
-                "group": self.group, "lead": self.lead}
+                "group": self.group, "lead": self.lead, "search": self.search_kind}
 
     def arrays(self) -> dict[str, np.ndarray]:
         u = self.used
@@ -485,8 +438,9 @@ class PatchMemory:
 
     @classmethod
     def from_parts(cls, meta: dict, arrays: dict[str, np.ndarray], device: str | torch.device = "cpu",
-                   what: str = "patch memory") -> PatchMemory:
-        """A memory from its metadata and arrays (``arrays()``); MemoryInputError naming what is wrong."""
+                   what: str = "patch memory", search: str | None = None) -> PatchMemory:
+        """A memory from its metadata and arrays (``arrays()``), searched as ``search`` says (default: as saved);
+        MemoryInputError naming what is wrong."""
         try:
             if meta.get("format") != FORMAT:
                 raise ValueError(f"format {meta.get('format')!r}, expected {FORMAT!r}")
@@ -494,6 +448,8 @@ class PatchMemory:
                       float(meta["match"]), int(meta["top"]), bool(meta["tangent"]), int(meta["seed"]), device,
                       float(meta.get("familiar_after", 1.0)), bool(meta.get("group", True)),
                       float(meta.get("lead", 0.0)))
+            search = search or str(meta.get("search", "exact"))
+            make_search(search, 2, 1)  # ValueError naming it when it is no search
             used = int(meta["used"])
             state = arrays["state"]  # KeyError if missing
             if not 0 <= used <= mem.n or state.shape != (used, mem.c):
@@ -520,14 +476,16 @@ class PatchMemory:
         mem.nn_idx[:used] = torch.from_numpy(per_cube["nn_idx"].astype(np.int64))
         mem.pinned[:used] = torch.from_numpy(per_cube["pinned"].astype(bool))
         mem._unit[:used] = torch.nn.functional.normalize(mem.state[:used], dim=1, eps=1e-8)
+        mem.use_search(search)
         return mem
 
     @classmethod
-    def from_bytes(cls, data: bytes, device: str | torch.device = "cpu", what: str = "patch memory") -> PatchMemory:
+    def from_bytes(cls, data: bytes, device: str | torch.device = "cpu", what: str = "patch memory",
+                   search: str | None = None) -> PatchMemory:
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as z:
                 meta = json.loads(bytes(z["meta"]).decode())
                 arrays = {k: np.array(z[k]) for k in z.files if k != "meta"}
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
             raise MemoryInputError(f"{what}: not a valid ivm patch memory ({type(e).__name__})") from None
-        return cls.from_parts(meta, arrays, device, what)
+        return cls.from_parts(meta, arrays, device, what, search)

@@ -1,0 +1,328 @@
+"""Finding a key's most similar cubes (eq. (3)'s top k) in a patch memory: exactly, or through a graph index.
+
+A patch memory reads each key against the few cubes most similar to it (``PatchMemory.top``).  Finding
+them is the memory's cost: brute force multiplies every key with every cube, so a frame's step grows
+with the memory.  Two searches, one interface:
+
+* ``ExactSearch``: the product with every cube in use and its top k (the paper preset's memories, the
+  tests' reference, and small memories, where it is the fastest).
+* ``GraphSearch``: candidates from an HNSW graph (usearch, 8-bit) over the cubes as they were when
+  indexed, plus every cube not indexed as it is now (``fresh``: new, or moved since).  The candidates
+  of all a frame's keys are pooled, and every key is re-scored exactly against the whole pool as the
+  cubes are now: a key finds what its neighbours in the frame found too (a frame's keys overlap, as in
+  PatchMatch's propagation), so a cube the graph misses for one key is rarely missed for all.  The
+  similarities, the readings and the writes are computed as before, on the cubes found.  Its cost
+  grows with the logarithm of the memory and with the pool (a few hundred to a few thousand cubes).
+
+Keeping the graph cheap under writes: a cube written by eq. (1) moves a little; it is re-indexed
+only once its direction has moved past ``drift`` (cosine to its indexed copy), and until then the
+graph finds it where it was, which its exact re-score corrects.  A new cube, or one a merge rewrote,
+is ``fresh`` until re-indexed: at most ``reindex`` cubes a write, more only when the fresh ones pass
+``fresh_max`` (their brute force stays bounded).  Measured in ``bench/README.md``.
+
+Example::
+
+    >>> import torch
+    >>> unit = torch.nn.functional.normalize(torch.randn(64, 8), dim=1)
+    >>> exact = ExactSearch()
+    >>> graph = GraphSearch(64, 8)
+    >>> graph.moved(unit, torch.arange(64))       # every cube is new to the graph
+    >>> q = unit[:3]
+    >>> bool((exact.top(unit, 64, q, 1)[1] == graph.top(unit, 64, q, 1)[1]).all())
+    True
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+
+TOP_GROUP = 32  # columns per group of ``top_rows``
+REUSE = 0.97  # a key this like one of its stream's last read reuses that key's best cubes (bench/README.md)
+REUSE_AGE = 8  # reads a list is handed on before the graph is asked again
+RECENT_STREAMS = 32  # streams whose last read is kept
+NARROW_EF, NARROW_KEYS = 16, 128  # a consolidation's search for a few cubes' nearest others
+GRAPH_MIN = 4096  # memories of fewer cubes search exactly: there brute force is as fast (bench/README.md)
+
+
+def cosines_with(x: torch.Tensor, cubes: torch.Tensor) -> torch.Tensor:
+    """(B, m) the products of rows x (B, c) and cubes (m, c), computed as ``cubes @ x.T`` and returned as its
+    transposed view (column-major).
+
+    Measured on a 2-core AMD EPYC (AVX2; ``bench/README.md``): for a frame's 400 keys against 8k-20k cubes the
+    product runs 5-25% faster in this layout, and the read of a full 16384-cube memory (the product and its
+    top 32) ~12% faster.  Each value is the same dot product there (the demo's scores are equal to the bit).
+    ``top_rows`` and ``row_max`` read either layout."""
+    return (cubes @ x.T).T
+
+
+def _group_maxima(s: torch.Tensor, group: int) -> torch.Tensor:
+    """(B, ceil(m / group)) the maximum of each group of ``group`` columns of s (B, m); the last may be shorter.
+    A column-major s (``cosines_with``) is reduced along its contiguous rows of cubes."""
+    b, m = s.shape
+    full = m // group
+    if b > 1 and s.stride(0) == 1 and s.stride(1) == b:  # column-major: reduce (m, B) over groups of rows
+        t = s.T
+        gm = t[:full * group].view(full, group, b).amax(1)
+        if m > full * group:
+            gm = torch.cat([gm, t[full * group:].amax(0, keepdim=True)], 0)
+        return gm.T
+    gm = s[:, :full * group].unflatten(1, (full, group)).amax(2)
+    if m > full * group:
+        gm = torch.cat([gm, s[:, full * group:].amax(1, keepdim=True)], 1)
+    return gm
+
+
+def top_rows(s: torch.Tensor, k: int, group: int = TOP_GROUP) -> tuple[torch.Tensor, torch.Tensor]:
+    """The k highest values of each row of s (B, m), best first, and their columns: ``s.topk(k, dim=1)``.
+
+    In two passes over far fewer values: each group of ``group`` columns is represented by its
+    maximum, the k best groups per row are taken, and the k best values among their columns.  The
+    same values (the k highest of a row lie in at most k groups: those with the k highest maxima),
+    ~2x faster than one ``topk`` over 16384 columns on a 2-core Xeon."""
+    b, m = s.shape
+    full = m // group
+    if full < 4 * k:
+        return s.topk(k, dim=1)
+    gm = _group_maxima(s, group)  # (B, groups)
+    best = gm.topk(k, dim=1).indices  # (B, k)
+    cols = (best[:, :, None] * group + torch.arange(group, device=s.device)).reshape(b, -1)
+    past = cols >= m  # the last, shorter group's columns beyond the end
+    vals = s.gather(1, cols.clamp_(max=m - 1))
+    if bool(past.any()):
+        vals.masked_fill_(past, float("-inf"))
+    v, j = vals.topk(k, dim=1)
+    return v, cols.gather(1, j)
+
+
+def row_max(s: torch.Tensor, group: int = TOP_GROUP) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each row's highest value of s (B, m) and its first column: ``s.max(1)``, ~2x faster over 16384 columns.
+
+    torch's ``max`` with indices (and ``argmax``) over a row is not vectorised on this CPU, ``amax`` is: the
+    group maxima are taken with ``amax``, then the first group holding the row's maximum, then the first
+    column of that group holding it."""
+    b, m = s.shape
+    full = m // group
+    if full < 4:
+        return s.max(1)
+    gm = _group_maxima(s, group)  # (B, groups)
+    v = gm.amax(1)
+    g = (gm == v[:, None]).to(torch.uint8).argmax(1)  # the first group with the maximum
+    cols = (g[:, None] * group + torch.arange(group, device=s.device)).clamp_(max=m - 1)
+    block = s.gather(1, cols)
+    j = (block == v[:, None]).to(torch.uint8).argmax(1)  # its first column with it
+    return v, cols.gather(1, j[:, None])[:, 0]
+
+
+def best_of(s: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The k (at most the columns) highest values of each row of s (B, m), best first, and their columns."""
+    k = min(k, s.shape[1])
+    return top_rows(s, k) if k < s.shape[1] else s.sort(dim=1, descending=True)
+
+
+def best_of_few(s: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """As ``best_of`` for a few thousand columns on the CPU, by a partial partition (numpy's ``argpartition``):
+    ~2.5x faster than ``topk`` there (400 x 1500, k 32: 2.7 against 7 ms on this VM's Xeon, one thread)."""
+    b, m = s.shape
+    if s.device.type != "cpu" or m < 2 * k or m >= 4096:
+        return best_of(s, k)
+    a = s.detach().contiguous().numpy()
+    idx = np.argpartition(a, m - k, axis=1)[:, m - k:]
+    v = np.take_along_axis(a, idx, 1)
+    order = np.argsort(-v, axis=1, kind="stable")
+    return (torch.from_numpy(np.take_along_axis(v, order, 1)),
+            torch.from_numpy(np.take_along_axis(idx, order, 1)))
+
+
+class ExactSearch:
+    """Every cube in use, brute force: eq. (3) with each, then the top k."""
+
+    name = "exact"
+
+    def top(self, unit: torch.Tensor, used: int, u: torch.Tensor, k: int,
+            recent: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The ``k`` highest cosines (B, k) of unit keys u (B, c) with the unit cubes ``unit[:used]``, best
+        first, and the cubes' indices (B, k).  ``recent``: the stream the keys come from (unused here)."""
+        return best_of(cosines_with(u, unit[:used]), k)
+
+    def moved(self, unit: torch.Tensor, rows: torch.Tensor) -> None:
+        """Cubes ``rows`` have new contents (nothing to keep up to date)."""
+
+    def maintain(self, unit: torch.Tensor, used: int, everything: bool = False) -> None:
+        """After a write (nothing to do)."""
+
+    def clear(self) -> None:
+        """The memory was emptied."""
+
+    def nbytes(self) -> int:
+        return 0
+
+    def stats(self) -> dict:
+        return {"search": self.name}
+
+
+class GraphSearch:
+    """Candidates from an HNSW graph over the indexed cubes and the fresh cubes, re-scored exactly (module
+    docstring).  ``n`` cubes of ``c`` values; ``ef``: the graph search's breadth (recall against time);
+    ``slack``: candidates taken beyond the k asked for."""
+
+    name = "graph"
+
+    def __init__(self, n: int, c: int, ef: int = 48, connectivity: int = 16, expansion_add: int = 32,
+                 drift: float = 0.99, reindex: int = 48, fresh_max: int = 512, slack: int = 8) -> None:
+        self.n, self.c, self.ef, self.slack = int(n), int(c), int(ef), int(slack)
+        self.connectivity, self.expansion_add = int(connectivity), int(expansion_add)
+        self.drift, self.reindex, self.fresh_max = float(drift), int(reindex), int(fresh_max)
+        self.clear()
+
+    def _new_graph(self):
+        from usearch.index import Index  # imported here: the exact search and the paper preset need no index
+        return Index(ndim=self.c, metric="ip", dtype="i8", connectivity=self.connectivity,
+                     expansion_add=self.expansion_add, expansion_search=self.ef)
+
+    def clear(self) -> None:
+        self.graph = self._new_graph()
+        self.indexed = torch.zeros(self.n, self.c)  # each cube's unit vector as the graph holds it
+        self.in_graph = torch.zeros(self.n, dtype=torch.bool)
+        self.fresh = torch.zeros(self.n, dtype=torch.bool)  # not in the graph as it is now: searched brute force
+        self.reindexed = 0  # cubes (re-)added to the graph since it was built
+        self.changed = torch.zeros(self.n, dtype=torch.long)  # the write at which each cube was last indexed
+        self.epoch = 0  # writes seen
+        self.recent: dict[str, dict] = {}  # per stream, its last read's keys and their best cubes
+        self.asked = self.pooled = 0  # keys the graph was asked for; candidates re-scored (summed over searches)
+
+    def __deepcopy__(self, memo: dict) -> GraphSearch:
+        other = copy.copy(self)
+        other.indexed, other.in_graph, other.fresh = self.indexed.clone(), self.in_graph.clone(), self.fresh.clone()
+        other.changed, other.recent = self.changed.clone(), copy.deepcopy(self.recent)
+        other.graph = self._new_graph()
+        if len(self.graph):
+            other.graph = type(self.graph).restore(self.graph.save())
+            other.graph.expansion_search = self.ef
+        return other
+
+    # ------------------------------------------------------------------ keeping up with the cubes
+    def moved(self, unit: torch.Tensor, rows: torch.Tensor) -> None:
+        """Cubes ``rows`` have new contents ``unit[rows]``: those not indexed, or moved past ``drift`` from
+        their indexed copy, are fresh until re-indexed."""
+        if not len(rows):
+            return
+        rows = rows.cpu()
+        u = unit.index_select(0, rows.to(unit.device)).cpu()
+        far = ~self.in_graph[rows] | ((u * self.indexed.index_select(0, rows)).sum(1) < self.drift)
+        self.fresh[rows[far]] = True
+
+    def maintain(self, unit: torch.Tensor, used: int, everything: bool = False) -> None:
+        """Re-index up to ``reindex`` fresh cubes, more while over ``fresh_max`` (called after each write);
+        ``everything``: all of them, on every core (a memory restored or searched anew)."""
+        self.epoch += 1
+        fresh = self.fresh[:used].nonzero().squeeze(1)
+        if not len(fresh):
+            return
+        take = fresh if everything else fresh[:max(self.reindex, len(fresh) - self.fresh_max)]
+        old = take[self.in_graph[take]]
+        if len(old):
+            self.graph.remove(old.numpy().astype(np.uint64))
+        u = unit[take].cpu()
+        # one thread: the same graph on every run
+        self.graph.add(take.numpy().astype(np.uint64), np.ascontiguousarray(u.numpy()), threads=1)
+        self.indexed[take], self.in_graph[take], self.fresh[take] = u, True, False
+        self.changed[take] = self.epoch
+        self.reindexed += len(take)
+
+    # ------------------------------------------------------------------ the search
+    def top(self, unit: torch.Tensor, used: int, u: torch.Tensor, k: int,
+            recent: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """As ``ExactSearch.top``: every key re-scored exactly against the pool of all keys' candidates and the
+        fresh cubes.  Up to ``NARROW_KEYS`` keys asking for at most ``slack`` cubes (a cube's nearest others)
+        search the graph narrower.
+
+        A key's candidates come from the graph, or, with ``recent`` (a stream's frames, read in turn), from
+        the key of that stream's last read most like it (cosine >= ``REUSE``): its best cubes then, and every
+        cube re-indexed or made fresh since (the frames of a video move little between reads; a list is
+        reused ``REUSE_AGE`` times at most before the graph is asked again)."""
+        narrow = k <= self.slack and len(u) <= NARROW_KEYS
+        b, want = len(u), min(k + (0 if narrow else self.slack), used)
+        cand = torch.zeros(b, want, dtype=torch.long)
+        age = torch.zeros(b, dtype=torch.long)
+        ask = torch.ones(b, dtype=torch.bool)  # keys the graph is asked for
+        since = None
+        last = self.recent.get(recent) if recent is not None else None
+        if (last is not None and last["ids"].shape[1] == want and last["used"] <= used
+                and int((self.changed[:used] >= last["epoch"]).sum()) <= self.fresh_max):
+            best, j = (u @ last["keys"].T).max(1)
+            ask = (best < REUSE) | (last["age"][j] >= REUSE_AGE)
+            cand[~ask], age[~ask] = last["ids"][j[~ask]], last["age"][j[~ask]] + 1
+            since = last["epoch"]
+        indexed = int(self.in_graph[:used].sum())
+        found = torch.zeros(b, want, dtype=torch.bool)  # the candidates listed
+        found[~ask] = True
+        if bool(ask.any()) and indexed:
+            ids, n_found = self._graph_search(u[ask], min(want, indexed), NARROW_EF if narrow else self.ef)
+            cand[ask, :ids.shape[1]] = ids
+            found[ask] = torch.arange(want)[None] < n_found[:, None]
+        extra = self.fresh[:used] | ~self.in_graph[:used]
+        if since is not None:
+            extra |= self.changed[:used] >= since  # new to the graph since the reused lists were made
+        pool = torch.zeros(used, dtype=torch.bool)
+        pool[cand[found]] = True
+        pool |= extra
+        pool = pool.nonzero().squeeze(1)  # the frame's candidates: every key's, and the fresh cubes
+        self.asked += int(ask.sum())
+        self.pooled += len(pool)
+        if len(pool) < want:
+            pool = torch.arange(used)
+        dev = unit.device
+        pool = pool.to(dev)
+        v, j = best_of_few(u @ unit.index_select(0, pool).T, want)  # each key: its best of all the frame's
+        i = pool[j]
+        if recent is not None:
+            self._remember(recent, u, i.cpu(), age, used)
+        return v[:, :k], i[:, :k]
+
+    def _graph_search(self, u: torch.Tensor, want: int, ef: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The graph's ``want`` best cubes for unit keys u (B, c) (B, want), and how many it found (B,)."""
+        b = len(u)
+        self.graph.expansion_search = max(ef, want)
+        found = self.graph.search(np.ascontiguousarray(u.detach().cpu().numpy()), want, threads=1)
+        # one key gives one Matches (its keys those found), more a BatchMatches (keys padded, with counts)
+        keys = np.asarray(found.keys, dtype=np.int64).reshape(b, -1)
+        counts = np.asarray(found.counts if b > 1 else [keys.shape[1]], dtype=np.int64)
+        keys = np.pad(keys, ((0, 0), (0, want - keys.shape[1])))
+        return torch.from_numpy(keys), torch.from_numpy(counts)
+
+    def _remember(self, recent: str, u: torch.Tensor, ids: torch.Tensor, age: torch.Tensor, used: int) -> None:
+        self.recent.pop(recent, None)
+        self.recent[recent] = {"keys": u.detach().clone(), "ids": ids, "age": age, "epoch": self.epoch,
+                               "used": used}
+        while len(self.recent) > RECENT_STREAMS:
+            self.recent.pop(next(iter(self.recent)))
+
+    def nbytes(self) -> int:
+        """The graph (as usearch reports it) and the indexed copies and flags beside it."""
+        return int(self.graph.memory_usage) + self.indexed.numel() * 4 + self.n * (1 + 1 + 8)
+
+    def stats(self) -> dict:
+        return {"search": self.name, "indexed": int(self.in_graph.sum()), "fresh": int(self.fresh.sum()),
+                "reindexed": self.reindexed, "ef": self.ef, "asked": self.asked, "pooled": self.pooled}
+
+
+def recall_against_exact(search: ExactSearch | GraphSearch, unit: torch.Tensor, used: int, u: torch.Tensor,
+                         k: int) -> float:
+    """The share of the exact ``k`` highest cosines of unit keys u (B, c) with ``unit[:used]`` that ``search``
+    finds (compared by value: tied cubes are as good as each other).  Reads only: the search's stream is None."""
+    want = ExactSearch().top(unit, used, u, k)[0]
+    got = search.top(unit, used, u, k)[0]
+    return float((got[:, :, None] - want[:, None, :]).abs().lt(1e-5).any(1).float().mean())
+
+
+def make_search(kind: str, n: int, c: int) -> ExactSearch | GraphSearch:
+    """The search ``kind`` ("exact", "graph", or "auto": the graph for memories of ``GRAPH_MIN`` cubes or
+    more) for a memory of n cubes of c values."""
+    if kind not in ("exact", "graph", "auto"):
+        raise ValueError(f"search must be exact, graph or auto, got {kind!r}")
+    if kind == "graph" or (kind == "auto" and n >= GRAPH_MIN):
+        return GraphSearch(n, c)
+    return ExactSearch()

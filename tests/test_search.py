@@ -1,0 +1,92 @@
+"""The memory's candidate search (services/memory/search.py): the graph finds what brute force finds, on real
+features, and a memory restored from disk answers as before.  The exact search is the reference throughout."""
+
+import numpy as np
+import torch
+
+from services.memory.local import LocalNovelty
+from services.memory.patches import PatchMemory
+from services.memory.search import ExactSearch, GraphSearch, make_search, recall_against_exact
+
+RECALL = 0.99  # the stated recall of the default search against exact on real features (bench/README.md)
+
+
+def _keys(x: torch.Tensor) -> torch.Tensor:
+    """(gh * gw, C) a frame's keys from its features (C, gh, gw)."""
+    return x.flatten(1).T.contiguous()
+
+
+class Guess(ExactSearch):
+    """The positive control: any cubes, re-scored exactly."""
+
+    def top(self, unit, used, u, k, recent=None):
+        idx = torch.randint(0, used, (len(u), k), generator=torch.Generator().manual_seed(0))
+        return (unit[idx] * u[:, None]).sum(2).sort(1, descending=True).values, idx
+
+
+def _filled(bikes_features: torch.Tensor, search: str, n: int = 4096) -> PatchMemory:
+    """A memory of n cubes written online (read, then write) with bikes.mp4's frames, then flipped, until full."""
+    mem = PatchMemory(n, bikes_features.shape[1], search=search)
+    for x in torch.cat([bikes_features, bikes_features.flip(3), bikes_features.flip(2)]):
+        mem.write(_keys(x))
+    return mem
+
+
+def test_the_graph_finds_the_exact_top_k_on_real_features(bikes_features):
+    """Frames the memory has not seen (a turned view of bikes.mp4) read through the graph: their 32 most similar
+    cubes, as exact as brute force to RECALL, and a search that only guessed would not come near."""
+    mem = _filled(bikes_features, "graph")
+    assert isinstance(mem.search, GraphSearch) and mem.used > 2000 and mem.merges > 0
+    recalls, guessed = [], []
+    for x in bikes_features.transpose(2, 3)[::10]:
+        u = torch.nn.functional.normalize(_keys(x), dim=1)
+        got, idx = mem.search.top(mem._unit, mem.used, u, 32, "turned")
+        assert torch.allclose(got, (mem._unit[idx] * u[:, None]).sum(2), atol=1e-5)  # re-scored exactly
+        recalls.append(recall_against_exact(mem.search, mem._unit, mem.used, u, 32))
+        guessed.append(recall_against_exact(Guess(), mem._unit, mem.used, u, 32))
+    assert np.mean(recalls) >= RECALL, recalls
+    assert np.mean(guessed) < 0.5, guessed  # the measure can fail
+
+
+def test_online_scores_with_the_graph_follow_the_exact_ones(bikes_features):
+    """The same real stream (bikes.mp4 three times: its cuts, then familiar) scored by two memories of 4096 cubes,
+    one searched by the graph, one exactly.  The memory fills within the first pass and merges ~1800 times: a
+    cube the graph misses changes a write, and the two memories drift apart a little (bench/README.md: 2% of the
+    mean score), but the same frames stand out."""
+    runs = {}
+    for search in ("graph", "exact"):
+        mem = LocalNovelty(bikes_features.shape[1], 0, memory_size=4096, search=search, familiar_after=3)
+        runs[search] = np.array([mem.step(x, "cam").score for x in torch.cat([bikes_features] * 3)])
+    g, e = runs["graph"], runs["exact"]
+    assert np.abs(g - e).mean() < 0.05 * np.abs(e).mean(), np.abs(g - e).mean()
+    assert np.corrcoef(g, e)[0, 1] > 0.998
+    assert len(set(np.argsort(-e)[:10]) & set(np.argsort(-g)[:10])) >= 8  # the same frames stand out
+
+
+def test_a_memory_restored_from_disk_answers_as_before(bikes_features, tmp_path):
+    """A graph-searched memory saved and loaded (its graph rebuilt from the cubes) reads the next frames as the
+    one that stayed up, and goes on learning alike: the same scores on nine frames in ten (a rebuilt graph is not
+    the grown one: a few keys find a cube more or fewer), and close on the rest."""
+    mem = LocalNovelty(bikes_features.shape[1], 0, memory_size=4096, search="graph")
+    for x in bikes_features[:150]:
+        mem.step(x, "cam")
+    back = LocalNovelty.from_bytes(mem.to_bytes())
+    assert isinstance(back.mems["appearance"].search, GraphSearch)
+    assert back.mems["appearance"].search.stats()["indexed"] == mem.mems["appearance"].used
+    a = [mem.step(x, "cam").score for x in bikes_features[150:]]
+    b = [back.step(x, "cam").score for x in bikes_features[150:]]
+    d = np.abs(np.array(a) - b)
+    assert (d < 1e-3).mean() >= 0.9 and d.mean() < 0.01 * np.abs(a).mean(), d
+    exact = LocalNovelty.from_bytes(mem.to_bytes(), search="exact")
+    assert isinstance(exact.mems["appearance"].search, ExactSearch)
+
+
+def test_auto_searches_small_memories_exactly_and_large_ones_by_the_graph():
+    assert isinstance(make_search("auto", 2048, 8), ExactSearch)
+    assert isinstance(make_search("auto", 16384, 8), GraphSearch)
+    try:
+        make_search("faiss", 16384, 8)
+    except ValueError as e:
+        assert "faiss" in str(e)
+    else:
+        raise AssertionError("an unknown search was accepted")
