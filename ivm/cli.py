@@ -246,9 +246,10 @@ def cmd_bench_pipeline(args: argparse.Namespace) -> None:
 
 def cmd_bench_stages(args: argparse.Namespace) -> None:
     from .bench.stages import bench_stages, print_stages
-    if args.frames < 1 or args.rounds < 1 or not args.threads or min(args.threads) < 1 or not 1 <= args.fill <= 200:
-        raise ValueError("bench stages: --frames, --rounds and --threads >= 1, --fill in [1, 200]")
-    res = bench_stages(args.frames, args.rounds, args.fill, tuple(args.threads))
+    if args.frames < 1 or args.rounds < 1 or not args.threads or min(args.threads) < 1 or min(args.cubes) < 16:
+        raise ValueError("bench stages: --frames, --rounds and --threads >= 1, --cubes >= 16")
+    res = bench_stages(args.frames, args.rounds, tuple(args.cubes), tuple(args.threads),
+                       log=lambda m: print(m, file=sys.stderr, flush=True))  # stdout: the figures alone
     print(json.dumps(res, indent=2)) if args.json else print_stages(res)
 
 
@@ -383,7 +384,8 @@ def add_bench_parsers(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--json", action="store_true", help=JSON_HELP)
     g.add_argument("--frames", type=int, default=40, help="timed frames per stage and round (default 40)")
     g.add_argument("--rounds", type=int, default=3, help="rounds of all stages in turn (medians; default 3)")
-    g.add_argument("--fill", type=int, default=200, help="frames written into the memory first (default 200)")
+    g.add_argument("--cubes", type=int, nargs="+", default=[16384],
+                   help="appearance memory sizes, each filled until full and timed (default 16384)")
     g.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch threads (default 1 2)")
     g.set_defaults(func=cmd_bench_stages)
 

@@ -38,12 +38,15 @@ from services.encoder import FrameSource
 from services.encoder.extract import Extractor, build_extractor
 from services.memory.build import new_memory
 from services.memory.cubes import step_frames
+from services.memory.search import ExactSearch, recall_against_exact
 from services.scorer import StreamRanker
 from services.scorer.aucop import auc_op
 from shared.config import IvmConfig
 
 from ..data import bundled_video
 from .paste import pasted_case
+
+RECALL_EVERY = 10  # frames between two measures of the search's recall against exact
 
 CUTS = (30, 187, 242)  # bikes.mp4's scene cuts
 
@@ -84,17 +87,33 @@ def _run(cfg: IvmConfig, seq: torch.Tensor) -> dict:
     """Score a feature sequence (T, C, gh, gw) online from a fresh memory."""
     mem = new_memory(cfg, tuple(seq.shape[1:]), cfg.backbone)
     ranker = StreamRanker.from_config(cfg)
-    scores, flags, t0 = [], [], time.perf_counter()
-    for x in seq:
+    scores, flags, recalls, spent = [], [], [], 0.0
+    for t, x in enumerate(seq):
+        if t % RECALL_EVERY == 0:
+            recalls += _search_recall(mem, x)  # before the step, untimed: what the search found, against exact
+        t0 = time.perf_counter()
         score = step_frames(mem, x, "step", cfg.cube_reduce, ["case"]).scores[0]  # read, score, then write
+        spent += time.perf_counter() - t0
         scores.append(score)
         flags.append(ranker.push(score).interesting)
-    ms = (time.perf_counter() - t0) * 1e3 / max(len(seq), 1)
-    return {"scores": np.array(scores), "flags": np.array(flags), "step_ms": round(ms, 1), "memory": mem}
+    ms = spent * 1e3 / max(len(seq), 1)
+    return {"scores": np.array(scores), "flags": np.array(flags), "step_ms": round(ms, 1), "memory": mem,
+            "search_recall": round(float(np.mean(recalls)), 4) if recalls else None}
 
 
-def _mem_facts(mem) -> dict:
+def _search_recall(mem, x: torch.Tensor) -> list[float]:
+    """The recall of a local memory's appearance search against exact on frame x's keys (nothing when exact)."""
+    app = getattr(mem, "mems", {}).get("appearance")
+    if app is None or isinstance(app.search, ExactSearch) or not app.used:
+        return []
+    u = torch.nn.functional.normalize(mem._keys(x)[0]["appearance"], dim=1)
+    return [recall_against_exact(app.search, app._unit, app.used, u, 2 * app.top)]
+
+
+def _mem_facts(r: dict) -> dict:
+    mem = r["memory"]
     return {"memory_bytes": int(mem.nbytes()), "cubes_in_use": int(mem.cubes_in_use()),
+            "search_recall": r["search_recall"],
             "merges": int(sum(m.merges for m in mem.mems.values())) if hasattr(mem, "mems") else 0}
 
 
@@ -120,7 +139,7 @@ def route_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
             "new_object_pass2_flagged": flagged_within(L + 60), "new_object_pass3_flagged": flagged_within(2 * L + 120),
             "returning_object_pass3_flagged": flagged_within(2 * L + 200),
             "cut_scores_per_pass": {c: [round(float(r["scores"][i * L + c]), 3) for i in range(3)] for c in CUTS},
-            "step_ms": r["step_ms"], **_mem_facts(r["memory"])}
+            "step_ms": r["step_ms"], **_mem_facts(r)}
 
 
 def other_content(cfg: IvmConfig, ex: Extractor, need: int, ped2: Path | None, log=print) -> torch.Tensor:
@@ -162,7 +181,7 @@ def return_case(cfg: IvmConfig, ex: Extractor, gaps: list[int], ped2: Path | Non
         first, again = float(s[250:253].mean()), float(s[280 + T:283 + T].mean())
         out.append({"T": T, "first_showing": round(first, 3), "again": round(again, 3),
                     "ratio": round(again / first, 3) if first > 0 else None,
-                    "step_ms": r["step_ms"], **_mem_facts(r["memory"])})
+                    "step_ms": r["step_ms"], **_mem_facts(r)})
     return out
 
 
@@ -183,7 +202,7 @@ def onset_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
              for t in starts if t}
     return {"frames": len(s), "labelled": len(gt), "auc_op": [round(float(v), 3) for v in auc_op(s, gt, (1, 2, 4))],
             "ranks_among_60_before": ranks, "flags": int(r["flags"].sum()), "step_ms": r["step_ms"],
-            **_mem_facts(r["memory"])}
+            **_mem_facts(r)}
 
 
 @torch.no_grad()
@@ -194,7 +213,7 @@ def bench_recall(cfg: IvmConfig, gaps: list[int] | None = None, ped2: Path | Non
     gaps = gaps or [250, 1000]
     return {"route": route_case(cfg, ex, log), "return": return_case(cfg, ex, gaps, ped2, log),
             "onsets": onset_case(cfg, ex, log),
-            "settings": {"preset": cfg.preset, "familiar_after": cfg.familiar_after,
+            "settings": {"preset": cfg.preset, "memory_search": cfg.memory_search, "familiar_after": cfg.familiar_after,
                          "patch_memory_size": cfg.patch_memory_size, "interest_floor": cfg.interest_floor}}
 
 
@@ -206,12 +225,12 @@ def print_recall(res: dict) -> str:
              f" {r['new_object_pass2_flagged']}, pass 3 {r['new_object_pass3_flagged']}; the pass-2 object again on "
              f"pass 3 flagged {r['returning_object_pass3_flagged']}; cut scores per pass {r['cut_scores_per_pass']}; "
              f"{r['memory_bytes'] / 1e6:.1f} MB, {r['cubes_in_use']} cubes, {r['merges']} merges, {r['step_ms']} ms "
-             "a step",
+             f"a step, search recall {r['search_recall']}",
              f"onsets (3-frame labels): AUC-OP {o['auc_op']} (delta 1, 2, 4); ranks among the unlabelled of the 60 "
              f"before "
-             f"{o['ranks_among_60_before']}; {o['flags']} flagged of {o['frames']}"]
+             f"{o['ranks_among_60_before']}; {o['flags']} flagged of {o['frames']}; search recall {o['search_recall']}"]
     for t in res["return"]:
         lines.append(f"return after {t['T']}: first showing {t['first_showing']}, again {t['again']}, ratio "
                      f"{t['ratio']}; {t['memory_bytes'] / 1e6:.1f} MB, {t['cubes_in_use']} cubes, {t['merges']} "
-                     f"merges, {t['step_ms']} ms a step")
+                     f"merges, {t['step_ms']} ms a step, search recall {t['search_recall']}")
     return "\n".join(lines)
