@@ -25,9 +25,11 @@ SCORER_QUERIES = ("top", "window", "interesting")
 
 
 def check_name(value: str, what: str = "name") -> str:
-    """A robot, camera, memory or service name usable as one key chunk; else ValueError."""
-    if not isinstance(value, str) or not NAME_RE.match(value):
-        raise ValueError(f"{what} {value!r}: use letters, digits, '_', '-' or '.' only (it becomes a key chunk)")
+    """A robot, camera, memory or service name usable as one key chunk (and as a file name: not ``.`` or ``..``);
+    else ValueError."""
+    if not isinstance(value, str) or not NAME_RE.match(value) or value in (".", ".."):
+        raise ValueError(f"{what} {value!r}: use letters, digits, '_', '-' or '.' only, not '.' or '..' alone (it "
+                         "becomes a key chunk)")
     return value
 
 

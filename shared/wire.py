@@ -27,12 +27,19 @@ from __future__ import annotations
 import json
 import math
 import struct
-from typing import Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .config import MAX_RATE, MAX_SEED
+from .keys import check_name
+
+# Names are data, never markup or paths: a camera or robot on the wire is a key chunk (``check_name``), checked
+# where it enters, so that no service stores, logs or shows a name that could not be one.
+Camera = Annotated[str, AfterValidator(lambda v: check_name(v, "camera"))]
+CameraOrEmpty = Annotated[str, AfterValidator(lambda v: v if v == "" else check_name(v, "camera"))]
+Robot = Annotated[str, AfterValidator(lambda v: check_name(v, "robot"))]
 
 PROTOCOL_VERSION = 1
 MAGIC = b"IVM"
@@ -86,7 +93,7 @@ class Features(Msg):
     """Encoder -> memory: one frame's feature map (c, H, W), framed."""
 
     kind: Literal["features"] = "features"
-    camera: str
+    camera: Camera
     seq: int = Field(ge=0, description="frame number in the camera's stream")
     capture_time: float = Field(description="unix time the frame was read")
     backbone: str
@@ -99,7 +106,7 @@ class Image(Msg):
     """An RGB or BGR uint8 image (H, W, 3), framed: a camera on a Zenoh topic."""
 
     kind: Literal["image"] = "image"
-    camera: str = ""
+    camera: CameraOrEmpty = ""
     seq: int = Field(0, ge=0)
     capture_time: float = 0.0
     encoding: Literal["rgb8", "bgr8"] = "rgb8"
@@ -110,7 +117,7 @@ class Preview(Msg):
     """Encoder -> web view: a small JPEG of one frame (the body, framed), sent at a limited rate."""
 
     kind: Literal["preview"] = "preview"
-    camera: str
+    camera: Camera
     seq: int = Field(ge=0)
     capture_time: float
     width: int = Field(ge=1, le=4096)
@@ -122,7 +129,7 @@ class RawScore(Msg):
     """Memory -> scorer: a frame's raw interestingness (JSON)."""
 
     kind: Literal["raw"] = "raw"
-    camera: str
+    camera: Camera
     seq: int
     capture_time: float
     memory: str
@@ -146,7 +153,7 @@ class Score(Msg):
     """Scorer -> anyone: a frame's smoothed score, rank in the window and decision (JSON)."""
 
     kind: Literal["score"] = "score"
-    camera: str
+    camera: Camera
     seq: int
     capture_time: float
     raw: float
@@ -162,7 +169,7 @@ class Event(Msg):
     """Scorer -> anyone: one interesting frame (JSON)."""
 
     kind: Literal["event"] = "event"
-    camera: str
+    camera: Camera
     seq: int
     capture_time: float
     score: float
@@ -173,7 +180,7 @@ class CameraStatus(Msg):
     """Encoder -> anyone: a camera opened, dropped (will retry), finished or failed (JSON)."""
 
     kind: Literal["status"] = "status"
-    camera: str
+    camera: Camera
     state: Literal["open", "dropped", "finished"]
     frames: int = 0
     last_seq: int = -1
@@ -192,7 +199,7 @@ class MemoryRequest(Msg):
 
     kind: Literal["request"] = "request"
     op: Literal["read", "write", "step", "learn"]
-    camera: str = ""
+    camera: CameraOrEmpty = ""
     seq: int = -1
     backbone: str = ""
     tensor: TensorInfo | None = None
@@ -267,7 +274,7 @@ class FeedbackRequest(Msg):
     not interesting (the memory learns it) or interesting (its patches are kept)."""
 
     kind: Literal["feedback"] = "feedback"
-    camera: str = Field(max_length=128)
+    camera: Camera = Field(max_length=128)
     seq: int = Field(ge=0)
     interesting: bool
     tensor: TensorInfo | None = None  # (1, C, H, W) float32: the frame's features, in the write log only
@@ -320,9 +327,9 @@ class UplinkEvent(Msg):
     ``fleet.jpeg_bytes``, or none when no picture of the frame was at hand)."""
 
     kind: Literal["uplink"] = "uplink"
-    robot: str
+    robot: Robot
     seq: int = Field(ge=0, description="the robot's uplink number: 0, 1, 2, ... in the order sent, none skipped")
-    camera: str
+    camera: Camera
     frame: int = Field(ge=0, description="the frame's number in the camera's stream")
     image_frame: int = Field(-1, description="the frame the JPEG shows (the encoder's nearest preview; -1: none)")
     capture_time: float
@@ -339,7 +346,7 @@ class UplinkAck(Msg):
     """The base station -> a robot: event ``seq`` is stored (JSON); ``duplicate``: it was already."""
 
     kind: Literal["uplink-ack"] = "uplink-ack"
-    robot: str
+    robot: Robot
     seq: int
     duplicate: bool = False
 
@@ -348,9 +355,9 @@ class FleetEvent(Msg):
     """The base station's record of an event it stored (JSON, without the JPEG)."""
 
     kind: Literal["fleet-event"] = "fleet-event"
-    robot: str
+    robot: Robot
     seq: int
-    camera: str
+    camera: Camera
     frame: int
     capture_time: float
     score: float
@@ -377,7 +384,7 @@ class ScorerTop(Msg):
     """The top frames so far of a camera, best first (JSON)."""
 
     kind: Literal["top"] = "top"
-    camera: str
+    camera: Camera
     frames: int
     top: list[TopEntry]
 
@@ -395,7 +402,7 @@ class InterestingScores(Msg):
     missed."""
 
     kind: Literal["interesting"] = "interesting"
-    camera: str
+    camera: Camera
     scores: list[Score]
 
 
@@ -403,7 +410,7 @@ class ScorerWindow(Msg):
     """The current sliding window of a camera, oldest first (JSON)."""
 
     kind: Literal["window"] = "window"
-    camera: str
+    camera: Camera
     seqs: list[int]
     scores: list[float]
 

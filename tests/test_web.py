@@ -314,13 +314,14 @@ def plain_web(tmp_path_factory, bikes):
             up.kill()
 
 
-def open_page(browser, url: str, login: str | None = None):
+def open_page(browser, url: str, login: str | None = None, bypass_csp: bool = True):
     """A page of a fresh browser context (its own cookies), logged in through the form when ``login`` names a user.
 
     The web view's certificate is of the deployment's own web CA, which this Chromium does not know: its errors
-    are ignored here, and ``Client`` checks the chain with web-ca.pem."""
+    are ignored here, and ``Client`` checks the chain with web-ca.pem.  ``bypass_csp``: the tests' own probes
+    (``wait_for_function``) evaluate strings, which the page's Content-Security-Policy forbids."""
     context = browser.new_context(viewport={"width": 1280, "height": 900}, accept_downloads=True,
-                                  ignore_https_errors=True)
+                                  ignore_https_errors=True, bypass_csp=bypass_csp)
     page = context.new_page()
     problems: list[str] = []
     page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
@@ -423,6 +424,26 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     page.click("#logout button")  # and out: the session is gone
     page.wait_for_url(f"{web['operator']}/login")
     assert page.request.get(f"{web['operator']}/api/state").status == 401
+    page.context.close()
+
+
+def test_a_hostile_camera_name_shows_as_text_and_runs_nothing(web, browser):
+    """Names are data: a memory whose camera list holds markup (the services refuse such names at the wire, so it
+    is handed to the page's own code here) is shown as text, and markup put in the page anyway runs no script: the
+    page's Content-Security-Policy allows no inline script (without it this handler would run)."""
+    page, problems = open_page(browser, web["operator"], login="olga", bypass_csp=False)
+    policy = page.goto(web["operator"] + "/").headers["content-security-policy"]
+    assert "script-src 'self'" in policy and "unsafe-inline" not in policy, policy
+    page.wait_for_selector("#mem-main table tr", timeout=60_000)
+    hostile = '<img src=x onerror="window.__pwned = 1">'
+    page.evaluate("""h => showMemories([{name: "main", n: 1, shape: [1], writes: 0, cubes_in_use: 0, frames: 0,
+        refused: 0, dropped: 0, fps: 0, latency_ms: 0, read_rate: 1, write_rate: 1, cameras: [h], feedback: {},
+        pinned: 0}])""", hostile)
+    assert hostile in page.inner_text("#mem-main") and page.query_selector("#mem-main img") is None
+    with page.expect_console_message(lambda m: "Content Security Policy" in m.text, timeout=10_000):  # refused
+        page.evaluate("h => { const d = document.createElement('div'); d.innerHTML = h; document.body.append(d); }",
+                      hostile)
+    assert page.evaluate("() => window.__pwned") is None
     page.context.close()
 
 

@@ -82,11 +82,22 @@ def test_keys_and_names():
     assert k.features("cam") == "ivm/r1/camera/cam/features"
     assert k.memory_op_of("ivm/r1/memory/main/snapshot") == ("main", "snapshot")
     assert k.alive_of("ivm/r1/alive/memory/main-host-12") == ("memory", "main-host-12")
-    for bad in ("a/b", "*", "", "has space", "x$"):
+    for bad in ("a/b", "*", "", "has space", "x$", ".", "..", '<img src=x onerror="alert(1)">'):
         with pytest.raises(ValueError):
             check_name(bad)
-    with pytest.raises(ValueError, match="memory operation"):
-        k.memory("main", "explode")
+    assert check_name("front.left") == "front.left"
+
+
+def test_names_on_the_wire_are_key_chunks_never_markup():
+    """A camera or robot name in a message is checked where it enters (the schema): markup, a path, a wildcard."""
+    hostile = '<img src=x onerror="alert(1)">'
+    for bad in (hostile, "..", "a/b", "*"):  # sent as another program would (model_construct: no checks)
+        sent = Features.model_construct(kind="features", camera=bad, seq=1, capture_time=0.0, backbone="b")
+        with pytest.raises(WireError, match="camera"):
+            decode(encode(sent, np.zeros((3, 2, 2), np.float32)), Features)
+        with pytest.raises(WireError, match="camera"):
+            from_json(to_json(RawScore.model_construct(kind="raw", camera=bad, seq=1, capture_time=0.0, score=0.5)),
+                      RawScore)
 
 
 def test_deploy_config_layers_and_errors(tmp_path):

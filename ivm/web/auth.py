@@ -185,6 +185,13 @@ def _refuse(status: int, message: str) -> JSONResponse:
     return JSONResponse({"error": message}, status_code=status)
 
 
+# Every answer: no script but the page's own file (an injected name could not run even if it reached markup), no
+# framing, no plugin, no MIME sniffing.
+POLICY = [(b"content-security-policy", b"default-src 'self'; script-src 'self'; object-src 'none'; base-uri 'none'; "
+                                        b"frame-ancestors 'none'; form-action 'self'; img-src 'self' data: blob:"),
+          (b"x-content-type-options", b"nosniff")]
+
+
 class Gate:
     """The ASGI middleware in front of every route (see the module's docstring)."""
 
@@ -199,6 +206,15 @@ class Gate:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+
+        async def send_with_policy(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", []), *POLICY]}
+            await send(message)
+
+        await self._serve(scope, receive, send_with_policy)
+
+    async def _serve(self, scope: Scope, receive: Receive, send: Send) -> None:
         request = Request(scope, receive)
         response = self.check(request)
         if response is None and request.url.path in ("/login", "/logout") and request.method == "POST":

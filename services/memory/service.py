@@ -201,7 +201,11 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
 
         def on_features(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            camera = key.split("/")[-2]
+            try:  # a name is data: checked where it enters, before it is stored, logged as a camera or shown
+                camera = check_name(key.split("/")[-2], "camera")
+            except ValueError as e:
+                log(SERVICE, f"refused a publication on {key!r}: {e}")
+                return
             worker = route(camera)
             if worker is None:
                 return  # a camera that another memory service serves

@@ -147,7 +147,11 @@ function showGallery(items) {
   }
 }
 
-function row(k, v) { return `<tr><td>${k}</td><td>${v}</td></tr>`; }
+function row(k, v) {  // names are data: text, never markup
+  const tr = document.createElement("tr");
+  for (const text of [k, v]) { const td = document.createElement("td"); td.textContent = String(text); tr.append(td); }
+  return tr;
+}
 
 function showMemories(list) {
   const box = $("#memories");
@@ -179,13 +183,13 @@ function showMemories(list) {
       }
     }
     el.dataset.writes = m.writes;
-    $("table", el).innerHTML = row("n (cubes)", `${m.n} × ${m.shape.join("×")}`) + row("writes", m.writes)
-      + row("cubes in use", m.cubes_in_use) + row("frames", m.frames)
-      + row("refused / dropped", `${m.refused} / ${m.dropped}`) + row("fps", fmt(m.fps, 1))
-      + row("latency (ms)", fmt(m.latency_ms, 1)) + row("rates γr / γw", `${m.read_rate} / ${m.write_rate}`)
-      + row("cameras", m.cameras.join(", ") || "–")
-      + row("feedback", `${(m.feedback || {}).not_interesting || 0} not interesting, `
-            + `${(m.feedback || {}).interesting || 0} interesting (${m.pinned || 0} cubes kept)`);
+    $("table", el).replaceChildren(row("n (cubes)", `${m.n} × ${m.shape.join("×")}`), row("writes", m.writes),
+      row("cubes in use", m.cubes_in_use), row("frames", m.frames),
+      row("refused / dropped", `${m.refused} / ${m.dropped}`), row("fps", fmt(m.fps, 1)),
+      row("latency (ms)", fmt(m.latency_ms, 1)), row("rates γr / γw", `${m.read_rate} / ${m.write_rate}`),
+      row("cameras", m.cameras.join(", ") || "–"),
+      row("feedback", `${(m.feedback || {}).not_interesting || 0} not interesting, `
+            + `${(m.feedback || {}).interesting || 0} interesting (${m.pinned || 0} cubes kept)`));
     el.dataset.feedback = JSON.stringify(m.feedback || {});
   }
 }
