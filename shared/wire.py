@@ -57,7 +57,7 @@ class WireError(ValueError):
 class Msg(BaseModel):
     """Fields every message has."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # a NaN or infinity is refused at the schema
     v: int = PROTOCOL_VERSION
     kind: str
 

@@ -95,9 +95,18 @@ def test_names_on_the_wire_are_key_chunks_never_markup():
         sent = Features.model_construct(kind="features", camera=bad, seq=1, capture_time=0.0, backbone="b")
         with pytest.raises(WireError, match="camera"):
             decode(encode(sent, np.zeros((3, 2, 2), np.float32)), Features)
+        raw = RawScore(camera="front", seq=1, capture_time=0.0, memory="main", raw=0.5, cubes=[0.5], writes=1)
         with pytest.raises(WireError, match="camera"):
-            from_json(to_json(RawScore.model_construct(kind="raw", camera=bad, seq=1, capture_time=0.0, score=0.5)),
-                      RawScore)
+            from_json(to_json(raw.model_copy(update={"camera": bad})), RawScore)
+
+
+def test_nan_and_infinities_are_refused_at_the_schema():
+    raw = json.loads(to_json(RawScore(camera="front", seq=1, capture_time=0.0, memory="main", raw=0.5, cubes=[0.5],
+                                      writes=1)))
+    assert from_json(json.dumps(raw).encode(), RawScore).raw == 0.5
+    for field, value in (("raw", float("nan")), ("capture_time", float("inf")), ("cubes", [float("-inf")])):
+        with pytest.raises(WireError, match=field):
+            from_json(json.dumps({**raw, field: value}).encode(), RawScore)
 
 
 def test_deploy_config_layers_and_errors(tmp_path):
