@@ -599,7 +599,7 @@ def test_the_base_shows_the_whole_fleet_in_ivm_watch_and_ivm_web(tmp_path, brows
         assert len(fetch("robot=*")[1]["events"]) == 2
         status, body = fetch("robot=a/b")
         assert status == 400 and "robot" in body["error"]
-        page = browser.new_page()
+        page = browser.new_page(bypass_csp=True)  # wait_for_function evaluates strings, which the page's CSP forbids
         page.goto(f"http://127.0.0.1:{web_port}/")
         rows = page.locator("#fleet tbody tr")
         page.wait_for_function("document.querySelectorAll('#fleet tbody tr').length === 2", timeout=30_000)

@@ -324,3 +324,48 @@ def test_cosines_come_column_major_with_the_same_values():
     assert torch.allclose(s, x @ cubes.T, atol=1e-5)
     v, i = top_rows(s, 16)
     assert torch.equal(v, s.topk(16, dim=1).values) and torch.equal(s.gather(1, i), v)
+
+
+def _hostile(data: bytes, **changes) -> bytes:
+    """A saved local memory with its metadata changed as a hostile peer would (its arrays as they are)."""
+    import io
+    import json
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        arrays = {k: np.array(z[k]) for k in z.files}
+    meta = json.loads(bytes(arrays.pop("meta")).decode())
+    for path, value in changes.items():
+        *where, last = path.split(".")
+        node = meta
+        for k in where:
+            node = node[k]
+        node[last] = value
+    buf = io.BytesIO()
+    np.savez(buf, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
+    return buf.getvalue()
+
+
+def test_a_restore_or_merge_checks_sizes_and_values_before_it_allocates_or_changes_anything():
+    """What a peer's snapshot claims is checked first: a size no setting allows, NaN or unbounded scales and
+    familiar scores, and a deflate bomb are refused with one line; a merge reads a peer's cubes in use only."""
+    import io
+    import zipfile
+    mem = LocalNovelty(8, 0, memory_size=64, familiar_after=1)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        mem.step(torch.randn(8, 4, 4, generator=g), "cam")
+    data = mem.to_bytes()
+    assert LocalNovelty.from_bytes(data).mems["appearance"].used == mem.mems["appearance"].used  # the control
+    peer = LocalNovelty.from_bytes(_hostile(data, **{"memories.appearance.n": 10**8}), fit=True)
+    assert peer.mems["appearance"].n == max(2, mem.mems["appearance"].used)  # no 10**8 cubes allocated
+    for changes, why in (({"memories.appearance.n": 10**8}, "at most"), ({"memories.appearance.used": 10**7}, "at"),
+                         ({"scales": {"appearance": [float("nan"), 1.0]}}, "scale of appearance"),
+                         ({"scales": {"appearance": [0.1, 1e12]}}, "scale of appearance"),
+                         ({"familiar": {"appearance": [1e12]}}, "familiar scores")):
+        with pytest.raises(MemoryInputError, match=why):
+            LocalNovelty.from_bytes(_hostile(data, **changes))
+    bomb = io.BytesIO()
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("meta.npy", data[:0] + b"\0" * 50_000_000)  # 50 MB of zeros in ~50 kB
+    assert len(bomb.getvalue()) < 1_000_000
+    with pytest.raises(MemoryInputError, match="unpack to 50000000 bytes"):
+        LocalNovelty.from_bytes(bomb.getvalue())

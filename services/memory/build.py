@@ -28,6 +28,7 @@ from .errors import MemoryInputError
 from .local import FORMAT as LOCAL_FORMAT
 from .local import LocalNovelty
 from .memory import VisualMemory
+from .patches import check_unpacked
 
 STATE_DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16,
                 "bfloat16": torch.bfloat16}
@@ -63,16 +64,19 @@ def describe_memory(memory: Memory) -> str:
     return f"memory {memory.n}x{memory.c}x{memory.h}x{memory.w}, rates {memory.read_rate}/{memory.write_rate}"
 
 
-def memory_from_bytes(data: bytes, cfg: IvmConfig, what: str, search: str | None = None) -> Memory:
+def memory_from_bytes(data: bytes, cfg: IvmConfig, what: str, search: str | None = None, fit: bool = False) -> Memory:
     """A saved memory of either kind (told apart by the format in its metadata); a local one searches its cubes
-    as ``search`` says (default: the settings' ``memory_search``)."""
+    as ``search`` says (default: the settings' ``memory_search``), with room for its cubes in use only when
+    ``fit`` (a peer's, read out by a merge)."""
+    check_unpacked(data, what)
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             fmt = json.loads(bytes(z["meta"]).decode()).get("format")
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError, AttributeError) as e:
         raise MemoryInputError(f"{what}: not a valid ivm memory file ({type(e).__name__})") from None
     if fmt == LOCAL_FORMAT:
-        return LocalNovelty.from_bytes(data, device=cfg.device, what=what, search=search or cfg.memory_search)
+        return LocalNovelty.from_bytes(data, device=cfg.device, what=what, search=search or cfg.memory_search,
+                                       fit=fit)
     return VisualMemory.from_bytes(data, device=cfg.device, dtype=STATE_DTYPES[cfg.state_dtype], what=what)
 
 

@@ -35,7 +35,6 @@ import io
 import json
 import math
 import time
-import zipfile
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,7 +45,7 @@ import torch
 from shared.files import atomic_write_bytes
 
 from .errors import MemoryInputError
-from .patches import PatchMemory
+from .patches import MAX_CUBES, PatchMemory, read_archive
 
 FORMAT = "ivm-local-novelty-1"
 FAMILIAR_KEPT = 1000  # pooled novelty of the latest familiar frames kept per cue, for the absolute scale
@@ -58,6 +57,22 @@ MOTION_LEAD = 1.0  # a motion code is the flow from the frame before: its famili
 # up to ~1.5x apart, and a scene's own motion read back 0.015 novel whether seen before or not: at motion weight 6
 # that noise alone gave a scene shown again after 1000 frames 0.29 of its first score; at 0.98, 0.11 (bench/README.md)
 MOTION_MATCH = 0.98
+
+
+MAX_NOVELTY = 2.0  # 1 - cosine: no novelty, pooled or not, is outside [0, 2]
+
+
+def _check_size(cue: str, m: dict, fit: bool) -> None:
+    """ValueError unless a saved cue's n is one this machine may allocate (any, with ``fit``: not allocated)."""
+    if not (fit or 2 <= int(m["n"]) <= MAX_CUBES):
+        raise ValueError(f"{cue}: n = {m['n']} cubes (at most {MAX_CUBES})")
+
+
+def _checked_scale(cue: str, familiar: object, unit: object) -> Scale:
+    f, u = float(familiar), float(unit)
+    if not (0.0 <= f <= MAX_NOVELTY and 0.0 < u <= MAX_NOVELTY):  # NaN fails too
+        raise ValueError(f"scale of {cue}: familiar {f} and unit {u}, expected within [0, {MAX_NOVELTY}]")
+    return Scale(f, u)
 
 
 @dataclass
@@ -435,21 +450,21 @@ class LocalNovelty:
 
     @classmethod
     def from_bytes(cls, data: bytes, device: str | torch.device = "cpu", what: str = "memory",
-                   search: str | None = None) -> LocalNovelty:
-        """A memory saved by ``to_bytes``; its cubes searched as ``search`` says (default: as when saved)."""
-        try:
-            with np.load(io.BytesIO(data), allow_pickle=False) as z:
-                meta = json.loads(bytes(z["meta"]).decode())
-                arrays = {k: np.array(z[k]) for k in z.files if k != "meta"}
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
-            raise MemoryInputError(f"{what}: not a valid ivm memory file ({type(e).__name__})") from None
+                   search: str | None = None, fit: bool = False) -> LocalNovelty:
+        """A memory saved by ``to_bytes``; its cubes searched as ``search`` says (default: as when saved).
+        ``fit``: room for its cubes in use only (a peer's memory, read out cube by cube by a merge), whatever the
+        size its metadata claims.  Sizes are checked before anything is allocated."""
+        meta, arrays = read_archive(data, what)
         try:
             if meta.get("format") != FORMAT:
                 raise ValueError(f"format {meta.get('format')!r}, expected {FORMAT!r}")
             ch, mm = meta["channels"], meta["memories"]
+            for cue, m in mm.items():
+                _check_size(cue, m, fit)
             app = mm["appearance"]
             mot = mm.get("motion", {})
-            nov = cls(int(ch["appearance"]), int(ch["motion"]), int(app["n"]), int(mot.get("n", 1)),
+            nov = cls(int(ch["appearance"]), int(ch["motion"]), 2 if fit else int(app["n"]),
+                      2 if fit else int(mot.get("n", 2)),
                       float(app["read_rate"]), float(app["write_rate"]), float(app["match"]),
                       float(mot.get("match", MOTION_MATCH)), int(app["top"]), int(meta["write_delay"]),
                       int(meta["pool_top"]), float(meta["motion_weight"]), int(meta.get("map_horizon", 0)),
@@ -467,14 +482,17 @@ class LocalNovelty:
                 nov._recent[str(name)] = ring
             for cue in nov.mems:
                 part = {k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(cue + ".")}
-                nov.mems[cue] = PatchMemory.from_parts(mm[cue], part, device, f"{what} ({cue})", search)
+                nov.mems[cue] = PatchMemory.from_parts(mm[cue], part, device, f"{what} ({cue})", search, fit)
                 if cue == "motion" and "lead" not in mm[cue]:  # saved before motion had its lead
                     nov.mems[cue].lead = MOTION_LEAD
             if meta.get("scales"):
-                nov.scales = {k: Scale(float(a), float(b)) for k, (a, b) in meta["scales"].items()}
+                nov.scales = {k: _checked_scale(k, a, b) for k, (a, b) in meta["scales"].items()}
             for cue, h in (meta.get("familiar") or {}).items():
                 if cue in nov.familiar:
-                    nov.familiar[cue].extend(float(v) for v in h[-FAMILIAR_KEPT:] if np.isfinite(float(v)))
+                    h = [float(v) for v in h[-FAMILIAR_KEPT:]]
+                    if not all(0.0 <= v <= MAX_NOVELTY for v in h):  # NaN fails too
+                        raise ValueError(f"familiar scores of {cue} outside [0, {MAX_NOVELTY}]")
+                    nov.familiar[cue].extend(h)
             nov._frames_written = int(meta.get("writes", 0))
             nov.last_write_time = meta.get("last_write_time")
             nov.wal = meta.get("wal") if isinstance(meta.get("wal"), str) else None

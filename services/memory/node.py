@@ -401,8 +401,8 @@ class MemoryNode:
             raise MemoryInputError(f"merge: memory {self.name} is a whole-frame memory (--preset "
                                    f"paper); merging is for "
                                "the local preset's patch memories")
-        # a peer's memory is only read out cube by cube: no index for it
-        other = memory_from_bytes(body.tobytes(), self.cfg, f"merge: the memory of {peer}", search="exact")
+        # a peer's memory is only read out cube by cube: no index for it, and room for its cubes in use only
+        other = memory_from_bytes(body.tobytes(), self.cfg, f"merge: the memory of {peer}", search="exact", fit=True)
         if not isinstance(other, LocalNovelty):
             raise MemoryInputError(f"merge: the memory of {peer} is not a patch memory (local preset)")
         self.memory.check_merge(other)

@@ -78,8 +78,37 @@ from .search import ExactSearch, GraphSearch, cosines_with, make_search, row_max
 
 FORMAT = "ivm-patch-memory-2"
 PER_CUBE = ("born", "hits", "since", "nn_sim", "nn_idx", "pinned")  # saved beside the cubes
+MAX_CUBES = 1_000_000  # as the settings allow: a saved memory claiming more is refused before it is allocated
 NEAR_K = 8  # cubes a graph search returns for a cube's nearest other cube (itself and kept cubes left out)
 MEAN_OVER = 100.0  # a cube is the mean of at most its last ~100 frames' keys: it still follows slow changes
+
+
+def check_unpacked(data: bytes, what: str) -> None:
+    """MemoryInputError unless the .npz's entries unpack to no more than its own size (ivm stores them, it does not
+    deflate them): a deflate bomb is refused before anything is unpacked."""
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            unpacked = sum(i.file_size for i in zf.infolist())
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise MemoryInputError(f"{what}: not a valid ivm memory file ({type(e).__name__})") from None
+    if unpacked > len(data):
+        raise MemoryInputError(f"{what}: its entries unpack to {unpacked} bytes, more than the {len(data)} of the "
+                               "file (a memory is stored, not deflated)")
+
+
+def read_archive(data: bytes, what: str) -> tuple[dict, dict[str, np.ndarray]]:
+    """The metadata and arrays of a memory's .npz (no pickle, ``check_unpacked``); MemoryInputError naming what is
+    wrong."""
+    check_unpacked(data, what)
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            arrays = {k: np.array(z[k]) for k in z.files if k != "meta"}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
+        raise MemoryInputError(f"{what}: not a valid ivm memory file ({type(e).__name__})") from None
+    if not isinstance(meta, dict):
+        raise MemoryInputError(f"{what}: bad metadata (not an object)")
+    return meta, arrays
 
 
 def _csr(crow: torch.Tensor, col: torch.Tensor, val: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
@@ -438,13 +467,19 @@ class PatchMemory:
 
     @classmethod
     def from_parts(cls, meta: dict, arrays: dict[str, np.ndarray], device: str | torch.device = "cpu",
-                   what: str = "patch memory", search: str | None = None) -> PatchMemory:
+                   what: str = "patch memory", search: str | None = None, fit: bool = False) -> PatchMemory:
         """A memory from its metadata and arrays (``arrays()``), searched as ``search`` says (default: as saved);
-        MemoryInputError naming what is wrong."""
+        ``fit``: room for its cubes in use only (``LocalNovelty.from_bytes``).  MemoryInputError naming what is
+        wrong; the cubes' shape is checked before the memory is allocated."""
         try:
             if meta.get("format") != FORMAT:
                 raise ValueError(f"format {meta.get('format')!r}, expected {FORMAT!r}")
-            mem = cls(int(meta["n"]), int(meta["c"]), float(meta["read_rate"]), float(meta["write_rate"]),
+            n, c, used = int(meta["n"]), int(meta["c"]), int(meta["used"])
+            if not (fit or 2 <= n <= MAX_CUBES) or not 0 <= used <= (MAX_CUBES if fit else n):
+                raise ValueError(f"{used} cubes in use of n = {n} (at most {MAX_CUBES})")
+            if arrays["state"].shape != (used, c):
+                raise ValueError(f"cubes of shape {arrays['state'].shape} for {used} cubes of {c}")
+            mem = cls(max(used, 2) if fit else n, c, float(meta["read_rate"]), float(meta["write_rate"]),
                       float(meta["match"]), int(meta["top"]), bool(meta["tangent"]), int(meta["seed"]), device,
                       float(meta.get("familiar_after", 1.0)), bool(meta.get("group", True)),
                       float(meta.get("lead", 0.0)))
@@ -482,10 +517,5 @@ class PatchMemory:
     @classmethod
     def from_bytes(cls, data: bytes, device: str | torch.device = "cpu", what: str = "patch memory",
                    search: str | None = None) -> PatchMemory:
-        try:
-            with np.load(io.BytesIO(data), allow_pickle=False) as z:
-                meta = json.loads(bytes(z["meta"]).decode())
-                arrays = {k: np.array(z[k]) for k in z.files if k != "meta"}
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError) as e:
-            raise MemoryInputError(f"{what}: not a valid ivm patch memory ({type(e).__name__})") from None
+        meta, arrays = read_archive(data, what)
         return cls.from_parts(meta, arrays, device, what, search)
