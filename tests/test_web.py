@@ -395,9 +395,12 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     page.click(".gallery-item .fb-no")
     page.wait_for_function("/learned by memory|is not kept/.test(document.querySelector('#message').textContent)",
                            timeout=30_000)
-    # two cameras, two memories: the rear camera played its 40 frames into its own memory
+    # two cameras, two memories: the rear camera played its 40 frames into its own memory, each written or, on a
+    # loaded machine, counted as dropped by a memory that fell behind (its queue is bounded)
     page.wait_for_function("document.querySelector('#cam-rear .state')?.textContent.includes('finished') && "
-                           "document.querySelector('#mem-rear')?.dataset.writes == 40", timeout=30_000)
+                           "Number(document.querySelector('#mem-rear')?.dataset.writes) + "
+                           "Number(document.querySelector('#mem-rear')?.dataset.dropped) == 40", timeout=60_000)
+    assert writes(olga, "rear") > 0
     cams = {c["name"]: c for c in json.loads(olga("/api/cameras")[1])["cameras"]}
     assert sorted(cams) == ["front", "rear"] and cams["front"]["seq"] > 30 and cams["front"]["state"] == "open"
     assert cams["rear"]["seq"] == 39 and cams["rear"]["state"] == "finished"

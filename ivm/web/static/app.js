@@ -183,6 +183,7 @@ function showMemories(list) {
       }
     }
     el.dataset.writes = m.writes;
+    el.dataset.dropped = m.dropped;
     $("table", el).replaceChildren(row("n (cubes)", `${m.n} × ${m.shape.join("×")}`), row("writes", m.writes),
       row("cubes in use", m.cubes_in_use), row("frames", m.frames),
       row("refused / dropped", `${m.refused} / ${m.dropped}`), row("fps", fmt(m.fps, 1)),
