@@ -208,6 +208,35 @@ def test_a_peer_memory_merges_through_the_write_path_and_refuses_another_encoder
     assert "\n" not in str(e.value) and again.memory.cubes_in_use() == used
 
 
+def test_a_fresh_memory_knows_its_own_encoder_and_a_reset_drops_what_a_merge_brought(drive, tmp_path):
+    """A memory that took no frame yet checks a peer against the encoder its settings name (never adopts the
+    peer's fingerprint), and a reset returns its scales and fingerprint to its own: a poisoned merge does not
+    outlive a reset."""
+    from services.memory.local import Scale
+    from services.memory.node import MemoryNode
+    from shared.config import IvmConfig, MemorySettings
+    from shared.wire import Snapshot, encode
+    cfg = IvmConfig(input_size=SIZE)
+    node = MemoryNode(MemorySettings(name="main"), cfg, LocalNovelty.from_bytes(drive["memory_a"]).c, (10, 10),
+                      backbone=cfg.backbone)
+    peer = LocalNovelty.from_bytes(drive["memory_a"])
+    peer.scales = {cue: Scale(0.25, 0.125) for cue in peer.mems}
+    foreign = LocalNovelty.from_bytes(peer.to_bytes())
+    foreign.encoder = "0123456789abcdef"
+    for _ in range(2):  # fresh, then reset
+        assert node.memory.cubes_in_use() == 0 and node.memory.scales is None
+        with pytest.raises(MemoryInputError, match="fingerprints must match"):
+            node.merge(encode(Snapshot(), foreign.to_bytes()), "rover3")
+        assert node.memory.cubes_in_use() == 0 and node.memory.scales is None
+        reply = node.merge(encode(Snapshot(), peer.to_bytes()), "rover1")  # the same path, the right encoder
+        assert reply.state.cubes_in_use > 0 and node.memory.encoder == peer.encoder
+        assert node.memory.scales == peer.scales  # a memory with no scales of its own takes the peer's
+        kept = LocalNovelty.from_bytes(node.memory.to_bytes())  # saved and restored, the peer's stay apart
+        assert kept.scales == peer.scales and kept.own_scales is None
+        node.reset(b"")
+        assert node.memory.encoder == "" and node.memory.scales is None and node.memory.cubes_in_use() == 0
+
+
 def test_ivm_memory_merge_fetches_a_peer_memory_over_the_fleet_routers(drive, tmp_path):
     from ivm.netutil import free_port
     from services.memory.service import main as memory_main

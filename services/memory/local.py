@@ -157,6 +157,8 @@ class LocalNovelty:
         self.backbone, self.device = backbone, torch.device(device)
         self.encoder = ""  # fingerprint of the encoder whose features it holds ("" until known)
         self.scales: dict[str, Scale] | None = None  # calibrated by short-term learning; None: familiar frames
+        # what a reset returns to: the scales of short-term learning (the configuration's), never a peer's
+        self.own_scales: dict[str, Scale] | None = None
         self._pending: dict[str, deque[torch.Tensor]] = {}
         self._turns: deque[str] = deque(maxlen=64)  # the streams of the latest frames stepped
         # per stream, the unit keys of its latest frames (a patch that continues one of them is not new)
@@ -360,6 +362,7 @@ class LocalNovelty:
         if not cue_scores:
             raise MemoryInputError("calibrate: no frame scores")
         self.scales = {cue: Scale.of_normal([s[cue] for s in cue_scores]) for cue in self.mems}
+        self.own_scales = dict(self.scales)
         return self.scales
 
     def forget_stream(self, stream: str) -> None:
@@ -368,6 +371,11 @@ class LocalNovelty:
         self._recent.pop(stream, None)
 
     def reset(self, seed: int | None = None) -> None:
+        """Empty: no cubes, no pending writes or recent frames, no familiar scores or feedback; the scales back to
+        those of short-term learning (none if it did not run: what a merge brought goes too) and the encoder's
+        fingerprint unknown until the next frame or merge check sets it."""
+        self.scales = None if self.own_scales is None else dict(self.own_scales)
+        self.encoder = ""
         for m in self.mems.values():
             m.reset(seed)
         self._pending.clear()
@@ -380,7 +388,8 @@ class LocalNovelty:
 
     # ------------------------------------------------------------------ what a peer learned
     def check_merge(self, other: LocalNovelty) -> None:
-        """MemoryInputError (one line) unless ``other`` can be merged: same channels, backbone and encoder."""
+        """MemoryInputError (one line) unless ``other`` can be merged: same channels and backbone, and features of
+        this memory's encoder (its fingerprint known: a peer's never stands in for it)."""
         for cue, m in other.mems.items():
             if cue not in self.mems or m.c != self.mems[cue].c:
                 raise MemoryInputError(f"merge: the peer's {cue} memory has {m.c} channels, this one "
@@ -388,7 +397,10 @@ class LocalNovelty:
         if other.backbone and self.backbone and other.backbone != self.backbone:
             raise MemoryInputError(f"merge: the peer's memory holds backbone {other.backbone!r}, this one "
                                f"{self.backbone!r}")
-        if not other.encoder or (self.encoder and other.encoder != self.encoder):
+        if not self.encoder:
+            raise MemoryInputError("merge: refused: whose features this memory holds is not known yet (no frame of "
+                                   "its encoder taken, no fingerprint configured)")
+        if not other.encoder or other.encoder != self.encoder:
             raise MemoryInputError(f"merge: refused: the peer's memory holds features of encoder "
                                f"{other.encoder or 'unknown'}, this one of encoder {self.encoder or 'unknown'} "
                                "(the encoders' fingerprints must match)")
@@ -417,7 +429,6 @@ class LocalNovelty:
             self.familiar[cue].extend(list(other.familiar.get(cue, ())) + own)
         if self.scales is None and other.scales is not None:
             self.scales = dict(other.scales)
-        self.encoder = self.encoder or other.encoder
         self.last_write_time = time.time()
         return written
 
@@ -430,6 +441,8 @@ class LocalNovelty:
                 "writes": self._frames_written, "last_write_time": self.last_write_time,
                 "feedback": dict(self.feedback_counts),
                 "scales": None if self.scales is None else {k: [s.familiar, s.unit] for k, s in self.scales.items()},
+                "own_scales": None if self.own_scales is None else {k: [s.familiar, s.unit]
+                                                                    for k, s in self.own_scales.items()},
                 "familiar": {k: [round(v, 6) for v in h] for k, h in self.familiar.items()},
                 "recent": list(self._recent),
                 "memories": {k: m.metadata() for k, m in self.mems.items()}}
@@ -487,6 +500,10 @@ class LocalNovelty:
                     nov.mems[cue].lead = MOTION_LEAD
             if meta.get("scales"):
                 nov.scales = {k: _checked_scale(k, a, b) for k, (a, b) in meta["scales"].items()}
+            # saved before own scales were kept apart: its scales are taken as its own
+            own = meta["own_scales"] if "own_scales" in meta else meta.get("scales")
+            if own:
+                nov.own_scales = {k: _checked_scale(k, a, b) for k, (a, b) in own.items()}
             for cue, h in (meta.get("familiar") or {}).items():
                 if cue in nov.familiar:
                     h = [float(v) for v in h[-FAMILIAR_KEPT:]]

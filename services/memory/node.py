@@ -100,6 +100,7 @@ class MemoryNode:
         self.feature_shape = (channels, H, W)
         self.max_payload = (64 << 10) + 8 * channels * H * W  # one frame's features, float64 at most, and a header
         self.backbone = backbone
+        self._encoder_fp: str | None = None  # ``configured_encoder``
         self.file = Path(settings.file) if settings.file else None
         self.frames = self.refused = self.dropped = self.duplicates = 0
         self.last_seq: dict[str, int] = {}  # camera -> the highest frame taken (stepped or queued)
@@ -405,12 +406,27 @@ class MemoryNode:
         other = memory_from_bytes(body.tobytes(), self.cfg, f"merge: the memory of {peer}", search="exact", fit=True)
         if not isinstance(other, LocalNovelty):
             raise MemoryInputError(f"merge: the memory of {peer} is not a patch memory (local preset)")
+        if not self.memory.encoder:  # fresh, or reset: the configured encoder's, never the peer's
+            self.memory.encoder = self.configured_encoder()
         self.memory.check_merge(other)
         if not logged:
             self._log([(b"M", peer.encode() + b"\n" + bytes(data))])
         cubes = self.memory.merge(other)
         self._saved_writes = -1
         return MergeReply(memory=self.name, peer=peer, cubes=cubes, snapshot_bytes=len(data), state=self.state())
+
+    def configured_encoder(self) -> str:
+        """The fingerprint of the encoder the settings name (its weights' hash; computed once, ~0.5 s), so that a
+        memory that has taken no frame yet still knows whose features it may merge."""
+        if self._encoder_fp is None:
+            from services.encoder.model import encoder_from_settings
+            try:
+                enc = encoder_from_settings(self.cfg.backbone, self.cfg.weights, self.cfg.model)
+            except (OSError, ValueError, RuntimeError, KeyError) as e:
+                raise MemoryInputError(f"merge: cannot tell this memory's encoder from the settings "
+                                       f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
+            self._encoder_fp = enc.fingerprint
+        return self._encoder_fp
 
     def reset(self, data: bytes) -> MemoryState:
         req = from_json(data, ResetRequest) if data else ResetRequest()
