@@ -145,7 +145,7 @@ class ExactSearch:
             recent: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The ``k`` highest cosines (B, k) of unit keys u (B, c) with the unit cubes ``unit[:used]``, best
         first, and the cubes' indices (B, k).  ``recent``: the stream the keys come from (unused here)."""
-        return best_of(cosines_with(u, unit[:used]), k)
+        return best_of_few(cosines_with(u, unit[:used]), k)
 
     def moved(self, unit: torch.Tensor, rows: torch.Tensor) -> None:
         """Cubes ``rows`` have new contents (nothing to keep up to date)."""
@@ -252,7 +252,7 @@ class GraphSearch:
         last = self.recent.get(recent) if recent is not None else None
         if (last is not None and last["ids"].shape[1] == want and last["used"] <= used
                 and int((self.changed[:used] >= last["epoch"]).sum()) <= self.fresh_max):
-            best, j = (u @ last["keys"].T).max(1)
+            best, j = row_max(u @ last["keys"].T)
             ask = (best < REUSE) | (last["age"][j] >= REUSE_AGE)
             cand[~ask], age[~ask] = last["ids"][j[~ask]], last["age"][j[~ask]] + 1
             since = last["epoch"]
