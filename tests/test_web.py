@@ -188,6 +188,146 @@ def test_web_users_are_scrypt_hashed_in_a_0600_file_and_checked(tmp_path):
     assert exposure_warnings("10.0.0.1", True, True, ["main-board.local"]) == []
 
 
+def test_the_login_throttle_waits_longer_after_each_failure_per_key_and_forgets_on_success():
+    """The pure throttle on an injected clock: FREE_TRIES failures free, then 1 s, 2 s, 4 s ... up to MAX_WAIT_S."""
+    from ivm.web.auth import FREE_TRIES, MAX_WAIT_S, Throttle
+    now = [1000.0]
+    t = Throttle(clock=lambda: now[0], max_keys=4)
+    for _ in range(FREE_TRIES):
+        assert t.attempt("user:olga", "client:a") == 0.0  # allowed, counted as a failure at once
+    assert t.attempt("user:olga", "client:b") == pytest.approx(1.0)  # the account waits, from any client
+    assert t.attempt("user:victor", "client:a") == pytest.approx(1.0)  # the client waits, for any account
+    assert t.attempt("user:victor", "client:b") == 0.0  # neither has failed before: allowed
+    assert t.failures["user:olga"][0] == FREE_TRIES  # a refused try counted nothing
+    waits = []
+    for _ in range(12):
+        now[0] += t.wait("user:olga")
+        waits.append(round(now[0] - t.failures["user:olga"][1], 6))
+        assert t.attempt("user:olga") == 0.0
+    assert waits == [1, 2, 4, 8, 16, 32, 64, 128, 256, MAX_WAIT_S, MAX_WAIT_S, MAX_WAIT_S]
+    now[0] += MAX_WAIT_S - 0.5
+    assert t.attempt("user:olga") == pytest.approx(0.5)
+    t.succeeded("user:olga")
+    assert t.attempt("user:olga") == 0.0 and t.failures["user:olga"][0] == 1  # forgotten: a fresh start
+    assert list(t.failures) == ["client:a", "user:victor", "client:b", "user:olga"]
+    assert t.attempt("client:c") == 0.0  # a fifth key: bounded, the one tried longest ago is forgotten
+    assert list(t.failures) == ["user:victor", "client:b", "user:olga", "client:c"]
+
+
+def test_sessions_are_bounded_per_user_and_in_all_without_dropping_anyone_elses():
+    from ivm.web.auth import SESSION_S, Sessions, User
+    now = [0.0]
+    s = Sessions(clock=lambda: now[0], limit=4, per_user=2)
+    olga, victor, mallory = (User(n, n, "viewer") for n in ("olga", "victor", "mallory"))
+    v = s.open(victor)
+    o1, o2 = s.open(olga), s.open(olga)
+    assert s.user(o1) == s.user(o2) == olga and s.user(v) == victor
+    o3 = s.open(olga)  # her third: her own oldest goes
+    assert s.user(o1) is None and s.user(o2) == s.user(o3) == olga and s.user(v) == victor
+    m = s.open(mallory)
+    assert s.user(m) == mallory and len(s.by_token) == 4
+    for _ in range(10):  # full: a fourth user's logins are refused, and nobody is logged out for them
+        assert s.open(User("eve", "eve", "viewer")) is None
+    assert s.user(o2) == s.user(o3) == olga and s.user(v) == victor and s.user(m) == mallory
+    m2 = s.open(mallory)  # full, but she has one: her own oldest makes room
+    assert s.user(m2) == mallory and s.user(m) is None and len(s.by_token) == 4
+    assert s.user(o2) == s.user(o3) == olga and s.user(v) == victor
+    now[0] += SESSION_S + 1  # all expired: room again
+    assert s.open(User("eve", "eve", "viewer")) is not None and len(s.by_token) == 1
+
+
+class GateServer:
+    """ivm web's app (its routes over an unstarted service, the real gate) in a real uvicorn on a loopback port,
+    with a users file's entries, the gate's clock injected, and its password check wrapped to be observed."""
+
+    def __init__(self, users: dict[str, dict], clock) -> None:
+        import asyncio
+
+        import uvicorn
+
+        from ivm.web.auth import check_password
+        from ivm.web.service import WebService, build_app, listen_socket
+        from shared.config import DeployConfig
+        self.checks: list[str] = []  # the hashes checked, in order
+        self.hold = threading.Event()
+        self.hold.set()
+        self.entered = threading.Event()
+
+        def check(password: str, stored: str) -> bool:
+            self.checks.append(stored)
+            self.entered.set()
+            self.hold.wait(60)
+            return check_password(password, stored)
+
+        self.sock = listen_socket("127.0.0.1", 0)
+        self.base = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
+        app = build_app(WebService(DeployConfig()), users=users, clock=clock, check=check)
+        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+        self.thread = threading.Thread(target=lambda: asyncio.run(self.server.serve(sockets=[self.sock])),
+                                       daemon=True)
+        self.thread.start()
+        end = time.monotonic() + 60
+        while not self.server.started:
+            assert time.monotonic() < end and self.thread.is_alive(), "uvicorn did not start"
+            time.sleep(0.05)
+
+    def login(self, user: str, password: str) -> tuple[int, bytes, dict]:
+        req = urllib.request.Request(self.base + "/login", method="POST", headers={
+            "Origin": self.base, "Content-Type": "application/x-www-form-urlencoded"},
+            data=urllib.parse.urlencode({"user": user, "password": password}).encode())
+        try:
+            with urllib.request.build_opener(_NoRedirect).open(req, timeout=60) as r:
+                return r.status, r.read(), dict(r.headers)
+        except urllib.error.HTTPError as e:
+            return e.code, e.read(), dict(e.headers)
+
+    def close(self) -> None:
+        self.hold.set()
+        self.server.should_exit = True
+        self.thread.join(30)
+        self.sock.close()
+
+
+def test_a_real_login_is_throttled_per_account_and_client_with_the_same_work_for_unknown_users(tmp_path):
+    from ivm.web.auth import FREE_TRIES, hash_password
+    users = {"olga": {"identity": "operator", "hash": hash_password(PASSWORDS["olga"])},
+             "victor": {"identity": "viewer", "hash": hash_password(PASSWORDS["victor"])}}
+    now = [0.0]
+    srv = GateServer(users, lambda: now[0])
+    try:
+        code, _, headers = srv.login("olga", PASSWORDS["olga"])  # the positive control: the right password
+        assert code == 303 and "ivm_session=" in headers["set-cookie"]
+        for _ in range(FREE_TRIES):
+            assert srv.login("olga", "wrong-password")[0] == 401
+        checked = len(srv.checks)
+        code, body, headers = srv.login("olga", PASSWORDS["olga"])  # now even the right one waits
+        assert code == 429 and headers["retry-after"] == "1" and b"too many failed logins" in body
+        assert srv.login("victor", PASSWORDS["victor"])[0] == 429  # the same client, another account
+        assert len(srv.checks) == checked  # a throttled try checks no password
+        now[0] += 1.0
+        assert srv.login("olga", PASSWORDS["olga"])[0] == 303  # its wait over: in, and the counts forgotten
+        assert srv.login("victor", PASSWORDS["victor"])[0] == 303
+        # a name that is no user costs the same scrypt, against a hash of the same parameters
+        assert srv.login("nobody", "wrong-password")[0] == 401
+        assert srv.checks[-1] != users["olga"]["hash"]
+        assert srv.checks[-1].split("$")[:4] == users["olga"]["hash"].split("$")[:4] == ["scrypt", "16384", "8", "1"]
+        # a password check in progress holds up no page: the login waits in the pool, /login is served meanwhile
+        srv.hold.clear()
+        srv.entered.clear()
+        answer: list = []
+        waiting = threading.Thread(target=lambda: answer.append(srv.login("olga", PASSWORDS["olga"])[0]))
+        waiting.start()
+        assert srv.entered.wait(60)
+        with urllib.request.urlopen(srv.base + "/login", timeout=60) as r:
+            assert r.status == 200 and b"log in" in r.read()
+        assert answer == []  # still checking
+        srv.hold.set()
+        waiting.join(60)
+        assert answer == [303]
+    finally:
+        srv.close()
+
+
 # ---------------------------------------------------------------------------- in a real browser
 def wait_line(proc: subprocess.Popen, needle: str, what: str) -> list[str]:
     lines = []

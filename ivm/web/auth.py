@@ -9,7 +9,12 @@
 * **Login** (with a users file, always in a secure deployment): people log in at ``/login`` with a
   password checked against its scrypt hash; the session is a random token in a cookie that is
   HttpOnly, SameSite=Strict and, over TLS, Secure (``__Host-`` prefixed).  Every route but the
-  login page needs a session.
+  login page needs a session.  Guessing is throttled per account and per client address
+  (:class:`Throttle`: after ``FREE_TRIES`` failures each try waits twice as long as the last, up to
+  ``MAX_WAIT_S``; a throttled try is answered 429 without a password check).  An unknown user costs
+  the same scrypt as a known one (a dummy hash), and scrypt runs in a small thread pool, never on
+  the event loop.  Sessions are bounded per user (``SESSIONS_PER_USER``: that user's oldest goes)
+  and in all (``MAX_SESSIONS``: a new login is refused, nobody else's session is dropped).
 * **Role**: each user is mapped to an identity; an operator's may change the memory, a viewer's
   not: every state-changing request and every route of ``OPERATOR_GETS`` needs the operator role,
   unless its path is in ``VIEWER_MAY``.
@@ -21,14 +26,18 @@ the whole app.  The users file (``ivm web-user FILE NAME --identity IDENTITY``) 
 
 from __future__ import annotations
 
+import asyncio
 import base64
+import functools
 import hashlib
 import hmac
 import ipaddress
 import json
 import secrets
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import parse_qs
@@ -42,13 +51,18 @@ from shared.keys import check_name
 
 SCRYPT = {"n": 2**14, "r": 8, "p": 1}  # 16 MiB and ~50 ms a try: the cost of every password guess
 SESSION_S = 12 * 3600  # a login lasts this long
-MAX_SESSIONS = 1000  # beyond, the oldest is dropped
+MAX_SESSIONS = 1000  # beyond, a new login is refused (nobody's session is dropped for it)
+SESSIONS_PER_USER = 16  # beyond, that user's oldest session is dropped
+FREE_TRIES = 5  # failed logins of an account (or from a client address) before the waits begin
+FIRST_WAIT_S = 1.0  # the wait after the first failure beyond FREE_TRIES; each further one doubles it
+MAX_WAIT_S = 300.0  # the longest wait: a locked-out operator is back within 5 minutes
+THROTTLE_KEYS = 10_000  # accounts and addresses remembered; beyond, the one failed longest ago is forgotten
+SCRYPT_THREADS = 2  # password checks at once (16 MiB each); more wait in the pool's queue, the pages do not
 SAFE = frozenset({"GET", "HEAD", "OPTIONS"})
 # reachable without a session (the Host and Origin checks still hold)
 OPEN_PATHS = frozenset({"/login", "/static/style.css"})
 OPERATOR_GETS = ("/api/memory/{}/snapshot",)  # reads that copy out the memory: operators only
 VIEWER_MAY = ("/logout",)  # state-changing paths a viewer may use (``{}``: any one path segment)
-FAILED_LOGIN_DELAY_S = 1.0
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 
 
@@ -73,6 +87,51 @@ def check_password(password: str, stored: str) -> bool:
     except (ValueError, TypeError):
         return False
     return hmac.compare_digest(got, base64.b64decode(digest))
+
+
+@functools.cache
+def dummy_hash() -> str:
+    """A hash of a random password, with the same scrypt cost: an unknown user's login checks against it."""
+    return hash_password(secrets.token_urlsafe(16))
+
+
+class Throttle:
+    """Failed logins per key (an account, a client address); pure, its clock injected.
+
+    A try is allowed when the key's wait is over; an allowed try counts as a failure at once (so that
+    tries sent together cannot all pass before the first fails) and :meth:`succeeded` forgets the key.
+    After ``free`` failures the wait is ``first_s`` doubled for each further failure, at most ``max_s``,
+    counted from the last try.  At most ``max_keys`` keys: beyond, the one tried longest ago is forgotten.
+    """
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic, free: int = FREE_TRIES,
+                 first_s: float = FIRST_WAIT_S, max_s: float = MAX_WAIT_S, max_keys: int = THROTTLE_KEYS) -> None:
+        self.clock, self.free, self.first_s, self.max_s, self.max_keys = clock, free, first_s, max_s, max_keys
+        self.failures: OrderedDict[str, tuple[int, float]] = OrderedDict()  # key -> (failures, last try)
+
+    def wait(self, key: str) -> float:
+        """Seconds until ``key`` may try again (0: now)."""
+        n, last = self.failures.get(key, (0, 0.0))
+        if n < self.free:
+            return 0.0
+        return max(0.0, last + min(self.max_s, self.first_s * 2 ** (n - self.free)) - self.clock())
+
+    def attempt(self, *keys: str) -> float:
+        """A try for all of ``keys``: 0 and counted as a failure of each, or the longest wait (nothing counted)."""
+        wait = max(self.wait(k) for k in keys)
+        if wait > 0:
+            return wait
+        now = self.clock()
+        for k in keys:
+            self.failures[k] = (self.failures.get(k, (0, 0.0))[0] + 1, now)
+            self.failures.move_to_end(k)
+        while len(self.failures) > self.max_keys:
+            self.failures.popitem(last=False)
+        return 0.0
+
+    def succeeded(self, *keys: str) -> None:
+        for k in keys:
+            self.failures.pop(k, None)
 
 
 @dataclass(frozen=True)
@@ -157,17 +216,30 @@ def _hostname(host: str) -> str:
 
 
 class Sessions:
-    """Logged-in sessions: a random token -> (user, expiry); bounded, in memory (a restart logs everyone out)."""
+    """Logged-in sessions: a random token -> (user, expiry), in memory (a restart logs everyone out).
 
-    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
-        self.clock = clock
-        self.by_token: dict[str, tuple[User, float]] = {}
+    Bounded without taking anyone's session away: a user's ``per_user``-th login drops that user's
+    oldest session; with ``limit`` sessions open (expired ones dropped first) the login of a user who has
+    one replaces that user's oldest, anyone else's is refused."""
 
-    def open(self, user: User) -> str:
+    def __init__(self, clock: Callable[[], float] = time.monotonic, limit: int = MAX_SESSIONS,
+                 per_user: int = SESSIONS_PER_USER) -> None:
+        self.clock, self.limit, self.per_user = clock, limit, per_user
+        self.by_token: dict[str, tuple[User, float]] = {}  # in the order opened
+
+    def open(self, user: User) -> str | None:
+        """A new session's token, or None when ``limit`` sessions of others are open."""
+        now = self.clock()
+        for t in [t for t, (_, end) in self.by_token.items() if end < now]:
+            del self.by_token[t]
+        own = [t for t, (u, _) in self.by_token.items() if u.name == user.name]
+        full = len(self.by_token) >= self.limit
+        for t in own[:max(int(full), len(own) - self.per_user + 1)]:  # full: this user's own oldest makes room
+            del self.by_token[t]
+        if len(self.by_token) >= self.limit:
+            return None
         token = secrets.token_urlsafe(32)
-        if len(self.by_token) >= MAX_SESSIONS:
-            self.by_token.pop(next(iter(self.by_token)))
-        self.by_token[token] = (user, self.clock() + SESSION_S)
+        self.by_token[token] = (user, now + SESSION_S)
         return token
 
     def user(self, token: str | None) -> User | None:
@@ -196,10 +268,16 @@ class Gate:
     """The ASGI middleware in front of every route (see the module's docstring)."""
 
     def __init__(self, app: ASGIApp, *, names: set[str], tls: bool, users: dict[str, dict] | None,
-                 role_of: Callable[[str], str], login_page: Callable[[str], str]) -> None:
+                 role_of: Callable[[str], str], login_page: Callable[[str], str],
+                 clock: Callable[[], float] = time.monotonic,
+                 check: Callable[[str, str], bool] = check_password) -> None:
         self.app, self.names, self.tls, self.users = app, names, tls, users
-        self.role_of, self.login_page = role_of, login_page
-        self.sessions = Sessions()
+        self.role_of, self.login_page, self.check_password = role_of, login_page, check
+        self.sessions = Sessions(clock)
+        self.throttle = Throttle(clock)
+        self.pool = ThreadPoolExecutor(SCRYPT_THREADS, thread_name_prefix="scrypt")
+        if users is not None:
+            self.pool.submit(dummy_hash)  # made before the first login that needs it, off the event loop
         self.cookie = "__Host-ivm_session" if tls else "ivm_session"
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -261,17 +339,31 @@ class Gate:
     async def login(self, request: Request) -> Response:
         form = parse_qs((await request.body()).decode("utf-8", "replace"))
         name, password = form.get("user", [""])[0], form.get("password", [""])[0]
+        keys = (f"user:{name[:128]}", f"client:{request.client.host if request.client else ''}")
+        wait = self.throttle.attempt(*keys)
+        if wait > 0:
+            return self._login_refused(429, f"too many failed logins: try again in {wait:.0f} s",
+                                       {"Retry-After": str(max(1, round(wait)))})
         entry = (self.users or {}).get(name)
-        if entry is None or not check_password(password, entry["hash"]):
-            import asyncio
-            await asyncio.sleep(FAILED_LOGIN_DELAY_S)  # every wrong guess costs the guesser a second
-            return HTMLResponse(self.login_page("wrong user or password"), status_code=401,
-                                headers={"Cache-Control": "no-store"})
-        user = User(name, entry["identity"], self.role_of(entry["identity"]))
+        ok = await asyncio.get_running_loop().run_in_executor(self.pool, self._check, password, entry)
+        if entry is None or not ok:
+            return self._login_refused(401, "wrong user or password")
+        self.throttle.succeeded(*keys)
+        token = self.sessions.open(User(name, entry["identity"], self.role_of(entry["identity"])))
+        if token is None:
+            return self._login_refused(503, f"{self.sessions.limit} sessions are open: log in later")
         response = RedirectResponse("/", status_code=303)
-        response.set_cookie(self.cookie, self.sessions.open(user), max_age=SESSION_S, path="/", httponly=True,
+        response.set_cookie(self.cookie, token, max_age=SESSION_S, path="/", httponly=True,
                             secure=self.tls, samesite="strict")
         return response
+
+    def _check(self, password: str, entry: dict | None) -> bool:
+        """In the pool: the password against the user's hash, or, for a name that is not a user, the same work."""
+        return self.check_password(password, entry["hash"] if entry is not None else dummy_hash())
+
+    def _login_refused(self, status: int, message: str, headers: dict | None = None) -> Response:
+        return HTMLResponse(self.login_page(message), status_code=status,
+                            headers={"Cache-Control": "no-store", **(headers or {})})
 
     async def logout(self, request: Request) -> Response:
         self.sessions.close(request.cookies.get(self.cookie))

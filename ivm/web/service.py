@@ -29,6 +29,7 @@ import threading
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import zenoh
 from starlette.applications import Starlette
@@ -254,8 +255,10 @@ def _error(status: int, message: str) -> JSONResponse:
     return JSONResponse({"error": message}, status_code=status)
 
 
-def build_app(svc: WebService, tls: bool = False, users: dict[str, dict] | None = None) -> Starlette:
-    """The HTTP routes over a started (or, for tests of the routes, unstarted) service, behind the gate."""
+def build_app(svc: WebService, tls: bool = False, users: dict[str, dict] | None = None,
+              **gate: Any) -> Starlette:
+    """The HTTP routes over a started (or, for tests of the routes, unstarted) service, behind the gate
+    (``gate``: more of :class:`ivm.web.auth.Gate`'s options, e.g. its ``clock``)."""
 
     async def page(request: Request) -> Response:
         return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
@@ -360,10 +363,11 @@ def build_app(svc: WebService, tls: bool = False, users: dict[str, dict] | None 
         svc.stop.set()
 
     login = (STATIC / "login.html").read_text()
-    gate = Middleware(Gate, names=host_names(svc.deploy.web.host, svc.deploy.web.names), tls=tls, users=users,
-                      role_of=svc.role_of, login_page=lambda message: login.replace(
-                          "{robot}", html.escape(svc.deploy.robot)).replace("{message}", html.escape(message)))
-    return Starlette(routes=routes, lifespan=lifespan, middleware=[gate])
+    middleware = Middleware(Gate, names=host_names(svc.deploy.web.host, svc.deploy.web.names), tls=tls, users=users,
+                            role_of=svc.role_of, login_page=lambda message: login.replace(
+                                "{robot}", html.escape(svc.deploy.robot)).replace("{message}", html.escape(message)),
+                            **gate)
+    return Starlette(routes=routes, lifespan=lifespan, middleware=[middleware])
 
 
 def _object(body: bytes, fields: set[str] | None = None) -> dict:
