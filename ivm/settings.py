@@ -39,6 +39,7 @@ DEPLOY_ROWS: list[tuple[str, type[BaseModel], str]] = [
     ("foxglove.port", FoxgloveSettings, "port"),
     ("foxglove.backlog", FoxgloveSettings, "backlog"),
     ("foxglove.frame_width", FoxgloveSettings, "frame_width"),
+    ("foxglove.origins", FoxgloveSettings, "origins"),
     ("memories[].feedback_frames", MemorySettings, "feedback_frames"),
 ]
 
@@ -137,7 +138,8 @@ def settings_markdown() -> str:
         rows.append(f"| `{name}` | {default} | {flag} | {_cell(info.description or '')} |")
     for dotted, model, field in DEPLOY_ROWS:
         info = model.model_fields[field]
-        rows.append(f"| `{dotted}` | `{fmt(info.default)}` | deploy file | {_cell(info.description or '')} |")
+        default = fmt(info.get_default(call_default_factory=True))
+        rows.append(f"| `{dotted}` | `{default}` | deploy file | {_cell(info.description or '')} |")
     return "\n".join(rows) + "\n"
 
 

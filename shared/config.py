@@ -382,12 +382,16 @@ class FoxgloveSettings(BaseModel):
     """Foxglove: the live WebSocket server (``ivm foxglove``, ``ivm up --foxglove``) and MCAP recordings."""
 
     model_config = ConfigDict(extra="forbid")
-    host: str = Field("127.0.0.1", description="the Foxglove WebSocket server listens here (loopback by default)")
+    host: str = Field("127.0.0.1", description="the Foxglove WebSocket server listens here (loopback by default; "
+                      "a secure deployment's listens on loopback only: its clients have no login)")
     port: int = Field(8765, ge=0, le=65535, description="the Foxglove WebSocket server's port (Foxglove's default "
                       "8765; 0: any free one)")
     backlog: int = Field(64, ge=1, le=100_000, description="messages queued per Foxglove client; a slow client "
                          "loses the oldest beyond this, and slows nothing")
     frame_width: int = Field(640, ge=32, le=4096, description="ivm run --mcap: frames are recorded at most this wide")
+    origins: list[str] = Field(default_factory=lambda: ["https://app.foxglove.dev"], description="the browser "
+                               "pages (their Origin, scheme://host[:port]) that may connect to the Foxglove server; "
+                               "a client that is not a page sends no Origin and may")
 
 
 class FleetSettings(BaseModel):

@@ -126,19 +126,22 @@ def test_ivm_run_records_one_mcap_that_foxglove_and_the_mcap_reader_read(tmp_pat
 # ---------------------------------------------------------------------------- foxglove.websocket.v1, by hand
 # foxglove-sdk's server (0.30) asks for the subprotocol name "foxglove.sdk.v1" in the handshake; its messages are
 # foxglove.websocket.v1's (ws-protocol's spec: serverInfo, advertise, subscribe, binary messageData), as Foxglove
-# says of the two names (and the ROS 2 foxglove_bridge 3.x does the same)
+# says of the two names (and the ROS 2 foxglove_bridge 3.x does the same). ivm's front answers both names:
+# Lichtblick and older Foxglove Studio offer only "foxglove.websocket.v1".
 SUBPROTOCOL = "foxglove.sdk.v1"
+LEGACY = "foxglove.websocket.v1"
 MESSAGE_DATA = 0x01  # server binary opcode: uint32 subscription id, uint64 log time (ns), payload (all LE)
 
 
 class FoxgloveClient:
     """A minimal client of the foxglove.websocket.v1 messages: serverInfo, advertise, subscribe, binary messageData."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, subprotocol: str = SUBPROTOCOL, origin: str | None = None) -> None:
         from websockets.sync.client import connect
         self.stack = contextlib.ExitStack()
-        self.ws = self.stack.enter_context(connect(url, subprotocols=[SUBPROTOCOL], open_timeout=20, max_size=None))
-        assert self.ws.subprotocol == SUBPROTOCOL
+        self.ws = self.stack.enter_context(connect(url, subprotocols=[subprotocol], open_timeout=20, max_size=None,
+                                                   origin=origin, proxy=None))
+        assert self.ws.subprotocol == subprotocol
         self.info: dict = {}
         self.channels: dict[str, dict] = {}  # topic -> advertised channel
         self.subs: dict[int, str] = {}  # subscription id -> topic
@@ -211,15 +214,16 @@ def stalled_client(port: int, channel_ids: list[int]) -> socket.socket:
 
 @pytest.fixture(scope="module")
 def foxglove_up(tmp_path_factory, bikes):
-    """``ivm up --foxglove --mcap`` on the clip in a loop (previews 640 px, as fast as they come)."""
+    """``ivm up --foxglove --mcap`` on the clip in a loop (previews 640 px, as fast as they come); browser pages of
+    ``http://127.0.0.1:<page_port>`` may connect (and Foxglove's app), others not."""
     tmp = tmp_path_factory.mktemp("fox")
-    port, fport = free_port(), free_port()
+    port, fport, page_port = free_port(), free_port(), free_port()
     robot = f"fox{os.getpid()}"
     cfg = {"robot": robot, "hub": None, "router": [f"tcp/127.0.0.1:{port}"],
            "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]},
            "cameras": [{"name": "front", "source": str(bikes), "loop": True}],
            "settings": {"input_size": 160}, "web": {"preview_fps": 30, "preview_width": 640},
-           "foxglove": {"backlog": 8}}
+           "foxglove": {"backlog": 8, "origins": ["https://app.foxglove.dev", f"http://127.0.0.1:{page_port}"]}}
     (tmp / "up.yaml").write_text(yaml.safe_dump(cfg))
     env = clean_env()
     mcap = tmp / "up.mcap"
@@ -239,7 +243,7 @@ def foxglove_up(tmp_path_factory, bikes):
                                      lambda s: scores.__setitem__(*(lambda m: (m.seq, m.score))(
                                          from_json(s.payload.to_bytes(), Score))))
     state = {"up": up, "url": f"ws://127.0.0.1:{fport}", "port": fport, "mcap": mcap, "scores": scores,
-             "run": tmp / "run"}
+             "run": tmp / "run", "page_port": page_port}
     try:
         yield state
     finally:
@@ -284,6 +288,144 @@ def test_a_foxglove_client_sees_every_channel_and_decodes_the_messages(foxglove_
     heat = cv2.imdecode(np.frombuffer(compressed_image(by["/ivm/front/novelty"][-1][1])[2], np.uint8),
                         cv2.IMREAD_COLOR)
     assert heat.shape == (272, 640, 3)
+
+
+def test_a_client_offering_only_foxglove_websocket_v1_gets_the_same_channels_and_messages(foxglove_up):
+    """What Lichtblick and older Foxglove Studio offer: the subprotocol name foxglove.websocket.v1 alone."""
+    sdk, legacy = FoxgloveClient(foxglove_up["url"]), FoxgloveClient(foxglove_up["url"], LEGACY)
+    try:
+        sdk.wait_channels(TOPICS)
+        legacy.wait_channels(TOPICS)
+        assert legacy.info["name"] == sdk.info["name"]
+        assert legacy.channels == sdk.channels  # the same channels: ids, schemas, encodings
+        legacy.subscribe(["/ivm/front/score", "/ivm/front/image"])
+        got = legacy.collect(30.0, until_bytes=1)
+        while not {"/ivm/front/score", "/ivm/front/image"} <= {t for t, _, _ in got}:
+            more = legacy.collect(30.0, until_bytes=1)
+            assert more, f"nothing more after {[t for t, _, _ in got]}"
+            got += more
+    finally:
+        sdk.close()
+        legacy.close()
+    scores = [json.loads(d) for t, _, d in got if t == "/ivm/front/score"]
+    assert all(s["decision"] in (0, 1) for s in scores)
+    assert all(s["score"] == pytest.approx(foxglove_up["scores"][s["seq"]], abs=1e-9) for s in scores
+               if s["seq"] in foxglove_up["scores"])
+    lt, d = next((lt, d) for t, lt, d in got if t == "/ivm/front/image")
+    stamp, frame_id, data, fmt = compressed_image(d)
+    assert (stamp, frame_id, fmt) == (lt, "front", "jpeg")
+    assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR).shape == (272, 640, 3)
+
+
+def handshake(url: str, **kwargs) -> tuple[int, str]:
+    """(HTTP status, body) of a WebSocket handshake the server refused; AssertionError if it accepted it."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+    try:
+        with connect(url, open_timeout=20, proxy=None, **kwargs):
+            pass
+    except InvalidStatus as e:
+        return e.response.status_code, e.response.body.decode()
+    raise AssertionError(f"accepted: {kwargs}")
+
+
+def test_a_page_of_another_origin_or_a_foreign_subprotocol_is_refused_in_one_logged_line(foxglove_up):
+    url, log = foxglove_up["url"], foxglove_up["run"] / "foxglove.log"
+    # the positive controls on the same path: no Origin (an app, not a page), and an allowed page's Origin
+    for origin in (None, "https://app.foxglove.dev", f"http://127.0.0.1:{foxglove_up['page_port']}"):
+        c = FoxgloveClient(url, LEGACY, origin=origin)
+        c.wait_channels(TOPICS[:1])
+        c.close()
+    before = log.read_text().count("refused a client")
+    assert before == 0  # the controls were not refused
+    status, body = handshake(url, subprotocols=[LEGACY], origin="http://attacker.example")
+    assert status == 403 and "Origin 'http://attacker.example' is not allowed" in body
+    status, body = handshake(url, subprotocols=["foxglove.websocket.v2"])
+    assert status == 400 and "foxglove.websocket.v2" in body and LEGACY in body
+    status, body = handshake(url)  # no subprotocol at all
+    assert status == 400 and "subprotocols offered: none" in body
+    def refusals() -> list[str]:
+        return [x for x in log.read_text().splitlines() if "refused a client" in x]
+    wait_for(lambda: len(refusals()) >= before + 3, 30, "three refusals logged", (foxglove_up["up"],))
+    new = refusals()[before:]
+    assert len(new) == 3  # one line each
+    assert "HTTP 403" in new[0] and "attacker.example" in new[0] and "foxglove.origins" in new[0]
+    assert "HTTP 400" in new[1] and "foxglove.websocket.v2" in new[1] and "HTTP 400" in new[2]
+    # the SDK's own server behind the front: on loopback, and only over TLS with a certificate nobody else trusts
+    sdk_port = int(log.read_text().split("wss://127.0.0.1:")[1].split(",")[0].split(")")[0])
+    import ssl
+
+    from websockets.sync.client import connect
+    with pytest.raises(ssl.SSLCertVerificationError):
+        connect(f"wss://127.0.0.1:{sdk_port}", subprotocols=[SUBPROTOCOL], open_timeout=20, proxy=None)
+    with pytest.raises(Exception) as plain:  # noqa: PT011 - a TLS server answers a plain request with no handshake
+        connect(f"ws://127.0.0.1:{sdk_port}", subprotocols=[SUBPROTOCOL], open_timeout=20, proxy=None)
+    assert "101" not in str(plain.value)
+    c = FoxgloveClient(url)  # and the front still serves
+    c.wait_channels(TOPICS)
+    c.close()
+    assert foxglove_up["up"].poll() is None
+
+
+PAGE = "<!doctype html><title>a page</title><link rel=icon href='data:,'><p>a page</p>"
+OPEN_SOCKET = """url => new Promise(done => {
+    const ws = new WebSocket(url, ["foxglove.websocket.v1"]);
+    ws.onmessage = e => { done(["message", JSON.parse(e.data).op]); ws.close(); };
+    ws.onerror = () => done(["error"]);
+})"""
+
+
+def test_a_browser_page_of_another_site_cannot_read_the_cameras(foxglove_up, browser, tmp_path):
+    """What the red team did, in Chromium: a page of another origin opens the Foxglove WebSocket. The allowed page's
+    (the same server, 127.0.0.1 and the port foxglove.origins names) gets the server's messages; the other's not."""
+    import functools
+    import threading
+    from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+    (tmp_path / "index.html").write_text(PAGE)
+    server = ThreadingHTTPServer(("127.0.0.1", foxglove_up["page_port"]),
+                                 functools.partial(SimpleHTTPRequestHandler, directory=str(tmp_path)))
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    context = browser.new_context()
+    try:
+        page = context.new_page()
+        page.goto(f"http://127.0.0.1:{foxglove_up['page_port']}/")
+        assert page.evaluate(OPEN_SOCKET, foxglove_up["url"]) == ["message", "serverInfo"]  # the positive control
+        page.goto(f"http://attacker.example:{foxglove_up['page_port']}/")
+        assert page.inner_text("body") == "a page"  # the same page, of another origin
+        assert page.evaluate(OPEN_SOCKET, foxglove_up["url"]) == ["error"]
+        page.goto(f"http://127.0.0.1:{foxglove_up['page_port']}/")
+        assert page.evaluate(OPEN_SOCKET, foxglove_up["url"]) == ["message", "serverInfo"]  # nothing broken
+    finally:
+        context.close()
+        server.shutdown()
+        server.server_close()
+    log = (foxglove_up["run"] / "foxglove.log").read_text()
+    assert f"Origin 'http://attacker.example:{foxglove_up['page_port']}' is not allowed" in log
+
+
+def test_the_handshake_policy_and_the_exposure_checks():
+    from ivm.foxglove.front import choose_subprotocol, handshake_refusal
+    from ivm.foxglove.service import check_exposure
+    from shared.config import DeployConfig
+    ok = ["https://app.foxglove.dev"]
+    assert handshake_refusal(None, [LEGACY], ok) is None and handshake_refusal(ok[0], [SUBPROTOCOL], ok) is None
+    assert handshake_refusal("https://app.foxglove.dev.evil.example", [LEGACY], ok)[0] == 403
+    assert handshake_refusal("null", [LEGACY], ok)[0] == 403  # a sandboxed frame of any site says null
+    assert handshake_refusal(None, ["x", "y"], ok) == (400, "subprotocols offered: x, y; this server speaks "
+                                                           "foxglove.sdk.v1 or foxglove.websocket.v1")
+    assert choose_subprotocol([LEGACY, SUBPROTOCOL]) == SUBPROTOCOL and choose_subprotocol([LEGACY]) == LEGACY
+    from ivm.foxglove.front import Outbox
+    box = Outbox(backlog=2)
+    data = [b"\x01" + bytes([i]) for i in range(4)]
+    assert box.put('{"op":"advertise"}') and box.put(data[0]) and box.put(data[1]) and box.put(data[2])
+    assert box.put(b"\x02time")  # binary, but not message data: kept
+    assert box.dropped == 1 and [box.get() for _ in range(4)] == ['{"op":"advertise"}', data[1], data[2], b"\x02time"]
+    assert box.get() is None and box.data == 0
+    assert box.put("a") and box.put("b") and not box.put("c")  # a third control message waiting: disconnect
+    assert check_exposure(DeployConfig()) == []
+    [loud] = check_exposure(DeployConfig(foxglove={"host": "0.0.0.0"}))
+    assert loud.startswith("WARNING: listening on 0.0.0.0, beyond loopback, over plain WebSocket (ws://) with no "
+                           "login: anyone on the network reads the cameras; use foxglove.host: 127.0.0.1")
 
 
 def test_a_stalled_client_loses_messages_and_slows_nobody(foxglove_up):

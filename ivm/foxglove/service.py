@@ -8,10 +8,14 @@ pipeline) and ``memory/*/state`` (polled every ``POLL_S``; the first poll is eac
 ``start``, the one when it stops its ``end``).  The channels are ``channels.py``'s, one set per
 camera, advertised for the configured cameras before their first frame.
 
-Outputs: the Foxglove WebSocket server (foxglove-sdk, protocol foxglove.websocket.v1) on
-``foxglove.host:port``, each client with its own queue of ``foxglove.backlog`` messages (a slow
-client loses the oldest, and slows nothing); and/or one MCAP file (``--mcap FILE``, written as
-``FILE.part`` and renamed when it is complete, at stop).
+Outputs: the Foxglove WebSocket server on ``foxglove.host:port`` (:mod:`ivm.foxglove.front`: the
+subprotocols ``foxglove.sdk.v1`` and ``foxglove.websocket.v1``, the ``Origin`` checked against
+``foxglove.origins``, in front of foxglove-sdk's server on loopback), each client with its own
+queue of ``foxglove.backlog`` messages (a slow client loses the oldest, and slows nothing); and/or
+one MCAP file (``--mcap FILE``, written as ``FILE.part`` and renamed when it is complete, at stop).
+
+Its clients have no login: in a secure deployment it listens on loopback only (reach it through an
+SSH tunnel) and refuses to start on another address; a plain one beyond loopback logs a WARNING.
 """
 
 from __future__ import annotations
@@ -29,7 +33,9 @@ from shared.transport import RemoteError, StopFlag, get, instance_id, log
 from shared.wire import Event, MemoryState, Preview, Score, WireError, decode, from_json
 
 from ..remote import client_session
+from ..web.auth import is_loopback, plain_exposure
 from .channels import Recorder, open_mcap
+from .front import Front, throwaway_tls
 
 SERVICE = "foxglove"
 PREVIEW_RING = 8
@@ -158,11 +164,46 @@ class FoxgloveService:
             self.stop.wait(POLL_S)
 
 
+def check_exposure(deploy: DeployConfig) -> list[str]:
+    """The Foxglove server's address checked before it listens: ValueError in one line for a secure
+    deployment's beyond loopback (its clients have no login); the WARNING lines of a plain one's."""
+    host = deploy.foxglove.host
+    if is_loopback(host):
+        return []
+    tunnel = f"ssh -L {deploy.foxglove.port or 8765}:127.0.0.1:{deploy.foxglove.port or 8765} ROBOT"
+    if deploy.security is not None:
+        raise ValueError(f"foxglove.host {host}: in a secure deployment the Foxglove server listens on loopback only "
+                         f"(its clients have no login and no TLS): keep 127.0.0.1 and reach it through `{tunnel}`")
+    return [plain_exposure(host, "WebSocket (ws://)", False, False,
+                           f"use foxglove.host: 127.0.0.1 and `{tunnel}`, or a secure deployment")]
+
+
+def start_server(deploy: DeployConfig, context: foxglove.Context) -> tuple[foxglove.WebSocketServer, Front]:
+    """foxglove-sdk's server on loopback (wss, a certificate of this run only) and the front on
+    ``foxglove.host:port``; RuntimeError in one line if either cannot listen."""
+    fx = deploy.foxglove
+    cert, key = throwaway_tls()
+    try:
+        server = foxglove.start_server(name=f"ivm {deploy.robot}", host="127.0.0.1", port=0, context=context,
+                                       message_backlog_size=fx.backlog, tls_cert=cert, tls_key=key)
+    except Exception as e:  # noqa: BLE001 - the SDK raises its own error types
+        raise RuntimeError(f"Foxglove server: foxglove-sdk's server cannot start ({e})") from None
+    front = Front(fx.host, fx.port, server.port, cert, fx.origins, lambda line: log(SERVICE, line), fx.backlog)
+    try:
+        front.start()
+    except OSError as e:
+        server.stop()
+        front.stop()
+        raise RuntimeError(f"Foxglove server: cannot listen on {fx.host}:{fx.port} ({e.strerror or e})") from None
+    return server, front
+
+
 def main(deploy: DeployConfig, mcap: str | None = None, serve: bool = True, identity: str | None = None,
          stop: StopFlag | None = None) -> None:
     """Serve (and/or record) until SIGTERM/SIGINT."""
     if not serve and not mcap:
         raise ValueError("nothing to do (--no-server and no --mcap FILE)")
+    warnings = check_exposure(deploy) if serve else []
     stop = StopFlag.given(stop)
     fx = deploy.foxglove
     context = foxglove.Context()
@@ -175,23 +216,26 @@ def main(deploy: DeployConfig, mcap: str | None = None, serve: bool = True, iden
             part.replace(kept)
             log(SERVICE, f"{part} of a recorder that stopped without closing it: kept as {kept}")
         writer = open_mcap(part, context)
-    server = None
+    server = front = None
     svc = FoxgloveService(deploy, context, identity)
     try:
         if serve:
-            try:
-                server = foxglove.start_server(name=f"ivm {deploy.robot}", host=fx.host, port=fx.port,
-                                               context=context, message_backlog_size=fx.backlog)
-            except Exception as e:  # noqa: BLE001 - the SDK raises its own error types
-                raise RuntimeError(f"Foxglove server: cannot listen on {fx.host}:{fx.port} ({e})") from None
+            server, front = start_server(deploy, context)
         svc.start()
-        where = ([f"ws://{fx.host}:{server.port}"] if server is not None else []) + ([f"MCAP {mcap}"] if mcap else [])
+        where = ([f"ws://{fx.host}:{front.port_bound}"] if front is not None else []) + (
+            [f"MCAP {mcap}"] if mcap else [])
         log(SERVICE, f"{' and '.join(where)} (robot {deploy.robot}): /ivm/<camera>/image, novelty, score, event, "
-                     f"/ivm/memory/<name>/state; from {svc.keys.score()}, {svc.keys.preview()}, {svc.keys.event()}")
+                     f"/ivm/memory/<name>/state; from {svc.keys.score()}, {svc.keys.preview()}, {svc.keys.event()}"
+                     + (f"; browser pages of {', '.join(fx.origins) or 'no origin'} (foxglove-sdk's server behind, "
+                        f"on wss://127.0.0.1:{server.port}, a certificate of this run)" if front is not None else ""))
+        for line in warnings:
+            log(SERVICE, line)
         while not stop.wait(0.5):
             pass
     finally:
         svc.close()
+        if front is not None:
+            front.stop()
         if server is not None:
             server.stop()
         if writer is not None:

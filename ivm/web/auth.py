@@ -191,12 +191,19 @@ def exposure_warnings(host: str, tls: bool, login: bool, names: Iterable[str]) -
         return []
     out = []
     if not tls:
-        out.append(f"WARNING: listening on {host}, beyond loopback, over plain HTTP" + ("" if login else
-                   " with no login") + ": anyone on the network reads the cameras" + ("" if login else
-                   " and may reset the memory") + "; use a secure deployment (HTTPS, login) or web.host: 127.0.0.1")
+        out.append(plain_exposure(host, "HTTP", login, True,
+                                  "use a secure deployment (HTTPS, login) or web.host: 127.0.0.1"))
     if not list(names):
         out.append("WARNING: web.names is empty: only requests to a loopback name are served")
     return out
+
+
+def plain_exposure(host: str, protocol: str, login: bool, controls: bool, fix: str) -> str:
+    """The loud line of a server listening on ``host`` beyond loopback over plain ``protocol`` (the web view's,
+    the Foxglove server's); ``controls``: whether its clients may change the memory."""
+    return (f"WARNING: listening on {host}, beyond loopback, over plain {protocol}" + ("" if login else " with no "
+            "login") + ": anyone on the network reads the cameras" + ("" if login or not controls else " and may "
+            "reset the memory") + f"; {fix}")
 
 
 def host_names(bound: str, names: Iterable[str]) -> set[str]:
