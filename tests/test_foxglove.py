@@ -428,6 +428,23 @@ def test_the_handshake_policy_and_the_exposure_checks():
                            "login: anyone on the network reads the cameras; use foxglove.host: 127.0.0.1")
 
 
+def test_a_plain_server_beyond_loopback_says_so_loudly():
+    """The web view's WARNING, for the Foxglove server listening on every interface of a plain deployment."""
+    fx = subprocess.Popen([*IVM, "foxglove", "--host", "0.0.0.0", "--port", "0"], env=clean_env(),
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        for line in fx.stdout:
+            lines.append(line)
+            if "ws://0.0.0.0:" in line:
+                break
+    finally:
+        fx.send_signal(signal.SIGINT)
+        fx.communicate(timeout=60)
+    assert fx.returncode == 0 and "ws://0.0.0.0:" in lines[-1], lines
+    assert "WARNING: listening on 0.0.0.0, beyond loopback, over plain WebSocket (ws://) with no login" in lines[-2]
+
+
 def test_a_stalled_client_loses_messages_and_slows_nobody(foxglove_up):
     fast = FoxgloveClient(foxglove_up["url"])
     try:

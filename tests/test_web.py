@@ -713,6 +713,11 @@ def test_foxglove_serves_a_secure_deployment_as_a_viewer(web):
     finally:
         c.close()
     assert sum(t == "/ivm/front/score" for t, _, _ in got) > 10 and any(t == "/ivm/front/image" for t, _, _ in got)
+    # its clients have no login: beyond loopback it refuses to start, in one line (the one above, on loopback, runs)
+    out = ivm("foxglove", "-c", str(web["cfg"]), "--host", "0.0.0.0", "--port", "0", timeout=120)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert "foxglove.host 0.0.0.0: in a secure deployment the Foxglove server listens on loopback only" in out.stderr
+    assert "ssh -L" in out.stderr
 
 
 def test_bad_requests_get_one_line_errors_and_the_server_keeps_serving(web):

@@ -221,6 +221,8 @@ def main(deploy: DeployConfig, mcap: str | None = None, serve: bool = True, iden
     try:
         if serve:
             server, front = start_server(deploy, context)
+            for line in warnings:  # before the line that says where it listens, which is waited for
+                log(SERVICE, line)
         svc.start()
         where = ([f"ws://{fx.host}:{front.port_bound}"] if front is not None else []) + (
             [f"MCAP {mcap}"] if mcap else [])
@@ -228,8 +230,6 @@ def main(deploy: DeployConfig, mcap: str | None = None, serve: bool = True, iden
                      f"/ivm/memory/<name>/state; from {svc.keys.score()}, {svc.keys.preview()}, {svc.keys.event()}"
                      + (f"; browser pages of {', '.join(fx.origins) or 'no origin'} (foxglove-sdk's server behind, "
                         f"on wss://127.0.0.1:{server.port}, a certificate of this run)" if front is not None else ""))
-        for line in warnings:
-            log(SERVICE, line)
         while not stop.wait(0.5):
             pass
     finally:
