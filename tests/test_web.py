@@ -190,7 +190,7 @@ def test_web_users_are_scrypt_hashed_in_a_0600_file_and_checked(tmp_path):
 
 def test_the_login_throttle_waits_longer_after_each_failure_per_key_and_forgets_on_success():
     """The pure throttle on an injected clock: FREE_TRIES failures free, then 1 s, 2 s, 4 s ... up to MAX_WAIT_S."""
-    from ivm.web.auth import FREE_TRIES, MAX_WAIT_S, Throttle
+    from ivm.web.auth import FORGET_S, FREE_TRIES, MAX_WAIT_S, Throttle
     now = [1000.0]
     t = Throttle(clock=lambda: now[0], max_keys=4)
     for _ in range(FREE_TRIES):
@@ -212,6 +212,13 @@ def test_the_login_throttle_waits_longer_after_each_failure_per_key_and_forgets_
     assert list(t.failures) == ["client:a", "user:victor", "client:b", "user:olga"]
     assert t.attempt("client:c") == 0.0  # a fifth key: bounded, the one tried longest ago is forgotten
     assert list(t.failures) == ["user:victor", "client:b", "user:olga", "client:c"]
+    for _ in range(FREE_TRIES - 1):
+        t.attempt("client:c")
+    assert t.wait("client:c") == pytest.approx(1.0) and t.failures["client:c"][0] == FREE_TRIES
+    now[0] += FORGET_S - 1
+    assert t.attempt("client:c") == 0.0 and t.failures["client:c"][0] == FREE_TRIES + 1  # not forgotten yet
+    now[0] += FORGET_S
+    assert t.wait("client:c") == 0.0 and "client:c" not in t.failures  # an hour without a try: afresh
 
 
 def test_sessions_are_bounded_per_user_and_in_all_without_dropping_anyone_elses():

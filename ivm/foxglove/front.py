@@ -182,7 +182,7 @@ class Front:
             upstream = await connect(f"wss://127.0.0.1:{self.upstream_port}/", ssl=self.upstream_tls,
                                      subprotocols=[UPSTREAM], max_size=None, ping_interval=None, compression=None,
                                      open_timeout=10, proxy=None)
-        except (OSError, TimeoutError, Exception) as e:  # noqa: BLE001 - the SDK's server is gone or refuses
+        except Exception as e:  # noqa: BLE001 - the SDK's server is gone or refuses (OSError, a timeout, ...)
             self.log(f"a client at {client.remote_address[0]}: the SDK's server did not answer "
                      f"({type(e).__name__}: {e}); closing it")
             await client.close(1011, "the server is not ready")

@@ -56,6 +56,7 @@ SESSIONS_PER_USER = 16  # beyond, that user's oldest session is dropped
 FREE_TRIES = 5  # failed logins of an account (or from a client address) before the waits begin
 FIRST_WAIT_S = 1.0  # the wait after the first failure beyond FREE_TRIES; each further one doubles it
 MAX_WAIT_S = 300.0  # the longest wait: a locked-out operator is back within 5 minutes
+FORGET_S = 3600.0  # a key with no try for this long starts afresh
 THROTTLE_KEYS = 10_000  # accounts and addresses remembered; beyond, the one failed longest ago is forgotten
 SCRYPT_THREADS = 2  # password checks at once (16 MiB each); more wait in the pool's queue, the pages do not
 SAFE = frozenset({"GET", "HEAD", "OPTIONS"})
@@ -101,17 +102,23 @@ class Throttle:
     A try is allowed when the key's wait is over; an allowed try counts as a failure at once (so that
     tries sent together cannot all pass before the first fails) and :meth:`succeeded` forgets the key.
     After ``free`` failures the wait is ``first_s`` doubled for each further failure, at most ``max_s``,
-    counted from the last try.  At most ``max_keys`` keys: beyond, the one tried longest ago is forgotten.
+    counted from the last try; a key not tried for ``forget_s`` starts afresh.  At most ``max_keys`` keys:
+    beyond, the one tried longest ago is forgotten.
     """
 
     def __init__(self, clock: Callable[[], float] = time.monotonic, free: int = FREE_TRIES,
-                 first_s: float = FIRST_WAIT_S, max_s: float = MAX_WAIT_S, max_keys: int = THROTTLE_KEYS) -> None:
+                 first_s: float = FIRST_WAIT_S, max_s: float = MAX_WAIT_S, max_keys: int = THROTTLE_KEYS,
+                 forget_s: float = FORGET_S) -> None:
         self.clock, self.free, self.first_s, self.max_s, self.max_keys = clock, free, first_s, max_s, max_keys
+        self.forget_s = forget_s
         self.failures: OrderedDict[str, tuple[int, float]] = OrderedDict()  # key -> (failures, last try)
 
     def wait(self, key: str) -> float:
         """Seconds until ``key`` may try again (0: now)."""
         n, last = self.failures.get(key, (0, 0.0))
+        if n and self.clock() - last >= self.forget_s:
+            del self.failures[key]
+            return 0.0
         if n < self.free:
             return 0.0
         return max(0.0, last + min(self.max_s, self.first_s * 2 ** (n - self.free)) - self.clock())
