@@ -122,18 +122,51 @@ def certs(tmp_path_factory) -> dict[str, Path]:
     return {"ours": tmp / "ours", "theirs": tmp / "theirs"}
 
 
+def in_ci() -> bool:
+    """CI=true (``.ci/run`` sets it): every prerequisite of the suite is installed, none may be missing."""
+    return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
+
+
+def require(reason: str | None, what: str) -> None:
+    """Nothing when ``reason`` is None; else skip with it (reported by ``-rs``), or fail under CI: a test that
+    cannot run there is a set-up that broke, not a pass."""
+    if reason is None:
+        return
+    if in_ci():
+        pytest.fail(f"{what}: {reason} (CI=true: the set-up must provide it)")
+    pytest.skip(f"{what}: {reason}")
+
+
+def apt_install(package: str, present: Callable[[], bool]) -> None:
+    """Install a Debian package where ``present()`` says it is missing (the test set-up of a fresh machine, as
+    root); fails with apt's last words when it cannot."""
+    if present():
+        return
+    if os.geteuid() != 0 or not shutil.which("apt-get"):
+        pytest.fail(f"{package} is missing: install it (apt-get install {package})")
+    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+    if subprocess.run(["apt-get", "install", "-y", package], env=env, capture_output=True).returncode:
+        subprocess.run(["apt-get", "update"], env=env, capture_output=True)
+        out = subprocess.run(["apt-get", "install", "-y", package], env=env, capture_output=True, text=True)
+        assert out.returncode == 0, f"apt-get install {package} failed: {out.stderr[-500:]}"
+
+
 @pytest.fixture(scope="session")
 def chromium() -> Path:
     """Debian's chromium; installed with apt where missing (the test set-up of a fresh machine)."""
-    if not CHROMIUM.exists():
-        if os.geteuid() != 0 or not shutil.which("apt-get"):
-            pytest.fail(f"{CHROMIUM} is missing: install Debian's chromium (apt-get install chromium)")
-        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-        if subprocess.run(["apt-get", "install", "-y", "chromium"], env=env, capture_output=True).returncode:
-            subprocess.run(["apt-get", "update"], env=env, capture_output=True)
-            out = subprocess.run(["apt-get", "install", "-y", "chromium"], env=env, capture_output=True, text=True)
-            assert out.returncode == 0, f"apt-get install chromium failed: {out.stderr[-500:]}"
+    apt_install("chromium", CHROMIUM.exists)
     return CHROMIUM
+
+
+@pytest.fixture(scope="session")
+def netns() -> None:
+    """Network namespaces for the boards and fleet tests: iproute2 (``ip``, ``tc``) installed with apt where
+    missing, as chromium is; then a probe namespace made and removed.  Skips with the reason where namespaces
+    cannot be made (not root), fails under CI."""
+    from ivm.boards import unavailable
+    if os.geteuid() == 0:
+        apt_install("iproute2", lambda: bool(shutil.which("ip") and shutil.which("tc")))
+    require(unavailable(), "network namespaces")
 
 
 @pytest.fixture(scope="module")

@@ -21,14 +21,13 @@ import numpy as np
 import pytest
 import torch
 
-from ivm.boards import ROOT, Boards, board_configs, unavailable
+from ivm.boards import ROOT, Boards, board_configs
 from services.encoder.cameras import CameraReader, LatestSlot
 from services.memory.node import DuplicateFrame, MemoryNode
 from shared.config import IvmConfig, MemorySettings
 from shared.wire import Features, MemoryState
 from tests.conftest import wait_for
 
-REASON = unavailable()
 RECONNECT = 2.0  # seconds: every service is back this soon after the link or the router
 CUT = 10.0  # seconds the camera board's link is down
 LIVE_STRIDE, LIVE_LIMIT = 5, 160  # the live camera: 5 fps of the 25 fps clip, until its frame 800 (32 s)
@@ -145,9 +144,7 @@ class Observer:
 
 
 @pytest.fixture(scope="module")
-def robot(tmp_path_factory, bikes):
-    if REASON:
-        pytest.skip(f"boards as network namespaces: {REASON}")
+def robot(tmp_path_factory, bikes, netns):
     tmp = tmp_path_factory.mktemp("boards")
     boards = Boards(2)
     try:

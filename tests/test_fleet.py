@@ -12,7 +12,6 @@ once, in order.  The robots' drives are one real scoring run of bikes.mp4 replay
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 import threading
@@ -24,7 +23,7 @@ import numpy as np
 import pytest
 import torch
 
-from ivm.boards import FLEET_NET, FLEET_PREFIX, ROOT, Boards, unavailable
+from ivm.boards import FLEET_NET, FLEET_PREFIX, ROOT, Boards
 from services.fleet.events import Pictures, bounded_jpeg, event_of
 from services.fleet.outbox import Outbox
 from services.fleet.store import FleetStore
@@ -351,7 +350,6 @@ def test_an_uplink_that_was_down_sends_what_the_scorer_flagged_meanwhile(drive, 
 
 
 # ---------------------------------------------------------------------------- the fleet as network namespaces
-REASON = unavailable() or (None if shutil.which("tc") else "tc (iproute2) is missing: no link to limit")
 ROBOTS, KBIT = 3, 1000
 PLAY, CUT = 55.0, 30.0  # seconds each robot drives (the faults below take ~40); seconds robot 1's link is cut
 
@@ -390,8 +388,7 @@ def _stored(store: Path, robot: str) -> list[FleetEvent]:
     return [FleetEvent.model_validate_json(x) for x in path.read_text().splitlines()] if path.exists() else []
 
 
-@pytest.mark.skipif(REASON is not None, reason=f"a fleet as network namespaces: {REASON}")
-def test_a_fleet_over_thin_links_that_drop_delivers_every_event_once_in_order(drive, bikes, tmp_path):
+def test_a_fleet_over_thin_links_that_drop_delivers_every_event_once_in_order(drive, bikes, tmp_path, netns):
     from ivm.services_cli import fleet_files
     folder = _drive_folder(drive, bikes, tmp_path / "drive")
     net = Boards(ROBOTS, FLEET_PREFIX, FLEET_NET, ("base", "robot"))

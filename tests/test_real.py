@@ -133,6 +133,9 @@ def test_ivm_up_on_cuda_scores_as_the_cpu_does(tmp_path, bikes):
     up = subprocess.run([sys.executable, "-m", "ivm", "up", "-c", str(tmp_path / "gpu.yaml"), "--exit-when-done",
                          "--run-dir", str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
     assert up.returncode == 0, up.stderr[-2000:]
+    logs = {p.stem: p.read_text() for p in (tmp_path / "run").glob("*.log")}
+    # the services say where they run: a --device ignored somewhere would compare the CPU with itself
+    assert all(" on cuda" in logs.get(service, "") for service in ("encoder", "memory")), logs
     run_ivm("run", str(clip), "--out", str(tmp_path / "cpu"), "--device", "cpu")
     gpu = np.loadtxt(tmp_path / "gpu" / "front.txt", usecols=1)
     cpu = np.loadtxt(tmp_path / "cpu" / "results.txt", usecols=1)
