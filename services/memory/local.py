@@ -60,6 +60,21 @@ MOTION_MATCH = 0.98
 
 
 MAX_NOVELTY = 2.0  # 1 - cosine: no novelty, pooled or not, is outside [0, 2]
+# The score scale.  A cell's novelty on the cues' scales (0: what familiar frames score, 1: beyond normal) is kept as
+# it is up to SCORE_KNEE and bounded above it, smoothly and strictly increasing, towards SCORE_TOP: a scene cut
+# (3-7 units) keeps its score, and a stream's first frames against an empty memory (every cell ~10 units of
+# appearance and ~50 of motion, x its weight) score ~9.9 instead of ~300, so they neither take every ranking window
+# and budget nor need a log axis.  Rational, not tanh: cells far beyond the top keep their order in float32 (a
+# still scene's learned scale puts a pasted object ~1e3 units up, and its map's peak must stay on it).
+SCORE_KNEE, SCORE_TOP = 5.0, 10.0
+
+
+def bounded(v: torch.Tensor) -> torch.Tensor:
+    """Novelty on the cues' scales (any shape): v up to SCORE_KNEE, then ``knee + r u / (u + r)`` for u = v - knee
+    and r = SCORE_TOP - knee (slope 1 at the knee, below SCORE_TOP for every finite v)."""
+    r = SCORE_TOP - SCORE_KNEE
+    u = (v - SCORE_KNEE).clamp(min=0.0)
+    return torch.where(v > SCORE_KNEE, SCORE_KNEE + r * u / (u + r), v)
 
 
 def _check_size(cue: str, m: dict, fit: bool) -> None:
@@ -105,8 +120,8 @@ class Scale:
 class LocalStep:
     """One frame's result."""
 
-    score: float  # mean of the map's pool_top highest cells
-    map: torch.Tensor  # (gh, gw) combined novelty (on the cues' scales)
+    score: float  # mean of the map's pool_top highest cells, below SCORE_TOP
+    map: torch.Tensor  # (gh, gw) combined novelty (on the cues' scales, ``bounded``)
     cues: dict[str, torch.Tensor] = field(default_factory=dict)  # (gh, gw) raw 1 - cosine per cue
     cue_scores: dict[str, float] = field(default_factory=dict)  # pooled raw novelty per cue
 
@@ -292,7 +307,8 @@ class LocalNovelty:
             now += weight * scale.apply(r.novelty)
             if old is not None:
                 old += weight * scale.apply(r.older)
-        nmap = (old if old is not None else now).reshape(gh, gw).cpu()
+        now = bounded(now)
+        nmap = (bounded(old) if old is not None else now).reshape(gh, gw).cpu()
         return LocalStep(self._pool(now), nmap, cues, pooled), nears, known
 
     def read(self, x: torch.Tensor, stream: str = "") -> LocalStep:
