@@ -240,11 +240,13 @@ def cmd_certs(args: argparse.Namespace) -> None:
         return
     ca_dir = args.ca_dir or default_ca_dir(args.dir)
     names = make_certs(args.dir, boards=args.board or [], hosts=args.host or [], days=args.days,
-                       new_ca=args.new_ca, passwords=args.passwords, ca_dir=ca_dir, routers=args.fleet_router or [])
+                       new_ca=args.new_ca, passwords=args.passwords, ca_dir=ca_dir, routers=args.fleet_router or [],
+                       robots=args.robot or [], bases=args.base or [])
     print(f"ivm certs: {ca_dir}: ca.key, web-ca.key (keep them off the robot); {args.dir}: ca.pem, web-ca.pem and "
           f"for each identity NAME/ (mode 0700: NAME.pem, NAME.key"
           f"{', NAME.password' if args.passwords else ''}): {', '.join(names)}, and https/ (the web view's HTTPS)")
-    print(f"  start: IVM_CERTS={args.dir} ivm up -c deploy/secure/local.yaml;  rotate: run this again before "
+    files = "deploy/fleet/secure/base.yaml or robot.yaml" if args.robot or args.base else "deploy/secure/local.yaml"
+    print(f"  start: IVM_CERTS={args.dir} ivm up -c {files};  rotate: run this again before "
           f"{args.days} days pass (--new-ca replaces the CA too)")
 
 
@@ -766,6 +768,12 @@ def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
                    help="add an identity to DIR/revoked.txt (the router refuses it after a reload); repeat")
     c.add_argument("--board", action="append", metavar="NAME",
                    help="a camera board's identity (its cameras are set in security.boards); repeat for more")
+    c.add_argument("--robot", action="append", metavar="NAME[=HOST,...]",
+                   help="a fleet robot: its own identities NAME.router, NAME.memory, NAME.scorer, NAME.encoder, "
+                        "NAME.uplink, NAME.operator, NAME.viewer (its router's certificate names HOST too); repeat")
+    c.add_argument("--base", action="append", metavar="NAME[=HOST,...]",
+                   help="a fleet's base station: NAME.router (its certificate names HOST too: the address the "
+                        "robots dial), NAME.base, NAME.operator, NAME.viewer")
     c.add_argument("--fleet-router", action="append", metavar="NAME",
                    help="a fleet robot's router identity (serves its robot and joins the base's router: server and "
                         "client use); repeat for more")

@@ -10,6 +10,11 @@ folder ``DIR`` holds only what the robot needs, one folder per identity:
 * ``https/https.pem``, ``https/https.key`` and ``web-ca.pem``: the web view's HTTPS certificate,
   from a CA of its own (``web-ca.pem`` is what a browser imports), so that it can never pose as the
   Zenoh router;
+* a fleet (``ivm certs DIR --robot rover1 --robot rover2 --base base``): each robot's and each base's
+  own set, named ``<robot>.<role>`` (``rover1.router``, ``rover1.memory``, ``rover1.scorer``,
+  ``rover1.encoder``, ``rover1.uplink``, ``rover1.operator``, ``rover1.viewer``; ``base.router``,
+  ``base.base``, ``base.operator``, ``base.viewer``), so that one robot's disk holds no identity
+  another robot's router grants anything (``shared/security.py``);
 * ``revoked.txt``: the identities the router refuses (``ivm certs DIR --revoke NAME``);
 * with ``passwords``: ``<identity>/<identity>.password`` (random) and ``router/users.txt`` (the
   router's ``user:password`` dictionary) for Zenoh's user/password authentication on top.
@@ -48,6 +53,9 @@ CERT_DAYS = 397  # its identities: about a year, the longest lifetime browsers a
 
 SERVICE_IDENTITIES = ("router", "memory", "scorer", "encoder")  # one per service of a main board
 ROLE_IDENTITIES = ("operator", "viewer")  # the human roles: operator may change the memory, viewer only reads
+# a fleet: each robot's and each base's identities are its own, ``<robot>.<role>`` (``--robot``, ``--base``)
+ROBOT_ROLES = (*SERVICE_IDENTITIES, "uplink", *ROLE_IDENTITIES)
+BASE_ROLES = ("router", "base", *ROLE_IDENTITIES)
 RESERVED = ("ca", "web-ca", "https")  # file and folder names of the CAs and of the web view's HTTPS pair
 ROUTER = "router"  # the one identity whose certificate is for server use
 HTTPS = "https"  # the web view's HTTPS certificate (signed by the web CA)
@@ -146,6 +154,23 @@ def default_ca_dir(folder: str | Path) -> Path:
     return folder.with_name(folder.name + "-ca")
 
 
+def qualified(robot: str, role: str) -> str:
+    """A fleet member's identity: ``<robot>.<role>`` (``rover1.memory``), one key chunk and one folder name.
+
+    A robot name may hold '.', a role never does, so the role is what follows the last '.'."""
+    return check_name(f"{check_name(robot, 'robot')}.{role}", "identity")
+
+
+def robot_identities(robot: str) -> list[str]:
+    """Every identity ``ivm certs --robot NAME`` issues: the robot's services and its own operator and viewer."""
+    return [qualified(robot, r) for r in ROBOT_ROLES]
+
+
+def base_identities(base: str) -> list[str]:
+    """Every identity ``ivm certs --base NAME`` issues: the base's router and service, its operator and viewer."""
+    return [qualified(base, r) for r in BASE_ROLES]
+
+
 def identity_file(folder: str | Path, identity: str, suffix: str) -> Path:
     """``DIR/<identity>/<identity>.<suffix>``: an identity's own file."""
     return Path(folder) / identity / f"{identity}.{suffix}"
@@ -192,17 +217,49 @@ def _load_or_make_ca(ca_dir: Path, stem: str, name: str, new_ca: bool) -> tuple[
     return key, cert
 
 
+def member(spec: str) -> tuple[str, list[str]]:
+    """``NAME`` or ``NAME=HOST,HOST``: a fleet robot or base, and the names or addresses its router is reached at."""
+    name, _, hosts = spec.partition("=")
+    return check_name(name, "robot"), [h for h in hosts.split(",") if h]
+
+
+def _identities(identities: Iterable[str] | None, members: list[str], boards: Iterable[str],
+                routers: Iterable[str]) -> list[str]:
+    """What to issue: ``identities`` (default: the single robot's plain set, or a fleet's ``members``) and the rest."""
+    if identities is None:
+        identities = members or [*SERVICE_IDENTITIES, *ROLE_IDENTITIES]
+    names = list(identities)
+    names += [b for b in [*members, *boards, *routers] if b not in names]
+    for n in names:
+        check_name(n, "identity")
+        if n in RESERVED:
+            raise ValueError(f"identity {n!r}: reserved for the CA and HTTPS files")
+    return names
+
+
 def make_certs(folder: str | Path, boards: Iterable[str] = (), hosts: Iterable[str] = (),
                identities: Iterable[str] | None = None, days: int = CERT_DAYS, new_ca: bool = False,
-               passwords: bool = False, ca_dir: str | Path | None = None, routers: Iterable[str] = ()) -> list[str]:
+               passwords: bool = False, ca_dir: str | Path | None = None, routers: Iterable[str] = (),
+               robots: Iterable[str] = (), bases: Iterable[str] = ()) -> list[str]:
     """Write the CAs to ``ca_dir`` (kept if present, unless ``new_ca``) and a fresh certificate and key per
     identity, each in its own folder of ``folder``, and the web view's HTTPS pair.
 
     ``identities`` defaults to the services, ``operator``, ``viewer``, and one per camera board in
-    ``boards``; ``routers`` are fleet robots' routers (server and client use: each serves its robot
-    and joins the base's router).  Revoked identities are skipped.  Returns the identities issued.
+    ``boards``; ``hosts`` are the addresses of the plain ``router`` (and of the HTTPS pair); ``routers``
+    are other routers that serve and join (server and client use, with ``hosts``).  A fleet: each of
+    ``robots`` (``NAME`` or ``NAME=HOST,HOST``, see ``member``) gets its own set (``robot_identities``:
+    ``rover1.router``, ``rover1.memory``, ...), each of ``bases`` its own (``base_identities``); their
+    routers serve and join (a robot's serves the robot and joins the base's; a base's may join a mission
+    router) and name only their own hosts, so that no robot's key can pose as another's router or the
+    base's.  With ``robots`` or ``bases`` and no ``identities``, the single robot's plain set is not
+    issued.  Revoked identities are skipped.  Returns the identities issued.
     """
-    routers = list(routers)
+    hosts = list(hosts)
+    robot_specs, base_specs = [member(m) for m in robots], [member(b) for b in bases]
+    members = [n for m, _ in robot_specs for n in robot_identities(m)]
+    members += [n for b, _ in base_specs for n in base_identities(b)]
+    served = {n: hosts for n in routers}  # router -> the hosts its certificate names
+    served |= {qualified(m, ROUTER): h for m, h in [*robot_specs, *base_specs]}
     folder = Path(folder).absolute()
     ca_dir = Path(ca_dir).absolute() if ca_dir else default_ca_dir(folder)
     if ca_dir == folder or ca_dir.is_relative_to(folder):
@@ -211,12 +268,7 @@ def make_certs(folder: str | Path, boards: Iterable[str] = (), hosts: Iterable[s
     if (folder / "ca.key").exists():
         raise ValueError(f"{folder / 'ca.key'}: the CA key must not be in the deployment folder; move it to "
                          f"{ca_dir / 'ca.key'} (with ca.pem) and run this again")
-    names = list(identities) if identities is not None else [*SERVICE_IDENTITIES, *ROLE_IDENTITIES]
-    names += [b for b in [*boards, *routers] if b not in names]
-    for n in names:
-        check_name(n, "identity")
-        if n in RESERVED:
-            raise ValueError(f"identity {n!r}: reserved for the CA and HTTPS files")
+    names = _identities(identities, members, boards, served)
     if not 1 <= days <= CA_DAYS:
         raise ValueError(f"certificate lifetime {days} days: give 1 to {CA_DAYS}")
     folder.mkdir(parents=True, exist_ok=True)
@@ -235,9 +287,10 @@ def make_certs(folder: str | Path, boards: Iterable[str] = (), hosts: Iterable[s
         _private_dir(folder / n)
         if n == HTTPS:
             key, cert = issue(web_key, web_cert, HTTPS, hosts, days, server=True)
+        elif n in served:  # a router that serves and joins: its own addresses only
+            key, cert = issue(ca_key, ca_cert, n, served[n], days, server=True, client=True)
         else:
-            link = n in routers  # a fleet robot's router: it serves and joins
-            key, cert = issue(ca_key, ca_cert, n, hosts, days, server=n == ROUTER or link, client=n != ROUTER)
+            key, cert = issue(ca_key, ca_cert, n, hosts, days, server=n == ROUTER, client=n != ROUTER)
         _write(identity_file(folder, n, "key"), _key_pem(key), secret=True)
         _write(identity_file(folder, n, "pem"), cert.public_bytes(serialization.Encoding.PEM), secret=False)
         if passwords and n != HTTPS:
