@@ -452,7 +452,7 @@ def test_in_a_secure_fleet_a_robot_sends_only_under_its_own_key_and_the_base_ope
     from shared.config import DeployConfig
     from shared.transport import NoReply, deploy_config, get, open_session
     certs = tmp_path / "certs"
-    make_certs(certs, boards=["uplink", "base"], routers=["rover1", "rover2"])  # robots' routers, fleet services
+    make_certs(certs, robots=["rover1", "rover2"], bases=["base"])  # each robot's and the base's own identities
     pb, p1, p2 = free_port(), free_port(), free_port()
 
     def deploy(robot: str, port: int, security: dict, connect: int | None = None) -> DeployConfig:
@@ -462,9 +462,9 @@ def test_in_a_secure_fleet_a_robot_sends_only_under_its_own_key_and_the_base_ope
             "fleet": {"connect": [f"tls/127.0.0.1:{connect}"] if connect else []},
             "security": {"certs": str(certs), "boards": {}, **security}})
 
-    base = deploy("base", pb, {"fleet_robots": ["rover1", "rover2"]})
-    r1 = deploy("rover1", p1, {"identities": {"router": "rover1"}, "fleet_base": "router"}, pb)
-    r2 = deploy("rover2", p2, {"identities": {"router": "rover2"}, "fleet_base": "router"}, pb)
+    base = deploy("base", pb, {"robot": "base", "fleet_robots": ["rover1", "rover2"]})
+    r1 = deploy("rover1", p1, {"robot": "rover1", "fleet_base": "base.router"}, pb)
+    r2 = deploy("rover2", p2, {"robot": "rover2", "fleet_base": "base.router"}, pb)
     routers = [open_session(deploy_config(d, "router", listen=d.router), "router") for d in (base, r1, r2)]
     clients = []
 
@@ -474,7 +474,7 @@ def test_in_a_secure_fleet_a_robot_sends_only_under_its_own_key_and_the_base_ope
 
     try:
         asked: list[str] = []
-        mem2 = client(r2, "memory")  # rover2's memory: answers its own control queries
+        mem2 = client(r2, "rover2.memory")  # rover2's memory: answers its own control queries
 
         def answer(q):
             asked.append(str(q.key_expr))
@@ -482,7 +482,7 @@ def test_in_a_secure_fleet_a_robot_sends_only_under_its_own_key_and_the_base_ope
             q.drop()
         qbl = mem2.declare_queryable("ivm/rover2/memory/**", answer)
         got: list[str] = []
-        base_svc = client(base, "base")
+        base_svc = client(base, "base.base")
 
         def ack(q):
             got.append(str(q.key_expr))
@@ -490,26 +490,26 @@ def test_in_a_secure_fleet_a_robot_sends_only_under_its_own_key_and_the_base_ope
             q.drop()
         qbl2 = base_svc.declare_queryable("ivm/*/uplink/event", ack)
         heard: list[str] = []
-        scorer2 = client(r2, "scorer")
+        scorer2 = client(r2, "rover2.scorer")
         sub = scorer2.declare_subscriber("ivm/rover2/camera/*/raw", lambda s: heard.append(str(s.key_expr)))
         time.sleep(2.0)
-        uplink1 = client(r1, "uplink")
+        uplink1 = client(r1, "rover1.uplink")
         wait_for(lambda: _answered(get, uplink1, "ivm/rover1/uplink/event"), 20, "rover1's uplink reaching the base")
         assert got[-1] == "ivm/rover1/uplink/event"
-        as_rover1 = client(DeployConfig.model_validate({**base.model_dump(), "robot": "base"}), "rover1")
+        as_rover1 = client(DeployConfig.model_validate({**base.model_dump(), "robot": "base"}), "rover1.router")
         assert _answered(get, as_rover1, "ivm/rover1/uplink/event")  # rover1's identity at the base: its own key
         for who, key in ((as_rover1, "ivm/rover2/uplink/event"), (as_rover1, "ivm/rover2/memory/main/reset"),
-                         (uplink1, "ivm/rover2/memory/main/reset"), (client(r1, "operator"),
+                         (uplink1, "ivm/rover2/memory/main/reset"), (client(r1, "rover1.operator"),
                                                                      "ivm/rover2/memory/main/reset")):
             with pytest.raises(NoReply):
                 get(who, key, timeout=3.0)
         assert not [k for k in asked if k.endswith("/reset")]
         as_rover1.put("ivm/rover2/camera/front/raw", b"{}")  # publishing under another robot's key: dropped
-        client(r2, "memory").put("ivm/rover2/camera/front/raw", b"{}")  # rover2's own memory: heard
+        client(r2, "rover2.memory").put("ivm/rover2/camera/front/raw", b"{}")  # rover2's own memory: heard
         wait_for(lambda: heard, 10, "rover2's own publication")
         time.sleep(1.0)
         assert heard == ["ivm/rover2/camera/front/raw"]
-        operator = client(base, "operator")
+        operator = client(base, "base.operator")
         assert get(operator, "ivm/rover2/memory/main/reset", timeout=10.0)[0][1] == b"done"  # the base's operator
         assert asked[-1] == "ivm/rover2/memory/main/reset"
         for d in (qbl, qbl2, sub):
@@ -648,3 +648,233 @@ def test_ivm_up_fleet_stands_up_a_base_and_a_robot_whose_events_reach_the_base(t
     assert "events at the base (frames 0, 30" in line, out.stdout
     got = _stored(tmp_path / "run" / "base" / "fleet", "rover1")
     assert [e.seq for e in got] == list(range(len(got))) and got[1].frame == 30 and got[1].jpeg_bytes > 0
+
+
+# ---------------------------------------------------------------------------- a secure fleet as network namespaces
+PROBE = ROOT / "tests" / "tools" / "fleet_probe.py"
+HOSTILE = "hostile"  # every payload robot A's certificates send carries it
+
+
+class Live:
+    """A long-lived ``fleet_probe.py serve|sub``: its JSON lines, ``sync`` (a round trip through its router)."""
+
+    def __init__(self, proc: subprocess.Popen, what: str) -> None:
+        self.proc, self.what, self.lines = proc, what, []
+        threading.Thread(target=self._read, daemon=True).start()
+        wait_for(lambda: any("ready" in x for x in self.lines) or proc.poll() is not None, 60, f"{what} ready")
+        assert proc.poll() is None, f"{what}: exited {proc.returncode}"
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(json.loads(line))
+
+    def heard(self, field: str) -> list[dict]:
+        return [x for x in self.lines if field in x]
+
+    def sync(self) -> None:
+        n = len(self.heard("synced"))
+        self.proc.stdin.write("sync\n")
+        self.proc.stdin.flush()
+        wait_for(lambda: len(self.heard("synced")) > n, 60, f"{self.what}: a round trip through its router")
+
+    def stop(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait(30)
+
+
+class Probes:
+    """``fleet_probe.py`` at a router (``A``, ``B`` or ``base``: a namespace and the deploy file whose router it
+    dials), under one identity: a one-shot query or publication, or a live queryable or subscriber."""
+
+    def __init__(self, net: Boards, certs: Path, at: dict[str, tuple[str, Path]]) -> None:
+        self.net, self.certs, self.at = net, certs, at
+
+    def _cmd(self, where: str, identity: str, *args: str) -> tuple[str, list[str]]:
+        ns, config = self.at[where]
+        return ns, [sys.executable, str(PROBE), str(config), str(self.certs), identity, *args]
+
+    def once(self, where: str, identity: str, *args: str) -> dict:
+        ns, cmd = self._cmd(where, identity, *args)
+        p = self.net.run_in(ns, cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        out, err = p.communicate(timeout=120)
+        assert p.returncode == 0 and out.strip(), f"{identity} at {where}: {args}: {err[-1500:]}"
+        return json.loads(out.strip().splitlines()[-1])
+
+    def live(self, where: str, identity: str, *args: str) -> Live:
+        ns, cmd = self._cmd(where, identity, *args)
+        return Live(self.net.run_in(ns, cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                    text=True), f"{identity} at {where}: {args[0]} {args[1]}")
+
+    def refused(self, where: str, identity: str, *args: str) -> None:
+        got = self.once(where, identity, *args)
+        assert got.get("refused"), f"{identity} at {where}: {args} was not refused: {got}"
+
+
+def _secure_fleet_files(net: Boards, out: Path, clip: Path) -> tuple[Path, list[Path]]:
+    """deploy/fleet/secure/ for this star of namespaces; only what differs is set (addresses, folders, the clip)."""
+    from shared.config import load_deploy, read_config_file
+    base = read_config_file(SECURE_FLEET / "base.yaml")
+    base["fleet"]["store_dir"] = str(out / "base" / "fleet")
+    base["security"]["fleet_robots"] = ["rover1", "rover2"]
+    files = [out / "base.json"]
+    files[0].write_text(json.dumps(base, indent=1))
+    for i in (1, 2):
+        robot = read_config_file(SECURE_FLEET / "robot.yaml")
+        robot["robot"] = robot["security"]["robot"] = f"rover{i}"
+        robot["fleet"].update(connect=[f"tls/{net.main_addr(i)}:7447"], queue_dir=str(out / f"rover{i}" / "uplink"))
+        robot["memories"][0]["file"] = str(out / f"rover{i}" / "main.npz")
+        robot["scorer"]["results_dir"] = str(out / f"rover{i}" / "results")
+        robot["cameras"] = [{"name": "front", "source": str(clip)}]
+        robot["settings"].update(input_size=SIZE)
+        robot["torch_threads"] = 1
+        files.append(out / f"rover{i}.json")
+        files[-1].write_text(json.dumps(robot, indent=1))
+    for f in files:
+        load_deploy(f, environ={"IVM_CERTS": str(out / "certs")})
+    return files[0], files[1:]
+
+
+SECURE_FLEET = ROOT / "deploy" / "fleet" / "secure"
+
+
+@pytest.mark.skipif(unavailable() is not None, reason=f"a fleet as network namespaces: {unavailable()}")
+def test_a_secure_fleet_stood_up_as_documented_grants_robot_a_nothing_of_robot_b(tmp_path, bikes):
+    """A base and two robots as network namespaces, set up as deploy/README.md (g) says: ``ivm certs --base
+    --robot --robot``, then ``IVM_CERTS=DIR ivm up -c`` the secure fleet files.  With robot A's (rover1's)
+    certificates at robot B's (rover2's) router, at the base's and at A's own, every attack of issue 36 is
+    refused: B's events (at seq 10**15), answering B's snapshot queries, reading and publishing B's features
+    and scores, resetting B's memory.  Each after B's own certificate took the same path; B's events at
+    the base, B's memory state and the probe memory's queries unchanged after."""
+    clip = tmp_path / "clip"
+    clip.mkdir()
+    cap = cv2.VideoCapture(str(bikes))
+    for i in range(40):  # frames 0..39: the scene cut at frame 30 included (events at frames 0 and 30)
+        ok, bgr = cap.read()
+        assert ok
+        cv2.imwrite(str(clip / f"{i:03d}.png"), bgr)
+    cap.release()
+    net = Boards(2, FLEET_PREFIX, FLEET_NET, ("base", "robot"))
+    try:
+        certs = tmp_path / "certs"
+        subprocess.run([sys.executable, "-m", "ivm", "certs", str(certs), "--base",
+                        f"base={net.main_addr(1)},{net.main_addr(2)}", "--robot", "rover1", "--robot", "rover2"],
+                       check=True, capture_output=True, timeout=120, cwd=ROOT)
+        base_file, (a_file, b_file) = _secure_fleet_files(net, tmp_path, clip)
+        for ns, f in ((net.main, base_file), (net.cams[0], a_file), (net.cams[1], b_file)):
+            net.run_in(ns, ["env", f"IVM_CERTS={certs}", sys.executable, "-m", "ivm", "up", "-c", str(f)],
+                       tmp_path / f"{f.stem}-up.log")
+        store, results = tmp_path / "base" / "fleet", tmp_path / "rover2" / "results" / "front.txt"
+        # the whole fleet works with each robot's own certificates: both robots' events at the base
+        wait_for(lambda: all(30 in [e.frame for e in _stored(store, r)] for r in ("rover1", "rover2"))
+                 and results.exists() and len(results.read_text().splitlines()) >= 40, 600,
+                 "both robots' clips scored and their events at the base")
+        probes = Probes(net, certs, {"A": (net.cams[0], a_file), "B": (net.cams[1], b_file),
+                                     "base": (net.main, base_file)})
+        _refuses_b_events(probes, store)
+        _refuses_answering_b_snapshots(probes)
+        _refuses_b_features_and_scores(probes)
+        _refuses_resetting_b(probes, store)
+    finally:
+        net.close()
+
+
+A_AT = {"B": ["rover1.uplink", "rover1.memory", "rover1.scorer", "rover1.encoder", "rover1.operator", "rover1.router"],
+        "base": ["rover1.router", "rover1.uplink", "rover1.memory", "rover1.operator"],
+        "A": ["rover1.uplink", "rover1.operator", "rover1.memory"]}  # A's own router: B's keys through it
+
+
+def _refuses_b_events(probes: Probes, store: Path) -> None:
+    """B's events: the positive control is B's uplink's own, stored above; A's certificates may send none."""
+    before = (store / "rover2" / "events.jsonl").read_bytes()
+    assert before.count(b"\n") >= 2
+    for where, who in A_AT.items():
+        for identity in who:
+            probes.refused(where, identity, "uplink", "ivm/rover2/uplink/event", "rover2", str(10**15))
+    assert (store / "rover2" / "events.jsonl").read_bytes() == before  # nothing stored, nothing numbered
+
+
+def _refuses_answering_b_snapshots(probes: Probes) -> None:
+    """A peer's merge asks B's snapshot; only B's memory answers it (a probe memory of B's own certificate first)."""
+    own = probes.live("B", "rover2.memory", "serve", "ivm/rover2/memory/probe/**", "b-own")
+    got = probes.once("A", "rover1.memory", "get", "ivm/rover2/memory/probe/snapshot")  # a merge's query, from A
+    assert [v for _, v in got["replies"]] == ["b-own"] and len(own.heard("query")) == 1
+    real = probes.once("A", "rover1.memory", "get", "ivm/rover2/memory/main/snapshot")
+    assert len(real["replies"]) == 1 and real["sizes"][0] > 1000  # B's real memory
+    hostile = [probes.live(where, identity, "serve", "ivm/rover2/memory/*/snapshot", HOSTILE)
+               for where, who in A_AT.items() for identity in who if where != "A"]
+    for q in ("ivm/rover2/memory/main/snapshot", "ivm/rover2/memory/probe/snapshot"):
+        got = probes.once("A", "rover1.memory", "get", q)
+        assert len(got["replies"]) == 1 and HOSTILE not in got["replies"][0][1], got
+    assert len(own.heard("query")) == 2
+    for h in hostile:
+        h.sync()
+        assert not h.heard("query"), f"{h.what} was asked"
+        h.stop()
+    own.stop()
+
+
+def _refuses_b_features_and_scores(probes: Probes) -> None:
+    """B's features and scores: B's own certificates read them at B's router and at the base; A's read nothing and
+    publish nothing that reaches them."""
+    keys = {"features": "ivm/rover2/camera/probe/features", "score": "ivm/rover2/camera/probe/score"}
+    own = [probes.live("B", "rover2.memory", "sub", "ivm/rover2/camera/*/features"),
+           probes.live("B", "rover2.uplink", "sub", "ivm/rover2/camera/*/score"),
+           probes.live("base", "rover2.router", "sub", "ivm/rover2/camera/**")]
+    theirs = [probes.live(where, identity, "sub", "ivm/rover2/camera/**")
+              for where, who in A_AT.items() for identity in who]
+    probes.once("B", "rover2.encoder", "put", keys["features"], "b-own-1")
+    probes.once("B", "rover2.scorer", "put", keys["score"], "b-own-1")
+    for s in own:
+        wait_for(lambda s=s: _probed(s) == ["b-own-1"], 60, f"{s.what} hearing B's own")
+    for s in theirs:
+        s.sync()
+        assert not s.heard("sample"), f"{s.what} heard {s.heard('sample')}"
+    for where, who in A_AT.items():  # A's certificates publishing under B's keys
+        for identity in who:
+            for key in keys.values():
+                probes.once(where, identity, "put", key, HOSTILE)
+    probes.once("B", "rover2.encoder", "put", keys["features"], "b-own-2")  # after every hostile put, on each link
+    probes.once("B", "rover2.scorer", "put", keys["score"], "b-own-2")
+    for s in own:
+        wait_for(lambda s=s: "b-own-2" in _probed(s), 60, f"{s.what} hearing B's own")
+        assert _probed(s) == ["b-own-1", "b-own-2"], s.heard("sample")
+    for s in [*own, *theirs]:
+        s.sync()
+        assert HOSTILE not in json.dumps(s.lines) and (s in own or not s.heard("sample"))
+        s.stop()
+
+
+def _probed(s: Live) -> list[str]:
+    """The payloads a subscriber heard on the probe camera's keys (B's real encoder also sends status, previews)."""
+    return [x["payload"] for x in s.heard("sample") if "/camera/probe/" in x["sample"]]
+
+
+STATE = ("writes", "frames", "cubes_in_use", "nbytes", "refused", "cameras")  # what a reset or a write changes
+
+
+def _state(probes: Probes) -> dict:
+    """B's real memory's state, as B's own viewer reads it at B's router."""
+    (key, text), = probes.once("B", "rover2.viewer", "get", "ivm/rover2/memory/main/state")["replies"]
+    got = json.loads(text)
+    return {k: got[k] for k in STATE}
+
+
+def _refuses_resetting_b(probes: Probes, store: Path) -> None:
+    """B's memory: B's own operator (at B's router) and the base's (at the base's) reset B's probe memory; A's
+    certificates reset neither it nor B's real memory, whose state stays as it was."""
+    own = probes.live("B", "rover2.memory", "serve", "ivm/rover2/memory/probe/**", "reset-done")
+    assert probes.once("B", "rover2.operator", "get", "ivm/rover2/memory/probe/reset")["replies"]
+    assert probes.once("base", "base.operator", "get", "ivm/rover2/memory/probe/reset")["replies"]
+    assert [x["query"] for x in own.heard("query")] == ["ivm/rover2/memory/probe/reset"] * 2
+    state = _state(probes)
+    assert state["writes"] > 0 and state["frames"] >= 40
+    events = (store / "rover2" / "events.jsonl").read_bytes()
+    for where, who in A_AT.items():
+        for identity in who:
+            for memory in ("main", "probe"):
+                probes.refused(where, identity, "get", f"ivm/rover2/memory/{memory}/reset")
+    own.sync()
+    assert len(own.heard("query")) == 2
+    assert _state(probes) == state
+    assert (store / "rover2" / "events.jsonl").read_bytes() == events
+    own.stop()
