@@ -143,7 +143,8 @@ class Boards:
             fh = log.open("ab")
             kw.setdefault("stdout", fh)
             kw.setdefault("stderr", subprocess.STDOUT)
-        p = subprocess.Popen(["ip", "netns", "exec", ns, *args], env=env, cwd=ROOT, stdin=subprocess.DEVNULL, **kw)
+        kw.setdefault("stdin", subprocess.DEVNULL)
+        p = subprocess.Popen(["ip", "netns", "exec", ns, *args], env=env, cwd=ROOT, **kw)
         self.procs.append(p)
         return p
 

@@ -588,7 +588,7 @@ def _print_banner(plan: UpPlan, args: argparse.Namespace, keys, elapsed: float) 
               + (f", {ns}/<camera>/heatmap/compressed (sensor_msgs/CompressedImage)"
                  if deploy.ros2.heatmap else ""))
     print(f"  memory:  {keys.root}/memory/<name>/<op>   ({', '.join(m.name for m in deploy.memories)})")
-    where = (f"-c {args.config} --identity viewer" if deploy.security else
+    where = (f"-c {args.config} --identity {deploy.security.identity('client')}" if deploy.security else
              f"-e {(deploy.hub or deploy.router or deploy.zenoh.connect)[0]}")
     print(f"  try:     ivm watch {where}   |   ivm memory state {where}")
     if args.web:

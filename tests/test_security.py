@@ -187,8 +187,7 @@ def test_the_readme_table_of_who_may_do_what_is_the_routers_rules():
     deploy = load_deploy(ROOT / "deploy/secure/robot/main-board.yaml", environ={})
     keys = Keys(deploy.robot, deploy.prefix)
     readme = (ROOT / "deploy/README.md").read_text()
-    begin = "<!-- access-table: deploy/secure/robot/main-board.yaml -->\n"
-    shown = readme[readme.index(begin) + len(begin):readme.index("<!-- end access-table -->")]
+    shown = _shown_table(readme, "deploy/secure/robot/main-board.yaml")
     assert shown == access_table(deploy.security, keys)  # `ivm access -c FILE` renders it
     out = ivm("access", "-c", str(ROOT / "deploy/secure/robot/main-board.yaml"))
     assert out.returncode == 0 and out.stdout == shown, out.stderr
@@ -220,6 +219,92 @@ def test_the_readme_table_of_who_may_do_what_is_the_routers_rules():
     revoked = access_table(deploy.security, keys, ["arm-board"]).splitlines()
     assert "| arm-board (revoked) | nothing: every message denied | nothing: every message denied |" in revoked
     assert not any(r.startswith("| arm-board |") for r in revoked)
+
+
+def _shown_table(readme: str, file: str) -> str:
+    """The table deploy/README.md shows for ``file`` (between its access-table marker and the next end marker)."""
+    begin = f"<!-- access-table: {file} -->\n"
+    start = readme.index(begin) + len(begin)
+    return readme[start:readme.index("<!-- end access-table -->", start)]
+
+
+def _table_rows(table: str) -> dict[str, tuple[str, str]]:
+    """identity -> (may send, may receive) of a rendered table."""
+    rows = {}
+    for line in table.splitlines()[2:]:
+        who, send, receive = line.strip("| ").split(" | ")
+        rows[who] = (send, receive)
+    return rows
+
+
+def test_the_readme_tables_of_a_fleet_name_each_robots_own_identities_for_its_own_keys():
+    """deploy/README.md (g) shows the rules of the secure fleet's robot and base routers, rendered as `ivm access`
+    does; a robot's router grants only that robot's identities (and the base's router, its link), each under the
+    robot's own keys; the base's grants each robot's router only that robot's keys (and the merges' snapshots)."""
+    readme = (ROOT / "deploy/README.md").read_text()
+    for file in ("deploy/fleet/secure/robot.yaml", "deploy/fleet/secure/base.yaml"):
+        deploy = load_deploy(ROOT / file, environ={})
+        shown = _shown_table(readme, file)
+        assert shown == access_table(deploy.security, Keys(deploy.robot, deploy.prefix))
+        out = ivm("access", "-c", str(ROOT / file))
+        assert out.returncode == 0 and out.stdout == shown, out.stderr
+    robot = _table_rows(_shown_table(readme, "deploy/fleet/secure/robot.yaml"))
+    assert list(robot) == ["every identity", *(f"rover1.{r}" for r in ("memory", "scorer", "viewer", "operator",
+                                                                        "encoder", "uplink")), "base.router"]
+    for who, (send, _) in robot.items():  # keys without the root are rover1's own: only the merge is wider
+        if who != "base.router":
+            assert "ivm/" not in send.replace("ivm/*/memory/*/snapshot", ""), (who, send)
+    assert "ivm/" not in robot["rover1.operator"][0] + robot["rover1.uplink"][0]  # this robot only
+    base = _table_rows(_shown_table(readme, "deploy/fleet/secure/base.yaml"))
+    assert {"base.base", "base.operator", "base.viewer", "rover1.router", "rover2.router"} <= set(base)
+    assert not [w for w in base if w.startswith("rover") and not w.endswith(".router")]  # no robot's services
+    for r, other in (("rover1", "rover2"), ("rover2", "rover1")):
+        send, receive = base[f"{r}.router"]
+        assert f"ivm/{r}/**" in send and f"ivm/{other}" not in send + receive
+        assert send.replace("ivm/*/memory/*/snapshot", "").count("ivm/") == send.count(f"ivm/{r}/**")
+    assert "ivm/*/memory/**" in base["base.operator"][0] and "ivm/*/memory" not in base["base.viewer"][0]
+
+
+def test_a_fleet_router_grants_another_robots_identities_nothing():
+    """The access control of rover2's router (the fleet's robot file, renamed) has no subject of rover1's
+    certificates, and a router whose security.robot is not its robot is refused in one line."""
+    deploy = load_deploy(ROOT / "deploy/fleet/secure/robot.yaml", environ={})
+    sec = deploy.security.model_copy(update={"robot": "rover2"})
+    sec = type(sec).model_validate({k: v for k, v in sec.model_dump().items()
+                                    if k not in ("boards", "operators", "viewers")})  # rover2's defaults
+    acl = access_control(sec, Keys("rover2", deploy.prefix))
+    names = [n for s in acl["subjects"] for n in s["cert_common_names"]]
+    assert names and all(n.startswith("rover2.") or n == "base.router" for n in names), names
+    rules = {r["id"]: r for r in acl["rules"]}
+    for policy in acl["policies"]:
+        if policy["id"] != "policy-base.router":
+            keys = [k for r in policy["rules"] for k in rules[r]["key_exprs"] if "ingress" in rules[r]["flows"]]
+            assert all(k.startswith("ivm/rover2/") or k == "ivm/*/memory/*/snapshot" for k in keys), (policy, keys)
+    with pytest.raises(ValueError, match="security.robot 'rover1': this router serves ivm/rover2/"):
+        access_control(deploy.security, Keys("rover2", deploy.prefix))
+
+
+def test_ivm_certs_gives_each_fleet_robot_its_own_identities_and_router_hosts(tmp_path):
+    """``ivm certs --base base=base.local --robot rover1 --robot rover2=10.0.0.2``: each member's own set; each
+    router names only its own hosts (a robot's key cannot pose as the base's router), for server and client use."""
+    out = ivm("certs", str(tmp_path / "c"), "--base", "base=base.local", "--robot", "rover1", "--robot",
+              "rover2=10.0.0.2")
+    assert out.returncode == 0, out.stderr
+    folders = sorted(p.name for p in (tmp_path / "c").iterdir() if p.is_dir())
+    assert folders == sorted(["https", *(f"base.{r}" for r in ("router", "base", "operator", "viewer")),
+                              *(f"rover{i}.{r}" for i in (1, 2) for r in ("router", "memory", "scorer", "encoder",
+                                                                         "uplink", "operator", "viewer"))])
+
+    def san(name: str) -> list[str]:
+        cert = x509.load_pem_x509_certificate((tmp_path / "c" / name / f"{name}.pem").read_bytes())
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
+        try:
+            return [str(v.value) for v in cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value]
+        except x509.ExtensionNotFound:
+            return []
+    assert "base.local" in san("base.router") and "base.local" not in san("rover1.router") + san("rover2.router")
+    assert "10.0.0.2" in san("rover2.router") and "10.0.0.2" not in san("rover1.router") + san("base.router")
+    assert san("rover1.memory") == [] and san("base.operator") == []  # client use only: no address
 
 
 def test_the_secure_robot_files_give_every_process_a_zenoh_config(tmp_path):
