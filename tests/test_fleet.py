@@ -822,10 +822,7 @@ def _refuses_b_features_and_scores(probes: Probes) -> None:
            probes.live("base", "rover2.router", "sub", "ivm/rover2/camera/**")]
     theirs = [probes.live(where, identity, "sub", "ivm/rover2/camera/**")
               for where, who in A_AT.items() for identity in who]
-    probes.once("B", "rover2.encoder", "put", keys["features"], "b-own-1")
-    probes.once("B", "rover2.scorer", "put", keys["score"], "b-own-1")
-    for s in own:
-        wait_for(lambda s=s: _probed(s) == ["b-own-1"], 60, f"{s.what} hearing B's own")
+    _publish_until_heard(probes, own, keys, "b-own-1")
     for s in theirs:
         s.sync()
         assert not s.heard("sample"), f"{s.what} heard {s.heard('sample')}"
@@ -833,15 +830,25 @@ def _refuses_b_features_and_scores(probes: Probes) -> None:
         for identity in who:
             for key in keys.values():
                 probes.once(where, identity, "put", key, HOSTILE)
-    probes.once("B", "rover2.encoder", "put", keys["features"], "b-own-2")  # after every hostile put, on each link
-    probes.once("B", "rover2.scorer", "put", keys["score"], "b-own-2")
+    _publish_until_heard(probes, own, keys, "b-own-2")  # after every hostile put, on each link
     for s in own:
-        wait_for(lambda s=s: "b-own-2" in _probed(s), 60, f"{s.what} hearing B's own")
-        assert _probed(s) == ["b-own-1", "b-own-2"], s.heard("sample")
+        assert set(_probed(s)) == {"b-own-1", "b-own-2"}, s.heard("sample")
     for s in [*own, *theirs]:
         s.sync()
         assert HOSTILE not in json.dumps(s.lines) and (s in own or not s.heard("sample"))
         s.stop()
+
+
+def _publish_until_heard(probes: Probes, subs: list[Live], keys: dict[str, str], payload: str) -> None:
+    """B's own features and score, sent again until each of B's subscribers heard them: a subscription made at
+    the base reaches B's router a moment after the base's router has it."""
+    def heard() -> bool:
+        if all(payload in _probed(s) for s in subs):
+            return True
+        probes.once("B", "rover2.encoder", "put", keys["features"], payload)
+        probes.once("B", "rover2.scorer", "put", keys["score"], payload)
+        return False
+    wait_for(heard, 180, f"B's subscribers hearing B's own {payload}")
 
 
 def _probed(s: Live) -> list[str]:
