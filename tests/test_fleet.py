@@ -763,8 +763,7 @@ def _secure_fleet_files(net: Boards, out: Path, clip: Path) -> tuple[Path, list[
 SECURE_FLEET = ROOT / "deploy" / "fleet" / "secure"
 
 
-@pytest.mark.skipif(unavailable() is not None, reason=f"a fleet as network namespaces: {unavailable()}")
-def test_a_secure_fleet_stood_up_as_documented_grants_robot_a_nothing_of_robot_b(tmp_path, bikes):
+def test_a_secure_fleet_stood_up_as_documented_grants_robot_a_nothing_of_robot_b(tmp_path, bikes, netns):
     """A base and two robots as network namespaces, set up as deploy/README.md (g) says: ``ivm certs --base
     --robot --robot``, then ``IVM_CERTS=DIR ivm up -c`` the secure fleet files.  With robot A's (rover1's)
     certificates at robot B's (rover2's) router, at the base's and at A's own, every attack of issue 36 is
