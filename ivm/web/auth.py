@@ -182,7 +182,7 @@ def set_user(path: str | Path, name: str, identity: str | None, password: str | 
             raise ValueError(f"user {name!r}: not in {path}")
     else:
         users[name] = {"identity": check_name(identity, "identity"), "hash": hash_password(password or "")}
-    atomic_write_bytes(path, (json.dumps({"users": users}, indent=1, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps({"users": users}, indent=1, sort_keys=True) + "\n").encode(), private=True)
 
 
 def is_loopback(host: str) -> bool:
