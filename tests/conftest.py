@@ -73,14 +73,19 @@ def same_to_rounding(a: torch.Tensor, b: torch.Tensor, rel: float = 1e-4) -> boo
 
 
 def run_ivm(*args: str) -> str:
-    """``ivm ARGS`` in this process (the model is loaded once for all runs); its stdout."""
+    """``ivm ARGS`` in this process (the model is loaded once for all runs), without the caller's IVM_* settings;
+    its stdout."""
     import contextlib
     import io
 
     from ivm.cli import main
     buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        rc = main(list(args))
+    stray = {k: os.environ.pop(k) for k in [k for k in os.environ if k.startswith("IVM_")]}  # as clean_env() does
+    try:
+        with contextlib.redirect_stdout(buf):
+            rc = main(list(args))
+    finally:
+        os.environ.update(stray)
     assert rc == 0, buf.getvalue()
     return buf.getvalue()
 

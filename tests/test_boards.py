@@ -26,7 +26,7 @@ from services.encoder.cameras import CameraReader, LatestSlot
 from services.memory.node import DuplicateFrame, MemoryNode
 from shared.config import IvmConfig, MemorySettings
 from shared.wire import Features, MemoryState
-from tests.conftest import wait_for
+from tests.conftest import clean_env, wait_for
 
 RECONNECT = 2.0  # seconds: every service is back this soon after the link or the router
 CUT = 10.0  # seconds the camera board's link is down
@@ -173,7 +173,7 @@ def robot(tmp_path_factory, bikes, netns):
 def _memory_state(h) -> MemoryState:
     out = subprocess.run(["ip", "netns", "exec", h["boards"].main, sys.executable, "-m", "ivm", "memory", "state",
                           "-c", str(h["main"]), "--name", "main"], capture_output=True, text=True, timeout=60,
-                         cwd=ROOT)
+                         cwd=ROOT, env=clean_env())
     assert out.returncode == 0, out.stderr
     return MemoryState.model_validate_json(out.stdout.strip().splitlines()[-1])
 

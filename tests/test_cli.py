@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from shared.config import ConfigError, load_config
+from tests.conftest import clean_env
 
 IVM = [sys.executable, "-m", "ivm.cli"]
 
@@ -22,9 +23,8 @@ def ivm(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
 
 
 def _ivm(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    import os
-    return subprocess.run([*IVM, *args], capture_output=True, text=True, timeout=600,
-                          env={**os.environ, **(env or {})})
+    """``ivm ARGS`` as a process with none of the caller's IVM_* settings, only those of ``env``."""
+    return subprocess.run([*IVM, *args], capture_output=True, text=True, timeout=600, env=clean_env(**(env or {})))
 
 
 @pytest.fixture(scope="module")

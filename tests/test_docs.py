@@ -9,12 +9,14 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import clean_env
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _modules_with_examples() -> list[str]:
     files = subprocess.run(["git", "ls-files", "services/*.py", "shared/*.py", "ivm/*.py"], cwd=ROOT,
-                           capture_output=True, text=True, check=True).stdout.split()
+                           capture_output=True, text=True, check=True, env=clean_env()).stdout.split()
     def runs(text: str) -> bool:  # examples that are not all marked to be skipped (slow ones say so)
         return any(">>>" in line and "+SKIP" not in line for line in text.splitlines())
     return sorted(f[:-3].replace("/", ".") for f in files if runs((ROOT / f).read_text()))

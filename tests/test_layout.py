@@ -7,13 +7,15 @@ import ast
 import subprocess
 from pathlib import Path
 
+from tests.conftest import clean_env
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _imports() -> dict[str, set[str]]:
     """module -> the ivm modules it imports (``a.b.c``), from every .py file git knows."""
     files = subprocess.run(["git", "ls-files", "services/*.py", "shared/*.py", "ivm/*.py"], cwd=ROOT,
-                           capture_output=True, text=True, check=True).stdout.split()
+                           capture_output=True, text=True, check=True, env=clean_env()).stdout.split()
     modules = {f[:-3].replace("/", ".").removesuffix(".__init__") for f in files}
     graph: dict[str, set[str]] = {}
     for f in files:

@@ -10,12 +10,13 @@ import torch
 
 from services.encoder import FrameSource
 from services.encoder.motion import MotionCue
-from services.memory import MemoryInputError, sharpen
+from services.memory import MemoryInputError
 from services.memory.local import LocalNovelty
 from services.memory.patches import PatchMemory
 from services.memory.search import cosines_with, row_max, top_rows
 from services.scorer import StreamRanker
 from shared.config import IvmConfig
+from tests.conftest import clean_env
 
 
 def test_patch_memory_starts_empty_and_learns_each_new_key_in_its_own_cube():
@@ -31,13 +32,15 @@ def test_patch_memory_writes_a_matched_key_by_eq_1_as_a_running_mean():
     mem.write(torch.eye(3))
     before, hits = mem.state[:3].clone(), mem.hits[:3].clone()
     k = torch.tensor([[1.0, 0.2, 0.0]])  # near cube 0 (cosine 0.98), far from the others
-    u = torch.nn.functional.normalize(k, dim=1) @ torch.nn.functional.normalize(before, dim=1).T
-    sims, order = u.sort(dim=1, descending=True)
-    w = sharpen(sims, mem.write_rate)[0]  # eq. (2) over the cubes
+    # eq. (2) from the paper, not from the code under test: w = softmax(gamma * tan(pi / 2 * D)), D the cosines
+    kk, cubes = k.double().numpy()[0], before.double().numpy()
+    d = cubes @ kk / (np.linalg.norm(cubes, axis=1) * np.linalg.norm(kk))
+    logits = mem.write_rate * np.tan(np.pi / 2 * d)
+    w = np.exp(logits - logits.max()) / np.exp(logits - logits.max()).sum()
     mem.write(k)
-    for wi, i in zip(w, order[0], strict=True):
-        rate = wi / (hits[i] + wi)  # eq. (1) with w = a / (hits + a)
-        assert torch.allclose(mem.state[i], (1 - rate) * before[i] + rate * k[0], atol=1e-6)
+    for i, wi in enumerate(w):
+        rate = float(wi / (float(hits[i]) + wi))  # eq. (1) with w = a / (hits + a)
+        assert torch.allclose(mem.state[i], (1 - rate) * before[i] + rate * k[0], atol=1e-6), i
     assert mem.used == 3  # matched: no new cube
 
 
@@ -222,7 +225,7 @@ def test_run_writes_maps_and_flags_every_cut_of_bikes(tmp_path, bikes):
     import sys
     out = tmp_path / "run"
     res = subprocess.run([sys.executable, "-m", "ivm.cli", "run", str(bikes), "--out", str(out), "--maps"],
-                         capture_output=True, text=True, timeout=600)
+                         capture_output=True, text=True, timeout=600, env=clean_env())
     assert res.returncode == 0, res.stderr
     maps = np.load(out / "maps.npy")
     assert maps.dtype == np.float32 and maps.shape == (250, 20, 20)

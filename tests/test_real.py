@@ -118,7 +118,7 @@ def test_ivm_up_on_cuda_scores_as_the_cpu_does(tmp_path, bikes):
 
     from services.encoder import FrameSource
 
-    from .conftest import run_ivm
+    from .conftest import clean_env, run_ivm
     clip = tmp_path / "clip"
     clip.mkdir()
     for i, f in FrameSource(bikes, None, limit=40):
@@ -131,7 +131,8 @@ def test_ivm_up_on_cuda_scores_as_the_cpu_does(tmp_path, bikes):
            "settings": {"device": "cuda"}}
     (tmp_path / "gpu.yaml").write_text(yaml.safe_dump(cfg))
     up = subprocess.run([sys.executable, "-m", "ivm", "up", "-c", str(tmp_path / "gpu.yaml"), "--exit-when-done",
-                         "--run-dir", str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
+                         "--run-dir", str(tmp_path / "run")], capture_output=True, text=True, timeout=600,
+                        env=clean_env())
     assert up.returncode == 0, up.stderr[-2000:]
     logs = {p.stem: p.read_text() for p in (tmp_path / "run").glob("*.log")}
     # the services say where they run: a --device ignored somewhere would compare the CPU with itself

@@ -12,7 +12,7 @@ import pytest
 from services.scorer import StreamRanker, auc_op, moving_average, roc_auc
 from services.scorer.aucop import EvaluationError, auc_op_loop, pair_subt_folders, read_ground_truth, read_results
 
-from .conftest import DATA
+from .conftest import DATA, clean_env
 
 SUBT = DATA / "subt"
 
@@ -58,7 +58,7 @@ def test_evaluate_cli_json_on_subt_folders(tmp_path):
     plot = tmp_path / "curves.png"
     out = subprocess.run([sys.executable, "-m", "ivm.cli", "evaluate", "--ground-truth", str(SUBT / "ground-truth"),
                           "--results", str(SUBT / "results"), "--json", "--plot", str(plot)],
-                         capture_output=True, text=True, check=True)
+                         capture_output=True, text=True, check=True, env=clean_env())
     res = json.loads(out.stdout)
     assert res["delta"] == [1, 2, 4]
     assert np.round(res["auc_op"], 3).tolist() == [0.437, 0.633, 0.846]

@@ -378,10 +378,12 @@ def test_a_killed_service_is_restarted_until_the_limit_then_up_stops_the_rest(st
     assert saved.writes == FRAMES
 
 
-def test_the_standby_becomes_the_service_it_is_given_at_normal_priority_and_logs_to_its_log(tmp_path):
+def test_the_standby_becomes_the_service_it_is_given_at_normal_priority_and_logs_to_its_log(tmp_path, monkeypatch):
     """``ivm up``'s standby: it imports at idle priority, then runs the command it is handed as that process (its
     output in the service's log, its exit code the service's); the next one comes only after the delay."""
     from ivm.standby import Standby, idle_allowed
+    for k in [k for k in os.environ if k.startswith("IVM_")]:  # the standby passes ivm up's environment on
+        monkeypatch.delenv(k)
     sb = Standby(tmp_path, delay=5.0)
     sb.ready_at = 0.0
     sb.tick(1.0)
@@ -604,7 +606,7 @@ def test_ip_camera_keeps_the_newest_frame_and_is_reopened_after_it_drops(tmp_pat
             decode(s.payload.to_bytes(), Features)[0].seq))
         st = session.declare_subscriber(keys.status("ipcam"), lambda s: statuses.append(
             from_json(s.payload.to_bytes(), CameraStatus)))
-        server = subprocess.Popen(server_cmd)
+        server = subprocess.Popen(server_cmd, env=env)
         enc = subprocess.Popen([*IVM, "encoder", "-c", str(tmp_path / "ip.yaml")], env=env,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
@@ -613,7 +615,7 @@ def test_ip_camera_keeps_the_newest_frame_and_is_reopened_after_it_drops(tmp_pat
             server.wait()
             wait_for(lambda: any(s.state == "dropped" and s.frames for s in statuses), 30, "the drop", [enc])
             before = len(seqs)
-            server = subprocess.Popen(server_cmd)
+            server = subprocess.Popen(server_cmd, env=env)
             wait_for(lambda: len(seqs) >= before + 10, 60, "frames after the camera came back", [enc])
         finally:
             for p in (enc, server):
