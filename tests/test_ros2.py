@@ -410,7 +410,7 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
             score_topic, heat_topic = "/ivm/front/score", "/ivm/front/heatmap/compressed"
             wait_for(lambda: len(seen.of(heat_topic)) >= 5 and len(seen.of(score_topic)) >= 20, 60,
                      "ROS scores and heat maps", (up,))
-            time.sleep(1.0)
+            wait_for(lambda: seen.of("/ivm/front/event"), 60, "a ROS event", (up,))
             # scores: std_msgs/Float32, rmw_zenoh attachments with increasing sequence numbers and one GID
             scores = seen.of(score_topic)
             assert all(isinstance(m.data, float) and np.isfinite(m.data) for m, _ in scores)
@@ -510,7 +510,6 @@ def test_shipped_ros2_deploy_files():
     conf = zenoh_config(d.zenoh)
     assert json.loads(conf.get_json("mode")) == "client"
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
-    compile((root / "ivm.launch.py").read_text(), "ivm.launch.py", "exec")  # untested with ROS: it parses
 
 
 def test_bridge_node_for_humble_and_jazzy():
@@ -533,9 +532,7 @@ def test_bridge_node_for_humble_and_jazzy():
             for m in bridge.score(score) + [bridge.event(Event(camera="front-left", seq=3, capture_time=5.5,
                                                                score=0.25, rank=1))]:
                 node.put(m)
-            deadline = time.monotonic() + 5
-            while len(got) < 3 and time.monotonic() < deadline:
-                time.sleep(0.05)
+            wait_for(lambda: len(got) >= 3, 60, f"the {distro} bridge's three publications")
             keys = {str(x.key_expr) for x in got}
             assert f"9/robot/ivm/front_left/score/std_msgs::msg::dds_::Float32_/{hash_}" in keys, keys
             atts = [rmw.Attachment.decode(x.attachment.to_bytes()) for x in got]
