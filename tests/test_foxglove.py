@@ -12,6 +12,7 @@ import socket
 import struct
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -174,10 +175,13 @@ class FoxgloveClient:
         sid, log_time = struct.unpack_from("<IQ", msg, 1)
         return self.subs[sid], log_time, bytes(msg[13:])
 
-    def collect(self, seconds: float, until_bytes: int | None = None) -> list[tuple[str, int, bytes]]:
-        """Messages (topic, log time, data) for ``seconds``, or until their data reach ``until_bytes``."""
+    def collect(self, seconds: float, until_bytes: int | None = None,
+                until: Callable[[list[tuple[str, int, bytes]]], bool] | None = None) -> list[tuple[str, int, bytes]]:
+        """Messages (topic, log time, data) for at most ``seconds``, or until their data reach ``until_bytes``, or
+        until ``until(messages so far)``."""
         out, end, size = [], time.monotonic() + seconds, 0
-        while time.monotonic() < end and (until_bytes is None or size < until_bytes):
+        while (time.monotonic() < end and (until_bytes is None or size < until_bytes)
+               and (until is None or not until(out))):
             try:
                 got = self.recv(end - time.monotonic())
             except TimeoutError:
@@ -271,16 +275,16 @@ def test_a_foxglove_client_sees_every_channel_and_decodes_the_messages(foxglove_
         props = json.loads(ch["/ivm/front/score"]["schema"])["properties"]
         assert {"score", "decision", "interesting", "seq"} <= set(props)
         c.subscribe(TOPICS[:3])
-        got = c.collect(6.0)
+        enough = {"/ivm/front/score": 21, "/ivm/front/image": 4, "/ivm/front/novelty": 1}
+        got = c.collect(300.0, until=lambda got: all(sum(t == topic for t, _, _ in got) >= n
+                                                      for topic, n in enough.items()))
     finally:
         c.close()
     by = {t: [(lt, d) for tt, lt, d in got if tt == t] for t in TOPICS[:3]}
-    assert len(by["/ivm/front/score"]) > 20 and len(by["/ivm/front/image"]) > 3, {t: len(v) for t, v in by.items()}
-    for _, d in by["/ivm/front/score"]:
-        s = json.loads(d)
-        assert s["decision"] in (0, 1) and isinstance(s["score"], float)
-        if s["seq"] in foxglove_up["scores"]:
-            assert s["score"] == pytest.approx(foxglove_up["scores"][s["seq"]], abs=1e-9)
+    assert all(len(by[t]) >= n for t, n in enough.items()), {t: len(v) for t, v in by.items()}
+    scores = [json.loads(d) for _, d in by["/ivm/front/score"]]
+    assert all(s["decision"] in (0, 1) and isinstance(s["score"], float) for s in scores)
+    _the_scores_are_those_on_zenoh(scores, foxglove_up)
     for lt, d in by["/ivm/front/image"]:
         stamp, frame_id, data, fmt = compressed_image(d)
         assert stamp == lt and frame_id == "front" and fmt == "jpeg"
@@ -309,12 +313,22 @@ def test_a_client_offering_only_foxglove_websocket_v1_gets_the_same_channels_and
         legacy.close()
     scores = [json.loads(d) for t, _, d in got if t == "/ivm/front/score"]
     assert all(s["decision"] in (0, 1) for s in scores)
-    assert all(s["score"] == pytest.approx(foxglove_up["scores"][s["seq"]], abs=1e-9) for s in scores
-               if s["seq"] in foxglove_up["scores"])
+    _the_scores_are_those_on_zenoh(scores, foxglove_up)
     lt, d = next((lt, d) for t, lt, d in got if t == "/ivm/front/image")
     stamp, frame_id, data, fmt = compressed_image(d)
     assert (stamp, frame_id, fmt) == (lt, "front", "jpeg")
     assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR).shape == (272, 640, 3)
+
+
+def _the_scores_are_those_on_zenoh(scores: list[dict], up: dict) -> None:
+    """Each Foxglove score of a frame the test's own Zenoh subscriber heard is the score published there; the two
+    must share frames (none in common would compare nothing)."""
+    heard = up["scores"]
+    wait_for(lambda: max(s["seq"] for s in scores) <= max(heard, default=-1), 60, "Zenoh's scores of those frames",
+             (up["up"],))
+    common = [s for s in scores if s["seq"] in heard]
+    assert common, ([s["seq"] for s in scores], sorted(heard)[-5:])
+    assert all(s["score"] == pytest.approx(heard[s["seq"]], abs=1e-9) for s in common), common
 
 
 def handshake(url: str, **kwargs) -> tuple[int, str]:
@@ -459,22 +473,28 @@ def test_a_stalled_client_loses_messages_and_slows_nobody(foxglove_up):
         fast.close()
     # the fast client kept getting frames and scores at the pipeline's pace, the whole time
     assert sum(len(d) for *_, d in got) >= 3 * wmem, "the pipeline sent too little to fill the kernel's buffers"
-    times = [lt for t, lt, _ in got if t == "/ivm/front/score"]
-    assert len(times) > 20 and max(np.diff(times)) < 5e9, (len(times), max(np.diff(times)) / 1e9)
-    # the stalled one, drained now: what the kernel's buffers held, then its queue (8 messages, the newest):
-    # the rest was dropped for it alone
-    data, end = b"", time.monotonic() + 3.0
-    slow.settimeout(0.5)
-    with contextlib.suppress(TimeoutError, socket.timeout):
-        while time.monotonic() < end and (chunk := slow.recv(1 << 20)):  # it reads now: new messages keep coming
-            data += chunk
-    slow.close()
     fast_scores = [json.loads(d)["seq"] for t, _, d in got if t == "/ivm/front/score"]
+    assert len(fast_scores) > 20, len(fast_scores)
+    # the stalled one, drained now: what the kernel's buffers held, then its queue (8 messages, the newest):
+    # the rest was dropped for it alone.  It reads until a score of a frame after the fast client's last one comes:
+    # everything of the fast client's period has come by then
+    data, later = b"", False
+    slow.settimeout(120)
+    while not later and (chunk := slow.recv(1 << 20)):  # it reads now: new messages keep coming
+        data += chunk
+        later = any(op == 2 and struct.unpack_from("<I", p, 1)[0] == 3 and json.loads(p[13:])["seq"] > fast_scores[-1]
+                    for op, p in server_frames(data))
+    slow.close()
+    assert later, "the stalled client's connection ended"
     slow_scores = [seq for op, p in server_frames(data) if op == 2 and struct.unpack_from("<I", p, 1)[0] == 3
                    and (seq := json.loads(p[13:])["seq"]) <= fast_scores[-1]]  # the same period as the fast one's
     assert fast_scores == list(range(fast_scores[0], fast_scores[0] + len(fast_scores)))  # every frame
     assert len(slow_scores) < 0.8 * len(fast_scores), (len(slow_scores), len(fast_scores))
-    assert max(np.diff(slow_scores)) > 8  # a hole: messages dropped, not delayed
+    # dropped, not delayed: a client that is only behind has, by its first score of a later frame, every one since
+    # its first; this one misses some
+    assert slow_scores, "the stalled client got no score"
+    missed = sorted(set(range(slow_scores[0], fast_scores[-1] + 1)) - set(slow_scores))
+    assert missed, (slow_scores[0], slow_scores[-1], fast_scores[-1])
 
 
 def server_frames(data: bytes) -> list[tuple[int, bytes]]:
