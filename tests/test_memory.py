@@ -334,6 +334,7 @@ def test_rates_are_settable_and_validated():
     for bad in (0, -1, float("nan"), "x"):
         with pytest.raises(MemoryInputError, match="write_rate"):
             mem.write_rate = bad
+    assert (mem.read_rate, mem.write_rate) == (1.5, 0.2)  # unchanged by the refused values
 
 
 def test_seeded_initial_state():
@@ -348,11 +349,15 @@ def test_seeded_initial_state():
                                      (torch.ones(2, 4, 4, dtype=torch.long), "floating"), ([1, 2], "Tensor")])
 def test_bad_features_are_refused_and_change_nothing(bad, msg):
     mem = VisualMemory(5, 2, 4, 4)
-    before = mem.state
+    good = torch.rand(2, 4, 4)
+    for op in (mem.read, mem.write, mem.online_step, mem.learn_step):  # the positive control: the same path
+        op(good)
+    assert mem.writes == 3  # write, online step, learn step
+    before = mem.state.clone()
     for op in (mem.read, mem.write, mem.online_step, mem.learn_step):
         with pytest.raises(MemoryInputError, match=msg):
             op(bad)
-    assert torch.equal(mem.state, before) and mem.writes == 0
+    assert torch.equal(mem.state, before) and mem.writes == 3
 
 
 def test_save_load_roundtrip_and_corrupt_file(tmp_path):

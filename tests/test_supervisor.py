@@ -176,8 +176,13 @@ def test_a_camera_that_opens_again_restarts_the_quiet_time():
 
 
 def test_without_exit_when_done_the_run_never_ends_by_itself():
+    progress = CameraProgress(["front"])
+    with_done = running(progress=progress)  # the positive control: --exit-when-done, its camera done
+    progress.status("front", "finished", 0)
+    progress.score("front", 0)
+    assert with_done.tick(1e6) == [Done("ivm up: every camera finished and was scored: front 1 frames")]
     sup = running(progress=None)
-    assert sup.tick(1e6) == []
+    assert sup.tick(1e6) == [] and sup.tick(2e6) == []
 
 
 def test_fleet_a_robot_that_fails_stops_everything():
@@ -196,9 +201,11 @@ def test_fleet_a_robot_that_exits_0_is_not_restarted_and_waits_for_the_others():
 
 
 def test_fleet_without_exit_when_done_robots_that_finished_end_nothing():
+    control = FleetPolicy(["rover1"], exit_when_done=True, log_dir="/fleet")  # the same events, --exit-when-done
+    assert control.exited("rover1", 0, 3.0) == [] and control.tick(3.5) == [Done()]
     fleet = FleetPolicy(["rover1"], exit_when_done=False, log_dir="/fleet")
-    fleet.exited("rover1", 0, 3.0)
-    assert fleet.tick(3.5) == []
+    assert fleet.exited("rover1", 0, 3.0) == [] and fleet.handled("rover1")
+    assert fleet.tick(3.5) == [] and fleet.tick(1e6) == []
 
 
 def test_resolve_up_gives_the_whole_deployment_before_anything_starts(tmp_path, monkeypatch):
