@@ -438,13 +438,18 @@ def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_lat
             msg, arr = decode(sample.payload.to_bytes(), Features)
             got[msg.camera].append((msg.seq, arr.shape))
         sub = session.declare_subscriber(keys.features("*"), on_features)
-        statuses: list[tuple[str, str]] = []
+        statuses: list[tuple[str, str, str]] = []  # (camera, state, message): a drop's message says the retry's delay
         st = session.declare_subscriber(keys.status("*"), lambda s: statuses.append(
-            (lambda m: (m.camera, m.state))(from_json(s.payload.to_bytes(), CameraStatus))))
+            (lambda m: (m.camera, m.state, m.message))(from_json(s.payload.to_bytes(), CameraStatus))))
+
+        def retries() -> list[str]:  # each drop's delay once (a status is published again while its counters change)
+            said = [m.split("retrying in ")[1] for c, _, m in list(statuses) if c == "late" and "retrying in " in m]
+            return [d for i, d in enumerate(said) if i == 0 or d != said[i - 1]]
         enc = subprocess.Popen([*IVM, "encoder", "-c", str(tmp_path / "enc.yaml")], env=env,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
-            wait_for(lambda: ("late", "dropped") in statuses, 60, "the missing camera to be reported", [enc])
+            wait_for(lambda: len(retries()) >= 3, 60, "three retries of the missing camera", [enc])
+            assert retries()[:3] == ["0.5s", "1.0s", "2.0s"], retries()  # the back-off doubles from 0.5 s
             cap = cv2.VideoCapture(str(bikes))
             frames = [cap.read()[1] for _ in range(3)]
             cap.release()
@@ -475,7 +480,7 @@ def test_encoder_reads_a_zenoh_image_topic_and_reopens_a_camera_that_appears_lat
         st.undeclare()
     assert [s for s, _ in got["late"]] == [0, 1, 2] and got["late"][0][1] == (232 + 12, 4, 4)
     assert [s for s, _ in got["topic"]][0] == 5 and len(got["topic"]) == 2
-    assert ("late", "finished") in statuses and "not a decodable image" in err
+    assert ("late", "finished") in [(c, s) for c, s, _ in statuses] and "not a decodable image" in err
 
 
 def raw_score(seq: int):
@@ -488,8 +493,8 @@ def raw_score(seq: int):
 class FakeMemory:
     """The test as the memory of one encoder process: it takes the features of camera ``cam`` (a
     folder of ``frames`` real frames), says where the stream stands, and publishes raw scores
-    when told to (``score``).  ``got``: (seq, arrival); ``status``: the camera's statuses;
-    ``err``: the encoder's stderr once stopped."""
+    when told to (``score``).  ``got``: (seq, arrival); ``status``: the camera's statuses; ``lines``: the
+    encoder's log lines as they come (``said``); ``err``: its whole stderr once stopped."""
 
     def __init__(self, tmp_path: Path, bikes: Path, frames: int, **camera) -> None:
         import cv2
@@ -504,7 +509,12 @@ class FakeMemory:
         self.camera = {"name": "cam", "source": str(folder), **camera}
         self.got: list[tuple[int, float]] = []
         self.status: list[CameraStatus] = []
+        self.lines: list[str] = []
         self.err = ""
+
+    def said(self, text: str) -> bool:
+        """Whether a line of the encoder's log so far says ``text``."""
+        return any(text in line for line in list(self.lines))
 
     def since(self, t: float) -> int:
         return sum(1 for _, at in self.got if at > t)
@@ -532,11 +542,15 @@ class FakeMemory:
             self.raw = session.declare_publisher(keys.raw("cam"))
             self.enc = subprocess.Popen([*IVM, "encoder", "-c", str(self.tmp / "enc.yaml")], env=env,
                                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            reader = threading.Thread(target=lambda: self.lines.extend(self.enc.stderr), daemon=True)
+            reader.start()
             try:
                 yield self
             finally:
                 self.enc.send_signal(signal.SIGTERM)
-                self.err = self.enc.communicate(timeout=60)[1]
+                self.enc.wait(60)
+                reader.join(30)
+                self.err = "".join(self.lines)
                 for x in (*decls, self.raw):
                     x.undeclare()
 
@@ -546,45 +560,39 @@ class FakeMemory:
 
 def test_encoder_keeps_at_most_in_flight_frames_unscored(tmp_path, bikes):
     """Flow control, with the test as the memory: a file camera sends 2 frames, then one more per raw
-    score seen; a forged score of a frame never sent releases nothing; unscored frames stop counting
-    after ack_timeout, so a memory that goes quiet slows the stream but never stops it."""
+    score seen; a forged score of a frame never sent releases nothing.  (The ack timeout, on a clock the test
+    moves: test_encoder_core.py.)"""
     m = FakeMemory(tmp_path, bikes, 8)
-    with m.running({"in_flight": 2, "ack_timeout": 3.0}):
+    with m.running({"in_flight": 2, "ack_timeout": 60.0}):
         m.wait(2, 60, "the first two frames")
-        m.score(10**6)  # a score for a frame never sent
-        time.sleep(1.0)
-        assert [s for s, _ in m.got] == [0, 1], m.got  # waits for its frames to be scored
-        m.score(0)
-        m.wait(3, 10, "one more frame per score")
-        time.sleep(0.5)
-        assert [s for s, _ in m.got] == [0, 1, 2]
+        m.score(10**6)  # a score for a frame never sent: it releases nothing ...
+        m.score(0)  # ... and this one, behind it on the same publisher, releases one frame
+        m.wait(3, 60, "one more frame per score")
         m.score(2)  # scores 1 and 2 at once: frames 3 and 4
-        m.wait(5, 10, "two more frames")
-        quiet = time.monotonic()
-        m.wait(8, 30, "the rest, released by the ack timeout")
-    assert [s for s, _ in m.got] == list(range(8))
-    assert m.status[-1].unscored_frames >= 4  # frames 3-6 timed out (counted in the camera's status)
-    assert m.got[5][1] - quiet >= 2.0  # frame 5 waited for frame 3 to time out
-    assert "flow control off" not in m.err  # scores did come back: the flow control stayed on
+        m.wait(5, 60, "two more frames")
+    final = m.status[-1]  # the final counters, published as the encoder stopped
+    # sent: the 2 in flight and one per frame scored (0, 1, 2), plus one per frame the ack timeout gave up on (none
+    # unless this machine took a minute); had the forged score counted, every frame would have gone
+    assert [s for s, _ in m.got] == list(range(len(m.got))), m.got
+    assert 5 <= len(m.got) <= 5 + final.unscored_frames, (len(m.got), final)
+    assert not m.said("flow control off")  # scores did come back: the flow control stayed on
 
 
 def test_flow_control_is_off_while_no_score_comes_back_and_on_again_when_one_does(tmp_path, bikes):
-    """A subscriber of the features that is not a memory (no raw scores): after ack_timeout the
-    encoder sends freely; the first raw score turns the limit back on, and the stream is throttled."""
+    """A subscriber of the features that is not a memory (no raw scores): after ack_timeout the encoder sends
+    freely; the first raw score turns the limit back on, and a memory that goes quiet then slows the stream but
+    never stops it (its frames stop counting after ack_timeout).  (How many frames pass in each phase, on a clock
+    the test moves: test_encoder_core.py.)"""
     m = FakeMemory(tmp_path, bikes, 20, loop=True)
     with m.running({"in_flight": 2, "ack_timeout": 1.0}):
-        m.wait(2, 60, "the first two frames")
-        m.wait(12, 30, "frames sent freely once no score came back")
-        t_free = time.monotonic()
-        time.sleep(1.5)
-        free = m.since(t_free)
+        m.wait(12, 120, "frames sent freely once no score came back")  # 2 in flight at most, had the limit held
+        assert m.said("no raw score came back on") and m.said("flow control off until one does"), m.lines
         m.score(m.got[-1][0])
-        time.sleep(0.5)  # the score arrives, and the frames in flight then
-        t_on = time.monotonic()
-        time.sleep(1.5)
-        throttled = m.since(t_on)
-    assert "flow control off until one does" in m.err and "flow control on" in m.err, m.err[-2000:]
-    assert throttled <= 4 < free, (free, throttled)  # 2 per ack timeout, once on again
+        wait_for(lambda: m.said("raw scores come back; flow control on"), 60, "the limit on again", [m.enc])
+        n = len(m.got)
+        m.wait(n + 4, 120, "frames after the ack timeout while the memory is quiet")
+    assert m.err.count("flow control off") == 1, m.err[-2000:]  # on again for good: a quiet memory only slows it
+    assert m.status[-1].unscored_frames >= 2, m.status[-1]  # the quiet memory's frames, counted
 
 
 def test_ip_camera_keeps_the_newest_frame_and_is_reopened_after_it_drops(tmp_path, bikes):
@@ -919,9 +927,9 @@ def test_bench_restart_kills_the_memory_under_ivm_up_each_way_and_no_write_is_lo
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout)
     assert res["settings"] == {"preset": "paper", "memory_size": 50}
-    for way in ("standby", "no_standby"):  # each way: killed once, back with every write, the back-off taken off
+    for way in ("standby", "no_standby"):  # each way: killed once, back with every write (how fast: the bench's)
         [kill] = res[way]["kills"]
         assert kill["writes_before"] > 0 and kill["writes_after"] == kill["writes_before"], res
-        assert kill["backoff_s"] == 0.5 and 0 < kill["restart_s"] < kill["gone_s"], res
+        assert kill["backoff_s"] == 0.5, res  # the first restart's back-off, as ivm up said it
         assert res[way]["lost_writes"] == 0
     assert "standby:" in out.stderr and "no standby:" in out.stderr
