@@ -19,12 +19,15 @@ import collections
 import json
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from shared.config import IvmConfig, MemorySettings
+from shared.seqs import Seq, judge_seq, too_far
 from shared.wire import (
     Features,
     FeedbackRequest,
@@ -42,6 +45,7 @@ from shared.wire import (
     decode,
     encode,
     from_json,
+    to_json,
 )
 
 from .build import check_fits, memory_from_bytes, open_memory
@@ -53,6 +57,14 @@ from .wal import WriteLog, new_generation
 
 class DuplicateFrame(WireError):
     """A camera's frame that the memory has taken already (or a later one)."""
+
+
+class Answer(NamedTuple):
+    """The reply to one operation of ``memory/<name>/<op>``: its bytes, framed (else JSON), and a line to log."""
+
+    payload: bytes
+    framed: bool = False
+    note: str = ""
 
 
 def positions_file(file: Path) -> Path:
@@ -103,13 +115,18 @@ class MemoryNode:
         self.file = Path(settings.file) if settings.file else None
         self.frames = self.refused = self.dropped = self.duplicates = 0
         self.last_seq: dict[str, int] = {}  # camera -> the highest frame taken (stepped or queued)
+        self.taken_at: dict[str, float] = {}  # camera -> unix time its last frame was taken (this run)
         self.saved_time: float | None = None
         self.cameras: set[str] = set()
         self.log = WriteLog(self.file.with_name(self.file.name + ".wal")) if self.file else None
         if self.file:
             remove_leftovers(self.file)
+        self.loaded_at = time.time()  # when the positions read from disk were taken, at the latest
         if self.file:
             self.last_seq = read_positions(positions_file(self.file))
+            # taken at the latest when the log (appended with each frame) or the positions last changed
+            stamps = [p.stat().st_mtime for p in (positions_file(self.file), self.log.path) if p.exists()]
+            self.loaded_at = max(stamps, default=self.loaded_at)
         exists = bool(self.file and self.file.exists())
         self.memory = open_memory(cfg, self.feature_shape, backbone, self.file if exists else None)
         if exists:
@@ -230,19 +247,26 @@ class MemoryNode:
                             f"features of encoder {self.memory.encoder} (another model or weights)")
 
     # ------------------------------------------------------------------ streams: no frame twice
-    def take(self, msg: Features) -> None:
-        """Claim a camera's frame for stepping; WireError if that frame or a later one was taken already.
+    def take(self, msg: Features, now: float | None = None) -> None:
+        """Claim a camera's frame for stepping; WireError if that frame or a later one was taken already
+        (``DuplicateFrame``), or if its number jumps too far ahead (``shared/seqs.py``: refused, not adopted).
 
         A frame sent again (an encoder that resumed after a cut, or restarted) is never written
         twice; the encoder learns where each stream stands from ``positions``."""
-        last = self.last_seq.get(msg.camera, -1)
-        if msg.seq <= last:
+        now = time.time() if now is None else now
+        last = self.last_seq.get(msg.camera)
+        elapsed = now - self.taken_at.get(msg.camera, self.loaded_at)
+        verdict = judge_seq(last, msg.seq, elapsed)
+        if verdict is Seq.OLD:
             self.duplicates += 1
             raise DuplicateFrame(f"frame {msg.seq} of camera {msg.camera}: memory {self.name} has up to frame {last} "
                             "already (a frame sent again)")
-        if msg.camera not in self.last_seq and len(self.last_seq) >= 4 * RECENT_CAMERAS:
+        if verdict is Seq.TOO_FAR:
+            raise WireError(too_far(f"frame of camera {msg.camera} (memory {self.name})", msg.seq, last, elapsed))
+        if verdict is Seq.FIRST and len(self.last_seq) >= 4 * RECENT_CAMERAS:
             raise WireError(f"camera {msg.camera}: memory {self.name} follows {len(self.last_seq)} cameras already")
         self.last_seq[msg.camera] = msg.seq
+        self.taken_at[msg.camera] = now
 
     def positions(self) -> StreamPositions:
         return StreamPositions(memory=self.name, last=dict(self.last_seq))
@@ -456,3 +480,57 @@ class MemoryNode:
         self._compact()
         self.saved_time, self._saved_writes, self._save_clock = time.time(), self.memory.writes, time.monotonic()
         return True
+
+
+# ---------------------------------------------------------------------- the operations, one handler each
+def _frames(node: MemoryNode, data: bytes, extra: object) -> Answer:
+    return Answer(node.request(data), framed=True)
+
+
+def _restore(node: MemoryNode, data: bytes, extra: object) -> Answer:
+    st = node.restore(data)
+    return Answer(to_json(st), note=f"memory {node.name} restored from a snapshot ({st.writes} writes)")
+
+
+def _reset(node: MemoryNode, data: bytes, extra: object) -> Answer:
+    return Answer(to_json(node.reset(data)), note=f"memory {node.name} reset")
+
+
+def _feedback(node: MemoryNode, data: bytes, extra: object) -> Answer:
+    st = node.feedback(data)
+    return Answer(to_json(st), note=f"memory {node.name} took the operator's feedback (now {st.feedback}, "
+                                    f"{st.pinned} cubes kept)")
+
+
+def _merge(node: MemoryNode, data: bytes, extra: object) -> Answer:
+    """``extra``: (the peer, its snapshot's bytes), fetched by the service off the worker's thread."""
+    if not (isinstance(extra, tuple) and len(extra) == 2):
+        raise MemoryInputError("merge: no peer snapshot was fetched for this request")
+    peer, snap = extra
+    reply = node.merge(snap, peer)
+    return Answer(to_json(reply), note=f"memory {node.name}: merged {peer}'s memory ({reply.snapshot_bytes} bytes; "
+                                       f"keys written {', '.join(f'{c} {k}' for c, k in reply.cubes.items())})")
+
+
+def _rates(node: MemoryNode, data: bytes, extra: object) -> Answer:
+    st = node.rates(data)
+    return Answer(to_json(st), note=f"memory {node.name} rates now {st.read_rate}/{st.write_rate}")
+
+
+OPERATIONS: dict[str, Callable[[MemoryNode, bytes, object], Answer]] = {
+    "read": _frames, "write": _frames, "step": _frames, "learn": _frames,
+    "state": lambda node, data, extra: Answer(to_json(node.state())),
+    "recent": lambda node, data, extra: Answer(to_json(node.recent_scores())),
+    "snapshot": lambda node, data, extra: Answer(node.snapshot(), framed=True),
+    "restore": _restore, "reset": _reset, "feedback": _feedback, "merge": _merge, "rates": _rates,
+}
+"""The operations a memory's worker answers (``last``, the streams' positions, is answered by the service at once)."""
+
+
+def answer(node: MemoryNode, op: str, data: bytes, extra: object = None) -> Answer:
+    """The reply to operation ``op`` on ``node`` with the request's payload ``data``; MemoryInputError for an
+    operation that is not one (WireError / MemoryInputError from the handler: nothing changed)."""
+    handler = OPERATIONS.get(op)
+    if handler is None:
+        raise MemoryInputError(f"unknown memory operation {op!r} (one of {', '.join(OPERATIONS)}, last)")
+    return handler(node, data, extra)

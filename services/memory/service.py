@@ -44,7 +44,8 @@ from shared.transport import (
 )
 from shared.wire import Features, MergeRequest, WireError, decode, from_json, to_json
 
-from .node import DuplicateFrame, MemoryNode
+from .node import DuplicateFrame, MemoryNode, answer
+from .routes import Route, route_query
 
 SERVICE = "memory"
 MERGE_TIMEOUT = 120.0  # seconds to fetch a peer's snapshot over a thin link
@@ -94,36 +95,10 @@ class MemoryWorker(threading.Thread):
             return taken
 
     def _answer(self, op: str, query: zenoh.Query, extra: object = None) -> None:
-        node, key = self.node, self.keys.memory(self.node.name, op)
-        data = query_payload(query)
-        if op in ("read", "write", "step", "learn"):
-            query.reply(key, node.request(data), encoding=FRAMED)
-        elif op == "state":
-            reply_json(query, key, node.state())
-        elif op == "recent":
-            reply_json(query, key, node.recent_scores())
-        elif op == "snapshot":
-            query.reply(key, node.snapshot(), encoding=FRAMED)
-        elif op == "restore":
-            reply_json(query, key, node.restore(data))
-            log(SERVICE, f"memory {node.name} restored from a snapshot ({node.memory.writes} writes)")
-        elif op == "reset":
-            reply_json(query, key, node.reset(data))
-            log(SERVICE, f"memory {node.name} reset")
-        elif op == "feedback":
-            st = node.feedback(data)
-            reply_json(query, key, st)
-            log(SERVICE, f"memory {node.name} took the operator's feedback (now {st.feedback}, {st.pinned} cubes kept)")
-        elif op == "merge":  # extra: (peer, its snapshot), fetched off this thread
-            reply = node.merge(extra[1], extra[0])
-            reply_json(query, key, reply)
-            log(SERVICE, f"memory {node.name}: merged {extra[0]}'s memory ({reply.snapshot_bytes} bytes; keys written "
-                         f"{', '.join(f'{c} {k}' for c, k in reply.cubes.items())})")
-        elif op == "rates":
-            reply_json(query, key, node.rates(data))
-            log(SERVICE, f"memory {node.name} rates now {node.memory.read_rate}/{node.memory.write_rate}")
-        else:
-            reply_error(query, f"unknown memory operation {op!r}")
+        reply = answer(self.node, op, query_payload(query), extra)
+        query.reply(self.keys.memory(self.node.name, op), reply.payload, encoding=FRAMED if reply.framed else JSON)
+        if reply.note:
+            log(SERVICE, reply.note)
 
     def _publish(self, camera: str, payload: bytes) -> None:
         if camera not in self.publishers:
@@ -177,11 +152,134 @@ def build_nodes(deploy: DeployConfig, names: list[str] | None = None) -> list[Me
     return [MemoryNode(m, cfg, c, (H, W), backbone=cfg.backbone) for m in chosen]
 
 
-def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | None = None) -> None:
-    """Serve the configured memories until SIGTERM/SIGINT (or ``stop`` is set)."""
-    stop = StopFlag.given(stop)
-    if deploy.torch_threads:
-        torch.set_num_threads(deploy.torch_threads)
+class MemoryService:
+    """The memory service: a worker per memory served, and the Zenoh callbacks that feed them
+    (``on_features``, ``on_query``; a query's route is ``routes.route_query``'s)."""
+
+    def __init__(self, deploy: DeployConfig, nodes: list[MemoryNode], session: zenoh.Session, keys: Keys,
+                 stop: StopFlag) -> None:
+        self.deploy, self.session, self.keys, self.stop = deploy, session, keys, stop
+        self.workers = {n.name: MemoryWorker(n, session, keys, stop) for n in nodes}
+        self.configured = [m.name for m in deploy.memories]
+
+    # ------------------------------------------------------------------ features
+    def on_features(self, sample: zenoh.Sample) -> None:
+        """A camera's frame: checked here (on Zenoh's thread), then queued for the worker of its memory."""
+        key = str(sample.key_expr)
+        try:  # a name is data: checked where it enters, before it is stored, logged as a camera or shown
+            camera = check_name(key.split("/")[-2], "camera")
+        except ValueError as e:
+            log(SERVICE, f"refused a publication on {key!r}: {e}")
+            return
+        m = self.deploy.memory_for(camera)
+        worker = self.workers.get(m.name) if m else None
+        if worker is None:
+            return  # a camera that another memory service serves
+        try:
+            data = payload_bytes(sample.payload, worker.node.max_payload, f"features of camera {camera}")
+            msg, arr = decode(data, Features)
+            if msg.camera != camera:
+                raise WireError(f"header camera {msg.camera!r} does not match the key's {camera!r}")
+            worker.node.check_features(msg)
+            x = worker.node.frames_tensor(arr, f"features of camera {camera}")
+            if x.shape[0] != 1:  # refused as one, before anything is written
+                raise WireError(f"features of camera {camera}: a publication carries one frame, this one "
+                                f"{x.shape[0]}")
+            worker.offer_frame(msg, x)
+        except DuplicateFrame as e:  # counted in the node's duplicates
+            log(SERVICE, str(e))
+        except Exception as e:  # noqa: BLE001 - bad bytes are refused; the service goes on
+            worker.node.refused += 1
+            log(SERVICE, f"refused a publication on {key}: {e}")
+
+    # ------------------------------------------------------------------ queries, one method per route
+    def on_query(self, query: zenoh.Query) -> None:
+        """Any query on ``memory/**``: answered at once, or handed to a worker (which answers and drops it)."""
+        try:
+            route = route_query(self.keys, str(query.key_expr), list(self.workers), self.configured)
+            if getattr(self, f"_{route.kind}")(route, query):
+                return  # handed on: answered and dropped there
+        except Exception as e:  # noqa: BLE001 - always answer
+            reply_error(query, str(e).splitlines()[0] if str(e) else type(e).__name__)
+        query.drop()
+
+    def _matching(self, route: Route) -> list[MemoryWorker]:
+        return [w for w in self.workers.values() if route.memory in ("*", w.node.name)]
+
+    def _camera(self, route: Route, query: zenoh.Query) -> bool:
+        for w in self._matching(route):
+            pos = w.positions()
+            reply_json(query, self.keys.last(w.node.name, route.camera), pos.model_copy(
+                update={"last": {c: s for c, s in pos.last.items() if c == route.camera}}))
+        return False
+
+    def _positions(self, route: Route, query: zenoh.Query) -> bool:
+        for w in self._matching(route):
+            reply_json(query, self.keys.memory(w.node.name, route.op), w.positions())
+        return False
+
+    def _every(self, route: Route, query: zenoh.Query) -> bool:
+        for w in self._matching(route):
+            reply_json(query, self.keys.memory(w.node.name, route.op),
+                       w.node.state() if route.op == "state" else w.node.recent_scores())
+        return False
+
+    def _merge(self, route: Route, query: zenoh.Query) -> bool:
+        threading.Thread(target=self.fetch_peer, args=(self.workers[route.memory], query), daemon=True).start()
+        return True
+
+    def _worker(self, route: Route, query: zenoh.Query) -> bool:
+        self.workers[route.memory].offer_query(route.op, query)
+        return True
+
+    def _elsewhere(self, route: Route, query: zenoh.Query) -> bool:
+        return False  # another memory service answers
+
+    def fetch_peer(self, worker: MemoryWorker, query: zenoh.Query) -> None:
+        """A merge: the peer's snapshot over Zenoh (the existing snapshot query), then to the worker."""
+        try:
+            req = from_json(query_payload(query), MergeRequest)
+            if req.robot == self.keys.robot and req.memory == worker.node.name:
+                raise ValueError(f"merge: memory {req.memory} of {req.robot} is this memory")
+            peer = Keys(req.robot, self.deploy.prefix).memory(req.memory, "snapshot")
+            data = get(self.session, peer, timeout=MERGE_TIMEOUT)[0][1]
+            worker.offer_query("merge", query, (req.robot, data))
+        except Exception as e:  # noqa: BLE001 - always answer, in one line
+            log(SERVICE, f"memory {worker.node.name}: merge refused: {e}")
+            reply_error(query, str(e).splitlines()[0] if str(e) else type(e).__name__)
+            query.drop()
+
+    # ------------------------------------------------------------------ running
+    def run(self) -> None:
+        """Serve until ``stop``; then finish the queued work and save."""
+        keys = self.keys
+        for w in self.workers.values():
+            w.start()
+        sub = self.session.declare_subscriber(keys.features("*"), self.on_features)
+        qbl = self.session.declare_queryable(f"{keys.root}/memory/**", self.on_query)
+        log(SERVICE, f"serving {', '.join(self.workers)} on {keys.root}/memory/<name>/<op>, stepping "
+                     f"{keys.features()}")
+        sec = self.deploy.security
+        if sec is not None:  # a queryable is not told who asked: the router's access control decides
+            log(SERVICE, f"secure: a TLS client of the router as {sec.identity(SERVICE)!r}, no listener; "
+                         f"reset, restore, rates and snapshot only for {', '.join(sec.operators)} "
+                         "(the router's access control)")
+        try:
+            while not self.stop.wait(0.5):
+                pass
+        finally:
+            log(SERVICE, "stopping: finishing queued work and saving")
+            sub.undeclare()
+            qbl.undeclare()
+            for w in self.workers.values():
+                w.wake.set()
+                w.join(timeout=120)
+                if w.node.file:
+                    log(SERVICE, f"memory {w.node.name}: {w.node.memory.writes} writes, saved to {w.node.file}")
+
+
+def open_nodes(deploy: DeployConfig, names: list[str] | None = None) -> list[MemoryNode]:
+    """``build_nodes``, each memory described in one line (its size, device, file, cameras)."""
     t0 = time.monotonic()
     nodes = build_nodes(deploy, names)
     opened = time.monotonic() - t0
@@ -191,111 +289,16 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
                f"{opened:.2f}s to open)" if n.saved_time else "fresh")
         log(SERVICE, f"memory {n.name}: {describe_memory(m)} on {m.device}, {src}, cameras "
                      f"{', '.join(n.settings.cameras)}")
+    return nodes
+
+
+def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | None = None) -> None:
+    """Serve the configured memories until SIGTERM/SIGINT (or ``stop`` is set)."""
+    stop = StopFlag.given(stop)
+    if deploy.torch_threads:
+        torch.set_num_threads(deploy.torch_threads)
+    nodes = open_nodes(deploy, names)
     ident = instance_id(SERVICE, "-".join(n.name for n in nodes))
     with service_session(deploy, SERVICE, ident, stop) as (session, keys):
-        workers = {n.name: MemoryWorker(n, session, keys, stop) for n in nodes}
-
-        def route(camera: str) -> MemoryWorker | None:
-            m = deploy.memory_for(camera)
-            return workers.get(m.name) if m else None
-
-        def on_features(sample: zenoh.Sample) -> None:
-            key = str(sample.key_expr)
-            try:  # a name is data: checked where it enters, before it is stored, logged as a camera or shown
-                camera = check_name(key.split("/")[-2], "camera")
-            except ValueError as e:
-                log(SERVICE, f"refused a publication on {key!r}: {e}")
-                return
-            worker = route(camera)
-            if worker is None:
-                return  # a camera that another memory service serves
-            try:
-                data = payload_bytes(sample.payload, worker.node.max_payload, f"features of camera {camera}")
-                msg, arr = decode(data, Features)
-                if msg.camera != camera:
-                    raise WireError(f"header camera {msg.camera!r} does not match the key's {camera!r}")
-                worker.node.check_features(msg)
-                x = worker.node.frames_tensor(arr, f"features of camera {camera}")
-                if x.shape[0] != 1:  # refused as one, before anything is written
-                    raise WireError(f"features of camera {camera}: a publication carries one frame, this one "
-                                    f"{x.shape[0]}")
-                worker.offer_frame(msg, x)
-            except DuplicateFrame as e:  # counted in the node's duplicates
-                log(SERVICE, str(e))
-            except Exception as e:  # noqa: BLE001 - bad bytes are refused; the service goes on
-                worker.node.refused += 1
-                log(SERVICE, f"refused a publication on {key}: {e}")
-
-        def fetch_peer(worker: MemoryWorker, query: zenoh.Query) -> None:
-            """A merge: the peer's snapshot over Zenoh (the existing snapshot query), then to the worker."""
-            try:
-                req = from_json(query_payload(query), MergeRequest)
-                if req.robot == keys.robot and req.memory == worker.node.name:
-                    raise ValueError(f"merge: memory {req.memory} of {req.robot} is this memory")
-                peer = Keys(req.robot, deploy.prefix).memory(req.memory, "snapshot")
-                data = get(session, peer, timeout=MERGE_TIMEOUT)[0][1]
-                worker.offer_query("merge", query, (req.robot, data))
-            except Exception as e:  # noqa: BLE001 - always answer, in one line
-                log(SERVICE, f"memory {worker.node.name}: merge refused: {e}")
-                reply_error(query, str(e).splitlines()[0] if str(e) else type(e).__name__)
-                query.drop()
-
-        def on_query(query: zenoh.Query) -> None:
-            try:
-                one = keys.last_of(str(query.key_expr))
-                if one is not None:  # one camera's position: what a camera board may ask (for its own cameras)
-                    check_name(one[1], "camera")
-                    for w in workers.values():
-                        if one[0] in ("*", w.node.name):
-                            pos = w.positions()
-                            reply_json(query, keys.last(w.node.name, one[1]), pos.model_copy(
-                                update={"last": {c: s for c, s in pos.last.items() if c == one[1]}}))
-                    query.drop()
-                    return
-                name, op = keys.memory_op_of(str(query.key_expr))
-                if op == "last" and (name == "*" or name in workers):  # an encoder (re)connecting: quick
-                    for w in workers.values():
-                        if name in ("*", w.node.name):
-                            reply_json(query, keys.memory(w.node.name, op), w.positions())
-                elif name == "*":  # a look at every memory: answered here, it is quick
-                    if op not in ("state", "recent"):
-                        raise ValueError(f"memory '*': name one memory for {op}")
-                    for w in workers.values():
-                        reply_json(query, keys.memory(w.node.name, op),
-                                   w.node.state() if op == "state" else w.node.recent_scores())
-                elif name in workers and op == "merge":  # the peer's snapshot is fetched on a thread of its own
-                    threading.Thread(target=fetch_peer, args=(workers[name], query), daemon=True).start()
-                    return
-                elif name in workers:
-                    workers[name].offer_query(op, query)  # answered (and dropped) by its worker
-                    return
-                elif name not in {m.name for m in deploy.memories}:  # nobody serves it: say so
-                    raise ValueError(f"no memory named {name!r} (configured: "
-                                     f"{', '.join(m.name for m in deploy.memories)})")
-            except Exception as e:  # noqa: BLE001 - always answer
-                reply_error(query, str(e))
-            query.drop()
-
-        for w in workers.values():
-            w.start()
-        sub = session.declare_subscriber(keys.features("*"), on_features)
-        qbl = session.declare_queryable(f"{keys.root}/memory/**", on_query)
-        log(SERVICE, f"serving {', '.join(workers)} on {keys.root}/memory/<name>/<op>, stepping {keys.features()}")
-        if deploy.security is not None:  # a queryable is not told who asked: the router's access control decides
-            log(SERVICE, f"secure: a TLS client of the router as {deploy.security.identity(SERVICE)!r}, no listener; "
-                         f"reset, restore, rates and snapshot only for {', '.join(deploy.security.operators)} "
-                         "(the router's access control)")
-        try:
-            while not stop.wait(0.5):
-                pass
-        finally:
-            log(SERVICE, "stopping: finishing queued work and saving")
-            sub.undeclare()
-            qbl.undeclare()
-            for w in workers.values():
-                w.wake.set()
-                w.join(timeout=120)
-            for n in nodes:
-                if n.file:
-                    log(SERVICE, f"memory {n.name}: {n.memory.writes} writes, saved to {n.file}")
-        time.sleep(0.05)
+        MemoryService(deploy, nodes, session, keys, stop).run()
+    time.sleep(0.05)
