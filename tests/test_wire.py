@@ -249,9 +249,13 @@ def test_scorer_refuses_forged_sequence_numbers_and_unbounded_camera_names():
     assert s.push(raw("front", 1))[0].seq == 1  # the real stream goes on
     for k in range(3):
         s.push(raw(f"made-up-{k}", 0))
-    with pytest.raises(ValueError, match="not configured"):
-        s.push(raw("made-up-3", 0))
-    assert s.push(raw("front", 2))[0].seq == 2 and len(s.cameras) == 4
+    s.push(raw("made-up-1", 1))  # heard of again: made-up-0 is now the one heard of least recently
+    assert s.push(raw("made-up-3", 0))[0].seq == 0  # a fourth: made-up-0 forgotten to make room
+    assert s.evicted == ["made-up-0"] and set(s.cameras) == {"front", "made-up-1", "made-up-2", "made-up-3"}
+    assert s.push(raw("made-up-0", 0))[0].window == 1  # it may come back (its window starts again): made-up-2 goes
+    assert s.evicted == ["made-up-0", "made-up-2"] and len(s.cameras) == 4
+    assert s.push(raw("front", 2))[0].seq == 2  # a configured camera is never forgotten
+    assert s.refused == 1
 
 
 def test_a_restarted_scorer_refills_its_window_and_publishes_only_what_it_missed(tmp_path):
@@ -271,7 +275,7 @@ def test_a_restarted_scorer_refills_its_window_and_publishes_only_what_it_missed
     held = [raw(17), raw(18), raw(10**9)]  # and a score no stream could give
     out, refused = again.recover([raw(s) for s in range(8, 18)] + held)
     assert [score.seq for score, _ in out] == [15, 16, 17, 18]  # each once, in order
-    assert len(refused) == 1 and "frames after frame 18" in refused[0]
+    assert len(refused) == 1 and "is 999999982 after the last taken (18" in refused[0]
     again.close()
     assert [int(v) for v in (tmp_path / "c.txt").read_text().split()[0::2]] == list(range(19))
 

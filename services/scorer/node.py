@@ -15,10 +15,12 @@ from __future__ import annotations
 
 import collections
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TextIO
 
 from shared.config import IvmConfig
+from shared.seqs import Seq, judge_seq, too_far
 from shared.wire import Event, InterestingScores, RawScore, Score, ScorerTop, ScorerWindow, TopEntry
 
 from .ranking import StreamRanker
@@ -35,6 +37,7 @@ class CameraRanking:
         self.seqs: collections.deque[int] = collections.deque(maxlen=cfg.window)
         self.seq_at: dict[int, int] = {}  # stream position -> seq, for the frames in the top list only
         self.last_seq = -1
+        self.taken_at = 0.0  # unix time of the last frame ranked
         self.interesting: collections.deque[Score] = collections.deque(maxlen=KEEP_INTERESTING)
         self.file: TextIO | None = None
         self.written = -1  # the last frame already in the results file (from an earlier run of the scorer)
@@ -82,36 +85,54 @@ class CameraRanking:
             self.file.close()
 
 
-MAX_GAP = 1_000_000  # frames a camera's sequence number may jump (drops of a live camera are far fewer)
-
-
 class ScorerNode:
-    """Rankings of every camera seen; frames out of order or far ahead are refused.
+    """Rankings of every camera seen; frames out of order or far ahead (``shared/seqs.py``) are refused.
 
     ``cameras``: the configured camera names; others are ranked too (a camera added to a running
-    robot), up to ``max_other`` of them, so that made-up names cannot grow the scorer without bound.
+    robot), up to ``max_other`` of them at a time: beyond, the one heard of least recently is
+    forgotten (its ranking closed; its name in ``evicted`` until the service takes it), so that
+    made-up names can neither grow the scorer without bound nor keep a real new camera out.
     """
 
     def __init__(self, cfg: IvmConfig, results_dir: str | Path | None = None, cameras: list[str] | None = None,
-                 max_other: int = 32) -> None:
-        self.cfg = cfg
+                 max_other: int = 32, clock: Callable[[], float] = time.time) -> None:
+        self.cfg, self.clock = cfg, clock
         self.results = Path(results_dir) if results_dir else None
         self.cameras: dict[str, CameraRanking] = {}
         self.configured, self.max_other = set(cameras or []), max_other
+        self.others: collections.OrderedDict[str, None] = collections.OrderedDict()  # least recently heard first
+        self.evicted: list[str] = []  # cameras forgotten, until the service has undeclared their publishers
+        self.refused = 0  # frames refused: out of order, or too far ahead
+
+    def _camera(self, name: str) -> CameraRanking:
+        """The ranking of camera ``name``, a new one made room for if it is not configured."""
+        cam = self.cameras.get(name)
+        if name not in self.configured:
+            if cam is None and len(self.others) >= self.max_other:
+                old, _ = self.others.popitem(last=False)
+                self.cameras.pop(old).close()
+                self.evicted.append(old)
+            self.others[name] = None
+            self.others.move_to_end(name)
+        if cam is None:
+            cam = self.cameras[name] = CameraRanking(name, self.cfg, self.results)
+        return cam
 
     def push(self, raw: RawScore) -> tuple[Score, Event | None]:
+        """Rank one raw score; ValueError (counted in ``refused``) for a frame out of order or too far ahead."""
         cam = self.cameras.get(raw.camera)
-        if cam is None:
-            others = sum(1 for c in self.cameras if c not in self.configured)
-            if raw.camera not in self.configured and others >= self.max_other:
-                raise ValueError(f"camera {raw.camera}: not configured, and {others} other cameras are ranked "
-                                 "already (the most this scorer takes)")
-            cam = self.cameras[raw.camera] = CameraRanking(raw.camera, self.cfg, self.results)
-        if raw.seq <= cam.last_seq:
-            raise ValueError(f"camera {raw.camera}: frame {raw.seq} after frame {cam.last_seq} (out of order)")
-        if cam.last_seq >= 0 and raw.seq > cam.last_seq + MAX_GAP:
-            raise ValueError(f"camera {raw.camera}: frame {raw.seq} is {raw.seq - cam.last_seq} frames after frame "
-                             f"{cam.last_seq} (more than {MAX_GAP}: not a frame of this stream)")
+        now = self.clock()
+        last = cam.last_seq if cam is not None else -1
+        verdict = judge_seq(last, raw.seq, now - (cam.taken_at if cam is not None else now))
+        if verdict is Seq.OLD:
+            self.refused += 1
+            raise ValueError(f"camera {raw.camera}: frame {raw.seq} after frame {last} (out of order)")
+        if verdict is Seq.TOO_FAR:
+            self.refused += 1
+            raise ValueError(too_far(f"camera {raw.camera}", raw.seq, last, now - cam.taken_at)
+                             + ": not a frame of this stream")
+        cam = self._camera(raw.camera)
+        cam.taken_at = now
         return cam.push(raw)
 
     def recover(self, raws: list[RawScore]) -> tuple[list[tuple[Score, Event | None]], list[str]]:

@@ -122,6 +122,13 @@ class Scorer:
         self.memory_back = threading.Event()
 
     def publish(self, camera: str, score: Score, event: Event | None) -> None:
+        """A ranked frame's score (and event) on its camera's keys; called under the arrivals' lock."""
+        for old in self.node.evicted:  # a camera not configured, forgotten to make room for another
+            for pub in self.pubs.pop(old, ()):
+                pub.undeclare()
+            log(SERVICE, f"camera {old}: not configured and heard of least recently of {self.node.max_other} such "
+                         f"cameras; forgotten for {camera} (its window starts again if it comes back)")
+        self.node.evicted.clear()
         if camera not in self.pubs:
             self.pubs[camera] = tuple(self.session.declare_publisher(  # type: ignore[assignment]
                 k, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -136,8 +143,13 @@ class Scorer:
             raw = from_json(payload_bytes(sample.payload, MAX_JSON, "RawScore message"), RawScore)
             if raw.camera != self.keys.camera_of(key):
                 raise WireError(f"camera {raw.camera!r} does not match the key")
+        except WireError as e:
+            self.node.refused += 1
+            log(SERVICE, f"refused a publication on {key}: {e}")
+            return
+        try:
             self.arrivals.live(raw)
-        except (WireError, ValueError) as e:
+        except ValueError as e:  # out of order, too far ahead: counted by the node
             log(SERVICE, f"refused a publication on {key}: {e}")
         except Exception as e:  # noqa: BLE001 - keep ranking the other frames and cameras
             log(SERVICE, f"error on {key}: {type(e).__name__}: {e}")
@@ -181,6 +193,38 @@ class Scorer:
             log(SERVICE, f"refused a recovered score: {reason}")
         return len(recent), n_out
 
+    def run(self) -> None:
+        """Rank until ``stop``: the memories' liveliness and raw scores, a first recovery, the queries; then a
+        recovery each time a memory (re)appears."""
+        keys, session = self.keys, self.session
+        # the token before the raw scores: after a router restart the memory's token tends to come first
+        alive = session.liveliness().declare_subscriber(keys.alive("memory", "**"), self.on_memory_token)
+        sub = session.declare_subscriber(keys.raw("*"), self.on_raw)
+        self.memory_back.clear()  # a token heard so far is covered by this first recovery
+        n_recent, n_out = self.recover()  # a scorer (re)started while the memory runs: its windows, the frames
+        if n_recent:  # it missed
+            log(SERVICE, f"recovered {n_recent} recent scores from the memory ({n_out} frames published that came "
+                         "while no scorer ran)")
+        qbl = session.declare_queryable(f"{keys.root}/scorer/**", guarded(SERVICE, self.on_query))
+        cfg = self.node.cfg
+        log(SERVICE, f"ranking {keys.raw()} (window {cfg.window}, top {cfg.top_k}), publishing {keys.score()} and "
+                     f"{keys.event()}")
+        try:
+            while not self.stop.wait(0.2):
+                if self.memory_back.is_set():
+                    self.memory_back.clear()
+                    _, n_out = self.recover()
+                    if n_out:
+                        log(SERVICE, f"caught up {n_out} frames after the memory came back (scored while it was "
+                                     "unheard, then the live ones held meanwhile)")
+        finally:
+            alive.undeclare()
+            sub.undeclare()
+            qbl.undeclare()
+            self.close()
+            log(SERVICE, f"stopped: {self.node.refused} frames refused; " + ", ".join(
+                f"{c.camera} {c.ranker.frames} frames" for c in self.node.cameras.values()))
+
     def close(self) -> None:
         with self.arrivals.lock:
             self.node.close()
@@ -191,30 +235,4 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     stop = StopFlag.given(stop)
     node = ScorerNode(deploy.settings, deploy.scorer.results_dir, cameras=[c.name for c in deploy.cameras])
     with service_session(deploy, SERVICE, instance_id(SERVICE), stop) as (session, keys):
-        scorer = Scorer(node, session, keys, stop)
-        # the token before the raw scores: after a router restart the memory's token tends to come first
-        alive = session.liveliness().declare_subscriber(keys.alive("memory", "**"), scorer.on_memory_token)
-        sub = session.declare_subscriber(keys.raw("*"), scorer.on_raw)
-        scorer.memory_back.clear()  # a token heard so far is covered by this first recovery
-        n_recent, n_out = scorer.recover()  # a scorer (re)started while the memory runs: its windows, the frames
-        if n_recent:  # it missed
-            log(SERVICE, f"recovered {n_recent} recent scores from the memory ({n_out} frames published that came "
-                         "while no scorer ran)")
-        qbl = session.declare_queryable(f"{keys.root}/scorer/**", guarded(SERVICE, scorer.on_query))
-        log(SERVICE, f"ranking {keys.raw()} (window {deploy.settings.window}, top {deploy.settings.top_k}), "
-                     f"publishing {keys.score()} and {keys.event()}")
-        try:
-            while not stop.wait(0.2):
-                if scorer.memory_back.is_set():
-                    scorer.memory_back.clear()
-                    _, n_out = scorer.recover()
-                    if n_out:
-                        log(SERVICE, f"caught up {n_out} frames after the memory came back (scored while it was "
-                                     "unheard, then the live ones held meanwhile)")
-        finally:
-            alive.undeclare()
-            sub.undeclare()
-            qbl.undeclare()
-            scorer.close()
-            log(SERVICE, "stopped: " + ", ".join(f"{c.camera} {c.ranker.frames} frames"
-                                                 for c in scorer.node.cameras.values()))
+        Scorer(node, session, keys, stop).run()
