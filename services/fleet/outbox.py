@@ -68,6 +68,7 @@ class Outbox:
         self.next_id, self.next_seq = int(state.get("next_id", 0)), int(state.get("next_seq", 0))
         self.inflight: tuple[int, int] | None = tuple(state["inflight"]) if state.get("inflight") else None
         self.sent, self.shed = int(state.get("sent", 0)), int(state.get("shed", 0))
+        self.unreadable = 0  # events found spoilt on disk, dropped
         for p in self.folder.glob(".e-*"):  # temporaries of a crash while adding
             p.unlink(missing_ok=True)
         for p in sorted(self.folder.glob("e-*.evt")):
@@ -75,6 +76,7 @@ class Outbox:
                 msg, _ = decode(p.read_bytes(), UplinkEvent)
             except (OSError, WireError):
                 p.unlink(missing_ok=True)  # not an event this outbox wrote whole
+                self.unreadable += 1
                 continue
             i = int(p.stem[2:])
             self.events[i] = Waiting(i, msg.score, p.stat().st_size)
@@ -170,7 +172,14 @@ class Outbox:
             self.inflight = (i, self.next_seq)
             self._write_state()
         seq = self.inflight[1]
-        msg, body = decode(self._path(i).read_bytes(), UplinkEvent)
+        try:
+            msg, body = decode(self._path(i).read_bytes(), UplinkEvent)
+        except (OSError, WireError) as e:  # gone or spoilt on disk: dropped (its number goes to the next event)
+            self._path(i).unlink(missing_ok=True)
+            self.events.pop(i, None)
+            self.inflight, self.unreadable = None, self.unreadable + 1
+            self._write_state()
+            raise WireError(f"outbox: event file {self._path(i).name} cannot be read back ({e}); dropped") from None
         data = encode(msg.model_copy(update={"seq": seq, "tensor": None}), None if body is None else body.tobytes())
         self.tokens -= len(data)
         self.sent += 1

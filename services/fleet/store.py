@@ -4,7 +4,11 @@ No Zenoh here (``base.py`` moves the bytes).  Per robot a folder ``<robot>/`` wi
 ``events.jsonl`` (one ``FleetEvent`` a line, appended and fsync'ed: the line is the commit) and
 ``<seq>.jpg`` (written atomically before its line).  An event whose number the robot has sent
 already is acknowledged again and not stored twice (``duplicates``); a number beyond the next one
-expected is stored and counted in ``gaps`` (the base lost its store, or a robot its outbox).
+expected is stored and counted in ``gaps`` (the base lost its store, or a robot its outbox), unless it
+jumps further than ``shared/seqs.py`` allows (refused and counted in ``refused``, not adopted: one
+forged number would make every later real event look like a duplicate).  An event is checked whole
+(names, finite numbers) before anything of it is written; a stored line that cannot be read back is
+skipped and counted in ``unreadable``.
 
 Example::
 
@@ -25,8 +29,11 @@ import os
 import time
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from shared.files import atomic_write_bytes
 from shared.keys import check_name
+from shared.seqs import Seq, judge_seq, too_far
 from shared.wire import FleetEvent, UplinkAck, UplinkEvent, WireError
 
 RECENT = 1000  # events per robot kept in memory for queries (all stay on disk)
@@ -39,36 +46,54 @@ class FleetStore:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.last: dict[str, int] = {}
+        self.last_time: dict[str, float] = {}  # unix time the robot's last event was received
         self.recent: dict[str, collections.deque[FleetEvent]] = {}
-        self.duplicates = self.gaps = 0
+        self.duplicates = self.gaps = self.refused = self.unreadable = 0
         for d in sorted(p for p in self.folder.iterdir() if p.is_dir()):
             for p in d.glob(".*"):
                 p.unlink(missing_ok=True)  # temporaries of a crash
             for line in (d / "events.jsonl").read_text().splitlines() if (d / "events.jsonl").exists() else []:
                 try:
                     ev = FleetEvent.model_validate_json(line)
-                except ValueError:
-                    continue  # a torn last line: that event was never acknowledged, it comes again
+                    check_name(ev.robot, "robot")
+                except ValueError:  # a torn last line (never acknowledged: it comes again), or a line no event
+                    self.unreadable += 1
+                    continue
                 self._keep(ev)
 
     def _keep(self, ev: FleetEvent) -> None:
         self.last[ev.robot] = max(self.last.get(ev.robot, -1), ev.seq)
+        self.last_time[ev.robot] = max(self.last_time.get(ev.robot, 0.0), ev.received_time)
         self.recent.setdefault(ev.robot, collections.deque(maxlen=RECENT)).append(ev)
 
-    def take(self, msg: UplinkEvent, jpeg: bytes) -> UplinkAck:
-        """Store an event once; the acknowledgement to send back."""
+    def take(self, msg: UplinkEvent, jpeg: bytes, now: float | None = None) -> UplinkAck:
+        """Store an event once; the acknowledgement to send back.  WireError (nothing written) for a bad name, a
+        number that jumps too far, or a value that is not finite."""
         robot = check_name(msg.robot, "robot")
+        now = time.time() if now is None else now
         last = self.last.get(robot, -1)
-        if msg.seq <= last:
+        elapsed = now - self.last_time.get(robot, now)
+        verdict = judge_seq(last, msg.seq, elapsed)
+        if verdict is Seq.OLD:
             self.duplicates += 1
             return UplinkAck(robot=robot, seq=msg.seq, duplicate=True)
+        if verdict is Seq.TOO_FAR:
+            self.refused += 1
+            raise WireError(too_far(f"uplink event of robot {robot}", msg.seq, last, elapsed))
+        try:  # validated whole (finite numbers, names) before anything is written: it is what is read back
+            ev = FleetEvent(robot=robot, seq=msg.seq, camera=msg.camera, frame=msg.frame,
+                            capture_time=msg.capture_time, score=msg.score, rank=msg.rank, received_time=now,
+                            jpeg_bytes=len(jpeg), map=msg.map)
+        except ValidationError as e:
+            self.refused += 1
+            err = e.errors()[0]
+            raise WireError(f"uplink event {msg.seq} of robot {robot}: field '{'.'.join(map(str, err['loc']))}': "
+                            f"{err['msg']}") from None
         if msg.seq > last + 1:
             self.gaps += 1
         d = self.folder / robot
         if jpeg:
             atomic_write_bytes(d / f"{msg.seq}.jpg", jpeg)
-        ev = FleetEvent(robot=robot, seq=msg.seq, camera=msg.camera, frame=msg.frame, capture_time=msg.capture_time,
-                        score=msg.score, rank=msg.rank, received_time=time.time(), jpeg_bytes=len(jpeg), map=msg.map)
         d.mkdir(parents=True, exist_ok=True)
         with open(d / "events.jsonl", "ab") as fh:
             fh.write(ev.model_dump_json().encode() + b"\n")
