@@ -118,19 +118,20 @@ class ScorerNode:
             cam = self.cameras[name] = CameraRanking(name, self.cfg, self.results)
         return cam
 
-    def push(self, raw: RawScore) -> tuple[Score, Event | None]:
-        """Rank one raw score; ValueError (counted in ``refused``) for a frame out of order or too far ahead."""
+    def push(self, raw: RawScore, since: float | None = None) -> tuple[Score, Event | None]:
+        """Rank one raw score; ValueError (counted in ``refused``) for a frame out of order or too far ahead of the
+        camera's last, ranked at ``since`` (unix time; default: when it was ranked)."""
         cam = self.cameras.get(raw.camera)
         now = self.clock()
         last = cam.last_seq if cam is not None else -1
-        verdict = judge_seq(last, raw.seq, now - (cam.taken_at if cam is not None else now))
+        elapsed = now - (since if since is not None else cam.taken_at if cam is not None else now)
+        verdict = judge_seq(last, raw.seq, elapsed)
         if verdict is Seq.OLD:
             self.refused += 1
             raise ValueError(f"camera {raw.camera}: frame {raw.seq} after frame {last} (out of order)")
         if verdict is Seq.TOO_FAR:
             self.refused += 1
-            raise ValueError(too_far(f"camera {raw.camera}", raw.seq, last, now - cam.taken_at)
-                             + ": not a frame of this stream")
+            raise ValueError(too_far(f"camera {raw.camera}", raw.seq, last, elapsed) + ": not a frame of this stream")
         cam = self._camera(raw.camera)
         cam.taken_at = now
         return cam.push(raw)
@@ -144,12 +145,15 @@ class ScorerNode:
         memory's recent scores with the live ones held meanwhile, each frame once, in order.  A
         score that cannot be ranked is skipped: its reason is in the second list returned."""
         out, refused = [], []
+        # each judged against the time its camera was last ranked before this batch (frames of a camera not ranked
+        # yet: as they come), not against its neighbour in the batch, ranked a moment ago
+        since = {name: cam.taken_at for name, cam in self.cameras.items()}
         for raw in sorted(raws, key=lambda r: (r.camera, r.seq)):
             cam = self.cameras.get(raw.camera)
             if cam is not None and raw.seq <= cam.last_seq:
                 continue  # had already (live, or the same frame twice in ``raws``)
             try:
-                result = self.push(raw)
+                result = self.push(raw, since.get(raw.camera, 0.0))
             except ValueError as e:
                 refused.append(str(e))
                 continue
