@@ -69,6 +69,12 @@ def batched(it: Iterable, n: int) -> Iterator[list]:
         yield buf
 
 
+def configured_fingerprint(cfg: IvmConfig) -> str:
+    """The fingerprint of the encoder the settings name (a hash of its weights, as its features carry it)."""
+    from services.encoder.model import encoder_from_settings
+    return encoder_from_settings(cfg.backbone, cfg.weights, cfg.model).fingerprint
+
+
 def encode_source(encoder: Encoder | Extractor, source: FrameSource, batch_size: int, what: str = "frames"
                   ) -> Iterator[tuple[int, np.ndarray, torch.Tensor]]:
     """(index, frame, features) for every frame of a source, encoded in batches, with progress.

@@ -165,7 +165,10 @@ def cmd_memory(args: argparse.Namespace) -> None:
             raise ValueError("--identity is for the clients (state, snapshot, ...); the service takes its identity "
                              "from security.identities of the config")
         from services.memory.service import main
-        main(deploy_from(args), names=args.name)
+
+        from .pipeline import configured_fingerprint
+        deploy = deploy_from(args)
+        main(deploy, names=args.name, encoder_fingerprint=lambda: configured_fingerprint(deploy.settings))
         return
     from .remote import memory_client
     memory_client(deploy_from(args), args)

@@ -84,8 +84,9 @@ def test_demo_reports_the_scene_cuts(tmp_path):
 
 
 def _the_timeline_shows_the_cuts_beside_the_first_frames(scores: np.ndarray, summary: dict) -> None:
-    """The demo's first frames score in the hundreds on the absolute scale (an empty memory): the timeline's axis
-    must still show each cut well clear of the bottom, not a flat line under the first frames' peak."""
+    """The demo's first frames score at the top of the bounded scale (an empty memory), and the cuts within the
+    same range: on the timeline each cut stands well clear of the bottom, not a flat line under the first frames'
+    peak (as they were at ~300 against 3-7)."""
     import matplotlib.pyplot as plt
 
     from ivm import plots
@@ -95,7 +96,8 @@ def _the_timeline_shows_the_cuts_beside_the_first_frames(scores: np.ndarray, sum
                      enumerate(scores)])
     fig = plots.timeline_figure(run, [], floor=summary["config"]["interest_floor"])
     ax = fig.axes[0]
-    assert scores.max() > 20 * scores[30] > 0  # the case this guards: a peak far above the cuts
+    from services.memory.local import SCORE_TOP
+    assert scores[:3].min() > 0.9 * SCORE_TOP > scores.max() * 0.9 and scores[30] > 0  # the first frames: the top
     lo, hi = (ax.transData.transform((0, v))[1] for v in ax.get_ylim())
     for cut in (30, 187, 242):
         height = (ax.transData.transform((cut, scores[cut]))[1] - lo) / (hi - lo)

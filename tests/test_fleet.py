@@ -186,13 +186,15 @@ def test_after_a_merge_b_flags_only_what_a_did_not_see(bikes):
 
 
 def test_a_peer_memory_merges_through_the_write_path_and_refuses_another_encoder(drive, tmp_path):
+    from ivm.pipeline import configured_fingerprint
     from services.memory.node import MemoryNode
     from shared.config import IvmConfig, MemorySettings
     from shared.wire import Snapshot, encode
     a = LocalNovelty.from_bytes(drive["memory_a"])
     cfg = IvmConfig(input_size=SIZE)
     settings = MemorySettings(name="main", file=str(tmp_path / "b.npz"), save_every=1e9)
-    node = MemoryNode(settings, cfg, a.c, (10, 10), backbone=cfg.backbone)
+    node = MemoryNode(settings, cfg, a.c, (10, 10), backbone=cfg.backbone,
+                      encoder_fingerprint=lambda: configured_fingerprint(cfg))
     snap = encode(Snapshot(memory="main", writes=a.writes), drive["memory_a"])
     reply = node.merge(snap, "rover1")
     assert reply.snapshot_bytes == len(snap) and reply.state.cubes_in_use > 0
@@ -211,13 +213,18 @@ def test_a_fresh_memory_knows_its_own_encoder_and_a_reset_drops_what_a_merge_bro
     """A memory that took no frame yet checks a peer against the encoder its settings name (never adopts the
     peer's fingerprint), and a reset returns its scales and fingerprint to its own: a poisoned merge does not
     outlive a reset."""
+    from ivm.pipeline import configured_fingerprint
     from services.memory.local import Scale
     from services.memory.node import MemoryNode
     from shared.config import IvmConfig, MemorySettings
     from shared.wire import Snapshot, encode
     cfg = IvmConfig(input_size=SIZE)
     node = MemoryNode(MemorySettings(name="main"), cfg, LocalNovelty.from_bytes(drive["memory_a"]).c, (10, 10),
-                      backbone=cfg.backbone)
+                      backbone=cfg.backbone, encoder_fingerprint=lambda: configured_fingerprint(cfg))
+    untold = MemoryNode(MemorySettings(name="main"), cfg, node.memory.c, (10, 10), backbone=cfg.backbone)
+    with pytest.raises(MemoryInputError, match="taken no frame yet and was not told"):  # no one told it its encoder
+        untold.merge(encode(Snapshot(), drive["memory_a"]), "rover1")
+    assert untold.memory.cubes_in_use() == 0
     peer = LocalNovelty.from_bytes(drive["memory_a"])
     peer.scales = {cue: Scale(0.25, 0.125) for cue in peer.mems}
     foreign = LocalNovelty.from_bytes(peer.to_bytes())
@@ -238,6 +245,7 @@ def test_a_fresh_memory_knows_its_own_encoder_and_a_reset_drops_what_a_merge_bro
 
 def test_ivm_memory_merge_fetches_a_peer_memory_over_the_fleet_routers(drive, tmp_path):
     from ivm.netutil import free_port
+    from ivm.pipeline import configured_fingerprint
     from services.memory.service import main as memory_main
     from shared.config import DeployConfig
     from shared.transport import StopFlag, deploy_config, open_session
@@ -256,7 +264,8 @@ def test_ivm_memory_merge_fetches_a_peer_memory_over_the_fleet_routers(drive, tm
           deploy("rover2", p2, pb, tmp_path / "b.npz")]
     routers = [open_session(deploy_config(d, "router", listen=d.router), "router") for d in ds]
     stop = StopFlag()
-    threads = [threading.Thread(target=memory_main, args=(d,), kwargs={"stop": stop}, daemon=True) for d in ds[1:]]
+    told = {"stop": stop, "encoder_fingerprint": lambda: configured_fingerprint(ds[0].settings)}  # as ivm memory is
+    threads = [threading.Thread(target=memory_main, args=(d,), kwargs=told, daemon=True) for d in ds[1:]]
     for t in threads:
         t.start()
     out = None

@@ -106,13 +106,14 @@ class MemoryNode:
     """A memory, its file, and its counters; used from one thread at a time."""
 
     def __init__(self, settings: MemorySettings, cfg: IvmConfig, channels: int, feature_hw: tuple[int, int],
-                 backbone: str = "") -> None:
+                 backbone: str = "", encoder_fingerprint: Callable[[], str] | None = None) -> None:
         self.settings, self.cfg, self.name = settings, cfg, settings.name
         H, W = feature_hw
         self.feature_shape = (channels, H, W)
         self.max_payload = (64 << 10) + 8 * channels * H * W  # one frame's features, float64 at most, and a header
         self.backbone = backbone
         self._encoder_fp: str | None = None  # ``configured_encoder``
+        self.encoder_fingerprint: Callable[[], str] | None = encoder_fingerprint
         self.file = Path(settings.file) if settings.file else None
         self.frames = self.refused = self.dropped = self.duplicates = 0
         self.last_seq: dict[str, int] = {}  # camera -> the highest frame taken (stepped or queued)
@@ -431,7 +432,8 @@ class MemoryNode:
         if not isinstance(other, LocalNovelty):
             raise MemoryInputError(f"merge: the memory of {peer} is not a patch memory (local preset)")
         if not self.memory.encoder:  # fresh, or reset: the configured encoder's, never the peer's
-            self.memory.encoder = self.configured_encoder()
+            # a merge replayed from this memory's own log was checked when it was logged
+            self.memory.encoder = other.encoder if logged else self.configured_encoder()
         self.memory.check_merge(other)
         if not logged:
             self._log([(b"M", peer.encode() + b"\n" + bytes(data))])
@@ -440,16 +442,18 @@ class MemoryNode:
         return MergeReply(memory=self.name, peer=peer, cubes=cubes, snapshot_bytes=len(data), state=self.state())
 
     def configured_encoder(self) -> str:
-        """The fingerprint of the encoder the settings name (its weights' hash; computed once, ~0.5 s), so that a
-        memory that has taken no frame yet still knows whose features it may merge."""
+        """The fingerprint of the encoder the settings name, from ``encoder_fingerprint`` (given by whoever starts the
+        memory: the services do not import each other), computed once; so that a memory that has taken no frame yet
+        still knows whose features it may merge."""
         if self._encoder_fp is None:
-            from services.encoder.model import encoder_from_settings
+            if self.encoder_fingerprint is None:
+                raise MemoryInputError(f"merge: refused: memory {self.name} has taken no frame yet and was not told "
+                                       "its encoder's fingerprint")
             try:
-                enc = encoder_from_settings(self.cfg.backbone, self.cfg.weights, self.cfg.model)
+                self._encoder_fp = str(self.encoder_fingerprint())
             except (OSError, ValueError, RuntimeError, KeyError) as e:
                 raise MemoryInputError(f"merge: cannot tell this memory's encoder from the settings "
                                        f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
-            self._encoder_fp = enc.fingerprint
         return self._encoder_fp
 
     def reset(self, data: bytes) -> MemoryState:

@@ -20,6 +20,7 @@ import collections
 import queue
 import threading
 import time
+from collections.abc import Callable
 
 import torch
 import zenoh
@@ -292,12 +293,16 @@ def open_nodes(deploy: DeployConfig, names: list[str] | None = None) -> list[Mem
     return nodes
 
 
-def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | None = None) -> None:
-    """Serve the configured memories until SIGTERM/SIGINT (or ``stop`` is set)."""
+def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | None = None,
+         encoder_fingerprint: Callable[[], str] | None = None) -> None:
+    """Serve the configured memories until SIGTERM/SIGINT (or ``stop`` is set).  ``encoder_fingerprint``: the
+    settings' encoder's, for a memory that has taken no frame yet to check a merge against."""
     stop = StopFlag.given(stop)
     if deploy.torch_threads:
         torch.set_num_threads(deploy.torch_threads)
     nodes = open_nodes(deploy, names)
+    for n in nodes:
+        n.encoder_fingerprint = encoder_fingerprint
     ident = instance_id(SERVICE, "-".join(n.name for n in nodes))
     with service_session(deploy, SERVICE, ident, stop) as (session, keys):
         MemoryService(deploy, nodes, session, keys, stop).run()
