@@ -24,7 +24,7 @@ def add_ros_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--ros-distro", choices=["jazzy", "humble"], default="jazzy",
                    help="ros2:/TOPIC: the robot's distribution, for the subscription's liveliness token and GID size "
                    "(default jazzy: later ones write the same)")
-    from .services_cli import add_zenoh_file_flags
+    from .cli_common import add_zenoh_file_flags
     add_zenoh_file_flags(g)
 
 

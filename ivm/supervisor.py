@@ -1,7 +1,7 @@
 """What ``ivm up`` does when its services start, die and finish: a pure policy, fed events, giving decisions.
 
-No processes, no Zenoh, no clock here: the caller (``ivm/services_cli.py``) polls its processes and its
-Zenoh subscriptions and passes what it saw, with the time, as events:
+No processes, no Zenoh, no clock here: the callers (``ivm/cli_procs.py``, ``ivm/cli_up.py``) poll the processes and
+the Zenoh subscriptions and pass what they saw, with the time, as events:
 
 - ``alive(t, names)``: the services whose liveliness token is up (while starting);
 - ``exited(name, code, t, last_line)``: a service's process ended (``last_line``: the last line of its log);

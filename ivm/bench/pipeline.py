@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ..cli_procs import stop_processes
 from ..data import bundled_video
 from ..netutil import free_port
-from ..services_cli import stop_processes
 
 
 def _rss_mb(pid: int) -> float | None:

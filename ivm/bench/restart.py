@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ..cli_procs import stop_processes
 from ..netutil import free_port
-from ..services_cli import stop_processes
 from .pipeline import IVM, start_router
 
 
