@@ -10,6 +10,7 @@ from pathlib import Path
 
 from shared.config import IvmConfig, load_config
 
+from .cli_common import Command, add_commands, arg
 from .data import bundled_video
 from .settings import add_config_flags
 
@@ -319,100 +320,96 @@ def cmd_settings(args: argparse.Namespace) -> None:
 JSON_HELP = "print the results as JSON"
 
 
+JSON = arg("--json", action="store_true", help=JSON_HELP)
+
+BENCH_COMMANDS = [
+    Command("memory", "the memory's speed and footprint against the plain equations", cmd_bench_memory, (
+        JSON,
+        arg("--sizes", type=int, nargs="+", default=[100, 1000, 2000, 5000],
+            help="n values (default 100 1000 2000 5000)"),
+        arg("--steps", type=int, default=130, help="timed steps per figure (>= 128: folds included; default 130)"),
+        arg("--no-half", action="store_true", help="skip the half-precision accuracy run"),
+        arg("--patch-sizes", type=int, nargs="*", default=[4096, 8192],
+            help="appearance patch memory sizes of the local mode to time (none: skip; default 4096 8192)"),
+        arg("--oracle-max", type=int, default=2000, help="skip the slow oracle above this n (default 2000)"),
+        arg("--rounds", type=int, default=1,
+            help="run the two implementations in turn this many times (medians; a shared host drifts; default 1)"),
+    )),
+    Command("ucsd", "frame-level ROC AUC on a UCSD-layout dataset", cmd_bench_ucsd, (
+        arg("root", nargs="?", help="the dataset root (training/NN/*.jpg, testing/NN/*.jpg, labels)"),
+        JSON,
+        arg("--train-stride", type=int, default=1, help="use every k-th training frame (default 1)"),
+        arg("--continue-memory", action="store_true", help="each test clip continues the memory"),
+        arg("--epochs", type=int, default=1, help="short-term epochs (default 1)"),
+        add_config_flags,
+    )),
+    Command("paste", "a real object pasted into a real clip: AUC-OP and where the map peaks", cmd_bench_paste, (
+        arg("root", nargs="?", help="the base clip (video or image folder)"),
+        JSON,
+        arg("--crop-from", help="the video the object is cut from (default: the bundled bikes.mp4)"),
+        arg("--crop-frame", type=int, default=215, help="its frame (default 215)"),
+        arg("--crop-box", type=int, nargs=4, default=[140, 130, 200, 190], metavar=("X0", "Y0", "X1", "Y1"),
+            help="the crop in that frame at the input size (default 140 130 200 190)"),
+        arg("--learn", help="short-term learning on this clip of the same site first"),
+        arg("--start", type=int, default=40, help="first pasted frame (default 40)"),
+        arg("--moving", type=int, default=30, help="frames moving across (default 30)"),
+        arg("--still", type=int, default=30, help="frames standing still after (default 30)"),
+        arg("--limit", type=int, default=130, help="frames of the base clip used (default 130)"),
+        add_config_flags,
+    )),
+    Command("pipeline", "the services under load: frames per second, latency, drops, memory", cmd_bench_pipeline, (
+        JSON,
+        arg("--cameras", type=int, default=1, help="cameras playing the bundled clip (default 1)"),
+        arg("--realtime", action="store_true",
+            help="play at the clip's rate (default: as fast as the encoder takes frames)"),
+        arg("--seconds", type=float, default=60.0, help="seconds measured (default 60)"),
+        arg("--torch-threads", type=int, default=0, help="torch threads per service (0: default)"),
+        arg("--in-flight", type=int, default=None,
+            help="the encoder's encoder.in_flight (default: the setting's default)"),
+        arg("--in-flight-total", type=int, default=None,
+            help="the encoder's encoder.in_flight_total (default: the setting's default)"),
+        arg("--warmup", type=float, default=15.0, help="seconds before measuring (default 15)"),
+        add_config_flags,
+    )),
+    Command("stages", "where a frame's time goes: encoder (torch, OpenVINO), motion, memory step", cmd_bench_stages, (
+        JSON,
+        arg("--frames", type=int, default=40, help="timed frames per stage and round (default 40)"),
+        arg("--rounds", type=int, default=3, help="rounds of all stages in turn (medians; default 3)"),
+        arg("--cubes", type=int, nargs="+", default=[16384],
+            help="appearance memory sizes, each filled until full and timed (default 16384)"),
+        arg("--threads", type=int, nargs="+", default=[1, 2], help="torch threads (default 1 2)"),
+    )),
+    Command("restart", "how long the memory service is gone after kill -9 under ivm up, with and without its "
+            "standby process", cmd_bench_restart, (
+                JSON,
+                arg("--kills", type=int, default=3, help="kills each way (default 3)"),
+                arg("--interval", type=float, default=20.0, help="seconds streamed before each kill (default 20)"),
+                arg("--fps", type=float, default=10.0, help="frames per second streamed (default 10)"),
+                arg("--save-every", type=float, default=5.0,
+                    help="the memory's save_every in seconds (default 5)"),
+                add_config_flags,
+            )),
+    Command("wire", "bytes per frame on a camera board's link (root), float16's effect on scores", cmd_bench_wire, (
+        JSON,
+        arg("--frames", type=int, default=60, help="frames streamed per case (default 60)"),
+        arg("--no-link", action="store_true", help="skip the bytes on the link (needs root)"),
+        arg("--no-scores", action="store_true", help="skip the float16 effect on the scores"),
+    )),
+    Command("recall", "memorability: a scene and objects that return, interest that fades", cmd_bench_recall, (
+        JSON,
+        arg("--gaps", type=int, nargs="+", default=[250, 1000],
+            help="frames of other content before the scene returns (default 250 1000)"),
+        arg("--ped2", help="a UCSD Ped2 root whose clips add other content (for long gaps)"),
+        add_config_flags,
+    )),
+]
+
+
 def add_bench_parsers(sub: argparse._SubParsersAction) -> None:
     """``ivm bench NAME``: one parser per benchmark, each with its own flags (and the settings where it uses them)."""
     b = sub.add_parser("bench", help="benchmarks: memory speed, UCSD frame AUC, a pasted object's localisation, "
                        "the services under load, bytes on a camera board's link")
-    kinds = b.add_subparsers(dest="what", required=True)
-
-    m = kinds.add_parser("memory", help="the memory's speed and footprint against the plain equations")
-    m.add_argument("--json", action="store_true", help=JSON_HELP)
-    m.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 2000, 5000],
-                   help="n values (default 100 1000 2000 5000)")
-    m.add_argument("--steps", type=int, default=130,
-                   help="timed steps per figure (>= 128: folds included; default 130)")
-    m.add_argument("--no-half", action="store_true", help="skip the half-precision accuracy run")
-    m.add_argument("--patch-sizes", type=int, nargs="*", default=[4096, 8192],
-                   help="appearance patch memory sizes of the local mode to time (none: skip; default "
-                   "4096 8192)")
-    m.add_argument("--oracle-max", type=int, default=2000, help="skip the slow oracle above this n (default 2000)")
-    m.add_argument("--rounds", type=int, default=1,
-                   help="run the two implementations in turn this many times (medians; a shared host drifts; "
-                   "default 1)")
-    m.set_defaults(func=cmd_bench_memory)
-
-    u = kinds.add_parser("ucsd", help="frame-level ROC AUC on a UCSD-layout dataset")
-    u.add_argument("root", nargs="?", help="the dataset root (training/NN/*.jpg, testing/NN/*.jpg, labels)")
-    u.add_argument("--json", action="store_true", help=JSON_HELP)
-    u.add_argument("--train-stride", type=int, default=1, help="use every k-th training frame (default 1)")
-    u.add_argument("--continue-memory", action="store_true", help="each test clip continues the memory")
-    u.add_argument("--epochs", type=int, default=1, help="short-term epochs (default 1)")
-    add_config_flags(u)
-    u.set_defaults(func=cmd_bench_ucsd)
-
-    a = kinds.add_parser("paste", help="a real object pasted into a real clip: AUC-OP and where the map peaks")
-    a.add_argument("root", nargs="?", help="the base clip (video or image folder)")
-    a.add_argument("--json", action="store_true", help=JSON_HELP)
-    a.add_argument("--crop-from", help="the video the object is cut from (default: the bundled bikes.mp4)")
-    a.add_argument("--crop-frame", type=int, default=215, help="its frame (default 215)")
-    a.add_argument("--crop-box", type=int, nargs=4, default=[140, 130, 200, 190], metavar=("X0", "Y0", "X1", "Y1"),
-                   help="the crop in that frame at the input size (default 140 130 200 190)")
-    a.add_argument("--learn", help="short-term learning on this clip of the same site first")
-    a.add_argument("--start", type=int, default=40, help="first pasted frame (default 40)")
-    a.add_argument("--moving", type=int, default=30, help="frames moving across (default 30)")
-    a.add_argument("--still", type=int, default=30, help="frames standing still after (default 30)")
-    a.add_argument("--limit", type=int, default=130, help="frames of the base clip used (default 130)")
-    add_config_flags(a)
-    a.set_defaults(func=cmd_bench_paste)
-
-    p = kinds.add_parser("pipeline", help="the services under load: frames per second, latency, drops, memory")
-    p.add_argument("--json", action="store_true", help=JSON_HELP)
-    p.add_argument("--cameras", type=int, default=1, help="cameras playing the bundled clip (default 1)")
-    p.add_argument("--realtime", action="store_true", help="play at the clip's rate (default: as fast as the "
-                   "encoder takes frames)")
-    p.add_argument("--seconds", type=float, default=60.0, help="seconds measured (default 60)")
-    p.add_argument("--torch-threads", type=int, default=0, help="torch threads per service (0: default)")
-    p.add_argument("--in-flight", type=int, default=None, help="the encoder's encoder.in_flight "
-                   "(default: the setting's default)")
-    p.add_argument("--in-flight-total", type=int, default=None, help="the encoder's encoder.in_flight_total "
-                   "(default: the setting's default)")
-    p.add_argument("--warmup", type=float, default=15.0, help="seconds before measuring (default 15)")
-    add_config_flags(p)
-    p.set_defaults(func=cmd_bench_pipeline)
-
-    g = kinds.add_parser("stages", help="where a frame's time goes: encoder (torch, OpenVINO), motion, memory step")
-    g.add_argument("--json", action="store_true", help=JSON_HELP)
-    g.add_argument("--frames", type=int, default=40, help="timed frames per stage and round (default 40)")
-    g.add_argument("--rounds", type=int, default=3, help="rounds of all stages in turn (medians; default 3)")
-    g.add_argument("--cubes", type=int, nargs="+", default=[16384],
-                   help="appearance memory sizes, each filled until full and timed (default 16384)")
-    g.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch threads (default 1 2)")
-    g.set_defaults(func=cmd_bench_stages)
-
-    s = kinds.add_parser("restart", help="how long the memory service is gone after kill -9 under ivm up, with "
-                         "and without its standby process")
-    s.add_argument("--json", action="store_true", help=JSON_HELP)
-    s.add_argument("--kills", type=int, default=3, help="kills each way (default 3)")
-    s.add_argument("--interval", type=float, default=20.0, help="seconds streamed before each kill (default 20)")
-    s.add_argument("--fps", type=float, default=10.0, help="frames per second streamed (default 10)")
-    s.add_argument("--save-every", type=float, default=5.0, help="the memory's save_every in seconds (default 5)")
-    add_config_flags(s)
-    s.set_defaults(func=cmd_bench_restart)
-
-    w = kinds.add_parser("wire", help="bytes per frame on a camera board's link (root), float16's effect on scores")
-    w.add_argument("--json", action="store_true", help=JSON_HELP)
-    w.add_argument("--frames", type=int, default=60, help="frames streamed per case (default 60)")
-    w.add_argument("--no-link", action="store_true", help="skip the bytes on the link (needs root)")
-    w.add_argument("--no-scores", action="store_true", help="skip the float16 effect on the scores")
-    w.set_defaults(func=cmd_bench_wire)
-
-    r = kinds.add_parser("recall", help="memorability: a scene and objects that return, interest that fades")
-    r.add_argument("--json", action="store_true", help=JSON_HELP)
-    r.add_argument("--gaps", type=int, nargs="+", default=[250, 1000],
-                   help="frames of other content before the scene returns (default 250 1000)")
-    r.add_argument("--ped2", help="a UCSD Ped2 root whose clips add other content (for long gaps)")
-    add_config_flags(r)
-    r.set_defaults(func=cmd_bench_recall)
+    add_commands(b.add_subparsers(dest="what", required=True), BENCH_COMMANDS)
 
 
 def build_parser() -> argparse.ArgumentParser:
