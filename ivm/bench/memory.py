@@ -241,50 +241,43 @@ def patch_bench(sizes=(4096, 8192), steps: int = 40, cells: int = 400, c: int = 
     return rows
 
 
-def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False, oracle_max: int = 2000,
-         half: bool = True, rounds: int = 1, patch_sizes=(4096, 8192)) -> dict:
-    """The table of the fast-memory issue.  ``steps`` >= twice the 64 pending keys, so that
-    the folds of pending keys into the state are in the figures.  With ``rounds`` > 1 the
-    two implementations run in turn that many times (this VM's host load drifts within
-    minutes): each figure is the median over rounds, the speed-up the median of the rounds'."""
-    bw = bandwidth()
-    rows = []
-    for n in sizes:
-        fasts, plains, ratios = [], [], []
-        for k in range(max(1, rounds)):
-            print(f"  n={n} ..." + (f" round {k + 1}/{rounds}" if rounds > 1 else ""), file=sys.stderr, flush=True)
-            order = ("fast", "plain") if k % 2 == 0 else ("plain", "fast")  # neither always runs first
-            got = {impl: _child(impl, n, steps if impl == "fast" else min(steps, 6))
-                   for impl in order if impl == "fast" or n <= oracle_max}
-            fasts.append(got["fast"])
-            if "plain" in got:
-                plains.append(got["plain"])
-                ratios.append(got["plain"]["online"] / got["fast"]["online"])
-        fast, plain = _median_run(fasts), _median_run(plains) if plains else None
-        pass_ms = bw["pass_ms_per_1000"] * n / 1000
-        row = {"n": n, "fast": fast, "plain": plain, "pass_ms": pass_ms, "rounds": len(fasts),
-               "online_over_pass": fast["online"] / pass_ms,
-               "online_over_own_pass": fast["online_over_own_pass"],
-               "speedup_online": statistics.median(ratios) if ratios else None,
-               "speedup_rounds": ratios,
-               "peak_rss_over_state": fast["footprint_mb"] / fast["state_mb"],
-               "batch4_over_one": fast["online_batch4"] / fast["online"]}
-        rows.append(row)
-    result = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, torch threads 2",
-              "c_h_w": [C, H, W], "bandwidth": bw, "rows": rows}
-    if half:
-        print("  half precision ...", file=sys.stderr, flush=True)
-        cmd = [sys.executable, "-m", "ivm.bench.memory", "half", "1000", "60"]
-        res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "2"})
-        if res.returncode:
-            raise RuntimeError(f"bench half precision failed: {res.stderr.strip().splitlines()[-1:]}")
-        result["half_precision"] = json.loads(res.stdout.strip().splitlines()[-1])
-    if patch_sizes:
-        print("  local mode (patch memories) ...", file=sys.stderr, flush=True)
-        result["patch"] = patch_bench(patch_sizes)
-    if as_json:
-        print(json.dumps(result))
-        return result
+def _row(n: int, steps: int, oracle_max: int, rounds: int, bw: dict) -> dict:
+    """The table's row of ``n``: both implementations in turn ``rounds`` times (the plain one only up to
+    ``oracle_max``), each figure the median over rounds, ``bw`` the machine's :func:`bandwidth`."""
+    fasts, plains, ratios = [], [], []
+    for k in range(max(1, rounds)):
+        print(f"  n={n} ..." + (f" round {k + 1}/{rounds}" if rounds > 1 else ""), file=sys.stderr, flush=True)
+        order = ("fast", "plain") if k % 2 == 0 else ("plain", "fast")  # neither always runs first
+        got = {impl: _child(impl, n, steps if impl == "fast" else min(steps, 6))
+               for impl in order if impl == "fast" or n <= oracle_max}
+        fasts.append(got["fast"])
+        if "plain" in got:
+            plains.append(got["plain"])
+            ratios.append(got["plain"]["online"] / got["fast"]["online"])
+    fast, plain = _median_run(fasts), _median_run(plains) if plains else None
+    pass_ms = bw["pass_ms_per_1000"] * n / 1000
+    return {"n": n, "fast": fast, "plain": plain, "pass_ms": pass_ms, "rounds": len(fasts),
+            "online_over_pass": fast["online"] / pass_ms,
+            "online_over_own_pass": fast["online_over_own_pass"],
+            "speedup_online": statistics.median(ratios) if ratios else None,
+            "speedup_rounds": ratios,
+            "peak_rss_over_state": fast["footprint_mb"] / fast["state_mb"],
+            "batch4_over_one": fast["online_batch4"] / fast["online"]}
+
+
+def _half_run() -> dict:
+    """:func:`half_precision` of n=1000 over 60 steps, in a process of its own (2 threads)."""
+    print("  half precision ...", file=sys.stderr, flush=True)
+    cmd = [sys.executable, "-m", "ivm.bench.memory", "half", "1000", "60"]
+    res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "2"})
+    if res.returncode:
+        raise RuntimeError(f"bench half precision failed: {res.stderr.strip().splitlines()[-1:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def print_memory(result: dict, rounds: int) -> None:
+    """:func:`main`'s result as the table (``rounds``: as main was given it)."""
+    bw, rows = result["bandwidth"], result["rows"]
     print(f"memory bench: c={C}, {H}x{W}, 2 threads, {result['machine']}; "
           f"bandwidth {bw['gb_per_s']:.1f} GB/s (one pass over n=1000: {bw['pass_ms_per_1000']:.1f} ms)")
     print(f"{'n':>5} {'impl':>6} {'read':>8} {'write':>8} {'online':>8} {'(mean)':>8} {'dwell10':>8} {'learn':>8} "
@@ -321,6 +314,27 @@ def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False,
     for r in result.get("patch", []):
         print(f"local mode: {r['cells']} cells of {r['c']} + 12 motion channels, appearance memory n={r['n']} (full): "
               f"online step {r['online']:.1f} ms, read {r['read']:.1f} ms (median)")
+
+
+def main(sizes=(100, 1000, 2000, 5000), steps: int = 130, as_json: bool = False, oracle_max: int = 2000,
+         half: bool = True, rounds: int = 1, patch_sizes=(4096, 8192)) -> dict:
+    """The table of the fast-memory issue.  ``steps`` >= twice the 64 pending keys, so that
+    the folds of pending keys into the state are in the figures.  With ``rounds`` > 1 the
+    two implementations run in turn that many times (this VM's host load drifts within
+    minutes): each figure is the median over rounds, the speed-up the median of the rounds'."""
+    bw = bandwidth()
+    rows = [_row(n, steps, oracle_max, rounds, bw) for n in sizes]
+    result = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, torch threads 2",
+              "c_h_w": [C, H, W], "bandwidth": bw, "rows": rows}
+    if half:
+        result["half_precision"] = _half_run()
+    if patch_sizes:
+        print("  local mode (patch memories) ...", file=sys.stderr, flush=True)
+        result["patch"] = patch_bench(patch_sizes)
+    if as_json:
+        print(json.dumps(result))
+        return result
+    print_memory(result, rounds)
     return result
 
 
