@@ -28,6 +28,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ivm import COMMAND
+
 PREFIX = "ivmb"  # every namespace these boards make is named ivmb<pid>-<board>
 NET = "10.203"  # 10.203.<board>.1 (main board's end), .2 (camera board's end): inside the namespaces only
 FLEET_PREFIX, FLEET_NET = "ivmfleet", "10.204"  # a fleet: ivmfleet<pid>-base, -robot<i>; 10.204.<robot>.1 the base
@@ -150,7 +152,7 @@ class Boards:
 
     def ivm(self, ns: str, args: list[str], log: Path | None = None, **kw: Any) -> subprocess.Popen:
         """``ivm ARGS`` in board ``ns``, this checkout's code."""
-        return self.run_in(ns, [sys.executable, "-m", "ivm", *args], log, **kw)
+        return self.run_in(ns, [*COMMAND, *args], log, **kw)
 
     def close(self) -> None:
         """Stop every process started here, then remove the namespaces (idempotent)."""

@@ -11,6 +11,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from ivm import COMMAND
 from shared.config import load_deploy
 
 from .cli_common import Command, add_zenoh_flags, deploy_from
@@ -88,7 +89,7 @@ def resolve_fleet(args: argparse.Namespace) -> FleetPlan:
     here = f"tcp/127.0.0.1:{args.fleet_port}"
     files = fleet_files(args.fleet, run_dir, here, lambda i: here, lambda i: f"tcp/127.0.0.1:{args.fleet_port + i}",
                         settings, cams)
-    base = [sys.executable, "-m", "ivm", "up", "--max-restarts", str(args.max_restarts), "--start-timeout",
+    base = [*COMMAND, "up", "--max-restarts", str(args.max_restarts), "--start-timeout",
             str(args.start_timeout), *(["--no-standby"] if args.no_standby else [])]
     launches = [(f.stem, base + ["-c", str(f), "--run-dir", str(run_dir / f.stem),
                                  *(["--exit-when-done"] if args.exit_when_done and f.stem != "base" else [])])

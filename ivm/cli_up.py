@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ivm import COMMAND
 from shared.config import DeployConfig
 
 from .cli_common import SETTINGS, Command, add_camera_flag, add_zenoh_flags, arg, deploy_from
@@ -118,7 +119,7 @@ def resolve_up(args: argparse.Namespace) -> UpPlan:
     run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="ivm-up-"))
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg = ["-c", str(run_dir / "deploy.json")]
-    base = [sys.executable, "-m", "ivm"]
+    base = list(COMMAND)
     launches: list[tuple[str, list[str]]] = []
     if deploy.router:
         launches.append(("router", base + ["router", *cfg]))

@@ -14,7 +14,7 @@ appended to.  End of input (``ivm up`` gone) ends the standby.
 Example::
 
     spare = Standby(run_dir); spare.ready_at = 0.0; spare.tick(time.monotonic())   # ivm up, all services up
-    proc = spare.take([sys.executable, "-m", "ivm", "memory", "-c", "deploy.json"], run_dir / "memory.log",
+    proc = spare.take([*COMMAND, "memory", "-c", "deploy.json"], run_dir / "memory.log",
                       time.monotonic())       # a Popen now running the memory service, or None
 """
 
@@ -27,6 +27,8 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+
+from ivm import COMMAND
 
 RESPAWN_DELAY = 10.0  # seconds after a standby is taken before the next starts: the restart has the cores first
 # what the services import before they serve (the heavy part of a start); cheap ones come with them
@@ -118,15 +120,15 @@ class Standby:
     def tick(self, t: float) -> None:
         if self.proc is None and self.ready_at is not None and t >= self.ready_at:
             with (self.log_dir / "standby.log").open("ab") as log:
-                self.proc = subprocess.Popen([sys.executable, "-m", "ivm", "standby"], stdin=subprocess.PIPE,
+                self.proc = subprocess.Popen([*COMMAND, "standby"], stdin=subprocess.PIPE,
                                              stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
             self.ready_at = None
 
     def take(self, cmd: list[str], log: Path, t: float) -> subprocess.Popen | None:
-        """The standby, now running ``cmd`` (``[python, -m, ivm, ARGS...]``) with its output appended to ``log``;
+        """The standby, now running ``cmd`` (``[*COMMAND, ARGS...]``) with its output appended to ``log``;
         None where there is none or it cannot (it died, or ``cmd`` is not an ``ivm`` command): start ``cmd``
         afresh then."""
-        if cmd[1:3] != ["-m", "ivm"]:
+        if cmd[:len(COMMAND)] != COMMAND:
             return None
         proc, self.proc = self.proc, None
         if self.ready_at is None:
@@ -135,7 +137,7 @@ class Standby:
             self._end(proc)
             return None
         try:
-            proc.stdin.write((json.dumps({"argv": cmd[3:], "log": str(log)}) + "\n").encode())
+            proc.stdin.write((json.dumps({"argv": cmd[len(COMMAND):], "log": str(log)}) + "\n").encode())
             proc.stdin.close()
         except OSError:  # it died just now
             self._end(proc)

@@ -22,6 +22,7 @@ import torch
 import yaml
 import zenoh
 
+from ivm import COMMAND
 from ivm.netutil import free_port
 from ivm.services_cli import stop_processes
 from services.memory import VisualMemory
@@ -392,7 +393,7 @@ def test_the_standby_becomes_the_service_it_is_given_at_normal_priority_and_logs
     if idle_allowed():  # root here and in CI: the imports run at idle priority
         wait_for(lambda: os.sched_getscheduler(first.pid) == os.SCHED_IDLE, 30, "the standby at idle priority")
     assert sb.take(["/bin/true"], tmp_path / "x.log", 1.5) is None and sb.proc is first  # not an ivm command
-    proc = sb.take([sys.executable, "-m", "ivm", "settings", "--markdown"], tmp_path / "svc.log", 2.0)
+    proc = sb.take([*COMMAND, "settings", "--markdown"], tmp_path / "svc.log", 2.0)
     assert proc is first and sb.proc is None and sb.taken == 1
     tids = os.listdir(f"/proc/{proc.pid}/task")
     assert all(os.sched_getscheduler(int(t)) == os.SCHED_OTHER for t in tids)  # a service now: normal priority
@@ -402,7 +403,7 @@ def test_the_standby_becomes_the_service_it_is_given_at_normal_priority_and_logs
     assert sb.proc is None  # the next standby only after the delay (the restart has the cores first)
     sb.tick(7.0)
     assert sb.proc is not None and sb.proc.pid != first.pid
-    bad = sb.take([sys.executable, "-m", "ivm", "memory", "-c", str(tmp_path / "missing.yaml")],
+    bad = sb.take([*COMMAND, "memory", "-c", str(tmp_path / "missing.yaml")],
                   tmp_path / "mem.log", 8.0)
     assert bad is not None and bad.wait(120) == 2  # the service's own exit code and one-line error
     assert "missing.yaml: cannot read" in (tmp_path / "mem.log").read_text()
@@ -410,7 +411,7 @@ def test_the_standby_becomes_the_service_it_is_given_at_normal_priority_and_logs
     dead = sb.proc
     dead.kill()
     dead.wait()
-    assert sb.take([sys.executable, "-m", "ivm", "settings"], tmp_path / "y.log", 21.0) is None  # died: not used
+    assert sb.take([*COMMAND, "settings"], tmp_path / "y.log", 21.0) is None  # died: not used
     sb.ready_at = 0.0
     sb.tick(22.0)
     sb.stop()
