@@ -108,6 +108,9 @@ def resolve_up(args: argparse.Namespace) -> UpPlan:
         deploy.torch_threads = 1
     if deploy.security is None:
         zenoh_config(deploy.zenoh)  # a bad Zenoh file or --cfg is one line now, before any service starts
+    if args.foxglove:  # a secure deployment's Foxglove beyond loopback: refused now, not restarted for good
+        from .foxglove.service import check_exposure
+        check_exposure(deploy)
     attach = bool(deploy.security is None and deploy.hub and not deploy.router and router_at(deploy.hub[0]))
     if attach:  # e.g. rmw_zenohd on 7447: every ivm session becomes its client instead of taking the port
         print(f"ivm up: a router already listens on {deploy.hub[0]} (rmw_zenohd?): the services attach to it "

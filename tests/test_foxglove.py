@@ -604,3 +604,24 @@ def test_bad_foxglove_and_mcap_flags_are_one_line_errors(tmp_path, bikes):
         assert out.returncode != 0 and says in out.stderr.strip().splitlines()[-1], out.stderr
         assert all(line.startswith("ivm ") for line in out.stderr.strip().splitlines())
     assert not (tmp_path / "o" / "results.txt").exists()
+
+
+def test_ivm_up_refuses_a_secure_foxglove_beyond_loopback_before_starting_anything(tmp_path, certs):
+    """The same file with Foxglove on loopback passes the check (the control), and on 0.0.0.0 ``ivm up`` says why in
+    one line and starts no service (a refusal in the child alone would be restarted until ``ivm up`` gave up)."""
+    import yaml
+
+    from ivm.foxglove.service import check_exposure
+    from ivm.netutil import free_port
+    from shared.config import DeployConfig
+
+    from .conftest import ivm, secure_config
+    cfg = secure_config(tmp_path, certs["ours"], free_port(), foxglove={"host": "127.0.0.1", "port": free_port()})
+    data = yaml.safe_load(cfg.read_text())
+    assert check_exposure(DeployConfig.model_validate(data)) == []
+    data["foxglove"]["host"] = "0.0.0.0"
+    cfg.write_text(yaml.safe_dump(data))
+    run = tmp_path / "run"
+    out = ivm("up", "-c", str(cfg), "--foxglove", "--run-dir", str(run))
+    assert out.returncode != 0 and "foxglove.host 0.0.0.0: in a secure deployment" in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and not list(run.glob("*.log")), out.stderr
