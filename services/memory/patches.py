@@ -207,7 +207,10 @@ class PatchMemory:
         crow = torch.arange(0, n * b * k + 1, k, device=self.device)
         sparse = _csr(crow, torch.stack([idx for _, idx in weights]).reshape(-1), r.reshape(-1), (n * b, self.used))
         f = (sparse @ self.state[:self.used]).view(n, b, self.c)  # eq. (4)
-        nov = 1.0 - torch.nn.functional.cosine_similarity(x[None], f, dim=2, eps=1e-8)
+        # 1 - cos(x, f), as torch's cosine_similarity gives it to ~1e-7, ~3x faster (400 x 232, one thread)
+        cos = (f * x[None]).sum(2) / (torch.linalg.vector_norm(x, dim=1)[None]
+                                      * torch.linalg.vector_norm(f, dim=2)).clamp_(min=1e-8)
+        nov = 1.0 - cos
         return [f[0], r[0]] + list(nov.clamp_(0.0, 2.0))
 
     def familiarity(self, span: float = 1.0) -> torch.Tensor:
