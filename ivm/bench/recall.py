@@ -205,6 +205,61 @@ def onset_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
             **_mem_facts(r)}
 
 
+PAN_FRAMES, PAN_SPEED = 320, 8  # frames of the panning case; the window's speed over the world (px a frame)
+PAN_OBJECTS = ((70, 215, (130, 190, 140, 200)), (150, 100, (120, 200, 420, 500)), (235, 240, (100, 180, 60, 140)))
+
+
+def panning_case(world: np.ndarray, crops: list[tuple[int, np.ndarray]], shape: tuple[int, int],
+                 frames: int = PAN_FRAMES, speed: int = PAN_SPEED) -> tuple[list[np.ndarray], list[int]]:
+    """A camera panning over a real scene: a window half the world's width sweeping it to and fro, ``speed`` px a
+    frame; each crop (appearing at frame t, a real object of another shot) is put into the world at the window's
+    centre as it stands at t, and stays.  Frames resized to ``shape`` (h, w); the labelled frames: the first 3
+    with each new object wholly in view."""
+    import cv2
+    H, W = world.shape[:2]
+    w, h = W // 2, min(H, W // 2 * shape[0] // shape[1])
+    span = W - w
+    at = [int(span - abs(span - (t * speed) % (2 * span))) for t in range(frames)]  # the window's left edge
+    y0 = (H - h) // 2
+    placed, gt = [], []
+    for t0, crop in crops:
+        ch, cw = crop.shape[:2]
+        placed.append((t0, at[t0] + (w - cw) // 2, y0 + (h - ch) // 2, crop))
+    out = []
+    for t in range(frames):
+        scene = world.copy()
+        for t0, x, y, crop in placed:
+            if t >= t0:
+                scene[y:y + crop.shape[0], x:x + crop.shape[1]] = crop
+        out.append(cv2.resize(np.ascontiguousarray(scene[y0:y0 + h, at[t]:at[t] + w]), (shape[1], shape[0]),
+                              interpolation=cv2.INTER_AREA))
+    for t0, x, _, crop in placed:
+        seen = [t for t in range(t0, frames) if at[t] <= x and x + crop.shape[1] <= at[t] + w]
+        gt += seen[:3]
+    return out, sorted(set(gt))
+
+
+def pan_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
+    """The panning case: AUC-OP of the new objects' first 3 frames in view, and the share of the other frames (the
+    camera's own sweep over what it saw) flagged."""
+    from services.encoder import FrameSource
+    log("  panning: a window sweeping over a bigbuckbunny.mp4 frame, three objects of bikes.mp4 appearing")
+    world = next(f for i, f in FrameSource(bundled_video("bigbuckbunny.mp4"), None) if i == 60)
+    bikes = {i: f for i, f in FrameSource(bundled_video("bikes.mp4"), None) if i in {t for _, t, _ in PAN_OBJECTS}}
+    crops = [(t0, np.ascontiguousarray(np.repeat(np.repeat(bikes[f][y0:y1, x0:x1], 2, 0), 2, 1)))
+             for t0, f, (y0, y1, x0, x1) in PAN_OBJECTS]  # at the world's scale (1280 against bikes' 640 px)
+    shape = _frames("bigbuckbunny.mp4", cfg.input_size)[0].shape[:2]
+    frames, gt = panning_case(world, crops, shape)
+    r = _run(cfg, _encode(ex, frames, "pan"))
+    s, fl = r["scores"], r["flags"]
+    other = np.ones(len(s), dtype=bool)
+    other[gt] = False
+    aucs = auc_op(s, np.array(gt), (1, 2, 4))
+    return {"frames": len(s), "labelled": gt, "auc_op": [round(float(v), 3) for v in aucs],
+            "flagged": np.flatnonzero(fl).tolist(), "others_flagged_share": round(float(fl[other].mean()), 4),
+            "step_ms": r["step_ms"], **_mem_facts(r)}
+
+
 @torch.no_grad()
 def bench_recall(cfg: IvmConfig, gaps: list[int] | None = None, ped2: Path | None = None,
                  log=lambda m: print(m, file=sys.stderr)) -> dict:
@@ -212,7 +267,7 @@ def bench_recall(cfg: IvmConfig, gaps: list[int] | None = None, ped2: Path | Non
     ex = build_extractor(cfg)
     gaps = gaps or [250, 1000]
     return {"route": route_case(cfg, ex, log), "return": return_case(cfg, ex, gaps, ped2, log),
-            "onsets": onset_case(cfg, ex, log),
+            "onsets": onset_case(cfg, ex, log), "panning": pan_case(cfg, ex, log),
             "settings": {"preset": cfg.preset, "memory_search": cfg.memory_search, "familiar_after": cfg.familiar_after,
                          "patch_memory_size": cfg.patch_memory_size, "interest_floor": cfg.interest_floor}}
 
@@ -229,6 +284,10 @@ def print_recall(res: dict) -> str:
              f"onsets (3-frame labels): AUC-OP {o['auc_op']} (delta 1, 2, 4); ranks among the unlabelled of the 60 "
              f"before "
              f"{o['ranks_among_60_before']}; {o['flags']} flagged of {o['frames']}; search recall {o['search_recall']}"]
+    p = res["panning"]
+    lines.append(f"panning (3-frame labels of 3 new objects): AUC-OP {p['auc_op']} (delta 1, 2, 4); flagged "
+                 f"{p['flagged']}, {100 * p['others_flagged_share']:.1f}% of the other "
+                 f"{p['frames'] - len(p['labelled'])} frames; search recall {p['search_recall']}")
     for t in res["return"]:
         lines.append(f"return after {t['T']}: first showing {t['first_showing']}, again {t['again']}, ratio "
                      f"{t['ratio']}; {t['memory_bytes'] / 1e6:.1f} MB, {t['cubes_in_use']} cubes, {t['merges']} "
