@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import shutil
 import sys
+import textwrap
 from pathlib import Path
 
 from shared.config import IvmConfig, load_config
 
-from .cli_common import Command, add_commands, arg
+from .cli_common import INTERNAL, Command, add_commands, arg, command_listing
 from .data import bundled_video
 from .settings import add_config_flags
 
@@ -405,90 +407,104 @@ BENCH_COMMANDS = [
 ]
 
 
-def add_bench_parsers(sub: argparse._SubParsersAction) -> None:
+def add_bench_commands(b: argparse.ArgumentParser) -> None:
     """``ivm bench NAME``: one parser per benchmark, each with its own flags (and the settings where it uses them)."""
-    b = sub.add_parser("bench", help="benchmarks: memory speed, UCSD frame AUC, a pasted object's localisation, "
-                       "the services under load, bytes on a camera board's link")
     add_commands(b.add_subparsers(dest="what", required=True), BENCH_COMMANDS)
 
 
+COMMANDS = [
+    Command("demo", "run online on the bundled real video (bikes.mp4) and show the top frames", cmd_demo, (
+        arg("--out", default="out/demo", help="output folder (default out/demo)"),
+        arg("--limit", type=int, help="stop after this many frames"),
+        arg("--maps", action="store_true", help="also write OUT/maps.npy (the novelty map of every frame)"),
+        add_config_flags,
+    ), group="run and view"),
+    Command("run", "online learning over a stream: read, score, then write, frame by frame", cmd_run, (
+        arg("source", help="video file, image folder, camera index, stream URL, ROS bag (.bag, a rosbag2 "
+            "folder or its .mcap/.db3) or ros2:/TOPIC (live, over rmw_zenoh)"),
+        add_ros_flags,
+        arg("--memory", help="start from this memory file (from learn-short); default a fresh one"),
+        arg("--save-memory", help="save the memory after the run to this file"),
+        arg("--out", required=True, help="output folder: results.txt, timeline.png, top_frames.png, ..."),
+        arg("--limit", type=int, help="stop after this many frames"),
+        arg("--maps", action="store_true", help="also write OUT/maps.npy: float32 (frames, gh, gw) novelty "
+            "maps, row 0 at the top, covering the whole frame"),
+        arg("--mcap", metavar="FILE", help="also record the run as one MCAP file for Foxglove: frames, "
+            "novelty maps, scores and decisions, events, the memory's state at start and end"),
+        add_config_flags,
+    ), group="run and view"),
+    Command("learn-short", "short-term learning: write uninteresting images into a memory", cmd_learn_short, (
+        arg("images", nargs="+", help="image folders, images, videos or ROS bags of uninteresting scenes"),
+        add_ros_flags,
+        arg("--memory", required=True, help="where to save the learned memory"),
+        arg("--start", help="continue from this memory file instead of a fresh one"),
+        arg("--epochs", type=int, default=10, help="at most this many passes (default 10)"),
+        arg("--patience", type=int, default=2, help="stop after this many epochs without 1%% gain"),
+        add_config_flags,
+    ), group="memory"),
+    Command("train-long", "long-term learning: train the decoder (and optionally the encoder)", cmd_train_long, (
+        arg("data", nargs="+", help="image folders or videos"),
+        arg("--out", required=True, help="model file to write (a checkpoint OUT.ckpt goes beside it)"),
+        arg("--epochs", type=int, default=2, help="total epochs (default 2)"),
+        arg("--lr", type=float, default=1e-3),
+        arg("--fine-tune", action="store_true", help="train the encoder too"),
+        arg("--no-resume", action="store_true", help="ignore an existing checkpoint"),
+        arg("--max-frames", type=int, help="use at most this many frames"),
+        add_config_flags,
+    ), group="memory"),
+    Command("evaluate", "AUC-OP of results against ground truth (files or SubT folders)", cmd_evaluate, (
+        arg("--ground-truth", required=True, help="ground-truth file or folder (SubT layout)"),
+        arg("--results", required=True, help="results file or folder of SubTF-<k>-*.txt"),
+        arg("--delta", type=float, nargs="+", default=[1, 2, 4]),
+        arg("--tol", type=int, default=1),
+        arg("--min-object", type=int, default=1),
+        arg("--resolution", type=int, default=100),
+        arg("--category", type=int, default=1, choices=[1, 2], help="SubT folders: interest-1 or -2"),
+        arg("--plot", help="draw the mean online-precision curves to this PNG"),
+        arg("--json", action="store_true", help='print {"delta": [...], "auc_op": [...]}'),
+    ), group="benchmarks"),
+    Command("experiment", "the paper's memory experiments as figures", cmd_experiment, (
+        arg("name", choices=["writing", "capacity"]),
+        arg("--out", help="PNG file (default out/experiment-NAME.png)"),
+    ), group="benchmarks"),
+    Command("bench", "benchmarks: memory speed, UCSD frame AUC, a pasted object's localisation, the services under "
+            "load, bytes on a camera board's link", None, (add_bench_commands,), group="benchmarks"),
+    Command("settings", "every setting: its default, flag and meaning", cmd_settings, (
+        arg("--markdown", action="store_true", help="as the README's settings table"),
+    ), group="run and view"),
+    Command("standby", "(ivm up's own) a process that does the services' imports, then runs the ivm command that "
+            "ivm up sends on its stdin as one JSON line (see ivm/standby.py)", cmd_standby, group=INTERNAL),
+]
+
+START_HERE = [  # the first line of ivm --help: what to run first (tests/test_cli.py parses each)
+    ("ivm demo", "online interestingness on the bundled clip (bikes.mp4): its top frames and scene cuts"),
+    ("ivm up --web", "the same clip through the services over Zenoh, live on http://127.0.0.1:8080/"),
+]
+
+
+def top_help(commands: list[Command], width: int) -> str:
+    """What ``ivm --help`` prints above its options: the paper, :data:`START_HERE`, the commands by group."""
+    paper = textwrap.fill("Visual memorability for robotic interestingness (Wang et al., ECCV 2020): online, "
+                          "unsupervised, translation-invariant memory.", width)
+    col = max(len(line) for line, _ in START_HERE) + 2
+    start = "\n".join(textwrap.fill(what, max(width, col + 34), initial_indent=f"  {line:{col}s}",
+                                     subsequent_indent=" " * (col + 2)) for line, what in START_HERE)
+    return f"{paper}\n\nstart here:\n{start}\n\n{command_listing(commands, width)}"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ivm", description="Visual memorability for robotic interestingness "
-                                "(Wang et al., ECCV 2020): online, unsupervised, translation-invariant memory.")
-    sub = p.add_subparsers(dest="cmd", required=True)
-
-    d = sub.add_parser("demo", help="run online on the bundled real video (bikes.mp4) and show the top frames")
-    d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
-    d.add_argument("--limit", type=int, help="stop after this many frames")
-    d.add_argument("--maps", action="store_true", help="also write OUT/maps.npy (the novelty map of every frame)")
-    add_config_flags(d)
-    d.set_defaults(func=cmd_demo)
-
-    r = sub.add_parser("run", help="online learning over a stream: read, score, then write, frame by frame")
-    r.add_argument("source", help="video file, image folder, camera index, stream URL, ROS bag (.bag, a rosbag2 "
-                   "folder or its .mcap/.db3) or ros2:/TOPIC (live, over rmw_zenoh)")
-    add_ros_flags(r)
-    r.add_argument("--memory", help="start from this memory file (from learn-short); default a fresh one")
-    r.add_argument("--save-memory", help="save the memory after the run to this file")
-    r.add_argument("--out", required=True, help="output folder: results.txt, timeline.png, top_frames.png, ...")
-    r.add_argument("--limit", type=int, help="stop after this many frames")
-    r.add_argument("--maps", action="store_true", help="also write OUT/maps.npy: float32 (frames, gh, gw) novelty "
-                   "maps, row 0 at the top, covering the whole frame")
-    r.add_argument("--mcap", metavar="FILE", help="also record the run as one MCAP file for Foxglove: frames, "
-                   "novelty maps, scores and decisions, events, the memory's state at start and end")
-    add_config_flags(r)
-    r.set_defaults(func=cmd_run)
-
-    s = sub.add_parser("learn-short", help="short-term learning: write uninteresting images into a memory")
-    s.add_argument("images", nargs="+", help="image folders, images, videos or ROS bags of uninteresting scenes")
-    add_ros_flags(s)
-    s.add_argument("--memory", required=True, help="where to save the learned memory")
-    s.add_argument("--start", help="continue from this memory file instead of a fresh one")
-    s.add_argument("--epochs", type=int, default=10, help="at most this many passes (default 10)")
-    s.add_argument("--patience", type=int, default=2, help="stop after this many epochs without 1%% gain")
-    add_config_flags(s)
-    s.set_defaults(func=cmd_learn_short)
-
-    t = sub.add_parser("train-long", help="long-term learning: train the decoder (and optionally the encoder)")
-    t.add_argument("data", nargs="+", help="image folders or videos")
-    t.add_argument("--out", required=True, help="model file to write (a checkpoint OUT.ckpt goes beside it)")
-    t.add_argument("--epochs", type=int, default=2, help="total epochs (default 2)")
-    t.add_argument("--lr", type=float, default=1e-3)
-    t.add_argument("--fine-tune", action="store_true", help="train the encoder too")
-    t.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint")
-    t.add_argument("--max-frames", type=int, help="use at most this many frames")
-    add_config_flags(t)
-    t.set_defaults(func=cmd_train_long)
-
-    e = sub.add_parser("evaluate", help="AUC-OP of results against ground truth (files or SubT folders)")
-    e.add_argument("--ground-truth", required=True, help="ground-truth file or folder (SubT layout)")
-    e.add_argument("--results", required=True, help="results file or folder of SubTF-<k>-*.txt")
-    e.add_argument("--delta", type=float, nargs="+", default=[1, 2, 4])
-    e.add_argument("--tol", type=int, default=1)
-    e.add_argument("--min-object", type=int, default=1)
-    e.add_argument("--resolution", type=int, default=100)
-    e.add_argument("--category", type=int, default=1, choices=[1, 2], help="SubT folders: interest-1 or -2")
-    e.add_argument("--plot", help="draw the mean online-precision curves to this PNG")
-    e.add_argument("--json", action="store_true", help='print {"delta": [...], "auc_op": [...]}')
-    e.set_defaults(func=cmd_evaluate)
-
-    x = sub.add_parser("experiment", help="the paper's memory experiments as figures")
-    x.add_argument("name", choices=["writing", "capacity"])
-    x.add_argument("--out", help="PNG file (default out/experiment-NAME.png)")
-    x.set_defaults(func=cmd_experiment)
-
-    add_bench_parsers(sub)
-
-    g = sub.add_parser("settings", help="every setting: its default, flag and meaning")
-    g.add_argument("--markdown", action="store_true", help="as the README's settings table")
-    g.set_defaults(func=cmd_settings)
-
-    sb = sub.add_parser("standby", help="(ivm up's own) a process that does the services' imports, then runs the "
-                        "ivm command that ivm up sends on its stdin as one JSON line (see ivm/standby.py)")
-    sb.set_defaults(func=cmd_standby)
-
-    from .services_cli import add_service_parsers
-    add_service_parsers(sub, lambda q: add_config_flags(q, with_file=False))
+    """The ``ivm`` parser: a subcommand per command of :data:`COMMANDS` and the services' tables."""
+    from .services_cli import SERVICE_COMMANDS
+    commands = [*COMMANDS, *SERVICE_COMMANDS]
+    # the listing is laid out here, so argparse must not re-wrap it; its width as argparse computes its own
+    p = argparse.ArgumentParser(prog="ivm", usage="%(prog)s [-h] COMMAND ...",
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                description=top_help(commands, shutil.get_terminal_size().columns - 2),
+                                epilog="ivm COMMAND --help: a command's own flags.")
+    # prog given: the subcommands' usage is "ivm NAME", not made from the usage above; help suppressed: the
+    # description lists the commands by group, without the internal ones
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND", prog="ivm", help=argparse.SUPPRESS)
+    add_commands(sub, commands, settings=lambda q: add_config_flags(q, with_file=False))
     return p
 
 

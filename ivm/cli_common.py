@@ -2,20 +2,27 @@
 
 A command is a :class:`Command`: its name, help, function and parts in the order they are added
 (a part is an :func:`arg` -- one ``add_argument`` -- or a function that adds a group of flags to
-the parser, or :data:`SETTINGS`: the settings' flags, as the caller adds them).
+the parser, or :data:`SETTINGS`: the settings' flags, as the caller adds them), and the heading of
+``ivm --help`` it is listed under (one of :data:`GROUPS`, or :data:`INTERNAL`: not listed).
 
 Example::
 
     >>> sub = argparse.ArgumentParser(prog="ivm").add_subparsers(dest="cmd")
-    >>> add_commands(sub, [Command("hello", "say hello", print, (arg("--name", help="who"), add_identity_flag))])
+    >>> hello = Command("hello", "say hello", print, (arg("--name", help="who"), add_identity_flag), group="services")
+    >>> add_commands(sub, [hello])
     >>> sorted(vars(sub.choices["hello"].parse_args(["--name", "x"])))
     ['func', 'identity', 'name']
+    >>> print(command_listing([hello], width=40))
+    services:
+      hello  say hello
+      example: ivm up --camera front=0 --web
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import textwrap
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -42,14 +49,28 @@ def arg(*flags: str, **kwargs: Any) -> Arg:
 Part = Arg | Callable[[argparse.ArgumentParser], None] | str
 
 
+# ivm --help's headings in order, each with one example command line (tests/test_cli.py parses each)
+GROUPS = {
+    "run and view": "ivm run rtsp://robot/front --out run1/ --mcap run1.mcap",
+    "services": "ivm up --camera front=0 --web",
+    "memory": "ivm learn-short quiet/ --memory site.ivm",
+    "fleet": "ivm up --fleet 2 --exit-when-done",
+    "security": "ivm certs certs/ --board cam1",
+    "benchmarks": "ivm bench memory --rounds 3",
+}
+INTERNAL = "internal"  # a command only ivm itself runs (ivm up's standby): it parses, ivm --help does not list it
+
+
 @dataclass(frozen=True)
 class Command:
-    """A subcommand: ``name`` with ``help``, run by ``func(args)``, its parts added in this order."""
+    """A subcommand: ``name`` with ``help``, run by ``func(args)`` (None: by its own subcommands' funcs), its
+    parts added in this order; ``group``: its heading in ``ivm --help`` (a subcommand of a command has none)."""
 
     name: str
     help: str
-    func: Callable[[argparse.Namespace], Any]
+    func: Callable[[argparse.Namespace], Any] | None
     parts: tuple[Part, ...] = ()
+    group: str | None = None
 
 
 def add_parts(p: argparse.ArgumentParser, parts: Sequence[Part],
@@ -73,7 +94,28 @@ def add_commands(sub: argparse._SubParsersAction, commands: Sequence[Command],
     for c in commands:
         p = sub.add_parser(c.name, help=c.help)
         add_parts(p, c.parts, settings)
-        p.set_defaults(func=c.func)
+        if c.func is not None:
+            p.set_defaults(func=c.func)
+
+
+def command_listing(commands: Sequence[Command], width: int) -> str:
+    """The commands under the headings of :data:`GROUPS`, in its order, each group's example last, lines of at most
+    ``width`` characters where the words allow; the :data:`INTERNAL` ones left out. A command of no known group
+    is a ValueError: each command the ``ivm`` parser has is listed or internal."""
+    unknown = [c.name for c in commands if c.group not in GROUPS and c.group != INTERNAL]
+    if unknown:
+        raise ValueError(f"commands without a group of ivm --help ({', '.join(GROUPS)} or {INTERNAL!r}): "
+                         + ", ".join(unknown))
+    listed = [c for c in commands if c.group != INTERNAL]
+    col = max((len(c.name) for c in listed), default=0) + 4  # "  name  help", one column for every group
+    blocks = []
+    for title, example in GROUPS.items():
+        mine = [c for c in listed if c.group == title]
+        if mine:
+            blocks.append("\n".join([f"{title}:", *(
+                textwrap.fill(c.help, max(width, col + 20), initial_indent=f"  {c.name:{col - 4}s}  ",
+                              subsequent_indent=" " * col) for c in mine), f"  example: {example}"]))
+    return "\n\n".join(blocks)
 
 
 # ---------------------------------------------------------------------------- the deployment flags

@@ -143,7 +143,8 @@ def fleet_up(args: argparse.Namespace) -> int:
 
 FLEET_COMMANDS = [
     Command("uplink", "a fleet robot's uplink: its interesting events to the base station, under a budget, queued "
-            "on disk while the link is down (deploy/fleet/)", cmd_uplink, (add_zenoh_flags,)),
+            "on disk while the link is down (deploy/fleet/)", cmd_uplink, (add_zenoh_flags,),
+            group="fleet"),
     Command("base", "the fleet's base station: stores each robot's events once, acknowledges them", cmd_base,
-            (add_zenoh_flags,)),
+            (add_zenoh_flags,), group="fleet"),
 ]

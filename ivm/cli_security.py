@@ -66,7 +66,7 @@ SECURITY_COMMANDS = [
         arg("--new-ca", action="store_true", help="replace the CA too (then every board needs new files)"),
         arg("--passwords", action="store_true",
             help="also NAME.password per identity and the router's users.txt (security.passwords: true)"),
-    )),
+    ), group="security"),
     Command("access", "print who may do what in a secure deployment (the router's access rules)", cmd_access,
-            (add_zenoh_flags,)),
+            (add_zenoh_flags,), group="security"),
 ]

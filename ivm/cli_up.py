@@ -287,4 +287,4 @@ UP = Command("up", "start the Zenoh services as separate processes (and a router
         "(or --camera); --exit-when-done stops when every robot has and prints the base's events"),
     arg("--fleet-port", type=int, default=7470, help="--fleet: the base's router port (robot i: +i)"),
     SETTINGS,
-))
+), group="services")

@@ -67,14 +67,14 @@ VIEW_COMMANDS = [
                 arg("--host", help="address to listen on (default web.host, 127.0.0.1)"),
                 add_identity_flag,
                 add_zenoh_flags,
-            )),
+            ), group="run and view"),
     Command("web-user", "add, change or remove a person who may log in to the web view", cmd_web_user, (
         arg("file", help="the users file (web.users; secure default: $IVM_CERTS/https/users.json)"),
         arg("name", help="the user's login name"),
         arg("--identity", help="what the user may do: an identity of security.operators (e.g. operator) or "
             "security.viewers (e.g. viewer)"),
         arg("--remove", action="store_true", help="remove the user"),
-    )),
+    ), group="security"),
     Command("foxglove", "every camera in Foxglove: a Foxglove WebSocket server (frames, novelty maps, scores, events, "
             "memory states) and/or an MCAP recording of them", cmd_foxglove, (
                 arg("--port", type=int,
@@ -89,7 +89,7 @@ VIEW_COMMANDS = [
                          "run)"),
                 add_identity_flag,
                 add_zenoh_flags,
-            )),
+            ), group="run and view"),
     Command("watch", "print live scores (and events) per camera", cmd_watch, (
         arg("camera_name", nargs="?", help="one camera (default all)"),
         arg("--count", type=int, help="exit after this many scores"),
@@ -100,5 +100,5 @@ VIEW_COMMANDS = [
             "stored them, with a robot column (fleet.base names the base)"),
         add_identity_flag,
         add_zenoh_flags,
-    )),
+    ), group="run and view"),
 ]

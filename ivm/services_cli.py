@@ -21,7 +21,6 @@ from .cli_common import (
     SETTINGS,
     Command,
     add_camera_flag,
-    add_commands,
     add_identity_flag,
     add_zenoh_file_flags,
     add_zenoh_flags,
@@ -35,7 +34,7 @@ from .cli_up import SERVICE_ORDER, UP, UpPlan, cmd_up, resolve_up, router_at, wr
 from .cli_views import VIEW_COMMANDS
 
 # what other modules, tests and other branches import from here (moved into the cli_*.py modules)
-__all__ = ["SERVICE_ORDER", "FleetPlan", "UpPlan", "add_camera_flag", "add_identity_flag", "add_service_parsers",
+__all__ = ["SERVICE_ORDER", "FleetPlan", "UpPlan", "add_camera_flag", "add_identity_flag",
            "add_zenoh_file_flags", "add_zenoh_flags", "cmd_up", "deploy_from", "fleet_files", "resolve_fleet",
            "resolve_up", "router_at", "stop_processes", "write_deploy_file"]
 
@@ -108,9 +107,10 @@ def cmd_memory(args: argparse.Namespace) -> None:
 
 
 SERVICES = [
-    Command("router", "a Zenoh router (a Python session in mode router)", cmd_router, (add_zenoh_flags,)),
+    Command("router", "a Zenoh router (a Python session in mode router)", cmd_router, (add_zenoh_flags,),
+            group="services"),
     Command("encoder", "the encoder service: cameras -> feature tensors", cmd_encoder,
-            (add_zenoh_flags, add_camera_flag, SETTINGS)),
+            (add_zenoh_flags, add_camera_flag, SETTINGS), group="services"),
     Command("memory", "the memory service, or a client of it (state, snapshot, restore, ...)", cmd_memory, (
         arg("action", nargs="?", default="serve",
             choices=["serve", "state", "snapshot", "restore", "reset", "rates", "merge"],
@@ -127,20 +127,16 @@ SERVICES = [
         add_identity_flag,
         add_zenoh_flags,
         SETTINGS,
-    )),
+    ), group="memory"),
     Command("ros2", "the ROS 2 bridge: scores, events and heat maps as ROS 2 topics (rmw_zenoh)", cmd_ros2,
-            (add_zenoh_flags, SETTINGS)),
+            (add_zenoh_flags, SETTINGS), group="services"),
     Command("scorer", "the scorer service: raw scores -> ranks, interesting events", cmd_scorer, (
         arg("--results-dir", help="write <camera>.txt in the SubT results format here"),
         add_zenoh_flags,
         SETTINGS,
-    )),
+    ), group="services"),
 ]
 
 
-def add_service_parsers(sub: argparse._SubParsersAction, add_settings) -> None:
-    """The service commands, added to the ``ivm`` parser in the order its help lists them (``add_settings(p)``:
-    the settings' flags, for the commands that take them)."""
-    router, encoder, memory, ros2, scorer = SERVICES
-    add_commands(sub, [UP, router, encoder, memory, ros2, *FLEET_COMMANDS, scorer, *SECURITY_COMMANDS,
-                       *VIEW_COMMANDS], settings=add_settings)
+# in the order ivm --help lists them within their groups
+SERVICE_COMMANDS = [UP, *SERVICES, *FLEET_COMMANDS, *SECURITY_COMMANDS, *VIEW_COMMANDS]

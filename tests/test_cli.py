@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -274,3 +276,63 @@ def test_bench_memory_prints_its_speed_against_the_plain_equations():
     assert row["rounds"] == len(row["speedup_rounds"]) == 1 and plain["online"] > 0 and row["pass_ms"] > 0
     [patch] = res["patch"]
     assert patch["n"] == patch["used"] == 256 and patch["online"] > 0 and patch["read"] > 0  # timed on a full memory
+
+
+# the headings of ivm --help, as issue 38 names them, in order
+HEADINGS = ["run and view", "services", "memory", "fleet", "security", "benchmarks"]
+
+
+def _help_blocks(text: str) -> dict[str, tuple[list[str], list[str]]]:
+    """``ivm --help``'s blocks: heading -> (the commands listed, the example lines); a listed command is a line
+    indented by two spaces (its help's continuation lines are indented further)."""
+    blocks = {}
+    for block in text.split("\n\n"):
+        head, *lines = block.splitlines()
+        if head.endswith(":") and lines:
+            names = [ln.split()[0] for ln in lines if ln.startswith("  ") and not ln.startswith("   ")]
+            examples = [n.removeprefix("example:").strip() for n in map(str.strip, lines) if n.startswith("example:")]
+            blocks[head[:-1]] = ([n for n in names if n != "example:"], examples)
+    return blocks
+
+
+def test_top_level_help_lists_the_commands_by_group_each_with_an_example_and_hides_the_internal_ones():
+    """``ivm --help`` (a narrow terminal: wrapped lines) starts with what to run first, then every command the
+    parser has under one of the six headings, each group with an example that ivm parses; ``standby`` (ivm up's
+    own) parses and has its own --help, but is not listed."""
+    from ivm.cli import build_parser
+    out = ivm("--help", env={"COLUMNS": "80"})
+    assert out.returncode == 0, out.stderr
+    text = out.stdout
+    assert text.index("start here:") < text.index("run and view:")
+    start = text[text.index("start here:"):].split("\n\n")[0].splitlines()[1:]
+    first = [ln.split("  ")[1].strip() for ln in start if not ln.startswith("   ")]
+    assert first == ["ivm demo", "ivm up --web"], start
+    blocks = _help_blocks(text)
+    assert [h for h in blocks if h in HEADINGS] == HEADINGS, list(blocks)
+    parser = build_parser()
+    [sub] = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    listed = [name for h in HEADINGS for name in blocks[h][0]]
+    assert sorted(listed) == sorted(set(sub.choices) - {"standby"}), listed  # each once, every one but standby
+    assert {"demo", "run", "watch"} <= set(blocks["run and view"][0]) and "up" in blocks["services"][0]
+    assert {"uplink", "base"} <= set(blocks["fleet"][0]) and "certs" in blocks["security"][0]
+    assert [len(blocks[h][1]) for h in HEADINGS] == [1] * len(HEADINGS)  # one example per group
+    for example in first + [blocks[h][1][0] for h in HEADINGS]:
+        argv = shlex.split(example)
+        assert argv[0] == "ivm", example
+        args = parser.parse_args(argv[1:])  # an example is a real command line: a typo fails here
+        assert args.cmd in sub.choices and callable(args.func), example
+    # hidden, yet there: a positive control that lists and a command line that still runs it
+    assert "standby" in sub.choices and parser.parse_args(["standby"]).cmd == "standby"
+    assert "standby" not in text
+    sb = ivm("standby", "--help")
+    assert sb.returncode == 0 and sb.stdout.startswith("usage: ivm standby"), sb.stdout + sb.stderr
+
+
+def test_a_command_without_a_heading_of_the_help_is_refused_by_name():
+    from ivm.cli_common import Command, command_listing
+    ok = Command("hello", "say hello", print, group="fleet")
+    assert "fleet:\n  hello  say hello\n  example: " in command_listing([ok], width=80)
+    with pytest.raises(ValueError, match="without a group.*: stray"):
+        command_listing([ok, Command("stray", "in no group", print)], width=80)
+    with pytest.raises(ValueError, match=": typo"):
+        command_listing([ok, Command("typo", "a misspelt group", print, group="fleets")], width=80)
