@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
 
+from ivm import COMMAND
 from ivm.supervisor import (
     QUIET_DONE,
     Backoff,
@@ -226,7 +226,7 @@ def test_resolve_up_gives_the_whole_deployment_before_anything_starts(tmp_path, 
     assert plan.deploy.robot == "r7" and plan.deploy.web.port == 18080 and plan.deploy.settings.read_rate == 2
     assert [(c.name, c.source) for c in plan.deploy.cameras] == [("bikes", str(bundled_video()))]
     assert plan.deploy.torch_threads == 1 and not plan.attach
-    ivm = [sys.executable, "-m", "ivm"]
+    ivm = list(COMMAND)
     on = ["-c", str(run / "deploy.json")]
     assert plan.launches == [("router", [*ivm, "router", *on]), ("web", [*ivm, "web", *on]),
                              ("foxglove", [*ivm, "foxglove", *on, "--mcap", str(Path("out.mcap").resolve()),
@@ -261,7 +261,7 @@ def test_resolve_fleet_writes_a_file_per_station_and_an_ivm_up_of_each(tmp_path)
     rover2 = load_deploy(plan.files[2], environ={})
     assert rover2.robot == "rover2" and rover2.router == ["tcp/127.0.0.1:17602"]
     assert rover2.fleet.connect == ["tcp/127.0.0.1:17600"]  # joined to the base's router
-    up = [sys.executable, "-m", "ivm", "up", "--max-restarts", "3", "--start-timeout", "180.0"]
+    up = [*COMMAND, "up", "--max-restarts", "3", "--start-timeout", "180.0"]
     assert plan.launches == [
         ("base", [*up, "-c", str(plan.files[0]), "--run-dir", str(tmp_path / "base")]),
         ("rover1", [*up, "-c", str(plan.files[1]), "--run-dir", str(tmp_path / "rover1"), "--exit-when-done"]),
