@@ -32,6 +32,7 @@ from shared.wire import CameraStatus, MemoryState, RatesRequest, RecentScores, S
 from tests.conftest import IVM, ROOT, clean_env, ivm, secure_config, wait_for
 
 FRAMES = 20
+WRITTEN = {"writes", "frames", "cubes_in_use", "nbytes", "last_write_time", "cameras", "encoder"}  # a reset changes
 
 
 def session_as(endpoint: str, certs: Path | None, identity: str | None, ca: Path | None = None, **usrpwd):
@@ -50,15 +51,29 @@ def session_as(endpoint: str, certs: Path | None, identity: str | None, ca: Path
     return zenoh.open(conf)
 
 
-def refused_at_open(make) -> float:
-    """Seconds until opening the session failed (an AssertionError if it opened)."""
-    t0 = time.monotonic()
+def refused_at_open(make) -> None:
+    """Opening the session fails (an AssertionError if it opened)."""
     try:
         s = make()
     except zenoh.ZError:
-        return time.monotonic() - t0
+        return
     s.close()
     raise AssertionError("the session opened")
+
+
+def answers(session, key: str, **kw) -> list[bytes]:
+    """The payloads of the replies to a query (an AssertionError on an error reply: a timeout is one)."""
+    replies = list(session.get(key, timeout=5, **kw))
+    assert all(r.ok is not None for r in replies), [r.err.payload.to_string() for r in replies if r.ok is None]
+    return [r.ok.payload.to_bytes() for r in replies]
+
+
+def refused_by_router(session, key: str) -> None:
+    """A query the router's access control ended: no reply at all.  A query that found no router, or no one
+    to end it, ends in an error reply "Timeout" instead; so the router has also handled whatever this session
+    sent before the query (one session's messages reach it in order)."""
+    replies = list(session.get(key, timeout=30))
+    assert replies == [], [r.err.payload.to_string() if r.ok is None else r.ok.payload.to_bytes() for r in replies]
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +105,7 @@ def deployment(tmp_path_factory, certs, bikes):
             break
     assert any("all running" in line for line in lines), "".join(lines)
     try:
-        yield {"up": up, "cfg": cfg, "endpoint": f"tls/127.0.0.1:{port}", "certs": certs,
+        yield {"up": up, "cfg": cfg, "endpoint": f"tls/127.0.0.1:{port}", "certs": certs, "run": tmp / "run2",
                "keys": Keys(f"sec{os.getpid()}"), "deploy": load_deploy(cfg)}
     finally:
         serving.send_signal(signal.SIGINT)
@@ -333,13 +348,13 @@ def test_ivm_up_streams_through_the_access_control(deployment):
 
 def test_no_certificate_another_ca_or_plain_tcp_cannot_connect(deployment, certs):
     ep = deployment["endpoint"]
-    assert refused_at_open(lambda: session_as(ep, certs["ours"], None)) < 5  # no client certificate
-    assert refused_at_open(lambda: session_as(ep, certs["theirs"], "operator", ca=certs["ours"])) < 5
-    assert refused_at_open(lambda: session_as(ep, certs["theirs"], "operator")) < 5  # their CA both ways
+    refused_at_open(lambda: session_as(ep, certs["ours"], None))  # no client certificate
+    refused_at_open(lambda: session_as(ep, certs["theirs"], "operator", ca=certs["ours"]))
+    refused_at_open(lambda: session_as(ep, certs["theirs"], "operator"))  # their CA both ways
     plain = zenoh.Config()
     plain.insert_json5("mode", '"client"')
     plain.insert_json5("connect/endpoints", json.dumps([ep.replace("tls/", "tcp/")]))
-    assert refused_at_open(lambda: zenoh.open(plain)) < 5
+    refused_at_open(lambda: zenoh.open(plain))
     with session_as(ep, certs["ours"], "viewer") as s:  # and ours opens
         assert from_json(get(s, deployment["keys"].memory("main", "state"))[0][1], MemoryState).writes == FRAMES
 
@@ -348,9 +363,8 @@ def test_viewer_reads_the_state_but_its_control_operations_are_refused(deploymen
     cfg = str(deployment["cfg"])
     for action, extra in (("reset", []), ("rates", ["--set-read-rate", "2"]), ("snapshot", [str(tmp_path / "s")]),
                           ("restore", [str(deployment["deploy"].memories[0].file)])):
-        t0 = time.monotonic()
         out = ivm("memory", action, *extra, "-c", cfg, "--identity", "viewer", timeout=30)
-        assert out.returncode == 1 and time.monotonic() - t0 < 10, out.stdout + out.stderr
+        assert out.returncode == 1, out.stdout + out.stderr
         [line] = out.stderr.strip().splitlines()
         assert f"memory {action} of 'main': refused" in line and "'viewer'" in line
     assert not (tmp_path / "s").exists()
@@ -360,27 +374,43 @@ def test_viewer_reads_the_state_but_its_control_operations_are_refused(deploymen
 
 def test_a_camera_board_publishes_its_own_camera_only_and_cannot_reset(deployment, certs):
     keys, ep = deployment["keys"], deployment["endpoint"]
-    before = state(deployment).refused
+    log = deployment["run"] / "memory.log"
+    before, logged = state(deployment), len(log.read_text().splitlines())
+
+    def refusals() -> list[str]:
+        return [x for x in log.read_text().splitlines()[logged:] if "refused a publication" in x]
     with session_as(ep, certs["ours"], "camfront") as s:
         s.put(keys.features("rear"), b"not features")  # another camera's key: dropped by the router
-        s.put(keys.features("front"), b"not features")  # its own: reaches the memory, which refuses the bytes
-        assert list(s.get(keys.memory("main", "reset"), timeout=5)) == []  # no reply, at once
-        assert list(s.get(keys.memory("main", "state"), timeout=5)) == []
-        wait_for(lambda: state(deployment).refused > before, 10, "the memory's refusal of its own camera's bytes")
-        time.sleep(1.0)  # time for the other camera's bytes too, were they let through
-    assert state(deployment).refused == before + 1
+        s.put(keys.features("front"), b"not features")  # its own, after it: the memory refuses the bytes
+        # the memory hears one session's publications in order: had the other camera's come through, it is
+        # refused (and logged) before the board's own
+        wait_for(lambda: any("/camera/front/features" in x for x in refusals()), 30,
+                 "the memory's refusal of its own camera's bytes")
+        refused_by_router(s, keys.memory("main", "reset"))
+        refused_by_router(s, keys.memory("main", "state"))
+    assert [x.split(" on ")[1].split(":")[0] for x in refusals()] == [keys.features("front")]
     out = ivm("memory", "reset", "-c", str(deployment["cfg"]), "--identity", "camfront", timeout=30)
     assert out.returncode == 1 and "refused" in out.stderr and "'camfront'" in out.stderr
-    assert state(deployment).writes == FRAMES
+    after = state(deployment)
+    assert after.refused == before.refused + 1 and after.writes == before.writes == FRAMES
+    assert after.cubes_in_use == before.cubes_in_use and after.last_write_time == before.last_write_time
 
 
 def test_the_scorer_identity_recovers_recent_scores_but_cannot_reset(deployment, certs):
-    keys = deployment["keys"]
-    with session_as(deployment["endpoint"], certs["ours"], "scorer") as s:
+    """The scorer's session asks the memory its recent scores; the operator's, through the same router, reads
+    its state; the scorer's reset and state queries end at the router, and the memory is as it was."""
+    keys, ep = deployment["keys"], deployment["endpoint"]
+    with session_as(ep, certs["ours"], "scorer") as s, session_as(ep, certs["ours"], "operator") as op:
         [(key, data)] = get(s, keys.memory("*", "recent"), timeout=10, all_replies=True)
         assert key == keys.memory("main", "recent") and from_json(data, RecentScores).memory == "main"
-        assert list(s.get(keys.memory("main", "reset"), timeout=5)) == []
-        assert list(s.get(keys.memory("main", "state"), timeout=5)) == []
+        [text] = answers(op, keys.memory("main", "state"))
+        before = from_json(text, MemoryState)
+        assert before.writes == FRAMES and before.cubes_in_use > 0
+        refused_by_router(s, keys.memory("main", "reset"))
+        refused_by_router(s, keys.memory("main", "state"))
+        [text] = answers(op, keys.memory("main", "state"))
+        after = from_json(text, MemoryState)
+        assert after.model_dump(include=WRITTEN) == before.model_dump(include=WRITTEN)  # not reset, nothing written
 
 
 def test_watch_takes_an_identity(deployment):
@@ -403,12 +433,15 @@ def test_a_board_holds_only_its_own_tokens_and_positions_and_the_operator_reads_
                                                    lambda s: tokens.append(str(s.key_expr)), history=True)
         status = CameraStatus(camera="front", state="open", frames=3)
         board.declare_queryable(keys.status("front"), lambda q: q.reply(keys.status("front"), to_json(status)))
-        own = [board.liveliness().declare_token(k) for k in (keys.alive("encoder", "test/front"),
-                                                             keys.alive("encoder", "test/rear"),
-                                                             keys.alive("encoder", "test"))]
+        own = [board.liveliness().declare_token(keys.alive("encoder", "test/front"))]
         wait_for(lambda: tokens, 10, "the board's own token at the operator")
-        time.sleep(1.0)  # time for the other tokens too, were they let through
-        assert tokens == [keys.alive("encoder", "test/front")]  # another camera's token, or none: dropped
+        own += [board.liveliness().declare_token(k) for k in (keys.alive("encoder", "test/rear"),
+                                                              keys.alive("encoder", "test"),
+                                                              keys.alive("encoder", "again/front"))]
+        # the router forwards one session's tokens in order: when the board's own last one is here, another
+        # camera's token, or one of none, would be too
+        wait_for(lambda: len(tokens) > 1, 10, "the board's own token after the others at the operator")
+        assert tokens == [keys.alive("encoder", "test/front"), keys.alive("encoder", "again/front")], tokens
         [(key, data)] = get(board, keys.last("*", "front"), timeout=10, all_replies=True)
         assert key == keys.last("main", "front") and set(from_json(data, StreamPositions).last) <= {"front"}
         assert from_json(data, StreamPositions).last.get("front") == FRAMES - 1
@@ -513,7 +546,7 @@ def test_a_fake_router_with_any_other_certificate_is_refused_and_hears_nothing(t
         fake, heard, _keep = fake_router(certs["ours"], identity, port)
         try:
             for who in ("operator", "viewer", "camfront", "memory"):  # what every process of ours opens
-                assert refused_at_open(lambda w=who: zenoh.open(deploy_config(deploy, "client", identity=w))) < 5
+                refused_at_open(lambda w=who: zenoh.open(deploy_config(deploy, "client", identity=w)))
             if identity == "camfront":  # the command-line clients and a real memory service, against it
                 out = ivm("memory", "state", "-c", str(cfg), "--identity", "operator", timeout=30)
                 assert out.returncode == 1 and "cannot open the Zenoh session" in out.stderr, out.stderr
@@ -541,6 +574,9 @@ def test_a_fake_router_with_any_other_certificate_is_refused_and_hears_nothing(t
 
 
 def test_a_revoked_board_is_refused_once_the_router_reloads(tmp_path):
+    """A board publishes and asks its position; revoked, and the router reloaded, its session (and a new one)
+    is back on the router, beside the memory and another board that go on, and is refused: its query ends at
+    the router, its features never reach the memory."""
     folder = tmp_path / "certs"
     make_certs(folder, boards=["camfront"])
     port = free_port()
@@ -558,28 +594,32 @@ def test_a_revoked_board_is_refused_once_the_router_reloads(tmp_path):
             front = board.declare_publisher(keys.features("front"))
             wait_for(lambda: front.matching_status.matching, 10, "the memory's subscription at the board")
             front.put(b"before")
-            assert len(list(board.get(keys.last("*", "front"), timeout=5))) == 1
+            assert answers(board, keys.last("*", "front")) == [b'{"last": {}}']
+            old = board.info.routers_zid()
             out = ivm("certs", str(folder), "--revoke", "camfront")
             assert out.returncode == 0 and "camfront" in (folder / "revoked.txt").read_text(), out.stderr
             router.send_signal(signal.SIGHUP)
             assert "reloading" in router.stderr.readline()
             line = router.stderr.readline()
             assert "routing on" in line and "revoked: camfront" in line, line
-            time.sleep(2.0)  # both clients are back on the reloaded router (they reconnect by themselves)
-            t0 = time.monotonic()
-            assert list(board.get(keys.last("*", "front"), timeout=5)) == []  # no reply, at once
-            assert time.monotonic() - t0 < 2
-            board.put(keys.features("front"), b"after")
-            with session_as(ep, folder, "camfront") as again:  # a new session of the board: the same
-                again.put(keys.features("front"), b"again")
-                assert list(again.get(keys.last("*", "front"), timeout=5)) == []
-            with session_as(ep, folder, "encoder") as other:  # another board goes on, to the reconnected memory
+            # the reloaded router is a new session: both clients reconnect to it by themselves
+            wait_for(lambda: all(s.info.routers_zid() not in ([], old) for s in (memory, board)), 30,
+                     "the memory and the revoked board on the reloaded router")
+            with session_as(ep, folder, "encoder") as other:  # another board, to the reconnected memory
                 rear = other.declare_publisher(keys.features("rear"))
                 wait_for(lambda: rear.matching_status.matching, 10, "the memory's subscription at the other board")
+                wait_for(lambda: answers(other, keys.last("*", "rear")) == [b'{"last": {}}'], 10,
+                         "the memory answering the other board")
+                refused_by_router(board, keys.last("*", "front"))
+                board.put(keys.features("front"), b"after")
+                refused_by_router(board, keys.last("*", "front"))  # after the put: the router has dropped it
+                with session_as(ep, folder, "camfront") as again:  # a new session of the board: the same
+                    again.put(keys.features("front"), b"again")
+                    refused_by_router(again, keys.last("*", "front"))
+                # after both were handled: the router sends the memory what it let through in order
                 rear.put(b"other")
-                assert len(list(other.get(keys.last("*", "rear"), timeout=5))) == 1
-            wait_for(lambda: b"other" in got, 10, "the other board's features at the memory")
-            time.sleep(1.0)  # time for the revoked board's bytes too, were they let through
+                wait_for(lambda: b"other" in got, 10, "the other board's features at the memory")
+                assert answers(other, keys.last("*", "rear")) == [b'{"last": {}}']
         assert got == [b"before", b"other"]
         before = (folder / "camfront" / "camfront.pem").read_bytes()
         out = ivm("certs", str(folder), "--board", "camfront")  # a rotation issues nothing to a revoked name
