@@ -30,7 +30,7 @@ from services.fleet.store import FleetStore
 from services.memory.errors import MemoryInputError
 from services.memory.local import LocalNovelty
 from shared.wire import FleetEvent, Score, UplinkEvent, decode
-from tests.conftest import wait_for
+from tests.conftest import clean_env, wait_for
 
 LIMIT = 60  # frames of bikes.mp4 in the drive (its scene cut at frame 30 included)
 SIZE = 160
@@ -156,7 +156,9 @@ def test_a_merged_peer_memory_makes_what_the_peer_saw_less_novel(drive):
     a = LocalNovelty.from_bytes(drive["memory_a"])
     print(json.dumps({k: v for k, v in drive.items() if k not in ("drive_a", "raw_a", "memory_a")}))
     assert drive["flags_a"] == drive["flags_b_alone"]  # the same drive, the same online result
-    assert drive["raw_mean_b_merged"] < drive["raw_mean_b_alone"]  # what A saw is less novel to B
+    # what A saw is far less novel to B: measured 0.3376 merged vs 3.1151 alone (0.11x; 60 frames at 160 px);
+    # a merge that did nothing leaves B as novel as alone (1x)
+    assert drive["raw_mean_b_merged"] <= 0.25 * drive["raw_mean_b_alone"], drive
     assert drive["cubes_merged"]["appearance"] == a.mems["appearance"].used
 
 
@@ -272,12 +274,14 @@ def test_ivm_memory_merge_fetches_a_peer_memory_over_the_fleet_routers(drive, tm
     try:
         cmd = [sys.executable, "-m", "ivm", "memory", "merge", "--from", "rover1", "-e", f"tcp/127.0.0.1:{pb}",
                "--robot", "rover2", "--timeout", "120"]
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=180, cwd=ROOT)  # from the base's router
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=180, cwd=ROOT,
+                             env=clean_env())  # from the base's router
         assert out.returncode == 0, out.stderr
         reply = json.loads(out.stdout.strip().splitlines()[-1])
         assert reply["peer"] == "rover1" and reply["state"]["cubes_in_use"] > 0
         assert reply["snapshot_bytes"] > len(drive["memory_a"])
-        bad = subprocess.run(cmd[:6] + ["rover9", *cmd[7:]], capture_output=True, text=True, timeout=120, cwd=ROOT)
+        bad = subprocess.run(cmd[:6] + ["rover9", *cmd[7:]], capture_output=True, text=True, timeout=120, cwd=ROOT,
+                             env=clean_env())
         assert bad.returncode == 1 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
     finally:
         stop.set()
@@ -292,7 +296,7 @@ def test_an_uplink_that_was_down_sends_what_the_scorer_flagged_meanwhile(drive, 
     """The real scorer ranks a real drive's raw scores on one router; the uplink is stopped for frames 20-39
     (the scene cut at 30 among them) and started again: the base gets every flagged frame once, in order."""
     from ivm.netutil import free_port
-    from services.fleet.service import base_main, uplink_main
+    from services.fleet.service import base_main, read_queued, uplink_main
     from services.scorer.service import main as scorer_main
     from shared.config import DeployConfig
     from shared.keys import Keys
@@ -314,26 +318,37 @@ def test_an_uplink_that_was_down_sends_what_the_scorer_flagged_meanwhile(drive, 
                for name, main, d in (("scorer", scorer_main, robot), ("base", base_main, base),
                                      ("uplink", uplink_main, robot), ("uplink again", uplink_main, robot))}
     flagged: list[int] = []
-    sub = client.declare_subscriber(keys.score("front"), lambda s: flagged.extend(
-        [m.seq] if (m := from_json(s.payload.to_bytes(), Score)).interesting else []))
+    scored: list[int] = []
+
+    def on_score(s) -> None:
+        m = from_json(s.payload.to_bytes(), Score)
+        flagged.extend([m.seq] if m.interesting else [])
+        scored.append(m.seq)
+    sub = client.declare_subscriber(keys.score("front"), on_score)
     pub = client.declare_publisher(keys.raw("front"), encoding=JSON)
+    outbox = tmp_path / "outbox"
 
     def alive(service: str, robot: str = "rover1") -> bool:
         return any(r.ok is not None for r in client.liveliness().get(Keys(robot).alive(service, "**"), timeout=2))
 
     def play(frames: range) -> None:
+        """Each frame's raw score, the next once the scorer published this one's score."""
         for i in frames:
             raw = drive["raw_a"][i]
             pub.put(to_json(RawScore(camera="front", seq=i, capture_time=time.time(), memory="main", raw=raw,
                                      cubes=[raw], writes=i + 1, map=[[raw]])))
-            time.sleep(0.05)
+            wait_for(lambda i=i: i in scored, 30, f"the score of frame {i}")
+
+    def sent() -> bool:
+        """The uplink queued every frame flagged so far, and the base acknowledged each: nothing left to send."""
+        return read_queued(outbox / "queued.json").get("front") == flagged[-1] and not list(outbox.glob("e-*.evt"))
     try:
         for name in ("scorer", "base", "uplink"):
             threads[name].start()
         wait_for(lambda: alive("scorer") and alive("base", "base") and alive("uplink"), 60, "scorer, base and uplink")
         play(range(0, 20))
-        wait_for(lambda: flagged and flagged[-1] < 20, 10, "a flagged frame")
-        time.sleep(1.5)  # the uplink's picture wait: what it heard is queued
+        assert flagged and flagged[-1] < 20, flagged
+        wait_for(sent, 30, "the flagged frames queued (after the uplink's picture wait) and sent")
         stops["uplink"].set()
         threads["uplink"].join(30)
         play(range(20, 40))  # scored and flagged while no uplink listens
@@ -343,7 +358,7 @@ def test_an_uplink_that_was_down_sends_what_the_scorer_flagged_meanwhile(drive, 
         wait_for(lambda: alive("uplink"), 60, "the uplink again")
         play(range(40, LIMIT))
         wait_for(lambda: len(_stored(tmp_path / "store", "rover1")) >= len(flagged), 60, "every flagged frame")
-        time.sleep(1.0)  # nothing more comes
+        wait_for(sent, 30, "the uplink with nothing left to send")  # so nothing more comes
         got = _stored(tmp_path / "store", "rover1")
         assert [e.frame for e in got] == flagged and [e.seq for e in got] == list(range(len(flagged)))
         assert all(e.map for e in got)
@@ -446,12 +461,12 @@ def test_a_fleet_over_thin_links_that_drop_delivers_every_event_once_in_order(dr
         # the base's router killed and restarted
         router.kill()
         router.wait(10)
-        time.sleep(2.0)
-        counts = [len(_stored(store, f"rover{i}")) for i in range(1, ROBOTS + 1)]
+        dead = time.time()  # the base stamps each event it stores (received_time) by this machine's clock
         router = net.ivm(net.main, ["router", "-c", str(base_file)], router_log)
         t_back = time.monotonic()
-        wait_for(lambda: all(len(_stored(store, f"rover{i}")) > counts[i - 1] for i in range(1, ROBOTS + 1)), 60,
-                 "every robot's events after the base's router came back")
+        wait_for(lambda: all(any(e.received_time > dead for e in _stored(store, f"rover{i}"))
+                             for i in range(1, ROBOTS + 1)), 60,
+                 "every robot's events stored after the base's router came back")
         log.append(f"base router restarted: every robot's events arriving again within "
                    f"{time.monotonic() - t_back:.1f}s")
 
@@ -481,7 +496,9 @@ def test_a_fleet_over_thin_links_that_drop_delivers_every_event_once_in_order(dr
 def test_in_a_secure_fleet_a_robot_sends_only_under_its_own_key_and_the_base_operator_controls_all(tmp_path):
     """Three TLS routers (the base's, rover1's, rover2's) with the fleet's access control: rover1's
     identity may send its own events but not publish or reset under rover2's key; the base's operator
-    resets rover2's memory through the routers; rover1's own operator may not."""
+    resets rover2's memory through the routers; rover1's own operator may not.  Each refusal after a control
+    through the base's router that succeeded (the base's operator's reset, rover2's router's identity's
+    publication), and rover2's memory and scorer heard nothing more of it."""
     from ivm.netutil import free_port
     from shared.certs import make_certs
     from shared.config import DeployConfig
@@ -524,29 +541,48 @@ def test_in_a_secure_fleet_a_robot_sends_only_under_its_own_key_and_the_base_ope
             q.reply(q.key_expr, b"ack")
             q.drop()
         qbl2 = base_svc.declare_queryable("ivm/*/uplink/event", ack)
-        heard: list[str] = []
+        heard: list[bytes] = []
         scorer2 = client(r2, "rover2.scorer")
-        sub = scorer2.declare_subscriber("ivm/rover2/camera/*/raw", lambda s: heard.append(str(s.key_expr)))
-        time.sleep(2.0)
+        sub = scorer2.declare_subscriber("ivm/rover2/camera/*/raw", lambda s: heard.append(s.payload.to_bytes()))
         uplink1 = client(r1, "rover1.uplink")
         wait_for(lambda: _answered(get, uplink1, "ivm/rover1/uplink/event"), 20, "rover1's uplink reaching the base")
         assert got[-1] == "ivm/rover1/uplink/event"
-        as_rover1 = client(DeployConfig.model_validate({**base.model_dump(), "robot": "base"}), "rover1.router")
+        at_base = DeployConfig.model_validate({**base.model_dump(), "robot": "base"})
+        as_rover1, as_rover2 = client(at_base, "rover1.router"), client(at_base, "rover2.router")
         assert _answered(get, as_rover1, "ivm/rover1/uplink/event")  # rover1's identity at the base: its own key
+        # the controls, through the base's router too: the base's operator resets rover2's memory, and rover2's
+        # router's identity publishes under rover2's key, heard at rover2's scorer
+        operator = client(base, "base.operator")
+        wait_for(lambda: _answered(get, operator, "ivm/rover2/memory/main/reset"), 20,
+                 "the base's operator's reset at rover2's memory")
+        resets = len(asked)
+        assert asked == ["ivm/rover2/memory/main/reset"] * resets
+
+        def publish_until_heard(payload: bytes) -> None:
+            """rover2's identity's publication, sent again until heard (a subscription reaches the base a moment
+            after rover2's router has it)."""
+            def heard_it() -> bool:
+                if payload in heard:
+                    return True
+                as_rover2.put("ivm/rover2/camera/front/raw", payload)
+                return False
+            wait_for(heard_it, 20, f"rover2's {payload!r} through the base's router at rover2's scorer")
+        publish_until_heard(b"own-1")
         for who, key in ((as_rover1, "ivm/rover2/uplink/event"), (as_rover1, "ivm/rover2/memory/main/reset"),
                          (uplink1, "ivm/rover2/memory/main/reset"), (client(r1, "rover1.operator"),
                                                                      "ivm/rover2/memory/main/reset")):
-            with pytest.raises(NoReply):
-                get(who, key, timeout=3.0)
-        assert not [k for k in asked if k.endswith("/reset")]
-        as_rover1.put("ivm/rover2/camera/front/raw", b"{}")  # publishing under another robot's key: dropped
-        client(r2, "rover2.memory").put("ivm/rover2/camera/front/raw", b"{}")  # rover2's own memory: heard
-        wait_for(lambda: heard, 10, "rover2's own publication")
-        time.sleep(1.0)
-        assert heard == ["ivm/rover2/camera/front/raw"]
-        operator = client(base, "base.operator")
+            with pytest.raises(NoReply):  # ended by a router: no reply, not even a timeout's
+                get(who, key, timeout=30.0)
+        assert asked == ["ivm/rover2/memory/main/reset"] * resets  # no reset of rover1's reached rover2's memory
+        as_rover1.put("ivm/rover2/camera/front/raw", b"hostile")  # publishing under another robot's key: dropped
+        # a round trip on the same session: the base's router handled the put before this query; what it let
+        # through would reach rover2's scorer before rover2's own publication after it
+        assert _answered(get, as_rover1, "ivm/rover1/uplink/event")
+        as_rover2.put("ivm/rover2/camera/front/raw", b"own-2")
+        wait_for(lambda: b"own-2" in heard, 20, "rover2's publication after rover1's")
+        assert set(heard) == {b"own-1", b"own-2"}, heard
         assert get(operator, "ivm/rover2/memory/main/reset", timeout=10.0)[0][1] == b"done"  # the base's operator
-        assert asked[-1] == "ivm/rover2/memory/main/reset"
+        assert asked == ["ivm/rover2/memory/main/reset"] * (resets + 1)
         for d in (qbl, qbl2, sub):
             d.undeclare()
     finally:
@@ -562,19 +598,46 @@ def _answered(get, session, key: str) -> bool:
         return False
 
 
-def test_the_fleet_files_load_and_ivm_up_fleet_refuses_a_bad_count_in_one_line(tmp_path):
+def test_the_fleet_files_say_who_each_member_is_and_ivm_up_fleet_refuses_a_bad_count_in_one_line(tmp_path):
+    """deploy/fleet/ (plain and secure): the robot file is rover1, its services and uplink on its own router,
+    which joins the base's at base.local; the base file is the base service on the base's router; the secure
+    pair's identities are each member's own, and each names the other's router as the other names itself.
+    ``fleet_files`` (``ivm up --fleet``) writes the same shape for N robots on this machine."""
     from ivm.services_cli import fleet_files
     from shared.config import load_deploy
-    for f in sorted((ROOT / "deploy" / "fleet").rglob("*.yaml")):
-        d = load_deploy(f, environ={})
-        assert d.fleet.base == "base" and (d.security is not None) == ("secure" in f.parts)
+    folder = ROOT / "deploy" / "fleet"
+    found = {f.relative_to(folder).as_posix(): load_deploy(f, environ={}) for f in sorted(folder.rglob("*.yaml"))}
+    assert sorted(found) == ["base.yaml", "robot.yaml", "secure/base.yaml", "secure/robot.yaml"]
+    for name, d in found.items():
+        scheme = "tls" if name.startswith("secure/") else "tcp"
+        assert (d.security is not None) == (scheme == "tls") and d.fleet.base == "base", name
+        # the router listens for the robot's (or base's) boards; the services are clients of it
+        assert d.router == [f"{scheme}/0.0.0.0:7447"] and d.zenoh.connect == [f"{scheme}/127.0.0.1:7447"], name
+        if name.endswith("robot.yaml"):
+            assert d.robot == "rover1" and d.services == ["encoder", "memory", "scorer", "uplink"], name
+            assert d.fleet.connect == [f"{scheme}/base.local:7447"] and d.fleet.queue_dir, name
+        else:
+            assert d.robot == "base" and d.services == ["base"] and d.fleet.connect == [] and d.fleet.store_dir, name
+    robot, base = found["secure/robot.yaml"].security, found["secure/base.yaml"].security
+    roles = ("router", "memory", "scorer", "encoder", "uplink", "client")
+    assert {r: robot.identity(r) for r in roles} == {r: f"rover1.{'viewer' if r == 'client' else r}" for r in roles}
+    assert robot.robot == "rover1" and robot.boards == {"rover1.encoder": ["*"]} and not robot.fleet_robots
+    assert robot.operators == ["rover1.operator"] and robot.viewers == ["rover1.viewer"]
+    assert base.robot == "base" and base.identity("base") == "base.base" and base.fleet_base is None
+    assert base.operators == ["base.operator"] and base.viewers == ["base.viewer"] and base.boards == {}
+    assert robot.fleet_base == base.identity("router") == "base.router"  # the robot lets in the base's router
+    assert base.fleet_robots == ["rover1", "rover2"] and base.robot_router("rover1") == robot.identity("router")
     files = fleet_files(2, tmp_path, "tcp/127.0.0.1:7470", lambda i: "tcp/127.0.0.1:7470",
                         lambda i: f"tcp/127.0.0.1:{7470 + i}")
-    robots = [load_deploy(f, environ={}) for f in files[1:]]
+    made = [load_deploy(f, environ={}) for f in files]
+    assert made[0].robot == "base" and made[0].router == ["tcp/127.0.0.1:7470"] and made[0].services == ["base"]
+    robots = made[1:]
     assert [r.robot for r in robots] == ["rover1", "rover2"] and robots[1].router == ["tcp/127.0.0.1:7472"]
-    assert robots[0].fleet.connect == ["tcp/127.0.0.1:7470"] and "uplink" in robots[0].services
+    for r in robots:
+        assert r.fleet.connect == ["tcp/127.0.0.1:7470"] and r.zenoh.connect == r.router and "uplink" in r.services
+    assert robots[0].fleet.queue_dir != robots[1].fleet.queue_dir  # each robot's outbox its own
     out = subprocess.run([sys.executable, "-m", "ivm", "up", "--fleet", "0"], capture_output=True, text=True,
-                         timeout=60, cwd=ROOT)
+                         timeout=60, cwd=ROOT, env=clean_env())
     assert out.returncode != 0 and out.stderr.strip().splitlines() == ["ivm up: error: --fleet 0: at least 1 robot"]
 
 
@@ -600,14 +663,18 @@ def test_the_base_shows_the_whole_fleet_in_ivm_watch_and_ivm_web(tmp_path, brows
     base = threading.Thread(target=base_main, args=(d,), kwargs={"stop": stop}, daemon=True)
     base.start()
     watch = subprocess.Popen([sys.executable, "-m", "ivm", "watch", "--fleet", "--count", "2", "-e", here],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=clean_env())
     web = subprocess.Popen([sys.executable, "-m", "ivm", "web", "-e", here, "--robot", "base", "--port",
-                            str(web_port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+                            str(web_port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT,
+                           env=clean_env())
     client = open_session(deploy_config(d, "client"), "robot")
     try:
         _, jpeg = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))
         assert watch.stderr.readline().startswith("ivm watch: ivm/base/fleet/*/event")
-        time.sleep(1.0)
+        # only ivm watch subscribes to the fleet's events: a publisher matches once its subscription is at the router
+        probe = client.declare_publisher("ivm/base/fleet/rover1/event")
+        wait_for(lambda: probe.matching_status.matching, 30, "ivm watch's subscription at the router", [watch])
+        probe.undeclare()
         acks = []
         wait_for(lambda: _answered(get, client, "ivm/base/fleet/*/events"), 30, "the base")
         for robot in ("rover1", "rover2"):
@@ -677,7 +744,7 @@ def test_ivm_up_fleet_stands_up_a_base_and_a_robot_whose_events_reach_the_base(t
     port = free_port()
     out = subprocess.run([sys.executable, "-m", "ivm", "up", "--fleet", "1", "--exit-when-done", "--input-size", "160",
                           "--camera", f"front={clip}", "--fleet-port", str(port), "--run-dir", str(tmp_path / "run")],
-                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+                         capture_output=True, text=True, timeout=300, cwd=ROOT, env=clean_env())
     assert out.returncode == 0, out.stderr[-2000:]
     line = next(x for x in out.stdout.splitlines() if x.strip().startswith("rover1:"))
     assert "events at the base (frames 0, 30" in line, out.stdout
@@ -792,7 +859,7 @@ def test_a_secure_fleet_stood_up_as_documented_grants_robot_a_nothing_of_robot_b
         certs = tmp_path / "certs"
         subprocess.run([sys.executable, "-m", "ivm", "certs", str(certs), "--base",
                         f"base={net.main_addr(1)},{net.main_addr(2)}", "--robot", "rover1", "--robot", "rover2"],
-                       check=True, capture_output=True, timeout=120, cwd=ROOT)
+                       check=True, capture_output=True, timeout=120, cwd=ROOT, env=clean_env())
         base_file, (a_file, b_file) = _secure_fleet_files(net, tmp_path, clip)
         for ns, f in ((net.main, base_file), (net.cams[0], a_file), (net.cams[1], b_file)):
             net.run_in(ns, ["env", f"IVM_CERTS={certs}", sys.executable, "-m", "ivm", "up", "-c", str(f)],
