@@ -12,7 +12,6 @@ import os
 import signal
 import stat
 import subprocess
-import time
 from pathlib import Path
 
 import pytest
@@ -69,11 +68,15 @@ def answers(session, key: str, **kw) -> list[bytes]:
 
 
 def refused_by_router(session, key: str) -> None:
-    """A query the router's access control ended: no reply at all.  A query that found no router, or no one
-    to end it, ends in an error reply "Timeout" instead; so the router has also handled whatever this session
-    sent before the query (one session's messages reach it in order)."""
+    """A query of a session on its router that the router ended: no reply at all (one that reached someone who
+    did not answer ends in an error reply "Timeout" instead; one of a session without a router ends at once,
+    hence the router checked before and after).  So the router has also handled whatever this session sent
+    before the query (one session's messages reach it in order)."""
+    routers = session.info.routers_zid()
+    assert routers, "the session has no router"
     replies = list(session.get(key, timeout=30))
     assert replies == [], [r.err.payload.to_string() if r.ok is None else r.ok.payload.to_bytes() for r in replies]
+    assert session.info.routers_zid() == routers, "the session's router changed during the query"
 
 
 @pytest.fixture(scope="module")
@@ -553,14 +556,17 @@ def test_a_fake_router_with_any_other_certificate_is_refused_and_hears_nothing(t
                 env = clean_env()
                 mem = subprocess.Popen([*IVM, "memory", "-c", str(cfg)], env=env, stdout=subprocess.DEVNULL,
                                        stderr=subprocess.PIPE, text=True)
-                try:
-                    end = time.monotonic() + 8
-                    while time.monotonic() < end and mem.poll() is None:
-                        assert list(fake.get(Keys(deploy.robot).memory("main", "reset"), timeout=0.5)) == []
+
+                def asked_nothing_until_it_gave_up(fake=fake, mem=mem) -> bool:
+                    assert list(fake.get(Keys(deploy.robot).memory("main", "reset"), timeout=0.5)) == []
+                    return mem.poll() is not None
+                try:  # it waits connect/timeout_ms for a router it accepts, then exits
+                    wait_for(asked_nothing_until_it_gave_up, 120, "the memory service giving up on the fake router")
                 finally:
                     mem.terminate()
                     mem.wait(30)
-                assert "serving main" not in mem.stderr.read()
+                err = mem.stderr.read()
+                assert "cannot open the Zenoh session" in err and "serving main" not in err, err
             assert heard == [], (identity, heard)
         finally:
             fake.close()
