@@ -25,6 +25,7 @@ from shared.config import DeployConfig
 from shared.keys import Keys
 from shared.transport import NoReply, RemoteError, deploy_config, get, open_session
 from shared.wire import (
+    CameraStatus,
     Event,
     FleetEvent,
     MemoryState,
@@ -40,6 +41,8 @@ from shared.wire import (
     from_json,
     to_json,
 )
+
+from .camstate import CameraWatch, condition
 
 
 def client_session(deploy: DeployConfig, identity: str | None = None, role: str = "client") -> zenoh.Session:
@@ -189,10 +192,43 @@ def watch(deploy: DeployConfig, camera: str = "*", count: int | None = None, eve
         key = keys.fleet("*", "event") if fleet else keys.event(camera) if events else keys.score(camera)
         sub = session.declare_subscriber(key, show)
         print(f"ivm watch: {key} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+        cams = None if fleet else camera_states(session, keys, camera)
         try:
             done.wait(seconds)
         except KeyboardInterrupt:
             pass
         done.set()
         sub.undeclare()
+        if cams is not None:
+            cams.undeclare()
     return printed
+
+
+def camera_states(session: zenoh.Session, keys: Keys, camera: str):
+    """``ivm watch``'s camera lines on stderr (``ivm.camstate``): each camera's condition when first heard of
+    (asked of the encoder at once where it answers), then as it changes: retrying and why, streaming again,
+    ended.  Returns the subscriber."""
+    seen, shown, lock = CameraWatch(), set(), threading.Lock()
+
+    def said(data: bytes) -> None:
+        try:
+            st = from_json(data, CameraStatus)
+        except WireError as e:
+            print(f"ivm watch: refused a camera status: {e}", file=sys.stderr)
+            return
+        with lock:
+            line = seen.update(st, time.monotonic())
+            if line is None and st.camera not in shown:
+                word, reason = condition(st.state, st.message)
+                line = f"camera {st.camera}: {word}" + (f" ({reason})" if reason else "")
+            shown.add(st.camera)
+        if line:
+            print(f"ivm watch: {line}", file=sys.stderr, flush=True)
+
+    sub = session.declare_subscriber(keys.status(camera), lambda sample: said(sample.payload.to_bytes()))
+    try:
+        for _, data in get(session, keys.status(camera), timeout=2.0, all_replies=True):
+            said(data)
+    except RemoteError:
+        pass  # no encoder answers yet (or, secure, only an operator may ask): its next status comes on the subscriber
+    return sub

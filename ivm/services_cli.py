@@ -35,6 +35,7 @@ from .supervisor import (
     Started,
     StartFailed,
     Supervisor,
+    failure_line,
 )
 
 if TYPE_CHECKING:
@@ -456,8 +457,10 @@ def resolve_fleet(args: argparse.Namespace) -> FleetPlan:
                         settings, cams)
     base = [sys.executable, "-m", "ivm", "up", "--max-restarts", str(args.max_restarts), "--start-timeout",
             str(args.start_timeout), *(["--no-standby"] if args.no_standby else [])]
+    web = ["--web", *(["--web-port", str(args.web_port)] if args.web_port else [])] if args.web else []
     launches = [(f.stem, base + ["-c", str(f), "--run-dir", str(run_dir / f.stem),
-                                 *(["--exit-when-done"] if args.exit_when_done and f.stem != "base" else [])])
+                                 *(["--exit-when-done"] if args.exit_when_done and f.stem != "base" else []),
+                                 *(web if f.stem == "base" else [])])  # the base's page: the fleet's events
                 for f in files]
     return FleetPlan(run_dir, files, launches)
 
@@ -467,8 +470,8 @@ Procs = list[tuple[str, subprocess.Popen]]
 
 
 def _last_line(log: Path) -> str:
-    lines = log.read_text(errors="replace").strip().splitlines() if log.exists() else []
-    return lines[-1] if lines else ""
+    """Why a service ended, in one line of its log (its error line, or its traceback's exception and place)."""
+    return failure_line(log.read_text(errors="replace")) if log.exists() else ""
 
 
 def _report_exits(procs: Procs, policy: Policy, t: float, log_dir: Path) -> list[Decision]:
@@ -546,6 +549,9 @@ def fleet_up(args: argparse.Namespace) -> int:
               f"{run_dir}", flush=True)
         print(f"  try:     ivm watch --fleet -e tcp/127.0.0.1:{args.fleet_port}   |   ivm memory state -e "
               f"tcp/127.0.0.1:{args.fleet_port} --robot rover1", flush=True)
+        if args.web:
+            print(f"  web:     http://127.0.0.1:{args.web_port or 8080}/ (the base's page; see {run_dir}/base/web.log)",
+                  flush=True)
         policy = FleetPolicy([n for n, _ in procs if n != "base"], exit_when_done=args.exit_when_done,
                              log_dir=str(run_dir))
         commands = dict(plan.launches)
@@ -616,7 +622,9 @@ def _watch_services(session: zenoh.Session, keys, alive: dict[str, set[str]], pr
     def on_status(sample: zenoh.Sample) -> None:
         try:
             s = from_json(sample.payload.to_bytes(), CameraStatus)
-            progress.status(s.camera, s.state, s.last_seq)
+            line = progress.said(s, time.monotonic())  # a camera that cannot be opened, recovers or ends: said
+            if line:
+                print(line, file=sys.stderr, flush=True)
         except WireError:
             pass
 

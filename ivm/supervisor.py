@@ -19,9 +19,14 @@ death stops everything. :class:`FleetPolicy` is ``ivm up --fleet``'s: no restart
 
 from __future__ import annotations
 
+import re
 from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
+
+from shared.wire import CameraStatus
+
+from .camstate import CameraWatch
 
 RESTART_WINDOW = 60.0  # ivm up restarts a service at most --max-restarts times within this many seconds
 FIRST_BACKOFF = 0.5  # seconds before the first restart; doubled for each restart in the window
@@ -94,6 +99,7 @@ class CameraProgress:
     """How far each camera got: its last status and the frames scored, as the Zenoh callbacks see them.
 
     A camera is complete when its encoder said ``finished`` and its last frame (``last_seq``) was scored.
+    ``said`` gives the line ``ivm up`` prints when a camera's condition changes (``ivm.camstate``).
     """
 
     cameras: Sequence[str]
@@ -101,9 +107,16 @@ class CameraProgress:
     scored: dict[str, int] = field(default_factory=dict)  # camera -> the highest seq scored
     counts: dict[str, int] = field(default_factory=dict)  # camera -> frames scored
     quiet_since: float | None = None  # when every camera was first seen finished (in a row)
+    watch: CameraWatch = field(default_factory=CameraWatch)
 
     def status(self, camera: str, state: str, last_seq: int) -> None:
         self.states[camera] = (state, last_seq)
+
+    def said(self, status: CameraStatus, t: float) -> str | None:
+        """Record a camera's status; the line to print (``ivm up: camera ...``) when its condition changed."""
+        self.status(status.camera, status.state, status.last_seq)
+        line = self.watch.update(status, t)
+        return None if line is None else f"ivm up: {line}"
 
     def score(self, camera: str, seq: int) -> None:
         self.scored[camera] = max(self.scored.get(camera, -1), seq)
@@ -121,6 +134,38 @@ class CameraProgress:
     def summary(self) -> str:
         return ("ivm up: every camera finished and was scored: "
                 + ", ".join(f"{c} {self.counts.get(c, 0)} frames" for c in self.cameras))
+
+
+_TRACE_AT = re.compile(r'^\s*File "([^"]+)", line (\d+)')
+_ERROR = re.compile(r"^([A-Za-z_][\w.]*(Error|Exception|Interrupt|Exit)|[A-Za-z_][\w.]*Warning)\b:?\s*(.*)$")
+
+
+def failure_line(log_text: str) -> str:
+    """Why a service ended, in one line, from its log: its own ``ivm NAME: error: ...`` line when it wrote one,
+    else a traceback's exception with where it was raised (``KeyError: 'x' (at services/x.py:12)``), else the
+    log's last line.
+
+    >>> failure_line('Traceback (most recent call last):\\n  File "/a/ivm/x.py", line 3, in f\\n    g()\\n'
+    ...              "KeyError: 'k'")
+    "KeyError: 'k' (at ivm/x.py:3)"
+    """
+    lines = [x.rstrip() for x in log_text.strip().splitlines() if x.strip()]
+    own = [x for x in lines if ": error: " in x and " ivm " in f" {x}"]
+    if own:
+        return own[-1][own[-1].index("ivm "):]
+    if "Traceback (most recent call last):" in lines:
+        tail = lines[len(lines) - 1 - lines[::-1].index("Traceback (most recent call last):"):]
+        where = [m for m in map(_TRACE_AT.match, tail) if m]
+        error = next((x.strip() for x in reversed(tail) if _ERROR.match(x.strip())), tail[-1].strip())
+        if where:
+            path = where[-1].group(1)
+            for root in ("/ivm/", "/services/", "/shared/"):
+                if root in path:
+                    path = path[path.rindex(root) + 1:]
+                    break
+            return f"{error} (at {path}:{where[-1].group(2)})"
+        return error
+    return lines[-1] if lines else "(its log is empty)"
 
 
 class Supervisor:

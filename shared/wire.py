@@ -367,6 +367,14 @@ class FleetEvent(Msg):
     map: list[list[float]] | None = None
 
 
+class FleetPictureRequest(Msg):
+    """Anyone -> the base station, on ``fleet/<robot>/events``: the stored JPEG of one of that robot's events
+    (the reply: the JPEG's bytes)."""
+
+    kind: Literal["fleet-picture"] = "fleet-picture"
+    seq: int = Field(ge=0)
+
+
 class FleetEvents(Msg):
     """The base station's stored events of a robot (or all), oldest first (JSON)."""
 

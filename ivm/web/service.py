@@ -8,7 +8,8 @@ pipeline) and ``memory/*/state`` (polled once a second).  The state lives in
 HTTP: ``/`` the page (static files of ``ivm/web/static/``, no CDN), ``/api/events`` server-sent
 events (a bounded queue per browser: a slow one loses events, the latest frame is fetched
 when it is ready), ``GET /api/state`` (memory states), ``GET /api/cameras``, ``/api/gallery``,
-``/api/timeline/{camera}``, ``/api/frame/{camera}.jpg``, ``/api/thumb/{id}.jpg``, and the
+``/api/timeline/{camera}``, ``/api/frame/{camera}.jpg``, ``/api/thumb/{id}.jpg``, at a base station
+``/api/fleet/{robot}/{seq}.jpg`` (a robot's event as the base stored it, its map over it), and the
 controls ``POST /api/memory/{name}/reset``, ``POST /api/memory/{name}/rates``,
 ``GET /api/memory/{name}/snapshot``, done with the server's identity: in a secure deployment
 the router refuses them unless it is an operator, and the page says so.
@@ -27,10 +28,13 @@ import json
 import socket
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
+import cv2
+import numpy as np
 import zenoh
 from starlette.applications import Starlette
 from starlette.concurrency import run_in_threadpool
@@ -42,12 +46,14 @@ from starlette.staticfiles import StaticFiles
 
 from shared.config import DeployConfig
 from shared.keys import Keys, check_name
+from shared.overlay import compose
 from shared.transport import NoReply, RemoteError, get, instance_id, log
 from shared.wire import (
     CameraStatus,
     Event,
     FeedbackRequest,
     FleetEvents,
+    FleetPictureRequest,
     MemoryState,
     Preview,
     RatesRequest,
@@ -86,6 +92,8 @@ class WebService:
         self.session: zenoh.Session | None = None
         self._undeclare: list = []
         self._threads: list[threading.Thread] = []
+        self.fleet_maps: OrderedDict[tuple[str, int], list | None] = OrderedDict()  # the listed events' maps
+        self.fleet_pictures: OrderedDict[tuple[str, int], bytes] = OrderedDict()  # composed, the newest few
 
     @property
     def who(self) -> str | None:
@@ -100,7 +108,8 @@ class WebService:
                 "user": user.name, "role": user.role,
                 "operator": user.role == "operator" and (sec is None or self.who in sec.operators),
                 "memories": [m.name for m in self.deploy.memories],
-                "fleet": self.deploy.robot == self.deploy.fleet.base}  # a base station's page: its fleet's events
+                "fleet": self.deploy.robot == self.deploy.fleet.base,  # a base station's page: its fleet's events
+                "map_range": list(self.deploy.web.map_range), "floor": self.deploy.settings.interest_floor}
 
     def role_of(self, identity: str) -> str:
         """A user's role from the identity the users file maps it to."""
@@ -238,13 +247,59 @@ class WebService:
         return req, self.control(mem, "feedback", to_json(req))
 
 
+FLEET_MAPS, FLEET_PICTURES = 4096, 256  # events' maps remembered, composed pictures cached (about 20 kB each)
+
+
 def fleet_events(svc: WebService, robot: str) -> dict:
     """``GET /api/events?robot=R`` (R or '*'): the events the fleet's base station (``fleet.base``) stored."""
     if robot != "*":
         check_name(robot, "robot")
     key = Keys(svc.deploy.fleet.base, svc.deploy.prefix).fleet(robot, "events")
     [(_, data)] = get(svc.session, key, timeout=10.0)[:1]
-    return json.loads(from_json(data, FleetEvents).model_dump_json())
+    events = from_json(data, FleetEvents).events
+    for e in events:  # a picture is composed with its event's map
+        svc.fleet_maps[(e.robot, e.seq)] = e.map
+        svc.fleet_maps.move_to_end((e.robot, e.seq))
+    while len(svc.fleet_maps) > FLEET_MAPS:
+        svc.fleet_maps.popitem(last=False)
+    return json.loads(FleetEvents(events=events).model_dump_json())
+
+
+def fleet_picture(svc: WebService, robot: str, seq: int) -> bytes:
+    """``GET /api/fleet/R/N.jpg``: robot R's event N as the base stored it, its novelty map over it (the page's
+    colour scale); RemoteError when the base has none, KeyError for an event not listed yet."""
+    check_name(robot, "robot")
+    if (robot, seq) in svc.fleet_pictures:
+        return svc.fleet_pictures[(robot, seq)]
+    nmap = svc.fleet_maps[(robot, seq)]
+    key = Keys(svc.deploy.fleet.base, svc.deploy.prefix).fleet(robot, "events")
+    [(_, jpeg)] = get(svc.session, key, payload=to_json(FleetPictureRequest(seq=seq)), timeout=10.0)[:1]
+    try:
+        out = compose(jpeg, nmap, tuple(svc.deploy.web.map_range))
+    except ValueError:
+        out = compose(jpeg, None)  # a bad map: the picture alone (a bad JPEG: ValueError to the caller)
+    svc.fleet_pictures[(robot, seq)] = out
+    while len(svc.fleet_pictures) > FLEET_PICTURES:
+        svc.fleet_pictures.popitem(last=False)
+    return out
+
+
+def legend(vrange: tuple[float, float], width: int = 320, height: int = 24) -> bytes:
+    """The page's colour legend: a grey bar under a map rising from ``lo`` (left) to ``hi`` (right), composed as
+    every preview is (``shared.overlay.compose``), so that its colours are those of the frames."""
+    bar = cv2.imencode(".jpg", np.full((height, width, 3), 110, np.uint8))[1].tobytes()
+    return compose(bar, [list(np.linspace(vrange[0], vrange[1], 64))], vrange)
+
+
+def plain(message: str) -> str:
+    """A service's error in the page's words: its first line without the Zenoh keys and operation names it
+    starts with (``ivm/r/memory/main/feedback: feedback: frame 3 ...`` -> ``frame 3 ...``)."""
+    text = message.splitlines()[0] if message else ""
+    while True:
+        head, sep, rest = text.partition(": ")
+        if not sep or " " in head or not ("/" in head or head in ("feedback", "reset", "rates", "snapshot")):
+            return text
+        text = rest
 
 
 def _sse(event: dict) -> str:
@@ -297,6 +352,23 @@ def build_app(svc: WebService, tls: bool = False, users: dict[str, dict] | None 
         return Response(got[0], media_type="image/jpeg",
                         headers={"Cache-Control": "no-store", "X-Frame-Seq": str(got[1])})
 
+    legend_jpeg = legend(tuple(svc.deploy.web.map_range))
+
+    async def legend_route(request: Request) -> Response:
+        return Response(legend_jpeg, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+
+    async def fleet_jpeg(request: Request) -> Response:
+        robot, seq = request.path_params["robot"], request.path_params["seq"]
+        try:
+            data = await run_in_threadpool(fleet_picture, svc, robot, seq)
+        except KeyError:
+            return _error(404, f"event {seq} of robot {robot}: not listed (yet)")
+        except ValueError as e:
+            return _error(400, str(e).splitlines()[0])
+        except RemoteError as e:
+            return _error(404, plain(str(e)))
+        return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+
     async def thumb(request: Request) -> Response:
         data = svc.state.thumb(request.path_params["id"])
         if data is None:
@@ -318,7 +390,7 @@ def build_app(svc: WebService, tls: bool = False, users: dict[str, dict] | None 
         except (WireError, ValueError) as e:
             return _error(400, str(e).splitlines()[0])
         except RemoteError as e:
-            return _error(403 if "refused" in str(e) else 502, str(e).splitlines()[0])
+            return _error(403 if "refused" in str(e) else 502, plain(str(e)))
 
     async def feedback(request: Request) -> Response:
         try:
@@ -331,7 +403,7 @@ def build_app(svc: WebService, tls: bool = False, users: dict[str, dict] | None 
         except (WireError, ValueError) as e:
             return _error(400, str(e).splitlines()[0])
         except RemoteError as e:
-            msg = str(e).splitlines()[0]
+            msg = plain(str(e))
             return _error(403 if "refused" in msg else 409 if "not kept" in msg else 502, msg)
 
     async def snapshot(request: Request) -> Response:
@@ -349,7 +421,8 @@ def build_app(svc: WebService, tls: bool = False, users: dict[str, dict] | None 
         Route("/", page), Route("/api/events", events), Route("/api/state", api_state),
         Route("/api/cameras", api_cameras), Route("/api/gallery", api_gallery), Route("/api/info", api_info),
         Route("/api/timeline/{camera}", api_timeline), Route("/api/frame/{camera}.jpg", frame),
-        Route("/api/thumb/{id:int}.jpg", thumb),
+        Route("/api/thumb/{id:int}.jpg", thumb), Route("/api/fleet/{robot}/{seq:int}.jpg", fleet_jpeg),
+        Route("/api/legend.jpg", legend_route),
         Route("/api/memory/{name}/snapshot", snapshot),
         Route("/api/memory/{name}/{op}", control, methods=["POST"]),
         Route("/api/feedback", feedback, methods=["POST"]),

@@ -10,8 +10,11 @@ to push to the browsers (dicts with a ``type``).
 
 A preview usually comes before its frame's score (the memory and the scorer take a while): it
 waits (at most ``PENDING`` per camera, ``PREVIEW_WAIT`` seconds) for the score and its map, and is
-then composed.  An interesting frame's thumbnail is the first preview at or after it (previews
-are sent at a few Hz only); ``thumb_seq`` says which frame that is.
+then composed.  Each camera's last ``PICTURES`` composed previews are kept, older ones than the frame
+shown included: the encoder sends the picture of a frame whose score rises (what may start an event)
+once its score is back, so that an event's tile is its own frame with its own map.  Until that
+picture comes (or when none does) the tile shows the first preview after the event, and ``thumb_seq``
+says which frame that is.
 
 Example::
 
@@ -37,7 +40,10 @@ from shared.overlay import MAP_RANGE, compose
 from shared.wire import CameraStatus, MemoryState, Preview, Score
 from shared.wire import Event as EventMsg
 
+from ..camstate import condition
+
 PENDING = 8  # previews per camera waiting for their score
+PICTURES = 32  # composed previews per camera kept for the gallery (an event's picture comes after newer frames)
 MAPS = 32  # recent maps per camera, for a preview that comes after its score
 PREVIEW_WAIT = 2.0  # seconds a preview waits for its score; then it is shown without a map
 LATENCIES = 30  # scores per camera averaged for the latency shown
@@ -58,6 +64,7 @@ class CameraView:
     frames_shown: int = 0
     pending: OrderedDict = field(default_factory=OrderedDict)  # seq -> (arrival time, jpeg)
     maps: OrderedDict = field(default_factory=OrderedDict)  # seq -> map (or None)
+    pictures: OrderedDict = field(default_factory=OrderedDict)  # seq -> composed JPEG, the last PICTURES
     latencies: deque = field(default_factory=lambda: deque(maxlen=LATENCIES))
 
     def latency_ms(self) -> float | None:
@@ -71,6 +78,8 @@ class CameraView:
                 "capture_time": s.capture_time if s else None, "latency_ms": self.latency_ms(),
                 "frame_seq": self.frame_seq if self.frame is not None else None, "frames_shown": self.frames_shown,
                 "state": st.state if st else None, "status": st.message if st else "",
+                "condition": condition(st.state, st.message)[0] if st else "starting",
+                "reason": condition(st.state, st.message)[1] if st else "",
                 "counts": {"dropped": st.dropped_frames, "lost": st.lost_frames, "unscored": st.unscored_frames}
                 if st else {}}
 
@@ -152,9 +161,12 @@ class WebState:
                 self._ids += 1
                 self.gallery.appendleft(GalleryEntry(self._ids, self.robot, e.camera, e.seq, e.capture_time, e.score,
                                                      e.rank, e.seq))
-                cam = self.cameras.get(e.camera)
-                if cam is not None and cam.frame is not None and cam.frame_seq >= e.seq:
-                    self.gallery[0].thumb, self.gallery[0].thumb_seq = cam.frame, cam.frame_seq  # already shown
+                cam, g = self.cameras.get(e.camera), self.gallery[0]
+                if cam is not None and e.seq in cam.pictures:
+                    g.thumb, g.thumb_seq = cam.pictures[e.seq], e.seq  # its own frame, composed already
+                elif cam is not None:  # for now the first picture after it; its own replaces it when it comes
+                    g.thumb_seq = next((q for q in sorted(cam.pictures) if q > e.seq), None)
+                    g.thumb = None if g.thumb_seq is None else cam.pictures[g.thumb_seq]
             return [self._gallery_event()]
 
     def add_preview(self, p: Preview, jpeg: bytes, now: float) -> list[Event]:
@@ -203,9 +215,10 @@ class WebState:
 
     # ------------------------------------------------------------------ composing
     def _show(self, cam: CameraView, seq: int, jpeg: bytes, nmap) -> list[Event]:
-        """Compose a preview with its map, make it the camera's frame, fill waiting thumbnails."""
-        if seq < cam.frame_seq:
-            return []  # a newer frame is shown already
+        """Compose a preview with its map, keep it, make it the camera's frame if newer, fill the thumbnails of its
+        event (its own frame) or of the events before it still without one."""
+        if seq in cam.pictures or (cam.pictures and seq < next(iter(cam.pictures))):
+            return []  # composed already, or older than every picture kept
         try:
             out = compose(jpeg, nmap, self.map_range)
         except ValueError:
@@ -214,12 +227,19 @@ class WebState:
                 out = compose(jpeg, None)  # a bad map: the frame alone
             except ValueError:
                 return []  # not an image at all
-        cam.frame, cam.frame_seq = out, seq
-        cam.frames_shown += 1
-        events: list[Event] = [{"type": "frame", "camera": cam.name, "seq": seq}]
+        cam.pictures[seq] = out
+        for q in sorted(cam.pictures)[:max(0, len(cam.pictures) - PICTURES)]:
+            del cam.pictures[q]
+        events: list[Event] = []
+        if seq > cam.frame_seq:
+            cam.frame, cam.frame_seq = out, seq
+            cam.frames_shown += 1
+            events.append({"type": "frame", "camera": cam.name, "seq": seq})
         filled = False
         for g in self.gallery:
-            if g.camera == cam.name and g.thumb is None and g.seq <= seq:
+            if g.camera != cam.name or g.thumb_seq == g.seq or seq < g.seq:
+                continue
+            if seq == g.seq or g.thumb is None or seq < (g.thumb_seq or seq):
                 g.thumb, g.thumb_seq, filled = out, seq, True
         if filled:
             events.append(self._gallery_event())

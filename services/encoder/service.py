@@ -118,6 +118,9 @@ class Camera:
         self.preview_pub = session.declare_publisher(keys.preview(cam.name), encoding=FRAMED,
                                                      congestion_control=zenoh.CongestionControl.DROP,
                                                      priority=zenoh.Priority.DATA_LOW)
+        # an event's own picture: rare (a rise of the score), so it may wait for room rather than be lost
+        self.event_pub = session.declare_publisher(keys.preview(cam.name), encoding=FRAMED,
+                                                   congestion_control=zenoh.CongestionControl.BLOCK)
         self.sub = None
         pushed = None
         topic = ros2_topic(cam.source)
@@ -132,7 +135,8 @@ class Camera:
                              listening=lambda: self.pub.matching_status.matching,
                              where=lambda: memory_last(session, keys, cam.name), on_status=self.put_status,
                              log=camera_log, pushed=pushed, preview_fps=deploy.web.preview_fps,
-                             preview_width=deploy.web.preview_width, notify=notify, stop=stop)
+                             preview_width=deploy.web.preview_width, notify=notify, stop=stop,
+                             rise_over=deploy.settings.top_separation)
         if pushed is not None and pushed.next_image is None:
             self.sub = session.declare_subscriber(cam.source.removeprefix("zenoh/"), self.on_image)
         self.ack_sub = session.declare_subscriber(keys.raw(cam.name), self.on_raw) if self.stream.tracked else None
@@ -147,10 +151,16 @@ class Camera:
     def on_raw(self, sample: zenoh.Sample) -> None:
         """A memory scored a frame of this camera: it is no longer in flight."""
         try:
-            seq = from_json(sample.payload.to_bytes(), RawScore).seq
+            raw = from_json(sample.payload.to_bytes(), RawScore)
         except WireError:
             return  # not ours to judge: the scorer reports bad raw scores
-        self.stream.scored(seq)
+        self.stream.scored(raw.seq)
+        f = self.stream.event_frame(raw.seq, raw.raw)
+        if f is not None and self.event_pub.matching_status.matching:
+            try:
+                self.event_pub.put(encode(*self.stream.preview(f, due=False)))
+            except Exception as e:  # noqa: BLE001 - a picture must never stop the flow control
+                log(SERVICE, f"camera {self.name}: event picture failed ({type(e).__name__}: {e})")
 
     def send_preview(self, f: Frame) -> None:
         """A JPEG of this frame, if a preview is due and someone (``ivm web``) subscribes."""
@@ -177,6 +187,8 @@ def encode_and_publish(encoder, part: list[tuple[Camera, Frame]], wire: type) ->
     for (cam, f), x in zip(part, feats, strict=True):
         msg = Features(camera=cam.name, seq=f.seq, capture_time=f.capture_time, backbone=encoder.name,
                        encoder=encoder.fingerprint, sent_time=sent)
+        if cam.preview_pub.matching_status.matching:
+            cam.stream.keep_view(f)  # until its raw score says whether it may be an event (its picture then)
         cam.pub.put(encode(msg, x.numpy().astype(wire, copy=False)))
         cam.stream.sent_frame(f.seq)
         try:

@@ -55,6 +55,7 @@ MAX_BATCH = 16
 SYNC_TRIES, SYNC_EVERY = 10, 0.3  # asking the memory where a stream stands: tries, seconds apart
 ASK_WAIT = 0.1  # seconds a pulled file's frame, asked for, keeps its place in the batch (then others go)
 SENT_KEPT = 4096  # sequence numbers of a live camera's frames sent since the memory last answered
+VIEWS_KEPT = 24  # frames sent whose view is kept for an event's picture (their raw scores come back within these)
 
 NextImage = Callable[[float], "tuple[np.ndarray, float, object] | None"]  # timeout -> (RGB image, stamp, extra)
 
@@ -95,7 +96,8 @@ class Stream:
                  log: Callable[[str], None], on_status: Callable[[CameraStatus], None] = lambda status: None,
                  pushed: Pushed | None = None, preview_fps: float = 0.0,
                  preview_width: int = 320, notify: threading.Event | None = None,
-                 stop: threading.Event | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+                 stop: threading.Event | None = None, clock: Callable[[], float] = time.monotonic,
+                 rise_over: int = 10) -> None:
         self.cfg, self.name, self.keys = cam, cam.name, keys
         self.size, self.preview_width = size, preview_width
         self.listening, self.where, self.on_status, self.log, self.clock = listening, where, on_status, log, clock
@@ -107,6 +109,9 @@ class Stream:
         self._published_status: tuple = ()
         self.preview_every = 1.0 / preview_fps if preview_fps > 0 else None
         self.next_preview = 0.0
+        self.views: collections.OrderedDict[int, Frame] = collections.OrderedDict()  # seq -> frame (keep_view)
+        self.raws: collections.deque[float] = collections.deque(maxlen=max(1, rise_over))
+        self.previewed: collections.deque[int] = collections.deque(maxlen=VIEWS_KEPT)
         self.pushed = pushed
         self.reader: CameraReader | None = None
         self.puller: threading.Thread | None = None
@@ -357,13 +362,41 @@ class Stream:
             if force or self.counts() != self._published_status:
                 self.set_status(self.status.state, self.status.message, quiet=True)
 
+    def keep_view(self, f: Frame) -> None:
+        """A frame sent while previews are watched: its view is kept until its raw score says whether it may be
+        an event (the last :data:`VIEWS_KEPT` frames)."""
+        with self.flight_lock:
+            self.views[f.seq] = f
+            while len(self.views) > VIEWS_KEPT:
+                self.views.popitem(last=False)
+
+    def event_frame(self, seq: int, raw: float) -> Frame | None:
+        """A frame's raw score came back: the kept frame, when its picture should go out although no preview of it
+        was due (a rise above each of the ``rise_over`` frames before it: what may start an event), else None.
+
+        The scorer alone decides what is interesting, and its decision comes later; a rise is what every event
+        decision needs (with ``decision: event``), so the web view and the uplink have the event's own frame
+        instead of the next preview.  With i.i.d. noise, one frame in ``rise_over + 1`` rises."""
+        with self.flight_lock:
+            before = list(self.raws)
+            self.raws.append(raw)
+            f = self.views.pop(seq, None)
+            for old in [q for q in self.views if q < seq]:
+                del self.views[old]  # scores come in order: an older frame's never will
+        if f is None or seq in self.previewed or (before and raw <= max(before)):
+            return None
+        return f
+
     def preview_due(self, f: Frame) -> bool:
         """Whether a preview of this frame is due (at most ``preview_fps`` a second)."""
         return self.preview_every is not None and self.clock() >= self.next_preview and f.image is not None
 
-    def preview(self, f: Frame) -> tuple[Preview, bytes]:
-        """The preview of a frame (its message and JPEG); the next one is due ``1 / preview_fps`` s later."""
-        self.next_preview = self.clock() + (self.preview_every or 0.0)
+    def preview(self, f: Frame, due: bool = True) -> tuple[Preview, bytes]:
+        """The preview of a frame (its message and JPEG); ``due`` (the rate's own): the next one is due
+        ``1 / preview_fps`` s later (an event's picture, not ``due``, leaves the rate as it was)."""
+        if due:
+            self.next_preview = self.clock() + (self.preview_every or 0.0)
+            self.previewed.append(f.seq)
         jpeg, w, h = jpeg_preview(f.image if f.view is None else f.view, self.preview_width)
         return Preview(camera=self.name, seq=f.seq, capture_time=f.capture_time, width=w, height=h), jpeg
 

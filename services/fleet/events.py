@@ -45,9 +45,20 @@ class Pictures:
             if len(self.by_camera) >= self.cameras:
                 self.by_camera.pop(next(iter(self.by_camera)))
             q = self.by_camera[camera] = collections.deque(maxlen=self.keep)
-        if q and frame < q[-1][0]:  # a stream that started again: its older pictures are another pass
+        if q and frame < q[0][0]:  # a stream that started again: its older pictures are another pass
             q.clear()
+        if q and frame <= q[-1][0]:  # an event's own picture, sent once its score came back: in its place
+            if any(f == frame for f, *_ in q):
+                return
+            if len(q) == q.maxlen:
+                q.popleft()  # a full deque refuses an insert: the oldest goes
+            q.insert(bisect.bisect_left([f for f, *_ in q], frame), (frame, jpeg, width, height))
+            return
         q.append((frame, jpeg, width, height))
+
+    def exact(self, camera: str, frame: int) -> bool:
+        """Whether the picture of this very frame is here."""
+        return any(f == frame for f, *_ in self.by_camera.get(camera, ()))
 
     def of(self, camera: str, frame: int) -> tuple[int, bytes, int, int] | None:
         """The newest preview at or before ``frame``, else the first after it, else None."""

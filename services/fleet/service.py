@@ -13,7 +13,8 @@ the link is down the query finds no one, the outbox fills and the robot goes on 
 
 **base** (a client of the base's router): answers ``<prefix>/*/uplink/event``, stores each event
 once (``store.py``), acknowledges it, publishes it (JSON, no JPEG) on
-``<prefix>/<base>/fleet/<robot>/event`` and answers ``<prefix>/<base>/fleet/<robot>/events``.
+``<prefix>/<base>/fleet/<robot>/event`` and answers ``<prefix>/<base>/fleet/<robot>/events`` (the stored
+events; asked with a ``FleetPictureRequest``, one event's JPEG).
 
 Run them with ``ivm uplink -c FILE`` and ``ivm base -c FILE`` (or ``services: [..., uplink]``).
 """
@@ -45,6 +46,7 @@ from shared.transport import (
 )
 from shared.wire import (
     FleetEvents,
+    FleetPictureRequest,
     InterestingAfter,
     InterestingScores,
     Preview,
@@ -124,8 +126,7 @@ def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
 
         def queue_held(now: float) -> None:
             """Queue the held scores, in order, once each has a picture or waited ``PICTURE_WAIT`` (under lock)."""
-            while not recovering and held and (pics.of(held[0][1].camera, held[0][1].seq) is not None
-                                               or now >= held[0][0]):
+            while not recovering and held and (pics.exact(held[0][1].camera, held[0][1].seq) or now >= held[0][0]):
                 queue(held.pop(0)[1], pics)
 
         def on_score(sample: zenoh.Sample) -> None:
@@ -214,7 +215,10 @@ def base_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
 
         def on_events(query: zenoh.Query) -> None:
             robot = str(query.key_expr).split("/")[-2]
-            query_payload(query)
+            if query_payload(query):  # one event's picture (the events key: who may list them may see them)
+                seq = from_json(query_payload(query), FleetPictureRequest).seq
+                query.reply(str(query.key_expr), store.jpeg(robot, seq), encoding="image/jpeg")
+                return
             with lock:
                 events = store.events(None if robot == "*" else robot)
             reply_json(query, keys.fleet(robot, "events"), FleetEvents(events=events))
