@@ -159,10 +159,8 @@ def failure_line(log_text: str) -> str:
         error = next((x.strip() for x in reversed(tail) if _ERROR.match(x.strip())), tail[-1].strip())
         if where:
             path = where[-1].group(1)
-            for root in ("/ivm/", "/services/", "/shared/"):
-                if root in path:
-                    path = path[path.rindex(root) + 1:]
-                    break
+            cut = max(path.rfind(root) for root in ("/ivm/", "/services/", "/shared/"))
+            path = path[cut + 1:] if cut >= 0 else path  # from the project's root, where it is in the project
             return f"{error} (at {path}:{where[-1].group(2)})"
         return error
     return lines[-1] if lines else "(its log is empty)"

@@ -372,3 +372,32 @@ def test_live_scores_beyond_the_most_held_are_not_ranked(arrivals):
     assert len(arrivals.held) == 50
     n, _, overflowed = arrivals.recover([])
     assert overflowed and n == 50 and arrivals.published[-1] == 49
+
+
+# ------------------------------------------------------------------ an event's own picture
+def test_a_frame_whose_raw_score_rises_above_the_ones_before_has_its_picture_sent_once_scored(bikes):
+    """The encoder keeps the view of each frame sent; when its raw score comes back above every one of the
+    ``rise_over`` frames before it (what may start an event), that frame's picture goes out, its own and not the
+    next preview's; a frame previewed already, or not rising, sends nothing more."""
+    memory, lines, clock = Memory(), [], Clock()
+    s = Stream(CameraSettings(name="cam", source=str(bikes)), EncoderSettings(in_flight=0, in_flight_total=0),
+               Keys("core"), size=SIZE, listening=memory.listening, where=memory.where, log=lines.append,
+               preview_fps=5, preview_width=160, clock=clock, rise_over=3)
+    frames = []
+    with running(s):
+        for _ in range(8):
+            f = next_frame(s)
+            s.sent_frame(f.seq)
+            s.keep_view(f)
+            frames.append(f)
+    assert [f.seq for f in frames] == list(range(8))
+    s.preview(frames[0])  # frame 0's preview went out at its rate; the next is due 0.2 s later
+    clock.now += 0.2
+    rises = {seq: s.event_frame(seq, raw) for seq, raw in enumerate([9.0, 1.0, 1.2, 1.1, 0.9, 1.3, 1.2, 9.5])}
+    # 0 rises (the first) but was previewed already; 2 rises above 1 but not above 0, 3 frames back; 5 rises above
+    # 2, 3 and 4 (the last 3); 7 at a cut
+    assert [seq for seq, f in rises.items() if f is not None] == [5, 7]
+    msg, jpeg = s.preview(rises[7], due=False)
+    assert msg.seq == 7 and cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR).shape == (68, 160, 3)
+    assert s.preview_due(frames[7])  # an event's picture leaves the previews' rate as it was
+    assert s.event_frame(7, 20.0) is None and not s.views  # each frame once; none kept after its score

@@ -677,3 +677,20 @@ def test_ivm_up_fleet_stands_up_a_base_and_a_robot_whose_events_reach_the_base(t
     assert "events at the base (frames 0, 30" in line, out.stdout
     got = _stored(tmp_path / "run" / "base" / "fleet", "rover1")
     assert [e.seq for e in got] == list(range(len(got))) and got[1].frame == 30 and got[1].jpeg_bytes > 0
+
+
+def test_an_events_own_picture_sent_after_newer_previews_takes_its_place_and_is_picked():
+    from services.fleet.events import Pictures, event_of
+    from shared.wire import Score
+    pics = Pictures(keep=4)
+    jpegs = {f: cv2.imencode(".jpg", np.full((6, 8, 3), f, np.uint8))[1].tobytes() for f in (10, 20, 30, 40, 41, 12)}
+    for f in (10, 20, 30, 40):
+        pics.add("c", f, jpegs[f], 8, 6)
+    assert not pics.exact("c", 12) and pics.of("c", 12)[0] == 10  # before it: the newest preview at or before
+    pics.add("c", 12, jpegs[12], 8, 6)  # the picture of frame 12, once its score rose: in order, the oldest out
+    assert [f for f, *_ in pics.by_camera["c"]] == [12, 20, 30, 40] and pics.exact("c", 12)
+    s = Score(camera="c", seq=12, capture_time=0, raw=5, score=5, rank=1, window=9, interesting=True)
+    ev, jpeg = event_of(s, "r1", pics, max_bytes=10_000)
+    assert (ev.frame, ev.image_frame) == (12, 12) and jpeg == jpegs[12]
+    pics.add("c", 1, jpegs[10], 8, 6)  # older than all: the stream started again
+    assert [f for f, *_ in pics.by_camera["c"]] == [1]

@@ -923,3 +923,76 @@ def test_bench_restart_kills_the_memory_under_ivm_up_each_way_and_no_write_is_lo
         assert kill["backoff_s"] == 0.5 and 0 < kill["restart_s"] < kill["gone_s"], res
         assert res[way]["lost_writes"] == 0
     assert "standby:" in out.stderr and "no standby:" in out.stderr
+
+
+def _lines_until(proc: subprocess.Popen, needle: str, what: str, into: list[str]) -> str:
+    """Read ``proc``'s output into ``into`` up to the line holding ``needle`` (AssertionError if it ends first)."""
+    for line in proc.stdout:
+        into.append(line)
+        if needle in line:
+            return line
+    raise AssertionError(f"{what} ended before '{needle}': {''.join(into)[-3000:]}")
+
+
+def test_ivm_up_and_ivm_watch_say_a_camera_it_cannot_open_at_once_and_when_it_streams_again(tmp_path, bikes):
+    """A camera whose file is not there: ``ivm up`` says so on its terminal in one line as soon as the encoder
+    tried (not 90 s later in encoder.log), ``ivm watch`` says it too, and once the file appears both say the
+    camera streams again; the run then ends as usual."""
+    import shutil
+    hub = free_port()
+    clip = tmp_path / "later.mp4"  # not there yet
+    cfg = {"robot": f"late{os.getpid()}", "hub": [f"tcp/127.0.0.1:{hub}"],
+           "zenoh": {"connect": [f"tcp/127.0.0.1:{hub}"], "listen": ["tcp/127.0.0.1:0"], "multicast_scouting": False},
+           "cameras": [{"name": "front", "source": str(clip), "limit": 12}], "settings": {"input_size": 64}}
+    (tmp_path / "late.yaml").write_text(yaml.safe_dump(cfg))
+    env = clean_env()
+    up = subprocess.Popen([*IVM, "up", "-c", str(tmp_path / "late.yaml"), "--exit-when-done", "--run-dir",
+                           str(tmp_path / "run")], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    watch = None
+    try:
+        out: list[str] = []
+        said = _lines_until(up, "camera front: not streaming", "ivm up", out)
+        assert said.startswith("ivm up: camera front: not streaming: source ") and "no such file" in said, said
+        assert said.rstrip().endswith("(retrying)") and "Traceback" not in "".join(out)
+        watch = subprocess.Popen([*IVM, "watch", "-e", f"tcp/127.0.0.1:{hub}", "--robot", cfg["robot"]], env=env,
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        seen: list[str] = []
+        for line in watch.stderr:  # at once: the encoder answers where the camera stands
+            seen.append(line)
+            if "camera front:" in line:
+                break
+        assert "ivm watch: camera front: not streaming: source " in seen[-1] and "no such file" in seen[-1], seen
+        shutil.copy(bikes, tmp_path / "part.mp4")
+        (tmp_path / "part.mp4").rename(clip)  # whole, at once
+        again = _lines_until(up, "camera front: streaming again", "ivm up", out)
+        assert "after " in again and "failed tries" in again, again
+        for line in watch.stderr:
+            seen.append(line)
+            if "streaming again" in line:
+                break
+        assert "ivm watch: camera front: streaming again" in seen[-1], seen
+        _lines_until(up, "camera front: ended", "ivm up", out)
+        assert up.wait(300) == 0, "".join(out) + up.stdout.read()
+    finally:
+        for p in (watch, up):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                p.wait(60)
+
+
+def test_a_service_that_cannot_start_is_said_in_one_line(tmp_path):
+    """A memory file that is no memory: ``ivm up`` stops, and its last line says which service and why in one
+    line (the service's own error), with no traceback on the terminal."""
+    hub = free_port()
+    (tmp_path / "junk.npz").write_bytes(b"not a memory at all")
+    cfg = {"robot": f"junk{os.getpid()}", "hub": [f"tcp/127.0.0.1:{hub}"],
+           "zenoh": {"connect": [f"tcp/127.0.0.1:{hub}"], "listen": ["tcp/127.0.0.1:0"], "multicast_scouting": False},
+           "memories": [{"name": "main", "file": str(tmp_path / "junk.npz")}], "settings": {"input_size": 64}}
+    (tmp_path / "junk.yaml").write_text(yaml.safe_dump(cfg))
+    up = subprocess.run([*IVM, "up", "-c", str(tmp_path / "junk.yaml"), "--run-dir", str(tmp_path / "run")],
+                        env=clean_env(), capture_output=True, text=True, timeout=300)
+    assert up.returncode != 0
+    last = up.stderr.strip().splitlines()
+    why = next(x for x in last if "exited with code" in x)
+    assert why.startswith("ivm up: error: memory exited with code ") and "while starting: ivm memory: error: " in why
+    assert "junk.npz" in why and "Traceback" not in up.stderr + up.stdout, up.stderr

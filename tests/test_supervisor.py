@@ -259,3 +259,34 @@ def test_resolve_fleet_writes_a_file_per_station_and_an_ivm_up_of_each(tmp_path)
         ("base", [*up, "-c", str(plan.files[0]), "--run-dir", str(tmp_path / "base")]),
         ("rover1", [*up, "-c", str(plan.files[1]), "--run-dir", str(tmp_path / "rover1"), "--exit-when-done"]),
         ("rover2", [*up, "-c", str(plan.files[2]), "--run-dir", str(tmp_path / "rover2"), "--exit-when-done"])]
+
+
+def test_a_camera_that_cannot_be_opened_is_said_once_per_reason_then_its_recovery_and_its_end():
+    from shared.wire import CameraStatus
+    progress = CameraProgress(["front"])
+
+    def said(state: str, message: str, t: float) -> str | None:
+        return progress.said(CameraStatus(camera="front", state=state, message=message), t)
+
+    assert said("dropped", "not opened yet", 0.0) is None  # before the first try: nothing to say
+    missing = "source /x.mp4: no such file, folder, camera index or URL"
+    assert said("dropped", f"{missing}; retrying in 0.5s", 1.0) == f"ivm up: camera front: not streaming: {missing} (retrying)"
+    assert said("dropped", f"{missing}; retrying in 1.0s", 1.5) is None  # the same reason, tried again
+    assert said("dropped", "OSError: permission denied; retrying in 2.0s", 3.5) == (
+        "ivm up: camera front: not streaming: OSError: permission denied (retrying)")  # a new reason is said
+    assert said("open", "", 8.0) == "ivm up: camera front: streaming again (after 3 failed tries, 7 s)"
+    assert said("open", "", 9.0) is None and progress.states["front"][0] == "open"
+    assert said("finished", "250 frames", 20.0) == "ivm up: camera front: ended (250 frames)"
+    assert progress.finished("front")
+
+
+def test_a_service_that_cannot_start_is_said_in_one_line_its_error_or_its_exception_and_where():
+    from ivm.supervisor import failure_line
+    own = "12:00:01 ivm memory: loading\n12:00:02 ivm memory: error: memory file /m.npz: not an ivm memory\n"
+    assert failure_line(own) == "ivm memory: error: memory file /m.npz: not an ivm memory"
+    trace = ("12:00:01 ivm encoder: starting\nTraceback (most recent call last):\n"
+             '  File "/usr/lib/python3/runpy.py", line 198, in _run_module_as_main\n'
+             '  File "/srv/ivm/services/encoder/model.py", line 40, in load\n    raise KeyError(name)\n'
+             "KeyError: 'blocks.4'\n")
+    assert failure_line(trace) == "KeyError: 'blocks.4' (at services/encoder/model.py:40)"
+    assert failure_line("") == "(its log is empty)" and failure_line("just a line\n") == "just a line"

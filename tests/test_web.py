@@ -758,3 +758,29 @@ def test_bad_requests_get_one_line_errors_and_the_server_keeps_serving(web):
     missing.write_text(yaml.safe_dump(data))
     out = ivm("web", "-c", str(missing), "--port", "0", timeout=60)
     assert out.returncode == 2 and "web users file" in out.stderr and "is missing" in out.stderr, out.stderr
+
+
+def test_an_events_tile_is_its_own_frame_with_its_map_once_its_picture_comes():
+    """Previews come a few times a second; the encoder sends the event's own frame once its score rose. Until it
+    comes the tile shows the first preview after the event, then its own frame, composed with its own map."""
+    st = WebState(gallery=4, separation=10)
+    for seq in range(30, 34):
+        st.add_score(score(seq, interesting=seq == 30, nmap=[[6.0]] if seq == 30 else [[0.0]]), now=float(seq))
+    st.add_preview(preview(32), jpeg(100), now=32.0)  # the preview at its rate: frame 32, familiar
+    st.add_event(event(30, 7.5))
+    [g] = st.gallery_json()
+    assert (g["seq"], g["thumb_seq"]) == (30, 32)  # for now, the next preview
+    grey = decoded(st.thumb(g["id"]))[20, 20].astype(int)
+    assert abs(int(grey[2]) - int(grey[0])) < 12  # no colour on it: frame 32's map is familiar
+    assert [e["type"] for e in st.add_preview(preview(30), jpeg(100), now=33.5)] == ["gallery"]  # no live frame
+    [g] = st.gallery_json()
+    b, _, r = decoded(st.thumb(g["id"]))[20, 20].astype(int)
+    assert g["thumb_seq"] == 30 and r - b > 60 and st.frame("front")[1] == 32  # its own frame and map; live as was
+    st.add_preview(preview(33), jpeg(50), now=34.0)
+    assert st.gallery_json()[0]["thumb_seq"] == 30  # a later preview replaces it no more
+    st.add_event(event(45, 3.0))  # an event whose picture came before it: its own at once
+    st.add_score(score(45, nmap=[[4.0]]), now=45.0)
+    st.add_preview(preview(45), jpeg(100), now=45.0)
+    assert st.gallery_json()[0]["thumb_seq"] == 45
+    cam = st.cameras_json()[0]
+    assert (cam["condition"], cam["reason"]) == ("starting", "")

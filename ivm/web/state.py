@@ -217,7 +217,7 @@ class WebState:
     def _show(self, cam: CameraView, seq: int, jpeg: bytes, nmap) -> list[Event]:
         """Compose a preview with its map, keep it, make it the camera's frame if newer, fill the thumbnails of its
         event (its own frame) or of the events before it still without one."""
-        if seq in cam.pictures or (cam.pictures and seq < next(iter(cam.pictures))):
+        if seq in cam.pictures or (len(cam.pictures) >= PICTURES and seq < min(cam.pictures)):
             return []  # composed already, or older than every picture kept
         try:
             out = compose(jpeg, nmap, self.map_range)

@@ -132,7 +132,7 @@ function drawTimeline(c) {
   // axis is symmetric-log (linear within +-1, a decade per unit beyond), as the demo's timeline.png
   const log = Math.max(peak, -low) > LOG_ABOVE;
   const t = v => (!log || Math.abs(v) <= 1 ? v : Math.sign(v) * (1 + Math.log10(Math.abs(v))));
-  const top = t(peak), bottom = t(low);
+  const top = t(peak) + 0.08 * (t(peak) - t(low)), bottom = t(low);  // headroom: the floor's label, the peak's dot
   const x = s => L + (w - L - R) * (s - lo) / (hi - lo);
   const y = v => h - B - (h - T - B) * (t(v) - bottom) / (top - bottom || 1);
   cv.dataset.scale = log ? "symlog" : "linear"; cv.dataset.peak = peak;
@@ -161,8 +161,8 @@ function drawTimeline(c) {
   if (floor !== null) {
     g.strokeStyle = "#e0a030"; g.setLineDash([5, 4]);
     g.beginPath(); g.moveTo(L, y(floor)); g.lineTo(w - R, y(floor)); g.stroke(); g.setLineDash([]);
-    g.fillStyle = "#e0a030"; g.textAlign = "left"; g.textBaseline = "bottom";
-    g.fillText(`floor ${floor}`, L + 4, y(floor) - 1);
+    g.fillStyle = "#e0a030"; g.textAlign = "right"; g.textBaseline = "bottom";
+    g.fillText(`floor ${floor}`, w - R - 2, y(floor) - 1);
     cv.dataset.floor = floor;
   }
   g.strokeStyle = "#6cb4ff"; g.lineWidth = 1.5; g.beginPath();
