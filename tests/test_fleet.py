@@ -599,13 +599,13 @@ def test_the_base_shows_the_whole_fleet_in_ivm_watch_and_ivm_web(tmp_path, brows
                             str(web_port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
     client = open_session(deploy_config(d, "client"), "robot")
     try:
-        _, jpeg = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))
+        _, jpeg = cv2.imencode(".jpg", np.full((48, 64, 3), 110, np.uint8))
         assert watch.stderr.readline().startswith("ivm watch: ivm/base/fleet/*/event")
         time.sleep(1.0)
         acks = []
         wait_for(lambda: _answered(get, client, "ivm/base/fleet/*/events"), 30, "the base")
-        for robot in ("rover1", "rover2"):
-            e = ev(2.5, frame=30, robot=robot)
+        for robot, t, nmap in (("rover1", 100.0, None), ("rover2", 200.0, [[6.0, 6.0], [0.0, 0.0]])):
+            e = ev(2.5, frame=30, robot=robot).model_copy(update={"capture_time": t, "map": nmap})
             data = get(client, f"ivm/{robot}/uplink/event", encode(e, jpeg.tobytes()), timeout=10)[0][1]
             acks.append(from_json(data, UplinkAck))
         assert [(a.robot, a.seq) for a in acks] == [("rover1", 0), ("rover2", 0)]
@@ -628,14 +628,33 @@ def test_the_base_shows_the_whole_fleet_in_ivm_watch_and_ivm_web(tmp_path, brows
         assert len(fetch("robot=*")[1]["events"]) == 2
         status, body = fetch("robot=a/b")
         assert status == 400 and "robot" in body["error"]
-        page = browser.new_page(bypass_csp=True)  # wait_for_function evaluates strings, which the page's CSP forbids
+        # each event's picture as the base stored it, with its novelty map over it (rover2's top half is new)
+        with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/api/fleet/rover2/0.jpg", timeout=10) as r:
+            pic = cv2.imdecode(np.frombuffer(r.read(), np.uint8), cv2.IMREAD_COLOR)
+        assert pic.shape == (48, 64, 3)
+        (tb, _, tr), (bb, _, br) = pic[5, 32].astype(int), pic[43, 32].astype(int)
+        assert tr - tb > 60 and abs(br - bb) < 12, (pic[5, 32], pic[43, 32])  # red where new, grey where familiar
+        try:
+            urllib.request.urlopen(f"http://127.0.0.1:{web_port}/api/fleet/rover2/7.jpg", timeout=10)
+            raise AssertionError("an event never stored has a picture")
+        except urllib.error.HTTPError as e:
+            assert e.code == 404 and "not listed" in json.loads(e.read())["error"]
+        page = browser.new_page(bypass_csp=True, viewport={"width": 1280, "height": 800})  # (its CSP: no eval)
         page.goto(f"http://127.0.0.1:{web_port}/")
-        rows = page.locator("#fleet tbody tr")
-        page.wait_for_function("document.querySelectorAll('#fleet tbody tr').length === 2", timeout=30_000)
-        assert sorted(rows.nth(i).locator("td").first.inner_text() for i in range(2)) == ["rover1", "rover2"]
+        tiles = "document.querySelectorAll('#fleet .fleet-item')"
+        page.wait_for_function(f"{tiles}.length === 2 && [...{tiles}].every(t => t.querySelector('img')"
+                               "?.naturalWidth === 64)", timeout=30_000)
+        shown = page.eval_on_selector_all("#fleet .fleet-item", "ts => ts.map(t => t.querySelector('figcaption')"
+                                          ".textContent)")
+        assert [c.split(" · ")[:3] for c in shown] == [["rover2", "c", "frame 30"], ["rover1", "c", "frame 30"]]
+        assert all("score 2.500" in c for c in shown)  # newest first, with robot, camera, frame, time and score
+        # a base has no camera, memory or gallery of its own: those panels are not shown empty
+        assert [page.is_hidden(p) for p in ("#cameras", "#memory-panel", "#gallery-panel")] == [True] * 3
+        assert page.is_visible("#legend img")  # the one colour scale of every picture
+        page.screenshot(path=str(Path(__file__).parent / "out" / "fleet.png"))
         page.select_option("#fleet-robot", "rover2")
-        page.wait_for_function("document.querySelectorAll('#fleet tbody tr').length === 1", timeout=30_000)
-        assert rows.first.locator("td").all_inner_texts()[:3] == ["rover2", "c", "30"]
+        page.wait_for_function(f"{tiles}.length === 1", timeout=30_000)
+        assert page.get_attribute("#fleet .fleet-item", "data-robot") == "rover2"
         page.close()
     finally:
         web.terminate()

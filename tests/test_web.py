@@ -496,9 +496,19 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     assert cookie["httpOnly"] and cookie["secure"] and cookie["sameSite"] == "Strict"
     assert cookie["name"] == "__Host-ivm_session"
     page.wait_for_function("document.querySelector('#cam-front canvas')?.dataset.points >= 20", timeout=60_000)
-    # the timeline's axis: symmetric-log once a score passes 10 units (a stream's first frames), else linear
-    scale, peak = page.eval_on_selector("#cam-front canvas", "c => [c.dataset.scale, Number(c.dataset.peak)]")
+    # the timeline's axis: symmetric-log once a score passes 10 units (a stream's first frames), else linear; frame
+    # ticks along it, the interest floor drawn, the canvas drawn at the size it is shown (no squashed text)
+    scale, peak, ticks, floor, size = page.eval_on_selector("#cam-front canvas", "c => [c.dataset.scale, "
+                                                            "Number(c.dataset.peak), c.dataset.ticks, c.dataset.floor, "
+                                                            "[c.width, c.height, c.clientWidth, c.clientHeight]]")
     assert scale == ("symlog" if peak > 10 else "linear"), (scale, peak)
+    assert len(ticks.split(",")) >= 2 and floor == "1.5" and size[:2] == size[2:], (ticks, floor, size)
+    # the camera's badge is its state, not a grey "interesting"
+    page.wait_for_function("document.querySelector('#cam-front .cstate').textContent === 'streaming'",
+                           timeout=30_000)
+    assert page.query_selector("#cam-front .flag") is None
+    legend = page.eval_on_selector("#legend", "l => [l.querySelector('img').naturalWidth, l.textContent]")
+    assert legend[0] > 0 and "1 familiar" in legend[1] and "6+ new" in legend[1], legend
     page.wait_for_selector("#cam-front img[data-seq]", timeout=30_000)
     first = int(page.get_attribute("#cam-front img", "data-seq"))
     page.wait_for_function(f"Number(document.querySelector('#cam-front img').dataset.seq) > {first} && "
@@ -508,9 +518,13 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
                                 "i.clientHeight]")
     assert nat[:2] == [320, 136] and abs(nat[2] / nat[3] - 320 / 136) < 0.03, nat
     cuts = [0, *CUTS]
-    # a scene cut (or the clip's first frame, flagged too) in the gallery, with its thumbnail loaded
-    page.wait_for_function(f"[...document.querySelectorAll('.gallery-item')].some(g => {cuts}.includes("
-                           f"g.dataset.seq % {CLIP}) && g.querySelector('img')?.naturalWidth > 0)", timeout=60_000)
+    # a scene cut (or the clip's first frame, flagged too) in the gallery, its tile the event's own frame (the
+    # picture the encoder sent once the score rose, not the next preview), loaded
+    page.wait_for_function(f"[...document.querySelectorAll('.gallery-item.own')].some(g => {cuts}.includes("
+                           f"g.dataset.seq % {CLIP}) && g.dataset.thumbSeq === g.dataset.seq && "
+                           "g.querySelector('img')?.naturalWidth > 0)", timeout=60_000)
+    own = [g for g in json.loads(web["olga"]("/api/gallery")[1])["gallery"] if g["seq"] % CLIP in cuts]
+    assert own and all(g["thumb_seq"] == g["seq"] for g in own if g["seq"] % CLIP == 30), own
     page.wait_for_function("document.querySelector('#mem-main')?.dataset.writes > 100", timeout=30_000)
     assert "olga (operator)" in page.inner_text("#who") and "identity operator" in page.inner_text("#who")
     olga = web["olga"]
@@ -527,46 +541,67 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
             (cam, seqs)
     assert all(cap.startswith(f"{robot} · ") and "score " in cap and ":" in cap for _, _, cap, _ in tiles), tiles
     assert all(r == 0 or abs(r - 640 / 272) < 0.05 for *_, r in tiles), tiles
-    # feedback on the live frame: "not interesting" is learned, "interesting" kept, both counted in the state
+    # feedback on the live frame: "not interesting" is learned, "interesting" kept, both counted in the state; the
+    # answer beside the frame clicked, in words (no Zenoh key), and nothing at the top of the page
     page.click("#cam-front .fb-no")
-    page.wait_for_function("document.querySelector('#message').textContent.includes('learned by memory main')",
-                           timeout=30_000)
+    page.wait_for_function("document.querySelector('#cam-front .answer').textContent.startsWith('Learned: memory "
+                           "main')", timeout=30_000)
     page.click("#cam-front .fb-yes")
-    page.wait_for_function("document.querySelector('#message').textContent.includes('kept by memory main')",
+    page.wait_for_function("document.querySelector('#cam-front .answer').textContent.startsWith('Kept: memory main')",
                            timeout=30_000)
+    assert "ivm/" not in page.inner_text("#cam-front .answer") and page.is_hidden("#message")
     page.wait_for_function("JSON.parse(document.querySelector('#mem-main').dataset.feedback || '{}')"
                            ".interesting >= 1", timeout=30_000)
     st = {m["name"]: m for m in json.loads(olga("/api/state")[1])["memories"]}["main"]
     assert st["feedback"] == {"interesting": 1, "not_interesting": 1} and st["pinned"] > 0
-    # and on a gallery tile: its event's frame, or one line saying it is no longer kept
+    # and on a gallery tile: its event's frame, or one line saying it is no longer kept, in that tile
     page.click(".gallery-item .fb-no")
-    page.wait_for_function("/learned by memory|is not kept/.test(document.querySelector('#message').textContent)",
-                           timeout=30_000)
+    page.wait_for_function("/^(Learned: memory main|Not taken: frame .* is not kept)/.test(document.querySelector("
+                           "'.gallery-item .answer').textContent)", timeout=30_000)
+    assert "ivm/" not in page.inner_text(".gallery-item .answer")
     # two cameras, two memories: the rear camera played its 40 frames into its own memory, each written or, on a
     # loaded machine, counted as dropped by a memory that fell behind (its queue is bounded)
-    page.wait_for_function("document.querySelector('#cam-rear .state')?.textContent.includes('finished') && "
+    page.wait_for_function("document.querySelector('#cam-rear .cstate')?.textContent === 'ended' && "
                            "Number(document.querySelector('#mem-rear')?.dataset.writes) + "
                            "Number(document.querySelector('#mem-rear')?.dataset.dropped) == 40", timeout=60_000)
     assert writes(olga, "rear") > 0
     cams = {c["name"]: c for c in json.loads(olga("/api/cameras")[1])["cameras"]}
     assert sorted(cams) == ["front", "rear"] and cams["front"]["seq"] > 30 and cams["front"]["state"] == "open"
-    assert cams["rear"]["seq"] == 39 and cams["rear"]["state"] == "finished"
+    assert cams["rear"]["seq"] == 39 and cams["rear"]["state"] == "finished" and cams["rear"]["condition"] == "ended"
     rear_writes = writes(olga, "rear")
     page.evaluate("window.scrollTo(0, 0)")
     page.screenshot(path=str(SHOT), full_page=True)
     print(f"screenshot: {SHOT}")
-    before = writes(olga)
+    # reset asks first, naming the memory and what it loses; only the confirmation resets
     page.click("#mem-main .reset")
-    page.wait_for_function("document.querySelector('#message').textContent.includes('reset of main: done')",
-                           timeout=30_000)
-    assert "writes 0" in page.inner_text("#message")
+    page.wait_for_selector("#mem-main .confirm", state="visible", timeout=10_000)
+    what = page.inner_text("#mem-main .confirm")
+    assert what.startswith("Reset memory main?") and " writes " in what and "feedback" in what, what
+    assert "reset main" in page.inner_text("#mem-main .confirm-reset")
+    before = writes(olga)
+    page.click("#mem-main .confirm-reset")
+    page.wait_for_function("document.querySelector('#mem-main .answer').textContent.startsWith('Memory main is "
+                           "reset')", timeout=30_000)
+    assert "(writes 0)" in page.inner_text("#mem-main .answer") and page.is_hidden("#mem-main .confirm")
     # the stream goes on: the panel's writes start again from 0
     page.wait_for_function(f"document.querySelector('#mem-main').dataset.writes < {before}", timeout=10_000)
     assert writes(olga, "rear") == rear_writes  # the other memory is left as it was
+    # asked again and cancelled: nothing is reset, the writes go on growing from where they were
+    page.wait_for_function("document.querySelector('#mem-main').dataset.writes > 20", timeout=30_000)
+    page.click("#mem-main .reset")
+    page.wait_for_selector("#mem-main .confirm", state="visible", timeout=10_000)
+    page.click("#mem-main .cancel-reset")
+    assert page.is_hidden("#mem-main .confirm")
+    kept, seen, end = writes(olga), [], time.monotonic() + 30
+    while time.monotonic() < end and not (seen and seen[-1] > kept):
+        time.sleep(0.3)
+        seen.append(writes(olga))
+    assert min(seen) >= kept and seen[-1] > kept, (kept, seen)  # never fell back: not reset
+    assert page.inner_text("#mem-main .answer").startswith("Memory main is reset")  # still the first one's answer
     page.fill("#mem-main .read", "2.5")
     page.click("#mem-main .rates")
-    page.wait_for_function("document.querySelector('#message').textContent.includes('rates 2.5 / 5')",
-                           timeout=30_000)
+    page.wait_for_function("document.querySelector('#mem-main .answer').textContent.includes('γr 2.5 and writes at "
+                           "γw 5')", timeout=30_000)
     with page.expect_download() as dl:
         page.click("#mem-main .snapshot")
     assert Path(dl.value.path()).read_bytes()[:3] == b"IVM"

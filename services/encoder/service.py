@@ -7,7 +7,9 @@ Outputs: ``camera/<cam>/features`` (framed Features, congestion control BLOCK, s
 can lose large fragmented messages), ``camera/<cam>/status`` (JSON CameraStatus, published
 on change and answered as a query), ``camera/<cam>/preview`` (framed Preview: a small JPEG, at
 most ``web.preview_fps`` a second and only while someone subscribes, congestion control DROP:
-a slow viewer loses previews, never slows the pipeline).
+a slow viewer loses previews, never slows the pipeline; and, on the same key, the picture of a frame
+whose raw score came back above each of the ``top_separation`` frames before it, what may start an
+event, so that an event is shown with its own frame: ``Stream.event_frame``).
 
 Flow control: the encoder also listens to ``camera/<cam>/raw`` (the memory's score of each
 frame) and keeps at most ``encoder.in_flight`` frames of a camera, and ``encoder.in_flight_total``
