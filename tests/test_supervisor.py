@@ -270,7 +270,8 @@ def test_a_camera_that_cannot_be_opened_is_said_once_per_reason_then_its_recover
 
     assert said("dropped", "not opened yet", 0.0) is None  # before the first try: nothing to say
     missing = "source /x.mp4: no such file, folder, camera index or URL"
-    assert said("dropped", f"{missing}; retrying in 0.5s", 1.0) == f"ivm up: camera front: not streaming: {missing} (retrying)"
+    first = said("dropped", f"{missing}; retrying in 0.5s", 1.0)
+    assert first == f"ivm up: camera front: not streaming: {missing} (retrying)"
     assert said("dropped", f"{missing}; retrying in 1.0s", 1.5) is None  # the same reason, tried again
     assert said("dropped", "OSError: permission denied; retrying in 2.0s", 3.5) == (
         "ivm up: camera front: not streaming: OSError: permission denied (retrying)")  # a new reason is said
