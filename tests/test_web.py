@@ -461,14 +461,15 @@ def plain_web(tmp_path_factory, bikes):
             up.kill()
 
 
-def open_page(browser, url: str, login: str | None = None, bypass_csp: bool = True):
+def open_page(browser, url: str, login: str | None = None, bypass_csp: bool = True, scale: float = 1.0):
     """A page of a fresh browser context (its own cookies), logged in through the form when ``login`` names a user.
 
     The web view's certificate is of the deployment's own web CA, which this Chromium does not know: its errors
     are ignored here, and ``Client`` checks the chain with web-ca.pem.  ``bypass_csp``: the tests' own probes
-    (``wait_for_function``) evaluate strings, which the page's Content-Security-Policy forbids."""
+    (``wait_for_function``) evaluate strings, which the page's Content-Security-Policy forbids; ``scale``: the
+    screen's device pixel ratio."""
     context = browser.new_context(viewport={"width": 1280, "height": 900}, accept_downloads=True,
-                                  ignore_https_errors=True, bypass_csp=bypass_csp)
+                                  ignore_https_errors=True, bypass_csp=bypass_csp, device_scale_factor=scale)
     page = context.new_page()
     problems: list[str] = []
     page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
@@ -689,6 +690,20 @@ def attacker_site(tmp: Path, target: str) -> tuple[ThreadingHTTPServer, str]:
 def submitted(page, target: str) -> None:
     """Wait for the attacker page's form to have gone to ``target`` (and been answered)."""
     page.wait_for_url(f"{target}/api/memory/main/reset", timeout=30_000)
+
+
+def test_on_a_high_density_screen_the_timeline_is_drawn_at_its_shown_size_times_the_pixel_ratio(plain_web, browser):
+    """A 2x screen: the canvas has twice the pixels of the box it is shown in (its text drawn at the size it is
+    read, not scaled down from 640 px); a camera whose file ended says so on its badge."""
+    page, problems = open_page(browser, plain_web["base"], scale=2.0)
+    page.wait_for_function("document.querySelector('#cam-front canvas')?.dataset.points >= 20", timeout=60_000)
+    w, h, cw, ch, ticks = page.eval_on_selector("#cam-front canvas", "c => [c.width, c.height, c.clientWidth, "
+                                                "c.clientHeight, c.dataset.ticks]")
+    assert (w, h) == (2 * cw, 2 * ch) and cw > 300 and ticks.split(",")[0] == "0", (w, h, cw, ch, ticks)
+    page.wait_for_function("document.querySelector('#cam-front .cstate').textContent === 'ended'", timeout=60_000)
+    assert "30 frames" in page.get_attribute("#cam-front .cstate", "title")
+    assert problems == [], problems
+    page.context.close()
 
 
 def test_a_cross_site_post_and_dns_rebinding_are_refused_on_plain_loopback(plain_web, browser, tmp_path):
