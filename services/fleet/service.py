@@ -125,7 +125,8 @@ def uplink_main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
             atomic_write_bytes(queued_file, json.dumps(queued).encode())
 
         def queue_held(now: float) -> None:
-            """Queue the held scores, in order, once each has a picture or waited ``PICTURE_WAIT`` (under lock)."""
+            """Queue the held scores, in order, once each has its own frame's picture (the encoder sends it once the
+            score rose) or waited ``PICTURE_WAIT`` (then the nearest preview goes) (under lock)."""
             while not recovering and held and (pics.exact(held[0][1].camera, held[0][1].seq) or now >= held[0][0]):
                 queue(held.pop(0)[1], pics)
 
