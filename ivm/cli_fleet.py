@@ -91,8 +91,10 @@ def resolve_fleet(args: argparse.Namespace) -> FleetPlan:
                         settings, cams)
     base = [*COMMAND, "up", "--max-restarts", str(args.max_restarts), "--start-timeout",
             str(args.start_timeout), *(["--no-standby"] if args.no_standby else [])]
+    web = ["--web", *(["--web-port", str(args.web_port)] if args.web_port else [])] if args.web else []
     launches = [(f.stem, base + ["-c", str(f), "--run-dir", str(run_dir / f.stem),
-                                 *(["--exit-when-done"] if args.exit_when_done and f.stem != "base" else [])])
+                                 *(["--exit-when-done"] if args.exit_when_done and f.stem != "base" else []),
+                                 *(web if f.stem == "base" else [])])  # the base's page: the fleet's events
                 for f in files]
     return FleetPlan(run_dir, files, launches)
 
@@ -114,6 +116,9 @@ def fleet_up(args: argparse.Namespace) -> int:
               f"{run_dir}", flush=True)
         print(f"  try:     ivm watch --fleet -e tcp/127.0.0.1:{args.fleet_port}   |   ivm memory state -e "
               f"tcp/127.0.0.1:{args.fleet_port} --robot rover1", flush=True)
+        if args.web:
+            print(f"  web:     http://127.0.0.1:{args.web_port or 8080}/ (the base's page; see {run_dir}/base/web.log)",
+                  flush=True)
         policy = FleetPolicy([n for n, _ in procs if n != "base"], exit_when_done=args.exit_when_done,
                              log_dir=str(run_dir))
         commands = dict(plan.launches)

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .standby import Standby
-from .supervisor import Decision, Done, GiveUp, Policy, Restart, Started, StartFailed, Supervisor
+from .supervisor import Decision, Done, GiveUp, Policy, Restart, Started, StartFailed, Supervisor, failure_line
 
 if TYPE_CHECKING:
     from shared.transport import StopFlag
@@ -46,8 +46,8 @@ def stop_processes(procs: list[tuple[str, subprocess.Popen]], grace: float = 20.
 
 
 def _last_line(log: Path) -> str:
-    lines = log.read_text(errors="replace").strip().splitlines() if log.exists() else []
-    return lines[-1] if lines else ""
+    """Why a service ended, in one line of its log (its error line, or its traceback's exception and place)."""
+    return failure_line(log.read_text(errors="replace")) if log.exists() else ""
 
 
 def _report_exits(procs: Procs, policy: Policy, t: float, log_dir: Path) -> list[Decision]:

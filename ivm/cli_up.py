@@ -197,7 +197,9 @@ def _watch_services(session: zenoh.Session, keys, alive: dict[str, set[str]], pr
     def on_status(sample: zenoh.Sample) -> None:
         try:
             s = from_json(sample.payload.to_bytes(), CameraStatus)
-            progress.status(s.camera, s.state, s.last_seq)
+            line = progress.said(s, time.monotonic())  # a camera that cannot be opened, recovers or ends: said
+            if line:
+                print(line, file=sys.stderr, flush=True)
         except WireError:
             pass
 

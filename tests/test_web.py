@@ -461,14 +461,15 @@ def plain_web(tmp_path_factory, bikes):
             up.kill()
 
 
-def open_page(browser, url: str, login: str | None = None, bypass_csp: bool = True):
+def open_page(browser, url: str, login: str | None = None, bypass_csp: bool = True, scale: float = 1.0):
     """A page of a fresh browser context (its own cookies), logged in through the form when ``login`` names a user.
 
     The web view's certificate is of the deployment's own web CA, which this Chromium does not know: its errors
     are ignored here, and ``Client`` checks the chain with web-ca.pem.  ``bypass_csp``: the tests' own probes
-    (``wait_for_function``) evaluate strings, which the page's Content-Security-Policy forbids."""
+    (``wait_for_function``) evaluate strings, which the page's Content-Security-Policy forbids; ``scale``: the
+    screen's device pixel ratio."""
     context = browser.new_context(viewport={"width": 1280, "height": 900}, accept_downloads=True,
-                                  ignore_https_errors=True, bypass_csp=bypass_csp)
+                                  ignore_https_errors=True, bypass_csp=bypass_csp, device_scale_factor=scale)
     page = context.new_page()
     problems: list[str] = []
     page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
@@ -496,9 +497,19 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     assert cookie["httpOnly"] and cookie["secure"] and cookie["sameSite"] == "Strict"
     assert cookie["name"] == "__Host-ivm_session"
     page.wait_for_function("document.querySelector('#cam-front canvas')?.dataset.points >= 20", timeout=60_000)
-    # the timeline's axis: symmetric-log once a score passes 10 units (a stream's first frames), else linear
-    scale, peak = page.eval_on_selector("#cam-front canvas", "c => [c.dataset.scale, Number(c.dataset.peak)]")
+    # the timeline's axis: symmetric-log once a score passes 10 units (a stream's first frames), else linear; frame
+    # ticks along it, the interest floor drawn, the canvas drawn at the size it is shown (no squashed text)
+    scale, peak, ticks, floor, size = page.eval_on_selector("#cam-front canvas", "c => [c.dataset.scale, "
+                                                            "Number(c.dataset.peak), c.dataset.ticks, c.dataset.floor, "
+                                                            "[c.width, c.height, c.clientWidth, c.clientHeight]]")
     assert scale == ("symlog" if peak > 10 else "linear"), (scale, peak)
+    assert len(ticks.split(",")) >= 2 and floor == "1.5" and size[:2] == size[2:], (ticks, floor, size)
+    # the camera's badge is its state, not a grey "interesting"
+    page.wait_for_function("document.querySelector('#cam-front .cstate').textContent === 'streaming'",
+                           timeout=30_000)
+    assert page.query_selector("#cam-front .flag") is None
+    legend = page.eval_on_selector("#legend", "l => [l.querySelector('img').naturalWidth, l.textContent]")
+    assert legend[0] > 0 and "1 familiar" in legend[1] and "6+ new" in legend[1], legend
     page.wait_for_selector("#cam-front img[data-seq]", timeout=30_000)
     first = int(page.get_attribute("#cam-front img", "data-seq"))
     page.wait_for_function(f"Number(document.querySelector('#cam-front img').dataset.seq) > {first} && "
@@ -508,9 +519,13 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
                                 "i.clientHeight]")
     assert nat[:2] == [320, 136] and abs(nat[2] / nat[3] - 320 / 136) < 0.03, nat
     cuts = [0, *CUTS]
-    # a scene cut (or the clip's first frame, flagged too) in the gallery, with its thumbnail loaded
-    page.wait_for_function(f"[...document.querySelectorAll('.gallery-item')].some(g => {cuts}.includes("
-                           f"g.dataset.seq % {CLIP}) && g.querySelector('img')?.naturalWidth > 0)", timeout=60_000)
+    # a scene cut (or the clip's first frame, flagged too) in the gallery, its tile the event's own frame (the
+    # picture the encoder sent once the score rose, not the next preview), loaded
+    page.wait_for_function(f"[...document.querySelectorAll('.gallery-item.own')].some(g => {cuts}.includes("
+                           f"g.dataset.seq % {CLIP}) && g.dataset.thumbSeq === g.dataset.seq && "
+                           "g.querySelector('img')?.naturalWidth > 0)", timeout=60_000)
+    own = [g for g in json.loads(web["olga"]("/api/gallery")[1])["gallery"] if g["seq"] % CLIP in cuts]
+    assert own and all(g["thumb_seq"] == g["seq"] for g in own if g["seq"] % CLIP == 30), own
     page.wait_for_function("document.querySelector('#mem-main')?.dataset.writes > 100", timeout=30_000)
     assert "olga (operator)" in page.inner_text("#who") and "identity operator" in page.inner_text("#who")
     olga = web["olga"]
@@ -527,46 +542,67 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
             (cam, seqs)
     assert all(cap.startswith(f"{robot} · ") and "score " in cap and ":" in cap for _, _, cap, _ in tiles), tiles
     assert all(r == 0 or abs(r - 640 / 272) < 0.05 for *_, r in tiles), tiles
-    # feedback on the live frame: "not interesting" is learned, "interesting" kept, both counted in the state
+    # feedback on the live frame: "not interesting" is learned, "interesting" kept, both counted in the state; the
+    # answer beside the frame clicked, in words (no Zenoh key), and nothing at the top of the page
     page.click("#cam-front .fb-no")
-    page.wait_for_function("document.querySelector('#message').textContent.includes('learned by memory main')",
-                           timeout=30_000)
+    page.wait_for_function("document.querySelector('#cam-front .answer').textContent.startsWith('Learned: memory "
+                           "main')", timeout=30_000)
     page.click("#cam-front .fb-yes")
-    page.wait_for_function("document.querySelector('#message').textContent.includes('kept by memory main')",
+    page.wait_for_function("document.querySelector('#cam-front .answer').textContent.startsWith('Kept: memory main')",
                            timeout=30_000)
+    assert "ivm/" not in page.inner_text("#cam-front .answer") and page.is_hidden("#message")
     page.wait_for_function("JSON.parse(document.querySelector('#mem-main').dataset.feedback || '{}')"
                            ".interesting >= 1", timeout=30_000)
     st = {m["name"]: m for m in json.loads(olga("/api/state")[1])["memories"]}["main"]
     assert st["feedback"] == {"interesting": 1, "not_interesting": 1} and st["pinned"] > 0
-    # and on a gallery tile: its event's frame, or one line saying it is no longer kept
+    # and on a gallery tile: its event's frame, or one line saying it is no longer kept, in that tile
     page.click(".gallery-item .fb-no")
-    page.wait_for_function("/learned by memory|is not kept/.test(document.querySelector('#message').textContent)",
-                           timeout=30_000)
+    page.wait_for_function("/^(Learned: memory main|Not taken: frame .* is not kept)/.test(document.querySelector("
+                           "'.gallery-item .answer').textContent)", timeout=30_000)
+    assert "ivm/" not in page.inner_text(".gallery-item .answer")
     # two cameras, two memories: the rear camera played its 40 frames into its own memory, each written or, on a
     # loaded machine, counted as dropped by a memory that fell behind (its queue is bounded)
-    page.wait_for_function("document.querySelector('#cam-rear .state')?.textContent.includes('finished') && "
+    page.wait_for_function("document.querySelector('#cam-rear .cstate')?.textContent === 'ended' && "
                            "Number(document.querySelector('#mem-rear')?.dataset.writes) + "
                            "Number(document.querySelector('#mem-rear')?.dataset.dropped) == 40", timeout=60_000)
     assert writes(olga, "rear") > 0
     cams = {c["name"]: c for c in json.loads(olga("/api/cameras")[1])["cameras"]}
     assert sorted(cams) == ["front", "rear"] and cams["front"]["seq"] > 30 and cams["front"]["state"] == "open"
-    assert cams["rear"]["seq"] == 39 and cams["rear"]["state"] == "finished"
+    assert cams["rear"]["seq"] == 39 and cams["rear"]["state"] == "finished" and cams["rear"]["condition"] == "ended"
     rear_writes = writes(olga, "rear")
     page.evaluate("window.scrollTo(0, 0)")
     page.screenshot(path=str(SHOT), full_page=True)
     print(f"screenshot: {SHOT}")
-    before = writes(olga)
+    # reset asks first, naming the memory and what it loses; only the confirmation resets
     page.click("#mem-main .reset")
-    page.wait_for_function("document.querySelector('#message').textContent.includes('reset of main: done')",
-                           timeout=30_000)
-    assert "writes 0" in page.inner_text("#message")
+    page.wait_for_selector("#mem-main .confirm", state="visible", timeout=10_000)
+    what = page.inner_text("#mem-main .confirm")
+    assert what.startswith("Reset memory main?") and " writes " in what and "feedback" in what, what
+    assert "reset main" in page.inner_text("#mem-main .confirm-reset")
+    before = writes(olga)
+    page.click("#mem-main .confirm-reset")
+    page.wait_for_function("document.querySelector('#mem-main .answer').textContent.startsWith('Memory main is "
+                           "reset')", timeout=30_000)
+    assert "(writes 0)" in page.inner_text("#mem-main .answer") and page.is_hidden("#mem-main .confirm")
     # the stream goes on: the panel's writes start again from 0
     page.wait_for_function(f"document.querySelector('#mem-main').dataset.writes < {before}", timeout=10_000)
     assert writes(olga, "rear") == rear_writes  # the other memory is left as it was
+    # asked again and cancelled: nothing is reset, the writes go on growing from where they were
+    page.wait_for_function("document.querySelector('#mem-main').dataset.writes > 20", timeout=30_000)
+    page.click("#mem-main .reset")
+    page.wait_for_selector("#mem-main .confirm", state="visible", timeout=10_000)
+    page.click("#mem-main .cancel-reset")
+    assert page.is_hidden("#mem-main .confirm")
+    kept, seen, end = writes(olga), [], time.monotonic() + 30
+    while time.monotonic() < end and not (seen and seen[-1] > kept):
+        time.sleep(0.3)
+        seen.append(writes(olga))
+    assert min(seen) >= kept and seen[-1] > kept, (kept, seen)  # never fell back: not reset
+    assert page.inner_text("#mem-main .answer").startswith("Memory main is reset")  # still the first one's answer
     page.fill("#mem-main .read", "2.5")
     page.click("#mem-main .rates")
-    page.wait_for_function("document.querySelector('#message').textContent.includes('rates 2.5 / 5')",
-                           timeout=30_000)
+    page.wait_for_function("document.querySelector('#mem-main .answer').textContent.includes('γr 2.5 and writes at "
+                           "γw 5')", timeout=30_000)
     with page.expect_download() as dl:
         page.click("#mem-main .snapshot")
     assert Path(dl.value.path()).read_bytes()[:3] == b"IVM"
@@ -654,6 +690,20 @@ def attacker_site(tmp: Path, target: str) -> tuple[ThreadingHTTPServer, str]:
 def submitted(page, target: str) -> None:
     """Wait for the attacker page's form to have gone to ``target`` (and been answered)."""
     page.wait_for_url(f"{target}/api/memory/main/reset", timeout=30_000)
+
+
+def test_on_a_high_density_screen_the_timeline_is_drawn_at_its_shown_size_times_the_pixel_ratio(plain_web, browser):
+    """A 2x screen: the canvas has twice the pixels of the box it is shown in (its text drawn at the size it is
+    read, not scaled down from 640 px); a camera whose file ended says so on its badge."""
+    page, problems = open_page(browser, plain_web["base"], scale=2.0)
+    page.wait_for_function("document.querySelector('#cam-front canvas')?.dataset.points >= 20", timeout=60_000)
+    w, h, cw, ch, ticks = page.eval_on_selector("#cam-front canvas", "c => [c.width, c.height, c.clientWidth, "
+                                                "c.clientHeight, c.dataset.ticks]")
+    assert (w, h) == (2 * cw, 2 * ch) and cw > 300 and ticks.split(",")[0] == "0", (w, h, cw, ch, ticks)
+    page.wait_for_function("document.querySelector('#cam-front .cstate').textContent === 'ended'", timeout=60_000)
+    assert "30 frames" in page.get_attribute("#cam-front .cstate", "title")
+    assert problems == [], problems
+    page.context.close()
 
 
 def test_a_cross_site_post_and_dns_rebinding_are_refused_on_plain_loopback(plain_web, browser, tmp_path):
@@ -758,3 +808,29 @@ def test_bad_requests_get_one_line_errors_and_the_server_keeps_serving(web):
     missing.write_text(yaml.safe_dump(data))
     out = ivm("web", "-c", str(missing), "--port", "0", timeout=60)
     assert out.returncode == 2 and "web users file" in out.stderr and "is missing" in out.stderr, out.stderr
+
+
+def test_an_events_tile_is_its_own_frame_with_its_map_once_its_picture_comes():
+    """Previews come a few times a second; the encoder sends the event's own frame once its score rose. Until it
+    comes the tile shows the first preview after the event, then its own frame, composed with its own map."""
+    st = WebState(gallery=4, separation=10)
+    for seq in range(30, 34):
+        st.add_score(score(seq, interesting=seq == 30, nmap=[[6.0]] if seq == 30 else [[0.0]]), now=float(seq))
+    st.add_preview(preview(32), jpeg(100), now=32.0)  # the preview at its rate: frame 32, familiar
+    st.add_event(event(30, 7.5))
+    [g] = st.gallery_json()
+    assert (g["seq"], g["thumb_seq"]) == (30, 32)  # for now, the next preview
+    grey = decoded(st.thumb(g["id"]))[20, 20].astype(int)
+    assert abs(int(grey[2]) - int(grey[0])) < 12  # no colour on it: frame 32's map is familiar
+    assert [e["type"] for e in st.add_preview(preview(30), jpeg(100), now=33.5)] == ["gallery"]  # no live frame
+    [g] = st.gallery_json()
+    b, _, r = decoded(st.thumb(g["id"]))[20, 20].astype(int)
+    assert g["thumb_seq"] == 30 and r - b > 60 and st.frame("front")[1] == 32  # its own frame and map; live as was
+    st.add_preview(preview(33), jpeg(50), now=34.0)
+    assert st.gallery_json()[0]["thumb_seq"] == 30  # a later preview replaces it no more
+    st.add_event(event(45, 3.0))  # an event whose picture came before it: its own at once
+    st.add_score(score(45, nmap=[[4.0]]), now=45.0)
+    st.add_preview(preview(45), jpeg(100), now=45.0)
+    assert st.gallery_json()[0]["thumb_seq"] == 45
+    cam = st.cameras_json()[0]
+    assert (cam["condition"], cam["reason"]) == ("starting", "")

@@ -13,7 +13,8 @@ the link is down the query finds no one, the outbox fills and the robot goes on 
 
 **base** (a client of the base's router): answers ``<prefix>/*/uplink/event``, stores each event
 once (``store.py``), acknowledges it, publishes it (JSON, no JPEG) on
-``<prefix>/<base>/fleet/<robot>/event`` and answers ``<prefix>/<base>/fleet/<robot>/events``.
+``<prefix>/<base>/fleet/<robot>/event`` and answers ``<prefix>/<base>/fleet/<robot>/events`` (the stored
+events; asked with a ``FleetPictureRequest``, one event's JPEG).
 
 Run them with ``ivm uplink -c FILE`` and ``ivm base -c FILE`` (or ``services: [..., uplink]``).
 """
@@ -48,6 +49,7 @@ from shared.transport import (
 )
 from shared.wire import (
     FleetEvents,
+    FleetPictureRequest,
     InterestingAfter,
     InterestingScores,
     Preview,
@@ -175,9 +177,10 @@ class Uplink:
         atomic_write_bytes(self.queued_file, json.dumps(self.queued).encode())
 
     def queue_held(self, now: float) -> None:
-        """Queue the held scores, in order, once each has a picture or waited ``PICTURE_WAIT`` (under the lock)."""
+        """Queue the held scores, in order, once each has its own frame's picture (the encoder sends it once the
+        score rose) or waited ``PICTURE_WAIT`` (then the nearest preview goes) (under the lock)."""
         held = self.held
-        while not self.recovering and held and (self.pics.of(held[0][1].camera, held[0][1].seq) is not None
+        while not self.recovering and held and (self.pics.exact(held[0][1].camera, held[0][1].seq)
                                                 or now >= held[0][0]):
             self.queue(held.pop(0)[1], self.pics)
 
@@ -305,7 +308,10 @@ class Base:
 
     def on_events(self, query: zenoh.Query, keys: Keys) -> None:
         robot = str(query.key_expr).split("/")[-2]
-        query_payload(query)
+        if query_payload(query):  # one event's picture (the events key: who may list them may see them)
+            seq = from_json(query_payload(query), FleetPictureRequest).seq
+            query.reply(str(query.key_expr), self.store.jpeg(robot, seq), encoding="image/jpeg")
+            return
         with self.lock:
             events = self.store.events(None if robot == "*" else robot)
         reply_json(query, keys.fleet(robot, "events"), FleetEvents(events=events))
