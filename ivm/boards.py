@@ -38,16 +38,25 @@ ROOT = Path(__file__).resolve().parents[1]
 ROBOT_FILES = ROOT / "deploy" / "robot"
 
 
+SBIN = os.pathsep.join(("/usr/local/sbin", "/usr/sbin", "/sbin"))  # root's tools, on PATH or not (tc is there only)
+
+
+def tool(name: str) -> str | None:
+    """The path of an iproute2 command (``ip``, ``tc``) on PATH or in the sbin folders; None where it is missing."""
+    return shutil.which(name) or shutil.which(name, path=SBIN)
+
+
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=30)
+    return subprocess.run([tool("ip") or "ip", *args], capture_output=True, text=True, check=check, timeout=30)
 
 
 def unavailable() -> str | None:
     """Why namespaces cannot be made here (None: they can)."""
     if os.geteuid() != 0:
         return "network namespaces need root"
-    if shutil.which("ip") is None:
-        return "the ip command (iproute2) is missing"
+    for name in ("ip", "tc"):
+        if tool(name) is None:
+            return f"the {name} command (iproute2) is missing"
     name = f"{PREFIX}{os.getpid()}-probe"
     try:
         _ip("netns", "add", name)
@@ -122,9 +131,9 @@ class Boards:
 
     def limit(self, i: int, kbit: int) -> None:
         """Board i's sending rate limited to ``kbit`` kbit/s (tc's token bucket filter on its end of the link)."""
-        subprocess.run(["tc", "-n", self.cams[i - 1], "qdisc", "replace", "dev", self.dev(i), "root", "tbf", "rate",
-                        f"{kbit}kbit", "burst", "32kbit", "latency", "400ms"], check=True, capture_output=True,
-                       timeout=30)
+        subprocess.run([tool("tc") or "tc", "-n", self.cams[i - 1], "qdisc", "replace", "dev", self.dev(i), "root",
+                        "tbf", "rate", f"{kbit}kbit", "burst", "32kbit", "latency", "400ms"], check=True,
+                       capture_output=True, timeout=30)
 
     def link(self, i: int, up: bool) -> None:
         """Camera board i's cable in (up) or out (its end down: the main board's end loses its carrier)."""
@@ -146,7 +155,7 @@ class Boards:
             kw.setdefault("stdout", fh)
             kw.setdefault("stderr", subprocess.STDOUT)
         kw.setdefault("stdin", subprocess.DEVNULL)
-        p = subprocess.Popen(["ip", "netns", "exec", ns, *args], env=env, cwd=ROOT, **kw)
+        p = subprocess.Popen([tool("ip") or "ip", "netns", "exec", ns, *args], env=env, cwd=ROOT, **kw)
         self.procs.append(p)
         return p
 

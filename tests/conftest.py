@@ -168,9 +168,9 @@ def netns() -> None:
     """Network namespaces for the boards and fleet tests: iproute2 (``ip``, ``tc``) installed with apt where
     missing, as chromium is; then a probe namespace made and removed.  Skips with the reason where namespaces
     cannot be made (not root), fails under CI."""
-    from ivm.boards import unavailable
+    from ivm.boards import tool, unavailable
     if os.geteuid() == 0:
-        apt_install("iproute2", lambda: bool(shutil.which("ip") and shutil.which("tc")))
+        apt_install("iproute2", lambda: bool(tool("ip") and tool("tc")))
     require(unavailable(), "network namespaces")
 
 

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from ivm.boards import ROOT, Boards, board_configs
+from ivm.boards import ROOT, Boards, board_configs, tool
 from services.encoder.cameras import CameraReader, LatestSlot
 from services.memory.node import DuplicateFrame, MemoryNode
 from shared.config import IvmConfig, MemorySettings
@@ -170,8 +170,8 @@ def robot(tmp_path_factory, bikes, netns):
 
 
 def _memory_state(h) -> MemoryState:
-    out = subprocess.run(["ip", "netns", "exec", h["boards"].main, sys.executable, "-m", "ivm", "memory", "state",
-                          "-c", str(h["main"]), "--name", "main"], capture_output=True, text=True, timeout=60,
+    out = subprocess.run([tool("ip") or "ip", "netns", "exec", h["boards"].main, sys.executable, "-m", "ivm", "memory",
+                          "state", "-c", str(h["main"]), "--name", "main"], capture_output=True, text=True, timeout=60,
                          cwd=ROOT, env=clean_env())
     assert out.returncode == 0, out.stderr
     return MemoryState.model_validate_json(out.stdout.strip().splitlines()[-1])

@@ -502,10 +502,11 @@ def server_frames(data: bytes) -> list[tuple[int, bytes]]:
     out, i = [], 0
     while i + 2 <= len(data):
         op, n, j = data[i] & 0x0F, data[i + 1] & 0x7F, i + 2
-        if n == 126:
-            n, j = struct.unpack_from(">H", data, j)[0], j + 2
-        elif n == 127:
-            n, j = struct.unpack_from(">Q", data, j)[0], j + 8
+        size = {126: 2, 127: 8}.get(n, 0)  # an extended length follows
+        if j + size > len(data):
+            break  # torn within its header
+        if size:
+            n, j = struct.unpack_from(">H" if size == 2 else ">Q", data, j)[0], j + size
         if j + n > len(data):
             break
         out.append((op, data[j:j + n]))

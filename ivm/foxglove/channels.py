@@ -92,6 +92,7 @@ class CameraChannels:
     event: foxglove.Channel
     sizes: OrderedDict  # seq -> (width, height, stamp) of frames logged
     maps: OrderedDict  # seq -> (map, stamp) of scores logged
+    newest: int = -1  # the newest frame logged
 
 
 class Recorder:
@@ -101,7 +102,7 @@ class Recorder:
         self.context, self.map_range = context, tuple(map_range)
         self.cameras: dict[str, CameraChannels] = {}
         self.memories: dict[str, foxglove.Channel] = {}
-        self.counts = {"image": 0, "novelty": 0, "score": 0, "event": 0, "state": 0}
+        self.counts = {"image": 0, "novelty": 0, "score": 0, "event": 0, "state": 0, "stale": 0}
 
     @staticmethod
     def topics(camera: str) -> list[str]:
@@ -123,8 +124,14 @@ class Recorder:
         return self.cameras[name]
 
     def frame(self, camera: str, seq: int, stamp: float, jpeg: bytes, width: int, height: int) -> None:
-        """A frame (JPEG of ``width`` x ``height``); its novelty picture too if its map came first."""
+        """A frame (JPEG of ``width`` x ``height``); its novelty picture too if its map came first.  A frame older
+        than the newest logged (an event's own picture, sent once its score rose) is left out: the image topic stays
+        in time order, and a live panel does not step back."""
         ch = self.camera(camera)
+        if seq <= ch.newest:
+            self.counts["stale"] += 1
+            return
+        ch.newest = seq
         ch.image.log(CompressedImage(timestamp=timestamp(stamp), frame_id=camera, data=jpeg, format="jpeg"),
                      log_time=ns(stamp))
         self.counts["image"] += 1
