@@ -9,7 +9,7 @@ $(BIN)/ivm: pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	touch $(BIN)/ivm
 
-.PHONY: setup run up test lint bench
+.PHONY: setup run up test test-fast lint bench
 setup: $(BIN)/ivm
 
 run: setup
@@ -20,6 +20,9 @@ up: setup
 
 test: setup
 	$(BIN)/python -m pytest
+
+test-fast: setup  # the inner loop: the pure cores (tests marked slow left out); CI and `make test` run everything
+	$(BIN)/python -m pytest -m "not slow"
 
 lint: setup
 	$(BIN)/ruff check .

@@ -183,3 +183,17 @@ def browser(chromium):
             "--no-sandbox", "--host-resolver-rules=MAP evil.example 127.0.0.1, MAP attacker.example 127.0.0.1"])
         yield b
         b.close()
+
+
+# ``make test-fast`` (the inner loop): the pure cores, without the tests that start ivm's processes, routers,
+# browsers or namespaces, or replay long scenarios on real features.  CI and ``make test`` run everything.
+SLOW_MODULES = {"test_boards", "test_cli", "test_fleet", "test_forged", "test_foxglove", "test_ros2", "test_security",
+                "test_services", "test_web"}
+SLOW_FIXTURES = {"bikes_features", "lite0_local", "drive", "browser", "netns", "certs"}
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
+        if module in SLOW_MODULES or SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
