@@ -243,6 +243,8 @@ class MemoryState(Msg):
     dropped: int = Field(description="frames dropped because the memory fell behind")
     duplicates: int = Field(0, description="frames refused because the memory has that frame of the camera or a "
                             "later one already (sent again after a cut)")
+    reclaimed: int = Field(0, description="cameras forgotten, heard from least recently, to follow a new one beyond "
+                           "the cameras a memory follows")
     file: str | None
     saved_time: float | None
     feedback: dict[str, int] = Field(default_factory=dict, description="the operator's feedback taken: "

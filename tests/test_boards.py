@@ -80,6 +80,31 @@ def test_the_memory_never_writes_a_frame_twice_and_says_where_each_stream_stands
     assert again.positions().last == {"c": 3} and again.memory.writes == 4
 
 
+def test_a_flood_of_camera_names_never_silences_a_camera_the_one_heard_least_recently_is_forgotten(tmp_path):
+    from services.memory.node import CAMERAS_FOLLOWED
+    node = MemoryNode(MemorySettings(name="m"), IvmConfig(preset="paper", memory_size=10), 8, (2, 2), backbone="b")
+    x, clock = torch.rand(1, 8, 2, 2), iter(range(10**6))
+
+    def step(camera: str, seq: int) -> None:
+        msg = Features(camera=camera, seq=seq, capture_time=0, backbone="b")
+        node.take(msg, now=float(next(clock)))
+        node.online([(msg, x)])
+    step("front", 0)
+    flood = 2 * CAMERAS_FOLLOWED
+    for i in range(flood):  # names nobody configured, one frame each, while the real camera goes on
+        step(f"forged{i}", 0)
+        if i % 16 == 15:
+            step("front", i // 16 + 1)
+    last = node.positions().last
+    assert len(last) == CAMERAS_FOLLOWED and last["front"] == flood // 16 and "forged0" not in last
+    assert node.reclaimed == 1 + flood - CAMERAS_FOLLOWED and node.state().reclaimed == node.reclaimed
+    assert len(node.state().cameras) == CAMERAS_FOLLOWED
+    with pytest.raises(DuplicateFrame):  # a camera heard from is never written twice
+        node.take(Features(camera="front", seq=3, capture_time=0, backbone="b"))
+    step("rear", 0)  # a new real camera after the flood is taken, not refused
+    assert node.positions().last["rear"] == 0 and node.frames == 2 + flood + flood // 16
+
+
 def test_float16_features_on_the_wire_are_computed_on_in_float32_and_halve_the_bytes():
     from ivm.bench.wire import payload_bytes
     from shared.wire import decode, encode

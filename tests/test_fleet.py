@@ -124,6 +124,19 @@ def test_the_base_keeps_one_copy_of_each_number_across_restarts(tmp_path):
     assert [e.robot for e in again.events()] == ["r1", "r1", "r2", "r1"]
 
 
+def test_the_base_holds_a_bounded_number_of_robots_and_reads_one_let_go_back_when_it_is_heard_again(tmp_path):
+    store = FleetStore(tmp_path, held=4)
+    for seq in range(3):
+        store.take(ev(seq, frame=seq).model_copy(update={"seq": seq}), b"")
+    for i in range(10):  # a flood of robot names
+        store.take(ev(0, robot=f"x{i}").model_copy(update={"seq": 0}), b"")
+    assert len(store.recent) == len(store.last) == 4 and "r1" not in store.last and store.reclaimed == 7
+    assert store.take(ev(2).model_copy(update={"seq": 2}), b"").duplicate  # read back: still a duplicate
+    assert not store.take(ev(3).model_copy(update={"seq": 3}), b"").duplicate and store.gaps == 0
+    assert [e.seq for e in store.events("r1")] == [0, 1, 2, 3] and len(store.recent) == 4
+    assert store.events("nobody") == [] and len(store.recent) == 4
+
+
 def test_an_event_carries_a_bounded_picture_of_its_frame(bikes):
     cap = cv2.VideoCapture(str(bikes))
     ok, bgr = cap.read()

@@ -133,6 +133,21 @@ def test_interest_fades_after_the_write_delay():
         assert all(v > 0.99 for v in s[:delay + 1]) and all(v < 1e-3 for v in s[delay + 1:]), (delay, s)
 
 
+def test_delayed_writes_are_held_for_a_bounded_number_of_streams_the_least_recent_written_out():
+    from services.memory.local import RECENT_STREAMS
+    g = torch.Generator().manual_seed(2)
+    nov = LocalNovelty(8, 0, memory_size=4096, write_delay=3)
+    nov.step(torch.rand(8, 4, 4, generator=g), stream="front")
+    assert nov.writes == 0  # the positive control: front's frame waits its delay
+    for i in range(RECENT_STREAMS):  # a flood of other streams' first frames
+        nov.step(torch.rand(8, 4, 4, generator=g), stream=f"s{i}")
+    assert len(nov._pending) == RECENT_STREAMS and "front" not in nov._pending
+    assert nov.writes == 1  # front's frame written, not lost; the others still wait
+    nov.step(torch.rand(8, 4, 4, generator=g), stream="s0")  # stepped again: s1 is now the least recent
+    nov.step(torch.rand(8, 4, 4, generator=g), stream="front")
+    assert "s0" in nov._pending and "s1" not in nov._pending and nov.writes == 2
+
+
 def test_the_map_keeps_what_is_new_for_its_horizon_while_the_score_moves_on():
     g = torch.Generator().manual_seed(4)
     scene, obj = torch.rand(8, 4, 4, generator=g), torch.rand(8, 4, 4, generator=g)

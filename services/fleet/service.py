@@ -302,9 +302,17 @@ class Base:
             ev = None if ack.duplicate else self.store.recent[robot][-1]
         reply_json(query, str(query.key_expr), ack)
         if ev is not None:
-            if robot not in self.pubs:
-                self.pubs[robot] = session.declare_publisher(keys.fleet(robot, "event"), encoding=JSON)
-            self.pubs[robot].put(to_json(ev))
+            with self.lock:  # a publisher is undeclared under the lock (``_publisher``)
+                self._publisher(session, keys, robot).put(to_json(ev))
+
+    def _publisher(self, session: zenoh.Session, keys: Keys, robot: str) -> zenoh.Publisher:
+        """The robot's event publisher; those of the robots heard from least recently undeclared beyond the
+        store's ``held``."""
+        pub = self.pubs.pop(robot, None) or session.declare_publisher(keys.fleet(robot, "event"), encoding=JSON)
+        self.pubs[robot] = pub  # the most recent last
+        while len(self.pubs) > self.store.held:
+            self.pubs.pop(next(iter(self.pubs))).undeclare()
+        return pub
 
     def on_events(self, query: zenoh.Query, keys: Keys) -> None:
         robot = str(query.key_expr).split("/")[-2]

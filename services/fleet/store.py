@@ -8,7 +8,10 @@ expected is stored and counted in ``gaps`` (the base lost its store, or a robot 
 jumps further than ``shared/seqs.py`` allows (refused and counted in ``refused``, not adopted: one
 forged number would make every later real event look like a duplicate).  An event is checked whole
 (names, finite numbers) before anything of it is written; a stored line that cannot be read back is
-skipped and counted in ``unreadable``.
+skipped and counted in ``unreadable``.  The ``held`` robots heard from most recently are held in
+memory (their numbers and latest events); another is read back from its folder when it is heard from
+or asked for again, so that a flood of robot names costs disk, never unbounded memory, and never
+silences a robot (``reclaimed`` counts those let go).
 
 Example::
 
@@ -37,40 +40,67 @@ from shared.seqs import Seq, judge_seq, too_far
 from shared.wire import FleetEvent, UplinkAck, UplinkEvent, WireError
 
 RECENT = 1000  # events per robot kept in memory for queries (all stay on disk)
+ROBOTS_HELD = 256  # robots held in memory, those heard from most recently (the others are read back when heard)
+
+
+def _heard(folder: Path) -> float:
+    """When a robot's folder last stored an event (0 for none)."""
+    path = folder / "events.jsonl"
+    return path.stat().st_mtime if path.exists() else 0.0
 
 
 class FleetStore:
     """Events of every robot (see the module's docstring); used from one thread at a time."""
 
-    def __init__(self, folder: str | Path) -> None:
+    def __init__(self, folder: str | Path, held: int = ROBOTS_HELD) -> None:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
+        self.held = held
         self.last: dict[str, int] = {}
         self.last_time: dict[str, float] = {}  # unix time the robot's last event was received
-        self.recent: dict[str, collections.deque[FleetEvent]] = {}
-        self.duplicates = self.gaps = self.refused = self.unreadable = 0
-        for d in sorted(p for p in self.folder.iterdir() if p.is_dir()):
+        self.recent: collections.OrderedDict[str, collections.deque[FleetEvent]] = collections.OrderedDict()
+        self.duplicates = self.gaps = self.refused = self.unreadable = self.reclaimed = 0
+        folders = [d for d in self.folder.iterdir() if d.is_dir()]
+        for d in folders:
             for p in d.glob(".*"):
                 p.unlink(missing_ok=True)  # temporaries of a crash
-            for line in (d / "events.jsonl").read_text().splitlines() if (d / "events.jsonl").exists() else []:
-                try:
-                    ev = FleetEvent.model_validate_json(line)
-                    check_name(ev.robot, "robot")
-                except ValueError:  # a torn last line (never acknowledged: it comes again), or a line no event
-                    self.unreadable += 1
-                    continue
-                self._keep(ev)
+        # the robots heard from most recently are held; the others are read back when heard from again
+        for d in sorted(folders, key=_heard)[-held:]:
+            self._hold(d.name)
+
+    def _hold(self, robot: str) -> None:
+        """The robot held (its number, time and latest events read back from its folder if not held), the most
+        recently used last; the one used least recently let go beyond ``held`` (its events stay on disk)."""
+        if robot in self.recent:
+            self.recent.move_to_end(robot)
+            return
+        self.recent[robot] = collections.deque(maxlen=RECENT)
+        path = self.folder / robot / "events.jsonl"
+        for line in path.read_text().splitlines() if path.exists() else []:
+            try:
+                ev = FleetEvent.model_validate_json(line)
+                check_name(ev.robot, "robot")
+            except ValueError:  # a torn last line (never acknowledged: it comes again), or a line no event
+                self.unreadable += 1
+                continue
+            self._keep(ev)
+        while len(self.recent) > self.held:
+            gone, _ = self.recent.popitem(last=False)
+            self.last.pop(gone, None)
+            self.last_time.pop(gone, None)
+            self.reclaimed += 1
 
     def _keep(self, ev: FleetEvent) -> None:
         self.last[ev.robot] = max(self.last.get(ev.robot, -1), ev.seq)
         self.last_time[ev.robot] = max(self.last_time.get(ev.robot, 0.0), ev.received_time)
-        self.recent.setdefault(ev.robot, collections.deque(maxlen=RECENT)).append(ev)
+        self.recent[ev.robot].append(ev)
 
     def take(self, msg: UplinkEvent, jpeg: bytes, now: float | None = None) -> UplinkAck:
         """Store an event once; the acknowledgement to send back.  WireError (nothing written) for a bad name, a
         number that jumps too far, or a value that is not finite."""
         robot = check_name(msg.robot, "robot")
         now = time.time() if now is None else now
+        self._hold(robot)
         last = self.last.get(robot, -1)
         elapsed = now - self.last_time.get(robot, now)
         verdict = judge_seq(last, msg.seq, elapsed)
@@ -105,7 +135,10 @@ class FleetStore:
     def events(self, robot: str | None = None, limit: int = RECENT) -> list[FleetEvent]:
         """The stored events of a robot (or of all, by time received), oldest first, at most ``limit``."""
         if robot is not None:
-            return list(self.recent.get(robot, []))[-limit:]
+            if not (self.folder / check_name(robot, "robot")).is_dir():
+                return []
+            self._hold(robot)
+            return list(self.recent[robot])[-limit:]
         every = sorted((e for q in self.recent.values() for e in q), key=lambda e: e.received_time)
         return every[-limit:]
 

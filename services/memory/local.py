@@ -339,10 +339,14 @@ class LocalNovelty:
         if self.write_delay == 0:
             self._write_keys(keys, nears)  # the state the reading saw: its similarities serve the write
             return res
-        q = self._pending.setdefault(stream, deque())
+        q = self._pending.pop(stream, None) or deque()
+        self._pending[stream] = q  # the stream stepped most recently last
         q.append(torch.cat([keys[c] for c in keys], 1))
         while len(q) > self.write_delay:
             self._write_keys(self._split(q.popleft()))
+        while len(self._pending) > RECENT_STREAMS:  # the stream stepped least recently: its delayed writes now
+            for flat in self._pending.pop(next(iter(self._pending))):
+                self._write_keys(self._split(flat))
         return res
 
     def _split(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:

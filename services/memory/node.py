@@ -96,6 +96,7 @@ def remove_leftovers(file: Path) -> None:
 
 
 RECENT_CAMERAS = 32  # cameras whose recent scores the memory keeps
+CAMERAS_FOLLOWED = 4 * RECENT_CAMERAS  # cameras whose positions the memory keeps (``_make_room``)
 RECENT_MAPS = 50  # ... the last of them with their novelty maps (a scorer started late publishes them)
 FEATURE_LIMIT = 1e4  # backbone features are far below (ReLU6 <= 6, VGG pool5 ~1e2, patch descriptors <= 1)
 REPLAY_BATCH = 64  # a paper memory's logged frames written at a time at a restart (its pending keys' room)
@@ -115,7 +116,7 @@ class MemoryNode:
         self._encoder_fp: str | None = None  # ``configured_encoder``
         self.encoder_fingerprint: Callable[[], str] | None = encoder_fingerprint
         self.file = Path(settings.file) if settings.file else None
-        self.frames = self.refused = self.dropped = self.duplicates = 0
+        self.frames = self.refused = self.dropped = self.duplicates = self.reclaimed = 0
         self.last_seq: dict[str, int] = {}  # camera -> the highest frame taken (stepped or queued)
         self.taken_at: dict[str, float] = {}  # camera -> unix time its last frame was taken (this run)
         self.saved_time: float | None = None
@@ -265,10 +266,22 @@ class MemoryNode:
                             "already (a frame sent again)")
         if verdict is Seq.TOO_FAR:
             raise WireError(too_far(f"frame of camera {msg.camera} (memory {self.name})", msg.seq, last, elapsed))
-        if verdict is Seq.FIRST and len(self.last_seq) >= 4 * RECENT_CAMERAS:
-            raise WireError(f"camera {msg.camera}: memory {self.name} follows {len(self.last_seq)} cameras already")
+        if verdict is Seq.FIRST:
+            self._make_room()
         self.last_seq[msg.camera] = msg.seq
         self.taken_at[msg.camera] = now
+
+    def _make_room(self) -> None:
+        """Room to follow one more camera: beyond ``CAMERAS_FOLLOWED``, the one heard from least recently (one not
+        heard from this run first) is forgotten, its position, kept frames and recent scores.  A frame of it sent
+        again later could then be written twice; refusing new cameras instead would let a flood of names
+        silence a real one."""
+        while len(self.last_seq) >= CAMERAS_FOLLOWED:
+            gone = min(self.last_seq, key=lambda c: self.taken_at.get(c, 0.0))
+            for held in (self.last_seq, self.taken_at, self.kept, self.recent):
+                held.pop(gone, None)
+            self.cameras.discard(gone)
+            self.reclaimed += 1
 
     def positions(self) -> StreamPositions:
         return StreamPositions(memory=self.name, last=dict(self.last_seq))
@@ -376,6 +389,7 @@ class MemoryNode:
                            cubes_in_use=m.cubes_in_use(),
                            nbytes=m.nbytes(), cameras=sorted(self.cameras), frames=self.frames,
                            refused=self.refused, dropped=self.dropped, duplicates=self.duplicates,
+                           reclaimed=self.reclaimed,
                            file=str(self.file) if self.file else None, saved_time=self.saved_time,
                            feedback=dict(getattr(m, "feedback_counts", {})),
                            pinned=m.pinned() if isinstance(m, LocalNovelty) else 0)
