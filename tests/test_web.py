@@ -110,6 +110,19 @@ def test_a_preview_waits_for_its_score_and_is_composed_with_its_map():
     assert st.refused == 1
 
 
+def test_the_page_follows_a_bounded_number_of_cameras_those_heard_from_most_recently():
+    from ivm.web.state import CAMERAS_SHOWN
+    st = WebState()
+    st.add_score(score(0), now=0.0)
+    for i in range(2 * CAMERAS_SHOWN):  # a flood of camera names on the score topic, while front goes on
+        st.add_score(score(0, camera=f"x{i}"), now=1.0 + i)
+        st.add_score(score(i + 1), now=1.5 + i)
+    names = [c["name"] for c in st.cameras_json()]
+    assert len(names) == CAMERAS_SHOWN and "front" in names and "x0" not in names
+    assert f"x{2 * CAMERAS_SHOWN - 1}" in names
+    assert st.cameras["front"].last.seq == 2 * CAMERAS_SHOWN  # its view kept whole
+
+
 def event(seq: int, score: float = 0.5, camera: str = "front") -> Event:
     return Event(camera=camera, seq=seq, capture_time=1000.0 + seq, score=score, rank=1)
 

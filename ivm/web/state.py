@@ -47,6 +47,7 @@ PICTURES = 32  # composed previews per camera kept for the gallery (an event's p
 MAPS = 32  # recent maps per camera, for a preview that comes after its score
 PREVIEW_WAIT = 2.0  # seconds a preview waits for its score; then it is shown without a map
 LATENCIES = 30  # scores per camera averaged for the latency shown
+CAMERAS_SHOWN = 64  # cameras the page follows, those heard from most recently
 
 Event = dict[str, Any]
 
@@ -122,9 +123,13 @@ class WebState:
         self.lock = threading.Lock()
 
     def _camera(self, name: str) -> CameraView:
-        if name not in self.cameras:
-            self.cameras[name] = CameraView(name, deque(maxlen=self.timeline_len))
-        return self.cameras[name]
+        """The camera's view, the one heard from most recently last; beyond ``CAMERAS_SHOWN`` the one heard from
+        least recently goes (a flood of names on the topics costs no unbounded memory)."""
+        cam = self.cameras.pop(name, None) or CameraView(name, deque(maxlen=self.timeline_len))
+        self.cameras[name] = cam
+        while len(self.cameras) > CAMERAS_SHOWN:
+            self.cameras.pop(next(iter(self.cameras)))
+        return cam
 
     # ------------------------------------------------------------------ inputs
     def add_score(self, s: Score, now: float) -> list[Event]:
