@@ -247,6 +247,8 @@ class MemoryState(Msg):
                            "the cameras a memory follows")
     file: str | None
     saved_time: float | None
+    unsaved: bool = Field(False, description="changes since the file was last saved (held in its write log until "
+                          "then), which the save loop folds into it within save_every seconds")
     feedback: dict[str, int] = Field(default_factory=dict, description="the operator's feedback taken: "
                                      "interesting, not_interesting")
     pinned: int = Field(0, description="cubes kept for good by 'interesting' feedback")

@@ -97,7 +97,10 @@ def deployment(tmp_path_factory, bikes):
     wait_for(lambda: seen.tokens("router"), 30, "the router's liveliness token", [router])
     watch = subprocess.Popen([*IVM, "watch", "rear", "--count", "20", "--json", "-e", endpoint, "--robot", robot],
                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(2)  # let the watcher subscribe before the first frame
+    # the watcher's subscription at the router before the first frame: a publisher for others only matches it
+    probe = session.declare_publisher(keys.score("rear"), allowed_destination=zenoh.Locality.REMOTE)
+    wait_for(lambda: probe.matching_status.matching, 60, "the watcher's subscription", [watch])
+    probe.undeclare()
     up = subprocess.Popen([*IVM, "up", "-c", str(cfg_file), "--run-dir", str(tmp / "run")], env=env,
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -287,12 +290,12 @@ def test_a_bounded_fuzz_run_changes_nothing_and_every_service_keeps_answering(st
 
     def snapshot() -> bytes:
         return get(session, keys.memory("front", "snapshot"), timeout=30)[0][1]
+
+    def state() -> MemoryState:  # answered by the memory's worker after every query queued there before it
+        return from_json(get(session, keys.memory("front", "state"), timeout=30)[0][1], MemoryState)
+    # a save still due after the earlier tests' changes starts a new write-log generation: let it come first
+    wait_for(lambda: not state().unsaved, 30, "the memory's earlier changes saved", [streamed["up"]])
     before = snapshot()
-    for _ in range(10):  # a save still due after the stream starts a new write-log generation: let it pass
-        time.sleep(1.5)
-        before, prev = snapshot(), before
-        if before == prev:
-            break
     good = encode(Features(camera="front", seq=10**6, capture_time=0, backbone="efficientnet-lite0"),
                   np.zeros((320, 10, 10), np.float32))
 
@@ -319,7 +322,8 @@ def test_a_bounded_fuzz_run_changes_nothing_and_every_service_keeps_answering(st
                               f"{keys.root}/scorer/front/{rnd.choice(['top', 'window', 'x'])}"])
             for _ in session.get(key, payload=junk(), timeout=2):
                 pass  # any answer, or an error reply
-    time.sleep(1.5)  # a save that a change would have made
+    # a change would be in the snapshot, or waiting for the save that starts a new generation: neither
+    assert not state().unsaved, "the fuzz left a change for the memory to save"
     after = snapshot()
     if after != before:  # say what differs
         import io
@@ -348,9 +352,15 @@ def test_large_refused_payloads_leave_no_memory_behind(streamed):
         pub.undeclare()
     wait_for(lambda: from_json(get(session, keys.memory("front", "state"))[0][1], MemoryState).refused
              >= refused + 4, 60, "the memory to refuse the large publications", [streamed["up"]])
-    time.sleep(2)
-    for svc, mb in before.items():
-        assert _rss_mb(pids[svc]) < mb + 25, f"{svc}: RSS {mb:.0f} MB before, {_rss_mb(pids[svc]):.0f} MB after"
+    # the scorer's transport drops them unseen: a small bad publication after them, refused in its log, shows the
+    # scorer has come past them
+    session.put(keys.raw("probe"), b"not a raw score", congestion_control=zenoh.CongestionControl.BLOCK)
+    scorer_log = streamed["tmp"] / "run" / "scorer.log"
+    wait_for(lambda: f"refused a publication on {keys.raw('probe')}" in scorer_log.read_text(), 60,
+             "the scorer to refuse the small publication after the large ones", [streamed["up"]])
+    for svc, mb in before.items():  # what they took for the refused payloads given back
+        wait_for(lambda svc=svc, mb=mb: _rss_mb(pids[svc]) < mb + 25, 30,
+                 f"{svc}'s RSS back under {mb + 25:.0f} MB ({mb:.0f} MB before the large publications)")
     assert json.loads(get(session, keys.scorer("front", "top"))[0][1])["frames"] == FRAMES  # still answering
 
 
@@ -679,8 +689,17 @@ def test_a_port_in_use_is_one_clear_line(tmp_path):
 
 def test_a_service_waiting_for_its_router_stops_at_once_on_sigterm(tmp_path):
     """A service waits up to 30 s for its router at start (inside zenoh.open); SIGTERM meanwhile stops it at once,
-    with one line and exit code 0, as ``ivm up`` and systemd expect."""
-    port = free_port()  # nothing listens there
+    with one line and exit code 0, as ``ivm up`` and systemd expect.  Its "router" here accepts the connection and
+    never answers: once it is accepted, the service is inside zenoh.open, waiting for the handshake."""
+    import socket
+    listener = socket.create_server(("127.0.0.1", 0))
+    listener.setblocking(False)
+    port, accepted = listener.getsockname()[1], []
+
+    def connected() -> bool:
+        with contextlib.suppress(BlockingIOError):
+            accepted.append(listener.accept()[0])
+        return bool(accepted)
     cfg = {"robot": f"wait{os.getpid()}", "hub": None, "router": [f"tcp/127.0.0.1:{port}"],
            "zenoh": {"mode": "client", "connect": [f"tcp/127.0.0.1:{port}"], "listen": []},
            "settings": {"preset": "paper", "memory_size": 10}}
@@ -689,7 +708,7 @@ def test_a_service_waiting_for_its_router_stops_at_once_on_sigterm(tmp_path):
                            text=True)
     try:
         assert "memory main:" in mem.stderr.readline()  # its memory is built: next, the session
-        time.sleep(1.0)  # inside zenoh.open, waiting for the router
+        wait_for(connected, 60, "the memory's connection to its router", [mem])
         assert mem.poll() is None
         mem.send_signal(signal.SIGTERM)
         err = mem.communicate(timeout=10)[1]  # not the 30 s of the connect timeout
@@ -697,6 +716,8 @@ def test_a_service_waiting_for_its_router_stops_at_once_on_sigterm(tmp_path):
     finally:
         if mem.poll() is None:
             mem.kill()
+        for c in (*accepted, listener):
+            c.close()
 
 
 def test_up_with_the_local_default_publishes_scores_with_their_maps(tmp_path, bikes):
@@ -717,7 +738,8 @@ def test_up_with_the_local_default_publishes_scores_with_their_maps(tmp_path, bi
         with zenoh.open(conf) as session:
             keys = Keys(robot)
             seen = Collector(session, keys)
-            time.sleep(1.0)
+            # the router's token, answered after the subscriptions declared before it: the router has them
+            wait_for(lambda: seen.tokens("router"), 30, "the router's liveliness token", [router])
             up = subprocess.run([*IVM, "up", "-c", str(tmp_path / "l.yaml"), "--exit-when-done",
                                  "--run-dir", str(tmp_path / "run")], env=env, capture_output=True, text=True,
                                 timeout=400)
@@ -785,8 +807,8 @@ def test_kill_9_of_the_memory_loses_no_reported_write(tmp_path):
                     session.put(keys.features("c"), encode(Features(camera="c", seq=sent, capture_time=0.0,
                                                                     backbone="efficientnet-lite0"), frames[sent]))
                     sent += 1
-                    time.sleep(random.uniform(0.0, 0.08))
-                time.sleep(random.uniform(0.0, 0.5))
+                    time.sleep(random.uniform(0.0, 0.08))  # the fault itself: frames at a random pace ...
+                time.sleep(random.uniform(0.0, 0.5))  # ... and the kill at a random moment; nothing waits on them
                 mem.kill()  # SIGKILL
                 mem.wait(30)
                 with lock:
@@ -867,15 +889,16 @@ def test_after_a_cut_the_scorer_ranks_the_unheard_frames_before_a_live_one_that_
     endpoint = f"tcp/127.0.0.1:{port}"
     robot, keys, results = f"cut{os.getpid()}", Keys(f"cut{os.getpid()}"), tmp_path / "results"
     scored: list[RawScore] = []  # what the memory scored: its recent scores
-    slow = threading.Event()
+    slow, asked, release = threading.Event(), threading.Event(), threading.Event()
 
     def raw(seq: int) -> RawScore:
         scored.append(raw_score(seq))
         return scored[-1]
 
     def recent(q: zenoh.Query) -> None:
-        if slow.is_set():
-            time.sleep(1.5)  # the memory busy, or the query slow across the new route
+        if slow.is_set():  # the memory busy, or the query slow across the new route: the answer held until the
+            asked.set()  # test has published a live frame (on the same link, so the scorer has it first)
+            release.wait(60)
         q.reply(keys.memory("test", "recent"), to_json(RecentScores(memory="test", scores=list(scored))))
 
     cfg = {"robot": robot, "hub": None, "zenoh": {"connect": [endpoint]}, "cameras": [{"name": "cam", "source": "0"}],
@@ -895,13 +918,14 @@ def test_after_a_cut_the_scorer_ranks_the_unheard_frames_before_a_live_one_that_
             wait_for(lambda: len(_lines(results / "cam.txt")) == 5, 30, "frames 0-4 ranked", [scorer])
             token.undeclare()  # the cut: the memory unheard
             raw(5), raw(6)
-            time.sleep(0.5)
             slow.set()
             token = session.liveliness().declare_token(keys.alive("memory", "test"))  # back
-            time.sleep(0.2)
+            wait_for(asked.is_set, 30, "the scorer's query for the recent scores, the memory back", [scorer])
             pub.put(to_json(raw(7)))  # a live frame, while the scorer's query for the recent scores waits
+            release.set()
             wait_for(lambda: len(_lines(results / "cam.txt")) >= 8, 30, "frames 5-7 ranked", [scorer])
         finally:
+            release.set()
             scorer.send_signal(signal.SIGTERM)
             err = scorer.communicate(timeout=60)[1]
             token.undeclare()

@@ -391,6 +391,7 @@ class MemoryNode:
                            refused=self.refused, dropped=self.dropped, duplicates=self.duplicates,
                            reclaimed=self.reclaimed,
                            file=str(self.file) if self.file else None, saved_time=self.saved_time,
+                           unsaved=bool(self.file) and self.dirty,
                            feedback=dict(getattr(m, "feedback_counts", {})),
                            pinned=m.pinned() if isinstance(m, LocalNovelty) else 0)
 
