@@ -32,7 +32,7 @@ from ivm.netutil import free_port
 from ivm.web.state import PENDING, WebState
 from shared.overlay import check_map, compose
 from shared.wire import Event, MemoryState, Preview, Score
-from tests.conftest import IVM, clean_env, ivm, secure_config
+from tests.conftest import IVM, clean_env, ivm, secure_config, wait_for
 from tests.test_services import CUTS
 
 SHOT = Path(__file__).parent / "out" / "web.png"
@@ -286,10 +286,8 @@ class GateServer:
         self.thread = threading.Thread(target=lambda: asyncio.run(self.server.serve(sockets=[self.sock])),
                                        daemon=True)
         self.thread.start()
-        end = time.monotonic() + 60
-        while not self.server.started:
-            assert time.monotonic() < end and self.thread.is_alive(), "uvicorn did not start"
-            time.sleep(0.05)
+        wait_for(lambda: self.server.started or not self.thread.is_alive(), 60, "uvicorn to start")
+        assert self.server.started, "uvicorn's thread ended before it started"
 
     def login(self, user: str, password: str) -> tuple[int, bytes, dict]:
         req = urllib.request.Request(self.base + "/login", method="POST", headers={
@@ -461,9 +459,8 @@ def plain_web(tmp_path_factory, bikes):
         wait_line(up, "all running", "ivm up")
         base = f"http://127.0.0.1:{web_port}"
         client = Client(base)
-        end = time.monotonic() + 120
-        while time.monotonic() < end and '"writes":30' not in client("/api/state")[1].decode():
-            time.sleep(0.5)  # the memory's 30 frames, as the view polls them
+        wait_for(lambda: '"writes":30' in client("/api/state")[1].decode(), 120,
+                 "the memory's 30 frames in the view's state", [up])
         assert writes(client) == 30
         yield {"base": base, "client": client, "port": web_port}
     finally:
@@ -499,9 +496,31 @@ def open_page(browser, url: str, login: str | None = None, bypass_csp: bool = Tr
 
 
 def writes(client: Client, memory: str = "main", field: str = "writes") -> int:
+    return memory_state(client, memory)[field]
+
+
+def memory_state(client: Client, memory: str = "main") -> dict:
+    """The view's last polled state of ``memory`` (its ``polled``: the time of that poll, on this machine)."""
     status, body = client("/api/state")
     assert status == 200, body
-    return {m["name"]: m[field] for m in json.loads(body)["memories"]}[memory]
+    return {m["name"]: m for m in json.loads(body)["memories"]}[memory]
+
+
+def after_polls(client: Client, memory: str = "main", until=lambda m: True, seen: list | None = None) -> dict:
+    """The view's state of ``memory`` once the view has polled it twice since this call, and ``until`` holds of it:
+    the second poll's query went out after the first poll ended, so after this call, and shows whatever a request
+    answered before this call did to the memory.  Each state read meanwhile is appended to ``seen``."""
+    start, stamps, last = time.time(), set(), {}
+
+    def fresh() -> bool:
+        last.update(memory_state(client, memory))
+        if seen is not None:
+            seen.append(dict(last))
+        if last["polled"] > start:
+            stamps.add(last["polled"])
+        return len(stamps) >= 2 and until(last)
+    wait_for(fresh, 60, f"two polls of memory {memory}'s state by the view since {start:.2f}, as expected")
+    return last
 
 
 def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_resets(web, browser):
@@ -606,11 +625,9 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     page.wait_for_selector("#mem-main .confirm", state="visible", timeout=10_000)
     page.click("#mem-main .cancel-reset")
     assert page.is_hidden("#mem-main .confirm")
-    kept, seen, end = writes(olga), [], time.monotonic() + 30
-    while time.monotonic() < end and not (seen and seen[-1] > kept):
-        time.sleep(0.3)
-        seen.append(writes(olga))
-    assert min(seen) >= kept and seen[-1] > kept, (kept, seen)  # never fell back: not reset
+    kept, seen = writes(olga), []
+    after_polls(olga, until=lambda m: m["writes"] > kept, seen=seen)  # a reset sent on the click is in these polls
+    assert min(m["writes"] for m in seen) >= kept, (kept, seen)  # never fell back: not reset
     assert page.inner_text("#mem-main .answer").startswith("Memory main is reset")  # still the first one's answer
     page.fill("#mem-main .read", "2.5")
     page.click("#mem-main .rates")
@@ -670,11 +687,9 @@ def test_the_viewer_sees_no_controls_and_its_posts_are_refused(web, browser):
     status, body = olga("/api/memory/main/snapshot")
     assert status == 403 and "refused" in json.loads(body)["error"]
     # the memory went on writing, it was not reset: its writes never fell below what they were
-    seen, end = [], time.monotonic() + 15
-    while time.monotonic() < end and not (seen and seen[-1] > before):
-        time.sleep(0.3)
-        seen.append(writes(victor))
-    assert min(seen) >= before and seen[-1] > before, (before, seen)
+    seen: list[dict] = []
+    after_polls(victor, until=lambda m: m["writes"] > before, seen=seen)  # polled after every refusal above
+    assert min(m["writes"] for m in seen) >= before, (before, seen)
     assert writes(victor, field="write_rate") == 5.0
     out = page.evaluate("""fetch("/api/feedback", {method: "POST", headers: {"Content-Type": "application/json"},
         body: JSON.stringify({camera: "front", seq: 1, interesting: false})}).then(r => r.status)""")
@@ -684,25 +699,27 @@ def test_the_viewer_sees_no_controls_and_its_posts_are_refused(web, browser):
 
 
 ATTACK = """<!doctype html><title>a page of another site</title><link rel="icon" href="data:,">
-<form id="f" method="post" action="{target}/api/memory/main/reset" enctype="text/plain">
+<form id="f" method="post" action="{target}/api/memory/{memory}/reset" enctype="text/plain">
 <input name='{{"a":"' value='"}}'></form>
 <script>
-fetch("{target}/api/memory/main/rates", {{method: "POST", mode: "no-cors", headers: {{"Content-Type": "text/plain"}},
-      body: JSON.stringify({{write_rate: 0.001}})}}).finally(() => document.getElementById("f").submit());
+fetch("{target}/api/memory/{memory}/rates", {{method: "POST", mode: "no-cors",
+      headers: {{"Content-Type": "text/plain"}}, body: JSON.stringify({{write_rate: 0.001}})}})
+  .finally(() => document.getElementById("f").submit());
 </script>"""
 
 
-def attacker_site(tmp: Path, target: str) -> tuple[ThreadingHTTPServer, str]:
-    """Another site (attacker.example, resolved to loopback by the browser) whose page posts to ``target``."""
-    (tmp / "index.html").write_text(ATTACK.format(target=target))
+def attacker_site(tmp: Path, target: str, memory: str = "main") -> tuple[ThreadingHTTPServer, str]:
+    """Another site (attacker.example, resolved to loopback by the browser) whose page posts to ``target``: a
+    rates change and a reset of ``memory``."""
+    (tmp / "index.html").write_text(ATTACK.format(target=target, memory=memory))
     server = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(SimpleHTTPRequestHandler, directory=str(tmp)))
     threading.Thread(target=server.serve_forever, daemon=True).start()
     return server, f"http://attacker.example:{server.server_address[1]}/"
 
 
-def submitted(page, target: str) -> None:
+def submitted(page, target: str, memory: str = "main") -> None:
     """Wait for the attacker page's form to have gone to ``target`` (and been answered)."""
-    page.wait_for_url(f"{target}/api/memory/main/reset", timeout=30_000)
+    page.wait_for_url(f"{target}/api/memory/{memory}/reset", timeout=30_000)
 
 
 def test_on_a_high_density_screen_the_timeline_is_drawn_at_its_shown_size_times_the_pixel_ratio(plain_web, browser):
@@ -721,8 +738,14 @@ def test_on_a_high_density_screen_the_timeline_is_drawn_at_its_shown_size_times_
 
 def test_a_cross_site_post_and_dns_rebinding_are_refused_on_plain_loopback(plain_web, browser, tmp_path):
     """The plain local view (no TLS, no login) as users run it: another site's form POST and no-cors fetch,
-    and a page of evil.example resolved to 127.0.0.1, reach the port and are refused; the memory is unchanged."""
+    and a page of evil.example resolved to 127.0.0.1, reach the port and are refused; the memory (its 30 frames
+    played: nothing else changes it) is unchanged.  Its own page's requests, down the same route, pass first."""
     base, client = plain_web["base"], plain_web["client"]
+    rate = writes(client, field="read_rate") + 0.5  # this test's own change, whatever ran before it
+    status, body = client("/api/memory/main/rates", "POST", {"read_rate": rate})  # same origin: passes
+    assert status == 200 and json.loads(body)["read_rate"] == rate
+    before = after_polls(client, until=lambda m: m["read_rate"] == rate)
+    assert before["writes"] == 30
     server, url = attacker_site(tmp_path, base)
     try:
         page, _ = open_page(browser, url)
@@ -737,33 +760,38 @@ def test_a_cross_site_post_and_dns_rebinding_are_refused_on_plain_loopback(plain
     out = page.evaluate("""fetch("/api/memory/main/reset", {method: "POST", body: "{}"}).then(r => r.status)""")
     assert out == 403
     page.context.close()
-    assert writes(client) == 30 and writes(client, field="write_rate") == 5.0
-    # the same view stays usable from its own page: same-origin requests pass
-    status, body = client("/api/memory/main/rates", "POST", {"read_rate": 4.0})
-    assert status == 200 and json.loads(body)["read_rate"] == 4.0
     for headers, why in (({"Origin": "http://evil.example"}, "cross-site"), ({"Origin": ""}, "cross-site"),
                          ({"Host": "evil.example"}, "not a name")):
         status, body = client("/api/memory/main/reset", "POST", {}, headers=headers)
         assert status == 403 and why in json.loads(body)["error"], body
-    assert writes(client) == 30
+    after = after_polls(client)  # polled after every refusal above was answered
+    fields = ("writes", "cubes_in_use", "frames", "read_rate", "write_rate")
+    assert {f: after[f] for f in fields} == {f: before[f] for f in fields}
 
 
 def test_a_cross_site_post_to_the_secure_view_is_refused_even_logged_in(web, browser, tmp_path):
-    olga = web["olga"]
-    before, before_rates = writes(olga), writes(olga, field="write_rate")
-    assert before > 0
-    server, url = attacker_site(tmp_path, web["operator"])
+    """Another site's page, in a browser where olga is logged in, posts a rates change and a reset of the rear
+    memory: refused.  The rear camera's 40 frames are played, so nothing else changes that memory: a rates change
+    from the page's own origin, down the same route, changes it first (the positive control; the operator's reset
+    from the page is the page's test's), then the cross-site requests leave it exactly as it was, in a state the
+    view polled after they were answered."""
+    olga, fields = web["olga"], ("writes", "cubes_in_use", "frames", "read_rate", "write_rate")
+    after_polls(olga, "rear", until=lambda m: m["writes"] + m["dropped"] == 40)  # every frame taken: it rests
+    status, body = olga("/api/memory/rear/rates", "POST", {"read_rate": 4.0, "write_rate": 4.0})  # same origin
+    assert status == 200 and json.loads(body)["write_rate"] == 4.0, body
+    before = after_polls(olga, "rear", until=lambda m: m["write_rate"] == 4.0)
+    assert before["writes"] > 0 and before["cubes_in_use"] > 0  # a reset would show
+    server, url = attacker_site(tmp_path, web["operator"], memory="rear")
     try:
         page, _ = open_page(browser, web["operator"], login="olga")  # olga is logged in, in this browser
         page.goto(url)
-        submitted(page, web["operator"])
+        submitted(page, web["operator"], memory="rear")  # the fetch before it was answered too
         assert "cross-site request refused" in page.inner_text("body")
         page.context.close()
     finally:
         server.shutdown()
-    time.sleep(1.5)  # two polls of the memory's state by the view
-    assert writes(olga) >= before  # never reset
-    assert writes(olga, field="write_rate") == before_rates
+    after = after_polls(olga, "rear")
+    assert {f: after[f] for f in fields} == {f: before[f] for f in fields}  # neither reset nor its rates changed
     status, body = olga("/", headers={"Host": "evil.example"})
     assert status == 403 and "not a name" in json.loads(body)["error"]
     assert Client(web["operator"], web["ca"])("/api/state")[0] == 401  # no login: nothing
