@@ -401,7 +401,7 @@ def test_ros2_topic_in_scores_and_heat_maps_out(tmp_path, bikes):
                     enc = ("rgb8", "bgr8", "mono8")[i % 4]
                     img = f if enc == "rgb8" else f[..., ::-1] if enc == "bgr8" else f[..., 1]
                     pub.put(rmw.image_msg(img, stamp, "cam", enc), attachment=att)
-                time.sleep(0.125)
+                time.sleep(0.125)  # a camera's pace (8 Hz, as stamped), not a wait for anything
                 if i % 8 == 5 and bad:  # bad input among the good: refused in one line, the camera goes on
                     msgtype, payload, says = bad.pop(0)
                     (pub if msgtype == rmw.IMAGE else cpub).put(payload, attachment=att)
@@ -485,7 +485,7 @@ def test_ivm_run_on_a_live_ros2_topic(tmp_path, bikes):
                 sent.add(round(stamp, 3))
                 pub.put(rmw.image_msg(frames[i], stamp, "cam"),
                         attachment=rmw.Attachment(i + 1, int(stamp * 1e9), bytes(16)).encode())
-                time.sleep(0.1)
+                time.sleep(0.1)  # a camera's pace (10 Hz, as stamped), not a wait for anything
             run.send_signal(signal.SIGINT)
             out = run.communicate(timeout=60)[0]
         finally:
