@@ -18,8 +18,9 @@ run: setup
 up: setup
 	$(BIN)/ivm up --exit-when-done
 
+JOBS ?= 2  # test workers (pytest-xdist); tests in namespaces run in turn on one of them
 test: setup
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(JOBS) --dist loadgroup
 
 test-fast: setup  # the inner loop: the pure cores (tests marked slow left out); CI and `make test` run everything
 	$(BIN)/python -m pytest -m "not slow"

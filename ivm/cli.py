@@ -278,6 +278,10 @@ def cmd_bench_recall(args: argparse.Namespace) -> None:
     from .bench.recall import bench_recall, print_recall
     if min(args.gaps) < 1:
         raise ValueError(f"bench recall: --gaps must be >= 1, got {args.gaps}")
+    if args.feature_cache:
+        from . import featcache
+        from .bench import recall
+        recall.CACHE = featcache.FeatureCache(args.feature_cache)
     res = bench_recall(config_from(args), args.gaps, Path(args.ped2) if args.ped2 else None)
     print(json.dumps(res) if args.json else print_recall(res))
 
@@ -402,6 +406,8 @@ BENCH_COMMANDS = [
         arg("--gaps", type=int, nargs="+", default=[250, 1000],
             help="frames of other content before the scene returns (default 250 1000)"),
         arg("--ped2", help="a UCSD Ped2 root whose clips add other content (for long gaps)"),
+        arg("--feature-cache", metavar="DIR", help="a folder where each clip's features are kept once encoded and "
+            "read back by later runs (keyed by the encoder's fingerprint, settings and the frames' pixels)"),
         add_config_flags,
     )),
 ]

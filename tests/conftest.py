@@ -21,6 +21,13 @@ ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = Path("/usr/bin/chromium")
 DATA = Path(__file__).parent / "data"
 IVM = [sys.executable, "-m", "ivm"]  # the command line, as a process
+# the suite's workers (``make test``: pytest-xdist) share the cores: torch threads divided among them, here
+# and in the processes the tests start (threads that outnumber the cores spin: 20x slower, measured)
+WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+THREADS = max(1, (os.cpu_count() or 2) // WORKERS)
+if WORKERS > 1:
+    os.environ.setdefault("OMP_NUM_THREADS", str(THREADS))
+    torch.set_num_threads(THREADS)
 
 
 def clean_env(*prefixes: str, **extra: str) -> dict[str, str]:
@@ -54,16 +61,32 @@ def bikes() -> Path:
 @pytest.fixture(scope="session")
 def lite0():
     from services.encoder import build_encoder
-    torch.set_num_threads(2)
+    torch.set_num_threads(THREADS)
     return build_encoder("efficientnet-lite0")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def feature_cache(tmp_path_factory):
+    """One folder of encoded clips for the whole run, shared by its workers (``-n``): a clip the tests replay
+    (bikes.mp4, the recall cases' clips and views) is encoded once per run (``ivm/featcache.py``)."""
+    from ivm.bench import recall
+    from ivm.featcache import FeatureCache
+    base = tmp_path_factory.getbasetemp()
+    cache = FeatureCache((base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "features")
+    recall.CACHE = cache
+    yield cache
+    recall.CACHE = None
+
+
 @pytest.fixture(scope="session")
-def bikes_features(bikes, lite0) -> torch.Tensor:
+def bikes_features(bikes, lite0, feature_cache) -> torch.Tensor:
     """(250, 320, 10, 10) features of every frame of bikes.mp4 at 320x320."""
     from ivm.pipeline import encode_source
     from services.encoder import FrameSource
-    return torch.stack([x for _, _, x in encode_source(lite0, FrameSource(bikes, 320), 16)])
+    from services.encoder.extract import as_extractor
+    ex = as_extractor(lite0, 320)
+    return feature_cache.encoded(ex, [f for _, f in FrameSource(bikes, 320)], lambda: torch.stack(
+        [x for _, _, x in encode_source(ex, FrameSource(bikes, 320), 16)]))
 
 
 def same_to_rounding(a: torch.Tensor, b: torch.Tensor, rel: float = 1e-4) -> bool:
@@ -81,11 +104,13 @@ def run_ivm(*args: str) -> str:
     from ivm.cli import main
     buf = io.StringIO()
     stray = {k: os.environ.pop(k) for k in [k for k in os.environ if k.startswith("IVM_")]}  # as clean_env() does
+    threads = torch.get_num_threads()  # a benchmark sets its own: the next tests get the suite's back
     try:
         with contextlib.redirect_stdout(buf):
             rc = main(list(args))
     finally:
         os.environ.update(stray)
+        torch.set_num_threads(threads)
     assert rc == 0, buf.getvalue()
     return buf.getvalue()
 
@@ -145,15 +170,20 @@ def require(reason: str | None, what: str) -> None:
 def apt_install(package: str, present: Callable[[], bool]) -> None:
     """Install a Debian package where ``present()`` says it is missing (the test set-up of a fresh machine, as
     root); fails with apt's last words when it cannot."""
+    import fcntl
     if present():
         return
     if os.geteuid() != 0 or not shutil.which("apt-get"):
         pytest.fail(f"{package} is missing: install it (apt-get install {package})")
     env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    if subprocess.run(["apt-get", "install", "-y", package], env=env, capture_output=True).returncode:
-        subprocess.run(["apt-get", "update"], env=env, capture_output=True)
-        out = subprocess.run(["apt-get", "install", "-y", package], env=env, capture_output=True, text=True)
-        assert out.returncode == 0, f"apt-get install {package} failed: {out.stderr[-500:]}"
+    with open("/tmp/ivm-tests-apt.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # the suite's workers in turn: apt takes one at a time
+        if present():  # another worker installed it meanwhile
+            return
+        if subprocess.run(["apt-get", "install", "-y", package], env=env, capture_output=True).returncode:
+            subprocess.run(["apt-get", "update"], env=env, capture_output=True)
+            out = subprocess.run(["apt-get", "install", "-y", package], env=env, capture_output=True, text=True)
+            assert out.returncode == 0, f"apt-get install {package} failed: {out.stderr[-500:]}"
 
 
 @pytest.fixture(scope="session")
@@ -195,5 +225,8 @@ SLOW_FIXTURES = {"bikes_features", "lite0_local", "drive", "browser", "netns", "
 def pytest_collection_modifyitems(config, items) -> None:
     for item in items:
         module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
-        if module in SLOW_MODULES or SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+        fixtures = set(getattr(item, "fixturenames", ()))
+        if module in SLOW_MODULES or SLOW_FIXTURES & fixtures:
             item.add_marker(pytest.mark.slow)
+        if "netns" in fixtures:  # run in turn on one worker (``-n``): the namespaces' addresses are fixed
+            item.add_marker(pytest.mark.xdist_group("netns"))

@@ -30,7 +30,7 @@ from services.fleet.store import FleetStore
 from services.memory.errors import MemoryInputError
 from services.memory.local import LocalNovelty
 from shared.wire import FleetEvent, Score, UplinkEvent, decode
-from tests.conftest import clean_env, wait_for
+from tests.conftest import THREADS, clean_env, wait_for
 
 LIMIT = 60  # frames of bikes.mp4 in the drive (its scene cut at frame 30 included)
 SIZE = 160
@@ -161,7 +161,7 @@ def test_an_event_carries_a_bounded_picture_of_its_frame(bikes):
 def drive(bikes):
     """One real drive: bikes.mp4's first frames at 160 px, robot A, B alone and B with A's memory merged."""
     from ivm.bench.merge import merge_figures
-    torch.set_num_threads(2)
+    torch.set_num_threads(THREADS)
     return merge_figures(bikes, SIZE, limit=LIMIT)
 
 

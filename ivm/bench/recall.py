@@ -44,6 +44,7 @@ from services.scorer.aucop import auc_op
 from shared.config import IvmConfig
 
 from ..data import bundled_video
+from ..featcache import FeatureCache
 from .paste import pasted_case
 
 RECALL_EVERY = 10  # frames between two measures of the search's recall against exact
@@ -55,10 +56,15 @@ def _frames(name: str, size: int) -> list[np.ndarray]:
     return [f for _, f in FrameSource(bundled_video(name), size)]
 
 
+CACHE: FeatureCache | None = None  # where set (``--feature-cache``, the test suite), clips are encoded once
+
+
 def _encode(ex: Extractor, frames: list[np.ndarray], stream: str) -> torch.Tensor:
-    """(T, C, gh, gw) features of one clip, motion taken within it."""
-    ex.reset(stream)
-    return torch.cat([ex(frames[i:i + 8], [stream] * len(frames[i:i + 8])) for i in range(0, len(frames), 8)])
+    """(T, C, gh, gw) features of one clip, motion taken within it (read back from ``CACHE`` where it has them)."""
+    def encode() -> torch.Tensor:
+        ex.reset(stream)
+        return torch.cat([ex(frames[i:i + 8], [stream] * len(frames[i:i + 8])) for i in range(0, len(frames), 8)])
+    return encode() if CACHE is None else CACHE.encoded(ex, frames, encode)
 
 
 _CLIPS: weakref.WeakKeyDictionary[Extractor, dict[tuple[str, int], torch.Tensor]] = weakref.WeakKeyDictionary()
