@@ -18,7 +18,7 @@ run: setup
 up: setup
 	$(BIN)/ivm up --exit-when-done
 
-JOBS ?= 2  # test workers (pytest-xdist); tests in namespaces run in turn on one of them
+JOBS ?= 3  # test workers (pytest-xdist): tests wait on processes and links; those in namespaces run in turn on one
 test: setup
 	$(BIN)/python -m pytest -n $(JOBS) --dist loadgroup
 

@@ -222,11 +222,19 @@ SLOW_MODULES = {"test_boards", "test_cli", "test_fleet", "test_forged", "test_fo
 SLOW_FIXTURES = {"bikes_features", "lite0_local", "drive", "browser", "netns", "certs"}
 
 
+# the modules of the longest tests (CI's "slowest durations") first, each module's tests together (its fixtures
+# set up once a worker), so that no worker of ``make test`` is left running a long one alone at the end
+FIRST = ("test_fleet", "test_boards", "test_local", "test_cli", "test_security", "test_real", "test_web",
+         "test_services", "test_foxglove")
+
+
 def pytest_collection_modifyitems(config, items) -> None:
+    def module(it: pytest.Item) -> str:
+        return it.module.__name__.rsplit(".", 1)[-1] if it.module else ""
+    items.sort(key=lambda it: FIRST.index(module(it)) if module(it) in FIRST else len(FIRST))
     for item in items:
-        module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
         fixtures = set(getattr(item, "fixturenames", ()))
-        if module in SLOW_MODULES or SLOW_FIXTURES & fixtures:
+        if module(item) in SLOW_MODULES or SLOW_FIXTURES & fixtures:
             item.add_marker(pytest.mark.slow)
         if "netns" in fixtures:  # run in turn on one worker (``-n``): the namespaces' addresses are fixed
             item.add_marker(pytest.mark.xdist_group("netns"))

@@ -157,7 +157,7 @@ def test_an_event_carries_a_bounded_picture_of_its_frame(bikes):
 
 
 # ---------------------------------------------------------------------------- a peer's memory
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def drive(bikes):
     """One real drive: bikes.mp4's first frames at 160 px, robot A, B alone and B with A's memory merged."""
     from ivm.bench.merge import merge_figures

@@ -588,10 +588,13 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     st = {m["name"]: m for m in json.loads(olga("/api/state")[1])["memories"]}["main"]
     assert st["feedback"] == {"interesting": 1, "not_interesting": 1} and st["pinned"] > 0
     # and on a gallery tile: its event's frame, or one line saying it is no longer kept, in that tile
-    page.click(".gallery-item .fb-no")
+    # (the tile clicked, wherever a newer event moves it)
+    cam, seq = page.eval_on_selector(".gallery-item", "g => [g.dataset.camera, g.dataset.seq]")
+    clicked = f'.gallery-item[data-camera="{cam}"][data-seq="{seq}"]'
+    page.click(f"{clicked} .fb-no")
     page.wait_for_function("/^(Learned: memory main|Not taken: frame .* is not kept)/.test(document.querySelector("
-                           "'.gallery-item .answer').textContent)", timeout=30_000)
-    assert "ivm/" not in page.inner_text(".gallery-item .answer")
+                           f"'{clicked} .answer').textContent)", timeout=30_000)
+    assert "ivm/" not in page.inner_text(f"{clicked} .answer")
     # two cameras, two memories: the rear camera played its 40 frames into its own memory, each written or, on a
     # loaded machine, counted as dropped by a memory that fell behind (its queue is bounded)
     page.wait_for_function("document.querySelector('#cam-rear .cstate')?.textContent === 'ended' && "

@@ -50,7 +50,7 @@ Example::
     >>> import torch
     >>> from services.memory import VisualMemory
     >>> mem = VisualMemory(100, 8, 6, 6, seed=0)
-    >>> x = torch.rand(8, 6, 6)
+    >>> x = torch.rand(8, 6, 6, generator=torch.Generator().manual_seed(0))
     >>> first = mem.online_step(x)          # read, score, then write
     >>> again = mem.online_step(x)          # seen before: less interesting
     >>> again < first
