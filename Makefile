@@ -18,7 +18,7 @@ run: setup
 up: setup
 	$(BIN)/ivm up --exit-when-done
 
-JOBS ?= 3  # test workers (pytest-xdist): tests wait on processes and links; those in namespaces run in turn on one
+JOBS ?= 2  # test workers (pytest-xdist), one torch thread each (3 on 2 cores: 12:51 against 11:29); namespace tests in turn on one
 test: setup
 	$(BIN)/python -m pytest -n $(JOBS) --dist loadgroup
 
