@@ -90,3 +90,30 @@ def test_auto_searches_small_memories_exactly_and_large_ones_by_the_graph():
         assert "faiss" in str(e)
     else:
         raise AssertionError("an unknown search was accepted")
+
+
+def test_a_graph_churned_by_moves_is_built_anew_and_finds_the_exact_neighbours_again():
+    from services.memory.search import REBUILD_AFTER, GraphSearch, recall_against_exact
+    g = torch.Generator().manual_seed(0)
+    n, c = 2048, 32
+    unit = torch.nn.functional.normalize(torch.randn(n, c, generator=g), dim=1)
+    s = GraphSearch(n, c)
+    s.moved(unit, torch.arange(n))
+    s.maintain(unit, n, everything=True)
+    assert s.rebuilds == 0 and int(s.in_graph.sum()) == n
+    rounds = 0
+    while s.rebuilds == 0:  # cubes move (a write) and are re-indexed, as online writes do
+        rows = torch.randperm(n, generator=g)[:256]
+        unit[rows] = torch.nn.functional.normalize(torch.randn(256, c, generator=g), dim=1)
+        s.moved(unit, rows)
+        s.maintain(unit, n, everything=True)
+        rounds += 1
+    assert rounds * 256 >= REBUILD_AFTER * n  # not before the churn it waits for
+    assert int(s.in_graph.sum()) == n and not bool(s.fresh.any()) and s.removed == 0
+    assert torch.equal(s.indexed, unit)  # every cube indexed as it is now
+    keys = torch.nn.functional.normalize(torch.randn(64, c, generator=g), dim=1)
+    new = GraphSearch(n, c)  # a graph built once over the same cubes: what the rebuilt one must match
+    new.moved(unit, torch.arange(n))
+    new.maintain(unit, n, everything=True)
+    got, want = recall_against_exact(s, unit, n, keys, 16), recall_against_exact(new, unit, n, keys, 16)
+    assert got >= want >= 0.95, (got, want)

@@ -43,6 +43,7 @@ TOP_GROUP = 32  # columns per group of ``top_rows``
 REUSE = 0.97  # a key this like one of its stream's last read reuses that key's best cubes (bench/README.md)
 REUSE_AGE = 8  # reads a list is handed on before the graph is asked again
 RECENT_STREAMS = 32  # streams whose last read is kept
+REBUILD_AFTER = 4.0  # the graph built anew once the cubes removed from it (to be re-added) reach 4x its size
 NARROW_EF, NARROW_KEYS = 16, 128  # a consolidation's search for a few cubes' nearest others
 GRAPH_MIN = 4096  # memories of fewer cubes search exactly: there brute force is as fast (bench/README.md)
 
@@ -188,6 +189,8 @@ class GraphSearch:
         self.in_graph = torch.zeros(self.n, dtype=torch.bool)
         self.fresh = torch.zeros(self.n, dtype=torch.bool)  # not in the graph as it is now: searched brute force
         self.reindexed = 0  # cubes (re-)added to the graph since it was built
+        self.removed = 0  # cubes removed from the graph (to be re-added) since it was last built whole
+        self.rebuilds = 0
         self.changed = torch.zeros(self.n, dtype=torch.long)  # the write at which each cube was last indexed
         self.epoch = 0  # writes seen
         self.recent: dict[str, dict] = {}  # per stream, its last read's keys and their best cubes
@@ -223,14 +226,30 @@ class GraphSearch:
             return
         take = fresh if everything else fresh[:max(self.reindex, len(fresh) - self.fresh_max)]
         old = take[self.in_graph[take]]
+        if len(old) and self.removed + len(old) > REBUILD_AFTER * max(int(self.in_graph[:used].sum()), 1):
+            self._rebuild(unit, used)
+            return
         if len(old):
             self.graph.remove(old.numpy().astype(np.uint64))
+            self.removed += len(old)
         u = unit[take].cpu()
         # one thread: the same graph on every run
         self.graph.add(take.numpy().astype(np.uint64), np.ascontiguousarray(u.numpy()), threads=1)
         self.indexed[take], self.in_graph[take], self.fresh[take] = u, True, False
         self.changed[take] = self.epoch
         self.reindexed += len(take)
+
+    def _rebuild(self, unit: torch.Tensor, used: int) -> None:
+        """The graph built anew over every cube in use as it is now: a graph churned by removes and adds finds
+        less of the true nearest (bench/README.md: recall 0.94 against exact after 6000 frames without this)."""
+        self.changed[self.fresh[:used].nonzero().squeeze(1)] = self.epoch  # contents new to the graph (``top``)
+        self.graph = self._new_graph()
+        u = unit[:used].cpu()
+        self.graph.add(np.arange(used, dtype=np.uint64), np.ascontiguousarray(u.numpy()), threads=1)
+        self.indexed[:used], self.in_graph[:used], self.fresh[:used] = u, True, False
+        self.in_graph[used:], self.fresh[used:] = False, False
+        self.removed = 0
+        self.rebuilds += 1
 
     # ------------------------------------------------------------------ the search
     def top(self, unit: torch.Tensor, used: int, u: torch.Tensor, k: int,
@@ -306,7 +325,8 @@ class GraphSearch:
 
     def stats(self) -> dict:
         return {"search": self.name, "indexed": int(self.in_graph.sum()), "fresh": int(self.fresh.sum()),
-                "reindexed": self.reindexed, "ef": self.ef, "asked": self.asked, "pooled": self.pooled}
+                "reindexed": self.reindexed, "rebuilds": self.rebuilds, "ef": self.ef, "asked": self.asked,
+                "pooled": self.pooled}
 
 
 def recall_against_exact(search: ExactSearch | GraphSearch, unit: torch.Tensor, used: int, u: torch.Tensor,
