@@ -222,16 +222,9 @@ SLOW_MODULES = {"test_boards", "test_cli", "test_fleet", "test_forged", "test_fo
 SLOW_FIXTURES = {"bikes_features", "lite0_local", "drive", "browser", "netns", "certs"}
 
 
-# the modules of the longest tests (CI's "slowest durations") first, each module's tests together (its fixtures
-# set up once a worker), so that no worker of ``make test`` is left running a long one alone at the end
-FIRST = ("test_fleet", "test_boards", "test_local", "test_cli", "test_security", "test_real", "test_web",
-         "test_services", "test_foxglove")
-
-
 def pytest_collection_modifyitems(config, items) -> None:
     def module(it: pytest.Item) -> str:
         return it.module.__name__.rsplit(".", 1)[-1] if it.module else ""
-    items.sort(key=lambda it: FIRST.index(module(it)) if module(it) in FIRST else len(FIRST))
     for item in items:
         fixtures = set(getattr(item, "fixturenames", ()))
         if module(item) in SLOW_MODULES or SLOW_FIXTURES & fixtures:
