@@ -81,12 +81,12 @@ def feature_cache(tmp_path_factory):
 @pytest.fixture(scope="session")
 def bikes_features(bikes, lite0, feature_cache) -> torch.Tensor:
     """(250, 320, 10, 10) features of every frame of bikes.mp4 at 320x320."""
-    from ivm.pipeline import encode_source
     from services.encoder import FrameSource
     from services.encoder.extract import as_extractor
     ex = as_extractor(lite0, 320)
-    return feature_cache.encoded(ex, [f for _, f in FrameSource(bikes, 320)], lambda: torch.stack(
-        [x for _, _, x in encode_source(ex, FrameSource(bikes, 320), 16)]))
+    frames = [f for _, f in FrameSource(bikes, 320)]  # decoded once: the cache's key and, on a miss, the encoding
+    return feature_cache.encoded(ex, frames, lambda: torch.cat([ex(frames[i:i + 16])
+                                                                for i in range(0, len(frames), 16)]))
 
 
 def same_to_rounding(a: torch.Tensor, b: torch.Tensor, rel: float = 1e-4) -> bool:
