@@ -1,6 +1,8 @@
 """The memory's candidate search (services/memory/search.py): the graph finds what brute force finds, on real
 features, and a memory restored from disk answers as before.  The exact search is the reference throughout."""
 
+import copy
+
 import numpy as np
 import torch
 
@@ -92,28 +94,48 @@ def test_auto_searches_small_memories_exactly_and_large_ones_by_the_graph():
         raise AssertionError("an unknown search was accepted")
 
 
-def test_a_graph_churned_by_moves_is_built_anew_and_finds_the_exact_neighbours_again():
-    from services.memory.search import REBUILD_AFTER, GraphSearch, recall_against_exact
-    g = torch.Generator().manual_seed(0)
-    n, c = 2048, 32
-    unit = torch.nn.functional.normalize(torch.randn(n, c, generator=g), dim=1)
-    s = GraphSearch(n, c)
-    s.moved(unit, torch.arange(n))
-    s.maintain(unit, n, everything=True)
-    assert s.rebuilds == 0 and int(s.in_graph.sum()) == n
+def _churn(s, unit: torch.Tensor, g: torch.Generator, until, each: int = 256) -> int:
+    """Writes that move ``each`` random cubes (re-indexed as online writes do) until ``until(s)``; how many."""
+    n, c = unit.shape
     rounds = 0
-    while s.rebuilds == 0:  # cubes move (a write) and are re-indexed, as online writes do
-        rows = torch.randperm(n, generator=g)[:256]
-        unit[rows] = torch.nn.functional.normalize(torch.randn(256, c, generator=g), dim=1)
+    while not until(s):
+        rows = torch.randperm(n, generator=g)[:each]
+        unit[rows] = torch.nn.functional.normalize(torch.randn(each, c, generator=g), dim=1)
         s.moved(unit, rows)
-        s.maintain(unit, n, everything=True)
+        s.maintain(unit, n)
         rounds += 1
-    assert rounds * 256 >= REBUILD_AFTER * n  # not before the churn it waits for
-    assert int(s.in_graph.sum()) == n and not bool(s.fresh.any()) and s.removed == 0
-    assert torch.equal(s.indexed, unit)  # every cube indexed as it is now
-    keys = torch.nn.functional.normalize(torch.randn(64, c, generator=g), dim=1)
-    new = GraphSearch(n, c)  # a graph built once over the same cubes: what the rebuilt one must match
-    new.moved(unit, torch.arange(n))
-    new.maintain(unit, n, everything=True)
-    got, want = recall_against_exact(s, unit, n, keys, 16), recall_against_exact(new, unit, n, keys, 16)
-    assert got >= want >= 0.95, (got, want)
+    return rounds
+
+
+def test_a_graph_churned_by_moves_is_built_anew_on_its_own_thread_and_finds_the_exact_neighbours_again():
+    from services.memory.search import REBUILD_AFTER, REBUILD_SWAP, GraphSearch, recall_against_exact
+    n, c = 2048, 32
+    runs = []
+    for run in range(3):  # the swap comes at a fixed write, so the first two runs end with the same graph
+        g = torch.Generator().manual_seed(0)
+        unit = torch.nn.functional.normalize(torch.randn(n, c, generator=g), dim=1)
+        s = GraphSearch(n, c)
+        s.moved(unit, torch.arange(n))
+        s.maintain(unit, n, everything=True)
+        assert s.rebuilds == 0 and int(s.in_graph.sum()) == n
+        rounds = _churn(s, unit, g, lambda s: s.next is not None)
+        assert rounds * 256 >= REBUILD_AFTER * n  # not before the churn it waits for
+        started = s.epoch
+        assert s.rebuilds == 0 and s.stats()["rebuilding"]  # the old graph serves while the new one is built
+        if run == 2:  # a copy taken meanwhile goes on with its own new graph, re-indexed on the caller's thread
+            s, first = copy.deepcopy(s), s
+            first.clear()  # and the first one's thread ends
+            assert first.next is None and not first.stats()["rebuilding"]
+        _churn(s, unit, g, lambda s: s.rebuilds == 1, each=4)  # a write moves ~30 of 16384 cubes online
+        assert s.epoch == started + REBUILD_SWAP and s.next is None and s.removed <= s.reindex
+        s.maintain(unit, n, everything=True)
+        assert int(s.in_graph.sum()) == n and not bool(s.fresh.any())
+        assert torch.equal(s.indexed, unit)  # every cube indexed as it is now
+        keys = torch.nn.functional.normalize(torch.randn(64, c, generator=g), dim=1)
+        runs.append(s.top(unit, n, keys, 16))
+        new = GraphSearch(n, c)  # a graph built once over the same cubes: what the rebuilt one must match
+        new.moved(unit, torch.arange(n))
+        new.maintain(unit, n, everything=True)
+        got, want = recall_against_exact(s, unit, n, keys, 16), recall_against_exact(new, unit, n, keys, 16)
+        assert got >= want - 0.01 and want >= 0.95, (got, want)  # as good, less what moved while it was built
+    assert all(torch.equal(a, b) for a, b in zip(runs[0], runs[1], strict=True))

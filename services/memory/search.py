@@ -35,6 +35,8 @@ Example::
 from __future__ import annotations
 
 import copy
+import queue
+import threading
 
 import numpy as np
 import torch
@@ -44,6 +46,10 @@ REUSE = 0.97  # a key this like one of its stream's last read reuses that key's 
 REUSE_AGE = 8  # reads a list is handed on before the graph is asked again
 RECENT_STREAMS = 32  # streams whose last read is kept
 REBUILD_AFTER = 4.0  # the graph built anew once the cubes removed from it (to be re-added) reach 4x its size
+# writes after a rebuild starts (on its own thread) at which its graph is swapped in, waited for if unfinished: a
+# fixed point, so that the same writes give the same graphs and the same readings on every run; 128 writes take
+# longer than building 16384 cubes (2.5 s on this VM, one thread) at 30 frames a second
+REBUILD_SWAP = 128
 NARROW_EF, NARROW_KEYS = 16, 128  # a consolidation's search for a few cubes' nearest others
 GRAPH_MIN = 4096  # memories of fewer cubes search exactly: there brute force is as fast (bench/README.md)
 
@@ -184,6 +190,8 @@ class GraphSearch:
                      expansion_add=self.expansion_add, expansion_search=self.ef)
 
     def clear(self) -> None:
+        if getattr(self, "next", None) is not None:
+            self._stop_rebuild()
         self.graph = self._new_graph()
         self.indexed = torch.zeros(self.n, self.c)  # each cube's unit vector as the graph holds it
         self.in_graph = torch.zeros(self.n, dtype=torch.bool)
@@ -191,6 +199,7 @@ class GraphSearch:
         self.reindexed = 0  # cubes (re-)added to the graph since it was built
         self.removed = 0  # cubes removed from the graph (to be re-added) since it was last built whole
         self.rebuilds = 0
+        self.next: dict | None = None  # a graph being built anew on its own thread (``_start_rebuild``)
         self.changed = torch.zeros(self.n, dtype=torch.long)  # the write at which each cube was last indexed
         self.epoch = 0  # writes seen
         self.recent: dict[str, dict] = {}  # per stream, its last read's keys and their best cubes
@@ -200,11 +209,18 @@ class GraphSearch:
         other = copy.copy(self)
         other.indexed, other.in_graph, other.fresh = self.indexed.clone(), self.in_graph.clone(), self.fresh.clone()
         other.changed, other.recent = self.changed.clone(), copy.deepcopy(self.recent)
-        other.graph = self._new_graph()
-        if len(self.graph):
-            other.graph = type(self.graph).restore(self.graph.save())
-            other.graph.expansion_search = self.ef
+        other.graph = self._copied(self.graph)
+        if self.next is not None:  # the copy's new graph takes its re-indexing at once, on the caller's thread
+            other.next = {"epoch": self.next["epoch"], "graph": self._copied(self._drained()), "thread": None,
+                          "error": None}
         return other
+
+    def _copied(self, graph):
+        if not len(graph):
+            return self._new_graph()
+        out = type(graph).restore(graph.save())
+        out.expansion_search = self.ef
+        return out
 
     # ------------------------------------------------------------------ keeping up with the cubes
     def moved(self, unit: torch.Tensor, rows: torch.Tensor) -> None:
@@ -221,33 +237,83 @@ class GraphSearch:
         """Re-index up to ``reindex`` fresh cubes, more while over ``fresh_max`` (called after each write);
         ``everything``: all of them, on every core (a memory restored or searched anew)."""
         self.epoch += 1
+        if self.next is not None and (everything or self.epoch >= self.next["epoch"] + REBUILD_SWAP):
+            self._swap()
         fresh = self.fresh[:used].nonzero().squeeze(1)
         if not len(fresh):
             return
         take = fresh if everything else fresh[:max(self.reindex, len(fresh) - self.fresh_max)]
         old = take[self.in_graph[take]]
-        if len(old) and self.removed + len(old) > REBUILD_AFTER * max(int(self.in_graph[:used].sum()), 1):
-            self._rebuild(unit, used)
-            return
-        if len(old):
-            self.graph.remove(old.numpy().astype(np.uint64))
-            self.removed += len(old)
+        if (len(old) and self.next is None
+                and self.removed + len(old) > REBUILD_AFTER * max(int(self.in_graph[:used].sum()), 1)):
+            self._start_rebuild(used)
         u = unit[take].cpu()
-        # one thread: the same graph on every run
-        self.graph.add(take.numpy().astype(np.uint64), np.ascontiguousarray(u.numpy()), threads=1)
+        op = (old.numpy().astype(np.uint64), take.numpy().astype(np.uint64), np.ascontiguousarray(u.numpy()))
+        _reindex(self.graph, *op)
+        self.removed += len(old)
+        if self.next is not None:  # the graph being built anew takes the same re-indexing, in the same order
+            if self.next["thread"] is None:
+                _reindex(self.next["graph"], *op)
+            else:
+                self.next["ops"].put(op)
         self.indexed[take], self.in_graph[take], self.fresh[take] = u, True, False
         self.changed[take] = self.epoch
         self.reindexed += len(take)
 
-    def _rebuild(self, unit: torch.Tensor, used: int) -> None:
-        """The graph built anew over every cube in use as it is now: a graph churned by removes and adds finds
-        less of the true nearest (bench/README.md: recall 0.94 against exact after 6000 frames without this)."""
-        self.changed[self.fresh[:used].nonzero().squeeze(1)] = self.epoch  # contents new to the graph (``top``)
-        self.graph = self._new_graph()
-        u = unit[:used].cpu()
-        self.graph.add(np.arange(used, dtype=np.uint64), np.ascontiguousarray(u.numpy()), threads=1)
-        self.indexed[:used], self.in_graph[:used], self.fresh[:used] = u, True, False
-        self.in_graph[used:], self.fresh[used:] = False, False
+    def _start_rebuild(self, used: int) -> None:
+        """Build a graph anew on its own thread while this one goes on serving: a graph churned by removes and adds
+        finds less of the true nearest (bench/README.md: recall 0.94 against exact after 6000 frames without this),
+        and building 16384 cubes takes ~2.5 s, which a frame's step must not wait for (usearch releases the GIL
+        while it adds).  It holds what the serving graph holds (the indexed copies), then takes the re-indexing
+        the serving graph takes in the meantime, in order: at the swap both hold the same cubes, nothing is left
+        to catch up on the serving thread, and the same writes give the same graph whatever the threads' pace."""
+        rows = self.in_graph[:used].nonzero().squeeze(1)
+        ids, vectors = rows.numpy().astype(np.uint64), np.ascontiguousarray(self.indexed[rows].numpy())
+        nxt: dict = {"epoch": self.epoch, "graph": self._new_graph(), "ops": queue.Queue(), "error": None,
+                     "built": threading.Event()}
+
+        def build() -> None:
+            try:
+                nxt["graph"].add(ids, vectors, threads=1)  # one thread: the same graph on every run
+            except Exception as e:  # noqa: BLE001 -- raised on the serving thread when the graph is asked for
+                nxt["error"] = e
+            nxt["built"].set()
+            while True:
+                op = nxt["ops"].get()
+                try:
+                    if op is None:
+                        return
+                    if nxt["error"] is None:
+                        _reindex(nxt["graph"], *op)
+                except Exception as e:  # noqa: BLE001 -- as above
+                    nxt["error"] = e
+                finally:
+                    nxt["ops"].task_done()
+
+        nxt["thread"] = threading.Thread(target=build, name="ivm-graph-rebuild", daemon=True)
+        nxt["thread"].start()
+        self.next = nxt
+
+    def _drained(self):
+        """The graph being built anew, once built and holding every re-indexing sent to it (waited for)."""
+        nxt = self.next
+        if nxt["thread"] is not None:
+            nxt["built"].wait()
+            nxt["ops"].join()
+        if nxt["error"] is not None:
+            raise nxt["error"]
+        return nxt["graph"]
+
+    def _stop_rebuild(self) -> None:
+        if self.next is not None and self.next["thread"] is not None:
+            self.next["ops"].put(None)
+            self.next["thread"].join()
+        self.next = None
+
+    def _swap(self) -> None:
+        """The graph built anew serves from now on (it holds what the old one held: the indexed copies stand)."""
+        self.graph = self._drained()
+        self._stop_rebuild()
         self.removed = 0
         self.rebuilds += 1
 
@@ -325,8 +391,17 @@ class GraphSearch:
 
     def stats(self) -> dict:
         return {"search": self.name, "indexed": int(self.in_graph.sum()), "fresh": int(self.fresh.sum()),
-                "reindexed": self.reindexed, "rebuilds": self.rebuilds, "ef": self.ef, "asked": self.asked,
+                "reindexed": self.reindexed, "rebuilds": self.rebuilds, "rebuilding": self.next is not None,
+                "ef": self.ef, "asked": self.asked,
                 "pooled": self.pooled}
+
+
+def _reindex(graph, remove: np.ndarray, ids: np.ndarray, vectors: np.ndarray) -> None:
+    """Cubes ``remove`` out of an HNSW graph, then cubes ``ids`` (re-)added as ``vectors`` (one thread: the same
+    graph on every run)."""
+    if len(remove):
+        graph.remove(remove)
+    graph.add(ids, vectors, threads=1)
 
 
 def recall_against_exact(search: ExactSearch | GraphSearch, unit: torch.Tensor, used: int, u: torch.Tensor,
