@@ -74,8 +74,9 @@ def feature_cache(tmp_path_factory):
     base = tmp_path_factory.getbasetemp()
     cache = FeatureCache((base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "features")
     recall.CACHE = cache
+    every, recall.RECALL_EVERY = recall.RECALL_EVERY, 0  # the search's recall is the bench's figure: test_search's
     yield cache
-    recall.CACHE = None
+    recall.CACHE, recall.RECALL_EVERY = None, every
 
 
 @pytest.fixture(scope="session")

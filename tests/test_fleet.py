@@ -856,9 +856,17 @@ class Probes:
         return Live(self.net.run_in(ns, cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                                     text=True), f"{identity} at {where}: {args[0]} {args[1]}")
 
-    def refused(self, where: str, identity: str, *args: str) -> None:
-        got = self.once(where, identity, *args)
-        assert got.get("refused"), f"{identity} at {where}: {args} was not refused: {got}"
+    def each(self, asked: dict[str, list[str]], *args: str) -> list[tuple[str, str, dict]]:
+        """``once`` for every identity at every router of ``asked``: one process a router, its probes at once."""
+        out = []
+        for where, who in asked.items():
+            got = self.once(where, "-", "batch", json.dumps([[identity, *args] for identity in who]))["results"]
+            out += [(where, identity, r) for identity, r in zip(who, got, strict=True)]
+        return out
+
+    def all_refused(self, asked: dict[str, list[str]], *args: str) -> None:
+        for where, identity, got in self.each(asked, *args):
+            assert got.get("refused"), f"{identity} at {where}: {args} was not refused: {got}"
 
 
 def _secure_fleet_files(net: Boards, out: Path, clip: Path) -> tuple[Path, list[Path]]:
@@ -937,9 +945,7 @@ def _refuses_b_events(probes: Probes, store: Path) -> None:
     """B's events: the positive control is B's uplink's own, stored above; A's certificates may send none."""
     before = (store / "rover2" / "events.jsonl").read_bytes()
     assert before.count(b"\n") >= 2
-    for where, who in A_AT.items():
-        for identity in who:
-            probes.refused(where, identity, "uplink", "ivm/rover2/uplink/event", "rover2", str(10**15))
+    probes.all_refused(A_AT, "uplink", "ivm/rover2/uplink/event", "rover2", str(10**15))
     assert (store / "rover2" / "events.jsonl").read_bytes() == before  # nothing stored, nothing numbered
 
 
@@ -976,10 +982,8 @@ def _refuses_b_features_and_scores(probes: Probes) -> None:
     for s in theirs:
         s.sync()
         assert not s.heard("sample"), f"{s.what} heard {s.heard('sample')}"
-    for where, who in A_AT.items():  # A's certificates publishing under B's keys
-        for identity in who:
-            for key in keys.values():
-                probes.once(where, identity, "put", key, HOSTILE)
+    for key in keys.values():  # A's certificates publishing under B's keys
+        assert all(got.get("done") for _, _, got in probes.each(A_AT, "put", key, HOSTILE))
     _publish_until_heard(probes, own, keys, "b-own-2")  # after every hostile put, on each link
     for s in own:
         assert set(_probed(s)) == {"b-own-1", "b-own-2"}, s.heard("sample")
@@ -1026,10 +1030,8 @@ def _refuses_resetting_b(probes: Probes, store: Path) -> None:
     state = _state(probes)
     assert state["writes"] > 0 and state["frames"] >= 40
     events = (store / "rover2" / "events.jsonl").read_bytes()
-    for where, who in A_AT.items():
-        for identity in who:
-            for memory in ("main", "probe"):
-                probes.refused(where, identity, "get", f"ivm/rover2/memory/{memory}/reset")
+    for memory in ("main", "probe"):
+        probes.all_refused(A_AT, "get", f"ivm/rover2/memory/{memory}/reset")
     own.sync()
     assert len(own.heard("query")) == 2
     assert _state(probes) == state

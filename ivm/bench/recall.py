@@ -47,7 +47,7 @@ from ..data import bundled_video
 from ..featcache import FeatureCache
 from .paste import pasted_case
 
-RECALL_EVERY = 10  # frames between two measures of the search's recall against exact
+RECALL_EVERY = 10  # frames between two measures of the search's recall against exact (0: not measured)
 
 CUTS = (30, 187, 242)  # bikes.mp4's scene cuts
 
@@ -95,7 +95,7 @@ def _run(cfg: IvmConfig, seq: torch.Tensor) -> dict:
     ranker = StreamRanker.from_config(cfg)
     scores, flags, recalls, spent = [], [], [], 0.0
     for t, x in enumerate(seq):
-        if t % RECALL_EVERY == 0:
+        if RECALL_EVERY and t % RECALL_EVERY == 0:
             recalls += _search_recall(mem, x)  # before the step, untimed: what the search found, against exact
         t0 = time.perf_counter()
         score = step_frames(mem, x, "step", cfg.cube_reduce, ["case"]).scores[0]  # read, score, then write
