@@ -158,8 +158,9 @@ class MemoryService:
     (``on_features``, ``on_query``; a query's route is ``routes.route_query``'s)."""
 
     def __init__(self, deploy: DeployConfig, nodes: list[MemoryNode], session: zenoh.Session, keys: Keys,
-                 stop: StopFlag) -> None:
+                 stop: StopFlag, ident: str = "") -> None:
         self.deploy, self.session, self.keys, self.stop = deploy, session, keys, stop
+        self.ident = ident or instance_id(SERVICE)  # its liveliness token's id, declared once it serves
         self.workers = {n.name: MemoryWorker(n, session, keys, stop) for n in nodes}
         self.configured = [m.name for m in deploy.memories]
 
@@ -258,6 +259,8 @@ class MemoryService:
             w.start()
         sub = self.session.declare_subscriber(keys.features("*"), self.on_features)
         qbl = self.session.declare_queryable(f"{keys.root}/memory/**", self.on_query)
+        # alive once it answers: a client that sees the token (a restart watched for) may query the state at once
+        token = self.session.liveliness().declare_token(keys.alive(SERVICE, self.ident))
         log(SERVICE, f"serving {', '.join(self.workers)} on {keys.root}/memory/<name>/<op>, stepping "
                      f"{keys.features()}")
         sec = self.deploy.security
@@ -270,6 +273,7 @@ class MemoryService:
                 pass
         finally:
             log(SERVICE, "stopping: finishing queued work and saving")
+            token.undeclare()
             sub.undeclare()
             qbl.undeclare()
             for w in self.workers.values():
@@ -304,6 +308,6 @@ def main(deploy: DeployConfig, names: list[str] | None = None, stop: StopFlag | 
     for n in nodes:
         n.encoder_fingerprint = encoder_fingerprint
     ident = instance_id(SERVICE, "-".join(n.name for n in nodes))
-    with service_session(deploy, SERVICE, ident, stop) as (session, keys):
-        MemoryService(deploy, nodes, session, keys, stop).run()
+    with service_session(deploy, SERVICE, [], stop) as (session, keys):  # its token declared by ``run``
+        MemoryService(deploy, nodes, session, keys, stop, ident).run()
     time.sleep(0.05)
