@@ -161,16 +161,28 @@ def test_vgg16_is_the_papers_pool5_and_needs_weights(tmp_path):
         build_encoder("vgg16", weights=bad)
 
 
-def _worst_gap(feats: torch.Tensor, dtype: torch.dtype) -> tuple[float, float]:
+def _oracle(feats: torch.Tensor) -> tuple[list[float], dict[int, torch.Tensor]]:
+    """The plain equations in float64 over the frames: each step's score, and the readings every 25th frame."""
+    plain = PlainMemory(VisualMemory(100, 320, 10, 10, seed=0, dtype=torch.float64).state)
+    scores, readings = [], {}
+    for t, x in enumerate(feats):
+        if t % 25 == 0:
+            readings[t] = plain.read(x.double()).features
+        scores.append(plain.online_step(x.double()))
+    return scores, readings
+
+
+def _worst_gap(feats: torch.Tensor, dtype: torch.dtype, oracle) -> tuple[float, float]:
+    """The fast memory in ``dtype`` against the oracle (which starts from the same seeded state, in float64: a
+    float32 memory's start is that state rounded, 1.3e-7 apart)."""
     mem = VisualMemory(100, 320, 10, 10, seed=0, dtype=dtype)
-    plain = PlainMemory(mem.state.double())  # the oracle: the plain equations in float64
+    scores, readings = oracle
     worst_s, worst_f = 0.0, 0.0
     for t, x in enumerate(feats):
-        if t % 25 == 0:  # readings, compared relative to their size
-            a, b = mem.read(x.to(dtype)).features.double(), plain.read(x.double()).features
+        if t in readings:  # readings, compared relative to their size
+            a, b = mem.read(x.to(dtype)).features.double(), readings[t]
             worst_f = max(worst_f, float((a - b).norm() / b.norm()))
-        sf, sp = mem.online_step(x.to(dtype)), plain.online_step(x.double())
-        worst_s = max(worst_s, abs(sf - sp))
+        worst_s = max(worst_s, abs(mem.online_step(x.to(dtype)) - scores[t]))
     return worst_s, worst_f
 
 
@@ -183,10 +195,11 @@ def test_online_steps_on_real_features_match_the_oracle(bikes_features):
     # 250 steps: the clip's first half (a cut at 30) twice, so that scenes come back (D near 1, where the tangent
     # amplifies rounding most)
     feats = torch.cat([bikes_features[:125], bikes_features[:125]])
-    worst_s, worst_f = _worst_gap(feats, torch.float64)
+    oracle = _oracle(feats)  # once: the plain equations are the slow side
+    worst_s, worst_f = _worst_gap(feats, torch.float64, oracle)
     assert worst_s < 1e-5, worst_s
     assert worst_f < 1e-4, worst_f
-    worst_s32, worst_f32 = _worst_gap(feats, torch.float32)
+    worst_s32, worst_f32 = _worst_gap(feats, torch.float32, oracle)
     assert worst_s32 < 2e-4 and worst_f32 < 1e-3, (worst_s32, worst_f32)
 
 

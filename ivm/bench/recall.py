@@ -59,12 +59,41 @@ def _frames(name: str, size: int) -> list[np.ndarray]:
 CACHE: FeatureCache | None = None  # where set (``--feature-cache``, the test suite), clips are encoded once
 
 
-def _encode(ex: Extractor, frames: list[np.ndarray], stream: str) -> torch.Tensor:
-    """(T, C, gh, gw) features of one clip, motion taken within it (read back from ``CACHE`` where it has them)."""
+def _encode(ex: Extractor, frames: list[np.ndarray], stream: str,
+            like: tuple[list[np.ndarray], torch.Tensor] | None = None) -> torch.Tensor:
+    """(T, C, gh, gw) features of one clip, motion taken within it (read back from ``CACHE`` where it has them).
+    ``like``: the frames and features of a clip that these frames edit in places (an object pasted in): only the
+    frames that differ, and the frame after each, are encoded, each run of them after the motion cue has seen the
+    frame before it (a frame's features depend on it and the one before: the cue keeps only the previous frame)."""
+    def run(part: list[np.ndarray]) -> torch.Tensor:
+        return torch.cat([ex(part[i:i + 8], [stream] * len(part[i:i + 8])) for i in range(0, len(part), 8)])
+
     def encode() -> torch.Tensor:
         ex.reset(stream)
-        return torch.cat([ex(frames[i:i + 8], [stream] * len(frames[i:i + 8])) for i in range(0, len(frames), 8)])
+        if like is None:
+            return run(frames)
+        base, feats = like
+        edited = [t for t in range(len(frames)) if not np.array_equal(frames[t], base[t])]
+        need = sorted({t for e in edited for t in (e, e + 1) if t < len(frames)})
+        out = feats.clone()
+        for a, b in _runs(need):
+            ex.reset(stream)
+            if ex.motion and a > 0:
+                ex.cue(stream)(frames[a - 1])
+            out[a:b + 1] = run(frames[a:b + 1])
+        return out
     return encode() if CACHE is None else CACHE.encoded(ex, frames, encode)
+
+
+def _runs(ts: list[int]) -> list[tuple[int, int]]:
+    """Sorted ints as runs of consecutive ones, (first, last) each."""
+    out: list[tuple[int, int]] = []
+    for t in ts:
+        if out and t == out[-1][1] + 1:
+            out[-1] = (out[-1][0], t)
+        else:
+            out.append((t, t))
+    return out
 
 
 _CLIPS: weakref.WeakKeyDictionary[Extractor, dict[tuple[str, int], torch.Tensor]] = weakref.WeakKeyDictionary()
@@ -133,8 +162,9 @@ def route_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
     pass3 = pasted_case(pasted_case(bikes, obj_b, start=120, moving=20, still=0).frames, obj_a, start=200, moving=20,
                         still=0)
     log("  route: encoding 3 passes of bikes.mp4")
-    seq = torch.cat([_clip(ex, "bikes.mp4", s, bikes), _encode(ex, pass2.frames, "pass2"),
-                     _encode(ex, pass3.frames, "pass3")])
+    clip = _clip(ex, "bikes.mp4", s, bikes)
+    seq = torch.cat([clip, _encode(ex, pass2.frames, "pass2", (bikes, clip)),
+                     _encode(ex, pass3.frames, "pass3", (bikes, clip))])
     r = _run(cfg, seq)
     L, fl = len(bikes), r["flags"]
 
