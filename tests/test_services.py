@@ -817,6 +817,9 @@ def test_kill_9_of_the_memory_loses_no_reported_write(tmp_path):
                 wait_for(lambda m=mem: _alive(session, keys, m.pid), 60, "the restarted memory service", [mem])
                 got = writes(session)
                 assert got >= last, f"reported {last} writes before kill -9, {got} after the restart"
+                # frames sent in the moment of the kill, not yet taken (nor reported), may be gone with the process:
+                # the stream goes on from what the memory holds, so that the twin below steps the same frames
+                sent = got
             # the same frames through a memory that never stopped
             twin = MemoryNode(MemorySettings(name="t"), IvmConfig(**settings), 320, (10, 10),
                               backbone="efficientnet-lite0")
