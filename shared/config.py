@@ -248,6 +248,8 @@ class ZenohSettings(BaseModel):
     shared_memory: bool | None = Field(None, description="Zenoh's shared memory between processes of one host "
                                        "(on by default); boards are separate hosts: false keeps every byte on the "
                                        "link, as on the robot")
+    wait_for_router_ms: int = Field(30_000, ge=0, le=3_600_000, description="a service (not a command-line "
+                                    "client, which fails at once) waits this long for its router at start")
     config_file: str | None = Field(None, description="a Zenoh JSON5 config, used as written: mode, endpoints and "
                                     "scouting above apply only where set explicitly (TLS, auth, ACL, ROS routers)")
     cfg: list[str] = Field(default_factory=list, description="KEY:VALUE overrides applied last, VALUE in JSON5, as "

@@ -19,7 +19,7 @@ import zenoh
 
 from .config import DeployConfig, ZenohSettings
 from .keys import Keys
-from .security import SERVICE_CONNECT_TIMEOUT_MS, check_endpoints, zenoh_entries
+from .security import check_endpoints, zenoh_entries
 from .wire import PROTOCOL_VERSION, Msg, WireError, error_body, error_text, to_json
 
 JSON = zenoh.Encoding.APPLICATION_JSON
@@ -85,12 +85,12 @@ def deploy_config(deploy: DeployConfig, role: str, listen: list[str] | None = No
         conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE[role]))
     if z.mode == "client" and role not in ("router", "client") and deploy.security is None:
         # a service started beside its router (ivm up, systemd) may open first: it waits, as a secure one does
-        conf.insert_json5("connect/timeout_ms", str(SERVICE_CONNECT_TIMEOUT_MS))
+        conf.insert_json5("connect/timeout_ms", str(z.wait_for_router_ms))
     if deploy.security is not None:
         if role == "router":
             check_endpoints(z.listen if listen is None else listen, "router")
         for key, value in zenoh_entries(deploy.security, Keys(deploy.robot, deploy.prefix), role, identity).items():
-            conf.insert_json5(key, json.dumps(value))
+            conf.insert_json5(key, json.dumps(z.wait_for_router_ms if key == "connect/timeout_ms" else value))
     elif identity:
         raise ValueError(f"identity {identity!r}: only a secure deployment has identities (a config with security:, "
                          "e.g. deploy/secure/local.yaml)")

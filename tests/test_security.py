@@ -544,6 +544,9 @@ def test_a_fake_router_with_any_other_certificate_is_refused_and_hears_nothing(t
     cfg = secure_config(tmp_path, certs["ours"], port, services=["memory"],
                         memories=[{"name": "main", "cameras": ["*"], "file": str(tmp_path / "m.npz")}],
                         settings={"preset": "paper", "memory_size": 10})
+    data = yaml.safe_load(cfg.read_text())
+    data["zenoh"]["wait_for_router_ms"] = 5000  # the memory service below gives up after 5 s, not 30
+    cfg.write_text(yaml.safe_dump(data))
     deploy = load_deploy(cfg)
     for identity in ("camfront", "operator", "viewer", "memory", "scorer", "encoder"):
         fake, heard, _keep = fake_router(certs["ours"], identity, port)
