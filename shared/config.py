@@ -21,7 +21,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .security import CERTS_ENV, SecuritySettings, check_endpoints
+from .security import CERTS_ENV, SERVICE_CONNECT_TIMEOUT_MS, SecuritySettings, check_endpoints
 
 ENV_PREFIX = "IVM_"
 MAX_RATE = 1000.0  # reading and writing rates: gamma in (0, 1000]; rate * tan(~pi/2) stays finite in float32
@@ -248,8 +248,9 @@ class ZenohSettings(BaseModel):
     shared_memory: bool | None = Field(None, description="Zenoh's shared memory between processes of one host "
                                        "(on by default); boards are separate hosts: false keeps every byte on the "
                                        "link, as on the robot")
-    wait_for_router_ms: int = Field(30_000, ge=0, le=3_600_000, description="a service (not a command-line "
-                                    "client, which fails at once) waits this long for its router at start")
+    wait_for_router_ms: int = Field(SERVICE_CONNECT_TIMEOUT_MS, ge=0, le=3_600_000, description="a service (not a "
+                                    "command-line client, which fails at once) waits this long for its router at "
+                                    "start")
     config_file: str | None = Field(None, description="a Zenoh JSON5 config, used as written: mode, endpoints and "
                                     "scouting above apply only where set explicitly (TLS, auth, ACL, ROS routers)")
     cfg: list[str] = Field(default_factory=list, description="KEY:VALUE overrides applied last, VALUE in JSON5, as "

@@ -40,7 +40,7 @@ DEFAULT_IDENTITIES = {"router": "router", "memory": "memory", "scorer": "scorer"
 VIEWER_QUERIES = ("memory/*/state", "scorer/*/top", "scorer/*/window")
 VIEWER_TOPICS = ("camera/*/score", "camera/*/event", "camera/*/status", "camera/*/preview")
 CERTS_ENV = "IVM_CERTS"
-SERVICE_CONNECT_TIMEOUT_MS = 30_000  # services (and ivm up) wait this long for the router at start
+SERVICE_CONNECT_TIMEOUT_MS = 30_000  # services (and ivm up) wait this long for the router at start, by default
 
 
 class SecuritySettings(BaseModel):
@@ -416,12 +416,13 @@ def fleet_access(sec: SecuritySettings, keys: Keys) -> tuple[Rules, Grants]:
     return rules, grants
 
 
-def zenoh_entries(sec: SecuritySettings, keys: Keys, role: str, identity: str | None = None) -> dict[str, Any]:
+def zenoh_entries(sec: SecuritySettings, keys: Keys, role: str, identity: str | None = None,
+                  wait_ms: int = SERVICE_CONNECT_TIMEOUT_MS) -> dict[str, Any]:
     """Zenoh config keys and values for a process of a secure deployment.
 
     The router (``role == "router"``) gets its certificate for listening, the user dictionary and
     the access control; any other role is a client with no listener, under ``identity`` (default:
-    the role's identity).
+    the role's identity); a service (not a command-line client) waits ``wait_ms`` for its router.
     """
     listening = role == "router"
     identity = check_name(identity or sec.identity(role), "identity")
@@ -433,7 +434,7 @@ def zenoh_entries(sec: SecuritySettings, keys: Keys, role: str, identity: str | 
     else:
         out.update({"mode": "client", "listen/endpoints": []})
         if role != "client":  # a service may start before its router: keep trying; a command-line client fails at once
-            out["connect/timeout_ms"] = SERVICE_CONNECT_TIMEOUT_MS
+            out["connect/timeout_ms"] = wait_ms
     return out
 
 

@@ -89,8 +89,9 @@ def deploy_config(deploy: DeployConfig, role: str, listen: list[str] | None = No
     if deploy.security is not None:
         if role == "router":
             check_endpoints(z.listen if listen is None else listen, "router")
-        for key, value in zenoh_entries(deploy.security, Keys(deploy.robot, deploy.prefix), role, identity).items():
-            conf.insert_json5(key, json.dumps(z.wait_for_router_ms if key == "connect/timeout_ms" else value))
+        for key, value in zenoh_entries(deploy.security, Keys(deploy.robot, deploy.prefix), role, identity,
+                                        z.wait_for_router_ms).items():
+            conf.insert_json5(key, json.dumps(value))
     elif identity:
         raise ValueError(f"identity {identity!r}: only a secure deployment has identities (a config with security:, "
                          "e.g. deploy/secure/local.yaml)")

@@ -39,6 +39,7 @@ from services.encoder.extract import Extractor, build_extractor
 from services.memory.build import new_memory
 from services.memory.cubes import step_frames
 from services.memory.search import ExactSearch, recall_against_exact
+from services.memory.spectral import consecutive
 from services.scorer import StreamRanker
 from services.scorer.aucop import auc_op
 from shared.config import IvmConfig
@@ -76,24 +77,13 @@ def _encode(ex: Extractor, frames: list[np.ndarray], stream: str,
         edited = [t for t in range(len(frames)) if not np.array_equal(frames[t], base[t])]
         need = sorted({t for e in edited for t in (e, e + 1) if t < len(frames)})
         out = feats.clone()
-        for a, b in _runs(need):
+        for a, b in consecutive(torch.tensor(need), len(need)) if need else []:  # [a, b) each
             ex.reset(stream)
             if ex.motion and a > 0:
                 ex.cue(stream)(frames[a - 1])
-            out[a:b + 1] = run(frames[a:b + 1])
+            out[a:b] = run(frames[a:b])
         return out
     return encode() if CACHE is None else CACHE.encoded(ex, frames, encode)
-
-
-def _runs(ts: list[int]) -> list[tuple[int, int]]:
-    """Sorted ints as runs of consecutive ones, (first, last) each."""
-    out: list[tuple[int, int]] = []
-    for t in ts:
-        if out and t == out[-1][1] + 1:
-            out[-1] = (out[-1][0], t)
-        else:
-            out.append((t, t))
-    return out
 
 
 _CLIPS: weakref.WeakKeyDictionary[Extractor, dict[tuple[str, int], torch.Tensor]] = weakref.WeakKeyDictionary()

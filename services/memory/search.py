@@ -191,7 +191,7 @@ class GraphSearch:
 
     def clear(self) -> None:
         if getattr(self, "next", None) is not None:
-            self._stop_rebuild()
+            self.next.stop()
         self.graph = self._new_graph()
         self.indexed = torch.zeros(self.n, self.c)  # each cube's unit vector as the graph holds it
         self.in_graph = torch.zeros(self.n, dtype=torch.bool)
@@ -199,7 +199,7 @@ class GraphSearch:
         self.reindexed = 0  # cubes (re-)added to the graph since it was built
         self.removed = 0  # cubes removed from the graph (to be re-added) since it was last built whole
         self.rebuilds = 0
-        self.next: dict | None = None  # a graph being built anew on its own thread (``_start_rebuild``)
+        self.next: _Rebuild | None = None  # a graph being built anew (``_start_rebuild``)
         self.changed = torch.zeros(self.n, dtype=torch.long)  # the write at which each cube was last indexed
         self.epoch = 0  # writes seen
         self.recent: dict[str, dict] = {}  # per stream, its last read's keys and their best cubes
@@ -211,8 +211,7 @@ class GraphSearch:
         other.changed, other.recent = self.changed.clone(), copy.deepcopy(self.recent)
         other.graph = self._copied(self.graph)
         if self.next is not None:  # the copy's new graph takes its re-indexing at once, on the caller's thread
-            other.next = {"epoch": self.next["epoch"], "graph": self._copied(self._drained()), "thread": None,
-                          "error": None}
+            other.next = _Rebuild(self._copied(self.next.drained()), self.next.epoch)
         return other
 
     def _copied(self, graph):
@@ -237,7 +236,7 @@ class GraphSearch:
         """Re-index up to ``reindex`` fresh cubes, more while over ``fresh_max`` (called after each write);
         ``everything``: all of them, on every core (a memory restored or searched anew)."""
         self.epoch += 1
-        if self.next is not None and (everything or self.epoch >= self.next["epoch"] + REBUILD_SWAP):
+        if self.next is not None and (everything or self.epoch >= self.next.epoch + REBUILD_SWAP):
             self._swap()
         fresh = self.fresh[:used].nonzero().squeeze(1)
         if not len(fresh):
@@ -252,10 +251,7 @@ class GraphSearch:
         _reindex(self.graph, *op)
         self.removed += len(old)
         if self.next is not None:  # the graph being built anew takes the same re-indexing, in the same order
-            if self.next["thread"] is None:
-                _reindex(self.next["graph"], *op)
-            else:
-                self.next["ops"].put(op)
+            self.next.take(op)
         self.indexed[take], self.in_graph[take], self.fresh[take] = u, True, False
         self.changed[take] = self.epoch
         self.reindexed += len(take)
@@ -268,52 +264,14 @@ class GraphSearch:
         the serving graph takes in the meantime, in order: at the swap both hold the same cubes, nothing is left
         to catch up on the serving thread, and the same writes give the same graph whatever the threads' pace."""
         rows = self.in_graph[:used].nonzero().squeeze(1)
-        ids, vectors = rows.numpy().astype(np.uint64), np.ascontiguousarray(self.indexed[rows].numpy())
-        nxt: dict = {"epoch": self.epoch, "graph": self._new_graph(), "ops": queue.Queue(), "error": None,
-                     "built": threading.Event()}
-
-        def build() -> None:
-            try:
-                nxt["graph"].add(ids, vectors, threads=1)  # one thread: the same graph on every run
-            except Exception as e:  # noqa: BLE001 -- raised on the serving thread when the graph is asked for
-                nxt["error"] = e
-            nxt["built"].set()
-            while True:
-                op = nxt["ops"].get()
-                try:
-                    if op is None:
-                        return
-                    if nxt["error"] is None:
-                        _reindex(nxt["graph"], *op)
-                except Exception as e:  # noqa: BLE001 -- as above
-                    nxt["error"] = e
-                finally:
-                    nxt["ops"].task_done()
-
-        nxt["thread"] = threading.Thread(target=build, name="ivm-graph-rebuild", daemon=True)
-        nxt["thread"].start()
-        self.next = nxt
-
-    def _drained(self):
-        """The graph being built anew, once built and holding every re-indexing sent to it (waited for)."""
-        nxt = self.next
-        if nxt["thread"] is not None:
-            nxt["built"].wait()
-            nxt["ops"].join()
-        if nxt["error"] is not None:
-            raise nxt["error"]
-        return nxt["graph"]
-
-    def _stop_rebuild(self) -> None:
-        if self.next is not None and self.next["thread"] is not None:
-            self.next["ops"].put(None)
-            self.next["thread"].join()
-        self.next = None
+        self.next = _Rebuild(self._new_graph(), self.epoch, rows.numpy().astype(np.uint64),
+                             np.ascontiguousarray(self.indexed[rows].numpy()))
 
     def _swap(self) -> None:
         """The graph built anew serves from now on (it holds what the old one held: the indexed copies stand)."""
-        self.graph = self._drained()
-        self._stop_rebuild()
+        self.graph = self.next.drained()
+        self.next.stop()
+        self.next = None
         self.removed = 0
         self.rebuilds += 1
 
@@ -394,6 +352,65 @@ class GraphSearch:
                 "reindexed": self.reindexed, "rebuilds": self.rebuilds, "rebuilding": self.next is not None,
                 "ef": self.ef, "asked": self.asked,
                 "pooled": self.pooled}
+
+
+class _Rebuild:
+    """A graph being built anew (``GraphSearch._start_rebuild``), begun at write ``epoch``: with ``ids`` and
+    ``vectors``, built from them on a thread of its own, which then takes the re-indexing sent to it (``take``) in
+    order; without, a graph already built (a copy's), which takes it at once on the caller's thread."""
+
+    def __init__(self, graph, epoch: int, ids: np.ndarray | None = None, vectors: np.ndarray | None = None) -> None:
+        self.graph, self.epoch, self.error = graph, int(epoch), None
+        self.ops: queue.Queue = queue.Queue()
+        self.built = threading.Event()
+        self.thread = None
+        if ids is None:
+            self.built.set()
+        else:
+            self.thread = threading.Thread(target=self._run, args=(ids, vectors), name="ivm-graph-rebuild",
+                                           daemon=True)
+            self.thread.start()
+
+    def _run(self, ids: np.ndarray, vectors: np.ndarray) -> None:
+        try:
+            self.graph.add(ids, vectors, threads=1)  # one thread: the same graph on every run
+        except Exception as e:  # noqa: BLE001 -- raised on the serving thread when the graph is asked for
+            self.error = e
+        self.built.set()
+        while True:
+            op = self.ops.get()
+            try:
+                if op is None:
+                    return
+                if self.error is None:
+                    _reindex(self.graph, *op)
+            except Exception as e:  # noqa: BLE001 -- as above
+                self.error = e
+            finally:
+                self.ops.task_done()
+
+    def take(self, op: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        """The re-indexing (``_reindex``'s arguments) the serving graph took."""
+        if self.thread is None:
+            _reindex(self.graph, *op)
+        else:
+            self.ops.put(op)
+
+    def drained(self):
+        """The graph, once built and holding every re-indexing sent to it (waited for)."""
+        if self.thread is not None:
+            self.built.wait()
+            self.ops.join()
+        if self.error is not None:
+            raise self.error
+        return self.graph
+
+    def stop(self) -> None:
+        """End its thread (after what it was sent)."""
+        if self.thread is not None:
+            self.ops.put(None)
+            self.thread.join()
+            self.thread = None
 
 
 def _reindex(graph, remove: np.ndarray, ids: np.ndarray, vectors: np.ndarray) -> None:

@@ -252,7 +252,7 @@ class SpectralStore:
         dense = m > self.n // DENSE_READ
         runs = None
         if m <= self.n // 4 and (dense or bool((self.slot_of[idx] < 0).any())):
-            runs = _runs(idx, max(1, m // 2))
+            runs = consecutive(idx, max(1, m // 2))
         return dense and runs is None, runs
 
     # ------------------------------------------------------------------ column layout
@@ -359,7 +359,7 @@ class SpectralStore:
         return slots
 
 
-def _runs(idx: torch.Tensor, limit: int) -> list[tuple[int, int]] | None:
+def consecutive(idx: torch.Tensor, limit: int) -> list[tuple[int, int]] | None:
     """Ranges [start, stop) of consecutive values of the sorted ``idx``, or None if more than ``limit``."""
     breaks = ((idx[1:] - idx[:-1]) != 1).nonzero().squeeze(1)
     if breaks.numel() >= limit:
