@@ -797,6 +797,7 @@ def test_kill_9_of_the_memory_loses_no_reported_write(tmp_path):
         return from_json(get(session, keys.memory("m", "state"), timeout=20)[0][1], MemoryState).writes
 
     random.seed(1)
+    mem = None
     try:
         with zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))) as session:
             sub = session.declare_subscriber(keys.raw("*"), on_raw)
@@ -834,6 +835,9 @@ def test_kill_9_of_the_memory_loses_no_reported_write(tmp_path):
             mem.terminate()
             mem.wait(60)
     finally:
+        if mem is not None and mem.poll() is None:  # a failed assertion leaves no memory process behind
+            mem.kill()
+            mem.wait(30)
         router.terminate()
         router.wait(30)
 
