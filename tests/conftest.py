@@ -221,6 +221,9 @@ def browser(chromium):
 SLOW_MODULES = {"test_boards", "test_cli", "test_fleet", "test_forged", "test_foxglove", "test_ros2", "test_security",
                 "test_services", "test_web"}
 SLOW_FIXTURES = {"bikes_features", "lite0_local", "drive", "browser", "netns", "certs"}
+# module fixtures that stand up processes (10-37 s each): their tests run on one worker (``-n``), which sets one up
+# once, where spread over two workers each set it up (measured: ~70 s of the suite's work twice over)
+SHARED_SETUP = {"deployment", "streamed", "web", "plain_web", "foxglove_up", "bags"}
 
 
 def pytest_collection_modifyitems(config, items) -> None:
@@ -232,3 +235,8 @@ def pytest_collection_modifyitems(config, items) -> None:
             item.add_marker(pytest.mark.slow)
         if "netns" in fixtures:  # run in turn on one worker (``-n``): the namespaces' addresses are fixed
             item.add_marker(pytest.mark.xdist_group("netns"))
+        elif SHARED_SETUP & fixtures:
+            item.add_marker(pytest.mark.xdist_group(module(item)))
+    # the long ones first (a worker takes the next test or group in this order): the short tests left at the end
+    # fill both workers until the last, where a long test last would run alone (the order within each kind kept)
+    items.sort(key=lambda it: it.get_closest_marker("slow") is None)
