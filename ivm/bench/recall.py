@@ -44,13 +44,13 @@ from services.scorer import StreamRanker
 from services.scorer.aucop import auc_op
 from shared.config import IvmConfig
 
-from ..data import bundled_video
+from ..data import BIKES_CUTS, bundled_video
 from ..featcache import FeatureCache
 from .paste import pasted_case
 
 RECALL_EVERY = 10  # frames between two measures of the search's recall against exact (0: not measured)
 
-CUTS = (30, 187, 242)  # bikes.mp4's scene cuts
+CUTS = BIKES_CUTS  # the new scenes the onsets case labels (their first 3 frames each)
 
 
 def _frames(name: str, size: int) -> list[np.ndarray]:
