@@ -295,6 +295,18 @@ def test_the_second_and_third_frames_of_a_new_scene_outrank_the_familiar_frames_
     assert o["auc_op"][1] >= 0.85, o["auc_op"]
 
 
+def test_while_the_camera_pans_a_new_objects_first_three_frames_outrank_the_sweep_before_it(lite0_local):
+    """A window sweeping over a real scene, real objects appearing in the world under it (``ivm bench recall``'s
+    panning case): each object's 1st frame tops the unlabelled frames of the 60 before it, its 2nd and 3rd stay
+    in their top fifth while the camera's own sweep goes on, and the sweep itself is rarely flagged."""
+    from ivm.bench.recall import pan_case
+    p = pan_case(IvmConfig(), lite0_local, log=lambda m: None)
+    assert len(p["ranks_among_60_before"]) == 3, p["ranks_among_60_before"]
+    for t, (first, second, third) in p["ranks_among_60_before"].items():
+        assert first == 1 and second <= 6 and third <= 12, p["ranks_among_60_before"]  # a linear fade: 3rd 19-24
+    assert p["others_flagged_share"] < 0.05, p["flagged"]
+
+
 def test_a_scene_shown_again_after_1000_frames_of_other_content_scores_under_a_quarter_of_its_first(lite0_local):
     from ivm.bench.recall import return_case
     (r,) = return_case(IvmConfig(), lite0_local, [1000], None, log=lambda m: None)

@@ -11,10 +11,14 @@ all scored online with the settings (no later frame used):
   content, then again after ``T`` frames of other varied content (the other clips, their mirror
   images and zoomed crops, and Ped2 clips when given).  Reported: the mean score of the first 3
   frames of each showing and their ratio, cubes in use and merges.
-* **onsets** -- ``bikes.mp4`` (cuts at 30, 187 and 242), then ``bigbuckbunny.mp4``, then
+* **onsets** -- ``bikes.mp4`` (cuts at 30, 76, 137, 187 and 242), then ``bigbuckbunny.mp4``, then
   ``carphone``, with the first 3 frames of every new scene labelled interesting, as the paper's
   human labels span several frames of an event.  Reported: AUC-OP at delta 1, 2 and 4 and where
   each labelled frame ranks among the unlabelled frames of the 60 before it.
+* **panning** -- a window sweeping to and fro over a ``bigbuckbunny.mp4`` frame, three real objects
+  (crops of ``bikes.mp4``) appearing in the world under it; labelled: the stream's first 3 frames and
+  each object's first 3 in view.  Reported: AUC-OP (and of the objects alone), the share of the
+  other frames flagged.
 
 Features are encoded once per clip (motion taken within each clip), then streamed in the order
 of each case; every case reports the memory's bytes and its step time.
@@ -222,13 +226,18 @@ def onset_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
         off += len(seq[-1])
     r = _run(cfg, torch.cat(seq))
     s, gt = r["scores"], np.array([t + k for t in starts for k in range(3)])
-    familiar = np.ones(len(s), dtype=bool)
-    familiar[gt] = False  # the unlabelled frames: what a new scene must stand out from
-    ranks = {int(t): [int((s[max(0, t - 60):t][familiar[max(0, t - 60):t]] > s[t + k]).sum()) + 1 for k in range(3)]
-             for t in starts if t}
     return {"frames": len(s), "labelled": len(gt), "auc_op": [round(float(v), 3) for v in auc_op(s, gt, (1, 2, 4))],
-            "ranks_among_60_before": ranks, "flags": int(r["flags"].sum()), "step_ms": r["step_ms"],
-            **_mem_facts(r)}
+            "ranks_among_60_before": _ranks(s, gt, [t for t in starts if t]), "flags": int(r["flags"].sum()),
+            "step_ms": r["step_ms"], **_mem_facts(r)}
+
+
+def _ranks(s: np.ndarray, gt: np.ndarray, starts: list[int]) -> dict[int, list[int]]:
+    """Per new thing starting at t: where each of its first 3 frames ranks among the unlabelled frames (what it must
+    stand out from) of the 60 before t (1: above them all)."""
+    familiar = np.ones(len(s), dtype=bool)
+    familiar[gt] = False
+    return {int(t): [int((s[max(0, t - 60):t][familiar[max(0, t - 60):t]] > s[t + k]).sum()) + 1 for k in range(3)]
+            for t in starts}
 
 
 PAN_FRAMES, PAN_SPEED = 320, 8  # frames of the panning case; the window's speed over the world (px a frame)
@@ -239,19 +248,20 @@ def panning_case(world: np.ndarray, crops: list[tuple[int, np.ndarray]], shape: 
                  frames: int = PAN_FRAMES, speed: int = PAN_SPEED) -> tuple[list[np.ndarray], list[int]]:
     """A camera panning over a real scene: a window half the world's width sweeping it to and fro, ``speed`` px a
     frame; each crop (appearing at frame t, a real object of another shot) is put into the world at the window's
-    centre as it stands at t, and stays.  Frames resized to ``shape`` (h, w); the labelled frames: the first 3
-    with each new object wholly in view."""
+    centre as it stands at t, and stays.  Frames resized to ``shape`` (h, w); the labelled frames: the stream's
+    first 3 (its first view, new to an empty memory, as the onsets case labels each clip's first frames) and the
+    first 3 with each new object wholly in view."""
     import cv2
     H, W = world.shape[:2]
     w, h = W // 2, min(H, W // 2 * shape[0] // shape[1])
     span = W - w
     at = [int(span - abs(span - (t * speed) % (2 * span))) for t in range(frames)]  # the window's left edge
     y0 = (H - h) // 2
-    placed, gt = [], []
+    placed = []
     for t0, crop in crops:
         ch, cw = crop.shape[:2]
         placed.append((t0, at[t0] + (w - cw) // 2, y0 + (h - ch) // 2, crop))
-    out = []
+    out, gt = [], list(range(min(3, frames)))
     for t in range(frames):
         scene = world.copy()
         for t0, x, y, crop in placed:
@@ -266,8 +276,9 @@ def panning_case(world: np.ndarray, crops: list[tuple[int, np.ndarray]], shape: 
 
 
 def pan_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
-    """The panning case: AUC-OP of the new objects' first 3 frames in view, and the share of the other frames (the
-    camera's own sweep over what it saw) flagged."""
+    """The panning case: AUC-OP of the labelled frames (the stream's first view and the new objects' first 3 frames
+    in view; of the objects' alone beside it), and the share of the other frames (the camera's own sweep over what
+    it saw) flagged."""
     from services.encoder import FrameSource
     log("  panning: a window sweeping over a bigbuckbunny.mp4 frame, three objects of bikes.mp4 appearing")
     world = next(f for i, f in FrameSource(bundled_video("bigbuckbunny.mp4"), None) if i == 60)
@@ -281,7 +292,10 @@ def pan_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
     other = np.ones(len(s), dtype=bool)
     other[gt] = False
     aucs = auc_op(s, np.array(gt), (1, 2, 4))
+    objects = [t for t in gt if t >= 3]
     return {"frames": len(s), "labelled": gt, "auc_op": [round(float(v), 3) for v in aucs],
+            "auc_op_objects": [round(float(v), 3) for v in auc_op(s, np.array(objects), (1, 2, 4))],
+            "ranks_among_60_before": _ranks(s, np.array(gt), [t for t in objects if t - 1 not in objects]),
             "flagged": np.flatnonzero(fl).tolist(), "others_flagged_share": round(float(fl[other].mean()), 4),
             "step_ms": r["step_ms"], **_mem_facts(r)}
 
@@ -311,7 +325,8 @@ def print_recall(res: dict) -> str:
              f"before "
              f"{o['ranks_among_60_before']}; {o['flags']} flagged of {o['frames']}; search recall {o['search_recall']}"]
     p = res["panning"]
-    lines.append(f"panning (3-frame labels of 3 new objects): AUC-OP {p['auc_op']} (delta 1, 2, 4); flagged "
+    lines.append(f"panning (3-frame labels of its first view and 3 new objects): AUC-OP {p['auc_op']} (delta 1, 2, "
+                 f"4), of the objects alone {p['auc_op_objects']}; flagged "
                  f"{p['flagged']}, {100 * p['others_flagged_share']:.1f}% of the other "
                  f"{p['frames'] - len(p['labelled'])} frames; search recall {p['search_recall']}")
     for t in res["return"]:
