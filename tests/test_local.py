@@ -302,7 +302,7 @@ def test_while_the_camera_pans_a_new_objects_first_three_frames_outrank_the_swee
     from ivm.bench.recall import pan_case
     p = pan_case(IvmConfig(), lite0_local, log=lambda m: None)
     assert len(p["ranks_among_60_before"]) == 3, p["ranks_among_60_before"]
-    for t, (first, second, third) in p["ranks_among_60_before"].items():
+    for first, second, third in p["ranks_among_60_before"].values():
         assert first == 1 and second <= 6 and third <= 12, p["ranks_among_60_before"]  # a linear fade: 3rd 19-24
     assert p["others_flagged_share"] < 0.05, p["flagged"]
 
