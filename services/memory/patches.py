@@ -37,8 +37,8 @@ Differences from the whole-frame memory, each stated where it is made:
   becomes the latest key like it, and a chain of keys each near the last (a camera moving
   slowly) drags it away from what it held: the memory would track, not remember.
 * Interest fades over a time scale.  A new cube becomes familiar over ``familiar_after``
-  batches (``F_i = (age / familiar_after)^FADE_POWER``, from ~0 in the batch after it was taken
-  to 1: a new thing keeps most of its interest for most of its first frames, then fades).  A key's
+  batches (``F_i = (age / familiar_after)^FADE_POWER``: 1/9, 4/9, then 1 in the batches after it
+  was taken, for 3: a new thing keeps most of its interest for its first frames, then fades).  A key's
   novelty is ``F nu + (1 - F) nu_old``: ``nu`` against every cube, ``nu_old`` against the
   familiar cubes only, ``F = sum_i r_i F_i`` the familiar share of its reading (eq. 5's
   weights).  A new scene or object so stays new for its first frames, then fades.  A key that
@@ -84,7 +84,7 @@ NEAR_K = 8  # cubes a graph search returns for a cube's nearest other cube (itse
 # familiarity grows with the square of a cube's age over familiar_after: the 3rd frame of a new thing keeps 5/9 of the
 # novelty weight a linear fade leaves it 1/3 of (bench/README.md: with the human labels' first 3 frames of each new
 # scene or object, AUC-OP at delta 2 0.932 -> 0.964 on the onsets, 0.837 -> 0.965 panning; delta 1 0.868 -> 0.796 on
-# the onsets; the route driven again and UCSD Ped2 as before; a step or cube fade flags a cut's 2nd frame too)
+# the onsets; the route driven again and UCSD Ped2 as before; a power of 3, or a step, flags a cut's 2nd frame too)
 FADE_POWER = 2.0
 MEAN_OVER = 100.0  # a cube is the mean of at most its last ~100 frames' keys: it still follows slow changes
 
