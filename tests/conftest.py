@@ -237,6 +237,3 @@ def pytest_collection_modifyitems(config, items) -> None:
             item.add_marker(pytest.mark.xdist_group("netns"))
         elif SHARED_SETUP & fixtures:
             item.add_marker(pytest.mark.xdist_group(module(item)))
-    # the long ones first (a worker takes the next test or group in this order): the short tests left at the end
-    # fill both workers until the last, where a long test last would run alone (the order within each kind kept)
-    items.sort(key=lambda it: it.get_closest_marker("slow") is None)
