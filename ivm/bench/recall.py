@@ -54,8 +54,6 @@ from .paste import pasted_case
 
 RECALL_EVERY = 10  # frames between two measures of the search's recall against exact (0: not measured)
 
-CUTS = BIKES_CUTS  # the new scenes the onsets case labels (their first 3 frames each)
-
 
 def _frames(name: str, size: int) -> list[np.ndarray]:
     return [f for _, f in FrameSource(bundled_video(name), size)]
@@ -168,7 +166,7 @@ def route_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
             "flagged_frames": np.flatnonzero(fl).tolist(),
             "new_object_pass2_flagged": flagged_within(L + 60), "new_object_pass3_flagged": flagged_within(2 * L + 120),
             "returning_object_pass3_flagged": flagged_within(2 * L + 200),
-            "cut_scores_per_pass": {c: [round(float(r["scores"][i * L + c]), 3) for i in range(3)] for c in CUTS},
+            "cut_scores_per_pass": {c: [round(float(r["scores"][i * L + c]), 3) for i in range(3)] for c in BIKES_CUTS},
             "step_ms": r["step_ms"], **_mem_facts(r)}
 
 
@@ -218,7 +216,7 @@ def return_case(cfg: IvmConfig, ex: Extractor, gaps: list[int], ped2: Path | Non
 def onset_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
     """Cuts and new scenes labelled on their first 3 frames; AUC-OP and the ranks of the labelled frames."""
     log("  onsets: bikes.mp4, bigbuckbunny.mp4, carphone")
-    clips = [("bikes.mp4", (0,) + CUTS), ("bigbuckbunny.mp4", (0,)), ("carphone_pristine.mp4", (0,))]
+    clips = [("bikes.mp4", (0,) + BIKES_CUTS), ("bigbuckbunny.mp4", (0,)), ("carphone_pristine.mp4", (0,))]
     seq, starts, off = [], [], 0
     for name, cuts in clips:
         seq.append(_clip(ex, name, cfg.input_size))
