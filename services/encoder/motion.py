@@ -47,6 +47,7 @@ class MotionCue:
         gy, gx = np.meshgrid(at, at, indexing="ij")
         self._samples = np.stack([gx.ravel(), gy.ravel()], 1)
         self.last_camera_motion = np.zeros(2, np.float32)  # px/frame at the working size
+        self._xy: tuple[np.ndarray, np.ndarray] | None = None  # ``_pixels``
 
     def reset(self) -> None:
         self._prev = None
@@ -60,25 +61,36 @@ class MotionCue:
 
     def residual(self, flow: np.ndarray) -> np.ndarray:
         """Flow minus the global similarity transform that best explains it (the camera's motion)."""
+        return np.stack(self._residual(flow), -1)
+
+    def _residual(self, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``residual``'s x and y parts, each (h, w) contiguous (as the speed is taken from them)."""
+        fx, fy = flow[..., 0], flow[..., 1]
         if not self.compensate:
-            return flow
+            return np.ascontiguousarray(fx), np.ascontiguousarray(fy)
         p = self._samples
         q = p + flow[p[:, 1].astype(int), p[:, 0].astype(int)]
         m, _ = cv2.estimateAffinePartial2D(p, q, method=cv2.RANSAC, ransacReprojThreshold=1.0, maxIters=200)
         if m is None:
             med = np.median(flow.reshape(-1, 2), 0)
             self.last_camera_motion = med.astype(np.float32)
-            return flow - med
+            return fx - np.float32(med[0]), fy - np.float32(med[1])
         est = p @ m[:, :2].T + m[:, 2] - p  # the camera's flow at the samples
         if float(np.sqrt((est * est).sum(1)).mean()) < self.still:
             self.last_camera_motion = np.zeros(2, np.float32)  # a still camera: its fit is only noise
-            return flow
-        h, w = flow.shape[:2]
-        ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-        ex = m[0, 0] * xs + m[0, 1] * ys + m[0, 2] - xs
-        ey = m[1, 0] * xs + m[1, 1] * ys + m[1, 2] - ys
-        self.last_camera_motion = np.array([m[0, 2], m[1, 2]], np.float32)
-        return flow - np.stack([ex, ey], -1)
+            return np.ascontiguousarray(fx), np.ascontiguousarray(fy)
+        xs, ys = self._pixels(flow.shape[:2])
+        (a, b, c), (d, e, f) = ((float(v) for v in row) for row in m)  # python floats: float32 arithmetic below
+        self.last_camera_motion = np.array([c, f], np.float32)
+        # the camera's flow at each pixel, (A - I) x + t, taken off in place of a stacked copy
+        return fx - ((a - 1.0) * xs + b * ys + c), fy - (d * xs + (e - 1.0) * ys + f)
+
+    def _pixels(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """(xs, ys) float32 pixel coordinates of a (h, w) flow, made once per size."""
+        if self._xy is None or self._xy[0].shape != tuple(shape):
+            ys, xs = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float32)
+            self._xy = (xs, ys)
+        return self._xy
 
     def codes(self, speed: np.ndarray) -> np.ndarray:
         """(size, size) residual speed -> (BINS, gh, gw): each cell's mean speed on Gaussian bumps in log speed."""
@@ -95,8 +107,7 @@ class MotionCue:
         if f is None:
             speed = np.zeros((self.size, self.size), np.float32)
         else:
-            r = self.residual(f)
-            speed = np.sqrt((r * r).sum(-1))
+            speed = cv2.magnitude(*self._residual(f))
         return torch.from_numpy(np.ascontiguousarray(self.codes(speed)))
 
     @staticmethod
