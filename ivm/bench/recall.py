@@ -33,6 +33,7 @@ from __future__ import annotations
 import sys
 import time
 import weakref
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -101,13 +102,15 @@ def _clip(ex: Extractor, name: str, size: int, frames: list[np.ndarray] | None =
     return cache[name, size]
 
 
-def _variants(frames: list[np.ndarray]) -> list[list[np.ndarray]]:
-    """Other real views of a clip: mirrored, and zoomed into each half (resized back)."""
+def _variants(frames: list[np.ndarray]) -> Iterator[list[np.ndarray]]:
+    """Other real views of a clip: mirrored, and zoomed into each half (resized back); each made when asked for."""
     import cv2
     h, w = frames[0].shape[:2]
     zoom = [lambda f, y=y, x=x: cv2.resize(f[y:y + h // 2, x:x + w // 2], (w, h), interpolation=cv2.INTER_LINEAR)
             for y, x in ((0, 0), (h // 2, w // 2), (0, w // 2), (h // 2, 0))]
-    return [[f[:, ::-1].copy() for f in frames]] + [[z(f) for f in frames] for z in zoom]
+    yield [f[:, ::-1].copy() for f in frames]
+    for z in zoom:
+        yield [z(f) for f in frames]
 
 
 def _run(cfg: IvmConfig, seq: torch.Tensor) -> dict:
@@ -174,10 +177,20 @@ def other_content(cfg: IvmConfig, ex: Extractor, need: int, ped2: Path | None, l
     """At least ``need`` frames of varied real content that is not the returning scene (bikes' first shot)."""
     parts = []
     size = cfg.input_size
-    whole = [(n, _frames(n, size)) for n in ("bigbuckbunny.mp4", "carphone_pristine.mp4")]
-    bikes = _frames("bikes.mp4", size)[40:180]
-    clips = [(_clip(ex, n, size, f), f) for n, f in whole] + [(_encode(ex, bikes, "other2"), bikes)]
-    for i, (feats, clip) in enumerate(clips):
+
+    def whole(name: str) -> tuple[torch.Tensor, list[np.ndarray]]:
+        frames = _frames(name, size)
+        return _clip(ex, name, size, frames), frames
+
+    def bikes_middle() -> tuple[torch.Tensor, list[np.ndarray]]:
+        frames = _frames("bikes.mp4", size)[40:180]
+        return _encode(ex, frames, "other2"), frames
+    # each source encoded only when the frames before it are too few (T = 1000 needs none of bikes' middle)
+    sources = (lambda: whole("bigbuckbunny.mp4"), lambda: whole("carphone_pristine.mp4"), bikes_middle)
+    for i, source in enumerate(sources):
+        if sum(len(p) for p in parts) >= need:
+            break
+        feats, clip = source()
         parts.append(feats)
         for j, v in enumerate(_variants(clip)):
             if sum(len(p) for p in parts) >= need:
