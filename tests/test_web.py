@@ -408,8 +408,10 @@ def web(tmp_path_factory, certs, bikes):
     over HTTPS with a login (the users file at its default place, the certificate folder's https/users.json)."""
     tmp = tmp_path_factory.mktemp("web")
     port, op_port, viewer_port, fox_port = free_port(), free_port(), free_port(), free_port()
-    cameras = [{"name": "front", "source": str(bikes), "loop": True}, {"name": "rear", "source": str(bikes),
-                                                                          "limit": 40}]
+    # the front camera plays at the clip's own rate, as a live one does (as fast as it goes it took the cores from
+    # the other tests: 17 s more CPU over this module), the rear one every frame
+    cameras = [{"name": "front", "source": str(bikes), "loop": True, "realtime": True},
+               {"name": "rear", "source": str(bikes), "limit": 40}]
     memories = [{"name": "main", "cameras": ["front"]}, {"name": "rear", "cameras": ["rear"]}]
     cfg = secure_config(tmp, certs["ours"], port, cameras=cameras, memories=memories, settings={"input_size": 160},
                         web={"port": op_port}, foxglove={"port": fox_port})
