@@ -84,10 +84,12 @@ def net() -> Iterator[Net]:
         n.close()
 
 
-def run_in_session(deploy: DeployConfig, service: str, run: Callable) -> Callable[[StopFlag], None]:
-    """A service object's ``run(session, keys, stop)`` in its own session, as its ``main`` runs it."""
+def run_in_session(deploy: DeployConfig, service: str, run: Callable,
+                   ident: str | list[str] = "") -> Callable[[StopFlag], None]:
+    """A service object's ``run(session, keys, stop)`` in its own session, as its ``main`` runs it (``ident``: as
+    ``service_session``'s; [] where ``run`` declares its own token)."""
     def target(stop: StopFlag) -> None:
-        with service_session(deploy, service, stop=stop) as (session, keys):
+        with service_session(deploy, service, ident, stop=stop) as (session, keys):
             run(session, keys, stop)
     return target
 
@@ -140,7 +142,7 @@ def test_the_scorer_refuses_a_forged_frame_number_and_reclaims_the_slots_of_came
     sub = net.client.declare_subscriber(keys.score("*"), lambda s: scored.append(
         ((m := from_json(s.payload.to_bytes(), Score)).camera, m.seq)))
     pub = net.client.declare_publisher(keys.raw("front"))
-    net.start(run_in_session(d, "scorer", lambda session, k, stop: Scorer(node, session, k, stop).run()))
+    net.start(run_in_session(d, "scorer", lambda session, k, stop: Scorer(node, session, k, stop).run(), []))
 
     def raw(camera: str, seq: int) -> bytes:
         return to_json(RawScore(camera=camera, seq=seq, capture_time=time.time(), memory="main", raw=0.5,
@@ -149,6 +151,11 @@ def test_the_scorer_refuses_a_forged_frame_number_and_reclaims_the_slots_of_came
     def of(camera: str) -> list[int]:
         return [s for c, s in list(scored) if c == camera]
     try:
+        # alive only once it answers: asked as soon as its token is seen, it replies (nothing scored yet)
+        wait_for(lambda: net.alive("rover1", "scorer"), 60, "the scorer's token")
+        replies = list(net.client.get(keys.scorer("front", "window"), timeout=5))
+        assert replies and replies[0].err is not None, replies
+        assert "no frames scored yet" in replies[0].err.payload.to_string()
         wait_for(lambda: pub.matching_status.matching, 60, "the scorer subscribed")
         for seq in range(3):
             pub.put(raw("front", seq))

@@ -115,8 +115,9 @@ class Arrivals:
 class Scorer:
     """The scorer's Zenoh side: the raw scores, the memories' liveliness and the queries, around ``Arrivals``."""
 
-    def __init__(self, node: ScorerNode, session: zenoh.Session, keys, stop: StopFlag) -> None:
+    def __init__(self, node: ScorerNode, session: zenoh.Session, keys, stop: StopFlag, ident: str = "") -> None:
         self.node, self.session, self.keys, self.stop = node, session, keys, stop
+        self.ident = ident or instance_id(SERVICE)  # its liveliness token's id, declared once it answers
         self.arrivals = Arrivals(self.node, self.publish)
         self.pubs: dict[str, tuple[zenoh.Publisher, zenoh.Publisher]] = {}
         self.memory_back = threading.Event()
@@ -206,6 +207,8 @@ class Scorer:
             log(SERVICE, f"recovered {n_recent} recent scores from the memory ({n_out} frames published that came "
                          "while no scorer ran)")
         qbl = session.declare_queryable(f"{keys.root}/scorer/**", guarded(SERVICE, self.on_query))
+        # alive once it answers (as the memory service): a client that sees the token may query it at once
+        token = session.liveliness().declare_token(keys.alive(SERVICE, self.ident))
         cfg = self.node.cfg
         log(SERVICE, f"ranking {keys.raw()} (window {cfg.window}, top {cfg.top_k}), publishing {keys.score()} and "
                      f"{keys.event()}")
@@ -218,6 +221,7 @@ class Scorer:
                         log(SERVICE, f"caught up {n_out} frames after the memory came back (scored while it was "
                                      "unheard, then the live ones held meanwhile)")
         finally:
+            token.undeclare()
             alive.undeclare()
             sub.undeclare()
             qbl.undeclare()
@@ -234,5 +238,5 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Rank every camera's frames until SIGTERM/SIGINT (or ``stop`` is set)."""
     stop = StopFlag.given(stop)
     node = ScorerNode(deploy.settings, deploy.scorer.results_dir, cameras=[c.name for c in deploy.cameras])
-    with service_session(deploy, SERVICE, instance_id(SERVICE), stop) as (session, keys):
+    with service_session(deploy, SERVICE, [], stop) as (session, keys):  # its token declared by ``run``
         Scorer(node, session, keys, stop).run()
