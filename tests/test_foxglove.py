@@ -218,14 +218,15 @@ def stalled_client(port: int, channel_ids: list[int]) -> socket.socket:
 
 @pytest.fixture(scope="module")
 def foxglove_up(tmp_path_factory, bikes):
-    """``ivm up --foxglove --mcap`` on the clip in a loop (previews 640 px, as fast as they come); browser pages of
-    ``http://127.0.0.1:<page_port>`` may connect (and Foxglove's app), others not."""
+    """``ivm up --foxglove --mcap`` on the clip in a loop at its own rate, as a live camera (previews 640 px, as
+    fast as they come); browser pages of ``http://127.0.0.1:<page_port>`` may connect (and Foxglove's app), others
+    not."""
     tmp = tmp_path_factory.mktemp("fox")
     port, fport, page_port = free_port(), free_port(), free_port()
     robot = f"fox{os.getpid()}"
     cfg = {"robot": robot, "hub": None, "router": [f"tcp/127.0.0.1:{port}"],
            "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]},
-           "cameras": [{"name": "front", "source": str(bikes), "loop": True}],
+           "cameras": [{"name": "front", "source": str(bikes), "loop": True, "realtime": True}],
            "settings": {"input_size": 160}, "web": {"preview_fps": 30, "preview_width": 640},
            "foxglove": {"backlog": 8, "origins": ["https://app.foxglove.dev", f"http://127.0.0.1:{page_port}"]}}
     (tmp / "up.yaml").write_text(yaml.safe_dump(cfg))
@@ -531,7 +532,8 @@ def test_ivm_up_records_every_camera_into_one_mcap(foxglove_up):
     common = [s for s in scores if s["seq"] in heard]
     assert len(common) > 0.9 * len(scores) > 50
     assert all(s["score"] == pytest.approx(heard[s["seq"]], abs=1e-9) for s in common)
-    assert [json.loads(d)["seq"] for _, d in msgs["/ivm/front/event"]][:1] == [0]
+    # the first frame scored (a live camera's first frames go by while the encoder starts) is the first event
+    assert [json.loads(d)["seq"] for _, d in msgs["/ivm/front/event"]][:1] == [scores[0]["seq"]]
     states = [json.loads(d) for _, d in msgs["/ivm/memory/main/state"]]
     assert states[0]["phase"] == "start" and states[-1]["phase"] == "end" and states[-1]["writes"] > 0
     imgs = msgs["/ivm/front/image"]
