@@ -489,12 +489,15 @@ def test_a_stalled_client_loses_messages_and_slows_nobody(foxglove_up):
     assert later, "the stalled client's connection ended"
     slow_scores = [seq for op, p in server_frames(data) if op == 2 and struct.unpack_from("<I", p, 1)[0] == 3
                    and (seq := json.loads(p[13:])["seq"]) <= fast_scores[-1]]  # the same period as the fast one's
-    assert fast_scores == list(range(fast_scores[0], fast_scores[0] + len(fast_scores)))  # every frame
+    # every frame scored in its period, in order (the camera plays live: a frame it dropped while the pipeline was
+    # behind was never scored; the scores published are those heard on Zenoh)
+    published = sorted(q for q in list(foxglove_up["scores"]) if fast_scores[0] <= q <= fast_scores[-1])
+    assert fast_scores == sorted(set(fast_scores)) and set(published) <= set(fast_scores), (fast_scores, published)
     assert len(slow_scores) < 0.8 * len(fast_scores), (len(slow_scores), len(fast_scores))
     # dropped, not delayed: a client that is only behind has, by its first score of a later frame, every one since
     # its first; this one misses some
     assert slow_scores, "the stalled client got no score"
-    missed = sorted(set(range(slow_scores[0], fast_scores[-1] + 1)) - set(slow_scores))
+    missed = sorted({q for q in published if q >= slow_scores[0]} - set(slow_scores))
     assert missed, (slow_scores[0], slow_scores[-1], fast_scores[-1])
 
 
