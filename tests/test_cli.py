@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from shared.config import ConfigError, load_config
-from tests.conftest import clean_env
+from tests.conftest import clean_env, run_ivm
 
 IVM = [sys.executable, "-m", "ivm.cli"]
 
@@ -110,13 +110,13 @@ def _the_timeline_shows_the_cuts_beside_the_first_frames(scores: np.ndarray, sum
 
 def test_half_precision_states_keep_the_cuts_of_the_clip(tmp_path, bikes):
     """float16 and bfloat16 states (paper mode) run the clip's first 80 frames: the scores stay finite and
-    close to float32's, and the cut at 30 ranks as it does in float32."""
+    close to float32's, and the cut at 30 ranks as it does in float32.  In this process (the command line's
+    ``main``): what differs between the runs is the memory's precision, not how a process starts."""
     scores = {}
     for dtype in ("float32", "float16", "bfloat16"):
         out = tmp_path / dtype
-        res = ivm("run", str(bikes), "--out", str(out), "--preset", "paper", "--state-dtype", dtype, "--limit", "80",
-                  "--memory-size", "200")
-        assert res.returncode == 0, res.stderr
+        run_ivm("run", str(bikes), "--out", str(out), "--preset", "paper", "--state-dtype", dtype, "--limit", "80",
+                "--memory-size", "200")
         scores[dtype] = np.loadtxt(out / "results.txt")[:, 1]
     for dtype in ("float16", "bfloat16"):
         assert np.isfinite(scores[dtype]).all() and np.abs(scores[dtype] - scores["float32"]).max() < 0.02, dtype
