@@ -12,6 +12,7 @@ from pathlib import Path
 
 from shared.config import IvmConfig, load_config
 
+from .bench import STAGE_FRAMES
 from .cli_common import INTERNAL, Command, add_commands, arg, command_listing
 from .data import BIKES_CUTS, bundled_video
 from .settings import add_config_flags
@@ -379,8 +380,9 @@ BENCH_COMMANDS = [
     )),
     Command("stages", "where a frame's time goes: encoder (torch, OpenVINO), motion, memory step", cmd_bench_stages, (
         JSON,
-        arg("--frames", type=int, default=40, help="timed frames per stage and round (default 40)"),
-        arg("--rounds", type=int, default=3, help="rounds of all stages in turn (medians; default 3)"),
+        arg("--frames", type=int, default=STAGE_FRAMES, help=f"timed frames per stage and round (default "
+            f"{STAGE_FRAMES}: every frame of bikes.mp4 after its first, its five cuts among them)"),
+        arg("--rounds", type=int, default=1, help="rounds of all stages in turn (medians; default 1)"),
         arg("--cubes", type=int, nargs="+", default=[16384],
             help="appearance memory sizes, each filled until full and timed (default 16384)"),
         arg("--threads", type=int, nargs="+", default=[1, 2], help="torch threads (default 1 2)"),

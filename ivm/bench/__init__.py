@@ -10,3 +10,8 @@
 
 Results and the settings they were measured with are in bench/README.md.
 """
+
+# ``ivm bench stages``' timed frames: the whole bundled clip, as a mission meets new scenes (its first 40 hold one
+# cut, and a full memory's step read 28.6 ms over them against 36.3 over the clip, bench/README.md); here, not in
+# ``stages``, so that the command line's parser reads it without importing torch
+STAGE_FRAMES = 249

@@ -27,6 +27,8 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import torch
 
+from . import STAGE_FRAMES
+
 CLIPS = ("bikes.mp4", "bigbuckbunny.mp4", "carphone_pristine.mp4")
 VIEWS: tuple[Callable[[np.ndarray], np.ndarray], ...] = (  # the 8 flips and turns of a frame
     lambda f: f, lambda f: f[:, ::-1], lambda f: f[::-1], lambda f: f[::-1, ::-1],
@@ -77,7 +79,7 @@ def filled_memory(cfg, shape: tuple[int, int, int], ex, clips: dict[str, list[np
     return mem
 
 
-def bench_stages(frames: int = 40, rounds: int = 3, cubes: tuple[int, ...] = (16384,),
+def bench_stages(frames: int = STAGE_FRAMES, rounds: int = 1, cubes: tuple[int, ...] = (16384,),
                  threads: tuple[int, ...] = (1, 2), input_size: int = 320, log=print) -> dict:
     """Per-stage ms per frame (median over ``frames`` frames, then over ``rounds``) for each torch thread count;
     ``step_ms_by_cubes``: the memory step at one thread (the first of ``threads``) by memory size."""
