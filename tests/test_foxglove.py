@@ -493,6 +493,7 @@ def test_a_stalled_client_loses_messages_and_slows_nobody(foxglove_up):
     # behind was never scored; the scores published are those heard on Zenoh)
     published = sorted(q for q in list(foxglove_up["scores"]) if fast_scores[0] <= q <= fast_scores[-1])
     assert fast_scores == sorted(set(fast_scores)) and set(published) <= set(fast_scores), (fast_scores, published)
+    assert len(published) > 20, published  # heard on Zenoh too: the check above is not of an empty set
     assert len(slow_scores) < 0.8 * len(fast_scores), (len(slow_scores), len(fast_scores))
     # dropped, not delayed: a client that is only behind has, by its first score of a later frame, every one since
     # its first; this one misses some

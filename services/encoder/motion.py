@@ -82,7 +82,7 @@ class MotionCue:
         xs, ys = self._pixels(flow.shape[:2])
         (a, b, c), (d, e, f) = ((float(v) for v in row) for row in m)  # python floats: float32 arithmetic below
         self.last_camera_motion = np.array([c, f], np.float32)
-        # the camera's flow at each pixel, (A - I) x + t, taken off in place of a stacked copy
+        # the camera's flow at each pixel, (A - I) x + t, taken off each component apart: no (h, w, 2) temporaries
         return fx - ((a - 1.0) * xs + b * ys + c), fy - (d * xs + (e - 1.0) * ys + f)
 
     def _pixels(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
