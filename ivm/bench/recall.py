@@ -175,7 +175,6 @@ def route_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
 
 def other_content(cfg: IvmConfig, ex: Extractor, need: int, ped2: Path | None, log=print) -> torch.Tensor:
     """At least ``need`` frames of varied real content that is not the returning scene (bikes' first shot)."""
-    parts = []
     size = cfg.input_size
 
     def whole(name: str) -> tuple[torch.Tensor, list[np.ndarray]]:
@@ -185,23 +184,24 @@ def other_content(cfg: IvmConfig, ex: Extractor, need: int, ped2: Path | None, l
     def bikes_middle() -> tuple[torch.Tensor, list[np.ndarray]]:
         frames = _frames("bikes.mp4", size)[40:180]
         return _encode(ex, frames, "other2"), frames
-    # each source encoded only when the frames before it are too few (T = 1000 needs none of bikes' middle)
     sources = (lambda: whole("bigbuckbunny.mp4"), lambda: whole("carphone_pristine.mp4"), bikes_middle)
-    for i, source in enumerate(sources):
-        if sum(len(p) for p in parts) >= need:
+
+    def encoded() -> Iterator[torch.Tensor]:  # each clip, then its views, then Ped2's clips: encoded when reached
+        for i, source in enumerate(sources):
+            feats, clip = source()
+            yield feats
+            for j, v in enumerate(_variants(clip)):
+                yield _encode(ex, v, f"other{i}.{j}")
+        if ped2 is not None:
+            for d in sorted(p for p in (ped2 / "testing").iterdir() if p.is_dir()) + \
+                    sorted(p for p in (ped2 / "training").iterdir() if p.is_dir()):
+                yield _encode(ex, [f for _, f in FrameSource(d, cfg.input_size)], str(d))
+    parts, have = [], 0
+    for part in encoded():  # only as far as needed (T = 1000 reaches none of bikes' middle)
+        parts.append(part)
+        have += len(part)
+        if have >= need:  # before the next part is asked for (and encoded)
             break
-        feats, clip = source()
-        parts.append(feats)
-        for j, v in enumerate(_variants(clip)):
-            if sum(len(p) for p in parts) >= need:
-                break
-            parts.append(_encode(ex, v, f"other{i}.{j}"))
-    if ped2 is not None:
-        for d in sorted(p for p in (ped2 / "testing").iterdir() if p.is_dir()) + \
-                sorted(p for p in (ped2 / "training").iterdir() if p.is_dir()):
-            if sum(len(p) for p in parts) >= need:
-                break
-            parts.append(_encode(ex, [f for _, f in FrameSource(d, cfg.input_size)], str(d)))
     x = torch.cat(parts)
     if len(x) < need:
         log(f"  return: only {len(x)} frames of other content (give --ped2 ROOT for more); it is repeated")

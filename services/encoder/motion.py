@@ -59,12 +59,9 @@ class MotionCue:
             return None
         return self._dis.calc(prev, gray, None)
 
-    def residual(self, flow: np.ndarray) -> np.ndarray:
-        """Flow minus the global similarity transform that best explains it (the camera's motion)."""
-        return np.stack(self._residual(flow), -1)
-
-    def _residual(self, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``residual``'s x and y parts, each (h, w) contiguous (as the speed is taken from them)."""
+    def residual(self, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flow (h, w, 2) minus the global similarity transform that best explains it (the camera's motion): its x
+        and y parts, each (h, w) contiguous (as the speed is taken from them)."""
         fx, fy = flow[..., 0], flow[..., 1]
         if not self.compensate:
             return np.ascontiguousarray(fx), np.ascontiguousarray(fy)
@@ -107,7 +104,7 @@ class MotionCue:
         if f is None:
             speed = np.zeros((self.size, self.size), np.float32)
         else:
-            speed = cv2.magnitude(*self._residual(f))
+            speed = cv2.magnitude(*self.residual(f))
         return torch.from_numpy(np.ascontiguousarray(self.codes(speed)))
 
     @staticmethod

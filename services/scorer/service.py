@@ -115,9 +115,8 @@ class Arrivals:
 class Scorer:
     """The scorer's Zenoh side: the raw scores, the memories' liveliness and the queries, around ``Arrivals``."""
 
-    def __init__(self, node: ScorerNode, session: zenoh.Session, keys, stop: StopFlag, ident: str = "") -> None:
+    def __init__(self, node: ScorerNode, session: zenoh.Session, keys, stop: StopFlag) -> None:
         self.node, self.session, self.keys, self.stop = node, session, keys, stop
-        self.ident = ident or instance_id(SERVICE)  # its liveliness token's id, declared once it answers
         self.arrivals = Arrivals(self.node, self.publish)
         self.pubs: dict[str, tuple[zenoh.Publisher, zenoh.Publisher]] = {}
         self.memory_back = threading.Event()
@@ -208,7 +207,7 @@ class Scorer:
                          "while no scorer ran)")
         qbl = session.declare_queryable(f"{keys.root}/scorer/**", guarded(SERVICE, self.on_query))
         # alive once it answers (as the memory service): a client that sees the token may query it at once
-        token = session.liveliness().declare_token(keys.alive(SERVICE, self.ident))
+        token = session.liveliness().declare_token(keys.alive(SERVICE, instance_id(SERVICE)))
         cfg = self.node.cfg
         log(SERVICE, f"ranking {keys.raw()} (window {cfg.window}, top {cfg.top_k}), publishing {keys.score()} and "
                      f"{keys.event()}")
