@@ -75,6 +75,32 @@ class FoxgloveService:
         for t in self._threads:
             t.start()
 
+    def run(self, stop: StopFlag, serve: bool, warnings: list[str], mcap: str | None) -> None:
+        """Start the server (when ``serve``) and the service, say where, and run until ``stop``; close all."""
+        fx, deploy = self.deploy.foxglove, self.deploy
+        server = front = None
+        try:
+            if serve:
+                server, front = start_server(deploy, self.recorder.context)
+                for line in warnings:  # before the line that says where it listens, which is waited for
+                    log(SERVICE, line)
+            self.start()
+            where = ([f"ws://{fx.host}:{front.port_bound}"] if front is not None else []) + (
+                [f"MCAP {mcap}"] if mcap else [])
+            k = self.keys
+            behind = (f"; browser pages of {', '.join(fx.origins) or 'no origin'} (foxglove-sdk's server behind, on "
+                      f"wss://127.0.0.1:{server.port}, a certificate of this run)") if front is not None else ""
+            log(SERVICE, f"{' and '.join(where)} (robot {deploy.robot}): /ivm/<camera>/image, novelty, score, event, "
+                         f"/ivm/memory/<name>/state; from {k.score()}, {k.preview()}, {k.event()}{behind}")
+            while not stop.wait(0.5):
+                pass
+        finally:
+            self.close()
+            if front is not None:
+                front.stop()
+            if server is not None:
+                server.stop()
+
     def close(self) -> None:
         """Stop listening, log each memory's end state, close the session."""
         self.stop.set()
@@ -198,6 +224,25 @@ def start_server(deploy: DeployConfig, context: foxglove.Context) -> tuple[foxgl
     return server, front
 
 
+class McapRecording:
+    """The ``--mcap FILE`` recording: written as ``FILE.part`` and renamed to FILE once closed, so that a FILE is
+    always complete; the ``.part`` of a recorder that died (``ivm up`` restarts it) is kept aside, unfinished."""
+
+    def __init__(self, mcap: str, context: foxglove.Context) -> None:
+        self.path = Path(mcap)
+        self.part = self.path.with_name(self.path.name + ".part")
+        if self.part.exists():
+            tries = (self.part.with_name(f"{self.path.name}.{i}.part") for i in range(1, 10_000))
+            kept = next(p for p in tries if not p.exists())
+            self.part.replace(kept)
+            log(SERVICE, f"{self.part} of a recorder that stopped without closing it: kept as {kept}")
+        self.writer = open_mcap(self.part, context)
+
+    def close(self) -> None:
+        self.writer.close()
+        self.part.replace(self.path)
+
+
 def main(deploy: DeployConfig, mcap: str | None = None, serve: bool = True, identity: str | None = None,
          stop: StopFlag | None = None) -> None:
     """Serve (and/or record) until SIGTERM/SIGINT."""
@@ -205,42 +250,14 @@ def main(deploy: DeployConfig, mcap: str | None = None, serve: bool = True, iden
         raise ValueError("nothing to do (--no-server and no --mcap FILE)")
     warnings = check_exposure(deploy) if serve else []
     stop = StopFlag.given(stop)
-    fx = deploy.foxglove
     context = foxglove.Context()
-    writer = part = None
-    if mcap:
-        part = Path(mcap).with_name(Path(mcap).name + ".part")
-        if part.exists():  # a recorder that died (ivm up restarts it): keep what it wrote, unfinished
-            tries = (part.with_name(f"{Path(mcap).name}.{i}.part") for i in range(1, 10_000))
-            kept = next(p for p in tries if not p.exists())
-            part.replace(kept)
-            log(SERVICE, f"{part} of a recorder that stopped without closing it: kept as {kept}")
-        writer = open_mcap(part, context)
-    server = front = None
+    recording = McapRecording(mcap, context) if mcap else None
     svc = FoxgloveService(deploy, context, identity)
     try:
-        if serve:
-            server, front = start_server(deploy, context)
-            for line in warnings:  # before the line that says where it listens, which is waited for
-                log(SERVICE, line)
-        svc.start()
-        where = ([f"ws://{fx.host}:{front.port_bound}"] if front is not None else []) + (
-            [f"MCAP {mcap}"] if mcap else [])
-        log(SERVICE, f"{' and '.join(where)} (robot {deploy.robot}): /ivm/<camera>/image, novelty, score, event, "
-                     f"/ivm/memory/<name>/state; from {svc.keys.score()}, {svc.keys.preview()}, {svc.keys.event()}"
-                     + (f"; browser pages of {', '.join(fx.origins) or 'no origin'} (foxglove-sdk's server behind, "
-                        f"on wss://127.0.0.1:{server.port}, a certificate of this run)" if front is not None else ""))
-        while not stop.wait(0.5):
-            pass
+        svc.run(stop, serve, warnings, mcap)
     finally:
-        svc.close()
-        if front is not None:
-            front.stop()
-        if server is not None:
-            server.stop()
-        if writer is not None:
-            writer.close()
-            part.replace(mcap)
+        if recording is not None:
+            recording.close()
         c = svc.recorder.counts
         log(SERVICE, f"stopped: {c['image']} frames, {c['novelty']} maps, {c['score']} scores, {c['event']} events, "
                      f"{c['state']} memory states" + (f", {svc.refused} refused" if svc.refused else ""))

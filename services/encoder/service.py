@@ -199,6 +199,73 @@ def encode_and_publish(encoder, part: list[tuple[Camera, Frame]], wire: type) ->
             log(SERVICE, f"camera {cam.name}: preview failed ({type(e).__name__}: {e})")
 
 
+class EncoderService:
+    """The encoder's Zenoh side: its cameras (``Camera``), their status queryables, and the loop that encodes
+    the frames ``take_frames`` picks and publishes them."""
+
+    def __init__(self, deploy: DeployConfig, encoder, session: zenoh.Session, keys, stop: StopFlag) -> None:
+        self.deploy, self.encoder, self.session, self.keys, self.stop = deploy, encoder, session, keys, stop
+        self.notify = threading.Event()  # a camera has a frame (or finished): look again
+        self.cams = [Camera(c, deploy, session, keys, self.notify, stop.event) for c in deploy.cameras]
+        self.streams = [c.stream for c in self.cams]
+        self.by_name = {c.name: c for c in self.cams}
+        self.wire = np.float16 if deploy.settings.wire_dtype == "float16" else np.float32
+        self.announced = False  # "every camera finished" said
+        self.status_at = time.monotonic() + STATUS_EVERY
+        self.qbls: list = []
+
+    def on_status_query(self, cam: Camera):
+        """The callback answering ``camera/<cam>/status`` with that camera's status."""
+        return guarded(SERVICE, lambda query: reply_json(query, self.keys.status(cam.name), cam.stream.status))
+
+    def run(self) -> None:
+        """Start the cameras and encode until ``stop``; then publish the final counters and close."""
+        # one queryable per camera: a camera board's access control allows it its own cameras' keys only
+        self.qbls = [self.session.declare_queryable(self.keys.status(c.name), self.on_status_query(c))
+                     for c in self.cams]
+        for cam in self.cams:
+            cam.stream.start()
+        cfg, enc = self.deploy.settings, self.encoder
+        log(SERVICE, f"{enc.name} on {cfg.device} ({enc.runtime}), input {cfg.input_size}px, cameras "
+                     + ", ".join(f"{c.name}={c.cfg.source}" for c in self.cams)
+                     + f"; publishing {self.keys.features()}")
+        try:
+            while not self.stop:
+                self.notify.wait(0.2)
+                self.notify.clear()
+                self.cycle()
+        finally:
+            self.close()
+
+    def cycle(self) -> None:
+        """One turn of the loop: the status when due, then one batch of frames encoded and published."""
+        if time.monotonic() >= self.status_at:
+            self.status_at = time.monotonic() + STATUS_EVERY
+            for s in self.streams:
+                s.publish_status()
+        batch = take_frames(self.streams, self.encoder.chunk, self.deploy.encoder.in_flight_total)
+        if batch:
+            encode_and_publish(self.encoder, [(self.by_name[s.name], f) for s, f in batch], self.wire)
+            self.notify.set()  # look again at once: other frames may be waiting
+        elif not self.announced and all(s.done for s in self.streams):
+            for s in self.streams:
+                s.publish_status(force=True)
+            log(SERVICE, "every camera finished; serving status until stopped")
+            self.announced = True
+
+    def close(self) -> None:
+        """Stop the cameras, publish their final counters, undeclare."""
+        self.stop.set()
+        for s in self.streams:
+            s.publish_status(force=True)  # the final counters
+        for q in self.qbls:
+            q.undeclare()
+        for cam in self.cams:
+            cam.close()
+        log(SERVICE, "stopped: " + ", ".join(f"{s.name} {s.published} frames published, {s.lost} lost, "
+                                             f"{s.slot.dropped} dropped, {s.unscored} unscored" for s in self.streams))
+
+
 @torch.no_grad()
 def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
     """Read, encode and publish every camera until SIGTERM/SIGINT (or ``stop`` is set)."""
@@ -207,52 +274,8 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
         raise ValueError("encoder: no cameras configured (cameras: [{name, source}] or --camera NAME=SOURCE)")
     if deploy.torch_threads:
         torch.set_num_threads(deploy.torch_threads)
-    cfg = deploy.settings
-    encoder = build_extractor(cfg)  # the backbone, and motion channels per camera in local mode
-    notify = threading.Event()
+    encoder = build_extractor(deploy.settings)  # the backbone, and motion channels per camera in local mode
     # a token per camera, under it: a camera board's access control lets it declare its own cameras' only
     tokens = [f"{instance_id(SERVICE)}/{c.name}" for c in deploy.cameras]
     with service_session(deploy, SERVICE, tokens, stop) as (session, keys):
-        cams = [Camera(c, deploy, session, keys, notify, stop.event) for c in deploy.cameras]
-        streams, by_name = [c.stream for c in cams], {c.name: c for c in cams}
-
-        def status_answer(cam: Camera):
-            return guarded(SERVICE, lambda query: reply_json(query, keys.status(cam.name), cam.stream.status))
-
-        # one queryable per camera: a camera board's access control allows it its own cameras' keys only
-        qbls = [session.declare_queryable(keys.status(cam.name), status_answer(cam)) for cam in cams]
-        for cam in cams:
-            cam.stream.start()
-        log(SERVICE, f"{encoder.name} on {cfg.device} ({encoder.runtime}), input {cfg.input_size}px, cameras "
-                     + ", ".join(f"{c.name}={c.cfg.source}" for c in cams) + f"; publishing {keys.features()}")
-        announced = False
-        wire = np.float16 if cfg.wire_dtype == "float16" else np.float32
-        status_at = time.monotonic() + STATUS_EVERY
-        try:
-            while not stop:
-                notify.wait(0.2)
-                notify.clear()
-                if time.monotonic() >= status_at:
-                    status_at = time.monotonic() + STATUS_EVERY
-                    for cam in cams:
-                        cam.stream.publish_status()
-                batch = take_frames(streams, encoder.chunk, deploy.encoder.in_flight_total)
-                if not batch:
-                    if not announced and all(s.done for s in streams):
-                        for s in streams:
-                            s.publish_status(force=True)
-                        log(SERVICE, "every camera finished; serving status until stopped")
-                        announced = True
-                    continue
-                encode_and_publish(encoder, [(by_name[s.name], f) for s, f in batch], wire)
-                notify.set()  # look again at once: other frames may be waiting
-        finally:
-            stop.set()
-            for s in streams:
-                s.publish_status(force=True)  # the final counters
-            for q in qbls:
-                q.undeclare()
-            for cam in cams:
-                cam.close()
-            log(SERVICE, "stopped: " + ", ".join(f"{s.name} {s.published} frames published, {s.lost} lost, "
-                                                 f"{s.slot.dropped} dropped, {s.unscored} unscored" for s in streams))
+        EncoderService(deploy, encoder, session, keys, stop).run()
