@@ -32,9 +32,10 @@ from shared.files import atomic_write
 
 
 class Progress:
-    """Progress on stderr: a line every ``every`` seconds with rate and ETA."""
+    """Progress on stderr (``stream``: another): a line every ``every`` seconds with rate and ETA.  The stderr
+    of when it prints, not of when this module was imported (one redirected then may be closed by now)."""
 
-    def __init__(self, what: str, total: int = 0, every: float = 2.0, stream=sys.stderr) -> None:
+    def __init__(self, what: str, total: int = 0, every: float = 2.0, stream=None) -> None:
         self.what, self.total, self.every, self.stream = what, total, every, stream
         self.start = self.last = time.monotonic()
         self.count = 0
@@ -48,7 +49,7 @@ class Progress:
             tot = f"/{self.total}" if self.total else ""
             eta = f", eta {max(self.total - self.count, 0) / rate:.0f}s" if self.total and rate > 0 else ""
             print(f"  {self.what} {self.count}{tot} ({rate:.1f}/s{eta}){' ' + note if note else ''}",
-                  file=self.stream, flush=True)
+                  file=self.stream or sys.stderr, flush=True)
 
 
 def memory_for(cfg: IvmConfig, encoder: Encoder | Extractor, path: str | Path | None = None) -> Memory:
