@@ -20,6 +20,7 @@ Example::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -58,9 +59,16 @@ def set_idle(pid: int | str, on: bool) -> bool:
     if not idle_allowed():
         return False
     policy = os.SCHED_IDLE if on else os.SCHED_OTHER
+    done: set[str] = set()
     try:
-        for tid in os.listdir(f"/proc/{pid}/task"):  # the threads of the imports too, if any started
-            os.sched_setscheduler(int(tid), policy, os.sched_param(0))
+        for _ in range(10):  # again while threads appear: one started meanwhile by a thread not yet set is not
+            tids = set(os.listdir(f"/proc/{pid}/task")) - done  # (the threads of the imports too, if any started)
+            if not tids:
+                return True
+            for tid in tids:
+                with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+                    os.sched_setscheduler(int(tid), policy, os.sched_param(0))
+            done |= tids
     except OSError:
         return False
     return True
