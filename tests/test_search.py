@@ -8,7 +8,7 @@ import torch
 
 from services.memory.local import LocalNovelty
 from services.memory.patches import PatchMemory
-from services.memory.search import ExactSearch, GraphSearch, make_search, recall_against_exact
+from services.memory.search import TILE, ExactSearch, GraphSearch, make_search, recall_against_exact
 
 RECALL = 0.99  # the stated recall of the default search against exact on real features (bench/README.md)
 
@@ -21,7 +21,7 @@ def _keys(x: torch.Tensor) -> torch.Tensor:
 class Guess(ExactSearch):
     """The positive control: any cubes, re-scored exactly."""
 
-    def top(self, unit, used, u, k, recent=None):
+    def top(self, unit, used, u, k, recent=None, grid=None):
         idx = torch.randint(0, used, (len(u), k), generator=torch.Generator().manual_seed(0))
         return (unit[idx] * u[:, None]).sum(2).sort(1, descending=True).values, idx
 
@@ -35,18 +35,22 @@ def _filled(bikes_features: torch.Tensor, search: str, n: int = 4096) -> PatchMe
 
 
 def test_the_graph_finds_the_exact_top_k_on_real_features(bikes_features):
-    """Frames the memory has not seen (a turned view of bikes.mp4) read through the graph: their 32 most similar
+    """Frames the memory has not seen (a turned view of bikes.mp4) read through the graph, as a frame's keys
+    (re-scored by tiles of the grid) and as keys without a grid (against the whole pool): their 32 most similar
     cubes, as exact as brute force to RECALL, and a search that only guessed would not come near."""
     mem = _filled(bikes_features, "graph")
     assert isinstance(mem.search, GraphSearch) and mem.used > 2000 and mem.merges > 0
-    recalls, guessed = [], []
+    recalls, tiled, guessed = [], [], []
     for x in bikes_features.transpose(2, 3)[::10]:
-        u = torch.nn.functional.normalize(_keys(x), dim=1)
-        got, idx = mem.search.top(mem._unit, mem.used, u, 32, "turned")
+        u, grid = torch.nn.functional.normalize(_keys(x), dim=1), tuple(x.shape[1:])
+        assert grid[0] * grid[1] > 2 * TILE * TILE  # more than one tile
+        got, idx = mem.search.top(mem._unit, mem.used, u, 32, "turned", grid)
         assert torch.allclose(got, (mem._unit[idx] * u[:, None]).sum(2), atol=1e-5)  # re-scored exactly
         recalls.append(recall_against_exact(mem.search, mem._unit, mem.used, u, 32))
+        tiled.append(recall_against_exact(mem.search, mem._unit, mem.used, u, 32, grid))
         guessed.append(recall_against_exact(Guess(), mem._unit, mem.used, u, 32))
     assert np.mean(recalls) >= RECALL, recalls
+    assert np.mean(tiled) >= RECALL, tiled
     assert np.mean(guessed) < 0.5, guessed  # the measure can fail
 
 

@@ -136,8 +136,9 @@ def _search_recall(mem, x: torch.Tensor) -> list[float]:
     app = getattr(mem, "mems", {}).get("appearance")
     if app is None or isinstance(app.search, ExactSearch) or not app.used:
         return []
-    u = torch.nn.functional.normalize(mem._keys(x)[0]["appearance"], dim=1)
-    return [recall_against_exact(app.search, app._unit, app.used, u, 2 * app.top)]
+    keys, grid = mem._keys(x)
+    u = torch.nn.functional.normalize(keys["appearance"], dim=1)
+    return [recall_against_exact(app.search, app._unit, app.used, u, 2 * app.top, grid)]
 
 
 def _mem_facts(r: dict) -> dict:

@@ -293,7 +293,7 @@ class LocalNovelty:
         known = False
         for cue, k in keys.items():
             mem = self.mems[cue]
-            r = mem.read(k, self.map_horizon, checked=True, span=span, stream=stream)  # _keys checked them
+            r = mem.read(k, self.map_horizon, checked=True, span=span, stream=stream, grid=grid)  # _keys checked them
             if cue == "appearance" and r.familiar is not None:
                 known = float(((r.best >= mem.match) & (r.familiar >= 0.99)).float().mean()) >= FAMILIAR_SHARE
             cont = self._continued(cue, k, stream) if cue == "appearance" else None

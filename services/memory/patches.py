@@ -188,13 +188,13 @@ class PatchMemory:
         """eq. (3) against every cube in use: (B, used)."""
         return cosines_with(torch.nn.functional.normalize(x, dim=1, eps=1e-8), self._unit[:self.used])
 
-    def _find(self, x: torch.Tensor, k: int | None = None,
-              stream: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def _find(self, x: torch.Tensor, k: int | None = None, stream: str | None = None,
+              grid: tuple[int, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """eq. (3) through the memory's search: the ``k`` (default ``top``) highest similarities (B, k) of keys
         x (B, c) with the cubes in use, best first, and their cube indices (``stream``: the keys are a frame of
-        that stream, whose last frame's search may serve them)."""
+        that stream, whose last frame's search may serve them; ``grid``: (gh, gw), the keys are its cells)."""
         u = torch.nn.functional.normalize(x, dim=1, eps=1e-8)
-        return self.search.top(self._unit, self.used, u, min(k or self.top, self.used), stream)
+        return self.search.top(self._unit, self.used, u, min(k or self.top, self.used), stream, grid)
 
     def use_search(self, kind: str) -> None:
         """Search the cubes with ``kind`` ("exact", "graph", "auto"; ``search.make_search``) from now on."""
@@ -227,7 +227,7 @@ class PatchMemory:
         return (age / (self.familiar_after * span)).clamp_(0.0, 1.0).pow_(FADE_POWER)
 
     def read(self, x: torch.Tensor, horizon: int = 0, checked: bool = False, span: float = 1.0,
-             stream: str | None = None) -> PatchRead:
+             stream: str | None = None, grid: tuple[int, int] | None = None) -> PatchRead:
         """eqs. (4)-(5) for each key, and its novelty ``F nu + (1 - F) nu_old`` (module docstring).
 
         With ``horizon`` > 0, also the novelty against the cubes taken more than ``horizon``
@@ -236,7 +236,8 @@ class PatchMemory:
         familiar ones, the older ones) are taken from the 2 x ``top`` most similar cubes: a key
         with none of the subset among them gets 1 - the last of their similarities (its best cube
         of the subset is no more similar than that).  ``checked``: x is known to be (B, c),
-        float32 and finite (the caller checked it); ``stream``: x is a frame of that stream (``_find``).
+        float32 and finite (the caller checked it); ``stream``: x is a frame of that stream, ``grid`` (gh, gw) its
+        cells in row-major order (``_find``).
         """
         x = x if checked else self._check(x, "patch read")
         if self.used == 0:
@@ -251,7 +252,7 @@ class PatchMemory:
         unfamiliar = phi < 1.0
         if bool(unfamiliar.any()) and not bool(unfamiliar.all()):
             subsets["familiar"] = unfamiliar
-        wide, wide_idx = self._find(x, 2 * self.top if subsets else self.top, stream)
+        wide, wide_idx = self._find(x, 2 * self.top if subsets else self.top, stream, grid)
         sims, idx = wide[:, :self.top], wide_idx[:, :self.top]
         sets, names = [(sims, idx)], []
         for name, out in subsets.items():

@@ -8,11 +8,13 @@ with the memory.  Two searches, one interface:
   tests' reference, and small memories, where it is the fastest).
 * ``GraphSearch``: candidates from an HNSW graph (usearch, 8-bit) over the cubes as they were when
   indexed, plus every cube not indexed as it is now (``fresh``: new, or moved since).  The candidates
-  of all a frame's keys are pooled, and every key is re-scored exactly against the whole pool as the
-  cubes are now: a key finds what its neighbours in the frame found too (a frame's keys overlap, as in
-  PatchMatch's propagation), so a cube the graph misses for one key is rarely missed for all.  The
-  similarities, the readings and the writes are computed as before, on the cubes found.  Its cost
-  grows with the logarithm of the memory and with the pool (a few hundred to a few thousand cubes).
+  of a frame's keys are pooled, and every key is re-scored exactly against the pool as the cubes are
+  now: a key finds what its neighbours in the frame found too (a frame's keys overlap, as in PatchMatch's
+  propagation), so a cube the graph misses for one key is rarely missed for all.  A frame's keys are
+  re-scored by tiles of its grid, each against the candidates of its own keys and of the keys around it
+  (``TILE``, ``TILE_REACH``); keys without a grid against the whole pool.  The similarities, the readings
+  and the writes are computed as before, on the cubes found.  Its cost grows with the logarithm of the
+  memory and with the pool (a few hundred to a few thousand cubes).
 
 Keeping the graph cheap under writes: a cube written by eq. (1) moves a little; it is re-indexed
 only once its direction has moved past ``drift`` (cosine to its indexed copy), and until then the
@@ -35,6 +37,7 @@ Example::
 from __future__ import annotations
 
 import copy
+import functools
 import queue
 import threading
 
@@ -52,6 +55,10 @@ REBUILD_AFTER = 4.0  # the graph built anew once the cubes removed from it (to b
 REBUILD_SWAP = 128
 NARROW_EF, NARROW_KEYS = 16, 128  # a consolidation's search for a few cubes' nearest others
 GRAPH_MIN = 4096  # memories of fewer cubes search exactly: there brute force is as fast (bench/README.md)
+# A frame's keys on their grid are re-scored by tiles of TILE x TILE keys, each against the candidates of its own keys
+# and of those TILE_REACH cells around it (and the fresh cubes): on bikes' busy frames (16384 cubes) that keeps 99.9%
+# of what re-scoring every key against the whole frame's pool finds, for a fifth of its products (bench/README.md)
+TILE, TILE_REACH = 5, 1
 
 
 def cosines_with(x: torch.Tensor, cubes: torch.Tensor) -> torch.Tensor:
@@ -148,10 +155,11 @@ class ExactSearch:
 
     name = "exact"
 
-    def top(self, unit: torch.Tensor, used: int, u: torch.Tensor, k: int,
-            recent: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def top(self, unit: torch.Tensor, used: int, u: torch.Tensor, k: int, recent: str | None = None,
+            grid: tuple[int, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The ``k`` highest cosines (B, k) of unit keys u (B, c) with the unit cubes ``unit[:used]``, best
-        first, and the cubes' indices (B, k).  ``recent``: the stream the keys come from (unused here)."""
+        first, and the cubes' indices (B, k).  ``recent``: the stream the keys come from; ``grid``: (gh, gw)
+        with gh x gw = B, the keys' cells in row-major order (both unused here)."""
         return best_of_few(cosines_with(u, unit[:used]), k)
 
     def moved(self, unit: torch.Tensor, rows: torch.Tensor) -> None:
@@ -276,10 +284,11 @@ class GraphSearch:
         self.rebuilds += 1
 
     # ------------------------------------------------------------------ the search
-    def top(self, unit: torch.Tensor, used: int, u: torch.Tensor, k: int,
-            recent: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def top(self, unit: torch.Tensor, used: int, u: torch.Tensor, k: int, recent: str | None = None,
+            grid: tuple[int, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """As ``ExactSearch.top``: every key re-scored exactly against the pool of all keys' candidates and the
-        fresh cubes.  Up to ``NARROW_KEYS`` keys asking for at most ``slack`` cubes (a cube's nearest others)
+        fresh cubes; with ``grid`` (the keys a frame's cells), each tile of keys against its part of the pool
+        (``_by_tiles``).  Up to ``NARROW_KEYS`` keys asking for at most ``slack`` cubes (a cube's nearest others)
         search the graph narrower.
 
         A key's candidates come from the graph, or, with ``recent`` (a stream's frames, read in turn), from
@@ -309,21 +318,48 @@ class GraphSearch:
         extra = self.fresh[:used] | ~self.in_graph[:used]
         if since is not None:
             extra |= self.changed[:used] >= since  # new to the graph since the reused lists were made
-        pool = torch.zeros(used, dtype=torch.bool)
-        pool[cand[found]] = True
-        pool |= extra
-        pool = pool.nonzero().squeeze(1)  # the frame's candidates: every key's, and the fresh cubes
         self.asked += int(ask.sum())
-        self.pooled += len(pool)
-        if len(pool) < want:
-            pool = torch.arange(used)
-        dev = unit.device
-        pool = pool.to(dev)
-        v, j = best_of_few(u @ unit.index_select(0, pool).T, want)  # each key: its best of all the frame's
-        i = pool[j]
+        if grid is not None and grid[0] * grid[1] == b and b > TILE * TILE:
+            v, i = self._by_tiles(unit, used, u, want, cand, found, extra, grid)
+        else:
+            pool = _pool(cand, found, extra, used, want)  # the frame's candidates: every key's, and the fresh cubes
+            self.pooled += len(pool)
+            pool = pool.to(unit.device)
+            v, j = best_of_few(u @ unit.index_select(0, pool).T, want)  # each key: its best of all the frame's
+            i = pool[j]
         if recent is not None:
             self._remember(recent, u, i.cpu(), age, used)
         return v[:, :k], i[:, :k]
+
+    def _by_tiles(self, unit: torch.Tensor, used: int, u: torch.Tensor, want: int, cand: torch.Tensor,
+                  found: torch.Tensor, extra: torch.Tensor, grid: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each tile of ``TILE`` x ``TILE`` keys of the grid re-scored exactly against the candidates (cand (B, want),
+        those ``found``) of its keys and of the keys ``TILE_REACH`` cells around it, and the ``extra`` cubes: the
+        ``want`` best cosines (B, want) and cubes (B, want).  Candidates are shared with the keys nearby, where a
+        frame's patches look alike (PatchMatch's propagation), not over the whole frame: a fifth of the products."""
+        pool = _pool(cand, found, extra, used, want)  # every tile's candidates: the frame's, numbered 0..P-1 here
+        self.pooled += len(pool)
+        at = torch.full((used + 1,), len(pool), dtype=torch.long)  # a cube's place in the pool; P: not in it
+        at[pool] = torch.arange(len(pool))
+        listed = at[torch.where(found, cand, used)]  # (B, want) each key's candidates' places
+        fresh = at[extra.nonzero().squeeze(1)]
+        dev = unit.device
+        cubes = unit.index_select(0, pool.to(dev))  # (P, c)
+        v = torch.empty(len(u), want, device=dev)
+        i = torch.empty(len(u), want, dtype=torch.long, device=dev)
+        pool_d = pool.to(dev)
+        for keys, near in _tiles(grid, TILE, TILE_REACH):
+            mask = torch.zeros(len(pool) + 1, dtype=torch.bool)
+            mask[listed[near].reshape(-1)] = True
+            mask[fresh] = True
+            mine = mask[:-1].nonzero().squeeze(1)
+            if len(mine) < want:
+                mine = torch.arange(len(pool))
+            mine_d, keys_d = mine.to(dev), keys.to(dev)
+            # topk, not best_of_few: for a tile's few rows it is the faster (25 x 450: 0.07 against 0.3 ms)
+            tv, tj = (u.index_select(0, keys_d) @ cubes.index_select(0, mine_d).T).topk(want, dim=1)
+            v[keys_d], i[keys_d] = tv, pool_d[mine_d[tj]]
+        return v, i
 
     def _graph_search(self, u: torch.Tensor, want: int, ef: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The graph's ``want`` best cubes for unit keys u (B, c) (B, want), and how many it found (B,)."""
@@ -413,6 +449,26 @@ class _Rebuild:
             self.thread = None
 
 
+@functools.lru_cache(maxsize=16)
+def _tiles(grid: tuple[int, int], tile: int, reach: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The tiles of a (gh, gw) grid of keys (row-major): each tile's keys (``tile`` x ``tile`` at most), and the keys
+    of it and ``reach`` cells around it."""
+    gh, gw = grid
+    cells = torch.arange(gh * gw).view(gh, gw)
+    return [(cells[r:r + tile, c:c + tile].reshape(-1),
+             cells[max(r - reach, 0):r + tile + reach, max(c - reach, 0):c + tile + reach].reshape(-1))
+            for r in range(0, gh, tile) for c in range(0, gw, tile)]
+
+
+def _pool(cand: torch.Tensor, found: torch.Tensor, extra: torch.Tensor, used: int, want: int) -> torch.Tensor:
+    """The cubes (P,) among the candidates cand (B, want) that were ``found``, and the ``extra`` ones (mask (used,));
+    every cube in use when fewer than ``want``."""
+    pool = extra.clone()
+    pool[cand[found]] = True
+    pool = pool.nonzero().squeeze(1)
+    return pool if len(pool) >= want else torch.arange(used)
+
+
 def _reindex(graph, remove: np.ndarray, ids: np.ndarray, vectors: np.ndarray) -> None:
     """Cubes ``remove`` out of an HNSW graph, then cubes ``ids`` (re-)added as ``vectors`` (one thread: the same
     graph on every run)."""
@@ -422,11 +478,12 @@ def _reindex(graph, remove: np.ndarray, ids: np.ndarray, vectors: np.ndarray) ->
 
 
 def recall_against_exact(search: ExactSearch | GraphSearch, unit: torch.Tensor, used: int, u: torch.Tensor,
-                         k: int) -> float:
+                         k: int, grid: tuple[int, int] | None = None) -> float:
     """The share of the exact ``k`` highest cosines of unit keys u (B, c) with ``unit[:used]`` that ``search``
-    finds (compared by value: tied cubes are as good as each other).  Reads only: the search's stream is None."""
+    finds (compared by value: tied cubes are as good as each other; ``grid``: the keys are its cells, as a frame's
+    are read).  Reads only: the search's stream is None."""
     want = ExactSearch().top(unit, used, u, k)[0]
-    got = search.top(unit, used, u, k)[0]
+    got = search.top(unit, used, u, k, None, grid)[0]
     return float((got[:, :, None] - want[:, None, :]).abs().lt(1e-5).any(1).float().mean())
 
 
