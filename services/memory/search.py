@@ -45,6 +45,7 @@ import numpy as np
 import torch
 
 TOP_GROUP = 32  # columns per group of ``top_rows``
+FEW_ROWS = 64  # below, ``best_of_few`` leaves the rows to ``topk``
 REUSE = 0.97  # a key this like one of its stream's last read reuses that key's best cubes (bench/README.md)
 REUSE_AGE = 8  # reads a list is handed on before the graph is asked again
 RECENT_STREAMS = 32  # streams whose last read is kept
@@ -138,9 +139,11 @@ def best_of(s: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
 
 def best_of_few(s: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """As ``best_of`` for a few thousand columns on the CPU, by a partial partition (numpy's ``argpartition``):
-    ~2.5x faster than ``topk`` there (400 x 1500, k 32: 2.7 against 7 ms on this VM's Xeon, one thread)."""
+    ~2.5x faster than ``topk`` there (400 x 1500, k 32: 2.7 against 7 ms on this VM's Xeon, one thread).  Fewer
+    than ``FEW_ROWS`` rows go to ``topk``: the partition's ~0.2 ms of conversions and sorting cost more there
+    (20 x 170, k 8: 0.24 against 0.03 ms; 25 x 450, k 40: 0.28 against 0.07 ms, this VM's EPYC, one thread)."""
     b, m = s.shape
-    if s.device.type != "cpu" or m < 2 * k or m >= 4096:
+    if s.device.type != "cpu" or m < 2 * k or m >= 4096 or b < FEW_ROWS:
         return best_of(s, k)
     a = s.detach().contiguous().numpy()
     idx = np.argpartition(a, m - k, axis=1)[:, m - k:]
@@ -356,8 +359,7 @@ class GraphSearch:
             if len(mine) < want:
                 mine = torch.arange(len(pool))
             mine_d, keys_d = mine.to(dev), keys.to(dev)
-            # topk, not best_of_few: for a tile's few rows it is the faster (25 x 450: 0.07 against 0.3 ms)
-            tv, tj = (u.index_select(0, keys_d) @ cubes.index_select(0, mine_d).T).topk(want, dim=1)
+            tv, tj = best_of_few(u.index_select(0, keys_d) @ cubes.index_select(0, mine_d).T, want)
             v[keys_d], i[keys_d] = tv, pool_d[mine_d[tj]]
         return v, i
 
@@ -369,7 +371,8 @@ class GraphSearch:
         # one key gives one Matches (its keys those found), more a BatchMatches (keys padded, with counts)
         keys = np.asarray(found.keys, dtype=np.int64).reshape(b, -1)
         counts = np.asarray(found.counts if b > 1 else [keys.shape[1]], dtype=np.int64)
-        keys = np.pad(keys, ((0, 0), (0, want - keys.shape[1])))
+        if keys.shape[1] < want:  # (np.pad costs 0.1 ms even when there is nothing to pad)
+            keys = np.pad(keys, ((0, 0), (0, want - keys.shape[1])))
         return torch.from_numpy(keys), torch.from_numpy(counts)
 
     def _remember(self, recent: str, u: torch.Tensor, ids: torch.Tensor, age: torch.Tensor, used: int) -> None:
