@@ -49,7 +49,7 @@ class Progress:
             tot = f"/{self.total}" if self.total else ""
             eta = f", eta {max(self.total - self.count, 0) / rate:.0f}s" if self.total and rate > 0 else ""
             print(f"  {self.what} {self.count}{tot} ({rate:.1f}/s{eta}){' ' + note if note else ''}",
-                  file=self.stream or sys.stderr, flush=True)
+                  file=sys.stderr if self.stream is None else self.stream, flush=True)
 
 
 def memory_for(cfg: IvmConfig, encoder: Encoder | Extractor, path: str | Path | None = None) -> Memory:

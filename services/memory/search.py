@@ -290,9 +290,10 @@ class GraphSearch:
     def top(self, unit: torch.Tensor, used: int, u: torch.Tensor, k: int, recent: str | None = None,
             grid: tuple[int, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """As ``ExactSearch.top``: every key re-scored exactly against the pool of all keys' candidates and the
-        fresh cubes; with ``grid`` (the keys a frame's cells), each tile of keys against its part of the pool
-        (``_by_tiles``).  Up to ``NARROW_KEYS`` keys asking for at most ``slack`` cubes (a cube's nearest others)
-        search the graph narrower.
+        fresh cubes; with ``grid`` (the keys a frame's cells) on the CPU, each tile of keys against its part of
+        the pool (``_by_tiles``; measured on the CPU only: on an accelerator one product is likely the faster).
+        Up to ``NARROW_KEYS`` keys asking for at most ``slack`` cubes (a cube's nearest others) search the graph
+        narrower.
 
         A key's candidates come from the graph, or, with ``recent`` (a stream's frames, read in turn), from
         the key of that stream's last read most like it (cosine >= ``REUSE``): its best cubes then, and every
@@ -322,7 +323,7 @@ class GraphSearch:
         if since is not None:
             extra |= self.changed[:used] >= since  # new to the graph since the reused lists were made
         self.asked += int(ask.sum())
-        if grid is not None and grid[0] * grid[1] == b and b > TILE * TILE:
+        if grid is not None and grid[0] * grid[1] == b and b > TILE * TILE and unit.device.type == "cpu":
             v, i = self._by_tiles(unit, used, u, want, cand, found, extra, grid)
         else:
             pool = _pool(cand, found, extra, used, want)  # the frame's candidates: every key's, and the fresh cubes
@@ -348,7 +349,7 @@ class GraphSearch:
         fresh = at[extra.nonzero().squeeze(1)]
         dev = unit.device
         cubes = unit.index_select(0, pool.to(dev))  # (P, c)
-        v = torch.empty(len(u), want, device=dev)
+        v = torch.empty(len(u), want, dtype=unit.dtype, device=dev)
         i = torch.empty(len(u), want, dtype=torch.long, device=dev)
         pool_d = pool.to(dev)
         for keys, near in _tiles(grid, TILE, TILE_REACH):
@@ -453,14 +454,14 @@ class _Rebuild:
 
 
 @functools.lru_cache(maxsize=16)
-def _tiles(grid: tuple[int, int], tile: int, reach: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def _tiles(grid: tuple[int, int], tile: int, reach: int) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
     """The tiles of a (gh, gw) grid of keys (row-major): each tile's keys (``tile`` x ``tile`` at most), and the keys
     of it and ``reach`` cells around it."""
     gh, gw = grid
     cells = torch.arange(gh * gw).view(gh, gw)
-    return [(cells[r:r + tile, c:c + tile].reshape(-1),
-             cells[max(r - reach, 0):r + tile + reach, max(c - reach, 0):c + tile + reach].reshape(-1))
-            for r in range(0, gh, tile) for c in range(0, gw, tile)]
+    return tuple((cells[r:r + tile, c:c + tile].reshape(-1),
+                  cells[max(r - reach, 0):r + tile + reach, max(c - reach, 0):c + tile + reach].reshape(-1))
+                 for r in range(0, gh, tile) for c in range(0, gw, tile))
 
 
 def _pool(cand: torch.Tensor, found: torch.Tensor, extra: torch.Tensor, used: int, want: int) -> torch.Tensor:

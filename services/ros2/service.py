@@ -34,10 +34,9 @@ class Ros2Service:
     """The bridge's Zenoh side: the scorer's and the encoders' keys in, ``Bridge``'s messages out through the
     ROS node (``shared/ros2_node.py``); callbacks serialised by one lock, a bad message refused in the log."""
 
-    def __init__(self, deploy: DeployConfig, session: zenoh.Session, keys, stop: StopFlag) -> None:
+    def __init__(self, deploy: DeployConfig, domain: int, session: zenoh.Session, keys, stop: StopFlag) -> None:
         cfg = deploy.ros2
-        self.deploy, self.session, self.keys, self.stop = deploy, session, keys, stop
-        self.domain = rmw.domain_id() if cfg.domain_id is None else cfg.domain_id
+        self.deploy, self.domain, self.session, self.keys, self.stop = deploy, domain, session, keys, stop
         self.bridge = Bridge(cfg)
         self.lock = threading.Lock()
         self.counts = {"score": 0, "event": 0, "heatmap": 0}
@@ -101,5 +100,7 @@ def main(deploy: DeployConfig, stop: StopFlag | None = None) -> None:
         raise ValueError("ros2 bridge: not available in a secure deployment yet (the router's access control has no "
                          "identity or rule for ROS 2 keys); run it in a plain deployment on the robot's rmw_zenohd")
     stop = StopFlag.given(stop)
+    # the domain before the session: a bad ROS_DOMAIN_ID is said at once, not after waiting for a router
+    domain = rmw.domain_id() if deploy.ros2.domain_id is None else deploy.ros2.domain_id
     with service_session(deploy, SERVICE, instance_id(SERVICE), stop) as (session, keys):
-        Ros2Service(deploy, session, keys, stop).run()
+        Ros2Service(deploy, domain, session, keys, stop).run()
