@@ -6,9 +6,10 @@ import copy
 import numpy as np
 import torch
 
+from services.memory import search as search_mod
 from services.memory.local import LocalNovelty
 from services.memory.patches import PatchMemory
-from services.memory.search import TILE, ExactSearch, GraphSearch, make_search, recall_against_exact
+from services.memory.search import ExactSearch, GraphSearch, make_search, recall_against_exact
 
 RECALL = 0.99  # the stated recall of the default search against exact on real features (bench/README.md)
 
@@ -34,16 +35,18 @@ def _filled(bikes_features: torch.Tensor, search: str, n: int = 4096) -> PatchMe
     return mem
 
 
-def test_the_graph_finds_the_exact_top_k_on_real_features(bikes_features):
+def test_the_graph_finds_the_exact_top_k_on_real_features(bikes_features, monkeypatch):
     """Frames the memory has not seen (a turned view of bikes.mp4) read through the graph, as a frame's keys
     (re-scored by tiles of the grid) and as keys without a grid (against the whole pool): their 32 most similar
-    cubes, as exact as brute force to RECALL, and a search that only guessed would not come near."""
+    cubes, as exact as brute force to RECALL, and a search that only guessed would not come near.  The features'
+    grid is 10 x 10, the default tile's size: tiles of 5 here, so that the grid has four."""
+    monkeypatch.setattr(search_mod, "TILE", 5)
     mem = _filled(bikes_features, "graph")
     assert isinstance(mem.search, GraphSearch) and mem.used > 2000 and mem.merges > 0
     recalls, tiled, guessed = [], [], []
     for x in bikes_features.transpose(2, 3)[::10]:
         u, grid = torch.nn.functional.normalize(_keys(x), dim=1), tuple(x.shape[1:])
-        assert grid[0] * grid[1] > 2 * TILE * TILE  # more than one tile
+        assert grid[0] * grid[1] > 2 * search_mod.TILE ** 2  # more than one tile
         got, idx = mem.search.top(mem._unit, mem.used, u, 32, "turned", grid)
         assert torch.allclose(got, (mem._unit[idx] * u[:, None]).sum(2), atol=1e-5)  # re-scored exactly
         recalls.append(recall_against_exact(mem.search, mem._unit, mem.used, u, 32))

@@ -57,9 +57,10 @@ REBUILD_SWAP = 128
 NARROW_EF, NARROW_KEYS = 16, 128  # a consolidation's search for a few cubes' nearest others
 GRAPH_MIN = 4096  # memories of fewer cubes search exactly: there brute force is as fast (bench/README.md)
 # A frame's keys on their grid are re-scored by tiles of TILE x TILE keys, each against the candidates of its own keys
-# and of those TILE_REACH cells around it (and the fresh cubes): on bikes' busy frames (16384 cubes) that keeps 99.9%
-# of what re-scoring every key against the whole frame's pool finds, for a fifth of its products (bench/README.md)
-TILE, TILE_REACH = 5, 1
+# and of those TILE_REACH cells around it (and the fresh cubes): on bikes' frames (16384 cubes) that keeps 99.94% of
+# what re-scoring every key against the whole frame's pool finds, for under half its products; smaller tiles save
+# more products but cost more than they save in small products and selections (bench/README.md)
+TILE, TILE_REACH = 10, 1
 
 
 def cosines_with(x: torch.Tensor, cubes: torch.Tensor) -> torch.Tensor:
@@ -340,28 +341,34 @@ class GraphSearch:
         """Each tile of ``TILE`` x ``TILE`` keys of the grid re-scored exactly against the candidates (cand (B, want),
         those ``found``) of its keys and of the keys ``TILE_REACH`` cells around it, and the ``extra`` cubes: the
         ``want`` best cosines (B, want) and cubes (B, want).  Candidates are shared with the keys nearby, where a
-        frame's patches look alike (PatchMatch's propagation), not over the whole frame: a fifth of the products."""
-        pool = _pool(cand, found, extra, used, want)  # every tile's candidates: the frame's, numbered 0..P-1 here
-        self.pooled += len(pool)
+        frame's patches look alike (PatchMatch's propagation), not over the whole frame.  The extra cubes, every
+        tile's, are scored once for all keys (one product, not a copy of them per tile)."""
+        dev = unit.device
+        ext = extra.nonzero().squeeze(1)  # (E,) every key's
+        listed_only = extra.clone()
+        listed_only[cand[found]] = True
+        listed_only &= ~extra
+        pool = listed_only.nonzero().squeeze(1)  # (P,) the frame's listed cubes that are not extra, 0..P-1 here
+        self.pooled += len(pool) + len(ext)
+        if len(pool) + len(ext) < want:  # too few: every cube in use, as one pool
+            pool = torch.arange(used)[~extra]
         at = torch.full((used + 1,), len(pool), dtype=torch.long)  # a cube's place in the pool; P: not in it
         at[pool] = torch.arange(len(pool))
-        listed = at[torch.where(found, cand, used)]  # (B, want) each key's candidates' places
-        fresh = at[extra.nonzero().squeeze(1)]
-        dev = unit.device
-        cubes = unit.index_select(0, pool.to(dev))  # (P, c)
+        listed = at[torch.where(found, cand, used)]  # (B, want) each key's candidates' places (P: extra or none)
+        cubes, pool_d, ext_d = unit.index_select(0, pool.to(dev)), pool.to(dev), ext.to(dev)
+        ext_s = u @ unit.index_select(0, ext_d).T  # (B, E)
         v = torch.empty(len(u), want, dtype=unit.dtype, device=dev)
         i = torch.empty(len(u), want, dtype=torch.long, device=dev)
-        pool_d = pool.to(dev)
         for keys, near in _tiles(grid, TILE, TILE_REACH):
             mask = torch.zeros(len(pool) + 1, dtype=torch.bool)
             mask[listed[near].reshape(-1)] = True
-            mask[fresh] = True
             mine = mask[:-1].nonzero().squeeze(1)
-            if len(mine) < want:
+            if len(mine) + len(ext) < want:
                 mine = torch.arange(len(pool))
             mine_d, keys_d = mine.to(dev), keys.to(dev)
-            tv, tj = best_of_few(u.index_select(0, keys_d) @ cubes.index_select(0, mine_d).T, want)
-            v[keys_d], i[keys_d] = tv, pool_d[mine_d[tj]]
+            near_s = u.index_select(0, keys_d) @ cubes.index_select(0, mine_d).T
+            tv, tj = best_of_few(torch.cat([near_s, ext_s.index_select(0, keys_d)], 1), want)
+            v[keys_d], i[keys_d] = tv, torch.cat([pool_d[mine_d], ext_d])[tj]
         return v, i
 
     def _graph_search(self, u: torch.Tensor, want: int, ef: int) -> tuple[torch.Tensor, torch.Tensor]:
