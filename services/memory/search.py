@@ -345,17 +345,16 @@ class GraphSearch:
         tile's, are scored once for all keys (one product, not a copy of them per tile)."""
         dev = unit.device
         ext = extra.nonzero().squeeze(1)  # (E,) every key's
-        listed_only = extra.clone()
+        listed_only = torch.zeros_like(extra)
         listed_only[cand[found]] = True
-        listed_only &= ~extra
-        pool = listed_only.nonzero().squeeze(1)  # (P,) the frame's listed cubes that are not extra, 0..P-1 here
+        pool = (listed_only & ~extra).nonzero().squeeze(1)  # (P,) the frame's listed cubes not extra, 0..P-1 here
         self.pooled += len(pool) + len(ext)
         if len(pool) + len(ext) < want:  # too few: every cube in use, as one pool
             pool = torch.arange(used)[~extra]
         at = torch.full((used + 1,), len(pool), dtype=torch.long)  # a cube's place in the pool; P: not in it
         at[pool] = torch.arange(len(pool))
         listed = at[torch.where(found, cand, used)]  # (B, want) each key's candidates' places (P: extra or none)
-        cubes, pool_d, ext_d = unit.index_select(0, pool.to(dev)), pool.to(dev), ext.to(dev)
+        pool_d, ext_d = pool.to(dev), ext.to(dev)
         ext_s = u @ unit.index_select(0, ext_d).T  # (B, E)
         v = torch.empty(len(u), want, dtype=unit.dtype, device=dev)
         i = torch.empty(len(u), want, dtype=torch.long, device=dev)
@@ -365,10 +364,10 @@ class GraphSearch:
             mine = mask[:-1].nonzero().squeeze(1)
             if len(mine) + len(ext) < want:
                 mine = torch.arange(len(pool))
-            mine_d, keys_d = mine.to(dev), keys.to(dev)
-            near_s = u.index_select(0, keys_d) @ cubes.index_select(0, mine_d).T
+            ids, keys_d = pool_d[mine.to(dev)], keys.to(dev)
+            near_s = u.index_select(0, keys_d) @ unit.index_select(0, ids).T
             tv, tj = best_of_few(torch.cat([near_s, ext_s.index_select(0, keys_d)], 1), want)
-            v[keys_d], i[keys_d] = tv, torch.cat([pool_d[mine_d], ext_d])[tj]
+            v[keys_d], i[keys_d] = tv, torch.cat([ids, ext_d])[tj]
         return v, i
 
     def _graph_search(self, u: torch.Tensor, want: int, ef: int) -> tuple[torch.Tensor, torch.Tensor]:
