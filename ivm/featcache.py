@@ -50,9 +50,12 @@ class FeatureCache:
 
     @staticmethod
     def key(ex, frames: Sequence[np.ndarray], tag: str = "") -> str:
-        """The SHA-256 of the extractor's fingerprint and settings, ``tag`` and every frame's shape and pixels."""
+        """The SHA-256 of the extractor's fingerprint and settings (the motion codes' version with them), ``tag`` and
+        every frame's shape and pixels."""
+        from services.encoder.motion import VERSION
         h = hashlib.sha256()
-        h.update(f"{ex.fingerprint}|{ex.runtime}|{ex.input_size}|{ex.motion}|{tag}|{len(frames)}".encode())
+        motion = f"motion-{VERSION}" if ex.motion else "False"
+        h.update(f"{ex.fingerprint}|{ex.runtime}|{ex.input_size}|{motion}|{tag}|{len(frames)}".encode())
         for f in frames:
             h.update(f"{f.shape}{f.dtype}".encode())
             h.update(np.ascontiguousarray(f).tobytes())

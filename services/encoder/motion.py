@@ -13,7 +13,10 @@ at any position, read and written by the paper's equations.  The result is a (BI
 tensor on the same grid as the appearance descriptors.
 
 A moving robot: a pan, a zoom or a forward motion of a planar-ish scene is absorbed by the
-global fit; parallax of near objects is not (it shows up as residual motion).
+global fit; parallax of near objects is not (it shows up as residual motion).  Where the fit
+carries a pixel out of the view, or within ``EDGE`` pixels of its edge, the flow has nothing
+to match (the strip a pan leaves behind): those pixels are left out of their cell's mean speed,
+which otherwise read as an unseen speed in one frame of ten of a panning camera.
 
 Example::
 
@@ -34,6 +37,10 @@ from shared.config import MOTION_CHANNELS as BINS  # speed code channels (the wi
 
 LOG_SPEEDS = np.linspace(np.log(0.05), np.log(10.0), BINS)  # bump centres, px per frame at the working size
 SPACING = float(LOG_SPEEDS[1] - LOG_SPEEDS[0])
+# px at the working size (a cell of 20 at 240): flow this near the view's edge, where the camera takes a pixel, is not
+# counted (DIS's patches find nothing to match there; 4 px left the panning case's spikes as they were)
+EDGE = 12.0
+VERSION = 2  # of the codes (what a feature cache keys on beside the encoder): 2, the edge a moving camera leaves
 
 
 class MotionCue:
@@ -48,6 +55,7 @@ class MotionCue:
         self._samples = np.stack([gx.ravel(), gy.ravel()], 1)
         self.last_camera_motion = np.zeros(2, np.float32)  # px/frame at the working size
         self._xy: tuple[np.ndarray, np.ndarray] | None = None  # ``_pixels``
+        self.valid: np.ndarray | None = None  # (h, w) the last flow's pixels that count (None: all of them)
 
     def reset(self) -> None:
         self._prev = None
@@ -61,7 +69,8 @@ class MotionCue:
 
     def residual(self, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flow (h, w, 2) minus the global similarity transform that best explains it (the camera's motion): its x
-        and y parts, each (h, w) contiguous (as the speed is taken from them)."""
+        and y parts, each (h, w) contiguous (as the speed is taken from them).  A moving camera's fit also sets
+        ``valid``: the pixels it keeps in the view, ``EDGE`` pixels within its edge."""
         fx, fy = flow[..., 0], flow[..., 1]
         if not self.compensate:
             return np.ascontiguousarray(fx), np.ascontiguousarray(fy)
@@ -80,7 +89,13 @@ class MotionCue:
         (a, b, c), (d, e, f) = ((float(v) for v in row) for row in m)  # python floats: float32 arithmetic below
         self.last_camera_motion = np.array([c, f], np.float32)
         # the camera's flow at each pixel, (A - I) x + t, taken off each component apart: no (h, w, 2) temporaries
-        return fx - ((a - 1.0) * xs + b * ys + c), fy - (d * xs + (e - 1.0) * ys + f)
+        cx, cy = (a - 1.0) * xs + b * ys + c, d * xs + (e - 1.0) * ys + f
+        rx, ry = fx - cx, fy - cy
+        # where the camera carries a pixel out of the view (or to its edge) its flow has nothing to match: the view's
+        # edge a pan leaves behind, not motion in the world (bench/README.md: the panning case)
+        h, w = flow.shape[:2]
+        self.valid = ~((xs + cx < EDGE) | (xs + cx > w - 1 - EDGE) | (ys + cy < EDGE) | (ys + cy > h - 1 - EDGE))
+        return rx, ry
 
     def _pixels(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
         """(xs, ys) float32 pixel coordinates of a (h, w) flow, made once per size."""
@@ -89,10 +104,14 @@ class MotionCue:
             self._xy = (xs, ys)
         return self._xy
 
-    def codes(self, speed: np.ndarray) -> np.ndarray:
+    def codes(self, speed: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
         """(size, size) residual speed -> (BINS, gh, gw): each cell's mean speed on Gaussian bumps in log speed."""
         gh, gw = self.grid
         cell = cv2.resize(speed.astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA)  # mean per cell
+        if valid is not None:  # the mean over the cell's pixels whose flow counts (none: no motion)
+            share = cv2.resize(valid.astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA)
+            cell = np.where(share > 1e-3, cv2.resize(np.where(valid, speed, 0.0).astype(np.float32), (gw, gh),
+                                                     interpolation=cv2.INTER_AREA) / np.maximum(share, 1e-3), 0.0)
         d = np.log(cell + 0.05)[None] - LOG_SPEEDS[:, None, None].astype(np.float32)
         return np.exp(-0.5 * (d / SPACING) ** 2).astype(np.float32)
 
@@ -101,11 +120,12 @@ class MotionCue:
         small = cv2.resize(frame, (self.size, self.size), interpolation=cv2.INTER_AREA)
         gray = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
         f = self.flow(gray)
+        self.valid = None
         if f is None:
             speed = np.zeros((self.size, self.size), np.float32)
         else:
             speed = cv2.magnitude(*self.residual(f))
-        return torch.from_numpy(np.ascontiguousarray(self.codes(speed)))
+        return torch.from_numpy(np.ascontiguousarray(self.codes(speed, self.valid)))
 
     @staticmethod
     def speed_of(code: torch.Tensor) -> torch.Tensor:
