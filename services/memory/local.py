@@ -7,7 +7,8 @@ grid is a key, read at any position.  Per cue, a cell's novelty is 1 - the cosin
 and its reading; it is put on a common scale (``(v - median) / (q99 - median)`` of the
 frame scores a normal stream gives, calibrated during short-term learning, else taken from
 the stream's own past frames) and the cues are summed into the frame's novelty map.  The
-frame's score is the mean of the map's ``pool_top`` highest cells ("some part is new").
+frame's score is the mean of the map's ``pool_top`` highest cells ("some part is new") plus half the mean of the
+whole map ("how much of the view is new"), on one bounded scale (``frame_score``).
 
 Interest fades on a time scale the user chooses: a frame's keys are written ``write_delay``
 frames after it was read (0: at once, the paper's online order; then a scene or an object is
@@ -67,6 +68,13 @@ MAX_NOVELTY = 2.0  # 1 - cosine: no novelty, pooled or not, is outside [0, 2]
 # and budget nor need a log axis.  Rational, not tanh: cells far beyond the top keep their order in float32 (a
 # still scene's learned scale puts a pasted object ~1e3 units up, and its map's peak must stay on it).
 SCORE_KNEE, SCORE_TOP = 5.0, 10.0
+# A frame's score adds to its pool_top most novel cells ("some part is new") WHOLE_WEIGHT x the mean of all its cells
+# ("how much of the view is new"): a scene cut renews the whole view, a car passing a still camera a part of it for
+# as long as it passes.  On the onsets case (the first 3 frames of each new scene) the top cells alone ranked two cuts
+# below a passing van's frames: AUC-OP at delta 1 0.80 against 0.91 with the whole view; Ped2, the panning case and
+# the route driven again as before (bench/README.md).  The sum, below (1 + WHOLE_WEIGHT) SCORE_TOP, is kept as it is
+# up to SCORE_KNEE and compressed linearly above it to below SCORE_TOP (``frame_score``).
+WHOLE_WEIGHT = 0.5
 
 
 def bounded(v: torch.Tensor) -> torch.Tensor:
@@ -75,6 +83,17 @@ def bounded(v: torch.Tensor) -> torch.Tensor:
     r = SCORE_TOP - SCORE_KNEE
     u = (v - SCORE_KNEE).clamp(min=0.0)
     return torch.where(v > SCORE_KNEE, SCORE_KNEE + r * u / (u + r), v)
+
+
+def frame_score(v: torch.Tensor, pool_top: int) -> float:
+    """The score of a frame's (bounded) map v (any shape): the mean of its ``pool_top`` highest cells plus
+    WHOLE_WEIGHT x the mean of all of them, kept up to SCORE_KNEE and compressed linearly above it, so that a map at
+    SCORE_TOP everywhere scores SCORE_TOP (strictly increasing: the order of frames is the sum's)."""
+    flat = v.reshape(-1)
+    raw = float(flat.topk(min(pool_top, flat.numel())).values.mean()) + WHOLE_WEIGHT * float(flat.mean())
+    if raw <= SCORE_KNEE:
+        return raw
+    return SCORE_KNEE + (raw - SCORE_KNEE) * (SCORE_TOP - SCORE_KNEE) / ((1.0 + WHOLE_WEIGHT) * SCORE_TOP - SCORE_KNEE)
 
 
 def _check_size(cue: str, m: dict, fit: bool) -> None:
@@ -120,7 +139,7 @@ class Scale:
 class LocalStep:
     """One frame's result."""
 
-    score: float  # mean of the map's pool_top highest cells, below SCORE_TOP
+    score: float  # the map's pool_top highest cells and its whole (``frame_score``), below SCORE_TOP
     map: torch.Tensor  # (gh, gw) combined novelty (on the cues' scales, ``bounded``)
     cues: dict[str, torch.Tensor] = field(default_factory=dict)  # (gh, gw) raw 1 - cosine per cue
     cue_scores: dict[str, float] = field(default_factory=dict)  # pooled raw novelty per cue
@@ -309,7 +328,7 @@ class LocalNovelty:
                 old += weight * scale.apply(r.older)
         now = bounded(now)
         nmap = (bounded(old) if old is not None else now).reshape(gh, gw).cpu()
-        return LocalStep(self._pool(now), nmap, cues, pooled), nears, known
+        return LocalStep(frame_score(now, self.pool_top), nmap, cues, pooled), nears, known
 
     def read(self, x: torch.Tensor, stream: str = "") -> LocalStep:
         """Novelty of one frame x (C, gh, gw) against the memories, nothing written: its score, its (gh, gw)
