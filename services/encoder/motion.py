@@ -40,6 +40,7 @@ SPACING = float(LOG_SPEEDS[1] - LOG_SPEEDS[0])
 # px at the working size (a cell of 20 at 240): flow this near the view's edge, where the camera takes a pixel, is not
 # counted (DIS's patches find nothing to match there; 4 px left the panning case's spikes as they were)
 EDGE = 12.0
+FIT_SHARE = 0.5  # the flow samples the camera's fit must explain for its edge to be left out
 VERSION = 2  # of the codes (what a feature cache keys on beside the encoder): 2, the edge a moving camera leaves
 
 
@@ -76,7 +77,7 @@ class MotionCue:
             return np.ascontiguousarray(fx), np.ascontiguousarray(fy)
         p = self._samples
         q = p + flow[p[:, 1].astype(int), p[:, 0].astype(int)]
-        m, _ = cv2.estimateAffinePartial2D(p, q, method=cv2.RANSAC, ransacReprojThreshold=1.0, maxIters=200)
+        m, inliers = cv2.estimateAffinePartial2D(p, q, method=cv2.RANSAC, ransacReprojThreshold=1.0, maxIters=200)
         if m is None:
             med = np.median(flow.reshape(-1, 2), 0)
             self.last_camera_motion = med.astype(np.float32)
@@ -94,7 +95,8 @@ class MotionCue:
         # where the camera carries a pixel out of the view (or to its edge) its flow has nothing to match: the view's
         # edge a pan leaves behind, not motion in the world (bench/README.md: the panning case)
         h, w = flow.shape[:2]
-        self.valid = ~((xs + cx < EDGE) | (xs + cx > w - 1 - EDGE) | (ys + cy < EDGE) | (ys + cy > h - 1 - EDGE))
+        if float(inliers.mean()) >= FIT_SHARE:  # a fit that explains the view (not a cut's chaos of flow)
+            self.valid = ~((xs + cx < EDGE) | (xs + cx > w - 1 - EDGE) | (ys + cy < EDGE) | (ys + cy > h - 1 - EDGE))
         return rx, ry
 
     def _pixels(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
