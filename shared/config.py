@@ -72,7 +72,8 @@ class IvmConfig(BaseModel):
                          "stored one takes a free cube")
     familiar_after: float = Field(3.0, ge=1, le=10_000, description="local: frames over which a new scene or "
                                   "object becomes familiar")
-    pool_top: int = Field(5, ge=1, description="local: frame score = mean of the K most novel cells")
+    pool_top: int = Field(5, ge=1, description="local: frame score = mean of the K most novel cells (plus half "
+                          "the mean of all cells above 0)")
     motion_weight: float = Field(6.0, ge=0, le=100, description="local: weight of motion's novelty against "
                                  "appearance's, which counts 1 (chosen on UCSD Ped2 and the recall cases, "
                                  "bench/README.md)")

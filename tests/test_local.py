@@ -292,22 +292,21 @@ def test_the_second_and_third_frames_of_a_new_scene_outrank_the_familiar_frames_
     for t in (187, 250, 382):
         first, second, third = o["ranks_among_60_before"][t]
         assert first <= 2 and second <= 2 and third <= 20, o["ranks_among_60_before"]
-    # and every new scene above the familiar frames of long windows too: at delta 1 the cuts at 137 and 242 ranked
-    # below a van passing the still camera on the top cells alone (0.80); with the whole view in the score 0.91
+    # and every new scene above the familiar frames of long windows too (delta 1), a weak cut above a van that passes
+    # the still camera for 35 frames
     assert o["auc_op"][0] >= 0.85 and o["auc_op"][1] >= 0.9, o["auc_op"]
 
 
 def test_while_the_camera_pans_a_new_objects_first_three_frames_outrank_the_sweep_before_it(lite0_local):
     """A window sweeping over a real scene, real objects appearing in the world under it (``ivm bench recall``'s
     panning case): each object's 1st frame tops the unlabelled frames of the 60 before it, its 2nd and 3rd stay
-    in their top fifth while the camera's own sweep goes on, and the sweep itself is rarely flagged."""
+    in their top 3 and top 7 while the camera's own sweep goes on, and the sweep itself is rarely flagged."""
     from ivm.bench.recall import pan_case
     p = pan_case(IvmConfig(), lite0_local, log=lambda m: None)
     assert len(p["ranks_among_60_before"]) == 3, p["ranks_among_60_before"]
     for first, second, third in p["ranks_among_60_before"].values():
-        # a linear fade: 3rd 19-24; the edge a pan leaves read as motion: 2nd 3, 3rd 9
         assert first == 1 and second <= 3 and third <= 7, p["ranks_among_60_before"]
-    assert p["auc_op"][0] >= 0.85 and p["auc_op"][1] >= 0.9, p["auc_op"]  # the edge counted: 0.80 at delta 1
+    assert p["auc_op"][0] >= 0.85 and p["auc_op"][1] >= 0.9, p["auc_op"]  # above the sweep in long windows too
     assert p["others_flagged_share"] < 0.05, p["flagged"]
 
 

@@ -37,11 +37,12 @@ from shared.config import MOTION_CHANNELS as BINS  # speed code channels (the wi
 
 LOG_SPEEDS = np.linspace(np.log(0.05), np.log(10.0), BINS)  # bump centres, px per frame at the working size
 SPACING = float(LOG_SPEEDS[1] - LOG_SPEEDS[0])
-# px at the working size (a cell of 20 at 240): flow this near the view's edge, where the camera takes a pixel, is not
-# counted (DIS's patches find nothing to match there; 4 px left the panning case's spikes as they were)
+# px at the working size (one cell: the working size is 3/4 of the input, a cell 16 input px): where a moving camera
+# carries a pixel this near the view's edge, or out, its flow is not counted
 EDGE = 12.0
-FIT_SHARE = 0.5  # the flow samples the camera's fit must explain for its edge to be left out
-VERSION = 2  # of the codes (what a feature cache keys on beside the encoder): 2, the edge a moving camera leaves
+FIT_SHARE = 0.5  # the flow samples the camera's fit must explain for its edge to be left out (not a cut's chaos)
+MIN_SHARE = 0.5  # a cell with less of its area counted reads as still: a few pixels at the edge are no evidence
+VERSION = 2  # of the codes, which a feature cache keys on beside the encoder
 
 
 class MotionCue:
@@ -70,8 +71,9 @@ class MotionCue:
 
     def residual(self, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flow (h, w, 2) minus the global similarity transform that best explains it (the camera's motion): its x
-        and y parts, each (h, w) contiguous (as the speed is taken from them).  A moving camera's fit also sets
-        ``valid``: the pixels it keeps in the view, ``EDGE`` pixels within its edge."""
+        and y parts, each (h, w) contiguous (as the speed is taken from them).  Sets ``valid``: None, or, for a moving
+        camera's fit that explains the flow, the (h, w) pixels it keeps in the view, ``EDGE`` within its edge."""
+        self.valid = None
         fx, fy = flow[..., 0], flow[..., 1]
         if not self.compensate:
             return np.ascontiguousarray(fx), np.ascontiguousarray(fy)
@@ -92,10 +94,11 @@ class MotionCue:
         # the camera's flow at each pixel, (A - I) x + t, taken off each component apart: no (h, w, 2) temporaries
         cx, cy = (a - 1.0) * xs + b * ys + c, d * xs + (e - 1.0) * ys + f
         rx, ry = fx - cx, fy - cy
-        # where the camera carries a pixel out of the view (or to its edge) its flow has nothing to match: the view's
-        # edge a pan leaves behind, not motion in the world (bench/README.md: the panning case)
+        # within a cell of the view's edge a moving camera's flow is not motion in the world: DIS finds nothing to match
+        # where it carries pixels out, and garbage where new ones come in (both edges spiked on a pan, not only the
+        # one it leaves: bench/README.md); a thing there is still seen by its appearance, and moving once inside
         h, w = flow.shape[:2]
-        if float(inliers.mean()) >= FIT_SHARE:  # a fit that explains the view (not a cut's chaos of flow)
+        if float(inliers.mean()) >= FIT_SHARE:
             self.valid = ~((xs + cx < EDGE) | (xs + cx > w - 1 - EDGE) | (ys + cy < EDGE) | (ys + cy > h - 1 - EDGE))
         return rx, ry
 
@@ -107,13 +110,15 @@ class MotionCue:
         return self._xy
 
     def codes(self, speed: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
-        """(size, size) residual speed -> (BINS, gh, gw): each cell's mean speed on Gaussian bumps in log speed."""
+        """(size, size) residual speed -> (BINS, gh, gw): each cell's mean speed on Gaussian bumps in log speed;
+        with ``valid`` ((size, size) bool), the mean over its valid pixels (under ``MIN_SHARE`` of them: still)."""
         gh, gw = self.grid
-        cell = cv2.resize(speed.astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA)  # mean per cell
-        if valid is not None:  # the mean over the cell's pixels whose flow counts (none: no motion)
+        if valid is None:
+            cell = cv2.resize(speed.astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA)  # mean per cell
+        else:
             share = cv2.resize(valid.astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA)
-            cell = np.where(share > 1e-3, cv2.resize(np.where(valid, speed, 0.0).astype(np.float32), (gw, gh),
-                                                     interpolation=cv2.INTER_AREA) / np.maximum(share, 1e-3), 0.0)
+            kept = cv2.resize(np.where(valid, speed, 0.0).astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA)
+            cell = np.where(share >= MIN_SHARE, kept / np.maximum(share, MIN_SHARE), 0.0).astype(np.float32)
         d = np.log(cell + 0.05)[None] - LOG_SPEEDS[:, None, None].astype(np.float32)
         return np.exp(-0.5 * (d / SPACING) ** 2).astype(np.float32)
 

@@ -62,18 +62,17 @@ MOTION_MATCH = 0.98
 
 MAX_NOVELTY = 2.0  # 1 - cosine: no novelty, pooled or not, is outside [0, 2]
 # The score scale.  A cell's novelty on the cues' scales (0: what familiar frames score, 1: beyond normal) is kept as
-# it is up to SCORE_KNEE and bounded above it, smoothly and strictly increasing, towards SCORE_TOP: a scene cut
-# (3-7 units) keeps its score, and a stream's first frames against an empty memory (every cell ~10 units of
+# it is up to SCORE_KNEE and bounded above it, smoothly and strictly increasing, towards SCORE_TOP: a scene cut's
+# cells (3-7 units) keep their values, and a stream's first frames against an empty memory (every cell ~10 units of
 # appearance and ~50 of motion, x its weight) score ~9.9 instead of ~300, so they neither take every ranking window
 # and budget nor need a log axis.  Rational, not tanh: cells far beyond the top keep their order in float32 (a
 # still scene's learned scale puts a pasted object ~1e3 units up, and its map's peak must stay on it).
 SCORE_KNEE, SCORE_TOP = 5.0, 10.0
-# A frame's score adds to its pool_top most novel cells ("some part is new") WHOLE_WEIGHT x the mean of all its cells
-# ("how much of the view is new"): a scene cut renews the whole view, a car passing a still camera a part of it for
-# as long as it passes.  On the onsets case (the first 3 frames of each new scene) the top cells alone ranked two cuts
-# below a passing van's frames: AUC-OP at delta 1 0.80 against 0.91 with the whole view; Ped2, the panning case and
-# the route driven again as before (bench/README.md).  The sum, below (1 + WHOLE_WEIGHT) SCORE_TOP, is kept as it is
-# up to SCORE_KNEE and compressed linearly above it to below SCORE_TOP (``frame_score``).
+# A frame's score adds to its pool_top most novel cells ("some part is new") WHOLE_WEIGHT x the mean of its cells above
+# 0 ("how much of the view is new"): a scene cut renews the whole view, a car passing a still camera a part of it for
+# as long as it passes, and the top cells alone rank a weak cut below the car's frames (bench/README.md: the onsets
+# case).  The sum, at most (1 + WHOLE_WEIGHT) SCORE_TOP, is kept as it is up to SCORE_KNEE and compressed linearly
+# above it to at most SCORE_TOP (``frame_score``).
 WHOLE_WEIGHT = 0.5
 
 
@@ -85,12 +84,18 @@ def bounded(v: torch.Tensor) -> torch.Tensor:
     return torch.where(v > SCORE_KNEE, SCORE_KNEE + r * u / (u + r), v)
 
 
+def top_mean(v: torch.Tensor, k: int) -> float:
+    """The mean of the k (at most all) highest values of v (any shape)."""
+    flat = v.reshape(-1)
+    return float(flat.topk(min(k, flat.numel())).values.mean())
+
+
 def frame_score(v: torch.Tensor, pool_top: int) -> float:
     """The score of a frame's (bounded) map v (any shape): the mean of its ``pool_top`` highest cells plus
-    WHOLE_WEIGHT x the mean of all of them, kept up to SCORE_KNEE and compressed linearly above it, so that a map at
-    SCORE_TOP everywhere scores SCORE_TOP (strictly increasing: the order of frames is the sum's)."""
-    flat = v.reshape(-1)
-    raw = float(flat.topk(min(pool_top, flat.numel())).values.mean()) + WHOLE_WEIGHT * float(flat.mean())
+    WHOLE_WEIGHT x the mean of all of them above 0 (a cell below what familiar frames score adds nothing new), kept
+    up to SCORE_KNEE and compressed linearly above it, so that a map at SCORE_TOP everywhere scores SCORE_TOP
+    (strictly increasing: the order of frames is the sum's)."""
+    raw = top_mean(v, pool_top) + WHOLE_WEIGHT * float(v.clamp(min=0.0).mean())
     if raw <= SCORE_KNEE:
         return raw
     return SCORE_KNEE + (raw - SCORE_KNEE) * (SCORE_TOP - SCORE_KNEE) / ((1.0 + WHOLE_WEIGHT) * SCORE_TOP - SCORE_KNEE)
@@ -268,8 +273,7 @@ class LocalNovelty:
         return keys, (gh, gw)
 
     def _pool(self, v: torch.Tensor) -> float:
-        k = min(self.pool_top, v.numel())
-        return float(v.reshape(-1).topk(k).values.mean())
+        return top_mean(v, self.pool_top)
 
     def _scale(self, cue: str) -> Scale:
         """The cue's absolute scale: calibrated by short-term learning, else the memory's own familiar frames

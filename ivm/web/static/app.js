@@ -128,8 +128,8 @@ function drawTimeline(c) {
   const lo = pts[0].seq, hi = Math.max(pts[pts.length - 1].seq, lo + 1);
   const floor = info.floor ?? null;
   const peak = Math.max(1e-6, floor ?? 0, ...pts.map(p => p.score)), low = Math.min(0, ...pts.map(p => p.score));
-  // a stream's first frames against an empty memory score in the hundreds, a cut a few units: past LOG_ABOVE the
-  // axis is symmetric-log (linear within +-1, a decade per unit beyond), as the demo's timeline.png
+  // the local preset's scores stay below 10; an unbounded one (the paper preset's) past LOG_ABOVE turns the axis
+  // symmetric-log (linear within +-1, a decade per unit beyond), as the demo's timeline.png
   const log = Math.max(peak, -low) > LOG_ABOVE;
   const t = v => (!log || Math.abs(v) <= 1 ? v : Math.sign(v) * (1 + Math.log10(Math.abs(v))));
   const top = t(peak) + 0.08 * (t(peak) - t(low)), bottom = t(low);  // headroom: the floor's label, the peak's dot
