@@ -57,7 +57,6 @@ class MotionCue:
         self._samples = np.stack([gx.ravel(), gy.ravel()], 1)
         self.last_camera_motion = np.zeros(2, np.float32)  # px/frame at the working size
         self._xy: tuple[np.ndarray, np.ndarray] | None = None  # ``_pixels``
-        self.valid: np.ndarray | None = None  # (h, w) the last flow's pixels that count (None: all of them)
 
     def reset(self) -> None:
         self._prev = None
@@ -69,25 +68,25 @@ class MotionCue:
             return None
         return self._dis.calc(prev, gray, None)
 
-    def residual(self, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def residual(self, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Flow (h, w, 2) minus the global similarity transform that best explains it (the camera's motion): its x
-        and y parts, each (h, w) contiguous (as the speed is taken from them).  Sets ``valid``: None, or, for a moving
-        camera's fit that explains the flow, the (h, w) pixels it keeps in the view, ``EDGE`` within its edge."""
-        self.valid = None
+        and y parts, each (h, w) contiguous (as the speed is taken from them), and the (h, w) pixels whose flow
+        counts: None (all of them), or, for a moving camera's fit that explains the flow, those it keeps in the view
+        ``EDGE`` within its edge."""
         fx, fy = flow[..., 0], flow[..., 1]
         if not self.compensate:
-            return np.ascontiguousarray(fx), np.ascontiguousarray(fy)
+            return np.ascontiguousarray(fx), np.ascontiguousarray(fy), None
         p = self._samples
         q = p + flow[p[:, 1].astype(int), p[:, 0].astype(int)]
         m, inliers = cv2.estimateAffinePartial2D(p, q, method=cv2.RANSAC, ransacReprojThreshold=1.0, maxIters=200)
         if m is None:
             med = np.median(flow.reshape(-1, 2), 0)
             self.last_camera_motion = med.astype(np.float32)
-            return fx - np.float32(med[0]), fy - np.float32(med[1])
+            return fx - np.float32(med[0]), fy - np.float32(med[1]), None
         est = p @ m[:, :2].T + m[:, 2] - p  # the camera's flow at the samples
         if float(np.sqrt((est * est).sum(1)).mean()) < self.still:
             self.last_camera_motion = np.zeros(2, np.float32)  # a still camera: its fit is only noise
-            return np.ascontiguousarray(fx), np.ascontiguousarray(fy)
+            return np.ascontiguousarray(fx), np.ascontiguousarray(fy), None
         xs, ys = self._pixels(flow.shape[:2])
         (a, b, c), (d, e, f) = ((float(v) for v in row) for row in m)  # python floats: float32 arithmetic below
         self.last_camera_motion = np.array([c, f], np.float32)
@@ -97,10 +96,10 @@ class MotionCue:
         # within a cell of the view's edge a moving camera's flow is not motion in the world: DIS finds nothing to match
         # where it carries pixels out, and garbage where new ones come in (both edges spiked on a pan, not only the
         # one it leaves: bench/README.md); a thing there is still seen by its appearance, and moving once inside
+        if float(inliers.mean()) < FIT_SHARE:
+            return rx, ry, None
         h, w = flow.shape[:2]
-        if float(inliers.mean()) >= FIT_SHARE:
-            self.valid = ~((xs + cx < EDGE) | (xs + cx > w - 1 - EDGE) | (ys + cy < EDGE) | (ys + cy > h - 1 - EDGE))
-        return rx, ry
+        return rx, ry, ~((xs + cx < EDGE) | (xs + cx > w - 1 - EDGE) | (ys + cy < EDGE) | (ys + cy > h - 1 - EDGE))
 
     def _pixels(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
         """(xs, ys) float32 pixel coordinates of a (h, w) flow, made once per size."""
@@ -127,12 +126,12 @@ class MotionCue:
         small = cv2.resize(frame, (self.size, self.size), interpolation=cv2.INTER_AREA)
         gray = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
         f = self.flow(gray)
-        self.valid = None
         if f is None:
-            speed = np.zeros((self.size, self.size), np.float32)
+            speed, valid = np.zeros((self.size, self.size), np.float32), None
         else:
-            speed = cv2.magnitude(*self.residual(f))
-        return torch.from_numpy(np.ascontiguousarray(self.codes(speed, self.valid)))
+            rx, ry, valid = self.residual(f)
+            speed = cv2.magnitude(rx, ry)
+        return torch.from_numpy(np.ascontiguousarray(self.codes(speed, valid)))
 
     @staticmethod
     def speed_of(code: torch.Tensor) -> torch.Tensor:
