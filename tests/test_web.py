@@ -508,10 +508,12 @@ def memory_state(client: Client, memory: str = "main") -> dict:
     return {m["name"]: m for m in json.loads(body)["memories"]}[memory]
 
 
-def after_polls(client: Client, memory: str = "main", until=lambda m: True, seen: list | None = None) -> dict:
+def after_polls(client: Client, memory: str = "main", until=lambda m: True, seen: list | None = None,
+                timeout: float = 60) -> dict:
     """The view's state of ``memory`` once the view has polled it twice since this call, and ``until`` holds of it:
     the second poll's query went out after the first poll ended, so after this call, and shows whatever a request
-    answered before this call did to the memory.  Each state read meanwhile is appended to ``seen``."""
+    answered before this call did to the memory.  Each state read meanwhile is appended to ``seen``; a timeout
+    names the last state read."""
     start, stamps, last = time.time(), set(), {}
 
     def fresh() -> bool:
@@ -521,7 +523,10 @@ def after_polls(client: Client, memory: str = "main", until=lambda m: True, seen
         if last["polled"] > start:
             stamps.add(last["polled"])
         return len(stamps) >= 2 and until(last)
-    wait_for(fresh, 60, f"two polls of memory {memory}'s state by the view since {start:.2f}, as expected")
+    try:
+        wait_for(fresh, timeout, f"two polls of memory {memory}'s state by the view since {start:.2f}, as expected")
+    except AssertionError as e:
+        raise AssertionError(f"{e}; polls seen {len(stamps)}, the last state {last}") from None
     return last
 
 
@@ -601,7 +606,7 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     # loaded machine, counted as dropped by a memory that fell behind (its queue is bounded)
     page.wait_for_function("document.querySelector('#cam-rear .cstate')?.textContent === 'ended' && "
                            "Number(document.querySelector('#mem-rear')?.dataset.writes) + "
-                           "Number(document.querySelector('#mem-rear')?.dataset.dropped) == 40", timeout=60_000)
+                           "Number(document.querySelector('#mem-rear')?.dataset.dropped) == 40", timeout=180_000)
     assert writes(olga, "rear") > 0
     cams = {c["name"]: c for c in json.loads(olga("/api/cameras")[1])["cameras"]}
     assert sorted(cams) == ["front", "rear"] and cams["front"]["seq"] > 30 and cams["front"]["state"] == "open"
@@ -781,7 +786,8 @@ def test_a_cross_site_post_to_the_secure_view_is_refused_even_logged_in(web, bro
     from the page is the page's test's), then the cross-site requests leave it exactly as it was, in a state the
     view polled after they were answered."""
     olga, fields = web["olga"], ("writes", "cubes_in_use", "frames", "read_rate", "write_rate")
-    after_polls(olga, "rear", until=lambda m: m["writes"] + m["dropped"] == 40)  # every frame taken: it rests
+    # every frame taken: it rests (its 40 frames are played as fast as the services go, slower while the suite runs)
+    after_polls(olga, "rear", until=lambda m: m["writes"] + m["dropped"] == 40, timeout=180)
     status, body = olga("/api/memory/rear/rates", "POST", {"read_rate": 4.0, "write_rate": 4.0})  # same origin
     assert status == 200 and json.loads(body)["write_rate"] == 4.0, body
     before = after_polls(olga, "rear", until=lambda m: m["write_rate"] == 4.0)

@@ -18,7 +18,8 @@ Differences from the whole-frame memory, each stated where it is made:
 * Sums over the ``top`` most similar cubes (default 16).  With the tangent the weights decay
   so fast that the rest carry almost nothing once a key matches well (similarity 0.9 against
   0.8: a ratio of e^-16 at rate 5); for a key that matches nothing its reading is poor either
-  way, and its novelty high.
+  way, and its novelty high.  A write leaves out the weights under ``WRITE_FLOOR`` (1e-4): the
+  cubes they reach would move by less than that share of the way.
 * Free cubes.  The memory starts empty (no random state: random cubes would absorb the first
   writes evenly and all converge to the mean patch).  A key whose best similarity is below
   ``match`` is unlike everything stored: with ``group``, the new keys of one batch that are alike
@@ -64,6 +65,8 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import io
 import json
 import warnings
@@ -86,6 +89,9 @@ NEAR_K = 8  # cubes a graph search returns for a cube's nearest other cube (itse
 # scene or object, AUC-OP at delta 2 0.932 -> 0.964 on the onsets, 0.837 -> 0.965 panning; delta 1 0.868 -> 0.796 on
 # the onsets; the route driven again and UCSD Ped2 as before; a power of 3, or a step, flags a cut's 2nd frame too)
 FADE_POWER = 2.0
+# eq. (2)'s weights below this are not written: the tangent makes them so sparse that of a full memory's ~700 cubes a
+# frame's weights reach, ~190 take over 1e-4 and the rest would move by less (the step ~8% faster, bench/README.md)
+WRITE_FLOOR = 1e-4
 MEAN_OVER = 100.0  # a cube is the mean of at most its last ~100 frames' keys: it still follows slow changes
 
 
@@ -122,6 +128,27 @@ def _csr(crow: torch.Tensor, col: torch.Tensor, val: torch.Tensor, shape: tuple[
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta", category=UserWarning)
         return torch.sparse_csr_tensor(crow, col, val, shape, check_invariants=False)
+
+
+def _untracked(method):
+    """Run a memory's read or write in torch's inference mode: no autograd bookkeeping on its few hundred small
+    operations (a full 16384-cube memory's step ~3% faster, bench/README.md).  What it returns is cloned out of the
+    mode, so the caller may change it in place as any tensor."""
+    @functools.wraps(method)
+    def run(*args, **kwargs):
+        with torch.inference_mode():
+            out = method(*args, **kwargs)
+        if dataclasses.is_dataclass(out):
+            return dataclasses.replace(out, **{f.name: _cloned(getattr(out, f.name)) for f in dataclasses.fields(out)})
+        return out
+    return run
+
+
+def _cloned(v):
+    if isinstance(v, torch.Tensor):
+        return v.clone()
+    return tuple(_cloned(t) for t in v) if isinstance(v, tuple) else v
+
 
 
 @dataclass
@@ -226,6 +253,7 @@ class PatchMemory:
         age = self.batches - self.since[:self.used] + 1 + self.lead
         return (age / (self.familiar_after * span)).clamp_(0.0, 1.0).pow_(FADE_POWER)
 
+    @_untracked
     def read(self, x: torch.Tensor, horizon: int = 0, checked: bool = False, span: float = 1.0,
              stream: str | None = None, grid: tuple[int, int] | None = None) -> PatchRead:
         """eqs. (4)-(5) for each key, and its novelty ``F nu + (1 - F) nu_old`` (module docstring).
@@ -277,6 +305,7 @@ class PatchMemory:
         return PatchRead(f, score, sims[:, 0], older, (sims, idx), fam)
 
     # ------------------------------------------------------------------ eqs. (1)-(2)
+    @_untracked
     def write(self, x: torch.Tensor, near: tuple[torch.Tensor, torch.Tensor] | None = None,
               checked: bool = False, familiar: bool = False, group: bool | None = None) -> None:
         """Write a batch of keys (B, c): new groups into free cubes, eqs. (1)-(2) for the rest.
@@ -299,11 +328,12 @@ class PatchMemory:
         if bool(matched.any()):
             w = sharpen(sims[matched], self.write_rate, self.tangent)  # eq. (2), over the top cubes
             # the weights as a sparse (cubes hit x keys) matrix, rows sorted by cube
-            cube = idx[matched].reshape(-1)
+            kept = w > WRITE_FLOOR  # (keys, top): the weights that move a cube at all (at least the best's)
+            cube = idx[matched][kept]
             order = cube.argsort(stable=True)
             hit, counts = torch.unique_consecutive(cube[order], return_counts=True)
-            wv = w.reshape(-1)[order]
-            key = torch.arange(len(w), device=self.device).repeat_interleave(w.shape[1])[order]
+            wv = w[kept][order]
+            key = kept.nonzero()[:, 0][order]
             crow = torch.cat([counts.new_zeros(1), counts.cumsum(0)])
             total = torch.zeros(len(hit), device=self.device).index_add_(
                 0, torch.arange(len(hit), device=self.device).repeat_interleave(counts), wv)
