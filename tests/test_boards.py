@@ -29,7 +29,11 @@ from shared.wire import Features, MemoryState
 from tests.conftest import clean_env, wait_for
 
 CUT = 10.0  # seconds the camera board's link is down
-LIVE_STRIDE, LIVE_LIMIT = 5, 160  # the live camera: 5 fps of the 25 fps clip, until its frame 800 (32 s)
+# the live camera: 5 fps of the 25 fps clip for 45 s of real time from its encoder's start: it must outlive the faults
+# before its link is cut and restored (with 32 s, the one failure seen under the suite's load was front not scoring
+# after the link came back: a camera already at its end has nothing left to score; the link comes back ~28 s into the
+# run beside one other process)
+LIVE_STRIDE, LIVE_LIMIT = 5, 225
 ARM_LIMIT, REAR_LIMIT = 330, 420  # the files read frame by frame (looping the 250-frame clip)
 
 
@@ -257,7 +261,8 @@ def test_faults_with_the_stream_running(robot):
     boards.link(1, up=True)
     t_up = time.time()
     wait_for(lambda: len(obs.up("encoder")) == 2, 60, "board 1's encoder back")
-    log.append(f"link up: board 1's encoder back after {obs.back_at('encoder', t_up) - t_up:.2f}s")  # measured
+    log.append(f"link up {t_up - h['t0']:.0f}s into the run: board 1's encoder back after "
+               f"{obs.back_at('encoder', t_up) - t_up:.2f}s")  # measured
     def resumed(cam: str) -> bool:  # a file that had reached its end before the cut has nothing left to score
         return bool(obs.last_score_after(cam, t_up)) or (cam != "front" and _results(h, cam) == list(range(ARM_LIMIT)))
     for cam in ("front", "arm"):
