@@ -12,7 +12,7 @@ from services.encoder import FrameSource
 from services.encoder.motion import MotionCue
 from services.memory import MemoryInputError
 from services.memory.local import LocalNovelty
-from services.memory.patches import PatchMemory
+from services.memory.patches import WRITE_FLOOR, PatchMemory
 from services.memory.search import cosines_with, row_max, top_rows
 from services.scorer import StreamRanker
 from shared.config import IvmConfig
@@ -27,21 +27,56 @@ def test_patch_memory_starts_empty_and_learns_each_new_key_in_its_own_cube():
     assert mem.used == 3 and float(mem.read(x).novelty.max()) < 1e-5
 
 
+def _paper_weights(k: torch.Tensor, cubes: torch.Tensor, rate: float) -> np.ndarray:
+    """Eq. (2) from the paper, not from the code under test: w = softmax(gamma * tan(pi / 2 * D)), D the cosines of
+    the key k (1, c) with the cubes (n, c); in float64."""
+    kk, cubes = k.double().numpy()[0], cubes.double().numpy()
+    d = cubes @ kk / (np.linalg.norm(cubes, axis=1) * np.linalg.norm(kk))
+    logits = rate * np.tan(np.pi / 2 * d)
+    return np.exp(logits - logits.max()) / np.exp(logits - logits.max()).sum()
+
+
 def test_patch_memory_writes_a_matched_key_by_eq_1_as_a_running_mean():
     mem = PatchMemory(32, 3, match=0.9)
     mem.write(torch.eye(3))
     before, hits = mem.state[:3].clone(), mem.hits[:3].clone()
     k = torch.tensor([[1.0, 0.2, 0.0]])  # near cube 0 (cosine 0.98), far from the others
-    # eq. (2) from the paper, not from the code under test: w = softmax(gamma * tan(pi / 2 * D)), D the cosines
-    kk, cubes = k.double().numpy()[0], before.double().numpy()
-    d = cubes @ kk / (np.linalg.norm(cubes, axis=1) * np.linalg.norm(kk))
-    logits = mem.write_rate * np.tan(np.pi / 2 * d)
-    w = np.exp(logits - logits.max()) / np.exp(logits - logits.max()).sum()
+    w = _paper_weights(k, before, mem.write_rate)
     mem.write(k)
     for i, wi in enumerate(w):
         rate = float(wi / (float(hits[i]) + wi))  # eq. (1) with w = a / (hits + a)
         assert torch.allclose(mem.state[i], (1 - rate) * before[i] + rate * k[0], atol=1e-6), i
     assert mem.used == 3  # matched: no new cube
+
+
+def test_a_write_leaves_a_cube_whose_weight_is_negligible_as_it_was():
+    """Eq. (2)'s weights under ``WRITE_FLOOR`` are not written: a cube the key reaches with a weight of ~3e-6 keeps its
+    values and its count to the bit (eq. (1) would have moved it, in float32 too); the cube it matches moves by
+    eq. (1)."""
+    mem = PatchMemory(32, 3, match=0.9)
+    mem.write(torch.tensor([[1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))  # unlike each other: three cubes
+    before, hits = mem.state[:3].clone(), mem.hits[:3].clone()
+    k = torch.tensor([[1.0, 0.38, 0.0]])  # cosine 0.935 to cube 0, 0.912 to cube 1
+    w = _paper_weights(k, before, mem.write_rate)
+    rate = w / (hits.double().numpy() + w)
+    moved = ((1 - rate[1]) * before[1].double() + rate[1] * k[0].double()).float()
+    assert WRITE_FLOOR > w[1] > 1e-7 and not torch.equal(moved, before[1])  # eq. (1) would move cube 1
+    mem.write(k)
+    assert torch.equal(mem.state[1], before[1]) and mem.hits[1] == hits[1]
+    assert torch.allclose(mem.state[0], ((1 - rate[0]) * before[0].double() + rate[0] * k[0].double()).float(),
+                          atol=1e-6)
+
+
+def test_what_a_reading_returns_may_be_changed_in_place():
+    """The memory reads in torch's inference mode; what it returns is an ordinary tensor its caller may change."""
+    mem = PatchMemory(32, 3)
+    mem.write(torch.eye(3))
+    r = mem.read(torch.eye(3))
+    assert not any(t.is_inference() for t in (r.reading, r.novelty, r.best, r.familiar, *r.near))
+    r.novelty += 1.0
+    r.near[0].mul_(2.0)
+    r.reading.zero_()
+    assert float(r.novelty.min()) >= 1.0
 
 
 def test_alike_new_keys_of_one_frame_share_one_cube():

@@ -150,7 +150,6 @@ def _cloned(v):
     return tuple(_cloned(t) for t in v) if isinstance(v, tuple) else v
 
 
-
 @dataclass
 class PatchRead:
     """What a reading gave for B keys."""
