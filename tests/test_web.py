@@ -646,7 +646,11 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     with page.expect_download() as dl:
         page.click("#mem-main .snapshot")
     assert Path(dl.value.path()).read_bytes()[:3] == b"IVM"
-    assert all("409" in p and "/api/feedback" in p for p in problems), problems  # a tile's frame no longer kept
+    # a tile's frame no longer kept (feedback on it answered 409), and Chromium's console line about each such answer
+    answers = [p for p in problems if p.startswith("HTTP ")]
+    assert all("409" in p and "/api/feedback" in p for p in answers), problems
+    lines = [p for p in problems if p not in answers]
+    assert all("status of 409" in p for p in lines) and len(lines) <= len(answers), problems
     page.click("#logout button")  # and out: the session is gone
     page.wait_for_url(f"{web['operator']}/login")
     assert page.request.get(f"{web['operator']}/api/state").status == 401
