@@ -68,11 +68,11 @@ MAX_NOVELTY = 2.0  # 1 - cosine: no novelty, pooled or not, is outside [0, 2]
 # and budget nor need a log axis.  Rational, not tanh: cells far beyond the top keep their order in float32 (a
 # still scene's learned scale puts a pasted object ~1e3 units up, and its map's peak must stay on it).
 SCORE_KNEE, SCORE_TOP = 5.0, 10.0
-# A frame's score adds to its pool_top most novel cells ("some part is new") WHOLE_WEIGHT x the mean of its cells above
-# 0 ("how much of the view is new"): a scene cut renews the whole view, a car passing a still camera a part of it for
-# as long as it passes, and the top cells alone rank a weak cut below the car's frames (bench/README.md: the onsets
-# case).  The sum, at most (1 + WHOLE_WEIGHT) SCORE_TOP, is kept as it is up to SCORE_KNEE and compressed linearly
-# above it to at most SCORE_TOP (``frame_score``).
+# A frame's score adds to its pool_top most novel cells ("some part is new") WHOLE_WEIGHT x the mean of its cells, each
+# counted from 0 ("how much of the view is new"): a scene cut renews the whole view, a car passing a still camera a
+# part of it for as long as it passes, and the top cells alone rank a weak cut below the car's frames
+# (bench/README.md: the onsets case).  The sum, at most (1 + WHOLE_WEIGHT) SCORE_TOP, is kept as it is up to
+# SCORE_KNEE and compressed linearly above it to at most SCORE_TOP (``frame_score``).
 WHOLE_WEIGHT = 0.5
 
 
@@ -92,9 +92,9 @@ def top_mean(v: torch.Tensor, k: int) -> float:
 
 def frame_score(v: torch.Tensor, pool_top: int) -> float:
     """The score of a frame's (bounded) map v (any shape): the mean of its ``pool_top`` highest cells plus
-    WHOLE_WEIGHT x the mean of all of them above 0 (a cell below what familiar frames score adds nothing new), kept
-    up to SCORE_KNEE and compressed linearly above it, so that a map at SCORE_TOP everywhere scores SCORE_TOP
-    (strictly increasing: the order of frames is the sum's)."""
+    WHOLE_WEIGHT x the mean of all of them, each counted from 0 (a cell below what familiar frames score adds
+    nothing new), kept up to SCORE_KNEE and compressed linearly above it, so that a map at SCORE_TOP everywhere
+    scores SCORE_TOP (strictly increasing: the order of frames is the sum's)."""
     raw = top_mean(v, pool_top) + WHOLE_WEIGHT * float(v.clamp(min=0.0).mean())
     if raw <= SCORE_KNEE:
         return raw
@@ -272,9 +272,6 @@ class LocalNovelty:
             keys["motion"] = flat[:, a:]
         return keys, (gh, gw)
 
-    def _pool(self, v: torch.Tensor) -> float:
-        return top_mean(v, self.pool_top)
-
     def _scale(self, cue: str) -> Scale:
         """The cue's absolute scale: calibrated by short-term learning, else the memory's own familiar frames
         (the same for every stream, whatever its recent past), else the identity."""
@@ -323,7 +320,7 @@ class LocalNovelty:
             if cont is not None:  # a view that continues the frame familiar_after frames ago is not new now
                 r.novelty = torch.minimum(r.novelty, cont)
             cues[cue] = r.novelty.reshape(gh, gw).cpu()
-            pooled[cue] = self._pool(r.novelty)
+            pooled[cue] = top_mean(r.novelty, self.pool_top)
             nears[cue] = r.near
             weight = self.motion_weight if cue == "motion" else 1.0
             scale = self._scale(cue)
