@@ -12,6 +12,7 @@ from services.memory.patches import PatchMemory
 from services.memory.search import ExactSearch, GraphSearch, make_search, recall_against_exact
 
 RECALL = 0.99  # the stated recall of the default search against exact on real features (bench/README.md)
+IN_STREAM = 0.98  # and of a stream's frames read in turn, the keys its last read serves re-using its lists
 
 
 def _keys(x: torch.Tensor) -> torch.Tensor:
@@ -55,6 +56,31 @@ def test_the_graph_finds_the_exact_top_k_on_real_features(bikes_features, monkey
     assert np.mean(recalls) >= RECALL, recalls
     assert np.mean(tiled) >= RECALL, tiled
     assert np.mean(guessed) < 0.5, guessed  # the measure can fail
+
+
+def test_a_streams_keys_its_last_read_cannot_serve_ask_the_graph_every_other_read(bikes_features, monkeypatch):
+    """A stream of frames the memory has not seen (a turned view of bikes.mp4, its camera moving, its cuts) read in
+    turn: the keys its last read cannot serve ask the graph on every other read of their cell, each read's recall
+    against exact (measured as the stream's next read, before it) stays at IN_STREAM, as when they ask at every read,
+    which asks the graph for far more keys (on this view: ~1.9x)."""
+    frames = bikes_features.transpose(2, 3)[:60]
+    base = _filled(bikes_features, "graph")
+    out = {}
+    for every_other in (True, False):
+        monkeypatch.setattr(search_mod, "ASK_EVERY_OTHER", every_other)
+        mem = copy.deepcopy(base)
+        s, asked, recalls = mem.search, [], []
+        for x in frames:
+            u, grid = torch.nn.functional.normalize(_keys(x), dim=1), tuple(x.shape[1:])
+            recalls.append(recall_against_exact(s, mem._unit, mem.used, u, 32, grid, "turned"))
+            before = s.asked
+            s.top(mem._unit, mem.used, u, 32, "turned", grid)
+            asked.append(s.asked - before)
+        out[every_other] = (np.array(asked), np.mean(recalls))
+    (half, half_recall), (every, every_recall) = out[True], out[False]
+    assert half_recall >= IN_STREAM and every_recall >= IN_STREAM, (half_recall, every_recall)
+    assert half[1:].sum() < 0.75 * every[1:].sum(), (half.sum(), every.sum())  # the first read asks for every key
+    assert half[0] == every[0] == 100
 
 
 def test_online_scores_with_the_graph_follow_the_exact_ones(bikes_features):

@@ -132,13 +132,14 @@ def _run(cfg: IvmConfig, seq: torch.Tensor) -> dict:
 
 
 def _search_recall(mem, x: torch.Tensor) -> list[float]:
-    """The recall of a local memory's appearance search against exact on frame x's keys (nothing when exact)."""
+    """The recall of a local memory's appearance search against exact on frame x's keys, read as the step reads
+    them (the case's next frame, served by its last read where it can be); nothing when exact."""
     app = getattr(mem, "mems", {}).get("appearance")
     if app is None or isinstance(app.search, ExactSearch) or not app.used:
         return []
     keys, grid = mem._keys(x)
     u = torch.nn.functional.normalize(keys["appearance"], dim=1)
-    return [recall_against_exact(app.search, app._unit, app.used, u, 2 * app.top, grid)]
+    return [recall_against_exact(app.search, app._unit, app.used, u, 2 * app.top, grid, "case")]
 
 
 def _mem_facts(r: dict) -> dict:

@@ -48,6 +48,13 @@ TOP_GROUP = 32  # columns per group of ``top_rows``
 FEW_ROWS = 64  # below, ``best_of_few`` leaves the rows to ``topk``
 REUSE = 0.97  # a key this like one of its stream's last read reuses that key's best cubes (bench/README.md)
 REUSE_AGE = 8  # reads a list is handed on before the graph is asked again
+# A frame's keys that the last read cannot serve (REUSE) ask the graph on every other read of the stream, by the parity
+# of their cell (a checkerboard, flipped each read); in between each takes the list of the last read's key most like
+# it, and its tile pools its neighbours' (PatchMatch's random search, with propagation in time and in space).  On
+# bikes' frames (a full 16384-cube memory) the graph is asked for 106 keys a read, not 180: the step 0.95x, the in-stream
+# recall of the top 16 0.998 (0.999 asking every read), of the widest 32 0.988 (0.994); the recall cases' figures as
+# before (bench/README.md)
+ASK_EVERY_OTHER = True
 RECENT_STREAMS = 32  # streams whose last read is kept
 REBUILD_AFTER = 4.0  # the graph built anew once the cubes removed from it (to be re-added) reach 4x its size
 # writes after a rebuild starts (on its own thread) at which its graph is swapped in, waited for if unfinished: a
@@ -289,7 +296,7 @@ class GraphSearch:
 
     # ------------------------------------------------------------------ the search
     def top(self, unit: torch.Tensor, used: int, u: torch.Tensor, k: int, recent: str | None = None,
-            grid: tuple[int, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+            grid: tuple[int, int] | None = None, remember: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """As ``ExactSearch.top``: every key re-scored exactly against the pool of all keys' candidates and the
         fresh cubes; with ``grid`` (the keys a frame's cells) on the CPU, each tile of keys against its part of
         the pool (``_by_tiles``; measured on the CPU only: on an accelerator one product is likely the faster).
@@ -299,19 +306,25 @@ class GraphSearch:
         A key's candidates come from the graph, or, with ``recent`` (a stream's frames, read in turn), from
         the key of that stream's last read most like it (cosine >= ``REUSE``): its best cubes then, and every
         cube re-indexed or made fresh since (the frames of a video move little between reads; a list is
-        reused ``REUSE_AGE`` times at most before the graph is asked again)."""
+        reused ``REUSE_AGE`` times at most before the graph is asked again); of the keys it cannot serve, those of
+        every other cell wait a read (``ASK_EVERY_OTHER``).  ``remember``: False reads as the stream's next frame
+        would, leaving its last read as it was (a measure's read)."""
         narrow = k <= self.slack and len(u) <= NARROW_KEYS
         b, want = len(u), min(k + (0 if narrow else self.slack), used)
         cand = torch.zeros(b, want, dtype=torch.long)
         age = torch.zeros(b, dtype=torch.long)
         ask = torch.ones(b, dtype=torch.bool)  # keys the graph is asked for
-        since = None
+        since, turn = None, 0
         last = self.recent.get(recent) if recent is not None else None
         if (last is not None and last["ids"].shape[1] == want and last["used"] <= used
                 and int((self.changed[:used] >= last["epoch"]).sum()) <= self.fresh_max):
             best, j = row_max(u @ last["keys"].T)
             ask = (best < REUSE) | (last["age"][j] >= REUSE_AGE)
-            cand[~ask], age[~ask] = last["ids"][j[~ask]], last["age"][j[~ask]] + 1
+            turn = last["turn"] + 1
+            wait = _waiting(ask, grid, turn) if ASK_EVERY_OTHER else None
+            if wait is not None:
+                ask &= ~wait
+            cand[~ask], age[~ask] = last["ids"][j[~ask]], last["age"][j[~ask]] + 1  # a waiting key's list: handed on
             since = last["epoch"]
         indexed = int(self.in_graph[:used].sum())
         found = torch.zeros(b, want, dtype=torch.bool)  # the candidates listed
@@ -332,8 +345,8 @@ class GraphSearch:
             pool = pool.to(unit.device)
             v, j = best_of_few(u @ unit.index_select(0, pool).T, want)  # each key: its best of all the frame's
             i = pool[j]
-        if recent is not None:
-            self._remember(recent, u, i.cpu(), age, used)
+        if recent is not None and remember:
+            self._remember(recent, u, i.cpu(), age, used, turn)
         return v[:, :k], i[:, :k]
 
     def _by_tiles(self, unit: torch.Tensor, used: int, u: torch.Tensor, want: int, cand: torch.Tensor,
@@ -382,10 +395,11 @@ class GraphSearch:
             keys = np.pad(keys, ((0, 0), (0, want - keys.shape[1])))
         return torch.from_numpy(keys), torch.from_numpy(counts)
 
-    def _remember(self, recent: str, u: torch.Tensor, ids: torch.Tensor, age: torch.Tensor, used: int) -> None:
+    def _remember(self, recent: str, u: torch.Tensor, ids: torch.Tensor, age: torch.Tensor, used: int,
+                  turn: int) -> None:
         self.recent.pop(recent, None)
         self.recent[recent] = {"keys": u.detach().clone(), "ids": ids, "age": age, "epoch": self.epoch,
-                               "used": used}
+                               "used": used, "turn": turn}
         while len(self.recent) > RECENT_STREAMS:
             self.recent.pop(next(iter(self.recent)))
 
@@ -470,6 +484,16 @@ def _tiles(grid: tuple[int, int], tile: int, reach: int) -> tuple[tuple[torch.Te
                  for r in range(0, gh, tile) for c in range(0, gw, tile))
 
 
+def _waiting(ask: torch.Tensor, grid: tuple[int, int] | None, turn: int) -> torch.Tensor | None:
+    """(B,) the keys of ``ask`` whose graph search waits a read: those on the cells of one colour of a checkerboard
+    over the (gh, gw) grid, the colour flipped at each ``turn`` (a stream's read); None without a grid."""
+    b = len(ask)
+    if grid is None or grid[0] * grid[1] != b:
+        return None
+    cell = torch.arange(b)
+    return ask & ((cell // grid[1] + cell % grid[1] + turn) % 2 == 0)
+
+
 def _pool(cand: torch.Tensor, found: torch.Tensor, extra: torch.Tensor, used: int, want: int) -> torch.Tensor:
     """The cubes (P,) among the candidates cand (B, want) that were ``found``, and the ``extra`` ones (mask (used,));
     every cube in use when fewer than ``want``."""
@@ -488,12 +512,14 @@ def _reindex(graph, remove: np.ndarray, ids: np.ndarray, vectors: np.ndarray) ->
 
 
 def recall_against_exact(search: ExactSearch | GraphSearch, unit: torch.Tensor, used: int, u: torch.Tensor,
-                         k: int, grid: tuple[int, int] | None = None) -> float:
+                         k: int, grid: tuple[int, int] | None = None, recent: str | None = None) -> float:
     """The share of the exact ``k`` highest cosines of unit keys u (B, c) with ``unit[:used]`` that ``search``
     finds (compared by value: tied cubes are as good as each other; ``grid``: the keys are its cells, as a frame's
-    are read).  Reads only: the search's stream is None."""
+    are read; ``recent``: they are that stream's next frame, served by its last read as the step would be).  Reads
+    only: the stream's last read stays as it was."""
     want = ExactSearch().top(unit, used, u, k)[0]
-    got = search.top(unit, used, u, k, None, grid)[0]
+    got = (search.top(unit, used, u, k, recent, grid, remember=False) if isinstance(search, GraphSearch)
+           else search.top(unit, used, u, k, recent, grid))[0]
     return float((got[:, :, None] - want[:, None, :]).abs().lt(1e-5).any(1).float().mean())
 
 
