@@ -51,9 +51,9 @@ REUSE_AGE = 8  # reads a list is handed on before the graph is asked again
 # A frame's keys that the last read cannot serve (REUSE) ask the graph on every other read of the stream, by the parity
 # of their cell (a checkerboard, flipped each read); in between each takes the list of the last read's key most like
 # it, and its tile pools its neighbours' (PatchMatch's random search, with propagation in time and in space).  On
-# bikes' frames (a full 16384-cube memory) the graph is asked for 106 keys a read, not 180: the step 0.95x, the in-stream
-# recall of the top 16 0.998 (0.999 asking every read), of the widest 32 0.988 (0.994); the recall cases' figures as
-# before (bench/README.md)
+# bikes' frames (a full 16384-cube memory) the graph is asked for 132 keys a frame, not 213: the step 0.95x, the
+# in-stream recall of the top 16 0.998 (0.999 asking every read), of the widest 32 0.988 (0.994); the recall cases'
+# figures as before (bench/README.md)
 ASK_EVERY_OTHER = True
 RECENT_STREAMS = 32  # streams whose last read is kept
 REBUILD_AFTER = 4.0  # the graph built anew once the cubes removed from it (to be re-added) reach 4x its size
