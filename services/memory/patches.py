@@ -69,7 +69,6 @@ import dataclasses
 import functools
 import io
 import json
-import warnings
 import zipfile
 from dataclasses import dataclass
 
@@ -121,13 +120,6 @@ def read_archive(data: bytes, what: str) -> tuple[dict, dict[str, np.ndarray]]:
     if not isinstance(meta, dict):
         raise MemoryInputError(f"{what}: bad metadata (not an object)")
     return meta, arrays
-
-
-def _csr(crow: torch.Tensor, col: torch.Tensor, val: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
-    """A sparse CSR matrix of weights (torch calls its CSR support beta: that one warning is silenced)."""
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta", category=UserWarning)
-        return torch.sparse_csr_tensor(crow, col, val, shape, check_invariants=False)
 
 
 def _untracked(method):
@@ -232,13 +224,14 @@ class PatchMemory:
         """eq. (4) for each (similarities (B, k), cube indices (B, k)) pair: the first reading f (B, c), its
         weights r (B, k), then the novelty 1 - cos(x, f) (B,) of each reading.
 
-        The weights of eq. (5) are taken over each row's k cubes.  All readings are one sparse
-        product (B x k weights per reading, the same k) with the cubes: no (B, k, c) copy of them."""
+        The weights of eq. (5) are taken over each row's k cubes.  All readings are one weighted sum of each row's k
+        cubes (torch's ``embedding_bag``): no (B, k, c) copy of them, ~2x faster than the same sum as a sparse CSR
+        product (3 x 400 rows of 16 of 16384 cubes, one thread; bench/README.md)."""
         r = sharpen(torch.stack([sims for sims, _ in weights]), self.read_rate, True)  # eq. (5), (R, B, k)
         n, b, k = r.shape
-        crow = torch.arange(0, n * b * k + 1, k, device=self.device)
-        sparse = _csr(crow, torch.stack([idx for _, idx in weights]).reshape(-1), r.reshape(-1), (n * b, self.used))
-        f = (sparse @ self.state[:self.used]).view(n, b, self.c)  # eq. (4)
+        idx = torch.stack([idx for _, idx in weights]).reshape(n * b, k)
+        f = torch.nn.functional.embedding_bag(idx, self.state[:self.used], mode="sum",
+                                              per_sample_weights=r.reshape(n * b, k)).view(n, b, self.c)  # eq. (4)
         # 1 - cos(x, f), as torch's cosine_similarity gives it to ~1e-7, ~3x faster (400 x 232, one thread)
         cos = (f * x[None]).sum(2) / (torch.linalg.vector_norm(x, dim=1)[None]
                                       * torch.linalg.vector_norm(f, dim=2)).clamp_(min=1e-8)
@@ -326,17 +319,17 @@ class PatchMemory:
         changed = []
         if bool(matched.any()):
             w = sharpen(sims[matched], self.write_rate, self.tangent)  # eq. (2), over the top cubes
-            # the weights as a sparse (cubes hit x keys) matrix, rows sorted by cube
+            # the weights grouped by the cube they move: a bag of (key, weight) per cube hit, sorted by cube
             kept = w > WRITE_FLOOR  # (keys, top): the weights that move a cube at all (at least the best's)
             cube = idx[matched][kept]
             order = cube.argsort(stable=True)
             hit, counts = torch.unique_consecutive(cube[order], return_counts=True)
             wv = w[kept][order]
             key = kept.nonzero()[:, 0][order]
-            crow = torch.cat([counts.new_zeros(1), counts.cumsum(0)])
+            starts = counts.cumsum(0) - counts  # each cube's first weight
             total = torch.zeros(len(hit), device=self.device).index_add_(
                 0, torch.arange(len(hit), device=self.device).repeat_interleave(counts), wv)
-            pulled = _csr(crow, key, wv, (len(hit), len(w))) @ x[matched]
+            pulled = torch.nn.functional.embedding_bag(key, x[matched], starts, mode="sum", per_sample_weights=wv)
             a = total.clamp(max=1.0)  # the weight a cube takes from one batch is capped at 1
             # eq. (1) with the weight a / (hits + a): a cube is the running mean of what it was written with,
             # so a chain of keys, each near the last, cannot drag it away from what it first held
