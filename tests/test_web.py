@@ -551,11 +551,13 @@ def test_the_page_shows_frames_timeline_gallery_and_memory_and_the_operator_rese
     assert legend[0] > 0 and "1 familiar" in legend[1] and "6+ new" in legend[1], legend
     page.wait_for_selector("#cam-front img[data-seq]", timeout=30_000)
     first = int(page.get_attribute("#cam-front img", "data-seq"))
-    page.wait_for_function(f"Number(document.querySelector('#cam-front img').dataset.seq) > {first} && "
-                           "document.querySelector('#cam-front img').naturalWidth === 320", timeout=30_000)
-    # the frame as it is (bikes.mp4 is 640x272: a 320x136 preview), not the model's square, and shown so
-    nat = page.eval_on_selector("#cam-front img", "i => [i.naturalWidth, i.naturalHeight, i.clientWidth, "
-                                "i.clientHeight]")
+    # the frame as it is (bikes.mp4 is 640x272: a 320x136 preview), not the model's square, and shown so: read in the
+    # same evaluation that sees a later frame loaded (the page swaps in the next frame at any moment, and until it
+    # has loaded the image reads 0 x 0)
+    nat = page.wait_for_function(
+        f"(() => {{ const i = document.querySelector('#cam-front img'); return Number(i.dataset.seq) > {first} && "
+        "i.complete && i.naturalWidth > 0 ? [i.naturalWidth, i.naturalHeight, i.clientWidth, i.clientHeight] : null "
+        "})()", timeout=30_000).json_value()
     assert nat[:2] == [320, 136] and abs(nat[2] / nat[3] - 320 / 136) < 0.03, nat
     cuts = [0, *CUTS]
     # a scene cut (or the clip's first frame, flagged too) in the gallery, its tile the event's own frame (the
