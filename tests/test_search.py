@@ -23,7 +23,7 @@ def _keys(x: torch.Tensor) -> torch.Tensor:
 class Guess(ExactSearch):
     """The positive control: any cubes, re-scored exactly."""
 
-    def top(self, unit, used, u, k, recent=None, grid=None):
+    def top(self, unit, used, u, k, recent=None, grid=None, remember=True):
         idx = torch.randint(0, used, (len(u), k), generator=torch.Generator().manual_seed(0))
         return (unit[idx] * u[:, None]).sum(2).sort(1, descending=True).values, idx
 

@@ -53,6 +53,7 @@ from ..data import BIKES_CUTS, bundled_video
 from ..featcache import FeatureCache
 from .paste import pasted_case
 
+STREAM = "case"  # the stream a case's frames are stepped as (its search's recall is measured as its next read)
 RECALL_EVERY = 10  # frames between two measures of the search's recall against exact (0: not measured)
 
 
@@ -122,7 +123,7 @@ def _run(cfg: IvmConfig, seq: torch.Tensor) -> dict:
         if RECALL_EVERY and t % RECALL_EVERY == 0:
             recalls += _search_recall(mem, x)  # before the step, untimed: what the search found, against exact
         t0 = time.perf_counter()
-        score = step_frames(mem, x, "step", cfg.cube_reduce, ["case"]).scores[0]  # read, score, then write
+        score = step_frames(mem, x, "step", cfg.cube_reduce, [STREAM]).scores[0]  # read, score, then write
         spent += time.perf_counter() - t0
         scores.append(score)
         flags.append(ranker.push(score).interesting)
@@ -139,7 +140,7 @@ def _search_recall(mem, x: torch.Tensor) -> list[float]:
         return []
     keys, grid = mem._keys(x)
     u = torch.nn.functional.normalize(keys["appearance"], dim=1)
-    return [recall_against_exact(app.search, app._unit, app.used, u, 2 * app.top, grid, "case")]
+    return [recall_against_exact(app.search, app._unit, app.used, u, 2 * app.top, grid, STREAM)]
 
 
 def _mem_facts(r: dict) -> dict:

@@ -167,10 +167,11 @@ class ExactSearch:
     name = "exact"
 
     def top(self, unit: torch.Tensor, used: int, u: torch.Tensor, k: int, recent: str | None = None,
-            grid: tuple[int, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+            grid: tuple[int, int] | None = None, remember: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """The ``k`` highest cosines (B, k) of unit keys u (B, c) with the unit cubes ``unit[:used]``, best
         first, and the cubes' indices (B, k).  ``recent``: the stream the keys come from; ``grid``: (gh, gw)
-        with gh x gw = B, the keys' cells in row-major order (both unused here)."""
+        with gh x gw = B, the keys' cells in row-major order; ``remember``: whether the stream's read is kept
+        (all three unused here)."""
         return best_of_few(cosines_with(u, unit[:used]), k)
 
     def moved(self, unit: torch.Tensor, rows: torch.Tensor) -> None:
@@ -321,9 +322,8 @@ class GraphSearch:
             best, j = row_max(u @ last["keys"].T)
             ask = (best < REUSE) | (last["age"][j] >= REUSE_AGE)
             turn = last["turn"] + 1
-            wait = _waiting(ask, grid, turn) if ASK_EVERY_OTHER else None
-            if wait is not None:
-                ask &= ~wait
+            if ASK_EVERY_OTHER:
+                ask &= ~_waiting(ask, grid, turn)
             cand[~ask], age[~ask] = last["ids"][j[~ask]], last["age"][j[~ask]] + 1  # a waiting key's list: handed on
             since = last["epoch"]
         indexed = int(self.in_graph[:used].sum())
@@ -484,14 +484,20 @@ def _tiles(grid: tuple[int, int], tile: int, reach: int) -> tuple[tuple[torch.Te
                  for r in range(0, gh, tile) for c in range(0, gw, tile))
 
 
-def _waiting(ask: torch.Tensor, grid: tuple[int, int] | None, turn: int) -> torch.Tensor | None:
+@functools.lru_cache(maxsize=16)
+def _checkerboard(grid: tuple[int, int]) -> torch.Tensor:
+    """(gh * gw,) the cells of a (gh, gw) grid (row-major) whose row and column sum to an even number."""
+    gh, gw = grid
+    return ((torch.arange(gh)[:, None] + torch.arange(gw)[None]) % 2 == 0).reshape(-1)
+
+
+def _waiting(ask: torch.Tensor, grid: tuple[int, int] | None, turn: int) -> torch.Tensor:
     """(B,) the keys of ``ask`` whose graph search waits a read: those on the cells of one colour of a checkerboard
-    over the (gh, gw) grid, the colour flipped at each ``turn`` (a stream's read); None without a grid."""
-    b = len(ask)
-    if grid is None or grid[0] * grid[1] != b:
-        return None
-    cell = torch.arange(b)
-    return ask & ((cell // grid[1] + cell % grid[1] + turn) % 2 == 0)
+    over the (gh, gw) grid, the colour flipped at each ``turn`` (a stream's read); none without a grid."""
+    if grid is None or grid[0] * grid[1] != len(ask):
+        return torch.zeros_like(ask)
+    board = _checkerboard(grid)
+    return ask & (board if turn % 2 == 0 else ~board)
 
 
 def _pool(cand: torch.Tensor, found: torch.Tensor, extra: torch.Tensor, used: int, want: int) -> torch.Tensor:
@@ -518,8 +524,7 @@ def recall_against_exact(search: ExactSearch | GraphSearch, unit: torch.Tensor, 
     are read; ``recent``: they are that stream's next frame, served by its last read as the step would be).  Reads
     only: the stream's last read stays as it was."""
     want = ExactSearch().top(unit, used, u, k)[0]
-    got = (search.top(unit, used, u, k, recent, grid, remember=False) if isinstance(search, GraphSearch)
-           else search.top(unit, used, u, k, recent, grid))[0]
+    got = search.top(unit, used, u, k, recent, grid, remember=False)[0]
     return float((got[:, :, None] - want[:, None, :]).abs().lt(1e-5).any(1).float().mean())
 
 
