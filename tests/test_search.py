@@ -172,3 +172,31 @@ def test_a_graph_churned_by_moves_is_built_anew_on_its_own_thread_and_finds_the_
         got, want = recall_against_exact(s, unit, n, keys, 16), recall_against_exact(new, unit, n, keys, 16)
         assert got >= want - 0.01 and want >= 0.95, (got, want)  # as good, less what moved while it was built
     assert all(torch.equal(a, b) for a, b in zip(runs[0], runs[1], strict=True))
+
+
+def test_an_exact_match_the_graph_misses_is_found_among_the_cubes_indexed_with_those_it_found(bikes_features,
+                                                                                              monkeypatch):
+    """A frame read again after the memory wrote it has an exact match (cosine 1) for its new cells, cubes indexed
+    together.  Six of them taken out of the graph (as a graph churned by removes and adds loses a node's links:
+    bench/README.md), the read's keys least like what the graph still finds get most of them back (5 of the 6 when
+    written) from the write that indexed them with the cubes found; without that second chance all are lost."""
+    mem = _filled(bikes_features, "graph")
+    x = bikes_features.transpose(2, 3)[40]
+    mem.write(_keys(x))
+    while bool(mem.search.fresh[:mem.used].any()):
+        mem.search.maintain(mem._unit, mem.used)
+    u, grid = torch.nn.functional.normalize(_keys(x), dim=1), tuple(x.shape[1:])
+    best, idx = ExactSearch().top(mem._unit, mem.used, u, 1)
+    exact = (best[:, 0] > 0.9999).nonzero().squeeze(1)  # keys written as new cubes
+    assert len(exact) >= 10
+    sizes = mem.search.sizes
+    small = [int(k) for k in exact if sizes.get(int(mem.search.changed[idx[k, 0]]), 0) <= search_mod.SIBLINGS_MAX]
+    hidden = small[:6]
+    mem.search.graph.remove(np.asarray([int(idx[k, 0]) for k in hidden], dtype=np.uint64))  # in_graph stays True
+    found, default = {}, search_mod.SECOND_KEYS
+    for keys in (default, 0):
+        monkeypatch.setattr(search_mod, "SECOND_KEYS", keys)
+        got, _ = mem.search.top(mem._unit, mem.used, u, 16, None, grid)
+        found[keys] = int((got[hidden, 0] > 0.9999).sum())
+    assert found[0] == 0, found  # the graph alone misses them: the test can fail
+    assert found[default] >= 2 * len(hidden) // 3, found

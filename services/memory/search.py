@@ -12,8 +12,10 @@ with the memory.  Two searches, one interface:
   now: a key finds what its neighbours in the frame found too (a frame's keys overlap, as in PatchMatch's
   propagation), so a cube the graph misses for one key is rarely missed for all.  A frame's keys are
   re-scored by tiles of its grid, each against the candidates of its own keys and of the keys around it
-  (``TILE``, ``TILE_REACH``); keys without a grid against the whole pool.  The similarities, the readings
-  and the writes are computed as before, on the cubes found.  Its cost grows with the logarithm of the
+  (``TILE``, ``TILE_REACH``); keys without a grid against the whole pool.  The read's keys least like what
+  they found (the frame's most novel cells, which its score pools) are also re-scored against the cubes indexed
+  in the same write as the ones they found (``SECOND_KEYS``): a graph's misses cluster there.  The similarities,
+  the readings and the writes are computed as before, on the cubes found.  Its cost grows with the logarithm of the
   memory and with the pool (a few hundred to a few thousand cubes).
 
 Keeping the graph cheap under writes: a cube written by eq. (1) moves a little; it is re-indexed
@@ -68,6 +70,13 @@ GRAPH_MIN = 4096  # memories of fewer cubes search exactly: there brute force is
 # what re-scoring every key against the whole frame's pool finds, for under half its products; smaller tiles save
 # more products but cost more than they save in small products and selections (bench/README.md)
 TILE, TILE_REACH = 10, 1
+# A read's SECOND_KEYS keys least like their best cube are re-scored against every cube indexed in the same write
+# as one of their SIBLINGS_OF best (writes of SIBLINGS_MAX cubes or fewer): a graph's miss makes a key look novel, and
+# a frame's most novel cells are what its score pools (``pool_top``), so misses are sought where they would change the
+# score.  A scene shown again after 250 frames had its exact match (cosine 1.0) missed at ef 48 (found from ef 96),
+# while the graph led the key to cubes written with it (the same frame's patches); a wider second search (ef 256)
+# found it too, at 10% of the step against 1.3% (bench/README.md)
+SECOND_KEYS, SIBLINGS_OF, SIBLINGS_MAX = 8, 4, 128
 
 
 def cosines_with(x: torch.Tensor, cubes: torch.Tensor) -> torch.Tensor:
@@ -221,6 +230,7 @@ class GraphSearch:
         self.rebuilds = 0
         self.next: _Rebuild | None = None  # a graph being built anew (``_start_rebuild``)
         self.changed = torch.zeros(self.n, dtype=torch.long)  # the write at which each cube was last indexed
+        self.sizes: dict[int, int] = {}  # the cubes each write (``changed``) indexed then
         self.epoch = 0  # writes seen
         self.recent: dict[str, dict] = {}  # per stream, its last read's keys and their best cubes
         self.asked = self.pooled = 0  # keys the graph was asked for; candidates re-scored (summed over searches)
@@ -228,7 +238,7 @@ class GraphSearch:
     def __deepcopy__(self, memo: dict) -> GraphSearch:
         other = copy.copy(self)
         other.indexed, other.in_graph, other.fresh = self.indexed.clone(), self.in_graph.clone(), self.fresh.clone()
-        other.changed, other.recent = self.changed.clone(), copy.deepcopy(self.recent)
+        other.changed, other.recent, other.sizes = self.changed.clone(), copy.deepcopy(self.recent), dict(self.sizes)
         other.graph = self._copied(self.graph)
         if self.next is not None:  # the copy's new graph takes its re-indexing at once, on the caller's thread
             other.next = _Rebuild(self._copied(self.next.drained()), self.next.epoch)
@@ -274,6 +284,9 @@ class GraphSearch:
             self.next.take(op)
         self.indexed[take], self.in_graph[take], self.fresh[take] = u, True, False
         self.changed[take] = self.epoch
+        self.sizes[self.epoch] = len(take)
+        if len(self.sizes) > 2 * self.n:  # only the writes some cube is still indexed at
+            self.sizes = {e: self.sizes[e] for e in self.changed[:used].unique().tolist() if e in self.sizes}
         self.reindexed += len(take)
 
     def _start_rebuild(self, used: int) -> None:
@@ -345,6 +358,8 @@ class GraphSearch:
             pool = pool.to(unit.device)
             v, j = best_of_few(u @ unit.index_select(0, pool).T, want)  # each key: its best of all the frame's
             i = pool[j]
+        if not narrow and indexed and SECOND_KEYS:
+            v, i = self._second_chance(unit, used, u, v, i)
         if recent is not None and remember:
             self._remember(recent, u, i.cpu(), age, used, turn)
         return v[:, :k], i[:, :k]
@@ -381,6 +396,31 @@ class GraphSearch:
             near_s = u.index_select(0, keys_d) @ unit.index_select(0, ids).T
             tv, tj = best_of_few(torch.cat([near_s, ext_s.index_select(0, keys_d)], 1), want)
             v[keys_d], i[keys_d] = tv, torch.cat([ids, ext_d])[tj]
+        return v, i
+
+    def _second_chance(self, unit: torch.Tensor, used: int, u: torch.Tensor, v: torch.Tensor, i: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The ``SECOND_KEYS`` keys of u (B, c) whose best cosine in v (B, w) is lowest re-scored against the cubes
+        indexed in the same write as their ``SIBLINGS_OF`` best (a write's cubes are one frame's patches: where the
+        graph led a key to some of them, the others are its likeliest misses); each keeps the w best (v, i (B, w)
+        updated).  Writes that indexed more than ``SIBLINGS_MAX`` cubes (a graph built whole) are left out."""
+        worst = v[:, 0].topk(min(SECOND_KEYS, len(u)), largest=False).indices
+        old_v, old_i = v[worst], i[worst]
+        epochs = [e for e in self.changed[old_i[:, :SIBLINGS_OF].cpu()].unique().tolist()
+                  if 0 < self.sizes.get(e, 0) <= SIBLINGS_MAX]
+        if not epochs:
+            return v, i
+        hit = torch.zeros(self.epoch + 1, dtype=torch.bool)
+        hit[epochs] = True
+        sib = hit[self.changed[:used]].nonzero().squeeze(1)  # (S,)
+        at = torch.full((used,), len(sib), dtype=torch.long)
+        at[sib] = torch.arange(len(sib))
+        sib = sib.to(i.device)
+        sims = torch.cat([u[worst] @ unit.index_select(0, sib).T, torch.zeros(len(worst), 1)], 1)  # (m, S + 1)
+        sims.scatter_(1, at[old_i.cpu()].to(i.device), -2.0)  # listed already (column S: not a sibling)
+        tv, tj = torch.cat([old_v, sims[:, :-1]], 1).topk(v.shape[1], dim=1)
+        v, i = v.clone(), i.clone()
+        v[worst], i[worst] = tv, torch.cat([old_i, sib[None].expand(len(worst), -1)], 1).gather(1, tj)
         return v, i
 
     def _graph_search(self, u: torch.Tensor, want: int, ef: int) -> tuple[torch.Tensor, torch.Tensor]:
