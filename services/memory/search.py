@@ -410,14 +410,17 @@ class GraphSearch:
                   if 0 < self.sizes.get(e, 0) <= SIBLINGS_MAX]
         if not epochs:
             return v, i
-        hit = torch.zeros(self.epoch + 1, dtype=torch.bool)
-        hit[epochs] = True
-        sib = hit[self.changed[:used]].nonzero().squeeze(1)  # (S,)
-        at = torch.full((used,), len(sib), dtype=torch.long)
-        at[sib] = torch.arange(len(sib))
+        lo, hi = min(epochs), max(epochs)
+        hit = torch.zeros(hi - lo + 2, dtype=torch.bool)  # the writes' flags from lo; the last: outside lo..hi
+        hit[torch.tensor(epochs) - lo] = True
+        at = self.changed[:used] - lo
+        sib = hit[torch.where((at >= 0) & (at <= hi - lo), at, hi - lo + 1)].nonzero().squeeze(1)  # (S,), ascending
+        listed = old_i.cpu()
+        at = torch.searchsorted(sib, listed).clamp_(max=len(sib) - 1)
+        at[sib[at] != listed] = len(sib)  # a listed cube's place among the siblings; S: not one of them
         sib = sib.to(i.device)
         sims = torch.cat([u[worst] @ unit.index_select(0, sib).T, torch.zeros(len(worst), 1)], 1)  # (m, S + 1)
-        sims.scatter_(1, at[old_i.cpu()].to(i.device), -2.0)  # listed already (column S: not a sibling)
+        sims.scatter_(1, at.to(i.device), -2.0)  # listed already
         tv, tj = torch.cat([old_v, sims[:, :-1]], 1).topk(v.shape[1], dim=1)
         v, i = v.clone(), i.clone()
         v[worst], i[worst] = tv, torch.cat([old_i, sib[None].expand(len(worst), -1)], 1).gather(1, tj)
