@@ -176,22 +176,24 @@ def test_a_graph_churned_by_moves_is_built_anew_on_its_own_thread_and_finds_the_
 
 def test_an_exact_match_the_graph_misses_is_found_among_the_cubes_indexed_with_those_it_found(bikes_features,
                                                                                               monkeypatch):
-    """A frame read again after the memory wrote it has an exact match (cosine 1) for its new cells, cubes indexed
-    together.  Six of them taken out of the graph (as a graph churned by removes and adds loses a node's links:
-    bench/README.md), the read's keys least like what the graph still finds get most of them back (5 of the 6 when
-    written) from the write that indexed them with the cubes found; without that second chance all are lost."""
+    """A frame read again after the memory wrote it has an exact match (cosine 1) for its new cells.  Six of them,
+    each indexed in the same write as one of its key's next 4 most similar cubes, taken out of the graph (as a graph
+    churned by removes and adds loses a node's links: bench/README.md): the read's keys least like what the graph
+    still finds get most of them back (5 of the 6 when written) from the write that indexed them with the cubes
+    found; without that second chance all are lost."""
     mem = _filled(bikes_features, "graph")
     x = bikes_features.transpose(2, 3)[40]
     mem.write(_keys(x))
     while bool(mem.search.fresh[:mem.used].any()):
         mem.search.maintain(mem._unit, mem.used)
     u, grid = torch.nn.functional.normalize(_keys(x), dim=1), tuple(x.shape[1:])
-    best, idx = ExactSearch().top(mem._unit, mem.used, u, 1)
-    exact = (best[:, 0] > 0.9999).nonzero().squeeze(1)  # keys written as new cubes
-    assert len(exact) >= 10
-    sizes = mem.search.sizes
-    small = [int(k) for k in exact if sizes.get(int(mem.search.changed[idx[k, 0]]), 0) <= search_mod.SIBLINGS_MAX]
-    hidden = small[:6]
+    best, idx = ExactSearch().top(mem._unit, mem.used, u, 5)
+    changed, sizes = mem.search.changed, mem.search.sizes
+    # keys written as new cubes (cosine 1) whose write also indexed one of their next 4 most similar cubes
+    hidden = [k for k in range(len(u)) if best[k, 0] > 0.9999
+              and sizes.get(int(changed[idx[k, 0]]), 0) <= search_mod.SIBLINGS_MAX
+              and bool((changed[idx[k, 1:]] == changed[idx[k, 0]]).any())][:6]
+    assert len(hidden) == 6
     mem.search.graph.remove(np.asarray([int(idx[k, 0]) for k in hidden], dtype=np.uint64))  # in_graph stays True
     found, default = {}, search_mod.SECOND_KEYS
     for keys in (default, 0):
