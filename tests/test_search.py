@@ -23,7 +23,7 @@ def _keys(x: torch.Tensor) -> torch.Tensor:
 class Guess(ExactSearch):
     """The positive control: any cubes, re-scored exactly."""
 
-    def top(self, unit, used, u, k, recent=None, grid=None, remember=True):
+    def top(self, unit, used, u, k, recent=None, grid=None, remember=True, groups=None):
         idx = torch.randint(0, used, (len(u), k), generator=torch.Generator().manual_seed(0))
         return (unit[idx] * u[:, None]).sum(2).sort(1, descending=True).values, idx
 
@@ -174,13 +174,13 @@ def test_a_graph_churned_by_moves_is_built_anew_on_its_own_thread_and_finds_the_
     assert all(torch.equal(a, b) for a, b in zip(runs[0], runs[1], strict=True))
 
 
-def test_an_exact_match_the_graph_misses_is_found_among_the_cubes_indexed_with_those_it_found(bikes_features,
+def test_an_exact_match_the_graph_misses_is_found_among_the_cubes_written_with_those_it_found(bikes_features,
                                                                                               monkeypatch):
     """A frame read again after the memory wrote it has an exact match (cosine 1) for its new cells.  Six of them,
-    each indexed in the same write as one of its key's next 4 most similar cubes, taken out of the graph (as a graph
+    each made by the same write as one of its key's next 4 most similar cubes, taken out of the graph (as a graph
     churned by removes and adds loses a node's links: bench/README.md): the read's keys least like what the graph
-    still finds get most of them back (5 of the 6 when written) from the write that indexed them with the cubes
-    found; without that second chance all are lost."""
+    still finds get most of them back from the write that made them with the cubes found; without that second
+    chance all are lost."""
     mem = _filled(bikes_features, "graph")
     x = bikes_features.transpose(2, 3)[40]
     mem.write(_keys(x))
@@ -188,17 +188,17 @@ def test_an_exact_match_the_graph_misses_is_found_among_the_cubes_indexed_with_t
         mem.search.maintain(mem._unit, mem.used)
     u, grid = torch.nn.functional.normalize(_keys(x), dim=1), tuple(x.shape[1:])
     best, idx = ExactSearch().top(mem._unit, mem.used, u, 5)
-    changed, sizes = mem.search.changed, mem.search.sizes
-    # keys written as new cubes (cosine 1) whose write also indexed one of their next 4 most similar cubes
-    hidden = [k for k in range(len(u)) if best[k, 0] > 0.9999
-              and sizes.get(int(changed[idx[k, 0]]), 0) <= search_mod.SIBLINGS_MAX
-              and bool((changed[idx[k, 1:]] == changed[idx[k, 0]]).any())][:6]
+    born = mem.born[:mem.used]
+    # keys written as new cubes (cosine 1), unmatched but for them (the next under ``match``: a miss makes them look
+    # novel), whose write also made one of their next 4 most similar cubes
+    hidden = [k for k in range(len(u)) if best[k, 0] > 0.9999 and best[k, 1] < mem.match
+              and bool((born[idx[k, 1:]] == born[idx[k, 0]]).any())][:6]
     assert len(hidden) == 6
     mem.search.graph.remove(np.asarray([int(idx[k, 0]) for k in hidden], dtype=np.uint64))  # in_graph stays True
     found, default = {}, search_mod.SECOND_KEYS
     for keys in (default, 0):
         monkeypatch.setattr(search_mod, "SECOND_KEYS", keys)
-        got, _ = mem.search.top(mem._unit, mem.used, u, 16, None, grid)
+        got, _ = mem.search.top(mem._unit, mem.used, u, 16, None, grid, groups=born)
         found[keys] = int((got[hidden, 0] > 0.9999).sum())
     assert found[0] == 0, found  # the graph alone misses them: the test can fail
     assert found[default] >= 2 * len(hidden) // 3, found

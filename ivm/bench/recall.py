@@ -140,7 +140,7 @@ def _search_recall(mem, x: torch.Tensor) -> list[float]:
         return []
     keys, grid = mem._keys(x)
     u = torch.nn.functional.normalize(keys["appearance"], dim=1)
-    return [recall_against_exact(app.search, app._unit, app.used, u, 2 * app.top, grid, STREAM)]
+    return [recall_against_exact(app.search, app._unit, app.used, u, 2 * app.top, grid, STREAM, app.born[:app.used])]
 
 
 def _mem_facts(r: dict) -> dict:

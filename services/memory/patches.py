@@ -212,7 +212,8 @@ class PatchMemory:
         x (B, c) with the cubes in use, best first, and their cube indices (``stream``: the keys are a frame of
         that stream, whose last frame's search may serve them; ``grid``: (gh, gw), the keys are its cells)."""
         u = torch.nn.functional.normalize(x, dim=1, eps=1e-8)
-        return self.search.top(self._unit, self.used, u, min(k or self.top, self.used), stream, grid)
+        return self.search.top(self._unit, self.used, u, min(k or self.top, self.used), stream, grid,
+                               groups=self.born[:self.used])
 
     def use_search(self, kind: str) -> None:
         """Search the cubes with ``kind`` ("exact", "graph", "auto"; ``search.make_search``) from now on."""

@@ -13,8 +13,8 @@ with the memory.  Two searches, one interface:
   propagation), so a cube the graph misses for one key is rarely missed for all.  A frame's keys are
   re-scored by tiles of its grid, each against the candidates of its own keys and of the keys around it
   (``TILE``, ``TILE_REACH``); keys without a grid against the whole pool.  The read's keys least like what
-  they found (the frame's most novel cells, which its score pools) are also re-scored against the cubes indexed
-  in the same write as the ones they found (``SECOND_KEYS``): a graph's misses cluster there.  The similarities,
+  they found (the frame's most novel cells, which its score pools) are also re-scored against the cubes made
+  by the same write as the ones they found (``SECOND_KEYS``): a graph's misses cluster there.  The similarities,
   the readings and the writes are computed as before, on the cubes found.  Its cost grows with the logarithm of the
   memory and with the pool (a few hundred to a few thousand cubes).
 
@@ -70,13 +70,14 @@ GRAPH_MIN = 4096  # memories of fewer cubes search exactly: there brute force is
 # what re-scoring every key against the whole frame's pool finds, for under half its products; smaller tiles save
 # more products but cost more than they save in small products and selections (bench/README.md)
 TILE, TILE_REACH = 10, 1
-# A read's SECOND_KEYS keys least like their best cube are re-scored against every cube indexed in the same write
-# as one of their SIBLINGS_OF best (writes of SIBLINGS_MAX cubes or fewer): a graph's miss makes a key look novel, and
-# a frame's most novel cells are what its score pools (``pool_top``), so misses are sought where they would change the
+# A read's SECOND_KEYS keys least like their best cube are re-scored against every cube made by the same write as one
+# of their SIBLINGS_OF best (writes of SIBLINGS_MAX new cubes or fewer): a graph's miss makes a key look novel, and a
+# frame's most novel cells are what its score pools (``pool_top``), so misses are sought where they would change the
 # score.  A scene shown again after 250 frames had its exact match (cosine 1.0) missed at ef 48 (found from ef 96),
 # while the graph led the key to cubes written with it (the same frame's patches); a wider second search (ef 256)
-# found it too, at 10% of the step against 1.3% (bench/README.md)
-SECOND_KEYS, SIBLINGS_OF, SIBLINGS_MAX = 8, 4, 128
+# found it too, at 10% of the step against 1.3% (bench/README.md).  The writes are the memory's own record (a cube's
+# ``born``), kept on disk: a memory restored gets the same second chance
+SECOND_KEYS, SIBLINGS_OF, SIBLINGS_MAX = 8, 4, 512
 
 
 def cosines_with(x: torch.Tensor, cubes: torch.Tensor) -> torch.Tensor:
@@ -176,11 +177,12 @@ class ExactSearch:
     name = "exact"
 
     def top(self, unit: torch.Tensor, used: int, u: torch.Tensor, k: int, recent: str | None = None,
-            grid: tuple[int, int] | None = None, remember: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+            grid: tuple[int, int] | None = None, remember: bool = True, groups: torch.Tensor | None = None
+            ) -> tuple[torch.Tensor, torch.Tensor]:
         """The ``k`` highest cosines (B, k) of unit keys u (B, c) with the unit cubes ``unit[:used]``, best
         first, and the cubes' indices (B, k).  ``recent``: the stream the keys come from; ``grid``: (gh, gw)
-        with gh x gw = B, the keys' cells in row-major order; ``remember``: whether the stream's read is kept
-        (all three unused here)."""
+        with gh x gw = B, the keys' cells in row-major order; ``remember``: whether the stream's read is kept;
+        ``groups``: (used,) the write each cube was made by (all four unused here)."""
         return best_of_few(cosines_with(u, unit[:used]), k)
 
     def moved(self, unit: torch.Tensor, rows: torch.Tensor) -> None:
@@ -230,7 +232,6 @@ class GraphSearch:
         self.rebuilds = 0
         self.next: _Rebuild | None = None  # a graph being built anew (``_start_rebuild``)
         self.changed = torch.zeros(self.n, dtype=torch.long)  # the write at which each cube was last indexed
-        self.sizes: dict[int, int] = {}  # the cubes each write (``changed``) indexed then
         self.epoch = 0  # writes seen
         self.recent: dict[str, dict] = {}  # per stream, its last read's keys and their best cubes
         self.asked = self.pooled = 0  # keys the graph was asked for; candidates re-scored (summed over searches)
@@ -238,7 +239,7 @@ class GraphSearch:
     def __deepcopy__(self, memo: dict) -> GraphSearch:
         other = copy.copy(self)
         other.indexed, other.in_graph, other.fresh = self.indexed.clone(), self.in_graph.clone(), self.fresh.clone()
-        other.changed, other.recent, other.sizes = self.changed.clone(), copy.deepcopy(self.recent), dict(self.sizes)
+        other.changed, other.recent = self.changed.clone(), copy.deepcopy(self.recent)
         other.graph = self._copied(self.graph)
         if self.next is not None:  # the copy's new graph takes its re-indexing at once, on the caller's thread
             other.next = _Rebuild(self._copied(self.next.drained()), self.next.epoch)
@@ -284,9 +285,6 @@ class GraphSearch:
             self.next.take(op)
         self.indexed[take], self.in_graph[take], self.fresh[take] = u, True, False
         self.changed[take] = self.epoch
-        self.sizes[self.epoch] = len(take)
-        if len(self.sizes) > 2 * self.n:  # only the writes some cube is still indexed at
-            self.sizes = {e: self.sizes[e] for e in self.changed[:used].unique().tolist() if e in self.sizes}
         self.reindexed += len(take)
 
     def _start_rebuild(self, used: int) -> None:
@@ -310,7 +308,8 @@ class GraphSearch:
 
     # ------------------------------------------------------------------ the search
     def top(self, unit: torch.Tensor, used: int, u: torch.Tensor, k: int, recent: str | None = None,
-            grid: tuple[int, int] | None = None, remember: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+            grid: tuple[int, int] | None = None, remember: bool = True, groups: torch.Tensor | None = None
+            ) -> tuple[torch.Tensor, torch.Tensor]:
         """As ``ExactSearch.top``: every key re-scored exactly against the pool of all keys' candidates and the
         fresh cubes; with ``grid`` (the keys a frame's cells) on the CPU, each tile of keys against its part of
         the pool (``_by_tiles``; measured on the CPU only: on an accelerator one product is likely the faster).
@@ -322,7 +321,8 @@ class GraphSearch:
         cube re-indexed or made fresh since (the frames of a video move little between reads; a list is
         reused ``REUSE_AGE`` times at most before the graph is asked again); of the keys it cannot serve, those of
         every other cell wait a read (``ASK_EVERY_OTHER``).  ``remember``: False reads as the stream's next frame
-        would, leaving its last read as it was (a measure's read)."""
+        would, leaving its last read as it was (a measure's read).  With ``groups`` (used,), the write each cube
+        was made by, a read's least familiar keys get a second chance (``_second_chance``)."""
         narrow = k <= self.slack and len(u) <= NARROW_KEYS
         b, want = len(u), min(k + (0 if narrow else self.slack), used)
         cand = torch.zeros(b, want, dtype=torch.long)
@@ -358,8 +358,8 @@ class GraphSearch:
             pool = pool.to(unit.device)
             v, j = best_of_few(u @ unit.index_select(0, pool).T, want)  # each key: its best of all the frame's
             i = pool[j]
-        if not narrow and indexed and SECOND_KEYS:
-            v, i = self._second_chance(unit, used, u, v, i)
+        if not narrow and indexed and SECOND_KEYS and groups is not None:
+            v, i = self._second_chance(unit, u, v, i, groups)
         if recent is not None and remember:
             self._remember(recent, u, i.cpu(), age, used, turn)
         return v[:, :k], i[:, :k]
@@ -398,23 +398,26 @@ class GraphSearch:
             v[keys_d], i[keys_d] = tv, torch.cat([ids, ext_d])[tj]
         return v, i
 
-    def _second_chance(self, unit: torch.Tensor, used: int, u: torch.Tensor, v: torch.Tensor, i: torch.Tensor
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    def _second_chance(self, unit: torch.Tensor, u: torch.Tensor, v: torch.Tensor, i: torch.Tensor,
+                       groups: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The ``SECOND_KEYS`` keys of u (B, c) whose best cosine in v (B, w) is lowest re-scored against the cubes
-        indexed in the same write as their ``SIBLINGS_OF`` best (a write's cubes are one frame's patches: where the
-        graph led a key to some of them, the others are its likeliest misses); each keeps the w best (v, i (B, w)
-        updated).  Writes that indexed more than ``SIBLINGS_MAX`` cubes (a graph built whole) are left out."""
+        made by the same write (``groups`` (used,)) as one of their ``SIBLINGS_OF`` best: a write's new cubes are
+        one frame's patches, so where the graph led a key to some of them, the others are its likeliest misses.
+        Each keeps the w best (v, i (B, w) updated); writes of more than ``SIBLINGS_MAX`` cubes are left out."""
         worst = v[:, 0].topk(min(SECOND_KEYS, len(u)), largest=False).indices
         old_v, old_i = v[worst], i[worst]
-        epochs = [e for e in self.changed[old_i[:, :SIBLINGS_OF].cpu()].unique().tolist()
-                  if 0 < self.sizes.get(e, 0) <= SIBLINGS_MAX]
-        if not epochs:
-            return v, i
-        lo, hi = min(epochs), max(epochs)
+        groups = groups.cpu()
+        writes = groups[old_i[:, :SIBLINGS_OF].cpu()].unique()
+        lo, hi = int(writes[0]), int(writes[-1])
         hit = torch.zeros(hi - lo + 2, dtype=torch.bool)  # the writes' flags from lo; the last: outside lo..hi
-        hit[torch.tensor(epochs) - lo] = True
-        at = self.changed[:used] - lo
-        sib = hit[torch.where((at >= 0) & (at <= hi - lo), at, hi - lo + 1)].nonzero().squeeze(1)  # (S,), ascending
+        hit[writes - lo] = True
+        at = groups - lo
+        at = torch.where((at >= 0) & (at <= hi - lo), at, hi - lo + 1)
+        sib = hit[at].nonzero().squeeze(1)  # (S,) ascending: the cubes of those writes
+        size = torch.bincount(at[sib], minlength=hi - lo + 2)
+        sib = sib[size[at[sib]] <= SIBLINGS_MAX]
+        if not len(sib):
+            return v, i
         listed = old_i.cpu()
         at = torch.searchsorted(sib, listed).clamp_(max=len(sib) - 1)
         at[sib[at] != listed] = len(sib)  # a listed cube's place among the siblings; S: not one of them
@@ -561,13 +564,15 @@ def _reindex(graph, remove: np.ndarray, ids: np.ndarray, vectors: np.ndarray) ->
 
 
 def recall_against_exact(search: ExactSearch | GraphSearch, unit: torch.Tensor, used: int, u: torch.Tensor,
-                         k: int, grid: tuple[int, int] | None = None, recent: str | None = None) -> float:
+                         k: int, grid: tuple[int, int] | None = None, recent: str | None = None,
+                         groups: torch.Tensor | None = None) -> float:
     """The share of the exact ``k`` highest cosines of unit keys u (B, c) with ``unit[:used]`` that ``search``
     finds (compared by value: tied cubes are as good as each other; ``grid``: the keys are its cells, as a frame's
     are read; ``recent``: they are that stream's next frame, served by its last read as the step would be).  Reads
-    only: the stream's last read stays as it was."""
+    only: the stream's last read stays as it was; ``groups``: (used,) the write each cube was made by, as a memory's
+    read passes them."""
     want = ExactSearch().top(unit, used, u, k)[0]
-    got = search.top(unit, used, u, k, recent, grid, remember=False)[0]
+    got = search.top(unit, used, u, k, recent, grid, remember=False, groups=groups)[0]
     return float((got[:, :, None] - want[:, None, :]).abs().lt(1e-5).any(1).float().mean())
 
 
