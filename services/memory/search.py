@@ -422,7 +422,8 @@ class GraphSearch:
         at = torch.searchsorted(sib, listed).clamp_(max=len(sib) - 1)
         at[sib[at] != listed] = len(sib)  # a listed cube's place among the siblings; S: not one of them
         sib = sib.to(i.device)
-        sims = torch.cat([u[worst] @ unit.index_select(0, sib).T, torch.zeros(len(worst), 1)], 1)  # (m, S + 1)
+        sims = u[worst] @ unit.index_select(0, sib).T
+        sims = torch.cat([sims, sims.new_zeros(len(worst), 1)], 1)  # (m, S + 1)
         sims.scatter_(1, at.to(i.device), -2.0)  # listed already
         tv, tj = torch.cat([old_v, sims[:, :-1]], 1).topk(v.shape[1], dim=1)
         v, i = v.clone(), i.clone()
