@@ -411,20 +411,20 @@ class GraphSearch:
         lo, hi = int(writes[0]), int(writes[-1])
         hit = torch.zeros(hi - lo + 2, dtype=torch.bool)  # the writes' flags from lo; the last: outside lo..hi
         hit[writes - lo] = True
-        at = groups - lo
-        at = torch.where((at >= 0) & (at <= hi - lo), at, hi - lo + 1)
-        sib = hit[at].nonzero().squeeze(1)  # (S,) ascending: the cubes of those writes
-        size = torch.bincount(at[sib], minlength=hi - lo + 2)
-        sib = sib[size[at[sib]] <= SIBLINGS_MAX]
+        write = groups - lo  # each cube's write from lo; hi - lo + 1: outside lo..hi
+        write = torch.where((write >= 0) & (write <= hi - lo), write, hi - lo + 1)
+        sib = hit[write].nonzero().squeeze(1)  # (S,) ascending: the cubes of those writes
+        size = torch.bincount(write[sib], minlength=hi - lo + 2)
+        sib = sib[size[write[sib]] <= SIBLINGS_MAX]
         if not len(sib):
             return v, i
         listed = old_i.cpu()
-        at = torch.searchsorted(sib, listed).clamp_(max=len(sib) - 1)
-        at[sib[at] != listed] = len(sib)  # a listed cube's place among the siblings; S: not one of them
+        place = torch.searchsorted(sib, listed).clamp_(max=len(sib) - 1)
+        place[sib[place] != listed] = len(sib)  # a listed cube's place among the siblings; S: not one of them
         sib = sib.to(i.device)
         sims = u[worst] @ unit.index_select(0, sib).T
         sims = torch.cat([sims, sims.new_zeros(len(worst), 1)], 1)  # (m, S + 1)
-        sims.scatter_(1, at.to(i.device), -2.0)  # listed already
+        sims.scatter_(1, place.to(i.device), -2.0)  # listed already
         tv, tj = torch.cat([old_v, sims[:, :-1]], 1).topk(v.shape[1], dim=1)
         v, i = v.clone(), i.clone()
         v[worst], i[worst] = tv, torch.cat([old_i, sib[None].expand(len(worst), -1)], 1).gather(1, tj)
