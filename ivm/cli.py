@@ -307,8 +307,12 @@ def cmd_bench_ucsd(args: argparse.Namespace) -> None:
         raise ValueError("bench ucsd: give the dataset ROOT (training/NN/*.jpg, testing/NN/*.jpg, labels)")
     from .bench.ucsd import bench_ucsd
     cfg = config_from(args)
+    cache = None
+    if args.feature_cache:
+        from .featcache import FeatureCache
+        cache = FeatureCache(args.feature_cache)
     res = bench_ucsd(Path(args.root), cfg, train_stride=args.train_stride, continue_memory=args.continue_memory,
-                     epochs=args.epochs)
+                     epochs=args.epochs, cache=cache)
     if args.json:
         print(json.dumps(res))
     else:
@@ -328,6 +332,8 @@ JSON_HELP = "print the results as JSON"
 
 
 JSON = arg("--json", action="store_true", help=JSON_HELP)
+FEATURE_CACHE = arg("--feature-cache", metavar="DIR", help="a folder where each clip's features are kept once encoded "
+                    "and read back by later runs (keyed by the encoder's fingerprint, settings and the frames' pixels)")
 
 BENCH_COMMANDS = [
     Command("memory", "the memory's speed and footprint against the plain equations", cmd_bench_memory, (
@@ -348,6 +354,7 @@ BENCH_COMMANDS = [
         arg("--train-stride", type=int, default=1, help="use every k-th training frame (default 1)"),
         arg("--continue-memory", action="store_true", help="each test clip continues the memory"),
         arg("--epochs", type=int, default=1, help="short-term epochs (default 1)"),
+        FEATURE_CACHE,
         add_config_flags,
     )),
     Command("paste", "a real object pasted into a real clip: AUC-OP and where the map peaks", cmd_bench_paste, (
@@ -408,8 +415,7 @@ BENCH_COMMANDS = [
         arg("--gaps", type=int, nargs="+", default=[250, 1000],
             help="frames of other content before the scene returns (default 250 1000)"),
         arg("--ped2", help="a UCSD Ped2 root whose clips add other content (for long gaps)"),
-        arg("--feature-cache", metavar="DIR", help="a folder where each clip's features are kept once encoded and "
-            "read back by later runs (keyed by the encoder's fingerprint, settings and the frames' pixels)"),
+        FEATURE_CACHE,
         add_config_flags,
     )),
 ]

@@ -27,7 +27,7 @@ import fcntl
 import hashlib
 import io
 import zipfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -100,3 +100,24 @@ class FeatureCache:
             x = encode()
             self.put(key, x)
             return x
+
+
+Encode = Callable[..., Iterator[tuple[int, np.ndarray, torch.Tensor]]]  # (encoder, source, batch_size, what) -> items
+
+
+def cached_encode(cache: FeatureCache, encode: Encode) -> Encode:
+    """``encode`` (``ivm.pipeline.encode_ahead``'s signature: an encoder, a frame source of known length, a batch
+    size and what to call the progress; it yields (index, frame, features (C, gh, gw))) with each source's features
+    read back from ``cache`` where it holds them for the same extractor and pixels, else encoded and stored whole."""
+    from services.encoder.extract import as_extractor
+
+    def run(encoder, source, batch_size: int, what: str = "frames") -> Iterator[tuple[int, np.ndarray, torch.Tensor]]:
+        items = list(source)
+        if not items:
+            return
+        ex = as_extractor(encoder, source.size if isinstance(source.size, int) else 320)
+        feats = cache.encoded(ex, [f for _, f in items],
+                              lambda: torch.stack([x for _, _, x in encode(encoder, source, batch_size, what)]))
+        for (i, frame), x in zip(items, feats, strict=True):
+            yield i, frame, x
+    return run

@@ -250,16 +250,17 @@ def save_online_outputs(run: OnlineRun, out: Path, source: str, cfg: IvmConfig, 
 # ---------------------------------------------------------------------------- short-term learning
 @torch.no_grad()
 def learn_short_local(sources: list[FrameSource], cfg: IvmConfig, encoder: Encoder | Extractor, memory: LocalNovelty,
-                      log: Callable[[str], None] = print) -> list[dict]:
+                      log: Callable[[str], None] = print, encode: Callable = encode_ahead) -> list[dict]:
     """Short-term learning of patch memories: one pass, each frame read (scored) then written.
 
     Every patch unlike the stored ones takes its own cube at once, so one pass learns the
     images; the scores of the second half of the frames, read before they are written, fix
-    each cue's scale (what "normal" novelty is on this site).
+    each cue's scale (what "normal" novelty is on this site).  ``encode``: how a source's frames become features
+    (``encode_ahead``'s signature; a feature cache's, ``ivm.featcache.cached_encode``).
     """
     t0, cues, total = time.monotonic(), [], 0.0
     for src in sources:
-        for _, _, x in encode_ahead(encoder, src, cfg.batch_size, what=f"learning {Path(src.spec).name}"):
+        for _, _, x in encode(encoder, src, cfg.batch_size, what=f"learning {Path(src.spec).name}"):
             res = memory.learn(x, str(src.spec))
             cues.append(res.cue_scores)
             total += res.score
@@ -277,19 +278,20 @@ def learn_short_local(sources: list[FrameSource], cfg: IvmConfig, encoder: Encod
 
 def learn_short(sources: list[FrameSource], cfg: IvmConfig, encoder: Encoder | Extractor, memory: Memory,
                 decoder: torch.nn.Module | None = None, epochs: int = 10, patience: int = 2, min_delta: float = 0.01,
-                log: Callable[[str], None] = print) -> list[dict]:
+                log: Callable[[str], None] = print, encode: Callable | None = None) -> list[dict]:
     """Short-term learning (Sec. 4.2): write then read each image with the frozen model.
 
     The loss per epoch is the decoder's reconstruction MSE of the reading when a decoder is
     given (the paper's signal), else the feature-space MSE between reading and encoding.
-    Stops when the loss improves by less than ``min_delta`` (relative) ``patience`` times.
+    Stops when the loss improves by less than ``min_delta`` (relative) ``patience`` times.  ``encode``: how a
+    source's frames become (index, frame, features) (default: encoded here; ``ivm.featcache.cached_encode``).
     """
     if isinstance(memory, LocalNovelty):
-        return learn_short_local(sources, cfg, encoder, memory, log)
+        return learn_short_local(sources, cfg, encoder, memory, log, encode or encode_ahead)
     enc = as_extractor(encoder, cfg.input_size).encoder
-    feats = []
+    feats, frames_of = [], encode or encode_source
     for src in sources:
-        for _, frame, x in encode_source(encoder, src, cfg.batch_size, what=f"encoding {Path(src.spec).name}"):
+        for _, frame, x in frames_of(encoder, src, cfg.batch_size, what=f"encoding {Path(src.spec).name}"):
             feats.append((frame, x) if decoder is not None else (None, x))
     if not feats:
         raise MemoryInputError("learn-short: no readable image in the inputs")

@@ -51,3 +51,25 @@ def test_an_altered_torn_or_misplaced_file_is_encoded_again_and_replaced(tmp_pat
     cache.path(cache.key(ex, other)).write_bytes(path.read_bytes())  # another clip's file under this key
     assert cache.get(cache.key(ex, other)) is None and cache.bad == 5
     assert torch.equal(cache.get(key), good)  # the positive control: the good file reads back
+
+
+def test_bench_ucsd_with_a_feature_cache_encodes_each_clip_once_and_scores_as_before(bikes, tmp_path):
+    """A UCSD-layout set made of real video: bikes.mp4's first shot to learn, then a test clip of that shot and the
+    next (cut at frame 30, labelled anomalous); run twice with one cache: the second run encodes nothing."""
+    import cv2
+
+    from ivm.bench.ucsd import bench_ucsd
+    from services.encoder import FrameSource
+    from shared.config import IvmConfig
+    video = [f for _, f in FrameSource(bikes, 320)][:44]
+    for name, part in (("training/01", video[:20]), ("testing/01", video[12:44])):
+        (tmp_path / name).mkdir(parents=True)
+        for t, f in enumerate(part):
+            cv2.imwrite(str(tmp_path / name / f"{t:03d}.jpg"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    np.save(tmp_path / "frame_labels_x.npy", (np.arange(12, 44) >= 30).astype(np.uint8)[None])
+    cache = FeatureCache(tmp_path / "features")
+    first = bench_ucsd(tmp_path, IvmConfig(), cache=cache)
+    assert (cache.hits, cache.misses) == (0, 2)  # the training clip and the test clip, each encoded whole
+    again = bench_ucsd(tmp_path, IvmConfig(), cache=cache)
+    assert (cache.hits, cache.misses) == (2, 2) and again == first
+    assert first["frames"] == 32 and first["auc"] > 0.5  # the new shot's frames above the learnt one's

@@ -93,8 +93,8 @@ def test_bench_takes_each_benchmarks_own_flags_only():
     assert (args.what, args.sizes, args.rounds, args.steps, args.json) == ("memory", [100], 3, 130, True)
     args = p.parse_args(["bench", "paste", "BASE", "--learn", "OTHER", "--preset", "paper"])
     assert (args.root, args.learn, args.crop_box, args.preset) == ("BASE", "OTHER", [140, 130, 200, 190], "paper")
-    args = p.parse_args(["bench", "ucsd", "ROOT", "--train-stride", "5"])
-    assert (args.root, args.train_stride, args.epochs) == ("ROOT", 5, 1)
+    args = p.parse_args(["bench", "ucsd", "ROOT", "--train-stride", "5", "--feature-cache", "DIR"])
+    assert (args.root, args.train_stride, args.epochs, args.feature_cache) == ("ROOT", 5, 1, "DIR")
     args = p.parse_args(["bench", "pipeline", "--cameras", "2", "--seconds", "6", "--json", "--preset", "paper",
                          "--memory-size", "50"])
     assert (args.cameras, args.seconds, args.warmup, args.preset, args.memory_size) == (2, 6.0, 15.0, "paper", 50)
