@@ -279,11 +279,13 @@ def cmd_bench_recall(args: argparse.Namespace) -> None:
     from .bench.recall import bench_recall, print_recall
     if min(args.gaps) < 1:
         raise ValueError(f"bench recall: --gaps must be >= 1, got {args.gaps}")
+    if min(args.shifts) < 0:
+        raise ValueError(f"bench recall: --shifts must be >= 0, got {args.shifts}")
     if args.feature_cache:
         from . import featcache
         from .bench import recall
         recall.CACHE = featcache.FeatureCache(args.feature_cache)
-    res = bench_recall(config_from(args), args.gaps, Path(args.ped2) if args.ped2 else None)
+    res = bench_recall(config_from(args), args.gaps, Path(args.ped2) if args.ped2 else None, shifts=tuple(args.shifts))
     print(json.dumps(res) if args.json else print_recall(res))
 
 
@@ -415,6 +417,9 @@ BENCH_COMMANDS = [
         arg("--gaps", type=int, nargs="+", default=[250, 1000],
             help="frames of other content before the scene returns (default 250 1000)"),
         arg("--ped2", help="a UCSD Ped2 root whose clips add other content (for long gaps)"),
+        arg("--shifts", type=int, nargs="+", default=[0], help="run each return with its other content taken this "
+            "many frames later, and report the mean ratio (a long gap's ratio moves with where its merges fall; "
+            "default 0)"),
         FEATURE_CACHE,
         add_config_flags,
     )),

@@ -352,6 +352,16 @@ def test_a_scene_shown_again_after_1000_frames_of_other_content_scores_under_a_q
     assert r["ratio"] is not None and r["ratio"] < 0.25, r  # still familiar 1000 frames later
 
 
+def test_a_shifted_return_takes_all_its_other_content_that_many_frames_later():
+    from ivm.bench.recall import return_sequence
+    other, scene = torch.arange(1400.0)[:, None], torch.full((30, 1), -1.0)  # frame t of the other content holds t
+    seq = return_sequence(other[:1250], scene, 1000, 0, 1000)  # no shift: the layout the figures were measured on
+    assert torch.equal(seq, torch.cat([other[1000:1250], scene, other[:1000], scene]))
+    short = return_sequence(other, scene, 250, 70, 1000)  # a shorter gap of the same run, shifted by 70
+    assert torch.equal(short[:250, 0], torch.arange(1070.0, 1320.0)) and torch.equal(short[250:280], scene)
+    assert torch.equal(short[280:530, 0], torch.arange(70.0, 320.0)) and torch.equal(short[530:], scene)
+
+
 def test_the_two_pass_row_maximum_is_torchs_max_with_the_first_column():
     g = torch.Generator().manual_seed(1)
     for m in (16384, 5000, 4097, 300, 100, 33):

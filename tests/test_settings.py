@@ -101,7 +101,8 @@ def test_bench_takes_each_benchmarks_own_flags_only():
     args = p.parse_args(["bench", "wire", "--frames", "60", "--no-scores"])
     assert (args.frames, args.no_scores, args.no_link) == (60, True, False)
     args = p.parse_args(["bench", "recall", "--gaps", "250", "1000", "--ped2", "ROOT"])
-    assert (args.gaps, args.ped2, args.read_rate) == ([250, 1000], "ROOT", None)
+    assert (args.gaps, args.ped2, args.read_rate, args.shifts) == ([250, 1000], "ROOT", None, [0])
+    assert p.parse_args(["bench", "recall", "--shifts", "0", "50"]).shifts == [0, 50]
     for wrong in (["bench", "memory", "--crop-box", "1", "2", "3", "4"], ["bench", "wire", "--preset", "paper"],
                   ["bench", "recall", "--frames", "3"], ["bench", "pipeline", "--sizes", "100"]):
         with pytest.raises(SystemExit):

@@ -212,20 +212,38 @@ def other_content(cfg: IvmConfig, ex: Extractor, need: int, ped2: Path | None, l
     return x[:need]
 
 
-def return_case(cfg: IvmConfig, ex: Extractor, gaps: list[int], ped2: Path | None, log=print) -> list[dict]:
-    """The scene after 250 frames of other content, then again after T frames of other content."""
+def return_sequence(other: torch.Tensor, scene: torch.Tensor, T: int, shift: int, longest: int) -> torch.Tensor:
+    """The return case's stream (250 + 2 len(scene) + T frames): 250 frames of ``other`` content, the scene, T frames
+    of other content, the scene again.  The other content is ``other``'s frames from ``shift`` (T of them) and from
+    ``longest`` + ``shift`` (the 250 before the first showing), so the gaps of one run share their content and a
+    shift moves all of it."""
+    pre = other[longest + shift:longest + shift + 250]
+    return torch.cat([pre, scene, other[shift:shift + T], scene])
+
+
+def return_case(cfg: IvmConfig, ex: Extractor, gaps: list[int], ped2: Path | None, log=print,
+                shifts: tuple[int, ...] = (0,)) -> list[dict]:
+    """The scene after 250 frames of other content, then again after T frames of other content; with several
+    ``shifts``, the other content taken that many frames later each time, and the mean of the showings' scores and of
+    their ratios reported (over tens of thousands of merges a ratio moves with where they fall: bench/README.md)."""
     scene = _encode(ex, _frames("bikes.mp4", cfg.input_size)[:30], "scene")
-    other = other_content(cfg, ex, 250 + max(gaps), ped2, log)
+    other = other_content(cfg, ex, 250 + max(gaps) + max(shifts), ped2, log)
     out = []
     for T in gaps:
-        log(f"  return after {T} frames")
-        seq = torch.cat([other[-250:], scene, other[:T], scene])
-        r = _run(cfg, seq)
-        s = r["scores"]
-        first, again = float(s[250:253].mean()), float(s[280 + T:283 + T].mean())
-        out.append({"T": T, "first_showing": round(first, 3), "again": round(again, 3),
-                    "ratio": round(again / first, 3) if first > 0 else None,
-                    "step_ms": r["step_ms"], **_mem_facts(r)})
+        runs = []
+        for shift in shifts:
+            log(f"  return after {T} frames" + (f", the other content shifted by {shift}" if len(shifts) > 1 else ""))
+            r = _run(cfg, return_sequence(other, scene, T, shift, max(gaps)))
+            s = r["scores"]
+            first, again = float(s[250:253].mean()), float(s[280 + T:283 + T].mean())
+            runs.append((first, again, again / first if first > 0 else None, r))
+        ratios = [x for _, _, x, _ in runs]
+        out.append({"T": T, "first_showing": round(float(np.mean([f for f, *_ in runs])), 3),
+                    "again": round(float(np.mean([a for _, a, *_ in runs])), 3),
+                    "ratio": round(float(np.mean(ratios)), 3) if None not in ratios else None,
+                    **({"shifts": list(shifts), "ratios": [None if x is None else round(x, 3) for x in ratios]}
+                       if len(shifts) > 1 else {}),
+                    "step_ms": runs[-1][3]["step_ms"], **_mem_facts(runs[-1][3])})
     return out
 
 
@@ -316,11 +334,11 @@ def pan_case(cfg: IvmConfig, ex: Extractor, log=print) -> dict:
 
 @torch.no_grad()
 def bench_recall(cfg: IvmConfig, gaps: list[int] | None = None, ped2: Path | None = None,
-                 log=lambda m: print(m, file=sys.stderr)) -> dict:
+                 log=lambda m: print(m, file=sys.stderr), shifts: tuple[int, ...] = (0,)) -> dict:
     """All three cases with the settings; a dict of their figures."""
     ex = build_extractor(cfg)
     gaps = gaps or [250, 1000]
-    return {"route": route_case(cfg, ex, log), "return": return_case(cfg, ex, gaps, ped2, log),
+    return {"route": route_case(cfg, ex, log), "return": return_case(cfg, ex, gaps, ped2, log, shifts),
             "onsets": onset_case(cfg, ex, log), "panning": pan_case(cfg, ex, log),
             "settings": {"preset": cfg.preset, "memory_search": cfg.memory_search, "familiar_after": cfg.familiar_after,
                          "patch_memory_size": cfg.patch_memory_size, "interest_floor": cfg.interest_floor}}
@@ -344,7 +362,8 @@ def print_recall(res: dict) -> str:
                  f"{p['flagged']}, {100 * p['others_flagged_share']:.1f}% of the other "
                  f"{p['frames'] - len(p['labelled'])} frames; search recall {p['search_recall']}")
     for t in res["return"]:
+        each = f" (the mean of {t['ratios']}, the other content shifted by {t['shifts']})" if "ratios" in t else ""
         lines.append(f"return after {t['T']}: first showing {t['first_showing']}, again {t['again']}, ratio "
-                     f"{t['ratio']}; {t['memory_bytes'] / 1e6:.1f} MB, {t['cubes_in_use']} cubes, {t['merges']} "
+                     f"{t['ratio']}{each}; {t['memory_bytes'] / 1e6:.1f} MB, {t['cubes_in_use']} cubes, {t['merges']} "
                      f"merges, {t['step_ms']} ms a step, search recall {t['search_recall']}")
     return "\n".join(lines)
