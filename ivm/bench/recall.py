@@ -230,20 +230,19 @@ def return_case(cfg: IvmConfig, ex: Extractor, gaps: list[int], ped2: Path | Non
     other = other_content(cfg, ex, 250 + max(gaps) + max(shifts), ped2, log)
     out = []
     for T in gaps:
-        runs = []
+        firsts, agains = [], []
         for shift in shifts:
             log(f"  return after {T} frames" + (f", the other content shifted by {shift}" if len(shifts) > 1 else ""))
             r = _run(cfg, return_sequence(other, scene, T, shift, max(gaps)))
-            s = r["scores"]
-            first, again = float(s[250:253].mean()), float(s[280 + T:283 + T].mean())
-            runs.append((first, again, again / first if first > 0 else None, r))
-        ratios = [x for _, _, x, _ in runs]
-        out.append({"T": T, "first_showing": round(float(np.mean([f for f, *_ in runs])), 3),
-                    "again": round(float(np.mean([a for _, a, *_ in runs])), 3),
+            firsts.append(float(r["scores"][250:253].mean()))
+            agains.append(float(r["scores"][280 + T:283 + T].mean()))
+        ratios = [a / f if f > 0 else None for f, a in zip(firsts, agains, strict=True)]
+        out.append({"T": T, "first_showing": round(float(np.mean(firsts)), 3),
+                    "again": round(float(np.mean(agains)), 3),
                     "ratio": round(float(np.mean(ratios)), 3) if None not in ratios else None,
                     **({"shifts": list(shifts), "ratios": [None if x is None else round(x, 3) for x in ratios]}
                        if len(shifts) > 1 else {}),
-                    "step_ms": runs[-1][3]["step_ms"], **_mem_facts(runs[-1][3])})
+                    "step_ms": r["step_ms"], **_mem_facts(r)})  # the last run's
     return out
 
 
